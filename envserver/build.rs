@@ -1,0 +1,8 @@
+//! Gives every binary, test, example and bench of this crate an rpath to the
+//! provisioned libmujoco, so they run without `LD_LIBRARY_PATH`.
+fn main() {
+    println!("cargo::rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
+    if let Ok(dir) = std::env::var("MUJOCO_DYNAMIC_LINK_DIR") {
+        println!("cargo::rustc-link-arg=-Wl,-rpath,{dir}");
+    }
+}

@@ -1,0 +1,185 @@
+//! N-dimensional arrays on the wire: `{dtype, shape, data}`, row-major,
+//! little-endian bytes. Encoded as a MessagePack map whose `data` is `bin`.
+
+use serde::{Deserialize, Serialize};
+
+/// Element type of an [`Array`]. Encoded as its lowercase name (`"f32"`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum DType {
+    F32,
+    F64,
+    I32,
+    I64,
+    U8,
+    /// One byte per element, 0 or 1.
+    Bool,
+}
+
+impl DType {
+    /// Bytes per element.
+    pub fn size(self) -> usize {
+        match self {
+            DType::F32 | DType::I32 => 4,
+            DType::F64 | DType::I64 => 8,
+            DType::U8 | DType::Bool => 1,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            DType::F32 => "f32",
+            DType::F64 => "f64",
+            DType::I32 => "i32",
+            DType::I64 => "i64",
+            DType::U8 => "u8",
+            DType::Bool => "bool",
+        }
+    }
+}
+
+/// Why an [`Array`] could not be read as the caller expected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ArrayError {
+    #[error("array has {got} bytes but dtype {dtype} and shape {shape:?} need {want}")]
+    ByteLength { dtype: &'static str, shape: Vec<u64>, got: usize, want: usize },
+    #[error("array shape {shape:?} overflows")]
+    ShapeOverflow { shape: Vec<u64> },
+    #[error("expected shape {want:?}, got {got:?}")]
+    Shape { want: Vec<u64>, got: Vec<u64> },
+    #[error("expected dtype {want}, got {got}")]
+    DType { want: String, got: &'static str },
+    #[error("bool array holds byte {byte} at element {index}; only 0 and 1 are allowed")]
+    BadBool { index: usize, byte: u8 },
+}
+
+/// A dense, row-major array with little-endian element bytes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Array {
+    pub dtype: DType,
+    pub shape: Vec<u64>,
+    #[serde(with = "serde_bytes")]
+    pub data: Vec<u8>,
+}
+
+impl Array {
+    /// Number of elements the shape describes, or an error on overflow.
+    pub fn numel(&self) -> Result<usize, ArrayError> {
+        self.shape
+            .iter()
+            .try_fold(1usize, |acc, &d| acc.checked_mul(usize::try_from(d).ok()?))
+            .ok_or_else(|| ArrayError::ShapeOverflow { shape: self.shape.clone() })
+    }
+
+    /// Checks that `data` has exactly `numel * dtype.size()` bytes.
+    pub fn validate(&self) -> Result<(), ArrayError> {
+        let want = self
+            .numel()?
+            .checked_mul(self.dtype.size())
+            .ok_or_else(|| ArrayError::ShapeOverflow { shape: self.shape.clone() })?;
+        if self.data.len() != want {
+            return Err(ArrayError::ByteLength {
+                dtype: self.dtype.name(),
+                shape: self.shape.clone(),
+                got: self.data.len(),
+                want,
+            });
+        }
+        if self.dtype == DType::Bool {
+            if let Some((index, &byte)) = self.data.iter().enumerate().find(|(_, &b)| b > 1) {
+                return Err(ArrayError::BadBool { index, byte });
+            }
+        }
+        Ok(())
+    }
+
+    /// Checks the shape exactly.
+    pub fn expect_shape(&self, want: &[u64]) -> Result<(), ArrayError> {
+        if self.shape != want {
+            return Err(ArrayError::Shape { want: want.to_vec(), got: self.shape.clone() });
+        }
+        Ok(())
+    }
+
+    pub fn from_f32(shape: Vec<u64>, values: &[f32]) -> Self {
+        let data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        Array { dtype: DType::F32, shape, data }
+    }
+
+    pub fn from_f64(shape: Vec<u64>, values: &[f64]) -> Self {
+        let data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        Array { dtype: DType::F64, shape, data }
+    }
+
+    pub fn from_bool(shape: Vec<u64>, values: &[bool]) -> Self {
+        Array { dtype: DType::Bool, shape, data: values.iter().map(|&b| b as u8).collect() }
+    }
+
+    /// Elements as f32; accepts f32 and f64 (narrowed) arrays.
+    pub fn to_f32(&self) -> Result<Vec<f32>, ArrayError> {
+        self.validate()?;
+        match self.dtype {
+            DType::F32 => Ok(self.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()),
+            DType::F64 => Ok(self.data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect()),
+            other => Err(ArrayError::DType { want: "f32 or f64".into(), got: other.name() }),
+        }
+    }
+
+    /// Elements as f64; accepts f32 (widened) and f64 arrays.
+    pub fn to_f64(&self) -> Result<Vec<f64>, ArrayError> {
+        self.validate()?;
+        match self.dtype {
+            DType::F32 => Ok(self.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()),
+            DType::F64 => Ok(self.data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()),
+            other => Err(ArrayError::DType { want: "f32 or f64".into(), got: other.name() }),
+        }
+    }
+
+    pub fn to_bool(&self) -> Result<Vec<bool>, ArrayError> {
+        self.validate()?;
+        match self.dtype {
+            DType::Bool | DType::U8 => Ok(self.data.iter().map(|&b| b != 0).collect()),
+            other => Err(ArrayError::DType { want: "bool".into(), got: other.name() }),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn f32_round_trip_and_widening() {
+        let a = Array::from_f32(vec![2, 2], &[1.0, -2.5, 3.25, f32::INFINITY]);
+        assert_eq!(a.data.len(), 16);
+        assert_eq!(a.to_f32().unwrap(), vec![1.0, -2.5, 3.25, f32::INFINITY]);
+        assert_eq!(a.to_f64().unwrap()[1], -2.5f64);
+        assert_eq!(&a.data[0..4], &1.0f32.to_le_bytes());
+    }
+
+    #[test]
+    fn wrong_byte_length_is_rejected() {
+        let mut a = Array::from_f64(vec![3], &[1.0, 2.0, 3.0]);
+        a.data.pop();
+        assert!(matches!(a.to_f64(), Err(ArrayError::ByteLength { want: 24, got: 23, .. })));
+    }
+
+    #[test]
+    fn overflowing_shape_is_rejected() {
+        let a = Array { dtype: DType::F32, shape: vec![u64::MAX, 4], data: vec![] };
+        assert!(matches!(a.validate(), Err(ArrayError::ShapeOverflow { .. })));
+    }
+
+    #[test]
+    fn bool_bytes_other_than_0_1_are_rejected() {
+        let a = Array { dtype: DType::Bool, shape: vec![2], data: vec![1, 7] };
+        assert_eq!(a.validate(), Err(ArrayError::BadBool { index: 1, byte: 7 }));
+    }
+
+    #[test]
+    fn dtype_mismatch_names_both() {
+        let a = Array::from_bool(vec![1], &[true]);
+        let e = a.to_f32().unwrap_err().to_string();
+        assert!(e.contains("bool") && e.contains("f32"), "{e}");
+    }
+}

@@ -1,0 +1,180 @@
+//! The example messages committed under `schemas/golden/` (MessagePack, with
+//! a JSON twin for reading). Rust tests and the Python client's tests decode
+//! the files and compare them with these values; regenerate the files with
+//! `cargo run -p ccqd-schemas --example write_golden` after a deliberate change.
+
+use crate::array::{Array, DType};
+use crate::codec::Reply;
+use crate::env::*;
+use crate::error::{ErrorCode, ErrorReply};
+use crate::PROTOCOL_VERSION;
+
+/// A small task spec shaped like `hopper_uni` (obs 11, act 3, descriptor 1).
+pub fn task_spec() -> TaskSpec {
+    TaskSpec {
+        name: "hopper_uni".into(),
+        description: "Hopper: run forward, descriptor = foot contact".into(),
+        observation_space: BoxSpace { shape: vec![11], low: vec![f64::NEG_INFINITY; 11], high: vec![f64::INFINITY; 11], dtype: DType::F32 },
+        action_space: BoxSpace { shape: vec![3], low: vec![-1.0; 3], high: vec![1.0; 3], dtype: DType::F32 },
+        descriptor: DescriptorSpec { kind: DescriptorKind::FeetContact, dim: 1, low: vec![0.0], high: vec![1.0], names: vec!["foot_geom".into()] },
+        reward_offset: 3.5,
+        default_episode_len: 250,
+        dt: 0.008,
+    }
+}
+
+/// Every golden message: file stem and its encoded bytes.
+pub fn all() -> Vec<(&'static str, Vec<u8>, String)> {
+    fn item<T: serde::Serialize>(name: &'static str, msg: T) -> (&'static str, Vec<u8>, String) {
+        let bytes = crate::codec::encode(&msg).expect("golden messages encode");
+        let json = serde_json_like(&bytes);
+        (name, bytes, json)
+    }
+    let v = PROTOCOL_VERSION;
+    vec![
+        item("spec_request", SpecRequest { protocol_version: v }),
+        item("server_info", Reply::Ok(server_info())),
+        item("open_request", open_request()),
+        item("open_reply", Reply::Ok(OpenReply { session_id: 42, spec: task_spec(), num_envs: 2, episode_len: 250, autoreset: AutoresetMode::Disabled })),
+        item("reset_request", reset_request()),
+        item("reset_reply", Reply::Ok(reset_reply())),
+        item("step_request", step_request()),
+        item("step_reply", Reply::Ok(step_reply())),
+        item("close_request", CloseRequest { protocol_version: v, session_id: 42 }),
+        item("close_reply", Reply::Ok(CloseReply { session_id: 42, num_envs: 2 })),
+        item("error_reply", Reply::<()>::Error(ErrorReply::new(ErrorCode::UnknownSession, "no session 43 on server demo"))),
+    ]
+}
+
+pub fn server_info() -> ServerInfo {
+    ServerInfo { server_id: "demo".into(), protocol_version: PROTOCOL_VERSION, tasks: vec![task_spec()], max_envs: 4096, live_envs: 2, threads: 2 }
+}
+
+pub fn open_request() -> OpenRequest {
+    OpenRequest { protocol_version: PROTOCOL_VERSION, task: "hopper_uni".into(), num_envs: 2, seed: 7, episode_len: Some(250), autoreset: AutoresetMode::NextStep }
+}
+
+pub fn reset_request() -> ResetRequest {
+    ResetRequest { protocol_version: PROTOCOL_VERSION, session_id: 42, seeds: Some(vec![1, 2]) }
+}
+
+pub fn reset_reply() -> ResetReply {
+    let obs: Vec<f32> = (0..22).map(|i| i as f32 * 0.5 - 3.0).collect();
+    ResetReply { observations: Array::from_f32(vec![2, 11], &obs), features: Array::from_f32(vec![2, 1], &[1.0, 0.0]) }
+}
+
+pub fn step_request() -> StepRequest {
+    StepRequest { protocol_version: PROTOCOL_VERSION, session_id: 42, actions: Array::from_f32(vec![2, 3], &[0.5, -0.25, 1.0, 0.0, 0.125, -1.0]) }
+}
+
+pub fn step_reply() -> StepReply {
+    let obs: Vec<f32> = (0..22).map(|i| i as f32 * 0.25).collect();
+    StepReply {
+        observations: Array::from_f32(vec![2, 11], &obs),
+        rewards: Array::from_f64(vec![2], &[1.25, -0.5]),
+        terminated: Array::from_bool(vec![2], &[false, true]),
+        truncated: Array::from_bool(vec![2], &[false, false]),
+        features: Array::from_f32(vec![2, 1], &[1.0, 0.0]),
+        active: Array::from_bool(vec![2], &[true, true]),
+        unstable: Array::from_bool(vec![2], &[false, false]),
+    }
+}
+
+/// A readable rendering of MessagePack bytes (bin as hex, floats exact).
+fn serde_json_like(bytes: &[u8]) -> String {
+    let value: rmpv_lite::Value = rmp_serde::from_slice(bytes).expect("golden bytes decode");
+    let mut s = String::new();
+    value.render(&mut s, 0);
+    s.push('\n');
+    s
+}
+
+/// Minimal MessagePack value tree, only for rendering golden files.
+mod rmpv_lite {
+    use serde::de::{Deserialize, Deserializer, MapAccess, SeqAccess, Visitor};
+    use std::fmt::Write;
+
+    pub enum Value {
+        Nil,
+        Bool(bool),
+        Int(i128),
+        Float(f64),
+        Str(String),
+        Bin(Vec<u8>),
+        Seq(Vec<Value>),
+        Map(Vec<(Value, Value)>),
+    }
+
+    impl<'de> Deserialize<'de> for Value {
+        fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+            struct V;
+            impl<'de> Visitor<'de> for V {
+                type Value = Value;
+                fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                    f.write_str("any msgpack value")
+                }
+                fn visit_unit<E>(self) -> Result<Value, E> { Ok(Value::Nil) }
+                fn visit_none<E>(self) -> Result<Value, E> { Ok(Value::Nil) }
+                fn visit_bool<E>(self, v: bool) -> Result<Value, E> { Ok(Value::Bool(v)) }
+                fn visit_i64<E>(self, v: i64) -> Result<Value, E> { Ok(Value::Int(v as i128)) }
+                fn visit_u64<E>(self, v: u64) -> Result<Value, E> { Ok(Value::Int(v as i128)) }
+                fn visit_f32<E>(self, v: f32) -> Result<Value, E> { Ok(Value::Float(v as f64)) }
+                fn visit_f64<E>(self, v: f64) -> Result<Value, E> { Ok(Value::Float(v)) }
+                fn visit_str<E>(self, v: &str) -> Result<Value, E> { Ok(Value::Str(v.into())) }
+                fn visit_bytes<E>(self, v: &[u8]) -> Result<Value, E> { Ok(Value::Bin(v.into())) }
+                fn visit_byte_buf<E>(self, v: Vec<u8>) -> Result<Value, E> { Ok(Value::Bin(v)) }
+                fn visit_seq<A: SeqAccess<'de>>(self, mut a: A) -> Result<Value, A::Error> {
+                    let mut out = Vec::new();
+                    while let Some(x) = a.next_element()? { out.push(x); }
+                    Ok(Value::Seq(out))
+                }
+                fn visit_map<A: MapAccess<'de>>(self, mut a: A) -> Result<Value, A::Error> {
+                    let mut out = Vec::new();
+                    while let Some(kv) = a.next_entry()? { out.push(kv); }
+                    Ok(Value::Map(out))
+                }
+            }
+            d.deserialize_any(V)
+        }
+    }
+
+    impl Value {
+        pub fn render(&self, s: &mut String, indent: usize) {
+            let pad = "  ".repeat(indent + 1);
+            match self {
+                Value::Nil => s.push_str("null"),
+                Value::Bool(b) => write!(s, "{b}").unwrap(),
+                Value::Int(i) => write!(s, "{i}").unwrap(),
+                Value::Float(f) if f.is_finite() => write!(s, "{f:?}").unwrap(),
+                Value::Float(f) => write!(s, "\"{f}\"").unwrap(),
+                Value::Str(t) => write!(s, "{t:?}").unwrap(),
+                Value::Bin(b) => {
+                    s.push_str("\"bin:");
+                    for x in b { write!(s, "{x:02x}").unwrap(); }
+                    s.push('"');
+                }
+                Value::Seq(items) => {
+                    s.push('[');
+                    for (i, x) in items.iter().enumerate() {
+                        if i > 0 { s.push_str(", "); }
+                        x.render(s, indent);
+                    }
+                    s.push(']');
+                }
+                Value::Map(kvs) => {
+                    s.push_str("{\n");
+                    for (i, (k, v)) in kvs.iter().enumerate() {
+                        s.push_str(&pad);
+                        k.render(s, indent + 1);
+                        s.push_str(": ");
+                        v.render(s, indent + 1);
+                        if i + 1 < kvs.len() { s.push(','); }
+                        s.push('\n');
+                    }
+                    s.push_str(&"  ".repeat(indent));
+                    s.push('}');
+                }
+            }
+        }
+    }
+}
