@@ -32,6 +32,8 @@ pub mod env;
 pub mod error;
 pub mod golden;
 pub mod keys;
+#[cfg(feature = "zenoh")]
+pub mod net;
 
 pub use array::{Array, ArrayError, DType};
 pub use codec::{decode, decode_reply, decode_request, encode, encode_reply, CodecError, Reply};

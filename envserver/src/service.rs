@@ -1,0 +1,237 @@
+//! The env service without a transport: sessions, limits and expiry, and
+//! one function from request bytes to reply bytes. Every failure becomes a
+//! typed error reply; nothing a client sends can stop the service.
+
+use std::collections::HashMap;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use ccqd_schemas::codec::{self, Reply};
+use ccqd_schemas::env::*;
+use ccqd_schemas::keys::EnvOp;
+use ccqd_schemas::{ErrorCode, ErrorReply, PROTOCOL_VERSION};
+
+use crate::session::Session;
+use crate::task::Task;
+
+/// Limits and identity of one server.
+#[derive(Clone, Debug)]
+pub struct ServiceConfig {
+    pub server_id: String,
+    /// Cap on envs alive at once across all sessions.
+    pub max_envs: u64,
+    /// Sessions unused this long are closed.
+    pub idle_timeout: Duration,
+    /// Requests larger than this are refused (`too_large`).
+    pub max_request_bytes: usize,
+    /// Threads stepping envs.
+    pub threads: usize,
+}
+
+impl Default for ServiceConfig {
+    fn default() -> Self {
+        ServiceConfig {
+            server_id: "local".into(),
+            max_envs: 16_384,
+            idle_timeout: Duration::from_secs(600),
+            max_request_bytes: 64 << 20,
+            threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        }
+    }
+}
+
+struct Entry {
+    session: Session,
+    last_used: Instant,
+}
+
+pub struct Service {
+    config: ServiceConfig,
+    tasks: Vec<Arc<Task>>,
+    sessions: Mutex<HashMap<u64, Arc<Mutex<Entry>>>>,
+    live_envs: AtomicU64,
+    next_id: AtomicU64,
+    pool: rayon::ThreadPool,
+}
+
+fn err(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
+    ErrorReply::new(code, message)
+}
+
+impl Service {
+    pub fn new(config: ServiceConfig, tasks: Vec<Arc<Task>>) -> Result<Self, crate::Error> {
+        if config.threads == 0 {
+            return Err(crate::Error::Config("threads must be at least 1".into()));
+        }
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(config.threads)
+            .thread_name(|i| format!("envstep-{i}"))
+            .build()
+            .map_err(|e| crate::Error::Config(format!("cannot start {} threads: {e}", config.threads)))?;
+        // Session ids start at a per-process random base so a restarted
+        // server does not accept ids handed out by its predecessor.
+        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos() as u64);
+        let base = ((std::process::id() as u64 & 0xffff) << 40) | ((nanos & 0xff_ffff) << 16);
+        Ok(Service { config, tasks, sessions: Mutex::new(HashMap::new()), live_envs: AtomicU64::new(0), next_id: AtomicU64::new(base | 1), pool })
+    }
+
+    pub fn config(&self) -> &ServiceConfig {
+        &self.config
+    }
+
+    pub fn tasks(&self) -> &[Arc<Task>] {
+        &self.tasks
+    }
+
+    pub fn live_envs(&self) -> u64 {
+        self.live_envs.load(Ordering::SeqCst)
+    }
+
+    pub fn num_sessions(&self) -> usize {
+        self.sessions.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
+    /// Answers one request: always returns an encoded [`Reply`].
+    pub fn handle(&self, op: EnvOp, bytes: &[u8]) -> Vec<u8> {
+        let result = catch_unwind(AssertUnwindSafe(|| self.dispatch(op, bytes)));
+        let encoded = match result {
+            Ok(Ok(reply_bytes)) => return reply_bytes,
+            Ok(Err(e)) => codec::encode(&Reply::<()>::Error(e)),
+            Err(_) => codec::encode(&Reply::<()>::Error(err(ErrorCode::Internal, format!("internal error answering {}", op.as_str())))),
+        };
+        encoded.expect("error replies always encode")
+    }
+
+    fn dispatch(&self, op: EnvOp, bytes: &[u8]) -> Result<Vec<u8>, ErrorReply> {
+        if bytes.len() > self.config.max_request_bytes {
+            return Err(err(ErrorCode::TooLarge, format!("request of {} bytes exceeds this server's limit of {}", bytes.len(), self.config.max_request_bytes)));
+        }
+        fn reply<T: serde::Serialize>(r: Result<T, ErrorReply>) -> Result<Vec<u8>, ErrorReply> {
+            let r = r?;
+            codec::encode(&Reply::Ok(r)).map_err(|e| err(ErrorCode::Internal, e.to_string()))
+        }
+        fn req<T: serde::de::DeserializeOwned>(bytes: &[u8]) -> Result<T, ErrorReply> {
+            codec::decode_request(bytes).map_err(|e| e.to_reply())
+        }
+        match op {
+            EnvOp::Spec => reply(req::<SpecRequest>(bytes).map(|_| self.info())),
+            EnvOp::Open => reply(self.open(req(bytes)?)),
+            EnvOp::Reset => reply(self.reset(req(bytes)?)),
+            EnvOp::Step => reply(self.step(req(bytes)?)),
+            EnvOp::Close => reply(self.close(req(bytes)?)),
+        }
+    }
+
+    pub fn info(&self) -> ServerInfo {
+        ServerInfo {
+            server_id: self.config.server_id.clone(),
+            protocol_version: PROTOCOL_VERSION,
+            tasks: self.tasks.iter().map(|t| t.spec.clone()).collect(),
+            max_envs: self.config.max_envs,
+            live_envs: self.live_envs(),
+            threads: self.config.threads as u32,
+        }
+    }
+
+    fn open(&self, req: OpenRequest) -> Result<OpenReply, ErrorReply> {
+        self.expire_idle();
+        let task = self.tasks.iter().find(|t| t.spec.name == req.task).ok_or_else(|| {
+            let known: Vec<&str> = self.tasks.iter().map(|t| t.spec.name.as_str()).collect();
+            err(ErrorCode::UnknownTask, format!("no task {:?} on server {} (serves: {})", req.task, self.config.server_id, known.join(", ")))
+        })?;
+        if req.num_envs == 0 {
+            return Err(err(ErrorCode::InvalidValue, "num_envs must be at least 1"));
+        }
+        let episode_len = req.episode_len.unwrap_or(task.spec.default_episode_len);
+        if episode_len == 0 {
+            return Err(err(ErrorCode::InvalidValue, "episode_len must be at least 1"));
+        }
+        let n = req.num_envs as u64;
+        // Reserve the envs atomically against the cap before building them.
+        let cap = self.config.max_envs;
+        self.live_envs
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |live| (live + n <= cap).then_some(live + n))
+            .map_err(|live| err(ErrorCode::TooManyEnvs, format!("opening {n} envs would exceed this server's cap of {cap} live envs ({live} live now)")))?;
+        let session = Session::new(task.clone(), req.num_envs as usize, req.seed, episode_len, req.autoreset);
+        let id = self.next_id.fetch_add(1, Ordering::SeqCst);
+        self.sessions.lock().unwrap_or_else(|p| p.into_inner()).insert(id, Arc::new(Mutex::new(Entry { session, last_used: Instant::now() })));
+        tracing::debug!(session = id, task = %req.task, envs = n, "opened session");
+        Ok(OpenReply { session_id: id, spec: task.spec.clone(), num_envs: req.num_envs, episode_len, autoreset: req.autoreset })
+    }
+
+    fn entry(&self, id: u64) -> Result<Arc<Mutex<Entry>>, ErrorReply> {
+        self.sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .get(&id)
+            .cloned()
+            .ok_or_else(|| err(ErrorCode::UnknownSession, format!("no session {id} on server {} (never opened, closed, or expired after {:?} idle)", self.config.server_id, self.config.idle_timeout)))
+    }
+
+    /// Runs `f` on a session; a session whose step panicked is dropped.
+    fn with_session<T>(&self, id: u64, f: impl FnOnce(&mut Session) -> Result<T, ErrorReply>) -> Result<T, ErrorReply> {
+        let entry = self.entry(id)?;
+        let mut guard = match entry.lock() {
+            Ok(g) => g,
+            Err(_) => {
+                self.remove(id);
+                return Err(err(ErrorCode::Internal, format!("session {id} failed earlier and was closed")));
+            }
+        };
+        guard.last_used = Instant::now();
+        f(&mut guard.session)
+    }
+
+    fn reset(&self, req: ResetRequest) -> Result<ResetReply, ErrorReply> {
+        self.with_session(req.session_id, |s| s.reset(&self.pool, req.seeds.as_deref()))
+    }
+
+    fn step(&self, req: StepRequest) -> Result<StepReply, ErrorReply> {
+        let actions = req.actions.to_f32().map_err(|e| err(ErrorCode::InvalidShape, format!("actions: {e}")))?;
+        self.with_session(req.session_id, |s| {
+            let (n, a) = (s.num_envs() as u64, s.task.act_dim() as u64);
+            req.actions.expect_shape(&[n, a]).map_err(|e| err(ErrorCode::InvalidShape, format!("actions: {e} (session has {n} envs, task {} has {a} actions)", s.task.spec.name)))?;
+            if let Some(i) = actions.iter().position(|v| !v.is_finite()) {
+                return Err(err(ErrorCode::InvalidValue, format!("action of env {} element {} is {} (actions must be finite)", i as u64 / a, i as u64 % a, actions[i])));
+            }
+            s.step(&self.pool, &actions)
+        })
+    }
+
+    fn remove(&self, id: u64) -> Option<u32> {
+        let entry = self.sessions.lock().unwrap_or_else(|p| p.into_inner()).remove(&id)?;
+        let n = match entry.lock() {
+            Ok(g) => g.session.num_envs(),
+            Err(p) => p.into_inner().session.num_envs(),
+        } as u64;
+        self.live_envs.fetch_sub(n, Ordering::SeqCst);
+        Some(n as u32)
+    }
+
+    fn close(&self, req: CloseRequest) -> Result<CloseReply, ErrorReply> {
+        let n = self.remove(req.session_id).ok_or_else(|| err(ErrorCode::UnknownSession, format!("no session {} to close", req.session_id)))?;
+        tracing::debug!(session = req.session_id, "closed session");
+        Ok(CloseReply { session_id: req.session_id, num_envs: n })
+    }
+
+    /// Closes sessions idle longer than the timeout; returns how many.
+    pub fn expire_idle(&self) -> usize {
+        let timeout = self.config.idle_timeout;
+        let stale: Vec<u64> = {
+            let sessions = self.sessions.lock().unwrap_or_else(|p| p.into_inner());
+            sessions
+                .iter()
+                // A session busy stepping is in use, not idle: skip it when locked.
+                .filter(|(_, e)| e.try_lock().is_ok_and(|g| g.last_used.elapsed() > timeout))
+                .map(|(id, _)| *id)
+                .collect()
+        };
+        for id in &stale {
+            self.remove(*id);
+            tracing::info!(session = id, "closed idle session");
+        }
+        stale.len()
+    }
+}

@@ -1,0 +1,175 @@
+//! Declarative task definitions: what a task observes, rewards, ends on and
+//! describes, as plain data (TOML). The built-in tasks are TOML files under
+//! `envserver/tasks/`; `--model robot.xml --task robot.toml` serves your own.
+//!
+//! A [`TaskDef`] is only data; [`crate::task::Task::compile`] resolves its
+//! names against a MuJoCo model and rejects anything inconsistent up front.
+
+use serde::Deserialize;
+
+/// One task, as written in TOML. See `envserver/tasks/README.md`.
+#[derive(Clone, Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TaskDef {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    /// Built-in model name (`hopper.xml`) or, for `--model`, ignored.
+    pub model: String,
+    /// Physics steps per env step.
+    pub frame_skip: u32,
+    /// Default episode length in env steps.
+    pub episode_len: u32,
+    /// Per-step reward offset so that `fitness + offset * episode_len >= 0`.
+    pub reward_offset: f64,
+    #[serde(default)]
+    pub reset: ResetDef,
+    pub observation: Vec<ObsBlock>,
+    pub reward: Vec<RewardTerm>,
+    #[serde(default)]
+    pub termination: Vec<Termination>,
+    pub descriptor: DescriptorDef,
+}
+
+/// The start state: the model's `qpos0` (or a keyframe) plus noise.
+#[derive(Clone, Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ResetDef {
+    /// Name of a keyframe whose qpos/qvel replace the defaults.
+    #[serde(default)]
+    pub keyframe: Option<String>,
+    #[serde(default)]
+    pub qpos_noise: Noise,
+    #[serde(default)]
+    pub qvel_noise: Noise,
+}
+
+/// Additive reset noise per coordinate.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Noise {
+    #[default]
+    None,
+    /// U(-scale, scale).
+    Uniform { scale: f64 },
+    /// scale * N(0, 1).
+    Normal { scale: f64 },
+}
+
+/// A block of the observation vector; blocks are concatenated in order.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
+pub enum ObsBlock {
+    /// `qpos[skip..]`: skip excludes the first coordinates (e.g. the x position).
+    Qpos {
+        #[serde(default)]
+        skip: usize,
+        #[serde(default)]
+        clip: Option<f64>,
+    },
+    /// `qvel[skip..]`, optionally clipped to `[-clip, clip]`.
+    Qvel {
+        #[serde(default)]
+        skip: usize,
+        #[serde(default)]
+        clip: Option<f64>,
+    },
+    /// `qfrc_actuator[skip..]`.
+    QfrcActuator {
+        #[serde(default)]
+        skip: usize,
+    },
+    /// `cinert` of bodies `skip..` (10 per body).
+    Cinert {
+        #[serde(default)]
+        skip: usize,
+    },
+    /// `cvel` of bodies `skip..` (6 per body).
+    Cvel {
+        #[serde(default)]
+        skip: usize,
+    },
+    /// `cfrc_ext` of bodies `skip..` (6 per body), optionally clipped.
+    CfrcExt {
+        #[serde(default)]
+        skip: usize,
+        #[serde(default)]
+        clip: Option<f64>,
+    },
+    /// The named sensors' readings, in the order given.
+    Sensors { names: Vec<String> },
+}
+
+/// One additive reward term, evaluated after the env step.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(tag = "term", rename_all = "snake_case", deny_unknown_fields)]
+pub enum RewardTerm {
+    /// `weight * (p_after - p_before) / dt` of a body's position along `axis` (0 = x).
+    ForwardVelocity {
+        body: String,
+        #[serde(default = "one")]
+        weight: f64,
+        #[serde(default)]
+        axis: usize,
+    },
+    /// Same, for the whole model's centre of mass.
+    ComVelocity {
+        #[serde(default = "one")]
+        weight: f64,
+        #[serde(default)]
+        axis: usize,
+    },
+    /// `value` on every valid step (the terminating one too).
+    Healthy { value: f64 },
+    /// `-weight * sum(a^2)`, `a` clipped to the action space.
+    CtrlCost { weight: f64 },
+    /// `-weight * sum(clip(cfrc_ext, -clip, clip)^2)` over all bodies.
+    ContactCost { weight: f64, clip: f64 },
+    /// `-weight * |xy(body) - goal|`.
+    GoalDistance {
+        body: String,
+        goal: [f64; 2],
+        #[serde(default = "one")]
+        weight: f64,
+    },
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+/// A condition whose violation ends the episode (`terminated`). Non-finite
+/// physics always ends it too, flagged `unstable`.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Termination {
+    /// Healthy while `low < qpos[index] < high`.
+    QposRange { index: usize, low: f64, high: f64 },
+    /// Healthy while every element of `[qpos, qvel][skip..]` is in `(low, high)`.
+    StateRange { skip: usize, low: f64, high: f64 },
+    /// Healthy while `low < z(body) < high`.
+    BodyHeight { body: String, low: f64, high: f64 },
+    /// Ends (successfully) when `|xy(body) - goal| <= radius`.
+    GoalReached { body: String, goal: [f64; 2], radius: f64 },
+}
+
+/// The behaviour descriptor and its per-step features.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum DescriptorDef {
+    /// 1 per geom that touches one of `against` (any geom when empty).
+    FeetContact {
+        geoms: Vec<String>,
+        #[serde(default)]
+        against: Vec<String>,
+    },
+    /// The xy position of `body`, bounded by `low`/`high`.
+    BodyXy { body: String, low: [f64; 2], high: [f64; 2] },
+}
+
+impl TaskDef {
+    /// Parses TOML, naming the file in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self, crate::Error> {
+        toml::from_str(text).map_err(|e| crate::Error::TaskDef { origin: origin.to_string(), message: e.to_string() })
+    }
+}

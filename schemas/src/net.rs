@@ -1,0 +1,195 @@
+//! zenoh helpers shared by every Rust peer (feature `zenoh`): how a session
+//! is configured, and a blocking client for one env server.
+//!
+//! Defaults suit one machine: peer mode, multicast scouting off, loopback
+//! endpoints. Use a zenoh config file for anything else.
+
+use std::path::Path;
+use std::time::Duration;
+
+use zenoh::query::Querier;
+use zenoh::{Config, Session, Wait};
+
+use crate::codec::{self, CodecError};
+use crate::env::*;
+use crate::keys::{self, EnvOp};
+use crate::PROTOCOL_VERSION;
+
+/// The endpoint an env server listens on when told nothing else.
+pub const DEFAULT_ENV_ENDPOINT: &str = "tcp/127.0.0.1:7457";
+
+/// Failures talking to a peer.
+#[derive(Debug, thiserror::Error)]
+pub enum NetError {
+    #[error("zenoh: {0}")]
+    Zenoh(String),
+    #[error("invalid zenoh configuration {what}: {message}")]
+    Config { what: String, message: String },
+    #[error(transparent)]
+    Codec(#[from] CodecError),
+    #[error("no reply from {key} within {timeout:?} (is the server running and reachable?)")]
+    NoReply { key: String, timeout: Duration },
+    #[error("{key} answered with a zenoh error: {message}")]
+    ReplyError { key: String, message: String },
+}
+
+impl NetError {
+    fn zenoh(e: impl std::fmt::Display) -> Self {
+        NetError::Zenoh(e.to_string())
+    }
+}
+
+/// How to join the zenoh network.
+#[derive(Clone, Debug, Default)]
+pub struct NetConfig {
+    /// A zenoh JSON5 config file; the other fields are applied on top of it.
+    pub config_file: Option<std::path::PathBuf>,
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7457`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to.
+    pub connect: Vec<String>,
+}
+
+impl NetConfig {
+    /// Builds the zenoh config: peer mode, no multicast scouting (unless the
+    /// file says otherwise), then the listen/connect endpoints given here.
+    pub fn to_zenoh(&self) -> Result<Config, NetError> {
+        let mut config = match &self.config_file {
+            Some(path) => load_file(path)?,
+            None => {
+                let mut c = Config::default();
+                insert(&mut c, "mode", "\"peer\"")?;
+                insert(&mut c, "scouting/multicast/enabled", "false")?;
+                c
+            }
+        };
+        if !self.listen.is_empty() {
+            insert(&mut config, "listen/endpoints", &json_list(&self.listen))?;
+        }
+        if !self.connect.is_empty() {
+            insert(&mut config, "connect/endpoints", &json_list(&self.connect))?;
+        }
+        Ok(config)
+    }
+
+    /// Opens a zenoh session with this config.
+    pub fn open(&self) -> Result<Session, NetError> {
+        zenoh::open(self.to_zenoh()?).wait().map_err(NetError::zenoh)
+    }
+}
+
+fn load_file(path: &Path) -> Result<Config, NetError> {
+    Config::from_file(path).map_err(|e| NetError::Config { what: path.display().to_string(), message: e.to_string() })
+}
+
+fn insert(config: &mut Config, key: &str, value: &str) -> Result<(), NetError> {
+    config
+        .insert_json5(key, value)
+        .map_err(|e| NetError::Config { what: format!("{key} = {value}"), message: e.to_string() })
+}
+
+fn json_list(items: &[String]) -> String {
+    let quoted: Vec<String> = items.iter().map(|s| format!("{s:?}")).collect();
+    format!("[{}]", quoted.join(","))
+}
+
+/// Sends one request and decodes the single reply.
+fn request<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
+    querier: &Querier<'_>,
+    key: &str,
+    timeout: Duration,
+    req: &Req,
+) -> Result<Rep, NetError> {
+    let bytes = codec::encode(req)?;
+    let replies = querier.get().payload(bytes).wait().map_err(NetError::zenoh)?;
+    match replies.recv() {
+        Ok(reply) => match reply.result() {
+            Ok(sample) => Ok(codec::decode_reply(&sample.payload().to_bytes())?),
+            Err(err) => Err(NetError::ReplyError {
+                key: key.to_string(),
+                message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
+            }),
+        },
+        Err(_) => Err(NetError::NoReply { key: key.to_string(), timeout }),
+    }
+}
+
+/// A blocking client of one env server, with one querier per operation
+/// (queriers skip the per-request key resolution of `session.get`).
+pub struct EnvClient {
+    server_id: String,
+    timeout: Duration,
+    queriers: Vec<(EnvOp, String, Querier<'static>)>,
+}
+
+impl EnvClient {
+    /// Connects to server `server_id` over `session`.
+    pub fn new(session: &Session, server_id: &str, timeout: Duration) -> Result<Self, NetError> {
+        let mut queriers = Vec::new();
+        for op in EnvOp::ALL {
+            let key = keys::env_op(server_id, op);
+            let q = session.declare_querier(key.clone()).timeout(timeout).wait().map_err(NetError::zenoh)?;
+            queriers.push((op, key, q));
+        }
+        Ok(EnvClient { server_id: server_id.to_string(), timeout, queriers })
+    }
+
+    pub fn server_id(&self) -> &str {
+        &self.server_id
+    }
+
+    fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(&self, op: EnvOp, req: &Req) -> Result<Rep, NetError> {
+        let (_, key, q) = self.queriers.iter().find(|(o, _, _)| *o == op).expect("a querier per op");
+        request(q, key, self.timeout, req)
+    }
+
+    /// Sends raw bytes to an operation and returns the raw reply (for tests of bad input).
+    pub fn call_raw(&self, op: EnvOp, bytes: Vec<u8>) -> Result<Vec<u8>, NetError> {
+        let (_, key, q) = self.queriers.iter().find(|(o, _, _)| *o == op).expect("a querier per op");
+        let replies = q.get().payload(bytes).wait().map_err(NetError::zenoh)?;
+        match replies.recv() {
+            Ok(reply) => match reply.result() {
+                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+                Err(err) => Err(NetError::ReplyError { key: key.clone(), message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned() }),
+            },
+            Err(_) => Err(NetError::NoReply { key: key.clone(), timeout: self.timeout }),
+        }
+    }
+
+    pub fn info(&self) -> Result<ServerInfo, NetError> {
+        self.call(EnvOp::Spec, &SpecRequest { protocol_version: PROTOCOL_VERSION })
+    }
+
+    pub fn open(&self, req: &OpenRequest) -> Result<OpenReply, NetError> {
+        self.call(EnvOp::Open, req)
+    }
+
+    pub fn reset(&self, session_id: u64, seeds: Option<Vec<u64>>) -> Result<ResetReply, NetError> {
+        self.call(EnvOp::Reset, &ResetRequest { protocol_version: PROTOCOL_VERSION, session_id, seeds })
+    }
+
+    /// `actions`: `[n, act_dim]`.
+    pub fn step(&self, session_id: u64, actions: crate::Array) -> Result<StepReply, NetError> {
+        self.call(EnvOp::Step, &StepRequest { protocol_version: PROTOCOL_VERSION, session_id, actions })
+    }
+
+    pub fn close(&self, session_id: u64) -> Result<CloseReply, NetError> {
+        self.call(EnvOp::Close, &CloseRequest { protocol_version: PROTOCOL_VERSION, session_id })
+    }
+}
+
+/// Asks every reachable env server for its [`ServerInfo`] (waits `timeout`).
+pub fn discover(session: &Session, timeout: Duration) -> Result<Vec<ServerInfo>, NetError> {
+    let bytes = codec::encode(&SpecRequest { protocol_version: PROTOCOL_VERSION })?;
+    let replies = session.get(keys::env_spec_all()).payload(bytes).timeout(timeout).wait().map_err(NetError::zenoh)?;
+    let mut out = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        if let Ok(sample) = reply.result() {
+            if let Ok(info) = codec::decode_reply::<ServerInfo>(&sample.payload().to_bytes()) {
+                out.push(info);
+            }
+        }
+    }
+    out.sort_by(|a, b| a.server_id.cmp(&b.server_id));
+    Ok(out)
+}
