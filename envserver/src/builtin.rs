@@ -24,7 +24,10 @@ const MODELS: &[(&str, &str)] = &[
 pub const TASKS: &[(&str, &str)] = &[
     ("hopper_uni", include_str!("../tasks/hopper_uni.toml")),
     ("walker2d_uni", include_str!("../tasks/walker2d_uni.toml")),
-    ("halfcheetah_uni", include_str!("../tasks/halfcheetah_uni.toml")),
+    (
+        "halfcheetah_uni",
+        include_str!("../tasks/halfcheetah_uni.toml"),
+    ),
     ("ant_uni", include_str!("../tasks/ant_uni.toml")),
     ("humanoid_uni", include_str!("../tasks/humanoid_uni.toml")),
     ("ant_omni", include_str!("../tasks/ant_omni.toml")),
@@ -45,7 +48,10 @@ pub fn model_xml(file: &str) -> Option<&'static str> {
 
 /// Compiles an MJCF string, naming its origin in errors.
 pub fn load_model(xml: &str, origin: &str) -> Result<MjModel, Error> {
-    MjModel::from_xml_string(xml).map_err(|e| Error::Model { origin: origin.to_string(), message: e.to_string() })
+    MjModel::from_xml_string(xml).map_err(|e| Error::Model {
+        origin: origin.to_string(),
+        message: e.to_string(),
+    })
 }
 
 /// Loads one built-in task.
@@ -53,9 +59,15 @@ pub fn task(name: &str) -> Result<Task, Error> {
     let (_, toml) = TASKS
         .iter()
         .find(|(n, _)| *n == name)
-        .ok_or_else(|| Error::UnknownTask { name: name.to_string(), known: names().collect::<Vec<_>>().join(", ") })?;
+        .ok_or_else(|| Error::UnknownTask {
+            name: name.to_string(),
+            known: names().collect::<Vec<_>>().join(", "),
+        })?;
     let def = TaskDef::from_toml(toml, &format!("tasks/{name}.toml"))?;
-    let xml = model_xml(&def.model).ok_or_else(|| Error::Model { origin: def.model.clone(), message: "no such built-in model".into() })?;
+    let xml = model_xml(&def.model).ok_or_else(|| Error::Model {
+        origin: def.model.clone(),
+        message: "no such built-in model".into(),
+    })?;
     Task::compile(&def, load_model(xml, &def.model)?)
 }
 
@@ -66,8 +78,16 @@ pub fn all() -> Result<Vec<Arc<Task>>, Error> {
 
 /// Loads a user task: an MJCF file and a task TOML (whose `model` field is ignored).
 pub fn custom(model_path: &std::path::Path, task_path: &std::path::Path) -> Result<Task, Error> {
-    let read = |p: &std::path::Path| std::fs::read_to_string(p).map_err(|e| Error::Io { path: p.display().to_string(), message: e.to_string() });
+    let read = |p: &std::path::Path| {
+        std::fs::read_to_string(p).map_err(|e| Error::Io {
+            path: p.display().to_string(),
+            message: e.to_string(),
+        })
+    };
     let def = TaskDef::from_toml(&read(task_path)?, &task_path.display().to_string())?;
-    let model = MjModel::from_xml(model_path).map_err(|e| Error::Model { origin: model_path.display().to_string(), message: e.to_string() })?;
+    let model = MjModel::from_xml(model_path).map_err(|e| Error::Model {
+        origin: model_path.display().to_string(),
+        message: e.to_string(),
+    })?;
     Task::compile(&def, model)
 }

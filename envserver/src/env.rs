@@ -18,7 +18,10 @@ pub enum Phase {
     Fresh,
     Running,
     /// Finished; flags as reported on the finishing step.
-    Done { terminated: bool, truncated: bool },
+    Done {
+        terminated: bool,
+        truncated: bool,
+    },
 }
 
 /// What one env reports for one step (the observation and features go
@@ -33,7 +36,11 @@ pub struct StepFlags {
 }
 
 /// The warnings MuJoCo raises (and then resets the data) when the physics diverges.
-const INSTABILITY: [MjtWarning; 3] = [MjtWarning::mjWARN_BADQPOS, MjtWarning::mjWARN_BADQVEL, MjtWarning::mjWARN_BADQACC];
+const INSTABILITY: [MjtWarning; 3] = [
+    MjtWarning::mjWARN_BADQPOS,
+    MjtWarning::mjWARN_BADQVEL,
+    MjtWarning::mjWARN_BADQACC,
+];
 
 pub struct Env {
     task: Arc<Task>,
@@ -52,7 +59,10 @@ pub struct Env {
 /// The default stream of env `index` in a session seeded `seed`.
 pub fn env_seed(seed: u64, index: u64) -> u64 {
     // SplitMix64 of (seed, index): distinct, well-mixed streams per env.
-    let mut z = seed ^ index.wrapping_mul(0x9E37_79B9_7F4A_7C15).wrapping_add(0xD1B5_4A32_D192_ED03);
+    let mut z = seed
+        ^ index
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            .wrapping_add(0xD1B5_4A32_D192_ED03);
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     z ^ (z >> 31)
@@ -119,17 +129,30 @@ impl Env {
 
     fn instability_count(&self) -> i64 {
         let w = self.data.warning();
-        INSTABILITY.iter().map(|&k| w[k as usize].number as i64).sum()
+        INSTABILITY
+            .iter()
+            .map(|&k| w[k as usize].number as i64)
+            .sum()
     }
 
     fn state_finite(&self) -> bool {
-        self.data.qpos().iter().chain(self.data.qvel()).all(|v| v.is_finite())
+        self.data
+            .qpos()
+            .iter()
+            .chain(self.data.qvel())
+            .all(|v| v.is_finite())
     }
 
     /// One env step with `action` (`[act_dim]`, finite). Writes the features
     /// of the state before the step into `feat_out` and the new observation
     /// into `obs_out`. A finished env is not simulated.
-    pub fn step(&mut self, action: &[f32], next_step_autoreset: bool, obs_out: &mut [f32], feat_out: &mut [f32]) -> StepFlags {
+    pub fn step(
+        &mut self,
+        action: &[f32],
+        next_step_autoreset: bool,
+        obs_out: &mut [f32],
+        feat_out: &mut [f32],
+    ) -> StepFlags {
         match self.phase {
             Phase::Running => {}
             Phase::Done { .. } if next_step_autoreset => {
@@ -138,17 +161,29 @@ impl Env {
                 feat_out.copy_from_slice(&self.feat);
                 return StepFlags::default();
             }
-            Phase::Done { terminated, truncated } => {
+            Phase::Done {
+                terminated,
+                truncated,
+            } => {
                 obs_out.copy_from_slice(&self.obs);
                 feat_out.copy_from_slice(&self.feat);
-                return StepFlags { terminated, truncated, ..StepFlags::default() };
+                return StepFlags {
+                    terminated,
+                    truncated,
+                    ..StepFlags::default()
+                };
             }
             Phase::Fresh => unreachable!("sessions reject steps before the first reset"),
         }
         let task = &*self.task;
         feat_out.copy_from_slice(&self.feat);
         self.scratch_act.clear();
-        self.scratch_act.extend(action.iter().zip(task.act_low.iter().zip(&task.act_high)).map(|(&a, (&lo, &hi))| (a as f64).clamp(lo, hi)));
+        self.scratch_act.extend(
+            action
+                .iter()
+                .zip(task.act_low.iter().zip(&task.act_high))
+                .map(|(&a, (&lo, &hi))| (a as f64).clamp(lo, hi)),
+        );
         task.positions(&self.data, &mut self.scratch_pos);
         let warnings_before = self.instability_count();
 
@@ -168,8 +203,17 @@ impl Env {
             // MuJoCo already reset the data; the episode is over and its last
             // observation stays the one before the blow-up.
             obs_out.copy_from_slice(&self.obs);
-            self.phase = Phase::Done { terminated: true, truncated: false };
-            return StepFlags { reward: 0.0, terminated: true, truncated: false, active: true, unstable: true };
+            self.phase = Phase::Done {
+                terminated: true,
+                truncated: false,
+            };
+            return StepFlags {
+                reward: 0.0,
+                terminated: true,
+                truncated: false,
+                active: true,
+                unstable: true,
+            };
         }
         let reward = task.reward(&self.scratch_pos, &self.data, &self.scratch_act);
         let terminated = task.terminated(&self.data);
@@ -178,8 +222,17 @@ impl Env {
         task.features(&self.data, &mut self.feat);
         obs_out.copy_from_slice(&self.obs);
         if terminated || truncated {
-            self.phase = Phase::Done { terminated, truncated };
+            self.phase = Phase::Done {
+                terminated,
+                truncated,
+            };
         }
-        StepFlags { reward, terminated, truncated, active: true, unstable: false }
+        StepFlags {
+            reward,
+            terminated,
+            truncated,
+            active: true,
+            unstable: false,
+        }
     }
 }

@@ -57,37 +57,80 @@ fn run(args: Args) -> anyhow::Result<()> {
     if args.list_tasks {
         for t in builtin::all()? {
             let s = &t.spec;
-            println!("{:16} obs {:4} act {:3} desc {} offset {:8.4}  {}", s.name, s.observation_space.dim(), s.action_space.dim(), s.descriptor.dim, s.reward_offset, s.description);
+            println!(
+                "{:16} obs {:4} act {:3} desc {} offset {:8.4}  {}",
+                s.name,
+                s.observation_space.dim(),
+                s.action_space.dim(),
+                s.descriptor.dim,
+                s.reward_offset,
+                s.description
+            );
         }
         return Ok(());
     }
     if !(args.idle_timeout.is_finite() && args.idle_timeout > 0.0) {
-        bail!("--idle-timeout must be a positive number of seconds, got {}", args.idle_timeout);
+        bail!(
+            "--idle-timeout must be a positive number of seconds, got {}",
+            args.idle_timeout
+        );
     }
     let tasks = match (&args.model, &args.task) {
         (Some(model), Some(task)) => vec![Arc::new(builtin::custom(model, task)?)],
         _ if args.tasks.is_empty() => builtin::all()?,
-        _ => args.tasks.iter().map(|n| builtin::task(n).map(Arc::new)).collect::<Result<_, _>>()?,
+        _ => args
+            .tasks
+            .iter()
+            .map(|n| builtin::task(n).map(Arc::new))
+            .collect::<Result<_, _>>()?,
     };
-    let host = std::env::var("HOSTNAME").ok().filter(|h| !h.is_empty()).unwrap_or_else(|| "host".into());
-    let id = args.id.unwrap_or_else(|| format!("{}-{}", host.replace(|c: char| !c.is_ascii_alphanumeric(), "-"), std::process::id()));
-    let mut config = ServiceConfig { server_id: id, max_envs: args.max_envs, idle_timeout: Duration::from_secs_f64(args.idle_timeout), max_request_bytes: args.max_request_bytes, ..ServiceConfig::default() };
+    let host = std::env::var("HOSTNAME")
+        .ok()
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "host".into());
+    let id = args.id.unwrap_or_else(|| {
+        format!(
+            "{}-{}",
+            host.replace(|c: char| !c.is_ascii_alphanumeric(), "-"),
+            std::process::id()
+        )
+    });
+    let mut config = ServiceConfig {
+        server_id: id,
+        max_envs: args.max_envs,
+        idle_timeout: Duration::from_secs_f64(args.idle_timeout),
+        max_request_bytes: args.max_request_bytes,
+        ..ServiceConfig::default()
+    };
     if let Some(t) = args.threads {
         config.threads = t;
     }
-    let net = NetConfig { config_file: args.zenoh_config, listen: args.listen, connect: args.connect };
+    let net = NetConfig {
+        config_file: args.zenoh_config,
+        listen: args.listen,
+        connect: args.connect,
+    };
     let service = Service::new(config, tasks)?;
     let server = Server::start(service, &net).context("starting the env server")?;
     let info = server.service().info();
     // One machine-readable line on stdout so launchers know the server is up.
-    println!("ccqd-envserver ready id={} tasks={} threads={} listen={}", info.server_id, info.tasks.len(), info.threads, net.listen.join(","));
+    println!(
+        "ccqd-envserver ready id={} tasks={} threads={} listen={}",
+        info.server_id,
+        info.tasks.len(),
+        info.threads,
+        net.listen.join(",")
+    );
     server.wait();
     Ok(())
 }
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match run(Args::parse()) {

@@ -31,14 +31,19 @@ impl Server {
     pub fn start(service: Service, net: &NetConfig) -> Result<Server, Error> {
         let id = service.config().server_id.clone();
         if !keys::valid_server_id(&id) {
-            return Err(Error::Config(format!("server id {id:?} must be letters, digits, '-', '_' or '.' (at most 128)")));
+            return Err(Error::Config(format!(
+                "server id {id:?} must be letters, digits, '-', '_' or '.' (at most 128)"
+            )));
         }
         let session = net.open()?;
         let service = Arc::new(service);
         let stop = Arc::new(AtomicBool::new(false));
         let mut threads = Vec::new();
         for op in EnvOp::ALL {
-            let queryable = session.declare_queryable(keys::env_op(&id, op)).wait().map_err(zerr)?;
+            let queryable = session
+                .declare_queryable(keys::env_op(&id, op))
+                .wait()
+                .map_err(zerr)?;
             let queryable = Arc::new(queryable);
             // Step and reset carry the work; give them a dispatcher per core so
             // sessions of different clients step concurrently.
@@ -57,7 +62,10 @@ impl Server {
                                 Ok(None) => continue,
                                 Err(_) => break, // queryable undeclared
                             };
-                            let payload = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+                            let payload = query
+                                .payload()
+                                .map(|p| p.to_bytes().into_owned())
+                                .unwrap_or_default();
                             let reply = service.handle(op, &payload);
                             if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
                                 tracing::warn!(op = op.as_str(), "could not send reply: {e}");
@@ -83,10 +91,19 @@ impl Server {
             );
         }
         // Declared last: once visible, every operation already answers.
-        let token = session.liveliness().declare_token(keys::env_alive(&id)).wait().map_err(zerr)?;
+        let token = session
+            .liveliness()
+            .declare_token(keys::env_alive(&id))
+            .wait()
+            .map_err(zerr)?;
         std::mem::forget(token); // lives as long as the session; undeclared when it closes
         tracing::info!(server_id = %id, tasks = service.tasks().len(), "env server ready");
-        Ok(Server { service, session, stop, threads })
+        Ok(Server {
+            service,
+            session,
+            stop,
+            threads,
+        })
     }
 
     pub fn service(&self) -> &Service {

@@ -69,12 +69,23 @@ impl Service {
             .num_threads(config.threads)
             .thread_name(|i| format!("envstep-{i}"))
             .build()
-            .map_err(|e| crate::Error::Config(format!("cannot start {} threads: {e}", config.threads)))?;
+            .map_err(|e| {
+                crate::Error::Config(format!("cannot start {} threads: {e}", config.threads))
+            })?;
         // Session ids start at a per-process random base so a restarted
         // server does not accept ids handed out by its predecessor.
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.subsec_nanos() as u64);
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.subsec_nanos() as u64);
         let base = ((std::process::id() as u64 & 0xffff) << 40) | ((nanos & 0xff_ffff) << 16);
-        Ok(Service { config, tasks, sessions: Mutex::new(HashMap::new()), live_envs: AtomicU64::new(0), next_id: AtomicU64::new(base | 1), pool })
+        Ok(Service {
+            config,
+            tasks,
+            sessions: Mutex::new(HashMap::new()),
+            live_envs: AtomicU64::new(0),
+            next_id: AtomicU64::new(base | 1),
+            pool,
+        })
     }
 
     pub fn config(&self) -> &ServiceConfig {
@@ -90,7 +101,10 @@ impl Service {
     }
 
     pub fn num_sessions(&self) -> usize {
-        self.sessions.lock().unwrap_or_else(|p| p.into_inner()).len()
+        self.sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .len()
     }
 
     /// Answers one request: always returns an encoded [`Reply`].
@@ -99,14 +113,24 @@ impl Service {
         let encoded = match result {
             Ok(Ok(reply_bytes)) => return reply_bytes,
             Ok(Err(e)) => codec::encode(&Reply::<()>::Error(e)),
-            Err(_) => codec::encode(&Reply::<()>::Error(err(ErrorCode::Internal, format!("internal error answering {}", op.as_str())))),
+            Err(_) => codec::encode(&Reply::<()>::Error(err(
+                ErrorCode::Internal,
+                format!("internal error answering {}", op.as_str()),
+            ))),
         };
         encoded.expect("error replies always encode")
     }
 
     fn dispatch(&self, op: EnvOp, bytes: &[u8]) -> Result<Vec<u8>, ErrorReply> {
         if bytes.len() > self.config.max_request_bytes {
-            return Err(err(ErrorCode::TooLarge, format!("request of {} bytes exceeds this server's limit of {}", bytes.len(), self.config.max_request_bytes)));
+            return Err(err(
+                ErrorCode::TooLarge,
+                format!(
+                    "request of {} bytes exceeds this server's limit of {}",
+                    bytes.len(),
+                    self.config.max_request_bytes
+                ),
+            ));
         }
         fn reply<T: serde::Serialize>(r: Result<T, ErrorReply>) -> Result<Vec<u8>, ErrorReply> {
             let r = r?;
@@ -137,16 +161,31 @@ impl Service {
 
     fn open(&self, req: OpenRequest) -> Result<OpenReply, ErrorReply> {
         self.expire_idle();
-        let task = self.tasks.iter().find(|t| t.spec.name == req.task).ok_or_else(|| {
-            let known: Vec<&str> = self.tasks.iter().map(|t| t.spec.name.as_str()).collect();
-            err(ErrorCode::UnknownTask, format!("no task {:?} on server {} (serves: {})", req.task, self.config.server_id, known.join(", ")))
-        })?;
+        let task = self
+            .tasks
+            .iter()
+            .find(|t| t.spec.name == req.task)
+            .ok_or_else(|| {
+                let known: Vec<&str> = self.tasks.iter().map(|t| t.spec.name.as_str()).collect();
+                err(
+                    ErrorCode::UnknownTask,
+                    format!(
+                        "no task {:?} on server {} (serves: {})",
+                        req.task,
+                        self.config.server_id,
+                        known.join(", ")
+                    ),
+                )
+            })?;
         if req.num_envs == 0 {
             return Err(err(ErrorCode::InvalidValue, "num_envs must be at least 1"));
         }
         let episode_len = req.episode_len.unwrap_or(task.spec.default_episode_len);
         if episode_len == 0 {
-            return Err(err(ErrorCode::InvalidValue, "episode_len must be at least 1"));
+            return Err(err(
+                ErrorCode::InvalidValue,
+                "episode_len must be at least 1",
+            ));
         }
         let n = req.num_envs as u64;
         // Reserve the envs atomically against the cap before building them.
@@ -154,11 +193,32 @@ impl Service {
         self.live_envs
             .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |live| (live + n <= cap).then_some(live + n))
             .map_err(|live| err(ErrorCode::TooManyEnvs, format!("opening {n} envs would exceed this server's cap of {cap} live envs ({live} live now)")))?;
-        let session = Session::new(task.clone(), req.num_envs as usize, req.seed, episode_len, req.autoreset);
+        let session = Session::new(
+            task.clone(),
+            req.num_envs as usize,
+            req.seed,
+            episode_len,
+            req.autoreset,
+        );
         let id = self.next_id.fetch_add(1, Ordering::SeqCst);
-        self.sessions.lock().unwrap_or_else(|p| p.into_inner()).insert(id, Arc::new(Mutex::new(Entry { session, last_used: Instant::now() })));
+        self.sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .insert(
+                id,
+                Arc::new(Mutex::new(Entry {
+                    session,
+                    last_used: Instant::now(),
+                })),
+            );
         tracing::debug!(session = id, task = %req.task, envs = n, "opened session");
-        Ok(OpenReply { session_id: id, spec: task.spec.clone(), num_envs: req.num_envs, episode_len, autoreset: req.autoreset })
+        Ok(OpenReply {
+            session_id: id,
+            spec: task.spec.clone(),
+            num_envs: req.num_envs,
+            episode_len,
+            autoreset: req.autoreset,
+        })
     }
 
     fn entry(&self, id: u64) -> Result<Arc<Mutex<Entry>>, ErrorReply> {
@@ -171,13 +231,20 @@ impl Service {
     }
 
     /// Runs `f` on a session; a session whose step panicked is dropped.
-    fn with_session<T>(&self, id: u64, f: impl FnOnce(&mut Session) -> Result<T, ErrorReply>) -> Result<T, ErrorReply> {
+    fn with_session<T>(
+        &self,
+        id: u64,
+        f: impl FnOnce(&mut Session) -> Result<T, ErrorReply>,
+    ) -> Result<T, ErrorReply> {
         let entry = self.entry(id)?;
         let mut guard = match entry.lock() {
             Ok(g) => g,
             Err(_) => {
                 self.remove(id);
-                return Err(err(ErrorCode::Internal, format!("session {id} failed earlier and was closed")));
+                return Err(err(
+                    ErrorCode::Internal,
+                    format!("session {id} failed earlier and was closed"),
+                ));
             }
         };
         guard.last_used = Instant::now();
@@ -185,23 +252,48 @@ impl Service {
     }
 
     fn reset(&self, req: ResetRequest) -> Result<ResetReply, ErrorReply> {
-        self.with_session(req.session_id, |s| s.reset(&self.pool, req.seeds.as_deref()))
+        self.with_session(req.session_id, |s| {
+            s.reset(&self.pool, req.seeds.as_deref())
+        })
     }
 
     fn step(&self, req: StepRequest) -> Result<StepReply, ErrorReply> {
-        let actions = req.actions.to_f32().map_err(|e| err(ErrorCode::InvalidShape, format!("actions: {e}")))?;
+        let actions = req
+            .actions
+            .to_f32()
+            .map_err(|e| err(ErrorCode::InvalidShape, format!("actions: {e}")))?;
         self.with_session(req.session_id, |s| {
             let (n, a) = (s.num_envs() as u64, s.task.act_dim() as u64);
-            req.actions.expect_shape(&[n, a]).map_err(|e| err(ErrorCode::InvalidShape, format!("actions: {e} (session has {n} envs, task {} has {a} actions)", s.task.spec.name)))?;
+            req.actions.expect_shape(&[n, a]).map_err(|e| {
+                err(
+                    ErrorCode::InvalidShape,
+                    format!(
+                        "actions: {e} (session has {n} envs, task {} has {a} actions)",
+                        s.task.spec.name
+                    ),
+                )
+            })?;
             if let Some(i) = actions.iter().position(|v| !v.is_finite()) {
-                return Err(err(ErrorCode::InvalidValue, format!("action of env {} element {} is {} (actions must be finite)", i as u64 / a, i as u64 % a, actions[i])));
+                return Err(err(
+                    ErrorCode::InvalidValue,
+                    format!(
+                        "action of env {} element {} is {} (actions must be finite)",
+                        i as u64 / a,
+                        i as u64 % a,
+                        actions[i]
+                    ),
+                ));
             }
             s.step(&self.pool, &actions)
         })
     }
 
     fn remove(&self, id: u64) -> Option<u32> {
-        let entry = self.sessions.lock().unwrap_or_else(|p| p.into_inner()).remove(&id)?;
+        let entry = self
+            .sessions
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .remove(&id)?;
         let n = match entry.lock() {
             Ok(g) => g.session.num_envs(),
             Err(p) => p.into_inner().session.num_envs(),
@@ -211,9 +303,17 @@ impl Service {
     }
 
     fn close(&self, req: CloseRequest) -> Result<CloseReply, ErrorReply> {
-        let n = self.remove(req.session_id).ok_or_else(|| err(ErrorCode::UnknownSession, format!("no session {} to close", req.session_id)))?;
+        let n = self.remove(req.session_id).ok_or_else(|| {
+            err(
+                ErrorCode::UnknownSession,
+                format!("no session {} to close", req.session_id),
+            )
+        })?;
         tracing::debug!(session = req.session_id, "closed session");
-        Ok(CloseReply { session_id: req.session_id, num_envs: n })
+        Ok(CloseReply {
+            session_id: req.session_id,
+            num_envs: n,
+        })
     }
 
     /// Closes sessions idle longer than the timeout; returns how many.

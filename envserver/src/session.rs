@@ -22,8 +22,16 @@ pub struct Session {
 }
 
 impl Session {
-    pub fn new(task: Arc<Task>, num_envs: usize, seed: u64, episode_len: u32, autoreset: AutoresetMode) -> Self {
-        let envs = (0..num_envs).map(|i| Env::new(task.clone(), env_seed(seed, i as u64), episode_len)).collect();
+    pub fn new(
+        task: Arc<Task>,
+        num_envs: usize,
+        seed: u64,
+        episode_len: u32,
+        autoreset: AutoresetMode,
+    ) -> Self {
+        let envs = (0..num_envs)
+            .map(|i| Env::new(task.clone(), env_seed(seed, i as u64), episode_len))
+            .collect();
         let (obs_dim, desc_dim) = (task.obs_dim(), task.desc_dim());
         Session {
             task,
@@ -41,11 +49,18 @@ impl Session {
     }
 
     /// Resets every env (in parallel); `seeds` must have one seed per env.
-    pub fn reset(&mut self, pool: &rayon::ThreadPool, seeds: Option<&[u64]>) -> Result<ResetReply, ErrorReply> {
+    pub fn reset(
+        &mut self,
+        pool: &rayon::ThreadPool,
+        seeds: Option<&[u64]>,
+    ) -> Result<ResetReply, ErrorReply> {
         let n = self.envs.len();
         if let Some(s) = seeds {
             if s.len() != n {
-                return Err(ErrorReply::new(ErrorCode::InvalidValue, format!("reset got {} seeds for {n} envs", s.len())));
+                return Err(ErrorReply::new(
+                    ErrorCode::InvalidValue,
+                    format!("reset got {} seeds for {n} envs", s.len()),
+                ));
             }
         }
         let (obs_dim, desc_dim) = (self.task.obs_dim(), self.task.desc_dim());
@@ -69,14 +84,28 @@ impl Session {
     }
 
     /// Steps every env once with `actions` (`[n, act_dim]`, already validated finite).
-    pub fn step(&mut self, pool: &rayon::ThreadPool, actions: &[f32]) -> Result<StepReply, ErrorReply> {
+    pub fn step(
+        &mut self,
+        pool: &rayon::ThreadPool,
+        actions: &[f32],
+    ) -> Result<StepReply, ErrorReply> {
         let n = self.envs.len();
-        let (obs_dim, act_dim, desc_dim) = (self.task.obs_dim(), self.task.act_dim(), self.task.desc_dim());
+        let (obs_dim, act_dim, desc_dim) = (
+            self.task.obs_dim(),
+            self.task.act_dim(),
+            self.task.desc_dim(),
+        );
         if actions.len() != n * act_dim {
-            return Err(ErrorReply::new(ErrorCode::InvalidShape, format!("actions need {} values ({n} x {act_dim})", n * act_dim)));
+            return Err(ErrorReply::new(
+                ErrorCode::InvalidShape,
+                format!("actions need {} values ({n} x {act_dim})", n * act_dim),
+            ));
         }
         if let Some(i) = self.envs.iter().position(|e| e.phase == Phase::Fresh) {
-            return Err(ErrorReply::new(ErrorCode::BadState, format!("env {i} was never reset: send reset before step")));
+            return Err(ErrorReply::new(
+                ErrorCode::BadState,
+                format!("env {i} was never reset: send reset before step"),
+            ));
         }
         let autoreset = self.autoreset == AutoresetMode::NextStep;
         let (obs, feat, flags) = (&mut self.obs, &mut self.feat, &mut self.flags);
@@ -90,10 +119,15 @@ impl Session {
                 .for_each(|((((env, a), o), f), fl)| *fl = env.step(a, autoreset, o, f))
         });
         let shape = vec![n as u64];
-        let col = |f: fn(&StepFlags) -> bool| Array::from_bool(shape.clone(), &self.flags.iter().map(f).collect::<Vec<_>>());
+        let col = |f: fn(&StepFlags) -> bool| {
+            Array::from_bool(shape.clone(), &self.flags.iter().map(f).collect::<Vec<_>>())
+        };
         Ok(StepReply {
             observations: Array::from_f32(vec![n as u64, obs_dim as u64], &self.obs),
-            rewards: Array::from_f64(shape.clone(), &self.flags.iter().map(|f| f.reward).collect::<Vec<_>>()),
+            rewards: Array::from_f64(
+                shape.clone(),
+                &self.flags.iter().map(|f| f.reward).collect::<Vec<_>>(),
+            ),
             terminated: col(|f| f.terminated),
             truncated: col(|f| f.truncated),
             features: Array::from_f32(vec![n as u64, desc_dim as u64], &self.feat),

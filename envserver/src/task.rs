@@ -28,27 +28,68 @@ enum Obs {
 
 #[derive(Clone, Debug)]
 enum Reward {
-    ForwardVelocity { body: usize, weight: f64, axis: usize },
-    ComVelocity { weight: f64, axis: usize },
-    Healthy { value: f64 },
-    CtrlCost { weight: f64 },
-    ContactCost { weight: f64, clip: f64 },
-    GoalDistance { body: usize, goal: [f64; 2], weight: f64 },
+    ForwardVelocity {
+        body: usize,
+        weight: f64,
+        axis: usize,
+    },
+    ComVelocity {
+        weight: f64,
+        axis: usize,
+    },
+    Healthy {
+        value: f64,
+    },
+    CtrlCost {
+        weight: f64,
+    },
+    ContactCost {
+        weight: f64,
+        clip: f64,
+    },
+    GoalDistance {
+        body: usize,
+        goal: [f64; 2],
+        weight: f64,
+    },
 }
 
 #[derive(Clone, Debug)]
 enum End {
-    QposRange { index: usize, low: f64, high: f64 },
-    StateRange { skip: usize, low: f64, high: f64 },
-    BodyHeight { body: usize, low: f64, high: f64 },
-    GoalReached { body: usize, goal: [f64; 2], radius: f64 },
+    QposRange {
+        index: usize,
+        low: f64,
+        high: f64,
+    },
+    StateRange {
+        skip: usize,
+        low: f64,
+        high: f64,
+    },
+    BodyHeight {
+        body: usize,
+        low: f64,
+        high: f64,
+    },
+    GoalReached {
+        body: usize,
+        goal: [f64; 2],
+        radius: f64,
+    },
 }
 
 #[derive(Clone, Debug)]
 enum Features {
     /// Geom ids of the feet, and of what counts as ground (empty: anything).
-    FeetContact { feet: Vec<usize>, against: Vec<usize> },
-    BodyXy { body: usize, low: [f64; 2], high: [f64; 2] },
+    FeetContact {
+        feet: Vec<usize>,
+        against: Vec<usize>,
+    },
+    BodyXy {
+        body: usize,
+        low: [f64; 2],
+        high: [f64; 2],
+    },
 }
 
 /// A task ready to simulate. Cheap to share (`Arc`) between sessions.
@@ -68,24 +109,39 @@ pub struct Task {
     features: Features,
 }
 
-fn lookup(model: &MjModel, kind: MjtObjBase, what: &str, name: &str, task: &str) -> Result<usize, Error> {
-    model
-        .name_to_id(kind, name)
-        .ok_or_else(|| Error::Compile { task: task.to_string(), message: format!("the model has no {what} named {name:?}") })
+fn lookup(
+    model: &MjModel,
+    kind: MjtObjBase,
+    what: &str,
+    name: &str,
+    task: &str,
+) -> Result<usize, Error> {
+    model.name_to_id(kind, name).ok_or_else(|| Error::Compile {
+        task: task.to_string(),
+        message: format!("the model has no {what} named {name:?}"),
+    })
 }
 
 impl Task {
     /// Resolves `def` against `model` (already compiled MJCF).
     pub fn compile(def: &TaskDef, model: MjModel) -> Result<Task, Error> {
         let t = def.name.as_str();
-        let bad = |message: String| Error::Compile { task: t.to_string(), message };
+        let bad = |message: String| Error::Compile {
+            task: t.to_string(),
+            message,
+        };
         if def.frame_skip == 0 {
             return Err(bad("frame_skip must be at least 1".into()));
         }
         if def.episode_len == 0 {
             return Err(bad("episode_len must be at least 1".into()));
         }
-        let (nq, nv, nu, nbody) = (model.ffi().nq as usize, model.ffi().nv as usize, model.ffi().nu as usize, model.ffi().nbody as usize);
+        let (nq, nv, nu, nbody) = (
+            model.ffi().nq as usize,
+            model.ffi().nv as usize,
+            model.ffi().nu as usize,
+            model.ffi().nbody as usize,
+        );
         if nu == 0 {
             return Err(bad("the model has no actuators".into()));
         }
@@ -93,7 +149,9 @@ impl Task {
         let geom = |name: &str| lookup(&model, MjtObjBase::mjOBJ_GEOM, "geom", name, t);
         let skip_check = |what: &str, skip: usize, len: usize| {
             if skip > len {
-                Err(bad(format!("observation {what} skips {skip} of only {len}")))
+                Err(bad(format!(
+                    "observation {what} skips {skip} of only {len}"
+                )))
             } else {
                 Ok(len - skip)
             }
@@ -103,12 +161,39 @@ impl Task {
         let mut obs_dim = 0usize;
         for block in &def.observation {
             let (o, n) = match block {
-                ObsBlock::Qpos { skip, clip } => (Obs::Qpos { skip: *skip, clip: *clip }, skip_check("qpos", *skip, nq)?),
-                ObsBlock::Qvel { skip, clip } => (Obs::Qvel { skip: *skip, clip: *clip }, skip_check("qvel", *skip, nv)?),
-                ObsBlock::QfrcActuator { skip } => (Obs::QfrcActuator { skip: *skip }, skip_check("qfrc_actuator", *skip, nv)?),
-                ObsBlock::Cinert { skip } => (Obs::Cinert { skip: *skip }, 10 * skip_check("cinert", *skip, nbody)?),
-                ObsBlock::Cvel { skip } => (Obs::Cvel { skip: *skip }, 6 * skip_check("cvel", *skip, nbody)?),
-                ObsBlock::CfrcExt { skip, clip } => (Obs::CfrcExt { skip: *skip, clip: *clip }, 6 * skip_check("cfrc_ext", *skip, nbody)?),
+                ObsBlock::Qpos { skip, clip } => (
+                    Obs::Qpos {
+                        skip: *skip,
+                        clip: *clip,
+                    },
+                    skip_check("qpos", *skip, nq)?,
+                ),
+                ObsBlock::Qvel { skip, clip } => (
+                    Obs::Qvel {
+                        skip: *skip,
+                        clip: *clip,
+                    },
+                    skip_check("qvel", *skip, nv)?,
+                ),
+                ObsBlock::QfrcActuator { skip } => (
+                    Obs::QfrcActuator { skip: *skip },
+                    skip_check("qfrc_actuator", *skip, nv)?,
+                ),
+                ObsBlock::Cinert { skip } => (
+                    Obs::Cinert { skip: *skip },
+                    10 * skip_check("cinert", *skip, nbody)?,
+                ),
+                ObsBlock::Cvel { skip } => (
+                    Obs::Cvel { skip: *skip },
+                    6 * skip_check("cvel", *skip, nbody)?,
+                ),
+                ObsBlock::CfrcExt { skip, clip } => (
+                    Obs::CfrcExt {
+                        skip: *skip,
+                        clip: *clip,
+                    },
+                    6 * skip_check("cfrc_ext", *skip, nbody)?,
+                ),
                 ObsBlock::Sensors { names } => {
                     let mut ranges = Vec::new();
                     let mut n = 0;
@@ -132,22 +217,46 @@ impl Task {
         let mut rewards = Vec::new();
         for term in &def.reward {
             rewards.push(match term {
-                RewardTerm::ForwardVelocity { body: b, weight, axis } => {
+                RewardTerm::ForwardVelocity {
+                    body: b,
+                    weight,
+                    axis,
+                } => {
                     if *axis > 2 {
-                        return Err(bad(format!("forward_velocity axis {axis} is not 0, 1 or 2")));
+                        return Err(bad(format!(
+                            "forward_velocity axis {axis} is not 0, 1 or 2"
+                        )));
                     }
-                    Reward::ForwardVelocity { body: body(b)?, weight: *weight, axis: *axis }
+                    Reward::ForwardVelocity {
+                        body: body(b)?,
+                        weight: *weight,
+                        axis: *axis,
+                    }
                 }
                 RewardTerm::ComVelocity { weight, axis } => {
                     if *axis > 2 {
                         return Err(bad(format!("com_velocity axis {axis} is not 0, 1 or 2")));
                     }
-                    Reward::ComVelocity { weight: *weight, axis: *axis }
+                    Reward::ComVelocity {
+                        weight: *weight,
+                        axis: *axis,
+                    }
                 }
                 RewardTerm::Healthy { value } => Reward::Healthy { value: *value },
                 RewardTerm::CtrlCost { weight } => Reward::CtrlCost { weight: *weight },
-                RewardTerm::ContactCost { weight, clip } => Reward::ContactCost { weight: *weight, clip: *clip },
-                RewardTerm::GoalDistance { body: b, goal, weight } => Reward::GoalDistance { body: body(b)?, goal: *goal, weight: *weight },
+                RewardTerm::ContactCost { weight, clip } => Reward::ContactCost {
+                    weight: *weight,
+                    clip: *clip,
+                },
+                RewardTerm::GoalDistance {
+                    body: b,
+                    goal,
+                    weight,
+                } => Reward::GoalDistance {
+                    body: body(b)?,
+                    goal: *goal,
+                    weight: *weight,
+                },
             });
         }
 
@@ -158,14 +267,34 @@ impl Task {
                     if *index >= nq {
                         return Err(bad(format!("qpos_range index {index} is past nq = {nq}")));
                     }
-                    End::QposRange { index: *index, low: *low, high: *high }
+                    End::QposRange {
+                        index: *index,
+                        low: *low,
+                        high: *high,
+                    }
                 }
                 Termination::StateRange { skip, low, high } => {
                     skip_check("state_range", *skip, nq + nv)?;
-                    End::StateRange { skip: *skip, low: *low, high: *high }
+                    End::StateRange {
+                        skip: *skip,
+                        low: *low,
+                        high: *high,
+                    }
                 }
-                Termination::BodyHeight { body: b, low, high } => End::BodyHeight { body: body(b)?, low: *low, high: *high },
-                Termination::GoalReached { body: b, goal, radius } => End::GoalReached { body: body(b)?, goal: *goal, radius: *radius },
+                Termination::BodyHeight { body: b, low, high } => End::BodyHeight {
+                    body: body(b)?,
+                    low: *low,
+                    high: *high,
+                },
+                Termination::GoalReached {
+                    body: b,
+                    goal,
+                    radius,
+                } => End::GoalReached {
+                    body: body(b)?,
+                    goal: *goal,
+                    radius: *radius,
+                },
             });
         }
 
@@ -174,21 +303,48 @@ impl Task {
                 if geoms.is_empty() {
                     return Err(bad("feet_contact needs at least one geom".into()));
                 }
-                let feet = geoms.iter().map(|g| geom(g)).collect::<Result<Vec<_>, _>>()?;
-                let against_ids = against.iter().map(|g| geom(g)).collect::<Result<Vec<_>, _>>()?;
+                let feet = geoms
+                    .iter()
+                    .map(|g| geom(g))
+                    .collect::<Result<Vec<_>, _>>()?;
+                let against_ids = against
+                    .iter()
+                    .map(|g| geom(g))
+                    .collect::<Result<Vec<_>, _>>()?;
                 let d = geoms.len();
                 (
-                    Features::FeetContact { feet, against: against_ids },
-                    DescriptorSpec { kind: DescriptorKind::FeetContact, dim: d as u32, low: vec![0.0; d], high: vec![1.0; d], names: geoms.clone() },
+                    Features::FeetContact {
+                        feet,
+                        against: against_ids,
+                    },
+                    DescriptorSpec {
+                        kind: DescriptorKind::FeetContact,
+                        dim: d as u32,
+                        low: vec![0.0; d],
+                        high: vec![1.0; d],
+                        names: geoms.clone(),
+                    },
                 )
             }
             DescriptorDef::BodyXy { body: b, low, high } => {
                 if !(low[0] < high[0] && low[1] < high[1]) {
-                    return Err(bad(format!("body_xy bounds low {low:?} must be below high {high:?}")));
+                    return Err(bad(format!(
+                        "body_xy bounds low {low:?} must be below high {high:?}"
+                    )));
                 }
                 (
-                    Features::BodyXy { body: body(b)?, low: *low, high: *high },
-                    DescriptorSpec { kind: DescriptorKind::BodyXy, dim: 2, low: low.to_vec(), high: high.to_vec(), names: vec!["x".into(), "y".into()] },
+                    Features::BodyXy {
+                        body: body(b)?,
+                        low: *low,
+                        high: *high,
+                    },
+                    DescriptorSpec {
+                        kind: DescriptorKind::BodyXy,
+                        dim: 2,
+                        low: low.to_vec(),
+                        high: high.to_vec(),
+                        names: vec!["x".into(), "y".into()],
+                    },
                 )
             }
         };
@@ -197,13 +353,18 @@ impl Task {
             None => (model.qpos0().to_vec(), vec![0.0; nv]),
             Some(name) => {
                 let k = lookup(&model, MjtObjBase::mjOBJ_KEY, "keyframe", name, t)?;
-                (model.key_qpos()[k * nq..(k + 1) * nq].to_vec(), model.key_qvel()[k * nv..(k + 1) * nv].to_vec())
+                (
+                    model.key_qpos()[k * nq..(k + 1) * nq].to_vec(),
+                    model.key_qvel()[k * nv..(k + 1) * nv].to_vec(),
+                )
             }
         };
         for noise in [def.reset.qpos_noise, def.reset.qvel_noise] {
             if let Noise::Uniform { scale } | Noise::Normal { scale } = noise {
                 if !(scale.is_finite() && scale >= 0.0) {
-                    return Err(bad(format!("reset noise scale {scale} must be finite and >= 0")));
+                    return Err(bad(format!(
+                        "reset noise scale {scale} must be finite and >= 0"
+                    )));
                 }
             }
         }
@@ -228,8 +389,18 @@ impl Task {
         let spec = TaskSpec {
             name: def.name.clone(),
             description: def.description.clone(),
-            observation_space: BoxSpace { shape: vec![obs_dim as u64], low: vec![f64::NEG_INFINITY; obs_dim], high: vec![f64::INFINITY; obs_dim], dtype: DType::F32 },
-            action_space: BoxSpace { shape: vec![nu as u64], low: act_low.clone(), high: act_high.clone(), dtype: DType::F32 },
+            observation_space: BoxSpace {
+                shape: vec![obs_dim as u64],
+                low: vec![f64::NEG_INFINITY; obs_dim],
+                high: vec![f64::INFINITY; obs_dim],
+                dtype: DType::F32,
+            },
+            action_space: BoxSpace {
+                shape: vec![nu as u64],
+                low: act_low.clone(),
+                high: act_high.clone(),
+                dtype: DType::F32,
+            },
             descriptor,
             reward_offset: def.reward_offset,
             default_episode_len: def.episode_len,
@@ -313,12 +484,22 @@ impl Task {
         let mut total = 0.0;
         for r in &self.rewards {
             total += match r {
-                Reward::ForwardVelocity { body, weight, axis } => weight * (data.xpos()[*body][*axis] - before.next().unwrap()) / dt,
-                Reward::ComVelocity { weight, axis } => weight * (data.subtree_com()[0][*axis] - before.next().unwrap()) / dt,
+                Reward::ForwardVelocity { body, weight, axis } => {
+                    weight * (data.xpos()[*body][*axis] - before.next().unwrap()) / dt
+                }
+                Reward::ComVelocity { weight, axis } => {
+                    weight * (data.subtree_com()[0][*axis] - before.next().unwrap()) / dt
+                }
                 Reward::Healthy { value } => *value,
                 Reward::CtrlCost { weight } => -weight * action.iter().map(|a| a * a).sum::<f64>(),
                 Reward::ContactCost { weight, clip } => {
-                    -weight * data.cfrc_ext().as_flattened().iter().map(|f| f.clamp(-clip, *clip).powi(2)).sum::<f64>()
+                    -weight
+                        * data
+                            .cfrc_ext()
+                            .as_flattened()
+                            .iter()
+                            .map(|f| f.clamp(-clip, *clip).powi(2))
+                            .sum::<f64>()
                 }
                 Reward::GoalDistance { body, goal, weight } => {
                     let p = data.xpos()[*body];
@@ -338,7 +519,10 @@ impl Task {
             }
             End::StateRange { skip, low, high } => {
                 let (qp, qv) = (data.qpos(), data.qvel());
-                qp.iter().chain(qv.iter()).skip(*skip).any(|&v| !(*low < v && v < *high))
+                qp.iter()
+                    .chain(qv.iter())
+                    .skip(*skip)
+                    .any(|&v| !(*low < v && v < *high))
             }
             End::BodyHeight { body, low, high } => {
                 let z = data.xpos()[*body][2];

@@ -150,7 +150,11 @@ pub enum Termination {
     /// Healthy while `low < z(body) < high`.
     BodyHeight { body: String, low: f64, high: f64 },
     /// Ends (successfully) when `|xy(body) - goal| <= radius`.
-    GoalReached { body: String, goal: [f64; 2], radius: f64 },
+    GoalReached {
+        body: String,
+        goal: [f64; 2],
+        radius: f64,
+    },
 }
 
 /// The behaviour descriptor and its per-step features.
@@ -164,12 +168,19 @@ pub enum DescriptorDef {
         against: Vec<String>,
     },
     /// The xy position of `body`, bounded by `low`/`high`.
-    BodyXy { body: String, low: [f64; 2], high: [f64; 2] },
+    BodyXy {
+        body: String,
+        low: [f64; 2],
+        high: [f64; 2],
+    },
 }
 
 impl TaskDef {
     /// Parses TOML, naming the file in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, crate::Error> {
-        toml::from_str(text).map_err(|e| crate::Error::TaskDef { origin: origin.to_string(), message: e.to_string() })
+        toml::from_str(text).map_err(|e| crate::Error::TaskDef {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })
     }
 }

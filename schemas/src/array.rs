@@ -42,7 +42,12 @@ impl DType {
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum ArrayError {
     #[error("array has {got} bytes but dtype {dtype} and shape {shape:?} need {want}")]
-    ByteLength { dtype: &'static str, shape: Vec<u64>, got: usize, want: usize },
+    ByteLength {
+        dtype: &'static str,
+        shape: Vec<u64>,
+        got: usize,
+        want: usize,
+    },
     #[error("array shape {shape:?} overflows")]
     ShapeOverflow { shape: Vec<u64> },
     #[error("expected shape {want:?}, got {got:?}")]
@@ -68,7 +73,9 @@ impl Array {
         self.shape
             .iter()
             .try_fold(1usize, |acc, &d| acc.checked_mul(usize::try_from(d).ok()?))
-            .ok_or_else(|| ArrayError::ShapeOverflow { shape: self.shape.clone() })
+            .ok_or_else(|| ArrayError::ShapeOverflow {
+                shape: self.shape.clone(),
+            })
     }
 
     /// Checks that `data` has exactly `numel * dtype.size()` bytes.
@@ -76,7 +83,9 @@ impl Array {
         let want = self
             .numel()?
             .checked_mul(self.dtype.size())
-            .ok_or_else(|| ArrayError::ShapeOverflow { shape: self.shape.clone() })?;
+            .ok_or_else(|| ArrayError::ShapeOverflow {
+                shape: self.shape.clone(),
+            })?;
         if self.data.len() != want {
             return Err(ArrayError::ByteLength {
                 dtype: self.dtype.name(),
@@ -96,32 +105,58 @@ impl Array {
     /// Checks the shape exactly.
     pub fn expect_shape(&self, want: &[u64]) -> Result<(), ArrayError> {
         if self.shape != want {
-            return Err(ArrayError::Shape { want: want.to_vec(), got: self.shape.clone() });
+            return Err(ArrayError::Shape {
+                want: want.to_vec(),
+                got: self.shape.clone(),
+            });
         }
         Ok(())
     }
 
     pub fn from_f32(shape: Vec<u64>, values: &[f32]) -> Self {
         let data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        Array { dtype: DType::F32, shape, data }
+        Array {
+            dtype: DType::F32,
+            shape,
+            data,
+        }
     }
 
     pub fn from_f64(shape: Vec<u64>, values: &[f64]) -> Self {
         let data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
-        Array { dtype: DType::F64, shape, data }
+        Array {
+            dtype: DType::F64,
+            shape,
+            data,
+        }
     }
 
     pub fn from_bool(shape: Vec<u64>, values: &[bool]) -> Self {
-        Array { dtype: DType::Bool, shape, data: values.iter().map(|&b| b as u8).collect() }
+        Array {
+            dtype: DType::Bool,
+            shape,
+            data: values.iter().map(|&b| b as u8).collect(),
+        }
     }
 
     /// Elements as f32; accepts f32 and f64 (narrowed) arrays.
     pub fn to_f32(&self) -> Result<Vec<f32>, ArrayError> {
         self.validate()?;
         match self.dtype {
-            DType::F32 => Ok(self.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()),
-            DType::F64 => Ok(self.data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32).collect()),
-            other => Err(ArrayError::DType { want: "f32 or f64".into(), got: other.name() }),
+            DType::F32 => Ok(self
+                .data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+                .collect()),
+            DType::F64 => Ok(self
+                .data
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()) as f32)
+                .collect()),
+            other => Err(ArrayError::DType {
+                want: "f32 or f64".into(),
+                got: other.name(),
+            }),
         }
     }
 
@@ -129,9 +164,20 @@ impl Array {
     pub fn to_f64(&self) -> Result<Vec<f64>, ArrayError> {
         self.validate()?;
         match self.dtype {
-            DType::F32 => Ok(self.data.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()),
-            DType::F64 => Ok(self.data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()),
-            other => Err(ArrayError::DType { want: "f32 or f64".into(), got: other.name() }),
+            DType::F32 => Ok(self
+                .data
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect()),
+            DType::F64 => Ok(self
+                .data
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect()),
+            other => Err(ArrayError::DType {
+                want: "f32 or f64".into(),
+                got: other.name(),
+            }),
         }
     }
 
@@ -139,7 +185,10 @@ impl Array {
         self.validate()?;
         match self.dtype {
             DType::Bool | DType::U8 => Ok(self.data.iter().map(|&b| b != 0).collect()),
-            other => Err(ArrayError::DType { want: "bool".into(), got: other.name() }),
+            other => Err(ArrayError::DType {
+                want: "bool".into(),
+                got: other.name(),
+            }),
         }
     }
 }
@@ -161,18 +210,36 @@ mod tests {
     fn wrong_byte_length_is_rejected() {
         let mut a = Array::from_f64(vec![3], &[1.0, 2.0, 3.0]);
         a.data.pop();
-        assert!(matches!(a.to_f64(), Err(ArrayError::ByteLength { want: 24, got: 23, .. })));
+        assert!(matches!(
+            a.to_f64(),
+            Err(ArrayError::ByteLength {
+                want: 24,
+                got: 23,
+                ..
+            })
+        ));
     }
 
     #[test]
     fn overflowing_shape_is_rejected() {
-        let a = Array { dtype: DType::F32, shape: vec![u64::MAX, 4], data: vec![] };
-        assert!(matches!(a.validate(), Err(ArrayError::ShapeOverflow { .. })));
+        let a = Array {
+            dtype: DType::F32,
+            shape: vec![u64::MAX, 4],
+            data: vec![],
+        };
+        assert!(matches!(
+            a.validate(),
+            Err(ArrayError::ShapeOverflow { .. })
+        ));
     }
 
     #[test]
     fn bool_bytes_other_than_0_1_are_rejected() {
-        let a = Array { dtype: DType::Bool, shape: vec![2], data: vec![1, 7] };
+        let a = Array {
+            dtype: DType::Bool,
+            shape: vec![2],
+            data: vec![1, 7],
+        };
         assert_eq!(a.validate(), Err(ArrayError::BadBool { index: 1, byte: 7 }));
     }
 

@@ -87,7 +87,10 @@ struct VersionProbe {
 pub fn decode_request<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
     let probe: VersionProbe = rmp_serde::from_slice(bytes).map_err(CodecError::NoVersion)?;
     if probe.protocol_version != PROTOCOL_VERSION {
-        return Err(CodecError::VersionMismatch { got: probe.protocol_version, want: PROTOCOL_VERSION });
+        return Err(CodecError::VersionMismatch {
+            got: probe.protocol_version,
+            want: PROTOCOL_VERSION,
+        });
     }
     decode(bytes)
 }

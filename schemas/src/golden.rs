@@ -14,9 +14,25 @@ pub fn task_spec() -> TaskSpec {
     TaskSpec {
         name: "hopper_uni".into(),
         description: "Hopper: run forward, descriptor = foot contact".into(),
-        observation_space: BoxSpace { shape: vec![11], low: vec![f64::NEG_INFINITY; 11], high: vec![f64::INFINITY; 11], dtype: DType::F32 },
-        action_space: BoxSpace { shape: vec![3], low: vec![-1.0; 3], high: vec![1.0; 3], dtype: DType::F32 },
-        descriptor: DescriptorSpec { kind: DescriptorKind::FeetContact, dim: 1, low: vec![0.0], high: vec![1.0], names: vec!["foot_geom".into()] },
+        observation_space: BoxSpace {
+            shape: vec![11],
+            low: vec![f64::NEG_INFINITY; 11],
+            high: vec![f64::INFINITY; 11],
+            dtype: DType::F32,
+        },
+        action_space: BoxSpace {
+            shape: vec![3],
+            low: vec![-1.0; 3],
+            high: vec![1.0; 3],
+            dtype: DType::F32,
+        },
+        descriptor: DescriptorSpec {
+            kind: DescriptorKind::FeetContact,
+            dim: 1,
+            low: vec![0.0],
+            high: vec![1.0],
+            names: vec!["foot_geom".into()],
+        },
         reward_offset: 3.5,
         default_episode_len: 250,
         dt: 0.008,
@@ -32,39 +48,96 @@ pub fn all() -> Vec<(&'static str, Vec<u8>, String)> {
     }
     let v = PROTOCOL_VERSION;
     vec![
-        item("spec_request", SpecRequest { protocol_version: v }),
+        item(
+            "spec_request",
+            SpecRequest {
+                protocol_version: v,
+            },
+        ),
         item("server_info", Reply::Ok(server_info())),
         item("open_request", open_request()),
-        item("open_reply", Reply::Ok(OpenReply { session_id: 42, spec: task_spec(), num_envs: 2, episode_len: 250, autoreset: AutoresetMode::Disabled })),
+        item(
+            "open_reply",
+            Reply::Ok(OpenReply {
+                session_id: 42,
+                spec: task_spec(),
+                num_envs: 2,
+                episode_len: 250,
+                autoreset: AutoresetMode::Disabled,
+            }),
+        ),
         item("reset_request", reset_request()),
         item("reset_reply", Reply::Ok(reset_reply())),
         item("step_request", step_request()),
         item("step_reply", Reply::Ok(step_reply())),
-        item("close_request", CloseRequest { protocol_version: v, session_id: 42 }),
-        item("close_reply", Reply::Ok(CloseReply { session_id: 42, num_envs: 2 })),
-        item("error_reply", Reply::<()>::Error(ErrorReply::new(ErrorCode::UnknownSession, "no session 43 on server demo"))),
+        item(
+            "close_request",
+            CloseRequest {
+                protocol_version: v,
+                session_id: 42,
+            },
+        ),
+        item(
+            "close_reply",
+            Reply::Ok(CloseReply {
+                session_id: 42,
+                num_envs: 2,
+            }),
+        ),
+        item(
+            "error_reply",
+            Reply::<()>::Error(ErrorReply::new(
+                ErrorCode::UnknownSession,
+                "no session 43 on server demo",
+            )),
+        ),
     ]
 }
 
 pub fn server_info() -> ServerInfo {
-    ServerInfo { server_id: "demo".into(), protocol_version: PROTOCOL_VERSION, tasks: vec![task_spec()], max_envs: 4096, live_envs: 2, threads: 2 }
+    ServerInfo {
+        server_id: "demo".into(),
+        protocol_version: PROTOCOL_VERSION,
+        tasks: vec![task_spec()],
+        max_envs: 4096,
+        live_envs: 2,
+        threads: 2,
+    }
 }
 
 pub fn open_request() -> OpenRequest {
-    OpenRequest { protocol_version: PROTOCOL_VERSION, task: "hopper_uni".into(), num_envs: 2, seed: 7, episode_len: Some(250), autoreset: AutoresetMode::NextStep }
+    OpenRequest {
+        protocol_version: PROTOCOL_VERSION,
+        task: "hopper_uni".into(),
+        num_envs: 2,
+        seed: 7,
+        episode_len: Some(250),
+        autoreset: AutoresetMode::NextStep,
+    }
 }
 
 pub fn reset_request() -> ResetRequest {
-    ResetRequest { protocol_version: PROTOCOL_VERSION, session_id: 42, seeds: Some(vec![1, 2]) }
+    ResetRequest {
+        protocol_version: PROTOCOL_VERSION,
+        session_id: 42,
+        seeds: Some(vec![1, 2]),
+    }
 }
 
 pub fn reset_reply() -> ResetReply {
     let obs: Vec<f32> = (0..22).map(|i| i as f32 * 0.5 - 3.0).collect();
-    ResetReply { observations: Array::from_f32(vec![2, 11], &obs), features: Array::from_f32(vec![2, 1], &[1.0, 0.0]) }
+    ResetReply {
+        observations: Array::from_f32(vec![2, 11], &obs),
+        features: Array::from_f32(vec![2, 1], &[1.0, 0.0]),
+    }
 }
 
 pub fn step_request() -> StepRequest {
-    StepRequest { protocol_version: PROTOCOL_VERSION, session_id: 42, actions: Array::from_f32(vec![2, 3], &[0.5, -0.25, 1.0, 0.0, 0.125, -1.0]) }
+    StepRequest {
+        protocol_version: PROTOCOL_VERSION,
+        session_id: 42,
+        actions: Array::from_f32(vec![2, 3], &[0.5, -0.25, 1.0, 0.0, 0.125, -1.0]),
+    }
 }
 
 pub fn step_reply() -> StepReply {
@@ -113,24 +186,48 @@ mod rmpv_lite {
                 fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
                     f.write_str("any msgpack value")
                 }
-                fn visit_unit<E>(self) -> Result<Value, E> { Ok(Value::Nil) }
-                fn visit_none<E>(self) -> Result<Value, E> { Ok(Value::Nil) }
-                fn visit_bool<E>(self, v: bool) -> Result<Value, E> { Ok(Value::Bool(v)) }
-                fn visit_i64<E>(self, v: i64) -> Result<Value, E> { Ok(Value::Int(v as i128)) }
-                fn visit_u64<E>(self, v: u64) -> Result<Value, E> { Ok(Value::Int(v as i128)) }
-                fn visit_f32<E>(self, v: f32) -> Result<Value, E> { Ok(Value::Float(v as f64)) }
-                fn visit_f64<E>(self, v: f64) -> Result<Value, E> { Ok(Value::Float(v)) }
-                fn visit_str<E>(self, v: &str) -> Result<Value, E> { Ok(Value::Str(v.into())) }
-                fn visit_bytes<E>(self, v: &[u8]) -> Result<Value, E> { Ok(Value::Bin(v.into())) }
-                fn visit_byte_buf<E>(self, v: Vec<u8>) -> Result<Value, E> { Ok(Value::Bin(v)) }
+                fn visit_unit<E>(self) -> Result<Value, E> {
+                    Ok(Value::Nil)
+                }
+                fn visit_none<E>(self) -> Result<Value, E> {
+                    Ok(Value::Nil)
+                }
+                fn visit_bool<E>(self, v: bool) -> Result<Value, E> {
+                    Ok(Value::Bool(v))
+                }
+                fn visit_i64<E>(self, v: i64) -> Result<Value, E> {
+                    Ok(Value::Int(v as i128))
+                }
+                fn visit_u64<E>(self, v: u64) -> Result<Value, E> {
+                    Ok(Value::Int(v as i128))
+                }
+                fn visit_f32<E>(self, v: f32) -> Result<Value, E> {
+                    Ok(Value::Float(v as f64))
+                }
+                fn visit_f64<E>(self, v: f64) -> Result<Value, E> {
+                    Ok(Value::Float(v))
+                }
+                fn visit_str<E>(self, v: &str) -> Result<Value, E> {
+                    Ok(Value::Str(v.into()))
+                }
+                fn visit_bytes<E>(self, v: &[u8]) -> Result<Value, E> {
+                    Ok(Value::Bin(v.into()))
+                }
+                fn visit_byte_buf<E>(self, v: Vec<u8>) -> Result<Value, E> {
+                    Ok(Value::Bin(v))
+                }
                 fn visit_seq<A: SeqAccess<'de>>(self, mut a: A) -> Result<Value, A::Error> {
                     let mut out = Vec::new();
-                    while let Some(x) = a.next_element()? { out.push(x); }
+                    while let Some(x) = a.next_element()? {
+                        out.push(x);
+                    }
                     Ok(Value::Seq(out))
                 }
                 fn visit_map<A: MapAccess<'de>>(self, mut a: A) -> Result<Value, A::Error> {
                     let mut out = Vec::new();
-                    while let Some(kv) = a.next_entry()? { out.push(kv); }
+                    while let Some(kv) = a.next_entry()? {
+                        out.push(kv);
+                    }
                     Ok(Value::Map(out))
                 }
             }
@@ -150,13 +247,17 @@ mod rmpv_lite {
                 Value::Str(t) => write!(s, "{t:?}").unwrap(),
                 Value::Bin(b) => {
                     s.push_str("\"bin:");
-                    for x in b { write!(s, "{x:02x}").unwrap(); }
+                    for x in b {
+                        write!(s, "{x:02x}").unwrap();
+                    }
                     s.push('"');
                 }
                 Value::Seq(items) => {
                     s.push('[');
                     for (i, x) in items.iter().enumerate() {
-                        if i > 0 { s.push_str(", "); }
+                        if i > 0 {
+                            s.push_str(", ");
+                        }
                         x.render(s, indent);
                     }
                     s.push(']');
@@ -168,7 +269,9 @@ mod rmpv_lite {
                         k.render(s, indent + 1);
                         s.push_str(": ");
                         v.render(s, indent + 1);
-                        if i + 1 < kvs.len() { s.push(','); }
+                        if i + 1 < kvs.len() {
+                            s.push(',');
+                        }
                         s.push('\n');
                     }
                     s.push_str(&"  ".repeat(indent));

@@ -27,7 +27,13 @@ pub enum EnvOp {
 }
 
 impl EnvOp {
-    pub const ALL: [EnvOp; 5] = [EnvOp::Spec, EnvOp::Open, EnvOp::Reset, EnvOp::Step, EnvOp::Close];
+    pub const ALL: [EnvOp; 5] = [
+        EnvOp::Spec,
+        EnvOp::Open,
+        EnvOp::Reset,
+        EnvOp::Step,
+        EnvOp::Close,
+    ];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -62,14 +68,18 @@ pub fn env_alive_all() -> String {
 
 /// The server id at the end of a liveliness key, if it is one.
 pub fn server_id_from_alive(key: &str) -> Option<&str> {
-    key.strip_prefix(ENV_ALIVE_PREFIX)?.strip_prefix('/').filter(|s| valid_server_id(s))
+    key.strip_prefix(ENV_ALIVE_PREFIX)?
+        .strip_prefix('/')
+        .filter(|s| valid_server_id(s))
 }
 
 /// Is `id` usable as a server id (a single, non-wildcard key chunk)?
 pub fn valid_server_id(id: &str) -> bool {
     !id.is_empty()
         && id.len() <= 128
-        && id.chars().all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
+        && id
+            .chars()
+            .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
 }
 
 #[cfg(test)]

@@ -74,18 +74,26 @@ impl NetConfig {
 
     /// Opens a zenoh session with this config.
     pub fn open(&self) -> Result<Session, NetError> {
-        zenoh::open(self.to_zenoh()?).wait().map_err(NetError::zenoh)
+        zenoh::open(self.to_zenoh()?)
+            .wait()
+            .map_err(NetError::zenoh)
     }
 }
 
 fn load_file(path: &Path) -> Result<Config, NetError> {
-    Config::from_file(path).map_err(|e| NetError::Config { what: path.display().to_string(), message: e.to_string() })
+    Config::from_file(path).map_err(|e| NetError::Config {
+        what: path.display().to_string(),
+        message: e.to_string(),
+    })
 }
 
 fn insert(config: &mut Config, key: &str, value: &str) -> Result<(), NetError> {
     config
         .insert_json5(key, value)
-        .map_err(|e| NetError::Config { what: format!("{key} = {value}"), message: e.to_string() })
+        .map_err(|e| NetError::Config {
+            what: format!("{key} = {value}"),
+            message: e.to_string(),
+        })
 }
 
 fn json_list(items: &[String]) -> String {
@@ -101,7 +109,11 @@ fn request<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
     req: &Req,
 ) -> Result<Rep, NetError> {
     let bytes = codec::encode(req)?;
-    let replies = querier.get().payload(bytes).wait().map_err(NetError::zenoh)?;
+    let replies = querier
+        .get()
+        .payload(bytes)
+        .wait()
+        .map_err(NetError::zenoh)?;
     match replies.recv() {
         Ok(reply) => match reply.result() {
             Ok(sample) => Ok(codec::decode_reply(&sample.payload().to_bytes())?),
@@ -110,7 +122,10 @@ fn request<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
                 message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
             }),
         },
-        Err(_) => Err(NetError::NoReply { key: key.to_string(), timeout }),
+        Err(_) => Err(NetError::NoReply {
+            key: key.to_string(),
+            timeout,
+        }),
     }
 }
 
@@ -128,36 +143,67 @@ impl EnvClient {
         let mut queriers = Vec::new();
         for op in EnvOp::ALL {
             let key = keys::env_op(server_id, op);
-            let q = session.declare_querier(key.clone()).timeout(timeout).wait().map_err(NetError::zenoh)?;
+            let q = session
+                .declare_querier(key.clone())
+                .timeout(timeout)
+                .wait()
+                .map_err(NetError::zenoh)?;
             queriers.push((op, key, q));
         }
-        Ok(EnvClient { server_id: server_id.to_string(), timeout, queriers })
+        Ok(EnvClient {
+            server_id: server_id.to_string(),
+            timeout,
+            queriers,
+        })
     }
 
     pub fn server_id(&self) -> &str {
         &self.server_id
     }
 
-    fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(&self, op: EnvOp, req: &Req) -> Result<Rep, NetError> {
-        let (_, key, q) = self.queriers.iter().find(|(o, _, _)| *o == op).expect("a querier per op");
+    fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
+        &self,
+        op: EnvOp,
+        req: &Req,
+    ) -> Result<Rep, NetError> {
+        let (_, key, q) = self
+            .queriers
+            .iter()
+            .find(|(o, _, _)| *o == op)
+            .expect("a querier per op");
         request(q, key, self.timeout, req)
     }
 
     /// Sends raw bytes to an operation and returns the raw reply (for tests of bad input).
     pub fn call_raw(&self, op: EnvOp, bytes: Vec<u8>) -> Result<Vec<u8>, NetError> {
-        let (_, key, q) = self.queriers.iter().find(|(o, _, _)| *o == op).expect("a querier per op");
+        let (_, key, q) = self
+            .queriers
+            .iter()
+            .find(|(o, _, _)| *o == op)
+            .expect("a querier per op");
         let replies = q.get().payload(bytes).wait().map_err(NetError::zenoh)?;
         match replies.recv() {
             Ok(reply) => match reply.result() {
                 Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
-                Err(err) => Err(NetError::ReplyError { key: key.clone(), message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned() }),
+                Err(err) => Err(NetError::ReplyError {
+                    key: key.clone(),
+                    message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
+                }),
             },
-            Err(_) => Err(NetError::NoReply { key: key.clone(), timeout: self.timeout }),
+            Err(_) => Err(NetError::NoReply {
+                key: key.clone(),
+                timeout: self.timeout,
+            }),
         }
     }
 
     pub fn info(&self) -> Result<ServerInfo, NetError> {
-        self.call(EnvOp::Spec, &SpecRequest { protocol_version: PROTOCOL_VERSION })
+        self.call(
+            EnvOp::Spec,
+            &SpecRequest {
+                protocol_version: PROTOCOL_VERSION,
+            },
+        )
     }
 
     pub fn open(&self, req: &OpenRequest) -> Result<OpenReply, NetError> {
@@ -165,23 +211,50 @@ impl EnvClient {
     }
 
     pub fn reset(&self, session_id: u64, seeds: Option<Vec<u64>>) -> Result<ResetReply, NetError> {
-        self.call(EnvOp::Reset, &ResetRequest { protocol_version: PROTOCOL_VERSION, session_id, seeds })
+        self.call(
+            EnvOp::Reset,
+            &ResetRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id,
+                seeds,
+            },
+        )
     }
 
     /// `actions`: `[n, act_dim]`.
     pub fn step(&self, session_id: u64, actions: crate::Array) -> Result<StepReply, NetError> {
-        self.call(EnvOp::Step, &StepRequest { protocol_version: PROTOCOL_VERSION, session_id, actions })
+        self.call(
+            EnvOp::Step,
+            &StepRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id,
+                actions,
+            },
+        )
     }
 
     pub fn close(&self, session_id: u64) -> Result<CloseReply, NetError> {
-        self.call(EnvOp::Close, &CloseRequest { protocol_version: PROTOCOL_VERSION, session_id })
+        self.call(
+            EnvOp::Close,
+            &CloseRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id,
+            },
+        )
     }
 }
 
 /// Asks every reachable env server for its [`ServerInfo`] (waits `timeout`).
 pub fn discover(session: &Session, timeout: Duration) -> Result<Vec<ServerInfo>, NetError> {
-    let bytes = codec::encode(&SpecRequest { protocol_version: PROTOCOL_VERSION })?;
-    let replies = session.get(keys::env_spec_all()).payload(bytes).timeout(timeout).wait().map_err(NetError::zenoh)?;
+    let bytes = codec::encode(&SpecRequest {
+        protocol_version: PROTOCOL_VERSION,
+    })?;
+    let replies = session
+        .get(keys::env_spec_all())
+        .payload(bytes)
+        .timeout(timeout)
+        .wait()
+        .map_err(NetError::zenoh)?;
     let mut out = Vec::new();
     while let Ok(reply) = replies.recv() {
         if let Ok(sample) = reply.result() {

@@ -1,0 +1,564 @@
+//! The `ccqd-envserver` binary, driven over zenoh from this process.
+
+use std::time::Duration;
+
+use ccqd_schemas::codec::{self, CodecError};
+use ccqd_schemas::env::*;
+use ccqd_schemas::keys::EnvOp;
+use ccqd_schemas::net::{EnvClient, NetError};
+use ccqd_schemas::{Array, ErrorCode, PROTOCOL_VERSION};
+use ccqd_tests::EnvServerProcess;
+use rand::{Rng, SeedableRng};
+
+const TASKS: [&str; 9] = [
+    "hopper_uni",
+    "walker2d_uni",
+    "halfcheetah_uni",
+    "ant_uni",
+    "humanoid_uni",
+    "ant_omni",
+    "humanoid_omni",
+    "point_maze",
+    "ant_maze",
+];
+
+fn open(client: &EnvClient, task: &str, n: u32, seed: u64, autoreset: AutoresetMode) -> OpenReply {
+    client
+        .open(&OpenRequest {
+            protocol_version: PROTOCOL_VERSION,
+            task: task.into(),
+            num_envs: n,
+            seed,
+            episode_len: None,
+            autoreset,
+        })
+        .unwrap_or_else(|e| panic!("open {task}: {e}"))
+}
+
+fn zeros(n: u32, spec: &TaskSpec) -> Array {
+    let a = spec.action_space.dim();
+    Array::from_f32(vec![n as u64, a as u64], &vec![0.0; n as usize * a])
+}
+
+fn remote_code(e: NetError) -> ErrorCode {
+    match e {
+        NetError::Codec(CodecError::Remote(r)) => r.code,
+        other => panic!("expected a typed error reply, got {other}"),
+    }
+}
+
+#[test]
+fn every_task_opens_and_matches_its_spec() {
+    let server = EnvServerProcess::start("e2e-tasks", &[]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let info = client.info().unwrap();
+    assert_eq!(info.protocol_version, PROTOCOL_VERSION);
+    assert_eq!(info.server_id, "e2e-tasks");
+    let names: Vec<&str> = info.tasks.iter().map(|t| t.name.as_str()).collect();
+    assert_eq!(names, TASKS);
+    // Gymnasium v5 observation sizes of the five robots, and action sizes.
+    let dims = [
+        (11, 3, 1),
+        (17, 6, 2),
+        (17, 6, 2),
+        (105, 8, 4),
+        (348, 17, 2),
+        (105, 8, 2),
+        (348, 17, 2),
+        (2, 2, 2),
+        (105, 8, 2),
+    ];
+    for (spec, &(obs, act, desc)) in info.tasks.iter().zip(&dims) {
+        assert_eq!(
+            (
+                spec.observation_space.dim(),
+                spec.action_space.dim(),
+                spec.descriptor.dim as usize
+            ),
+            (obs, act, desc),
+            "{}",
+            spec.name
+        );
+        let n = 3;
+        let opened = open(&client, &spec.name, n, 1, AutoresetMode::Disabled);
+        assert_eq!(&opened.spec, spec);
+        let reset = client.reset(opened.session_id, None).unwrap();
+        assert_eq!(reset.observations.shape, vec![n as u64, obs as u64]);
+        assert_eq!(reset.features.shape, vec![n as u64, desc as u64]);
+        let step = client.step(opened.session_id, zeros(n, spec)).unwrap();
+        assert_eq!(step.observations.shape, vec![n as u64, obs as u64]);
+        assert_eq!(step.rewards.shape, vec![n as u64]);
+        assert_eq!(step.features.shape, vec![n as u64, desc as u64]);
+        assert!(step.active.to_bool().unwrap().iter().all(|&a| a));
+        assert!(step
+            .observations
+            .to_f32()
+            .unwrap()
+            .iter()
+            .all(|v| v.is_finite()));
+        let closed = client.close(opened.session_id).unwrap();
+        assert_eq!(closed.num_envs, n);
+    }
+    assert_eq!(client.info().unwrap().live_envs, 0);
+}
+
+#[test]
+fn a_fallen_hopper_terminates_and_stays_done() {
+    let server = EnvServerProcess::start("e2e-fall", &[]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let opened = open(&client, "hopper_uni", 2, 3, AutoresetMode::Disabled);
+    client.reset(opened.session_id, None).unwrap();
+    // Full torque on every joint throws the hopper over within the episode.
+    let push = Array::from_f32(vec![2, 3], &[1.0; 6]);
+    let mut ended_at = None;
+    for t in 0..250 {
+        let r = client.step(opened.session_id, push.clone()).unwrap();
+        let term = r.terminated.to_bool().unwrap();
+        if term.iter().all(|&x| x) {
+            ended_at = Some(t);
+            assert!(r.truncated.to_bool().unwrap().iter().all(|&x| !x));
+            break;
+        }
+    }
+    let t = ended_at.expect("a hopper under full torque falls within 250 steps");
+    assert!(t < 249, "terminated, not truncated");
+    // Finished envs are not simulated again: flags stay, reward 0, inactive.
+    let r = client.step(opened.session_id, push).unwrap();
+    assert!(r.terminated.to_bool().unwrap().iter().all(|&x| x));
+    assert!(r.active.to_bool().unwrap().iter().all(|&x| !x));
+    assert_eq!(r.rewards.to_f64().unwrap(), vec![0.0, 0.0]);
+}
+
+#[test]
+fn next_step_autoreset_resets_the_step_after_the_end() {
+    let server = EnvServerProcess::start("e2e-autoreset", &[]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let opened = client
+        .open(&OpenRequest {
+            protocol_version: PROTOCOL_VERSION,
+            task: "halfcheetah_uni".into(),
+            num_envs: 2,
+            seed: 0,
+            episode_len: Some(5),
+            autoreset: AutoresetMode::NextStep,
+        })
+        .unwrap();
+    client.reset(opened.session_id, None).unwrap();
+    for t in 0..5 {
+        let r = client
+            .step(opened.session_id, zeros(2, &opened.spec))
+            .unwrap();
+        assert_eq!(r.truncated.to_bool().unwrap(), vec![t == 4; 2], "step {t}");
+    }
+    let r = client
+        .step(opened.session_id, zeros(2, &opened.spec))
+        .unwrap();
+    assert_eq!(
+        r.active.to_bool().unwrap(),
+        vec![false; 2],
+        "the autoreset step simulates nothing"
+    );
+    assert_eq!(r.truncated.to_bool().unwrap(), vec![false; 2]);
+    assert_eq!(r.rewards.to_f64().unwrap(), vec![0.0; 2]);
+    let r = client
+        .step(opened.session_id, zeros(2, &opened.spec))
+        .unwrap();
+    assert_eq!(
+        r.active.to_bool().unwrap(),
+        vec![true; 2],
+        "then the new episode runs"
+    );
+}
+
+#[test]
+fn an_ant_at_rest_has_all_four_feet_on_the_floor_and_a_hopper_in_the_air_none() {
+    let server = EnvServerProcess::start("e2e-contact", &["--tasks", "ant_uni,hopper_uni"]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let ant = open(&client, "ant_uni", 2, 0, AutoresetMode::Disabled);
+    client.reset(ant.session_id, None).unwrap();
+    let mut last = None;
+    for _ in 0..150 {
+        last = Some(client.step(ant.session_id, zeros(2, &ant.spec)).unwrap());
+    }
+    // Features are of the state before the last step: after it drops and
+    // bounces, the unpowered ant rests on its four ankles.
+    assert_eq!(last.unwrap().features.to_f32().unwrap(), vec![1.0; 8]);
+    let hopper = open(&client, "hopper_uni", 2, 0, AutoresetMode::Disabled);
+    let reset = client.reset(hopper.session_id, None).unwrap();
+    // The hopper starts with its foot 4 cm above the floor.
+    assert_eq!(reset.features.to_f32().unwrap(), vec![0.0; 2]);
+}
+
+fn rollout(client: &EnvClient, task: &str, seed: u64, steps: usize) -> Vec<Vec<u8>> {
+    let opened = open(client, task, 8, seed, AutoresetMode::NextStep);
+    let a = opened.spec.action_space.dim();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut out = vec![codec::encode(&client.reset(opened.session_id, None).unwrap()).unwrap()];
+    for _ in 0..steps {
+        let actions: Vec<f32> = (0..8 * a).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let r = client
+            .step(
+                opened.session_id,
+                Array::from_f32(vec![8, a as u64], &actions),
+            )
+            .unwrap();
+        out.push(codec::encode(&r).unwrap());
+    }
+    client.close(opened.session_id).unwrap();
+    out
+}
+
+#[test]
+fn results_are_bit_identical_across_thread_counts() {
+    let one = EnvServerProcess::start(
+        "e2e-det-1",
+        &["--threads", "1", "--tasks", "hopper_uni,ant_uni"],
+    );
+    let two = EnvServerProcess::start(
+        "e2e-det-2",
+        &["--threads", "2", "--tasks", "hopper_uni,ant_uni"],
+    );
+    let (s1, s2) = (one.client_session(), two.client_session());
+    let (c1, c2) = (one.client(&s1), two.client(&s2));
+    for task in ["hopper_uni", "ant_uni"] {
+        let a = rollout(&c1, task, 11, 120);
+        let b = rollout(&c2, task, 11, 120);
+        assert!(a == b, "{task}: replies differ between 1 and 2 threads");
+        // And a different seed gives a different rollout, so the check can fail.
+        assert!(rollout(&c1, task, 12, 5) != a[..6].to_vec());
+    }
+}
+
+#[test]
+fn per_env_reset_seeds_reproduce_episodes() {
+    let server = EnvServerProcess::start("e2e-seeds", &["--tasks", "walker2d_uni"]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let s1 = open(&client, "walker2d_uni", 3, 100, AutoresetMode::Disabled);
+    let s2 = open(&client, "walker2d_uni", 3, 200, AutoresetMode::Disabled);
+    let r1 = client.reset(s1.session_id, Some(vec![5, 6, 7])).unwrap();
+    let r2 = client.reset(s2.session_id, Some(vec![5, 6, 7])).unwrap();
+    assert_eq!(r1, r2, "per-env seeds override the session seed");
+    let r3 = client.reset(s1.session_id, Some(vec![7, 6, 5])).unwrap();
+    let (o1, o3) = (
+        r1.observations.to_f32().unwrap(),
+        r3.observations.to_f32().unwrap(),
+    );
+    assert_eq!(o1[..17], o3[34..], "env 0 seeded 5 equals env 2 seeded 5");
+    assert_ne!(o1[..17], o1[17..34]);
+}
+
+#[test]
+fn many_clients_step_their_sessions_at_once() {
+    let server = EnvServerProcess::start("e2e-many", &["--tasks", "hopper_uni"]);
+    let reference = {
+        let session = server.client_session();
+        rollout(&server.client(&session), "hopper_uni", 21, 40)
+    };
+    let endpoint = server.endpoint();
+    let handles: Vec<_> = (0..4)
+        .map(|_| {
+            let endpoint = endpoint.clone();
+            std::thread::spawn(move || {
+                let session = ccqd_tests::client_session(&[endpoint]);
+                let client = ccqd_tests::connect(&session, "e2e-many");
+                rollout(&client, "hopper_uni", 21, 40)
+            })
+        })
+        .collect();
+    for h in handles {
+        assert!(
+            h.join().unwrap() == reference,
+            "a concurrent client saw different results"
+        );
+    }
+}
+
+#[test]
+fn idle_sessions_expire() {
+    let server = EnvServerProcess::start(
+        "e2e-idle",
+        &["--tasks", "hopper_uni", "--idle-timeout", "0.5"],
+    );
+    let session = server.client_session();
+    let client = server.client(&session);
+    let opened = open(&client, "hopper_uni", 4, 0, AutoresetMode::Disabled);
+    client.reset(opened.session_id, None).unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    let e = client
+        .step(opened.session_id, zeros(4, &opened.spec))
+        .unwrap_err();
+    assert_eq!(remote_code(e), ErrorCode::UnknownSession);
+    assert_eq!(client.info().unwrap().live_envs, 0);
+}
+
+/// One server for the bad-input cases, each a test below.
+fn bad_input_server(id: &str) -> (EnvServerProcess, zenoh::Session) {
+    let server = EnvServerProcess::start(
+        id,
+        &[
+            "--tasks",
+            "hopper_uni",
+            "--max-envs",
+            "64",
+            "--max-request-bytes",
+            "65536",
+        ],
+    );
+    let session = server.client_session();
+    (server, session)
+}
+
+fn hopper(client: &EnvClient, n: u32) -> OpenReply {
+    let o = open(client, "hopper_uni", n, 0, AutoresetMode::Disabled);
+    client.reset(o.session_id, None).unwrap();
+    o
+}
+
+/// After a bad request the server still serves a good one.
+fn still_serves(server: &mut EnvServerProcess, client: &EnvClient, good: &OpenReply) {
+    assert!(server.is_running(), "the server process died");
+    client
+        .step(good.session_id, zeros(good.num_envs, &good.spec))
+        .expect("other sessions keep working");
+}
+
+#[test]
+fn bad_input_wrong_action_shape() {
+    let (mut server, session) = bad_input_server("bad-shape");
+    let client = server.client(&session);
+    let s = hopper(&client, 4);
+    let good = hopper(&client, 2);
+    for shape in [vec![4u64, 2], vec![3, 3], vec![12]] {
+        let n: u64 = shape.iter().product();
+        let e = client
+            .step(s.session_id, Array::from_f32(shape, &vec![0.0; n as usize]))
+            .unwrap_err();
+        assert_eq!(remote_code(e), ErrorCode::InvalidShape);
+    }
+    // Bytes that do not match the declared shape.
+    let mut a = Array::from_f32(vec![4, 3], &[0.0; 12]);
+    a.data.truncate(40);
+    assert_eq!(
+        remote_code(client.step(s.session_id, a).unwrap_err()),
+        ErrorCode::InvalidShape
+    );
+    // A dtype that is not a float.
+    let a = Array::from_bool(vec![4, 3], &[false; 12]);
+    assert_eq!(
+        remote_code(client.step(s.session_id, a).unwrap_err()),
+        ErrorCode::InvalidShape
+    );
+    still_serves(&mut server, &client, &good);
+}
+
+#[test]
+fn bad_input_nan_and_infinite_actions() {
+    let (mut server, session) = bad_input_server("bad-nan");
+    let client = server.client(&session);
+    let s = hopper(&client, 2);
+    let good = hopper(&client, 2);
+    for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+        let mut v = [0.0f32; 6];
+        v[4] = bad;
+        let e = client
+            .step(s.session_id, Array::from_f32(vec![2, 3], &v))
+            .unwrap_err();
+        assert_eq!(remote_code(e), ErrorCode::InvalidValue);
+    }
+    // The rejected session is untouched and steps normally afterwards.
+    client.step(s.session_id, zeros(2, &s.spec)).unwrap();
+    still_serves(&mut server, &client, &good);
+}
+
+#[test]
+fn bad_input_unknown_session_and_task() {
+    let (mut server, session) = bad_input_server("bad-unknown");
+    let client = server.client(&session);
+    let good = hopper(&client, 2);
+    assert_eq!(
+        remote_code(
+            client
+                .step(good.session_id + 1000, zeros(2, &good.spec))
+                .unwrap_err()
+        ),
+        ErrorCode::UnknownSession
+    );
+    assert_eq!(
+        remote_code(client.reset(12345, None).unwrap_err()),
+        ErrorCode::UnknownSession
+    );
+    assert_eq!(
+        remote_code(client.close(12345).unwrap_err()),
+        ErrorCode::UnknownSession
+    );
+    let e = client
+        .open(&OpenRequest {
+            protocol_version: PROTOCOL_VERSION,
+            task: "nope".into(),
+            num_envs: 1,
+            seed: 0,
+            episode_len: None,
+            autoreset: AutoresetMode::Disabled,
+        })
+        .unwrap_err();
+    assert_eq!(remote_code(e), ErrorCode::UnknownTask);
+    still_serves(&mut server, &client, &good);
+}
+
+#[test]
+fn bad_input_too_many_envs() {
+    let (mut server, session) = bad_input_server("bad-cap");
+    let client = server.client(&session);
+    let good = hopper(&client, 32);
+    let req = |n| OpenRequest {
+        protocol_version: PROTOCOL_VERSION,
+        task: "hopper_uni".into(),
+        num_envs: n,
+        seed: 0,
+        episode_len: None,
+        autoreset: AutoresetMode::Disabled,
+    };
+    assert_eq!(
+        remote_code(client.open(&req(33)).unwrap_err()),
+        ErrorCode::TooManyEnvs
+    );
+    assert_eq!(
+        remote_code(client.open(&req(0)).unwrap_err()),
+        ErrorCode::InvalidValue
+    );
+    let fits = client.open(&req(32)).unwrap();
+    client.close(fits.session_id).unwrap();
+    still_serves(&mut server, &client, &good);
+}
+
+#[test]
+fn bad_input_malformed_bytes_and_oversized_requests() {
+    let (mut server, session) = bad_input_server("bad-bytes");
+    let client = server.client(&session);
+    let good = hopper(&client, 2);
+    for op in EnvOp::ALL {
+        for bytes in [
+            vec![],
+            vec![0xc1],
+            b"hello".to_vec(),
+            vec![0x81, 0xa1, b'x', 0x01],
+        ] {
+            let reply = client.call_raw(op, bytes).unwrap();
+            let e = codec::decode_reply::<()>(&reply).unwrap_err();
+            match e {
+                CodecError::Remote(r) => {
+                    assert_eq!(r.code, ErrorCode::Malformed, "{}", op.as_str())
+                }
+                other => panic!("{other}"),
+            }
+        }
+    }
+    let huge = client.call_raw(EnvOp::Step, vec![0u8; 70_000]).unwrap();
+    match codec::decode_reply::<()>(&huge).unwrap_err() {
+        CodecError::Remote(r) => assert_eq!(r.code, ErrorCode::TooLarge),
+        other => panic!("{other}"),
+    }
+    still_serves(&mut server, &client, &good);
+}
+
+#[test]
+fn bad_input_wrong_protocol_version() {
+    let (mut server, session) = bad_input_server("bad-version");
+    let client = server.client(&session);
+    let good = hopper(&client, 2);
+    let req = StepRequest {
+        protocol_version: 99,
+        session_id: good.session_id,
+        actions: zeros(2, &good.spec),
+    };
+    let reply = client
+        .call_raw(EnvOp::Step, codec::encode(&req).unwrap())
+        .unwrap();
+    match codec::decode_reply::<StepReply>(&reply).unwrap_err() {
+        CodecError::Remote(r) => {
+            assert_eq!(r.code, ErrorCode::VersionMismatch);
+            assert!(
+                r.message.contains("99") && r.message.contains('1'),
+                "{}",
+                r.message
+            );
+        }
+        other => panic!("{other}"),
+    }
+    still_serves(&mut server, &client, &good);
+}
+
+#[test]
+fn bad_input_step_before_reset_and_wrong_seed_count() {
+    let (mut server, session) = bad_input_server("bad-order");
+    let client = server.client(&session);
+    let good = hopper(&client, 2);
+    let fresh = open(&client, "hopper_uni", 2, 0, AutoresetMode::Disabled);
+    assert_eq!(
+        remote_code(
+            client
+                .step(fresh.session_id, zeros(2, &fresh.spec))
+                .unwrap_err()
+        ),
+        ErrorCode::BadState
+    );
+    assert_eq!(
+        remote_code(client.reset(fresh.session_id, Some(vec![1])).unwrap_err()),
+        ErrorCode::InvalidValue
+    );
+    still_serves(&mut server, &client, &good);
+}
+
+#[test]
+fn exploding_physics_ends_the_env_with_a_flag_and_a_custom_model_is_served() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures");
+    let model = dir.join("slider.xml");
+    let task = dir.join("slider.toml");
+    let mut server = EnvServerProcess::start(
+        "bad-physics",
+        &[
+            "--model",
+            model.to_str().unwrap(),
+            "--task",
+            task.to_str().unwrap(),
+        ],
+    );
+    let session = server.client_session();
+    let client = server.client(&session);
+    let info = client.info().unwrap();
+    assert_eq!(info.tasks.len(), 1);
+    assert_eq!(info.tasks[0].name, "slider");
+    assert_eq!(
+        (
+            info.tasks[0].observation_space.dim(),
+            info.tasks[0].action_space.dim()
+        ),
+        (2, 1)
+    );
+    let o = open(&client, "slider", 2, 0, AutoresetMode::Disabled);
+    client.reset(o.session_id, None).unwrap();
+    // Env 0 idles, env 1 is driven with a 1e15 N motor.
+    let r = client
+        .step(o.session_id, Array::from_f32(vec![2, 1], &[0.0, 1.0]))
+        .unwrap();
+    assert_eq!(r.unstable.to_bool().unwrap(), vec![false, true]);
+    assert_eq!(r.terminated.to_bool().unwrap(), vec![false, true]);
+    assert!(r
+        .observations
+        .to_f32()
+        .unwrap()
+        .iter()
+        .all(|v| v.is_finite()));
+    assert!(r.rewards.to_f64().unwrap().iter().all(|v| v.is_finite()));
+    // The stable env keeps going; the server keeps serving.
+    let r = client
+        .step(o.session_id, Array::from_f32(vec![2, 1], &[0.0, 0.0]))
+        .unwrap();
+    assert_eq!(r.active.to_bool().unwrap(), vec![true, false]);
+    assert!(server.is_running());
+}
