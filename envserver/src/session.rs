@@ -108,15 +108,27 @@ impl Session {
             ));
         }
         let autoreset = self.autoreset == AutoresetMode::NextStep;
+        // One contiguous chunk of envs per thread: finer work stealing moves
+        // envs between cores every step and measured slower (benches/throughput.rs).
+        let per = n.div_ceil(pool.current_num_threads()).max(1);
         let (obs, feat, flags) = (&mut self.obs, &mut self.feat, &mut self.flags);
         pool.install(|| {
             self.envs
-                .par_iter_mut()
-                .zip(actions.par_chunks(act_dim))
-                .zip(obs.par_chunks_mut(obs_dim))
-                .zip(feat.par_chunks_mut(desc_dim))
-                .zip(flags.par_iter_mut())
-                .for_each(|((((env, a), o), f), fl)| *fl = env.step(a, autoreset, o, f))
+                .par_chunks_mut(per)
+                .zip(actions.par_chunks(per * act_dim))
+                .zip(obs.par_chunks_mut(per * obs_dim))
+                .zip(feat.par_chunks_mut(per * desc_dim))
+                .zip(flags.par_chunks_mut(per))
+                .for_each(|((((envs, a), o), f), fl)| {
+                    for (i, env) in envs.iter_mut().enumerate() {
+                        fl[i] = env.step(
+                            &a[i * act_dim..(i + 1) * act_dim],
+                            autoreset,
+                            &mut o[i * obs_dim..(i + 1) * obs_dim],
+                            &mut f[i * desc_dim..(i + 1) * desc_dim],
+                        );
+                    }
+                })
         });
         let shape = vec![n as u64];
         let col = |f: fn(&StepFlags) -> bool| {

@@ -1,1 +1,150 @@
-fn main() {}
+//! `ccqd`: run QD optimisation (MAP-Elites) against ccqd env servers.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::Context;
+use ccqd_optimizer::config::{self, RunConfig};
+use ccqd_optimizer::run::{self, EnvSource};
+use ccqd_optimizer::rundir::RunDir;
+use clap::{Args, Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(version, about = "Quality-Diversity RL against ccqd env servers")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Debug, Clone)]
+struct EnvArgs {
+    /// zenoh endpoint of a remote env server or router (repeatable). With
+    /// none, a local ccqd-envserver process is started on loopback.
+    #[arg(long = "env-server")]
+    env_server: Vec<String>,
+    /// Use the env server with this id (default: the first serving the task).
+    #[arg(long)]
+    env_server_id: Option<String>,
+    /// A zenoh JSON5 config file for the optimizer's session.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
+}
+
+impl EnvArgs {
+    fn source(&self) -> EnvSource {
+        EnvSource { endpoints: self.env_server.clone(), server_id: self.env_server_id.clone(), zenoh_config: self.zenoh_config.clone() }
+    }
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Start a run.
+    Run {
+        #[arg(long)]
+        task: Option<String>,
+        /// Algorithm: me.
+        #[arg(long)]
+        algo: Option<String>,
+        /// Env-step budget (e.g. 1e6).
+        #[arg(long)]
+        budget: Option<f64>,
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Preset the config starts from: paper or cpu.
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// A TOML config applied on top of the preset.
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// Override any field: --set me.batch_size=50 (repeatable).
+        #[arg(long = "set")]
+        set: Vec<String>,
+        /// Run directory (default: runs/<task>-<algo>-s<seed>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        #[command(flatten)]
+        env: EnvArgs,
+    },
+    /// Continue a run from its last checkpoint.
+    Resume {
+        run_dir: PathBuf,
+        #[command(flatten)]
+        env: EnvArgs,
+    },
+    /// The README's demo: MAP-Elites on hopper_uni for a small budget, on loopback.
+    Demo {
+        #[arg(long, default_value = "runs/demo")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 500_000.0)]
+        budget: f64,
+    },
+}
+
+fn resolve(task: Option<String>, algo: Option<String>, budget: Option<f64>, seed: Option<u64>, preset: &str, file: Option<&std::path::Path>, set: &[String]) -> anyhow::Result<RunConfig> {
+    let mut overrides = set.iter().map(|s| config::parse_override(s)).collect::<Result<Vec<_>, _>>()?;
+    let mut flag = |k: &str, v: toml::Value| {
+        let mut t = toml::Table::new();
+        t.insert(k.into(), v);
+        overrides.push(t);
+    };
+    if let Some(t) = task {
+        flag("task", toml::Value::String(t));
+    }
+    if let Some(a) = algo {
+        flag("algo", toml::Value::String(a));
+    }
+    if let Some(b) = budget {
+        anyhow::ensure!(b.is_finite() && b >= 1.0, "--budget must be a positive number of env steps, got {b}");
+        flag("budget", toml::Value::Integer(b as i64));
+    }
+    if let Some(s) = seed {
+        flag("seed", toml::Value::Integer(s as i64));
+    }
+    Ok(config::resolve(preset, file, &overrides)?)
+}
+
+fn main_inner(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Run { task, algo, budget, seed, preset, config, set, out, env } => {
+            let config = resolve(task, algo, budget, seed, &preset, config.as_deref(), &set)?;
+            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{:?}-s{}", config.task, config.algo, config.seed).to_lowercase()));
+            let dir = RunDir::create(&out, &config)?;
+            let summary = run::run(&dir, &config, &env.source(), false)?;
+            println!("{}", run::describe(&out, &summary));
+        }
+        Command::Resume { run_dir, env } => {
+            let (dir, config) = RunDir::open(&run_dir)?;
+            let summary = run::run(&dir, &config, &env.source(), true)?;
+            println!("{}", run::describe(&run_dir, &summary));
+        }
+        Command::Demo { out, budget } => {
+            if out.exists() {
+                std::fs::remove_dir_all(&out).with_context(|| format!("clearing {}", out.display()))?;
+            }
+            let config = resolve(Some("hopper_uni".into()), Some("me".into()), Some(budget), Some(1), "cpu", None, &[])?;
+            println!("demo: MAP-Elites on hopper_uni, {} env steps, policies {:?}, {} CVT cells; env server on loopback", config.budget, config.policy.hidden, config.archive.cells);
+            let dir = RunDir::create(&out, &config)?;
+            let summary = run::run(&dir, &config, &EnvSource::default(), false)?;
+            println!("{}", run::describe(&out, &summary));
+            let first = dir.load_checkpoint()?.and_then(|s| s.rows.first().cloned());
+            if let Some(f) = first {
+                println!("  QD-score rose from {:.1} after the random first generation to {:.1}", f.qd_score, summary.last.qd_score);
+            }
+        }
+    }
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .with_writer(std::io::stderr)
+        .init();
+    match main_inner(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("ccqd: {e:#}");
+            ExitCode::from(2)
+        }
+    }
+}

@@ -1,0 +1,26 @@
+# The two commands of the README, plus the benchmarks. Each target provisions
+# what it needs (libmujoco 3.17.0 into .mujoco/) by itself.
+CARGO ?= cargo
+export CARGO_TERM_COLOR ?= never
+
+.PHONY: demo test bench mujoco toolchain
+
+toolchain:
+	@command -v $(CARGO) >/dev/null 2>&1 || { echo "make: cargo not found; install Rust >= 1.95 from https://rustup.rs" >&2; exit 1; }
+
+mujoco:
+	@scripts/provision-mujoco.sh >/dev/null
+
+# The main job on the embedded default: an env server and the optimizer on loopback.
+demo: toolchain mujoco
+	$(CARGO) build --workspace --bins
+	target/debug/ccqd demo
+
+# The whole test suite (Rust unit, integration and cross-process tests).
+test: toolchain mujoco
+	$(CARGO) build --workspace --bins
+	$(CARGO) test --workspace
+
+# Speed checks; they print ratios measured in one run.
+bench: toolchain mujoco
+	$(CARGO) bench -p ccqd-envserver --bench throughput

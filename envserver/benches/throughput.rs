@@ -1,0 +1,233 @@
+//! Env-steps/s for each task with 100 envs, three ways, in one run:
+//! (a) a single-threaded loop over the envs (MuJoCo through mujoco-rs plus
+//!     our observation/reward code, no server);
+//! (b) the server's batched stepping in process, on all cores;
+//! (c) the same over zenoh, from this process to a `ccqd-envserver` child
+//!     process on loopback.
+//! Beside them, the machine's own ceiling: the same envs split over
+//! independent threads that never synchronise ("ideal"); on shared virtual
+//! cores it is often well below 2x, and it bounds (b)/(a).
+//! Random actions, Gymnasium next-step autoreset; only simulated steps count.
+//! `cargo bench -p ccqd-envserver --bench throughput [-- --reps 5 --steps 200 --tasks a,b]`
+
+use std::io::{BufRead, BufReader};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use ccqd_envserver::env::{env_seed, Env};
+use ccqd_envserver::{builtin, session::Session};
+use ccqd_schemas::env::{AutoresetMode, OpenRequest};
+use ccqd_schemas::net::{EnvClient, NetConfig};
+use ccqd_schemas::{Array, PROTOCOL_VERSION};
+use rand::{Rng, SeedableRng};
+
+const N: usize = 100;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn arg(name: &str) -> Option<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter()
+        .position(|a| a == name)
+        .and_then(|i| args.get(i + 1).cloned())
+}
+
+fn main() {
+    let reps: usize = arg("--reps").and_then(|s| s.parse().ok()).unwrap_or(5);
+    let steps: usize = arg("--steps").and_then(|s| s.parse().ok()).unwrap_or(200);
+    let tasks: Vec<String> = arg("--tasks")
+        .map(|s| s.split(',').map(String::from).collect())
+        .unwrap_or_else(|| builtin::names().map(String::from).collect());
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(cores)
+        .build()
+        .unwrap();
+
+    // (c)'s server: a separate process on a loopback port.
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_ccqd-envserver"))
+        .args([
+            "--id",
+            "bench",
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--threads",
+            &cores.to_string(),
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .spawn()
+        .expect("start ccqd-envserver");
+    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    while let Some(Ok(line)) = lines.next() {
+        if line.starts_with("ccqd-envserver ready") {
+            break;
+        }
+    }
+    let net = NetConfig {
+        config_file: None,
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+    };
+    let zsession = net.open().unwrap();
+    let client = EnvClient::new(&zsession, "bench", Duration::from_secs(30)).unwrap();
+    let t0 = Instant::now();
+    while client.info().is_err() && t0.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+
+    println!("{N} envs, {steps} steps x {reps} reps (median), {cores} cores; env-steps/s");
+    println!("| task | (a) 1 thread, no server | (b) in process, {cores} threads | (c) over zenoh | (b)/(a) | (c)/(b) | ideal/(a) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|");
+    for name in &tasks {
+        let task = Arc::new(builtin::task(name).unwrap());
+        let a_dim = task.act_dim();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let actions: Vec<Vec<f32>> = (0..steps)
+            .map(|_| {
+                (0..N * a_dim)
+                    .map(|_| rng.random_range(-1.0..1.0))
+                    .collect()
+            })
+            .collect();
+
+        // Modes interleave rep by rep so that machine drift hits all three
+        // alike; the ratios are medians of per-rep ratios.
+        let (mut single, mut batched, mut remote, mut ba, mut cb, mut ia) =
+            (vec![], vec![], vec![], vec![], vec![], vec![]);
+        for rep in 0..reps {
+            let a = run_single(&task, &actions, rep as u64);
+            let b = run_batched(&task, &pool, &actions, rep as u64);
+            let c = run_remote(&client, name, a_dim, &actions, rep as u64);
+            single.push(a);
+            batched.push(b);
+            remote.push(c);
+            ba.push(b / a);
+            cb.push(c / b);
+            ia.push(run_ideal(&task, &actions, rep as u64, cores) / a);
+        }
+        let (a, b, c) = (median(single), median(batched), median(remote));
+        println!(
+            "| {name} | {a:.0} | {b:.0} | {c:.0} | {:.2} | {:.2} | {:.2} |",
+            median(ba),
+            median(cb),
+            median(ia)
+        );
+    }
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// Steps envs `range` of the batch through every action row; returns simulated steps.
+fn loop_envs(
+    task: &Arc<ccqd_envserver::task::Task>,
+    actions: &[Vec<f32>],
+    seed: u64,
+    range: std::ops::Range<usize>,
+) -> usize {
+    let a_dim = task.act_dim();
+    let mut envs: Vec<Env> = range
+        .clone()
+        .map(|i| Env::new(task.clone(), env_seed(seed, i as u64), 250))
+        .collect();
+    envs.iter_mut().for_each(|e| e.reset(None));
+    let (mut o, mut f) = (vec![0.0; task.obs_dim()], vec![0.0; task.desc_dim()]);
+    let mut count = 0;
+    for a in actions {
+        for (e, a) in envs
+            .iter_mut()
+            .zip(a[range.start * a_dim..range.end * a_dim].chunks(a_dim))
+        {
+            count += e.step(a, true, &mut o, &mut f).active as usize;
+        }
+    }
+    count
+}
+
+/// (a): one thread loops over the envs; no rayon, no server.
+fn run_single(task: &Arc<ccqd_envserver::task::Task>, actions: &[Vec<f32>], seed: u64) -> f64 {
+    let start = Instant::now();
+    let count = loop_envs(task, actions, seed, 0..N);
+    count as f64 / start.elapsed().as_secs_f64()
+}
+
+/// The ceiling: `threads` independent threads, each looping over its share.
+fn run_ideal(
+    task: &Arc<ccqd_envserver::task::Task>,
+    actions: &[Vec<f32>],
+    seed: u64,
+    threads: usize,
+) -> f64 {
+    let start = Instant::now();
+    let count: usize = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|k| {
+                s.spawn(move || {
+                    loop_envs(task, actions, seed, k * N / threads..(k + 1) * N / threads)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).sum()
+    });
+    count as f64 / start.elapsed().as_secs_f64()
+}
+
+/// (b): the server's batched step, in process.
+fn run_batched(
+    task: &Arc<ccqd_envserver::task::Task>,
+    pool: &rayon::ThreadPool,
+    actions: &[Vec<f32>],
+    seed: u64,
+) -> f64 {
+    let mut s = Session::new(task.clone(), N, seed, 250, AutoresetMode::NextStep);
+    s.reset(pool, None).unwrap();
+    let (start, mut count) = (Instant::now(), 0usize);
+    for a in actions {
+        let r = s.step(pool, a).unwrap();
+        count += r.active.data.iter().filter(|&&b| b == 1).count();
+    }
+    count as f64 / start.elapsed().as_secs_f64()
+}
+
+/// (c): the same session stepped over zenoh in the server process.
+fn run_remote(
+    client: &EnvClient,
+    name: &str,
+    a_dim: usize,
+    actions: &[Vec<f32>],
+    seed: u64,
+) -> f64 {
+    let opened = client
+        .open(&OpenRequest {
+            protocol_version: PROTOCOL_VERSION,
+            task: name.to_string(),
+            num_envs: N as u32,
+            seed,
+            episode_len: Some(250),
+            autoreset: AutoresetMode::NextStep,
+        })
+        .unwrap();
+    client.reset(opened.session_id, None).unwrap();
+    let (start, mut count) = (Instant::now(), 0usize);
+    for a in actions {
+        let r = client
+            .step(
+                opened.session_id,
+                Array::from_f32(vec![N as u64, a_dim as u64], a),
+            )
+            .unwrap();
+        count += r.active.data.iter().filter(|&&b| b == 1).count();
+    }
+    let rate = count as f64 / start.elapsed().as_secs_f64();
+    client.close(opened.session_id).unwrap();
+    rate
+}

@@ -1,0 +1,221 @@
+//! The elite archive: storage of one elite per cell, separate from how a
+//! descriptor maps to a cell ([`Tessellation`]: CVT centroids or a grid).
+//!
+//! [`Archive::add`] semantics, in full:
+//! * each candidate goes to the cell its descriptor maps to;
+//! * within one batch only the best candidate per cell competes (ties: the
+//!   earliest in the batch wins);
+//! * it replaces the occupant only if its fitness is strictly greater (an
+//!   empty cell holds -inf); non-finite fitness is never added;
+//! * statuses are computed against the archive as it was before the batch.
+
+use serde::{Deserialize, Serialize};
+
+/// What `add` did with one candidate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum AddStatus {
+    NotAdded,
+    /// Replaced a worse elite.
+    Improved,
+    /// Filled an empty cell.
+    New,
+}
+
+/// One evaluated policy.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Elite {
+    pub params: Vec<f32>,
+    pub fitness: f64,
+    pub descriptor: Vec<f32>,
+}
+
+/// How descriptors map to cells.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Tessellation {
+    /// Nearest centroid (squared Euclidean), `centroids[k]` of length d.
+    Cvt { centroids: Vec<Vec<f32>> },
+    /// `cells[i]` equal bins of `[low[i], high[i]]` per dimension; values
+    /// outside are clipped into the edge bins. Cell index is row-major.
+    Grid { cells: Vec<usize>, low: Vec<f32>, high: Vec<f32> },
+}
+
+impl Tessellation {
+    pub fn num_cells(&self) -> usize {
+        match self {
+            Tessellation::Cvt { centroids } => centroids.len(),
+            Tessellation::Grid { cells, .. } => cells.iter().product(),
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        match self {
+            Tessellation::Cvt { centroids } => centroids.first().map_or(0, |c| c.len()),
+            Tessellation::Grid { cells, .. } => cells.len(),
+        }
+    }
+
+    /// The cell of descriptor `d` (length `dim()`).
+    pub fn cell_of(&self, d: &[f32]) -> usize {
+        match self {
+            Tessellation::Cvt { centroids } => {
+                let mut best = (f32::INFINITY, 0);
+                for (k, c) in centroids.iter().enumerate() {
+                    let dist: f32 = c.iter().zip(d).map(|(a, b)| (a - b) * (a - b)).sum();
+                    if dist < best.0 {
+                        best = (dist, k);
+                    }
+                }
+                best.1
+            }
+            Tessellation::Grid { cells, low, high } => {
+                let mut index = 0;
+                for i in 0..cells.len() {
+                    let t = ((d[i] - low[i]) / (high[i] - low[i])).clamp(0.0, 1.0);
+                    let bin = ((t * cells[i] as f32) as usize).min(cells[i] - 1);
+                    index = index * cells[i] + bin;
+                }
+                index
+            }
+        }
+    }
+}
+
+/// One elite per cell.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Archive {
+    pub tessellation: Tessellation,
+    pub cells: Vec<Option<Elite>>,
+}
+
+impl Archive {
+    pub fn new(tessellation: Tessellation) -> Self {
+        let n = tessellation.num_cells();
+        Archive { tessellation, cells: vec![None; n] }
+    }
+
+    pub fn num_cells(&self) -> usize {
+        self.cells.len()
+    }
+
+    pub fn filled(&self) -> usize {
+        self.cells.iter().filter(|c| c.is_some()).count()
+    }
+
+    pub fn elites(&self) -> impl Iterator<Item = (usize, &Elite)> {
+        self.cells.iter().enumerate().filter_map(|(i, c)| c.as_ref().map(|e| (i, e)))
+    }
+
+    /// Inserts a batch; returns one status per candidate (see module docs).
+    pub fn add(&mut self, batch: Vec<Elite>) -> Vec<AddStatus> {
+        let mut statuses = vec![AddStatus::NotAdded; batch.len()];
+        // Best candidate per cell in this batch (earliest wins ties).
+        let mut best: std::collections::BTreeMap<usize, usize> = Default::default();
+        for (i, e) in batch.iter().enumerate() {
+            if !e.fitness.is_finite() || e.descriptor.len() != self.tessellation.dim() {
+                continue;
+            }
+            let cell = self.tessellation.cell_of(&e.descriptor);
+            match best.get(&cell) {
+                Some(&j) if batch[j].fitness >= e.fitness => {}
+                _ => {
+                    best.insert(cell, i);
+                }
+            }
+        }
+        let mut batch: Vec<Option<Elite>> = batch.into_iter().map(Some).collect();
+        for (cell, i) in best {
+            let fitness = batch[i].as_ref().unwrap().fitness;
+            let status = match &self.cells[cell] {
+                None => AddStatus::New,
+                Some(old) if fitness > old.fitness => AddStatus::Improved,
+                Some(_) => AddStatus::NotAdded,
+            };
+            if status != AddStatus::NotAdded {
+                self.cells[cell] = batch[i].take();
+            }
+            statuses[i] = status;
+        }
+        statuses
+    }
+
+    /// `n` filled cells, uniformly with replacement; empty when the archive is.
+    pub fn sample<'a>(&'a self, rng: &mut impl rand::Rng, n: usize) -> Vec<&'a Elite> {
+        let filled: Vec<&Elite> = self.cells.iter().flatten().collect();
+        if filled.is_empty() {
+            return Vec::new();
+        }
+        (0..n).map(|_| filled[rng.random_range(0..filled.len())]).collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn e(f: f64, d: f32) -> Elite {
+        Elite { params: vec![f as f32], fitness: f, descriptor: vec![d] }
+    }
+
+    fn grid() -> Archive {
+        Archive::new(Tessellation::Grid { cells: vec![4], low: vec![0.0], high: vec![1.0] })
+    }
+
+    #[test]
+    fn empty_cells_take_anything_finite() {
+        let mut a = grid();
+        assert_eq!(a.add(vec![e(-1e9, 0.1), e(f64::NAN, 0.4), e(f64::NEG_INFINITY, 0.9)]), vec![AddStatus::New, AddStatus::NotAdded, AddStatus::NotAdded]);
+        assert_eq!(a.filled(), 1);
+    }
+
+    #[test]
+    fn only_strict_improvements_replace() {
+        let mut a = grid();
+        a.add(vec![e(1.0, 0.1)]);
+        assert_eq!(a.add(vec![e(1.0, 0.2)]), vec![AddStatus::NotAdded]);
+        assert_eq!(a.cells[0].as_ref().unwrap().params, vec![1.0]);
+        assert_eq!(a.add(vec![e(1.5, 0.2)]), vec![AddStatus::Improved]);
+        assert_eq!(a.cells[0].as_ref().unwrap().descriptor, vec![0.2]);
+    }
+
+    #[test]
+    fn within_a_batch_the_best_per_cell_competes_and_ties_go_to_the_first() {
+        let mut a = grid();
+        let s = a.add(vec![e(2.0, 0.1), e(3.0, 0.2), e(3.0, 0.15), e(0.5, 0.6)]);
+        assert_eq!(s, vec![AddStatus::NotAdded, AddStatus::New, AddStatus::NotAdded, AddStatus::New]);
+        assert_eq!(a.cells[0].as_ref().unwrap().descriptor, vec![0.2]);
+        // Statuses are against the archive before the batch: a cell filled
+        // in this batch reports New, never Improved.
+        let mut b = grid();
+        assert_eq!(b.add(vec![e(1.0, 0.9), e(2.0, 0.95)]), vec![AddStatus::NotAdded, AddStatus::New]);
+    }
+
+    #[test]
+    fn grid_cells_are_row_major_and_clipped() {
+        let t = Tessellation::Grid { cells: vec![2, 3], low: vec![0.0, 0.0], high: vec![1.0, 1.0] };
+        assert_eq!(t.cell_of(&[0.0, 0.0]), 0);
+        assert_eq!(t.cell_of(&[0.0, 0.99]), 2);
+        assert_eq!(t.cell_of(&[0.7, 0.5]), 4);
+        assert_eq!(t.cell_of(&[5.0, -3.0]), 3);
+        assert_eq!(t.cell_of(&[1.0, 1.0]), 5);
+    }
+
+    #[test]
+    fn cvt_picks_the_nearest_centroid() {
+        let t = Tessellation::Cvt { centroids: vec![vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0]] };
+        assert_eq!(t.cell_of(&[0.9, 0.2]), 1);
+        assert_eq!(t.cell_of(&[0.2, 0.6]), 2);
+        assert_eq!(t.cell_of(&[0.1, 0.1]), 0);
+    }
+
+    #[test]
+    fn sampling_is_uniform_over_filled_cells() {
+        use rand::SeedableRng;
+        let mut a = grid();
+        a.add(vec![e(1.0, 0.1), e(1.0, 0.9)]);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let picks = a.sample(&mut rng, 4000);
+        let first = picks.iter().filter(|p| p.descriptor == vec![0.1]).count();
+        assert!((1800..2200).contains(&first), "{first}");
+        assert!(grid().sample(&mut rng, 3).is_empty());
+    }
+}

@@ -1,0 +1,239 @@
+//! Run configuration: presets (`paper`, `cpu`), a TOML file on top, then
+//! `--set key=value` overrides, then explicit flags. Unknown fields and bad
+//! values are errors that name the field and the allowed values.
+
+use serde::{Deserialize, Serialize};
+
+/// Which QD algorithm a run uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// MAP-Elites with Iso-LineDD variation.
+    Me,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ArchiveKind {
+    Cvt,
+    Grid,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Hidden layer sizes of the tanh MLP.
+    pub hidden: Vec<usize>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ArchiveConfig {
+    pub kind: ArchiveKind,
+    /// CVT: number of centroids.
+    pub cells: usize,
+    /// CVT: uniform samples k-means runs on.
+    pub cvt_samples: usize,
+    /// CVT: seed of the k-means (centroids are shared across runs).
+    pub cvt_seed: u64,
+    /// Grid: bins per descriptor dimension.
+    pub grid_bins: usize,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeConfig {
+    /// Offspring per generation.
+    pub batch_size: usize,
+    /// Random policies in the first generation.
+    pub init_size: usize,
+    pub iso_sigma: f32,
+    pub line_sigma: f32,
+}
+
+/// Everything a run needs; written resolved into the run directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    pub task: String,
+    pub algo: Algo,
+    pub seed: u64,
+    /// Stop once this many env steps were spent.
+    pub budget: u64,
+    pub episode_len: u32,
+    /// Write a checkpoint every this many generations (and at the end).
+    pub checkpoint_every: u64,
+    pub policy: PolicyConfig,
+    pub archive: ArchiveConfig,
+    pub me: MeConfig,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("unknown preset {0:?} (allowed: paper, cpu)")]
+    Preset(String),
+    #[error("config {origin}: {message}")]
+    Parse { origin: String, message: String },
+    #[error("--set {0:?}: expected key=value, e.g. me.batch_size=50")]
+    Override(String),
+    #[error("invalid config: {field} = {value}: {allowed}")]
+    Invalid { field: &'static str, value: String, allowed: &'static str },
+}
+
+/// The preset as a TOML table.
+pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
+    let text = match name {
+        // The paper's counts (Table 2, section 2 of the algorithm spec).
+        "paper" => {
+            r#"
+            task = "hopper_uni"
+            algo = "me"
+            seed = 0
+            budget = 150000000
+            episode_len = 250
+            checkpoint_every = 50
+            [policy]
+            hidden = [256, 256]
+            [archive]
+            kind = "cvt"
+            cells = 1024
+            cvt_samples = 50000
+            cvt_seed = 0
+            grid_bins = 32
+            [me]
+            batch_size = 100
+            init_size = 100
+            iso_sigma = 0.005
+            line_sigma = 0.05
+            "#
+        }
+        // Sized for 2 CPU cores: smaller policies and archive, same algorithm.
+        "cpu" => {
+            r#"
+            task = "hopper_uni"
+            algo = "me"
+            seed = 0
+            budget = 1000000
+            episode_len = 250
+            checkpoint_every = 10
+            [policy]
+            hidden = [64, 64]
+            [archive]
+            kind = "cvt"
+            cells = 256
+            cvt_samples = 20000
+            cvt_seed = 0
+            grid_bins = 16
+            [me]
+            batch_size = 100
+            init_size = 100
+            iso_sigma = 0.005
+            line_sigma = 0.05
+            "#
+        }
+        other => return Err(ConfigError::Preset(other.to_string())),
+    };
+    Ok(toml::from_str(text).expect("presets parse"))
+}
+
+/// Merges `over` into `base`, table by table.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// Parses one `key.path=value` override; the value is TOML, or a bare string.
+pub fn parse_override(s: &str) -> Result<toml::Table, ConfigError> {
+    let (key, value) = s.split_once('=').ok_or_else(|| ConfigError::Override(s.to_string()))?;
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let mut table = toml::Table::new();
+    let parts: Vec<&str> = key.trim().split('.').collect();
+    if parts.iter().any(|p| p.is_empty()) {
+        return Err(ConfigError::Override(s.to_string()));
+    }
+    let mut cur = &mut table;
+    for p in &parts[..parts.len() - 1] {
+        cur = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default())).as_table_mut().unwrap();
+    }
+    cur.insert(parts[parts.len() - 1].to_string(), value);
+    Ok(table)
+}
+
+/// Resolves preset + file + overrides into a validated config.
+pub fn resolve(preset_name: &str, file: Option<&std::path::Path>, overrides: &[toml::Table]) -> Result<RunConfig, ConfigError> {
+    let mut table = preset(preset_name)?;
+    if let Some(path) = file {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Parse { origin: path.display().to_string(), message: e.to_string() })?;
+        let t: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse { origin: path.display().to_string(), message: e.to_string() })?;
+        merge(&mut table, t);
+    }
+    for o in overrides {
+        merge(&mut table, o.clone());
+    }
+    let config: RunConfig = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| ConfigError::Parse { origin: "resolved".into(), message: e.to_string() })?;
+    config.validate()?;
+    Ok(config)
+}
+
+impl RunConfig {
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field, value: String, allowed| Err(ConfigError::Invalid { field, value, allowed });
+        if self.budget == 0 {
+            return bad("budget", "0".into(), "a positive number of env steps");
+        }
+        if self.episode_len == 0 {
+            return bad("episode_len", "0".into(), "at least 1");
+        }
+        if self.policy.hidden.is_empty() || self.policy.hidden.contains(&0) {
+            return bad("policy.hidden", format!("{:?}", self.policy.hidden), "one or more positive layer sizes");
+        }
+        if self.archive.cells == 0 || self.archive.cvt_samples < self.archive.cells {
+            return bad("archive.cells", format!("{} (cvt_samples {})", self.archive.cells, self.archive.cvt_samples), "at least 1, and at most archive.cvt_samples");
+        }
+        if self.archive.grid_bins == 0 {
+            return bad("archive.grid_bins", "0".into(), "at least 1");
+        }
+        if self.me.batch_size == 0 || self.me.init_size == 0 {
+            return bad("me.batch_size", format!("{} (init_size {})", self.me.batch_size, self.me.init_size), "both at least 1");
+        }
+        if !(self.me.iso_sigma >= 0.0 && self.me.line_sigma >= 0.0 && self.me.iso_sigma.is_finite() && self.me.line_sigma.is_finite()) {
+            return bad("me.iso_sigma", format!("{} / line_sigma {}", self.me.iso_sigma, self.me.line_sigma), "finite and >= 0");
+        }
+        if self.checkpoint_every == 0 {
+            return bad("checkpoint_every", "0".into(), "at least 1 generation");
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_resolve_and_overrides_apply() {
+        let c = resolve("paper", None, &[]).unwrap();
+        assert_eq!((c.archive.cells, c.policy.hidden.clone(), c.me.batch_size), (1024, vec![256, 256], 100));
+        let c = resolve("cpu", None, &[parse_override("me.batch_size=50").unwrap(), parse_override("task=ant_uni").unwrap()]).unwrap();
+        assert_eq!((c.me.batch_size, c.task.as_str()), (50, "ant_uni"));
+    }
+
+    #[test]
+    fn errors_name_the_field_and_the_allowed_values() {
+        let e = resolve("cpu", None, &[parse_override("algo=cma").unwrap()]).unwrap_err().to_string();
+        assert!(e.contains("algo") && e.contains("me"), "{e}");
+        let e = resolve("cpu", None, &[parse_override("me.batch_sise=5").unwrap()]).unwrap_err().to_string();
+        assert!(e.contains("batch_sise") && e.contains("batch_size"), "{e}");
+        let e = resolve("cpu", None, &[parse_override("archive.kind=hex").unwrap()]).unwrap_err().to_string();
+        assert!(e.contains("hex") && e.contains("cvt") && e.contains("grid"), "{e}");
+        let e = resolve("cpu", None, &[parse_override("policy.hidden=[0]").unwrap()]).unwrap_err().to_string();
+        assert!(e.contains("policy.hidden"), "{e}");
+        assert!(resolve("gpu", None, &[]).unwrap_err().to_string().contains("paper, cpu"));
+    }
+}

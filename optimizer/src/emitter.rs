@@ -1,0 +1,41 @@
+//! Emitters propose offspring from the archive (the "ask" of ask/tell).
+
+use rand::Rng;
+
+use crate::archive::Archive;
+use crate::variation::iso_line_dd;
+
+pub trait Emitter {
+    /// `n` offspring parameter vectors from `archive` (which is non-empty).
+    fn ask(&mut self, archive: &Archive, n: usize, rng: &mut dyn rand::RngCore) -> Vec<Vec<f32>>;
+}
+
+/// Iso-LineDD between two uniformly drawn archive parents.
+pub struct IsoLineEmitter {
+    pub iso_sigma: f32,
+    pub line_sigma: f32,
+}
+
+impl Emitter for IsoLineEmitter {
+    fn ask(&mut self, archive: &Archive, n: usize, mut rng: &mut dyn rand::RngCore) -> Vec<Vec<f32>> {
+        (0..n)
+            .map(|_| {
+                let parents = archive.sample(&mut rng, 2);
+                iso_line_dd(&parents[0].params, &parents[1].params, self.iso_sigma, self.line_sigma, &mut rng)
+            })
+            .collect()
+    }
+}
+
+/// The seed of generation `generation`'s random stream in a run seeded `seed`.
+pub fn seed_for(seed: u64, generation: u64) -> u64 {
+    let mut z = seed ^ generation.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Per-env reset seeds for one generation.
+pub fn reset_seeds(rng: &mut impl Rng, n: usize) -> Vec<u64> {
+    (0..n).map(|_| rng.random()).collect()
+}

@@ -1,0 +1,88 @@
+//! MAP-Elites, composed: emit -> evaluate -> add. One generation is a pure
+//! function of (archive, seed, generation number), so a resumed run
+//! continues exactly as an uninterrupted one.
+
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::archive::{AddStatus, Archive, Elite};
+use crate::config::RunConfig;
+use crate::emitter::{reset_seeds, seed_for, Emitter, IsoLineEmitter};
+use crate::evaluator::{EvalError, Evaluation, Evaluator};
+use crate::metrics::{archive_stats, Metrics};
+use crate::policy::MlpLayout;
+
+/// Everything a checkpoint holds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunState {
+    pub generation: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub layout: MlpLayout,
+    pub archive: Archive,
+    pub rows: Vec<Metrics>,
+}
+
+/// Time spent in the parts of one generation.
+#[derive(Clone, Debug, Default)]
+pub struct GenerationTiming {
+    pub total_s: f64,
+    pub inference_s: f64,
+    pub step_s: f64,
+    pub archive_s: f64,
+}
+
+pub struct MapElites {
+    pub config: RunConfig,
+    pub state: RunState,
+    pub qd_offset: f64,
+    emitter: Box<dyn Emitter>,
+}
+
+impl MapElites {
+    pub fn new(config: RunConfig, state: RunState, qd_offset: f64) -> Self {
+        let emitter = Box::new(IsoLineEmitter { iso_sigma: config.me.iso_sigma, line_sigma: config.me.line_sigma });
+        MapElites { config, state, qd_offset, emitter }
+    }
+
+    pub fn done(&self) -> bool {
+        self.state.env_steps >= self.config.budget
+    }
+
+    /// Runs one generation; returns the metrics row, timing and the evaluation.
+    pub fn step(&mut self, evaluator: &mut Evaluator) -> Result<(Metrics, GenerationTiming, Evaluation), EvalError> {
+        let start = Instant::now();
+        let g = self.state.generation;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed_for(self.config.seed, g));
+        let layout = self.state.layout.clone();
+        let offspring: Vec<Vec<f32>> = if self.state.archive.filled() == 0 {
+            (0..self.config.me.init_size).map(|_| layout.init(&mut rng)).collect()
+        } else {
+            self.emitter.ask(&self.state.archive, self.config.me.batch_size, &mut rng)
+        };
+        let seeds = reset_seeds(&mut rng, offspring.len());
+        let refs: Vec<&[f32]> = offspring.iter().map(|p| p.as_slice()).collect();
+        let ev = evaluator.evaluate(&layout, &refs, &seeds)?;
+        let t_archive = Instant::now();
+        let batch: Vec<Elite> = offspring
+            .into_iter()
+            .zip(ev.fitness.iter().zip(&ev.descriptors))
+            .map(|(params, (&fitness, d))| Elite { params, fitness, descriptor: d.clone() })
+            .collect();
+        let statuses = self.state.archive.add(batch);
+        let added = statuses.iter().filter(|s| **s != AddStatus::NotAdded).count();
+        self.state.generation += 1;
+        self.state.env_steps += ev.env_steps;
+        let (qd_score, coverage, max_fitness, mean_fitness, archive_size) = archive_stats(&self.state.archive, self.qd_offset);
+        let archive_s = t_archive.elapsed().as_secs_f64();
+        self.state.wall_s += start.elapsed().as_secs_f64();
+        let row = Metrics { generation: self.state.generation, env_steps: self.state.env_steps, wall_s: self.state.wall_s, qd_score, coverage, max_fitness, mean_fitness, archive_size };
+        self.state.rows.push(row.clone());
+        tracing::debug!(generation = g, added, "generation done");
+        let timing = GenerationTiming { total_s: start.elapsed().as_secs_f64(), inference_s: ev.inference_s, step_s: ev.step_s, archive_s };
+        Ok((row, timing, ev))
+    }
+}

@@ -1,0 +1,203 @@
+//! A whole run: find or start an env server, build the archive, loop
+//! generations until the budget is spent, write metrics and checkpoints,
+//! and export the final archive.
+
+use std::io::IsTerminal;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use ccqd_schemas::env::TaskSpec;
+use ccqd_schemas::net::{self, EnvClient};
+
+use crate::archive::{Archive, Tessellation};
+use crate::config::{ArchiveKind, RunConfig};
+use crate::cvt::{cache_dir, cached_kmeans_unit, rescale, CvtSpec};
+use crate::envproc::{self, EnvServerProcess};
+use crate::evaluator::Evaluator;
+use crate::mapelites::{MapElites, RunState};
+use crate::metrics::{qd_score_auc, Metrics};
+use crate::policy::MlpLayout;
+use crate::rundir::{ArchiveExport, ExportedElite, RunDir};
+
+/// Where the envs come from.
+#[derive(Clone, Debug, Default)]
+pub struct EnvSource {
+    /// zenoh endpoints of remote env servers (or routers); empty: start one locally.
+    pub endpoints: Vec<String>,
+    /// Use this server id; by default the first discovered server serving the task.
+    pub server_id: Option<String>,
+    /// A zenoh config file for the client session.
+    pub zenoh_config: Option<std::path::PathBuf>,
+}
+
+/// What a finished run reports.
+#[derive(Clone, Debug)]
+pub struct Summary {
+    pub last: Metrics,
+    pub qd_score_auc: f64,
+    pub generations: u64,
+}
+
+/// A connected env server: the client, the task as served, and (for the
+/// embedded default) the child process that must outlive the run.
+pub struct Connection {
+    pub client: EnvClient,
+    pub spec: TaskSpec,
+    _session: zenoh::Session,
+    _child: Option<EnvServerProcess>,
+}
+
+/// Connects to a server serving `task` (starting one locally when `source` names none).
+pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Connection> {
+    let timeout = Duration::from_secs(30);
+    let (child, endpoints, id) = if source.endpoints.is_empty() && source.zenoh_config.is_none() {
+        let id = format!("ccqd-local-{}", std::process::id());
+        let child = EnvServerProcess::start(&id, &["--tasks", task])?;
+        let ep = vec![child.endpoint()];
+        (Some(child), ep, Some(id))
+    } else {
+        (None, source.endpoints.clone(), source.server_id.clone())
+    };
+    let session = net::NetConfig { config_file: source.zenoh_config.clone(), listen: vec!["tcp/127.0.0.1:0".into()], connect: endpoints.clone() }.open()?;
+    let id = match id {
+        Some(id) => id,
+        None => {
+            // Discovery: ask every reachable server, for up to 10 s.
+            let start = Instant::now();
+            loop {
+                let infos = net::discover(&session, Duration::from_secs(2))?;
+                if let Some(info) = infos.iter().find(|i| i.tasks.iter().any(|t| t.name == task)) {
+                    break info.server_id.clone();
+                }
+                if start.elapsed() > Duration::from_secs(10) {
+                    let seen: Vec<String> = infos.iter().map(|i| i.server_id.clone()).collect();
+                    anyhow::bail!("no env server serving {task} at {endpoints:?} (servers seen: {seen:?})");
+                }
+            }
+        }
+    };
+    let client = envproc::connect(&session, &id, timeout)?;
+    let info = client.info()?;
+    let spec = info.tasks.into_iter().find(|t| t.name == task).ok_or_else(|| anyhow::anyhow!("env server {id} does not serve {task}"))?;
+    Ok(Connection { client, spec, _session: session, _child: child })
+}
+
+/// The archive's tessellation for `config` on a task with these descriptor bounds.
+pub fn tessellation(config: &RunConfig, low: &[f64], high: &[f64]) -> Tessellation {
+    let dim = low.len();
+    match config.archive.kind {
+        ArchiveKind::Cvt => {
+            let spec = CvtSpec { k: config.archive.cells, dim, samples: config.archive.cvt_samples, seed: config.archive.cvt_seed };
+            Tessellation::Cvt { centroids: rescale(&cached_kmeans_unit(spec, &cache_dir()), low, high) }
+        }
+        ArchiveKind::Grid => Tessellation::Grid {
+            cells: vec![config.archive.grid_bins; dim],
+            low: low.iter().map(|&v| v as f32).collect(),
+            high: high.iter().map(|&v| v as f32).collect(),
+        },
+    }
+}
+
+/// The first state of a run.
+pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> RunState {
+    let layout = MlpLayout::new(spec.observation_space.dim(), &config.policy.hidden, spec.action_space.dim());
+    let archive = Archive::new(tessellation(config, &spec.descriptor.low, &spec.descriptor.high));
+    RunState { generation: 0, env_steps: 0, wall_s: 0.0, layout, archive, rows: Vec::new() }
+}
+
+/// Runs (or, with `resume`, continues) the run in `dir` to its budget.
+pub fn run(dir: &RunDir, config: &RunConfig, source: &EnvSource, resume: bool) -> anyhow::Result<Summary> {
+    let conn = connect(source, &config.task)?;
+    let qd_offset = conn.spec.reward_offset * config.episode_len as f64;
+    let state = match (resume, dir.load_checkpoint()?) {
+        (true, Some(state)) => {
+            tracing::info!(generation = state.generation, env_steps = state.env_steps, "resuming");
+            dir.write_metrics(&state.rows)?;
+            state
+        }
+        (true, None) => {
+            tracing::info!("no checkpoint yet; starting from the beginning");
+            initial_state(config, &conn.spec)
+        }
+        (false, _) => initial_state(config, &conn.spec),
+    };
+    let mut algo = MapElites::new(config.clone(), state, qd_offset);
+    let mut evaluator = Evaluator::new(conn.client, conn.spec.clone(), config.episode_len, config.seed);
+    let progress = Progress::new(config.budget);
+    while !algo.done() {
+        let (row, _, _) = algo.step(&mut evaluator)?;
+        dir.write_metrics(&algo.state.rows)?;
+        if row.generation % config.checkpoint_every == 0 {
+            dir.write_checkpoint(&algo.state)?;
+        }
+        progress.show(&row);
+    }
+    progress.finish();
+    dir.write_checkpoint(&algo.state)?;
+    dir.write_archive(&export(&algo.state, &config.task, qd_offset))?;
+    let last = algo.state.rows.last().cloned().ok_or_else(|| anyhow::anyhow!("the run did no generation"))?;
+    Ok(Summary { qd_score_auc: qd_score_auc(&algo.state.rows), generations: algo.state.generation, last })
+}
+
+/// The exported archive of a run state.
+pub fn export(state: &RunState, task: &str, qd_offset: f64) -> ArchiveExport {
+    ArchiveExport {
+        task: task.to_string(),
+        layout: state.layout.clone(),
+        tessellation: state.archive.tessellation.clone(),
+        qd_offset,
+        elites: state.archive.elites().map(|(cell, e)| ExportedElite { cell: cell as u32, descriptor: e.descriptor.clone(), fitness: e.fitness, params: e.params.clone() }).collect(),
+    }
+}
+
+/// A progress bar on a terminal, plain log lines otherwise.
+struct Progress {
+    budget: u64,
+    tty: bool,
+    start: Instant,
+}
+
+impl Progress {
+    fn new(budget: u64) -> Self {
+        Progress { budget, tty: std::io::stderr().is_terminal(), start: Instant::now() }
+    }
+
+    fn show(&self, r: &Metrics) {
+        let frac = (r.env_steps as f64 / self.budget as f64).min(1.0);
+        let elapsed = self.start.elapsed().as_secs_f64();
+        let eta = if frac > 0.0 { elapsed * (1.0 - frac) / frac } else { 0.0 };
+        if self.tty {
+            let width = 30;
+            let filled = (frac * width as f64) as usize;
+            eprint!(
+                "\r[{}{}] gen {:5} steps {:>10}/{} QD {:>12.1} cov {:5.1}% max {:8.1} ETA {:>5.0}s ",
+                "#".repeat(filled),
+                "-".repeat(width - filled),
+                r.generation,
+                r.env_steps,
+                self.budget,
+                r.qd_score,
+                r.coverage,
+                r.max_fitness,
+                eta
+            );
+        } else {
+            tracing::info!(generation = r.generation, env_steps = r.env_steps, qd_score = format!("{:.1}", r.qd_score), coverage = format!("{:.1}", r.coverage), max_fitness = format!("{:.1}", r.max_fitness), eta_s = format!("{eta:.0}"), "generation");
+        }
+    }
+
+    fn finish(&self) {
+        if self.tty {
+            eprintln!();
+        }
+    }
+}
+
+/// Prints a short account of a finished run.
+pub fn describe(dir: &Path, s: &Summary) -> String {
+    let m = &s.last;
+    format!(
+        "run finished: {} generations, {} env steps in {:.0} s\n  QD-score {:.1} (sum of fitness + offset over {} filled cells), coverage {:.1}% of cells, max fitness {:.1}, mean fitness {:.1}, QD-score AUC {:.3e}\n  results in {}: metrics.csv / metrics.jsonl (per generation), archive.msgpack (final elites with parameters), checkpoint.msgpack (resume with `ccqd resume {}`)",
+        s.generations, m.env_steps, m.wall_s, m.qd_score, m.archive_size, m.coverage, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
+    )
+}

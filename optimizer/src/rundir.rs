@@ -1,0 +1,127 @@
+//! A run directory:
+//!
+//! ```text
+//! config.toml        the resolved config
+//! metrics.csv        one row per generation (header first)
+//! metrics.jsonl      the same rows as JSON lines
+//! checkpoint.msgpack RunState (generation, env steps, archive, rows), atomically replaced
+//! archive.msgpack    the final archive (see ArchiveExport), written at the end
+//! ```
+//! Files are written to a temporary name and renamed, so a killed run never
+//! leaves a half-written checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::archive::Tessellation;
+use crate::config::RunConfig;
+use crate::mapelites::RunState;
+use crate::metrics::Metrics;
+use crate::policy::MlpLayout;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunDirError {
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
+    #[error("{path} is not a readable {what}: {message}")]
+    Format { path: String, what: &'static str, message: String },
+    #[error("{0} already holds a run; resume it with `ccqd resume {0}` or choose another --out")]
+    Exists(String),
+}
+
+/// One elite in the exported archive.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExportedElite {
+    pub cell: u32,
+    pub descriptor: Vec<f32>,
+    pub fitness: f64,
+    /// Flat policy parameters in the layout's order (see `policy.rs`).
+    pub params: Vec<f32>,
+}
+
+/// `archive.msgpack`: MessagePack with named fields.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ArchiveExport {
+    pub task: String,
+    pub layout: MlpLayout,
+    pub tessellation: Tessellation,
+    /// QD-score offset of the task (reward_offset * episode_len).
+    pub qd_offset: f64,
+    pub elites: Vec<ExportedElite>,
+}
+
+pub struct RunDir {
+    pub path: PathBuf,
+}
+
+fn io(path: &Path, e: impl std::fmt::Display) -> RunDirError {
+    RunDirError::Io { path: path.display().to_string(), message: e.to_string() }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunDirError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+}
+
+impl RunDir {
+    /// Creates a new run directory and writes the resolved config.
+    pub fn create(path: &Path, config: &RunConfig) -> Result<Self, RunDirError> {
+        if path.join("checkpoint.msgpack").exists() || path.join("config.toml").exists() {
+            return Err(RunDirError::Exists(path.display().to_string()));
+        }
+        std::fs::create_dir_all(path).map_err(|e| io(path, e))?;
+        let dir = RunDir { path: path.to_path_buf() };
+        write_atomic(&dir.path.join("config.toml"), toml::to_string(config).expect("configs serialise").as_bytes())?;
+        Ok(dir)
+    }
+
+    /// Opens an existing run directory for `ccqd resume`.
+    pub fn open(path: &Path) -> Result<(Self, RunConfig), RunDirError> {
+        let cfg_path = path.join("config.toml");
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| io(&cfg_path, e))?;
+        let config: RunConfig = toml::from_str(&text).map_err(|e| RunDirError::Format { path: cfg_path.display().to_string(), what: "run config", message: e.to_string() })?;
+        Ok((RunDir { path: path.to_path_buf() }, config))
+    }
+
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.path.join("checkpoint.msgpack")
+    }
+
+    pub fn load_checkpoint(&self) -> Result<Option<RunState>, RunDirError> {
+        let p = self.checkpoint_path();
+        match std::fs::read(&p) {
+            Ok(bytes) => rmp_serde::from_slice(&bytes).map(Some).map_err(|e| RunDirError::Format { path: p.display().to_string(), what: "checkpoint", message: e.to_string() }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(io(&p, e)),
+        }
+    }
+
+    pub fn write_checkpoint(&self, state: &RunState) -> Result<(), RunDirError> {
+        write_atomic(&self.checkpoint_path(), &rmp_serde::to_vec_named(state).expect("states serialise"))
+    }
+
+    /// Rewrites metrics.csv and metrics.jsonl from `rows`.
+    pub fn write_metrics(&self, rows: &[Metrics]) -> Result<(), RunDirError> {
+        let mut csv = String::from("generation,env_steps,wall_s,qd_score,coverage,max_fitness,mean_fitness,archive_size\n");
+        let mut jsonl = String::new();
+        for r in rows {
+            csv.push_str(&format!("{},{},{:.3},{},{},{},{},{}\n", r.generation, r.env_steps, r.wall_s, r.qd_score, r.coverage, r.max_fitness, r.mean_fitness, r.archive_size));
+            jsonl.push_str(&serde_json::to_string(r).expect("rows serialise"));
+            jsonl.push('\n');
+        }
+        write_atomic(&self.path.join("metrics.csv"), csv.as_bytes())?;
+        write_atomic(&self.path.join("metrics.jsonl"), jsonl.as_bytes())
+    }
+
+    pub fn write_archive(&self, export: &ArchiveExport) -> Result<(), RunDirError> {
+        write_atomic(&self.path.join("archive.msgpack"), &rmp_serde::to_vec_named(export).expect("archives serialise"))
+    }
+
+    pub fn read_archive(path: &Path) -> Result<ArchiveExport, RunDirError> {
+        let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
+        rmp_serde::from_slice(&bytes).map_err(|e| RunDirError::Format { path: path.display().to_string(), what: "archive", message: e.to_string() })
+    }
+}
