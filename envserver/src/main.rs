@@ -51,6 +51,10 @@ struct Args {
     /// List the built-in tasks and exit.
     #[arg(long)]
     list_tasks: bool,
+    /// Exit when standard input closes. Launchers (the optimizer's embedded
+    /// default, tests) set it so that a killed launcher takes its server along.
+    #[arg(long)]
+    exit_with_stdin: bool,
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
@@ -121,6 +125,13 @@ fn run(args: Args) -> anyhow::Result<()> {
         info.threads,
         net.listen.join(",")
     );
+    if args.exit_with_stdin {
+        // Blocks until the launcher's end of the pipe closes.
+        let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
+        tracing::info!("standard input closed; shutting down");
+        server.stop();
+        return Ok(());
+    }
     server.wait();
     Ok(())
 }

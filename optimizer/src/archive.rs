@@ -36,7 +36,11 @@ pub enum Tessellation {
     Cvt { centroids: Vec<Vec<f32>> },
     /// `cells[i]` equal bins of `[low[i], high[i]]` per dimension; values
     /// outside are clipped into the edge bins. Cell index is row-major.
-    Grid { cells: Vec<usize>, low: Vec<f32>, high: Vec<f32> },
+    Grid {
+        cells: Vec<usize>,
+        low: Vec<f32>,
+        high: Vec<f32>,
+    },
 }
 
 impl Tessellation {
@@ -90,7 +94,10 @@ pub struct Archive {
 impl Archive {
     pub fn new(tessellation: Tessellation) -> Self {
         let n = tessellation.num_cells();
-        Archive { tessellation, cells: vec![None; n] }
+        Archive {
+            tessellation,
+            cells: vec![None; n],
+        }
     }
 
     pub fn num_cells(&self) -> usize {
@@ -102,7 +109,10 @@ impl Archive {
     }
 
     pub fn elites(&self) -> impl Iterator<Item = (usize, &Elite)> {
-        self.cells.iter().enumerate().filter_map(|(i, c)| c.as_ref().map(|e| (i, e)))
+        self.cells
+            .iter()
+            .enumerate()
+            .filter_map(|(i, c)| c.as_ref().map(|e| (i, e)))
     }
 
     /// Inserts a batch; returns one status per candidate (see module docs).
@@ -144,7 +154,9 @@ impl Archive {
         if filled.is_empty() {
             return Vec::new();
         }
-        (0..n).map(|_| filled[rng.random_range(0..filled.len())]).collect()
+        (0..n)
+            .map(|_| filled[rng.random_range(0..filled.len())])
+            .collect()
     }
 }
 
@@ -153,17 +165,32 @@ mod tests {
     use super::*;
 
     fn e(f: f64, d: f32) -> Elite {
-        Elite { params: vec![f as f32], fitness: f, descriptor: vec![d] }
+        Elite {
+            params: vec![f as f32],
+            fitness: f,
+            descriptor: vec![d],
+        }
     }
 
     fn grid() -> Archive {
-        Archive::new(Tessellation::Grid { cells: vec![4], low: vec![0.0], high: vec![1.0] })
+        Archive::new(Tessellation::Grid {
+            cells: vec![4],
+            low: vec![0.0],
+            high: vec![1.0],
+        })
     }
 
     #[test]
     fn empty_cells_take_anything_finite() {
         let mut a = grid();
-        assert_eq!(a.add(vec![e(-1e9, 0.1), e(f64::NAN, 0.4), e(f64::NEG_INFINITY, 0.9)]), vec![AddStatus::New, AddStatus::NotAdded, AddStatus::NotAdded]);
+        assert_eq!(
+            a.add(vec![
+                e(-1e9, 0.1),
+                e(f64::NAN, 0.4),
+                e(f64::NEG_INFINITY, 0.9)
+            ]),
+            vec![AddStatus::New, AddStatus::NotAdded, AddStatus::NotAdded]
+        );
         assert_eq!(a.filled(), 1);
     }
 
@@ -181,17 +208,32 @@ mod tests {
     fn within_a_batch_the_best_per_cell_competes_and_ties_go_to_the_first() {
         let mut a = grid();
         let s = a.add(vec![e(2.0, 0.1), e(3.0, 0.2), e(3.0, 0.15), e(0.5, 0.6)]);
-        assert_eq!(s, vec![AddStatus::NotAdded, AddStatus::New, AddStatus::NotAdded, AddStatus::New]);
+        assert_eq!(
+            s,
+            vec![
+                AddStatus::NotAdded,
+                AddStatus::New,
+                AddStatus::NotAdded,
+                AddStatus::New
+            ]
+        );
         assert_eq!(a.cells[0].as_ref().unwrap().descriptor, vec![0.2]);
         // Statuses are against the archive before the batch: a cell filled
         // in this batch reports New, never Improved.
         let mut b = grid();
-        assert_eq!(b.add(vec![e(1.0, 0.9), e(2.0, 0.95)]), vec![AddStatus::NotAdded, AddStatus::New]);
+        assert_eq!(
+            b.add(vec![e(1.0, 0.9), e(2.0, 0.95)]),
+            vec![AddStatus::NotAdded, AddStatus::New]
+        );
     }
 
     #[test]
     fn grid_cells_are_row_major_and_clipped() {
-        let t = Tessellation::Grid { cells: vec![2, 3], low: vec![0.0, 0.0], high: vec![1.0, 1.0] };
+        let t = Tessellation::Grid {
+            cells: vec![2, 3],
+            low: vec![0.0, 0.0],
+            high: vec![1.0, 1.0],
+        };
         assert_eq!(t.cell_of(&[0.0, 0.0]), 0);
         assert_eq!(t.cell_of(&[0.0, 0.99]), 2);
         assert_eq!(t.cell_of(&[0.7, 0.5]), 4);
@@ -201,7 +243,9 @@ mod tests {
 
     #[test]
     fn cvt_picks_the_nearest_centroid() {
-        let t = Tessellation::Cvt { centroids: vec![vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0]] };
+        let t = Tessellation::Cvt {
+            centroids: vec![vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 1.0]],
+        };
         assert_eq!(t.cell_of(&[0.9, 0.2]), 1);
         assert_eq!(t.cell_of(&[0.2, 0.6]), 2);
         assert_eq!(t.cell_of(&[0.1, 0.1]), 0);

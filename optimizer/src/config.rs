@@ -77,7 +77,11 @@ pub enum ConfigError {
     #[error("--set {0:?}: expected key=value, e.g. me.batch_size=50")]
     Override(String),
     #[error("invalid config: {field} = {value}: {allowed}")]
-    Invalid { field: &'static str, value: String, allowed: &'static str },
+    Invalid {
+        field: &'static str,
+        value: String,
+        allowed: &'static str,
+    },
 }
 
 /// The preset as a TOML table.
@@ -150,8 +154,13 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 
 /// Parses one `key.path=value` override; the value is TOML, or a bare string.
 pub fn parse_override(s: &str) -> Result<toml::Table, ConfigError> {
-    let (key, value) = s.split_once('=').ok_or_else(|| ConfigError::Override(s.to_string()))?;
-    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}")).ok().and_then(|mut t| t.remove("v")).unwrap_or_else(|| toml::Value::String(value.to_string()));
+    let (key, value) = s
+        .split_once('=')
+        .ok_or_else(|| ConfigError::Override(s.to_string()))?;
+    let value: toml::Value = toml::from_str::<toml::Table>(&format!("v = {value}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(value.to_string()));
     let mut table = toml::Table::new();
     let parts: Vec<&str> = key.trim().split('.').collect();
     if parts.iter().any(|p| p.is_empty()) {
@@ -159,31 +168,57 @@ pub fn parse_override(s: &str) -> Result<toml::Table, ConfigError> {
     }
     let mut cur = &mut table;
     for p in &parts[..parts.len() - 1] {
-        cur = cur.entry(p.to_string()).or_insert_with(|| toml::Value::Table(Default::default())).as_table_mut().unwrap();
+        cur = cur
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(Default::default()))
+            .as_table_mut()
+            .unwrap();
     }
     cur.insert(parts[parts.len() - 1].to_string(), value);
     Ok(table)
 }
 
 /// Resolves preset + file + overrides into a validated config.
-pub fn resolve(preset_name: &str, file: Option<&std::path::Path>, overrides: &[toml::Table]) -> Result<RunConfig, ConfigError> {
+pub fn resolve(
+    preset_name: &str,
+    file: Option<&std::path::Path>,
+    overrides: &[toml::Table],
+) -> Result<RunConfig, ConfigError> {
     let mut table = preset(preset_name)?;
     if let Some(path) = file {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Parse { origin: path.display().to_string(), message: e.to_string() })?;
-        let t: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse { origin: path.display().to_string(), message: e.to_string() })?;
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Parse {
+            origin: path.display().to_string(),
+            message: e.to_string(),
+        })?;
+        let t: toml::Table = toml::from_str(&text).map_err(|e| ConfigError::Parse {
+            origin: path.display().to_string(),
+            message: e.to_string(),
+        })?;
         merge(&mut table, t);
     }
     for o in overrides {
         merge(&mut table, o.clone());
     }
-    let config: RunConfig = toml::Value::Table(table).try_into().map_err(|e: toml::de::Error| ConfigError::Parse { origin: "resolved".into(), message: e.to_string() })?;
+    let config: RunConfig =
+        toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse {
+                origin: "resolved".into(),
+                message: e.to_string(),
+            })?;
     config.validate()?;
     Ok(config)
 }
 
 impl RunConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
-        let bad = |field, value: String, allowed| Err(ConfigError::Invalid { field, value, allowed });
+        let bad = |field, value: String, allowed| {
+            Err(ConfigError::Invalid {
+                field,
+                value,
+                allowed,
+            })
+        };
         if self.budget == 0 {
             return bad("budget", "0".into(), "a positive number of env steps");
         }
@@ -191,19 +226,42 @@ impl RunConfig {
             return bad("episode_len", "0".into(), "at least 1");
         }
         if self.policy.hidden.is_empty() || self.policy.hidden.contains(&0) {
-            return bad("policy.hidden", format!("{:?}", self.policy.hidden), "one or more positive layer sizes");
+            return bad(
+                "policy.hidden",
+                format!("{:?}", self.policy.hidden),
+                "one or more positive layer sizes",
+            );
         }
         if self.archive.cells == 0 || self.archive.cvt_samples < self.archive.cells {
-            return bad("archive.cells", format!("{} (cvt_samples {})", self.archive.cells, self.archive.cvt_samples), "at least 1, and at most archive.cvt_samples");
+            return bad(
+                "archive.cells",
+                format!(
+                    "{} (cvt_samples {})",
+                    self.archive.cells, self.archive.cvt_samples
+                ),
+                "at least 1, and at most archive.cvt_samples",
+            );
         }
         if self.archive.grid_bins == 0 {
             return bad("archive.grid_bins", "0".into(), "at least 1");
         }
         if self.me.batch_size == 0 || self.me.init_size == 0 {
-            return bad("me.batch_size", format!("{} (init_size {})", self.me.batch_size, self.me.init_size), "both at least 1");
+            return bad(
+                "me.batch_size",
+                format!("{} (init_size {})", self.me.batch_size, self.me.init_size),
+                "both at least 1",
+            );
         }
-        if !(self.me.iso_sigma >= 0.0 && self.me.line_sigma >= 0.0 && self.me.iso_sigma.is_finite() && self.me.line_sigma.is_finite()) {
-            return bad("me.iso_sigma", format!("{} / line_sigma {}", self.me.iso_sigma, self.me.line_sigma), "finite and >= 0");
+        if !(self.me.iso_sigma >= 0.0
+            && self.me.line_sigma >= 0.0
+            && self.me.iso_sigma.is_finite()
+            && self.me.line_sigma.is_finite())
+        {
+            return bad(
+                "me.iso_sigma",
+                format!("{} / line_sigma {}", self.me.iso_sigma, self.me.line_sigma),
+                "finite and >= 0",
+            );
         }
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every", "0".into(), "at least 1 generation");
@@ -219,21 +277,46 @@ mod tests {
     #[test]
     fn presets_resolve_and_overrides_apply() {
         let c = resolve("paper", None, &[]).unwrap();
-        assert_eq!((c.archive.cells, c.policy.hidden.clone(), c.me.batch_size), (1024, vec![256, 256], 100));
-        let c = resolve("cpu", None, &[parse_override("me.batch_size=50").unwrap(), parse_override("task=ant_uni").unwrap()]).unwrap();
+        assert_eq!(
+            (c.archive.cells, c.policy.hidden.clone(), c.me.batch_size),
+            (1024, vec![256, 256], 100)
+        );
+        let c = resolve(
+            "cpu",
+            None,
+            &[
+                parse_override("me.batch_size=50").unwrap(),
+                parse_override("task=ant_uni").unwrap(),
+            ],
+        )
+        .unwrap();
         assert_eq!((c.me.batch_size, c.task.as_str()), (50, "ant_uni"));
     }
 
     #[test]
     fn errors_name_the_field_and_the_allowed_values() {
-        let e = resolve("cpu", None, &[parse_override("algo=cma").unwrap()]).unwrap_err().to_string();
+        let e = resolve("cpu", None, &[parse_override("algo=cma").unwrap()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("algo") && e.contains("me"), "{e}");
-        let e = resolve("cpu", None, &[parse_override("me.batch_sise=5").unwrap()]).unwrap_err().to_string();
+        let e = resolve("cpu", None, &[parse_override("me.batch_sise=5").unwrap()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("batch_sise") && e.contains("batch_size"), "{e}");
-        let e = resolve("cpu", None, &[parse_override("archive.kind=hex").unwrap()]).unwrap_err().to_string();
-        assert!(e.contains("hex") && e.contains("cvt") && e.contains("grid"), "{e}");
-        let e = resolve("cpu", None, &[parse_override("policy.hidden=[0]").unwrap()]).unwrap_err().to_string();
+        let e = resolve("cpu", None, &[parse_override("archive.kind=hex").unwrap()])
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("hex") && e.contains("cvt") && e.contains("grid"),
+            "{e}"
+        );
+        let e = resolve("cpu", None, &[parse_override("policy.hidden=[0]").unwrap()])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("policy.hidden"), "{e}");
-        assert!(resolve("gpu", None, &[]).unwrap_err().to_string().contains("paper, cpu"));
+        assert!(resolve("gpu", None, &[])
+            .unwrap_err()
+            .to_string()
+            .contains("paper, cpu"));
     }
 }

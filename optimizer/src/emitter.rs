@@ -17,11 +17,22 @@ pub struct IsoLineEmitter {
 }
 
 impl Emitter for IsoLineEmitter {
-    fn ask(&mut self, archive: &Archive, n: usize, mut rng: &mut dyn rand::RngCore) -> Vec<Vec<f32>> {
+    fn ask(
+        &mut self,
+        archive: &Archive,
+        n: usize,
+        mut rng: &mut dyn rand::RngCore,
+    ) -> Vec<Vec<f32>> {
         (0..n)
             .map(|_| {
                 let parents = archive.sample(&mut rng, 2);
-                iso_line_dd(&parents[0].params, &parents[1].params, self.iso_sigma, self.line_sigma, &mut rng)
+                iso_line_dd(
+                    &parents[0].params,
+                    &parents[1].params,
+                    self.iso_sigma,
+                    self.line_sigma,
+                    &mut rng,
+                )
             })
             .collect()
     }

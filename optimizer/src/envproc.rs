@@ -32,9 +32,16 @@ pub enum EnvProcError {
 pub fn envserver_binary() -> Result<PathBuf, EnvProcError> {
     if let Some(p) = std::env::var_os("CCQD_ENVSERVER") {
         let p = PathBuf::from(p);
-        return if p.exists() { Ok(p) } else { Err(EnvProcError::Missing(p)) };
+        return if p.exists() {
+            Ok(p)
+        } else {
+            Err(EnvProcError::Missing(p))
+        };
     }
-    let exe = std::env::current_exe().map_err(|e| EnvProcError::Spawn { path: "current exe".into(), message: e.to_string() })?;
+    let exe = std::env::current_exe().map_err(|e| EnvProcError::Spawn {
+        path: "current exe".into(),
+        message: e.to_string(),
+    })?;
     let mut dir = exe.parent().map(PathBuf::from).unwrap_or_default();
     for _ in 0..2 {
         let candidate = dir.join("ccqd-envserver");
@@ -46,12 +53,17 @@ pub fn envserver_binary() -> Result<PathBuf, EnvProcError> {
             None => break,
         };
     }
-    Err(EnvProcError::Missing(exe.parent().unwrap_or(&exe).join("ccqd-envserver")))
+    Err(EnvProcError::Missing(
+        exe.parent().unwrap_or(&exe).join("ccqd-envserver"),
+    ))
 }
 
 /// A free TCP port on 127.0.0.1 (bound, then released).
 pub fn free_port() -> Result<u16, EnvProcError> {
-    TcpListener::bind("127.0.0.1:0").and_then(|l| l.local_addr()).map(|a| a.port()).map_err(|e| EnvProcError::Port(e.to_string()))
+    TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .map_err(|e| EnvProcError::Port(e.to_string()))
 }
 
 /// A `ccqd-envserver` child process; killed when dropped.
@@ -68,13 +80,26 @@ impl EnvServerProcess {
         let path = envserver_binary()?;
         let port = free_port()?;
         let mut child = Command::new(&path)
-            .args(["--id", id, "--listen", &format!("tcp/127.0.0.1:{port}")])
+            .args([
+                "--id",
+                id,
+                "--listen",
+                &format!("tcp/127.0.0.1:{port}"),
+                "--exit-with-stdin",
+            ])
             .args(extra)
-            .env("RUST_LOG", std::env::var("CCQD_ENVSERVER_LOG").unwrap_or_else(|_| "warn".into()))
+            .stdin(Stdio::piped())
+            .env(
+                "RUST_LOG",
+                std::env::var("CCQD_ENVSERVER_LOG").unwrap_or_else(|_| "warn".into()),
+            )
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit())
             .spawn()
-            .map_err(|e| EnvProcError::Spawn { path: path.clone(), message: e.to_string() })?;
+            .map_err(|e| EnvProcError::Spawn {
+                path: path.clone(),
+                message: e.to_string(),
+            })?;
         let stdout = child.stdout.take().expect("piped stdout");
         let (tx, rx) = mpsc::channel();
         std::thread::spawn(move || {
@@ -90,7 +115,11 @@ impl EnvServerProcess {
             let _ = child.wait();
             return Err(EnvProcError::NotReady(limit));
         }
-        Ok(EnvServerProcess { child, port, id: id.to_string() })
+        Ok(EnvServerProcess {
+            child,
+            port,
+            id: id.to_string(),
+        })
     }
 
     pub fn endpoint(&self) -> String {
@@ -112,18 +141,38 @@ impl Drop for EnvServerProcess {
 
 /// A zenoh peer connecting to `endpoints`, listening only on loopback.
 pub fn client_session(endpoints: &[String]) -> Result<Session, NetError> {
-    NetConfig { config_file: None, listen: vec!["tcp/127.0.0.1:0".into()], connect: endpoints.to_vec() }.open()
+    NetConfig {
+        config_file: None,
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        connect: endpoints.to_vec(),
+    }
+    .open()
 }
 
 /// An [`EnvClient`] for `server_id`, once the server answers (at most 20 s).
-pub fn connect(session: &Session, server_id: &str, timeout: Duration) -> Result<EnvClient, EnvProcError> {
-    let client = EnvClient::new(session, server_id, timeout).map_err(|e| EnvProcError::NoAnswer { id: server_id.into(), source: e })?;
+pub fn connect(
+    session: &Session,
+    server_id: &str,
+    timeout: Duration,
+) -> Result<EnvClient, EnvProcError> {
+    let client =
+        EnvClient::new(session, server_id, timeout).map_err(|e| EnvProcError::NoAnswer {
+            id: server_id.into(),
+            source: e,
+        })?;
     let start = Instant::now();
     loop {
         match client.info() {
             Ok(_) => return Ok(client),
-            Err(NetError::NoReply { .. }) if start.elapsed() < Duration::from_secs(20) => std::thread::sleep(Duration::from_millis(50)),
-            Err(e) => return Err(EnvProcError::NoAnswer { id: server_id.into(), source: e }),
+            Err(NetError::NoReply { .. }) if start.elapsed() < Duration::from_secs(20) => {
+                std::thread::sleep(Duration::from_millis(50))
+            }
+            Err(e) => {
+                return Err(EnvProcError::NoAnswer {
+                    id: server_id.into(),
+                    source: e,
+                })
+            }
         }
     }
 }

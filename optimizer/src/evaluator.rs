@@ -26,7 +26,12 @@ pub enum EvalError {
     #[error("the server's reply is inconsistent: {0}")]
     Reply(String),
     #[error("policy layout {policy:?} does not fit task {task} (obs {obs}, act {act})")]
-    Layout { policy: Vec<usize>, task: String, obs: usize, act: usize },
+    Layout {
+        policy: Vec<usize>,
+        task: String,
+        obs: usize,
+        act: usize,
+    },
 }
 
 /// One step of one env, kept for later replay (PGA-ME, CCQD).
@@ -67,7 +72,15 @@ pub struct Evaluator {
 impl Evaluator {
     /// `spec` is the task as the server describes it.
     pub fn new(client: EnvClient, spec: TaskSpec, episode_len: u32, seed: u64) -> Self {
-        Evaluator { client, spec, episode_len, seed, session: None, keep_transitions: false, keep_actions: false }
+        Evaluator {
+            client,
+            spec,
+            episode_len,
+            seed,
+            session: None,
+            keep_transitions: false,
+            keep_actions: false,
+        }
     }
 
     pub fn client(&self) -> &EnvClient {
@@ -95,20 +108,44 @@ impl Evaluator {
     }
 
     /// Evaluates `params` (one policy per env), env `i` reset with `seeds[i]`.
-    pub fn evaluate(&mut self, layout: &MlpLayout, params: &[&[f32]], seeds: &[u64]) -> Result<Evaluation, EvalError> {
-        let (obs_dim, act_dim, desc_dim) = (self.spec.observation_space.dim(), self.spec.action_space.dim(), self.spec.descriptor.dim as usize);
+    pub fn evaluate(
+        &mut self,
+        layout: &MlpLayout,
+        params: &[&[f32]],
+        seeds: &[u64],
+    ) -> Result<Evaluation, EvalError> {
+        let (obs_dim, act_dim, desc_dim) = (
+            self.spec.observation_space.dim(),
+            self.spec.action_space.dim(),
+            self.spec.descriptor.dim as usize,
+        );
         if layout.obs_dim() != obs_dim || layout.act_dim() != act_dim {
-            return Err(EvalError::Layout { policy: layout.sizes.clone(), task: self.spec.name.clone(), obs: obs_dim, act: act_dim });
+            return Err(EvalError::Layout {
+                policy: layout.sizes.clone(),
+                task: self.spec.name.clone(),
+                obs: obs_dim,
+                act: act_dim,
+            });
         }
         let n = params.len();
         let sid = self.session(n)?;
         let population = Population::new(layout, params)?;
         let reset = self.client.reset(sid, Some(seeds.to_vec()))?;
-        let mut obs = reset.observations.to_f32().map_err(|e| EvalError::Reply(e.to_string()))?;
+        let mut obs = reset
+            .observations
+            .to_f32()
+            .map_err(|e| EvalError::Reply(e.to_string()))?;
         if obs.len() != n * obs_dim {
-            return Err(EvalError::Reply(format!("reset returned {} values for {n} x {obs_dim}", obs.len())));
+            return Err(EvalError::Reply(format!(
+                "reset returned {} values for {n} x {obs_dim}",
+                obs.len()
+            )));
         }
-        let mut ev = Evaluation { fitness: vec![0.0; n], descriptors: vec![vec![0.0; desc_dim]; n], ..Default::default() };
+        let mut ev = Evaluation {
+            fitness: vec![0.0; n],
+            descriptors: vec![vec![0.0; desc_dim]; n],
+            ..Default::default()
+        };
         let mut valid = vec![0u32; n];
         let mut done = vec![false; n];
         let mean_features = self.spec.descriptor.kind == DescriptorKind::FeetContact;
@@ -117,15 +154,30 @@ impl Evaluator {
             let actions = population.act(&obs)?;
             ev.inference_s += t.elapsed().as_secs_f64();
             let t = Instant::now();
-            let r = self.client.step(sid, Array::from_f32(vec![n as u64, act_dim as u64], &actions))?;
+            let r = self.client.step(
+                sid,
+                Array::from_f32(vec![n as u64, act_dim as u64], &actions),
+            )?;
             ev.step_s += t.elapsed().as_secs_f64();
             let bad = |e: ccqd_schemas::ArrayError| EvalError::Reply(e.to_string());
             let next = r.observations.to_f32().map_err(bad)?;
             let rewards = r.rewards.to_f64().map_err(bad)?;
-            let (term, trunc, active) = (r.terminated.to_bool().map_err(bad)?, r.truncated.to_bool().map_err(bad)?, r.active.to_bool().map_err(bad)?);
+            let (term, trunc, active) = (
+                r.terminated.to_bool().map_err(bad)?,
+                r.truncated.to_bool().map_err(bad)?,
+                r.active.to_bool().map_err(bad)?,
+            );
             let feats = r.features.to_f32().map_err(bad)?;
-            if next.len() != n * obs_dim || rewards.len() != n || feats.len() != n * desc_dim || term.len() != n || trunc.len() != n || active.len() != n {
-                return Err(EvalError::Reply("step reply arrays do not match the session's shape".into()));
+            if next.len() != n * obs_dim
+                || rewards.len() != n
+                || feats.len() != n * desc_dim
+                || term.len() != n
+                || trunc.len() != n
+                || active.len() != n
+            {
+                return Err(EvalError::Reply(
+                    "step reply arrays do not match the session's shape".into(),
+                ));
             }
             for i in 0..n {
                 if !active[i] || done[i] {
@@ -136,7 +188,10 @@ impl Evaluator {
                 ev.env_steps += 1;
                 let f = &feats[i * desc_dim..(i + 1) * desc_dim];
                 if mean_features {
-                    ev.descriptors[i].iter_mut().zip(f).for_each(|(d, &x)| *d += x);
+                    ev.descriptors[i]
+                        .iter_mut()
+                        .zip(f)
+                        .for_each(|(d, &x)| *d += x);
                 } else {
                     ev.descriptors[i].copy_from_slice(f);
                 }

@@ -32,7 +32,11 @@ struct EnvArgs {
 
 impl EnvArgs {
     fn source(&self) -> EnvSource {
-        EnvSource { endpoints: self.env_server.clone(), server_id: self.env_server_id.clone(), zenoh_config: self.zenoh_config.clone() }
+        EnvSource {
+            endpoints: self.env_server.clone(),
+            server_id: self.env_server_id.clone(),
+            zenoh_config: self.zenoh_config.clone(),
+        }
     }
 }
 
@@ -80,8 +84,19 @@ enum Command {
     },
 }
 
-fn resolve(task: Option<String>, algo: Option<String>, budget: Option<f64>, seed: Option<u64>, preset: &str, file: Option<&std::path::Path>, set: &[String]) -> anyhow::Result<RunConfig> {
-    let mut overrides = set.iter().map(|s| config::parse_override(s)).collect::<Result<Vec<_>, _>>()?;
+fn resolve(
+    task: Option<String>,
+    algo: Option<String>,
+    budget: Option<f64>,
+    seed: Option<u64>,
+    preset: &str,
+    file: Option<&std::path::Path>,
+    set: &[String],
+) -> anyhow::Result<RunConfig> {
+    let mut overrides = set
+        .iter()
+        .map(|s| config::parse_override(s))
+        .collect::<Result<Vec<_>, _>>()?;
     let mut flag = |k: &str, v: toml::Value| {
         let mut t = toml::Table::new();
         t.insert(k.into(), v);
@@ -94,7 +109,10 @@ fn resolve(task: Option<String>, algo: Option<String>, budget: Option<f64>, seed
         flag("algo", toml::Value::String(a));
     }
     if let Some(b) = budget {
-        anyhow::ensure!(b.is_finite() && b >= 1.0, "--budget must be a positive number of env steps, got {b}");
+        anyhow::ensure!(
+            b.is_finite() && b >= 1.0,
+            "--budget must be a positive number of env steps, got {b}"
+        );
         flag("budget", toml::Value::Integer(b as i64));
     }
     if let Some(s) = seed {
@@ -105,9 +123,24 @@ fn resolve(task: Option<String>, algo: Option<String>, budget: Option<f64>, seed
 
 fn main_inner(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Run { task, algo, budget, seed, preset, config, set, out, env } => {
+        Command::Run {
+            task,
+            algo,
+            budget,
+            seed,
+            preset,
+            config,
+            set,
+            out,
+            env,
+        } => {
             let config = resolve(task, algo, budget, seed, &preset, config.as_deref(), &set)?;
-            let out = out.unwrap_or_else(|| PathBuf::from(format!("runs/{}-{:?}-s{}", config.task, config.algo, config.seed).to_lowercase()));
+            let out = out.unwrap_or_else(|| {
+                PathBuf::from(
+                    format!("runs/{}-{:?}-s{}", config.task, config.algo, config.seed)
+                        .to_lowercase(),
+                )
+            });
             let dir = RunDir::create(&out, &config)?;
             let summary = run::run(&dir, &config, &env.source(), false)?;
             println!("{}", run::describe(&out, &summary));
@@ -119,16 +152,28 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Demo { out, budget } => {
             if out.exists() {
-                std::fs::remove_dir_all(&out).with_context(|| format!("clearing {}", out.display()))?;
+                std::fs::remove_dir_all(&out)
+                    .with_context(|| format!("clearing {}", out.display()))?;
             }
-            let config = resolve(Some("hopper_uni".into()), Some("me".into()), Some(budget), Some(1), "cpu", None, &[])?;
+            let config = resolve(
+                Some("hopper_uni".into()),
+                Some("me".into()),
+                Some(budget),
+                Some(1),
+                "cpu",
+                None,
+                &[],
+            )?;
             println!("demo: MAP-Elites on hopper_uni, {} env steps, policies {:?}, {} CVT cells; env server on loopback", config.budget, config.policy.hidden, config.archive.cells);
             let dir = RunDir::create(&out, &config)?;
             let summary = run::run(&dir, &config, &EnvSource::default(), false)?;
             println!("{}", run::describe(&out, &summary));
             let first = dir.load_checkpoint()?.and_then(|s| s.rows.first().cloned());
             if let Some(f) = first {
-                println!("  QD-score rose from {:.1} after the random first generation to {:.1}", f.qd_score, summary.last.qd_score);
+                println!(
+                    "  QD-score rose from {:.1} after the random first generation to {:.1}",
+                    f.qd_score, summary.last.qd_score
+                );
             }
         }
     }
@@ -137,7 +182,10 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info,zenoh=warn".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
         .with_writer(std::io::stderr)
         .init();
     match main_inner(Cli::parse()) {

@@ -44,8 +44,16 @@ pub struct MapElites {
 
 impl MapElites {
     pub fn new(config: RunConfig, state: RunState, qd_offset: f64) -> Self {
-        let emitter = Box::new(IsoLineEmitter { iso_sigma: config.me.iso_sigma, line_sigma: config.me.line_sigma });
-        MapElites { config, state, qd_offset, emitter }
+        let emitter = Box::new(IsoLineEmitter {
+            iso_sigma: config.me.iso_sigma,
+            line_sigma: config.me.line_sigma,
+        });
+        MapElites {
+            config,
+            state,
+            qd_offset,
+            emitter,
+        }
     }
 
     pub fn done(&self) -> bool {
@@ -53,15 +61,21 @@ impl MapElites {
     }
 
     /// Runs one generation; returns the metrics row, timing and the evaluation.
-    pub fn step(&mut self, evaluator: &mut Evaluator) -> Result<(Metrics, GenerationTiming, Evaluation), EvalError> {
+    pub fn step(
+        &mut self,
+        evaluator: &mut Evaluator,
+    ) -> Result<(Metrics, GenerationTiming, Evaluation), EvalError> {
         let start = Instant::now();
         let g = self.state.generation;
         let mut rng = ChaCha8Rng::seed_from_u64(seed_for(self.config.seed, g));
         let layout = self.state.layout.clone();
         let offspring: Vec<Vec<f32>> = if self.state.archive.filled() == 0 {
-            (0..self.config.me.init_size).map(|_| layout.init(&mut rng)).collect()
+            (0..self.config.me.init_size)
+                .map(|_| layout.init(&mut rng))
+                .collect()
         } else {
-            self.emitter.ask(&self.state.archive, self.config.me.batch_size, &mut rng)
+            self.emitter
+                .ask(&self.state.archive, self.config.me.batch_size, &mut rng)
         };
         let seeds = reset_seeds(&mut rng, offspring.len());
         let refs: Vec<&[f32]> = offspring.iter().map(|p| p.as_slice()).collect();
@@ -70,19 +84,41 @@ impl MapElites {
         let batch: Vec<Elite> = offspring
             .into_iter()
             .zip(ev.fitness.iter().zip(&ev.descriptors))
-            .map(|(params, (&fitness, d))| Elite { params, fitness, descriptor: d.clone() })
+            .map(|(params, (&fitness, d))| Elite {
+                params,
+                fitness,
+                descriptor: d.clone(),
+            })
             .collect();
         let statuses = self.state.archive.add(batch);
-        let added = statuses.iter().filter(|s| **s != AddStatus::NotAdded).count();
+        let added = statuses
+            .iter()
+            .filter(|s| **s != AddStatus::NotAdded)
+            .count();
         self.state.generation += 1;
         self.state.env_steps += ev.env_steps;
-        let (qd_score, coverage, max_fitness, mean_fitness, archive_size) = archive_stats(&self.state.archive, self.qd_offset);
+        let (qd_score, coverage, max_fitness, mean_fitness, archive_size) =
+            archive_stats(&self.state.archive, self.qd_offset);
         let archive_s = t_archive.elapsed().as_secs_f64();
         self.state.wall_s += start.elapsed().as_secs_f64();
-        let row = Metrics { generation: self.state.generation, env_steps: self.state.env_steps, wall_s: self.state.wall_s, qd_score, coverage, max_fitness, mean_fitness, archive_size };
+        let row = Metrics {
+            generation: self.state.generation,
+            env_steps: self.state.env_steps,
+            wall_s: self.state.wall_s,
+            qd_score,
+            coverage,
+            max_fitness,
+            mean_fitness,
+            archive_size,
+        };
         self.state.rows.push(row.clone());
         tracing::debug!(generation = g, added, "generation done");
-        let timing = GenerationTiming { total_s: start.elapsed().as_secs_f64(), inference_s: ev.inference_s, step_s: ev.step_s, archive_s };
+        let timing = GenerationTiming {
+            total_s: start.elapsed().as_secs_f64(),
+            inference_s: ev.inference_s,
+            step_s: ev.step_s,
+            archive_s,
+        };
         Ok((row, timing, ev))
     }
 }

@@ -29,8 +29,18 @@ pub fn archive_stats(archive: &Archive, qd_offset: f64) -> (f64, f64, f64, f64, 
         sum += e.fitness;
         n += 1;
     }
-    let mean = if n == 0 { f64::NEG_INFINITY } else { sum / n as f64 };
-    (qd, 100.0 * n as f64 / archive.num_cells() as f64, max, mean, n)
+    let mean = if n == 0 {
+        f64::NEG_INFINITY
+    } else {
+        sum / n as f64
+    };
+    (
+        qd,
+        100.0 * n as f64 / archive.num_cells() as f64,
+        max,
+        mean,
+        n,
+    )
 }
 
 /// Area under QD-score vs env steps (trapezoids, starting from (0, 0)).
@@ -51,20 +61,45 @@ mod tests {
 
     #[test]
     fn stats_of_a_hand_made_archive() {
-        let mut a = Archive::new(Tessellation::Grid { cells: vec![4], low: vec![0.0], high: vec![1.0] });
+        let mut a = Archive::new(Tessellation::Grid {
+            cells: vec![4],
+            low: vec![0.0],
+            high: vec![1.0],
+        });
         a.add(vec![
-            Elite { params: vec![], fitness: -2.0, descriptor: vec![0.1] },
-            Elite { params: vec![], fitness: 4.0, descriptor: vec![0.6] },
+            Elite {
+                params: vec![],
+                fitness: -2.0,
+                descriptor: vec![0.1],
+            },
+            Elite {
+                params: vec![],
+                fitness: 4.0,
+                descriptor: vec![0.6],
+            },
         ]);
         let (qd, cov, max, mean, n) = archive_stats(&a, 10.0);
         assert_eq!((qd, cov, max, mean, n), (8.0 + 14.0, 50.0, 4.0, 1.0, 2));
-        let empty = Archive::new(Tessellation::Grid { cells: vec![2], low: vec![0.0], high: vec![1.0] });
+        let empty = Archive::new(Tessellation::Grid {
+            cells: vec![2],
+            low: vec![0.0],
+            high: vec![1.0],
+        });
         assert_eq!(archive_stats(&empty, 3.0).0, 0.0);
     }
 
     #[test]
     fn auc_is_the_trapezoid_area() {
-        let row = |s, q| Metrics { generation: 0, env_steps: s, wall_s: 0.0, qd_score: q, coverage: 0.0, max_fitness: 0.0, mean_fitness: 0.0, archive_size: 0 };
+        let row = |s, q| Metrics {
+            generation: 0,
+            env_steps: s,
+            wall_s: 0.0,
+            qd_score: q,
+            coverage: 0.0,
+            max_fitness: 0.0,
+            mean_fitness: 0.0,
+            archive_size: 0,
+        };
         // (0,0) -> (10, 2) -> (30, 4): 10 * 1 + 20 * 3 = 70.
         assert_eq!(qd_score_auc(&[row(10, 2.0), row(30, 4.0)]), 70.0);
     }

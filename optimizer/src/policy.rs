@@ -83,7 +83,12 @@ impl Population {
             weights.push(Tensor::from_vec(w, (n, i, o), &dev)?);
             biases.push(Tensor::from_vec(b, (n, 1, o), &dev)?);
         }
-        Ok(Population { layout: layout.clone(), n, weights, biases })
+        Ok(Population {
+            layout: layout.clone(),
+            n,
+            weights,
+            biases,
+        })
     }
 
     pub fn len(&self) -> usize {
@@ -112,7 +117,9 @@ pub fn act_one(layout: &MlpLayout, params: &[f32], obs: &[f32]) -> Vec<f32> {
     for (i, o) in layout.layers() {
         let w = &params[offset..offset + i * o];
         let b = &params[offset + i * o..offset + i * o + o];
-        x = (0..o).map(|j| (b[j] + (0..i).map(|k| x[k] * w[k * o + j]).sum::<f32>()).tanh()).collect();
+        x = (0..o)
+            .map(|j| (b[j] + (0..i).map(|k| x[k] * w[k * o + j]).sum::<f32>()).tanh())
+            .collect();
         offset += i * o + o;
     }
     x
@@ -127,11 +134,13 @@ mod tests {
     fn batched_inference_matches_the_reference_per_policy() {
         let layout = MlpLayout::new(5, &[16, 8], 3);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-        let params: Vec<Vec<f32>> = (0..7).map(|_| {
-            let mut p = layout.init(&mut rng);
-            p.iter_mut().for_each(|x| *x += rng.random_range(-0.1..0.1)); // non-zero biases too
-            p
-        }).collect();
+        let params: Vec<Vec<f32>> = (0..7)
+            .map(|_| {
+                let mut p = layout.init(&mut rng);
+                p.iter_mut().for_each(|x| *x += rng.random_range(-0.1..0.1)); // non-zero biases too
+                p
+            })
+            .collect();
         let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
         let pop = Population::new(&layout, &refs).unwrap();
         let obs: Vec<f32> = (0..7 * 5).map(|_| rng.random_range(-2.0..2.0)).collect();
@@ -147,7 +156,10 @@ mod tests {
     #[test]
     fn lecun_init_bounds_and_zero_biases() {
         let layout = MlpLayout::new(11, &[256, 256], 3);
-        assert_eq!(layout.num_params(), 11 * 256 + 256 + 256 * 256 + 256 + 256 * 3 + 3);
+        assert_eq!(
+            layout.num_params(),
+            11 * 256 + 256 + 256 * 256 + 256 + 256 * 3 + 3
+        );
         let p = layout.init(&mut rand_chacha::ChaCha8Rng::seed_from_u64(1));
         let lim = (3.0f32 / 11.0).sqrt();
         assert!(p[..11 * 256].iter().all(|w| w.abs() <= lim));

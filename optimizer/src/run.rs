@@ -58,7 +58,12 @@ pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Connection> {
     } else {
         (None, source.endpoints.clone(), source.server_id.clone())
     };
-    let session = net::NetConfig { config_file: source.zenoh_config.clone(), listen: vec!["tcp/127.0.0.1:0".into()], connect: endpoints.clone() }.open()?;
+    let session = net::NetConfig {
+        config_file: source.zenoh_config.clone(),
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        connect: endpoints.clone(),
+    }
+    .open()?;
     let id = match id {
         Some(id) => id,
         None => {
@@ -66,20 +71,34 @@ pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Connection> {
             let start = Instant::now();
             loop {
                 let infos = net::discover(&session, Duration::from_secs(2))?;
-                if let Some(info) = infos.iter().find(|i| i.tasks.iter().any(|t| t.name == task)) {
+                if let Some(info) = infos
+                    .iter()
+                    .find(|i| i.tasks.iter().any(|t| t.name == task))
+                {
                     break info.server_id.clone();
                 }
                 if start.elapsed() > Duration::from_secs(10) {
                     let seen: Vec<String> = infos.iter().map(|i| i.server_id.clone()).collect();
-                    anyhow::bail!("no env server serving {task} at {endpoints:?} (servers seen: {seen:?})");
+                    anyhow::bail!(
+                        "no env server serving {task} at {endpoints:?} (servers seen: {seen:?})"
+                    );
                 }
             }
         }
     };
     let client = envproc::connect(&session, &id, timeout)?;
     let info = client.info()?;
-    let spec = info.tasks.into_iter().find(|t| t.name == task).ok_or_else(|| anyhow::anyhow!("env server {id} does not serve {task}"))?;
-    Ok(Connection { client, spec, _session: session, _child: child })
+    let spec = info
+        .tasks
+        .into_iter()
+        .find(|t| t.name == task)
+        .ok_or_else(|| anyhow::anyhow!("env server {id} does not serve {task}"))?;
+    Ok(Connection {
+        client,
+        spec,
+        _session: session,
+        _child: child,
+    })
 }
 
 /// The archive's tessellation for `config` on a task with these descriptor bounds.
@@ -87,8 +106,15 @@ pub fn tessellation(config: &RunConfig, low: &[f64], high: &[f64]) -> Tessellati
     let dim = low.len();
     match config.archive.kind {
         ArchiveKind::Cvt => {
-            let spec = CvtSpec { k: config.archive.cells, dim, samples: config.archive.cvt_samples, seed: config.archive.cvt_seed };
-            Tessellation::Cvt { centroids: rescale(&cached_kmeans_unit(spec, &cache_dir()), low, high) }
+            let spec = CvtSpec {
+                k: config.archive.cells,
+                dim,
+                samples: config.archive.cvt_samples,
+                seed: config.archive.cvt_seed,
+            };
+            Tessellation::Cvt {
+                centroids: rescale(&cached_kmeans_unit(spec, &cache_dir()), low, high),
+            }
         }
         ArchiveKind::Grid => Tessellation::Grid {
             cells: vec![config.archive.grid_bins; dim],
@@ -100,18 +126,42 @@ pub fn tessellation(config: &RunConfig, low: &[f64], high: &[f64]) -> Tessellati
 
 /// The first state of a run.
 pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> RunState {
-    let layout = MlpLayout::new(spec.observation_space.dim(), &config.policy.hidden, spec.action_space.dim());
-    let archive = Archive::new(tessellation(config, &spec.descriptor.low, &spec.descriptor.high));
-    RunState { generation: 0, env_steps: 0, wall_s: 0.0, layout, archive, rows: Vec::new() }
+    let layout = MlpLayout::new(
+        spec.observation_space.dim(),
+        &config.policy.hidden,
+        spec.action_space.dim(),
+    );
+    let archive = Archive::new(tessellation(
+        config,
+        &spec.descriptor.low,
+        &spec.descriptor.high,
+    ));
+    RunState {
+        generation: 0,
+        env_steps: 0,
+        wall_s: 0.0,
+        layout,
+        archive,
+        rows: Vec::new(),
+    }
 }
 
 /// Runs (or, with `resume`, continues) the run in `dir` to its budget.
-pub fn run(dir: &RunDir, config: &RunConfig, source: &EnvSource, resume: bool) -> anyhow::Result<Summary> {
+pub fn run(
+    dir: &RunDir,
+    config: &RunConfig,
+    source: &EnvSource,
+    resume: bool,
+) -> anyhow::Result<Summary> {
     let conn = connect(source, &config.task)?;
     let qd_offset = conn.spec.reward_offset * config.episode_len as f64;
     let state = match (resume, dir.load_checkpoint()?) {
         (true, Some(state)) => {
-            tracing::info!(generation = state.generation, env_steps = state.env_steps, "resuming");
+            tracing::info!(
+                generation = state.generation,
+                env_steps = state.env_steps,
+                "resuming"
+            );
             dir.write_metrics(&state.rows)?;
             state
         }
@@ -122,7 +172,12 @@ pub fn run(dir: &RunDir, config: &RunConfig, source: &EnvSource, resume: bool) -
         (false, _) => initial_state(config, &conn.spec),
     };
     let mut algo = MapElites::new(config.clone(), state, qd_offset);
-    let mut evaluator = Evaluator::new(conn.client, conn.spec.clone(), config.episode_len, config.seed);
+    let mut evaluator = Evaluator::new(
+        conn.client,
+        conn.spec.clone(),
+        config.episode_len,
+        config.seed,
+    );
     let progress = Progress::new(config.budget);
     while !algo.done() {
         let (row, _, _) = algo.step(&mut evaluator)?;
@@ -135,8 +190,17 @@ pub fn run(dir: &RunDir, config: &RunConfig, source: &EnvSource, resume: bool) -
     progress.finish();
     dir.write_checkpoint(&algo.state)?;
     dir.write_archive(&export(&algo.state, &config.task, qd_offset))?;
-    let last = algo.state.rows.last().cloned().ok_or_else(|| anyhow::anyhow!("the run did no generation"))?;
-    Ok(Summary { qd_score_auc: qd_score_auc(&algo.state.rows), generations: algo.state.generation, last })
+    let last = algo
+        .state
+        .rows
+        .last()
+        .cloned()
+        .ok_or_else(|| anyhow::anyhow!("the run did no generation"))?;
+    Ok(Summary {
+        qd_score_auc: qd_score_auc(&algo.state.rows),
+        generations: algo.state.generation,
+        last,
+    })
 }
 
 /// The exported archive of a run state.
@@ -146,7 +210,16 @@ pub fn export(state: &RunState, task: &str, qd_offset: f64) -> ArchiveExport {
         layout: state.layout.clone(),
         tessellation: state.archive.tessellation.clone(),
         qd_offset,
-        elites: state.archive.elites().map(|(cell, e)| ExportedElite { cell: cell as u32, descriptor: e.descriptor.clone(), fitness: e.fitness, params: e.params.clone() }).collect(),
+        elites: state
+            .archive
+            .elites()
+            .map(|(cell, e)| ExportedElite {
+                cell: cell as u32,
+                descriptor: e.descriptor.clone(),
+                fitness: e.fitness,
+                params: e.params.clone(),
+            })
+            .collect(),
     }
 }
 
@@ -159,13 +232,21 @@ struct Progress {
 
 impl Progress {
     fn new(budget: u64) -> Self {
-        Progress { budget, tty: std::io::stderr().is_terminal(), start: Instant::now() }
+        Progress {
+            budget,
+            tty: std::io::stderr().is_terminal(),
+            start: Instant::now(),
+        }
     }
 
     fn show(&self, r: &Metrics) {
         let frac = (r.env_steps as f64 / self.budget as f64).min(1.0);
         let elapsed = self.start.elapsed().as_secs_f64();
-        let eta = if frac > 0.0 { elapsed * (1.0 - frac) / frac } else { 0.0 };
+        let eta = if frac > 0.0 {
+            elapsed * (1.0 - frac) / frac
+        } else {
+            0.0
+        };
         if self.tty {
             let width = 30;
             let filled = (frac * width as f64) as usize;
@@ -182,7 +263,15 @@ impl Progress {
                 eta
             );
         } else {
-            tracing::info!(generation = r.generation, env_steps = r.env_steps, qd_score = format!("{:.1}", r.qd_score), coverage = format!("{:.1}", r.coverage), max_fitness = format!("{:.1}", r.max_fitness), eta_s = format!("{eta:.0}"), "generation");
+            tracing::info!(
+                generation = r.generation,
+                env_steps = r.env_steps,
+                qd_score = format!("{:.1}", r.qd_score),
+                coverage = format!("{:.1}", r.coverage),
+                max_fitness = format!("{:.1}", r.max_fitness),
+                eta_s = format!("{eta:.0}"),
+                "generation"
+            );
         }
     }
 

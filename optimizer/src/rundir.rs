@@ -25,7 +25,11 @@ pub enum RunDirError {
     #[error("{path}: {message}")]
     Io { path: String, message: String },
     #[error("{path} is not a readable {what}: {message}")]
-    Format { path: String, what: &'static str, message: String },
+    Format {
+        path: String,
+        what: &'static str,
+        message: String,
+    },
     #[error("{0} already holds a run; resume it with `ccqd resume {0}` or choose another --out")]
     Exists(String),
 }
@@ -56,7 +60,10 @@ pub struct RunDir {
 }
 
 fn io(path: &Path, e: impl std::fmt::Display) -> RunDirError {
-    RunDirError::Io { path: path.display().to_string(), message: e.to_string() }
+    RunDirError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
 }
 
 /// Writes `bytes` to `path` through a temporary file and a rename.
@@ -73,8 +80,15 @@ impl RunDir {
             return Err(RunDirError::Exists(path.display().to_string()));
         }
         std::fs::create_dir_all(path).map_err(|e| io(path, e))?;
-        let dir = RunDir { path: path.to_path_buf() };
-        write_atomic(&dir.path.join("config.toml"), toml::to_string(config).expect("configs serialise").as_bytes())?;
+        let dir = RunDir {
+            path: path.to_path_buf(),
+        };
+        write_atomic(
+            &dir.path.join("config.toml"),
+            toml::to_string(config)
+                .expect("configs serialise")
+                .as_bytes(),
+        )?;
         Ok(dir)
     }
 
@@ -82,8 +96,17 @@ impl RunDir {
     pub fn open(path: &Path) -> Result<(Self, RunConfig), RunDirError> {
         let cfg_path = path.join("config.toml");
         let text = std::fs::read_to_string(&cfg_path).map_err(|e| io(&cfg_path, e))?;
-        let config: RunConfig = toml::from_str(&text).map_err(|e| RunDirError::Format { path: cfg_path.display().to_string(), what: "run config", message: e.to_string() })?;
-        Ok((RunDir { path: path.to_path_buf() }, config))
+        let config: RunConfig = toml::from_str(&text).map_err(|e| RunDirError::Format {
+            path: cfg_path.display().to_string(),
+            what: "run config",
+            message: e.to_string(),
+        })?;
+        Ok((
+            RunDir {
+                path: path.to_path_buf(),
+            },
+            config,
+        ))
     }
 
     pub fn checkpoint_path(&self) -> PathBuf {
@@ -93,22 +116,43 @@ impl RunDir {
     pub fn load_checkpoint(&self) -> Result<Option<RunState>, RunDirError> {
         let p = self.checkpoint_path();
         match std::fs::read(&p) {
-            Ok(bytes) => rmp_serde::from_slice(&bytes).map(Some).map_err(|e| RunDirError::Format { path: p.display().to_string(), what: "checkpoint", message: e.to_string() }),
+            Ok(bytes) => rmp_serde::from_slice(&bytes)
+                .map(Some)
+                .map_err(|e| RunDirError::Format {
+                    path: p.display().to_string(),
+                    what: "checkpoint",
+                    message: e.to_string(),
+                }),
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(io(&p, e)),
         }
     }
 
     pub fn write_checkpoint(&self, state: &RunState) -> Result<(), RunDirError> {
-        write_atomic(&self.checkpoint_path(), &rmp_serde::to_vec_named(state).expect("states serialise"))
+        write_atomic(
+            &self.checkpoint_path(),
+            &rmp_serde::to_vec_named(state).expect("states serialise"),
+        )
     }
 
     /// Rewrites metrics.csv and metrics.jsonl from `rows`.
     pub fn write_metrics(&self, rows: &[Metrics]) -> Result<(), RunDirError> {
-        let mut csv = String::from("generation,env_steps,wall_s,qd_score,coverage,max_fitness,mean_fitness,archive_size\n");
+        let mut csv = String::from(
+            "generation,env_steps,wall_s,qd_score,coverage,max_fitness,mean_fitness,archive_size\n",
+        );
         let mut jsonl = String::new();
         for r in rows {
-            csv.push_str(&format!("{},{},{:.3},{},{},{},{},{}\n", r.generation, r.env_steps, r.wall_s, r.qd_score, r.coverage, r.max_fitness, r.mean_fitness, r.archive_size));
+            csv.push_str(&format!(
+                "{},{},{:.3},{},{},{},{},{}\n",
+                r.generation,
+                r.env_steps,
+                r.wall_s,
+                r.qd_score,
+                r.coverage,
+                r.max_fitness,
+                r.mean_fitness,
+                r.archive_size
+            ));
             jsonl.push_str(&serde_json::to_string(r).expect("rows serialise"));
             jsonl.push('\n');
         }
@@ -117,11 +161,18 @@ impl RunDir {
     }
 
     pub fn write_archive(&self, export: &ArchiveExport) -> Result<(), RunDirError> {
-        write_atomic(&self.path.join("archive.msgpack"), &rmp_serde::to_vec_named(export).expect("archives serialise"))
+        write_atomic(
+            &self.path.join("archive.msgpack"),
+            &rmp_serde::to_vec_named(export).expect("archives serialise"),
+        )
     }
 
     pub fn read_archive(path: &Path) -> Result<ArchiveExport, RunDirError> {
         let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
-        rmp_serde::from_slice(&bytes).map_err(|e| RunDirError::Format { path: path.display().to_string(), what: "archive", message: e.to_string() })
+        rmp_serde::from_slice(&bytes).map_err(|e| RunDirError::Format {
+            path: path.display().to_string(),
+            what: "archive",
+            message: e.to_string(),
+        })
     }
 }

@@ -5,7 +5,13 @@
 use rand::Rng;
 use rand_distr::StandardNormal;
 
-pub fn iso_line_dd(x1: &[f32], x2: &[f32], iso_sigma: f32, line_sigma: f32, rng: &mut impl Rng) -> Vec<f32> {
+pub fn iso_line_dd(
+    x1: &[f32],
+    x2: &[f32],
+    iso_sigma: f32,
+    line_sigma: f32,
+    rng: &mut impl Rng,
+) -> Vec<f32> {
     let n: f32 = rng.sample(StandardNormal);
     x1.iter()
         .zip(x2)
@@ -28,7 +34,11 @@ mod tests {
         let x = vec![1.0f32; 20000];
         let y = iso_line_dd(&x, &x, 0.005, 0.05, &mut rng);
         let mean = y.iter().map(|v| (v - 1.0) as f64).sum::<f64>() / y.len() as f64;
-        let var = y.iter().map(|v| ((v - 1.0) as f64 - mean).powi(2)).sum::<f64>() / y.len() as f64;
+        let var = y
+            .iter()
+            .map(|v| ((v - 1.0) as f64 - mean).powi(2))
+            .sum::<f64>()
+            / y.len() as f64;
         assert!(mean.abs() < 2e-4, "{mean}");
         assert!((var.sqrt() - 0.005).abs() < 2e-4, "{}", var.sqrt());
     }
@@ -49,6 +59,9 @@ mod tests {
         }
         let mean = ns.iter().sum::<f64>() / ns.len() as f64;
         let sd = (ns.iter().map(|n| (n - mean).powi(2)).sum::<f64>() / ns.len() as f64).sqrt();
-        assert!(mean.abs() < 0.06 && (sd - 1.0).abs() < 0.05, "n ~ N(0,1): mean {mean} sd {sd}");
+        assert!(
+            mean.abs() < 0.06 && (sd - 1.0).abs() < 0.05,
+            "n ~ N(0,1): mean {mean} sd {sd}"
+        );
     }
 }

@@ -14,7 +14,9 @@ pub struct EnvServerProcess(pub envproc::EnvServerProcess);
 impl EnvServerProcess {
     /// Starts the server as `id` with `extra` flags on a fresh loopback port.
     pub fn start(id: &str, extra: &[&str]) -> Self {
-        EnvServerProcess(envproc::EnvServerProcess::start(id, extra).unwrap_or_else(|e| panic!("{e}")))
+        EnvServerProcess(
+            envproc::EnvServerProcess::start(id, extra).unwrap_or_else(|e| panic!("{e}")),
+        )
     }
 
     pub fn endpoint(&self) -> String {

@@ -1,0 +1,211 @@
+//! `ccqd run` / `ccqd resume` as separate processes against env servers.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use ccqd_optimizer::envproc::envserver_binary;
+use ccqd_optimizer::rundir::RunDir;
+use ccqd_tests::EnvServerProcess;
+
+fn ccqd() -> Command {
+    let bin = envserver_binary()
+        .expect("ccqd-envserver built")
+        .with_file_name("ccqd");
+    assert!(
+        bin.exists(),
+        "{} missing: cargo build --workspace --bins",
+        bin.display()
+    );
+    let mut c = Command::new(bin);
+    // Each test gets its own centroid cache, so none depends on another's files.
+    c.env("RUST_LOG", "warn")
+        .env("CCQD_CACHE", std::env::temp_dir().join("ccqd-test-cache"));
+    c
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let p = std::env::temp_dir().join(format!("ccqd-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&p);
+    p
+}
+
+fn qd_scores(dir: &Path) -> Vec<f64> {
+    let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
+    csv.lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(3).unwrap().parse().unwrap())
+        .collect()
+}
+
+/// Small ME runs: policies (16, 16), 64 cells, 32 offspring.
+const SMALL: [&str; 10] = [
+    "--set",
+    "policy.hidden=[16, 16]",
+    "--set",
+    "archive.cells=64",
+    "--set",
+    "me.batch_size=32",
+    "--set",
+    "me.init_size=32",
+    "--set",
+    "checkpoint_every=1",
+];
+
+#[test]
+fn a_short_me_run_across_two_processes_raises_the_qd_score() {
+    let server = EnvServerProcess::start("e2e-me", &["--tasks", "hopper_uni"]);
+    let out = tmp("me-run");
+    let status = ccqd()
+        .args([
+            "run",
+            "--task",
+            "hopper_uni",
+            "--algo",
+            "me",
+            "--budget",
+            "30000",
+            "--seed",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+            "--env-server",
+            &server.endpoint(),
+        ])
+        .args(SMALL)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let qd = qd_scores(&out);
+    assert!(qd.len() >= 3, "{qd:?}");
+    assert!(qd.last().unwrap() > &qd[0], "QD-score did not rise: {qd:?}");
+    assert!(
+        qd.windows(2).all(|w| w[1] >= w[0]),
+        "QD-score never falls under elitism: {qd:?}"
+    );
+    let archive = RunDir::read_archive(&out.join("archive.msgpack")).unwrap();
+    assert_eq!(archive.task, "hopper_uni");
+    assert!(!archive.elites.is_empty());
+    assert!(archive
+        .elites
+        .iter()
+        .all(|e| e.params.len() == archive.layout.num_params()));
+    let jsonl = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
+    assert_eq!(jsonl.lines().count(), qd.len());
+}
+
+#[test]
+fn a_killed_and_resumed_run_ends_with_the_archive_of_an_uninterrupted_one() {
+    let budget = "60000";
+    let whole = tmp("whole");
+    let st = ccqd()
+        .args([
+            "run",
+            "--task",
+            "hopper_uni",
+            "--budget",
+            budget,
+            "--seed",
+            "7",
+            "--out",
+            whole.to_str().unwrap(),
+        ])
+        .args(SMALL)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+
+    let cut = tmp("cut");
+    let mut child = ccqd()
+        .args([
+            "run",
+            "--task",
+            "hopper_uni",
+            "--budget",
+            budget,
+            "--seed",
+            "7",
+            "--out",
+            cut.to_str().unwrap(),
+        ])
+        .args(SMALL)
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Kill it once a checkpoint of generation >= 3 exists (bounded wait).
+    let dir = RunDir { path: cut.clone() };
+    let start = Instant::now();
+    loop {
+        if let Ok(Some(s)) = dir.load_checkpoint() {
+            if s.generation >= 3 {
+                break;
+            }
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no checkpoint within 120 s"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run finished before it could be killed; raise the budget"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(
+        !cut.join("archive.msgpack").exists(),
+        "killed before the end"
+    );
+    let st = ccqd()
+        .args(["resume", cut.to_str().unwrap()])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+
+    let a = RunDir::read_archive(&whole.join("archive.msgpack")).unwrap();
+    let b = RunDir::read_archive(&cut.join("archive.msgpack")).unwrap();
+    assert_eq!(a.elites.len(), b.elites.len());
+    assert!(a == b, "resumed archive differs from the uninterrupted one");
+    // The metrics have one row per generation, none duplicated by the resume.
+    let (qa, qb) = (qd_scores(&whole), qd_scores(&cut));
+    assert_eq!(qa, qb);
+}
+
+#[test]
+fn an_invalid_config_names_the_field() {
+    let out = ccqd()
+        .args([
+            "run",
+            "--set",
+            "me.batch_sise=3",
+            "--out",
+            tmp("bad").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("batch_sise") && err.contains("batch_size"),
+        "{err}"
+    );
+    let out = ccqd()
+        .args([
+            "run",
+            "--algo",
+            "cmaes",
+            "--out",
+            tmp("bad2").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("cmaes") && err.contains("me"),
+        "{err}"
+    );
+}
