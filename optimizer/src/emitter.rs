@@ -1,6 +1,8 @@
 //! Emitters propose offspring from the archive (the "ask" of ask/tell).
 
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
 
 use crate::archive::Archive;
 use crate::variation::iso_line_dd;

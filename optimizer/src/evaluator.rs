@@ -22,7 +22,7 @@ pub enum EvalError {
     #[error(transparent)]
     Net(#[from] NetError),
     #[error("policy inference failed: {0}")]
-    Candle(#[from] candle_core::Error),
+    Policy(#[from] crate::policy::PolicyError),
     #[error("the server's reply is inconsistent: {0}")]
     Reply(String),
     #[error("policy layout {policy:?} does not fit task {task} (obs {obs}, act {act})")]
@@ -55,7 +55,9 @@ pub struct Evaluation {
     /// Seconds in policy inference, and in step round trips (physics + transport).
     pub inference_s: f64,
     pub step_s: f64,
-    /// The actions sent, `[steps][n * act_dim]` (for the benchmark's replay).
+    /// The reset seeds and the actions sent, `[steps][n * act_dim]` (kept
+    /// with `keep_actions`, for the benchmark's in-process replay).
+    pub seeds: Vec<u64>,
     pub actions: Vec<Vec<f32>>,
 }
 
@@ -146,12 +148,15 @@ impl Evaluator {
             descriptors: vec![vec![0.0; desc_dim]; n],
             ..Default::default()
         };
+        if self.keep_actions {
+            ev.seeds = seeds.to_vec();
+        }
         let mut valid = vec![0u32; n];
         let mut done = vec![false; n];
         let mean_features = self.spec.descriptor.kind == DescriptorKind::FeetContact;
         for _ in 0..self.episode_len {
             let t = Instant::now();
-            let actions = population.act(&obs)?;
+            let actions = population.act(&obs, Some(&active_mask(&done)))?;
             ev.inference_s += t.elapsed().as_secs_f64();
             let t = Instant::now();
             let r = self.client.step(
@@ -231,6 +236,11 @@ impl Evaluator {
             let _ = self.client.close(id);
         }
     }
+}
+
+/// Envs still running get actions; finished ones are skipped.
+fn active_mask(done: &[bool]) -> Vec<bool> {
+    done.iter().map(|d| !d).collect()
 }
 
 impl Drop for Evaluator {

@@ -1,11 +1,11 @@
 //! Policies: the MLP `obs -> Dense(h1) -> tanh -> Dense(h2) -> tanh -> Dense(A) -> tanh`,
 //! stored flat (one `Vec<f32>` per policy), and a [`Population`] of them
-//! stacked into candle tensors for batched inference.
+//! stacked for batched inference.
 //!
 //! Flat layout, layer by layer: `W [in, out]` row-major, then `b [out]`.
 
-use candle_core::{DType, Device, Tensor};
 use rand::Rng;
+use rayon::prelude::*;
 
 /// Layer sizes of a policy MLP: `[obs_dim, h1, ..., act_dim]`.
 #[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -56,38 +56,48 @@ impl MlpLayout {
     }
 }
 
-/// `n` policies stacked per layer: `W [n, in, out]`, `b [n, 1, out]`.
+/// `n` policies, their parameters stacked back to back (`[n, num_params]`).
+///
+/// Inference is a batched mat-vec per layer, parallel across policies with
+/// rayon (one contiguous group of policies per thread). candle's batched
+/// matmul was measured first: with one observation per policy it runs
+/// `n` separate 1 x in x out GEMMs and reached ~0.7 GFLOP/s on 100 (256, 256)
+/// policies, 64% of an ME generation (`cargo bench -p ccqd-tests --bench
+/// me_generation`); this loop streams each weight matrix once per step.
 pub struct Population {
     layout: MlpLayout,
     n: usize,
-    weights: Vec<Tensor>,
-    biases: Vec<Tensor>,
+    params: Vec<f32>,
+    /// (weight offset, bias offset, fan_in, fan_out) per layer, within one policy.
+    layers: Vec<(usize, usize, usize, usize)>,
 }
 
 impl Population {
     /// Stacks `params` (each `layout.num_params()` long).
-    pub fn new(layout: &MlpLayout, params: &[&[f32]]) -> candle_core::Result<Self> {
-        let n = params.len();
-        let dev = Device::Cpu;
-        let (mut weights, mut biases) = (Vec::new(), Vec::new());
-        let mut offset = 0;
-        for (i, o) in layout.layers() {
-            let mut w = Vec::with_capacity(n * i * o);
-            let mut b = Vec::with_capacity(n * o);
-            for p in params {
-                assert_eq!(p.len(), layout.num_params(), "policy parameter count");
-                w.extend_from_slice(&p[offset..offset + i * o]);
-                b.extend_from_slice(&p[offset + i * o..offset + i * o + o]);
+    pub fn new(layout: &MlpLayout, params: &[&[f32]]) -> Result<Self, PolicyError> {
+        let p = layout.num_params();
+        let mut flat = Vec::with_capacity(params.len() * p);
+        for (k, x) in params.iter().enumerate() {
+            if x.len() != p {
+                return Err(PolicyError::ParamCount {
+                    index: k,
+                    got: x.len(),
+                    want: p,
+                });
             }
-            offset += i * o + o;
-            weights.push(Tensor::from_vec(w, (n, i, o), &dev)?);
-            biases.push(Tensor::from_vec(b, (n, 1, o), &dev)?);
+            flat.extend_from_slice(x);
+        }
+        let mut layers = Vec::new();
+        let mut off = 0;
+        for (i, o) in layout.layers() {
+            layers.push((off, off + i * o, i, o));
+            off += i * o + o;
         }
         Ok(Population {
             layout: layout.clone(),
-            n,
-            weights,
-            biases,
+            n: params.len(),
+            params: flat,
+            layers,
         })
     }
 
@@ -99,14 +109,120 @@ impl Population {
         self.n == 0
     }
 
-    /// Actions of policy `k` for observation row `k`: `obs [n, obs_dim]` -> `[n, act_dim]`.
-    pub fn act(&self, obs: &[f32]) -> candle_core::Result<Vec<f32>> {
-        let mut x = Tensor::from_slice(obs, (self.n, 1, self.layout.obs_dim()), &Device::Cpu)?;
-        for (w, b) in self.weights.iter().zip(&self.biases) {
-            x = x.matmul(w)?.broadcast_add(b)?.tanh()?;
+    /// Actions of policy `k` for observation row `k`: `obs [n, obs_dim]` ->
+    /// `[n, act_dim]`. Rows whose `active` entry is false are left at 0 and
+    /// cost nothing (finished episodes).
+    pub fn act(&self, obs: &[f32], active: Option<&[bool]>) -> Result<Vec<f32>, PolicyError> {
+        let (d, a, p) = (
+            self.layout.obs_dim(),
+            self.layout.act_dim(),
+            self.layout.num_params(),
+        );
+        if obs.len() != self.n * d {
+            return Err(PolicyError::ObsShape {
+                got: obs.len(),
+                n: self.n,
+                obs_dim: d,
+            });
         }
-        x.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+        let mut out = vec![0.0f32; self.n * a];
+        let threads = rayon::current_num_threads().max(1);
+        let per = self.n.div_ceil(threads).max(1);
+        out.par_chunks_mut(per * a)
+            .enumerate()
+            .for_each(|(c, out)| {
+                let widest = self.layout.sizes.iter().copied().max().unwrap_or(0);
+                let (mut x, mut y) = (Vec::with_capacity(widest), Vec::with_capacity(widest));
+                for (r, out) in out.chunks_mut(a).enumerate() {
+                    let k = c * per + r;
+                    if active.is_some_and(|m| !m[k]) {
+                        continue;
+                    }
+                    let theta = &self.params[k * p..(k + 1) * p];
+                    x.clear();
+                    x.extend_from_slice(&obs[k * d..(k + 1) * d]);
+                    forward(&self.layers, theta, &mut x, &mut y);
+                    out.copy_from_slice(&x);
+                }
+            });
+        Ok(out)
     }
+}
+
+/// One policy's forward pass: `x` holds the observation on entry and the
+/// action on return. Uses AVX2+FMA when the CPU has them (checked once per
+/// call; the arithmetic is the same loop, so results differ only in the
+/// rounding of fused multiply-adds).
+fn forward(
+    layers: &[(usize, usize, usize, usize)],
+    theta: &[f32],
+    x: &mut Vec<f32>,
+    y: &mut Vec<f32>,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: the CPU supports the features forward_avx2 is compiled for.
+            return unsafe { forward_avx2(layers, theta, x, y) };
+        }
+    }
+    forward_generic::<false>(layers, theta, x, y)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn forward_avx2(
+    layers: &[(usize, usize, usize, usize)],
+    theta: &[f32],
+    x: &mut Vec<f32>,
+    y: &mut Vec<f32>,
+) {
+    forward_generic::<true>(layers, theta, x, y)
+}
+
+#[inline(always)]
+fn forward_generic<const FUSED: bool>(
+    layers: &[(usize, usize, usize, usize)],
+    theta: &[f32],
+    x: &mut Vec<f32>,
+    y: &mut Vec<f32>,
+) {
+    for &(w_off, b_off, i, o) in layers {
+        y.clear();
+        y.extend_from_slice(&theta[b_off..b_off + o]);
+        let w = &theta[w_off..w_off + i * o];
+        // y += x[k] * W[k, :] for each input k: contiguous rows, vectorised.
+        for (xk, row) in x.iter().zip(w.chunks_exact(o)) {
+            for (yj, wj) in y.iter_mut().zip(row) {
+                // mul_add is one instruction with FMA, a slow libm call without.
+                *yj = if FUSED {
+                    xk.mul_add(*wj, *yj)
+                } else {
+                    *yj + xk * wj
+                };
+            }
+        }
+        y.iter_mut().for_each(|v| *v = v.tanh());
+        std::mem::swap(x, y);
+    }
+}
+
+/// Shape errors of policy parameters and observations.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyError {
+    #[error("policy {index} has {got} parameters, the layout needs {want}")]
+    ParamCount {
+        index: usize,
+        got: usize,
+        want: usize,
+    },
+    #[error("observations have {got} values, {n} policies x {obs_dim} expected")]
+    ObsShape {
+        got: usize,
+        n: usize,
+        obs_dim: usize,
+    },
 }
 
 /// The same forward pass for one policy, in plain Rust (the reference the
@@ -144,13 +260,32 @@ mod tests {
         let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
         let pop = Population::new(&layout, &refs).unwrap();
         let obs: Vec<f32> = (0..7 * 5).map(|_| rng.random_range(-2.0..2.0)).collect();
-        let got = pop.act(&obs).unwrap();
+        let got = pop.act(&obs, None).unwrap();
+        let mask = [true, false, true, true, false, true, true];
+        let masked = pop.act(&obs, Some(&mask)).unwrap();
         for k in 0..7 {
+            if mask[k] {
+                assert_eq!(masked[k * 3..(k + 1) * 3], got[k * 3..(k + 1) * 3]);
+            } else {
+                assert_eq!(
+                    masked[k * 3..(k + 1) * 3],
+                    [0.0; 3],
+                    "inactive rows are skipped"
+                );
+            }
             let want = act_one(&layout, &params[k], &obs[k * 5..(k + 1) * 5]);
             for (g, w) in got[k * 3..(k + 1) * 3].iter().zip(&want) {
                 assert!((g - w).abs() < 1e-5, "policy {k}: {g} vs {w}");
             }
         }
+    }
+
+    #[test]
+    fn wrong_shapes_are_errors() {
+        let layout = MlpLayout::new(2, &[3], 1);
+        assert!(Population::new(&layout, &[&[0.0; 5]]).is_err());
+        let pop = Population::new(&layout, &[&vec![0.0; layout.num_params()]]).unwrap();
+        assert!(pop.act(&[0.0; 3], None).is_err());
     }
 
     #[test]
