@@ -23,4 +23,6 @@ test: toolchain mujoco
 
 # Speed checks; they print ratios measured in one run.
 bench: toolchain mujoco
+	$(CARGO) build --release --workspace --bins
 	$(CARGO) bench -p ccqd-envserver --bench throughput
+	$(CARGO) bench -p ccqd-tests --bench me_generation

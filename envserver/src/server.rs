@@ -1,6 +1,12 @@
-//! The zenoh front of a [`Service`]: one queryable per operation, a few
-//! dispatcher threads pulling queries, a liveliness token for discovery and
-//! a janitor thread expiring idle sessions.
+//! The zenoh front of a [`Service`]: one queryable per operation, a
+//! liveliness token for discovery, and a janitor thread expiring idle
+//! sessions.
+//!
+//! Requests are answered in the queryable's callback, on zenoh's receiving
+//! thread. A handoff to dispatcher threads was measured first: it added a
+//! thread wake-up per request and raised the loopback round trip of a spec
+//! query from ~190 us to ~330 us on 2 cores. The step itself fans out to the
+//! rayon pool, so the receiving thread only waits while the cores work.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -9,6 +15,8 @@ use std::time::Duration;
 
 use ccqd_schemas::keys::{self, EnvOp};
 use ccqd_schemas::net::{NetConfig, NetError};
+use zenoh::liveliness::LivelinessToken;
+use zenoh::query::Queryable;
 use zenoh::{Session, Wait};
 
 use crate::service::Service;
@@ -19,7 +27,9 @@ pub struct Server {
     service: Arc<Service>,
     session: Session,
     stop: Arc<AtomicBool>,
-    threads: Vec<JoinHandle<()>>,
+    janitor: Option<JoinHandle<()>>,
+    _queryables: Vec<Queryable<()>>,
+    _token: LivelinessToken,
 }
 
 fn zerr(e: impl std::fmt::Display) -> Error {
@@ -37,72 +47,52 @@ impl Server {
         }
         let session = net.open()?;
         let service = Arc::new(service);
-        let stop = Arc::new(AtomicBool::new(false));
-        let mut threads = Vec::new();
+        let mut queryables = Vec::new();
         for op in EnvOp::ALL {
+            let svc = service.clone();
             let queryable = session
                 .declare_queryable(keys::env_op(&id, op))
+                .callback(move |query| {
+                    let payload = query
+                        .payload()
+                        .map(|p| p.to_bytes().into_owned())
+                        .unwrap_or_default();
+                    let reply = svc.handle(op, &payload);
+                    if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+                        tracing::warn!(op = op.as_str(), "could not send reply: {e}");
+                    }
+                })
                 .wait()
                 .map_err(zerr)?;
-            let queryable = Arc::new(queryable);
-            // Step and reset carry the work; give them a dispatcher per core so
-            // sessions of different clients step concurrently.
-            let dispatchers = match op {
-                EnvOp::Step | EnvOp::Reset => service.config().threads.max(2),
-                _ => 1,
-            };
-            for k in 0..dispatchers {
-                let (queryable, service, stop) = (queryable.clone(), service.clone(), stop.clone());
-                let t = std::thread::Builder::new()
-                    .name(format!("env-{}-{k}", op.as_str()))
-                    .spawn(move || {
-                        while !stop.load(Ordering::Relaxed) {
-                            let query = match queryable.recv_timeout(Duration::from_millis(200)) {
-                                Ok(Some(q)) => q,
-                                Ok(None) => continue,
-                                Err(_) => break, // queryable undeclared
-                            };
-                            let payload = query
-                                .payload()
-                                .map(|p| p.to_bytes().into_owned())
-                                .unwrap_or_default();
-                            let reply = service.handle(op, &payload);
-                            if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
-                                tracing::warn!(op = op.as_str(), "could not send reply: {e}");
-                            }
-                        }
-                    })
-                    .map_err(|e| Error::Config(format!("cannot spawn dispatcher: {e}")))?;
-                threads.push(t);
-            }
+            queryables.push(queryable);
         }
-        {
+        let stop = Arc::new(AtomicBool::new(false));
+        let janitor = {
             let (service, stop) = (service.clone(), stop.clone());
-            threads.push(
-                std::thread::Builder::new()
-                    .name("env-janitor".into())
-                    .spawn(move || {
-                        while !stop.load(Ordering::Relaxed) {
-                            std::thread::sleep(Duration::from_millis(250));
-                            service.expire_idle();
-                        }
-                    })
-                    .map_err(|e| Error::Config(format!("cannot spawn janitor: {e}")))?,
-            );
-        }
+            std::thread::Builder::new()
+                .name("env-janitor".into())
+                .spawn(move || {
+                    while !stop.load(Ordering::Relaxed) {
+                        std::thread::sleep(Duration::from_millis(250));
+                        service.expire_idle();
+                    }
+                })
+                .map_err(|e| Error::Config(format!("cannot spawn janitor: {e}")))?
+        };
         // Declared last: once visible, every operation already answers.
         let token = session
             .liveliness()
             .declare_token(keys::env_alive(&id))
             .wait()
             .map_err(zerr)?;
-        std::mem::forget(token); // lives as long as the session; undeclared when it closes
         tracing::info!(server_id = %id, tasks = service.tasks().len(), "env server ready");
         Ok(Server {
             service,
             session,
             stop,
-            threads,
+            janitor: Some(janitor),
+            _queryables: queryables,
+            _token: token,
         })
     }
 
@@ -114,10 +104,10 @@ impl Server {
         &self.session
     }
 
-    /// Blocks until the process is asked to stop (never returns on its own).
+    /// Blocks for as long as the server runs (until the process is stopped).
     pub fn wait(&self) {
-        for t in &self.threads {
-            while !t.is_finished() {
+        if let Some(j) = &self.janitor {
+            while !j.is_finished() {
                 std::thread::sleep(Duration::from_millis(500));
             }
         }
@@ -129,8 +119,8 @@ impl Server {
 
     fn shutdown(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
-        for t in self.threads.drain(..) {
-            let _ = t.join();
+        if let Some(j) = self.janitor.take() {
+            let _ = j.join();
         }
         let _ = self.session.close().wait();
     }
@@ -138,7 +128,7 @@ impl Server {
 
 impl Drop for Server {
     fn drop(&mut self) {
-        if !self.threads.is_empty() {
+        if self.janitor.is_some() {
             self.shutdown();
         }
     }

@@ -25,16 +25,22 @@ impl Emitter for IsoLineEmitter {
         n: usize,
         mut rng: &mut dyn rand::RngCore,
     ) -> Vec<Vec<f32>> {
-        (0..n)
+        // Parents and one seed per offspring are drawn in order, then the
+        // offspring are built in parallel: the same result on any core count.
+        let jobs: Vec<(&[f32], &[f32], u64)> = (0..n)
             .map(|_| {
-                let parents = archive.sample(&mut rng, 2);
-                iso_line_dd(
-                    &parents[0].params,
-                    &parents[1].params,
-                    self.iso_sigma,
-                    self.line_sigma,
-                    &mut rng,
+                let p = archive.sample(&mut rng, 2);
+                (
+                    p[0].params.as_slice(),
+                    p[1].params.as_slice(),
+                    rng.random::<u64>(),
                 )
+            })
+            .collect();
+        let (iso, line) = (self.iso_sigma, self.line_sigma);
+        jobs.into_par_iter()
+            .map(|(x1, x2, seed)| {
+                iso_line_dd(x1, x2, iso, line, &mut ChaCha8Rng::seed_from_u64(seed))
             })
             .collect()
     }
