@@ -79,7 +79,7 @@ enum Command {
     Demo {
         #[arg(long, default_value = "runs/demo")]
         out: PathBuf,
-        #[arg(long, default_value_t = 500_000.0)]
+        #[arg(long, default_value_t = 2_000_000.0)]
         budget: f64,
     },
 }

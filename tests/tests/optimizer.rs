@@ -95,42 +95,36 @@ fn a_short_me_run_across_two_processes_raises_the_qd_score() {
     assert_eq!(jsonl.lines().count(), qd.len());
 }
 
+/// `ccqd run` of the SMALL configuration on hopper_uni, seed 7, into `out`.
+fn small_run(budget: &str, out: &Path) -> Command {
+    let mut c = ccqd();
+    c.args([
+        "run",
+        "--task",
+        "hopper_uni",
+        "--budget",
+        budget,
+        "--seed",
+        "7",
+        "--out",
+        out.to_str().unwrap(),
+    ])
+    .args(SMALL);
+    c
+}
+
 #[test]
 fn a_killed_and_resumed_run_ends_with_the_archive_of_an_uninterrupted_one() {
     let budget = "60000";
     let whole = tmp("whole");
-    let st = ccqd()
-        .args([
-            "run",
-            "--task",
-            "hopper_uni",
-            "--budget",
-            budget,
-            "--seed",
-            "7",
-            "--out",
-            whole.to_str().unwrap(),
-        ])
-        .args(SMALL)
+    let st = small_run(budget, &whole)
         .stdout(Stdio::null())
         .status()
         .unwrap();
     assert!(st.success());
 
     let cut = tmp("cut");
-    let mut child = ccqd()
-        .args([
-            "run",
-            "--task",
-            "hopper_uni",
-            "--budget",
-            budget,
-            "--seed",
-            "7",
-            "--out",
-            cut.to_str().unwrap(),
-        ])
-        .args(SMALL)
+    let mut child = small_run(budget, &cut)
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
