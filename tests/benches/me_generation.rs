@@ -5,6 +5,7 @@
 //! * policy inference: batched candle forward passes;
 //! * transport and encoding: step round trips minus physics;
 //! * archive and bookkeeping: the rest (variation, insertion, metrics).
+//!
 //! Target: everything but physics <= 30% of the generation.
 //! `cargo bench -p ccqd-tests --bench me_generation [-- --generations 7]`
 
