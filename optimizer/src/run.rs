@@ -162,7 +162,6 @@ pub fn run(
                 env_steps = state.env_steps,
                 "resuming"
             );
-            dir.write_metrics(&state.rows)?;
             state
         }
         (true, None) => {
@@ -171,6 +170,9 @@ pub fn run(
         }
         (false, _) => initial_state(config, &conn.spec),
     };
+    // The files start from the state's rows: empty for a new run, and on
+    // resume without rows written after the last checkpoint.
+    dir.write_metrics(&state.rows)?;
     let mut algo = MapElites::new(config.clone(), state, qd_offset);
     let mut evaluator = Evaluator::new(
         conn.client,
@@ -181,7 +183,7 @@ pub fn run(
     let progress = Progress::new(config.budget);
     while !algo.done() {
         let (row, _, _) = algo.step(&mut evaluator)?;
-        dir.write_metrics(&algo.state.rows)?;
+        dir.append_metrics(&row)?;
         if row.generation % config.checkpoint_every == 0 {
             dir.write_checkpoint(&algo.state)?;
         }

@@ -55,6 +55,27 @@ pub struct ArchiveExport {
     pub elites: Vec<ExportedElite>,
 }
 
+const CSV_HEADER: &str =
+    "generation,env_steps,wall_s,qd_score,coverage,max_fitness,mean_fitness,archive_size\n";
+
+fn csv_line(r: &Metrics) -> String {
+    format!(
+        "{},{},{:.3},{},{},{},{},{}\n",
+        r.generation,
+        r.env_steps,
+        r.wall_s,
+        r.qd_score,
+        r.coverage,
+        r.max_fitness,
+        r.mean_fitness,
+        r.archive_size
+    )
+}
+
+fn json_line(r: &Metrics) -> String {
+    serde_json::to_string(r).expect("rows serialise") + "\n"
+}
+
 pub struct RunDir {
     pub path: PathBuf,
 }
@@ -135,29 +156,34 @@ impl RunDir {
         )
     }
 
-    /// Rewrites metrics.csv and metrics.jsonl from `rows`.
+    /// Rewrites metrics.csv and metrics.jsonl from `rows`: at the start of a
+    /// run, and on resume (dropping rows written after the last checkpoint).
     pub fn write_metrics(&self, rows: &[Metrics]) -> Result<(), RunDirError> {
-        let mut csv = String::from(
-            "generation,env_steps,wall_s,qd_score,coverage,max_fitness,mean_fitness,archive_size\n",
-        );
+        let mut csv = String::from(CSV_HEADER);
         let mut jsonl = String::new();
         for r in rows {
-            csv.push_str(&format!(
-                "{},{},{:.3},{},{},{},{},{}\n",
-                r.generation,
-                r.env_steps,
-                r.wall_s,
-                r.qd_score,
-                r.coverage,
-                r.max_fitness,
-                r.mean_fitness,
-                r.archive_size
-            ));
-            jsonl.push_str(&serde_json::to_string(r).expect("rows serialise"));
-            jsonl.push('\n');
+            csv.push_str(&csv_line(r));
+            jsonl.push_str(&json_line(r));
         }
         write_atomic(&self.path.join("metrics.csv"), csv.as_bytes())?;
         write_atomic(&self.path.join("metrics.jsonl"), jsonl.as_bytes())
+    }
+
+    /// Appends one generation's row to both metrics files.
+    pub fn append_metrics(&self, row: &Metrics) -> Result<(), RunDirError> {
+        use std::io::Write;
+        for (name, line) in [
+            ("metrics.csv", csv_line(row)),
+            ("metrics.jsonl", json_line(row)),
+        ] {
+            let path = self.path.join(name);
+            let mut f = std::fs::OpenOptions::new()
+                .append(true)
+                .open(&path)
+                .map_err(|e| io(&path, e))?;
+            f.write_all(line.as_bytes()).map_err(|e| io(&path, e))?;
+        }
+        Ok(())
     }
 
     pub fn write_archive(&self, export: &ArchiveExport) -> Result<(), RunDirError> {
