@@ -4,12 +4,16 @@
 
 use serde::{Deserialize, Serialize};
 
+pub use crate::td3::Td3Config;
+
 /// Which QD algorithm a run uses.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Algo {
     /// MAP-Elites with Iso-LineDD variation.
     Me,
+    /// PGA-ME: Iso-LineDD plus TD3 policy-gradient offspring and a greedy actor.
+    PgaMe,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -51,6 +55,24 @@ pub struct MeConfig {
     pub line_sigma: f32,
 }
 
+/// PGA-ME's counts and rates (the TD3 ones are in [`Td3Config`]).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PgaConfig {
+    /// Policy-gradient offspring per generation (the rest of
+    /// `me.batch_size`, less the greedy actor, is Iso-LineDD).
+    pub pg_offspring: usize,
+    /// Offer the greedy actor as one offspring each generation.
+    pub greedy: bool,
+    /// Adam steps per PG offspring.
+    pub pg_steps: usize,
+    pub pg_lr: f32,
+    /// TD3 critic steps per generation.
+    pub critic_steps: usize,
+    /// Replay buffer capacity in transitions (FIFO).
+    pub replay_capacity: usize,
+}
+
 /// Everything a run needs; written resolved into the run directory.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -66,6 +88,8 @@ pub struct RunConfig {
     pub policy: PolicyConfig,
     pub archive: ArchiveConfig,
     pub me: MeConfig,
+    pub td3: Td3Config,
+    pub pga: PgaConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -109,6 +133,24 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             init_size = 100
             iso_sigma = 0.005
             line_sigma = 0.05
+            [td3]
+            critic_hidden = [256, 256]
+            critic_lr = 3e-4
+            greedy_lr = 3e-4
+            batch_size = 256
+            discount = 0.99
+            reward_scale = 1.0
+            policy_noise = 0.2
+            noise_clip = 0.5
+            tau = 0.005
+            policy_delay = 2
+            [pga]
+            pg_offspring = 49
+            greedy = true
+            pg_steps = 100
+            pg_lr = 1e-3
+            critic_steps = 300
+            replay_capacity = 1000000
             "#
         }
         // Sized for 2 CPU cores: smaller policies and archive, same algorithm.
@@ -133,6 +175,26 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             init_size = 100
             iso_sigma = 0.005
             line_sigma = 0.05
+            # PGA-ME: the paper's TD3 rates; a (128, 128) critic and fewer steps per
+            # generation (about 1 s per hopper generation on 2 cores).
+            [td3]
+            critic_hidden = [128, 128]
+            critic_lr = 3e-4
+            greedy_lr = 3e-4
+            batch_size = 256
+            discount = 0.99
+            reward_scale = 1.0
+            policy_noise = 0.2
+            noise_clip = 0.5
+            tau = 0.005
+            policy_delay = 2
+            [pga]
+            pg_offspring = 49
+            greedy = true
+            pg_steps = 50
+            pg_lr = 1e-3
+            critic_steps = 150
+            replay_capacity = 1000000
             "#
         }
         other => return Err(ConfigError::Preset(other.to_string())),
@@ -263,8 +325,73 @@ impl RunConfig {
                 "finite and >= 0",
             );
         }
+        self.validate_pga()?;
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every", "0".into(), "at least 1 generation");
+        }
+        Ok(())
+    }
+}
+
+impl RunConfig {
+    fn validate_pga(&self) -> Result<(), ConfigError> {
+        let bad = |field, value: String, allowed| {
+            Err(ConfigError::Invalid {
+                field,
+                value,
+                allowed,
+            })
+        };
+        let t = &self.td3;
+        if t.critic_hidden.is_empty() || t.critic_hidden.contains(&0) {
+            return bad(
+                "td3.critic_hidden",
+                format!("{:?}", t.critic_hidden),
+                "one or more positive layer sizes",
+            );
+        }
+        for (field, v) in [
+            ("td3.critic_lr", t.critic_lr),
+            ("td3.greedy_lr", t.greedy_lr),
+            ("pga.pg_lr", self.pga.pg_lr),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(field, v.to_string(), "a finite learning rate > 0");
+            }
+        }
+        if t.batch_size == 0 {
+            return bad("td3.batch_size", "0".into(), "at least 1");
+        }
+        if !(0.0..=1.0).contains(&t.discount) {
+            return bad("td3.discount", t.discount.to_string(), "in [0, 1]");
+        }
+        if !(t.tau > 0.0 && t.tau <= 1.0) {
+            return bad("td3.tau", t.tau.to_string(), "in (0, 1]");
+        }
+        if !(t.policy_noise >= 0.0 && t.noise_clip >= 0.0 && t.reward_scale.is_finite()) {
+            return bad(
+                "td3.policy_noise",
+                format!("{} / noise_clip {}", t.policy_noise, t.noise_clip),
+                "both >= 0 (and reward_scale finite)",
+            );
+        }
+        if t.policy_delay == 0 {
+            return bad("td3.policy_delay", "0".into(), "at least 1 critic step");
+        }
+        if self.pga.replay_capacity == 0 {
+            return bad("pga.replay_capacity", "0".into(), "at least 1 transition");
+        }
+        if self.algo == Algo::PgaMe
+            && self.pga.pg_offspring + self.pga.greedy as usize > self.me.batch_size
+        {
+            return bad(
+                "pga.pg_offspring",
+                format!(
+                    "{} (+ greedy {}, me.batch_size {})",
+                    self.pga.pg_offspring, self.pga.greedy, self.me.batch_size
+                ),
+                "at most me.batch_size, counting the greedy actor",
+            );
         }
         Ok(())
     }
@@ -298,7 +425,28 @@ mod tests {
         let e = resolve("cpu", None, &[parse_override("algo=cma").unwrap()])
             .unwrap_err()
             .to_string();
-        assert!(e.contains("algo") && e.contains("me"), "{e}");
+        assert!(
+            e.contains("algo") && e.contains("me") && e.contains("pga-me"),
+            "{e}"
+        );
+        let e = resolve(
+            "cpu",
+            None,
+            &[
+                parse_override("algo=pga-me").unwrap(),
+                parse_override("pga.pg_offspring=100").unwrap(),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("pga.pg_offspring") && e.contains("me.batch_size"),
+            "{e}"
+        );
+        let e = resolve("cpu", None, &[parse_override("td3.tau=0").unwrap()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("td3.tau"), "{e}");
         let e = resolve("cpu", None, &[parse_override("me.batch_sise=5").unwrap()])
             .unwrap_err()
             .to_string();

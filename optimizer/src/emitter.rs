@@ -1,32 +1,108 @@
-//! Emitters propose offspring from the archive (the "ask" of ask/tell).
+//! Emitters: `ask` proposes a generation's offspring from the archive,
+//! `tell` learns from their evaluation. As in QDax, an emitter is logic
+//! plus configuration and its learned state is plain data
+//! ([`EmitterState`]) kept in the run state, so checkpoints hold it and a
+//! resumed run continues exactly. `tell` never sees the archive: offspring
+//! (the greedy actor included) enter it only through normal insertion.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use crate::archive::Archive;
+use crate::config::{Algo, RunConfig};
+use crate::evaluator::Evaluation;
+use crate::pgame::{PgaMeEmitter, PgaMeState};
+use crate::policy::MlpLayout;
 use crate::variation::iso_line_dd;
 
-pub trait Emitter {
-    /// `n` offspring parameter vectors from `archive` (which is non-empty).
-    fn ask(&mut self, archive: &Archive, n: usize, rng: &mut dyn rand::RngCore) -> Vec<Vec<f32>>;
+/// What an emitter carries between generations.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum EmitterState {
+    /// Iso-LineDD learns nothing.
+    Stateless,
+    PgaMe(Box<PgaMeState>),
 }
 
-/// Iso-LineDD between two uniformly drawn archive parents.
+impl EmitterState {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            EmitterState::Stateless => "stateless (me)",
+            EmitterState::PgaMe(_) => "pga-me",
+        }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum EmitterError {
+    #[error("the run state holds {found} emitter state, but the config's algorithm needs {want}")]
+    StateMismatch {
+        found: &'static str,
+        want: &'static str,
+    },
+    #[error("transitions do not fit the replay buffer: {0}")]
+    Replay(#[from] crate::replay::ReplayError),
+}
+
+pub trait Emitter: Send + Sync {
+    /// The state of a new run.
+    fn init_state(&self, rng: &mut ChaCha8Rng) -> EmitterState;
+
+    /// One generation's offspring from a non-empty archive.
+    fn ask(
+        &self,
+        state: &EmitterState,
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError>;
+
+    /// Whether `tell` needs the evaluation's transitions.
+    fn needs_transitions(&self) -> bool {
+        false
+    }
+
+    /// Learns from the evaluated offspring (after they were offered to the archive).
+    fn tell(
+        &self,
+        _state: &mut EmitterState,
+        _evaluation: &Evaluation,
+        _rng: &mut ChaCha8Rng,
+    ) -> Result<(), EmitterError> {
+        Ok(())
+    }
+}
+
+/// The emitter of the config's algorithm.
+pub fn for_config(config: &RunConfig, layout: &MlpLayout) -> Box<dyn Emitter> {
+    let iso = IsoLineEmitter {
+        batch_size: config.me.batch_size,
+        iso_sigma: config.me.iso_sigma,
+        line_sigma: config.me.line_sigma,
+    };
+    match config.algo {
+        Algo::Me => Box::new(iso),
+        Algo::PgaMe => Box::new(PgaMeEmitter::new(config, layout)),
+    }
+}
+
+/// Iso-LineDD between two uniformly drawn archive parents (MAP-Elites).
 pub struct IsoLineEmitter {
+    pub batch_size: usize,
     pub iso_sigma: f32,
     pub line_sigma: f32,
 }
 
-impl Emitter for IsoLineEmitter {
-    fn ask(
-        &mut self,
+impl IsoLineEmitter {
+    /// `n` Iso-LineDD offspring of uniform parent pairs. Parents and one
+    /// seed per offspring are drawn in order, then the offspring are built
+    /// in parallel: the same result on any core count.
+    pub fn offspring(
+        &self,
         archive: &Archive,
         n: usize,
-        mut rng: &mut dyn rand::RngCore,
+        mut rng: &mut ChaCha8Rng,
     ) -> Vec<Vec<f32>> {
-        // Parents and one seed per offspring are drawn in order, then the
-        // offspring are built in parallel: the same result on any core count.
         let jobs: Vec<(&[f32], &[f32], u64)> = (0..n)
             .map(|_| {
                 let p = archive.sample(&mut rng, 2);
@@ -43,6 +119,27 @@ impl Emitter for IsoLineEmitter {
                 iso_line_dd(x1, x2, iso, line, &mut ChaCha8Rng::seed_from_u64(seed))
             })
             .collect()
+    }
+}
+
+impl Emitter for IsoLineEmitter {
+    fn init_state(&self, _rng: &mut ChaCha8Rng) -> EmitterState {
+        EmitterState::Stateless
+    }
+
+    fn ask(
+        &self,
+        state: &EmitterState,
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        if !matches!(state, EmitterState::Stateless) {
+            return Err(EmitterError::StateMismatch {
+                found: state.kind(),
+                want: EmitterState::Stateless.kind(),
+            });
+        }
+        Ok(self.offspring(archive, self.batch_size, rng))
     }
 }
 

@@ -3,14 +3,19 @@
 //! Quality-Diversity optimisation against any env server speaking the ccqd
 //! protocol. One concept per module:
 //!
-//! * [`policy`]: the tanh MLP, flat parameters, stacked populations (candle).
+//! * [`policy`]: the tanh MLP, flat parameters, stacked populations.
+//! * [`nn`]: dense MLPs with backward passes, Adam, single-threaded GEMM.
+//! * [`replay`]: the FIFO replay buffer; [`td3`]: twin critics, TD targets,
+//!   policy gradients, PG variation.
 //! * [`archive`]: one elite per cell; CVT or grid [`archive::Tessellation`].
 //! * [`cvt`]: seeded k-means centroids, cached.
-//! * [`variation`]: Iso-LineDD; [`emitter`]: offspring from the archive.
+//! * [`variation`]: Iso-LineDD; [`emitter`]: ask/tell offspring proposals;
+//!   [`pgame`]: PGA-ME's emitter.
 //! * [`evaluator`]: a population against an env-server session over zenoh.
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.
-//! * [`mapelites`]: MAP-Elites composed from these.
+//! * [`mapelites`]: the MAP-Elites loop, composed from these (ME, PGA-ME).
 //! * [`config`], [`rundir`], [`run`]: presets, run directories, checkpoints.
+//! * [`study`]: many runs (tasks x algorithms x seeds) and their table.
 //! * [`envproc`]: the embedded default, a local `ccqd-envserver` process.
 //!
 //! ```
@@ -28,7 +33,12 @@ pub mod envproc;
 pub mod evaluator;
 pub mod mapelites;
 pub mod metrics;
+pub mod nn;
+pub mod pgame;
 pub mod policy;
+pub mod replay;
 pub mod run;
 pub mod rundir;
+pub mod study;
+pub mod td3;
 pub mod variation;

@@ -7,6 +7,7 @@ use anyhow::Context;
 use ccqd_optimizer::config::{self, RunConfig};
 use ccqd_optimizer::run::{self, EnvSource};
 use ccqd_optimizer::rundir::RunDir;
+use ccqd_optimizer::study;
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -46,7 +47,7 @@ enum Command {
     Run {
         #[arg(long)]
         task: Option<String>,
-        /// Algorithm: me.
+        /// Algorithm: me or pga-me.
         #[arg(long)]
         algo: Option<String>,
         /// Env-step budget (e.g. 1e6).
@@ -72,6 +73,31 @@ enum Command {
     /// Continue a run from its last checkpoint.
     Resume {
         run_dir: PathBuf,
+        #[command(flatten)]
+        env: EnvArgs,
+    },
+    /// Run every algorithm on every task for several seeds at one preset and
+    /// budget, and write a table (medians and quartiles) to OUT/summary.md.
+    Study {
+        /// Comma-separated tasks.
+        #[arg(long, default_value = "hopper_uni,walker2d_uni", value_delimiter = ',')]
+        tasks: Vec<String>,
+        /// Comma-separated algorithms.
+        #[arg(long, default_value = "me,pga-me", value_delimiter = ',')]
+        algos: Vec<String>,
+        /// Seeds 1..=SEEDS.
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Env-step budget of every run.
+        #[arg(long, default_value_t = 1e6)]
+        budget: f64,
+        #[arg(long, default_value = "cpu")]
+        preset: String,
+        /// Override any field of every run (repeatable).
+        #[arg(long = "set")]
+        set: Vec<String>,
+        #[arg(long, default_value = "runs/study")]
+        out: PathBuf,
         #[command(flatten)]
         env: EnvArgs,
     },
@@ -149,6 +175,48 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             let (dir, config) = RunDir::open(&run_dir)?;
             let summary = run::run(&dir, &config, &env.source(), true)?;
             println!("{}", run::describe(&run_dir, &summary));
+        }
+        Command::Study {
+            tasks,
+            algos,
+            seeds,
+            budget,
+            preset,
+            set,
+            out,
+            env,
+        } => {
+            anyhow::ensure!(
+                budget.is_finite() && budget >= 1.0,
+                "--budget must be a positive number of env steps, got {budget}"
+            );
+            anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
+            let algos = algos
+                .iter()
+                .map(|a| {
+                    toml::Value::String(a.clone())
+                        .try_into::<config::Algo>()
+                        .map_err(|_| {
+                            anyhow::anyhow!("unknown algorithm {a:?} (allowed: me, pga-me)")
+                        })
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let spec = study::StudySpec {
+                tasks,
+                algos,
+                seeds: (1..=seeds).collect(),
+                preset,
+                budget: budget as u64,
+                overrides: set
+                    .iter()
+                    .map(|s| config::parse_override(s))
+                    .collect::<Result<Vec<_>, _>>()?,
+                out: out.clone(),
+            };
+            std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+            let results = study::run_study(&spec, &env.source())?;
+            println!("{}", study::summary_table(&spec, &results));
+            println!("study written to {}: summary.md (this table), results.csv (one row per run), one run directory per task/algo/seed", out.display());
         }
         Command::Demo { out, budget } => {
             if out.exists() {

@@ -1,6 +1,8 @@
-//! MAP-Elites, composed: emit -> evaluate -> add. One generation is a pure
-//! function of (archive, seed, generation number), so a resumed run
-//! continues exactly as an uninterrupted one.
+//! The MAP-Elites loop, composed as QDax composes it: ask the emitter ->
+//! evaluate -> add to the archive -> tell the emitter. ME and PGA-ME differ
+//! only in the emitter. One generation is a pure function of the run state,
+//! the seed and the generation number, so a resumed run continues exactly
+//! as an uninterrupted one.
 
 use std::time::Instant;
 
@@ -10,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::archive::{AddStatus, Archive, Elite};
 use crate::config::RunConfig;
-use crate::emitter::{reset_seeds, seed_for, Emitter, IsoLineEmitter};
+use crate::emitter::{self, reset_seeds, seed_for, Emitter, EmitterError, EmitterState};
 use crate::evaluator::{EvalError, Evaluation, Evaluator};
 use crate::metrics::{archive_stats, Metrics};
 use crate::policy::MlpLayout;
@@ -24,6 +26,17 @@ pub struct RunState {
     pub layout: MlpLayout,
     pub archive: Archive,
     pub rows: Vec<Metrics>,
+    /// What the emitter learned (critics, replay buffer, ...).
+    pub emitter: EmitterState,
+}
+
+/// Why a generation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StepError {
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+    #[error(transparent)]
+    Emitter(#[from] EmitterError),
 }
 
 /// Time spent in the parts of one generation.
@@ -33,6 +46,9 @@ pub struct GenerationTiming {
     pub inference_s: f64,
     pub step_s: f64,
     pub archive_s: f64,
+    /// Emitter ask (PGA-ME: Iso-LineDD + PG variation) and tell (critic training).
+    pub ask_s: f64,
+    pub tell_s: f64,
 }
 
 pub struct MapElites {
@@ -44,10 +60,7 @@ pub struct MapElites {
 
 impl MapElites {
     pub fn new(config: RunConfig, state: RunState, qd_offset: f64) -> Self {
-        let emitter = Box::new(IsoLineEmitter {
-            iso_sigma: config.me.iso_sigma,
-            line_sigma: config.me.line_sigma,
-        });
+        let emitter = emitter::for_config(&config, &state.layout);
         MapElites {
             config,
             state,
@@ -64,7 +77,7 @@ impl MapElites {
     pub fn step(
         &mut self,
         evaluator: &mut Evaluator,
-    ) -> Result<(Metrics, GenerationTiming, Evaluation), EvalError> {
+    ) -> Result<(Metrics, GenerationTiming, Evaluation), StepError> {
         let start = Instant::now();
         let g = self.state.generation;
         let mut rng = ChaCha8Rng::seed_from_u64(seed_for(self.config.seed, g));
@@ -75,10 +88,12 @@ impl MapElites {
                 .collect()
         } else {
             self.emitter
-                .ask(&self.state.archive, self.config.me.batch_size, &mut rng)
+                .ask(&self.state.emitter, &self.state.archive, &mut rng)?
         };
+        let ask_s = start.elapsed().as_secs_f64();
         let seeds = reset_seeds(&mut rng, offspring.len());
         let refs: Vec<&[f32]> = offspring.iter().map(|p| p.as_slice()).collect();
+        evaluator.keep_transitions = self.emitter.needs_transitions();
         let ev = evaluator.evaluate(&layout, &refs, &seeds)?;
         let t_archive = Instant::now();
         let batch: Vec<Elite> = offspring
@@ -95,11 +110,14 @@ impl MapElites {
             .iter()
             .filter(|s| **s != AddStatus::NotAdded)
             .count();
+        let archive_s = t_archive.elapsed().as_secs_f64();
+        let t_tell = Instant::now();
+        self.emitter.tell(&mut self.state.emitter, &ev, &mut rng)?;
+        let tell_s = t_tell.elapsed().as_secs_f64();
         self.state.generation += 1;
         self.state.env_steps += ev.env_steps;
         let (qd_score, coverage, max_fitness, mean_fitness, archive_size) =
             archive_stats(&self.state.archive, self.qd_offset);
-        let archive_s = t_archive.elapsed().as_secs_f64();
         self.state.wall_s += start.elapsed().as_secs_f64();
         let row = Metrics {
             generation: self.state.generation,
@@ -118,6 +136,8 @@ impl MapElites {
             inference_s: ev.inference_s,
             step_s: ev.step_s,
             archive_s,
+            ask_s,
+            tell_s,
         };
         Ok((row, timing, ev))
     }

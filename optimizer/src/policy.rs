@@ -203,7 +203,9 @@ fn forward_generic<const FUSED: bool>(
                 };
             }
         }
-        y.iter_mut().for_each(|v| *v = v.tanh());
+        // The same tanh as training (nn::activation), so a trained policy acts the same here.
+        y.iter_mut()
+            .for_each(|v| *v = crate::nn::activation::tanh(*v));
         std::mem::swap(x, y);
     }
 }

@@ -12,12 +12,15 @@ use ccqd_schemas::net::{self, EnvClient};
 use crate::archive::{Archive, Tessellation};
 use crate::config::{ArchiveKind, RunConfig};
 use crate::cvt::{cache_dir, cached_kmeans_unit, rescale, CvtSpec};
+use crate::emitter::{self, seed_for};
 use crate::envproc::{self, EnvServerProcess};
 use crate::evaluator::Evaluator;
 use crate::mapelites::{MapElites, RunState};
 use crate::metrics::{qd_score_auc, Metrics};
 use crate::policy::MlpLayout;
 use crate::rundir::{ArchiveExport, ExportedElite, RunDir};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 
 /// Where the envs come from.
 #[derive(Clone, Debug, Default)]
@@ -136,6 +139,10 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> RunState {
         &spec.descriptor.low,
         &spec.descriptor.high,
     ));
+    // The emitter's initial state (critics, greedy actor) has a stream of
+    // its own, apart from the generations' streams.
+    let mut rng = ChaCha8Rng::seed_from_u64(seed_for(config.seed, u64::MAX));
+    let emitter = emitter::for_config(config, &layout).init_state(&mut rng);
     RunState {
         generation: 0,
         env_steps: 0,
@@ -143,6 +150,7 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> RunState {
         layout,
         archive,
         rows: Vec::new(),
+        emitter,
     }
 }
 
@@ -182,7 +190,15 @@ pub fn run(
     );
     let progress = Progress::new(config.budget);
     while !algo.done() {
-        let (row, _, _) = algo.step(&mut evaluator)?;
+        let (row, timing, _) = algo.step(&mut evaluator)?;
+        tracing::debug!(
+            total_s = timing.total_s,
+            ask_s = timing.ask_s,
+            inference_s = timing.inference_s,
+            step_s = timing.step_s,
+            tell_s = timing.tell_s,
+            "generation timing"
+        );
         dir.append_metrics(&row)?;
         if row.generation % config.checkpoint_every == 0 {
             dir.write_checkpoint(&algo.state)?;

@@ -95,8 +95,26 @@ fn a_short_me_run_across_two_processes_raises_the_qd_score() {
     assert_eq!(jsonl.lines().count(), qd.len());
 }
 
-/// `ccqd run` of the SMALL configuration on hopper_uni, seed 7, into `out`.
-fn small_run(budget: &str, out: &Path) -> Command {
+/// Small PGA-ME runs: the SMALL sizes, a (32, 32) critic, few steps.
+const SMALL_PGA: [&str; 14] = [
+    "--set",
+    "td3.critic_hidden=[32, 32]",
+    "--set",
+    "td3.batch_size=64",
+    "--set",
+    "pga.critic_steps=20",
+    "--set",
+    "pga.pg_steps=5",
+    "--set",
+    "pga.pg_offspring=8",
+    "--set",
+    "pga.replay_capacity=20000",
+    "--algo",
+    "pga-me",
+];
+
+/// `ccqd run` of the SMALL configuration (plus `extra`) on hopper_uni, seed 7, into `out`.
+fn small_run(budget: &str, out: &Path, extra: &[&str]) -> Command {
     let mut c = ccqd();
     c.args([
         "run",
@@ -109,22 +127,35 @@ fn small_run(budget: &str, out: &Path) -> Command {
         "--out",
         out.to_str().unwrap(),
     ])
-    .args(SMALL);
+    .args(SMALL)
+    .args(extra);
     c
 }
 
 #[test]
-fn a_killed_and_resumed_run_ends_with_the_archive_of_an_uninterrupted_one() {
+fn a_killed_and_resumed_me_run_ends_with_the_archive_of_an_uninterrupted_one() {
+    kill_and_resume("me", &[]);
+}
+
+/// PGA-ME's checkpoint holds the critics, the greedy actor, their Adam
+/// states and the replay buffer: without any of them the resumed run would
+/// diverge from the uninterrupted one.
+#[test]
+fn a_killed_and_resumed_pga_me_run_ends_with_the_archive_of_an_uninterrupted_one() {
+    kill_and_resume("pga", &SMALL_PGA);
+}
+
+fn kill_and_resume(name: &str, extra: &[&str]) {
     let budget = "60000";
-    let whole = tmp("whole");
-    let st = small_run(budget, &whole)
+    let whole = tmp(&format!("{name}-whole"));
+    let st = small_run(budget, &whole, extra)
         .stdout(Stdio::null())
         .status()
         .unwrap();
     assert!(st.success());
 
-    let cut = tmp("cut");
-    let mut child = small_run(budget, &cut)
+    let cut = tmp(&format!("{name}-cut"));
+    let mut child = small_run(budget, &cut, extra)
         .stdout(Stdio::null())
         .spawn()
         .unwrap();
@@ -167,6 +198,7 @@ fn a_killed_and_resumed_run_ends_with_the_archive_of_an_uninterrupted_one() {
     // The metrics have one row per generation, none duplicated by the resume.
     let (qa, qb) = (qd_scores(&whole), qd_scores(&cut));
     assert_eq!(qa, qb);
+    assert!(qa.last().unwrap() > &qa[0], "QD-score did not rise: {qa:?}");
 }
 
 #[test]
@@ -199,7 +231,7 @@ fn an_invalid_config_names_the_field() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("cmaes") && err.contains("me"),
+        !out.status.success() && err.contains("cmaes") && err.contains("pga-me"),
         "{err}"
     );
 }

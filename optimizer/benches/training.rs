@@ -1,0 +1,207 @@
+//! PGA-ME's training part (critic + greedy actor + PG variation) against
+//! QDax's at identical hyperparameters, on hopper_uni's shapes (obs 11,
+//! action 3), policies and critics (256, 256), minibatch 256.
+//!
+//! ```text
+//! cargo bench -p ccqd-optimizer --bench training
+//! QDAX_PYTHON=path/to/venv/bin/python QDAX_SCRIPT=path/to/bench_qdax.py cargo bench ...
+//! ```
+//! With `QDAX_PYTHON` and `QDAX_SCRIPT` set (see `../shared/peers/qdax/`),
+//! QDax runs in the same invocation: its training part is its PGA-ME
+//! generation minus its ME generation (both medians), and the ratio
+//! ours / QDax is printed. Knobs: `BENCH_REPS` (default 3),
+//! `BENCH_SETTINGS` (default `300/100,30/10`: critic / PG steps).
+
+use std::process::Command;
+use std::time::Instant;
+
+use ccqd_optimizer::evaluator::Transition;
+use ccqd_optimizer::nn::gemm::{matmul, Mat};
+use ccqd_optimizer::policy::MlpLayout;
+use ccqd_optimizer::replay::ReplayBuffer;
+use ccqd_optimizer::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn matmul_gflops(threads: usize) -> f64 {
+    let n = 256;
+    let a: Vec<f32> = (0..n * n).map(|i| (i % 7) as f32 * 0.1).collect();
+    let reps = 400;
+    let t = Instant::now();
+    std::thread::scope(|s| {
+        for _ in 0..threads {
+            s.spawn(|| {
+                let mut c = vec![0.0; n * n];
+                for _ in 0..reps {
+                    matmul(&mut c, Mat::new(&a, n, n), Mat::new(&a, n, n), false);
+                }
+            });
+        }
+    });
+    (threads * reps) as f64 * 2.0 * (n * n * n) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// Multiply-add FLOPs of one critic step (target actor + twin targets
+/// forward, twin forward + backward) and of one policy-gradient step
+/// (actor forward/backward, Q1 forward/backward to the input only).
+fn flops(nets: &Nets, batch: usize) -> (f64, f64) {
+    let (fa, fc) = (
+        nets.actor.flops_per_row() as f64,
+        nets.critic.flops_per_row() as f64,
+    );
+    let b = batch as f64;
+    let critic = b * (fa + 2.0 * fc + 2.0 * 3.0 * fc);
+    let pg = b * (3.0 * fa + 2.0 * fc);
+    (critic, pg)
+}
+
+fn qdax_s_per_gen(python: &str, script: &str, args: &[&str]) -> Option<f64> {
+    let json = std::env::temp_dir().join(format!("ccqd-qdax-{}.json", std::process::id()));
+    let status = Command::new(python)
+        .arg(script)
+        .args(args)
+        .args(["--hidden", "256,256", "--json"])
+        .arg(&json)
+        .status()
+        .ok()?;
+    if !status.success() {
+        eprintln!("qdax run {args:?} failed: {status}");
+        return None;
+    }
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).ok()?).ok()?;
+    v["median_s_per_gen"].as_f64()
+}
+
+fn main() {
+    let reps: usize = std::env::var("BENCH_REPS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(3);
+    let settings: Vec<(usize, usize)> = std::env::var("BENCH_SETTINGS")
+        .unwrap_or_else(|_| "300/100,30/10".into())
+        .split(',')
+        .filter_map(|s| {
+            let (c, p) = s.split_once('/')?;
+            Some((c.trim().parse().ok()?, p.trim().parse().ok()?))
+        })
+        .collect();
+    let threads = rayon::current_num_threads();
+    println!(
+        "matmul 256^3 (gemm, single-threaded products): {:.1} GFLOP/s on 1 thread, {:.1} on {threads} threads side by side",
+        matmul_gflops(1),
+        matmul_gflops(threads)
+    );
+
+    let layout = MlpLayout::new(11, &[256, 256], 3);
+    let config = Td3Config {
+        critic_hidden: vec![256, 256],
+        critic_lr: 3e-4,
+        greedy_lr: 3e-4,
+        batch_size: 256,
+        discount: 0.99,
+        reward_scale: 1.0,
+        policy_noise: 0.2,
+        noise_clip: 0.5,
+        tau: 0.005,
+        policy_delay: 2,
+    };
+    let nets = Nets::new(&layout, &config.critic_hidden);
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    // One ME generation's worth of transitions (100 episodes x 250 steps).
+    let mut buffer = ReplayBuffer::new(1_000_000, 11, 3);
+    let ts: Vec<Transition> = (0..25_000)
+        .map(|_| Transition {
+            obs: (0..11).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            action: (0..3).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            reward: rng.random_range(-1.0..3.0),
+            next_obs: (0..11).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            terminated: rng.random_bool(0.01),
+            truncated: false,
+        })
+        .collect();
+    buffer.push(&ts).unwrap();
+    let mut state = Td3State::new(&nets, &config, layout.init(&mut rng), &mut rng);
+    let parents: Vec<Vec<f32>> = (0..49).map(|_| layout.init(&mut rng)).collect();
+    let (critic_flops, pg_flops) = flops(&nets, config.batch_size);
+
+    let qdax = match (std::env::var("QDAX_PYTHON"), std::env::var("QDAX_SCRIPT")) {
+        (Ok(py), Ok(script)) => Some((py, script)),
+        _ => {
+            println!("(set QDAX_PYTHON and QDAX_SCRIPT to run QDax beside us)");
+            None
+        }
+    };
+    let qdax_me = qdax
+        .as_ref()
+        .and_then(|(py, s)| qdax_s_per_gen(py, s, &["--algo", "me", "--gens", "5"]));
+
+    println!("| critic / PG steps | ours: critic + greedy s | ours: PG s | ours: training s | critic GFLOP/s | PG GFLOP/s | QDax training s | ours / QDax |");
+    println!("|---|---|---|---|---|---|---|---|");
+    for &(critic_steps, pg_steps) in &settings {
+        let (mut tc, mut tp) = (Vec::new(), Vec::new());
+        for r in 0..reps {
+            let t = Instant::now();
+            state.train(
+                &nets,
+                &config,
+                &buffer,
+                critic_steps,
+                &mut ChaCha8Rng::seed_from_u64(r as u64),
+            );
+            tc.push(t.elapsed().as_secs_f64());
+            let seeds: Vec<u64> = (0..49).map(|k| k + 100 * r as u64).collect();
+            let t = Instant::now();
+            let out = pg_variation(
+                &nets,
+                &state.critic.online[0].0,
+                &buffer,
+                parents.clone(),
+                &seeds,
+                PgSettings {
+                    steps: pg_steps,
+                    lr: 1e-3,
+                    batch_size: 256,
+                },
+            );
+            tp.push(t.elapsed().as_secs_f64());
+            assert_eq!(out.len(), 49);
+        }
+        let (c, p) = (median(tc), median(tp));
+        // The greedy actor adds one PG step every policy_delay critic steps.
+        let c_gflops = critic_steps as f64 * (critic_flops + pg_flops / 2.0) / c / 1e9;
+        let p_gflops = (49 * pg_steps) as f64 * pg_flops / p / 1e9;
+        let q = qdax.as_ref().and_then(|(py, s)| {
+            let (cs, ps) = (critic_steps.to_string(), pg_steps.to_string());
+            let gens = if critic_steps >= 100 { "3" } else { "5" };
+            let pga = qdax_s_per_gen(
+                py,
+                s,
+                &[
+                    "--algo",
+                    "pgame",
+                    "--critic-steps",
+                    &cs,
+                    "--pg-steps",
+                    &ps,
+                    "--gens",
+                    gens,
+                ],
+            )?;
+            Some(pga - qdax_me?)
+        });
+        let (qs, ratio) = match q {
+            Some(q) => (format!("{q:.2}"), format!("{:.2}", (c + p) / q)),
+            None => ("-".into(), "-".into()),
+        };
+        println!(
+            "| {critic_steps} / {pg_steps} | {c:.2} | {p:.2} | {:.2} | {c_gflops:.0} | {p_gflops:.0} | {qs} | {ratio} |",
+            c + p
+        );
+    }
+    println!("medians of {reps} repetitions on {threads} threads; QDax training = its PGA-ME generation - its ME generation");
+}

@@ -1,0 +1,156 @@
+//! Element-wise activations and their derivatives, vectorised.
+//!
+//! `tanh` is the rational approximation XLA and Eigen use on CPU (a 13/6
+//! polynomial ratio on [-7.9, 7.9], within a few ulp of `f32::tanh`):
+//! `f32::tanh` is a scalar libm call and cost more than the 256 x 256 matmul
+//! it follows. Policy inference (`policy.rs`) uses the same function, so a
+//! policy acts identically while trained and while evaluated.
+
+use serde::{Deserialize, Serialize};
+
+/// The nonlinearity after a dense layer.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Tanh,
+    Relu,
+    /// `max(x, slope * x)`, slope in (0, 1).
+    LeakyRelu(f32),
+    Linear,
+}
+
+impl Activation {
+    /// Applies the activation in place.
+    pub fn apply(self, x: &mut [f32]) {
+        match self {
+            Activation::Tanh => tanh_in_place(x),
+            Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
+            Activation::LeakyRelu(s) => x.iter_mut().for_each(|v| *v = v.max(s * *v)),
+            Activation::Linear => {}
+        }
+    }
+
+    /// `delta *= f'(z)` where `y = f(z)` is the stored output (every
+    /// activation here has a derivative expressible in its output).
+    pub fn backprop(self, delta: &mut [f32], y: &[f32]) {
+        debug_assert_eq!(delta.len(), y.len());
+        match self {
+            Activation::Tanh => delta
+                .iter_mut()
+                .zip(y)
+                .for_each(|(d, &y)| *d *= 1.0 - y * y),
+            Activation::Relu => delta.iter_mut().zip(y).for_each(|(d, &y)| {
+                if y <= 0.0 {
+                    *d = 0.0
+                }
+            }),
+            Activation::LeakyRelu(s) => delta.iter_mut().zip(y).for_each(|(d, &y)| {
+                if y <= 0.0 {
+                    *d *= s
+                }
+            }),
+            Activation::Linear => {}
+        }
+    }
+}
+
+/// `tanh`, to a few ulp, for one value (the scalar form of [`tanh_in_place`]).
+#[inline(always)]
+pub fn tanh(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    const A1: f32 = 4.893_524_6e-3;
+    const A3: f32 = 6.372_619e-4;
+    const A5: f32 = 1.485_722_4e-5;
+    const A7: f32 = 5.122_297e-8;
+    const A9: f32 = -8.604_672e-11;
+    const A11: f32 = 2.000_188e-13;
+    const A13: f32 = -2.760_768_5e-16;
+    const B0: f32 = 4.893_525e-3;
+    const B2: f32 = 2.268_434_6e-3;
+    const B4: f32 = 1.185_347e-4;
+    const B6: f32 = 1.198_258_4e-6;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = x2 * A13 + A11;
+    p = x2 * p + A9;
+    p = x2 * p + A7;
+    p = x2 * p + A5;
+    p = x2 * p + A3;
+    p = x2 * p + A1;
+    p *= x;
+    let mut q = x2 * B6 + B4;
+    q = x2 * q + B2;
+    q = x2 * q + B0;
+    p / q
+}
+
+/// `tanh` over a slice; compiled for AVX-512 / AVX2 and picked at run time.
+pub fn tanh_in_place(x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature the function is compiled for.
+            return unsafe { tanh_avx512(x) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { tanh_avx2(x) };
+        }
+    }
+    x.iter_mut().for_each(|v| *v = tanh(*v));
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn tanh_avx512(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v = tanh(*v));
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn tanh_avx2(x: &mut [f32]) {
+    x.iter_mut().for_each(|v| *v = tanh(*v));
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn fast_tanh_matches_libm() {
+        let xs: Vec<f32> = (-20_000..=20_000).map(|i| i as f32 * 1e-3).collect();
+        let mut got = xs.clone();
+        tanh_in_place(&mut got);
+        for (x, g) in xs.iter().zip(&got) {
+            let want = x.tanh();
+            assert!((g - want).abs() <= 2e-6, "tanh({x}) = {g}, libm {want}");
+            assert_eq!(*g, tanh(*x), "the slice and scalar forms agree");
+        }
+        assert_eq!(tanh(0.0), 0.0);
+        assert!(tanh(f32::INFINITY) <= 1.0 && tanh(-1e30) >= -1.0);
+    }
+
+    #[test]
+    fn derivatives_from_outputs_match_finite_differences() {
+        for act in [
+            Activation::Tanh,
+            Activation::Relu,
+            Activation::LeakyRelu(0.01),
+            Activation::Linear,
+        ] {
+            for &z in &[-1.3f32, -0.2, 0.4, 2.1] {
+                let f = |z: f32| {
+                    let mut v = [z];
+                    act.apply(&mut v);
+                    v[0]
+                };
+                let h = 1e-3;
+                let fd = (f(z + h) - f(z - h)) / (2.0 * h);
+                let mut d = [1.0];
+                act.backprop(&mut d, &[f(z)]);
+                assert!((d[0] - fd).abs() < 1e-3, "{act:?} at {z}: {} vs {fd}", d[0]);
+            }
+        }
+    }
+}

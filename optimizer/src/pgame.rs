@@ -1,0 +1,260 @@
+//! PGA-ME's emitter (Nilsson & Cully 2021; spec section 3). Per generation:
+//!
+//! * ask: `batch - pg - 1` Iso-LineDD offspring, `pg` policy-gradient
+//!   offspring of uniform archive parents (each `pg_steps` Adam steps on
+//!   `-mean Q1(s, pi(s))`, fresh optimiser state), and the greedy actor;
+//! * tell: push the generation's transitions, then `critic_steps` TD3
+//!   steps of the twin critic with the greedy actor every `policy_delay`.
+//!
+//! One critic and one greedy actor serve the whole archive.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::archive::Archive;
+use crate::config::{PgaConfig, RunConfig};
+use crate::emitter::{Emitter, EmitterError, EmitterState, IsoLineEmitter};
+use crate::evaluator::Evaluation;
+use crate::policy::MlpLayout;
+use crate::replay::ReplayBuffer;
+use crate::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
+
+/// What PGA-ME learns across generations (all of it is checkpointed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PgaMeState {
+    pub td3: Td3State,
+    pub buffer: ReplayBuffer,
+}
+
+pub struct PgaMeEmitter {
+    nets: Nets,
+    td3: Td3Config,
+    pga: PgaConfig,
+    iso: IsoLineEmitter,
+    batch_size: usize,
+    layout: MlpLayout,
+}
+
+impl PgaMeEmitter {
+    pub fn new(config: &RunConfig, layout: &MlpLayout) -> Self {
+        PgaMeEmitter {
+            nets: Nets::new(layout, &config.td3.critic_hidden),
+            td3: config.td3.clone(),
+            pga: config.pga.clone(),
+            iso: IsoLineEmitter {
+                batch_size: config.me.batch_size,
+                iso_sigma: config.me.iso_sigma,
+                line_sigma: config.me.line_sigma,
+            },
+            batch_size: config.me.batch_size,
+            layout: layout.clone(),
+        }
+    }
+
+    /// Offspring counts: (Iso-LineDD, policy gradient, greedy).
+    pub fn composition(&self) -> (usize, usize, usize) {
+        let greedy = self.pga.greedy as usize;
+        let pg = self.pga.pg_offspring;
+        (self.batch_size.saturating_sub(pg + greedy), pg, greedy)
+    }
+
+    fn state<'a>(&self, state: &'a EmitterState) -> Result<&'a PgaMeState, EmitterError> {
+        match state {
+            EmitterState::PgaMe(s) => Ok(s),
+            other => Err(EmitterError::StateMismatch {
+                found: other.kind(),
+                want: "pga-me",
+            }),
+        }
+    }
+}
+
+impl Emitter for PgaMeEmitter {
+    fn init_state(&self, rng: &mut ChaCha8Rng) -> EmitterState {
+        let actor = self.layout.init(rng);
+        EmitterState::PgaMe(Box::new(PgaMeState {
+            td3: Td3State::new(&self.nets, &self.td3, actor, rng),
+            buffer: ReplayBuffer::new(
+                self.pga.replay_capacity,
+                self.layout.obs_dim(),
+                self.layout.act_dim(),
+            ),
+        }))
+    }
+
+    fn ask(
+        &self,
+        state: &EmitterState,
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        let s = self.state(state)?;
+        let (n_iso, n_pg, n_greedy) = self.composition();
+        let mut offspring = self.iso.offspring(archive, n_iso, rng);
+        let parents: Vec<Vec<f32>> = archive
+            .sample(rng, n_pg)
+            .into_iter()
+            .map(|e| e.params.clone())
+            .collect();
+        let seeds: Vec<u64> = (0..parents.len()).map(|_| rng.random()).collect();
+        offspring.extend(pg_variation(
+            &self.nets,
+            &s.td3.critic.online[0].0,
+            &s.buffer,
+            parents,
+            &seeds,
+            PgSettings {
+                steps: self.pga.pg_steps,
+                lr: self.pga.pg_lr,
+                batch_size: self.td3.batch_size,
+            },
+        ));
+        if n_greedy == 1 {
+            offspring.push(s.td3.actor.0.clone());
+        }
+        Ok(offspring)
+    }
+
+    fn needs_transitions(&self) -> bool {
+        true
+    }
+
+    fn tell(
+        &self,
+        state: &mut EmitterState,
+        evaluation: &Evaluation,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EmitterError> {
+        let found = state.kind();
+        let EmitterState::PgaMe(s) = state else {
+            return Err(EmitterError::StateMismatch {
+                found,
+                want: "pga-me",
+            });
+        };
+        s.buffer.push(&evaluation.transitions)?;
+        // A stream of its own, so the critic's minibatches do not depend on
+        // how many numbers ask drew.
+        let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
+        let stats = s.td3.train(
+            &self.nets,
+            &self.td3,
+            &s.buffer,
+            self.pga.critic_steps,
+            &mut train_rng,
+        );
+        tracing::debug!(
+            critic_loss = stats.critic_loss,
+            actor_loss = stats.actor_loss,
+            buffer = s.buffer.len(),
+            "td3 trained"
+        );
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::archive::{AddStatus, Elite, Tessellation};
+    use crate::evaluator::Transition;
+
+    fn config() -> RunConfig {
+        let mut c = crate::config::resolve(
+            "cpu",
+            None,
+            &[crate::config::parse_override("algo=\"pga-me\"").unwrap()],
+        )
+        .unwrap();
+        c.me.batch_size = 10;
+        c.pga.pg_offspring = 4;
+        c.pga.pg_steps = 3;
+        c.pga.critic_steps = 4;
+        c.td3.critic_hidden = vec![8, 8];
+        c.td3.batch_size = 16;
+        c
+    }
+
+    #[test]
+    fn offspring_are_iso_then_pg_then_the_greedy_actor_which_enters_only_by_insertion() {
+        let layout = MlpLayout::new(3, &[4], 2);
+        let emitter = PgaMeEmitter::new(&config(), &layout);
+        assert_eq!(emitter.composition(), (5, 4, 1));
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut state = emitter.init_state(&mut rng);
+        let mut archive = Archive::new(Tessellation::Grid {
+            cells: vec![4],
+            low: vec![0.0],
+            high: vec![1.0],
+        });
+        let elite = Elite {
+            params: layout.init(&mut rng),
+            fitness: 100.0,
+            descriptor: vec![0.1],
+        };
+        archive.add(vec![elite.clone()]);
+        // Learn from one evaluation's transitions.
+        let ev = Evaluation {
+            transitions: (0..50)
+                .map(|k| Transition {
+                    obs: vec![k as f32 / 50.0; 3],
+                    action: vec![0.1, -0.1],
+                    reward: 1.0,
+                    next_obs: vec![k as f32 / 50.0; 3],
+                    terminated: false,
+                    truncated: k == 49,
+                })
+                .collect(),
+            ..Default::default()
+        };
+        let before = archive.clone();
+        emitter.tell(&mut state, &ev, &mut rng).unwrap();
+        assert_eq!(archive, before, "tell does not touch the archive");
+        let off = emitter.ask(&state, &archive, &mut rng).unwrap();
+        assert_eq!(off.len(), 10);
+        let EmitterState::PgaMe(s) = &state else {
+            unreachable!()
+        };
+        assert_eq!(s.buffer.len(), 50);
+        assert_eq!(off[9], s.td3.actor.0, "the greedy actor comes last");
+        assert!(
+            off[5..9].iter().all(|p| *p != elite.params),
+            "PG moved every parent"
+        );
+        // Offered like any offspring: a worse greedy actor in an occupied cell is not added,
+        // a better one is.
+        let status = archive.add(vec![Elite {
+            params: off[9].clone(),
+            fitness: 5.0,
+            descriptor: vec![0.1],
+        }]);
+        assert_eq!(status, vec![AddStatus::NotAdded]);
+        assert_eq!(archive, before);
+        let status = archive.add(vec![Elite {
+            params: off[9].clone(),
+            fitness: 500.0,
+            descriptor: vec![0.1],
+        }]);
+        assert_eq!(status, vec![AddStatus::Improved]);
+    }
+
+    #[test]
+    fn a_foreign_state_is_a_typed_error() {
+        let layout = MlpLayout::new(3, &[4], 2);
+        let emitter = PgaMeEmitter::new(&config(), &layout);
+        let archive = Archive::new(Tessellation::Grid {
+            cells: vec![2],
+            low: vec![0.0],
+            high: vec![1.0],
+        });
+        let e = emitter
+            .ask(
+                &EmitterState::Stateless,
+                &archive,
+                &mut ChaCha8Rng::seed_from_u64(0),
+            )
+            .unwrap_err();
+        assert!(e.to_string().contains("pga-me"), "{e}");
+    }
+}

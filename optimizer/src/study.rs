@@ -1,0 +1,270 @@
+//! A comparison study: every (task, algorithm, seed) run at one preset and
+//! one env-step budget, then a table of medians and quartiles.
+//!
+//! ```text
+//! <out>/<task>/<algo>/s<seed>/   one run directory each (resumed if unfinished)
+//! <out>/results.csv              one row per run
+//! <out>/summary.md               the table
+//! ```
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use crate::config::{self, Algo, RunConfig};
+use crate::metrics::qd_score_auc;
+use crate::run::{self, EnvSource};
+use crate::rundir::RunDir;
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct StudySpec {
+    pub tasks: Vec<String>,
+    pub algos: Vec<Algo>,
+    pub seeds: Vec<u64>,
+    pub preset: String,
+    pub budget: u64,
+    /// `--set` overrides applied to every run.
+    pub overrides: Vec<toml::Table>,
+    pub out: PathBuf,
+}
+
+/// The final numbers of one run.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RunResult {
+    pub task: String,
+    pub algo: Algo,
+    pub seed: u64,
+    pub env_steps: u64,
+    pub generations: u64,
+    pub wall_s: f64,
+    pub qd_score: f64,
+    pub qd_score_auc: f64,
+    pub coverage: f64,
+    pub max_fitness: f64,
+}
+
+pub fn algo_name(a: Algo) -> &'static str {
+    match a {
+        Algo::Me => "me",
+        Algo::PgaMe => "pga-me",
+    }
+}
+
+impl StudySpec {
+    /// The resolved config of one run.
+    pub fn config(
+        &self,
+        task: &str,
+        algo: Algo,
+        seed: u64,
+    ) -> Result<RunConfig, config::ConfigError> {
+        let mut overrides = self.overrides.clone();
+        let mut t = toml::Table::new();
+        t.insert("task".into(), toml::Value::String(task.into()));
+        t.insert("algo".into(), toml::Value::String(algo_name(algo).into()));
+        t.insert("seed".into(), toml::Value::Integer(seed as i64));
+        t.insert("budget".into(), toml::Value::Integer(self.budget as i64));
+        overrides.push(t);
+        config::resolve(&self.preset, None, &overrides)
+    }
+
+    pub fn run_dir(&self, task: &str, algo: Algo, seed: u64) -> PathBuf {
+        self.out
+            .join(task)
+            .join(algo_name(algo))
+            .join(format!("s{seed}"))
+    }
+}
+
+/// Runs (or resumes, or reuses when finished) every run of the study, in
+/// order, against `source`; writes `results.csv` and `summary.md`.
+pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<RunResult>> {
+    let mut results = Vec::new();
+    for task in &spec.tasks {
+        for &algo in &spec.algos {
+            for &seed in &spec.seeds {
+                let config = spec.config(task, algo, seed)?;
+                let path = spec.run_dir(task, algo, seed);
+                let (dir, resume) = if path.join("config.toml").exists() {
+                    let (dir, existing) = RunDir::open(&path)?;
+                    anyhow::ensure!(
+                        existing == config,
+                        "{} holds a run with another config; remove it or choose another --out",
+                        path.display()
+                    );
+                    (dir, true)
+                } else {
+                    (RunDir::create(&path, &config)?, false)
+                };
+                let finished = dir
+                    .load_checkpoint()?
+                    .filter(|s| s.env_steps >= config.budget);
+                let state = match finished {
+                    Some(s) => s,
+                    None => {
+                        tracing::info!(task, algo = algo_name(algo), seed, "study run");
+                        run::run(&dir, &config, source, resume)?;
+                        dir.load_checkpoint()?.ok_or_else(|| {
+                            anyhow::anyhow!("{}: no checkpoint after the run", path.display())
+                        })?
+                    }
+                };
+                let last = state
+                    .rows
+                    .last()
+                    .ok_or_else(|| anyhow::anyhow!("{}: no generation", path.display()))?;
+                results.push(RunResult {
+                    task: task.clone(),
+                    algo,
+                    seed,
+                    env_steps: last.env_steps,
+                    generations: last.generation,
+                    wall_s: last.wall_s,
+                    qd_score: last.qd_score,
+                    qd_score_auc: qd_score_auc(&state.rows),
+                    coverage: last.coverage,
+                    max_fitness: last.max_fitness,
+                });
+                write_outputs(&spec.out, spec, &results)?;
+            }
+        }
+    }
+    Ok(results)
+}
+
+fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow::Result<()> {
+    let mut csv = String::from(
+        "task,algo,seed,env_steps,generations,wall_s,qd_score,qd_score_auc,coverage,max_fitness\n",
+    );
+    for r in results {
+        writeln!(
+            csv,
+            "{},{},{},{},{},{:.1},{},{},{},{}",
+            r.task,
+            algo_name(r.algo),
+            r.seed,
+            r.env_steps,
+            r.generations,
+            r.wall_s,
+            r.qd_score,
+            r.qd_score_auc,
+            r.coverage,
+            r.max_fitness
+        )?;
+    }
+    std::fs::write(out.join("results.csv"), csv)?;
+    std::fs::write(out.join("summary.md"), summary_table(spec, results))?;
+    Ok(())
+}
+
+/// Linear-interpolated quantile of `v` (`q` in [0, 1]); NaN when empty.
+pub fn quantile(v: &[f64], q: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    let mut s = v.to_vec();
+    s.sort_by(|a, b| a.total_cmp(b));
+    let pos = q * (s.len() - 1) as f64;
+    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+    s[lo] + (s[hi] - s[lo]) * (pos - lo as f64)
+}
+
+/// The Markdown table: per task and algorithm, median [q1, q3] over seeds.
+pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
+    let mut s = format!(
+        "Preset `{}`, budget {} env steps per run, seeds {:?}. Median [first quartile, third quartile] over seeds.\n\n",
+        spec.preset, spec.budget, spec.seeds
+    );
+    s.push_str("| task | algorithm | runs | QD-score | QD-score AUC | coverage % | max fitness | wall s |\n");
+    s.push_str("|---|---|---|---|---|---|---|---|\n");
+    let cell = |v: &[f64], digits: usize| {
+        format!(
+            "{:.d$} [{:.d$}, {:.d$}]",
+            quantile(v, 0.5),
+            quantile(v, 0.25),
+            quantile(v, 0.75),
+            d = digits
+        )
+    };
+    for task in &spec.tasks {
+        for &algo in &spec.algos {
+            let rs: Vec<&RunResult> = results
+                .iter()
+                .filter(|r| &r.task == task && r.algo == algo)
+                .collect();
+            if rs.is_empty() {
+                continue;
+            }
+            let col = |f: fn(&RunResult) -> f64| rs.iter().map(|r| f(r)).collect::<Vec<f64>>();
+            writeln!(
+                s,
+                "| {task} | {} | {} | {} | {:.3e} | {} | {} | {:.0} |",
+                algo_name(algo),
+                rs.len(),
+                cell(&col(|r| r.qd_score), 0),
+                quantile(&col(|r| r.qd_score_auc), 0.5),
+                cell(&col(|r| r.coverage), 1),
+                cell(&col(|r| r.max_fitness), 1),
+                quantile(&col(|r| r.wall_s), 0.5),
+            )
+            .unwrap();
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_interpolate() {
+        let v = [3.0, 1.0, 2.0, 4.0];
+        assert_eq!(quantile(&v, 0.5), 2.5);
+        assert_eq!(quantile(&v, 0.25), 1.75);
+        assert_eq!(quantile(&v, 1.0), 4.0);
+        assert!(quantile(&[], 0.5).is_nan());
+    }
+
+    #[test]
+    fn table_has_one_row_per_task_and_algorithm() {
+        let spec = StudySpec {
+            tasks: vec!["hopper_uni".into()],
+            algos: vec![Algo::Me, Algo::PgaMe],
+            seeds: vec![1, 2],
+            preset: "cpu".into(),
+            budget: 1000,
+            overrides: vec![],
+            out: PathBuf::new(),
+        };
+        let r = |algo, seed, qd| RunResult {
+            task: "hopper_uni".into(),
+            algo,
+            seed,
+            env_steps: 1000,
+            generations: 3,
+            wall_s: 1.0,
+            qd_score: qd,
+            qd_score_auc: 1.0,
+            coverage: 10.0,
+            max_fitness: 5.0,
+        };
+        let t = summary_table(
+            &spec,
+            &[
+                r(Algo::Me, 1, 10.0),
+                r(Algo::Me, 2, 20.0),
+                r(Algo::PgaMe, 1, 30.0),
+            ],
+        );
+        assert!(t.contains("| hopper_uni | me | 2 | 15 [12, 18] |"), "{t}");
+        assert!(
+            t.contains("| hopper_uni | pga-me | 1 | 30 [30, 30] |"),
+            "{t}"
+        );
+        assert_eq!(
+            spec.config("walker2d_uni", Algo::PgaMe, 2).unwrap().task,
+            "walker2d_uni"
+        );
+    }
+}
