@@ -15,6 +15,8 @@
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.
 //! * [`mapelites`]: the MAP-Elites loop, composed from these (ME, PGA-ME).
 //! * [`config`], [`rundir`], [`run`]: presets, run directories, checkpoints.
+//! * [`report`]: figures and summary pages; [`analysis`]: archive profile,
+//!   corrected metrics.
 //! * [`study`]: many runs (tasks x algorithms x seeds) and their table.
 //! * [`envproc`]: the embedded default, a local `ccqd-envserver` process.
 //!
@@ -25,6 +27,7 @@
 //! assert_eq!(s, vec![AddStatus::New]);
 //! ```
 
+pub mod analysis;
 pub mod archive;
 pub mod config;
 pub mod cvt;
@@ -37,6 +40,7 @@ pub mod nn;
 pub mod pgame;
 pub mod policy;
 pub mod replay;
+pub mod report;
 pub mod run;
 pub mod rundir;
 pub mod study;

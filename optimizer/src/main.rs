@@ -5,9 +5,10 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use ccqd_optimizer::config::{self, RunConfig};
+use ccqd_optimizer::evaluator::Evaluator;
 use ccqd_optimizer::run::{self, EnvSource};
 use ccqd_optimizer::rundir::RunDir;
-use ccqd_optimizer::study;
+use ccqd_optimizer::{analysis, report, study};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -98,6 +99,36 @@ enum Command {
         set: Vec<String>,
         #[arg(long, default_value = "runs/study")]
         out: PathBuf,
+        #[command(flatten)]
+        env: EnvArgs,
+    },
+    /// Figures (PNG + SVG) and a summary page per run in RUN_DIR/report/; with
+    /// several runs, also a comparison (median and interquartile band).
+    Report {
+        #[arg(required = true)]
+        run_dirs: Vec<PathBuf>,
+        /// Where the comparison of several runs goes.
+        #[arg(long, default_value = "runs/report")]
+        out: PathBuf,
+    },
+    /// The archive profile: elites at or above each fitness threshold (CSV on stdout).
+    Profile {
+        run_dir: PathBuf,
+        /// Number of thresholds, evenly spaced from the lowest to the highest fitness.
+        #[arg(long, default_value_t = 20)]
+        points: usize,
+    },
+    /// Corrected metrics: re-evaluate every elite with fresh reset noise,
+    /// refill an archive with the mean fitness and descriptor, and report it.
+    /// Writes RUN_DIR/corrected_archive.msgpack.
+    Corrected {
+        run_dir: PathBuf,
+        /// Evaluations per elite.
+        #[arg(long, default_value_t = 10)]
+        repeats: usize,
+        /// Seed of the reset noise.
+        #[arg(long, default_value_t = 12345)]
+        seed: u64,
         #[command(flatten)]
         env: EnvArgs,
     },
@@ -218,6 +249,60 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             println!("{}", study::summary_table(&spec, &results));
             println!("study written to {}: summary.md (this table), results.csv (one row per run), one run directory per task/algo/seed", out.display());
         }
+        Command::Report { run_dirs, out } => {
+            let records = run_dirs
+                .iter()
+                .map(|d| report::RunRecord::load(d))
+                .collect::<Result<Vec<_>, _>>()?;
+            for r in &records {
+                let rep = report::write_run_report(r, &r.dir.join("report"))?;
+                println!("report: {}", rep.page.display());
+            }
+            if records.len() > 1 {
+                let page = report::write_comparison(&records, &out)?;
+                println!("comparison: {}", page.display());
+            }
+        }
+        Command::Profile { run_dir, points } => {
+            let r = report::RunRecord::load(&run_dir)?;
+            let fitness: Vec<f64> = r.archive.elites.iter().map(|e| e.fitness).collect();
+            println!("threshold,elites_at_or_above");
+            for (t, n) in analysis::archive_profile(&fitness, points) {
+                println!("{t},{n}");
+            }
+        }
+        Command::Corrected {
+            run_dir,
+            repeats,
+            seed,
+            env,
+        } => {
+            anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
+            let r = report::RunRecord::load(&run_dir)?;
+            let conn = run::connect(&env.source(), &r.config.task)?;
+            let mut evaluator =
+                Evaluator::new(conn.client, conn.spec.clone(), r.config.episode_len, seed);
+            let c = analysis::corrected_archive(&r.archive, &mut evaluator, repeats, seed)?;
+            let path = run_dir.join("corrected_archive.msgpack");
+            RunDir::write_archive_to(&path, &c.archive)?;
+            let last = r.rows.last().expect("rows are non-empty");
+            println!("metric,original,corrected");
+            println!("qd_score,{},{}", last.qd_score, c.qd_score);
+            println!("coverage,{},{}", last.coverage, c.coverage);
+            println!("max_fitness,{},{}", last.max_fitness, c.max_fitness);
+            println!("mean_fitness,{},{}", last.mean_fitness, c.mean_fitness);
+            println!(
+                "archive_size,{},{}",
+                r.archive.elites.len(),
+                c.archive.elites.len()
+            );
+            eprintln!(
+                "{} elites x {repeats} evaluations ({} env steps); corrected archive in {}",
+                r.archive.elites.len(),
+                c.env_steps,
+                path.display()
+            );
+        }
         Command::Demo { out, budget } => {
             if out.exists() {
                 std::fs::remove_dir_all(&out)
@@ -243,6 +328,12 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                     f.qd_score, summary.last.qd_score
                 );
             }
+            let rep =
+                report::write_run_report(&report::RunRecord::load(&out)?, &out.join("report"))?;
+            println!(
+                "  report (archive heatmap, learning curves, archive profile): {}",
+                rep.page.display()
+            );
         }
     }
     Ok(())

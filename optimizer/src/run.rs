@@ -207,7 +207,7 @@ pub fn run(
     }
     progress.finish();
     dir.write_checkpoint(&algo.state)?;
-    dir.write_archive(&export(&algo.state, &config.task, qd_offset))?;
+    dir.write_archive(&export(&algo.state, &conn.spec, qd_offset))?;
     let last = algo
         .state
         .rows
@@ -222,9 +222,12 @@ pub fn run(
 }
 
 /// The exported archive of a run state.
-pub fn export(state: &RunState, task: &str, qd_offset: f64) -> ArchiveExport {
+pub fn export(state: &RunState, spec: &TaskSpec, qd_offset: f64) -> ArchiveExport {
     ArchiveExport {
-        task: task.to_string(),
+        task: spec.name.clone(),
+        descriptor_low: spec.descriptor.low.clone(),
+        descriptor_high: spec.descriptor.high.clone(),
+        descriptor_names: spec.descriptor.names.clone(),
         layout: state.layout.clone(),
         tessellation: state.archive.tessellation.clone(),
         qd_offset,

@@ -4,8 +4,11 @@
 //! config.toml        the resolved config
 //! metrics.csv        one row per generation (header first)
 //! metrics.jsonl      the same rows as JSON lines
-//! checkpoint.msgpack RunState (generation, env steps, archive, rows), atomically replaced
+//! checkpoint.msgpack RunState (generation, env steps, archive, rows, emitter
+//!                    state: critics, greedy actor, Adam moments, replay buffer), atomically replaced
 //! archive.msgpack    the final archive (see ArchiveExport), written at the end
+//! report/            `ccqd report`: figures and report.md
+//! corrected_archive.msgpack  `ccqd corrected`: the re-evaluated archive
 //! ```
 //! Files are written to a temporary name and renamed, so a killed run never
 //! leaves a half-written checkpoint.
@@ -53,6 +56,14 @@ pub struct ArchiveExport {
     /// QD-score offset of the task (reward_offset * episode_len).
     pub qd_offset: f64,
     pub elites: Vec<ExportedElite>,
+    /// The task's descriptor bounds and names, per dimension (empty in
+    /// archives written before they were recorded).
+    #[serde(default)]
+    pub descriptor_low: Vec<f64>,
+    #[serde(default)]
+    pub descriptor_high: Vec<f64>,
+    #[serde(default)]
+    pub descriptor_names: Vec<String>,
 }
 
 const CSV_HEADER: &str =
@@ -187,8 +198,13 @@ impl RunDir {
     }
 
     pub fn write_archive(&self, export: &ArchiveExport) -> Result<(), RunDirError> {
+        Self::write_archive_to(&self.path.join("archive.msgpack"), export)
+    }
+
+    /// Writes an archive in the `archive.msgpack` format to any path (atomically).
+    pub fn write_archive_to(path: &Path, export: &ArchiveExport) -> Result<(), RunDirError> {
         write_atomic(
-            &self.path.join("archive.msgpack"),
+            path,
             &rmp_serde::to_vec_named(export).expect("archives serialise"),
         )
     }

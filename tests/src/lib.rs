@@ -45,3 +45,55 @@ pub fn client_session(endpoints: &[String]) -> Session {
 pub fn connect(session: &Session, server_id: &str) -> EnvClient {
     envproc::connect(session, server_id, Duration::from_secs(10)).unwrap_or_else(|e| panic!("{e}"))
 }
+
+/// The `ccqd` binary built beside `ccqd-envserver`, logging warnings only,
+/// with a centroid cache shared by the tests (no test depends on another's files).
+pub fn ccqd() -> std::process::Command {
+    let bin = envproc::envserver_binary()
+        .expect("ccqd-envserver built")
+        .with_file_name("ccqd");
+    assert!(
+        bin.exists(),
+        "{} missing: cargo build --workspace --bins",
+        bin.display()
+    );
+    let mut c = std::process::Command::new(bin);
+    c.env("RUST_LOG", "warn")
+        .env("CCQD_CACHE", std::env::temp_dir().join("ccqd-test-cache"));
+    c
+}
+
+/// A fresh temporary path for this test process.
+pub fn tmp(name: &str) -> std::path::PathBuf {
+    let p = std::env::temp_dir().join(format!("ccqd-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&p);
+    p
+}
+
+/// `--set` flags of small, fast ME runs: policies (16, 16), 64 cells, 32 offspring.
+pub const SMALL: [&str; 10] = [
+    "--set",
+    "policy.hidden=[16, 16]",
+    "--set",
+    "archive.cells=64",
+    "--set",
+    "me.batch_size=32",
+    "--set",
+    "me.init_size=32",
+    "--set",
+    "checkpoint_every=1",
+];
+
+/// The slider fixture (a cart on a rail, no reset noise), served by its own process.
+pub fn slider_server(id: &str) -> EnvServerProcess {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures");
+    EnvServerProcess::start(
+        id,
+        &[
+            "--model",
+            dir.join("slider.xml").to_str().unwrap(),
+            "--task",
+            dir.join("slider.toml").to_str().unwrap(),
+        ],
+    )
+}

@@ -1,34 +1,11 @@
 //! `ccqd run` / `ccqd resume` as separate processes against env servers.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use ccqd_optimizer::envproc::envserver_binary;
 use ccqd_optimizer::rundir::RunDir;
-use ccqd_tests::EnvServerProcess;
-
-fn ccqd() -> Command {
-    let bin = envserver_binary()
-        .expect("ccqd-envserver built")
-        .with_file_name("ccqd");
-    assert!(
-        bin.exists(),
-        "{} missing: cargo build --workspace --bins",
-        bin.display()
-    );
-    let mut c = Command::new(bin);
-    // Each test gets its own centroid cache, so none depends on another's files.
-    c.env("RUST_LOG", "warn")
-        .env("CCQD_CACHE", std::env::temp_dir().join("ccqd-test-cache"));
-    c
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let p = std::env::temp_dir().join(format!("ccqd-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&p);
-    p
-}
+use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL};
 
 fn qd_scores(dir: &Path) -> Vec<f64> {
     let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
@@ -37,20 +14,6 @@ fn qd_scores(dir: &Path) -> Vec<f64> {
         .map(|l| l.split(',').nth(3).unwrap().parse().unwrap())
         .collect()
 }
-
-/// Small ME runs: policies (16, 16), 64 cells, 32 offspring.
-const SMALL: [&str; 10] = [
-    "--set",
-    "policy.hidden=[16, 16]",
-    "--set",
-    "archive.cells=64",
-    "--set",
-    "me.batch_size=32",
-    "--set",
-    "me.init_size=32",
-    "--set",
-    "checkpoint_every=1",
-];
 
 #[test]
 fn a_short_me_run_across_two_processes_raises_the_qd_score() {
