@@ -17,6 +17,7 @@
 //! * [`config`], [`rundir`], [`run`]: presets, run directories, checkpoints.
 //! * [`report`]: figures and summary pages; [`analysis`]: archive profile,
 //!   corrected metrics.
+//! * [`serve`]: a run's archive served over zenoh (list, params, act).
 //! * [`study`]: many runs (tasks x algorithms x seeds) and their table.
 //! * [`envproc`]: the embedded default, a local `ccqd-envserver` process.
 //!
@@ -43,6 +44,7 @@ pub mod replay;
 pub mod report;
 pub mod run;
 pub mod rundir;
+pub mod serve;
 pub mod study;
 pub mod td3;
 pub mod variation;

@@ -8,7 +8,11 @@ use ccqd_optimizer::config::{self, RunConfig};
 use ccqd_optimizer::evaluator::Evaluator;
 use ccqd_optimizer::run::{self, EnvSource};
 use ccqd_optimizer::rundir::RunDir;
-use ccqd_optimizer::{analysis, report, study};
+use ccqd_optimizer::{analysis, report, serve, study};
+use ccqd_schemas::keys::PolicyOp;
+use ccqd_schemas::net::{NetConfig, DEFAULT_POLICY_ENDPOINT};
+use ccqd_schemas::policy::{ActReply, ActRequest, EliteSelector};
+use ccqd_schemas::{codec, Array, PROTOCOL_VERSION};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -42,6 +46,27 @@ impl EnvArgs {
     }
 }
 
+#[derive(Args, Debug, Clone)]
+struct ServeArgs {
+    /// Serve the archive over zenoh while running, listening here (e.g.
+    /// tcp/127.0.0.1:7460); see `ccqd serve`.
+    #[arg(long = "serve")]
+    serve: Vec<String>,
+    /// Run id for --serve (default: the run directory's name).
+    #[arg(long)]
+    run_id: Option<String>,
+}
+
+impl ServeArgs {
+    fn options(&self, zenoh_config: Option<PathBuf>) -> Option<run::ServeOptions> {
+        (!self.serve.is_empty()).then(|| run::ServeOptions {
+            listen: self.serve.clone(),
+            zenoh_config,
+            run_id: self.run_id.clone(),
+        })
+    }
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Start a run.
@@ -70,12 +95,48 @@ enum Command {
         out: Option<PathBuf>,
         #[command(flatten)]
         env: EnvArgs,
+        #[command(flatten)]
+        serve: ServeArgs,
     },
     /// Continue a run from its last checkpoint.
     Resume {
         run_dir: PathBuf,
         #[command(flatten)]
         env: EnvArgs,
+        #[command(flatten)]
+        serve: ServeArgs,
+    },
+    /// Serve a run's archive over zenoh (list elites, fetch parameters, act)
+    /// until stopped; see schemas/PROTOCOL.md, "Policy service".
+    Serve {
+        run_dir: PathBuf,
+        /// zenoh endpoint to listen on (repeatable).
+        #[arg(long, default_values_t = [DEFAULT_POLICY_ENDPOINT.to_string()])]
+        listen: Vec<String>,
+        /// Run id in the key expressions (default: the run directory's name).
+        #[arg(long)]
+        run_id: Option<String>,
+        /// A zenoh JSON5 config file for the service's session.
+        #[arg(long)]
+        zenoh_config: Option<PathBuf>,
+        /// Exit when standard input closes (for launchers and tests).
+        #[arg(long)]
+        exit_with_stdin: bool,
+    },
+    /// Actions of one elite for observations read as JSON from stdin
+    /// (`[[o1, o2, ...], ...]`); prints `{"cell": .., "actions": [[..], ..]}`.
+    /// The same arithmetic as evaluation and the policy service.
+    Act {
+        run_dir: PathBuf,
+        /// The elite of this cell.
+        #[arg(long, conflicts_with_all = ["nearest", "best"])]
+        cell: Option<u32>,
+        /// The elite nearest to this descriptor (comma-separated).
+        #[arg(long, value_delimiter = ',', conflicts_with = "best")]
+        nearest: Option<Vec<f32>>,
+        /// The best elite (the default).
+        #[arg(long)]
+        best: bool,
     },
     /// Run every algorithm on every task for several seeds at one preset and
     /// budget, and write a table (medians and quartiles) to OUT/summary.md.
@@ -190,6 +251,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             set,
             out,
             env,
+            serve,
         } => {
             let config = resolve(task, algo, budget, seed, &preset, config.as_deref(), &set)?;
             let out = out.unwrap_or_else(|| {
@@ -199,12 +261,18 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 )
             });
             let dir = RunDir::create(&out, &config)?;
-            let summary = run::run(&dir, &config, &env.source(), false)?;
+            let opts = serve.options(env.zenoh_config.clone());
+            let summary = run::run(&dir, &config, &env.source(), false, opts.as_ref())?;
             println!("{}", run::describe(&out, &summary));
         }
-        Command::Resume { run_dir, env } => {
+        Command::Resume {
+            run_dir,
+            env,
+            serve,
+        } => {
             let (dir, config) = RunDir::open(&run_dir)?;
-            let summary = run::run(&dir, &config, &env.source(), true)?;
+            let opts = serve.options(env.zenoh_config.clone());
+            let summary = run::run(&dir, &config, &env.source(), true, opts.as_ref())?;
             println!("{}", run::describe(&run_dir, &summary));
         }
         Command::Study {
@@ -263,6 +331,80 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 println!("comparison: {}", page.display());
             }
         }
+        Command::Serve {
+            run_dir,
+            listen,
+            run_id,
+            zenoh_config,
+            exit_with_stdin,
+        } => {
+            let r = report::RunRecord::load(&run_dir)?;
+            let id = run_id.unwrap_or_else(|| serve::run_id_for(&run_dir));
+            let generation = r.rows.last().map_or(0, |m| m.generation);
+            let snapshot = serve::Snapshot::from_export(&id, &r.archive, generation);
+            let net = NetConfig {
+                config_file: zenoh_config,
+                listen: listen.clone(),
+                connect: Vec::new(),
+            };
+            let _server = serve::PolicyServer::start(
+                serve::PolicyService::new(snapshot, Default::default()),
+                &net,
+            )?;
+            println!(
+                "serving {} elites of {} as run {id} on {listen:?} (keys ccqd/policy/{id}/{{list,params,act}})",
+                r.archive.elites.len(),
+                run_dir.display()
+            );
+            if exit_with_stdin {
+                let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
+            } else {
+                loop {
+                    std::thread::sleep(std::time::Duration::from_secs(3600));
+                }
+            }
+        }
+        Command::Act {
+            run_dir,
+            cell,
+            nearest,
+            best: _,
+        } => {
+            let r = report::RunRecord::load(&run_dir)?;
+            let elite = match (cell, nearest) {
+                (Some(c), _) => EliteSelector::Cell(c),
+                (None, Some(d)) => EliteSelector::Nearest(d),
+                (None, None) => EliteSelector::Best,
+            };
+            let mut text = String::new();
+            std::io::Read::read_to_string(&mut std::io::stdin(), &mut text)?;
+            let rows: Vec<Vec<f32>> =
+                serde_json::from_str(&text).context("observations: a JSON array of arrays")?;
+            let obs_dim = r.archive.layout.obs_dim();
+            let flat: Vec<f32> = rows.concat();
+            anyhow::ensure!(
+                rows.iter().all(|o| o.len() == obs_dim),
+                "every observation needs {obs_dim} values"
+            );
+            let service = serve::PolicyService::new(
+                serve::Snapshot::from_export("local", &r.archive, 0),
+                Default::default(),
+            );
+            let req = ActRequest {
+                protocol_version: PROTOCOL_VERSION,
+                elite,
+                observations: Array::from_f32(vec![rows.len() as u64, obs_dim as u64], &flat),
+            };
+            let reply: ActReply =
+                codec::decode_reply(&service.handle(PolicyOp::Act, &codec::encode(&req)?))?;
+            let actions = reply.actions.to_f32()?;
+            let act_dim = r.archive.layout.act_dim();
+            let out = serde_json::json!({
+                "cell": reply.elite.cell,
+                "actions": actions.chunks(act_dim).collect::<Vec<_>>(),
+            });
+            println!("{out}");
+        }
         Command::Profile { run_dir, points } => {
             let r = report::RunRecord::load(&run_dir)?;
             let fitness: Vec<f64> = r.archive.elites.iter().map(|e| e.fitness).collect();
@@ -319,7 +461,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             )?;
             println!("demo: MAP-Elites on hopper_uni, {} env steps, policies {:?}, {} CVT cells; env server on loopback", config.budget, config.policy.hidden, config.archive.cells);
             let dir = RunDir::create(&out, &config)?;
-            let summary = run::run(&dir, &config, &EnvSource::default(), false)?;
+            let summary = run::run(&dir, &config, &EnvSource::default(), false, None)?;
             println!("{}", run::describe(&out, &summary));
             let first = dir.load_checkpoint()?.and_then(|s| s.rows.first().cloned());
             if let Some(f) = first {

@@ -149,6 +149,36 @@ impl Population {
     }
 }
 
+/// Actions of one policy for many observations, `obs [n, obs_dim]` ->
+/// `[n, act_dim]`, row by row with the same arithmetic as
+/// [`Population::act`] (so a served policy acts bit for bit as it did
+/// during evaluation). `params` must fit `layout`.
+pub fn act_shared(layout: &MlpLayout, params: &[f32], obs: &[f32]) -> Vec<f32> {
+    assert_eq!(params.len(), layout.num_params(), "parameter count");
+    let (d, a) = (layout.obs_dim(), layout.act_dim());
+    let n = obs.len() / d;
+    let mut layers = Vec::new();
+    let mut off = 0;
+    for (i, o) in layout.layers() {
+        layers.push((off, off + i * o, i, o));
+        off += i * o + o;
+    }
+    let mut out = vec![0.0f32; n * a];
+    let widest = layout.sizes.iter().copied().max().unwrap_or(0);
+    out.par_chunks_mut(a * 64)
+        .zip(obs.par_chunks(d * 64))
+        .for_each(|(out, obs)| {
+            let (mut x, mut y) = (Vec::with_capacity(widest), Vec::with_capacity(widest));
+            for (out, row) in out.chunks_mut(a).zip(obs.chunks(d)) {
+                x.clear();
+                x.extend_from_slice(row);
+                forward(&layers, params, &mut x, &mut y);
+                out.copy_from_slice(&x);
+            }
+        });
+    out
+}
+
 /// One policy's forward pass: `x` holds the observation on entry and the
 /// action on return. Uses AVX2+FMA when the CPU has them (checked once per
 /// call; the arithmetic is the same loop, so results differ only in the
@@ -280,6 +310,17 @@ mod tests {
                 assert!((g - w).abs() < 1e-5, "policy {k}: {g} vs {w}");
             }
         }
+    }
+
+    #[test]
+    fn one_policy_on_many_rows_matches_the_population_bit_for_bit() {
+        let layout = MlpLayout::new(4, &[8], 2);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let p = layout.init(&mut rng);
+        let obs: Vec<f32> = (0..130 * 4).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let refs: Vec<&[f32]> = (0..130).map(|_| p.as_slice()).collect();
+        let pop = Population::new(&layout, &refs).unwrap();
+        assert_eq!(act_shared(&layout, &p, &obs), pop.act(&obs, None).unwrap());
     }
 
     #[test]

@@ -19,6 +19,7 @@ use crate::mapelites::{MapElites, RunState};
 use crate::metrics::{qd_score_auc, Metrics};
 use crate::policy::MlpLayout;
 use crate::rundir::{ArchiveExport, ExportedElite, RunDir};
+use crate::serve::{run_id_for, PolicyLimits, PolicyServer, PolicyService, Snapshot};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
@@ -31,6 +32,16 @@ pub struct EnvSource {
     pub server_id: Option<String>,
     /// A zenoh config file for the client session.
     pub zenoh_config: Option<std::path::PathBuf>,
+}
+
+/// Serving the archive while the run goes on (`ccqd run --serve`).
+#[derive(Clone, Debug, Default)]
+pub struct ServeOptions {
+    /// zenoh endpoints the policy service listens on.
+    pub listen: Vec<String>,
+    pub zenoh_config: Option<std::path::PathBuf>,
+    /// Default: the run directory's name.
+    pub run_id: Option<String>,
 }
 
 /// What a finished run reports.
@@ -160,6 +171,7 @@ pub fn run(
     config: &RunConfig,
     source: &EnvSource,
     resume: bool,
+    serve: Option<&ServeOptions>,
 ) -> anyhow::Result<Summary> {
     let conn = connect(source, &config.task)?;
     let qd_offset = conn.spec.reward_offset * config.episode_len as f64;
@@ -188,6 +200,28 @@ pub fn run(
         config.episode_len,
         config.seed,
     );
+    let policy_server = match serve {
+        Some(opts) => {
+            let id = opts.run_id.clone().unwrap_or_else(|| run_id_for(&dir.path));
+            let mut snapshot = Snapshot::empty(
+                &id,
+                &config.task,
+                algo.state.layout.clone(),
+                algo.state.archive.num_cells(),
+            );
+            snapshot.update(&algo.state.archive, algo.state.generation);
+            let net = net::NetConfig {
+                config_file: opts.zenoh_config.clone(),
+                listen: opts.listen.clone(),
+                connect: Vec::new(),
+            };
+            let server =
+                PolicyServer::start(PolicyService::new(snapshot, PolicyLimits::default()), &net)?;
+            tracing::info!(run_id = %id, listen = ?opts.listen, "serving the archive while running");
+            Some(server)
+        }
+        None => None,
+    };
     let progress = Progress::new(config.budget);
     while !algo.done() {
         let (row, timing, _) = algo.step(&mut evaluator)?;
@@ -200,6 +234,10 @@ pub fn run(
             "generation timing"
         );
         dir.append_metrics(&row)?;
+        if let Some(s) = &policy_server {
+            s.service()
+                .update(&algo.state.archive, algo.state.generation);
+        }
         if row.generation % config.checkpoint_every == 0 {
             dir.write_checkpoint(&algo.state)?;
         }

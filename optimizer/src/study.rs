@@ -103,7 +103,7 @@ pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<Run
                     Some(s) => s,
                     None => {
                         tracing::info!(task, algo = algo_name(algo), seed, "study run");
-                        run::run(&dir, &config, source, resume)?;
+                        run::run(&dir, &config, source, resume, None)?;
                         dir.load_checkpoint()?.ok_or_else(|| {
                             anyhow::anyhow!("{}: no checkpoint after the run", path.display())
                         })?

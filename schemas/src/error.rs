@@ -26,6 +26,8 @@ pub enum ErrorCode {
     BadState,
     /// The server failed in a way that is not the client's fault.
     Internal,
+    /// Policy service: no elite matches (an empty or out-of-range cell, an empty archive).
+    UnknownElite,
 }
 
 impl ErrorCode {
@@ -41,6 +43,7 @@ impl ErrorCode {
             ErrorCode::TooLarge => "too_large",
             ErrorCode::BadState => "bad_state",
             ErrorCode::Internal => "internal",
+            ErrorCode::UnknownElite => "unknown_elite",
         }
     }
 }

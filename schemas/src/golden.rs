@@ -7,7 +7,60 @@ use crate::array::{Array, DType};
 use crate::codec::Reply;
 use crate::env::*;
 use crate::error::{ErrorCode, ErrorReply};
+use crate::policy::*;
 use crate::PROTOCOL_VERSION;
+
+fn elite_info() -> EliteInfo {
+    EliteInfo {
+        cell: 3,
+        descriptor: vec![0.25],
+        fitness: 812.5,
+    }
+}
+
+/// A run's archive listing: a (2 -> 2 -> 1) policy layout, one elite.
+pub fn list_reply() -> ListReply {
+    ListReply {
+        run_id: "hopper_uni-pga-me-s1".into(),
+        task: "hopper_uni".into(),
+        layout: vec![2, 2, 1],
+        num_cells: 8,
+        generation: 40,
+        elites: vec![elite_info()],
+    }
+}
+
+pub fn params_request() -> ParamsRequest {
+    ParamsRequest {
+        protocol_version: PROTOCOL_VERSION,
+        elite: EliteSelector::Cell(3),
+    }
+}
+
+pub fn params_reply() -> ParamsReply {
+    ParamsReply {
+        elite: elite_info(),
+        layout: vec![2, 2, 1],
+        // W1 [2, 2], b1 [2], W2 [2, 1], b2 [1]
+        params: Array::from_f32(vec![9], &[0.5, -0.5, 0.25, 1.0, 0.0, 0.1, 1.0, -1.0, 0.0]),
+    }
+}
+
+/// Two observations for the elite nearest to descriptor 0.3.
+pub fn act_request() -> ActRequest {
+    ActRequest {
+        protocol_version: PROTOCOL_VERSION,
+        elite: EliteSelector::Nearest(vec![0.3]),
+        observations: Array::from_f32(vec![2, 2], &[1.0, 0.0, 0.0, 1.0]),
+    }
+}
+
+pub fn act_reply() -> ActReply {
+    ActReply {
+        elite: elite_info(),
+        actions: Array::from_f32(vec![2, 1], &[0.25, -0.5]),
+    }
+}
 
 /// A small task spec shaped like `hopper_uni` (obs 11, act 3, descriptor 1).
 pub fn task_spec() -> TaskSpec {
@@ -70,6 +123,17 @@ pub fn all() -> Vec<(&'static str, Vec<u8>, String)> {
         item("reset_reply", Reply::Ok(reset_reply())),
         item("step_request", step_request()),
         item("step_reply", Reply::Ok(step_reply())),
+        item(
+            "list_request",
+            ListRequest {
+                protocol_version: v,
+            },
+        ),
+        item("list_reply", Reply::Ok(list_reply())),
+        item("params_request", params_request()),
+        item("params_reply", Reply::Ok(params_reply())),
+        item("act_request", act_request()),
+        item("act_reply", Reply::Ok(act_reply())),
         item(
             "close_request",
             CloseRequest {

@@ -7,9 +7,48 @@
 //! ccqd/env/<server_id>/step     StepRequest  -> StepReply
 //! ccqd/env/<server_id>/close    CloseRequest -> CloseReply
 //! ccqd/alive/env/<server_id>    liveliness token of a running env server
+//! ccqd/policy/<run_id>/list     ListRequest   -> ListReply
+//! ccqd/policy/<run_id>/params   ParamsRequest -> ParamsReply
+//! ccqd/policy/<run_id>/act      ActRequest    -> ActReply
+//! ccqd/alive/policy/<run_id>    liveliness token of a policy service
 //! ```
 //!
 //! `server_id` is one key chunk: letters, digits, `-`, `_` and `.`.
+
+/// Prefix of every policy-service key.
+pub const POLICY_PREFIX: &str = "ccqd/policy";
+/// Prefix of policy-service liveliness tokens.
+pub const POLICY_ALIVE_PREFIX: &str = "ccqd/alive/policy";
+
+/// One policy-service operation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum PolicyOp {
+    List,
+    Params,
+    Act,
+}
+
+impl PolicyOp {
+    pub const ALL: [PolicyOp; 3] = [PolicyOp::List, PolicyOp::Params, PolicyOp::Act];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            PolicyOp::List => "list",
+            PolicyOp::Params => "params",
+            PolicyOp::Act => "act",
+        }
+    }
+}
+
+/// `ccqd/policy/<run_id>/<op>` (`run_id` follows the server-id rules).
+pub fn policy_op(run_id: &str, op: PolicyOp) -> String {
+    format!("{POLICY_PREFIX}/{run_id}/{}", op.as_str())
+}
+
+/// `ccqd/alive/policy/<run_id>`.
+pub fn policy_alive(run_id: &str) -> String {
+    format!("{POLICY_ALIVE_PREFIX}/{run_id}")
+}
 
 /// Prefix of every env-server key.
 pub const ENV_PREFIX: &str = "ccqd/env";

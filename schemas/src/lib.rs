@@ -8,6 +8,7 @@
 //!   little-endian bytes.
 //! * [`env`]: env-server messages (discovery, task spec, sessions, batched
 //!   reset and step).
+//! * [`policy`]: policy-service messages (list elites, fetch parameters, act).
 //! * [`error`]: the typed error reply and its codes.
 //! * [`keys`]: the zenoh key-expression layout and liveliness tokens.
 //! * [`codec`]: MessagePack (named fields) encoding, version checking.
@@ -34,6 +35,7 @@ pub mod golden;
 pub mod keys;
 #[cfg(feature = "zenoh")]
 pub mod net;
+pub mod policy;
 
 pub use array::{Array, ArrayError, DType};
 pub use codec::{decode, decode_reply, decode_request, encode, encode_reply, CodecError, Reply};

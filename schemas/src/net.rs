@@ -12,11 +12,14 @@ use zenoh::{Config, Session, Wait};
 
 use crate::codec::{self, CodecError};
 use crate::env::*;
-use crate::keys::{self, EnvOp};
+use crate::keys::{self, EnvOp, PolicyOp};
+use crate::policy::*;
 use crate::PROTOCOL_VERSION;
 
 /// The endpoint an env server listens on when told nothing else.
 pub const DEFAULT_ENV_ENDPOINT: &str = "tcp/127.0.0.1:7457";
+/// Where `ccqd serve` listens unless told otherwise.
+pub const DEFAULT_POLICY_ENDPOINT: &str = "tcp/127.0.0.1:7460";
 
 /// Failures talking to a peer.
 #[derive(Debug, thiserror::Error)]
@@ -239,6 +242,86 @@ impl EnvClient {
             &CloseRequest {
                 protocol_version: PROTOCOL_VERSION,
                 session_id,
+            },
+        )
+    }
+}
+
+/// A blocking client of one run's policy service (`ccqd serve`, `ccqd run --serve`).
+pub struct PolicyClient {
+    run_id: String,
+    timeout: Duration,
+    queriers: Vec<(PolicyOp, String, Querier<'static>)>,
+}
+
+impl PolicyClient {
+    pub fn new(session: &Session, run_id: &str, timeout: Duration) -> Result<Self, NetError> {
+        let mut queriers = Vec::new();
+        for op in PolicyOp::ALL {
+            let key = keys::policy_op(run_id, op);
+            let q = session
+                .declare_querier(key.clone())
+                .timeout(timeout)
+                .wait()
+                .map_err(NetError::zenoh)?;
+            queriers.push((op, key, q));
+        }
+        Ok(PolicyClient {
+            run_id: run_id.to_string(),
+            timeout,
+            queriers,
+        })
+    }
+
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
+        &self,
+        op: PolicyOp,
+        req: &Req,
+    ) -> Result<Rep, NetError> {
+        let (_, key, q) = self
+            .queriers
+            .iter()
+            .find(|(o, _, _)| *o == op)
+            .expect("a querier per op");
+        request(q, key, self.timeout, req)
+    }
+
+    /// Every elite (cell, descriptor, fitness) and the policy layout.
+    pub fn list(&self) -> Result<ListReply, NetError> {
+        self.call(
+            PolicyOp::List,
+            &ListRequest {
+                protocol_version: PROTOCOL_VERSION,
+            },
+        )
+    }
+
+    pub fn params(&self, elite: EliteSelector) -> Result<ParamsReply, NetError> {
+        self.call(
+            PolicyOp::Params,
+            &ParamsRequest {
+                protocol_version: PROTOCOL_VERSION,
+                elite,
+            },
+        )
+    }
+
+    /// Actions of the chosen elite for `observations [n, obs_dim]`, computed by the service.
+    pub fn act(
+        &self,
+        elite: EliteSelector,
+        observations: crate::Array,
+    ) -> Result<ActReply, NetError> {
+        self.call(
+            PolicyOp::Act,
+            &ActRequest {
+                protocol_version: PROTOCOL_VERSION,
+                elite,
+                observations,
             },
         )
     }

@@ -2,6 +2,7 @@
 
 use ccqd_schemas::codec::{self, CodecError, Reply};
 use ccqd_schemas::env::*;
+use ccqd_schemas::policy::*;
 use ccqd_schemas::{golden, ErrorCode, ErrorReply, PROTOCOL_VERSION};
 use serde::{de::DeserializeOwned, Serialize};
 use std::fmt::Debug;
@@ -92,6 +93,17 @@ fn golden_files_decode_to_the_documented_values() {
     check_golden("reset_reply", Reply::Ok(golden::reset_reply()));
     check_golden("step_request", golden::step_request());
     check_golden("step_reply", Reply::Ok(golden::step_reply()));
+    check_golden(
+        "list_request",
+        ListRequest {
+            protocol_version: v,
+        },
+    );
+    check_golden("list_reply", Reply::Ok(golden::list_reply()));
+    check_golden("params_request", golden::params_request());
+    check_golden("params_reply", Reply::Ok(golden::params_reply()));
+    check_golden("act_request", golden::act_request());
+    check_golden("act_reply", Reply::Ok(golden::act_reply()));
     check_golden(
         "close_request",
         CloseRequest {
