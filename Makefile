@@ -16,13 +16,16 @@ demo: toolchain mujoco
 	$(CARGO) build --workspace --bins
 	target/debug/ccqd demo
 
-# The whole test suite (Rust unit, integration and cross-process tests).
+# The whole test suite: Rust unit, integration and cross-process tests, then
+# the Python client's tests in a virtualenv this makes itself (.venv/).
 test: toolchain mujoco
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace
+	scripts/python-tests.sh
 
 # Speed checks; they print ratios measured in one run.
 bench: toolchain mujoco
 	$(CARGO) build --release --workspace --bins
 	$(CARGO) bench -p ccqd-envserver --bench throughput
 	$(CARGO) bench -p ccqd-tests --bench me_generation
+	$(CARGO) bench -p ccqd-optimizer --bench training

@@ -1,0 +1,188 @@
+"""zenoh sessions and blocking clients of env servers and policy services."""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Dict, List, Optional, Sequence
+
+import numpy as np
+import zenoh
+
+from . import protocol as p
+
+
+def open_session(
+    connect: Sequence[str] = (),
+    listen: Sequence[str] = (),
+    config_file: Optional[str] = None,
+) -> zenoh.Session:
+    """A zenoh peer session with multicast scouting off, joined through
+    explicit endpoints (``tcp/HOST:PORT``), or from a zenoh config file."""
+    if config_file is not None:
+        conf = zenoh.Config.from_file(config_file)
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    return zenoh.open(conf)
+
+
+class _Caller:
+    """One querier per operation; one request, one reply."""
+
+    def __init__(self, session: zenoh.Session, keys: Dict[str, str], timeout: float):
+        self.timeout = timeout
+        self._keys = keys
+        self._queriers = {
+            op: session.declare_querier(key, timeout=timeout) for op, key in keys.items()
+        }
+
+    def call_raw(self, op: str, payload: bytes) -> bytes:
+        replies = self._queriers[op].get(payload=payload)
+        for reply in replies:
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            raise p.RemoteError("internal", f"{self._keys[op]} answered with a zenoh error")
+        raise TimeoutError(
+            f"no reply from {self._keys[op]} within {self.timeout} s "
+            "(is the server running and reachable?)"
+        )
+
+    def call(self, op: str, msg: Dict[str, Any]) -> Any:
+        msg = {"protocol_version": p.PROTOCOL_VERSION, **msg}
+        return p.unwrap_reply(self.call_raw(op, p.pack(msg)))
+
+
+def discover(session: zenoh.Session, timeout: float = 2.0) -> List[Dict[str, Any]]:
+    """ServerInfo of every env server that answers ``ccqd/env/*/spec``."""
+    out = []
+    req = p.pack({"protocol_version": p.PROTOCOL_VERSION})
+    for reply in session.get(f"{p.ENV_PREFIX}/*/spec", payload=req, timeout=timeout):
+        if reply.ok is None:
+            continue
+        try:
+            out.append(p.unwrap_reply(reply.ok.payload.to_bytes()))
+        except (p.RemoteError, p.ProtocolError):
+            continue
+    return sorted(out, key=lambda i: i["server_id"])
+
+
+class EnvClient:
+    """A blocking client of one env server (protocol v1 sessions)."""
+
+    def __init__(self, session: zenoh.Session, server_id: str, timeout: float = 10.0):
+        if not p.valid_id(server_id):
+            raise ValueError(f"invalid server id {server_id!r}")
+        self.server_id = server_id
+        self._c = _Caller(session, {op: p.env_key(server_id, op) for op in p.ENV_OPS}, timeout)
+
+    def call_raw(self, op: str, payload: bytes) -> bytes:
+        return self._c.call_raw(op, payload)
+
+    def info(self) -> Dict[str, Any]:
+        return self._c.call("spec", {})
+
+    def task(self, name: str) -> Dict[str, Any]:
+        for t in self.info()["tasks"]:
+            if t["name"] == name:
+                return t
+        raise p.RemoteError("unknown_task", f"{self.server_id} does not serve {name}")
+
+    def open(
+        self,
+        task: str,
+        num_envs: int,
+        seed: int = 0,
+        episode_len: Optional[int] = None,
+        autoreset: str = "disabled",
+    ) -> Dict[str, Any]:
+        return self._c.call(
+            "open",
+            {
+                "task": task,
+                "num_envs": int(num_envs),
+                "seed": int(seed),
+                "episode_len": None if episode_len is None else int(episode_len),
+                "autoreset": autoreset,
+            },
+        )
+
+    def reset(self, session_id: int, seeds: Optional[Sequence[int]] = None):
+        """``(observations [n, obs_dim], features [n, desc_dim])``."""
+        r = self._c.call(
+            "reset",
+            {
+                "session_id": int(session_id),
+                "seeds": None if seeds is None else [int(s) for s in seeds],
+            },
+        )
+        return p.decode_array(r["observations"]), p.decode_array(r["features"])
+
+    def step(self, session_id: int, actions) -> Dict[str, np.ndarray]:
+        """Keys: observations, rewards, terminated, truncated, features, active, unstable."""
+        r = self._c.call(
+            "step",
+            {"session_id": int(session_id), "actions": p.encode_array(actions, "f32")},
+        )
+        return {k: p.decode_array(v) for k, v in r.items()}
+
+    def close(self, session_id: int) -> Dict[str, Any]:
+        return self._c.call("close", {"session_id": int(session_id)})
+
+
+def _selector(cell: Optional[int], nearest, best: bool):
+    chosen = sum(x is not None and x is not False for x in (cell, nearest, best or None))
+    if chosen > 1:
+        raise ValueError("choose one of cell, nearest, best")
+    if cell is not None:
+        return {"cell": int(cell)}
+    if nearest is not None:
+        return {"nearest": [float(v) for v in nearest]}
+    return "best"
+
+
+class PolicyClient:
+    """A blocking client of a run's policy service (``ccqd serve RUN_DIR``)."""
+
+    def __init__(self, session: zenoh.Session, run_id: str, timeout: float = 10.0):
+        if not p.valid_id(run_id):
+            raise ValueError(f"invalid run id {run_id!r}")
+        self.run_id = run_id
+        self._c = _Caller(session, {op: p.policy_key(run_id, op) for op in p.POLICY_OPS}, timeout)
+
+    def list(self) -> Dict[str, Any]:
+        """run_id, task, layout, num_cells, generation and elites (cell, descriptor, fitness)."""
+        return self._c.call("list", {})
+
+    def params(self, cell: Optional[int] = None, nearest=None, best: bool = False):
+        """``(elite info, layout, params as a float32 array)``; with no choice, the best."""
+        r = self._c.call("params", {"elite": _selector(cell, nearest, best)})
+        return r["elite"], r["layout"], p.decode_array(r["params"])
+
+    def act(self, observations, cell: Optional[int] = None, nearest=None, best: bool = False):
+        """``(actions [n, act_dim] float32, elite info)`` computed by the service."""
+        obs = np.asarray(observations, dtype=np.float32)
+        if obs.ndim == 1:
+            obs = obs[None, :]
+        r = self._c.call(
+            "act",
+            {"elite": _selector(cell, nearest, best), "observations": p.encode_array(obs, "f32")},
+        )
+        return p.decode_array(r["actions"]), r["elite"]
+
+
+def mlp_forward(layout: Sequence[int], params: np.ndarray, obs: np.ndarray) -> np.ndarray:
+    """The policy MLP in numpy (``tanh`` after every layer), for offline use
+    of fetched parameters; matches the service to about 1e-6."""
+    x = np.asarray(obs, dtype=np.float32)
+    off = 0
+    for i, o in zip(layout[:-1], layout[1:]):
+        w = params[off : off + i * o].reshape(i, o)
+        b = params[off + i * o : off + i * o + o]
+        x = np.tanh(x @ w + b)
+        off += i * o + o
+    return x

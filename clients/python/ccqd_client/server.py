@@ -1,0 +1,322 @@
+"""Serve your own simulator: any Gymnasium environment (many copies of it)
+as an env server speaking protocol v1, so the Rust optimizer trains against
+it unchanged (``ccqd run --env-server tcp/HOST:PORT --task NAME``).
+
+>>> server = serve(make_env, spec, features, server_id="my-sim")   # doctest: +SKIP
+>>> server.wait()                                                  # doctest: +SKIP
+
+``features(env, obs, info)`` returns the descriptor features of the env's
+current state (``desc_dim`` floats), e.g. foot contacts read from MuJoCo's
+contact list, or a body's xy.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence
+
+import numpy as np
+
+from . import protocol as p
+from .net import open_session
+
+Features = Callable[[Any, np.ndarray, Dict[str, Any]], Sequence[float]]
+
+
+class _Session:
+    def __init__(self, envs, spec, features: Features, seed: int, episode_len: int, autoreset: str):
+        self.envs = envs
+        self.spec = spec
+        self.features_fn = features
+        self.n = len(envs)
+        self.seed = seed
+        self.episode_len = episode_len
+        self.autoreset = autoreset
+        self.obs_dim = int(np.prod(spec["observation_space"]["shape"]))
+        self.act_dim = int(np.prod(spec["action_space"]["shape"]))
+        self.desc_dim = int(spec["descriptor"]["dim"])
+        self.low = np.asarray(spec["action_space"]["low"], dtype=np.float64)
+        self.high = np.asarray(spec["action_space"]["high"], dtype=np.float64)
+        self.obs = np.zeros((self.n, self.obs_dim), np.float32)
+        self.features = np.zeros((self.n, self.desc_dim), np.float32)
+        self.steps = np.zeros(self.n, np.int64)
+        self.done = np.zeros(self.n, bool)  # finished (disabled) or awaiting autoreset (next_step)
+        self.term = np.zeros(self.n, bool)
+        self.trunc = np.zeros(self.n, bool)
+        self.was_reset = False
+        self.first_reset = True
+        self.lock = threading.Lock()
+        self.last_used = time.monotonic()
+
+    def _feats(self, env, obs, info):
+        f = np.asarray(self.features_fn(env, obs, info), dtype=np.float32).reshape(-1)
+        if f.shape != (self.desc_dim,):
+            raise ValueError(f"features returned {f.shape[0]} values, the descriptor has {self.desc_dim}")
+        return f
+
+    def _reset_one(self, i: int, seed: Optional[int]):
+        obs, info = self.envs[i].reset(seed=seed)
+        self.obs[i] = np.asarray(obs, dtype=np.float32).reshape(-1)
+        self.features[i] = self._feats(self.envs[i], obs, info)
+        self.steps[i] = 0
+        self.done[i] = self.term[i] = self.trunc[i] = False
+
+    def reset(self, seeds: Optional[List[int]]):
+        for i in range(self.n):
+            if seeds is not None:
+                s = int(seeds[i])
+            elif self.first_reset:
+                # Env i's stream derives from (session seed, i).
+                s = int(np.random.SeedSequence([self.seed, i]).generate_state(1, np.uint64)[0])
+            else:
+                s = None  # continue the env's own stream
+            self._reset_one(i, s)
+        self.first_reset = False
+        self.was_reset = True
+        return {
+            "observations": p.encode_array(self.obs, "f32"),
+            "features": p.encode_array(self.features, "f32"),
+        }
+
+    def step(self, actions: np.ndarray):
+        n = self.n
+        rewards = np.zeros(n, np.float64)
+        active = np.zeros(n, bool)
+        unstable = np.zeros(n, bool)
+        feats_before = self.features.copy()
+        a = np.clip(actions.astype(np.float64), self.low, self.high)
+        for i in range(n):
+            if self.done[i]:
+                if self.autoreset == "next_step":
+                    self._reset_one(i, None)
+                    feats_before[i] = self.features[i]
+                continue
+            try:
+                obs, r, term, trunc, info = self.envs[i].step(a[i].astype(np.float32))
+                obs = np.asarray(obs, dtype=np.float32).reshape(-1)
+                bad = not (np.all(np.isfinite(obs)) and np.isfinite(r))
+            except Exception:
+                obs, r, term, trunc, info, bad = self.obs[i], 0.0, True, False, {}, True
+            active[i] = True
+            self.steps[i] += 1
+            if bad:
+                unstable[i], term, r = True, True, 0.0
+            else:
+                self.obs[i] = obs
+                self.features[i] = self._feats(self.envs[i], obs, info)
+            trunc = bool(trunc) or (not term and self.steps[i] >= self.episode_len)
+            rewards[i] = float(r)
+            self.term[i], self.trunc[i] = bool(term), trunc
+            if term or trunc:
+                self.done[i] = True
+        # Envs not simulated keep their last flags (disabled) or report none (autoreset).
+        term = self.term.copy()
+        trunc = self.trunc.copy()
+        if self.autoreset == "next_step":
+            term[~active] = False
+            trunc[~active] = False
+        return {
+            "observations": p.encode_array(self.obs, "f32"),
+            "rewards": p.encode_array(rewards, "f64"),
+            "terminated": p.encode_array(term, "bool"),
+            "truncated": p.encode_array(trunc, "bool"),
+            "features": p.encode_array(feats_before, "f32"),
+            "active": p.encode_array(active, "bool"),
+            "unstable": p.encode_array(unstable, "bool"),
+        }
+
+    def close(self):
+        for e in self.envs:
+            try:
+                e.close()
+            except Exception:
+                pass
+
+
+class EnvServer:
+    """The service: sessions of one or more tasks, answered over zenoh."""
+
+    def __init__(
+        self,
+        tasks: Dict[str, tuple],
+        server_id: str,
+        session,
+        max_envs: int = 4096,
+        idle_timeout: float = 600.0,
+        max_request_bytes: int = 64 << 20,
+    ):
+        if not p.valid_id(server_id):
+            raise ValueError(f"invalid server id {server_id!r}")
+        self.tasks = tasks  # name -> (make_env, spec, features)
+        self.server_id = server_id
+        self.max_envs = max_envs
+        self.idle_timeout = idle_timeout
+        self.max_request_bytes = max_request_bytes
+        self._sessions: Dict[int, _Session] = {}
+        self._next_id = 1
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self.zenoh = session
+        self._queryables = [
+            session.declare_queryable(p.env_key(server_id, op), self._callback(op))
+            for op in p.ENV_OPS
+        ]
+        self._token = session.liveliness().declare_token(p.env_alive_key(server_id))
+        self._janitor = threading.Thread(target=self._expire, daemon=True)
+        self._janitor.start()
+
+    # -- transport-free core -------------------------------------------------
+    def handle(self, op: str, payload: bytes) -> bytes:
+        """Request bytes to reply bytes; every failure is a typed error reply."""
+        try:
+            if len(payload) > self.max_request_bytes:
+                raise p.ProtocolError(
+                    "too_large",
+                    f"request of {len(payload)} bytes exceeds this server's limit of {self.max_request_bytes}",
+                )
+            req = p.decode_request(payload)
+            return p.ok(getattr(self, f"_{op}")(req))
+        except p.ProtocolError as e:
+            return p.error(e.code, e.message)
+        except Exception as e:  # a bug or a failing simulator: not the client's fault
+            return p.error("internal", f"internal error answering {op}: {type(e).__name__}: {e}")
+
+    def _live_envs(self) -> int:
+        return sum(s.n for s in self._sessions.values())
+
+    def _spec(self, req):
+        return {
+            "server_id": self.server_id,
+            "protocol_version": p.PROTOCOL_VERSION,
+            "tasks": [spec for (_, spec, _) in self.tasks.values()],
+            "max_envs": self.max_envs,
+            "live_envs": self._live_envs(),
+            "threads": 1,
+        }
+
+    def _open(self, req):
+        task = req.get("task")
+        if task not in self.tasks:
+            raise p.ProtocolError("unknown_task", f"no task {task!r} on {self.server_id} (serves {sorted(self.tasks)})")
+        n = req.get("num_envs")
+        if not isinstance(n, int) or n < 1:
+            raise p.ProtocolError("invalid_value", "num_envs must be at least 1")
+        autoreset = req.get("autoreset", "disabled") or "disabled"
+        if autoreset not in ("disabled", "next_step"):
+            raise p.ProtocolError("malformed", f"autoreset {autoreset!r}: disabled or next_step")
+        make_env, spec, features = self.tasks[task]
+        episode_len = req.get("episode_len") or spec["default_episode_len"]
+        with self._lock:
+            if self._live_envs() + n > self.max_envs:
+                raise p.ProtocolError(
+                    "too_many_envs",
+                    f"{n} more envs would exceed this server's cap of {self.max_envs} ({self._live_envs()} live)",
+                )
+            sid = self._next_id
+            self._next_id += 1
+            # Reserve the slot before building envs (which may be slow).
+            self._sessions[sid] = _Session([], spec, features, 0, 1, autoreset)
+            self._sessions[sid].n = n
+        try:
+            envs = [make_env() for _ in range(n)]
+        except Exception:
+            with self._lock:
+                self._sessions.pop(sid, None)
+            raise
+        s = _Session(envs, spec, features, int(req.get("seed", 0)), int(episode_len), autoreset)
+        with self._lock:
+            self._sessions[sid] = s
+        return {"session_id": sid, "spec": spec, "num_envs": n, "episode_len": int(episode_len), "autoreset": autoreset}
+
+    def _session(self, req) -> _Session:
+        sid = req.get("session_id")
+        with self._lock:
+            s = self._sessions.get(sid)
+        if s is None or not s.envs:
+            raise p.ProtocolError("unknown_session", f"no session {sid} (never opened, closed, or expired)")
+        s.last_used = time.monotonic()
+        return s
+
+    def _reset(self, req):
+        s = self._session(req)
+        seeds = req.get("seeds")
+        if seeds is not None and (not isinstance(seeds, list) or len(seeds) != s.n):
+            raise p.ProtocolError("invalid_value", f"seeds must list {s.n} values")
+        with s.lock:
+            return s.reset(seeds)
+
+    def _step(self, req):
+        s = self._session(req)
+        if "actions" not in req:
+            raise p.ProtocolError("malformed", "step needs actions")
+        a = p.decode_array(req["actions"])
+        if a.dtype not in (np.float32, np.float64):
+            raise p.ProtocolError("invalid_shape", f"actions must be f32 or f64, not {a.dtype}")
+        if a.shape != (s.n, s.act_dim):
+            raise p.ProtocolError("invalid_shape", f"actions have shape {list(a.shape)}, [{s.n}, {s.act_dim}] expected")
+        if not np.all(np.isfinite(a)):
+            raise p.ProtocolError("invalid_value", "actions must be finite")
+        with s.lock:
+            if not s.was_reset:
+                raise p.ProtocolError("bad_state", "step before the first reset")
+            return s.step(a)
+
+    def _close(self, req):
+        s = self._session(req)
+        with self._lock:
+            self._sessions.pop(req["session_id"], None)
+        s.close()
+        return {"session_id": req["session_id"], "num_envs": s.n}
+
+    # -- transport -------------------------------------------------------------
+    def _callback(self, op: str):
+        def answer(query):
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                query.reply(query.key_expr, self.handle(op, payload))
+            except Exception:
+                pass  # the client vanished; keep serving
+        return answer
+
+    def _expire(self):
+        while not self._stop.wait(1.0):
+            now = time.monotonic()
+            with self._lock:
+                stale = [k for k, s in self._sessions.items() if s.envs and now - s.last_used > self.idle_timeout]
+                gone = [self._sessions.pop(k) for k in stale]
+            for s in gone:
+                s.close()
+
+    def wait(self):
+        """Blocks until :meth:`close` (or the process ends)."""
+        while not self._stop.wait(0.5):
+            pass
+
+    def close(self):
+        self._stop.set()
+        for q in self._queryables:
+            q.undeclare()
+        self._token.undeclare()
+        with self._lock:
+            sessions = list(self._sessions.values())
+            self._sessions.clear()
+        for s in sessions:
+            s.close()
+
+
+def serve(
+    make_env: Callable[[], Any],
+    spec: Dict[str, Any],
+    features: Features,
+    server_id: str = "py-env",
+    listen: Sequence[str] = ("tcp/127.0.0.1:7457",),
+    connect: Sequence[str] = (),
+    config_file: Optional[str] = None,
+    **limits,
+) -> EnvServer:
+    """Serves ``make_env()`` copies as task ``spec["name"]`` (see
+    :func:`ccqd_client.protocol.task_spec`). ``limits``: ``max_envs``,
+    ``idle_timeout`` (s), ``max_request_bytes``."""
+    session = open_session(connect=connect, listen=listen, config_file=config_file)
+    return EnvServer({spec["name"]: (make_env, spec, features)}, server_id, session, **limits)
