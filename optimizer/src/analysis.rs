@@ -14,7 +14,7 @@ use crate::archive::{Archive, Elite};
 use crate::emitter::reset_seeds;
 use crate::evaluator::{EvalError, Evaluator};
 use crate::metrics::archive_stats;
-use crate::rundir::{ArchiveExport, ExportedElite};
+use crate::rundir::{export_elites, ArchiveExport};
 
 /// `(threshold, elites with fitness >= threshold)` at `points` thresholds
 /// evenly spaced from the lowest to the highest elite fitness.
@@ -85,7 +85,7 @@ pub fn corrected_archive(
     }
     let r = repeats.max(1);
     let mut archive = Archive::new(original.tessellation.clone());
-    archive.add(
+    let statuses = archive.add(
         original
             .elites
             .iter()
@@ -99,15 +99,15 @@ pub fn corrected_archive(
     );
     let (qd_score, coverage, max_fitness, mean_fitness, _) =
         archive_stats(&archive, original.qd_offset);
-    let elites = archive
-        .elites()
-        .map(|(cell, e)| ExportedElite {
-            cell: cell as u32,
-            descriptor: e.descriptor.clone(),
-            fitness: e.fitness,
-            params: e.params.clone(),
-        })
-        .collect();
+    // An elite keeps its CCQD association wherever it lands.
+    let mut assoc = vec![None; archive.num_cells()];
+    for ((e, d), s) in original.elites.iter().zip(&descriptors).zip(&statuses) {
+        if *s != crate::archive::AddStatus::NotAdded {
+            let mean: Vec<f32> = d.iter().map(|x| x / r as f32).collect();
+            assoc[archive.tessellation.cell_of(&mean)] = e.association;
+        }
+    }
+    let elites = export_elites(&archive, Some(&assoc));
     Ok(Corrected {
         archive: ArchiveExport {
             elites,

@@ -14,6 +14,54 @@ pub enum Algo {
     Me,
     /// PGA-ME: Iso-LineDD plus TD3 policy-gradient offspring and a greedy actor.
     PgaMe,
+    /// CCQD: coevolved representations and decision parts with PeVFA critics.
+    Ccqd,
+}
+
+/// How CCQD pairs an archive decision part with a representation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Pairing {
+    /// A uniformly random representation (the paper's).
+    Random,
+    /// The representation the cell is associated with (ablation).
+    Fixed,
+}
+
+/// CCQD's counts and ablation switches (spec section 4).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CcqdConfig {
+    /// Representations (N_r).
+    pub n_reps: usize,
+    /// Policy layers in the representation: 1 ("1+2") or 2 ("2+1").
+    pub split: usize,
+    /// PG offspring per generation.
+    pub pg_offspring: usize,
+    /// Offer the N_r greedy policies (rep_i, G_i) each generation.
+    pub greedy: bool,
+    /// Training steps per generation.
+    pub train_steps: usize,
+    /// Adam steps per PG offspring (rate pga.pg_lr).
+    pub pg_steps: usize,
+    /// Archive decision parts sampled per training step (PeVFA and representation losses).
+    pub pevfa_cells: usize,
+    /// PeVFA encoder layers (its last size is chi's).
+    pub encoder_hidden: Vec<usize>,
+    /// PeVFA value-head hidden layers.
+    pub pevfa_hidden: Vec<usize>,
+    /// Actor (greedy + representation) update every this many steps (code: 1).
+    pub actor_every: u32,
+    pub pairing: Pairing,
+    /// Replace unused representations by copies of the most used.
+    pub survivor_check: bool,
+    /// false: PG and the representation loss use the plain TD3 critic Q_i.
+    pub pevfa: bool,
+    /// One TD3 critic (representation 0's) for every representation.
+    pub single_critic: bool,
+    /// One PeVFA (representation 0's) for every representation.
+    pub single_pevfa: bool,
+    pub replay_capacity: usize,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -85,11 +133,15 @@ pub struct RunConfig {
     pub episode_len: u32,
     /// Write a checkpoint every this many generations (and at the end).
     pub checkpoint_every: u64,
+    /// Also stop after this many generations (0: only the budget stops a run).
+    #[serde(default)]
+    pub max_generations: u64,
     pub policy: PolicyConfig,
     pub archive: ArchiveConfig,
     pub me: MeConfig,
     pub td3: Td3Config,
     pub pga: PgaConfig,
+    pub ccqd: CcqdConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -120,6 +172,7 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             budget = 150000000
             episode_len = 250
             checkpoint_every = 50
+            max_generations = 0
             [policy]
             hidden = [256, 256]
             [archive]
@@ -151,6 +204,23 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             pg_lr = 1e-3
             critic_steps = 300
             replay_capacity = 1000000
+            [ccqd]
+            n_reps = 20
+            split = 1
+            pg_offspring = 30
+            greedy = true
+            train_steps = 300
+            pg_steps = 100
+            pevfa_cells = 100
+            encoder_hidden = [64, 64, 64]
+            pevfa_hidden = [256, 256]
+            actor_every = 1
+            pairing = "random"
+            survivor_check = true
+            pevfa = true
+            single_critic = false
+            single_pevfa = false
+            replay_capacity = 1000000
             "#
         }
         // Sized for 2 CPU cores: smaller policies and archive, same algorithm.
@@ -162,6 +232,7 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             budget = 1000000
             episode_len = 250
             checkpoint_every = 10
+            max_generations = 0
             [policy]
             hidden = [64, 64]
             [archive]
@@ -194,6 +265,24 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             pg_steps = 50
             pg_lr = 1e-3
             critic_steps = 150
+            replay_capacity = 1000000
+            # CCQD: the paper's structure, fewer steps and sampled decision parts.
+            [ccqd]
+            n_reps = 20
+            split = 1
+            pg_offspring = 30
+            greedy = true
+            train_steps = 100
+            pg_steps = 50
+            pevfa_cells = 10
+            encoder_hidden = [32, 32, 32]
+            pevfa_hidden = [128, 128]
+            actor_every = 1
+            pairing = "random"
+            survivor_check = true
+            pevfa = true
+            single_critic = false
+            single_pevfa = false
             replay_capacity = 1000000
             "#
         }
@@ -326,6 +415,7 @@ impl RunConfig {
             );
         }
         self.validate_pga()?;
+        self.validate_ccqd()?;
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every", "0".into(), "at least 1 generation");
         }
@@ -334,6 +424,56 @@ impl RunConfig {
 }
 
 impl RunConfig {
+    fn validate_ccqd(&self) -> Result<(), ConfigError> {
+        let c = &self.ccqd;
+        let bad = |field, value: String, allowed| {
+            Err(ConfigError::Invalid {
+                field,
+                value,
+                allowed,
+            })
+        };
+        if c.n_reps == 0 {
+            return bad("ccqd.n_reps", "0".into(), "at least 1 representation");
+        }
+        if c.split == 0 || c.split > self.policy.hidden.len() {
+            return bad(
+                "ccqd.split",
+                c.split.to_string(),
+                "1 to the number of hidden layers (1: \"1+2\", 2: \"2+1\")",
+            );
+        }
+        if c.encoder_hidden.is_empty()
+            || c.encoder_hidden.contains(&0)
+            || c.pevfa_hidden.contains(&0)
+        {
+            return bad(
+                "ccqd.encoder_hidden",
+                format!("{:?} / pevfa_hidden {:?}", c.encoder_hidden, c.pevfa_hidden),
+                "one or more positive sizes (pevfa_hidden: positive sizes)",
+            );
+        }
+        if c.actor_every == 0 || c.replay_capacity == 0 {
+            return bad(
+                "ccqd.actor_every",
+                format!("{} / replay_capacity {}", c.actor_every, c.replay_capacity),
+                "both at least 1",
+            );
+        }
+        let greedy = if c.greedy { c.n_reps } else { 0 };
+        if self.algo == Algo::Ccqd && c.pg_offspring + greedy > self.me.batch_size {
+            return bad(
+                "ccqd.pg_offspring",
+                format!(
+                    "{} (+ {greedy} greedy, me.batch_size {})",
+                    c.pg_offspring, self.me.batch_size
+                ),
+                "at most me.batch_size, counting the n_reps greedy policies",
+            );
+        }
+        Ok(())
+    }
+
     fn validate_pga(&self) -> Result<(), ConfigError> {
         let bad = |field, value: String, allowed| {
             Err(ConfigError::Invalid {

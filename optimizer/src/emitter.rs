@@ -10,7 +10,8 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::archive::Archive;
+use crate::archive::{AddStatus, Archive};
+use crate::ccqd::{CcqdEmitter, CcqdState};
 use crate::config::{Algo, RunConfig};
 use crate::evaluator::Evaluation;
 use crate::pgame::{PgaMeEmitter, PgaMeState};
@@ -23,6 +24,7 @@ pub enum EmitterState {
     /// Iso-LineDD learns nothing.
     Stateless,
     PgaMe(Box<PgaMeState>),
+    Ccqd(Box<CcqdState>),
 }
 
 impl EmitterState {
@@ -30,6 +32,7 @@ impl EmitterState {
         match self {
             EmitterState::Stateless => "stateless (me)",
             EmitterState::PgaMe(_) => "pga-me",
+            EmitterState::Ccqd(_) => "ccqd",
         }
     }
 }
@@ -43,16 +46,38 @@ pub enum EmitterError {
     },
     #[error("transitions do not fit the replay buffer: {0}")]
     Replay(#[from] crate::replay::ReplayError),
+    #[error("{0}")]
+    Layout(String),
+}
+
+/// What `tell` learns from: the archive after insertion (read only), and
+/// per offspring its evaluation, insertion status and cell.
+pub struct Feedback<'a> {
+    pub archive: &'a Archive,
+    pub evaluation: &'a Evaluation,
+    pub statuses: &'a [AddStatus],
+    pub cells: &'a [usize],
 }
 
 pub trait Emitter: Send + Sync {
     /// The state of a new run.
     fn init_state(&self, rng: &mut ChaCha8Rng) -> EmitterState;
 
+    /// The first generation (the archive is empty): `n` random policies by default.
+    fn initial(
+        &self,
+        _state: &mut EmitterState,
+        layout: &MlpLayout,
+        n: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        Ok((0..n).map(|_| layout.init(rng)).collect())
+    }
+
     /// One generation's offspring from a non-empty archive.
     fn ask(
         &self,
-        state: &EmitterState,
+        state: &mut EmitterState,
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError>;
@@ -66,7 +91,7 @@ pub trait Emitter: Send + Sync {
     fn tell(
         &self,
         _state: &mut EmitterState,
-        _evaluation: &Evaluation,
+        _feedback: Feedback<'_>,
         _rng: &mut ChaCha8Rng,
     ) -> Result<(), EmitterError> {
         Ok(())
@@ -83,6 +108,7 @@ pub fn for_config(config: &RunConfig, layout: &MlpLayout) -> Box<dyn Emitter> {
     match config.algo {
         Algo::Me => Box::new(iso),
         Algo::PgaMe => Box::new(PgaMeEmitter::new(config, layout)),
+        Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout)),
     }
 }
 
@@ -129,7 +155,7 @@ impl Emitter for IsoLineEmitter {
 
     fn ask(
         &self,
-        state: &EmitterState,
+        state: &mut EmitterState,
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {

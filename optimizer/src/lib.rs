@@ -10,7 +10,8 @@
 //! * [`archive`]: one elite per cell; CVT or grid [`archive::Tessellation`].
 //! * [`cvt`]: seeded k-means centroids, cached.
 //! * [`variation`]: Iso-LineDD; [`emitter`]: ask/tell offspring proposals;
-//!   [`pgame`]: PGA-ME's emitter.
+//!   [`pgame`]: PGA-ME's emitter; [`ccqd`]: CCQD's (representations,
+//!   PeVFAs, survivor selection).
 //! * [`evaluator`]: a population against an env-server session over zenoh.
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.
 //! * [`mapelites`]: the MAP-Elites loop, composed from these (ME, PGA-ME).
@@ -30,6 +31,7 @@
 
 pub mod analysis;
 pub mod archive;
+pub mod ccqd;
 pub mod config;
 pub mod cvt;
 pub mod emitter;

@@ -73,7 +73,7 @@ enum Command {
     Run {
         #[arg(long)]
         task: Option<String>,
-        /// Algorithm: me or pga-me.
+        /// Algorithm: me, pga-me or ccqd.
         #[arg(long)]
         algo: Option<String>,
         /// Env-step budget (e.g. 1e6).
@@ -172,6 +172,8 @@ enum Command {
         #[arg(long, default_value = "runs/report")]
         out: PathBuf,
     },
+    /// CCQD's representation archive: how many elites use each representation.
+    Reps { run_dir: PathBuf },
     /// The archive profile: elites at or above each fitness threshold (CSV on stdout).
     Profile {
         run_dir: PathBuf,
@@ -404,6 +406,40 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 "actions": actions.chunks(act_dim).collect::<Vec<_>>(),
             });
             println!("{out}");
+        }
+        Command::Reps { run_dir } => {
+            let r = report::RunRecord::load(&run_dir)?;
+            anyhow::ensure!(
+                r.config.algo == config::Algo::Ccqd,
+                "{} is a {} run; only CCQD runs have representations",
+                run_dir.display(),
+                study::algo_name(r.config.algo)
+            );
+            let n = r.config.ccqd.n_reps;
+            let mut count = vec![0usize; n];
+            let mut best = vec![f64::NEG_INFINITY; n];
+            let mut sum = vec![0.0; n];
+            for e in &r.archive.elites {
+                if let Some(a) = e.association.map(|a| a as usize).filter(|&a| a < n) {
+                    count[a] += 1;
+                    best[a] = best[a].max(e.fitness);
+                    sum[a] += e.fitness;
+                }
+            }
+            println!("representation,elites,best_fitness,mean_fitness");
+            for i in 0..n {
+                let mean = if count[i] > 0 {
+                    sum[i] / count[i] as f64
+                } else {
+                    f64::NAN
+                };
+                println!("{i},{},{},{}", count[i], best[i], mean);
+            }
+            eprintln!(
+                "{} elites, {} of {n} representations in use",
+                r.archive.elites.len(),
+                count.iter().filter(|&&c| c > 0).count()
+            );
         }
         Command::Profile { run_dir, points } => {
             let r = report::RunRecord::load(&run_dir)?;

@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::archive::{AddStatus, Archive, Elite};
 use crate::config::RunConfig;
-use crate::emitter::{self, reset_seeds, seed_for, Emitter, EmitterError, EmitterState};
+use crate::emitter::{self, reset_seeds, seed_for, Emitter, EmitterError, EmitterState, Feedback};
 use crate::evaluator::{EvalError, Evaluation, Evaluator};
 use crate::metrics::{archive_stats, Metrics};
 use crate::policy::MlpLayout;
@@ -71,6 +71,8 @@ impl MapElites {
 
     pub fn done(&self) -> bool {
         self.state.env_steps >= self.config.budget
+            || (self.config.max_generations > 0
+                && self.state.generation >= self.config.max_generations)
     }
 
     /// Runs one generation; returns the metrics row, timing and the evaluation.
@@ -83,12 +85,15 @@ impl MapElites {
         let mut rng = ChaCha8Rng::seed_from_u64(seed_for(self.config.seed, g));
         let layout = self.state.layout.clone();
         let offspring: Vec<Vec<f32>> = if self.state.archive.filled() == 0 {
-            (0..self.config.me.init_size)
-                .map(|_| layout.init(&mut rng))
-                .collect()
+            self.emitter.initial(
+                &mut self.state.emitter,
+                &layout,
+                self.config.me.init_size,
+                &mut rng,
+            )?
         } else {
             self.emitter
-                .ask(&self.state.emitter, &self.state.archive, &mut rng)?
+                .ask(&mut self.state.emitter, &self.state.archive, &mut rng)?
         };
         let ask_s = start.elapsed().as_secs_f64();
         let seeds = reset_seeds(&mut rng, offspring.len());
@@ -96,6 +101,11 @@ impl MapElites {
         evaluator.keep_transitions = self.emitter.needs_transitions();
         let ev = evaluator.evaluate(&layout, &refs, &seeds)?;
         let t_archive = Instant::now();
+        let cells: Vec<usize> = ev
+            .descriptors
+            .iter()
+            .map(|d| self.state.archive.tessellation.cell_of(d))
+            .collect();
         let batch: Vec<Elite> = offspring
             .into_iter()
             .zip(ev.fitness.iter().zip(&ev.descriptors))
@@ -112,7 +122,14 @@ impl MapElites {
             .count();
         let archive_s = t_archive.elapsed().as_secs_f64();
         let t_tell = Instant::now();
-        self.emitter.tell(&mut self.state.emitter, &ev, &mut rng)?;
+        let feedback = Feedback {
+            archive: &self.state.archive,
+            evaluation: &ev,
+            statuses: &statuses,
+            cells: &cells,
+        };
+        self.emitter
+            .tell(&mut self.state.emitter, feedback, &mut rng)?;
         let tell_s = t_tell.elapsed().as_secs_f64();
         self.state.generation += 1;
         self.state.env_steps += ev.env_steps;

@@ -14,8 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::archive::Archive;
 use crate::config::{PgaConfig, RunConfig};
-use crate::emitter::{Emitter, EmitterError, EmitterState, IsoLineEmitter};
-use crate::evaluator::Evaluation;
+use crate::emitter::{Emitter, EmitterError, EmitterState, Feedback, IsoLineEmitter};
 use crate::policy::MlpLayout;
 use crate::replay::ReplayBuffer;
 use crate::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
@@ -85,7 +84,7 @@ impl Emitter for PgaMeEmitter {
 
     fn ask(
         &self,
-        state: &EmitterState,
+        state: &mut EmitterState,
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
@@ -123,9 +122,10 @@ impl Emitter for PgaMeEmitter {
     fn tell(
         &self,
         state: &mut EmitterState,
-        evaluation: &Evaluation,
+        feedback: Feedback<'_>,
         rng: &mut ChaCha8Rng,
     ) -> Result<(), EmitterError> {
+        let evaluation = feedback.evaluation;
         let found = state.kind();
         let EmitterState::PgaMe(s) = state else {
             return Err(EmitterError::StateMismatch {
@@ -158,7 +158,7 @@ impl Emitter for PgaMeEmitter {
 mod tests {
     use super::*;
     use crate::archive::{AddStatus, Elite, Tessellation};
-    use crate::evaluator::Transition;
+    use crate::evaluator::{Evaluation, Transition};
 
     fn config() -> RunConfig {
         let mut c = crate::config::resolve(
@@ -209,9 +209,15 @@ mod tests {
             ..Default::default()
         };
         let before = archive.clone();
-        emitter.tell(&mut state, &ev, &mut rng).unwrap();
-        assert_eq!(archive, before, "tell does not touch the archive");
-        let off = emitter.ask(&state, &archive, &mut rng).unwrap();
+        let feedback = Feedback {
+            archive: &archive,
+            evaluation: &ev,
+            statuses: &[],
+            cells: &[],
+        };
+        emitter.tell(&mut state, feedback, &mut rng).unwrap();
+        assert_eq!(archive, before, "tell only reads the archive");
+        let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();
         assert_eq!(off.len(), 10);
         let EmitterState::PgaMe(s) = &state else {
             unreachable!()
@@ -250,7 +256,7 @@ mod tests {
         });
         let e = emitter
             .ask(
-                &EmitterState::Stateless,
+                &mut EmitterState::Stateless,
                 &archive,
                 &mut ChaCha8Rng::seed_from_u64(0),
             )

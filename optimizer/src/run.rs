@@ -18,7 +18,7 @@ use crate::evaluator::Evaluator;
 use crate::mapelites::{MapElites, RunState};
 use crate::metrics::{qd_score_auc, Metrics};
 use crate::policy::MlpLayout;
-use crate::rundir::{ArchiveExport, ExportedElite, RunDir};
+use crate::rundir::{export_elites, ArchiveExport, RunDir};
 use crate::serve::{run_id_for, PolicyLimits, PolicyServer, PolicyService, Snapshot};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -259,6 +259,14 @@ pub fn run(
     })
 }
 
+/// CCQD's per-cell associations, if the run is a CCQD run.
+pub fn associations(state: &crate::emitter::EmitterState) -> Option<&[Option<u32>]> {
+    match state {
+        crate::emitter::EmitterState::Ccqd(s) => Some(&s.assoc),
+        _ => None,
+    }
+}
+
 /// The exported archive of a run state.
 pub fn export(state: &RunState, spec: &TaskSpec, qd_offset: f64) -> ArchiveExport {
     ArchiveExport {
@@ -269,16 +277,7 @@ pub fn export(state: &RunState, spec: &TaskSpec, qd_offset: f64) -> ArchiveExpor
         layout: state.layout.clone(),
         tessellation: state.archive.tessellation.clone(),
         qd_offset,
-        elites: state
-            .archive
-            .elites()
-            .map(|(cell, e)| ExportedElite {
-                cell: cell as u32,
-                descriptor: e.descriptor.clone(),
-                fitness: e.fitness,
-                params: e.params.clone(),
-            })
-            .collect(),
+        elites: export_elites(&state.archive, associations(&state.emitter)),
     }
 }
 

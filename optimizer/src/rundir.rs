@@ -45,6 +45,26 @@ pub struct ExportedElite {
     pub fitness: f64,
     /// Flat policy parameters in the layout's order (see `policy.rs`).
     pub params: Vec<f32>,
+    /// CCQD: the representation this elite is associated with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub association: Option<u32>,
+}
+
+/// The elites of `archive` for export; `assoc` (per cell) adds CCQD's associations.
+pub fn export_elites(
+    archive: &crate::archive::Archive,
+    assoc: Option<&[Option<u32>]>,
+) -> Vec<ExportedElite> {
+    archive
+        .elites()
+        .map(|(cell, e)| ExportedElite {
+            cell: cell as u32,
+            descriptor: e.descriptor.clone(),
+            fitness: e.fitness,
+            params: e.params.clone(),
+            association: assoc.and_then(|a| a.get(cell).copied().flatten()),
+        })
+        .collect()
 }
 
 /// `archive.msgpack`: MessagePack with named fields.

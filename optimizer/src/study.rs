@@ -47,6 +47,7 @@ pub fn algo_name(a: Algo) -> &'static str {
     match a {
         Algo::Me => "me",
         Algo::PgaMe => "pga-me",
+        Algo::Ccqd => "ccqd",
     }
 }
 
@@ -96,9 +97,10 @@ pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<Run
                 } else {
                     (RunDir::create(&path, &config)?, false)
                 };
-                let finished = dir
-                    .load_checkpoint()?
-                    .filter(|s| s.env_steps >= config.budget);
+                let finished = dir.load_checkpoint()?.filter(|s| {
+                    s.env_steps >= config.budget
+                        || (config.max_generations > 0 && s.generation >= config.max_generations)
+                });
                 let state = match finished {
                     Some(s) => s,
                     None => {

@@ -162,6 +162,20 @@ pub fn critic_loss_and_grad(
     loss
 }
 
+/// `dL/da [batch, act_dim]` for `d_q [batch]` (dL/dQ), after [`q_values`]
+/// on the same workspace; the critic is frozen (no parameter gradients).
+pub fn d_actions(nets: &Nets, critic: &[f32], d_q: &[f32], ws: &mut Workspace) -> Vec<f32> {
+    let Workspace {
+        critic_tape, d_in, ..
+    } = ws;
+    nets.critic
+        .backward(critic, critic_tape, d_q, None, Some(d_in));
+    let (d, a) = (nets.obs_dim, nets.act_dim);
+    d_in.chunks_exact(d + a)
+        .flat_map(|row| row[d..].iter().copied())
+        .collect()
+}
+
 /// The deterministic policy gradient: `L = -mean Q1(s, pi_theta(s))`;
 /// writes dL/dtheta into `grads` (the critic is frozen) and returns `L`.
 pub fn policy_loss_and_grad(

@@ -108,7 +108,68 @@ fn a_killed_and_resumed_pga_me_run_ends_with_the_archive_of_an_uninterrupted_one
     kill_and_resume("pga", &SMALL_PGA);
 }
 
-fn kill_and_resume(name: &str, extra: &[&str]) {
+/// Small CCQD runs: 4 representations, small critics and PeVFAs.
+const SMALL_CCQD: [&str; 18] = [
+    "--set",
+    "td3.critic_hidden=[32, 32]",
+    "--set",
+    "td3.batch_size=64",
+    "--set",
+    "ccqd.n_reps=4",
+    "--set",
+    "ccqd.pg_offspring=8",
+    "--set",
+    "ccqd.train_steps=10",
+    "--set",
+    "ccqd.pg_steps=5",
+    "--set",
+    "ccqd.pevfa_hidden=[32]",
+    "--set",
+    "ccqd.replay_capacity=20000",
+    "--algo",
+    "ccqd",
+];
+
+/// CCQD's checkpoint holds every representation's critics, PeVFAs, greedy
+/// part, targets, Adam states, the associations and the replay buffer.
+#[test]
+fn a_killed_and_resumed_ccqd_run_ends_with_the_archive_of_an_uninterrupted_one() {
+    let whole = kill_and_resume("ccqd", &SMALL_CCQD);
+    // Every elite carries its association; `ccqd reps` counts them.
+    let archive = RunDir::read_archive(&whole.join("archive.msgpack")).unwrap();
+    assert!(archive
+        .elites
+        .iter()
+        .all(|e| e.association.is_some_and(|a| a < 4)));
+    let out = ccqd().arg("reps").arg(&whole).output().unwrap();
+    assert!(out.status.success());
+    let counts: usize = String::from_utf8(out.stdout)
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').nth(1).unwrap().parse::<usize>().unwrap())
+        .sum();
+    assert_eq!(counts, archive.elites.len());
+    // The report draws the archive by representation too (Figure 4b).
+    let st = ccqd()
+        .arg("report")
+        .arg(&whole)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let fig = whole.join("report").join("representations.png");
+    assert!(std::fs::metadata(&fig).unwrap().len() > 1000);
+    assert!(
+        std::fs::read_to_string(whole.join("report").join("report.md"))
+            .unwrap()
+            .contains("representations.png")
+    );
+}
+
+/// Runs once whole and once killed + resumed; checks they end equal and
+/// returns the uninterrupted run's directory.
+fn kill_and_resume(name: &str, extra: &[&str]) -> std::path::PathBuf {
     let budget = "60000";
     let whole = tmp(&format!("{name}-whole"));
     let st = small_run(budget, &whole, extra)
@@ -162,6 +223,7 @@ fn kill_and_resume(name: &str, extra: &[&str]) {
     let (qa, qb) = (qd_scores(&whole), qd_scores(&cut));
     assert_eq!(qa, qb);
     assert!(qa.last().unwrap() > &qa[0], "QD-score did not rise: {qa:?}");
+    whole
 }
 
 #[test]

@@ -97,6 +97,15 @@ pub struct MapElite {
     pub cell: usize,
     pub descriptor: Vec<f32>,
     pub fitness: f64,
+    pub association: Option<u32>,
+}
+
+/// What colours the cells.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum ColorBy {
+    Fitness,
+    /// CCQD: the associated representation (the paper's Figure 4b), one colour each.
+    Representation,
 }
 
 /// The archive heatmap.
@@ -108,9 +117,34 @@ pub struct ArchiveMap<'a> {
     pub high: Vec<f64>,
     pub elites: Vec<MapElite>,
     pub names: Vec<String>,
+    pub color_by: ColorBy,
 }
 
-impl ArchiveMap<'_> {
+impl<'a> ArchiveMap<'a> {
+    /// A copy of the map's data (to draw it coloured another way).
+    pub fn clone_parts(&self) -> ArchiveMap<'a> {
+        ArchiveMap {
+            title: self.title.clone(),
+            tessellation: self.tessellation,
+            low: self.low.clone(),
+            high: self.high.clone(),
+            elites: self.elites.clone(),
+            names: self.names.clone(),
+            color_by: self.color_by,
+        }
+    }
+
+    fn color(&self, e: &MapElite, lo: f64, hi: f64) -> RGBColor {
+        match (self.color_by, e.association) {
+            (ColorBy::Representation, Some(a)) => {
+                let c = Palette99::pick(a as usize).to_rgba();
+                RGBColor(c.0, c.1, c.2)
+            }
+            (ColorBy::Representation, None) => RGBColor(120, 120, 120),
+            (ColorBy::Fitness, _) => fitness_color(e.fitness, lo, hi),
+        }
+    }
+
     fn fitness_range(&self) -> (f64, f64) {
         self.elites
             .iter()
@@ -119,11 +153,13 @@ impl ArchiveMap<'_> {
             })
     }
 
-    /// Fitness per cell (None = empty).
-    fn cell_fitness(&self) -> Vec<Option<f64>> {
+    /// The elite per cell (None = empty).
+    fn cell_elites(&self) -> Vec<Option<&MapElite>> {
         let mut f = vec![None; self.tessellation.num_cells()];
         for e in &self.elites {
-            f[e.cell] = Some(e.fitness);
+            if let Some(slot) = f.get_mut(e.cell) {
+                *slot = Some(e);
+            }
         }
         f
     }
@@ -196,12 +232,18 @@ impl Figure for ArchiveMap<'_> {
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> Result<(), String> {
         let (flo, fhi) = self.fitness_range();
-        let caption = format!(
-            "{}: fitness (viridis {:.1} .. {:.1}); grey = empty",
-            self.title, flo, fhi
-        );
+        let caption = match self.color_by {
+            ColorBy::Fitness => format!(
+                "{}: fitness (viridis {:.1} .. {:.1}); grey = empty",
+                self.title, flo, fhi
+            ),
+            ColorBy::Representation => format!(
+                "{}: associated representation (one colour each); light grey = empty",
+                self.title
+            ),
+        };
         let dim = self.tessellation.dim();
-        let cells = self.cell_fitness();
+        let cells = self.cell_elites();
         let name = |i: usize| self.names.get(i).cloned().unwrap_or(format!("d{i}"));
         if dim > 2 {
             let (title, body) = root.split_vertically(40);
@@ -236,7 +278,7 @@ impl Figure for ArchiveMap<'_> {
                         Circle::new(
                             (e.descriptor[i] as f64, e.descriptor[j] as f64),
                             3,
-                            fitness_color(e.fitness, flo, fhi).filled(),
+                            self.color(e, flo, fhi).filled(),
                         )
                     }))
                     .map_err(err)?;
@@ -265,7 +307,7 @@ impl Figure for ArchiveMap<'_> {
         }
         mesh.draw().map_err(err)?;
         let color = |c: usize| match cells[c] {
-            Some(f) => fitness_color(f, flo, fhi),
+            Some(e) => self.color(e, flo, fhi),
             None => EMPTY,
         };
         match self.tessellation {

@@ -22,9 +22,9 @@ use std::path::{Path, PathBuf};
 use crate::analysis::archive_profile;
 use crate::config::RunConfig;
 use crate::metrics::{qd_score_auc, Metrics};
-use crate::rundir::{ArchiveExport, ExportedElite, RunDir, RunDirError};
+use crate::rundir::{export_elites, ArchiveExport, RunDir, RunDirError};
 use crate::study::{algo_name, quantile};
-use figures::{save, ArchiveMap, Curves, FigureError, MapElite, Profile, Series};
+use figures::{save, ArchiveMap, ColorBy, Curves, FigureError, MapElite, Profile, Series};
 
 #[derive(Debug, thiserror::Error)]
 pub enum ReportError {
@@ -88,16 +88,7 @@ impl RunRecord {
                 layout: state.layout.clone(),
                 tessellation: state.archive.tessellation.clone(),
                 qd_offset,
-                elites: state
-                    .archive
-                    .elites()
-                    .map(|(cell, e)| ExportedElite {
-                        cell: cell as u32,
-                        descriptor: e.descriptor.clone(),
-                        fitness: e.fitness,
-                        params: e.params.clone(),
-                    })
-                    .collect(),
+                elites: export_elites(&state.archive, crate::run::associations(&state.emitter)),
                 descriptor_low: low,
                 descriptor_high: high,
                 descriptor_names: Vec::new(),
@@ -186,11 +177,22 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
                 cell: e.cell as usize,
                 descriptor: e.descriptor.clone(),
                 fitness: e.fitness,
+                association: e.association,
             })
             .collect(),
         names: a.descriptor_names.clone(),
+        color_by: ColorBy::Fitness,
     };
     figures.extend(save(&map, &out.join("archive"))?);
+    let ccqd = a.elites.iter().any(|e| e.association.is_some());
+    if ccqd {
+        let by_rep = ArchiveMap {
+            title: format!("{} archive", record.label()),
+            color_by: ColorBy::Representation,
+            ..map.clone_parts()
+        };
+        figures.extend(save(&by_rep, &out.join("representations"))?);
+    }
     let rows = &record.rows;
     let curves = Curves {
         title: format!("{} (seed {})", record.label(), record.config.seed),
@@ -214,11 +216,12 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
         &out.join("profile"),
     )?);
     let page = out.join("report.md");
-    std::fs::write(&page, run_page(record, map.method(), &profile)).map_err(|e| io(&page, e))?;
+    std::fs::write(&page, run_page(record, map.method(), &profile, ccqd))
+        .map_err(|e| io(&page, e))?;
     Ok(RunReport { page, figures })
 }
 
-fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)]) -> String {
+fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)], ccqd: bool) -> String {
     let last = record.rows.last().expect("rows are non-empty");
     let c = &record.config;
     let mut s = format!(
@@ -255,6 +258,9 @@ fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)]) -> S
     )
     .unwrap();
     writeln!(s, "## Archive\n\n![archive](archive.png)\n\nDrawn as {map_method}; colour is fitness ([SVG](archive.svg)).\n").unwrap();
+    if ccqd {
+        s.push_str("## Representations\n\n![representations](representations.png)\n\nEach cell coloured by the representation its elite is associated with (the paper's Figure 4b); `ccqd reps RUN_DIR` counts them.\n\n");
+    }
     s.push_str("## Learning curves\n\n![curves](curves.png)\n\n([SVG](curves.svg))\n\n");
     s.push_str(
         "## Archive profile\n\n![profile](profile.png)\n\n| fitness >= | elites |\n|---|---|\n",

@@ -1,0 +1,339 @@
+use super::*;
+use crate::archive::{Elite, Tessellation};
+use crate::config::{parse_override, resolve};
+use crate::evaluator::{Evaluation, Transition};
+
+/// Small networks and counts, then `extra` overrides on top.
+fn config(extra: &[&str]) -> RunConfig {
+    let small = [
+        "algo=ccqd",
+        "td3.critic_hidden=[8, 8]",
+        "td3.batch_size=16",
+        "ccqd.encoder_hidden=[6, 5]",
+        "ccqd.pevfa_hidden=[8]",
+        "ccqd.train_steps=3",
+        "ccqd.pg_steps=2",
+        "ccqd.pevfa_cells=4",
+    ];
+    let o: Vec<_> = small
+        .iter()
+        .chain(extra)
+        .map(|s| parse_override(s).unwrap())
+        .collect();
+    resolve("cpu", None, &o).unwrap()
+}
+
+fn layout() -> MlpLayout {
+    MlpLayout::new(3, &[6, 5], 2)
+}
+
+fn transitions(n: usize) -> Vec<Transition> {
+    (0..n)
+        .map(|k| Transition {
+            obs: vec![(k as f32 * 0.37).sin(); 3],
+            action: vec![0.1, -0.2],
+            reward: 1.0,
+            next_obs: vec![(k as f32 * 0.41).cos(); 3],
+            terminated: k % 17 == 0,
+            truncated: false,
+        })
+        .collect()
+}
+
+/// Runs the initial generation and `gens` more with made-up fitness; returns
+/// the emitter, its state and the archive.
+fn run(c: &RunConfig, gens: usize) -> (CcqdEmitter, EmitterState, Archive) {
+    let layout = layout();
+    let e = CcqdEmitter::new(c, &layout);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut state = e.init_state(&mut rng);
+    let mut archive = Archive::new(Tessellation::Grid {
+        cells: vec![16],
+        low: vec![0.0],
+        high: vec![1.0],
+    });
+    for g in 0..=gens {
+        let off = if g == 0 {
+            e.initial(&mut state, &layout, c.me.init_size, &mut rng)
+                .unwrap()
+        } else {
+            e.ask(&mut state, &archive, &mut rng).unwrap()
+        };
+        let batch: Vec<Elite> = off
+            .iter()
+            .enumerate()
+            .map(|(k, p)| Elite {
+                params: p.clone(),
+                fitness: p.iter().take(5).sum::<f32>() as f64 + k as f64 * 1e-3,
+                descriptor: vec![((k * 7 + g) % 16) as f32 / 16.0 + 0.01],
+            })
+            .collect();
+        let cells: Vec<usize> = batch
+            .iter()
+            .map(|e| archive.tessellation.cell_of(&e.descriptor))
+            .collect();
+        let statuses = archive.add(batch);
+        let ev = Evaluation {
+            transitions: transitions(64),
+            ..Default::default()
+        };
+        let fb = Feedback {
+            archive: &archive,
+            evaluation: &ev,
+            statuses: &statuses,
+            cells: &cells,
+        };
+        e.tell(&mut state, fb, &mut rng).unwrap();
+    }
+    (e, state, archive)
+}
+
+fn ccqd(state: &EmitterState) -> &CcqdState {
+    match state {
+        EmitterState::Ccqd(s) => s,
+        _ => unreachable!(),
+    }
+}
+
+#[test]
+fn initial_population_uses_each_representation_in_a_block() {
+    let c = config(&[]);
+    let layout = layout();
+    let e = CcqdEmitter::new(&c, &layout);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut state = e.init_state(&mut rng);
+    let off = e.initial(&mut state, &layout, 100, &mut rng).unwrap();
+    let s = ccqd(&state);
+    assert_eq!(off.len(), 100);
+    let want: Vec<u32> = (0..100).map(|k| k / 5).collect();
+    assert_eq!(s.pending, want, "association [0,0,0,0,0,1,...]");
+    let split = e.split().unwrap();
+    for (k, p) in off.iter().enumerate() {
+        let (rep, dec) = split.parts(p);
+        assert_eq!(rep, s.units[k / 5].rep.0.as_slice());
+        if k % 5 == 0 {
+            assert_eq!(
+                dec,
+                s.units[k / 5].greedy.0.as_slice(),
+                "greedy i = first user's decision part"
+            );
+        }
+    }
+}
+
+#[test]
+fn offspring_are_iso_then_pg_then_the_greedy_policies_with_their_associations() {
+    let c = config(&[]);
+    let (e, mut state, archive) = run(&c, 1);
+    assert_eq!(e.composition(), (50, 30, 20));
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let off = e.ask(&mut state, &archive, &mut rng).unwrap();
+    let s = ccqd(&state);
+    assert_eq!(off.len(), 100);
+    assert_eq!(s.pending.len(), 100);
+    let split = e.split().unwrap();
+    for i in 0..20 {
+        let g = &off[80 + i];
+        assert_eq!(*g, split.join(&s.units[i].rep.0, &s.units[i].greedy.0));
+        assert_eq!(s.pending[80 + i], i as u32);
+    }
+    for k in 50..80 {
+        let r = s.pending[k] as usize;
+        assert_eq!(
+            split.parts(&off[k]).0,
+            s.units[r].rep.0.as_slice(),
+            "PG offspring = rep r_j + trained decision"
+        );
+    }
+    // Written cells take their offspring's association.
+    for (cell, a) in s.assoc.iter().enumerate() {
+        assert_eq!(a.is_some(), archive.elites().any(|(c, _)| c == cell));
+    }
+}
+
+#[test]
+fn random_pairing_spreads_over_representations_and_fixed_pairing_keeps_the_association() {
+    let (e, state, archive) = run(&config(&[]), 1);
+    let s = ccqd(&state);
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let cell = archive.elites().next().unwrap().0;
+    let drawn: std::collections::BTreeSet<usize> =
+        (0..200).map(|_| e.pair(s.assoc[cell], &mut rng)).collect();
+    assert!(
+        drawn.len() > 10,
+        "random pairing reaches many representations: {drawn:?}"
+    );
+    let (f, fstate, farchive) = run(&config(&["ccqd.pairing=fixed"]), 1);
+    let fs = ccqd(&fstate);
+    for (cell, _) in farchive.elites() {
+        assert_eq!(
+            f.pair(fs.assoc[cell], &mut rng) as u32,
+            fs.assoc[cell].unwrap()
+        );
+    }
+}
+
+#[test]
+fn chi_has_the_encoder_size_and_ignores_the_order_of_action_units() {
+    let layout = MlpLayout::new(3, &[6, 5], 4);
+    let split = PolicySplit::new(&layout, 1).unwrap();
+    let pv = Pevfa::new(&split, 3, &[7, 9], &[8]);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let params = pv.init(&mut rng);
+    let dec = split.dec.init(&mut rng);
+    let mut t = PevfaTape::default();
+    let chi = pv.chi(&params, &split, &dec, &mut t);
+    assert_eq!(chi.len(), 9);
+    // Permute the action units of the last layer: columns of W and entries of b.
+    let (h, a) = (5, 4);
+    let off = 6 * 5 + 5;
+    let perm = [2, 0, 3, 1];
+    let mut p = dec.clone();
+    for (new, &old) in perm.iter().enumerate() {
+        for k in 0..h {
+            p[off + k * a + new] = dec[off + k * a + old];
+        }
+        p[off + h * a + new] = dec[off + h * a + old];
+    }
+    let chi2 = pv.chi(&params, &split, &p, &mut t);
+    for (x, y) in chi.iter().zip(&chi2) {
+        assert!((x - y).abs() < 1e-6, "{chi:?} vs {chi2:?}");
+    }
+}
+
+#[test]
+fn policy_gradients_through_the_pevfa_and_chi_match_finite_differences() {
+    let layout = MlpLayout::new(3, &[4, 5], 2);
+    let split = PolicySplit::new(&layout, 1).unwrap();
+    let nets = Nets::new(&layout, &[6]);
+    let pv = Pevfa::new(&split, 3, &[4], &[6]);
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let params = pv.init(&mut rng);
+    let rep = split.rep.init(&mut rng);
+    let dec: Vec<f32> = split.dec.init(&mut rng).iter().map(|v| v + 0.05).collect();
+    let obs: Vec<f32> = (0..4 * 3).map(|i| (i as f32 * 0.7).sin()).collect();
+    let value = Value::Pevfa(&pv, &params);
+    let mut ws = PolicyWs::default();
+    let (g_rep, g_dec) = policy_value_grads(&split, &nets, value, &rep, &dec, &obs, &mut ws, true);
+    let loss = |rep: &[f32], dec: &[f32]| -> f64 {
+        let mut t = PevfaTape::default();
+        let mut tape = Tape::default();
+        split
+            .full
+            .forward(&split.join(rep, dec), &obs, 4, &mut tape);
+        pv.chi(&params, &split, dec, &mut t);
+        let q = pv.value(&params, &obs, tape.output(), &mut t);
+        -q.iter().map(|&v| v as f64).sum::<f64>() / 4.0
+    };
+    let h = 1e-2f32;
+    for k in 0..dec.len() {
+        let (mut hi, mut lo) = (dec.clone(), dec.clone());
+        hi[k] += h;
+        lo[k] -= h;
+        let fd = (loss(&rep, &hi) - loss(&rep, &lo)) / (2.0 * h as f64);
+        assert!(
+            (g_dec[k] as f64 - fd).abs() < 3e-3 * (1.0 + fd.abs()),
+            "dec {k}: {} vs {fd}",
+            g_dec[k]
+        );
+    }
+    for k in 0..rep.len() {
+        let (mut hi, mut lo) = (rep.clone(), rep.clone());
+        hi[k] += h;
+        lo[k] -= h;
+        let fd = (loss(&hi, &dec) - loss(&lo, &dec)) / (2.0 * h as f64);
+        assert!(
+            (g_rep[k] as f64 - fd).abs() < 3e-3 * (1.0 + fd.abs()),
+            "rep {k}: {} vs {fd}",
+            g_rep[k]
+        );
+    }
+}
+
+#[test]
+fn ablation_flags_change_what_they_name() {
+    let (_, base, _) = run(&config(&[]), 2);
+    let b = ccqd(&base);
+    // Two-plus-one: the representation holds two layers.
+    let (e21, s21, _) = run(&config(&["ccqd.split=2"]), 1);
+    let l = layout();
+    assert_eq!(e21.split().unwrap().rep_len(), 3 * 6 + 6 + 6 * 5 + 5);
+    assert_eq!(ccqd(&s21).units[0].rep.0.len(), 3 * 6 + 6 + 6 * 5 + 5);
+    assert_eq!(b.units[0].rep.0.len(), 3 * 6 + 6);
+    let _ = l;
+    // N_r.
+    let (_, s5, _) = run(&config(&["ccqd.n_reps=5", "ccqd.pg_offspring=10"]), 1);
+    assert_eq!(ccqd(&s5).units.len(), 5);
+    // Survivor check: with 16 cells for 20 representations some go unused
+    // and become copies of the most used one; without the check none is copied.
+    let copies = |st: &EmitterState| {
+        let u = &ccqd(st).units;
+        (0..20)
+            .flat_map(|i| (i + 1..20).map(move |j| (i, j)))
+            .filter(|&(i, j)| u[i].rep == u[j].rep)
+            .count()
+    };
+    let (_, with, _) = run(&config(&["ccqd.train_steps=0"]), 1);
+    let (_, without, _) = run(
+        &config(&["ccqd.train_steps=0", "ccqd.survivor_check=false"]),
+        1,
+    );
+    assert!(
+        copies(&with) > 0,
+        "unused representations were replaced by copies"
+    );
+    assert_eq!(copies(&without), 0);
+    assert!(reps::usage(&ccqd(&without).assoc, 20).contains(&0));
+    // Single TD3 critic: only representation 0's critic trains.
+    let (_, sc, _) = run(
+        &config(&["ccqd.single_critic=true", "ccqd.survivor_check=false"]),
+        1,
+    );
+    let (_, sc_init, _) = run(
+        &config(&[
+            "ccqd.single_critic=true",
+            "ccqd.survivor_check=false",
+            "ccqd.train_steps=0",
+        ]),
+        1,
+    );
+    let (u, u0) = (&ccqd(&sc).units, &ccqd(&sc_init).units);
+    assert_ne!(u[0].q.online, u0[0].q.online);
+    assert!(
+        (1..20).all(|i| u[i].q.online == u0[i].q.online),
+        "other critics untouched"
+    );
+    // Single PeVFA: only representation 0's PeVFA trains.
+    let (_, sp, _) = run(
+        &config(&["ccqd.single_pevfa=true", "ccqd.survivor_check=false"]),
+        1,
+    );
+    let (_, sp_init, _) = run(
+        &config(&[
+            "ccqd.single_pevfa=true",
+            "ccqd.survivor_check=false",
+            "ccqd.train_steps=0",
+        ]),
+        1,
+    );
+    let (u, u0) = (&ccqd(&sp).units, &ccqd(&sp_init).units);
+    assert_ne!(u[0].pevfa, u0[0].pevfa);
+    assert!((1..20).all(|i| u[i].pevfa == u0[i].pevfa));
+    // No PeVFA: no PeVFA trains, and PG offspring differ from the PeVFA run's.
+    let (_, np, _) = run(
+        &config(&["ccqd.pevfa=false", "ccqd.survivor_check=false"]),
+        1,
+    );
+    let (_, np_init, _) = run(
+        &config(&[
+            "ccqd.pevfa=false",
+            "ccqd.survivor_check=false",
+            "ccqd.train_steps=0",
+        ]),
+        1,
+    );
+    assert!((0..20).all(|i| ccqd(&np).units[i].pevfa == ccqd(&np_init).units[i].pevfa));
+    // Actor every k-th step: fewer representation updates.
+    let (_, a3, _) = run(&config(&["ccqd.actor_every=3"]), 1);
+    assert!(ccqd(&a3).units[0].rep_adam.step < b.units[0].rep_adam.step);
+}
