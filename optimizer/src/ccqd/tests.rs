@@ -137,11 +137,11 @@ fn offspring_are_iso_then_pg_then_the_greedy_policies_with_their_associations() 
         assert_eq!(*g, split.join(&s.units[i].rep.0, &s.units[i].greedy.0));
         assert_eq!(s.pending[80 + i], i as u32);
     }
-    for k in 50..80 {
-        let r = s.pending[k] as usize;
+    for (p, &r) in off[50..80].iter().zip(&s.pending[50..80]) {
+        let rep = s.units[r as usize].rep.0.as_slice();
         assert_eq!(
-            split.parts(&off[k]).0,
-            s.units[r].rep.0.as_slice(),
+            split.parts(p).0,
+            rep,
             "PG offspring = rep r_j + trained decision"
         );
     }
