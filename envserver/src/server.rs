@@ -14,7 +14,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use ccqd_schemas::keys::{self, EnvOp};
-use ccqd_schemas::net::{NetConfig, NetError};
+use ccqd_schemas::net::{self, NetConfig, NetError};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::query::Queryable;
 use zenoh::{Session, Wait};
@@ -47,25 +47,12 @@ impl Server {
         }
         let session = net.open()?;
         let service = Arc::new(service);
-        let mut queryables = Vec::new();
-        for op in EnvOp::ALL {
-            let svc = service.clone();
-            let queryable = session
-                .declare_queryable(keys::env_op(&id, op))
-                .callback(move |query| {
-                    let payload = query
-                        .payload()
-                        .map(|p| p.to_bytes().into_owned())
-                        .unwrap_or_default();
-                    let reply = svc.handle(op, &payload);
-                    if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
-                        tracing::warn!(op = op.as_str(), "could not send reply: {e}");
-                    }
-                })
-                .wait()
-                .map_err(zerr)?;
-            queryables.push(queryable);
-        }
+        let svc = service.clone();
+        let queryables = net::declare_service(
+            &session,
+            EnvOp::ALL.map(|op| (op, keys::env_op(&id, op))),
+            Arc::new(move |op, bytes: &[u8]| svc.handle(op, bytes)),
+        )?;
         let stop = Arc::new(AtomicBool::new(false));
         let janitor = {
             let (service, stop) = (service.clone(), stop.clone());

@@ -19,7 +19,7 @@ use ccqd_optimizer::evaluator::Transition;
 use ccqd_optimizer::nn::gemm::{matmul, Mat};
 use ccqd_optimizer::policy::MlpLayout;
 use ccqd_optimizer::replay::ReplayBuffer;
-use ccqd_optimizer::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
+use ccqd_optimizer::td3::{pg_variation, Nets, PgSettings, Td3State};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -98,18 +98,10 @@ fn main() {
     );
 
     let layout = MlpLayout::new(11, &[256, 256], 3);
-    let config = Td3Config {
-        critic_hidden: vec![256, 256],
-        critic_lr: 3e-4,
-        greedy_lr: 3e-4,
-        batch_size: 256,
-        discount: 0.99,
-        reward_scale: 1.0,
-        policy_noise: 0.2,
-        noise_clip: 0.5,
-        tau: 0.005,
-        policy_delay: 2,
-    };
+    // The paper preset's TD3 hyperparameters (Table 2).
+    let config = ccqd_optimizer::config::resolve("paper", None, &[])
+        .expect("the paper preset resolves")
+        .td3;
     let nets = Nets::new(&layout, &config.critic_hidden);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     // One ME generation's worth of transitions (100 episodes x 250 steps).

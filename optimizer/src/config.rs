@@ -223,68 +223,38 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             replay_capacity = 1000000
             "#
         }
-        // Sized for 2 CPU cores: smaller policies and archive, same algorithm.
+        // Sized for 2 CPU cores: the paper's algorithms and rates with smaller
+        // policies, archive and critics and fewer steps per generation (about
+        // 1 s per PGA-ME and 6 s per CCQD hopper generation). Only the
+        // differences from `paper` are listed.
         "cpu" => {
-            r#"
-            task = "hopper_uni"
-            algo = "me"
-            seed = 0
-            budget = 1000000
-            episode_len = 250
-            checkpoint_every = 10
-            max_generations = 0
-            [policy]
-            hidden = [64, 64]
-            [archive]
-            kind = "cvt"
-            cells = 256
-            cvt_samples = 20000
-            cvt_seed = 0
-            grid_bins = 16
-            [me]
-            batch_size = 100
-            init_size = 100
-            iso_sigma = 0.005
-            line_sigma = 0.05
-            # PGA-ME: the paper's TD3 rates; a (128, 128) critic and fewer steps per
-            # generation (about 1 s per hopper generation on 2 cores).
-            [td3]
-            critic_hidden = [128, 128]
-            critic_lr = 3e-4
-            greedy_lr = 3e-4
-            batch_size = 256
-            discount = 0.99
-            reward_scale = 1.0
-            policy_noise = 0.2
-            noise_clip = 0.5
-            tau = 0.005
-            policy_delay = 2
-            [pga]
-            pg_offspring = 49
-            greedy = true
-            pg_steps = 50
-            pg_lr = 1e-3
-            critic_steps = 150
-            replay_capacity = 1000000
-            # CCQD: the paper's structure, fewer steps and sampled decision parts.
-            [ccqd]
-            n_reps = 20
-            split = 1
-            pg_offspring = 30
-            greedy = true
-            train_steps = 100
-            pg_steps = 50
-            pevfa_cells = 10
-            encoder_hidden = [32, 32, 32]
-            pevfa_hidden = [128, 128]
-            actor_every = 1
-            pairing = "random"
-            survivor_check = true
-            pevfa = true
-            single_critic = false
-            single_pevfa = false
-            replay_capacity = 1000000
-            "#
+            let mut t = preset("paper")?;
+            let diff: toml::Table = toml::from_str(
+                r#"
+                budget = 1000000
+                checkpoint_every = 10
+                [policy]
+                hidden = [64, 64]
+                [archive]
+                cells = 256
+                cvt_samples = 20000
+                grid_bins = 16
+                [td3]
+                critic_hidden = [128, 128]
+                [pga]
+                pg_steps = 50
+                critic_steps = 150
+                [ccqd]
+                train_steps = 100
+                pg_steps = 50
+                pevfa_cells = 10
+                encoder_hidden = [32, 32, 32]
+                pevfa_hidden = [128, 128]
+                "#,
+            )
+            .expect("the cpu preset parses");
+            merge(&mut t, diff);
+            return Ok(t);
         }
         other => return Err(ConfigError::Preset(other.to_string())),
     };

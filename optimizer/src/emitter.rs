@@ -28,6 +28,29 @@ pub enum EmitterState {
 }
 
 impl EmitterState {
+    fn mismatch(&self, want: &'static str) -> EmitterError {
+        EmitterError::StateMismatch {
+            found: self.kind(),
+            want,
+        }
+    }
+
+    /// PGA-ME's state, or a typed error naming what the run holds.
+    pub fn as_pga_me(&mut self) -> Result<&mut PgaMeState, EmitterError> {
+        match self {
+            EmitterState::PgaMe(s) => Ok(s),
+            other => Err(other.mismatch("pga-me")),
+        }
+    }
+
+    /// CCQD's state, or a typed error naming what the run holds.
+    pub fn as_ccqd(&mut self) -> Result<&mut CcqdState, EmitterError> {
+        match self {
+            EmitterState::Ccqd(s) => Ok(s),
+            other => Err(other.mismatch("ccqd")),
+        }
+    }
+
     pub fn kind(&self) -> &'static str {
         match self {
             EmitterState::Stateless => "stateless (me)",

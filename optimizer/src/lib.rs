@@ -19,7 +19,8 @@
 //! * [`report`]: figures and summary pages; [`analysis`]: archive profile,
 //!   corrected metrics.
 //! * [`serve`]: a run's archive served over zenoh (list, params, act).
-//! * [`study`]: many runs (tasks x algorithms x seeds) and their table.
+//! * [`study`]: many runs (tasks x algorithms x seeds) and their table;
+//!   [`stats`]: quantiles, the exact Wilcoxon rank-sum test.
 //! * [`envproc`]: the embedded default, a local `ccqd-envserver` process.
 //!
 //! ```
@@ -47,6 +48,7 @@ pub mod report;
 pub mod run;
 pub mod rundir;
 pub mod serve;
+pub mod stats;
 pub mod study;
 pub mod td3;
 pub mod variation;

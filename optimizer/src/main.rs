@@ -142,16 +142,20 @@ enum Command {
     /// budget, and write a table (medians and quartiles) to OUT/summary.md.
     Study {
         /// Comma-separated tasks.
-        #[arg(long, default_value = "hopper_uni,walker2d_uni", value_delimiter = ',')]
+        #[arg(
+            long,
+            default_value = "hopper_uni,walker2d_uni,halfcheetah_uni",
+            value_delimiter = ','
+        )]
         tasks: Vec<String>,
         /// Comma-separated algorithms.
-        #[arg(long, default_value = "me,pga-me", value_delimiter = ',')]
+        #[arg(long, default_value = "me,pga-me,ccqd", value_delimiter = ',')]
         algos: Vec<String>,
         /// Seeds 1..=SEEDS.
         #[arg(long, default_value_t = 3)]
         seeds: u64,
-        /// Env-step budget of every run.
-        #[arg(long, default_value_t = 1e6)]
+        /// Env-step budget of every run (the defaults take about an hour on 2 cores).
+        #[arg(long, default_value_t = 3e5)]
         budget: f64,
         #[arg(long, default_value = "cpu")]
         preset: String,

@@ -57,16 +57,6 @@ impl PgaMeEmitter {
         let pg = self.pga.pg_offspring;
         (self.batch_size.saturating_sub(pg + greedy), pg, greedy)
     }
-
-    fn state<'a>(&self, state: &'a EmitterState) -> Result<&'a PgaMeState, EmitterError> {
-        match state {
-            EmitterState::PgaMe(s) => Ok(s),
-            other => Err(EmitterError::StateMismatch {
-                found: other.kind(),
-                want: "pga-me",
-            }),
-        }
-    }
 }
 
 impl Emitter for PgaMeEmitter {
@@ -88,7 +78,7 @@ impl Emitter for PgaMeEmitter {
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
-        let s = self.state(state)?;
+        let s = state.as_pga_me()?;
         let (n_iso, n_pg, n_greedy) = self.composition();
         let mut offspring = self.iso.offspring(archive, n_iso, rng);
         let parents: Vec<Vec<f32>> = archive
@@ -126,13 +116,7 @@ impl Emitter for PgaMeEmitter {
         rng: &mut ChaCha8Rng,
     ) -> Result<(), EmitterError> {
         let evaluation = feedback.evaluation;
-        let found = state.kind();
-        let EmitterState::PgaMe(s) = state else {
-            return Err(EmitterError::StateMismatch {
-                found,
-                want: "pga-me",
-            });
-        };
+        let s = state.as_pga_me()?;
         s.buffer.push(&evaluation.transitions)?;
         // A stream of its own, so the critic's minibatches do not depend on
         // how many numbers ask drew.

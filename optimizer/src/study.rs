@@ -4,7 +4,9 @@
 //! ```text
 //! <out>/<task>/<algo>/s<seed>/   one run directory each (resumed if unfinished)
 //! <out>/results.csv              one row per run
-//! <out>/summary.md               the table
+//! <out>/summary.md               the tables (final metrics with rank-sum p-values
+//!                                against CCQD; time to PGA-ME's final QD-score)
+//! <out>/comparison.png/.svg/.md  median curves with interquartile bands
 //! ```
 
 use std::fmt::Write as _;
@@ -14,6 +16,7 @@ use crate::config::{self, Algo, RunConfig};
 use crate::metrics::qd_score_auc;
 use crate::run::{self, EnvSource};
 use crate::rundir::RunDir;
+pub use crate::stats::{quantile, rank_sum_p};
 
 /// What to run.
 #[derive(Clone, Debug)]
@@ -41,6 +44,8 @@ pub struct RunResult {
     pub qd_score_auc: f64,
     pub coverage: f64,
     pub max_fitness: f64,
+    /// (env steps, wall seconds, QD-score) after each generation.
+    pub curve: Vec<(u64, f64, f64)>,
 }
 
 pub fn algo_name(a: Algo) -> &'static str {
@@ -126,11 +131,22 @@ pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<Run
                     qd_score_auc: qd_score_auc(&state.rows),
                     coverage: last.coverage,
                     max_fitness: last.max_fitness,
+                    curve: state
+                        .rows
+                        .iter()
+                        .map(|m| (m.env_steps, m.wall_s, m.qd_score))
+                        .collect(),
                 });
                 write_outputs(&spec.out, spec, &results)?;
             }
         }
     }
+    // QD-score (and coverage, max fitness) against env steps, per task and algorithm.
+    let records = results
+        .iter()
+        .map(|r| crate::report::RunRecord::load(&spec.run_dir(&r.task, r.algo, r.seed)))
+        .collect::<Result<Vec<_>, _>>()?;
+    crate::report::write_comparison(&records, &spec.out)?;
     Ok(results)
 }
 
@@ -159,26 +175,26 @@ fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow:
     Ok(())
 }
 
-/// Linear-interpolated quantile of `v` (`q` in [0, 1]); NaN when empty.
-pub fn quantile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    let mut s = v.to_vec();
-    s.sort_by(|a, b| a.total_cmp(b));
-    let pos = q * (s.len() - 1) as f64;
-    let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    s[lo] + (s[hi] - s[lo]) * (pos - lo as f64)
-}
-
 /// The Markdown table: per task and algorithm, median [q1, q3] over seeds.
 pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     let mut s = format!(
         "Preset `{}`, budget {} env steps per run, seeds {:?}. Median [first quartile, third quartile] over seeds.\n\n",
         spec.preset, spec.budget, spec.seeds
     );
-    s.push_str("| task | algorithm | runs | QD-score | QD-score AUC | coverage % | max fitness | wall s |\n");
-    s.push_str("|---|---|---|---|---|---|---|---|\n");
+    let vs_ccqd = spec.algos.contains(&Algo::Ccqd);
+    s.push_str(
+        "| task | algorithm | runs | QD-score | QD-score AUC | coverage % | max fitness | wall s |",
+    );
+    s.push_str(if vs_ccqd { " p vs CCQD |\n" } else { "\n" });
+    s.push_str("|---|---|---|---|---|---|---|---|");
+    s.push_str(if vs_ccqd { "---|\n" } else { "\n" });
+    let finals = |task: &str, algo: Algo| -> Vec<f64> {
+        results
+            .iter()
+            .filter(|r| r.task == task && r.algo == algo)
+            .map(|r| r.qd_score)
+            .collect()
+    };
     let cell = |v: &[f64], digits: usize| {
         format!(
             "{:.d$} [{:.d$}, {:.d$}]",
@@ -198,7 +214,7 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
                 continue;
             }
             let col = |f: fn(&RunResult) -> f64| rs.iter().map(|r| f(r)).collect::<Vec<f64>>();
-            writeln!(
+            write!(
                 s,
                 "| {task} | {} | {} | {} | {:.3e} | {} | {} | {:.0} |",
                 algo_name(algo),
@@ -210,6 +226,71 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
                 quantile(&col(|r| r.wall_s), 0.5),
             )
             .unwrap();
+            if vs_ccqd {
+                let p = (algo != Algo::Ccqd)
+                    .then(|| rank_sum_p(&finals(task, algo), &finals(task, Algo::Ccqd)))
+                    .flatten();
+                match p {
+                    Some(p) => write!(s, " {p:.3} |").unwrap(),
+                    None => s.push_str(" - |"),
+                }
+            }
+            s.push('\n');
+        }
+    }
+    if vs_ccqd {
+        s.push_str("\np: two-sided exact Wilcoxon rank-sum test of final QD-scores against CCQD's (with 3 seeds per side the smallest possible p is 0.1).\n");
+    }
+    if spec.algos.contains(&Algo::Ccqd) && spec.algos.contains(&Algo::PgaMe) {
+        s.push_str(&time_to_target(spec, results));
+    }
+    s
+}
+
+/// For each task: env steps and wall seconds until each of CCQD and PGA-ME
+/// first reaches PGA-ME's median final QD-score (medians over the runs that
+/// reach it).
+fn time_to_target(spec: &StudySpec, results: &[RunResult]) -> String {
+    let mut s = String::from(
+        "\nTime to reach PGA-ME's median final QD-score (medians over the runs that reach it):\n\n| task | target QD-score | algorithm | runs reaching it | env steps | wall s |\n|---|---|---|---|---|---|\n",
+    );
+    for task in &spec.tasks {
+        let pga: Vec<f64> = results
+            .iter()
+            .filter(|r| &r.task == task && r.algo == Algo::PgaMe)
+            .map(|r| r.qd_score)
+            .collect();
+        if pga.is_empty() {
+            continue;
+        }
+        let target = quantile(&pga, 0.5);
+        for algo in [Algo::Ccqd, Algo::PgaMe] {
+            let runs: Vec<&RunResult> = results
+                .iter()
+                .filter(|r| &r.task == task && r.algo == algo)
+                .collect();
+            let hits: Vec<(u64, f64)> = runs
+                .iter()
+                .filter_map(|r| r.curve.iter().find(|c| c.2 >= target).map(|c| (c.0, c.1)))
+                .collect();
+            let steps: Vec<f64> = hits.iter().map(|h| h.0 as f64).collect();
+            let wall: Vec<f64> = hits.iter().map(|h| h.1).collect();
+            let (st, wl) = if hits.is_empty() {
+                ("-".to_string(), "-".to_string())
+            } else {
+                (
+                    format!("{:.0}", quantile(&steps, 0.5)),
+                    format!("{:.0}", quantile(&wall, 0.5)),
+                )
+            };
+            writeln!(
+                s,
+                "| {task} | {target:.0} | {} | {}/{} | {st} | {wl} |",
+                algo_name(algo),
+                hits.len(),
+                runs.len()
+            )
+            .unwrap();
         }
     }
     s
@@ -218,15 +299,6 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn quantiles_interpolate() {
-        let v = [3.0, 1.0, 2.0, 4.0];
-        assert_eq!(quantile(&v, 0.5), 2.5);
-        assert_eq!(quantile(&v, 0.25), 1.75);
-        assert_eq!(quantile(&v, 1.0), 4.0);
-        assert!(quantile(&[], 0.5).is_nan());
-    }
 
     #[test]
     fn table_has_one_row_per_task_and_algorithm() {
@@ -250,6 +322,7 @@ mod tests {
             qd_score_auc: 1.0,
             coverage: 10.0,
             max_fitness: 5.0,
+            curve: vec![(500, 0.5, qd / 2.0), (1000, 1.0, qd)],
         };
         let t = summary_table(
             &spec,

@@ -132,20 +132,21 @@ fn request<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
     }
 }
 
-/// A blocking client of one env server, with one querier per operation
-/// (queriers skip the per-request key resolution of `session.get`).
-pub struct EnvClient {
-    server_id: String,
+/// One querier per operation of a service (queriers skip the per-request
+/// key resolution of `session.get`).
+struct Queriers<Op> {
     timeout: Duration,
-    queriers: Vec<(EnvOp, String, Querier<'static>)>,
+    queriers: Vec<(Op, String, Querier<'static>)>,
 }
 
-impl EnvClient {
-    /// Connects to server `server_id` over `session`.
-    pub fn new(session: &Session, server_id: &str, timeout: Duration) -> Result<Self, NetError> {
+impl<Op: Copy + PartialEq> Queriers<Op> {
+    fn new(
+        session: &Session,
+        ops: impl IntoIterator<Item = (Op, String)>,
+        timeout: Duration,
+    ) -> Result<Self, NetError> {
         let mut queriers = Vec::new();
-        for op in EnvOp::ALL {
-            let key = keys::env_op(server_id, op);
+        for (op, key) in ops {
             let q = session
                 .declare_querier(key.clone())
                 .timeout(timeout)
@@ -153,10 +154,74 @@ impl EnvClient {
                 .map_err(NetError::zenoh)?;
             queriers.push((op, key, q));
         }
+        Ok(Queriers { timeout, queriers })
+    }
+
+    fn get(&self, op: Op) -> (&str, &Querier<'static>) {
+        let (_, key, q) = self
+            .queriers
+            .iter()
+            .find(|(o, _, _)| *o == op)
+            .expect("a querier per op");
+        (key, q)
+    }
+
+    fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
+        &self,
+        op: Op,
+        req: &Req,
+    ) -> Result<Rep, NetError> {
+        let (key, q) = self.get(op);
+        request(q, key, self.timeout, req)
+    }
+}
+
+/// A service's answer to one request: operation and request bytes to reply bytes.
+pub type Handler<Op> = std::sync::Arc<dyn Fn(Op, &[u8]) -> Vec<u8> + Send + Sync>;
+
+/// Declares one queryable per `(op, key)` answering with `handle(op, request
+/// bytes)` in the callback, on zenoh's receiving thread (the services'
+/// handlers turn every failure into a typed error reply).
+pub fn declare_service<Op: Copy + Send + Sync + 'static>(
+    session: &Session,
+    ops: impl IntoIterator<Item = (Op, String)>,
+    handle: Handler<Op>,
+) -> Result<Vec<zenoh::query::Queryable<()>>, NetError> {
+    let mut queryables = Vec::new();
+    for (op, key) in ops {
+        let handle = handle.clone();
+        let q = session
+            .declare_queryable(key.clone())
+            .callback(move |query| {
+                let payload = query
+                    .payload()
+                    .map(|p| p.to_bytes().into_owned())
+                    .unwrap_or_default();
+                let reply = handle(op, &payload);
+                if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+                    tracing::warn!(key = %key, "could not send reply: {e}");
+                }
+            })
+            .wait()
+            .map_err(NetError::zenoh)?;
+        queryables.push(q);
+    }
+    Ok(queryables)
+}
+
+/// A blocking client of one env server.
+pub struct EnvClient {
+    server_id: String,
+    q: Queriers<EnvOp>,
+}
+
+impl EnvClient {
+    /// Connects to server `server_id` over `session`.
+    pub fn new(session: &Session, server_id: &str, timeout: Duration) -> Result<Self, NetError> {
+        let ops = EnvOp::ALL.map(|op| (op, keys::env_op(server_id, op)));
         Ok(EnvClient {
             server_id: server_id.to_string(),
-            timeout,
-            queriers,
+            q: Queriers::new(session, ops, timeout)?,
         })
     }
 
@@ -169,21 +234,13 @@ impl EnvClient {
         op: EnvOp,
         req: &Req,
     ) -> Result<Rep, NetError> {
-        let (_, key, q) = self
-            .queriers
-            .iter()
-            .find(|(o, _, _)| *o == op)
-            .expect("a querier per op");
-        request(q, key, self.timeout, req)
+        self.q.call(op, req)
     }
 
     /// Sends raw bytes to an operation and returns the raw reply (for tests of bad input).
     pub fn call_raw(&self, op: EnvOp, bytes: Vec<u8>) -> Result<Vec<u8>, NetError> {
-        let (_, key, q) = self
-            .queriers
-            .iter()
-            .find(|(o, _, _)| *o == op)
-            .expect("a querier per op");
+        let (key, q) = self.q.get(op);
+        let key = key.to_string();
         let replies = q.get().payload(bytes).wait().map_err(NetError::zenoh)?;
         match replies.recv() {
             Ok(reply) => match reply.result() {
@@ -194,8 +251,8 @@ impl EnvClient {
                 }),
             },
             Err(_) => Err(NetError::NoReply {
-                key: key.clone(),
-                timeout: self.timeout,
+                key,
+                timeout: self.q.timeout,
             }),
         }
     }
@@ -250,26 +307,15 @@ impl EnvClient {
 /// A blocking client of one run's policy service (`ccqd serve`, `ccqd run --serve`).
 pub struct PolicyClient {
     run_id: String,
-    timeout: Duration,
-    queriers: Vec<(PolicyOp, String, Querier<'static>)>,
+    q: Queriers<PolicyOp>,
 }
 
 impl PolicyClient {
     pub fn new(session: &Session, run_id: &str, timeout: Duration) -> Result<Self, NetError> {
-        let mut queriers = Vec::new();
-        for op in PolicyOp::ALL {
-            let key = keys::policy_op(run_id, op);
-            let q = session
-                .declare_querier(key.clone())
-                .timeout(timeout)
-                .wait()
-                .map_err(NetError::zenoh)?;
-            queriers.push((op, key, q));
-        }
+        let ops = PolicyOp::ALL.map(|op| (op, keys::policy_op(run_id, op)));
         Ok(PolicyClient {
             run_id: run_id.to_string(),
-            timeout,
-            queriers,
+            q: Queriers::new(session, ops, timeout)?,
         })
     }
 
@@ -282,12 +328,7 @@ impl PolicyClient {
         op: PolicyOp,
         req: &Req,
     ) -> Result<Rep, NetError> {
-        let (_, key, q) = self
-            .queriers
-            .iter()
-            .find(|(o, _, _)| *o == op)
-            .expect("a querier per op");
-        request(q, key, self.timeout, req)
+        self.q.call(op, req)
     }
 
     /// Every elite (cell, descriptor, fitness) and the policy layout.

@@ -98,17 +98,6 @@ pub struct CcqdEmitter {
     pevfa: Option<Pevfa>,
 }
 
-fn state_of(state: &mut EmitterState) -> Result<&mut CcqdState, EmitterError> {
-    let found = state.kind();
-    match state {
-        EmitterState::Ccqd(s) => Ok(s),
-        _ => Err(EmitterError::StateMismatch {
-            found,
-            want: "ccqd",
-        }),
-    }
-}
-
 impl CcqdEmitter {
     pub fn new(config: &RunConfig, layout: &MlpLayout) -> Self {
         let split = PolicySplit::new(layout, config.ccqd.split);
@@ -532,7 +521,7 @@ impl Emitter for CcqdEmitter {
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
         let split = self.split()?;
-        let s = state_of(state)?;
+        let s = state.as_ccqd()?;
         let per = n.div_ceil(self.cfg.n_reps).max(1);
         let mut out = Vec::with_capacity(n);
         s.pending.clear();
@@ -556,7 +545,7 @@ impl Emitter for CcqdEmitter {
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
         let split = self.split()?;
-        let s = state_of(state)?;
+        let s = state.as_ccqd()?;
         let filled: Vec<(usize, &[f32])> = archive
             .elites()
             .map(|(c, e)| (c, e.params.as_slice()))
@@ -656,7 +645,7 @@ impl Emitter for CcqdEmitter {
         feedback: Feedback<'_>,
         rng: &mut ChaCha8Rng,
     ) -> Result<(), EmitterError> {
-        let s = state_of(state)?;
+        let s = state.as_ccqd()?;
         let archive = feedback.archive;
         s.assoc.resize(archive.num_cells(), None);
         for (k, (&status, &cell)) in feedback.statuses.iter().zip(feedback.cells).enumerate() {

@@ -23,7 +23,8 @@ use crate::analysis::archive_profile;
 use crate::config::RunConfig;
 use crate::metrics::{qd_score_auc, Metrics};
 use crate::rundir::{export_elites, ArchiveExport, RunDir, RunDirError};
-use crate::study::{algo_name, quantile};
+use crate::stats::quantile;
+use crate::study::algo_name;
 use figures::{save, ArchiveMap, ColorBy, Curves, FigureError, MapElite, Profile, Series};
 
 #[derive(Debug, thiserror::Error)]

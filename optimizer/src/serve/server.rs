@@ -5,7 +5,7 @@
 use std::sync::Arc;
 
 use ccqd_schemas::keys::{self, PolicyOp};
-use ccqd_schemas::net::{NetConfig, NetError};
+use ccqd_schemas::net::{self, NetConfig, NetError};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::query::Queryable;
 use zenoh::{Session, Wait};
@@ -35,25 +35,12 @@ impl PolicyServer {
         }
         let session = net.open()?;
         let service = Arc::new(service);
-        let mut queryables = Vec::new();
-        for op in PolicyOp::ALL {
-            let svc = service.clone();
-            let q = session
-                .declare_queryable(keys::policy_op(&id, op))
-                .callback(move |query| {
-                    let payload = query
-                        .payload()
-                        .map(|p| p.to_bytes().into_owned())
-                        .unwrap_or_default();
-                    let reply = svc.handle(op, &payload);
-                    if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
-                        tracing::warn!(op = op.as_str(), "could not send reply: {e}");
-                    }
-                })
-                .wait()
-                .map_err(zerr)?;
-            queryables.push(q);
-        }
+        let svc = service.clone();
+        let queryables = net::declare_service(
+            &session,
+            PolicyOp::ALL.map(|op| (op, keys::policy_op(&id, op))),
+            Arc::new(move |op, bytes: &[u8]| svc.handle(op, bytes)),
+        )?;
         let token = session
             .liveliness()
             .declare_token(keys::policy_alive(&id))
