@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Seconds per generation of ME and PGA-ME on hopper_uni at the cpu and paper
-# presets (release build, embedded env server): the median over generations
-# 2..N of each run's metrics.csv (generation 1 is the random initial batch).
-# Usage: scripts/generation-times.sh [GENERATIONS (default 6)]
+# Seconds per generation of ME, PGA-ME and CCQD on hopper_uni at the cpu and
+# paper presets (release build, embedded env server): the median over
+# generations 2..N of each run's metrics.csv (generation 1 is the random
+# initial batch). CCQD at the paper preset takes minutes per generation on
+# 2 cores, so it runs only with CCQD_PAPER=1.
+# Usage: [CCQD_PAPER=1] scripts/generation-times.sh [GENERATIONS (default 6)]
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 gens=${1:-6}
@@ -11,8 +13,11 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 echo "| algo | preset | policies | critic | s / generation (median of generations 2..$gens) |"
 echo "|---|---|---|---|---|"
-for preset in cpu paper; do
-  for algo in me pga-me; do
+combos="cpu:me cpu:pga-me cpu:ccqd paper:me paper:pga-me"
+if [ "${CCQD_PAPER:-0}" = 1 ]; then combos="$combos paper:ccqd"; fi
+for combo in $combos; do
+    preset=${combo%%:*}
+    algo=${combo#*:}
     dir="$out/$algo-$preset"
     # A budget far beyond what $gens generations use; stopped by max_generations below.
     RUST_LOG=warn "$root/target/release/ccqd" run --preset "$preset" --task hopper_uni --algo "$algo" \
@@ -29,5 +34,4 @@ PY
 )
     if [ "$algo" = me ]; then critic="-"; fi
     echo "| $algo | $preset | $hidden | $critic | $med |"
-  done
 done
