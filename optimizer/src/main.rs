@@ -164,6 +164,10 @@ enum Command {
         set: Vec<String>,
         #[arg(long, default_value = "runs/study")]
         out: PathBuf,
+        /// Runs at once. Each run already uses every core, so more than 1
+        /// helps only where cores are to spare.
+        #[arg(long, default_value_t = 1)]
+        jobs: usize,
         #[command(flatten)]
         env: EnvArgs,
     },
@@ -289,8 +293,10 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             preset,
             set,
             out,
+            jobs,
             env,
         } => {
+            anyhow::ensure!(jobs >= 1, "--jobs must be at least 1");
             anyhow::ensure!(
                 budget.is_finite() && budget >= 1.0,
                 "--budget must be a positive number of env steps, got {budget}"
@@ -317,6 +323,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                     .map(|s| config::parse_override(s))
                     .collect::<Result<Vec<_>, _>>()?,
                 out: out.clone(),
+                jobs,
             };
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let results = study::run_study(&spec, &env.source())?;

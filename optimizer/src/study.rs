@@ -29,6 +29,8 @@ pub struct StudySpec {
     /// `--set` overrides applied to every run.
     pub overrides: Vec<toml::Table>,
     pub out: PathBuf,
+    /// Runs at once.
+    pub jobs: usize,
 }
 
 /// The final numbers of one run.
@@ -82,65 +84,116 @@ impl StudySpec {
     }
 }
 
-/// Runs (or resumes, or reuses when finished) every run of the study, in
-/// order, against `source`; writes `results.csv` and `summary.md`.
-pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<RunResult>> {
-    let mut results = Vec::new();
-    for task in &spec.tasks {
-        for &algo in &spec.algos {
-            for &seed in &spec.seeds {
-                let config = spec.config(task, algo, seed)?;
-                let path = spec.run_dir(task, algo, seed);
-                let (dir, resume) = if path.join("config.toml").exists() {
-                    let (dir, existing) = RunDir::open(&path)?;
-                    anyhow::ensure!(
-                        existing == config,
-                        "{} holds a run with another config; remove it or choose another --out",
-                        path.display()
-                    );
-                    (dir, true)
-                } else {
-                    (RunDir::create(&path, &config)?, false)
-                };
-                let finished = dir.load_checkpoint()?.filter(|s| {
-                    s.env_steps >= config.budget
-                        || (config.max_generations > 0 && s.generation >= config.max_generations)
-                });
-                let state = match finished {
-                    Some(s) => s,
-                    None => {
-                        tracing::info!(task, algo = algo_name(algo), seed, "study run");
-                        run::run(&dir, &config, source, resume, None)?;
-                        dir.load_checkpoint()?.ok_or_else(|| {
-                            anyhow::anyhow!("{}: no checkpoint after the run", path.display())
-                        })?
-                    }
-                };
-                let last = state
-                    .rows
-                    .last()
-                    .ok_or_else(|| anyhow::anyhow!("{}: no generation", path.display()))?;
-                results.push(RunResult {
-                    task: task.clone(),
-                    algo,
-                    seed,
-                    env_steps: last.env_steps,
-                    generations: last.generation,
-                    wall_s: last.wall_s,
-                    qd_score: last.qd_score,
-                    qd_score_auc: qd_score_auc(&state.rows),
-                    coverage: last.coverage,
-                    max_fitness: last.max_fitness,
-                    curve: state
-                        .rows
-                        .iter()
-                        .map(|m| (m.env_steps, m.wall_s, m.qd_score))
-                        .collect(),
-                });
-                write_outputs(&spec.out, spec, &results)?;
-            }
+/// Runs (or resumes, or reuses when finished) one run of the study.
+fn run_one(
+    spec: &StudySpec,
+    source: &EnvSource,
+    task: &str,
+    algo: Algo,
+    seed: u64,
+) -> anyhow::Result<RunResult> {
+    let config = spec.config(task, algo, seed)?;
+    let path = spec.run_dir(task, algo, seed);
+    let (dir, resume) = if path.join("config.toml").exists() {
+        let (dir, existing) = RunDir::open(&path)?;
+        anyhow::ensure!(
+            existing == config,
+            "{} holds a run with another config; remove it or choose another --out",
+            path.display()
+        );
+        (dir, true)
+    } else {
+        (RunDir::create(&path, &config)?, false)
+    };
+    let finished = dir.load_checkpoint()?.filter(|s| {
+        s.env_steps >= config.budget
+            || (config.max_generations > 0 && s.generation >= config.max_generations)
+    });
+    let state = match finished {
+        Some(s) => s,
+        None => {
+            tracing::info!(task, algo = algo_name(algo), seed, "study run");
+            run::run(&dir, &config, source, resume, None)?;
+            dir.load_checkpoint()?
+                .ok_or_else(|| anyhow::anyhow!("{}: no checkpoint after the run", path.display()))?
         }
+    };
+    let last = state
+        .rows
+        .last()
+        .ok_or_else(|| anyhow::anyhow!("{}: no generation", path.display()))?;
+    Ok(RunResult {
+        task: task.to_string(),
+        algo,
+        seed,
+        env_steps: last.env_steps,
+        generations: last.generation,
+        wall_s: last.wall_s,
+        qd_score: last.qd_score,
+        qd_score_auc: qd_score_auc(&state.rows),
+        coverage: last.coverage,
+        max_fitness: last.max_fitness,
+        curve: state
+            .rows
+            .iter()
+            .map(|m| (m.env_steps, m.wall_s, m.qd_score))
+            .collect(),
+    })
+}
+
+/// Runs every run of the study against `source`, `spec.jobs` at a time
+/// (each run spreads over every core, so more than one at once helps only
+/// where cores are to spare), and writes `results.csv` and `summary.md`
+/// after each run (in task, algorithm, seed order) and the curves at the end.
+pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<RunResult>> {
+    let jobs: Vec<(String, Algo, u64)> = spec
+        .tasks
+        .iter()
+        .flat_map(|t| {
+            spec.algos
+                .iter()
+                .flat_map(move |&a| spec.seeds.iter().map(move |&s| (t.clone(), a, s)))
+        })
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let done: std::sync::Mutex<Vec<(usize, RunResult)>> = std::sync::Mutex::new(Vec::new());
+    let failed: std::sync::Mutex<Option<anyhow::Error>> = std::sync::Mutex::new(None);
+    std::thread::scope(|scope| {
+        for _ in 0..spec.jobs.clamp(1, jobs.len().max(1)) {
+            scope.spawn(|| loop {
+                if failed.lock().unwrap().is_some() {
+                    return;
+                }
+                let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let Some((task, algo, seed)) = jobs.get(k) else {
+                    return;
+                };
+                match run_one(spec, source, task, *algo, *seed) {
+                    Ok(r) => {
+                        let mut d = done.lock().unwrap();
+                        d.push((k, r));
+                        d.sort_by_key(|(k, _)| *k);
+                        let results: Vec<RunResult> = d.iter().map(|(_, r)| r.clone()).collect();
+                        if let Err(e) = write_outputs(&spec.out, spec, &results) {
+                            *failed.lock().unwrap() = Some(e);
+                        }
+                    }
+                    Err(e) => {
+                        *failed.lock().unwrap() = Some(e);
+                    }
+                }
+            });
+        }
+    });
+    if let Some(e) = failed.into_inner().unwrap() {
+        return Err(e);
     }
+    let results: Vec<RunResult> = done
+        .into_inner()
+        .unwrap()
+        .into_iter()
+        .map(|(_, r)| r)
+        .collect();
     // QD-score (and coverage, max fitness) against env steps, per task and algorithm.
     let records = results
         .iter()
@@ -310,6 +363,7 @@ mod tests {
             budget: 1000,
             overrides: vec![],
             out: PathBuf::new(),
+            jobs: 1,
         };
         let r = |algo, seed, qd| RunResult {
             task: "hopper_uni".into(),

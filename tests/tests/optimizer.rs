@@ -260,3 +260,82 @@ fn an_invalid_config_names_the_field() {
         "{err}"
     );
 }
+
+#[test]
+fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
+    let out = tmp("study");
+    let st = ccqd()
+        .args([
+            "study",
+            "--tasks",
+            "hopper_uni",
+            "--algos",
+            "me,pga-me,ccqd",
+            "--seeds",
+            "2",
+            "--budget",
+            "4000",
+            "--jobs",
+            "2",
+            "--out",
+        ])
+        .arg(&out)
+        .args(SMALL)
+        .args(&SMALL_PGA[..SMALL_PGA.len() - 2])
+        .args(&SMALL_CCQD[..SMALL_CCQD.len() - 2])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().skip(1).collect();
+    let want = [
+        "hopper_uni,me,1",
+        "hopper_uni,me,2",
+        "hopper_uni,pga-me,1",
+        "hopper_uni,pga-me,2",
+        "hopper_uni,ccqd,1",
+        "hopper_uni,ccqd,2",
+    ];
+    assert_eq!(rows.len(), 6, "{csv}");
+    for (row, w) in rows.iter().zip(want) {
+        assert!(
+            row.starts_with(w),
+            "rows in task/algorithm/seed order: {csv}"
+        );
+    }
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(summary.contains("p vs CCQD") && summary.contains("Time to reach PGA-ME"));
+    assert!(out.join("comparison.png").exists());
+    // Finished runs are reused, not rerun: the same table again.
+    let before = std::fs::metadata(out.join("hopper_uni/me/s1/archive.msgpack"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    let st = ccqd()
+        .args([
+            "study",
+            "--tasks",
+            "hopper_uni",
+            "--algos",
+            "me",
+            "--seeds",
+            "1",
+            "--budget",
+            "4000",
+            "--out",
+        ])
+        .arg(&out)
+        .args(SMALL)
+        .args(&SMALL_PGA[..SMALL_PGA.len() - 2])
+        .args(&SMALL_CCQD[..SMALL_CCQD.len() - 2])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let after = std::fs::metadata(out.join("hopper_uni/me/s1/archive.msgpack"))
+        .unwrap()
+        .modified()
+        .unwrap();
+    assert_eq!(before, after);
+}
