@@ -264,29 +264,28 @@ fn an_invalid_config_names_the_field() {
 #[test]
 fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     let out = tmp("study");
-    let st = ccqd()
-        .args([
-            "study",
-            "--tasks",
-            "hopper_uni",
-            "--algos",
-            "me,pga-me,ccqd",
-            "--seeds",
-            "2",
-            "--budget",
-            "4000",
-            "--jobs",
-            "2",
-            "--out",
-        ])
-        .arg(&out)
-        .args(SMALL)
-        .args(&SMALL_PGA[..SMALL_PGA.len() - 2])
-        .args(&SMALL_CCQD[..SMALL_CCQD.len() - 2])
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success());
+    // `ccqd study` of hopper_uni at 4000 steps with the small sizes of every algorithm.
+    let study = |algos: &str, seeds: &str, jobs: &str| {
+        ccqd()
+            .args([
+                "study",
+                "--tasks",
+                "hopper_uni",
+                "--algos",
+                algos,
+                "--seeds",
+                seeds,
+            ])
+            .args(["--budget", "4000", "--jobs", jobs, "--out"])
+            .arg(&out)
+            .args(SMALL)
+            .args(&SMALL_PGA[..SMALL_PGA.len() - 2])
+            .args(&SMALL_CCQD[..SMALL_CCQD.len() - 2])
+            .stdout(Stdio::null())
+            .status()
+            .unwrap()
+    };
+    assert!(study("me,pga-me,ccqd", "2", "2").success());
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().skip(1).collect();
     let want = [
@@ -307,35 +306,12 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(summary.contains("p vs CCQD") && summary.contains("Time to reach PGA-ME"));
     assert!(out.join("comparison.png").exists());
-    // Finished runs are reused, not rerun: the same table again.
-    let before = std::fs::metadata(out.join("hopper_uni/me/s1/archive.msgpack"))
-        .unwrap()
-        .modified()
-        .unwrap();
-    let st = ccqd()
-        .args([
-            "study",
-            "--tasks",
-            "hopper_uni",
-            "--algos",
-            "me",
-            "--seeds",
-            "1",
-            "--budget",
-            "4000",
-            "--out",
-        ])
-        .arg(&out)
-        .args(SMALL)
-        .args(&SMALL_PGA[..SMALL_PGA.len() - 2])
-        .args(&SMALL_CCQD[..SMALL_CCQD.len() - 2])
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success());
-    let after = std::fs::metadata(out.join("hopper_uni/me/s1/archive.msgpack"))
-        .unwrap()
-        .modified()
-        .unwrap();
-    assert_eq!(before, after);
+    // Finished runs are reused, not rerun.
+    let archive = out.join("hopper_uni/me/s1/archive.msgpack");
+    let before = std::fs::metadata(&archive).unwrap().modified().unwrap();
+    assert!(study("me", "1", "1").success());
+    assert_eq!(
+        std::fs::metadata(&archive).unwrap().modified().unwrap(),
+        before
+    );
 }
