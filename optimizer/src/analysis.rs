@@ -84,16 +84,20 @@ pub fn corrected_archive(
         }
     }
     let r = repeats.max(1);
+    let means: Vec<Vec<f32>> = descriptors
+        .iter()
+        .map(|d| d.iter().map(|x| x / r as f32).collect())
+        .collect();
     let mut archive = Archive::new(original.tessellation.clone());
     let statuses = archive.add(
         original
             .elites
             .iter()
-            .zip(fitness.iter().zip(&descriptors))
+            .zip(fitness.iter().zip(&means))
             .map(|(e, (&f, d))| Elite {
                 params: e.params.clone(),
                 fitness: f / r as f64,
-                descriptor: d.iter().map(|x| x / r as f32).collect(),
+                descriptor: d.clone(),
             })
             .collect(),
     );
@@ -101,10 +105,9 @@ pub fn corrected_archive(
         archive_stats(&archive, original.qd_offset);
     // An elite keeps its CCQD association wherever it lands.
     let mut assoc = vec![None; archive.num_cells()];
-    for ((e, d), s) in original.elites.iter().zip(&descriptors).zip(&statuses) {
+    for ((e, d), s) in original.elites.iter().zip(&means).zip(&statuses) {
         if *s != crate::archive::AddStatus::NotAdded {
-            let mean: Vec<f32> = d.iter().map(|x| x / r as f32).collect();
-            assoc[archive.tessellation.cell_of(&mean)] = e.association;
+            assoc[archive.tessellation.cell_of(d)] = e.association;
         }
     }
     let elites = export_elites(&archive, Some(&assoc));

@@ -71,7 +71,6 @@ pub struct Workspace {
     x: Vec<f32>,
     d_out: Vec<f32>,
     d_in: Vec<f32>,
-    d_action: Vec<f32>,
 }
 
 /// `[s, a]` rows for the critic.
@@ -191,25 +190,10 @@ pub fn policy_loss_and_grad(
     let actions = ws.actor_tape.output().to_vec();
     let q = q_values(nets, q1, obs, &actions, ws);
     let loss = -q.iter().sum::<f32>() / batch as f32;
-    ws.d_out.clear();
-    ws.d_out.resize(batch, -1.0 / batch as f32);
-    let Workspace {
-        actor_tape,
-        critic_tape,
-        d_out,
-        d_in,
-        d_action,
-        ..
-    } = ws;
-    nets.critic
-        .backward(q1, critic_tape, d_out, None, Some(d_in));
-    let (d, a) = (nets.obs_dim, nets.act_dim);
-    d_action.clear();
-    for row in d_in.chunks_exact(d + a) {
-        d_action.extend_from_slice(&row[d..]);
-    }
+    let d_q = vec![-1.0 / batch as f32; batch];
+    let d_action = d_actions(nets, q1, &d_q, ws);
     nets.actor
-        .backward(theta, actor_tape, d_action, Some(grads), None);
+        .backward(theta, &mut ws.actor_tape, &d_action, Some(grads), None);
     loss
 }
 

@@ -190,6 +190,31 @@ fn a_served_archive_lists_fetches_and_acts_like_the_optimizer() {
         archive.elites.len(),
         "still serving"
     );
+
+    // The Rust example against the same service (`cargo test --workspace` builds examples).
+    let example = ccqd_optimizer::envproc::envserver_binary()
+        .unwrap()
+        .with_file_name("examples")
+        .join("query_policy");
+    assert!(
+        example.exists(),
+        "{} missing: run the suite with cargo test --workspace",
+        example.display()
+    );
+    let out = std::process::Command::new(&example)
+        .args(["policy-e2e", &endpoint])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains(&format!("best elite: cell {}", best.cell)),
+        "{text}"
+    );
 }
 
 #[test]

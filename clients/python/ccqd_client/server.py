@@ -154,6 +154,7 @@ class EnvServer:
         self.idle_timeout = idle_timeout
         self.max_request_bytes = max_request_bytes
         self._sessions: Dict[int, _Session] = {}
+        self._reserved = 0  # envs of sessions being opened
         self._next_id = 1
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -208,32 +209,30 @@ class EnvServer:
         make_env, spec, features = self.tasks[task]
         episode_len = req.get("episode_len") or spec["default_episode_len"]
         with self._lock:
-            if self._live_envs() + n > self.max_envs:
+            if self._live_envs() + self._reserved + n > self.max_envs:
                 raise p.ProtocolError(
                     "too_many_envs",
                     f"{n} more envs would exceed this server's cap of {self.max_envs} ({self._live_envs()} live)",
                 )
+            # Counted against the cap while the envs are built (which may be slow).
+            self._reserved += n
             sid = self._next_id
             self._next_id += 1
-            # Reserve the slot before building envs (which may be slow).
-            self._sessions[sid] = _Session([], spec, features, 0, 1, autoreset)
-            self._sessions[sid].n = n
         try:
             envs = [make_env() for _ in range(n)]
-        except Exception:
+            s = _Session(envs, spec, features, int(req.get("seed", 0)), int(episode_len), autoreset)
             with self._lock:
-                self._sessions.pop(sid, None)
-            raise
-        s = _Session(envs, spec, features, int(req.get("seed", 0)), int(episode_len), autoreset)
-        with self._lock:
-            self._sessions[sid] = s
+                self._sessions[sid] = s
+        finally:
+            with self._lock:
+                self._reserved -= n
         return {"session_id": sid, "spec": spec, "num_envs": n, "episode_len": int(episode_len), "autoreset": autoreset}
 
     def _session(self, req) -> _Session:
         sid = req.get("session_id")
         with self._lock:
             s = self._sessions.get(sid)
-        if s is None or not s.envs:
+        if s is None:
             raise p.ProtocolError("unknown_session", f"no session {sid} (never opened, closed, or expired)")
         s.last_used = time.monotonic()
         return s
@@ -283,7 +282,7 @@ class EnvServer:
         while not self._stop.wait(1.0):
             now = time.monotonic()
             with self._lock:
-                stale = [k for k, s in self._sessions.items() if s.envs and now - s.last_used > self.idle_timeout]
+                stale = [k for k, s in self._sessions.items() if now - s.last_used > self.idle_timeout]
                 gone = [self._sessions.pop(k) for k in stale]
             for s in gone:
                 s.close()

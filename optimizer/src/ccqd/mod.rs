@@ -245,11 +245,13 @@ impl CcqdEmitter {
         }
     }
 
-    /// One training step on `batch` (spec section 4, step 3).
+    /// One training step on `batch` (spec section 4, step 3); `pairs` are
+    /// (cell, representation) of the sampled decision parts, `by_cell` the
+    /// archive's policies by cell.
     fn train_step(
         &self,
         s: &mut CcqdState,
-        archive: &Archive,
+        by_cell: &[Option<&[f32]>],
         batch: &Batch,
         pairs: &[(usize, usize)],
         noise: &[f32],
@@ -257,19 +259,10 @@ impl CcqdEmitter {
     ) -> Result<(), EmitterError> {
         let split = self.split()?;
         let n = self.cfg.n_reps;
-        let elites: Vec<&[f32]> = {
-            let by_cell: Vec<Option<&[f32]>> = {
-                let mut v = vec![None; archive.num_cells()];
-                for (c, e) in archive.elites() {
-                    v[c] = Some(e.params.as_slice());
-                }
-                v
-            };
-            pairs
-                .iter()
-                .map(|&(cell, _)| by_cell[cell].expect("sampled cells are filled"))
-                .collect()
-        };
+        let elites: Vec<&[f32]> = pairs
+            .iter()
+            .map(|&(cell, _)| by_cell[cell].expect("sampled cells are filled"))
+            .collect();
         // Phase 1: actor gradients from the critics as they were before this step.
         let units = &s.units;
         let actor_grads: Vec<Option<(Vec<f32>, Vec<f32>)>> = (0..n)
@@ -666,6 +659,11 @@ impl Emitter for CcqdEmitter {
             return Ok(());
         }
         let filled: Vec<usize> = archive.elites().map(|(c, _)| c).collect();
+        // Each filled cell's policy, looked up by cell, once for all steps.
+        let mut by_cell: Vec<Option<&[f32]>> = vec![None; archive.num_cells()];
+        for (c, e) in archive.elites() {
+            by_cell[c] = Some(e.params.as_slice());
+        }
         let mut batch = Batch::default();
         for step in 0..self.cfg.train_steps {
             s.buffer
@@ -680,7 +678,7 @@ impl Emitter for CcqdEmitter {
                 })
                 .collect();
             let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
-            self.train_step(s, archive, &batch, &pairs, &noise, actor_step)?;
+            self.train_step(s, &by_cell, &batch, &pairs, &noise, actor_step)?;
         }
         Ok(())
     }

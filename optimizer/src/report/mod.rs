@@ -158,19 +158,16 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let a = &record.archive;
     let mut figures = Vec::new();
+    let (low, high) = if a.descriptor_low.is_empty() || a.descriptor_high.is_empty() {
+        bounds_of(&a.tessellation)
+    } else {
+        (a.descriptor_low.clone(), a.descriptor_high.clone())
+    };
     let map = ArchiveMap {
         title: format!("{} archive", record.label()),
         tessellation: &a.tessellation,
-        low: if a.descriptor_low.is_empty() {
-            bounds_of(&a.tessellation).0
-        } else {
-            a.descriptor_low.clone()
-        },
-        high: if a.descriptor_high.is_empty() {
-            bounds_of(&a.tessellation).1
-        } else {
-            a.descriptor_high.clone()
-        },
+        low,
+        high,
         elites: a
             .elites
             .iter()
