@@ -224,9 +224,9 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             "#
         }
         // Sized for 2 CPU cores: the paper's algorithms and rates with smaller
-        // policies, archive and critics and fewer steps per generation (about
-        // 1 s per PGA-ME and 6 s per CCQD hopper generation). Only the
-        // differences from `paper` are listed.
+        // policies, archive and critics and fewer steps per generation
+        // (`scripts/generation-times.sh` measures them). Only the differences
+        // from `paper` are listed.
         "cpu" => {
             let mut t = preset("paper")?;
             let diff: toml::Table = toml::from_str(
