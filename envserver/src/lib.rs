@@ -10,6 +10,7 @@
 //! * [`builtin`]: the paper's tasks on Gymnasium v5 robots, embedded.
 //! * [`env`]: one environment (data, random stream, episode state).
 //! * [`session`]: a batch of envs stepped in parallel, deterministically.
+//! * [`rollout`]: whole episodes of policies sent as parameters (slow links).
 //! * [`service`]: sessions, limits and expiry, answering protocol requests
 //!   (transport-free, so it is tested without a network).
 //! * [`server`]: the zenoh front: queryables and the liveliness token.
@@ -28,6 +29,7 @@
 
 pub mod builtin;
 pub mod env;
+pub mod rollout;
 pub mod server;
 pub mod service;
 pub mod session;

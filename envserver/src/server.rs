@@ -51,6 +51,7 @@ impl Server {
         let queryables = net::declare_service(
             &session,
             EnvOp::ALL.map(|op| (op, keys::env_op(&id, op))),
+            &[EnvOp::Rollout],
             Arc::new(move |op, bytes: &[u8]| svc.handle(op, bytes)),
         )?;
         let stop = Arc::new(AtomicBool::new(false));

@@ -11,6 +11,7 @@ use std::time::{Duration, Instant};
 use ccqd_schemas::codec::{self, Reply};
 use ccqd_schemas::env::*;
 use ccqd_schemas::keys::EnvOp;
+use ccqd_schemas::rollout::{RolloutReply, RolloutRequest};
 use ccqd_schemas::{ErrorCode, ErrorReply, PROTOCOL_VERSION};
 
 use crate::session::Session;
@@ -145,6 +146,7 @@ impl Service {
             EnvOp::Reset => reply(self.reset(req(bytes)?)),
             EnvOp::Step => reply(self.step(req(bytes)?)),
             EnvOp::Close => reply(self.close(req(bytes)?)),
+            EnvOp::Rollout => reply(self.rollout(req(bytes)?)),
         }
     }
 
@@ -159,40 +161,54 @@ impl Service {
         }
     }
 
-    fn open(&self, req: OpenRequest) -> Result<OpenReply, ErrorReply> {
-        self.expire_idle();
-        let task = self
-            .tasks
+    fn task(&self, name: &str) -> Result<&Arc<Task>, ErrorReply> {
+        self.tasks
             .iter()
-            .find(|t| t.spec.name == req.task)
+            .find(|t| t.spec.name == name)
             .ok_or_else(|| {
                 let known: Vec<&str> = self.tasks.iter().map(|t| t.spec.name.as_str()).collect();
                 err(
                     ErrorCode::UnknownTask,
                     format!(
                         "no task {:?} on server {} (serves: {})",
-                        req.task,
+                        name,
                         self.config.server_id,
                         known.join(", ")
                     ),
                 )
-            })?;
-        if req.num_envs == 0 {
-            return Err(err(ErrorCode::InvalidValue, "num_envs must be at least 1"));
-        }
-        let episode_len = req.episode_len.unwrap_or(task.spec.default_episode_len);
-        if episode_len == 0 {
+            })
+    }
+
+    /// The episode length a request asks for, or the task's default.
+    fn episode_len(task: &Task, asked: Option<u32>) -> Result<u32, ErrorReply> {
+        let len = asked.unwrap_or(task.spec.default_episode_len);
+        if len == 0 {
             return Err(err(
                 ErrorCode::InvalidValue,
                 "episode_len must be at least 1",
             ));
         }
-        let n = req.num_envs as u64;
-        // Reserve the envs atomically against the cap before building them.
+        Ok(len)
+    }
+
+    /// Reserves `n` envs atomically against the cap before they are built.
+    fn reserve(&self, n: u64) -> Result<(), ErrorReply> {
         let cap = self.config.max_envs;
         self.live_envs
             .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |live| (live + n <= cap).then_some(live + n))
-            .map_err(|live| err(ErrorCode::TooManyEnvs, format!("opening {n} envs would exceed this server's cap of {cap} live envs ({live} live now)")))?;
+            .map(|_| ())
+            .map_err(|live| err(ErrorCode::TooManyEnvs, format!("{n} more envs would exceed this server's cap of {cap} live envs ({live} live now)")))
+    }
+
+    fn open(&self, req: OpenRequest) -> Result<OpenReply, ErrorReply> {
+        self.expire_idle();
+        let task = self.task(&req.task)?;
+        if req.num_envs == 0 {
+            return Err(err(ErrorCode::InvalidValue, "num_envs must be at least 1"));
+        }
+        let episode_len = Self::episode_len(task, req.episode_len)?;
+        let n = req.num_envs as u64;
+        self.reserve(n)?;
         let session = Session::new(
             task.clone(),
             req.num_envs as usize,
@@ -285,6 +301,24 @@ impl Service {
                 ));
             }
             s.step(&self.pool, &actions)
+        })
+    }
+
+    /// Whole episodes, on this server's pool; the envs count against the cap while they run.
+    fn rollout(&self, req: RolloutRequest) -> Result<RolloutReply, ErrorReply> {
+        let task = self.task(&req.task)?;
+        let episode_len = Self::episode_len(task, req.episode_len)?;
+        let n = req.seeds.len() as u64;
+        self.reserve(n)?;
+        let result = catch_unwind(AssertUnwindSafe(|| {
+            crate::rollout::run(task, &self.pool, &req, episode_len)
+        }));
+        self.live_envs.fetch_sub(n, Ordering::SeqCst);
+        result.unwrap_or_else(|_| {
+            Err(err(
+                ErrorCode::Internal,
+                "internal error during the rollout",
+            ))
         })
     }
 

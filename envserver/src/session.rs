@@ -89,6 +89,13 @@ impl Session {
         pool: &rayon::ThreadPool,
         actions: &[f32],
     ) -> Result<StepReply, ErrorReply> {
+        self.advance(pool, actions)?;
+        Ok(self.reply())
+    }
+
+    /// Steps every env once, leaving the results in [`Session::observations`],
+    /// [`Session::features`] and [`Session::flags`] (rollouts read them in place).
+    pub fn advance(&mut self, pool: &rayon::ThreadPool, actions: &[f32]) -> Result<(), ErrorReply> {
         let n = self.envs.len();
         let (obs_dim, act_dim, desc_dim) = (
             self.task.obs_dim(),
@@ -130,11 +137,33 @@ impl Session {
                     }
                 })
         });
+        Ok(())
+    }
+
+    /// `[n, obs_dim]`: the observations after the last reset or step.
+    pub fn observations(&self) -> &[f32] {
+        &self.obs
+    }
+
+    /// `[n, desc_dim]`: the features of the last step (state before it).
+    pub fn features(&self) -> &[f32] {
+        &self.feat
+    }
+
+    /// Per env: the last step's reward and flags.
+    pub fn flags(&self) -> &[StepFlags] {
+        &self.flags
+    }
+
+    /// The last step as a protocol reply.
+    fn reply(&self) -> StepReply {
+        let n = self.envs.len();
+        let (obs_dim, desc_dim) = (self.task.obs_dim(), self.task.desc_dim());
         let shape = vec![n as u64];
         let col = |f: fn(&StepFlags) -> bool| {
             Array::from_bool(shape.clone(), &self.flags.iter().map(f).collect::<Vec<_>>())
         };
-        Ok(StepReply {
+        StepReply {
             observations: Array::from_f32(vec![n as u64, obs_dim as u64], &self.obs),
             rewards: Array::from_f64(
                 shape.clone(),
@@ -145,6 +174,6 @@ impl Session {
             features: Array::from_f32(vec![n as u64, desc_dim as u64], &self.feat),
             active: col(|f| f.active),
             unstable: col(|f| f.unstable),
-        })
+        }
     }
 }

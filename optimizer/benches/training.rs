@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use ccqd_optimizer::evaluator::Transition;
 use ccqd_optimizer::nn::gemm::{matmul, Mat};
-use ccqd_optimizer::policy::MlpLayout;
+use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
 use ccqd_optimizer::replay::ReplayBuffer;
 use ccqd_optimizer::td3::{pg_variation, Nets, PgSettings, Td3State};
 use rand::{Rng, SeedableRng};

@@ -15,7 +15,7 @@ use crate::ccqd::{CcqdEmitter, CcqdState};
 use crate::config::{Algo, RunConfig};
 use crate::evaluator::Evaluation;
 use crate::pgame::{PgaMeEmitter, PgaMeState};
-use crate::policy::MlpLayout;
+use crate::policy::{LayoutInit, MlpLayout};
 use crate::variation::iso_line_dd;
 
 /// What an emitter carries between generations.

@@ -1,20 +1,25 @@
-//! Runs a population against an env-server session over zenoh: reset with
-//! per-env seeds, step until every env is done, and turn the replies into
-//! fitness and descriptors as the spec says.
+//! Runs a population on the fleet's env servers: the batch is split across
+//! the usable servers in proportion to their measured throughput, each
+//! share runs on its own server (step by step over a session, or as one
+//! server-side rollout), and the shares are merged back in population order.
 //!
-//! * fitness = sum of rewards over valid steps (up to and including the
-//!   first termination);
-//! * feet-contact tasks: descriptor = mean over valid steps of the per-step
-//!   features (state before each step); xy tasks: the features of the last
-//!   valid step, clipped to the bounds (the server clips);
-//! * env steps = valid steps.
+//! Fitness and descriptors follow the spec through
+//! [`ccqd_schemas::rollout::Episodes`]. An env's result depends only on its
+//! policy and reset seed, and the merge restores the order of a single
+//! server (transitions step-major, envs ascending), so the evaluation is the
+//! same however the batch was split. When a server fails (no reply in time,
+//! a garbage or inconsistent reply, an error, gone), its whole share is
+//! discarded, nothing of it is counted, and its episodes are rerun from
+//! their reset on the other servers.
 
 use std::time::Instant;
 
-use ccqd_schemas::env::{AutoresetMode, DescriptorKind, OpenRequest, TaskSpec};
+use ccqd_schemas::env::{AutoresetMode, OpenRequest, TaskSpec};
 use ccqd_schemas::net::{EnvClient, NetError};
+use ccqd_schemas::rollout::{Episodes, RolloutRequest};
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 
+use crate::fleet::{apportion, Fleet};
 use crate::policy::{MlpLayout, Population};
 
 #[derive(Debug, thiserror::Error)]
@@ -25,6 +30,8 @@ pub enum EvalError {
     Policy(#[from] crate::policy::PolicyError),
     #[error("the server's reply is inconsistent: {0}")]
     Reply(String),
+    #[error("{0}")]
+    Fleet(String),
     #[error("policy layout {policy:?} does not fit task {task} (obs {obs}, act {act})")]
     Layout {
         policy: Vec<usize>,
@@ -52,9 +59,12 @@ pub struct Evaluation {
     pub descriptors: Vec<Vec<f32>>,
     pub env_steps: u64,
     pub transitions: Vec<Transition>,
-    /// Seconds in policy inference, and in step round trips (physics + transport).
+    /// Seconds in policy inference, and in step round trips (physics +
+    /// transport), on the share that took longest.
     pub inference_s: f64,
     pub step_s: f64,
+    /// Shares that failed and were rerun elsewhere.
+    pub reruns: u32,
     /// The reset seeds and the actions sent, `[steps][n * act_dim]` (kept
     /// with `keep_actions`, for the benchmark's in-process replay).
     pub seeds: Vec<u64>,
@@ -62,51 +72,62 @@ pub struct Evaluation {
 }
 
 pub struct Evaluator {
-    client: EnvClient,
+    fleet: Fleet,
     pub spec: TaskSpec,
     episode_len: u32,
     seed: u64,
-    session: Option<(u64, usize)>,
+    /// Open sessions by server id: (session id, envs).
+    sessions: std::collections::HashMap<String, (u64, usize)>,
     pub keep_transitions: bool,
     pub keep_actions: bool,
+    /// Run whole episodes on the servers (one request per share) instead of
+    /// one request per step.
+    pub server_rollouts: bool,
+}
+
+/// One server's share of a batch, evaluated.
+struct Share {
+    /// Population indices, ascending.
+    indices: Vec<usize>,
+    fitness: Vec<f64>,
+    descriptors: Vec<f32>,
+    env_steps: u64,
+    /// (step, local env, transition), step-major.
+    transitions: Vec<(u32, usize, Transition)>,
+    /// `[steps][len * act_dim]` (with `keep_actions`).
+    actions: Vec<Vec<f32>>,
+    inference_s: f64,
+    step_s: f64,
+    wall_s: f64,
+}
+
+/// What one share needs, borrowed from the evaluator.
+struct Job<'a> {
+    spec: &'a TaskSpec,
+    layout: &'a MlpLayout,
+    episode_len: u32,
+    seed: u64,
+    keep_transitions: bool,
+    keep_actions: bool,
+    server_rollouts: bool,
 }
 
 impl Evaluator {
-    /// `spec` is the task as the server describes it.
-    pub fn new(client: EnvClient, spec: TaskSpec, episode_len: u32, seed: u64) -> Self {
+    pub fn new(fleet: Fleet, episode_len: u32, seed: u64) -> Self {
         Evaluator {
-            client,
-            spec,
+            spec: fleet.spec().clone(),
+            fleet,
             episode_len,
             seed,
-            session: None,
+            sessions: Default::default(),
             keep_transitions: false,
             keep_actions: false,
+            server_rollouts: false,
         }
     }
 
-    pub fn client(&self) -> &EnvClient {
-        &self.client
-    }
-
-    /// A session of `n` envs, reopened when the batch size changes.
-    fn session(&mut self, n: usize) -> Result<u64, EvalError> {
-        if let Some((id, size)) = self.session {
-            if size == n {
-                return Ok(id);
-            }
-            let _ = self.client.close(id);
-        }
-        let opened = self.client.open(&OpenRequest {
-            protocol_version: PROTOCOL_VERSION,
-            task: self.spec.name.clone(),
-            num_envs: n as u32,
-            seed: self.seed,
-            episode_len: Some(self.episode_len),
-            autoreset: AutoresetMode::Disabled,
-        })?;
-        self.session = Some((opened.session_id, n));
-        Ok(opened.session_id)
+    pub fn fleet(&self) -> &Fleet {
+        &self.fleet
     }
 
     /// Evaluates `params` (one policy per env), env `i` reset with `seeds[i]`.
@@ -116,10 +137,9 @@ impl Evaluator {
         params: &[&[f32]],
         seeds: &[u64],
     ) -> Result<Evaluation, EvalError> {
-        let (obs_dim, act_dim, desc_dim) = (
+        let (obs_dim, act_dim) = (
             self.spec.observation_space.dim(),
             self.spec.action_space.dim(),
-            self.spec.descriptor.dim as usize,
         );
         if layout.obs_dim() != obs_dim || layout.act_dim() != act_dim {
             return Err(EvalError::Layout {
@@ -129,122 +149,412 @@ impl Evaluator {
                 act: act_dim,
             });
         }
+        assert_eq!(params.len(), seeds.len(), "one reset seed per policy");
         let n = params.len();
-        let sid = self.session(n)?;
-        let population = Population::new(layout, params)?;
-        let reset = self.client.reset(sid, Some(seeds.to_vec()))?;
-        let mut obs = reset
-            .observations
-            .to_f32()
-            .map_err(|e| EvalError::Reply(e.to_string()))?;
-        if obs.len() != n * obs_dim {
-            return Err(EvalError::Reply(format!(
-                "reset returned {} values for {n} x {obs_dim}",
-                obs.len()
-            )));
+        let mut pending: Vec<usize> = (0..n).collect();
+        let mut done: Vec<Share> = Vec::new();
+        let mut reruns = 0u32;
+        // Each failure benches a server; bound the retries all the same.
+        let max_failures = 3 * self.fleet.members().len().max(1) as u32 + 3;
+        while !pending.is_empty() {
+            let members = self
+                .fleet
+                .wait_usable()
+                .map_err(|e| EvalError::Fleet(format!("{e:#}")))?;
+            let sizes = apportion(pending.len(), &self.fleet.weights(&members));
+            let mut plan: Vec<(usize, Vec<usize>)> = Vec::new();
+            let mut rest = pending.as_slice();
+            for (&m, &k) in members.iter().zip(&sizes) {
+                if k > 0 {
+                    let (mine, more) = rest.split_at(k);
+                    plan.push((m, mine.to_vec()));
+                    rest = more;
+                }
+            }
+            let job = Job {
+                spec: &self.spec,
+                layout,
+                episode_len: self.episode_len,
+                seed: self.seed,
+                keep_transitions: self.keep_transitions,
+                keep_actions: self.keep_actions,
+                server_rollouts: self.server_rollouts,
+            };
+            let fleet = &self.fleet;
+            type Run = (
+                usize,
+                Vec<usize>,
+                Option<(u64, usize)>,
+                Result<Share, EvalError>,
+            );
+            let runs: Vec<Run> = std::thread::scope(|scope| {
+                let handles: Vec<_> = plan
+                    .into_iter()
+                    .map(|(m, indices)| {
+                        let member = fleet.member(m);
+                        let mut session = self.sessions.get(&member.id).copied();
+                        let job = &job;
+                        scope.spawn(move || {
+                            let r = run_share(
+                                job,
+                                &member.client,
+                                &mut session,
+                                indices.clone(),
+                                params,
+                                seeds,
+                            );
+                            (m, indices, session, r)
+                        })
+                    })
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("a share's thread does not panic"))
+                    .collect()
+            });
+            pending.clear();
+            for (m, indices, session, result) in runs {
+                let id = self.fleet.member(m).id.clone();
+                match result {
+                    Ok(share) => {
+                        if let Some(s) = session {
+                            self.sessions.insert(id, s);
+                        }
+                        self.fleet.report_ok(m, share.env_steps, share.wall_s);
+                        done.push(share);
+                    }
+                    Err(e @ (EvalError::Policy(_) | EvalError::Layout { .. })) => return Err(e),
+                    Err(e) => {
+                        self.sessions.remove(&id);
+                        let pause = self.fleet.report_failure(m);
+                        reruns += 1;
+                        tracing::warn!(
+                            server = %id,
+                            "env server failed: {e}; rerunning its {} episodes on the servers left, and not using it for {pause:?}",
+                            indices.len()
+                        );
+                        pending.extend(indices);
+                        if reruns > max_failures {
+                            return Err(EvalError::Fleet(format!(
+                                "{reruns} shares failed in one evaluation; the last, on {id}: {e}"
+                            )));
+                        }
+                    }
+                }
+            }
+            pending.sort_unstable();
         }
-        let mut ev = Evaluation {
-            fitness: vec![0.0; n],
-            descriptors: vec![vec![0.0; desc_dim]; n],
-            ..Default::default()
-        };
+        let mut ev = merge(done, n, self.spec.descriptor.dim as usize, act_dim, reruns);
         if self.keep_actions {
             ev.seeds = seeds.to_vec();
-        }
-        let mut valid = vec![0u32; n];
-        let mut done = vec![false; n];
-        let mean_features = self.spec.descriptor.kind == DescriptorKind::FeetContact;
-        for _ in 0..self.episode_len {
-            let t = Instant::now();
-            let actions = population.act(&obs, Some(&active_mask(&done)))?;
-            ev.inference_s += t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let r = self.client.step(
-                sid,
-                Array::from_f32(vec![n as u64, act_dim as u64], &actions),
-            )?;
-            ev.step_s += t.elapsed().as_secs_f64();
-            let bad = |e: ccqd_schemas::ArrayError| EvalError::Reply(e.to_string());
-            let next = r.observations.to_f32().map_err(bad)?;
-            let rewards = r.rewards.to_f64().map_err(bad)?;
-            let (term, trunc, active) = (
-                r.terminated.to_bool().map_err(bad)?,
-                r.truncated.to_bool().map_err(bad)?,
-                r.active.to_bool().map_err(bad)?,
-            );
-            let feats = r.features.to_f32().map_err(bad)?;
-            if next.len() != n * obs_dim
-                || rewards.len() != n
-                || feats.len() != n * desc_dim
-                || term.len() != n
-                || trunc.len() != n
-                || active.len() != n
-            {
-                return Err(EvalError::Reply(
-                    "step reply arrays do not match the session's shape".into(),
-                ));
-            }
-            for i in 0..n {
-                if !active[i] || done[i] {
-                    continue;
-                }
-                ev.fitness[i] += rewards[i];
-                valid[i] += 1;
-                ev.env_steps += 1;
-                let f = &feats[i * desc_dim..(i + 1) * desc_dim];
-                if mean_features {
-                    ev.descriptors[i]
-                        .iter_mut()
-                        .zip(f)
-                        .for_each(|(d, &x)| *d += x);
-                } else {
-                    ev.descriptors[i].copy_from_slice(f);
-                }
-                if self.keep_transitions {
-                    ev.transitions.push(Transition {
-                        obs: obs[i * obs_dim..(i + 1) * obs_dim].to_vec(),
-                        action: actions[i * act_dim..(i + 1) * act_dim].to_vec(),
-                        reward: rewards[i],
-                        next_obs: next[i * obs_dim..(i + 1) * obs_dim].to_vec(),
-                        terminated: term[i],
-                        truncated: trunc[i],
-                    });
-                }
-                if term[i] || trunc[i] {
-                    done[i] = true;
-                }
-            }
-            if self.keep_actions {
-                ev.actions.push(actions);
-            }
-            obs = next;
-            if done.iter().all(|&d| d) {
-                break;
-            }
-        }
-        if mean_features {
-            for (d, &v) in ev.descriptors.iter_mut().zip(&valid) {
-                d.iter_mut().for_each(|x| *x /= v.max(1) as f32);
-            }
         }
         Ok(ev)
     }
 
-    /// Closes the session (also done when the server expires it).
+    /// Closes the sessions (also done when the servers expire them).
     pub fn close(&mut self) {
-        if let Some((id, _)) = self.session.take() {
-            let _ = self.client.close(id);
+        for (id, (sid, _)) in std::mem::take(&mut self.sessions) {
+            if let Some(m) = self.fleet.members().iter().find(|m| m.id == id) {
+                let _ = m.client.close(sid);
+            }
         }
     }
-}
-
-/// Envs still running get actions; finished ones are skipped.
-fn active_mask(done: &[bool]) -> Vec<bool> {
-    done.iter().map(|d| !d).collect()
 }
 
 impl Drop for Evaluator {
     fn drop(&mut self) {
         self.close();
     }
+}
+
+/// Evaluates one share on one server; the error of a failed share carries
+/// nothing of it (the caller reruns it elsewhere).
+fn run_share(
+    job: &Job,
+    client: &EnvClient,
+    session: &mut Option<(u64, usize)>,
+    indices: Vec<usize>,
+    params: &[&[f32]],
+    seeds: &[u64],
+) -> Result<Share, EvalError> {
+    let start = Instant::now();
+    let params: Vec<&[f32]> = indices.iter().map(|&i| params[i]).collect();
+    let seeds: Vec<u64> = indices.iter().map(|&i| seeds[i]).collect();
+    let mut share = if job.server_rollouts {
+        rollout_share(job, client, &params, &seeds)?
+    } else {
+        step_share(job, client, session, &params, &seeds)?
+    };
+    share.indices = indices;
+    share.wall_s = start.elapsed().as_secs_f64();
+    Ok(share)
+}
+
+fn bad(e: ccqd_schemas::ArrayError) -> EvalError {
+    EvalError::Reply(e.to_string())
+}
+
+/// A session of `n` envs on `client`, reopened when the share's size changes.
+fn session_for(
+    job: &Job,
+    client: &EnvClient,
+    session: &mut Option<(u64, usize)>,
+    n: usize,
+) -> Result<u64, EvalError> {
+    if let Some((id, size)) = *session {
+        if size == n {
+            return Ok(id);
+        }
+        let _ = client.close(id);
+        *session = None;
+    }
+    let opened = client.open(&OpenRequest {
+        protocol_version: PROTOCOL_VERSION,
+        task: job.spec.name.clone(),
+        num_envs: n as u32,
+        seed: job.seed,
+        episode_len: Some(job.episode_len),
+        autoreset: AutoresetMode::Disabled,
+    })?;
+    *session = Some((opened.session_id, n));
+    Ok(opened.session_id)
+}
+
+/// Step by step: reset, then one step request per env step until every env is done.
+fn step_share(
+    job: &Job,
+    client: &EnvClient,
+    session: &mut Option<(u64, usize)>,
+    params: &[&[f32]],
+    seeds: &[u64],
+) -> Result<Share, EvalError> {
+    let (obs_dim, act_dim, desc_dim) = (
+        job.spec.observation_space.dim(),
+        job.spec.action_space.dim(),
+        job.spec.descriptor.dim as usize,
+    );
+    let n = params.len();
+    let population = Population::new(job.layout, params)?;
+    let sid = session_for(job, client, session, n)?;
+    let reset = client.reset(sid, Some(seeds.to_vec()))?;
+    let mut obs = reset.observations.to_f32().map_err(bad)?;
+    if obs.len() != n * obs_dim {
+        return Err(EvalError::Reply(format!(
+            "reset returned {} values for {n} x {obs_dim}",
+            obs.len()
+        )));
+    }
+    let mut episodes = Episodes::new(n, desc_dim, job.spec.descriptor.kind);
+    let (mut transitions, mut all_actions) = (Vec::new(), Vec::new());
+    let (mut inference_s, mut step_s) = (0.0, 0.0);
+    for t in 0..job.episode_len {
+        let clock = Instant::now();
+        let active: Vec<bool> = episodes.done().iter().map(|d| !d).collect();
+        let actions = population.act(&obs, Some(&active))?;
+        inference_s += clock.elapsed().as_secs_f64();
+        let clock = Instant::now();
+        let r = client.step(
+            sid,
+            Array::from_f32(vec![n as u64, act_dim as u64], &actions),
+        )?;
+        step_s += clock.elapsed().as_secs_f64();
+        let next = r.observations.to_f32().map_err(bad)?;
+        let rewards = r.rewards.to_f64().map_err(bad)?;
+        let (term, trunc, act) = (
+            r.terminated.to_bool().map_err(bad)?,
+            r.truncated.to_bool().map_err(bad)?,
+            r.active.to_bool().map_err(bad)?,
+        );
+        let feats = r.features.to_f32().map_err(bad)?;
+        if next.len() != n * obs_dim
+            || rewards.len() != n
+            || feats.len() != n * desc_dim
+            || term.len() != n
+            || trunc.len() != n
+            || act.len() != n
+        {
+            return Err(EvalError::Reply(
+                "step reply arrays do not match the session's shape".into(),
+            ));
+        }
+        for i in 0..n {
+            let f = &feats[i * desc_dim..(i + 1) * desc_dim];
+            if episodes.record(i, act[i], rewards[i], f, term[i], trunc[i]) && job.keep_transitions
+            {
+                transitions.push((
+                    t,
+                    i,
+                    Transition {
+                        obs: obs[i * obs_dim..(i + 1) * obs_dim].to_vec(),
+                        action: actions[i * act_dim..(i + 1) * act_dim].to_vec(),
+                        reward: rewards[i],
+                        next_obs: next[i * obs_dim..(i + 1) * obs_dim].to_vec(),
+                        terminated: term[i],
+                        truncated: trunc[i],
+                    },
+                ));
+            }
+        }
+        if job.keep_actions {
+            all_actions.push(actions);
+        }
+        obs = next;
+        if episodes.all_done() {
+            break;
+        }
+    }
+    let env_steps = episodes.env_steps();
+    let (fitness, descriptors, _) = episodes.finish();
+    Ok(Share {
+        indices: Vec::new(),
+        fitness,
+        descriptors,
+        env_steps,
+        transitions,
+        actions: all_actions,
+        inference_s,
+        step_s,
+        wall_s: 0.0,
+    })
+}
+
+/// One server-side rollout for the whole share.
+fn rollout_share(
+    job: &Job,
+    client: &EnvClient,
+    params: &[&[f32]],
+    seeds: &[u64],
+) -> Result<Share, EvalError> {
+    let (obs_dim, act_dim, desc_dim) = (
+        job.spec.observation_space.dim(),
+        job.spec.action_space.dim(),
+        job.spec.descriptor.dim as usize,
+    );
+    let n = params.len();
+    let p = job.layout.num_params();
+    let flat: Vec<f32> = params.iter().flat_map(|x| x.iter().copied()).collect();
+    let clock = Instant::now();
+    let r = client.rollout(&RolloutRequest {
+        protocol_version: PROTOCOL_VERSION,
+        task: job.spec.name.clone(),
+        layout: job.layout.sizes.iter().map(|&s| s as u32).collect(),
+        params: Array::from_f32(vec![n as u64, p as u64], &flat),
+        seeds: seeds.to_vec(),
+        episode_len: Some(job.episode_len),
+        transitions: job.keep_transitions,
+    })?;
+    let step_s = clock.elapsed().as_secs_f64();
+    let fitness = r.fitness.to_f64().map_err(bad)?;
+    let descriptors = r.descriptors.to_f32().map_err(bad)?;
+    let valid = r.env_steps.to_i32().map_err(bad)?;
+    if fitness.len() != n || descriptors.len() != n * desc_dim || valid.len() != n {
+        return Err(EvalError::Reply(
+            "rollout reply arrays do not match the request's shape".into(),
+        ));
+    }
+    if valid.iter().any(|&v| v < 0 || v as u32 > job.episode_len) {
+        return Err(EvalError::Reply(
+            "rollout reply has impossible step counts".into(),
+        ));
+    }
+    let mut transitions = Vec::new();
+    if job.keep_transitions {
+        let t = r.transitions.ok_or_else(|| {
+            EvalError::Reply("rollout reply lacks the transitions asked for".into())
+        })?;
+        let (step, env) = (t.step.to_i32().map_err(bad)?, t.env.to_i32().map_err(bad)?);
+        let obs = t.observations.to_f32().map_err(bad)?;
+        let actions = t.actions.to_f32().map_err(bad)?;
+        let rewards = t.rewards.to_f64().map_err(bad)?;
+        let next = t.next_observations.to_f32().map_err(bad)?;
+        let (term, trunc) = (
+            t.terminated.to_bool().map_err(bad)?,
+            t.truncated.to_bool().map_err(bad)?,
+        );
+        let m = step.len();
+        let total: i64 = valid.iter().map(|&v| v as i64).sum();
+        if env.len() != m
+            || m as i64 != total
+            || obs.len() != m * obs_dim
+            || actions.len() != m * act_dim
+            || rewards.len() != m
+            || next.len() != m * obs_dim
+            || term.len() != m
+            || trunc.len() != m
+            || env.iter().any(|&e| e < 0 || e as usize >= n)
+            || step.iter().any(|&s| s < 0)
+        {
+            return Err(EvalError::Reply(
+                "rollout transitions do not match the request's shape".into(),
+            ));
+        }
+        for k in 0..m {
+            transitions.push((
+                step[k] as u32,
+                env[k] as usize,
+                Transition {
+                    obs: obs[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+                    action: actions[k * act_dim..(k + 1) * act_dim].to_vec(),
+                    reward: rewards[k],
+                    next_obs: next[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+                    terminated: term[k],
+                    truncated: trunc[k],
+                },
+            ));
+        }
+    }
+    Ok(Share {
+        indices: Vec::new(),
+        fitness,
+        descriptors,
+        env_steps: valid.iter().map(|&v| v as u64).sum(),
+        transitions,
+        actions: Vec::new(),
+        inference_s: 0.0,
+        step_s,
+        wall_s: 0.0,
+    })
+}
+
+/// Puts the shares back in population order: per-env results by index,
+/// transitions step-major with envs ascending (a single server's order).
+fn merge(shares: Vec<Share>, n: usize, desc_dim: usize, act_dim: usize, reruns: u32) -> Evaluation {
+    let mut ev = Evaluation {
+        fitness: vec![0.0; n],
+        descriptors: vec![vec![0.0; desc_dim]; n],
+        reruns,
+        ..Default::default()
+    };
+    let steps = shares.iter().map(|s| s.actions.len()).max().unwrap_or(0);
+    ev.actions = vec![vec![0.0; n * act_dim]; steps];
+    let mut transitions: Vec<(u32, usize, Transition)> = Vec::new();
+    let single = shares.len() == 1;
+    for s in shares {
+        ev.env_steps += s.env_steps;
+        if s.inference_s + s.step_s > ev.inference_s + ev.step_s {
+            ev.inference_s = s.inference_s;
+            ev.step_s = s.step_s;
+        }
+        for (local, &g) in s.indices.iter().enumerate() {
+            ev.fitness[g] = s.fitness[local];
+            ev.descriptors[g]
+                .copy_from_slice(&s.descriptors[local * desc_dim..(local + 1) * desc_dim]);
+        }
+        for (t, a) in s.actions.iter().enumerate() {
+            for (local, &g) in s.indices.iter().enumerate() {
+                ev.actions[t][g * act_dim..(g + 1) * act_dim]
+                    .copy_from_slice(&a[local * act_dim..(local + 1) * act_dim]);
+            }
+        }
+        transitions.extend(
+            s.transitions
+                .into_iter()
+                .map(|(t, local, tr)| (t, s.indices[local], tr)),
+        );
+    }
+    if !single {
+        transitions.sort_by_key(|(t, g, _)| (*t, *g));
+    }
+    ev.transitions = transitions.into_iter().map(|(_, _, tr)| tr).collect();
+    ev
 }

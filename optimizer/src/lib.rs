@@ -12,7 +12,8 @@
 //! * [`variation`]: Iso-LineDD; [`emitter`]: ask/tell offspring proposals;
 //!   [`pgame`]: PGA-ME's emitter; [`ccqd`]: CCQD's (representations,
 //!   PeVFAs, survivor selection).
-//! * [`evaluator`]: a population against an env-server session over zenoh.
+//! * [`fleet`]: the env servers of a run: discovery, throughput, benching;
+//!   [`evaluator`]: a population split across them, failed shares rerun.
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.
 //! * [`mapelites`]: the MAP-Elites loop, composed from these (ME, PGA-ME).
 //! * [`config`], [`rundir`], [`run`]: presets, run directories, checkpoints.
@@ -38,6 +39,7 @@ pub mod cvt;
 pub mod emitter;
 pub mod envproc;
 pub mod evaluator;
+pub mod fleet;
 pub mod mapelites;
 pub mod metrics;
 pub mod nn;

@@ -5,7 +5,7 @@ use std::process::ExitCode;
 
 use anyhow::Context;
 use ccqd_optimizer::config::{self, RunConfig};
-use ccqd_optimizer::evaluator::Evaluator;
+use ccqd_optimizer::fleet::FleetOptions;
 use ccqd_optimizer::run::{self, EnvSource};
 use ccqd_optimizer::rundir::RunDir;
 use ccqd_optimizer::{analysis, report, serve, study};
@@ -24,25 +24,54 @@ struct Cli {
 
 #[derive(Args, Debug, Clone)]
 struct EnvArgs {
-    /// zenoh endpoint of a remote env server or router (repeatable). With
-    /// none, a local ccqd-envserver process is started on loopback.
+    /// zenoh endpoint of a remote env server or router (repeatable). Every
+    /// env server reachable through them that serves the task is used. With
+    /// none (and no --zenoh-config), a local ccqd-envserver is started on loopback.
     #[arg(long = "env-server")]
     env_server: Vec<String>,
-    /// Use the env server with this id (default: the first serving the task).
-    #[arg(long)]
-    env_server_id: Option<String>,
-    /// A zenoh JSON5 config file for the optimizer's session.
+    /// Use only the env server with this id (repeatable; default: all serving the task).
+    #[arg(long = "env-server-id")]
+    env_server_id: Vec<String>,
+    /// A zenoh JSON5 config file for the optimizer's session (mode,
+    /// endpoints, TLS, credentials); see configs/zenoh/.
     #[arg(long)]
     zenoh_config: Option<PathBuf>,
+    /// Seconds an env server may take to answer one request before its
+    /// share is rerun on another server.
+    #[arg(long, default_value_t = 30.0)]
+    env_timeout: f64,
+    /// Seconds to wait for a usable env server before giving up.
+    #[arg(long, default_value_t = 60.0)]
+    env_wait: f64,
+    /// Run whole episodes on the env servers (one request per server per
+    /// generation instead of one per step): for slow links.
+    #[arg(long)]
+    server_rollouts: bool,
+    /// Seconds a server-side rollout may take.
+    #[arg(long, default_value_t = 600.0)]
+    rollout_timeout: f64,
 }
 
 impl EnvArgs {
-    fn source(&self) -> EnvSource {
-        EnvSource {
+    fn source(&self) -> anyhow::Result<EnvSource> {
+        let secs = |name: &str, v: f64| {
+            anyhow::ensure!(
+                v.is_finite() && v > 0.0,
+                "--{name} must be a positive number of seconds, got {v}"
+            );
+            Ok(std::time::Duration::from_secs_f64(v))
+        };
+        Ok(EnvSource {
             endpoints: self.env_server.clone(),
-            server_id: self.env_server_id.clone(),
             zenoh_config: self.zenoh_config.clone(),
-        }
+            fleet: FleetOptions {
+                only: self.env_server_id.clone(),
+                request_timeout: secs("env-timeout", self.env_timeout)?,
+                rollout_timeout: secs("rollout-timeout", self.rollout_timeout)?,
+                wait: secs("env-wait", self.env_wait)?,
+            },
+            server_rollouts: self.server_rollouts,
+        })
     }
 }
 
@@ -272,7 +301,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             });
             let dir = RunDir::create(&out, &config)?;
             let opts = serve.options(env.zenoh_config.clone());
-            let summary = run::run(&dir, &config, &env.source(), false, opts.as_ref())?;
+            let summary = run::run(&dir, &config, &env.source()?, false, opts.as_ref())?;
             println!("{}", run::describe(&out, &summary));
         }
         Command::Resume {
@@ -282,7 +311,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         } => {
             let (dir, config) = RunDir::open(&run_dir)?;
             let opts = serve.options(env.zenoh_config.clone());
-            let summary = run::run(&dir, &config, &env.source(), true, opts.as_ref())?;
+            let summary = run::run(&dir, &config, &env.source()?, true, opts.as_ref())?;
             println!("{}", run::describe(&run_dir, &summary));
         }
         Command::Study {
@@ -326,7 +355,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 jobs,
             };
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-            let results = study::run_study(&spec, &env.source())?;
+            let results = study::run_study(&spec, &env.source()?)?;
             println!("{}", study::summary_table(&spec, &results));
             println!("study written to {}: summary.md (this table), results.csv (one row per run), one run directory per task/algo/seed", out.display());
         }
@@ -468,9 +497,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         } => {
             anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
             let r = report::RunRecord::load(&run_dir)?;
-            let conn = run::connect(&env.source(), &r.config.task)?;
-            let mut evaluator =
-                Evaluator::new(conn.client, conn.spec.clone(), r.config.episode_len, seed);
+            let mut evaluator = run::evaluator(&env.source()?, &r.config)?;
             let c = analysis::corrected_archive(&r.archive, &mut evaluator, repeats, seed)?;
             let path = run_dir.join("corrected_archive.msgpack");
             RunDir::write_archive_to(&path, &c.archive)?;

@@ -15,7 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::archive::Archive;
 use crate::config::{PgaConfig, RunConfig};
 use crate::emitter::{Emitter, EmitterError, EmitterState, Feedback, IsoLineEmitter};
-use crate::policy::MlpLayout;
+use crate::policy::{LayoutInit, MlpLayout};
 use crate::replay::ReplayBuffer;
 use crate::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
 

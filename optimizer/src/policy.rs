@@ -1,46 +1,23 @@
-//! Policies: the MLP `obs -> Dense(h1) -> tanh -> Dense(h2) -> tanh -> Dense(A) -> tanh`,
-//! stored flat (one `Vec<f32>` per policy), and a [`Population`] of them
-//! stacked for batched inference.
-//!
-//! Flat layout, layer by layer: `W [in, out]` row-major, then `b [out]`.
+//! Policies: the protocol's MLP ([`ccqd_schemas::mlp`]: `obs -> Dense -> tanh
+//! -> ... -> Dense(A) -> tanh`, stored flat, one `Vec<f32>` per policy), and a
+//! [`Population`] of them stacked for batched inference. The arithmetic is
+//! the protocol's reference forward pass, so env servers running rollouts
+//! act exactly as evaluation here does.
 
 use rand::Rng;
 use rayon::prelude::*;
 
-/// Layer sizes of a policy MLP: `[obs_dim, h1, ..., act_dim]`.
-#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub struct MlpLayout {
-    pub sizes: Vec<usize>,
+pub use ccqd_schemas::mlp::MlpLayout;
+use ccqd_schemas::mlp::{forward, LayerOffsets};
+
+/// LeCun-uniform initialisation of a policy of a layout.
+pub trait LayoutInit {
+    /// LeCun-uniform weights, U(+-sqrt(3 / fan_in)), and zero biases.
+    fn init(&self, rng: &mut impl Rng) -> Vec<f32>;
 }
 
-impl MlpLayout {
-    pub fn new(obs_dim: usize, hidden: &[usize], act_dim: usize) -> Self {
-        let mut sizes = vec![obs_dim];
-        sizes.extend_from_slice(hidden);
-        sizes.push(act_dim);
-        MlpLayout { sizes }
-    }
-
-    /// (fan_in, fan_out) per layer.
-    pub fn layers(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
-        self.sizes.windows(2).map(|w| (w[0], w[1]))
-    }
-
-    /// Number of parameters of one policy.
-    pub fn num_params(&self) -> usize {
-        self.layers().map(|(i, o)| i * o + o).sum()
-    }
-
-    pub fn obs_dim(&self) -> usize {
-        self.sizes[0]
-    }
-
-    pub fn act_dim(&self) -> usize {
-        *self.sizes.last().unwrap()
-    }
-
-    /// LeCun-uniform weights, U(+-sqrt(3 / fan_in)), and zero biases.
-    pub fn init(&self, rng: &mut impl Rng) -> Vec<f32> {
+impl LayoutInit for MlpLayout {
+    fn init(&self, rng: &mut impl Rng) -> Vec<f32> {
         let mut p = Vec::with_capacity(self.num_params());
         for (i, o) in self.layers() {
             let lim = (3.0 / i as f32).sqrt();
@@ -48,11 +25,6 @@ impl MlpLayout {
             p.extend(std::iter::repeat_n(0.0, o));
         }
         p
-    }
-
-    /// Multiply-adds of one forward pass of one policy on one observation.
-    pub fn flops_per_step(&self) -> usize {
-        2 * self.layers().map(|(i, o)| i * o).sum::<usize>()
     }
 }
 
@@ -69,7 +41,7 @@ pub struct Population {
     n: usize,
     params: Vec<f32>,
     /// (weight offset, bias offset, fan_in, fan_out) per layer, within one policy.
-    layers: Vec<(usize, usize, usize, usize)>,
+    layers: Vec<LayerOffsets>,
 }
 
 impl Population {
@@ -87,17 +59,11 @@ impl Population {
             }
             flat.extend_from_slice(x);
         }
-        let mut layers = Vec::new();
-        let mut off = 0;
-        for (i, o) in layout.layers() {
-            layers.push((off, off + i * o, i, o));
-            off += i * o + o;
-        }
         Ok(Population {
             layout: layout.clone(),
             n: params.len(),
             params: flat,
-            layers,
+            layers: layout.offsets(),
         })
     }
 
@@ -157,12 +123,7 @@ pub fn act_shared(layout: &MlpLayout, params: &[f32], obs: &[f32]) -> Vec<f32> {
     assert_eq!(params.len(), layout.num_params(), "parameter count");
     let (d, a) = (layout.obs_dim(), layout.act_dim());
     let n = obs.len() / d;
-    let mut layers = Vec::new();
-    let mut off = 0;
-    for (i, o) in layout.layers() {
-        layers.push((off, off + i * o, i, o));
-        off += i * o + o;
-    }
+    let layers = layout.offsets();
     let mut out = vec![0.0f32; n * a];
     let widest = layout.sizes.iter().copied().max().unwrap_or(0);
     out.par_chunks_mut(a * 64)
@@ -177,67 +138,6 @@ pub fn act_shared(layout: &MlpLayout, params: &[f32], obs: &[f32]) -> Vec<f32> {
             }
         });
     out
-}
-
-/// One policy's forward pass: `x` holds the observation on entry and the
-/// action on return. Uses AVX2+FMA when the CPU has them (checked once per
-/// call; the arithmetic is the same loop, so results differ only in the
-/// rounding of fused multiply-adds).
-fn forward(
-    layers: &[(usize, usize, usize, usize)],
-    theta: &[f32],
-    x: &mut Vec<f32>,
-    y: &mut Vec<f32>,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
-            // SAFETY: the CPU supports the features forward_avx2 is compiled for.
-            return unsafe { forward_avx2(layers, theta, x, y) };
-        }
-    }
-    forward_generic::<false>(layers, theta, x, y)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn forward_avx2(
-    layers: &[(usize, usize, usize, usize)],
-    theta: &[f32],
-    x: &mut Vec<f32>,
-    y: &mut Vec<f32>,
-) {
-    forward_generic::<true>(layers, theta, x, y)
-}
-
-#[inline(always)]
-fn forward_generic<const FUSED: bool>(
-    layers: &[(usize, usize, usize, usize)],
-    theta: &[f32],
-    x: &mut Vec<f32>,
-    y: &mut Vec<f32>,
-) {
-    for &(w_off, b_off, i, o) in layers {
-        y.clear();
-        y.extend_from_slice(&theta[b_off..b_off + o]);
-        let w = &theta[w_off..w_off + i * o];
-        // y += x[k] * W[k, :] for each input k: contiguous rows, vectorised.
-        for (xk, row) in x.iter().zip(w.chunks_exact(o)) {
-            for (yj, wj) in y.iter_mut().zip(row) {
-                // mul_add is one instruction with FMA, a slow libm call without.
-                *yj = if FUSED {
-                    xk.mul_add(*wj, *yj)
-                } else {
-                    *yj + xk * wj
-                };
-            }
-        }
-        // The same tanh as training (nn::activation), so a trained policy acts the same here.
-        y.iter_mut()
-            .for_each(|v| *v = crate::nn::activation::tanh(*v));
-        std::mem::swap(x, y);
-    }
 }
 
 /// Shape errors of policy parameters and observations.

@@ -4,17 +4,18 @@
 
 use std::io::IsTerminal;
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use ccqd_schemas::env::TaskSpec;
-use ccqd_schemas::net::{self, EnvClient};
+use ccqd_schemas::net;
 
 use crate::archive::{Archive, Tessellation};
 use crate::config::{ArchiveKind, RunConfig};
 use crate::cvt::{cache_dir, cached_kmeans_unit, rescale, CvtSpec};
 use crate::emitter::{self, seed_for};
-use crate::envproc::{self, EnvServerProcess};
+use crate::envproc::EnvServerProcess;
 use crate::evaluator::Evaluator;
+use crate::fleet::{Fleet, FleetOptions};
 use crate::mapelites::{MapElites, RunState};
 use crate::metrics::{qd_score_auc, Metrics};
 use crate::policy::MlpLayout;
@@ -26,12 +27,16 @@ use rand_chacha::ChaCha8Rng;
 /// Where the envs come from.
 #[derive(Clone, Debug, Default)]
 pub struct EnvSource {
-    /// zenoh endpoints of remote env servers (or routers); empty: start one locally.
+    /// zenoh endpoints of remote env servers (or routers); empty (and no
+    /// zenoh config): start one locally.
     pub endpoints: Vec<String>,
-    /// Use this server id; by default the first discovered server serving the task.
-    pub server_id: Option<String>,
     /// A zenoh config file for the client session.
     pub zenoh_config: Option<std::path::PathBuf>,
+    /// Which servers to use, timeouts, how long to wait for a server.
+    pub fleet: FleetOptions,
+    /// Run whole episodes on the servers (one request per share per
+    /// generation) instead of one request per step: for slow links.
+    pub server_rollouts: bool,
 }
 
 /// Serving the archive while the run goes on (`ccqd run --serve`).
@@ -52,67 +57,42 @@ pub struct Summary {
     pub generations: u64,
 }
 
-/// A connected env server: the client, the task as served, and (for the
-/// embedded default) the child process that must outlive the run.
-pub struct Connection {
-    pub client: EnvClient,
-    pub spec: TaskSpec,
-    _session: zenoh::Session,
-    _child: Option<EnvServerProcess>,
-}
-
-/// Connects to a server serving `task` (starting one locally when `source` names none).
-pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Connection> {
-    let timeout = Duration::from_secs(30);
-    let (child, endpoints, id) = if source.endpoints.is_empty() && source.zenoh_config.is_none() {
+/// Finds the env servers serving `task` (starting one locally when
+/// `source` names none) and waits until one is usable.
+pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Fleet> {
+    let mut options = source.fleet.clone();
+    let (children, endpoints) = if source.endpoints.is_empty() && source.zenoh_config.is_none() {
         let id = format!("ccqd-local-{}", std::process::id());
         let child = EnvServerProcess::start(&id, &["--tasks", task])?;
         let ep = vec![child.endpoint()];
-        (Some(child), ep, Some(id))
+        options.only = vec![id];
+        (vec![child], ep)
     } else {
-        (None, source.endpoints.clone(), source.server_id.clone())
+        (Vec::new(), source.endpoints.clone())
     };
     let session = net::NetConfig {
         config_file: source.zenoh_config.clone(),
-        listen: vec!["tcp/127.0.0.1:0".into()],
+        listen: if source.zenoh_config.is_some() {
+            Vec::new()
+        } else {
+            vec!["tcp/127.0.0.1:0".into()]
+        },
         connect: endpoints.clone(),
     }
     .open()?;
-    let id = match id {
-        Some(id) => id,
-        None => {
-            // Discovery: ask every reachable server, for up to 10 s.
-            let start = Instant::now();
-            loop {
-                let infos = net::discover(&session, Duration::from_secs(2))?;
-                if let Some(info) = infos
-                    .iter()
-                    .find(|i| i.tasks.iter().any(|t| t.name == task))
-                {
-                    break info.server_id.clone();
-                }
-                if start.elapsed() > Duration::from_secs(10) {
-                    let seen: Vec<String> = infos.iter().map(|i| i.server_id.clone()).collect();
-                    anyhow::bail!(
-                        "no env server serving {task} at {endpoints:?} (servers seen: {seen:?})"
-                    );
-                }
-            }
-        }
-    };
-    let client = envproc::connect(&session, &id, timeout)?;
-    let info = client.info()?;
-    let spec = info
-        .tasks
-        .into_iter()
-        .find(|t| t.name == task)
-        .ok_or_else(|| anyhow::anyhow!("env server {id} does not serve {task}"))?;
-    Ok(Connection {
-        client,
-        spec,
-        _session: session,
-        _child: child,
+    Fleet::open(session, task, options, children).map_err(|e| {
+        e.context(format!(
+            "looking for env servers serving {task} at {endpoints:?}"
+        ))
     })
+}
+
+/// The evaluator of a run: the fleet, and step-by-step or server-side rollouts.
+pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evaluator> {
+    let fleet = connect(source, &config.task)?;
+    let mut evaluator = Evaluator::new(fleet, config.episode_len, config.seed);
+    evaluator.server_rollouts = source.server_rollouts;
+    Ok(evaluator)
 }
 
 /// The archive's tessellation for `config` on a task with these descriptor bounds.
@@ -173,8 +153,9 @@ pub fn run(
     resume: bool,
     serve: Option<&ServeOptions>,
 ) -> anyhow::Result<Summary> {
-    let conn = connect(source, &config.task)?;
-    let qd_offset = conn.spec.reward_offset * config.episode_len as f64;
+    let mut evaluator = evaluator(source, config)?;
+    let spec = evaluator.spec.clone();
+    let qd_offset = spec.reward_offset * config.episode_len as f64;
     let state = match (resume, dir.load_checkpoint()?) {
         (true, Some(state)) => {
             tracing::info!(
@@ -186,20 +167,14 @@ pub fn run(
         }
         (true, None) => {
             tracing::info!("no checkpoint yet; starting from the beginning");
-            initial_state(config, &conn.spec)
+            initial_state(config, &spec)
         }
-        (false, _) => initial_state(config, &conn.spec),
+        (false, _) => initial_state(config, &spec),
     };
     // The files start from the state's rows: empty for a new run, and on
     // resume without rows written after the last checkpoint.
     dir.write_metrics(&state.rows)?;
     let mut algo = MapElites::new(config.clone(), state, qd_offset);
-    let mut evaluator = Evaluator::new(
-        conn.client,
-        conn.spec.clone(),
-        config.episode_len,
-        config.seed,
-    );
     let policy_server = match serve {
         Some(opts) => {
             let id = opts.run_id.clone().unwrap_or_else(|| run_id_for(&dir.path));
@@ -245,7 +220,7 @@ pub fn run(
     }
     progress.finish();
     dir.write_checkpoint(&algo.state)?;
-    dir.write_archive(&export(&algo.state, &conn.spec, qd_offset))?;
+    dir.write_archive(&export(&algo.state, &spec, qd_offset))?;
     let last = algo
         .state
         .rows

@@ -139,6 +139,31 @@ impl Array {
         }
     }
 
+    pub fn from_i32(shape: Vec<u64>, values: &[i32]) -> Self {
+        let data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        Array {
+            dtype: DType::I32,
+            shape,
+            data,
+        }
+    }
+
+    /// Elements of an i32 array.
+    pub fn to_i32(&self) -> Result<Vec<i32>, ArrayError> {
+        self.validate()?;
+        match self.dtype {
+            DType::I32 => Ok(self
+                .data
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()))
+                .collect()),
+            other => Err(ArrayError::DType {
+                want: "i32".into(),
+                got: other.name(),
+            }),
+        }
+    }
+
     /// Elements as f32; accepts f32 and f64 (narrowed) arrays.
     pub fn to_f32(&self) -> Result<Vec<f32>, ArrayError> {
         self.validate()?;

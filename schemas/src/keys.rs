@@ -6,6 +6,7 @@
 //! ccqd/env/<server_id>/reset    ResetRequest -> ResetReply
 //! ccqd/env/<server_id>/step     StepRequest  -> StepReply
 //! ccqd/env/<server_id>/close    CloseRequest -> CloseReply
+//! ccqd/env/<server_id>/rollout  RolloutRequest -> RolloutReply
 //! ccqd/alive/env/<server_id>    liveliness token of a running env server
 //! ccqd/policy/<run_id>/list     ListRequest   -> ListReply
 //! ccqd/policy/<run_id>/params   ParamsRequest -> ParamsReply
@@ -63,15 +64,17 @@ pub enum EnvOp {
     Reset,
     Step,
     Close,
+    Rollout,
 }
 
 impl EnvOp {
-    pub const ALL: [EnvOp; 5] = [
+    pub const ALL: [EnvOp; 6] = [
         EnvOp::Spec,
         EnvOp::Open,
         EnvOp::Reset,
         EnvOp::Step,
         EnvOp::Close,
+        EnvOp::Rollout,
     ];
 
     pub fn as_str(self) -> &'static str {
@@ -81,6 +84,7 @@ impl EnvOp {
             EnvOp::Reset => "reset",
             EnvOp::Step => "step",
             EnvOp::Close => "close",
+            EnvOp::Rollout => "rollout",
         }
     }
 }

@@ -9,6 +9,9 @@
 //! * [`env`]: env-server messages (discovery, task spec, sessions, batched
 //!   reset and step).
 //! * [`policy`]: policy-service messages (list elites, fetch parameters, act).
+//! * [`mlp`]: the policy network layout and its reference forward pass.
+//! * [`rollout`]: server-side rollouts (whole episodes per request) and the
+//!   episode accounting every evaluator shares.
 //! * [`error`]: the typed error reply and its codes.
 //! * [`keys`]: the zenoh key-expression layout and liveliness tokens.
 //! * [`codec`]: MessagePack (named fields) encoding, version checking.
@@ -33,9 +36,11 @@ pub mod env;
 pub mod error;
 pub mod golden;
 pub mod keys;
+pub mod mlp;
 #[cfg(feature = "zenoh")]
 pub mod net;
 pub mod policy;
+pub mod rollout;
 
 pub use array::{Array, ArrayError, DType};
 pub use codec::{decode, decode_reply, decode_request, encode, encode_reply, CodecError, Reply};

@@ -14,6 +14,7 @@ use crate::codec::{self, CodecError};
 use crate::env::*;
 use crate::keys::{self, EnvOp, PolicyOp};
 use crate::policy::*;
+use crate::rollout::{RolloutReply, RolloutRequest};
 use crate::PROTOCOL_VERSION;
 
 /// The endpoint an env server listens on when told nothing else.
@@ -133,37 +134,35 @@ fn request<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
 }
 
 /// One querier per operation of a service (queriers skip the per-request
-/// key resolution of `session.get`).
+/// key resolution of `session.get`), each with its own reply timeout.
 struct Queriers<Op> {
-    timeout: Duration,
-    queriers: Vec<(Op, String, Querier<'static>)>,
+    queriers: Vec<(Op, String, Duration, Querier<'static>)>,
 }
 
 impl<Op: Copy + PartialEq> Queriers<Op> {
     fn new(
         session: &Session,
-        ops: impl IntoIterator<Item = (Op, String)>,
-        timeout: Duration,
+        ops: impl IntoIterator<Item = (Op, String, Duration)>,
     ) -> Result<Self, NetError> {
         let mut queriers = Vec::new();
-        for (op, key) in ops {
+        for (op, key, timeout) in ops {
             let q = session
                 .declare_querier(key.clone())
                 .timeout(timeout)
                 .wait()
                 .map_err(NetError::zenoh)?;
-            queriers.push((op, key, q));
+            queriers.push((op, key, timeout, q));
         }
-        Ok(Queriers { timeout, queriers })
+        Ok(Queriers { queriers })
     }
 
-    fn get(&self, op: Op) -> (&str, &Querier<'static>) {
-        let (_, key, q) = self
+    fn get(&self, op: Op) -> (&str, Duration, &Querier<'static>) {
+        let (_, key, timeout, q) = self
             .queriers
             .iter()
-            .find(|(o, _, _)| *o == op)
+            .find(|(o, _, _, _)| *o == op)
             .expect("a querier per op");
-        (key, q)
+        (key, *timeout, q)
     }
 
     fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
@@ -171,8 +170,8 @@ impl<Op: Copy + PartialEq> Queriers<Op> {
         op: Op,
         req: &Req,
     ) -> Result<Rep, NetError> {
-        let (key, q) = self.get(op);
-        request(q, key, self.timeout, req)
+        let (key, timeout, q) = self.get(op);
+        request(q, key, timeout, req)
     }
 }
 
@@ -180,30 +179,55 @@ impl<Op: Copy + PartialEq> Queriers<Op> {
 pub type Handler<Op> = std::sync::Arc<dyn Fn(Op, &[u8]) -> Vec<u8> + Send + Sync>;
 
 /// Declares one queryable per `(op, key)` answering with `handle(op, request
-/// bytes)` in the callback, on zenoh's receiving thread (the services'
-/// handlers turn every failure into a typed error reply).
-pub fn declare_service<Op: Copy + Send + Sync + 'static>(
+/// bytes)`. Quick operations are answered in the callback, on zenoh's
+/// receiving thread (no thread hand-off on the per-step path); operations
+/// in `slow` (whole rollouts, seconds long) go to a worker thread of their
+/// own, so a long request never stalls the session's receiving thread and
+/// its keep-alives. The services' handlers turn every failure into a typed
+/// error reply.
+pub fn declare_service<Op: Copy + PartialEq + Send + Sync + 'static>(
     session: &Session,
     ops: impl IntoIterator<Item = (Op, String)>,
+    slow: &[Op],
     handle: Handler<Op>,
 ) -> Result<Vec<zenoh::query::Queryable<()>>, NetError> {
+    fn answer<Op: Copy>(handle: &Handler<Op>, op: Op, key: &str, query: &zenoh::query::Query) {
+        let payload = query
+            .payload()
+            .map(|p| p.to_bytes().into_owned())
+            .unwrap_or_default();
+        let reply = handle(op, &payload);
+        if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+            tracing::warn!(key = %key, "could not send reply: {e}");
+        }
+    }
     let mut queryables = Vec::new();
     for (op, key) in ops {
         let handle = handle.clone();
-        let q = session
-            .declare_queryable(key.clone())
-            .callback(move |query| {
-                let payload = query
-                    .payload()
-                    .map(|p| p.to_bytes().into_owned())
-                    .unwrap_or_default();
-                let reply = handle(op, &payload);
-                if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
-                    tracing::warn!(key = %key, "could not send reply: {e}");
-                }
-            })
-            .wait()
-            .map_err(NetError::zenoh)?;
+        let builder = session.declare_queryable(key.clone());
+        let q = if slow.contains(&op) {
+            // The worker ends when the queryable (and with it the sender) is dropped.
+            let (tx, rx) = std::sync::mpsc::channel::<zenoh::query::Query>();
+            let worker_key = key.clone();
+            std::thread::Builder::new()
+                .name(format!("svc-{}", key.rsplit('/').next().unwrap_or("op")))
+                .spawn(move || {
+                    while let Ok(query) = rx.recv() {
+                        answer(&handle, op, &worker_key, &query);
+                    }
+                })
+                .map_err(|e| NetError::Zenoh(format!("cannot spawn a worker for {key}: {e}")))?;
+            builder
+                .callback(move |query| {
+                    let _ = tx.send(query);
+                })
+                .wait()
+        } else {
+            builder
+                .callback(move |query| answer(&handle, op, &key, &query))
+                .wait()
+        }
+        .map_err(NetError::zenoh)?;
         queryables.push(q);
     }
     Ok(queryables)
@@ -216,12 +240,29 @@ pub struct EnvClient {
 }
 
 impl EnvClient {
-    /// Connects to server `server_id` over `session`.
+    /// Connects to server `server_id` over `session`; every reply must come within `timeout`.
     pub fn new(session: &Session, server_id: &str, timeout: Duration) -> Result<Self, NetError> {
-        let ops = EnvOp::ALL.map(|op| (op, keys::env_op(server_id, op)));
+        Self::with_timeouts(session, server_id, timeout, timeout)
+    }
+
+    /// As [`EnvClient::new`], with a separate (longer) limit for whole rollouts.
+    pub fn with_timeouts(
+        session: &Session,
+        server_id: &str,
+        timeout: Duration,
+        rollout_timeout: Duration,
+    ) -> Result<Self, NetError> {
+        let ops = EnvOp::ALL.map(|op| {
+            let t = if op == EnvOp::Rollout {
+                rollout_timeout
+            } else {
+                timeout
+            };
+            (op, keys::env_op(server_id, op), t)
+        });
         Ok(EnvClient {
             server_id: server_id.to_string(),
-            q: Queriers::new(session, ops, timeout)?,
+            q: Queriers::new(session, ops)?,
         })
     }
 
@@ -239,7 +280,7 @@ impl EnvClient {
 
     /// Sends raw bytes to an operation and returns the raw reply (for tests of bad input).
     pub fn call_raw(&self, op: EnvOp, bytes: Vec<u8>) -> Result<Vec<u8>, NetError> {
-        let (key, q) = self.q.get(op);
+        let (key, timeout, q) = self.q.get(op);
         let key = key.to_string();
         let replies = q.get().payload(bytes).wait().map_err(NetError::zenoh)?;
         match replies.recv() {
@@ -250,10 +291,7 @@ impl EnvClient {
                     message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
                 }),
             },
-            Err(_) => Err(NetError::NoReply {
-                key,
-                timeout: self.q.timeout,
-            }),
+            Err(_) => Err(NetError::NoReply { key, timeout }),
         }
     }
 
@@ -293,6 +331,11 @@ impl EnvClient {
         )
     }
 
+    /// Whole episodes run by the server (see [`crate::rollout`]).
+    pub fn rollout(&self, req: &RolloutRequest) -> Result<RolloutReply, NetError> {
+        self.call(EnvOp::Rollout, req)
+    }
+
     pub fn close(&self, session_id: u64) -> Result<CloseReply, NetError> {
         self.call(
             EnvOp::Close,
@@ -312,10 +355,10 @@ pub struct PolicyClient {
 
 impl PolicyClient {
     pub fn new(session: &Session, run_id: &str, timeout: Duration) -> Result<Self, NetError> {
-        let ops = PolicyOp::ALL.map(|op| (op, keys::policy_op(run_id, op)));
+        let ops = PolicyOp::ALL.map(|op| (op, keys::policy_op(run_id, op), timeout));
         Ok(PolicyClient {
             run_id: run_id.to_string(),
-            q: Queriers::new(session, ops, timeout)?,
+            q: Queriers::new(session, ops)?,
         })
     }
 

@@ -14,7 +14,6 @@ use std::time::Instant;
 
 use ccqd_envserver::{builtin, session::Session};
 use ccqd_optimizer::config;
-use ccqd_optimizer::evaluator::Evaluator;
 use ccqd_optimizer::mapelites::MapElites;
 use ccqd_optimizer::run;
 use ccqd_schemas::env::AutoresetMode;
@@ -42,12 +41,12 @@ fn main() {
         "CCQD_ENVSERVER",
         env!("CARGO_MANIFEST_DIR").to_string() + "/../target/release/ccqd-envserver",
     );
-    let conn = run::connect(&run::EnvSource::default(), &cfg.task)
+    let mut evaluator = run::evaluator(&run::EnvSource::default(), &cfg)
         .expect("start env server (cargo build --release --bins first)");
-    let state = run::initial_state(&cfg, &conn.spec);
-    let qd_offset = conn.spec.reward_offset * cfg.episode_len as f64;
+    let spec = evaluator.spec.clone();
+    let state = run::initial_state(&cfg, &spec);
+    let qd_offset = spec.reward_offset * cfg.episode_len as f64;
     let mut me = MapElites::new(cfg.clone(), state, qd_offset);
-    let mut evaluator = Evaluator::new(conn.client, conn.spec.clone(), cfg.episode_len, cfg.seed);
     evaluator.keep_actions = true;
 
     let task = Arc::new(builtin::task(&cfg.task).unwrap());

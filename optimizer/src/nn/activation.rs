@@ -54,35 +54,9 @@ impl Activation {
     }
 }
 
-/// `tanh`, to a few ulp, for one value (the scalar form of [`tanh_in_place`]).
-#[inline(always)]
-pub fn tanh(x: f32) -> f32 {
-    const CLAMP: f32 = 7.905_311;
-    const A1: f32 = 4.893_524_6e-3;
-    const A3: f32 = 6.372_619e-4;
-    const A5: f32 = 1.485_722_4e-5;
-    const A7: f32 = 5.122_297e-8;
-    const A9: f32 = -8.604_672e-11;
-    const A11: f32 = 2.000_188e-13;
-    const A13: f32 = -2.760_768_5e-16;
-    const B0: f32 = 4.893_525e-3;
-    const B2: f32 = 2.268_434_6e-3;
-    const B4: f32 = 1.185_347e-4;
-    const B6: f32 = 1.198_258_4e-6;
-    let x = x.clamp(-CLAMP, CLAMP);
-    let x2 = x * x;
-    let mut p = x2 * A13 + A11;
-    p = x2 * p + A9;
-    p = x2 * p + A7;
-    p = x2 * p + A5;
-    p = x2 * p + A3;
-    p = x2 * p + A1;
-    p *= x;
-    let mut q = x2 * B6 + B4;
-    q = x2 * q + B2;
-    q = x2 * q + B0;
-    p / q
-}
+/// `tanh`, to a few ulp, for one value: the protocol's own (shared with
+/// policy inference everywhere).
+pub use ccqd_schemas::mlp::tanh;
 
 /// `tanh` over a slice; compiled for AVX-512 / AVX2 and picked at run time.
 pub fn tanh_in_place(x: &mut [f32]) {

@@ -261,6 +261,7 @@ mod tests {
 
     #[test]
     fn forward_matches_the_policy_reference() {
+        use crate::policy::LayoutInit;
         let layout = crate::policy::MlpLayout::new(5, &[8, 6], 2);
         let mlp = Mlp::new(layout.sizes.clone(), Activation::Tanh, Activation::Tanh);
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);

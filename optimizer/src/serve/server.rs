@@ -39,6 +39,7 @@ impl PolicyServer {
         let queryables = net::declare_service(
             &session,
             PolicyOp::ALL.map(|op| (op, keys::policy_op(&id, op))),
+            &[],
             Arc::new(move |op, bytes: &[u8]| svc.handle(op, bytes)),
         )?;
         let token = session

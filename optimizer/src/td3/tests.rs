@@ -1,5 +1,6 @@
 use super::*;
 use crate::evaluator::Transition;
+use crate::policy::LayoutInit;
 
 fn config() -> Td3Config {
     Td3Config {

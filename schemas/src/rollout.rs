@@ -1,0 +1,182 @@
+//! Server-side rollouts, for slow links: the optimizer sends whole policies
+//! (parameters in the [`crate::mlp`] layout) and the env server runs every
+//! episode itself, one round trip per batch instead of one per step.
+//!
+//! [`Episodes`] is how per-step results become fitness and descriptors
+//! (the algorithm spec, section 2). The optimizer's step-by-step evaluation
+//! and the server's rollouts both use it, so the two agree exactly:
+//!
+//! * an env's valid steps run up to and including its first termination or
+//!   truncation; fitness is the sum of their rewards;
+//! * feet-contact descriptors are the mean over valid steps of the per-step
+//!   features (state before each step); xy descriptors are the features of
+//!   the last valid step;
+//! * env steps are the valid steps.
+
+use serde::{Deserialize, Serialize};
+
+use crate::array::Array;
+use crate::env::DescriptorKind;
+
+/// Run whole episodes, `ccqd/env/<server_id>/rollout`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RolloutRequest {
+    pub protocol_version: u32,
+    pub task: String,
+    /// Policy layer sizes `[obs_dim, h1, ..., act_dim]` (see [`crate::mlp`]).
+    pub layout: Vec<u32>,
+    /// `[n, num_params]` f32: policy `k` drives env `k`.
+    pub params: Array,
+    /// `n` reset seeds, one per env.
+    pub seeds: Vec<u64>,
+    /// Episode length; the task's default when absent.
+    pub episode_len: Option<u32>,
+    /// Return every valid step as a transition (for replay buffers).
+    pub transitions: bool,
+}
+
+/// Every valid step of a rollout, in step-major order (all envs' step 0 in
+/// env order, then step 1, ...): the order a step-by-step evaluation sees.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Transitions {
+    /// `[T]` i32: the step index within the episode.
+    pub step: Array,
+    /// `[T]` i32: the env (policy) index.
+    pub env: Array,
+    /// `[T, obs_dim]` f32.
+    pub observations: Array,
+    /// `[T, act_dim]` f32: the actions as the policy produced them (before clipping).
+    pub actions: Array,
+    /// `[T]` f64.
+    pub rewards: Array,
+    /// `[T, obs_dim]` f32.
+    pub next_observations: Array,
+    /// `[T]` bool.
+    pub terminated: Array,
+    /// `[T]` bool.
+    pub truncated: Array,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RolloutReply {
+    /// `[n]` f64: sum of rewards over valid steps.
+    pub fitness: Array,
+    /// `[n, desc_dim]` f32.
+    pub descriptors: Array,
+    /// `[n]` i32: valid steps per env.
+    pub env_steps: Array,
+    /// `[n]` bool: the env's physics became unstable and ended its episode.
+    pub unstable: Array,
+    /// Present when the request asked for transitions.
+    pub transitions: Option<Transitions>,
+}
+
+/// Fitness and descriptors of `n` episodes, accumulated step by step.
+#[derive(Clone, Debug)]
+pub struct Episodes {
+    mean_features: bool,
+    desc_dim: usize,
+    fitness: Vec<f64>,
+    descriptors: Vec<f32>,
+    valid: Vec<u32>,
+    done: Vec<bool>,
+    remaining: usize,
+}
+
+impl Episodes {
+    pub fn new(n: usize, desc_dim: usize, kind: DescriptorKind) -> Self {
+        Episodes {
+            mean_features: kind == DescriptorKind::FeetContact,
+            desc_dim,
+            fitness: vec![0.0; n],
+            descriptors: vec![0.0; n * desc_dim],
+            valid: vec![0; n],
+            done: vec![false; n],
+            remaining: n,
+        }
+    }
+
+    /// Which envs have finished their episode.
+    pub fn done(&self) -> &[bool] {
+        &self.done
+    }
+
+    pub fn all_done(&self) -> bool {
+        self.remaining == 0
+    }
+
+    /// Records env `i`'s reply to one step; returns whether the step was
+    /// valid (the env was simulated and had not finished before).
+    pub fn record(
+        &mut self,
+        i: usize,
+        active: bool,
+        reward: f64,
+        features: &[f32],
+        terminated: bool,
+        truncated: bool,
+    ) -> bool {
+        if !active || self.done[i] {
+            return false;
+        }
+        self.fitness[i] += reward;
+        self.valid[i] += 1;
+        let d = &mut self.descriptors[i * self.desc_dim..(i + 1) * self.desc_dim];
+        if self.mean_features {
+            d.iter_mut().zip(features).for_each(|(d, &x)| *d += x);
+        } else {
+            d.copy_from_slice(features);
+        }
+        if terminated || truncated {
+            self.done[i] = true;
+            self.remaining -= 1;
+        }
+        true
+    }
+
+    /// Total valid steps so far.
+    pub fn env_steps(&self) -> u64 {
+        self.valid.iter().map(|&v| v as u64).sum()
+    }
+
+    /// (fitness, descriptors `[n * desc_dim]`, valid steps) per env.
+    pub fn finish(mut self) -> (Vec<f64>, Vec<f32>, Vec<u32>) {
+        if self.mean_features && self.desc_dim > 0 {
+            for (d, &v) in self.descriptors.chunks_mut(self.desc_dim).zip(&self.valid) {
+                d.iter_mut().for_each(|x| *x /= v.max(1) as f32);
+            }
+        }
+        (self.fitness, self.descriptors, self.valid)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn valid_steps_end_at_the_first_termination() {
+        let mut e = Episodes::new(2, 1, DescriptorKind::FeetContact);
+        assert!(e.record(0, true, 1.0, &[1.0], false, false));
+        assert!(e.record(1, true, 2.0, &[0.0], true, false));
+        assert!(e.record(0, true, 1.0, &[0.0], false, true));
+        assert!(
+            !e.record(1, true, 5.0, &[1.0], false, false),
+            "finished envs do not count"
+        );
+        assert!(!e.record(0, false, 5.0, &[1.0], false, false));
+        assert!(e.all_done());
+        assert_eq!(e.env_steps(), 3);
+        let (f, d, v) = e.finish();
+        assert_eq!((f, d, v), (vec![2.0, 2.0], vec![0.5, 0.0], vec![2, 1]));
+    }
+
+    #[test]
+    fn xy_descriptors_keep_the_last_valid_step() {
+        let mut e = Episodes::new(1, 2, DescriptorKind::BodyXy);
+        e.record(0, true, 0.0, &[1.0, 2.0], false, false);
+        e.record(0, true, 0.0, &[3.0, 4.0], true, false);
+        e.record(0, true, 0.0, &[9.0, 9.0], false, false);
+        assert_eq!(e.finish().1, vec![3.0, 4.0]);
+    }
+}
