@@ -14,6 +14,7 @@
 //! * [`service`]: sessions, limits and expiry, answering protocol requests
 //!   (transport-free, so it is tested without a network).
 //! * [`server`]: the zenoh front: queryables and the liveliness token.
+//! * [`cli`]: the command line, shared by the binary and test launchers.
 //!
 //! ```
 //! use std::sync::Arc;
@@ -28,6 +29,7 @@
 //! ```
 
 pub mod builtin;
+pub mod cli;
 pub mod env;
 pub mod rollout;
 pub mod server;

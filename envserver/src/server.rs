@@ -14,7 +14,7 @@ use std::thread::JoinHandle;
 use std::time::Duration;
 
 use ccqd_schemas::keys::{self, EnvOp};
-use ccqd_schemas::net::{self, NetConfig, NetError};
+use ccqd_schemas::net::{self, Handler, NetConfig, NetError};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::query::Queryable;
 use zenoh::{Session, Wait};
@@ -39,6 +39,16 @@ fn zerr(e: impl std::fmt::Display) -> Error {
 impl Server {
     /// Opens a zenoh session and serves `service` on it.
     pub fn start(service: Service, net: &NetConfig) -> Result<Server, Error> {
+        Self::start_wrapped(service, net, |h| h)
+    }
+
+    /// As [`Server::start`], answering through `wrap(handler)`: a layer
+    /// around the service (the fault-injecting test server uses it).
+    pub fn start_wrapped(
+        service: Service,
+        net: &NetConfig,
+        wrap: impl FnOnce(Handler<EnvOp>) -> Handler<EnvOp>,
+    ) -> Result<Server, Error> {
         let id = service.config().server_id.clone();
         if !keys::valid_server_id(&id) {
             return Err(Error::Config(format!(
@@ -52,7 +62,7 @@ impl Server {
             &session,
             EnvOp::ALL.map(|op| (op, keys::env_op(&id, op))),
             &[EnvOp::Rollout],
-            Arc::new(move |op, bytes: &[u8]| svc.handle(op, bytes)),
+            wrap(Arc::new(move |op, bytes: &[u8]| svc.handle(op, bytes))),
         )?;
         let stop = Arc::new(AtomicBool::new(false));
         let janitor = {

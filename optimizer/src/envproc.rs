@@ -77,7 +77,17 @@ impl EnvServerProcess {
     /// Starts the server as `id` with `extra` flags on a fresh loopback port
     /// and waits (at most 60 s) for its ready line.
     pub fn start(id: &str, extra: &[&str]) -> Result<Self, EnvProcError> {
-        let path = envserver_binary()?;
+        Self::start_binary(&envserver_binary()?, id, extra)
+    }
+
+    /// As [`EnvServerProcess::start`], with another binary taking the same
+    /// flags (the fault-injecting test server).
+    pub fn start_binary(
+        path: &std::path::Path,
+        id: &str,
+        extra: &[&str],
+    ) -> Result<Self, EnvProcError> {
+        let path = path.to_path_buf();
         let port = free_port()?;
         let mut child = Command::new(&path)
             .args([

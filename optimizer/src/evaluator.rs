@@ -220,7 +220,8 @@ impl Evaluator {
                         if let Some(s) = session {
                             self.sessions.insert(id, s);
                         }
-                        self.fleet.report_ok(m, share.env_steps, share.wall_s);
+                        self.fleet
+                            .report_ok(m, share.indices.len(), share.env_steps, share.wall_s);
                         done.push(share);
                     }
                     Err(e @ (EvalError::Policy(_) | EvalError::Layout { .. })) => return Err(e),

@@ -55,6 +55,8 @@ pub struct Member {
     pub threads: u32,
     /// Env steps per second measured on it (exponential average).
     pub throughput: Option<f64>,
+    /// Episodes it evaluated (shares that failed not counted).
+    pub episodes: u64,
     alive: bool,
     failures: u32,
     benched_until: Option<Instant>,
@@ -128,6 +130,19 @@ impl Fleet {
 
     pub fn member(&self, i: usize) -> &Member {
         &self.members[i]
+    }
+
+    /// Logs what each server did (at the end of a run).
+    pub fn log_summary(&self) {
+        for m in &self.members {
+            tracing::info!(
+                server = %m.id,
+                episodes = m.episodes,
+                steps_per_s = format!("{:.0}", m.throughput.unwrap_or(0.0)),
+                alive = m.alive,
+                "env server summary"
+            );
+        }
     }
 
     /// Applies the liveliness changes seen since the last call.
@@ -211,6 +226,7 @@ impl Fleet {
                     client,
                     threads,
                     throughput: None,
+                    episodes: 0,
                     alive: true,
                     failures: 0,
                     benched_until: None,
@@ -270,10 +286,11 @@ impl Fleet {
         }
     }
 
-    /// Records a successful batch: `env_steps` simulated in `seconds`.
-    pub fn report_ok(&mut self, i: usize, env_steps: u64, seconds: f64) {
+    /// Records a successful share: `episodes` with `env_steps` in `seconds`.
+    pub fn report_ok(&mut self, i: usize, episodes: usize, env_steps: u64, seconds: f64) {
         let m = &mut self.members[i];
         m.failures = 0;
+        m.episodes += episodes as u64;
         if env_steps > 0 && seconds > 0.0 {
             let rate = env_steps as f64 / seconds;
             m.throughput = Some(match m.throughput {

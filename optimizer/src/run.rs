@@ -219,6 +219,7 @@ pub fn run(
         progress.show(&row);
     }
     progress.finish();
+    evaluator.fleet().log_summary();
     dir.write_checkpoint(&algo.state)?;
     dir.write_archive(&export(&algo.state, &spec, qd_offset))?;
     let last = algo

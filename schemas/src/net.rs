@@ -118,18 +118,38 @@ fn request<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
         .payload(bytes)
         .wait()
         .map_err(NetError::zenoh)?;
-    match replies.recv() {
+    let bytes = one_reply(replies.recv(), key, timeout)?;
+    Ok(codec::decode_reply(&bytes)?)
+}
+
+/// The payload of a query's single reply. zenoh ends a query that timed
+/// out with an error reply saying "Timeout"; that, and a query that ends
+/// without any reply (no queryable, or its peer gone), are [`NetError::NoReply`].
+fn one_reply(
+    reply: Result<zenoh::query::Reply, impl std::fmt::Debug>,
+    key: &str,
+    timeout: Duration,
+) -> Result<Vec<u8>, NetError> {
+    let no_reply = || NetError::NoReply {
+        key: key.to_string(),
+        timeout,
+    };
+    match reply {
         Ok(reply) => match reply.result() {
-            Ok(sample) => Ok(codec::decode_reply(&sample.payload().to_bytes())?),
-            Err(err) => Err(NetError::ReplyError {
-                key: key.to_string(),
-                message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
-            }),
+            Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+            Err(err) => {
+                let message = String::from_utf8_lossy(&err.payload().to_bytes()).into_owned();
+                if message == "Timeout" {
+                    Err(no_reply())
+                } else {
+                    Err(NetError::ReplyError {
+                        key: key.to_string(),
+                        message,
+                    })
+                }
+            }
         },
-        Err(_) => Err(NetError::NoReply {
-            key: key.to_string(),
-            timeout,
-        }),
+        Err(_) => Err(no_reply()),
     }
 }
 
@@ -283,16 +303,7 @@ impl EnvClient {
         let (key, timeout, q) = self.q.get(op);
         let key = key.to_string();
         let replies = q.get().payload(bytes).wait().map_err(NetError::zenoh)?;
-        match replies.recv() {
-            Ok(reply) => match reply.result() {
-                Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
-                Err(err) => Err(NetError::ReplyError {
-                    key: key.clone(),
-                    message: String::from_utf8_lossy(&err.payload().to_bytes()).into_owned(),
-                }),
-            },
-            Err(_) => Err(NetError::NoReply { key, timeout }),
-        }
+        one_reply(replies.recv(), &key, timeout)
     }
 
     pub fn info(&self) -> Result<ServerInfo, NetError> {

@@ -36,6 +36,12 @@ impl EnvServerProcess {
     pub fn is_running(&mut self) -> bool {
         self.0.is_running()
     }
+
+    /// SIGKILL, and wait for the process to end.
+    pub fn kill(&mut self) {
+        let _ = self.0.child.kill();
+        let _ = self.0.child.wait();
+    }
 }
 
 pub fn client_session(endpoints: &[String]) -> Session {
@@ -83,6 +89,40 @@ pub const SMALL: [&str; 10] = [
     "--set",
     "checkpoint_every=1",
 ];
+
+/// Small PGA-ME runs: the SMALL sizes, a (32, 32) critic, few steps.
+pub const SMALL_PGA: [&str; 14] = [
+    "--set",
+    "td3.critic_hidden=[32, 32]",
+    "--set",
+    "td3.batch_size=64",
+    "--set",
+    "pga.critic_steps=20",
+    "--set",
+    "pga.pg_steps=5",
+    "--set",
+    "pga.pg_offspring=8",
+    "--set",
+    "pga.replay_capacity=20000",
+    "--algo",
+    "pga-me",
+];
+
+/// The fault-injecting server (`faulty-envserver`: ccqd-envserver's flags
+/// plus `--fault`, `--after`, `--stall-ms`, `--delay-ms`).
+pub fn faulty_server(id: &str, extra: &[&str]) -> EnvServerProcess {
+    let bin = envproc::envserver_binary()
+        .expect("ccqd-envserver built")
+        .with_file_name("faulty-envserver");
+    assert!(
+        bin.exists(),
+        "{} missing: cargo build --workspace --bins",
+        bin.display()
+    );
+    EnvServerProcess(
+        envproc::EnvServerProcess::start_binary(&bin, id, extra).unwrap_or_else(|e| panic!("{e}")),
+    )
+}
 
 /// The slider fixture (a cart on a rail, no reset noise), served by its own process.
 pub fn slider_server(id: &str) -> EnvServerProcess {

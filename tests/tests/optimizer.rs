@@ -5,7 +5,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use ccqd_optimizer::rundir::RunDir;
-use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL};
+use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL, SMALL_PGA};
 
 fn qd_scores(dir: &Path) -> Vec<f64> {
     let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
@@ -57,24 +57,6 @@ fn a_short_me_run_across_two_processes_raises_the_qd_score() {
     let jsonl = std::fs::read_to_string(out.join("metrics.jsonl")).unwrap();
     assert_eq!(jsonl.lines().count(), qd.len());
 }
-
-/// Small PGA-ME runs: the SMALL sizes, a (32, 32) critic, few steps.
-const SMALL_PGA: [&str; 14] = [
-    "--set",
-    "td3.critic_hidden=[32, 32]",
-    "--set",
-    "td3.batch_size=64",
-    "--set",
-    "pga.critic_steps=20",
-    "--set",
-    "pga.pg_steps=5",
-    "--set",
-    "pga.pg_offspring=8",
-    "--set",
-    "pga.replay_capacity=20000",
-    "--algo",
-    "pga-me",
-];
 
 /// `ccqd run` of the SMALL configuration (plus `extra`) on hopper_uni, seed 7, into `out`.
 fn small_run(budget: &str, out: &Path, extra: &[&str]) -> Command {

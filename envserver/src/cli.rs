@@ -1,0 +1,157 @@
+//! The command line of `ccqd-envserver`, as a library so that launchers
+//! wrapping the service (the fault-injecting test server) share it.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{bail, Context};
+use ccqd_schemas::keys::EnvOp;
+use ccqd_schemas::net::{Handler, NetConfig, DEFAULT_ENV_ENDPOINT};
+use clap::Args;
+
+use crate::service::{Service, ServiceConfig};
+use crate::{builtin, server::Server};
+
+/// Serve MuJoCo QD tasks over zenoh: batched reset/step of many envs per request.
+#[derive(Args, Debug, Clone)]
+pub struct ServerArgs {
+    /// Server id used in key expressions (ccqd/env/<id>/...). Default: host-pid.
+    #[arg(long)]
+    pub id: Option<String>,
+    /// zenoh endpoints to listen on.
+    #[arg(long, default_values_t = [DEFAULT_ENV_ENDPOINT.to_string()])]
+    pub listen: Vec<String>,
+    /// zenoh endpoints to connect to (routers or peers).
+    #[arg(long)]
+    pub connect: Vec<String>,
+    /// A zenoh JSON5 config file; --listen/--connect apply on top of it.
+    #[arg(long)]
+    pub zenoh_config: Option<PathBuf>,
+    /// Threads stepping envs (default: all cores).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Cap on envs alive at once across all sessions.
+    #[arg(long, default_value_t = 16_384)]
+    pub max_envs: u64,
+    /// Close sessions idle for this many seconds.
+    #[arg(long, default_value_t = 600.0)]
+    pub idle_timeout: f64,
+    /// Refuse requests larger than this many bytes.
+    #[arg(long, default_value_t = 64 << 20)]
+    pub max_request_bytes: usize,
+    /// Serve only these built-in tasks (comma separated; default: all).
+    #[arg(long, value_delimiter = ',')]
+    pub tasks: Vec<String>,
+    /// Serve your own MJCF model (needs --task).
+    #[arg(long, requires = "task")]
+    pub model: Option<PathBuf>,
+    /// Task definition (TOML) for --model.
+    #[arg(long, requires = "model")]
+    pub task: Option<PathBuf>,
+    /// List the built-in tasks and exit.
+    #[arg(long)]
+    pub list_tasks: bool,
+    /// Exit when standard input closes. Launchers (the optimizer's embedded
+    /// default, tests) set it so that a killed launcher takes its server along.
+    #[arg(long)]
+    pub exit_with_stdin: bool,
+}
+
+/// Runs the server until it is stopped (or, with `--exit-with-stdin`,
+/// until standard input closes). `wrap` may put a layer around the
+/// request handler (identity for the real server).
+pub fn run(
+    args: ServerArgs,
+    wrap: impl FnOnce(Handler<EnvOp>) -> Handler<EnvOp>,
+) -> anyhow::Result<()> {
+    if args.list_tasks {
+        for t in builtin::all()? {
+            let s = &t.spec;
+            println!(
+                "{:16} obs {:4} act {:3} desc {} offset {:8.4}  {}",
+                s.name,
+                s.observation_space.dim(),
+                s.action_space.dim(),
+                s.descriptor.dim,
+                s.reward_offset,
+                s.description
+            );
+        }
+        return Ok(());
+    }
+    if !(args.idle_timeout.is_finite() && args.idle_timeout > 0.0) {
+        bail!(
+            "--idle-timeout must be a positive number of seconds, got {}",
+            args.idle_timeout
+        );
+    }
+    let tasks = match (&args.model, &args.task) {
+        (Some(model), Some(task)) => vec![Arc::new(builtin::custom(model, task)?)],
+        _ if args.tasks.is_empty() => builtin::all()?,
+        _ => args
+            .tasks
+            .iter()
+            .map(|n| builtin::task(n).map(Arc::new))
+            .collect::<Result<_, _>>()?,
+    };
+    let host = std::env::var("HOSTNAME")
+        .ok()
+        .filter(|h| !h.is_empty())
+        .unwrap_or_else(|| "host".into());
+    let id = args.id.unwrap_or_else(|| {
+        format!(
+            "{}-{}",
+            host.replace(|c: char| !c.is_ascii_alphanumeric(), "-"),
+            std::process::id()
+        )
+    });
+    let mut config = ServiceConfig {
+        server_id: id,
+        max_envs: args.max_envs,
+        idle_timeout: Duration::from_secs_f64(args.idle_timeout),
+        max_request_bytes: args.max_request_bytes,
+        ..ServiceConfig::default()
+    };
+    if let Some(t) = args.threads {
+        config.threads = t;
+    }
+    let net = NetConfig {
+        config_file: args.zenoh_config,
+        listen: args.listen,
+        connect: args.connect,
+    };
+    let service = Service::new(config, tasks)?;
+    let server = Server::start_wrapped(service, &net, wrap).context("starting the env server")?;
+    let info = server.service().info();
+    // One machine-readable line on stdout so launchers know the server is up.
+    println!(
+        "ccqd-envserver ready id={} tasks={} threads={} listen={}",
+        info.server_id,
+        info.tasks.len(),
+        info.threads,
+        net.listen.join(",")
+    );
+    if args.exit_with_stdin {
+        // Blocks until the launcher's end of the pipe closes.
+        let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
+        tracing::info!("standard input closed; shutting down");
+        server.stop();
+        return Ok(());
+    }
+    server.wait();
+    Ok(())
+}
+
+/// Logs to stderr, `info` unless `RUST_LOG` says otherwise.
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| "info,zenoh=warn".into()),
+        )
+        .with_writer(std::io::stderr)
+        // Colour codes only on a terminal: logs piped to files or tests stay plain.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}

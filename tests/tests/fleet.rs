@@ -1,0 +1,246 @@
+//! Many env servers at once, and the faults a fleet must survive: a run
+//! spread over several servers, or losing one mid-generation, or talking to
+//! one that replies garbage or too slowly, ends with the archive of a run
+//! on one healthy server.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+use ccqd_optimizer::rundir::{ArchiveExport, RunDir};
+use ccqd_tests::{ccqd, faulty_server, tmp, EnvServerProcess, SMALL, SMALL_PGA};
+
+const BUDGET: &str = "40000";
+
+/// `ccqd run` of small PGA-ME (it keeps transitions, so their order across
+/// servers matters too) on hopper_uni against `servers`.
+fn run_on(out: &Path, servers: &[&EnvServerProcess], extra: &[&str]) -> Command {
+    let mut c = ccqd();
+    c.args([
+        "run",
+        "--task",
+        "hopper_uni",
+        "--budget",
+        BUDGET,
+        "--seed",
+        "11",
+    ])
+    .arg("--out")
+    .arg(out)
+    .args(SMALL)
+    .args(SMALL_PGA)
+    .args(extra)
+    .env("RUST_LOG", "info,zenoh=warn")
+    .stdout(Stdio::null())
+    .stderr(Stdio::piped());
+    // Short limits unless the test sets its own.
+    for (flag, value) in [("--env-timeout", "3"), ("--env-wait", "20")] {
+        if !extra.contains(&flag) {
+            c.args([flag, value]);
+        }
+    }
+    for s in servers {
+        c.args(["--env-server", &s.endpoint()]);
+    }
+    c
+}
+
+fn finish(mut c: Command) -> (Output, String) {
+    let out = c.output().unwrap();
+    let log = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "run failed:\n{log}");
+    (out, log)
+}
+
+fn archive(dir: &Path) -> ArchiveExport {
+    RunDir::read_archive(&dir.join("archive.msgpack")).unwrap()
+}
+
+/// The reference: the same run on one healthy server (computed once).
+fn reference() -> &'static ArchiveExport {
+    static REF: OnceLock<ArchiveExport> = OnceLock::new();
+    REF.get_or_init(|| {
+        let server = EnvServerProcess::start("fleet-ref", &["--tasks", "hopper_uni"]);
+        let out = tmp("fleet-ref");
+        finish(run_on(&out, &[&server], &[]));
+        archive(&out)
+    })
+}
+
+/// Episodes each server evaluated, from the run's summary log lines.
+fn episodes_by_server(log: &str) -> Vec<(String, u64)> {
+    log.lines()
+        .filter(|l| l.contains("env server summary"))
+        .map(|l| {
+            let field = |name: &str| {
+                let at = l.find(&format!("{name}=")).unwrap() + name.len() + 1;
+                l[at..].split_whitespace().next().unwrap().to_string()
+            };
+            (field("server"), field("episodes").parse().unwrap())
+        })
+        .collect()
+}
+
+fn assert_same_archive(dir: &PathBuf, what: &str) {
+    let got = archive(dir);
+    let want = reference();
+    assert_eq!(got.elites.len(), want.elites.len(), "{what}: archive size");
+    assert!(
+        &got == want,
+        "{what}: the archive differs from the one-server run"
+    );
+}
+
+#[test]
+fn a_run_over_two_servers_uses_both_and_ends_with_the_one_server_archive() {
+    let a = EnvServerProcess::start("fleet-two-a", &["--tasks", "hopper_uni", "--threads", "1"]);
+    let b = EnvServerProcess::start("fleet-two-b", &["--tasks", "hopper_uni", "--threads", "1"]);
+    let out = tmp("fleet-two");
+    let (_, log) = finish(run_on(&out, &[&a, &b], &[]));
+    let used = episodes_by_server(&log);
+    assert_eq!(used.len(), 2, "two servers joined:\n{log}");
+    assert!(
+        used.iter().all(|(_, e)| *e > 100),
+        "both evaluated episodes: {used:?}"
+    );
+    assert_same_archive(&out, "two servers");
+}
+
+#[test]
+fn server_side_rollouts_end_with_the_step_by_step_archive() {
+    let a = EnvServerProcess::start("fleet-roll-a", &["--tasks", "hopper_uni"]);
+    let b = EnvServerProcess::start("fleet-roll-b", &["--tasks", "hopper_uni"]);
+    let out = tmp("fleet-rollouts");
+    finish(run_on(&out, &[&a, &b], &["--server-rollouts"]));
+    assert_same_archive(&out, "server-side rollouts");
+}
+
+#[test]
+fn a_server_dying_mid_generation_changes_nothing() {
+    let good = EnvServerProcess::start("fleet-die-good", &["--tasks", "hopper_uni"]);
+    // Exits without replying at its 300th step request: mid-generation.
+    let dying = faulty_server(
+        "fleet-die-bad",
+        &["--tasks", "hopper_uni", "--fault", "exit", "--after", "300"],
+    );
+    let out = tmp("fleet-die");
+    let (_, log) = finish(run_on(&out, &[&good, &dying], &[]));
+    assert!(
+        log.contains("fleet-die-bad") && log.contains("rerunning its"),
+        "the lost share is rerun, with a log line:\n{log}"
+    );
+    assert_same_archive(&out, "a server exiting mid-generation");
+}
+
+#[test]
+fn a_server_killed_while_the_run_goes_on_changes_nothing() {
+    let good = EnvServerProcess::start("fleet-kill-good", &["--tasks", "hopper_uni"]);
+    let mut victim = EnvServerProcess::start("fleet-kill-victim", &["--tasks", "hopper_uni"]);
+    let out = tmp("fleet-kill");
+    let mut child = run_on(&out, &[&good, &victim], &[]).spawn().unwrap();
+    // SIGKILL the second server once the run is a few generations in.
+    let dir = RunDir { path: out.clone() };
+    let start = Instant::now();
+    while dir
+        .load_checkpoint()
+        .ok()
+        .flatten()
+        .is_none_or(|s| s.generation < 3)
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no progress in 120 s"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended too early; raise the budget"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    victim.kill();
+    let out_put = child.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&out_put.stderr);
+    assert!(out_put.status.success(), "run failed:\n{log}");
+    assert!(
+        log.contains("env server left") || log.contains("rerunning its"),
+        "{log}"
+    );
+    assert_same_archive(&out, "a server killed mid-run");
+}
+
+#[test]
+fn a_server_replying_garbage_is_skipped_with_a_clear_log_line() {
+    let good = EnvServerProcess::start("fleet-garbage-good", &["--tasks", "hopper_uni"]);
+    let bad = faulty_server(
+        "fleet-garbage-bad",
+        &[
+            "--tasks",
+            "hopper_uni",
+            "--fault",
+            "garbage",
+            "--after",
+            "50",
+        ],
+    );
+    let out = tmp("fleet-garbage");
+    let (_, log) = finish(run_on(&out, &[&good, &bad], &[]));
+    let line = log
+        .lines()
+        .find(|l| l.contains("fleet-garbage-bad") && l.contains("env server failed"))
+        .unwrap_or_else(|| panic!("no log line about the garbage server:\n{log}"));
+    assert!(line.contains("rerunning its"), "{line}");
+    assert_same_archive(&out, "a garbage-replying server");
+}
+
+#[test]
+fn a_server_too_slow_to_answer_times_out_and_its_share_is_rerun() {
+    let good = EnvServerProcess::start("fleet-slow-good", &["--tasks", "hopper_uni"]);
+    let slow = faulty_server(
+        "fleet-slow-bad",
+        &[
+            "--tasks",
+            "hopper_uni",
+            "--fault",
+            "stall",
+            "--after",
+            "50",
+            "--stall-ms",
+            "5000",
+        ],
+    );
+    let out = tmp("fleet-slow");
+    let (_, log) = finish(run_on(&out, &[&good, &slow], &["--env-timeout", "1"]));
+    let line = log
+        .lines()
+        .find(|l| l.contains("fleet-slow-bad") && l.contains("env server failed"))
+        .unwrap_or_else(|| panic!("no log line about the slow server:\n{log}"));
+    assert!(line.contains("no reply") && line.contains("1s"), "{line}");
+    assert_same_archive(&out, "a too-slow server");
+}
+
+#[test]
+fn with_every_server_gone_the_run_stops_with_a_clear_error_and_resumes_on_a_new_one() {
+    let dying = faulty_server(
+        "fleet-alone-bad",
+        &["--tasks", "hopper_uni", "--fault", "exit", "--after", "300"],
+    );
+    let out = tmp("fleet-alone");
+    let mut c = run_on(&out, &[&dying], &["--env-wait", "2"]);
+    let o = c.output().unwrap();
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success(), "no server left: the run must stop");
+    assert!(
+        log.contains("no usable env server") && log.contains("ccqd resume"),
+        "the error says what happened and what to do:\n{log}"
+    );
+    // A new server appears; the run resumes from its last checkpoint.
+    let fresh = EnvServerProcess::start("fleet-alone-new", &["--tasks", "hopper_uni"]);
+    let mut c = ccqd();
+    c.args(["resume"])
+        .arg(&out)
+        .args(["--env-server", &fresh.endpoint()]);
+    let o = c.output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_same_archive(&out, "stopped, then resumed on a new server");
+}
