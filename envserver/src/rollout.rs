@@ -19,8 +19,14 @@ fn invalid(code: ErrorCode, message: String) -> ErrorReply {
     ErrorReply::new(code, message)
 }
 
-/// Checks a request against `task`; returns the layout and the parameters `[n * P]`.
-fn validate(task: &Task, req: &RolloutRequest) -> Result<(MlpLayout, Vec<f32>), ErrorReply> {
+/// A request checked against its task: the layout and the parameters `[n * P]`.
+pub struct Checked {
+    layout: MlpLayout,
+    params: Vec<f32>,
+}
+
+/// Checks a request against `task` (before any env is reserved for it).
+pub fn validate(task: &Task, req: &RolloutRequest) -> Result<Checked, ErrorReply> {
     let layout = MlpLayout {
         sizes: req.layout.iter().map(|&s| s as usize).collect(),
     };
@@ -70,17 +76,19 @@ fn validate(task: &Task, req: &RolloutRequest) -> Result<(MlpLayout, Vec<f32>), 
             ),
         ));
     }
-    Ok((layout, params))
+    Ok(Checked { layout, params })
 }
 
-/// Runs the request's episodes on `pool`. The caller has reserved `n` envs.
+/// Runs the request's episodes on `pool`. The caller has validated the
+/// request and reserved its `n` envs.
 pub fn run(
     task: &Arc<Task>,
     pool: &rayon::ThreadPool,
     req: &RolloutRequest,
+    checked: Checked,
     episode_len: u32,
 ) -> Result<RolloutReply, ErrorReply> {
-    let (layout, params) = validate(task, req)?;
+    let Checked { layout, params } = checked;
     let n = req.seeds.len();
     let (obs_dim, act_dim, desc_dim) = (task.obs_dim(), task.act_dim(), task.desc_dim());
     let p = layout.num_params();

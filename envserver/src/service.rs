@@ -308,10 +308,11 @@ impl Service {
     fn rollout(&self, req: RolloutRequest) -> Result<RolloutReply, ErrorReply> {
         let task = self.task(&req.task)?;
         let episode_len = Self::episode_len(task, req.episode_len)?;
+        let checked = crate::rollout::validate(task, &req)?;
         let n = req.seeds.len() as u64;
         self.reserve(n)?;
         let result = catch_unwind(AssertUnwindSafe(|| {
-            crate::rollout::run(task, &self.pool, &req, episode_len)
+            crate::rollout::run(task, &self.pool, &req, checked, episode_len)
         }));
         self.live_envs.fetch_sub(n, Ordering::SeqCst);
         result.unwrap_or_else(|_| {

@@ -17,7 +17,7 @@ use std::time::Instant;
 use ccqd_schemas::env::{AutoresetMode, OpenRequest, TaskSpec};
 use ccqd_schemas::net::{EnvClient, NetError};
 use ccqd_schemas::rollout::{Episodes, RolloutRequest};
-use ccqd_schemas::{Array, PROTOCOL_VERSION};
+use ccqd_schemas::{Array, CodecError, ErrorCode, PROTOCOL_VERSION};
 
 use crate::fleet::{apportion, Fleet};
 use crate::policy::{MlpLayout, Population};
@@ -32,6 +32,8 @@ pub enum EvalError {
     Reply(String),
     #[error("{0}")]
     Fleet(String),
+    #[error("the server runs no server-side rollouts")]
+    RolloutsUnsupported,
     #[error("policy layout {policy:?} does not fit task {task} (obs {obs}, act {act})")]
     Layout {
         policy: Vec<usize>,
@@ -194,9 +196,11 @@ impl Evaluator {
                         let member = fleet.member(m);
                         let mut session = self.sessions.get(&member.id).copied();
                         let job = &job;
+                        let rollouts = job.server_rollouts && member.rollouts;
                         scope.spawn(move || {
                             let r = run_share(
                                 job,
+                                rollouts,
                                 &member.client,
                                 &mut session,
                                 indices.clone(),
@@ -225,6 +229,11 @@ impl Evaluator {
                         done.push(share);
                     }
                     Err(e @ (EvalError::Policy(_) | EvalError::Layout { .. })) => return Err(e),
+                    Err(EvalError::RolloutsUnsupported) => {
+                        tracing::info!(server = %id, "env server runs no server-side rollouts; stepping its envs one request at a time");
+                        self.fleet.no_rollouts(m);
+                        pending.extend(indices);
+                    }
                     Err(e) => {
                         self.sessions.remove(&id);
                         let pause = self.fleet.report_failure(m);
@@ -272,6 +281,7 @@ impl Drop for Evaluator {
 /// nothing of it (the caller reruns it elsewhere).
 fn run_share(
     job: &Job,
+    rollouts: bool,
     client: &EnvClient,
     session: &mut Option<(u64, usize)>,
     indices: Vec<usize>,
@@ -281,8 +291,15 @@ fn run_share(
     let start = Instant::now();
     let params: Vec<&[f32]> = indices.iter().map(|&i| params[i]).collect();
     let seeds: Vec<u64> = indices.iter().map(|&i| seeds[i]).collect();
-    let mut share = if job.server_rollouts {
-        rollout_share(job, client, &params, &seeds)?
+    let mut share = if rollouts {
+        rollout_share(job, client, &params, &seeds).map_err(|e| match e {
+            EvalError::Net(NetError::Codec(CodecError::Remote(r)))
+                if r.code == ErrorCode::Unsupported =>
+            {
+                EvalError::RolloutsUnsupported
+            }
+            other => other,
+        })?
     } else {
         step_share(job, client, session, &params, &seeds)?
     };

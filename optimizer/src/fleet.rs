@@ -57,6 +57,8 @@ pub struct Member {
     pub throughput: Option<f64>,
     /// Episodes it evaluated (shares that failed not counted).
     pub episodes: u64,
+    /// Does it run server-side rollouts (until it says it does not)?
+    pub rollouts: bool,
     alive: bool,
     failures: u32,
     benched_until: Option<Instant>,
@@ -227,6 +229,7 @@ impl Fleet {
                     threads,
                     throughput: None,
                     episodes: 0,
+                    rollouts: true,
                     alive: true,
                     failures: 0,
                     benched_until: None,
@@ -298,6 +301,11 @@ impl Fleet {
                 None => rate,
             });
         }
+    }
+
+    /// The member answered that it runs no server-side rollouts.
+    pub fn no_rollouts(&mut self, i: usize) {
+        self.members[i].rollouts = false;
     }
 
     /// Records a failure: the member sits out for a while (doubling with

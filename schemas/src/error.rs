@@ -28,6 +28,9 @@ pub enum ErrorCode {
     Internal,
     /// Policy service: no elite matches (an empty or out-of-range cell, an empty archive).
     UnknownElite,
+    /// The server does not implement this operation (a foreign server
+    /// without server-side rollouts): use the step-by-step operations.
+    Unsupported,
 }
 
 impl ErrorCode {
@@ -44,6 +47,7 @@ impl ErrorCode {
             ErrorCode::BadState => "bad_state",
             ErrorCode::Internal => "internal",
             ErrorCode::UnknownElite => "unknown_elite",
+            ErrorCode::Unsupported => "unsupported",
         }
     }
 }

@@ -8,6 +8,7 @@ use crate::codec::Reply;
 use crate::env::*;
 use crate::error::{ErrorCode, ErrorReply};
 use crate::policy::*;
+use crate::rollout::*;
 use crate::PROTOCOL_VERSION;
 
 fn elite_info() -> EliteInfo {
@@ -59,6 +60,42 @@ pub fn act_reply() -> ActReply {
     ActReply {
         elite: elite_info(),
         actions: Array::from_f32(vec![2, 1], &[0.25, -0.5]),
+    }
+}
+
+/// Two (2 -> 2 -> 1) policies (the `params_reply` one and its negation) run
+/// for 250 steps from seeds 7 and 8, with transitions.
+pub fn rollout_request() -> RolloutRequest {
+    let p = [0.5, -0.5, 0.25, 1.0, 0.0, 0.1, 1.0, -1.0, 0.0];
+    let both: Vec<f32> = p.iter().copied().chain(p.iter().map(|v| -v)).collect();
+    RolloutRequest {
+        protocol_version: PROTOCOL_VERSION,
+        task: "hopper_uni".into(),
+        layout: vec![2, 2, 1],
+        params: Array::from_f32(vec![2, 9], &both),
+        seeds: vec![7, 8],
+        episode_len: Some(250),
+        transitions: true,
+    }
+}
+
+/// Env 0 ran 2 valid steps, env 1 fell at its first.
+pub fn rollout_reply() -> RolloutReply {
+    RolloutReply {
+        fitness: Array::from_f64(vec![2], &[1.75, -0.5]),
+        descriptors: Array::from_f32(vec![2, 1], &[0.5, 1.0]),
+        env_steps: Array::from_i32(vec![2], &[2, 1]),
+        unstable: Array::from_bool(vec![2], &[false, false]),
+        transitions: Some(Transitions {
+            step: Array::from_i32(vec![3], &[0, 0, 1]),
+            env: Array::from_i32(vec![3], &[0, 1, 0]),
+            observations: Array::from_f32(vec![3, 2], &[0.0, 0.1, 0.0, -0.1, 0.2, 0.3]),
+            actions: Array::from_f32(vec![3, 1], &[0.25, -0.25, 0.5]),
+            rewards: Array::from_f64(vec![3], &[1.0, -0.5, 0.75]),
+            next_observations: Array::from_f32(vec![3, 2], &[0.2, 0.3, 0.0, -0.2, 0.4, 0.5]),
+            terminated: Array::from_bool(vec![3], &[false, true, false]),
+            truncated: Array::from_bool(vec![3], &[false, false, false]),
+        }),
     }
 }
 
@@ -134,6 +171,8 @@ pub fn all() -> Vec<(&'static str, Vec<u8>, String)> {
         item("params_reply", Reply::Ok(params_reply())),
         item("act_request", act_request()),
         item("act_reply", Reply::Ok(act_reply())),
+        item("rollout_request", rollout_request()),
+        item("rollout_reply", Reply::Ok(rollout_reply())),
         item(
             "close_request",
             CloseRequest {

@@ -42,6 +42,8 @@ fn every_message_round_trips() {
     });
     round_trip(&Reply::Ok(golden::reset_reply()));
     round_trip(&golden::step_request());
+    round_trip(&golden::rollout_request());
+    round_trip(&Reply::Ok(golden::rollout_reply()));
     round_trip(&Reply::Ok(golden::step_reply()));
     round_trip(&CloseRequest {
         protocol_version: PROTOCOL_VERSION,

@@ -562,3 +562,184 @@ fn exploding_physics_ends_the_env_with_a_flag_and_a_custom_model_is_served() {
     assert_eq!(r.active.to_bool().unwrap(), vec![true, false]);
     assert!(server.is_running());
 }
+
+/// A rollout request of `n` (8, 8) policies on hopper_uni, parameters from `rng`.
+fn rollout_request(n: usize, rng: &mut impl Rng) -> ccqd_schemas::rollout::RolloutRequest {
+    let layout = ccqd_schemas::mlp::MlpLayout::new(11, &[8, 8], 3);
+    let p = layout.num_params();
+    let params: Vec<f32> = (0..n * p).map(|_| rng.random_range(-0.6..0.6)).collect();
+    ccqd_schemas::rollout::RolloutRequest {
+        protocol_version: PROTOCOL_VERSION,
+        task: "hopper_uni".into(),
+        layout: layout.sizes.iter().map(|&s| s as u32).collect(),
+        params: Array::from_f32(vec![n as u64, p as u64], &params),
+        seeds: (0..n as u64).map(|i| 100 + i).collect(),
+        episode_len: Some(200),
+        transitions: true,
+    }
+}
+
+/// A server-side rollout equals the same episodes stepped over a session
+/// with the protocol's MLP and episode accounting: fitness, descriptors,
+/// step counts and every transition, in step-major order.
+#[test]
+fn a_rollout_equals_the_same_episodes_stepped_one_request_at_a_time() {
+    use ccqd_schemas::mlp::{forward, MlpLayout};
+    use ccqd_schemas::rollout::Episodes;
+    let server = EnvServerProcess::start("e2e-rollout", &["--tasks", "hopper_uni"]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let n = 6;
+    let req = rollout_request(n, &mut rng);
+    let got = client.rollout(&req).unwrap();
+
+    let layout = MlpLayout {
+        sizes: req.layout.iter().map(|&s| s as usize).collect(),
+    };
+    let (p, offsets) = (layout.num_params(), layout.offsets());
+    let params = req.params.to_f32().unwrap();
+    let o = client
+        .open(&OpenRequest {
+            protocol_version: PROTOCOL_VERSION,
+            task: "hopper_uni".into(),
+            num_envs: n as u32,
+            seed: 0,
+            episode_len: req.episode_len,
+            autoreset: AutoresetMode::Disabled,
+        })
+        .unwrap();
+    let mut obs = client
+        .reset(o.session_id, Some(req.seeds.clone()))
+        .unwrap()
+        .observations
+        .to_f32()
+        .unwrap();
+    let mut ep = Episodes::new(n, 1, DescriptorKind::FeetContact);
+    let (mut env_col, mut act_col) = (Vec::new(), Vec::new());
+    for _ in 0..200 {
+        let mut actions = vec![0.0f32; n * 3];
+        for k in 0..n {
+            if ep.done()[k] {
+                continue;
+            }
+            let (mut x, mut y) = (obs[k * 11..(k + 1) * 11].to_vec(), Vec::new());
+            forward(&offsets, &params[k * p..(k + 1) * p], &mut x, &mut y);
+            actions[k * 3..(k + 1) * 3].copy_from_slice(&x);
+        }
+        let r = client
+            .step(o.session_id, Array::from_f32(vec![n as u64, 3], &actions))
+            .unwrap();
+        let (rw, f) = (r.rewards.to_f64().unwrap(), r.features.to_f32().unwrap());
+        let (te, tr, ac) = (
+            r.terminated.to_bool().unwrap(),
+            r.truncated.to_bool().unwrap(),
+            r.active.to_bool().unwrap(),
+        );
+        for k in 0..n {
+            if ep.record(k, ac[k], rw[k], &f[k..k + 1], te[k], tr[k]) {
+                env_col.push(k as i32);
+                act_col.extend_from_slice(&actions[k * 3..(k + 1) * 3]);
+            }
+        }
+        obs = r.observations.to_f32().unwrap();
+        if ep.all_done() {
+            break;
+        }
+    }
+    let (fitness, descriptors, valid) = ep.finish();
+    assert_eq!(got.fitness.to_f64().unwrap(), fitness);
+    assert_eq!(got.descriptors.to_f32().unwrap(), descriptors);
+    let steps: Vec<i32> = valid.iter().map(|&v| v as i32).collect();
+    assert_eq!(got.env_steps.to_i32().unwrap(), steps);
+    let t = got.transitions.unwrap();
+    assert_eq!(t.env.to_i32().unwrap(), env_col);
+    assert_eq!(t.actions.to_f32().unwrap(), act_col);
+    assert!(fitness.iter().any(|&f| f != 0.0));
+    assert_eq!(
+        server_live_envs(&client),
+        n as u64,
+        "only this test's session is live: the rollout's envs were released"
+    );
+}
+
+fn server_live_envs(client: &EnvClient) -> u64 {
+    client.info().unwrap().live_envs
+}
+
+#[test]
+fn bad_input_rollouts() {
+    use ccqd_schemas::rollout::RolloutRequest;
+    let (mut server, session) = bad_input_server("bad-rollout");
+    let client = server.client(&session);
+    let good = hopper(&client, 2);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    let base = rollout_request(2, &mut rng);
+    let check = |what: &str, req: RolloutRequest, code: ErrorCode| {
+        let e = client.rollout(&req).unwrap_err();
+        assert_eq!(remote_code(e), code, "{what}");
+    };
+    check(
+        "layout not fitting the task",
+        RolloutRequest {
+            layout: vec![10, 8, 8, 3],
+            ..base.clone()
+        },
+        ErrorCode::InvalidShape,
+    );
+    check(
+        "zero-width layer",
+        RolloutRequest {
+            layout: vec![11, 0, 3],
+            ..base.clone()
+        },
+        ErrorCode::InvalidShape,
+    );
+    let mut short = base.clone();
+    short.params.shape = vec![2, 10];
+    short.params.data.truncate(80);
+    check("params of the wrong shape", short, ErrorCode::InvalidShape);
+    let mut nan = base.clone();
+    nan.params.data[8..12].copy_from_slice(&f32::NAN.to_le_bytes());
+    check("NaN parameters", nan, ErrorCode::InvalidValue);
+    check(
+        "no seeds",
+        RolloutRequest {
+            seeds: vec![],
+            ..base.clone()
+        },
+        ErrorCode::InvalidValue,
+    );
+    check(
+        "seeds not matching the policies",
+        RolloutRequest {
+            seeds: vec![1, 2, 3],
+            ..base.clone()
+        },
+        ErrorCode::InvalidShape,
+    );
+    check(
+        "unknown task",
+        RolloutRequest {
+            task: "nope".into(),
+            ..base.clone()
+        },
+        ErrorCode::UnknownTask,
+    );
+    check(
+        "zero episode length",
+        RolloutRequest {
+            episode_len: Some(0),
+            ..base.clone()
+        },
+        ErrorCode::InvalidValue,
+    );
+    // 2 envs are live; 63 more would pass the cap of 64.
+    let many = rollout_request(63, &mut rng);
+    check("more envs than the cap", many, ErrorCode::TooManyEnvs);
+    // 100 policies of (8, 8) are ~78 kB, over this server's 64 KiB limit.
+    let big = rollout_request(100, &mut rng);
+    check("oversized request", big, ErrorCode::TooLarge);
+    client.rollout(&base).expect("a good rollout still runs");
+    still_serves(&mut server, &client, &good);
+}

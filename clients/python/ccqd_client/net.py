@@ -133,6 +133,35 @@ class EnvClient:
     def close(self, session_id: int) -> Dict[str, Any]:
         return self._c.call("close", {"session_id": int(session_id)})
 
+    def rollout(
+        self,
+        task: str,
+        layout: Sequence[int],
+        params,
+        seeds: Sequence[int],
+        episode_len: Optional[int] = None,
+        transitions: bool = False,
+    ) -> Dict[str, Any]:
+        """Whole episodes run by the server: policy ``k`` (row ``k`` of
+        ``params [n, num_params]``, the protocol's MLP layout) from reset
+        seed ``seeds[k]``. Keys: fitness, descriptors, env_steps, unstable,
+        and transitions (a dict of arrays, or None)."""
+        r = self._c.call(
+            "rollout",
+            {
+                "task": task,
+                "layout": [int(s) for s in layout],
+                "params": p.encode_array(np.atleast_2d(params), "f32"),
+                "seeds": [int(s) for s in seeds],
+                "episode_len": None if episode_len is None else int(episode_len),
+                "transitions": bool(transitions),
+            },
+        )
+        out = {k: p.decode_array(r[k]) for k in ("fitness", "descriptors", "env_steps", "unstable")}
+        t = r.get("transitions")
+        out["transitions"] = None if t is None else {k: p.decode_array(v) for k, v in t.items()}
+        return out
+
 
 def _selector(cell: Optional[int], nearest, best: bool):
     chosen = sum(x is not None and x is not False for x in (cell, nearest, best or None))

@@ -28,6 +28,7 @@ ERROR_CODES = (
     "bad_state",
     "internal",
     "unknown_elite",
+    "unsupported",
 )
 
 _DTYPES = {
@@ -154,7 +155,7 @@ ENV_PREFIX = "ccqd/env"
 ENV_ALIVE_PREFIX = "ccqd/alive/env"
 POLICY_PREFIX = "ccqd/policy"
 POLICY_ALIVE_PREFIX = "ccqd/alive/policy"
-ENV_OPS = ("spec", "open", "reset", "step", "close")
+ENV_OPS = ("spec", "open", "reset", "step", "close", "rollout")
 POLICY_OPS = ("list", "params", "act")
 _ID = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 

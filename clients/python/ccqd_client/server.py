@@ -183,6 +183,15 @@ class EnvServer:
         except Exception as e:  # a bug or a failing simulator: not the client's fault
             return p.error("internal", f"internal error answering {op}: {type(e).__name__}: {e}")
 
+    def _rollout(self, req):
+        # Server-side rollouts need the protocol's reference MLP arithmetic to
+        # match the optimizer bit for bit; this server leaves them to
+        # ccqd-envserver, and optimizers fall back to step-by-step here.
+        raise p.ProtocolError(
+            "unsupported",
+            "this Python server runs no server-side rollouts; use open/reset/step",
+        )
+
     def _live_envs(self) -> int:
         return sum(s.n for s in self._sessions.values())
 

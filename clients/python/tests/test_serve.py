@@ -37,6 +37,23 @@ def test_the_rust_optimizer_trains_against_a_python_served_gymnasium_env(python_
     assert (out / "archive.msgpack").exists()
 
 
+def test_asked_for_server_side_rollouts_the_optimizer_steps_a_python_server_instead(python_server, tmp_path):
+    endpoint, _ = python_server
+    args = ["run", "--task", "gym_hopper", "--algo", "me", "--budget", "2000", "--seed", "2",
+            "--env-server", endpoint, "--set", "episode_len=100", *SMALL]
+    stepped = ccqd(*args, "--out", tmp_path / "stepped")
+    asked = ccqd(*args, "--out", tmp_path / "asked", "--server-rollouts")
+    assert stepped.returncode == 0 and asked.returncode == 0, asked.stderr
+    # The server answers `unsupported`; the run goes on step by step, unchanged.
+    assert (tmp_path / "asked" / "archive.msgpack").read_bytes() == (tmp_path / "stepped" / "archive.msgpack").read_bytes()
+    session = open_session(connect=[endpoint])
+    c = EnvClient(session, "py-hopper-test", timeout=5.0)
+    with pytest.raises(RemoteError) as e:
+        c.rollout("gym_hopper", [11, 3], np.zeros((1, 36)), [1])
+    assert e.value.code == "unsupported"
+    session.close()
+
+
 def test_the_python_server_answers_bad_input_with_typed_errors(python_server):
     endpoint, server = python_server
     session = open_session(connect=[endpoint])

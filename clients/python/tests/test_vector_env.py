@@ -82,3 +82,32 @@ def test_bad_requests_are_typed_errors(rust_env_server):
         client.step(12345678, np.zeros((2, 3), np.float32))
     assert e.value.code == "unknown_session"
     client.close(s)
+
+
+def test_a_server_side_rollout_matches_numpy_policies_stepped_over_a_session(rust_env_server):
+    from ccqd_client import mlp_forward
+
+    _, _, _, client = rust_env_server
+    rng = np.random.default_rng(0)
+    layout = [11, 8, 3]
+    n_params = 11 * 8 + 8 + 8 * 3 + 3
+    params = rng.uniform(-0.5, 0.5, (3, n_params)).astype(np.float32)
+    seeds = [5, 6, 7]
+    r = client.rollout("hopper_uni", layout, params, seeds, episode_len=50, transitions=True)
+    assert r["fitness"].shape == (3,) and r["descriptors"].shape == (3, 1)
+    t = r["transitions"]
+    assert t["observations"].shape == (int(r["env_steps"].sum()), 11)
+    # The same episodes stepped here, with numpy's tanh (within float noise).
+    sid = client.open("hopper_uni", 3, episode_len=50)["session_id"]
+    obs, _ = client.reset(sid, seeds=seeds)
+    fitness, done = np.zeros(3), np.zeros(3, bool)
+    for _ in range(50):
+        actions = np.stack([mlp_forward(layout, params[k], obs[k : k + 1])[0] for k in range(3)])
+        s = client.step(sid, actions)
+        valid = s["active"] & ~done
+        fitness += np.where(valid, s["rewards"], 0.0)
+        done |= valid & (s["terminated"] | s["truncated"])
+        obs = s["observations"]
+        if done.all():
+            break
+    np.testing.assert_allclose(r["fitness"], fitness, rtol=1e-3, atol=1e-3)
