@@ -19,8 +19,9 @@ pub struct ServerArgs {
     /// Server id used in key expressions (ccqd/env/<id>/...). Default: host-pid.
     #[arg(long)]
     pub id: Option<String>,
-    /// zenoh endpoints to listen on.
-    #[arg(long, default_values_t = [DEFAULT_ENV_ENDPOINT.to_string()])]
+    /// zenoh endpoints to listen on (repeatable). Default: the config
+    /// file's, or without one tcp/127.0.0.1:7457 (loopback only).
+    #[arg(long)]
     pub listen: Vec<String>,
     /// zenoh endpoints to connect to (routers or peers).
     #[arg(long)]
@@ -116,9 +117,14 @@ pub fn run(
     if let Some(t) = args.threads {
         config.threads = t;
     }
+    let listen = if args.listen.is_empty() && args.zenoh_config.is_none() {
+        vec![DEFAULT_ENV_ENDPOINT.to_string()]
+    } else {
+        args.listen
+    };
     let net = NetConfig {
         config_file: args.zenoh_config,
-        listen: args.listen,
+        listen,
         connect: args.connect,
     };
     let service = Service::new(config, tasks)?;

@@ -87,17 +87,20 @@ impl EnvServerProcess {
         id: &str,
         extra: &[&str],
     ) -> Result<Self, EnvProcError> {
-        let path = path.to_path_buf();
         let port = free_port()?;
-        let mut child = Command::new(&path)
-            .args([
-                "--id",
-                id,
-                "--listen",
-                &format!("tcp/127.0.0.1:{port}"),
-                "--exit-with-stdin",
-            ])
-            .args(extra)
+        let mut cmd = Command::new(path);
+        cmd.args(["--id", id, "--listen", &format!("tcp/127.0.0.1:{port}")])
+            .args(extra);
+        Self::spawn(cmd, id, port)
+    }
+
+    /// Starts `cmd`, a server that will answer as `id` on `port` (the
+    /// caller chose both flags), and waits (at most 60 s) for its ready
+    /// line. `--exit-with-stdin` is added, so the server ends with us.
+    pub fn spawn(mut cmd: Command, id: &str, port: u16) -> Result<Self, EnvProcError> {
+        let path = PathBuf::from(cmd.get_program());
+        let mut child = cmd
+            .arg("--exit-with-stdin")
             .stdin(Stdio::piped())
             .env(
                 "RUST_LOG",

@@ -1,0 +1,348 @@
+//! Deployments beyond one loopback peer: the documented zenoh
+//! configurations of `configs/zenoh/`, used verbatim. TLS with access
+//! control admits the optimizer and refuses an outsider; an optimizer in
+//! one network namespace uses env servers in another through a router.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+use ccqd_optimizer::envproc::{self, EnvServerProcess};
+use ccqd_schemas::net::{self, EnvClient, NetConfig, NetError};
+use ccqd_tests::{ccqd, tmp, SMALL};
+
+fn configs() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh")
+}
+
+fn envserver() -> PathBuf {
+    envproc::envserver_binary().expect("ccqd-envserver built")
+}
+
+fn sh(cmd: &mut Command) -> Result<(), String> {
+    let out = cmd.output().map_err(|e| format!("{cmd:?}: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "{cmd:?}: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
+    }
+}
+
+/// A CA, and certificates it signed for `names` (with 127.0.0.1 as subjectAltName).
+fn make_certs(dir: &Path, names: &[&str]) -> Result<(), String> {
+    std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
+    let ossl = |args: &[&str]| {
+        sh(Command::new("openssl")
+            .args(args)
+            .current_dir(dir)
+            .stdout(Stdio::null()))
+    };
+    ossl(&[
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=ccqd-test-ca",
+    ])?;
+    std::fs::write(
+        dir.join("ext.cnf"),
+        "subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth,clientAuth\n",
+    )
+    .map_err(|e| e.to_string())?;
+    for n in names {
+        ossl(&[
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            &format!("{n}.key"),
+            "-out",
+            &format!("{n}.csr"),
+            "-subj",
+            &format!("/CN={n}"),
+        ])?;
+        ossl(&[
+            "x509",
+            "-req",
+            "-in",
+            &format!("{n}.csr"),
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            &format!("{n}.pem"),
+            "-days",
+            "2",
+            "-extfile",
+            "ext.cnf",
+        ])?;
+    }
+    Ok(())
+}
+
+/// A session and client for `server_id` over TLS with the named certificate.
+fn tls_client(
+    work: &Path,
+    cert: &str,
+    endpoint: &str,
+    server_id: &str,
+) -> (zenoh::Session, EnvClient) {
+    let config = std::fs::read_to_string(configs().join("secure-optimizer.json5"))
+        .unwrap()
+        .replace(
+            "certs/ccqd-optimizer",
+            &format!("{}/certs/{cert}", work.display()),
+        )
+        .replace("certs/ca.pem", &format!("{}/certs/ca.pem", work.display()));
+    let path = work.join(format!("client-{cert}.json5"));
+    std::fs::write(&path, config).unwrap();
+    let session = NetConfig {
+        config_file: Some(path),
+        listen: Vec::new(),
+        connect: vec![endpoint.to_string()],
+    }
+    .open()
+    .unwrap();
+    let client = EnvClient::new(&session, server_id, Duration::from_secs(3)).unwrap();
+    (session, client)
+}
+
+#[test]
+fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
+    let work = tmp("deploy-tls");
+    if let Err(e) = make_certs(
+        &work.join("certs"),
+        &["envserver", "ccqd-optimizer", "intruder"],
+    ) {
+        eprintln!("skipping: cannot make test certificates with openssl ({e})");
+        return;
+    }
+    let port = envproc::free_port().unwrap();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let mut cmd = Command::new(envserver());
+    cmd.current_dir(&work)
+        .arg("--zenoh-config")
+        .arg(configs().join("secure-envserver.json5"))
+        .args([
+            "--id",
+            "secure-env",
+            "--listen",
+            &endpoint,
+            "--tasks",
+            "hopper_uni",
+        ]);
+    let _server =
+        EnvServerProcess::spawn(cmd, "secure-env", port).unwrap_or_else(|e| panic!("{e}"));
+
+    // The optimizer's certificate: the server answers, and a run goes through.
+    let (s1, ok) = tls_client(&work, "ccqd-optimizer", &endpoint, "secure-env");
+    let start = std::time::Instant::now();
+    let info = loop {
+        match ok.info() {
+            Ok(i) => break i,
+            Err(e) if start.elapsed() < Duration::from_secs(20) => {
+                let _ = e;
+                std::thread::sleep(Duration::from_millis(100))
+            }
+            Err(e) => panic!("the allowed optimizer gets no answer: {e}"),
+        }
+    };
+    assert_eq!(info.server_id, "secure-env");
+    let out = work.join("run");
+    let run = ccqd()
+        .current_dir(&work)
+        .args([
+            "run",
+            "--task",
+            "hopper_uni",
+            "--budget",
+            "3000",
+            "--seed",
+            "1",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .args(SMALL)
+        .arg("--zenoh-config")
+        .arg(configs().join("secure-optimizer.json5"))
+        .args(["--env-server", &endpoint, "--env-wait", "20"])
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(out.join("archive.msgpack").exists());
+    drop(s1);
+
+    // Another certificate the same CA signed: connected, but refused.
+    let (s2, outsider) = tls_client(&work, "intruder", &endpoint, "secure-env");
+    std::thread::sleep(Duration::from_millis(500));
+    for _ in 0..3 {
+        match outsider.info() {
+            Err(NetError::NoReply { .. }) => {}
+            other => panic!("the outsider must get no reply, got {other:?}"),
+        }
+    }
+    assert!(
+        net::discover(&s2, Duration::from_secs(1))
+            .unwrap()
+            .is_empty(),
+        "the outsider does not even see the server"
+    );
+    // Plain TCP, no certificate: no connection at all.
+    let plain = NetConfig {
+        config_file: None,
+        listen: vec!["tcp/127.0.0.1:0".into()],
+        connect: vec![format!("tcp/127.0.0.1:{port}")],
+    }
+    .open()
+    .unwrap();
+    let c = EnvClient::new(&plain, "secure-env", Duration::from_secs(1)).unwrap();
+    assert!(matches!(c.info(), Err(NetError::NoReply { .. })));
+}
+
+/// Two network namespaces joined by a veth pair, removed when dropped.
+struct Namespaces {
+    names: [String; 2],
+}
+
+impl Namespaces {
+    fn create(tag: &str) -> Result<Self, String> {
+        let pid = std::process::id();
+        let names = [format!("ccqd-{tag}-o-{pid}"), format!("ccqd-{tag}-e-{pid}")];
+        let ns = Namespaces { names };
+        let [o, e] = &ns.names;
+        let (vo, ve) = (
+            format!("vo{}", pid % 100_000),
+            format!("ve{}", pid % 100_000),
+        );
+        for n in [o, e] {
+            sh(Command::new("ip").args(["netns", "add", n]))?;
+            sh(Command::new("ip").args(["-n", n, "link", "set", "lo", "up"]))?;
+        }
+        sh(Command::new("ip").args([
+            "link", "add", &vo, "netns", o, "type", "veth", "peer", "name", &ve, "netns", e,
+        ]))?;
+        sh(Command::new("ip").args(["-n", o, "addr", "add", "10.231.0.1/24", "dev", &vo]))?;
+        sh(Command::new("ip").args(["-n", e, "addr", "add", "10.231.0.2/24", "dev", &ve]))?;
+        sh(Command::new("ip").args(["-n", o, "link", "set", &vo, "up"]))?;
+        sh(Command::new("ip").args(["-n", e, "link", "set", &ve, "up"]))?;
+        Ok(ns)
+    }
+
+    fn exec(&self, which: usize, program: &Path) -> Command {
+        let mut c = Command::new("ip");
+        c.args(["netns", "exec", &self.names[which]]).arg(program);
+        c
+    }
+}
+
+impl Drop for Namespaces {
+    fn drop(&mut self) {
+        for n in &self.names {
+            let _ = Command::new("ip").args(["netns", "del", n]).status();
+        }
+    }
+}
+
+#[test]
+fn an_optimizer_in_one_namespace_uses_env_servers_in_another_through_a_router() {
+    let ns = match Namespaces::create("fleet") {
+        Ok(ns) => ns,
+        Err(e) => {
+            eprintln!(
+                "skipping: this machine does not let the test create network namespaces ({e})"
+            );
+            return;
+        }
+    };
+    // In the env namespace: a server that is also the router, and a second
+    // server joining it as a client.
+    let router_ep = "tcp/10.231.0.2:7447";
+    let mut cmd = ns.exec(1, &envserver());
+    cmd.arg("--zenoh-config")
+        .arg(configs().join("router.json5"))
+        .args([
+            "--id",
+            "ns-router",
+            "--listen",
+            router_ep,
+            "--tasks",
+            "hopper_uni",
+            "--threads",
+            "1",
+        ]);
+    let _router = EnvServerProcess::spawn(cmd, "ns-router", 7447).unwrap_or_else(|e| panic!("{e}"));
+    let mut cmd = ns.exec(1, &envserver());
+    cmd.arg("--zenoh-config")
+        .arg(configs().join("client.json5"))
+        .args([
+            "--id",
+            "ns-client",
+            "--connect",
+            router_ep,
+            "--tasks",
+            "hopper_uni",
+            "--threads",
+            "1",
+        ]);
+    let _second = EnvServerProcess::spawn(cmd, "ns-client", 0).unwrap_or_else(|e| panic!("{e}"));
+
+    // In the optimizer namespace: a client of the router.
+    let bin = envserver().with_file_name("ccqd");
+    let out = tmp("deploy-netns");
+    let run = ns
+        .exec(0, &bin)
+        .args([
+            "run",
+            "--task",
+            "hopper_uni",
+            "--budget",
+            "20000",
+            "--seed",
+            "3",
+        ])
+        .arg("--out")
+        .arg(&out)
+        .args(SMALL)
+        .arg("--zenoh-config")
+        .arg(configs().join("client.json5"))
+        .args(["--env-server", router_ep, "--env-wait", "20"])
+        .env("RUST_LOG", "info,zenoh=warn")
+        .env("CCQD_CACHE", std::env::temp_dir().join("ccqd-test-cache"))
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&run.stderr);
+    assert!(run.status.success(), "{log}");
+    let summaries: Vec<&str> = log
+        .lines()
+        .filter(|l| l.contains("env server summary"))
+        .collect();
+    assert_eq!(
+        summaries.len(),
+        2,
+        "both servers joined across the namespaces:\n{log}"
+    );
+    for s in summaries {
+        assert!(
+            !s.contains("episodes=0 "),
+            "every server evaluated episodes: {s}"
+        );
+    }
+}
