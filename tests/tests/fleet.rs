@@ -244,3 +244,44 @@ fn with_every_server_gone_the_run_stops_with_a_clear_error_and_resumes_on_a_new_
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     assert_same_archive(&out, "stopped, then resumed on a new server");
 }
+
+#[test]
+fn the_optimizer_killed_mid_run_resumes_on_two_servers_to_the_same_archive() {
+    let a = EnvServerProcess::start("fleet-opt-a", &["--tasks", "hopper_uni"]);
+    let b = EnvServerProcess::start("fleet-opt-b", &["--tasks", "hopper_uni"]);
+    let out = tmp("fleet-opt-kill");
+    let mut child = run_on(&out, &[&a, &b], &[]).spawn().unwrap();
+    let dir = RunDir { path: out.clone() };
+    let start = Instant::now();
+    while dir
+        .load_checkpoint()
+        .ok()
+        .flatten()
+        .is_none_or(|s| s.generation < 3)
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no progress in 120 s"
+        );
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended too early; raise the budget"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let saved = dir.load_checkpoint().unwrap().unwrap();
+    let mut resume = ccqd();
+    resume.arg("resume").arg(&out);
+    for s in [&a, &b] {
+        resume.args(["--env-server", &s.endpoint()]);
+    }
+    let o = resume.output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Nothing before the checkpoint was lost or repeated.
+    let done = dir.load_checkpoint().unwrap().unwrap();
+    assert_eq!(done.rows[..saved.rows.len()], saved.rows[..]);
+    assert_eq!(done.rows.len() as u64, done.generation);
+    assert_same_archive(&out, "the optimizer killed and resumed");
+}
