@@ -285,3 +285,31 @@ fn the_optimizer_killed_mid_run_resumes_on_two_servers_to_the_same_archive() {
     assert_eq!(done.rows.len() as u64, done.generation);
     assert_same_archive(&out, "the optimizer killed and resumed");
 }
+
+#[test]
+fn a_server_appearing_mid_run_joins_and_changes_nothing() {
+    let first = EnvServerProcess::start("fleet-join-first", &["--tasks", "hopper_uni"]);
+    let out = tmp("fleet-join");
+    let child = run_on(&out, &[&first], &[]).spawn().unwrap();
+    let dir = RunDir { path: out.clone() };
+    let start = Instant::now();
+    while dir.load_checkpoint().ok().flatten().is_none_or(|s| s.generation < 1) {
+        assert!(start.elapsed() < Duration::from_secs(120), "no progress in 120 s");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    // A second server joins the running network through the first one.
+    let _late = EnvServerProcess::start(
+        "fleet-join-late",
+        &["--tasks", "hopper_uni", "--connect", &first.endpoint()],
+    );
+    let o = child.wait_with_output().unwrap();
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{log}");
+    let used = episodes_by_server(&log);
+    let late = used.iter().find(|(id, _)| id == "fleet-join-late");
+    assert!(
+        late.is_some_and(|(_, e)| *e > 0),
+        "the late server joined and evaluated episodes: {used:?}\n{log}"
+    );
+    assert_same_archive(&out, "a server joining mid-run");
+}
