@@ -114,6 +114,17 @@ struct Job<'a> {
     server_rollouts: bool,
 }
 
+impl Job<'_> {
+    /// (obs_dim, act_dim, desc_dim) of the task.
+    fn dims(&self) -> (usize, usize, usize) {
+        (
+            self.spec.observation_space.dim(),
+            self.spec.action_space.dim(),
+            self.spec.descriptor.dim as usize,
+        )
+    }
+}
+
 impl Evaluator {
     pub fn new(fleet: Fleet, episode_len: u32, seed: u64) -> Self {
         Evaluator {
@@ -346,11 +357,7 @@ fn step_share(
     params: &[&[f32]],
     seeds: &[u64],
 ) -> Result<Share, EvalError> {
-    let (obs_dim, act_dim, desc_dim) = (
-        job.spec.observation_space.dim(),
-        job.spec.action_space.dim(),
-        job.spec.descriptor.dim as usize,
-    );
+    let (obs_dim, act_dim, desc_dim) = job.dims();
     let n = params.len();
     let population = Population::new(job.layout, params)?;
     let sid = session_for(job, client, session, n)?;
@@ -443,11 +450,7 @@ fn rollout_share(
     params: &[&[f32]],
     seeds: &[u64],
 ) -> Result<Share, EvalError> {
-    let (obs_dim, act_dim, desc_dim) = (
-        job.spec.observation_space.dim(),
-        job.spec.action_space.dim(),
-        job.spec.descriptor.dim as usize,
-    );
+    let (obs_dim, act_dim, desc_dim) = job.dims();
     let n = params.len();
     let p = job.layout.num_params();
     let flat: Vec<f32> = params.iter().flat_map(|x| x.iter().copied()).collect();

@@ -69,6 +69,37 @@ pub fn ccqd() -> std::process::Command {
     c
 }
 
+/// Waits (at most 120 s) until the run writing `dir` has checkpointed
+/// generation `generation`; fails if `child` (when given) ends first.
+pub fn wait_for_checkpoint(
+    dir: &std::path::Path,
+    generation: u64,
+    mut child: Option<&mut std::process::Child>,
+) {
+    let run = ccqd_optimizer::rundir::RunDir {
+        path: dir.to_path_buf(),
+    };
+    let start = std::time::Instant::now();
+    while run
+        .load_checkpoint()
+        .ok()
+        .flatten()
+        .is_none_or(|s| s.generation < generation)
+    {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "no checkpoint of generation {generation} within 120 s"
+        );
+        if let Some(c) = child.as_deref_mut() {
+            assert!(
+                c.try_wait().unwrap().is_none(),
+                "the run ended before generation {generation} was checkpointed; raise the budget"
+            );
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
 /// A fresh temporary path for this test process.
 pub fn tmp(name: &str) -> std::path::PathBuf {
     let p = std::env::temp_dir().join(format!("ccqd-{name}-{}", std::process::id()));

@@ -6,10 +6,11 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
 
 use ccqd_optimizer::rundir::{ArchiveExport, RunDir};
-use ccqd_tests::{ccqd, faulty_server, tmp, EnvServerProcess, SMALL, SMALL_PGA};
+use ccqd_tests::{
+    ccqd, faulty_server, tmp, wait_for_checkpoint, EnvServerProcess, SMALL, SMALL_PGA,
+};
 
 const BUDGET: &str = "40000";
 
@@ -140,24 +141,7 @@ fn a_server_killed_while_the_run_goes_on_changes_nothing() {
     let out = tmp("fleet-kill");
     let mut child = run_on(&out, &[&good, &victim], &[]).spawn().unwrap();
     // SIGKILL the second server once the run is a few generations in.
-    let dir = RunDir { path: out.clone() };
-    let start = Instant::now();
-    while dir
-        .load_checkpoint()
-        .ok()
-        .flatten()
-        .is_none_or(|s| s.generation < 3)
-    {
-        assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "no progress in 120 s"
-        );
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended too early; raise the budget"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    wait_for_checkpoint(&out, 3, Some(&mut child));
     victim.kill();
     let out_put = child.wait_with_output().unwrap();
     let log = String::from_utf8_lossy(&out_put.stderr);
@@ -251,26 +235,10 @@ fn the_optimizer_killed_mid_run_resumes_on_two_servers_to_the_same_archive() {
     let b = EnvServerProcess::start("fleet-opt-b", &["--tasks", "hopper_uni"]);
     let out = tmp("fleet-opt-kill");
     let mut child = run_on(&out, &[&a, &b], &[]).spawn().unwrap();
-    let dir = RunDir { path: out.clone() };
-    let start = Instant::now();
-    while dir
-        .load_checkpoint()
-        .ok()
-        .flatten()
-        .is_none_or(|s| s.generation < 3)
-    {
-        assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "no progress in 120 s"
-        );
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run ended too early; raise the budget"
-        );
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    wait_for_checkpoint(&out, 3, Some(&mut child));
     child.kill().unwrap();
     child.wait().unwrap();
+    let dir = RunDir { path: out.clone() };
     let saved = dir.load_checkpoint().unwrap().unwrap();
     let mut resume = ccqd();
     resume.arg("resume").arg(&out);
@@ -290,13 +258,8 @@ fn the_optimizer_killed_mid_run_resumes_on_two_servers_to_the_same_archive() {
 fn a_server_appearing_mid_run_joins_and_changes_nothing() {
     let first = EnvServerProcess::start("fleet-join-first", &["--tasks", "hopper_uni"]);
     let out = tmp("fleet-join");
-    let child = run_on(&out, &[&first], &[]).spawn().unwrap();
-    let dir = RunDir { path: out.clone() };
-    let start = Instant::now();
-    while dir.load_checkpoint().ok().flatten().is_none_or(|s| s.generation < 1) {
-        assert!(start.elapsed() < Duration::from_secs(120), "no progress in 120 s");
-        std::thread::sleep(Duration::from_millis(10));
-    }
+    let mut child = run_on(&out, &[&first], &[]).spawn().unwrap();
+    wait_for_checkpoint(&out, 1, Some(&mut child));
     // A second server joins the running network through the first one.
     let _late = EnvServerProcess::start(
         "fleet-join-late",

@@ -2,10 +2,9 @@
 
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
 
 use ccqd_optimizer::rundir::RunDir;
-use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL, SMALL_PGA};
+use ccqd_tests::{ccqd, tmp, wait_for_checkpoint, EnvServerProcess, SMALL, SMALL_PGA};
 
 fn qd_scores(dir: &Path) -> Vec<f64> {
     let csv = std::fs::read_to_string(dir.join("metrics.csv")).unwrap();
@@ -166,24 +165,7 @@ fn kill_and_resume(name: &str, extra: &[&str]) -> std::path::PathBuf {
         .spawn()
         .unwrap();
     // Kill it once a checkpoint of generation >= 3 exists (bounded wait).
-    let dir = RunDir { path: cut.clone() };
-    let start = Instant::now();
-    loop {
-        if let Ok(Some(s)) = dir.load_checkpoint() {
-            if s.generation >= 3 {
-                break;
-            }
-        }
-        assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "no checkpoint within 120 s"
-        );
-        assert!(
-            child.try_wait().unwrap().is_none(),
-            "the run finished before it could be killed; raise the budget"
-        );
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    wait_for_checkpoint(&cut, 3, Some(&mut child));
     child.kill().unwrap();
     child.wait().unwrap();
     assert!(
