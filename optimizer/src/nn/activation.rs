@@ -39,19 +39,46 @@ impl Activation {
                 .iter_mut()
                 .zip(y)
                 .for_each(|(d, &y)| *d *= 1.0 - y * y),
-            Activation::Relu => delta.iter_mut().zip(y).for_each(|(d, &y)| {
-                if y <= 0.0 {
-                    *d = 0.0
-                }
-            }),
-            Activation::LeakyRelu(s) => delta.iter_mut().zip(y).for_each(|(d, &y)| {
-                if y <= 0.0 {
-                    *d *= s
-                }
-            }),
+            // Branch-free selects, so the loops vectorise: the branchy form
+            // of the leaky ReLU's derivative was a scalar loop that took a
+            // quarter of a CCQD generation (perf, hopper_uni, cpu preset).
+            Activation::Relu => scale_where_not_positive(delta, y, 0.0),
+            Activation::LeakyRelu(s) => scale_where_not_positive(delta, y, s),
             Activation::Linear => {}
         }
     }
+}
+
+/// `d *= s` wherever `y <= 0` (`d` unchanged elsewhere); compiled for
+/// AVX-512 / AVX2 and picked at run time, like `tanh_in_place`.
+fn scale_where_not_positive(d: &mut [f32], y: &[f32], s: f32) {
+    #[inline(always)]
+    fn body(d: &mut [f32], y: &[f32], s: f32) {
+        d.iter_mut()
+            .zip(y)
+            .for_each(|(d, &y)| *d *= if y > 0.0 { 1.0 } else { s });
+    }
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx512f")]
+        fn avx512(d: &mut [f32], y: &[f32], s: f32) {
+            body(d, y, s)
+        }
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2(d: &mut [f32], y: &[f32], s: f32) {
+            body(d, y, s)
+        }
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU has the feature the function is compiled for.
+            return unsafe { avx512(d, y, s) };
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            // SAFETY: as above.
+            return unsafe { avx2(d, y, s) };
+        }
+    }
+    body(d, y, s)
 }
 
 /// `tanh`, to a few ulp, for one value: the protocol's own (shared with
