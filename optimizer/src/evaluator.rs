@@ -78,8 +78,6 @@ pub struct Evaluator {
     pub spec: TaskSpec,
     episode_len: u32,
     seed: u64,
-    /// Open sessions by server id: (session id, envs).
-    sessions: std::collections::HashMap<String, (u64, usize)>,
     pub keep_transitions: bool,
     pub keep_actions: bool,
     /// Run whole episodes on the servers (one request per share) instead of
@@ -132,7 +130,6 @@ impl Evaluator {
             fleet,
             episode_len,
             seed,
-            sessions: Default::default(),
             keep_transitions: false,
             keep_actions: false,
             server_rollouts: false,
@@ -205,7 +202,7 @@ impl Evaluator {
                     .into_iter()
                     .map(|(m, indices)| {
                         let member = fleet.member(m);
-                        let mut session = self.sessions.get(&member.id).copied();
+                        let mut session = member.session;
                         let job = &job;
                         let rollouts = job.server_rollouts && member.rollouts;
                         scope.spawn(move || {
@@ -232,9 +229,7 @@ impl Evaluator {
                 let id = self.fleet.member(m).id.clone();
                 match result {
                     Ok(share) => {
-                        if let Some(s) = session {
-                            self.sessions.insert(id, s);
-                        }
+                        self.fleet.set_session(m, session);
                         self.fleet
                             .report_ok(m, share.indices.len(), share.env_steps, share.wall_s);
                         done.push(share);
@@ -246,7 +241,7 @@ impl Evaluator {
                         pending.extend(indices);
                     }
                     Err(e) => {
-                        self.sessions.remove(&id);
+                        self.fleet.set_session(m, None);
                         let pause = self.fleet.report_failure(m);
                         reruns += 1;
                         tracing::warn!(
@@ -274,9 +269,10 @@ impl Evaluator {
 
     /// Closes the sessions (also done when the servers expire them).
     pub fn close(&mut self) {
-        for (id, (sid, _)) in std::mem::take(&mut self.sessions) {
-            if let Some(m) = self.fleet.members().iter().find(|m| m.id == id) {
-                let _ = m.client.close(sid);
+        for m in 0..self.fleet.members().len() {
+            if let Some((sid, _)) = self.fleet.member(m).session {
+                let _ = self.fleet.member(m).client.close(sid);
+                self.fleet.set_session(m, None);
             }
         }
     }

@@ -59,6 +59,9 @@ pub struct Member {
     pub episodes: u64,
     /// Does it run server-side rollouts (until it says it does not)?
     pub rollouts: bool,
+    /// The evaluator's open session on it: (session id, envs). Forgotten
+    /// when the server fails or comes back (a restarted server knows none).
+    pub session: Option<(u64, usize)>,
     alive: bool,
     failures: u32,
     benched_until: Option<Instant>,
@@ -217,6 +220,8 @@ impl Fleet {
             Some(m) => {
                 // Back (restarted, or reconnected): a fresh start.
                 m.client = client;
+                m.session = None;
+                m.rollouts = true;
                 m.alive = true;
                 m.failures = 0;
                 m.benched_until = None;
@@ -230,6 +235,7 @@ impl Fleet {
                     throughput: None,
                     episodes: 0,
                     rollouts: true,
+                    session: None,
                     alive: true,
                     failures: 0,
                     benched_until: None,
@@ -301,6 +307,10 @@ impl Fleet {
                 None => rate,
             });
         }
+    }
+
+    pub fn set_session(&mut self, i: usize, session: Option<(u64, usize)>) {
+        self.members[i].session = session;
     }
 
     /// The member answered that it runs no server-side rollouts.
