@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use ccqd_schemas::env::TaskSpec;
 use ccqd_schemas::keys;
-use ccqd_schemas::net::EnvClient;
+use ccqd_schemas::net::{EnvClient, NetError};
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 
@@ -169,52 +169,14 @@ impl Fleet {
         if !self.options.only.is_empty() && !self.options.only.iter().any(|o| o == id) {
             return;
         }
-        let client = match EnvClient::with_timeouts(
-            &self.session,
-            id,
-            self.options.request_timeout.min(Duration::from_secs(10)),
-            self.options.rollout_timeout,
-        )
-        .and_then(|c| c.info().map(|info| (c, info)))
-        {
-            Ok((_, info)) => {
-                let task = info.tasks.into_iter().find(|t| t.name == self.task);
-                match task {
-                    None => {
-                        tracing::debug!(server = %id, task = %self.task, "env server does not serve the task");
-                        return;
-                    }
-                    Some(t) => {
-                        if let Some(spec) = &self.spec {
-                            if !same_spaces(spec, &t) {
-                                tracing::warn!(server = %id, task = %self.task, "env server serves the task with other spaces or descriptor; not used");
-                                return;
-                            }
-                        } else {
-                            self.spec = Some(t);
-                        }
-                    }
-                }
-                // The client used for evaluation, with the full request timeout.
-                match EnvClient::with_timeouts(
-                    &self.session,
-                    id,
-                    self.options.request_timeout,
-                    self.options.rollout_timeout,
-                ) {
-                    Ok(c) => (c, info.threads),
-                    Err(e) => {
-                        tracing::warn!(server = %id, "cannot set up a client: {e}");
-                        return;
-                    }
-                }
-            }
+        let (client, threads) = match self.probe(id) {
+            Ok(Some(admitted)) => admitted,
+            Ok(None) => return,
             Err(e) => {
                 tracing::warn!(server = %id, "env server does not answer its spec query: {e}");
                 return;
             }
         };
-        let (client, threads) = client;
         let client = Arc::new(client);
         match self.members.iter_mut().find(|m| m.id == id) {
             Some(m) => {
@@ -244,6 +206,34 @@ impl Fleet {
             }
         }
         tracing::info!(server = %id, threads, "env server joined");
+    }
+
+    /// A client of server `id` and its thread count, if it serves the run's
+    /// task with the run's spaces (`None`, logged, if not).
+    fn probe(&mut self, id: &str) -> Result<Option<(EnvClient, u32)>, NetError> {
+        let (timeout, rollout) = (self.options.request_timeout, self.options.rollout_timeout);
+        // A short limit for the spec query; evaluation gets the full one.
+        let quick = EnvClient::with_timeouts(
+            &self.session,
+            id,
+            timeout.min(Duration::from_secs(10)),
+            rollout,
+        )?;
+        let info = quick.info()?;
+        let Some(task) = info.tasks.into_iter().find(|t| t.name == self.task) else {
+            tracing::debug!(server = %id, task = %self.task, "env server does not serve the task");
+            return Ok(None);
+        };
+        match &self.spec {
+            Some(spec) if !same_spaces(spec, &task) => {
+                tracing::warn!(server = %id, task = %self.task, "env server serves the task with other spaces or descriptor; not used");
+                return Ok(None);
+            }
+            Some(_) => {}
+            None => self.spec = Some(task),
+        }
+        let client = EnvClient::with_timeouts(&self.session, id, timeout, rollout)?;
+        Ok(Some((client, info.threads)))
     }
 
     /// Indices of the members usable now.
