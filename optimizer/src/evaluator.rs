@@ -65,8 +65,6 @@ pub struct Evaluation {
     /// transport), on the share that took longest.
     pub inference_s: f64,
     pub step_s: f64,
-    /// Shares that failed and were rerun elsewhere.
-    pub reruns: u32,
     /// The reset seeds and the actions sent, `[steps][n * act_dim]` (kept
     /// with `keep_actions`, for the benchmark's in-process replay).
     pub seeds: Vec<u64>,
@@ -260,7 +258,7 @@ impl Evaluator {
             }
             pending.sort_unstable();
         }
-        let mut ev = merge(done, n, self.spec.descriptor.dim as usize, act_dim, reruns);
+        let mut ev = merge(done, n, self.spec.descriptor.dim as usize, act_dim);
         if self.keep_actions {
             ev.seeds = seeds.to_vec();
         }
@@ -535,11 +533,10 @@ fn rollout_share(
 
 /// Puts the shares back in population order: per-env results by index,
 /// transitions step-major with envs ascending (a single server's order).
-fn merge(shares: Vec<Share>, n: usize, desc_dim: usize, act_dim: usize, reruns: u32) -> Evaluation {
+fn merge(shares: Vec<Share>, n: usize, desc_dim: usize, act_dim: usize) -> Evaluation {
     let mut ev = Evaluation {
         fitness: vec![0.0; n],
         descriptors: vec![vec![0.0; desc_dim]; n],
-        reruns,
         ..Default::default()
     };
     let steps = shares.iter().map(|s| s.actions.len()).max().unwrap_or(0);

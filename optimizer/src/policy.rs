@@ -97,7 +97,7 @@ impl Population {
         out.par_chunks_mut(per * a)
             .enumerate()
             .for_each(|(c, out)| {
-                let widest = self.layout.sizes.iter().copied().max().unwrap_or(0);
+                let widest = self.layout.widest();
                 let (mut x, mut y) = (Vec::with_capacity(widest), Vec::with_capacity(widest));
                 for (r, out) in out.chunks_mut(a).enumerate() {
                     let k = c * per + r;
@@ -125,7 +125,7 @@ pub fn act_shared(layout: &MlpLayout, params: &[f32], obs: &[f32]) -> Vec<f32> {
     let n = obs.len() / d;
     let layers = layout.offsets();
     let mut out = vec![0.0f32; n * a];
-    let widest = layout.sizes.iter().copied().max().unwrap_or(0);
+    let widest = layout.widest();
     out.par_chunks_mut(a * 64)
         .zip(obs.par_chunks(d * 64))
         .for_each(|(out, obs)| {

@@ -154,8 +154,7 @@ fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
     let info = loop {
         match ok.info() {
             Ok(i) => break i,
-            Err(e) if start.elapsed() < Duration::from_secs(20) => {
-                let _ = e;
+            Err(_) if start.elapsed() < Duration::from_secs(20) => {
                 std::thread::sleep(Duration::from_millis(100))
             }
             Err(e) => panic!("the allowed optimizer gets no answer: {e}"),
