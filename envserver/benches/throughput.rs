@@ -62,7 +62,10 @@ fn main() {
             &format!("tcp/127.0.0.1:{port}"),
             "--threads",
             &cores.to_string(),
+            // The server ends with this process, even when a panic skips the kill below.
+            "--exit-with-stdin",
         ])
+        .stdin(Stdio::piped())
         .env("RUST_LOG", "warn")
         .stdout(Stdio::piped())
         .spawn()

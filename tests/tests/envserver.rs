@@ -743,3 +743,39 @@ fn bad_input_rollouts() {
     client.rollout(&base).expect("a good rollout still runs");
     still_serves(&mut server, &client, &good);
 }
+
+#[test]
+fn replies_larger_than_a_batch_arrive_whole() {
+    // 100 humanoid envs: a reset reply of 100 x 348 observations is ~140 kB,
+    // fragmented over several zenoh batches. A reply sent from the query
+    // callback must get them all out: with zenoh's transmitter on the same
+    // single worker as the callback (a runtime layout tried for its shorter
+    // round trips) it waits for batches that never drain, and times out.
+    let server = EnvServerProcess::start("big-replies", &[]);
+    let session = server.client_session();
+    let client = EnvClient::new(&session, "big-replies", Duration::from_secs(10)).unwrap();
+    ccqd_tests::connect(&session, "big-replies");
+    let spec = client
+        .info()
+        .unwrap()
+        .tasks
+        .into_iter()
+        .find(|t| t.name == "humanoid_uni")
+        .unwrap();
+    let opened = open(&client, "humanoid_uni", 100, 3, AutoresetMode::Disabled);
+    let obs_dim = spec.observation_space.dim() as u64;
+    for _ in 0..3 {
+        let reset = client
+            .reset(opened.session_id, None)
+            .expect("a large reset reply");
+        assert_eq!(reset.observations.shape, vec![100, obs_dim]);
+        assert!(
+            reset.observations.data.len() > 100_000,
+            "the reply spans several batches"
+        );
+        let step = client
+            .step(opened.session_id, zeros(100, &spec))
+            .expect("a large step reply");
+        assert_eq!(step.observations.shape, vec![100, obs_dim]);
+    }
+}
