@@ -753,8 +753,7 @@ fn replies_larger_than_a_batch_arrive_whole() {
     // round trips) it waits for batches that never drain, and times out.
     let server = EnvServerProcess::start("big-replies", &[]);
     let session = server.client_session();
-    let client = EnvClient::new(&session, "big-replies", Duration::from_secs(10)).unwrap();
-    ccqd_tests::connect(&session, "big-replies");
+    let client = server.client(&session);
     let spec = client
         .info()
         .unwrap()
