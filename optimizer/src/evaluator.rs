@@ -54,6 +54,29 @@ pub struct Transition {
     pub truncated: bool,
 }
 
+/// Transitions as columns (a step reply's arrays, or a rollout's), row `k` per transition.
+struct Columns<'a> {
+    obs: &'a [f32],
+    actions: &'a [f32],
+    rewards: &'a [f64],
+    next: &'a [f32],
+    term: &'a [bool],
+    trunc: &'a [bool],
+}
+
+impl Columns<'_> {
+    fn row(&self, k: usize, obs_dim: usize, act_dim: usize) -> Transition {
+        Transition {
+            obs: self.obs[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+            action: self.actions[k * act_dim..(k + 1) * act_dim].to_vec(),
+            reward: self.rewards[k],
+            next_obs: self.next[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+            terminated: self.term[k],
+            truncated: self.trunc[k],
+        }
+    }
+}
+
 /// Results of evaluating a population once.
 #[derive(Clone, Debug, Default)]
 pub struct Evaluation {
@@ -396,22 +419,19 @@ fn step_share(
                 "step reply arrays do not match the session's shape".into(),
             ));
         }
+        let columns = Columns {
+            obs: &obs,
+            actions: &actions,
+            rewards: &rewards,
+            next: &next,
+            term: &term,
+            trunc: &trunc,
+        };
         for i in 0..n {
             let f = &feats[i * desc_dim..(i + 1) * desc_dim];
             if episodes.record(i, act[i], rewards[i], f, term[i], trunc[i]) && job.keep_transitions
             {
-                transitions.push((
-                    t,
-                    i,
-                    Transition {
-                        obs: obs[i * obs_dim..(i + 1) * obs_dim].to_vec(),
-                        action: actions[i * act_dim..(i + 1) * act_dim].to_vec(),
-                        reward: rewards[i],
-                        next_obs: next[i * obs_dim..(i + 1) * obs_dim].to_vec(),
-                        terminated: term[i],
-                        truncated: trunc[i],
-                    },
-                ));
+                transitions.push((t, i, columns.row(i, obs_dim, act_dim)));
             }
         }
         if job.keep_actions {
@@ -503,18 +523,19 @@ fn rollout_share(
                 "rollout transitions do not match the request's shape".into(),
             ));
         }
+        let columns = Columns {
+            obs: &obs,
+            actions: &actions,
+            rewards: &rewards,
+            next: &next,
+            term: &term,
+            trunc: &trunc,
+        };
         for k in 0..m {
             transitions.push((
                 step[k] as u32,
                 env[k] as usize,
-                Transition {
-                    obs: obs[k * obs_dim..(k + 1) * obs_dim].to_vec(),
-                    action: actions[k * act_dim..(k + 1) * act_dim].to_vec(),
-                    reward: rewards[k],
-                    next_obs: next[k * obs_dim..(k + 1) * obs_dim].to_vec(),
-                    terminated: term[k],
-                    truncated: trunc[k],
-                },
+                columns.row(k, obs_dim, act_dim),
             ));
         }
     }
