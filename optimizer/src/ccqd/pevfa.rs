@@ -185,6 +185,8 @@ impl Pevfa {
     }
 
     /// `P(s, a, chi)` per row `[batch]`, after [`Pevfa::chi`] on the same tape.
+    /// `chi` is the same for every row, so its share of the head's first
+    /// layer is computed once ([`Mlp::forward_with_shared`]).
     pub fn value(
         &self,
         params: &[f32],
@@ -201,9 +203,9 @@ impl Pevfa {
         {
             t.x.extend_from_slice(s);
             t.x.extend_from_slice(a);
-            t.x.extend_from_slice(&t.chi);
         }
-        self.head.forward(head_p, &t.x, batch, &mut t.head);
+        self.head
+            .forward_with_shared(head_p, &t.x, &t.chi, batch, &mut t.head);
         t.head.output().to_vec()
     }
 
@@ -226,17 +228,19 @@ impl Pevfa {
             }
             None => (None, None),
         };
-        self.head
-            .backward(head_p, &mut t.head, d_q, g_head, Some(&mut t.d_in));
-        let (d, a, c) = (self.obs_dim, self.act_dim, self.chi_dim());
+        let mut d_chi = Vec::new();
+        self.head.backward_with_shared(
+            head_p,
+            &mut t.head,
+            d_q,
+            g_head,
+            Some(&mut t.d_in),
+            Some(&mut d_chi),
+        );
+        let (d, a) = (self.obs_dim, self.act_dim);
         let mut d_actions = Vec::with_capacity(d_q.len() * a);
-        let mut d_chi = vec![0.0f32; c];
-        for row in t.d_in.chunks_exact(d + a + c) {
-            d_actions.extend_from_slice(&row[d..d + a]);
-            d_chi
-                .iter_mut()
-                .zip(&row[d + a..])
-                .for_each(|(x, v)| *x += v);
+        for row in t.d_in.chunks_exact(d + a) {
+            d_actions.extend_from_slice(&row[d..]);
         }
         // chi is the mean of the encoder's rows: each row gets d_chi / A.
         let rows = t.rows.len() / self.encoder.input_dim();

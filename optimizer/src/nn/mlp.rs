@@ -26,6 +26,8 @@ pub struct Tape {
     pub batch: usize,
     /// `acts[0]` = input `[batch, in]`; `acts[l + 1]` = output of layer `l`.
     pub acts: Vec<Vec<f32>>,
+    /// The row-constant input of [`Mlp::forward_with_shared`] (empty otherwise).
+    shared: Vec<f32>,
     delta: Vec<f32>,
     prev: Vec<f32>,
 }
@@ -87,10 +89,30 @@ impl Mlp {
 
     /// Forward pass of `x [batch, in]`; the output is `tape.output()`.
     pub fn forward(&self, params: &[f32], x: &[f32], batch: usize, tape: &mut Tape) {
+        self.forward_with_shared(params, x, &[], batch, tape)
+    }
+
+    /// Forward pass where every input row is `[x_r, shared]`: `x [batch,
+    /// in - shared.len()]` varies by row, `shared` is the same for all of
+    /// them (a PeVFA's policy embedding). `shared`'s product with the first
+    /// layer is computed once, as part of that layer's bias, instead of
+    /// once per row.
+    pub fn forward_with_shared(
+        &self,
+        params: &[f32],
+        x: &[f32],
+        shared: &[f32],
+        batch: usize,
+        tape: &mut Tape,
+    ) {
         assert_eq!(params.len(), self.num_params(), "parameter count");
-        assert_eq!(x.len(), batch * self.input_dim(), "input shape");
+        assert!(shared.len() <= self.input_dim(), "shared input width");
+        let x_cols = self.input_dim() - shared.len();
+        assert_eq!(x.len(), batch * x_cols, "input shape");
         let n_layers = self.sizes.len() - 1;
         tape.batch = batch;
+        tape.shared.clear();
+        tape.shared.extend_from_slice(shared);
         tape.acts.resize_with(n_layers + 1, Vec::new);
         tape.acts[0].clear();
         tape.acts[0].extend_from_slice(x);
@@ -99,13 +121,30 @@ impl Mlp {
                 &params[off..off + i * o],
                 &params[off + i * o..off + i * o + o],
             );
+            // Rows `[i - shared, i)` of the first layer's W meet `shared`.
+            let i_rows = if l == 0 { x_cols } else { i };
+            let (w_rows, w_shared) = w.split_at(i_rows * o);
+            let mut bias = b.to_vec();
+            if l == 0 && !shared.is_empty() {
+                matmul(
+                    &mut bias,
+                    Mat::new(shared, 1, shared.len()),
+                    Mat::new(w_shared, shared.len(), o),
+                    true,
+                );
+            }
             let (done, rest) = tape.acts.split_at_mut(l + 1);
             let y = &mut rest[0];
             y.clear();
             for _ in 0..batch {
-                y.extend_from_slice(b);
+                y.extend_from_slice(&bias);
             }
-            matmul(y, Mat::new(&done[l], batch, i), Mat::new(w, i, o), true);
+            matmul(
+                y,
+                Mat::new(&done[l], batch, i_rows),
+                Mat::new(w_rows, i_rows, o),
+                true,
+            );
             let act = if l + 1 == n_layers {
                 self.output
             } else {
@@ -128,8 +167,23 @@ impl Mlp {
         params: &[f32],
         tape: &mut Tape,
         d_out: &[f32],
+        grads: Option<&mut [f32]>,
+        d_in: Option<&mut Vec<f32>>,
+    ) {
+        self.backward_with_shared(params, tape, d_out, grads, d_in, None)
+    }
+
+    /// [`Mlp::backward`] after [`Mlp::forward_with_shared`]: `d_in` is then
+    /// `[batch, in - shared.len()]`, and `d_shared`, if given, is set to
+    /// dL/d shared summed over the rows.
+    pub fn backward_with_shared(
+        &self,
+        params: &[f32],
+        tape: &mut Tape,
+        d_out: &[f32],
         mut grads: Option<&mut [f32]>,
         d_in: Option<&mut Vec<f32>>,
+        mut d_shared: Option<&mut Vec<f32>>,
     ) {
         let batch = tape.batch;
         let n_layers = self.sizes.len() - 1;
@@ -142,19 +196,52 @@ impl Mlp {
             assert_eq!(g.len(), self.num_params(), "gradient length");
         }
         let Tape {
-            acts, delta, prev, ..
+            acts,
+            delta,
+            prev,
+            shared,
+            ..
         } = tape;
         delta.clear();
         delta.extend_from_slice(d_out);
         self.output.backprop(delta, &acts[n_layers]);
         let want_input = d_in.is_some();
         let layers: Vec<_> = self.layers().collect();
+        let c = shared.len();
         for (l, &(off, i, o)) in layers.iter().enumerate().rev() {
+            let i_rows = if l == 0 { i - c } else { i };
+            if l == 0 && c > 0 {
+                // The shared part's gradients need only the column sums of delta.
+                let mut sums = vec![0.0f32; o];
+                for row in delta.chunks_exact(o) {
+                    sums.iter_mut().zip(row).for_each(|(s, d)| *s += d);
+                }
+                let w_shared = &params[off + i_rows * o..off + i * o];
+                if let Some(g) = grads.as_deref_mut() {
+                    let gw = &mut g[off + i_rows * o..off + i * o];
+                    for (k, &v) in shared.iter().enumerate() {
+                        gw[k * o..(k + 1) * o]
+                            .iter_mut()
+                            .zip(&sums)
+                            .for_each(|(g, s)| *g = v * s);
+                    }
+                }
+                if let Some(ds) = d_shared.as_deref_mut() {
+                    ds.clear();
+                    ds.resize(c, 0.0);
+                    matmul(
+                        ds,
+                        Mat::new(&sums, 1, o),
+                        Mat::new(w_shared, c, o).t(),
+                        false,
+                    );
+                }
+            }
             if let Some(g) = grads.as_deref_mut() {
                 let (gw, gb) = g[off..off + i * o + o].split_at_mut(i * o);
                 matmul(
-                    gw,
-                    Mat::new(&acts[l], batch, i).t(),
+                    &mut gw[..i_rows * o],
+                    Mat::new(&acts[l], batch, i_rows).t(),
                     Mat::new(delta, batch, o),
                     false,
                 );
@@ -166,12 +253,12 @@ impl Mlp {
             if l == 0 && !want_input {
                 break;
             }
-            prev.resize(batch * i, 0.0);
-            let w = &params[off..off + i * o];
+            prev.resize(batch * i_rows, 0.0);
+            let w = &params[off..off + i_rows * o];
             matmul(
                 prev,
                 Mat::new(delta, batch, o),
-                Mat::new(w, i, o).t(),
+                Mat::new(w, i_rows, o).t(),
                 false,
             );
             if l > 0 {
@@ -257,6 +344,74 @@ mod tests {
             mlp.backward(&p, &mut tape, &w, None, Some(&mut dx2));
             assert_eq!(dx, dx2);
         }
+    }
+
+    /// A row-constant input suffix gives what the concatenated input gives:
+    /// outputs, parameter gradients, the per-row input gradient, and the
+    /// suffix's gradient summed over rows (up to float rounding: the sums run
+    /// in another order).
+    #[test]
+    fn a_shared_input_suffix_matches_the_concatenated_input() {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+        let mlp = Mlp::new(
+            vec![7, 9, 4, 1],
+            Activation::LeakyRelu(0.01),
+            Activation::Linear,
+        );
+        let (batch, c) = (6, 3);
+        let p = mlp.init(&mut rng);
+        let x: Vec<f32> = (0..batch * (7 - c))
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect();
+        let shared: Vec<f32> = (0..c).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let full: Vec<f32> = x
+            .chunks_exact(7 - c)
+            .flat_map(|r| r.iter().chain(&shared).copied())
+            .collect();
+        let d_out: Vec<f32> = (0..batch).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let close = |a: &[f32], b: &[f32]| {
+            assert_eq!(a.len(), b.len());
+            for (u, v) in a.iter().zip(b) {
+                assert!((u - v).abs() < 1e-5 * (1.0 + v.abs()), "{u} vs {v}");
+            }
+        };
+
+        let mut t_full = Tape::default();
+        mlp.forward(&p, &full, batch, &mut t_full);
+        let (mut g_full, mut d_full) = (vec![0.0; p.len()], Vec::new());
+        mlp.backward(
+            &p,
+            &mut t_full,
+            &d_out,
+            Some(&mut g_full),
+            Some(&mut d_full),
+        );
+
+        let mut t = Tape::default();
+        mlp.forward_with_shared(&p, &x, &shared, batch, &mut t);
+        close(t.output(), t_full.output());
+        let (mut g, mut d_x, mut d_s) = (vec![0.0; p.len()], Vec::new(), Vec::new());
+        mlp.backward_with_shared(
+            &p,
+            &mut t,
+            &d_out,
+            Some(&mut g),
+            Some(&mut d_x),
+            Some(&mut d_s),
+        );
+        close(&g, &g_full);
+        let want_x: Vec<f32> = d_full
+            .chunks_exact(7)
+            .flat_map(|r| r[..7 - c].to_vec())
+            .collect();
+        close(&d_x, &want_x);
+        let want_s: Vec<f32> = (0..c)
+            .map(|k| d_full.chunks_exact(7).map(|r| r[7 - c + k]).sum())
+            .collect();
+        close(&d_s, &want_s);
+        // The plain pass on the same tape forgets the suffix.
+        mlp.forward(&p, &full, batch, &mut t);
+        close(t.output(), t_full.output());
     }
 
     #[test]
