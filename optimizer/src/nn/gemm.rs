@@ -1,12 +1,15 @@
 //! Single-threaded f32 matrix products on row-major slices.
 //!
 //! This is the `gemm` crate, the kernel candle's CPU backend runs on, called
-//! directly and always without internal threads. Measured on the 2-core
-//! AVX-512 machines (256 x 256 x 256, `cargo bench -p ccqd-optimizer --bench
-//! training`): ~90 GFLOP/s on one thread, while splitting one small product
-//! across both cores gains almost nothing. So each product stays on one
-//! thread and callers parallelise across independent networks (twin critics,
-//! PG offspring). Results are therefore the same whatever the thread count.
+//! directly and always without internal threads, with its AVX-512
+//! microkernels enabled (feature `x86-v4`; picked at run time, AVX2 where
+//! the CPU lacks AVX-512). On the 2-core machines (`cargo bench -p
+//! ccqd-optimizer --bench training` prints the 256^3 rate) splitting one
+//! small product across both cores gains almost nothing. So each product
+//! stays on one thread and callers parallelise across independent networks
+//! (twin critics, PG offspring). Results are therefore the same whatever the
+//! thread count, on machines with the same SIMD width (the microkernel's
+//! width sets the order of the sums).
 
 /// A row-major `[rows, cols]` matrix view, or its transpose.
 #[derive(Clone, Copy)]
