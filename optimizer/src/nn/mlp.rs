@@ -6,6 +6,8 @@
 //! [`Tape`]; backward turns `dL/d output` into parameter gradients and,
 //! when asked, `dL/d input` (what flows from a critic into an actor).
 
+use std::borrow::Cow;
+
 use rand::Rng;
 
 use super::activation::Activation;
@@ -24,7 +26,8 @@ pub struct Mlp {
 #[derive(Clone, Debug, Default)]
 pub struct Tape {
     pub batch: usize,
-    /// `acts[0]` = input `[batch, in]`; `acts[l + 1]` = output of layer `l`.
+    /// `acts[0]` = input `[batch, in]` (without the shared suffix, if any);
+    /// `acts[l + 1]` = output of layer `l`.
     pub acts: Vec<Vec<f32>>,
     /// The row-constant input of [`Mlp::forward_with_shared`] (empty otherwise).
     shared: Vec<f32>,
@@ -124,15 +127,18 @@ impl Mlp {
             // Rows `[i - shared, i)` of the first layer's W meet `shared`.
             let i_rows = if l == 0 { x_cols } else { i };
             let (w_rows, w_shared) = w.split_at(i_rows * o);
-            let mut bias = b.to_vec();
-            if l == 0 && !shared.is_empty() {
+            let bias: Cow<[f32]> = if l == 0 && !shared.is_empty() {
+                let mut bias = b.to_vec();
                 matmul(
                     &mut bias,
                     Mat::new(shared, 1, shared.len()),
                     Mat::new(w_shared, shared.len(), o),
                     true,
                 );
-            }
+                Cow::Owned(bias)
+            } else {
+                Cow::Borrowed(b)
+            };
             let (done, rest) = tape.acts.split_at_mut(l + 1);
             let y = &mut rest[0];
             y.clear();
