@@ -15,13 +15,18 @@
 use std::process::Command;
 use std::time::Instant;
 
+use candle_core::{Device, Tensor};
 use ccqd_optimizer::evaluator::Transition;
-use ccqd_optimizer::nn::gemm::{matmul, Mat};
+use ccqd_optimizer::nn::ops::matmul;
 use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
 use ccqd_optimizer::replay::ReplayBuffer;
 use ccqd_optimizer::td3::{pg_variation, Nets, PgSettings, Td3State};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+
+// As the `ccqd` binary: candle allocates per op.
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -31,14 +36,14 @@ fn median(mut v: Vec<f64>) -> f64 {
 fn matmul_gflops(threads: usize) -> f64 {
     let n = 256;
     let a: Vec<f32> = (0..n * n).map(|i| (i % 7) as f32 * 0.1).collect();
+    let a = Tensor::from_vec(a, (n, n), &Device::Cpu).expect("a tensor");
     let reps = 400;
     let t = Instant::now();
     std::thread::scope(|s| {
         for _ in 0..threads {
             s.spawn(|| {
-                let mut c = vec![0.0; n * n];
                 for _ in 0..reps {
-                    matmul(&mut c, Mat::new(&a, n, n), Mat::new(&a, n, n), false);
+                    matmul(&a, &a).expect("a product");
                 }
             });
         }
@@ -92,7 +97,7 @@ fn main() {
         .collect();
     let threads = rayon::current_num_threads();
     println!(
-        "matmul 256^3 (gemm, single-threaded products): {:.1} GFLOP/s on 1 thread, {:.1} on {threads} threads side by side",
+        "matmul 256^3 (nn::ops::matmul: gemm, single-threaded products): {:.1} GFLOP/s on 1 thread, {:.1} on {threads} threads side by side",
         matmul_gflops(1),
         matmul_gflops(threads)
     );
@@ -138,13 +143,15 @@ fn main() {
         let (mut tc, mut tp) = (Vec::new(), Vec::new());
         for r in 0..reps {
             let t = Instant::now();
-            state.train(
-                &nets,
-                &config,
-                &buffer,
-                critic_steps,
-                &mut ChaCha8Rng::seed_from_u64(r as u64),
-            );
+            state
+                .train(
+                    &nets,
+                    &config,
+                    &buffer,
+                    critic_steps,
+                    &mut ChaCha8Rng::seed_from_u64(r as u64),
+                )
+                .expect("TD3 training");
             tc.push(t.elapsed().as_secs_f64());
             let seeds: Vec<u64> = (0..49).map(|k| k + 100 * r as u64).collect();
             let t = Instant::now();
@@ -159,7 +166,8 @@ fn main() {
                     lr: 1e-3,
                     batch_size: 256,
                 },
-            );
+            )
+            .expect("PG variation");
             tp.push(t.elapsed().as_secs_f64());
             assert_eq!(out.len(), 49);
         }

@@ -136,6 +136,9 @@ pub struct RunConfig {
     /// Also stop after this many generations (0: only the budget stops a run).
     #[serde(default)]
     pub max_generations: u64,
+    /// Where the networks train: `cpu` (the default) or `cuda` (`--device`).
+    #[serde(default)]
+    pub device: crate::nn::DeviceKind,
     pub policy: PolicyConfig,
     pub archive: ArchiveConfig,
     pub me: MeConfig,
@@ -152,6 +155,8 @@ pub enum ConfigError {
     Parse { origin: String, message: String },
     #[error("--set {0:?}: expected key=value, e.g. me.batch_size=50")]
     Override(String),
+    #[error(transparent)]
+    Device(crate::nn::device::DeviceError),
     #[error("invalid config: {field} = {value}: {allowed}")]
     Invalid {
         field: &'static str,
@@ -383,6 +388,9 @@ impl RunConfig {
                 format!("{} / line_sigma {}", self.me.iso_sigma, self.me.line_sigma),
                 "finite and >= 0",
             );
+        }
+        if let Err(e) = self.device.check() {
+            return Err(ConfigError::Device(e));
         }
         self.validate_pga()?;
         self.validate_ccqd()?;

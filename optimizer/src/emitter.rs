@@ -71,6 +71,10 @@ pub enum EmitterError {
     Replay(#[from] crate::replay::ReplayError),
     #[error("{0}")]
     Layout(String),
+    #[error(transparent)]
+    Device(#[from] crate::nn::device::DeviceError),
+    #[error("network computation failed: {0}")]
+    Nn(#[from] candle_core::Error),
 }
 
 /// What `tell` learns from: the archive after insertion (read only), and
@@ -121,18 +125,22 @@ pub trait Emitter: Send + Sync {
     }
 }
 
-/// The emitter of the config's algorithm.
-pub fn for_config(config: &RunConfig, layout: &MlpLayout) -> Box<dyn Emitter> {
+/// The emitter of the config's algorithm, its networks on the config's device.
+pub fn for_config(
+    config: &RunConfig,
+    layout: &MlpLayout,
+) -> Result<Box<dyn Emitter>, EmitterError> {
+    let device = config.device.open()?;
     let iso = IsoLineEmitter {
         batch_size: config.me.batch_size,
         iso_sigma: config.me.iso_sigma,
         line_sigma: config.me.line_sigma,
     };
-    match config.algo {
+    Ok(match config.algo {
         Algo::Me => Box::new(iso),
-        Algo::PgaMe => Box::new(PgaMeEmitter::new(config, layout)),
-        Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout)),
-    }
+        Algo::PgaMe => Box::new(PgaMeEmitter::new(config, layout, &device)),
+        Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout, &device)),
+    })
 }
 
 /// Iso-LineDD between two uniformly drawn archive parents (MAP-Elites).

@@ -4,7 +4,8 @@
 //! protocol. One concept per module:
 //!
 //! * [`policy`]: the tanh MLP, flat parameters, stacked populations.
-//! * [`nn`]: dense MLPs with backward passes, Adam, single-threaded GEMM.
+//! * [`nn`]: networks on candle (MLP modules, single-threaded products,
+//!   Adam, flat parameters <-> tensors, the device).
 //! * [`replay`]: the FIFO replay buffer; [`td3`]: twin critics, TD targets,
 //!   policy gradients, PG variation.
 //! * [`archive`]: one elite per cell; CVT or grid [`archive::Tessellation`].

@@ -1,5 +1,10 @@
 //! `ccqd`: run QD optimisation (MAP-Elites) against ccqd env servers.
 
+// candle allocates a buffer per op; glibc's allocator pages the large ones
+// in and out of the kernel on every step (see optimizer/src/nn/).
+#[global_allocator]
+static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
+
 use std::path::PathBuf;
 use std::process::ExitCode;
 

@@ -59,14 +59,14 @@ pub struct MapElites {
 }
 
 impl MapElites {
-    pub fn new(config: RunConfig, state: RunState, qd_offset: f64) -> Self {
-        let emitter = emitter::for_config(&config, &state.layout);
-        MapElites {
+    pub fn new(config: RunConfig, state: RunState, qd_offset: f64) -> Result<Self, EmitterError> {
+        let emitter = emitter::for_config(&config, &state.layout)?;
+        Ok(MapElites {
             config,
             state,
             qd_offset,
             emitter,
-        }
+        })
     }
 
     pub fn done(&self) -> bool {

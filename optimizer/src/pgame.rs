@@ -8,6 +8,7 @@
 //!
 //! One critic and one greedy actor serve the whole archive.
 
+use candle_core::Device;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -36,9 +37,9 @@ pub struct PgaMeEmitter {
 }
 
 impl PgaMeEmitter {
-    pub fn new(config: &RunConfig, layout: &MlpLayout) -> Self {
+    pub fn new(config: &RunConfig, layout: &MlpLayout, device: &Device) -> Self {
         PgaMeEmitter {
-            nets: Nets::new(layout, &config.td3.critic_hidden),
+            nets: Nets::new(layout, &config.td3.critic_hidden).on(device.clone()),
             td3: config.td3.clone(),
             pga: config.pga.clone(),
             iso: IsoLineEmitter {
@@ -98,7 +99,7 @@ impl Emitter for PgaMeEmitter {
                 lr: self.pga.pg_lr,
                 batch_size: self.td3.batch_size,
             },
-        ));
+        )?);
         if n_greedy == 1 {
             offspring.push(s.td3.actor.0.clone());
         }
@@ -127,7 +128,7 @@ impl Emitter for PgaMeEmitter {
             &s.buffer,
             self.pga.critic_steps,
             &mut train_rng,
-        );
+        )?;
         tracing::debug!(
             critic_loss = stats.critic_loss,
             actor_loss = stats.actor_loss,
@@ -163,7 +164,7 @@ mod tests {
     #[test]
     fn offspring_are_iso_then_pg_then_the_greedy_actor_which_enters_only_by_insertion() {
         let layout = MlpLayout::new(3, &[4], 2);
-        let emitter = PgaMeEmitter::new(&config(), &layout);
+        let emitter = PgaMeEmitter::new(&config(), &layout, &Device::Cpu);
         assert_eq!(emitter.composition(), (5, 4, 1));
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut state = emitter.init_state(&mut rng);
@@ -232,7 +233,7 @@ mod tests {
     #[test]
     fn a_foreign_state_is_a_typed_error() {
         let layout = MlpLayout::new(3, &[4], 2);
-        let emitter = PgaMeEmitter::new(&config(), &layout);
+        let emitter = PgaMeEmitter::new(&config(), &layout, &Device::Cpu);
         let archive = Archive::new(Tessellation::Grid {
             cells: vec![2],
             low: vec![0.0],

@@ -6,7 +6,7 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluator::Transition;
-use crate::nn::adam::serde_bytes_f32;
+use crate::nn::params::serde_bytes_f32;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ReplayBuffer {

@@ -12,7 +12,7 @@ use ccqd_schemas::net;
 use crate::archive::{Archive, Tessellation};
 use crate::config::{ArchiveKind, RunConfig};
 use crate::cvt::{cache_dir, cached_kmeans_unit, rescale, CvtSpec};
-use crate::emitter::{self, seed_for};
+use crate::emitter::{self, seed_for, EmitterError};
 use crate::envproc::EnvServerProcess;
 use crate::evaluator::Evaluator;
 use crate::fleet::{Fleet, FleetOptions};
@@ -119,7 +119,7 @@ pub fn tessellation(config: &RunConfig, low: &[f64], high: &[f64]) -> Tessellati
 }
 
 /// The first state of a run.
-pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> RunState {
+pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, EmitterError> {
     let layout = MlpLayout::new(
         spec.observation_space.dim(),
         &config.policy.hidden,
@@ -133,8 +133,8 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> RunState {
     // The emitter's initial state (critics, greedy actor) has a stream of
     // its own, apart from the generations' streams.
     let mut rng = ChaCha8Rng::seed_from_u64(seed_for(config.seed, u64::MAX));
-    let emitter = emitter::for_config(config, &layout).init_state(&mut rng);
-    RunState {
+    let emitter = emitter::for_config(config, &layout)?.init_state(&mut rng);
+    Ok(RunState {
         generation: 0,
         env_steps: 0,
         wall_s: 0.0,
@@ -142,7 +142,7 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> RunState {
         archive,
         rows: Vec::new(),
         emitter,
-    }
+    })
 }
 
 /// Runs (or, with `resume`, continues) the run in `dir` to its budget.
@@ -167,14 +167,14 @@ pub fn run(
         }
         (true, None) => {
             tracing::info!("no checkpoint yet; starting from the beginning");
-            initial_state(config, &spec)
+            initial_state(config, &spec)?
         }
-        (false, _) => initial_state(config, &spec),
+        (false, _) => initial_state(config, &spec)?,
     };
     // The files start from the state's rows: empty for a new run, and on
     // resume without rows written after the last checkpoint.
     dir.write_metrics(&state.rows)?;
-    let mut algo = MapElites::new(config.clone(), state, qd_offset);
+    let mut algo = MapElites::new(config.clone(), state, qd_offset)?;
     let policy_server = match serve {
         Some(opts) => {
             let id = opts.run_id.clone().unwrap_or_else(|| run_id_for(&dir.path));

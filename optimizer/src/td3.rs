@@ -1,19 +1,19 @@
-//! TD3 pieces shared by PGA-ME and CCQD: the twin critic with target
-//! networks, the TD target, the critic regression step, and the
-//! deterministic policy gradient `-mean Q1(s, pi(s))`.
+//! TD3 pieces shared by PGA-ME and CCQD, as candle graphs: the twin
+//! critic with target networks, the TD target, the critic regression loss,
+//! and the deterministic policy gradient loss `-mean Q1(s, pi(s))`.
 //!
 //! Networks: the policy is the run's tanh MLP; each critic is
 //! `[s, a] -> Dense(256) -> ReLU -> Dense(256) -> ReLU -> Dense(1)`.
 //! Shapes: `obs [batch, obs_dim]`, `actions [batch, act_dim]`, per-row
-//! scalars `[batch]`.
+//! scalars `[batch, 1]`.
 
+use candle_core::{Device, Module, Result, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
-use crate::nn::adam::serde_bytes_f32;
-use crate::nn::{soft_update, Activation, Adam, Mlp, Tape};
+use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::MlpLayout;
 use crate::replay::{Batch, ReplayBuffer};
 
@@ -39,16 +39,18 @@ pub struct Td3Config {
     pub policy_delay: u32,
 }
 
-/// The actor and critic architectures of one run.
+/// The actor and critic architectures of one run, and their device.
 #[derive(Clone, Debug)]
 pub struct Nets {
     pub actor: Mlp,
     pub critic: Mlp,
     pub obs_dim: usize,
     pub act_dim: usize,
+    pub device: Device,
 }
 
 impl Nets {
+    /// The networks of `layout` with critics of `critic_hidden`, on the CPU.
     pub fn new(layout: &MlpLayout, critic_hidden: &[usize]) -> Self {
         let (obs_dim, act_dim) = (layout.obs_dim(), layout.act_dim());
         let mut sizes = vec![obs_dim + act_dim];
@@ -59,142 +61,122 @@ impl Nets {
             critic: Mlp::new(sizes, Activation::Relu, Activation::Linear),
             obs_dim,
             act_dim,
+            device: Device::Cpu,
         }
     }
-}
 
-/// Buffers one thread reuses across steps.
-#[derive(Default)]
-pub struct Workspace {
-    actor_tape: Tape,
-    critic_tape: Tape,
-    x: Vec<f32>,
-    d_out: Vec<f32>,
-    d_in: Vec<f32>,
-}
+    pub fn on(self, device: Device) -> Self {
+        Nets { device, ..self }
+    }
 
-/// `[s, a]` rows for the critic.
-fn concat(obs: &[f32], actions: &[f32], obs_dim: usize, act_dim: usize, x: &mut Vec<f32>) {
-    x.clear();
-    for (s, a) in obs.chunks_exact(obs_dim).zip(actions.chunks_exact(act_dim)) {
-        x.extend_from_slice(s);
-        x.extend_from_slice(a);
+    /// Rows of `width` values as a `[rows, width]` tensor on the device.
+    pub fn rows(&self, values: &[f32], width: usize) -> Result<Tensor> {
+        Tensor::from_slice(values, (values.len() / width.max(1), width), &self.device)
+    }
+
+    /// A frozen critic (no gradients) from its flat parameters.
+    pub fn frozen_critic(&self, params: &[f32]) -> Result<MlpNet> {
+        self.critic
+            .build(&constants(&self.critic.shapes(), params, &self.device)?)
     }
 }
 
-/// `Q(s, a)` of one critic, `[batch]`.
-pub fn q_values(
-    nets: &Nets,
-    critic: &[f32],
-    obs: &[f32],
-    actions: &[f32],
-    ws: &mut Workspace,
-) -> Vec<f32> {
-    let batch = obs.len() / nets.obs_dim;
-    concat(obs, actions, nets.obs_dim, nets.act_dim, &mut ws.x);
-    nets.critic
-        .forward(critic, &ws.x, batch, &mut ws.critic_tape);
-    ws.critic_tape.output().to_vec()
+/// A replay minibatch as tensors on the networks' device.
+pub struct MiniBatch {
+    pub obs: Tensor,
+    pub actions: Tensor,
+    /// `[batch, 1]` each.
+    pub rewards: Tensor,
+    /// `1 - done`: 0 where the episode terminated.
+    pub not_done: Tensor,
+    /// `1 - truncation`: 0 where the time limit cut the episode.
+    pub not_truncated: Tensor,
+    pub next_obs: Tensor,
 }
 
-/// The TD target per row:
-/// `y = scale * r + (1 - done) * discount * min(Q1', Q2')(s', clip(pi'(s') + eps, -1, 1))`
-/// with `eps = clip(noise, -noise_clip, noise_clip)` (`noise [batch, act_dim]`,
-/// already scaled by the policy noise std).
+impl MiniBatch {
+    pub fn new(nets: &Nets, b: &Batch) -> Result<Self> {
+        let one_minus = |v: &[f32]| nets.rows(v, 1)?.affine(-1.0, 1.0);
+        Ok(MiniBatch {
+            obs: nets.rows(&b.obs, nets.obs_dim)?,
+            actions: nets.rows(&b.actions, nets.act_dim)?,
+            rewards: nets.rows(&b.rewards, 1)?,
+            not_done: one_minus(&b.dones)?,
+            not_truncated: one_minus(&b.truncations)?,
+            next_obs: nets.rows(&b.next_obs, nets.obs_dim)?,
+        })
+    }
+}
+
+/// `Q(s, a)` of one critic, `[batch, 1]`.
+pub fn q_value(critic: &MlpNet, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
+    critic.forward(&Tensor::cat(&[obs, actions], 1)?)
+}
+
+/// The target policy's smoothed action `clip(pi'(s') + clip(noise, -c, c), -1, 1)`
+/// (`noise [batch, act_dim]`, already scaled by the policy noise std).
+pub fn smoothed_action(
+    config: &Td3Config,
+    next_actions: &Tensor,
+    noise: &Tensor,
+) -> Result<Tensor> {
+    let c = config.noise_clip;
+    (next_actions + noise.clamp(-c, c)?)?.clamp(-1f32, 1f32)
+}
+
+/// `y = scale * r + (1 - done) * discount * next_q` per row (no gradient).
+pub fn bellman_target(config: &Td3Config, batch: &MiniBatch, next_q: &Tensor) -> Result<Tensor> {
+    let future = (&batch.not_done * next_q)?.affine(config.discount as f64, 0.0)?;
+    Ok((batch.rewards.affine(config.reward_scale as f64, 0.0)? + future)?.detach())
+}
+
+/// The TD target per row `[batch, 1]`:
+/// `y = scale * r + (1 - done) * discount * min(Q1', Q2')(s', a')` with `a'`
+/// the [`smoothed_action`] of the target policy's `next_actions = pi'(s')`.
 pub fn td_targets(
+    config: &Td3Config,
+    next_actions: &Tensor,
+    twin: &LiveTwin,
+    batch: &MiniBatch,
+    noise: &Tensor,
+) -> Result<Tensor> {
+    let next_a = smoothed_action(config, next_actions, noise)?;
+    bellman_target(config, batch, &twin.target_min(&batch.next_obs, &next_a)?)
+}
+
+/// One critic's loss `mean((Q(s, a) - y)^2 * (1 - truncation))`. Time-limit
+/// steps carry no target, so they are masked out (the mean still divides
+/// by the whole batch, as QDax does).
+pub fn critic_loss(critic: &MlpNet, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
+    regression_loss(
+        &q_value(critic, &batch.obs, &batch.actions)?,
+        batch,
+        targets,
+    )
+}
+
+/// [`critic_loss`] for values `q [batch, 1]` of any value network.
+pub fn regression_loss(q: &Tensor, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
+    ((q - targets)? * &batch.not_truncated)?.sqr()?.mean_all()
+}
+
+/// The deterministic policy gradient loss `L = -mean Q1(s, pi(s))`
+/// (differentiate it with the critic frozen).
+pub fn policy_loss(actor: &MlpNet, q1: &MlpNet, obs: &Tensor) -> Result<Tensor> {
+    q_value(q1, obs, &actor.forward(obs)?)?.mean_all()?.neg()
+}
+
+/// `config.policy_noise * N(0, 1)` for `[batch, act_dim]`, drawn from `rng`.
+pub fn target_noise(
     nets: &Nets,
     config: &Td3Config,
-    target_actor: &[f32],
-    target_critics: [&[f32]; 2],
-    batch: &Batch,
-    noise: &[f32],
-    ws: &mut Workspace,
-) -> Vec<f32> {
-    nets.actor.forward(
-        target_actor,
-        &batch.next_obs,
-        batch.size,
-        &mut ws.actor_tape,
-    );
-    let next_actions: Vec<f32> = ws
-        .actor_tape
-        .output()
-        .iter()
-        .zip(noise)
-        .map(|(a, n)| (a + n.clamp(-config.noise_clip, config.noise_clip)).clamp(-1.0, 1.0))
+    batch: usize,
+    rng: &mut impl Rng,
+) -> Result<Tensor> {
+    let noise: Vec<f32> = (0..batch * nets.act_dim)
+        .map(|_| config.policy_noise * rng.sample::<f32, _>(StandardNormal))
         .collect();
-    let q1 = q_values(nets, target_critics[0], &batch.next_obs, &next_actions, ws);
-    let q2 = q_values(nets, target_critics[1], &batch.next_obs, &next_actions, ws);
-    (0..batch.size)
-        .map(|i| {
-            config.reward_scale * batch.rewards[i]
-                + (1.0 - batch.dones[i]) * config.discount * q1[i].min(q2[i])
-        })
-        .collect()
-}
-
-/// One critic's loss `mean((Q(s, a) - y)^2 * (1 - truncation))` and its
-/// gradient into `grads`. Time-limit steps carry no target, so they are
-/// masked out (the mean still divides by the whole batch, as QDax does).
-pub fn critic_loss_and_grad(
-    nets: &Nets,
-    critic: &[f32],
-    batch: &Batch,
-    targets: &[f32],
-    ws: &mut Workspace,
-    grads: &mut [f32],
-) -> f32 {
-    let q = q_values(nets, critic, &batch.obs, &batch.actions, ws);
-    let b = batch.size as f32;
-    let mut loss = 0.0;
-    ws.d_out.clear();
-    for i in 0..batch.size {
-        let err = (q[i] - targets[i]) * (1.0 - batch.truncations[i]);
-        loss += err * err / b;
-        ws.d_out.push(2.0 * err / b);
-    }
-    let Workspace {
-        critic_tape, d_out, ..
-    } = ws;
-    nets.critic
-        .backward(critic, critic_tape, d_out, Some(grads), None);
-    loss
-}
-
-/// `dL/da [batch, act_dim]` for `d_q [batch]` (dL/dQ), after [`q_values`]
-/// on the same workspace; the critic is frozen (no parameter gradients).
-pub fn d_actions(nets: &Nets, critic: &[f32], d_q: &[f32], ws: &mut Workspace) -> Vec<f32> {
-    let Workspace {
-        critic_tape, d_in, ..
-    } = ws;
-    nets.critic
-        .backward(critic, critic_tape, d_q, None, Some(d_in));
-    let (d, a) = (nets.obs_dim, nets.act_dim);
-    d_in.chunks_exact(d + a)
-        .flat_map(|row| row[d..].iter().copied())
-        .collect()
-}
-
-/// The deterministic policy gradient: `L = -mean Q1(s, pi_theta(s))`;
-/// writes dL/dtheta into `grads` (the critic is frozen) and returns `L`.
-pub fn policy_loss_and_grad(
-    nets: &Nets,
-    theta: &[f32],
-    q1: &[f32],
-    obs: &[f32],
-    ws: &mut Workspace,
-    grads: &mut [f32],
-) -> f32 {
-    let batch = obs.len() / nets.obs_dim;
-    nets.actor.forward(theta, obs, batch, &mut ws.actor_tape);
-    let actions = ws.actor_tape.output().to_vec();
-    let q = q_values(nets, q1, obs, &actions, ws);
-    let loss = -q.iter().sum::<f32>() / batch as f32;
-    let d_q = vec![-1.0 / batch as f32; batch];
-    let d_action = d_actions(nets, q1, &d_q, ws);
-    nets.actor
-        .backward(theta, &mut ws.actor_tape, &d_action, Some(grads), None);
-    loss
+    nets.rows(&noise, nets.act_dim)
 }
 
 /// Twin critics, their targets and optimiser states.
@@ -204,11 +186,6 @@ pub struct TwinCritic {
     pub target: [Param; 2],
     pub adam: [Adam; 2],
 }
-
-/// A flat parameter vector, stored compactly in checkpoints.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(transparent)]
-pub struct Param(#[serde(with = "serde_bytes_f32")] pub Vec<f32>);
 
 impl TwinCritic {
     pub fn new(nets: &Nets, lr: f32, rng: &mut impl Rng) -> Self {
@@ -220,6 +197,73 @@ impl TwinCritic {
             online: [Param(q1), Param(q2)],
             adam: [Adam::new(n, lr), Adam::new(n, lr)],
         }
+    }
+}
+
+/// A twin critic live on the device for one training call, with its
+/// networks built once (in-place updates keep every view current).
+pub struct LiveTwin {
+    pub online: [Trainable; 2],
+    pub target: [ParamSet; 2],
+    online_nets: [MlpNet; 2],
+    /// The target critics: frozen views that follow [`LiveTwin::soft_update`].
+    pub target_nets: [MlpNet; 2],
+    /// Q1 as a frozen view: the critic a policy gradient goes through.
+    pub q1: MlpNet,
+}
+
+impl LiveTwin {
+    pub fn load(nets: &Nets, c: &TwinCritic) -> Result<Self> {
+        let shapes = nets.critic.shapes();
+        let online = |k: usize| Trainable::load(&shapes, &c.online[k].0, &c.adam[k], &nets.device);
+        let target = |k: usize| ParamSet::from_flat(&shapes, &c.target[k].0, &nets.device);
+        let (online, target) = ([online(0)?, online(1)?], [target(0)?, target(1)?]);
+        let build = |vb| nets.critic.build(&vb);
+        Ok(LiveTwin {
+            online_nets: [
+                build(online[0].params.trainable())?,
+                build(online[1].params.trainable())?,
+            ],
+            target_nets: [build(target[0].frozen())?, build(target[1].frozen())?],
+            q1: build(online[0].params.frozen())?,
+            online,
+            target,
+        })
+    }
+
+    pub fn store(&self, c: &mut TwinCritic) -> Result<()> {
+        for k in 0..2 {
+            self.online[k].store(&mut c.online[k].0, &mut c.adam[k])?;
+            c.target[k].0 = self.target[k].to_flat()?;
+        }
+        Ok(())
+    }
+
+    /// `min(Q1', Q2')(s', a')` of the target critics, `[batch, 1]`.
+    pub fn target_min(&self, next_obs: &Tensor, next_actions: &Tensor) -> Result<Tensor> {
+        let [t1, t2] = &self.target_nets;
+        q_value(t1, next_obs, next_actions)?.minimum(&q_value(t2, next_obs, next_actions)?)
+    }
+
+    /// One Adam step of both critics on the regression to `targets`, side
+    /// by side (one thread each); returns the sum of the two losses.
+    pub fn regress(&mut self, batch: &MiniBatch, targets: &Tensor) -> Result<f32> {
+        let step = |c: &mut Trainable, net: &MlpNet| -> Result<f32> {
+            let loss = critic_loss(net, batch, targets)?;
+            c.step(&loss.backward()?)?;
+            loss.to_scalar::<f32>()
+        };
+        let [c1, c2] = &mut self.online;
+        let [n1, n2] = &self.online_nets;
+        let (l1, l2) = rayon::join(|| step(c1, n1), || step(c2, n2));
+        Ok(l1? + l2?)
+    }
+
+    pub fn soft_update(&self, tau: f32) -> Result<()> {
+        for k in 0..2 {
+            self.target[k].soft_update(&self.online[k].params, tau)?;
+        }
+        Ok(())
     }
 }
 
@@ -267,70 +311,40 @@ impl Td3State {
         buffer: &ReplayBuffer,
         steps: usize,
         rng: &mut ChaCha8Rng,
-    ) -> TrainStats {
+    ) -> Result<TrainStats> {
         let mut stats = TrainStats::default();
         if buffer.is_empty() {
-            return stats;
+            return Ok(stats);
         }
-        let (mut ws_a, mut ws_b) = (Workspace::default(), Workspace::default());
-        let n_critic = nets.critic.num_params();
-        let (mut g1, mut g2) = (vec![0.0; n_critic], vec![0.0; n_critic]);
-        let mut g_actor = vec![0.0; nets.actor.num_params()];
+        let dev = &nets.device;
+        let shapes = nets.actor.shapes();
+        let mut twin = LiveTwin::load(nets, &self.critic)?;
+        let mut actor = Trainable::load(&shapes, &self.actor.0, &self.actor_adam, dev)?;
+        let actor_target = ParamSet::from_flat(&shapes, &self.actor_target.0, dev)?;
+        // Built once: in-place updates keep every view current.
+        let target_actor_net = nets.actor.build(&actor_target.frozen())?;
+        let actor_net = nets.actor.build(&actor.params.trainable())?;
         let mut batch = Batch::default();
-        let mut noise = Vec::new();
         for _ in 0..steps {
             buffer.sample_into(rng, config.batch_size, &mut batch);
-            noise.clear();
-            noise.extend(
-                (0..config.batch_size * nets.act_dim)
-                    .map(|_| config.policy_noise * rng.sample::<f32, _>(StandardNormal)),
-            );
-            let y = td_targets(
-                nets,
-                config,
-                &self.actor_target.0,
-                [&self.critic.target[0].0, &self.critic.target[1].0],
-                &batch,
-                &noise,
-                &mut ws_a,
-            );
-            let TwinCritic { online, adam, .. } = &mut self.critic;
-            let ([p1, p2], [a1, a2]) = (online, adam);
-            let (l1, l2) = rayon::join(
-                || {
-                    let l = critic_loss_and_grad(nets, &p1.0, &batch, &y, &mut ws_a, &mut g1);
-                    a1.update(&mut p1.0, &g1);
-                    l
-                },
-                || {
-                    let l = critic_loss_and_grad(nets, &p2.0, &batch, &y, &mut ws_b, &mut g2);
-                    a2.update(&mut p2.0, &g2);
-                    l
-                },
-            );
-            stats.critic_loss = l1 + l2;
+            let noise = target_noise(nets, config, config.batch_size, rng)?;
+            let mb = MiniBatch::new(nets, &batch)?;
+            let next_actions = target_actor_net.forward(&mb.next_obs)?;
+            let y = td_targets(config, &next_actions, &twin, &mb, &noise)?;
+            stats.critic_loss = twin.regress(&mb, &y)?;
             self.steps += 1;
             if self.steps.is_multiple_of(config.policy_delay.max(1) as u64) {
-                stats.actor_loss = policy_loss_and_grad(
-                    nets,
-                    &self.actor.0,
-                    &self.critic.online[0].0,
-                    &batch.obs,
-                    &mut ws_a,
-                    &mut g_actor,
-                );
-                self.actor_adam.update(&mut self.actor.0, &g_actor);
-                for k in 0..2 {
-                    soft_update(
-                        &mut self.critic.target[k].0,
-                        &self.critic.online[k].0,
-                        config.tau,
-                    );
-                }
-                soft_update(&mut self.actor_target.0, &self.actor.0, config.tau);
+                let loss = policy_loss(&actor_net, &twin.q1, &mb.obs)?;
+                actor.step(&loss.backward()?)?;
+                stats.actor_loss = loss.to_scalar::<f32>()?;
+                twin.soft_update(config.tau)?;
+                actor_target.soft_update(&actor.params, config.tau)?;
             }
         }
-        stats
+        twin.store(&mut self.critic)?;
+        actor.store(&mut self.actor.0, &mut self.actor_adam)?;
+        self.actor_target.0 = actor_target.to_flat()?;
+        Ok(stats)
     }
 }
 
@@ -345,10 +359,9 @@ pub struct PgSettings {
 }
 
 /// Trains each of `parents` for `pg.steps` Adam steps (fresh state, rate `pg.lr`)
-/// on `-mean Q1(s, pi(s))`, each on its own minibatches drawn with its own
-/// seed. Offspring are independent, so they are spread over threads whole
-/// (one thread per group of offspring, every product single-threaded):
-/// the result is the same on any core count.
+/// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
+/// minibatches drawn with its own seed. Offspring are independent, so they
+/// are spread over threads whole: the result is the same on any core count.
 pub fn pg_variation(
     nets: &Nets,
     q1: &[f32],
@@ -356,31 +369,31 @@ pub fn pg_variation(
     parents: Vec<Vec<f32>>,
     seeds: &[u64],
     pg: PgSettings,
-) -> Vec<Vec<f32>> {
+) -> Result<Vec<Vec<f32>>> {
     use rayon::prelude::*;
     assert_eq!(parents.len(), seeds.len(), "one seed per parent");
     if buffer.is_empty() {
-        return parents;
+        return Ok(parents);
     }
+    let critic = nets.frozen_critic(q1)?;
+    let shapes = nets.actor.shapes();
     parents
         .into_par_iter()
         .zip(seeds.par_iter())
-        .map_init(
-            || (Workspace::default(), Batch::default()),
-            |(ws, batch), (mut theta, &seed)| {
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                let mut adam = Adam::new(theta.len(), pg.lr);
-                let mut grads = vec![0.0; theta.len()];
-                for _ in 0..pg.steps {
-                    buffer.sample_into(&mut rng, pg.batch_size, batch);
-                    policy_loss_and_grad(nets, &theta, q1, &batch.obs, ws, &mut grads);
-                    adam.update(&mut theta, &grads);
-                }
-                theta
-            },
-        )
+        .map_init(Batch::default, |batch, (theta, &seed)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let adam = Adam::new(theta.len(), pg.lr);
+            let mut actor = Trainable::load(&shapes, &theta, &adam, &nets.device)?;
+            let net = nets.actor.build(&actor.params.trainable())?;
+            for _ in 0..pg.steps {
+                buffer.sample_into(&mut rng, pg.batch_size, batch);
+                let obs = nets.rows(&batch.obs, nets.obs_dim)?;
+                actor.step(&policy_loss(&net, &critic, &obs)?.backward()?)?;
+            }
+            actor.params.to_flat()
+        })
         .collect()
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

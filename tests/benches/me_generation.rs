@@ -44,9 +44,9 @@ fn main() {
     let mut evaluator = run::evaluator(&run::EnvSource::default(), &cfg)
         .expect("start env server (cargo build --release --bins first)");
     let spec = evaluator.spec.clone();
-    let state = run::initial_state(&cfg, &spec);
+    let state = run::initial_state(&cfg, &spec).expect("the initial state");
     let qd_offset = spec.reward_offset * cfg.episode_len as f64;
-    let mut me = MapElites::new(cfg.clone(), state, qd_offset);
+    let mut me = MapElites::new(cfg.clone(), state, qd_offset).expect("the emitter");
     evaluator.keep_actions = true;
 
     let task = Arc::new(builtin::task(&cfg.task).unwrap());

@@ -21,25 +21,25 @@
 
 pub mod pevfa;
 pub mod reps;
+mod train;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::archive::{AddStatus, Archive};
 use crate::config::{CcqdConfig, Pairing, RunConfig};
 use crate::emitter::{Emitter, EmitterError, EmitterState, Feedback};
-use crate::nn::{soft_update, Activation, Adam, Mlp, Tape};
+use candle_core::Module;
+
+use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
 use crate::policy::MlpLayout;
 use crate::replay::{Batch, ReplayBuffer};
-use crate::td3::{
-    critic_loss_and_grad, policy_loss_and_grad, td_targets, Nets, Param, Td3Config, TwinCritic,
-    Workspace,
-};
+use crate::td3::{target_noise, MiniBatch, Nets, Td3Config, TwinCritic};
 use crate::variation::iso_line_dd;
-use pevfa::{Pevfa, PevfaTape, PolicySplit};
+use pevfa::{Pevfa, PolicySplit};
+use train::{policy_value_loss, LiveUnit, Step};
 
 /// Everything learned per representation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -99,9 +99,9 @@ pub struct CcqdEmitter {
 }
 
 impl CcqdEmitter {
-    pub fn new(config: &RunConfig, layout: &MlpLayout) -> Self {
+    pub fn new(config: &RunConfig, layout: &MlpLayout, device: &candle_core::Device) -> Self {
         let split = PolicySplit::new(layout, config.ccqd.split);
-        let mut nets = Nets::new(layout, &config.td3.critic_hidden);
+        let mut nets = Nets::new(layout, &config.td3.critic_hidden).on(device.clone());
         // code: the per-representation critics use leaky-ReLU 0.01
         nets.critic = Mlp::new(
             nets.critic.sizes.clone(),
@@ -164,284 +164,6 @@ impl CcqdEmitter {
         match (self.cfg.pairing, assoc) {
             (Pairing::Fixed, Some(a)) => a as usize,
             _ => rng.random_range(0..self.cfg.n_reps),
-        }
-    }
-}
-
-/// `-mean V(s, pi_{rep, dec}(s))` through the PeVFA (with `chi(dec)`) or a
-/// plain critic: gradients for the representation and/or the decision part.
-#[allow(clippy::too_many_arguments)]
-fn policy_value_grads(
-    split: &PolicySplit,
-    nets: &Nets,
-    value: Value<'_>,
-    rep: &[f32],
-    dec: &[f32],
-    obs: &[f32],
-    ws: &mut PolicyWs,
-    want_rep: bool,
-) -> (Vec<f32>, Vec<f32>) {
-    let batch = obs.len() / nets.obs_dim;
-    split.rep.forward(rep, obs, batch, &mut ws.rep);
-    let h = ws.rep.output().to_vec();
-    split.dec.forward(dec, &h, batch, &mut ws.dec);
-    let actions = ws.dec.output().to_vec();
-    let d_q = vec![-1.0 / batch as f32; batch];
-    let (d_actions, d_rows) = match value {
-        Value::Pevfa(pv, params) => {
-            pv.chi(params, split, dec, &mut ws.pevfa);
-            pv.value(params, obs, &actions, &mut ws.pevfa);
-            let (da, dr) = pv.backward(params, &mut ws.pevfa, &d_q, None);
-            (da, Some(dr))
-        }
-        Value::Critic(q) => {
-            crate::td3::q_values(nets, q, obs, &actions, &mut ws.td3);
-            let da = crate::td3::d_actions(nets, q, &d_q, &mut ws.td3);
-            (da, None)
-        }
-    };
-    let mut g_dec = vec![0.0; dec.len()];
-    let mut d_h = Vec::new();
-    split.dec.backward(
-        dec,
-        &mut ws.dec,
-        &d_actions,
-        Some(&mut g_dec),
-        want_rep.then_some(&mut d_h),
-    );
-    if let Some(dr) = d_rows {
-        split.add_rows_grad(&dr, &mut g_dec);
-    }
-    let mut g_rep = Vec::new();
-    if want_rep {
-        g_rep = vec![0.0; rep.len()];
-        split
-            .rep
-            .backward(rep, &mut ws.rep, &d_h, Some(&mut g_rep), None);
-    }
-    (g_rep, g_dec)
-}
-
-/// What values a policy: a PeVFA (network, params) or a plain critic's params.
-#[derive(Clone, Copy)]
-enum Value<'a> {
-    Pevfa(&'a Pevfa, &'a [f32]),
-    Critic(&'a [f32]),
-}
-
-#[derive(Default)]
-struct PolicyWs {
-    rep: Tape,
-    dec: Tape,
-    pevfa: PevfaTape,
-    td3: Workspace,
-}
-
-impl CcqdEmitter {
-    fn value_of<'a>(&'a self, units: &'a [RepUnit], i: usize) -> Value<'a> {
-        match (&self.pevfa, self.cfg.pevfa) {
-            (Some(pv), true) => Value::Pevfa(pv, &units[self.pevfa_of(i)].pevfa[0].0),
-            _ => Value::Critic(&units[self.critic_of(i)].q.online[0].0),
-        }
-    }
-
-    /// One training step on `batch` (spec section 4, step 3); `pairs` are
-    /// (cell, representation) of the sampled decision parts, `by_cell` the
-    /// archive's policies by cell.
-    fn train_step(
-        &self,
-        s: &mut CcqdState,
-        by_cell: &[Option<&[f32]>],
-        batch: &Batch,
-        pairs: &[(usize, usize)],
-        noise: &[f32],
-        actor_step: bool,
-    ) -> Result<(), EmitterError> {
-        let split = self.split()?;
-        let n = self.cfg.n_reps;
-        let elites: Vec<&[f32]> = pairs
-            .iter()
-            .map(|&(cell, _)| by_cell[cell].expect("sampled cells are filled"))
-            .collect();
-        // Phase 1: actor gradients from the critics as they were before this step.
-        let units = &s.units;
-        let actor_grads: Vec<Option<(Vec<f32>, Vec<f32>)>> = (0..n)
-            .into_par_iter()
-            .map_init(PolicyWs::default, |ws, i| {
-                if !actor_step {
-                    return None;
-                }
-                let u = &units[i];
-                let theta = split.join(&u.rep.0, &u.greedy.0);
-                let mut g = vec![0.0; theta.len()];
-                policy_loss_and_grad(
-                    &self.nets,
-                    &theta,
-                    &units[self.critic_of(i)].q.online[0].0,
-                    &batch.obs,
-                    &mut ws.td3,
-                    &mut g,
-                );
-                let (g_rep, g_greedy) = g.split_at(split.rep_len());
-                let mut g_rep = g_rep.to_vec();
-                for (j, &(_, r)) in pairs.iter().enumerate() {
-                    if r != i {
-                        continue;
-                    }
-                    let (_, dec) = split.parts(elites[j]);
-                    let (gr, _) = policy_value_grads(
-                        split,
-                        &self.nets,
-                        self.value_of(units, i),
-                        &u.rep.0,
-                        dec,
-                        &batch.obs,
-                        ws,
-                        true,
-                    );
-                    g_rep.iter_mut().zip(&gr).for_each(|(a, b)| *a += b);
-                }
-                Some((g_rep, g_greedy.to_vec()))
-            })
-            .collect();
-        let rep_targets: Vec<Vec<f32>> = s.units.iter().map(|u| u.rep_target.0.clone()).collect();
-        // Phase 2: every representation's updates, in parallel.
-        s.units
-            .par_iter_mut()
-            .zip(actor_grads)
-            .enumerate()
-            .for_each_init(
-                || (Workspace::default(), PevfaTape::default(), Tape::default()),
-                |(ws, pt, tape), (i, (u, grads))| {
-                    if let (Some(pv), true) = (&self.pevfa, self.cfg.pevfa) {
-                        if !self.cfg.single_pevfa || i == 0 {
-                            let group: Vec<usize> = (0..pairs.len())
-                                .filter(|&j| self.pevfa_of(pairs[j].1) == i)
-                                .collect();
-                            self.pevfa_update(
-                                pv,
-                                split,
-                                u,
-                                &group,
-                                pairs,
-                                &elites,
-                                &rep_targets,
-                                batch,
-                                noise,
-                                pt,
-                                tape,
-                            );
-                        }
-                    }
-                    if !self.cfg.single_critic || i == 0 {
-                        let target_actor = split.join(&u.rep_target.0, &u.greedy_target.0);
-                        let y = td_targets(
-                            &self.nets,
-                            &self.td3,
-                            &target_actor,
-                            [&u.q.target[0].0, &u.q.target[1].0],
-                            batch,
-                            noise,
-                            ws,
-                        );
-                        let mut g = vec![0.0; self.nets.critic.num_params()];
-                        for k in 0..2 {
-                            critic_loss_and_grad(
-                                &self.nets,
-                                &u.q.online[k].0,
-                                batch,
-                                &y,
-                                ws,
-                                &mut g,
-                            );
-                            u.q.adam[k].update(&mut u.q.online[k].0, &g);
-                            soft_update(&mut u.q.target[k].0, &u.q.online[k].0, self.td3.tau);
-                        }
-                    }
-                    if let Some((g_rep, g_greedy)) = grads {
-                        u.rep_adam.update(&mut u.rep.0, &g_rep);
-                        u.greedy_adam.update(&mut u.greedy.0, &g_greedy);
-                        soft_update(&mut u.rep_target.0, &u.rep.0, self.td3.tau);
-                        soft_update(&mut u.greedy_target.0, &u.greedy.0, self.td3.tau);
-                    }
-                },
-            );
-        s.train_steps += 1;
-        Ok(())
-    }
-
-    /// TD update of unit `u`'s twin PeVFA over the decision parts `group`
-    /// (indices into `pairs`), each with its paired target representation.
-    #[allow(clippy::too_many_arguments)]
-    fn pevfa_update(
-        &self,
-        pv: &Pevfa,
-        split: &PolicySplit,
-        u: &mut RepUnit,
-        group: &[usize],
-        pairs: &[(usize, usize)],
-        elites: &[&[f32]],
-        rep_targets: &[Vec<f32>],
-        batch: &Batch,
-        noise: &[f32],
-        pt: &mut PevfaTape,
-        tape: &mut Tape,
-    ) {
-        if group.is_empty() {
-            return;
-        }
-        let b = batch.size;
-        let mut grads = [vec![0.0; pv.num_params()], vec![0.0; pv.num_params()]];
-        let mut g = vec![0.0; pv.num_params()];
-        for &j in group {
-            let (_, dec) = split.parts(elites[j]);
-            let target_policy = split.join(&rep_targets[pairs[j].1], dec);
-            split.full.forward(&target_policy, &batch.next_obs, b, tape);
-            let next_a: Vec<f32> = tape
-                .output()
-                .iter()
-                .zip(noise)
-                .map(|(a, e)| {
-                    (a + e.clamp(-self.td3.noise_clip, self.td3.noise_clip)).clamp(-1.0, 1.0)
-                })
-                .collect();
-            let next_q: Vec<Vec<f32>> = u
-                .pevfa_target
-                .iter()
-                .map(|t| {
-                    pv.chi(&t.0, split, dec, pt);
-                    pv.value(&t.0, &batch.next_obs, &next_a, pt)
-                })
-                .collect();
-            for (online, grad) in u.pevfa.iter().zip(grads.iter_mut()) {
-                pv.chi(&online.0, split, dec, pt);
-                let q = pv.value(&online.0, &batch.obs, &batch.actions, pt);
-                let d_q: Vec<f32> = (0..b)
-                    .map(|r| {
-                        let y = self.td3.reward_scale * batch.rewards[r]
-                            + (1.0 - batch.dones[r])
-                                * self.td3.discount
-                                * next_q[0][r].min(next_q[1][r]);
-                        2.0 * (q[r] - y) * (1.0 - batch.truncations[r]) / b as f32
-                    })
-                    .collect();
-                pv.backward(&online.0, pt, &d_q, Some(&mut g));
-                grad.iter_mut().zip(&g).for_each(|(a, x)| *a += x);
-            }
-        }
-        let RepUnit {
-            pevfa,
-            pevfa_target,
-            pevfa_adam,
-            ..
-        } = u;
-        for ((p, t), (adam, grad)) in pevfa
-            .iter_mut()
-            .zip(pevfa_target.iter_mut())
-            .zip(pevfa_adam.iter_mut().zip(&grads))
-        {
-            adam.update(&mut p.0, grad);
-            soft_update(&mut t.0, &p.0, self.td3.tau);
         }
     }
 }
@@ -584,38 +306,7 @@ impl Emitter for CcqdEmitter {
                 (a, r, rng.random::<u64>())
             })
             .collect();
-        let units = &s.units;
-        let buffer = &s.buffer;
-        let trained: Vec<Vec<f32>> = pg_jobs
-            .par_iter()
-            .map_init(
-                || (PolicyWs::default(), Batch::default()),
-                |(ws, batch), &(a, r, seed)| {
-                    let (_, dec) = split.parts(filled[a].1);
-                    let mut dec = dec.to_vec();
-                    let rep = &units[r].rep.0;
-                    if !buffer.is_empty() {
-                        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                        let mut adam = Adam::new(dec.len(), self.pg_lr);
-                        for _ in 0..self.cfg.pg_steps {
-                            buffer.sample_into(&mut rng, self.td3.batch_size, batch);
-                            let (_, g) = policy_value_grads(
-                                split,
-                                &self.nets,
-                                self.value_of(units, r),
-                                rep,
-                                &dec,
-                                &batch.obs,
-                                ws,
-                                false,
-                            );
-                            adam.update(&mut dec, &g);
-                        }
-                    }
-                    split.join(rep, &dec)
-                },
-            )
-            .collect();
+        let trained = self.pg_offspring(split, s, &filled, &pg_jobs)?;
         offspring.extend(trained);
         assoc.extend(pg_jobs.iter().map(|&(_, r, _)| r as u32));
         if n_greedy > 0 {
@@ -664,23 +355,102 @@ impl Emitter for CcqdEmitter {
         for (c, e) in archive.elites() {
             by_cell[c] = Some(e.params.as_slice());
         }
+        let split = self.split()?;
+        let mut live = s
+            .units
+            .iter()
+            .map(|u| LiveUnit::load(self, split, u))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let (dev, dec_shapes) = (&self.nets.device, split.dec.shapes());
         let mut batch = Batch::default();
         for step in 0..self.cfg.train_steps {
             s.buffer
                 .sample_into(&mut rng, self.td3.batch_size, &mut batch);
-            let noise: Vec<f32> = (0..self.td3.batch_size * self.layout.act_dim())
-                .map(|_| self.td3.policy_noise * rng.sample::<f32, _>(StandardNormal))
-                .collect();
+            let noise = target_noise(&self.nets, &self.td3, self.td3.batch_size, &mut rng)?;
             let pairs: Vec<(usize, usize)> = (0..self.cfg.pevfa_cells)
                 .map(|_| {
                     let cell = filled[rng.random_range(0..filled.len())];
                     (cell, self.pair(s.assoc[cell], &mut rng))
                 })
                 .collect();
+            let decs = pairs
+                .iter()
+                .map(|&(cell, _)| {
+                    let policy = by_cell[cell].expect("sampled cells are filled");
+                    split
+                        .dec
+                        .build(&constants(&dec_shapes, split.parts(policy).1, dev)?)
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?;
             let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
-            self.train_step(s, &by_cell, &batch, &pairs, &noise, actor_step)?;
+            let mb = MiniBatch::new(&self.nets, &batch)?;
+            let step = Step {
+                batch: &mb,
+                noise: &noise,
+                pairs: &pairs,
+                decs: &decs,
+                actor_step,
+            };
+            self.train_step(&mut live, &step)?;
+            s.train_steps += 1;
+        }
+        for (u, l) in s.units.iter_mut().zip(&live) {
+            l.store(u)?;
         }
         Ok(())
+    }
+}
+
+impl CcqdEmitter {
+    /// PG offspring: for each job (archive index, representation, seed), the
+    /// archive policy's decision part trained for `pg_steps` Adam steps on
+    /// `-V(s, dec(rep(s)))` with the representation and the value frozen;
+    /// returned joined to the representation. Jobs run in parallel.
+    fn pg_offspring(
+        &self,
+        split: &PolicySplit,
+        s: &CcqdState,
+        filled: &[(usize, &[f32])],
+        jobs: &[(usize, usize, u64)],
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        let dev = &self.nets.device;
+        let (rep_shapes, dec_shapes) = (split.rep.shapes(), split.dec.shapes());
+        let needed = |i: usize| jobs.iter().any(|&(_, r, _)| r == i);
+        let mut reps = Vec::with_capacity(s.units.len());
+        let mut values = Vec::with_capacity(s.units.len());
+        for (i, u) in s.units.iter().enumerate() {
+            let used = needed(i) && !s.buffer.is_empty();
+            reps.push(match used {
+                true => Some(split.rep.build(&constants(&rep_shapes, &u.rep.0, dev)?)?),
+                false => None,
+            });
+            values.push(match used {
+                true => Some(self.frozen_value(&s.units, i)?),
+                false => None,
+            });
+        }
+        let trained = jobs
+            .par_iter()
+            .map_init(Batch::default, |batch, &(a, r, seed)| {
+                let (_, dec) = split.parts(filled[a].1);
+                let (Some(rep), Some(value)) = (&reps[r], &values[r]) else {
+                    return Ok(split.join(&s.units[r].rep.0, dec));
+                };
+                let adam = Adam::new(dec.len(), self.pg_lr);
+                let mut dec = Trainable::load(&dec_shapes, dec, &adam, dev)?;
+                let net = split.dec.build(&dec.params.trainable())?;
+                let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                for _ in 0..self.cfg.pg_steps {
+                    s.buffer.sample_into(&mut rng, self.td3.batch_size, batch);
+                    let obs = self.nets.rows(&batch.obs, self.nets.obs_dim)?;
+                    let h = rep.forward(&obs)?;
+                    let loss = policy_value_loss(value.as_value(), &h, &net, &obs)?;
+                    dec.step(&loss.backward()?)?;
+                }
+                Ok(split.join(&s.units[r].rep.0, &dec.params.to_flat()?))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(trained)
     }
 }
 

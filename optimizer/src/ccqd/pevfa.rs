@@ -8,9 +8,12 @@
 //! action units. The value head is an MLP on `[s, a, chi]`. Gradients flow
 //! through `chi` into the encoder and, for policy gradients, into `theta`.
 
+use candle_core::{Module, Result, Tensor};
+use candle_nn::VarBuilder;
 use rand::Rng;
 
-use crate::nn::{Activation, Mlp, Tape};
+use crate::nn::mlp::Dense;
+use crate::nn::{Activation, Mlp, MlpNet, Shapes};
 use crate::policy::MlpLayout;
 
 /// A policy `[obs, h1, ..., A]` cut after `split` layers: the representation
@@ -25,7 +28,7 @@ pub struct PolicySplit {
 }
 
 impl PolicySplit {
-    pub fn new(layout: &MlpLayout, split: usize) -> Result<Self, String> {
+    pub fn new(layout: &MlpLayout, split: usize) -> std::result::Result<Self, String> {
         let n_layers = layout.sizes.len() - 1;
         if split == 0 || split >= n_layers {
             return Err(format!(
@@ -66,63 +69,16 @@ impl PolicySplit {
     pub fn act_dim(&self) -> usize {
         self.dec.output_dim()
     }
-
-    /// Offset of the last layer's weights within the decision part.
-    fn last_layer_offset(&self) -> usize {
-        let s = &self.dec.sizes;
-        s.windows(2)
-            .take(s.len() - 2)
-            .map(|w| w[0] * w[1] + w[1])
-            .sum()
-    }
-
-    /// The `A` rows `[W[:, j], b[j]]` of the decision part's last layer, `[A, h + 1]`.
-    pub fn last_layer_rows(&self, dec: &[f32]) -> Vec<f32> {
-        let (h, a) = (self.last_hidden(), self.act_dim());
-        let off = self.last_layer_offset();
-        let (w, b) = (&dec[off..off + h * a], &dec[off + h * a..off + h * a + a]);
-        let mut rows = Vec::with_capacity(a * (h + 1));
-        for j in 0..a {
-            rows.extend((0..h).map(|k| w[k * a + j]));
-            rows.push(b[j]);
-        }
-        rows
-    }
-
-    /// Adds `d_rows [A, h + 1]` (a gradient on the rows) into `d_dec`.
-    pub fn add_rows_grad(&self, d_rows: &[f32], d_dec: &mut [f32]) {
-        let (h, a) = (self.last_hidden(), self.act_dim());
-        let off = self.last_layer_offset();
-        for j in 0..a {
-            let row = &d_rows[j * (h + 1)..(j + 1) * (h + 1)];
-            for k in 0..h {
-                d_dec[off + k * a + j] += row[k];
-            }
-            d_dec[off + h * a + j] += row[h];
-        }
-    }
 }
 
-/// One PeVFA: encoder then value head, parameters `encoder ++ head`.
+/// One PeVFA's architecture: encoder then value head, parameters
+/// `encoder ++ head`.
 #[derive(Clone, Debug)]
 pub struct Pevfa {
     pub encoder: Mlp,
     pub head: Mlp,
     pub obs_dim: usize,
     pub act_dim: usize,
-}
-
-/// Buffers of one PeVFA pass.
-#[derive(Default)]
-pub struct PevfaTape {
-    enc: Tape,
-    head: Tape,
-    rows: Vec<f32>,
-    chi: Vec<f32>,
-    x: Vec<f32>,
-    d_in: Vec<f32>,
-    d_rows_out: Vec<f32>,
-    d_rows_in: Vec<f32>,
 }
 
 impl Pevfa {
@@ -161,102 +117,46 @@ impl Pevfa {
         p
     }
 
-    /// `chi(theta)` for the decision part `dec` (kept in the tape).
-    pub fn chi(
-        &self,
-        params: &[f32],
-        split: &PolicySplit,
-        dec: &[f32],
-        t: &mut PevfaTape,
-    ) -> Vec<f32> {
-        let (enc_p, _) = params.split_at(self.encoder.num_params());
-        t.rows = split.last_layer_rows(dec);
-        let a = split.act_dim();
-        self.encoder.forward(enc_p, &t.rows, a, &mut t.enc);
-        let c = self.chi_dim();
-        t.chi = vec![0.0; c];
-        for row in t.enc.output().chunks_exact(c) {
-            t.chi
-                .iter_mut()
-                .zip(row)
-                .for_each(|(x, v)| *x += v / a as f32);
-        }
-        t.chi.clone()
-    }
-
-    /// `P(s, a, chi)` per row `[batch]`, after [`Pevfa::chi`] on the same tape.
-    /// `chi` is the same for every row, so its share of the head's first
-    /// layer is computed once ([`Mlp::forward_with_shared`]).
-    pub fn value(
-        &self,
-        params: &[f32],
-        obs: &[f32],
-        actions: &[f32],
-        t: &mut PevfaTape,
-    ) -> Vec<f32> {
-        let (_, head_p) = params.split_at(self.encoder.num_params());
-        let batch = obs.len() / self.obs_dim;
-        t.x.clear();
-        for (s, a) in obs
-            .chunks_exact(self.obs_dim)
-            .zip(actions.chunks_exact(self.act_dim))
-        {
-            t.x.extend_from_slice(s);
-            t.x.extend_from_slice(a);
-        }
-        self.head
-            .forward_with_shared(head_p, &t.x, &t.chi, batch, &mut t.head);
-        t.head.output().to_vec()
-    }
-
-    /// Backward from `d_q [batch]` after `chi` + `value`: PeVFA parameter
-    /// gradients into `grads` (if given), and returns `(d_actions [batch, A],
-    /// d_rows [A, h + 1])` (the gradient on the policy's last-layer rows).
-    pub fn backward(
-        &self,
-        params: &[f32],
-        t: &mut PevfaTape,
-        d_q: &[f32],
-        grads: Option<&mut [f32]>,
-    ) -> (Vec<f32>, Vec<f32>) {
-        let n_enc = self.encoder.num_params();
-        let (enc_p, head_p) = params.split_at(n_enc);
-        let (g_enc, g_head) = match grads {
-            Some(g) => {
-                let (a, b) = g.split_at_mut(n_enc);
-                (Some(a), Some(b))
-            }
-            None => (None, None),
+    /// Tensor names and shapes in flat order: `encoder.*`, then `head.*`.
+    pub fn shapes(&self) -> Shapes {
+        let prefixed = |p: &str, m: &Mlp| {
+            m.shapes()
+                .into_iter()
+                .map(|(n, s)| (format!("{p}.{n}"), s))
+                .collect::<Shapes>()
         };
-        let mut d_chi = Vec::new();
-        self.head.backward_with_shared(
-            head_p,
-            &mut t.head,
-            d_q,
-            g_head,
-            Some(&mut t.d_in),
-            Some(&mut d_chi),
-        );
-        let (d, a) = (self.obs_dim, self.act_dim);
-        let mut d_actions = Vec::with_capacity(d_q.len() * a);
-        for row in t.d_in.chunks_exact(d + a) {
-            d_actions.extend_from_slice(&row[d..]);
-        }
-        // chi is the mean of the encoder's rows: each row gets d_chi / A.
-        let rows = t.rows.len() / self.encoder.input_dim();
-        t.d_rows_out.clear();
-        for _ in 0..rows {
-            t.d_rows_out.extend(d_chi.iter().map(|v| v / rows as f32));
-        }
-        let d_rows_out = std::mem::take(&mut t.d_rows_out);
-        self.encoder.backward(
-            enc_p,
-            &mut t.enc,
-            &d_rows_out,
-            g_enc,
-            Some(&mut t.d_rows_in),
-        );
-        t.d_rows_out = d_rows_out;
-        (d_actions, t.d_rows_in.clone())
+        let mut s = prefixed("encoder", &self.encoder);
+        s.extend(prefixed("head", &self.head));
+        s
+    }
+
+    pub fn build(&self, vb: &VarBuilder) -> Result<PevfaNet> {
+        Ok(PevfaNet {
+            encoder: self.encoder.build(&vb.pp("encoder"))?,
+            head: self.head.build(&vb.pp("head"))?,
+        })
+    }
+}
+
+/// A PeVFA as candle modules.
+pub struct PevfaNet {
+    pub encoder: MlpNet,
+    pub head: MlpNet,
+}
+
+impl PevfaNet {
+    /// `chi(theta)` `[chi_dim]` from the decision part's last layer (`W [h, A]`,
+    /// `b [A]`): the mean over the `A` rows `[W[:, j], b[j]]` of the encoder.
+    pub fn chi(&self, last: &Dense) -> Result<Tensor> {
+        let rows = Tensor::cat(&[&last.w.t()?, &last.b.unsqueeze(1)?], 1)?;
+        self.encoder.forward(&rows)?.mean(0)
+    }
+
+    /// `P(s, a, chi)` `[batch, 1]`. `chi` is the same for every row, so its
+    /// share of the head's first layer is computed once
+    /// ([`MlpNet::forward_with_shared`]).
+    pub fn value(&self, obs: &Tensor, actions: &Tensor, chi: &Tensor) -> Result<Tensor> {
+        self.head
+            .forward_with_shared(&Tensor::cat(&[obs, actions], 1)?, chi)
     }
 }

@@ -1,7 +1,9 @@
+use super::train::Value;
 use super::*;
 use crate::archive::{Elite, Tessellation};
 use crate::config::{parse_override, resolve};
 use crate::evaluator::{Evaluation, Transition};
+use crate::nn::ParamSet;
 
 /// Small networks and counts, then `extra` overrides on top.
 fn config(extra: &[&str]) -> RunConfig {
@@ -44,7 +46,7 @@ fn transitions(n: usize) -> Vec<Transition> {
 /// the emitter, its state and the archive.
 fn run(c: &RunConfig, gens: usize) -> (CcqdEmitter, EmitterState, Archive) {
     let layout = layout();
-    let e = CcqdEmitter::new(c, &layout);
+    let e = CcqdEmitter::new(c, &layout, &candle_core::Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut state = e.init_state(&mut rng);
     let mut archive = Archive::new(Tessellation::Grid {
@@ -99,7 +101,7 @@ fn ccqd(state: &EmitterState) -> &CcqdState {
 fn initial_population_uses_each_representation_in_a_block() {
     let c = config(&[]);
     let layout = layout();
-    let e = CcqdEmitter::new(&c, &layout);
+    let e = CcqdEmitter::new(&c, &layout, &candle_core::Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = e.init_state(&mut rng);
     let off = e.initial(&mut state, &layout, 100, &mut rng).unwrap();
@@ -173,6 +175,19 @@ fn random_pairing_spreads_over_representations_and_fixed_pairing_keeps_the_assoc
     }
 }
 
+/// `chi` of the decision part `dec` through the PeVFA `params`.
+fn chi_of(split: &PolicySplit, pv: &Pevfa, params: &[f32], dec: &[f32]) -> Vec<f32> {
+    let dev = candle_core::Device::Cpu;
+    let net = pv
+        .build(&constants(&pv.shapes(), params, &dev).unwrap())
+        .unwrap();
+    let d = split
+        .dec
+        .build(&constants(&split.dec.shapes(), dec, &dev).unwrap())
+        .unwrap();
+    net.chi(d.last()).unwrap().to_vec1::<f32>().unwrap()
+}
+
 #[test]
 fn chi_has_the_encoder_size_and_ignores_the_order_of_action_units() {
     let layout = MlpLayout::new(3, &[6, 5], 4);
@@ -181,8 +196,7 @@ fn chi_has_the_encoder_size_and_ignores_the_order_of_action_units() {
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let params = pv.init(&mut rng);
     let dec = split.dec.init(&mut rng);
-    let mut t = PevfaTape::default();
-    let chi = pv.chi(&params, &split, &dec, &mut t);
+    let chi = chi_of(&split, &pv, &params, &dec);
     assert_eq!(chi.len(), 9);
     // Permute the action units of the last layer: columns of W and entries of b.
     let (h, a) = (5, 4);
@@ -195,36 +209,58 @@ fn chi_has_the_encoder_size_and_ignores_the_order_of_action_units() {
         }
         p[off + h * a + new] = dec[off + h * a + old];
     }
-    let chi2 = pv.chi(&params, &split, &p, &mut t);
+    let chi2 = chi_of(&split, &pv, &params, &p);
     for (x, y) in chi.iter().zip(&chi2) {
         assert!((x - y).abs() < 1e-6, "{chi:?} vs {chi2:?}");
     }
+    // ... while changing one unit's weights moves it.
+    p[off] += 0.5;
+    assert_ne!(chi_of(&split, &pv, &params, &p), chi);
+}
+
+/// `-mean V(s, pi_{rep, dec}(s))` and its gradients for the representation
+/// and the decision part (chi's included), the value frozen.
+fn policy_value_grads(
+    split: &PolicySplit,
+    value: Value,
+    rep: &[f32],
+    dec: &[f32],
+    obs: &[f32],
+) -> (f32, Vec<f32>, Vec<f32>) {
+    let dev = candle_core::Device::Cpu;
+    let r = ParamSet::from_flat(&split.rep.shapes(), rep, &dev).unwrap();
+    let d = ParamSet::from_flat(&split.dec.shapes(), dec, &dev).unwrap();
+    let (rn, dn) = (
+        split.rep.build(&r.trainable()).unwrap(),
+        split.dec.build(&d.trainable()).unwrap(),
+    );
+    let obs = candle_core::Tensor::from_slice(obs, (obs.len() / 3, 3), &dev).unwrap();
+    let loss = policy_value_loss(value, &rn.forward(&obs).unwrap(), &dn, &obs).unwrap();
+    let g = loss.backward().unwrap();
+    (
+        loss.to_scalar::<f32>().unwrap(),
+        crate::td3::tests::flat_grads(&r, &g),
+        crate::td3::tests::flat_grads(&d, &g),
+    )
 }
 
 #[test]
 fn policy_gradients_through_the_pevfa_and_chi_match_finite_differences() {
     let layout = MlpLayout::new(3, &[4, 5], 2);
     let split = PolicySplit::new(&layout, 1).unwrap();
-    let nets = Nets::new(&layout, &[6]);
     let pv = Pevfa::new(&split, 3, &[4], &[6]);
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let params = pv.init(&mut rng);
     let rep = split.rep.init(&mut rng);
     let dec: Vec<f32> = split.dec.init(&mut rng).iter().map(|v| v + 0.05).collect();
     let obs: Vec<f32> = (0..4 * 3).map(|i| (i as f32 * 0.7).sin()).collect();
-    let value = Value::Pevfa(&pv, &params);
-    let mut ws = PolicyWs::default();
-    let (g_rep, g_dec) = policy_value_grads(&split, &nets, value, &rep, &dec, &obs, &mut ws, true);
-    let loss = |rep: &[f32], dec: &[f32]| -> f64 {
-        let mut t = PevfaTape::default();
-        let mut tape = Tape::default();
-        split
-            .full
-            .forward(&split.join(rep, dec), &obs, 4, &mut tape);
-        pv.chi(&params, &split, dec, &mut t);
-        let q = pv.value(&params, &obs, tape.output(), &mut t);
-        -q.iter().map(|&v| v as f64).sum::<f64>() / 4.0
-    };
+    let net = pv
+        .build(&constants(&pv.shapes(), &params, &candle_core::Device::Cpu).unwrap())
+        .unwrap();
+    let value = Value::Pevfa(&net);
+    let (_, g_rep, g_dec) = policy_value_grads(&split, value, &rep, &dec, &obs);
+    let loss =
+        |rep: &[f32], dec: &[f32]| policy_value_grads(&split, value, rep, dec, &obs).0 as f64;
     let h = 1e-2f32;
     for k in 0..dec.len() {
         let (mut hi, mut lo) = (dec.clone(), dec.clone());
@@ -248,6 +284,97 @@ fn policy_gradients_through_the_pevfa_and_chi_match_finite_differences() {
             g_rep[k]
         );
     }
+}
+
+/// CCQD's greedy/representation loss through a plain critic and its PG
+/// loss through the PeVFA equal the hand-written implementation's.
+#[test]
+fn policy_losses_equal_the_previous_implementation() {
+    use crate::td3::tests::{assert_close, fill, reference, reference_batch};
+    let dev = candle_core::Device::Cpu;
+    let layout = MlpLayout::new(3, &[6, 5], 2);
+    let split = PolicySplit::new(&layout, 1).unwrap();
+    let pv = Pevfa::new(&split, 3, &[6, 5], &[8]);
+    let mut nets = Nets::new(&layout, &[6, 4]);
+    nets.critic = Mlp::new(
+        nets.critic.sizes.clone(),
+        Activation::LeakyRelu(0.01),
+        Activation::Linear,
+    );
+    let rep = fill(split.rep_len(), 0.9, 0.5);
+    let dec = fill(split.dec.num_params(), 1.0, 0.5);
+    let pp = fill(pv.num_params(), 1.1, 0.4);
+    let qc = fill(nets.critic.num_params(), 1.2, 0.5);
+    let obs = reference_batch().obs;
+    assert_close(
+        &chi_of(&split, &pv, &pp, &dec),
+        &reference("ccqd_chi"),
+        "chi",
+    );
+    let pnet = pv
+        .build(&constants(&pv.shapes(), &pp, &dev).unwrap())
+        .unwrap();
+    let (l, gr, gd) = policy_value_grads(&split, Value::Pevfa(&pnet), &rep, &dec, &obs);
+    assert_close(
+        &[l],
+        &reference("ccqd_pevfa_loss"),
+        "PG loss through the PeVFA",
+    );
+    assert_close(
+        &gr,
+        &reference("ccqd_pevfa_grad_rep"),
+        "representation gradient (PeVFA)",
+    );
+    assert_close(
+        &gd,
+        &reference("ccqd_pevfa_grad_dec"),
+        "decision gradient (PeVFA, chi included)",
+    );
+    let q = nets.frozen_critic(&qc).unwrap();
+    let (l, gr, gd) = policy_value_grads(&split, Value::Critic(&q), &rep, &dec, &obs);
+    assert_close(&[l], &reference("ccqd_critic_loss"), "greedy loss");
+    assert_close(
+        &gr,
+        &reference("ccqd_critic_grad_rep"),
+        "representation gradient (critic)",
+    );
+    assert_close(&gd, &reference("ccqd_critic_grad_dec"), "greedy gradient");
+}
+
+/// A CCQD state survives a checkpoint: training on after a MessagePack
+/// round trip of every representation's networks and Adam states gives
+/// exactly what training on without it gives.
+#[test]
+fn a_checkpoint_round_trip_continues_training_exactly() {
+    let c = config(&[]);
+    let (e, state, archive) = run(&c, 1);
+    let bytes = rmp_serde::to_vec_named(&state).unwrap();
+    let back: EmitterState = rmp_serde::from_slice(&bytes).unwrap();
+    assert_eq!(back, state);
+    let (mut a, mut b) = (state, back);
+    let go = |s: &mut EmitterState| {
+        let mut rng = ChaCha8Rng::seed_from_u64(11);
+        let off = e.ask(s, &archive, &mut rng).unwrap();
+        let ev = Evaluation {
+            transitions: transitions(32),
+            ..Default::default()
+        };
+        let n = off.len();
+        let fb = Feedback {
+            archive: &archive,
+            evaluation: &ev,
+            statuses: &vec![AddStatus::NotAdded; n],
+            cells: &vec![0; n],
+        };
+        e.tell(s, fb, &mut rng).unwrap();
+        off
+    };
+    assert_eq!(go(&mut a), go(&mut b));
+    assert_eq!(a, b);
+    assert!(
+        ccqd(&a).units[0].pevfa_adam[0].step > 0,
+        "the PeVFAs trained"
+    );
 }
 
 #[test]

@@ -1,4 +1,7 @@
-//! Element-wise activations and their derivatives, vectorised.
+//! Element-wise activations and their derivatives, vectorised: the
+//! kernels of [`super::ops::dense`] on the CPU (its forward applies
+//! [`Activation::apply`], its backward [`Activation::backprop`]), and the
+//! same activations as candle ops for other devices.
 //!
 //! `tanh` is the rational approximation XLA and Eigen use on CPU (a 13/6
 //! polynomial ratio on [-7.9, 7.9], within a few ulp of `f32::tanh`):
@@ -27,6 +30,17 @@ impl Activation {
             Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
             Activation::LeakyRelu(s) => x.iter_mut().for_each(|v| *v = v.max(s * *v)),
             Activation::Linear => {}
+        }
+    }
+
+    /// The activation as candle ops (the path off the CPU; tanh is then
+    /// candle's, within a few ulp of [`tanh`]).
+    pub fn apply_tensor(self, x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
+        match self {
+            Activation::Tanh => x.tanh(),
+            Activation::Relu => x.relu(),
+            Activation::LeakyRelu(s) => x.maximum(&(x * s as f64)?),
+            Activation::Linear => Ok(x.clone()),
         }
     }
 

@@ -1,3 +1,5 @@
+use candle_core::backprop::GradStore;
+
 use super::*;
 use crate::evaluator::Transition;
 use crate::policy::LayoutInit;
@@ -15,6 +17,22 @@ fn config() -> Td3Config {
         tau: 0.005,
         policy_delay: 2,
     }
+}
+
+/// The gradients `grads` holds for `params`, flat (0 where there is none).
+pub(crate) fn flat_grads(params: &ParamSet, grads: &GradStore) -> Vec<f32> {
+    params
+        .vars()
+        .iter()
+        .flat_map(|v| match grads.get(v.as_tensor()) {
+            Some(g) => g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            None => vec![0.0; v.as_tensor().elem_count()],
+        })
+        .collect()
+}
+
+pub(crate) fn column(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
 }
 
 /// A critic `[s, a] -> ReLU(a + 10) -> c * h - 10 c`, i.e. `Q = c * a` on [-1, 1].
@@ -36,47 +54,49 @@ fn batch_of(rows: &[(f32, f32, f32, f32)]) -> Batch {
     }
 }
 
+/// A twin whose target critics are `q1` and `q2`.
+fn twin_of(nets: &Nets, q1: Vec<f32>, q2: Vec<f32>) -> LiveTwin {
+    let n = q1.len();
+    let c = TwinCritic {
+        online: [Param(q1.clone()), Param(q2.clone())],
+        target: [Param(q1), Param(q2)],
+        adam: [Adam::new(n, 1e-3), Adam::new(n, 1e-3)],
+    };
+    LiveTwin::load(nets, &c).unwrap()
+}
+
 #[test]
 fn td_target_takes_the_twin_minimum_masks_dones_and_clips_noise() {
     let layout = MlpLayout::new(1, &[], 1);
     let nets = Nets::new(&layout, &[1]);
-    let actor = vec![0.0, 0.0]; // pi(s) = tanh(0) = 0
-    let (q1, q2) = (linear_in_action(1.0), linear_in_action(2.0));
+    let twin = twin_of(&nets, linear_in_action(1.0), linear_in_action(2.0));
     let batch = batch_of(&[
         (1.0, 0.0, 0.0, 0.3),
         (1.0, 0.0, 0.0, -0.7),
         (1.0, 0.0, 0.0, 0.0),
         (5.0, 1.0, 0.0, 0.0),
     ]);
+    let mb = MiniBatch::new(&nets, &batch).unwrap();
+    // pi'(s') = 0 everywhere:
     // noise 0.3 -> a' = 0.3, min(0.3, 0.6) = 0.3
     // noise -0.3 -> min(-0.3, -0.6) = -0.6
     // noise 2.0 -> clipped to 0.5 -> min(0.5, 1.0) = 0.5
     // done: y = r whatever the critics say
-    let noise = [0.3, -0.3, 2.0, 0.4];
-    let mut ws = Workspace::default();
-    let y = td_targets(
-        &nets,
-        &config(),
-        &actor,
-        [&q1, &q2],
-        &batch,
-        &noise,
-        &mut ws,
-    );
+    let noise = nets.rows(&[0.3, -0.3, 2.0, 0.4], 1).unwrap();
+    let zero = nets.rows(&[0.0; 4], 1).unwrap();
+    let y = column(&td_targets(&config(), &zero, &twin, &mb, &noise).unwrap());
     let want = [1.0 + 0.99 * 0.3, 1.0 - 0.99 * 0.6, 1.0 + 0.99 * 0.5, 5.0];
     for (g, w) in y.iter().zip(want) {
         assert!((g - w).abs() < 1e-5, "{y:?} vs {want:?}");
     }
     // the noisy action is clipped to the action bounds too
-    let y = td_targets(
-        &nets,
-        &config(),
-        &[0.0, 3.0],
-        [&q1, &q2],
-        &batch,
-        &[0.5; 4],
-        &mut ws,
-    );
+    let actor = nets
+        .actor
+        .build(&constants(&nets.actor.shapes(), &[0.0, 3.0], &nets.device).unwrap())
+        .unwrap();
+    let next = actor.forward(&mb.next_obs).unwrap();
+    let half = nets.rows(&[0.5; 4], 1).unwrap();
+    let y = column(&td_targets(&config(), &next, &twin, &mb, &half).unwrap());
     assert!(
         (y[0] - (1.0 + 0.99 * 1.0)).abs() < 1e-5,
         "tanh(3) + 0.5 clipped to 1: {y:?}"
@@ -87,17 +107,38 @@ fn td_target_takes_the_twin_minimum_masks_dones_and_clips_noise() {
 fn truncated_steps_are_masked_out_of_the_critic_loss() {
     let layout = MlpLayout::new(1, &[], 1);
     let nets = Nets::new(&layout, &[1]);
-    let q = linear_in_action(1.0); // Q(s, 0) = 0
-    let mut ws = Workspace::default();
-    let mut g = vec![0.0; q.len()];
-    let batch = batch_of(&[(0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0)]);
-    let loss = critic_loss_and_grad(&nets, &q, &batch, &[1.0, 1000.0], &mut ws, &mut g);
+    let q = nets.frozen_critic(&linear_in_action(1.0)).unwrap(); // Q(s, 0) = 0
+    let mb = MiniBatch::new(
+        &nets,
+        &batch_of(&[(0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 1.0, 0.0)]),
+    )
+    .unwrap();
+    let loss = |y: &[f32]| {
+        critic_loss(&q, &mb, &nets.rows(y, 1).unwrap())
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let l = loss(&[1.0, 1000.0]);
     assert!(
-        (loss - 0.5).abs() < 1e-5,
-        "only the first row counts: (0-1)^2 / 2 = {loss}"
+        (l - 0.5).abs() < 1e-5,
+        "only the first row counts: (0-1)^2 / 2 = {l}"
     );
-    let loss_alone = critic_loss_and_grad(&nets, &q, &batch, &[1.0, 0.0], &mut ws, &mut g.clone());
-    assert_eq!(loss, loss_alone, "the truncated row's target is irrelevant");
+    assert_eq!(
+        l,
+        loss(&[1.0, 0.0]),
+        "the truncated row's target is irrelevant"
+    );
+}
+
+/// `L(theta) = -mean Q1(s, pi_theta(s))` and its gradient, with Q1 frozen.
+fn policy_loss_and_grad(nets: &Nets, theta: &[f32], q1: &[f32], obs: &[f32]) -> (f32, Vec<f32>) {
+    let actor = ParamSet::from_flat(&nets.actor.shapes(), theta, &nets.device).unwrap();
+    let net = nets.actor.build(&actor.trainable()).unwrap();
+    let critic = nets.frozen_critic(q1).unwrap();
+    let loss = policy_loss(&net, &critic, &nets.rows(obs, nets.obs_dim).unwrap()).unwrap();
+    let g = loss.backward().unwrap();
+    (loss.to_scalar::<f32>().unwrap(), flat_grads(&actor, &g))
 }
 
 #[test]
@@ -111,18 +152,13 @@ fn policy_gradient_through_the_critic_matches_finite_differences() {
         .for_each(|v| *v += rng.random_range(-0.1..0.1));
     let q1 = nets.critic.init(&mut rng);
     let obs: Vec<f32> = (0..4 * 3).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let mut ws = Workspace::default();
-    let mut g = vec![0.0; theta.len()];
-    policy_loss_and_grad(&nets, &theta, &q1, &obs, &mut ws, &mut g);
+    let (_, g) = policy_loss_and_grad(&nets, &theta, &q1, &obs);
     let h = 1e-2;
     for k in 0..theta.len() {
         let (mut hi, mut lo) = (theta.clone(), theta.clone());
         hi[k] += h;
         lo[k] -= h;
-        let f = |t: &[f32]| {
-            let mut ws = Workspace::default();
-            policy_loss_and_grad(&nets, t, &q1, &obs, &mut ws, &mut vec![0.0; t.len()]) as f64
-        };
+        let f = |t: &[f32]| policy_loss_and_grad(&nets, t, &q1, &obs).0 as f64;
         let fd = (f(&hi) - f(&lo)) / (2.0 * h as f64);
         assert!(
             (g[k] as f64 - fd).abs() < 2e-3 * (1.0 + fd.abs()),
@@ -132,39 +168,129 @@ fn policy_gradient_through_the_critic_matches_finite_differences() {
     }
 }
 
+/// Closed-form inputs shared with the previous implementation's dump.
+pub(crate) fn fill(n: usize, k: f32, s: f32) -> Vec<f32> {
+    (0..n)
+        .map(|i| ((i as f32 + 1.0) * 0.7 + k).sin() * s)
+        .collect()
+}
+
+/// The hand-written implementation's losses and gradients on a fixed
+/// minibatch, recorded at commit 5d006b2 (the dump test it was made with
+/// is in that commit's history: `dump_reference`).
+pub(crate) fn reference(name: &str) -> Vec<f32> {
+    let all: serde_json::Value =
+        serde_json::from_str(include_str!("../../testdata/hand-written-5d006b2.json")).unwrap();
+    all[name]
+        .as_array()
+        .unwrap_or_else(|| panic!("{name} is not in the reference"))
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect()
+}
+
+pub(crate) fn assert_close(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (k, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+            "{what}[{k}]: {g} vs {w}"
+        );
+    }
+}
+
+pub(crate) fn reference_batch() -> Batch {
+    let b = 4;
+    Batch {
+        size: b,
+        obs: fill(b * 3, 0.4, 1.0),
+        actions: fill(b * 2, 0.5, 0.9),
+        rewards: fill(b, 0.6, 2.0),
+        dones: vec![0.0, 1.0, 0.0, 0.0],
+        truncations: vec![0.0, 0.0, 1.0, 0.0],
+        next_obs: fill(b * 3, 0.7, 1.0),
+    }
+}
+
+#[test]
+fn losses_and_gradients_equal_the_previous_implementation() {
+    let layout = MlpLayout::new(3, &[5], 2);
+    let nets = Nets::new(&layout, &[6, 4]);
+    let theta = fill(layout.num_params(), 0.1, 0.5);
+    let q1 = fill(nets.critic.num_params(), 0.2, 0.5);
+    let q2 = fill(nets.critic.num_params(), 0.3, 0.5);
+    let batch = reference_batch();
+    let (loss, g) = policy_loss_and_grad(&nets, &theta, &q1, &batch.obs);
+    assert_close(&[loss], &reference("td3_policy_loss"), "greedy / PG loss");
+    assert_close(&g, &reference("td3_policy_grad"), "greedy / PG gradient");
+    let cfg = Td3Config {
+        critic_hidden: vec![6, 4],
+        batch_size: 4,
+        reward_scale: 1.5,
+        ..config()
+    };
+    let mb = MiniBatch::new(&nets, &batch).unwrap();
+    let twin = twin_of(&nets, q1.clone(), q2);
+    let actor = nets
+        .actor
+        .build(&constants(&nets.actor.shapes(), &theta, &nets.device).unwrap())
+        .unwrap();
+    let noise = nets.rows(&fill(8, 0.8, 0.6), 2).unwrap();
+    let y = td_targets(
+        &cfg,
+        &actor.forward(&mb.next_obs).unwrap(),
+        &twin,
+        &mb,
+        &noise,
+    )
+    .unwrap();
+    assert_close(&column(&y), &reference("td3_targets"), "TD targets");
+    let critic = ParamSet::from_flat(&nets.critic.shapes(), &q1, &nets.device).unwrap();
+    let loss = critic_loss(&nets.critic.build(&critic.trainable()).unwrap(), &mb, &y).unwrap();
+    let g = flat_grads(&critic, &loss.backward().unwrap());
+    assert_close(
+        &[loss.to_scalar::<f32>().unwrap()],
+        &reference("td3_critic_loss"),
+        "critic loss",
+    );
+    assert_close(&g, &reference("td3_critic_grad"), "critic gradient");
+}
+
 #[test]
 fn critic_regression_converges_on_a_known_function() {
     let layout = MlpLayout::new(2, &[], 1);
     let nets = Nets::new(&layout, &[64, 64]);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
-    let mut q = nets.critic.init(&mut rng);
-    let mut adam = Adam::new(q.len(), 3e-3);
-    let mut ws = Workspace::default();
-    let mut g = vec![0.0; q.len()];
+    let q0 = nets.critic.init(&mut rng);
+    let mut q = Trainable::load(
+        &nets.critic.shapes(),
+        &q0,
+        &Adam::new(q0.len(), 3e-3),
+        &nets.device,
+    )
+    .unwrap();
+    let net = nets.critic.build(&q.params.trainable()).unwrap();
     let f = |s: &[f32], a: f32| (2.0 * s[0]).sin() + s[1] * a;
-    let mse = |q: &[f32], rng: &mut ChaCha8Rng, ws: &mut Workspace| {
-        let b = draw(rng, 512);
-        let y: Vec<f32> = (0..512)
-            .map(|i| f(&b.obs[2 * i..2 * i + 2], b.actions[i]))
-            .collect();
-        critic_loss_and_grad(&nets, q, &b, &y, ws, &mut vec![0.0; q.len()])
-    };
     fn draw(rng: &mut ChaCha8Rng, n: usize) -> Batch {
         let mut b = batch_of(&vec![(0.0, 0.0, 0.0, 0.0); n]);
         b.obs = (0..2 * n).map(|_| rng.random_range(-1.0..1.0)).collect();
         b.actions = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
         b
     }
-    let before = mse(&q, &mut rng, &mut ws);
-    for _ in 0..1500 {
-        let b = draw(&mut rng, 128);
-        let y: Vec<f32> = (0..128)
+    let loss = |rng: &mut ChaCha8Rng, n: usize| {
+        let b = draw(rng, n);
+        let y: Vec<f32> = (0..n)
             .map(|i| f(&b.obs[2 * i..2 * i + 2], b.actions[i]))
             .collect();
-        critic_loss_and_grad(&nets, &q, &b, &y, &mut ws, &mut g);
-        adam.update(&mut q, &g);
+        let mb = MiniBatch::new(&nets, &b).unwrap();
+        critic_loss(&net, &mb, &nets.rows(&y, 1).unwrap()).unwrap()
+    };
+    let before = loss(&mut rng, 512).to_scalar::<f32>().unwrap();
+    for _ in 0..1500 {
+        let l = loss(&mut rng, 128);
+        q.step(&l.backward().unwrap()).unwrap();
     }
-    let after = mse(&q, &mut rng, &mut ws);
+    let after = loss(&mut rng, 512).to_scalar::<f32>().unwrap();
     assert!(before > 0.2 && after < 0.01, "MSE {before} -> {after}");
 }
 
@@ -195,29 +321,15 @@ fn pg_steps_raise_q_under_a_fixed_critic() {
     let mean_q = |theta: &[f32]| {
         let mut b = Batch::default();
         buf.sample_into(&mut ChaCha8Rng::seed_from_u64(99), 400, &mut b);
-        let mut ws = Workspace::default();
-        -policy_loss_and_grad(
-            &nets,
-            theta,
-            &q1,
-            &b.obs,
-            &mut ws,
-            &mut vec![0.0; theta.len()],
-        )
+        -policy_loss_and_grad(&nets, theta, &q1, &b.obs).0
     };
     let seeds: Vec<u64> = (0..5).collect();
-    let children = pg_variation(
-        &nets,
-        &q1,
-        &buf,
-        parents.clone(),
-        &seeds,
-        PgSettings {
-            steps: 50,
-            lr: 1e-3,
-            batch_size: 64,
-        },
-    );
+    let pg = PgSettings {
+        steps: 50,
+        lr: 1e-3,
+        batch_size: 64,
+    };
+    let children = pg_variation(&nets, &q1, &buf, parents.clone(), &seeds, pg).unwrap();
     for (p, c) in parents.iter().zip(&children) {
         assert!(
             mean_q(c) > mean_q(p) + 1e-3,
@@ -246,8 +358,12 @@ fn training_is_deterministic_across_thread_counts_and_lowers_the_critic_loss() {
             .unwrap();
         pool.install(|| {
             let mut s = init.clone();
-            let first = s.train(&nets, &cfg, &buf, 20, &mut ChaCha8Rng::seed_from_u64(1));
-            let last = s.train(&nets, &cfg, &buf, 400, &mut ChaCha8Rng::seed_from_u64(2));
+            let first = s
+                .train(&nets, &cfg, &buf, 20, &mut ChaCha8Rng::seed_from_u64(1))
+                .unwrap();
+            let last = s
+                .train(&nets, &cfg, &buf, 400, &mut ChaCha8Rng::seed_from_u64(2))
+                .unwrap();
             (s, first.critic_loss, last.critic_loss)
         })
     };
@@ -261,4 +377,32 @@ fn training_is_deterministic_across_thread_counts_and_lowers_the_critic_loss() {
         "targets were soft-updated"
     );
     assert!(last < first, "critic loss {first} -> {last}");
+}
+
+/// Every network and Adam state survives a checkpoint: training on after
+/// a MessagePack round trip gives exactly what training on without it gives.
+#[test]
+fn a_checkpoint_round_trip_continues_training_exactly() {
+    let layout = MlpLayout::new(3, &[8], 2);
+    let nets = Nets::new(&layout, &[16]);
+    let cfg = Td3Config {
+        critic_hidden: vec![16],
+        batch_size: 32,
+        ..config()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let buf = buffer_of(500, &mut rng);
+    let mut s = Td3State::new(&nets, &cfg, layout.init(&mut rng), &mut rng);
+    s.train(&nets, &cfg, &buf, 7, &mut ChaCha8Rng::seed_from_u64(1))
+        .unwrap();
+    let bytes = rmp_serde::to_vec_named(&s).unwrap();
+    let mut back: Td3State = rmp_serde::from_slice(&bytes).unwrap();
+    assert_eq!(back, s);
+    assert_eq!(back.critic.adam[1].step, 7);
+    assert_eq!(back.actor_adam.step, 3);
+    s.train(&nets, &cfg, &buf, 5, &mut ChaCha8Rng::seed_from_u64(2))
+        .unwrap();
+    back.train(&nets, &cfg, &buf, 5, &mut ChaCha8Rng::seed_from_u64(2))
+        .unwrap();
+    assert_eq!(back, s);
 }

@@ -1,0 +1,363 @@
+//! The products every network here is made of, as candle ops with their
+//! backward passes: [`matmul`] (`a b`) and [`dense`] (`act(x W + b)`).
+//!
+//! On the CPU both are custom ops over the `gemm` crate called with no
+//! internal threads (see the module docs of [`super`] for why), `dense` with the bias
+//! written first, the product accumulated onto it and the activation
+//! applied in place: one output buffer per layer and pass. Their backward
+//! passes skip the gradients of inputs that nothing differentiates (a frozen
+//! critic's weights, the observations), which candle's own matmul would
+//! compute anyway. On other devices the same functions are compositions of
+//! candle's own ops. Callers never choose: the tensor's device does, and
+//! `tests` checks that both give the same values and gradients.
+//!
+//! Shapes: `a [m, k]`, `b [k, n]`, `x [batch, in]`, `w [in, out]` (the
+//! protocol's layout), `bias [out]`; any strides (transposed and narrowed
+//! views are read in place).
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::activation::Activation;
+
+/// `a @ b`: `a [m, k]`, `b [k, n]` -> `[m, n]`.
+pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if a.device().is_cpu() {
+        a.apply_op2(b, MatMul)
+    } else {
+        a.matmul(b)
+    }
+}
+
+/// `act(x @ w + bias)`: `x [batch, in]`, `w [in, out]`, `bias [out]` -> `[batch, out]`.
+pub fn dense(x: &Tensor, w: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
+    if x.device().is_cpu() {
+        x.apply_op3(w, &bias.contiguous()?, Dense(act))
+    } else {
+        dense_composed(x, w, bias, act)
+    }
+}
+
+/// [`dense`] from candle's own ops (the path off the CPU).
+pub(crate) fn dense_composed(
+    x: &Tensor,
+    w: &Tensor,
+    bias: &Tensor,
+    act: Activation,
+) -> Result<Tensor> {
+    act.apply_tensor(&x.matmul(w)?.broadcast_add(bias)?)
+}
+
+/// A 2-D view of an f32 CPU storage: (data from the view's first element,
+/// rows, cols, row stride, column stride).
+struct View<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
+}
+
+fn view<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<View<'a>> {
+    let CpuStorage::F32(data) = s else {
+        candle_core::bail!("{what}: the networks are f32");
+    };
+    let (rows, cols) = l.shape().dims2()?;
+    let (rs, cs) = (l.stride()[0], l.stride()[1]);
+    let data = &data[l.start_offset()..];
+    let last = if rows == 0 || cols == 0 {
+        0
+    } else {
+        (rows - 1) * rs + (cols - 1) * cs + 1
+    };
+    if last > data.len() {
+        candle_core::bail!("{what}: the layout reaches past its storage");
+    }
+    Ok(View {
+        data,
+        rows,
+        cols,
+        rs,
+        cs,
+    })
+}
+
+/// `c (+)= a @ b` on one thread; `c` is row-major `[a.rows, b.cols]`.
+fn gemm_into(c: &mut [f32], a: &View, b: &View, accumulate: bool) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    assert_eq!(b.rows, k, "inner dimensions");
+    assert_eq!(c.len(), m * n, "output size");
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        if !accumulate {
+            c.fill(0.0);
+        }
+        return;
+    }
+    // SAFETY: `view` checked that every (row, col) of `a` and `b` lies in its
+    // slice; `c` is a unique borrow of exactly m * n values (asserted above).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.data.as_ptr(),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr(),
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// Whether autograd needs a gradient for `t`.
+fn wants_grad(t: &Tensor) -> bool {
+    t.track_op()
+}
+
+struct MatMul;
+
+impl CustomOp2 for MatMul {
+    fn name(&self) -> &'static str {
+        "ccqd-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (view(s1, l1, "matmul lhs")?, view(s2, l2, "matmul rhs")?);
+        if a.cols != b.rows {
+            candle_core::bail!(
+                "matmul: [{}, {}] @ [{}, {}]",
+                a.rows,
+                a.cols,
+                b.rows,
+                b.cols
+            );
+        }
+        let mut c = vec![0.0f32; a.rows * b.cols];
+        gemm_into(&mut c, &a, &b, false);
+        Ok((CpuStorage::F32(c), Shape::from((a.rows, b.cols))))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let da = match wants_grad(a) {
+            true => Some(grad.apply_op2_no_bwd(&b.t()?, &MatMul)?),
+            false => None,
+        };
+        let db = match wants_grad(b) {
+            true => Some(a.t()?.apply_op2_no_bwd(grad, &MatMul)?),
+            false => None,
+        };
+        Ok((da, db))
+    }
+}
+
+struct Dense(Activation);
+
+impl CustomOp3 for Dense {
+    fn name(&self) -> &'static str {
+        "ccqd-dense"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w) = (view(s1, l1, "dense input")?, view(s2, l2, "dense weight")?);
+        if x.cols != w.rows {
+            candle_core::bail!(
+                "dense: input [{}, {}] against weight [{}, {}]",
+                x.rows,
+                x.cols,
+                w.rows,
+                w.cols
+            );
+        }
+        let (CpuStorage::F32(b), Some((lo, hi))) = (s3, l3.contiguous_offsets()) else {
+            candle_core::bail!("dense: the bias must be a contiguous f32 vector");
+        };
+        let bias = &b[lo..hi];
+        if bias.len() != w.cols {
+            candle_core::bail!("dense: bias of {} for {} outputs", bias.len(), w.cols);
+        }
+        let mut y = Vec::with_capacity(x.rows * w.cols);
+        for _ in 0..x.rows {
+            y.extend_from_slice(bias);
+        }
+        gemm_into(&mut y, &x, &w, true);
+        self.0.apply(&mut y);
+        Ok((CpuStorage::F32(y), Shape::from((x.rows, w.cols))))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        // dL/dz = dL/dy * act'(z), the derivative read from the output y.
+        let dz = grad
+            .contiguous()?
+            .apply_op2_no_bwd(res, &ActivationGrad(self.0))?;
+        let dx = match wants_grad(x) {
+            true => Some(dz.apply_op2_no_bwd(&w.t()?, &MatMul)?),
+            false => None,
+        };
+        let dw = match wants_grad(w) {
+            true => Some(x.t()?.apply_op2_no_bwd(&dz, &MatMul)?),
+            false => None,
+        };
+        let db = match wants_grad(bias) {
+            true => Some(dz.sum(0)?.reshape(bias.shape())?),
+            false => None,
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// `grad * act'(z)` from `grad` and the activation's output `y = act(z)`.
+struct ActivationGrad(Activation);
+
+impl CustomOp2 for ActivationGrad {
+    fn name(&self) -> &'static str {
+        "ccqd-activation-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (CpuStorage::F32(g), CpuStorage::F32(y)) = (s1, s2) else {
+            candle_core::bail!("activation gradient: f32 only");
+        };
+        let (Some((g0, g1)), Some((y0, y1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
+            candle_core::bail!("activation gradient: contiguous tensors only");
+        };
+        if l1.shape() != l2.shape() {
+            candle_core::bail!("activation gradient: {:?} vs {:?}", l1.shape(), l2.shape());
+        }
+        let mut d = g[g0..g1].to_vec();
+        self.0.backprop(&mut d, &y[y0..y1]);
+        Ok((CpuStorage::F32(d), l1.shape().clone()))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    fn tensor(rows: usize, cols: usize, k: f32) -> Tensor {
+        let v: Vec<f32> = (0..rows * cols)
+            .map(|i| ((i as f32 + 1.0) * 0.37 + k).sin())
+            .collect();
+        Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap()
+    }
+
+    fn close(a: &Tensor, b: &Tensor, tol: f32) {
+        let (a, b) = (
+            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        assert_eq!(a.len(), b.len());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() <= tol * (1.0 + y.abs()), "{x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn matmul_matches_candle_on_plain_transposed_and_narrowed_views() {
+        let a = tensor(5, 7, 0.1);
+        let b = tensor(7, 3, 0.2);
+        close(&matmul(&a, &b).unwrap(), &a.matmul(&b).unwrap(), 1e-6);
+        let (at, bt) = (a.t().unwrap().contiguous().unwrap(), tensor(3, 7, 0.3));
+        close(
+            &matmul(&at.t().unwrap(), &bt.t().unwrap()).unwrap(),
+            &a.matmul(&bt.t().unwrap().contiguous().unwrap()).unwrap(),
+            1e-6,
+        );
+        let wide = tensor(9, 3, 0.4);
+        let rows = wide.narrow(0, 2, 7).unwrap();
+        close(
+            &matmul(&a, &rows).unwrap(),
+            &a.matmul(&rows.contiguous().unwrap()).unwrap(),
+            1e-6,
+        );
+    }
+
+    /// The fused CPU op and candle's own ops agree on the output and on
+    /// every gradient, for every activation; inputs that are not variables
+    /// get no gradient from the fused op.
+    #[test]
+    fn fused_dense_matches_the_composed_ops_with_gradients() {
+        for act in [
+            Activation::Tanh,
+            Activation::Relu,
+            Activation::LeakyRelu(0.01),
+            Activation::Linear,
+        ] {
+            let x = Var::from_tensor(&tensor(6, 4, 0.5)).unwrap();
+            let w = Var::from_tensor(&tensor(4, 3, 0.6)).unwrap();
+            let b = Var::from_tensor(&tensor(1, 3, 0.7).flatten_all().unwrap()).unwrap();
+            let weights = tensor(6, 3, 0.8);
+            let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
+            let fused = dense(&x, &w, &b, act).unwrap();
+            let composed = dense_composed(&x, &w, &b, act).unwrap();
+            // tanh: the protocol's approximation against libm's, a few ulp apart.
+            close(&fused, &composed, 1e-5);
+            let (gf, gc) = (
+                loss(fused).backward().unwrap(),
+                loss(composed).backward().unwrap(),
+            );
+            for v in [&x, &w, &b] {
+                close(gf.get(v).unwrap(), gc.get(v).unwrap(), 1e-5);
+            }
+            let frozen = dense(&x, &w.as_detached_tensor(), &b, act).unwrap();
+            let g = loss(frozen).backward().unwrap();
+            assert!(g.get(w.as_tensor()).is_none(), "no gradient for a constant");
+            assert!(g.get(&x).is_some());
+        }
+    }
+
+    #[test]
+    fn mismatched_shapes_are_errors() {
+        let (a, b) = (tensor(2, 3, 0.0), tensor(4, 2, 0.0));
+        assert!(matmul(&a, &b).is_err());
+        let bias = Tensor::zeros(5, candle_core::DType::F32, &Device::Cpu).unwrap();
+        assert!(dense(&a, &tensor(3, 2, 0.0), &bias, Activation::Relu).is_err());
+    }
+}
