@@ -1,6 +1,6 @@
 //! Element-wise activations and their derivatives, vectorised: the
 //! kernels of [`super::ops::dense`] on the CPU (its forward applies
-//! [`Activation::apply`], its backward [`Activation::backprop`]), and the
+//! [`Activation::apply`], its backward [`Activation::grad`]), and the
 //! same activations as candle ops for other devices.
 //!
 //! `tanh` is the rational approximation XLA and Eigen use on CPU (a 13/6
@@ -44,55 +44,53 @@ impl Activation {
         }
     }
 
-    /// `delta *= f'(z)` where `y = f(z)` is the stored output (every
-    /// activation here has a derivative expressible in its output).
-    pub fn backprop(self, delta: &mut [f32], y: &[f32]) {
-        debug_assert_eq!(delta.len(), y.len());
+    /// `dL/dz = g * f'(z)` from `g = dL/dy` and the stored output `y = f(z)`
+    /// (every activation here has a derivative expressible in its output).
+    pub fn grad(self, g: &[f32], y: &[f32]) -> Vec<f32> {
+        debug_assert_eq!(g.len(), y.len());
         match self {
-            Activation::Tanh => delta
-                .iter_mut()
-                .zip(y)
-                .for_each(|(d, &y)| *d *= 1.0 - y * y),
+            Activation::Tanh => g.iter().zip(y).map(|(&g, &y)| g * (1.0 - y * y)).collect(),
             // Branch-free selects, so the loops vectorise: the branchy form
             // of the leaky ReLU's derivative was a scalar loop that took a
             // quarter of a CCQD generation (perf, hopper_uni, cpu preset).
-            Activation::Relu => scale_where_not_positive(delta, y, 0.0),
-            Activation::LeakyRelu(s) => scale_where_not_positive(delta, y, s),
-            Activation::Linear => {}
+            Activation::Relu => scale_where_not_positive(g, y, 0.0),
+            Activation::LeakyRelu(s) => scale_where_not_positive(g, y, s),
+            Activation::Linear => g.to_vec(),
         }
     }
 }
 
-/// `d *= s` wherever `y <= 0` (`d` unchanged elsewhere); compiled for
-/// AVX-512 / AVX2 and picked at run time, like `tanh_in_place`.
-fn scale_where_not_positive(d: &mut [f32], y: &[f32], s: f32) {
+/// `g * s` wherever `y <= 0`, `g` elsewhere; compiled for AVX-512 / AVX2
+/// and picked at run time, like `tanh_in_place`.
+fn scale_where_not_positive(g: &[f32], y: &[f32], s: f32) -> Vec<f32> {
     #[inline(always)]
-    fn body(d: &mut [f32], y: &[f32], s: f32) {
-        d.iter_mut()
+    fn body(g: &[f32], y: &[f32], s: f32) -> Vec<f32> {
+        g.iter()
             .zip(y)
-            .for_each(|(d, &y)| *d *= if y > 0.0 { 1.0 } else { s });
+            .map(|(&g, &y)| g * if y > 0.0 { 1.0 } else { s })
+            .collect()
     }
     #[cfg(target_arch = "x86_64")]
     {
         #[target_feature(enable = "avx512f")]
-        fn avx512(d: &mut [f32], y: &[f32], s: f32) {
-            body(d, y, s)
+        fn avx512(g: &[f32], y: &[f32], s: f32) -> Vec<f32> {
+            body(g, y, s)
         }
         #[target_feature(enable = "avx2,fma")]
-        fn avx2(d: &mut [f32], y: &[f32], s: f32) {
-            body(d, y, s)
+        fn avx2(g: &[f32], y: &[f32], s: f32) -> Vec<f32> {
+            body(g, y, s)
         }
         if std::arch::is_x86_feature_detected!("avx512f") {
             // SAFETY: the CPU has the feature the function is compiled for.
-            return unsafe { avx512(d, y, s) };
+            return unsafe { avx512(g, y, s) };
         }
         if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
         {
             // SAFETY: as above.
-            return unsafe { avx2(d, y, s) };
+            return unsafe { avx2(g, y, s) };
         }
     }
-    body(d, y, s)
+    body(g, y, s)
 }
 
 /// `tanh`, to a few ulp, for one value: the protocol's own (shared with
@@ -162,8 +160,7 @@ mod tests {
                 };
                 let h = 1e-3;
                 let fd = (f(z + h) - f(z - h)) / (2.0 * h);
-                let mut d = [1.0];
-                act.backprop(&mut d, &[f(z)]);
+                let d = act.grad(&[1.0], &[f(z)]);
                 assert!((d[0] - fd).abs() < 1e-3, "{act:?} at {z}: {} vs {fd}", d[0]);
             }
         }

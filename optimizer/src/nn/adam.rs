@@ -3,11 +3,13 @@
 //!
 //! [`Adam`] is the checkpointed state (flat moments, as the parameters);
 //! [`Trainable`] is a network's parameters and moments on the device for
-//! the length of a training call. On the CPU a step is three fused
-//! in-place passes per tensor; elsewhere it is candle's element-wise ops.
+//! the length of a training call. On the CPU a step is one fused in-place
+//! pass per tensor; elsewhere it is candle's element-wise ops.
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, InplaceOp2, InplaceOp3, Layout, Result, Tensor, Var};
+use std::cell::RefCell;
+
+use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use super::params::{contiguous_f32, contiguous_f32_mut, serde_bytes_f32, ParamSet, Shapes};
@@ -42,10 +44,25 @@ impl Adam {
 /// A network's parameters with their Adam moments, live on a device.
 pub struct Trainable {
     pub params: ParamSet,
-    m: ParamSet,
-    v: ParamSet,
+    moments: Moments,
     lr: f32,
     step: u32,
+}
+
+/// On the CPU the moments stay flat host vectors, so that a step is one
+/// fused pass per tensor over parameters, gradient and both moments (as
+/// the previous hand-written Adam); elsewhere they are device tensors.
+enum Moments {
+    Host {
+        m: Vec<f32>,
+        v: Vec<f32>,
+        /// Each tensor's range in the flat vectors.
+        ranges: Vec<std::ops::Range<usize>>,
+    },
+    Device {
+        m: ParamSet,
+        v: ParamSet,
+    },
 }
 
 impl Trainable {
@@ -56,10 +73,39 @@ impl Trainable {
         adam: &Adam,
         dev: &candle_core::Device,
     ) -> Result<Self> {
+        let params = ParamSet::from_flat(shapes, flat, dev)?;
+        if adam.m.len() != flat.len() || adam.v.len() != flat.len() {
+            candle_core::bail!(
+                "Adam state of {} / {} moments for {} parameters",
+                adam.m.len(),
+                adam.v.len(),
+                flat.len()
+            );
+        }
+        let moments = if dev.is_cpu() {
+            let mut start = 0;
+            let ranges = shapes
+                .iter()
+                .map(|(_, s)| {
+                    let r = start..start + s.iter().product::<usize>();
+                    start = r.end;
+                    r
+                })
+                .collect();
+            Moments::Host {
+                m: adam.m.clone(),
+                v: adam.v.clone(),
+                ranges,
+            }
+        } else {
+            Moments::Device {
+                m: ParamSet::from_flat(shapes, &adam.m, dev)?,
+                v: ParamSet::from_flat(shapes, &adam.v, dev)?,
+            }
+        };
         Ok(Trainable {
-            params: ParamSet::from_flat(shapes, flat, dev)?,
-            m: ParamSet::from_flat(shapes, &adam.m, dev)?,
-            v: ParamSet::from_flat(shapes, &adam.v, dev)?,
+            params,
+            moments,
             lr: adam.lr,
             step: adam.step,
         })
@@ -68,8 +114,16 @@ impl Trainable {
     /// Writes the parameters and moments back.
     pub fn store(&self, flat: &mut Vec<f32>, adam: &mut Adam) -> Result<()> {
         *flat = self.params.to_flat()?;
-        adam.m = self.m.to_flat()?;
-        adam.v = self.v.to_flat()?;
+        match &self.moments {
+            Moments::Host { m, v, .. } => {
+                adam.m.clone_from(m);
+                adam.v.clone_from(v);
+            }
+            Moments::Device { m, v } => {
+                adam.m = m.to_flat()?;
+                adam.v = v.to_flat()?;
+            }
+        }
         adam.step = self.step;
         Ok(())
     }
@@ -82,50 +136,36 @@ impl Trainable {
     /// (a parameter without one has gradient 0, as in optax).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step += 1;
-        let c1 = 1.0 - BETA1.powi(self.step as i32);
-        let c2 = 1.0 - BETA2.powi(self.step as i32);
-        let update = AdamUpdate {
+        let u = AdamUpdate {
             lr: self.lr,
-            c1,
-            c2,
+            c1: 1.0 - BETA1.powi(self.step as i32),
+            c2: 1.0 - BETA2.powi(self.step as i32),
         };
-        for ((p, m), v) in self
-            .params
-            .vars()
-            .iter()
-            .zip(self.m.vars())
-            .zip(self.v.vars())
-        {
+        for (k, p) in self.params.vars().iter().enumerate() {
             let g = match grads.get(p.as_tensor()) {
                 Some(g) => g.contiguous()?,
                 None => p.as_tensor().zeros_like()?,
             };
-            if p.device().is_cpu() {
-                m.as_tensor().inplace_op2(
-                    &g,
-                    &Moment {
-                        beta: BETA1,
-                        square: false,
-                    },
-                )?;
-                v.as_tensor().inplace_op2(
-                    &g,
-                    &Moment {
-                        beta: BETA2,
-                        square: true,
-                    },
-                )?;
-                p.as_tensor()
-                    .inplace_op3(m.as_tensor(), v.as_tensor(), &update)?;
-            } else {
-                step_with_tensor_ops(p, m, v, &g, &update)?;
+            match &mut self.moments {
+                Moments::Host { m, v, ranges } => {
+                    let r = ranges[k].clone();
+                    let op = FusedStep {
+                        m: RefCell::new(&mut m[r.clone()]),
+                        v: RefCell::new(&mut v[r]),
+                        u: &u,
+                    };
+                    p.as_tensor().inplace_op2(&g, &op)?;
+                }
+                Moments::Device { m, v } => {
+                    step_with_tensor_ops(p, &m.vars()[k], &v.vars()[k], &g, &u)?;
+                }
             }
         }
         Ok(())
     }
 }
 
-/// The same step from candle's element-wise ops (off the CPU).
+/// The step from candle's element-wise ops (off the CPU).
 fn step_with_tensor_ops(p: &Var, m: &Var, v: &Var, g: &Tensor, u: &AdamUpdate) -> Result<()> {
     let m_new = ((m.as_tensor() * BETA1 as f64)? + (g * (1.0 - BETA1) as f64)?)?;
     let v_new = ((v.as_tensor() * BETA2 as f64)? + (g.sqr()? * (1.0 - BETA2) as f64)?)?;
@@ -136,15 +176,24 @@ fn step_with_tensor_ops(p: &Var, m: &Var, v: &Var, g: &Tensor, u: &AdamUpdate) -
     p.set(&p_new)
 }
 
-/// `m = beta * m + (1 - beta) * g` (or `g^2`), in place.
-struct Moment {
-    beta: f32,
-    square: bool,
+/// The step's rate and bias corrections.
+struct AdamUpdate {
+    lr: f32,
+    c1: f32,
+    c2: f32,
 }
 
-impl InplaceOp2 for Moment {
+/// One tensor's step in one pass, in place: the moments (host slices) fold
+/// in the gradient, then `p -= lr * (m / c1) / (sqrt(v / c2) + eps)`.
+struct FusedStep<'a> {
+    m: RefCell<&'a mut [f32]>,
+    v: RefCell<&'a mut [f32]>,
+    u: &'a AdamUpdate,
+}
+
+impl InplaceOp2 for FusedStep<'_> {
     fn name(&self) -> &'static str {
-        "ccqd-adam-moment"
+        "ccqd-adam-step"
     }
 
     fn cpu_fwd(
@@ -155,59 +204,22 @@ impl InplaceOp2 for Moment {
         l2: &Layout,
     ) -> Result<()> {
         let g = contiguous_f32(s2, l2, "Adam gradient")?;
-        let m = contiguous_f32_mut(s1, l1, "Adam moment")?;
-        if m.len() != g.len() {
-            candle_core::bail!("Adam: {} moments for {} gradients", m.len(), g.len());
-        }
-        let b = self.beta;
-        if self.square {
-            m.iter_mut()
-                .zip(g)
-                .for_each(|(m, g)| *m = b * *m + (1.0 - b) * g * g);
-        } else {
-            m.iter_mut()
-                .zip(g)
-                .for_each(|(m, g)| *m = b * *m + (1.0 - b) * g);
-        }
-        Ok(())
-    }
-}
-
-/// `p -= lr * (m / c1) / (sqrt(v / c2) + eps)`, in place.
-struct AdamUpdate {
-    lr: f32,
-    c1: f32,
-    c2: f32,
-}
-
-impl InplaceOp3 for AdamUpdate {
-    fn name(&self) -> &'static str {
-        "ccqd-adam-update"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &mut CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<()> {
-        let m = contiguous_f32(s2, l2, "Adam first moment")?;
-        let v = contiguous_f32(s3, l3, "Adam second moment")?;
         let p = contiguous_f32_mut(s1, l1, "Adam parameters")?;
-        if p.len() != m.len() || p.len() != v.len() {
+        let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
+        if p.len() != g.len() || p.len() != m.len() || p.len() != v.len() {
             candle_core::bail!(
-                "Adam: {} parameters, {} / {} moments",
+                "Adam: {} parameters, {} gradients, {} / {} moments",
                 p.len(),
+                g.len(),
                 m.len(),
                 v.len()
             );
         }
-        let (lr, c1, c2) = (self.lr, self.c1, self.c2);
-        for ((p, m), v) in p.iter_mut().zip(m).zip(v) {
-            *p -= lr * (m / c1) / ((v / c2).sqrt() + EPS);
+        let AdamUpdate { lr, c1, c2 } = *self.u;
+        for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+            *m = BETA1 * *m + (1.0 - BETA1) * g;
+            *v = BETA2 * *v + (1.0 - BETA2) * g * g;
+            *p -= lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
         }
         Ok(())
     }
@@ -264,6 +276,11 @@ mod tests {
         let mut fused =
             Trainable::load(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu).unwrap();
         let plain = Trainable::load(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu).unwrap();
+        // The tensor-op path's moments, as off the CPU.
+        let (m, v) = (
+            ParamSet::from_flat(&shapes(n), &[0.0; 5], &Device::Cpu).unwrap(),
+            ParamSet::from_flat(&shapes(n), &[0.0; 5], &Device::Cpu).unwrap(),
+        );
         for k in 1..=3u32 {
             let g = grads_of(&fused, &w);
             fused.step(&g).unwrap();
@@ -271,12 +288,8 @@ mod tests {
             let gt = gp.get(plain.params.vars()[0].as_tensor()).unwrap();
             let (c1, c2) = (1.0 - BETA1.powi(k as i32), 1.0 - BETA2.powi(k as i32));
             let u = AdamUpdate { lr: 1e-2, c1, c2 };
-            let (p, m, v) = (
-                &plain.params.vars()[0],
-                &plain.m.vars()[0],
-                &plain.v.vars()[0],
-            );
-            step_with_tensor_ops(p, m, v, gt, &u).unwrap();
+            let p = &plain.params.vars()[0];
+            step_with_tensor_ops(p, &m.vars()[0], &v.vars()[0], gt, &u).unwrap();
         }
         let (a, b) = (
             fused.params.to_flat().unwrap(),

@@ -15,7 +15,7 @@
 //! protocol's layout), `bias [out]`; any strides (transposed and narrowed
 //! views are read in place).
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::activation::Activation;
 
@@ -83,26 +83,34 @@ fn view<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<View<'a>> {
 
 /// `c (+)= a @ b` on one thread; `c` is row-major `[a.rows, b.cols]`.
 fn gemm_into(c: &mut [f32], a: &View, b: &View, accumulate: bool) {
-    let (m, k, n) = (a.rows, a.cols, b.cols);
-    assert_eq!(b.rows, k, "inner dimensions");
-    assert_eq!(c.len(), m * n, "output size");
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
+    assert_eq!(b.rows, a.cols, "inner dimensions");
+    assert_eq!(c.len(), a.rows * b.cols, "output size");
+    if a.cols == 0 {
         if !accumulate {
             c.fill(0.0);
         }
         return;
     }
-    // SAFETY: `view` checked that every (row, col) of `a` and `b` lies in its
-    // slice; `c` is a unique borrow of exactly m * n values (asserted above).
+    // SAFETY: `c` is a unique borrow of exactly rows * cols values (asserted).
+    unsafe { gemm_raw(c.as_mut_ptr(), a, b, accumulate) }
+}
+
+/// # Safety
+/// `c` points to `a.rows * b.cols` writable f32 (readable too with
+/// `accumulate`), not aliasing `a` or `b`; `a.cols == b.rows > 0`.
+unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    if m == 0 || n == 0 {
+        return;
+    }
+    // SAFETY: `view` checked that every (row, col) of `a` and `b` lies in
+    // its slice; the caller vouches for `c`.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            c.as_mut_ptr(),
+            c,
             1,
             n as isize,
             accumulate,
@@ -120,6 +128,25 @@ fn gemm_into(c: &mut [f32], a: &View, b: &View, accumulate: bool) {
             gemm::Parallelism::None,
         );
     }
+}
+
+/// `a @ b` into a new row-major vector, written once (no zero fill first:
+/// a tenth of a PG step was memset before).
+fn product(a: &View, b: &View) -> Vec<f32> {
+    let n = a.rows * b.cols;
+    if a.cols == 0 {
+        return vec![0.0; n];
+    }
+    let mut c: Vec<f32> = Vec::with_capacity(n);
+    // SAFETY: with k = a.cols > 0 and no accumulation, gemm writes every one
+    // of the m * n outputs without reading them, so all `n` values are
+    // initialised when the length is set. Shapes are checked by the caller
+    // (`a.cols == b.rows`) and extents by `view`.
+    unsafe {
+        gemm_raw(c.as_mut_ptr(), a, b, false);
+        c.set_len(n);
+    }
+    c
 }
 
 /// Whether autograd needs a gradient for `t`.
@@ -151,9 +178,10 @@ impl CustomOp2 for MatMul {
                 b.cols
             );
         }
-        let mut c = vec![0.0f32; a.rows * b.cols];
-        gemm_into(&mut c, &a, &b, false);
-        Ok((CpuStorage::F32(c), Shape::from((a.rows, b.cols))))
+        Ok((
+            CpuStorage::F32(product(&a, &b)),
+            Shape::from((a.rows, b.cols)),
+        ))
     }
 
     fn bwd(
@@ -226,9 +254,12 @@ impl CustomOp3 for Dense {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         // dL/dz = dL/dy * act'(z), the derivative read from the output y.
-        let dz = grad
-            .contiguous()?
-            .apply_op2_no_bwd(res, &ActivationGrad(self.0))?;
+        let dz = match self.0 {
+            Activation::Linear => grad.contiguous()?,
+            act => grad
+                .contiguous()?
+                .apply_op2_no_bwd(res, &ActivationGrad(act))?,
+        };
         let dx = match wants_grad(x) {
             true => Some(dz.apply_op2_no_bwd(&w.t()?, &MatMul)?),
             false => None,
@@ -238,10 +269,33 @@ impl CustomOp3 for Dense {
             false => None,
         };
         let db = match wants_grad(bias) {
-            true => Some(dz.sum(0)?.reshape(bias.shape())?),
+            true => Some(dz.apply_op1_no_bwd(&ColumnSums)?.reshape(bias.shape())?),
             false => None,
         };
         Ok((dx, dw, db))
+    }
+}
+
+/// `[rows, cols] -> [cols]`, the sum of the rows: a bias gradient. candle's
+/// own sum over dimension 0 walks the matrix column by column, a strided
+/// scalar loop that took a fifth of a PG step (perf); this adds row by row.
+struct ColumnSums;
+
+impl CustomOp1 for ColumnSums {
+    fn name(&self) -> &'static str {
+        "ccqd-column-sums"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (rows, cols) = l.shape().dims2()?;
+        let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
+            candle_core::bail!("column sums: a contiguous f32 matrix is required");
+        };
+        let mut sums = vec![0.0f32; cols];
+        for row in v[a..b].chunks_exact(cols.max(1)).take(rows) {
+            sums.iter_mut().zip(row).for_each(|(s, x)| *s += x);
+        }
+        Ok((CpuStorage::F32(sums), Shape::from(cols)))
     }
 }
 
@@ -270,8 +324,7 @@ impl CustomOp2 for ActivationGrad {
         if l1.shape() != l2.shape() {
             candle_core::bail!("activation gradient: {:?} vs {:?}", l1.shape(), l2.shape());
         }
-        let mut d = g[g0..g1].to_vec();
-        self.0.backprop(&mut d, &y[y0..y1]);
+        let d = self.0.grad(&g[g0..g1], &y[y0..y1]);
         Ok((CpuStorage::F32(d), l1.shape().clone()))
     }
 }
