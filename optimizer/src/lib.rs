@@ -17,7 +17,8 @@
 //!   [`evaluator`]: a population split across them, failed shares rerun.
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.
 //! * [`mapelites`]: the MAP-Elites loop, composed from these (ME, PGA-ME).
-//! * [`config`], [`rundir`], [`run`]: presets, run directories, checkpoints.
+//! * [`config`], [`rundir`], [`run`]: presets, run directories, checkpoints;
+//!   [`export`]: archives as safetensors + CSV/JSON for other tools.
 //! * [`report`]: figures and summary pages; [`analysis`]: archive profile,
 //!   corrected metrics.
 //! * [`serve`]: a run's archive served over zenoh (list, params, act).
@@ -40,6 +41,7 @@ pub mod cvt;
 pub mod emitter;
 pub mod envproc;
 pub mod evaluator;
+pub mod export;
 pub mod fleet;
 pub mod mapelites;
 pub mod metrics;

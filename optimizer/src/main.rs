@@ -127,6 +127,9 @@ enum Command {
         /// Run directory (default: runs/<task>-<algo>-s<seed>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Where the networks train: cpu (default) or cuda (a build with CUDA support).
+        #[arg(long)]
+        device: Option<String>,
         #[command(flatten)]
         env: EnvArgs,
         #[command(flatten)]
@@ -202,6 +205,9 @@ enum Command {
         /// helps only where cores are to spare.
         #[arg(long, default_value_t = 1)]
         jobs: usize,
+        /// Where the networks train: cpu (default) or cuda.
+        #[arg(long)]
+        device: Option<String>,
         #[command(flatten)]
         env: EnvArgs,
     },
@@ -213,6 +219,15 @@ enum Command {
         /// Where the comparison of several runs goes.
         #[arg(long, default_value = "runs/report")]
         out: PathBuf,
+    },
+    /// The archive in formats other tools read: OUT/archive.safetensors
+    /// (every elite's policy tensors, descriptor and fitness; layout and
+    /// task as metadata), OUT/cells.csv and OUT/cells.json.
+    Export {
+        run_dir: PathBuf,
+        /// Output directory (default: RUN_DIR/export).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
     /// CCQD's representation archive: how many elites use each representation.
     Reps { run_dir: PathBuf },
@@ -251,6 +266,7 @@ fn resolve(
     algo: Option<String>,
     budget: Option<f64>,
     seed: Option<u64>,
+    device: Option<String>,
     preset: &str,
     file: Option<&std::path::Path>,
     set: &[String],
@@ -280,6 +296,9 @@ fn resolve(
     if let Some(s) = seed {
         flag("seed", toml::Value::Integer(s as i64));
     }
+    if let Some(d) = device {
+        flag("device", toml::Value::String(d));
+    }
     Ok(config::resolve(preset, file, &overrides)?)
 }
 
@@ -294,10 +313,20 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             config,
             set,
             out,
+            device,
             env,
             serve,
         } => {
-            let config = resolve(task, algo, budget, seed, &preset, config.as_deref(), &set)?;
+            let config = resolve(
+                task,
+                algo,
+                budget,
+                seed,
+                device,
+                &preset,
+                config.as_deref(),
+                &set,
+            )?;
             let out = out.unwrap_or_else(|| {
                 PathBuf::from(
                     format!("runs/{}-{:?}-s{}", config.task, config.algo, config.seed)
@@ -328,6 +357,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             set,
             out,
             jobs,
+            device,
             env,
         } => {
             anyhow::ensure!(jobs >= 1, "--jobs must be at least 1");
@@ -355,6 +385,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 overrides: set
                     .iter()
                     .map(|s| config::parse_override(s))
+                    .chain(device.map(|d| config::parse_override(&format!("device={d}"))))
                     .collect::<Result<Vec<_>, _>>()?,
                 out: out.clone(),
                 jobs,
@@ -452,6 +483,19 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             });
             println!("{out}");
         }
+        Command::Export { run_dir, out } => {
+            let r = report::RunRecord::load(&run_dir)?;
+            let out = out.unwrap_or_else(|| run_dir.join("export"));
+            let e = ccqd_optimizer::export::export(&r.archive, &out)?;
+            println!(
+                "exported {} elites of {}: {} (policy tensors, descriptors, fitness; layout and task in the metadata), {}, {}",
+                e.elites,
+                run_dir.display(),
+                e.safetensors.display(),
+                e.csv.display(),
+                e.json.display()
+            );
+        }
         Command::Reps { run_dir } => {
             let r = report::RunRecord::load(&run_dir)?;
             anyhow::ensure!(
@@ -534,6 +578,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 Some("me".into()),
                 Some(budget),
                 Some(1),
+                None,
                 "cpu",
                 None,
                 &[],

@@ -223,6 +223,38 @@ fn an_invalid_config_names_the_field() {
         !out.status.success() && err.contains("cmaes") && err.contains("pga-me"),
         "{err}"
     );
+    // A device this build cannot open is refused before anything starts.
+    let dir = tmp("bad3");
+    let out = ccqd()
+        .args([
+            "run",
+            "--algo",
+            "pga-me",
+            "--device",
+            "cuda",
+            "--out",
+            dir.to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("no CUDA support") && err.contains("cpu"),
+        "{err}"
+    );
+    assert!(!dir.exists(), "no run directory for a refused config");
+    let out = ccqd()
+        .args([
+            "run",
+            "--device",
+            "tpu",
+            "--out",
+            tmp("bad4").to_str().unwrap(),
+        ])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("tpu"), "{err}");
 }
 
 #[test]

@@ -66,3 +66,49 @@ def test_bad_policy_queries_are_typed_errors(served_run):
     assert client.list()["elites"] == listing["elites"], "still serving"
     with pytest.raises(ValueError):
         client.act(np.zeros((1, 11)), cell=1, best=True)
+
+
+def test_exported_archive_loads_with_safetensors_and_matches_the_run(served_run):
+    """``ccqd export``: safetensors' own loader reads the archive, every
+    elite's tensors are its parameters, and the documented forward pass and
+    QD-score formula (schemas/ARCHIVE.md) give the service's actions and
+    the run's QD-score."""
+    import csv
+
+    import msgpack
+    from safetensors import safe_open
+    from safetensors.numpy import load_file
+
+    run, client = served_run
+    r = ccqd("export", run)
+    assert r.returncode == 0, r.stderr
+    path = run / "export" / "archive.safetensors"
+    t = load_file(str(path))
+    with safe_open(str(path), framework="np") as f:
+        meta = f.metadata()
+    with open(run / "archive.msgpack", "rb") as f:
+        a = msgpack.unpackb(f.read())
+    sizes = a["layout"]["sizes"]
+    assert json.loads(meta["layout_sizes"]) == sizes and meta["task"] == "hopper_uni"
+    n = len(a["elites"])
+    assert n > 0 and t["fitness"].shape == (n,) and t["descriptor"].shape == (n, 2)
+    for i, e in enumerate(a["elites"]):
+        flat = np.concatenate(
+            [np.concatenate([t[f"policy.{l}.weight"][i].ravel(), t[f"policy.{l}.bias"][i]]) for l in range(len(sizes) - 1)]
+        )
+        np.testing.assert_array_equal(flat, np.asarray(e["params"], np.float32))
+        assert t["cell"][i] == e["cell"] and t["fitness"][i] == e["fitness"]
+    best = int(t["fitness"].argmax())
+    obs = np.linspace(-1, 1, 11 * 4, dtype=np.float32).reshape(4, 11)
+    x = obs
+    for l in range(len(sizes) - 1):
+        x = np.tanh(x @ t[f"policy.{l}.weight"][best] + t[f"policy.{l}.bias"][best])
+    actions, who = client.act(obs, cell=int(t["cell"][best]))
+    np.testing.assert_allclose(x, actions, atol=1e-5)
+    with open(run / "metrics.csv") as f:
+        last = list(csv.DictReader(f))[-1]
+    qd = float(np.sum(t["fitness"] + float(meta["qd_offset"])))
+    assert qd == pytest.approx(float(last["qd_score"]), rel=1e-9)
+    with open(run / "export" / "cells.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["cell"]) for r in rows] == t["cell"].tolist()

@@ -158,6 +158,10 @@ mod tests {
         Tensor::from_vec(v, (rows, cols), &Device::Cpu).unwrap()
     }
 
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
     /// Weighted sum of the outputs: a scalar loss with a known gradient.
     fn loss(y: &Tensor, w: &[f32]) -> Tensor {
         let w = tensor(w.to_vec(), y.dim(0).unwrap());
@@ -198,25 +202,12 @@ mod tests {
             let net = mlp.build(&params.trainable()).unwrap();
             let xv = Var::from_tensor(&tensor(x.clone(), batch)).unwrap();
             let grads = loss(&net.forward(&xv).unwrap(), &w).backward().unwrap();
-            let mut g = Vec::new();
-            for v in params.vars() {
-                g.extend(
-                    grads
-                        .get(v)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap(),
-                );
-            }
-            let dx = grads
-                .get(&xv)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap();
+            let g: Vec<f32> = params
+                .vars()
+                .iter()
+                .flat_map(|v| values(grads.get(v).unwrap()))
+                .collect();
+            let dx = values(grads.get(&xv).unwrap());
             let h = 2e-3f32; // small enough not to cross a ReLU kink
             let fd = |f: &dyn Fn(f32) -> f64| (f(h) - f(-h)) / (2.0 * h as f64);
             for k in 0..p.len() {
@@ -278,28 +269,9 @@ mod tests {
             };
             let w: Vec<f32> = (0..batch).map(|r| r as f32 * 0.3 - 0.7).collect();
             let grads = loss(&y, &w).backward().unwrap();
-            let mut all = y.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-            for v in params.vars() {
-                all.extend(
-                    grads
-                        .get(v)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap(),
-                );
-            }
-            for v in [&xv, &sv] {
-                all.extend(
-                    grads
-                        .get(v)
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap(),
-                );
+            let mut all = values(&y);
+            for v in params.vars().iter().chain([&xv, &sv]) {
+                all.extend(values(grads.get(v).unwrap()));
             }
             all
         };
@@ -321,13 +293,7 @@ mod tests {
         let net = mlp
             .build(&constants(&mlp.shapes(), &p, &Device::Cpu).unwrap())
             .unwrap();
-        let got = net
-            .forward(&tensor(obs.clone(), 1))
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let got = values(&net.forward(&tensor(obs.clone(), 1)).unwrap());
         let want = crate::policy::act_one(&layout, &p, &obs);
         for (g, w) in got.iter().zip(&want) {
             assert!((g - w).abs() < 1e-5);

@@ -149,6 +149,45 @@ fn product(a: &View, b: &View) -> Vec<f32> {
     c
 }
 
+/// The two operands of a product, their inner dimensions checked.
+fn operands<'a>(
+    s1: &'a CpuStorage,
+    l1: &Layout,
+    s2: &'a CpuStorage,
+    l2: &Layout,
+    what: &str,
+) -> Result<(View<'a>, View<'a>)> {
+    let (a, b) = (view(s1, l1, what)?, view(s2, l2, what)?);
+    if a.cols != b.rows {
+        candle_core::bail!(
+            "{what}: [{}, {}] @ [{}, {}]",
+            a.rows,
+            a.cols,
+            b.rows,
+            b.cols
+        );
+    }
+    Ok((a, b))
+}
+
+/// `(dL/da, dL/db)` of `c = a @ b` from `grad = dL/dc`, each only where
+/// autograd needs it.
+fn product_grads(
+    a: &Tensor,
+    b: &Tensor,
+    grad: &Tensor,
+) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    let da = match wants_grad(a) {
+        true => Some(grad.apply_op2_no_bwd(&b.t()?, &MatMul)?),
+        false => None,
+    };
+    let db = match wants_grad(b) {
+        true => Some(a.t()?.apply_op2_no_bwd(grad, &MatMul)?),
+        false => None,
+    };
+    Ok((da, db))
+}
+
 /// Whether autograd needs a gradient for `t`.
 fn wants_grad(t: &Tensor) -> bool {
     t.track_op()
@@ -168,16 +207,7 @@ impl CustomOp2 for MatMul {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = (view(s1, l1, "matmul lhs")?, view(s2, l2, "matmul rhs")?);
-        if a.cols != b.rows {
-            candle_core::bail!(
-                "matmul: [{}, {}] @ [{}, {}]",
-                a.rows,
-                a.cols,
-                b.rows,
-                b.cols
-            );
-        }
+        let (a, b) = operands(s1, l1, s2, l2, "matmul")?;
         Ok((
             CpuStorage::F32(product(&a, &b)),
             Shape::from((a.rows, b.cols)),
@@ -191,15 +221,7 @@ impl CustomOp2 for MatMul {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let da = match wants_grad(a) {
-            true => Some(grad.apply_op2_no_bwd(&b.t()?, &MatMul)?),
-            false => None,
-        };
-        let db = match wants_grad(b) {
-            true => Some(a.t()?.apply_op2_no_bwd(grad, &MatMul)?),
-            false => None,
-        };
-        Ok((da, db))
+        product_grads(a, b, grad)
     }
 }
 
@@ -219,16 +241,7 @@ impl CustomOp3 for Dense {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, w) = (view(s1, l1, "dense input")?, view(s2, l2, "dense weight")?);
-        if x.cols != w.rows {
-            candle_core::bail!(
-                "dense: input [{}, {}] against weight [{}, {}]",
-                x.rows,
-                x.cols,
-                w.rows,
-                w.cols
-            );
-        }
+        let (x, w) = operands(s1, l1, s2, l2, "dense")?;
         let (CpuStorage::F32(b), Some((lo, hi))) = (s3, l3.contiguous_offsets()) else {
             candle_core::bail!("dense: the bias must be a contiguous f32 vector");
         };
@@ -260,14 +273,7 @@ impl CustomOp3 for Dense {
                 .contiguous()?
                 .apply_op2_no_bwd(res, &ActivationGrad(act))?,
         };
-        let dx = match wants_grad(x) {
-            true => Some(dz.apply_op2_no_bwd(&w.t()?, &MatMul)?),
-            false => None,
-        };
-        let dw = match wants_grad(w) {
-            true => Some(x.t()?.apply_op2_no_bwd(&dz, &MatMul)?),
-            false => None,
-        };
+        let (dx, dw) = product_grads(x, w, &dz)?;
         let db = match wants_grad(bias) {
             true => Some(dz.apply_op1_no_bwd(&ColumnSums)?.reshape(bias.shape())?),
             false => None,
