@@ -91,7 +91,8 @@ def test_exported_archive_loads_with_safetensors_and_matches_the_run(served_run)
     sizes = a["layout"]["sizes"]
     assert json.loads(meta["layout_sizes"]) == sizes and meta["task"] == "hopper_uni"
     n = len(a["elites"])
-    assert n > 0 and t["fitness"].shape == (n,) and t["descriptor"].shape == (n, 2)
+    d = len(a["elites"][0]["descriptor"])
+    assert n > 0 and t["fitness"].shape == (n,) and t["descriptor"].shape == (n, d)
     for i, e in enumerate(a["elites"]):
         flat = np.concatenate(
             [np.concatenate([t[f"policy.{l}.weight"][i].ravel(), t[f"policy.{l}.bias"][i]]) for l in range(len(sizes) - 1)]
