@@ -9,12 +9,9 @@ set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 rev=${1:?usage: scripts/training-vs-rev.sh REV [ROUNDS]}
 rounds=${2:-3}
-sha=$(git -C "$root" rev-parse --short "$rev")
-tree="$root/target/rev-$sha/src"
-if [ ! -d "$tree" ]; then
-    git -C "$root" worktree add --detach "$tree" "$sha" >/dev/null
-    cp -a "$root/.mujoco" "$tree/.mujoco" 2>/dev/null || "$tree/scripts/provision-mujoco.sh" >/dev/null
-fi
+. "$root/scripts/rev-build.sh"
+rev_tree "$rev"
+sha=$REV_SHA
 bench_of() { # cargo's JSON messages -> the bench executable
     python3 -c 'import json, sys
 for line in sys.stdin:
@@ -22,7 +19,7 @@ for line in sys.stdin:
     if m.get("reason") == "compiler-artifact" and m["target"]["name"] == "training" and m.get("executable"):
         print(m["executable"])'
 }
-old=$(cd "$tree" && CARGO_TARGET_DIR="$root/target/rev-$sha/target" cargo bench --no-run -p ccqd-optimizer --bench training --message-format=json 2>/dev/null | bench_of)
+old=$(cd "$REV_TREE" && CARGO_TARGET_DIR="$REV_TARGET" cargo bench --no-run -p ccqd-optimizer --bench training --message-format=json 2>/dev/null | bench_of)
 new=$(cd "$root" && cargo bench --no-run -p ccqd-optimizer --bench training --message-format=json 2>/dev/null | bench_of)
 out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT

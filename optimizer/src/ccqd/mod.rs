@@ -10,7 +10,7 @@
 //!   itself (from the greedy loss and the PeVFA loss of sampled decision
 //!   parts paired with it). Actor gradients are taken before the step's
 //!   critic updates. The per-representation work runs in parallel, one
-//!   representation per task.
+//!   representation per task (the step is in `train.rs`).
 //! * ask: PG offspring (archive decision parts paired with a
 //!   representation, trained on `-P(s, pi(s), chi)`), the greedy policies
 //!   `(rep_i, G_i)`, and Iso-LineDD offspring of full stored policies.
@@ -23,6 +23,7 @@ pub mod pevfa;
 pub mod reps;
 mod train;
 
+use candle_core::Module;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
@@ -31,8 +32,6 @@ use serde::{Deserialize, Serialize};
 use crate::archive::{AddStatus, Archive};
 use crate::config::{CcqdConfig, Pairing, RunConfig};
 use crate::emitter::{Emitter, EmitterError, EmitterState, Feedback};
-use candle_core::Module;
-
 use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
 use crate::policy::MlpLayout;
 use crate::replay::{Batch, ReplayBuffer};

@@ -24,7 +24,6 @@ use crate::policy::MlpLayout;
 pub struct PolicySplit {
     pub rep: Mlp,
     pub dec: Mlp,
-    pub full: Mlp,
 }
 
 impl PolicySplit {
@@ -40,7 +39,6 @@ impl PolicySplit {
         Ok(PolicySplit {
             rep: mlp(&layout.sizes[..=split]),
             dec: mlp(&layout.sizes[split..]),
-            full: mlp(&layout.sizes),
         })
     }
 

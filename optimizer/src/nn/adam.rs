@@ -128,10 +128,6 @@ impl Trainable {
         Ok(())
     }
 
-    pub fn steps(&self) -> u32 {
-        self.step
-    }
-
     /// One Adam step on the gradients `grads` holds for these parameters
     /// (a parameter without one has gradient 0, as in optax).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {

@@ -102,16 +102,6 @@ impl ParamSet {
         builder(&self.names, t, &self.device)
     }
 
-    /// Constant copies, unaffected by later updates of this set.
-    pub fn snapshot(&self) -> Result<VarBuilder<'static>> {
-        let t = self
-            .vars
-            .iter()
-            .map(|v| v.as_detached_tensor().copy())
-            .collect::<Result<Vec<_>>>()?;
-        Ok(builder(&self.names, t, &self.device))
-    }
-
     /// The flat vector, in the order of the shapes it was built from.
     pub fn to_flat(&self) -> Result<Vec<f32>> {
         let mut out = Vec::new();
@@ -236,14 +226,13 @@ mod tests {
     }
 
     #[test]
-    fn soft_update_matches_the_formula_and_frozen_views_follow_it_but_snapshots_do_not() {
+    fn soft_update_matches_the_formula_and_frozen_views_follow_it() {
         let t = ParamSet::from_flat(&shapes(), &[1.0; 9], &Device::Cpu).unwrap();
         let o = ParamSet::from_flat(&shapes(), &[3.0; 9], &Device::Cpu).unwrap();
-        let (frozen, snap) = (t.frozen(), t.snapshot().unwrap());
+        let frozen = t.frozen();
         t.soft_update(&o, 0.25).unwrap();
         assert_eq!(t.to_flat().unwrap(), vec![0.75 * 1.0 + 0.25 * 3.0; 9]);
         let read = |vb: &VarBuilder| vb.get(3, "0.bias").unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(read(&frozen), vec![1.5; 3]);
-        assert_eq!(read(&snap), vec![1.0; 3]);
     }
 }

@@ -176,8 +176,7 @@ pub(crate) fn fill(n: usize, k: f32, s: f32) -> Vec<f32> {
 }
 
 /// The hand-written implementation's losses and gradients on a fixed
-/// minibatch, recorded at commit 5d006b2 (the dump test it was made with
-/// is in that commit's history: `dump_reference`).
+/// minibatch, recorded at commit 5d006b2 (`testdata/README.md` says how).
 pub(crate) fn reference(name: &str) -> Vec<f32> {
     let all: serde_json::Value =
         serde_json::from_str(include_str!("../../testdata/hand-written-5d006b2.json")).unwrap();
