@@ -101,6 +101,16 @@ fn bytes<T: Copy>(v: &[T], to_le: impl Fn(T) -> Vec<u8>) -> Vec<u8> {
     v.iter().flat_map(|&x| to_le(x)).collect()
 }
 
+/// A CSV field, quoted where it holds a comma, a quote or a line break
+/// (descriptor names come from the env server and may hold anything).
+fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
 /// Writes `a` into `out` (created if missing).
 pub fn export(a: &ArchiveExport, out: &Path) -> Result<Exported, ExportError> {
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
@@ -198,7 +208,10 @@ pub fn export(a: &ArchiveExport, out: &Path) -> Result<Exported, ExportError> {
     let mut text = String::from("index,cell,fitness");
     for k in 0..d {
         match a.descriptor_names.get(k) {
-            Some(name) => text.push_str(&format!(",descriptor_{k}_{name}")),
+            Some(name) => text.push_str(&format!(
+                ",{}",
+                csv_field(&format!("descriptor_{k}_{name}"))
+            )),
             None => text.push_str(&format!(",descriptor_{k}")),
         }
     }
@@ -306,6 +319,8 @@ mod tests {
             csv,
             "index,cell,fitness,descriptor_0_x,descriptor_1_y,association\n0,2,-1.5,0.4,0.1,3\n1,0,7,0.1,0,\n"
         );
+        assert_eq!(csv_field("speed, x"), "\"speed, x\"");
+        assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
         let bad = ArchiveExport {
             elites: vec![ExportedElite {
                 params: vec![0.0],

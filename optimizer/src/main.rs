@@ -127,7 +127,8 @@ enum Command {
         /// Run directory (default: runs/<task>-<algo>-s<seed>).
         #[arg(long)]
         out: Option<PathBuf>,
-        /// Where the networks train: cpu (default) or cuda (a build with CUDA support).
+        /// Where the networks train: cpu (default) or cuda (builds without CUDA support, as
+        /// this one, refuse it with an error).
         #[arg(long)]
         device: Option<String>,
         #[command(flatten)]

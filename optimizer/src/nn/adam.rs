@@ -12,7 +12,7 @@ use std::cell::RefCell;
 use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
-use super::params::{contiguous_f32, contiguous_f32_mut, serde_bytes_f32, ParamSet, Shapes};
+use super::params::{in_place_operands, serde_bytes_f32, ParamSet, Shapes};
 
 /// Moments of one parameter vector.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -199,14 +199,12 @@ impl InplaceOp2 for FusedStep<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        let g = contiguous_f32(s2, l2, "Adam gradient")?;
-        let p = contiguous_f32_mut(s1, l1, "Adam parameters")?;
+        let (p, g) = in_place_operands(s1, l1, s2, l2, "Adam step")?;
         let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
-        if p.len() != g.len() || p.len() != m.len() || p.len() != v.len() {
+        if p.len() != m.len() || p.len() != v.len() {
             candle_core::bail!(
-                "Adam: {} parameters, {} gradients, {} / {} moments",
+                "Adam: {} parameters, {} / {} moments",
                 p.len(),
-                g.len(),
                 m.len(),
                 v.len()
             );

@@ -129,22 +129,26 @@ impl ParamSet {
     }
 }
 
-/// Both storages of an in-place CPU op as contiguous f32 slices.
-pub(crate) fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&v[a..b]),
-        _ => candle_core::bail!("{what}: a contiguous f32 tensor is required"),
-    }
-}
-
-pub(crate) fn contiguous_f32_mut<'a>(
-    s: &'a mut CpuStorage,
-    l: &Layout,
+/// The two storages of an in-place CPU op (`s1` written, `s2` read) as
+/// contiguous f32 slices of the same length.
+pub(crate) fn in_place_operands<'a>(
+    s1: &'a mut CpuStorage,
+    l1: &Layout,
+    s2: &'a CpuStorage,
+    l2: &Layout,
     what: &str,
-) -> Result<&'a mut [f32]> {
-    match (s, l.contiguous_offsets()) {
-        (CpuStorage::F32(v), Some((a, b))) => Ok(&mut v[a..b]),
-        _ => candle_core::bail!("{what}: a contiguous f32 tensor is required"),
+) -> Result<(&'a mut [f32], &'a [f32])> {
+    match (s1, l1.contiguous_offsets(), s2, l2.contiguous_offsets()) {
+        (CpuStorage::F32(a), Some((a0, a1)), CpuStorage::F32(b), Some((b0, b1)))
+            if a1 - a0 == b1 - b0 =>
+        {
+            Ok((&mut a[a0..a1], &b[b0..b1]))
+        }
+        _ => candle_core::bail!(
+            "{what}: two contiguous f32 tensors of one shape are required, got {:?} and {:?}",
+            l1.shape(),
+            l2.shape()
+        ),
     }
 }
 
@@ -163,11 +167,7 @@ impl InplaceOp2 for Polyak {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        let o = contiguous_f32(s2, l2, "soft update")?;
-        let t = contiguous_f32_mut(s1, l1, "soft update")?;
-        if t.len() != o.len() {
-            candle_core::bail!("soft update: {} vs {} values", t.len(), o.len());
-        }
+        let (t, o) = in_place_operands(s1, l1, s2, l2, "soft update")?;
         let tau = self.0;
         t.iter_mut()
             .zip(o)
