@@ -55,7 +55,10 @@ impl Server {
                 "server id {id:?} must be letters, digits, '-', '_' or '.' (at most 128)"
             )));
         }
-        let session = net.open()?;
+        // Requests a little over the limit still get a typed `too_large`
+        // from the service; far larger ones are dropped by the transport
+        // before they are reassembled, so they cannot exhaust memory.
+        let session = net.open_bounded(transport_limit(service.config().max_request_bytes))?;
         let service = Arc::new(service);
         let svc = service.clone();
         let queryables = net::declare_service(
@@ -130,4 +133,11 @@ impl Drop for Server {
             self.shutdown();
         }
     }
+}
+
+/// The largest message the server's transport reassembles: the request
+/// limit plus room for a request's envelope and for `too_large` replies to
+/// requests just over it.
+pub fn transport_limit(max_request_bytes: usize) -> usize {
+    max_request_bytes.saturating_add(1 << 20)
 }

@@ -82,6 +82,20 @@ impl NetConfig {
             .wait()
             .map_err(NetError::zenoh)
     }
+
+    /// Opens a session whose transport drops any incoming message larger
+    /// than `max_message_bytes` while reassembling it (zenoh's
+    /// `transport/link/rx/max_message_size`, which replaces a config file's
+    /// value), so that an oversized request costs no more memory than that.
+    pub fn open_bounded(&self, max_message_bytes: usize) -> Result<Session, NetError> {
+        let mut config = self.to_zenoh()?;
+        insert(
+            &mut config,
+            "transport/link/rx/max_message_size",
+            &max_message_bytes.to_string(),
+        )?;
+        zenoh::open(config).wait().map_err(NetError::zenoh)
+    }
 }
 
 fn load_file(path: &Path) -> Result<Config, NetError> {
@@ -201,9 +215,10 @@ pub type Handler<Op> = std::sync::Arc<dyn Fn(Op, &[u8]) -> Vec<u8> + Send + Sync
 /// Declares one queryable per `(op, key)` answering with `handle(op, request
 /// bytes)`. Quick operations are answered in the callback, on zenoh's
 /// receiving thread (no thread hand-off on the per-step path); operations
-/// in `slow` (whole rollouts, seconds long) go to a worker thread of their
-/// own, so a long request never stalls the session's receiving thread and
-/// its keep-alives. The services' handlers turn every failure into a typed
+/// in `slow` (whole rollouts, seconds long) go to worker threads of their
+/// own (one per core), so a long request never stalls the session's
+/// receiving thread and its keep-alives, and requests from several clients
+/// run concurrently. The services' handlers turn every failure into a typed
 /// error reply.
 pub fn declare_service<Op: Copy + PartialEq + Send + Sync + 'static>(
     session: &Session,
@@ -217,7 +232,10 @@ pub fn declare_service<Op: Copy + PartialEq + Send + Sync + 'static>(
             .map(|p| p.to_bytes().into_owned())
             .unwrap_or_default();
         let reply = handle(op, &payload);
-        if let Err(e) = query.reply(query.key_expr().clone(), reply).wait() {
+        // On the service's own key, not the query's: a wildcard query
+        // (discovery, `ccqd/env/*/spec`) then gets replies on distinct keys,
+        // which no consolidation merges.
+        if let Err(e) = query.reply(key, reply).wait() {
             tracing::warn!(key = %key, "could not send reply: {e}");
         }
     }
@@ -226,17 +244,32 @@ pub fn declare_service<Op: Copy + PartialEq + Send + Sync + 'static>(
         let handle = handle.clone();
         let builder = session.declare_queryable(key.clone());
         let q = if slow.contains(&op) {
-            // The worker ends when the queryable (and with it the sender) is dropped.
+            // One worker per core, so that requests from different clients
+            // run side by side (each spreads its envs over the service's
+            // pool too). The workers end when the queryable (and with it the
+            // sender) is dropped.
             let (tx, rx) = std::sync::mpsc::channel::<zenoh::query::Query>();
-            let worker_key = key.clone();
-            std::thread::Builder::new()
-                .name(format!("svc-{}", key.rsplit('/').next().unwrap_or("op")))
-                .spawn(move || {
-                    while let Ok(query) = rx.recv() {
-                        answer(&handle, op, &worker_key, &query);
-                    }
-                })
-                .map_err(|e| NetError::Zenoh(format!("cannot spawn a worker for {key}: {e}")))?;
+            let rx = std::sync::Arc::new(std::sync::Mutex::new(rx));
+            let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
+            for w in 0..workers {
+                let (rx, handle, worker_key) = (rx.clone(), handle.clone(), key.clone());
+                std::thread::Builder::new()
+                    .name(format!(
+                        "svc-{}-{w}",
+                        key.rsplit('/').next().unwrap_or("op")
+                    ))
+                    .spawn(move || loop {
+                        // The lock is held only while waiting for the next query.
+                        let next = rx.lock().unwrap_or_else(|p| p.into_inner()).recv();
+                        match next {
+                            Ok(query) => answer(&handle, op, &worker_key, &query),
+                            Err(_) => break,
+                        }
+                    })
+                    .map_err(|e| {
+                        NetError::Zenoh(format!("cannot spawn a worker for {key}: {e}"))
+                    })?;
+            }
             builder
                 .callback(move |query| {
                     let _ = tx.send(query);
@@ -429,6 +462,7 @@ pub fn discover(session: &Session, timeout: Duration) -> Result<Vec<ServerInfo>,
     })?;
     let replies = session
         .get(keys::env_spec_all())
+        .consolidation(zenoh::query::ConsolidationMode::None)
         .payload(bytes)
         .timeout(timeout)
         .wait()

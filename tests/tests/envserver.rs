@@ -778,3 +778,153 @@ fn replies_larger_than_a_batch_arrive_whole() {
         assert_eq!(step.observations.shape, vec![100, obs_dim]);
     }
 }
+
+#[test]
+fn a_wildcard_spec_query_sees_every_server_each_on_its_own_key() {
+    use zenoh::Wait;
+    let ids = ["disc-a", "disc-b", "disc-c"];
+    let servers: Vec<EnvServerProcess> = ids
+        .iter()
+        .map(|id| EnvServerProcess::start(id, &["--tasks", "point_maze"]))
+        .collect();
+    let endpoints: Vec<String> = servers.iter().map(|s| s.endpoint()).collect();
+    let session = ccqd_tests::client_session(&endpoints);
+    for id in ids {
+        ccqd_tests::connect(&session, id); // each answers
+    }
+    // Zenoh's default consolidation merges replies on the same key: each
+    // server replies on its own, so a plain get sees all three.
+    let bytes = codec::encode(&SpecRequest {
+        protocol_version: PROTOCOL_VERSION,
+    })
+    .unwrap();
+    let replies = session
+        .get("ccqd/env/*/spec")
+        .payload(bytes)
+        .timeout(Duration::from_secs(3))
+        .wait()
+        .unwrap();
+    let mut keys = Vec::new();
+    while let Ok(reply) = replies.recv() {
+        let sample = reply.result().unwrap();
+        let info: ServerInfo = codec::decode_reply(&sample.payload().to_bytes()).unwrap();
+        assert_eq!(
+            sample.key_expr().as_str(),
+            format!("ccqd/env/{}/spec", info.server_id)
+        );
+        keys.push(info.server_id);
+    }
+    keys.sort();
+    assert_eq!(keys, ids);
+    let found = ccqd_schemas::net::discover(&session, Duration::from_secs(3)).unwrap();
+    let found: Vec<&str> = found.iter().map(|i| i.server_id.as_str()).collect();
+    assert_eq!(found, ids);
+}
+
+/// Rollouts of two clients run side by side: every reply waits 1.5 s on the
+/// server (`--delay-ms`), so one after the other the second would end 3 s
+/// after both were sent.
+#[test]
+fn rollouts_from_two_clients_overlap_in_time() {
+    let delay = Duration::from_millis(1500);
+    let server = ccqd_tests::faulty_server(
+        "e2e-overlap",
+        &["--tasks", "hopper_uni", "--delay-ms", "1500"],
+    );
+    let session = server.client_session();
+    let clients = [server.client(&session), server.client(&session)];
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let requests = [rollout_request(4, &mut rng), rollout_request(4, &mut rng)];
+    let start = std::time::Instant::now();
+    let spans: Vec<(Duration, Duration)> = std::thread::scope(|s| {
+        let handles: Vec<_> = clients
+            .iter()
+            .zip(&requests)
+            .map(|(c, r)| {
+                s.spawn(move || {
+                    let sent = start.elapsed();
+                    c.rollout(r).unwrap();
+                    (sent, start.elapsed())
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).collect()
+    });
+    let last_sent = spans.iter().map(|s| s.0).max().unwrap();
+    let first_done = spans.iter().map(|s| s.1).min().unwrap();
+    let last_done = spans.iter().map(|s| s.1).max().unwrap();
+    assert!(
+        last_sent < first_done,
+        "the two requests overlap: {spans:?}"
+    );
+    assert!(
+        last_done < delay * 2 - Duration::from_millis(300),
+        "both ran at once, not one after the other: {spans:?}"
+    );
+}
+
+/// Peak resident memory of process `pid`, in bytes (Linux's VmHWM).
+fn peak_rss(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kb * 1024
+}
+
+/// The size limit bounds memory too: a request far over it is dropped by
+/// the transport before it is reassembled; one just over it gets a typed
+/// `too_large`; the server serves on.
+#[test]
+fn an_oversized_request_does_not_raise_the_servers_memory_beyond_its_limit() {
+    use zenoh::Wait;
+    let limit: usize = 4 << 20;
+    let mut server = EnvServerProcess::start(
+        "e2e-big",
+        &[
+            "--tasks",
+            "point_maze",
+            "--max-request-bytes",
+            &limit.to_string(),
+        ],
+    );
+    let session = server.client_session();
+    let client = server.client(&session);
+    client.info().unwrap();
+    let pid = server.0.child.id();
+    let before = peak_rss(pid);
+    let get = |bytes: usize| {
+        let replies = session
+            .get("ccqd/env/e2e-big/step")
+            .payload(vec![0x80u8; bytes])
+            .timeout(Duration::from_secs(5))
+            .wait()
+            .unwrap();
+        let mut got = Vec::new();
+        while let Ok(r) = replies.recv() {
+            // zenoh's own "Timeout" error reply is no reply from the server.
+            if let Ok(sample) = r.result() {
+                got.push(sample.payload().to_bytes().into_owned());
+            }
+        }
+        got
+    };
+    let far_over = get(96 << 20);
+    assert!(far_over.is_empty(), "dropped by the transport: no reply");
+    let just_over = get(limit + 1000);
+    assert_eq!(just_over.len(), 1);
+    let e = codec::decode_reply::<StepReply>(&just_over[0]).unwrap_err();
+    assert!(
+        matches!(e, CodecError::Remote(ref r) if r.code == ErrorCode::TooLarge),
+        "{e:?}"
+    );
+    let grown = peak_rss(pid).saturating_sub(before);
+    assert!(
+        grown < 2 * limit as u64 + (4 << 20),
+        "peak RSS grew by {grown} bytes for a limit of {limit}"
+    );
+    client.info().unwrap();
+    assert!(server.is_running());
+}
