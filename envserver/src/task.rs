@@ -9,7 +9,9 @@ use ccqd_schemas::DType;
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 
-use crate::taskdef::{DescriptorDef, Noise, ObsBlock, RewardTerm, TaskDef, Termination};
+use crate::taskdef::{
+    DescriptorDef, FeatureDef, FeatureSource, Noise, ObsBlock, RewardTerm, TaskDef, Termination,
+};
 use crate::Error;
 
 pub type Data = MjData<Arc<MjModel>>;
@@ -90,6 +92,32 @@ enum Features {
         low: [f64; 2],
         high: [f64; 2],
     },
+    /// One scalar per dimension, clipped to `[low, high]`.
+    General {
+        sources: Vec<Scalar>,
+        low: Vec<f64>,
+        high: Vec<f64>,
+    },
+}
+
+/// A scalar of `MjData`, resolved.
+#[derive(Clone, Copy, Debug)]
+enum Scalar {
+    Qpos(usize),
+    Qvel(usize),
+    BodyPos { body: usize, axis: usize },
+    Sensor(usize),
+}
+
+impl Scalar {
+    fn read(self, data: &Data) -> f64 {
+        match self {
+            Scalar::Qpos(i) => data.qpos()[i],
+            Scalar::Qvel(i) => data.qvel()[i],
+            Scalar::BodyPos { body, axis } => data.xpos()[body][axis],
+            Scalar::Sensor(adr) => data.sensordata()[adr],
+        }
+    }
 }
 
 /// A task ready to simulate. Cheap to share (`Arc`) between sessions.
@@ -298,7 +326,65 @@ impl Task {
             });
         }
 
+        let scalar = |f: &FeatureDef| -> Result<Scalar, Error> {
+            let n = &f.name;
+            Ok(match &f.of {
+                FeatureSource::Qpos { index } if *index < nq => Scalar::Qpos(*index),
+                FeatureSource::Qvel { index } if *index < nv => Scalar::Qvel(*index),
+                FeatureSource::Qpos { index } | FeatureSource::Qvel { index } => {
+                    return Err(bad(format!(
+                        "feature {n:?}: index {index} is past the model's nq = {nq} / nv = {nv}"
+                    )))
+                }
+                FeatureSource::BodyPos { body: b, axis } if *axis <= 2 => Scalar::BodyPos {
+                    body: body(b)?,
+                    axis: *axis,
+                },
+                FeatureSource::BodyPos { axis, .. } => {
+                    return Err(bad(format!(
+                        "feature {n:?}: body_pos axis {axis} is not 0, 1 or 2"
+                    )))
+                }
+                FeatureSource::Sensor { name, index } => {
+                    let id = lookup(&model, MjtObjBase::mjOBJ_SENSOR, "sensor", name, t)?;
+                    let dim = model.sensor_dim()[id] as usize;
+                    if *index >= dim {
+                        return Err(bad(format!(
+                            "feature {n:?}: sensor {name:?} has {dim} values, index {index} is past them"
+                        )));
+                    }
+                    Scalar::Sensor(model.sensor_adr()[id] as usize + index)
+                }
+            })
+        };
         let (features, descriptor) = match &def.descriptor {
+            DescriptorDef::Mean { .. }
+            | DescriptorDef::Last { .. }
+            | DescriptorDef::Max { .. }
+            | DescriptorDef::Min { .. } => {
+                let (kind, defs) = def.descriptor.general().expect("a general kind");
+                if defs.is_empty() {
+                    return Err(bad("the descriptor needs at least one feature".into()));
+                }
+                let spec = DescriptorSpec {
+                    kind,
+                    dim: defs.len() as u32,
+                    low: defs.iter().map(|f| f.low).collect(),
+                    high: defs.iter().map(|f| f.high).collect(),
+                    names: defs.iter().map(|f| f.name.clone()).collect(),
+                };
+                if let Some(problem) = spec.problem() {
+                    return Err(bad(problem));
+                }
+                (
+                    Features::General {
+                        sources: defs.iter().map(scalar).collect::<Result<_, _>>()?,
+                        low: spec.low.clone(),
+                        high: spec.high.clone(),
+                    },
+                    spec,
+                )
+            }
             DescriptorDef::FeetContact { geoms, against } => {
                 if geoms.is_empty() {
                     return Err(bad("feet_contact needs at least one geom".into()));
@@ -560,6 +646,12 @@ impl Task {
                 let p = data.xpos()[*body];
                 out[0] = p[0].clamp(low[0], high[0]) as f32;
                 out[1] = p[1].clamp(low[1], high[1]) as f32;
+            }
+            Features::General { sources, low, high } => {
+                for (k, s) in sources.iter().enumerate() {
+                    // Read only from finite states: unstable steps end before.
+                    out[k] = s.read(data).clamp(low[k], high[k]) as f32;
+                }
             }
         }
     }

@@ -173,6 +173,57 @@ pub enum DescriptorDef {
         low: [f64; 2],
         high: [f64; 2],
     },
+    /// Named features; the episode descriptor is their mean over the valid steps.
+    Mean { features: Vec<FeatureDef> },
+    /// Named features; the episode descriptor is their value at the last valid step.
+    Last { features: Vec<FeatureDef> },
+    /// Named features; the episode descriptor is their maximum over the valid steps.
+    Max { features: Vec<FeatureDef> },
+    /// Named features; the episode descriptor is their minimum over the valid steps.
+    Min { features: Vec<FeatureDef> },
+}
+
+/// One named descriptor dimension: a scalar read from the state, clipped to `[low, high]`.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FeatureDef {
+    pub name: String,
+    pub low: f64,
+    pub high: f64,
+    /// Where the value comes from.
+    pub of: FeatureSource,
+}
+
+/// A scalar of the simulation state.
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
+pub enum FeatureSource {
+    /// `qpos[index]`.
+    Qpos { index: usize },
+    /// `qvel[index]`.
+    Qvel { index: usize },
+    /// Coordinate `axis` (0 = x, 1 = y, 2 = z) of a body's position.
+    BodyPos { body: String, axis: usize },
+    /// Element `index` (default 0) of a sensor's reading.
+    Sensor {
+        name: String,
+        #[serde(default)]
+        index: usize,
+    },
+}
+
+impl DescriptorDef {
+    /// The general kinds: (kind, features).
+    pub fn general(&self) -> Option<(ccqd_schemas::env::DescriptorKind, &[FeatureDef])> {
+        use ccqd_schemas::env::DescriptorKind as K;
+        match self {
+            DescriptorDef::Mean { features } => Some((K::Mean, features)),
+            DescriptorDef::Last { features } => Some((K::Last, features)),
+            DescriptorDef::Max { features } => Some((K::Max, features)),
+            DescriptorDef::Min { features } => Some((K::Min, features)),
+            DescriptorDef::FeetContact { .. } | DescriptorDef::BodyXy { .. } => None,
+        }
+    }
 }
 
 impl TaskDef {

@@ -260,3 +260,59 @@ fn sessions_are_deterministic_whatever_the_thread_count() {
     };
     assert!(run(1) == run(2) && run(2) == run(3));
 }
+
+#[test]
+fn a_general_descriptor_names_what_is_wrong_with_it() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures");
+    let toml = std::fs::read_to_string(dir.join("cart.toml")).unwrap();
+    let compile = |descriptor: &str| {
+        let text =
+            toml.split("[descriptor]").next().unwrap().to_string() + "[descriptor]\n" + descriptor;
+        let def = ccqd_envserver::taskdef::TaskDef::from_toml(&text, "test").unwrap();
+        let model = mujoco_rs::prelude::MjModel::from_xml(dir.join("cart.xml")).unwrap();
+        Task::compile(&def, model).map(|t| t.spec.descriptor.clone())
+    };
+    let err = |d: &str| compile(d).err().map(|e| e.to_string()).unwrap_or_default();
+    let ok = compile(
+        r#"kind = "min"
+features = [{ name = "z", low = 0, high = 1, of = { source = "body_pos", body = "cart", axis = 2 } }]"#,
+    )
+    .unwrap();
+    assert_eq!(ok.kind, ccqd_schemas::env::DescriptorKind::Min);
+    assert_eq!((ok.dim, ok.names), (1, vec!["z".to_string()]));
+    for (descriptor, says) in [
+        (
+            r#"kind = "mean"
+features = []"#,
+            "at least one feature",
+        ),
+        (
+            r#"kind = "mean"
+features = [{ name = "q", low = 0, high = 1, of = { source = "qpos", index = 7 } }]"#,
+            "index 7 is past",
+        ),
+        (
+            r#"kind = "last"
+features = [{ name = "s", low = 0, high = 1, of = { source = "sensor", name = "nope" } }]"#,
+            "no sensor named \"nope\"",
+        ),
+        (
+            r#"kind = "last"
+features = [{ name = "s", low = 0, high = 1, of = { source = "sensor", name = "speed", index = 1 } }]"#,
+            "index 1 is past",
+        ),
+        (
+            r#"kind = "max"
+features = [{ name = "x", low = 1, high = 1, of = { source = "qpos", index = 0 } }]"#,
+            "\"x\": bounds [1, 1]",
+        ),
+        (
+            r#"kind = "max"
+features = [{ name = "x", low = 0, high = 1, of = { source = "body_pos", body = "cart", axis = 3 } }]"#,
+            "axis 3",
+        ),
+    ] {
+        let e = err(descriptor);
+        assert!(e.contains(says), "{descriptor}: {e:?} should say {says:?}");
+    }
+}

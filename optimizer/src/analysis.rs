@@ -5,7 +5,9 @@
 //!   noise, its mean fitness and mean descriptor refilled into an empty
 //!   archive of the same cells (an elite may move cell, or lose it to
 //!   another), and the metrics of that archive. A lucky single evaluation
-//!   no longer counts.
+//!   no longer counts;
+//! * replay: elites run again from the reset seeds that scored them, which
+//!   reproduces their episodes exactly on the same task.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -98,6 +100,7 @@ pub fn corrected_archive(
                 params: e.params.clone(),
                 fitness: f / r as f64,
                 descriptor: d.clone(),
+                reset_seed: None,
             })
             .collect(),
     );
@@ -122,6 +125,70 @@ pub fn corrected_archive(
         mean_fitness,
         env_steps,
     })
+}
+
+/// One elite run again from its recorded reset seed.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Replayed {
+    pub cell: u32,
+    pub reset_seed: u64,
+    pub stored_fitness: f64,
+    pub replayed_fitness: f64,
+    pub stored_descriptor: Vec<f32>,
+    pub replayed_descriptor: Vec<f32>,
+    /// Fitness and descriptor equal to the stored ones, bit for bit.
+    pub identical: bool,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+    #[error("the elite in cell {0} has no recorded reset seed (its archive was written before seeds were recorded, or re-evaluated)")]
+    NoSeed(u32),
+    #[error("the archive has episodes of {archive} steps, the evaluator runs {evaluator}")]
+    EpisodeLen { archive: u32, evaluator: u32 },
+}
+
+/// Replays `elites` of `archive` (indices into `archive.elites`), all in one batch.
+pub fn replay(
+    archive: &ArchiveExport,
+    elites: &[usize],
+    evaluator: &mut Evaluator,
+) -> Result<Vec<Replayed>, ReplayError> {
+    if let Some(len) = archive
+        .episode_len
+        .filter(|&l| l != evaluator.episode_len())
+    {
+        return Err(ReplayError::EpisodeLen {
+            archive: len,
+            evaluator: evaluator.episode_len(),
+        });
+    }
+    let chosen: Vec<_> = elites.iter().map(|&i| &archive.elites[i]).collect();
+    let seeds = chosen
+        .iter()
+        .map(|e| e.reset_seed.ok_or(ReplayError::NoSeed(e.cell)))
+        .collect::<Result<Vec<_>, _>>()?;
+    let params: Vec<&[f32]> = chosen.iter().map(|e| e.params.as_slice()).collect();
+    let ev = evaluator.evaluate(&archive.layout, &params, &seeds)?;
+    Ok(chosen
+        .iter()
+        .zip(&seeds)
+        .zip(ev.fitness.iter().zip(&ev.descriptors))
+        .map(|((e, &seed), (&f, d))| Replayed {
+            cell: e.cell,
+            reset_seed: seed,
+            stored_fitness: e.fitness,
+            replayed_fitness: f,
+            stored_descriptor: e.descriptor.clone(),
+            replayed_descriptor: d.clone(),
+            identical: f.to_bits() == e.fitness.to_bits()
+                && d.iter()
+                    .map(|x| x.to_bits())
+                    .eq(e.descriptor.iter().map(|x| x.to_bits())),
+        })
+        .collect())
 }
 
 #[cfg(test)]

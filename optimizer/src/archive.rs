@@ -27,6 +27,11 @@ pub struct Elite {
     pub params: Vec<f32>,
     pub fitness: f64,
     pub descriptor: Vec<f32>,
+    /// The reset seed of the episode that scored `fitness`: the policy run
+    /// from it on the same task replays that episode exactly. Absent for
+    /// runs made before it was recorded, and for re-evaluated (averaged) elites.
+    #[serde(default)]
+    pub reset_seed: Option<u64>,
 }
 
 /// How descriptors map to cells.
@@ -169,6 +174,7 @@ mod tests {
             params: vec![f as f32],
             fitness: f,
             descriptor: vec![d],
+            reset_seed: None,
         }
     }
 
@@ -249,6 +255,28 @@ mod tests {
         assert_eq!(t.cell_of(&[0.9, 0.2]), 1);
         assert_eq!(t.cell_of(&[0.2, 0.6]), 2);
         assert_eq!(t.cell_of(&[0.1, 0.1]), 0);
+    }
+
+    #[test]
+    fn elites_of_checkpoints_written_before_reset_seeds_were_recorded_still_load() {
+        #[derive(Serialize)]
+        struct OldElite {
+            params: Vec<f32>,
+            fitness: f64,
+            descriptor: Vec<f32>,
+        }
+        let old = OldElite {
+            params: vec![1.0],
+            fitness: 2.0,
+            descriptor: vec![0.5],
+        };
+        for bytes in [
+            rmp_serde::to_vec_named(&old).unwrap(),
+            rmp_serde::to_vec(&old).unwrap(),
+        ] {
+            let e: Elite = rmp_serde::from_slice(&bytes).unwrap();
+            assert_eq!((e.fitness, e.reset_seed), (2.0, None));
+        }
     }
 
     #[test]

@@ -130,7 +130,10 @@ pub struct RunConfig {
     pub seed: u64,
     /// Stop once this many env steps were spent.
     pub budget: u64,
-    pub episode_len: u32,
+    /// Steps per episode; absent: the task's own `default_episode_len`
+    /// (from the env server's spec), which a new run then records here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_len: Option<u32>,
     /// Write a checkpoint every this many generations (and at the end).
     pub checkpoint_every: u64,
     /// Also stop after this many generations (0: only the budget stops a run).
@@ -175,7 +178,6 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             algo = "me"
             seed = 0
             budget = 150000000
-            episode_len = 250
             checkpoint_every = 50
             max_generations = 0
             [policy]
@@ -348,7 +350,7 @@ impl RunConfig {
         if self.budget == 0 {
             return bad("budget", "0".into(), "a positive number of env steps");
         }
-        if self.episode_len == 0 {
+        if self.episode_len == Some(0) {
             return bad("episode_len", "0".into(), "at least 1");
         }
         if self.policy.hidden.is_empty() || self.policy.hidden.contains(&0) {
@@ -536,6 +538,23 @@ mod tests {
         )
         .unwrap();
         assert_eq!((c.me.batch_size, c.task.as_str()), (50, "ant_uni"));
+    }
+
+    #[test]
+    fn the_episode_length_is_the_tasks_unless_the_run_sets_one() {
+        let c = resolve("cpu", None, &[]).unwrap();
+        assert_eq!(c.episode_len, None, "presets leave it to the task");
+        let text = toml::to_string(&c).unwrap();
+        assert!(!text.contains("episode_len"), "{text}");
+        let c = resolve("cpu", None, &[parse_override("episode_len=200").unwrap()]).unwrap();
+        assert_eq!(c.episode_len, Some(200));
+        // Config files of runs made before keep their length.
+        let back: RunConfig = toml::from_str(&toml::to_string(&c).unwrap()).unwrap();
+        assert_eq!(back.episode_len, Some(200));
+        let e = resolve("cpu", None, &[parse_override("episode_len=0").unwrap()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("episode_len"), "{e}");
     }
 
     #[test]

@@ -21,6 +21,8 @@ pub enum EnvProcError {
     Spawn { path: PathBuf, message: String },
     #[error("ccqd-envserver did not report ready within {0:?}")]
     NotReady(Duration),
+    #[error("ccqd-envserver exited before it was ready ({status}; its error is above)")]
+    Exited { status: String },
     #[error("env server {id} does not answer: {source}")]
     NoAnswer { id: String, source: NetError },
     #[error("no free loopback port: {0}")]
@@ -56,6 +58,24 @@ pub fn envserver_binary() -> Result<PathBuf, EnvProcError> {
     Err(EnvProcError::Missing(
         exe.parent().unwrap_or(&exe).join("ccqd-envserver"),
     ))
+}
+
+/// The names of the built-in tasks of the local `ccqd-envserver`
+/// (`ccqd-envserver --list-tasks`).
+pub fn builtin_tasks() -> Result<Vec<String>, EnvProcError> {
+    let path = envserver_binary()?;
+    let out = Command::new(&path)
+        .arg("--list-tasks")
+        .stderr(Stdio::inherit())
+        .output()
+        .map_err(|e| EnvProcError::Spawn {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+    Ok(String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| l.split_whitespace().next().map(String::from))
+        .collect())
 }
 
 /// A free TCP port on 127.0.0.1 (bound, then released).
@@ -114,19 +134,30 @@ impl EnvServerProcess {
                 message: e.to_string(),
             })?;
         let stdout = child.stdout.take().expect("piped stdout");
+        // true: the ready line; false: stdout closed (the server exited).
         let (tx, rx) = mpsc::channel();
         std::thread::spawn(move || {
             for line in BufReader::new(stdout).lines().map_while(Result::ok) {
                 if line.starts_with("ccqd-envserver ready") {
-                    let _ = tx.send(());
+                    let _ = tx.send(true);
                 }
             }
+            let _ = tx.send(false);
         });
         let limit = Duration::from_secs(60);
-        if rx.recv_timeout(limit).is_err() {
-            let _ = child.kill();
-            let _ = child.wait();
-            return Err(EnvProcError::NotReady(limit));
+        match rx.recv_timeout(limit) {
+            Ok(true) => {}
+            Ok(false) => {
+                let status = child
+                    .wait()
+                    .map_or_else(|e| e.to_string(), |s| s.to_string());
+                return Err(EnvProcError::Exited { status });
+            }
+            Err(_) => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(EnvProcError::NotReady(limit));
+            }
         }
         Ok(EnvServerProcess {
             child,

@@ -145,16 +145,23 @@ impl Job<'_> {
 }
 
 impl Evaluator {
-    pub fn new(fleet: Fleet, episode_len: u32, seed: u64) -> Self {
+    /// `episode_len`: the run's, or `None` for the task's default.
+    pub fn new(fleet: Fleet, episode_len: Option<u32>, seed: u64) -> Self {
+        let spec = fleet.spec().clone();
         Evaluator {
-            spec: fleet.spec().clone(),
+            episode_len: episode_len.unwrap_or(spec.default_episode_len),
+            spec,
             fleet,
-            episode_len,
             seed,
             keep_transitions: false,
             keep_actions: false,
             server_rollouts: false,
         }
+    }
+
+    /// Steps per episode: the run's, or the task's default.
+    pub fn episode_len(&self) -> u32 {
+        self.episode_len
     }
 
     pub fn fleet(&self) -> &Fleet {
@@ -336,6 +343,21 @@ fn run_share(
     Ok(share)
 }
 
+/// A reply with a non-finite descriptor value is a bad reply: stored, it
+/// would put the episode into an arbitrary cell.
+fn check_finite(spec: &TaskSpec, values: &[f32], what: &str) -> Result<(), EvalError> {
+    let d = (spec.descriptor.dim as usize).max(1);
+    match values.iter().position(|v| !v.is_finite()) {
+        None => Ok(()),
+        Some(k) => Err(EvalError::Reply(format!(
+            "{what} give descriptor {:?} of env {} as {}; descriptors must be finite",
+            spec.descriptor.names.get(k % d).map_or("?", |s| s.as_str()),
+            k / d,
+            values[k]
+        ))),
+    }
+}
+
 fn bad(e: ccqd_schemas::ArrayError) -> EvalError {
     EvalError::Reply(e.to_string())
 }
@@ -419,6 +441,7 @@ fn step_share(
                 "step reply arrays do not match the session's shape".into(),
             ));
         }
+        check_finite(job.spec, &feats, "its step reply's features")?;
         let columns = Columns {
             obs: &obs,
             actions: &actions,
@@ -487,6 +510,7 @@ fn rollout_share(
             "rollout reply arrays do not match the request's shape".into(),
         ));
     }
+    check_finite(job.spec, &descriptors, "its rollout reply's descriptors")?;
     if valid.iter().any(|&v| v < 0 || v as u32 > job.episode_len) {
         return Err(EvalError::Reply(
             "rollout reply has impossible step counts".into(),

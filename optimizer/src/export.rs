@@ -6,7 +6,8 @@
 //!                      (rows in the order of cells.csv); the layout and the
 //!                      task in the metadata. safetensors' numpy and torch
 //!                      loaders read it as it is.
-//! cells.csv            one row per elite: index, cell, fitness, descriptor, association
+//! cells.csv            one row per elite: index, cell, fitness, descriptor,
+//!                      association, reset seed
 //! cells.json           the same rows, and the metadata, as JSON
 //! ```
 //!
@@ -14,8 +15,9 @@
 //! `policy.{l}.weight [n, in, out]` and `policy.{l}.bias [n, out]` (f32;
 //! the policy is `a = tanh(... tanh(o @ W_0 + b_0) ... @ W_L + b_L)`),
 //! `descriptor [n, d]` (f32), `fitness [n]` (f64), `cell [n]` (i64),
-//! `association [n]` (i64, CCQD's representation, -1 for none), and for CVT
-//! archives `centroids [cells, d]` (f32).
+//! `association [n]` (i64, CCQD's representation, -1 for none),
+//! `reset_seed [n]` (u64, the seed of the episode that scored each elite;
+//! only when every elite has one), and for CVT archives `centroids [cells, d]` (f32).
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -93,6 +95,14 @@ pub fn metadata(a: &ArchiveExport) -> HashMap<String, String> {
         (
             "descriptor_high".into(),
             json(serde_json::json!(a.descriptor_high)),
+        ),
+        (
+            "task_spec_hash".into(),
+            a.task_spec_hash.clone().unwrap_or_default(),
+        ),
+        (
+            "episode_len".into(),
+            a.episode_len.map_or(String::new(), |l| l.to_string()),
         ),
     ])
 }
@@ -185,6 +195,15 @@ pub fn export(a: &ArchiveExport, out: &Path) -> Result<Exported, ExportError> {
         vec![n],
         bytes(&assoc, |x| x.to_le_bytes().to_vec()),
     ));
+    let seeds: Option<Vec<u64>> = a.elites.iter().map(|e| e.reset_seed).collect();
+    if let Some(seeds) = seeds {
+        tensors.push((
+            "reset_seed".into(),
+            Dtype::U64,
+            vec![n],
+            bytes(&seeds, |x| x.to_le_bytes().to_vec()),
+        ));
+    }
     if let Tessellation::Cvt { centroids } = &a.tessellation {
         let c: Vec<f32> = centroids.iter().flatten().copied().collect();
         tensors.push((
@@ -215,14 +234,15 @@ pub fn export(a: &ArchiveExport, out: &Path) -> Result<Exported, ExportError> {
             None => text.push_str(&format!(",descriptor_{k}")),
         }
     }
-    text.push_str(",association\n");
+    text.push_str(",association,reset_seed\n");
     for (i, e) in a.elites.iter().enumerate() {
         text.push_str(&format!("{i},{},{}", e.cell, e.fitness));
         for v in &e.descriptor {
             text.push_str(&format!(",{v}"));
         }
         let assoc = e.association.map_or(String::new(), |r| r.to_string());
-        text.push_str(&format!(",{assoc}\n"));
+        let seed = e.reset_seed.map_or(String::new(), |s| s.to_string());
+        text.push_str(&format!(",{assoc},{seed}\n"));
     }
     std::fs::write(&csv, text).map_err(|e| io(&csv, e))?;
 
@@ -235,6 +255,7 @@ pub fn export(a: &ArchiveExport, out: &Path) -> Result<Exported, ExportError> {
             serde_json::json!({
                 "index": i, "cell": e.cell, "fitness": e.fitness,
                 "descriptor": e.descriptor, "association": e.association,
+                "reset_seed": e.reset_seed,
             })
         })
         .collect();
@@ -280,6 +301,7 @@ mod tests {
                     fitness: -1.5,
                     params: params(0.0),
                     association: Some(3),
+                    reset_seed: Some(u64::MAX),
                 },
                 ExportedElite {
                     cell: 0,
@@ -287,11 +309,14 @@ mod tests {
                     fitness: 7.0,
                     params: params(100.0),
                     association: None,
+                    reset_seed: Some(7),
                 },
             ],
             descriptor_low: vec![0.0, 0.0],
             descriptor_high: vec![1.0, 1.0],
             descriptor_names: vec!["x".into(), "y".into()],
+            task_spec_hash: Some("ab12".into()),
+            episode_len: Some(250),
         };
         let dir = std::env::temp_dir().join(format!("ccqd-export-{}", std::process::id()));
         let out = export(&a, &dir).unwrap();
@@ -317,8 +342,16 @@ mod tests {
         let csv = std::fs::read_to_string(&out.csv).unwrap();
         assert_eq!(
             csv,
-            "index,cell,fitness,descriptor_0_x,descriptor_1_y,association\n0,2,-1.5,0.4,0.1,3\n1,0,7,0.1,0,\n"
+            "index,cell,fitness,descriptor_0_x,descriptor_1_y,association,reset_seed\n0,2,-1.5,0.4,0.1,3,18446744073709551615\n1,0,7,0.1,0,,7\n"
         );
+        let seeds = st.tensor("reset_seed").unwrap();
+        assert_eq!(seeds.dtype(), Dtype::U64);
+        assert_eq!(
+            u64::from_le_bytes(seeds.data()[8..16].try_into().unwrap()),
+            7
+        );
+        assert_eq!(meta["task_spec_hash"], "ab12");
+        assert_eq!(meta["episode_len"], "250");
         assert_eq!(csv_field("speed, x"), "\"speed, x\"");
         assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
         let bad = ArchiveExport {

@@ -224,6 +224,10 @@ impl Fleet {
             tracing::debug!(server = %id, task = %self.task, "env server does not serve the task");
             return Ok(None);
         };
+        if let Some(problem) = task.descriptor.problem() {
+            tracing::warn!(server = %id, task = %self.task, "env server's descriptor spec is unusable ({problem}); not used");
+            return Ok(None);
+        }
         match &self.spec {
             Some(spec) if !same_spaces(spec, &task) => {
                 tracing::warn!(server = %id, task = %self.task, "env server serves the task with other spaces or descriptor; not used");

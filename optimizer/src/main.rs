@@ -127,6 +127,10 @@ enum Command {
         /// Run directory (default: runs/<task>-<algo>-s<seed>).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Start over in a run directory that already holds a run (its run
+        /// files are removed; a run that did no generation is always restarted).
+        #[arg(long)]
+        overwrite: bool,
         /// Where the networks train: cpu (default) or cuda (builds without CUDA support, as
         /// this one, refuse it with an error).
         #[arg(long)]
@@ -253,6 +257,23 @@ enum Command {
         #[command(flatten)]
         env: EnvArgs,
     },
+    /// Run elites again from the reset seeds that scored them and compare:
+    /// on the same task the episodes, fitness and descriptors are the same.
+    /// Prints one JSON line per elite.
+    Replay {
+        run_dir: PathBuf,
+        /// The elite of this cell.
+        #[arg(long, conflicts_with_all = ["all", "best"])]
+        cell: Option<u32>,
+        /// Every elite of the archive.
+        #[arg(long, conflicts_with = "best")]
+        all: bool,
+        /// The best elite (the default).
+        #[arg(long)]
+        best: bool,
+        #[command(flatten)]
+        env: EnvArgs,
+    },
     /// The README's demo: MAP-Elites on hopper_uni for a small budget, on loopback.
     Demo {
         #[arg(long, default_value = "runs/demo")]
@@ -314,6 +335,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             config,
             set,
             out,
+            overwrite,
             device,
             env,
             serve,
@@ -334,7 +356,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                         .to_lowercase(),
                 )
             });
-            let dir = RunDir::create(&out, &config)?;
+            let dir = RunDir::create(&out, &config, overwrite)?;
             let opts = serve.options(env.zenoh_config.clone());
             let summary = run::run(&dir, &config, &env.source()?, false, opts.as_ref())?;
             println!("{}", run::describe(&out, &summary));
@@ -539,6 +561,45 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 println!("{t},{n}");
             }
         }
+        Command::Replay {
+            run_dir,
+            cell,
+            all,
+            best: _,
+            env,
+        } => {
+            let r = report::RunRecord::load(&run_dir)?;
+            let elites = &r.archive.elites;
+            anyhow::ensure!(!elites.is_empty(), "{} has no elites", run_dir.display());
+            let chosen: Vec<usize> = match cell {
+                _ if all => (0..elites.len()).collect(),
+                Some(c) => vec![elites.iter().position(|e| e.cell == c).ok_or_else(|| {
+                    anyhow::anyhow!("cell {c} of {} holds no elite", run_dir.display())
+                })?],
+                None => vec![(0..elites.len())
+                    .max_by(|&a, &b| elites[a].fitness.total_cmp(&elites[b].fitness))
+                    .expect("non-empty")],
+            };
+            let mut evaluator = run::evaluator(&env.source()?, &r.config)?;
+            let served = evaluator.spec.hash_hex();
+            match &r.archive.task_spec_hash {
+                Some(h) if *h != served => tracing::warn!(
+                    "the env server's {} is not the task this archive was scored on (spec hash {served}, archive {h}); the replays may differ",
+                    r.archive.task
+                ),
+                None => tracing::warn!("the archive records no task spec hash; cannot check the task is the same"),
+                _ => {}
+            }
+            let replayed = analysis::replay(&r.archive, &chosen, &mut evaluator)?;
+            for x in &replayed {
+                println!("{}", serde_json::to_string(x)?);
+            }
+            let same = replayed.iter().filter(|x| x.identical).count();
+            eprintln!(
+                "{same} of {} replayed elites scored exactly their stored fitness and descriptor",
+                replayed.len()
+            );
+        }
         Command::Corrected {
             run_dir,
             repeats,
@@ -585,7 +646,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 &[],
             )?;
             println!("demo: MAP-Elites on hopper_uni, {} env steps, policies {:?}, {} CVT cells; env server on loopback", config.budget, config.policy.hidden, config.archive.cells);
-            let dir = RunDir::create(&out, &config)?;
+            let dir = RunDir::create(&out, &config, false)?;
             let summary = run::run(&dir, &config, &EnvSource::default(), false, None)?;
             println!("{}", run::describe(&out, &summary));
             let first = dir.load_checkpoint()?.and_then(|s| s.rows.first().cloned());

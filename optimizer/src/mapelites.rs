@@ -109,10 +109,12 @@ impl MapElites {
         let batch: Vec<Elite> = offspring
             .into_iter()
             .zip(ev.fitness.iter().zip(&ev.descriptors))
-            .map(|(params, (&fitness, d))| Elite {
+            .zip(&seeds)
+            .map(|((params, (&fitness, d)), &seed)| Elite {
                 params,
                 fitness,
                 descriptor: d.clone(),
+                reset_seed: Some(seed),
             })
             .collect();
         let statuses = self.state.archive.add(batch);

@@ -71,11 +71,13 @@ mod tests {
                 params: vec![],
                 fitness: -2.0,
                 descriptor: vec![0.1],
+                reset_seed: None,
             },
             Elite {
                 params: vec![],
                 fitness: 4.0,
                 descriptor: vec![0.6],
+                reset_seed: None,
             },
         ]);
         let (qd, cov, max, mean, n) = archive_stats(&a, 10.0);

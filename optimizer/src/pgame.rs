@@ -177,6 +177,7 @@ mod tests {
             params: layout.init(&mut rng),
             fitness: 100.0,
             descriptor: vec![0.1],
+            reset_seed: None,
         };
         archive.add(vec![elite.clone()]);
         // Learn from one evaluation's transitions.
@@ -219,6 +220,7 @@ mod tests {
             params: off[9].clone(),
             fitness: 5.0,
             descriptor: vec![0.1],
+            reset_seed: None,
         }]);
         assert_eq!(status, vec![AddStatus::NotAdded]);
         assert_eq!(archive, before);
@@ -226,6 +228,7 @@ mod tests {
             params: off[9].clone(),
             fitness: 500.0,
             descriptor: vec![0.1],
+            reset_seed: None,
         }]);
         assert_eq!(status, vec![AddStatus::Improved]);
     }

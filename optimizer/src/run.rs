@@ -13,7 +13,7 @@ use crate::archive::{Archive, Tessellation};
 use crate::config::{ArchiveKind, RunConfig};
 use crate::cvt::{cache_dir, cached_kmeans_unit, rescale, CvtSpec};
 use crate::emitter::{self, seed_for, EmitterError};
-use crate::envproc::EnvServerProcess;
+use crate::envproc::{EnvProcError, EnvServerProcess};
 use crate::evaluator::Evaluator;
 use crate::fleet::{Fleet, FleetOptions};
 use crate::mapelites::{MapElites, RunState};
@@ -55,6 +55,12 @@ pub struct Summary {
     pub last: Metrics,
     pub qd_score_auc: f64,
     pub generations: u64,
+    /// Steps per episode, and whether the run set them (else the task's default).
+    pub episode_len: u32,
+    pub episode_len_set: bool,
+    /// The task's per-step reward offset and the QD-score offset it gave.
+    pub reward_offset: f64,
+    pub qd_offset: f64,
 }
 
 /// Finds the env servers serving `task` (starting one locally when
@@ -63,7 +69,10 @@ pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Fleet> {
     let mut options = source.fleet.clone();
     let (children, endpoints) = if source.endpoints.is_empty() && source.zenoh_config.is_none() {
         let id = format!("ccqd-local-{}", std::process::id());
-        let child = EnvServerProcess::start(&id, &["--tasks", task])?;
+        let child = EnvServerProcess::start(&id, &["--tasks", task]).map_err(|e| match e {
+            EnvProcError::Exited { .. } => no_local_task(task, e),
+            e => e.into(),
+        })?;
         let ep = vec![child.endpoint()];
         options.only = vec![id];
         (vec![child], ep)
@@ -85,6 +94,17 @@ pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Fleet> {
             "looking for env servers serving {task} at {endpoints:?}"
         ))
     })
+}
+
+/// The error of a run whose task the local env server does not have.
+fn no_local_task(task: &str, e: EnvProcError) -> anyhow::Error {
+    match crate::envproc::builtin_tasks() {
+        Ok(tasks) if !tasks.iter().any(|t| t == task) => anyhow::anyhow!(
+            "no env server serves task {task:?}: with no --env-server the run starts a local ccqd-envserver, whose built-in tasks are {}. For a task served elsewhere (your own simulator), point the run at its server: --env-server tcp/HOST:PORT (or --zenoh-config FILE)",
+            tasks.join(", ")
+        ),
+        _ => anyhow::Error::new(e).context(format!("starting a local env server for {task}")),
+    }
 }
 
 /// The evaluator of a run: the fleet, and step-by-step or server-side rollouts.
@@ -155,7 +175,37 @@ pub fn run(
 ) -> anyhow::Result<Summary> {
     let mut evaluator = evaluator(source, config)?;
     let spec = evaluator.spec.clone();
-    let qd_offset = spec.reward_offset * config.episode_len as f64;
+    let episode_len = evaluator.episode_len();
+    let space = &spec.action_space;
+    if space.low.iter().chain(&space.high).any(|v| v.abs() > 1.0) {
+        tracing::warn!(
+            task = %spec.name,
+            "the policies act in [-1, 1] (tanh) and servers clip, never rescale: the part of the task's action space beyond [-1, 1] ({:?} .. {:?}) is never used; rescale actions in the simulator",
+            space.low,
+            space.high
+        );
+    }
+    let qd_offset = spec.reward_offset * episode_len as f64;
+    tracing::info!(
+        episode_len,
+        from = if config.episode_len.is_some() {
+            "the run's config"
+        } else {
+            "the task's default"
+        },
+        qd_offset,
+        "episode length"
+    );
+    // The directory records the length used, so that a resume keeps it
+    // even if the server's default changes.
+    let episode_len_set = config.episode_len.is_some();
+    let config = &RunConfig {
+        episode_len: Some(episode_len),
+        ..config.clone()
+    };
+    if !episode_len_set {
+        dir.write_config(config)?;
+    }
     let state = match (resume, dir.load_checkpoint()?) {
         (true, Some(state)) => {
             tracing::info!(
@@ -221,7 +271,7 @@ pub fn run(
     progress.finish();
     evaluator.fleet().log_summary();
     dir.write_checkpoint(&algo.state)?;
-    dir.write_archive(&export(&algo.state, &spec, qd_offset))?;
+    dir.write_archive(&export(&algo.state, &spec, episode_len))?;
     let last = algo
         .state
         .rows
@@ -232,6 +282,10 @@ pub fn run(
         qd_score_auc: qd_score_auc(&algo.state.rows),
         generations: algo.state.generation,
         last,
+        episode_len,
+        episode_len_set,
+        reward_offset: spec.reward_offset,
+        qd_offset,
     })
 }
 
@@ -243,8 +297,8 @@ pub fn associations(state: &crate::emitter::EmitterState) -> Option<&[Option<u32
     }
 }
 
-/// The exported archive of a run state.
-pub fn export(state: &RunState, spec: &TaskSpec, qd_offset: f64) -> ArchiveExport {
+/// The exported archive of a run state, scored with episodes of `episode_len` steps.
+pub fn export(state: &RunState, spec: &TaskSpec, episode_len: u32) -> ArchiveExport {
     ArchiveExport {
         task: spec.name.clone(),
         descriptor_low: spec.descriptor.low.clone(),
@@ -252,8 +306,10 @@ pub fn export(state: &RunState, spec: &TaskSpec, qd_offset: f64) -> ArchiveExpor
         descriptor_names: spec.descriptor.names.clone(),
         layout: state.layout.clone(),
         tessellation: state.archive.tessellation.clone(),
-        qd_offset,
+        qd_offset: spec.reward_offset * episode_len as f64,
         elites: export_elites(&state.archive, associations(&state.emitter)),
+        task_spec_hash: Some(spec.hash_hex()),
+        episode_len: Some(episode_len),
     }
 }
 
@@ -319,8 +375,13 @@ impl Progress {
 /// Prints a short account of a finished run.
 pub fn describe(dir: &Path, s: &Summary) -> String {
     let m = &s.last;
+    let from = if s.episode_len_set {
+        "set by the run"
+    } else {
+        "the task's default; set another with --set episode_len=N"
+    };
     format!(
-        "run finished: {} generations, {} env steps in {:.0} s\n  QD-score {:.1} (sum of fitness + offset over {} filled cells), coverage {:.1}% of cells, max fitness {:.1}, mean fitness {:.1}, QD-score AUC {:.3e}\n  results in {}: metrics.csv / metrics.jsonl (per generation), archive.msgpack (final elites with parameters), checkpoint.msgpack (resume with `ccqd resume {}`)",
-        s.generations, m.env_steps, m.wall_s, m.qd_score, m.archive_size, m.coverage, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
+        "run finished: {} generations, {} env steps in {:.0} s\n  episodes of {} steps ({from}); QD-score offset {} = reward offset {} x {} steps\n  QD-score {:.1} (sum of fitness + offset over {} filled cells), coverage {:.1}% of cells, max fitness {:.1}, mean fitness {:.1}, QD-score AUC {:.3e}\n  results in {}: metrics.csv / metrics.jsonl (per generation), archive.msgpack (final elites with parameters), checkpoint.msgpack (resume with `ccqd resume {}`)",
+        s.generations, m.env_steps, m.wall_s, s.episode_len, s.qd_offset, s.reward_offset, s.episode_len, m.qd_score, m.archive_size, m.coverage, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
     )
 }

@@ -9,6 +9,7 @@
 //! archive.msgpack    the final archive (see ArchiveExport), written at the end
 //! report/            `ccqd report`: figures and report.md
 //! corrected_archive.msgpack  `ccqd corrected`: the re-evaluated archive
+//! export/            `ccqd export`: the archive as safetensors, CSV and JSON
 //! ```
 //! Files are written to a temporary name and renamed, so a killed run never
 //! leaves a half-written checkpoint.
@@ -33,8 +34,8 @@ pub enum RunDirError {
         what: &'static str,
         message: String,
     },
-    #[error("{0} already holds a run; resume it with `ccqd resume {0}` or choose another --out")]
-    Exists(String),
+    #[error("{path} already holds a run ({generations} generations done); continue it with `ccqd resume {path}`, start it over with --overwrite, or choose another --out")]
+    Exists { path: String, generations: u64 },
 }
 
 /// One elite in the exported archive.
@@ -48,6 +49,9 @@ pub struct ExportedElite {
     /// CCQD: the representation this elite is associated with.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub association: Option<u32>,
+    /// The reset seed of the episode that scored `fitness` (see `Elite`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reset_seed: Option<u64>,
 }
 
 /// The elites of `archive` for export; `assoc` (per cell) adds CCQD's associations.
@@ -63,6 +67,7 @@ pub fn export_elites(
             fitness: e.fitness,
             params: e.params.clone(),
             association: assoc.and_then(|a| a.get(cell).copied().flatten()),
+            reset_seed: e.reset_seed,
         })
         .collect()
 }
@@ -84,6 +89,12 @@ pub struct ArchiveExport {
     pub descriptor_high: Vec<f64>,
     #[serde(default)]
     pub descriptor_names: Vec<String>,
+    /// `TaskSpec::hash_hex` of the task as the env server described it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_spec_hash: Option<String>,
+    /// Steps per episode the elites were scored with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_len: Option<u32>,
 }
 
 const CSV_HEADER: &str =
@@ -111,6 +122,24 @@ pub struct RunDir {
     pub path: PathBuf,
 }
 
+/// Everything a run and its commands write into the directory (see the module docs).
+const RUN_FILES: &[&str] = &[
+    "config.toml",
+    "metrics.csv",
+    "metrics.jsonl",
+    "checkpoint.msgpack",
+    "archive.msgpack",
+    "corrected_archive.msgpack",
+    // write_atomic's temporary names, left by a killed process
+    "config.tmp",
+    "metrics.tmp",
+    "checkpoint.tmp",
+    "archive.tmp",
+    "corrected_archive.tmp",
+    "report",
+    "export",
+];
+
 fn io(path: &Path, e: impl std::fmt::Display) -> RunDirError {
     RunDirError::Io {
         path: path.display().to_string(),
@@ -126,22 +155,74 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunDirError> {
 }
 
 impl RunDir {
-    /// Creates a new run directory and writes the resolved config.
-    pub fn create(path: &Path, config: &RunConfig) -> Result<Self, RunDirError> {
-        if path.join("checkpoint.msgpack").exists() || path.join("config.toml").exists() {
-            return Err(RunDirError::Exists(path.display().to_string()));
-        }
-        std::fs::create_dir_all(path).map_err(|e| io(path, e))?;
+    /// Creates a new run directory and writes the resolved config. A
+    /// directory holding a run is refused, unless the run did no generation
+    /// (it failed at its start: nothing is lost by starting it again) or
+    /// `overwrite` is set (its run files are removed first).
+    pub fn create(path: &Path, config: &RunConfig, overwrite: bool) -> Result<Self, RunDirError> {
         let dir = RunDir {
             path: path.to_path_buf(),
         };
+        if dir.holds_run() {
+            let generations = dir.generations_done()?;
+            if overwrite {
+                dir.remove_run_files()?;
+            } else if generations > 0 {
+                return Err(RunDirError::Exists {
+                    path: path.display().to_string(),
+                    generations,
+                });
+            } else {
+                tracing::info!(dir = %path.display(), "the run in this directory did no generation; starting it again");
+                dir.remove_run_files()?;
+            }
+        }
+        std::fs::create_dir_all(path).map_err(|e| io(path, e))?;
+        dir.write_config(config)?;
+        Ok(dir)
+    }
+
+    fn holds_run(&self) -> bool {
+        self.path.join("checkpoint.msgpack").exists() || self.path.join("config.toml").exists()
+    }
+
+    /// Generations this directory has recorded: its checkpoint's, or the
+    /// rows of metrics.jsonl written after it.
+    fn generations_done(&self) -> Result<u64, RunDirError> {
+        let from_checkpoint = self.load_checkpoint()?.map_or(0, |s| s.generation);
+        let rows = match std::fs::read_to_string(self.path.join("metrics.jsonl")) {
+            Ok(text) => text.lines().filter(|l| !l.trim().is_empty()).count() as u64,
+            Err(_) => 0,
+        };
+        Ok(from_checkpoint.max(rows))
+    }
+
+    /// Removes what a run writes (and nothing else a user may keep there).
+    fn remove_run_files(&self) -> Result<(), RunDirError> {
+        for name in RUN_FILES {
+            let p = self.path.join(name);
+            let removed = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            match removed {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io(&p, e)),
+            }
+        }
+        Ok(())
+    }
+
+    /// (Re)writes the resolved config.
+    pub fn write_config(&self, config: &RunConfig) -> Result<(), RunDirError> {
         write_atomic(
-            &dir.path.join("config.toml"),
+            &self.path.join("config.toml"),
             toml::to_string(config)
                 .expect("configs serialise")
                 .as_bytes(),
-        )?;
-        Ok(dir)
+        )
     }
 
     /// Opens an existing run directory for `ccqd resume`.

@@ -94,16 +94,22 @@ fn run_one(
 ) -> anyhow::Result<RunResult> {
     let config = spec.config(task, algo, seed)?;
     let path = spec.run_dir(task, algo, seed);
-    let (dir, resume) = if path.join("config.toml").exists() {
+    let (dir, resume, config) = if path.join("config.toml").exists() {
         let (dir, existing) = RunDir::open(&path)?;
+        // A run records the task's episode length when the config leaves it
+        // to the task; such a study config matches the recorded one.
+        let unrecorded = RunConfig {
+            episode_len: config.episode_len,
+            ..existing.clone()
+        };
         anyhow::ensure!(
-            existing == config,
+            existing == config || (config.episode_len.is_none() && unrecorded == config),
             "{} holds a run with another config; remove it or choose another --out",
             path.display()
         );
-        (dir, true)
+        (dir, true, existing)
     } else {
-        (RunDir::create(&path, &config)?, false)
+        (RunDir::create(&path, &config, false)?, false, config)
     };
     let finished = dir.load_checkpoint()?.filter(|s| {
         s.env_steps >= config.budget

@@ -26,16 +26,46 @@ impl BoxSpace {
     }
 }
 
-/// What the per-step descriptor features are.
+/// What the per-step descriptor features are, and how an episode's
+/// descriptor is made of them (over the episode's valid steps, each step's
+/// features read from the state before it, clipped to the bounds).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum DescriptorKind {
-    /// One 0/1 value per foot: is it touching the floor (state before the step).
-    /// The episode descriptor is the mean over valid steps.
+    /// One 0/1 value per foot: is it touching the floor. The episode
+    /// descriptor is the mean over valid steps (the same as [`Self::Mean`]).
     FeetContact,
-    /// The xy position of a body (state before the step). The episode
-    /// descriptor is the value at the last valid step, clipped to bounds.
+    /// The xy position of a body. The episode descriptor is the value at
+    /// the last valid step (the same as [`Self::Last`]).
     BodyXy,
+    /// Named features of any kind; the episode descriptor is their mean.
+    Mean,
+    /// Named features; the episode descriptor is their value at the last valid step.
+    Last,
+    /// Named features; the episode descriptor is their maximum over the valid steps.
+    Max,
+    /// Named features; the episode descriptor is their minimum over the valid steps.
+    Min,
+}
+
+/// How per-step features become an episode's descriptor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Aggregate {
+    Mean,
+    Last,
+    Max,
+    Min,
+}
+
+impl DescriptorKind {
+    pub fn aggregate(self) -> Aggregate {
+        match self {
+            DescriptorKind::FeetContact | DescriptorKind::Mean => Aggregate::Mean,
+            DescriptorKind::BodyXy | DescriptorKind::Last => Aggregate::Last,
+            DescriptorKind::Max => Aggregate::Max,
+            DescriptorKind::Min => Aggregate::Min,
+        }
+    }
 }
 
 /// The behaviour descriptor of a task.
@@ -43,10 +73,40 @@ pub enum DescriptorKind {
 pub struct DescriptorSpec {
     pub kind: DescriptorKind,
     pub dim: u32,
+    /// Bounds per dimension: servers clip every step's features to them.
     pub low: Vec<f64>,
     pub high: Vec<f64>,
-    /// One name per dimension (the foot geoms, or `x`/`y`).
+    /// One name per dimension (the foot geoms, `x`/`y`, or the features' own names).
     pub names: Vec<String>,
+}
+
+impl DescriptorSpec {
+    /// Why this spec is unusable (dimensions that disagree, bounds that are
+    /// not finite or not increasing), or `None`.
+    pub fn problem(&self) -> Option<String> {
+        let d = self.dim as usize;
+        if d == 0 {
+            return Some("the descriptor has no dimensions".into());
+        }
+        if self.low.len() != d || self.high.len() != d || self.names.len() != d {
+            return Some(format!(
+                "descriptor dim {d} but {} low, {} high and {} names",
+                self.low.len(),
+                self.high.len(),
+                self.names.len()
+            ));
+        }
+        for i in 0..d {
+            let (lo, hi) = (self.low[i], self.high[i]);
+            if !(lo.is_finite() && hi.is_finite() && lo < hi) {
+                return Some(format!(
+                    "descriptor {:?}: bounds [{lo}, {hi}] must be finite with low < high",
+                    self.names[i]
+                ));
+            }
+        }
+        None
+    }
 }
 
 /// Everything a client needs to know about a task, as plain data.
@@ -66,6 +126,20 @@ pub struct TaskSpec {
     pub default_episode_len: u32,
     /// Seconds of simulated time per env step (`timestep * frame_skip`).
     pub dt: f64,
+}
+
+impl TaskSpec {
+    /// SHA-256 (lowercase hex) of this spec encoded as the protocol encodes
+    /// it (a map with named fields in declaration order). Archives record
+    /// it, so that replaying an elite can check the task is the same.
+    pub fn hash_hex(&self) -> String {
+        use sha2::{Digest, Sha256};
+        let bytes = rmp_serde::to_vec_named(self).expect("task specs encode");
+        Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect()
+    }
 }
 
 /// Discovery query, `ccqd/env/<server_id>/spec`.

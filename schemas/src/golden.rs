@@ -16,6 +16,7 @@ fn elite_info() -> EliteInfo {
         cell: 3,
         descriptor: vec![0.25],
         fitness: 812.5,
+        reset_seed: Some(2_718_281_828),
     }
 }
 

@@ -32,6 +32,11 @@ pub struct EliteInfo {
     pub cell: u32,
     pub descriptor: Vec<f32>,
     pub fitness: f64,
+    /// The reset seed of the episode that scored `fitness`: resetting the
+    /// task's env with it and acting with this elite replays that episode.
+    /// Absent for archives that did not record it.
+    #[serde(default)]
+    pub reset_seed: Option<u64>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -8,15 +8,16 @@
 //!
 //! * an env's valid steps run up to and including its first termination or
 //!   truncation; fitness is the sum of their rewards;
-//! * feet-contact descriptors are the mean over valid steps of the per-step
-//!   features (state before each step); xy descriptors are the features of
-//!   the last valid step;
+//! * descriptors aggregate the per-step features (state before each step)
+//!   over the valid steps as the task's [`DescriptorKind`] says: their mean
+//!   (`feet_contact`, `mean`), the last valid step's (`body_xy`, `last`),
+//!   their maximum (`max`) or minimum (`min`);
 //! * env steps are the valid steps.
 
 use serde::{Deserialize, Serialize};
 
 use crate::array::Array;
-use crate::env::DescriptorKind;
+use crate::env::{Aggregate, DescriptorKind};
 
 /// Run whole episodes, `ccqd/env/<server_id>/rollout`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -74,7 +75,7 @@ pub struct RolloutReply {
 /// Fitness and descriptors of `n` episodes, accumulated step by step.
 #[derive(Clone, Debug)]
 pub struct Episodes {
-    mean_features: bool,
+    aggregate: Aggregate,
     desc_dim: usize,
     fitness: Vec<f64>,
     descriptors: Vec<f32>,
@@ -86,7 +87,7 @@ pub struct Episodes {
 impl Episodes {
     pub fn new(n: usize, desc_dim: usize, kind: DescriptorKind) -> Self {
         Episodes {
-            mean_features: kind == DescriptorKind::FeetContact,
+            aggregate: kind.aggregate(),
             desc_dim,
             fitness: vec![0.0; n],
             descriptors: vec![0.0; n * desc_dim],
@@ -121,12 +122,18 @@ impl Episodes {
         }
         self.fitness[i] += reward;
         self.valid[i] += 1;
+        let first = self.valid[i] == 1;
         let d = &mut self.descriptors[i * self.desc_dim..(i + 1) * self.desc_dim];
-        if self.mean_features {
-            d.iter_mut().zip(features).for_each(|(d, &x)| *d += x);
-        } else {
-            d.copy_from_slice(features);
-        }
+        let fold: fn(f32, f32) -> f32 = match self.aggregate {
+            Aggregate::Last => |_, x| x,
+            _ if first => |_, x| x,
+            Aggregate::Mean => |d, x| d + x,
+            Aggregate::Max => f32::max,
+            Aggregate::Min => f32::min,
+        };
+        d.iter_mut()
+            .zip(features)
+            .for_each(|(d, &x)| *d = fold(*d, x));
         if terminated || truncated {
             self.done[i] = true;
             self.remaining -= 1;
@@ -141,7 +148,7 @@ impl Episodes {
 
     /// (fitness, descriptors `[n * desc_dim]`, valid steps) per env.
     pub fn finish(mut self) -> (Vec<f64>, Vec<f32>, Vec<u32>) {
-        if self.mean_features && self.desc_dim > 0 {
+        if self.aggregate == Aggregate::Mean && self.desc_dim > 0 {
             for (d, &v) in self.descriptors.chunks_mut(self.desc_dim).zip(&self.valid) {
                 d.iter_mut().for_each(|x| *x /= v.max(1) as f32);
             }
@@ -178,5 +185,22 @@ mod tests {
         e.record(0, true, 0.0, &[3.0, 4.0], true, false);
         e.record(0, true, 0.0, &[9.0, 9.0], false, false);
         assert_eq!(e.finish().1, vec![3.0, 4.0]);
+    }
+
+    #[test]
+    fn general_kinds_aggregate_the_valid_steps() {
+        let steps: [[f32; 2]; 3] = [[0.5, -1.0], [2.0, -3.0], [1.0, 4.0]];
+        let run = |kind| {
+            let mut e = Episodes::new(1, 2, kind);
+            for (t, f) in steps.iter().enumerate() {
+                e.record(0, true, 0.0, f, t == 1, false);
+            }
+            e.finish().1
+        };
+        // The third step comes after the termination and does not count.
+        assert_eq!(run(DescriptorKind::Mean), vec![1.25, -2.0]);
+        assert_eq!(run(DescriptorKind::Last), vec![2.0, -3.0]);
+        assert_eq!(run(DescriptorKind::Max), vec![2.0, -1.0]);
+        assert_eq!(run(DescriptorKind::Min), vec![0.5, -3.0]);
     }
 }

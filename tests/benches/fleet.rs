@@ -47,7 +47,7 @@ fn evaluator(servers: &[&EnvServerProcess], rollouts: bool) -> Evaluator {
         &[config::parse_override("task=hopper_uni").unwrap()],
     )
     .unwrap();
-    cfg.episode_len = 1000;
+    cfg.episode_len = Some(1000);
     let source = EnvSource {
         endpoints: servers.iter().map(|s| s.endpoint()).collect(),
         zenoh_config: None,

@@ -45,7 +45,7 @@ fn main() {
         .expect("start env server (cargo build --release --bins first)");
     let spec = evaluator.spec.clone();
     let state = run::initial_state(&cfg, &spec).expect("the initial state");
-    let qd_offset = spec.reward_offset * cfg.episode_len as f64;
+    let qd_offset = spec.reward_offset * evaluator.episode_len() as f64;
     let mut me = MapElites::new(cfg.clone(), state, qd_offset).expect("the emitter");
     evaluator.keep_actions = true;
 
@@ -65,7 +65,7 @@ fn main() {
             task.clone(),
             n,
             cfg.seed,
-            cfg.episode_len,
+            evaluator.episode_len(),
             AutoresetMode::Disabled,
         );
         let t = Instant::now();

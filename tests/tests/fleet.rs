@@ -3,7 +3,7 @@
 //! one that replies garbage or too slowly, ends with the archive of a run
 //! on one healthy server.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 
@@ -83,7 +83,7 @@ fn episodes_by_server(log: &str) -> Vec<(String, u64)> {
         .collect()
 }
 
-fn assert_same_archive(dir: &PathBuf, what: &str) {
+fn assert_same_archive(dir: &Path, what: &str) {
     let got = archive(dir);
     let want = reference();
     assert_eq!(got.elites.len(), want.elites.len(), "{what}: archive size");
@@ -153,28 +153,40 @@ fn a_server_killed_while_the_run_goes_on_changes_nothing() {
     assert_same_archive(&out, "a server killed mid-run");
 }
 
-#[test]
-fn a_server_replying_garbage_is_skipped_with_a_clear_log_line() {
-    let good = EnvServerProcess::start("fleet-garbage-good", &["--tasks", "hopper_uni"]);
+/// A run beside a healthy server and one that starts `fault` after 50
+/// steps: returns the log line about the faulty one, checks that its share
+/// was rerun and that the run ends with the one-server archive.
+fn bad_replies_are_rerun(name: &str, fault: &str) -> String {
+    let good = EnvServerProcess::start(&format!("{name}-good"), &["--tasks", "hopper_uni"]);
+    let bad_id = format!("{name}-bad");
     let bad = faulty_server(
-        "fleet-garbage-bad",
-        &[
-            "--tasks",
-            "hopper_uni",
-            "--fault",
-            "garbage",
-            "--after",
-            "50",
-        ],
+        &bad_id,
+        &["--tasks", "hopper_uni", "--fault", fault, "--after", "50"],
     );
-    let out = tmp("fleet-garbage");
+    let out = tmp(name);
     let (_, log) = finish(run_on(&out, &[&good, &bad], &[]));
     let line = log
         .lines()
-        .find(|l| l.contains("fleet-garbage-bad") && l.contains("env server failed"))
-        .unwrap_or_else(|| panic!("no log line about the garbage server:\n{log}"));
+        .find(|l| l.contains(&bad_id) && l.contains("env server failed"))
+        .unwrap_or_else(|| panic!("no log line about the {fault} server:\n{log}"))
+        .to_string();
     assert!(line.contains("rerunning its"), "{line}");
-    assert_same_archive(&out, "a garbage-replying server");
+    assert_same_archive(&out, &format!("a server with fault {fault}"));
+    line
+}
+
+#[test]
+fn a_server_replying_garbage_is_skipped_with_a_clear_log_line() {
+    bad_replies_are_rerun("fleet-garbage", "garbage");
+}
+
+#[test]
+fn a_server_reporting_non_finite_features_is_a_bad_reply_and_its_share_is_rerun() {
+    let line = bad_replies_are_rerun("fleet-nan", "nan-features");
+    assert!(
+        line.contains("descriptors must be finite") && line.contains("foot_geom"),
+        "the log names the feature: {line}"
+    );
 }
 
 #[test]

@@ -149,8 +149,12 @@ fn the_corrected_archive_of_a_task_without_reset_noise_equals_the_original() {
     let original = RunDir::read_archive(&dir.join("archive.msgpack")).unwrap();
     let corrected = RunDir::read_archive(&dir.join("corrected_archive.msgpack")).unwrap();
     assert!(!original.elites.is_empty());
+    // Averages of fresh episodes have no one reset seed; the rest is equal.
+    assert!(corrected.elites.iter().all(|e| e.reset_seed.is_none()));
+    let mut unseeded = original.clone();
+    unseeded.elites.iter_mut().for_each(|e| e.reset_seed = None);
     assert_eq!(
-        original, corrected,
+        unseeded, corrected,
         "same physics from the same start: nothing moves"
     );
     let text = String::from_utf8(out.stdout).unwrap();

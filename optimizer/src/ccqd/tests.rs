@@ -68,6 +68,7 @@ fn run(c: &RunConfig, gens: usize) -> (CcqdEmitter, EmitterState, Archive) {
                 params: p.clone(),
                 fitness: p.iter().take(5).sum::<f32>() as f64 + k as f64 * 1e-3,
                 descriptor: vec![((k * 7 + g) % 16) as f32 / 16.0 + 0.01],
+                reset_seed: None,
             })
             .collect();
         let cells: Vec<usize> = batch

@@ -93,6 +93,8 @@ impl RunRecord {
                 descriptor_low: low,
                 descriptor_high: high,
                 descriptor_names: Vec::new(),
+                task_spec_hash: None,
+                episode_len: config.episode_len,
             };
             (export, false)
         };

@@ -21,6 +21,7 @@ struct Served {
     descriptor: Vec<f32>,
     fitness: f64,
     params: Vec<f32>,
+    reset_seed: Option<u64>,
 }
 
 /// The archive as served: one slot per cell.
@@ -42,6 +43,7 @@ impl Snapshot {
                     descriptor: e.descriptor.clone(),
                     fitness: e.fitness,
                     params: e.params.clone(),
+                    reset_seed: e.reset_seed,
                 });
             }
         }
@@ -79,6 +81,7 @@ impl Snapshot {
                     descriptor: e.descriptor.clone(),
                     fitness: e.fitness,
                     params: e.params.clone(),
+                    reset_seed: e.reset_seed,
                 });
             }
         }
@@ -89,6 +92,7 @@ impl Snapshot {
             cell: cell as u32,
             descriptor: s.descriptor.clone(),
             fitness: s.fitness,
+            reset_seed: s.reset_seed,
         }
     }
 

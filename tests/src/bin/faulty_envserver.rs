@@ -2,10 +2,12 @@
 //! on purpose, for the fault tests and the link-latency benchmark:
 //!
 //! * `--delay-ms D`: every reply waits D ms first (a slow link);
-//! * `--fault exit|garbage|stall --after N`: after answering N step (or
-//!   rollout) requests normally, the server exits at once without replying
-//!   (killed mid-generation), replies bytes that are not a message, or
-//!   waits `--stall-ms` before each reply (too slow).
+//! * `--fault exit|garbage|stall|nan-features --after N`: after answering N
+//!   step (or rollout) requests normally, the server exits at once without
+//!   replying (killed mid-generation), replies bytes that are not a message,
+//!   waits `--stall-ms` before each reply (too slow), or puts NaN into the
+//!   first feature of its step replies (a simulator reporting garbage
+//!   descriptors in well-formed messages).
 
 use std::process::ExitCode;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -13,7 +15,10 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use ccqd_envserver::cli::{self, ServerArgs};
+use ccqd_schemas::codec::{self, Reply};
+use ccqd_schemas::env::StepReply;
 use ccqd_schemas::keys::EnvOp;
+use ccqd_schemas::Array;
 use clap::{Parser, ValueEnum};
 
 #[derive(Clone, Copy, Debug, PartialEq, ValueEnum)]
@@ -22,6 +27,7 @@ enum Fault {
     Exit,
     Garbage,
     Stall,
+    NanFeatures,
 }
 
 #[derive(Parser, Debug)]
@@ -39,6 +45,22 @@ struct Args {
     /// Delay of every reply (link latency).
     #[arg(long, default_value_t = 0.0)]
     delay_ms: f64,
+}
+
+/// `reply` (a step reply) with its first feature set to NaN.
+fn nan_features(reply: &[u8]) -> Vec<u8> {
+    let Ok(mut r) = codec::decode_reply::<StepReply>(reply) else {
+        return reply.to_vec(); // an error reply passes as it is
+    };
+    let mut f = r
+        .features
+        .to_f32()
+        .expect("the real server's features are f32");
+    if let Some(x) = f.first_mut() {
+        *x = f32::NAN;
+    }
+    r.features = Array::from_f32(r.features.shape.clone(), &f);
+    codec::encode_reply(&Reply::Ok(r)).expect("step replies encode")
 }
 
 fn main() -> ExitCode {
@@ -67,6 +89,10 @@ fn main() -> ExitCode {
                     }
                     Fault::Garbage => return b"\xc1 not a message".to_vec(),
                     Fault::Stall => std::thread::sleep(stall),
+                    Fault::NanFeatures if op == EnvOp::Step => {
+                        return nan_features(&inner(op, bytes));
+                    }
+                    Fault::NanFeatures => {}
                 }
             }
             inner(op, bytes)
