@@ -32,9 +32,11 @@ def open_session(
 
 
 class _Caller:
-    """One querier per operation; one request, one reply."""
+    """One querier per operation; one request, one reply. Holds the session:
+    zenoh closes a session nothing refers to, and its queriers with it."""
 
     def __init__(self, session: zenoh.Session, keys: Dict[str, str], timeout: float):
+        self.session = session
         self.timeout = timeout
         self._keys = keys
         self._queriers = {
@@ -58,17 +60,22 @@ class _Caller:
 
 
 def discover(session: zenoh.Session, timeout: float = 2.0) -> List[Dict[str, Any]]:
-    """ServerInfo of every env server that answers ``ccqd/env/*/spec``."""
-    out = []
+    """ServerInfo of every env server that answers ``ccqd/env/*/spec``
+    within ``timeout`` seconds, one per server id, sorted by id."""
+    out = {}
     req = p.pack({"protocol_version": p.PROTOCOL_VERSION})
-    for reply in session.get(f"{p.ENV_PREFIX}/*/spec", payload=req, timeout=timeout):
+    replies = session.get(
+        f"{p.ENV_PREFIX}/*/spec", payload=req, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+    )
+    for reply in replies:
         if reply.ok is None:
             continue
         try:
-            out.append(p.unwrap_reply(reply.ok.payload.to_bytes()))
-        except (p.RemoteError, p.ProtocolError):
-            continue
-    return sorted(out, key=lambda i: i["server_id"])
+            info = p.unwrap_reply(reply.ok.payload.to_bytes())
+            out.setdefault(str(info["server_id"]), info)
+        except (p.RemoteError, p.ProtocolError, KeyError, TypeError):
+            continue  # not a ServerInfo: not a server this client can use
+    return [out[k] for k in sorted(out)]
 
 
 class EnvClient:
@@ -78,6 +85,7 @@ class EnvClient:
         if not p.valid_id(server_id):
             raise ValueError(f"invalid server id {server_id!r}")
         self.server_id = server_id
+        self.session = session  # kept alive: EnvClient(open_session(...), id) works on its own
         self._c = _Caller(session, {op: p.env_key(server_id, op) for op in p.ENV_OPS}, timeout)
 
     def call_raw(self, op: str, payload: bytes) -> bytes:
@@ -181,10 +189,12 @@ class PolicyClient:
         if not p.valid_id(run_id):
             raise ValueError(f"invalid run id {run_id!r}")
         self.run_id = run_id
+        self.session = session  # kept alive: PolicyClient(open_session(...), id) works on its own
         self._c = _Caller(session, {op: p.policy_key(run_id, op) for op in p.POLICY_OPS}, timeout)
 
     def list(self) -> Dict[str, Any]:
-        """run_id, task, layout, num_cells, generation and elites (cell, descriptor, fitness)."""
+        """run_id, task, layout, num_cells, generation and elites (cell,
+        descriptor, fitness, reset_seed: the seed of the episode that scored it)."""
         return self._c.call("list", {})
 
     def params(self, cell: Optional[int] = None, nearest=None, best: bool = False):

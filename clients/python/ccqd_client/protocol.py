@@ -7,6 +7,7 @@ encodes and checks them, and nothing here does I/O.
 
 from __future__ import annotations
 
+import hashlib
 import re
 from typing import Any, Dict, Optional, Sequence
 
@@ -63,6 +64,29 @@ class RemoteError(Exception):
 def pack(msg: Any) -> bytes:
     """Any message as MessagePack (dicts become maps with named fields)."""
     return msgpack.packb(msg, use_bin_type=True)
+
+
+def task_spec_hash(spec: Dict[str, Any]) -> str:
+    """PROTOCOL.md's task spec hash: the lowercase hex SHA-256 of the
+    TaskSpec encoded as messages are (fields in the documented order, as
+    :func:`task_spec` builds them; floats as float 64). Archives record the
+    hash of the spec their elites were scored on (``task_spec_hash``)."""
+    order = ("name", "description", "observation_space", "action_space", "descriptor",
+             "reward_offset", "default_episode_len", "dt")
+    box = ("shape", "low", "high", "dtype")
+    desc = ("kind", "dim", "low", "high", "names")
+    if set(spec) != set(order):
+        raise ValueError(f"a TaskSpec has the fields {', '.join(order)}")
+    m = {k: spec[k] for k in order}
+    for k in ("observation_space", "action_space"):
+        m[k] = {f: m[k][f] for f in box}
+        m[k]["low"] = [float(v) for v in m[k]["low"]]
+        m[k]["high"] = [float(v) for v in m[k]["high"]]
+    m["descriptor"] = {f: m["descriptor"][f] for f in desc}
+    m["descriptor"]["low"] = [float(v) for v in m["descriptor"]["low"]]
+    m["descriptor"]["high"] = [float(v) for v in m["descriptor"]["high"]]
+    m["reward_offset"], m["dt"] = float(m["reward_offset"]), float(m["dt"])
+    return hashlib.sha256(pack(m)).hexdigest()
 
 
 def unpack(data: bytes) -> Any:
@@ -188,6 +212,67 @@ def box_space(low: Sequence[float], high: Sequence[float], shape=None, dtype: st
     }
 
 
+#: Descriptor kinds (DescriptorSpec ``kind``) and how the optimizer makes an
+#: episode's descriptor of the per-step features a server returns (each
+#: step's features are read from the state before the step and clipped to
+#: the descriptor's ``[low, high]`` by the server).
+DESCRIPTOR_KINDS = {
+    "feet_contact": "one 0/1 value per foot (touching the floor); episode descriptor = mean over the valid steps",
+    "body_xy": "a body's xy position; episode descriptor = value at the last valid step",
+    "mean": "named features of any kind; episode descriptor = their mean over the valid steps",
+    "last": "named features; episode descriptor = their value at the last valid step",
+    "max": "named features; episode descriptor = their maximum over the valid steps",
+    "min": "named features; episode descriptor = their minimum over the valid steps",
+}
+
+
+def descriptor_spec(
+    kind: str, low: Sequence[float], high: Sequence[float], names: Sequence[str], dim: Optional[int] = None
+) -> Dict[str, Any]:
+    """A checked DescriptorSpec map; raises ``ValueError`` saying what is wrong.
+
+    ``kind`` is one of :data:`DESCRIPTOR_KINDS`:
+
+    * ``"feet_contact"``: one 0/1 value per foot; the episode descriptor is
+      the mean over the episode's valid steps (as ``"mean"``);
+    * ``"body_xy"``: a body's xy; the episode descriptor is the value at
+      the last valid step (as ``"last"``);
+    * ``"mean"``, ``"last"``, ``"max"``, ``"min"``: any named per-step
+      features; the episode descriptor is their mean, value at the last
+      valid step, maximum or minimum over the valid steps.
+
+    ``low``/``high``: finite bounds per dimension with ``low < high``; every
+    step's features are clipped to them. ``names``: one string per
+    dimension. ``dim`` (default ``len(low)``) must be at least 1 and agree
+    with the lengths.
+    """
+    if kind not in DESCRIPTOR_KINDS:
+        raise ValueError(f"descriptor kind {kind!r} is not one of {', '.join(DESCRIPTOR_KINDS)}")
+    try:
+        low = [float(v) for v in low]
+        high = [float(v) for v in high]
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"descriptor low and high must be sequences of numbers: {e}") from None
+    if isinstance(names, str) or not all(isinstance(n, str) for n in names):
+        raise ValueError("descriptor names must be a list of strings, one per dimension")
+    names = list(names)
+    if dim is None:
+        dim = len(low)
+    if isinstance(dim, bool) or int(dim) != dim:
+        raise ValueError(f"descriptor dim must be an integer, not {dim!r}")
+    dim = int(dim)
+    if dim < 1:
+        raise ValueError(f"descriptor dim must be at least 1, not {dim}")
+    if len(low) != dim or len(high) != dim or len(names) != dim:
+        raise ValueError(
+            f"descriptor dim {dim} but {len(low)} low, {len(high)} high and {len(names)} names"
+        )
+    for n, lo, hi in zip(names, low, high):
+        if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+            raise ValueError(f"descriptor {n!r}: bounds [{lo}, {hi}] must be finite with low < high")
+    return {"kind": kind, "dim": dim, "low": low, "high": high, "names": names}
+
+
 def task_spec(
     name: str,
     observation_space: Dict[str, Any],
@@ -198,26 +283,45 @@ def task_spec(
     dt: float,
     description: str = "",
 ) -> Dict[str, Any]:
-    """A TaskSpec map (see PROTOCOL.md). ``descriptor``: kind
-    (``feet_contact`` or ``body_xy``), dim, low, high, names."""
-    for k in ("kind", "dim", "low", "high", "names"):
+    """A TaskSpec map (see PROTOCOL.md), checked.
+
+    ``descriptor``: a map with ``kind``, ``low``, ``high``, ``names`` and
+    optionally ``dim`` (see :func:`descriptor_spec` for the kinds: per-step
+    features averaged (``feet_contact``, ``mean``), taken at the last valid
+    step (``body_xy``, ``last``), or their ``max`` / ``min``).
+    ``reward_offset``: per step, so that ``fitness + reward_offset *
+    episode_len >= 0`` for every episode. ``default_episode_len``: the
+    episode length runs use unless they set one. ``dt``: simulated seconds
+    per step. Raises ``ValueError`` naming the bad field.
+    """
+    if not isinstance(descriptor, dict):
+        raise ValueError("descriptor must be a map with kind, low, high and names")
+    for k in ("kind", "low", "high", "names"):
         if k not in descriptor:
             raise ValueError(f"descriptor needs {k!r}")
-    if descriptor["kind"] not in ("feet_contact", "body_xy"):
-        raise ValueError("descriptor kind is feet_contact or body_xy")
+    unknown = set(descriptor) - {"kind", "dim", "low", "high", "names"}
+    if unknown:
+        raise ValueError(f"descriptor has unknown fields {sorted(unknown)} (kind, dim, low, high, names)")
+    desc = descriptor_spec(
+        descriptor["kind"], descriptor["low"], descriptor["high"], descriptor["names"], descriptor.get("dim")
+    )
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"task name must be a non-empty string, not {name!r}")
+    reward_offset = float(reward_offset)
+    if not np.isfinite(reward_offset):
+        raise ValueError(f"reward_offset {reward_offset} must be finite")
+    if isinstance(default_episode_len, bool) or int(default_episode_len) != default_episode_len or default_episode_len < 1:
+        raise ValueError(f"default_episode_len {default_episode_len!r} must be an integer >= 1")
+    dt = float(dt)
+    if not np.isfinite(dt) or dt <= 0:
+        raise ValueError(f"dt {dt} must be finite and > 0")
     return {
         "name": name,
         "description": description,
         "observation_space": observation_space,
         "action_space": action_space,
-        "descriptor": {
-            "kind": descriptor["kind"],
-            "dim": int(descriptor["dim"]),
-            "low": [float(v) for v in descriptor["low"]],
-            "high": [float(v) for v in descriptor["high"]],
-            "names": list(descriptor["names"]),
-        },
-        "reward_offset": float(reward_offset),
+        "descriptor": desc,
+        "reward_offset": reward_offset,
         "default_episode_len": int(default_episode_len),
-        "dt": float(dt),
+        "dt": dt,
     }

@@ -6,12 +6,29 @@ it unchanged (``ccqd run --env-server tcp/HOST:PORT --task NAME``).
 >>> server.wait()                                                  # doctest: +SKIP
 
 ``features(env, obs, info)`` returns the descriptor features of the env's
-current state (``desc_dim`` floats), e.g. foot contacts read from MuJoCo's
-contact list, or a body's xy.
+current state (``desc_dim`` finite floats), e.g. foot contacts read from
+MuJoCo's contact list, a body's xy, or any named quantities (see
+:func:`ccqd_client.protocol.descriptor_spec` for how the optimizer
+aggregates them). The server clips them to the descriptor's ``[low, high]``.
+
+Failures of the user's code never stop the server. They are logged, with
+the traceback, to the ``ccqd_client.server`` logger (on stderr even where
+no logging is configured, through :mod:`logging`'s last-resort handler)
+and answered with a typed error reply:
+
+* ``features`` raising, returning the wrong number of values or a
+  non-finite value, ``env.reset`` raising, or ``make_env`` raising: the
+  request fails with code ``internal`` and a message naming the env (and
+  the feature); the session then needs a reset before it steps again.
+* ``env.step`` raising or returning a non-finite observation or reward:
+  the physics failed, as the protocol's ``unstable`` (the env ends with
+  ``terminated`` set, reward 0 and its last good observation); the request
+  succeeds.
 """
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence
@@ -22,6 +39,14 @@ from . import protocol as p
 from .net import open_session
 
 Features = Callable[[Any, np.ndarray, Dict[str, Any]], Sequence[float]]
+
+logger = logging.getLogger("ccqd_client.server")
+
+
+def _user_error(what: str, e: BaseException) -> p.ProtocolError:
+    """An ``internal`` error for the user's ``what`` raising ``e`` (raise it
+    ``from e``, so the log shows the user's traceback)."""
+    return p.ProtocolError("internal", f"{what} raised {type(e).__name__}: {e}")
 
 
 class _Session:
@@ -36,6 +61,9 @@ class _Session:
         self.obs_dim = int(np.prod(spec["observation_space"]["shape"]))
         self.act_dim = int(np.prod(spec["action_space"]["shape"]))
         self.desc_dim = int(spec["descriptor"]["dim"])
+        self.desc_low = np.asarray(spec["descriptor"]["low"], dtype=np.float64)
+        self.desc_high = np.asarray(spec["descriptor"]["high"], dtype=np.float64)
+        self.desc_names = list(spec["descriptor"]["names"])
         self.low = np.asarray(spec["action_space"]["low"], dtype=np.float64)
         self.high = np.asarray(spec["action_space"]["high"], dtype=np.float64)
         self.obs = np.zeros((self.n, self.obs_dim), np.float32)
@@ -49,20 +77,43 @@ class _Session:
         self.lock = threading.Lock()
         self.last_used = time.monotonic()
 
-    def _feats(self, env, obs, info):
-        f = np.asarray(self.features_fn(env, obs, info), dtype=np.float32).reshape(-1)
+    def _feats(self, i: int, obs, info) -> np.ndarray:
+        """Env ``i``'s features: checked (count, finite) and clipped to the bounds."""
+        try:
+            raw = self.features_fn(self.envs[i], obs, info)
+            f = np.asarray(raw, dtype=np.float64).reshape(-1)
+        except Exception as e:
+            raise _user_error(f"features() for env {i}", e) from e
         if f.shape != (self.desc_dim,):
-            raise ValueError(f"features returned {f.shape[0]} values, the descriptor has {self.desc_dim}")
-        return f
+            raise p.ProtocolError(
+                "internal",
+                f"features() returned {f.shape[0]} values for env {i}; the descriptor has "
+                f"{self.desc_dim} ({', '.join(map(repr, self.desc_names))})",
+            )
+        bad = np.flatnonzero(~np.isfinite(f))
+        if bad.size:
+            j = int(bad[0])
+            raise p.ProtocolError(
+                "internal",
+                f"features() returned {f[j]} for feature {self.desc_names[j]!r} of env {i}; "
+                "features() must return finite values",
+            )
+        # As the Rust server does: every step's features within the descriptor's bounds.
+        return np.clip(f, self.desc_low, self.desc_high).astype(np.float32)
 
     def _reset_one(self, i: int, seed: Optional[int]):
-        obs, info = self.envs[i].reset(seed=seed)
+        try:
+            obs, info = self.envs[i].reset(seed=seed)
+        except Exception as e:
+            raise _user_error(f"env.reset() of env {i}", e) from e
         self.obs[i] = np.asarray(obs, dtype=np.float32).reshape(-1)
-        self.features[i] = self._feats(self.envs[i], obs, info)
+        self.features[i] = self._feats(i, obs, info)
         self.steps[i] = 0
         self.done[i] = self.term[i] = self.trunc[i] = False
 
     def reset(self, seeds: Optional[List[int]]):
+        # Cleared first: a reset that fails part way leaves the session to be reset again.
+        self.was_reset = False
         for i in range(self.n):
             if seeds is not None:
                 s = int(seeds[i])
@@ -97,6 +148,13 @@ class _Session:
                 obs = np.asarray(obs, dtype=np.float32).reshape(-1)
                 bad = not (np.all(np.isfinite(obs)) and np.isfinite(r))
             except Exception:
+                # A failing simulator is the protocol's unstable physics; the
+                # request goes on, and the server's operator sees why.
+                logger.warning(
+                    "env.step() of env %d raised; the env ends as unstable (terminated, reward 0)",
+                    i,
+                    exc_info=True,
+                )
                 obs, r, term, trunc, info, bad = self.obs[i], 0.0, True, False, {}, True
             active[i] = True
             self.steps[i] += 1
@@ -104,7 +162,7 @@ class _Session:
                 unstable[i], term, r = True, True, 0.0
             else:
                 self.obs[i] = obs
-                self.features[i] = self._feats(self.envs[i], obs, info)
+                self.features[i] = self._feats(i, obs, info)
             trunc = bool(trunc) or (not term and self.steps[i] >= self.episode_len)
             rewards[i] = float(r)
             self.term[i], self.trunc[i] = bool(term), trunc
@@ -128,10 +186,18 @@ class _Session:
 
     def close(self):
         for e in self.envs:
-            try:
-                e.close()
-            except Exception:
-                pass
+            _close_quietly(e)
+
+
+def _uint(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _close_quietly(env):
+    try:
+        env.close()
+    except Exception:
+        logger.warning("env.close() raised", exc_info=True)
 
 
 class EnvServer:
@@ -148,6 +214,11 @@ class EnvServer:
     ):
         if not p.valid_id(server_id):
             raise ValueError(f"invalid server id {server_id!r}")
+        for name, (_, spec, _) in tasks.items():
+            if spec.get("name") != name:
+                raise ValueError(f"task {name!r} has a spec named {spec.get('name')!r}")
+            d = spec["descriptor"]
+            p.descriptor_spec(d["kind"], d["low"], d["high"], d["names"], d.get("dim"))
         self.tasks = tasks  # name -> (make_env, spec, features)
         self.server_id = server_id
         self.max_envs = max_envs
@@ -179,8 +250,15 @@ class EnvServer:
             req = p.decode_request(payload)
             return p.ok(getattr(self, f"_{op}")(req))
         except p.ProtocolError as e:
+            if e.code == "internal":
+                # The user's code failed: the operator needs it more than the client.
+                logger.error(
+                    "%s: %s request failed: %s", self.server_id, op, e.message,
+                    exc_info=e if e.__cause__ is not None else None,
+                )
             return p.error(e.code, e.message)
         except Exception as e:  # a bug or a failing simulator: not the client's fault
+            logger.exception("%s: %s request failed", self.server_id, op)
             return p.error("internal", f"internal error answering {op}: {type(e).__name__}: {e}")
 
     def _rollout(self, req):
@@ -216,7 +294,14 @@ class EnvServer:
         if autoreset not in ("disabled", "next_step"):
             raise p.ProtocolError("malformed", f"autoreset {autoreset!r}: disabled or next_step")
         make_env, spec, features = self.tasks[task]
-        episode_len = req.get("episode_len") or spec["default_episode_len"]
+        episode_len = req.get("episode_len")
+        if episode_len is None:
+            episode_len = spec["default_episode_len"]
+        if not _uint(episode_len) or episode_len < 1:
+            raise p.ProtocolError("invalid_value", f"episode_len {episode_len!r}: an integer >= 1, or absent")
+        seed = req.get("seed", 0)
+        if not _uint(seed):
+            raise p.ProtocolError("invalid_value", f"seed {seed!r}: an unsigned integer")
         with self._lock:
             if self._live_envs() + self._reserved + n > self.max_envs:
                 raise p.ProtocolError(
@@ -228,8 +313,15 @@ class EnvServer:
             sid = self._next_id
             self._next_id += 1
         try:
-            envs = [make_env() for _ in range(n)]
-            s = _Session(envs, spec, features, int(req.get("seed", 0)), int(episode_len), autoreset)
+            envs = []
+            try:
+                for _ in range(n):
+                    envs.append(make_env())
+            except Exception as e:
+                for env in envs:
+                    _close_quietly(env)
+                raise _user_error("make_env()", e) from e
+            s = _Session(envs, spec, features, seed, episode_len, autoreset)
             with self._lock:
                 self._sessions[sid] = s
         finally:
@@ -249,8 +341,8 @@ class EnvServer:
     def _reset(self, req):
         s = self._session(req)
         seeds = req.get("seeds")
-        if seeds is not None and (not isinstance(seeds, list) or len(seeds) != s.n):
-            raise p.ProtocolError("invalid_value", f"seeds must list {s.n} values")
+        if seeds is not None and (not isinstance(seeds, list) or len(seeds) != s.n or not all(map(_uint, seeds))):
+            raise p.ProtocolError("invalid_value", f"seeds must list {s.n} unsigned integers")
         with s.lock:
             return s.reset(seeds)
 
@@ -267,8 +359,14 @@ class EnvServer:
             raise p.ProtocolError("invalid_value", "actions must be finite")
         with s.lock:
             if not s.was_reset:
-                raise p.ProtocolError("bad_state", "step before the first reset")
-            return s.step(a)
+                raise p.ProtocolError(
+                    "bad_state", "step before a reset (none yet, or the last reset or step failed)"
+                )
+            try:
+                return s.step(a)
+            except Exception:
+                s.was_reset = False  # some envs stepped, some not: only a reset makes sense now
+                raise
 
     def _close(self, req):
         s = self._session(req)
@@ -279,12 +377,22 @@ class EnvServer:
 
     # -- transport -------------------------------------------------------------
     def _callback(self, op: str):
+        # Replies go on this server's own key, never the query's (which may be
+        # a wildcard such as ccqd/env/*/spec): zenoh's default consolidation
+        # keeps one reply per key, so discovery still sees every server.
+        own_key = p.env_key(self.server_id, op)
+
         def answer(query):
             try:
                 payload = query.payload.to_bytes() if query.payload is not None else b""
-                query.reply(query.key_expr, self.handle(op, payload))
+                query.reply(own_key, self.handle(op, payload))
             except Exception:
                 pass  # the client vanished; keep serving
+            finally:
+                # Finalize now: the client sees the reply once the query is
+                # dropped, and a logged traceback (whose frames reach this
+                # one) must not keep it alive until the client's timeout.
+                query.drop()
         return answer
 
     def _expire(self):
@@ -327,4 +435,8 @@ def serve(
     :func:`ccqd_client.protocol.task_spec`). ``limits``: ``max_envs``,
     ``idle_timeout`` (s), ``max_request_bytes``."""
     session = open_session(connect=connect, listen=listen, config_file=config_file)
-    return EnvServer({spec["name"]: (make_env, spec, features)}, server_id, session, **limits)
+    try:
+        return EnvServer({spec["name"]: (make_env, spec, features)}, server_id, session, **limits)
+    except BaseException:
+        session.close()
+        raise

@@ -1,5 +1,6 @@
 """Remote policy queries against a run's archive (``ccqd serve``)."""
 
+import gc
 import json
 
 import numpy as np
@@ -20,12 +21,12 @@ def served_run(rust_env_server, procs, tmp_path):
     session = open_session(connect=[endpoint])
     client = PolicyClient(session, "py-policy", timeout=5.0)
     wait_for(lambda: client.list() is not None, "ccqd serve")
-    yield run, client
+    yield run, client, endpoint
     session.close()
 
 
 def test_policy_queries_return_the_optimizers_actions(served_run):
-    run, client = served_run
+    run, client, _ = served_run
     listing = client.list()
     assert listing["task"] == "hopper_uni" and listing["layout"][0] == 11
     elites = listing["elites"]
@@ -49,7 +50,7 @@ def test_policy_queries_return_the_optimizers_actions(served_run):
 
 
 def test_bad_policy_queries_are_typed_errors(served_run):
-    _, client = served_run
+    _, client, _ = served_run
     listing = client.list()
     filled = {e["cell"] for e in listing["elites"]}
     empty = next(c for c in range(listing["num_cells"]) if c not in filled)
@@ -79,7 +80,7 @@ def test_exported_archive_loads_with_safetensors_and_matches_the_run(served_run)
     from safetensors import safe_open
     from safetensors.numpy import load_file
 
-    run, client = served_run
+    run, client, _ = served_run
     r = ccqd("export", run)
     assert r.returncode == 0, r.stderr
     path = run / "export" / "archive.safetensors"
@@ -113,3 +114,13 @@ def test_exported_archive_loads_with_safetensors_and_matches_the_run(served_run)
     with open(run / "export" / "cells.csv") as f:
         rows = list(csv.DictReader(f))
     assert [int(r["cell"]) for r in rows] == t["cell"].tolist()
+
+
+def test_the_one_line_client_keeps_its_session_alive(served_run):
+    """``PolicyClient(open_session(...), run_id)`` as the README writes it:
+    the client holds the session, which zenoh would otherwise close at once."""
+    _, held, endpoint = served_run
+    client = PolicyClient(open_session(connect=[endpoint]), "py-policy", timeout=5.0)
+    gc.collect()
+    assert client.list()["elites"] == held.list()["elites"]
+    assert PolicyClient(open_session(connect=[endpoint]), "py-policy", timeout=5.0).list()["task"] == "hopper_uni"
