@@ -124,3 +124,36 @@ def test_the_one_line_client_keeps_its_session_alive(served_run):
     gc.collect()
     assert client.list()["elites"] == held.list()["elites"]
     assert PolicyClient(open_session(connect=[endpoint]), "py-policy", timeout=5.0).list()["task"] == "hopper_uni"
+
+
+def test_the_archive_documents_python_blocks_run_as_written(served_run, tmp_path):
+    """schemas/ARCHIVE.md's Python blocks, each in a fresh interpreter, in a
+    directory where ``runs/demo`` is this run (exported), as after ``make
+    demo`` and ``ccqd export runs/demo``; and the reset seeds it documents
+    are in every form of the archive."""
+    import re
+    import subprocess
+    import sys
+
+    import msgpack
+    from safetensors.numpy import load_file
+
+    from conftest import REPO
+
+    run, _, _ = served_run
+    r = ccqd("export", run)
+    assert r.returncode == 0, r.stderr
+    (tmp_path / "runs").mkdir()
+    (tmp_path / "runs" / "demo").symlink_to(run)
+    text = (REPO / "schemas" / "ARCHIVE.md").read_text()
+    blocks = re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
+    assert len(blocks) >= 2
+    for code in blocks:
+        p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, f"{code}\n{p.stderr}"
+    with open(run / "archive.msgpack", "rb") as f:
+        seeds = [e["reset_seed"] for e in msgpack.unpackb(f.read())["elites"]]
+    assert all(isinstance(s, int) for s in seeds)
+    assert load_file(str(run / "export" / "archive.safetensors"))["reset_seed"].tolist() == seeds
+    with open(run / "export" / "cells.json") as f:
+        assert [e["reset_seed"] for e in json.load(f)["elites"]] == seeds
