@@ -74,11 +74,13 @@ impl Service {
                 crate::Error::Config(format!("cannot start {} threads: {e}", config.threads))
             })?;
         // Session ids start at a per-process random base so a restarted
-        // server does not accept ids handed out by its predecessor.
+        // server does not accept ids handed out by its predecessor; they
+        // stay below 2^53, exact in JavaScript's numbers (and JSON's in most
+        // parsers).
         let nanos = std::time::SystemTime::now()
             .duration_since(std::time::UNIX_EPOCH)
             .map_or(0, |d| d.subsec_nanos() as u64);
-        let base = ((std::process::id() as u64 & 0xffff) << 40) | ((nanos & 0xff_ffff) << 16);
+        let base = ((std::process::id() as u64 & 0xffff) << 36) | ((nanos & 0xf_ffff) << 16);
         Ok(Service {
             config,
             tasks,
@@ -274,9 +276,11 @@ impl Service {
     }
 
     fn step(&self, req: StepRequest) -> Result<StepReply, ErrorReply> {
+        // Finite f64 actions beyond f32's range are clipped like any other
+        // (the action space is far inside it), not rounded to infinity.
         let actions = req
             .actions
-            .to_f32()
+            .to_f32_saturating()
             .map_err(|e| err(ErrorCode::InvalidShape, format!("actions: {e}")))?;
         self.with_session(req.session_id, |s| {
             let (n, a) = (s.num_envs() as u64, s.task.act_dim() as u64);

@@ -4,7 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 /// Element type of an [`Array`]. Encoded as its lowercase name (`"f32"`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum DType {
     F32,
@@ -35,6 +35,32 @@ impl DType {
             DType::U8 => "u8",
             DType::Bool => "bool",
         }
+    }
+
+    pub const ALL: [DType; 6] = [
+        DType::F32,
+        DType::F64,
+        DType::I32,
+        DType::I64,
+        DType::U8,
+        DType::Bool,
+    ];
+}
+
+/// From its name; an unknown name is the protocol's `invalid_shape` (a
+/// wrong dtype), not a malformed message.
+impl<'de> Deserialize<'de> for DType {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let name = String::deserialize(d)?;
+        DType::ALL
+            .into_iter()
+            .find(|t| t.name() == name)
+            .ok_or_else(|| {
+                serde::de::Error::custom(format!(
+                    "{}{name:?} (allowed: f32, f64, i32, i64, u8, bool)",
+                    crate::strict::UNKNOWN_DTYPE
+                ))
+            })
     }
 }
 
@@ -183,6 +209,27 @@ impl Array {
                 got: other.name(),
             }),
         }
+    }
+
+    /// As [`Array::to_f32`], with finite f64 values beyond f32's range
+    /// saturated to ±`f32::MAX` (instead of rounded to infinity); NaN and
+    /// infinities stay as they are.
+    pub fn to_f32_saturating(&self) -> Result<Vec<f32>, ArrayError> {
+        if self.dtype != DType::F64 {
+            return self.to_f32();
+        }
+        let max = f32::MAX as f64;
+        Ok(self
+            .to_f64()?
+            .into_iter()
+            .map(|v| {
+                if v.is_finite() {
+                    v.clamp(-max, max) as f32
+                } else {
+                    v as f32
+                }
+            })
+            .collect())
     }
 
     /// Elements as f64; accepts f32 (widened) and f64 arrays.

@@ -4,6 +4,7 @@
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
 use crate::error::{ErrorCode, ErrorReply};
+use crate::strict::{self, StrictError};
 use crate::PROTOCOL_VERSION;
 
 /// Every reply is `{"ok": <reply>}` or `{"error": {"code", "message"}}`.
@@ -40,9 +41,12 @@ pub enum CodecError {
     #[error("malformed message: {0}")]
     Decode(#[from] rmp_serde::decode::Error),
     #[error("protocol version mismatch: peer speaks {got}, this side speaks {want}")]
-    VersionMismatch { got: u32, want: u32 },
-    #[error("malformed message: no protocol_version field ({0})")]
-    NoVersion(rmp_serde::decode::Error),
+    VersionMismatch { got: u64, want: u32 },
+    #[error("malformed message: no readable protocol_version ({0})")]
+    NoVersion(StrictError),
+    /// A request that is not what PROTOCOL.md writes (see [`crate::strict`]).
+    #[error("malformed message: {0}")]
+    Strict(StrictError),
     /// The peer answered with a typed error.
     #[error("peer replied with error {0}")]
     Remote(ErrorReply),
@@ -55,7 +59,10 @@ impl CodecError {
             CodecError::VersionMismatch { .. } => ErrorCode::VersionMismatch,
             CodecError::Remote(e) => e.code,
             CodecError::Encode(_) => ErrorCode::Internal,
-            CodecError::Decode(_) | CodecError::NoVersion(_) => ErrorCode::Malformed,
+            CodecError::Strict(StrictError::UnknownDType(_)) => ErrorCode::InvalidShape,
+            CodecError::Decode(_) | CodecError::NoVersion(_) | CodecError::Strict(_) => {
+                ErrorCode::Malformed
+            }
         };
         ErrorReply::new(code, self.to_string())
     }
@@ -78,21 +85,23 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
 
 #[derive(Deserialize)]
 struct VersionProbe {
-    protocol_version: u32,
+    /// Any unsigned integer: every value but ours is a version mismatch.
+    protocol_version: u64,
 }
 
 /// Decodes a request, checking `protocol_version` first so that a peer of
 /// another version gets [`CodecError::VersionMismatch`] even when the rest
-/// of its message has another layout.
+/// of its message has another layout; then strictly, as the document
+/// writes messages ([`crate::strict`]).
 pub fn decode_request<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
-    let probe: VersionProbe = rmp_serde::from_slice(bytes).map_err(CodecError::NoVersion)?;
-    if probe.protocol_version != PROTOCOL_VERSION {
+    let probe: VersionProbe = strict::from_slice(bytes).map_err(CodecError::NoVersion)?;
+    if probe.protocol_version != PROTOCOL_VERSION as u64 {
         return Err(CodecError::VersionMismatch {
             got: probe.protocol_version,
             want: PROTOCOL_VERSION,
         });
     }
-    decode(bytes)
+    strict::from_slice(bytes).map_err(CodecError::Strict)
 }
 
 /// Decodes a reply envelope into the payload or the peer's typed error.

@@ -187,8 +187,18 @@ pub struct OpenRequest {
     /// Steps after which an env is truncated; the task's default when absent.
     #[serde(default)]
     pub episode_len: Option<u32>,
-    #[serde(default)]
+    /// `disabled` when absent or nil.
+    #[serde(default, deserialize_with = "nil_is_default")]
     pub autoreset: AutoresetMode,
+}
+
+/// An optional field: absent and nil both mean the default.
+fn nil_is_default<'de, D, T>(d: D) -> Result<T, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: Default + Deserialize<'de>,
+{
+    Option::<T>::deserialize(d).map(Option::unwrap_or_default)
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -41,6 +41,7 @@ pub mod mlp;
 pub mod net;
 pub mod policy;
 pub mod rollout;
+pub mod strict;
 
 pub use array::{Array, ArrayError, DType};
 pub use codec::{decode, decode_reply, decode_request, encode, encode_reply, CodecError, Reply};

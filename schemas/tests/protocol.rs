@@ -217,3 +217,135 @@ fn error_replies_surface_as_remote_errors() {
         other => panic!("{other}"),
     }
 }
+
+/// A request as a value tree (to craft what a careless peer might send).
+fn value_of<T: Serialize>(msg: &T) -> rmpv::Value {
+    rmpv::decode::read_value(&mut codec::encode(msg).unwrap().as_slice()).unwrap()
+}
+
+fn bytes_of(v: &rmpv::Value) -> Vec<u8> {
+    let mut out = Vec::new();
+    rmpv::encode::write_value(&mut out, v).unwrap();
+    out
+}
+
+/// `v` with map entry `path` (keys, outermost first) replaced by `new`.
+fn replaced(mut v: rmpv::Value, path: &[&str], new: rmpv::Value) -> rmpv::Value {
+    let mut at = &mut v;
+    for key in path {
+        let rmpv::Value::Map(entries) = at else {
+            panic!("{key}: not a map")
+        };
+        at = &mut entries
+            .iter_mut()
+            .find(|(k, _)| k.as_str() == Some(key))
+            .unwrap_or_else(|| panic!("no field {key}"))
+            .1;
+    }
+    *at = new;
+    v
+}
+
+fn code_of<T: DeserializeOwned + Debug>(bytes: &[u8]) -> ErrorCode {
+    codec::decode_request::<T>(bytes)
+        .unwrap_err()
+        .to_reply()
+        .code
+}
+
+/// PROTOCOL.md, "Encoding", holds for requests: what it does not allow is
+/// refused with the code it names, one case per looseness rmp-serde has.
+#[test]
+fn requests_are_decoded_as_strictly_as_the_document_writes_them() {
+    use rmpv::Value;
+    let step = value_of(&golden::step_request());
+    let open = value_of(&golden::open_request());
+    let malformed = |v: &Value, what: &str| {
+        assert_eq!(
+            code_of::<StepRequest>(&bytes_of(v)),
+            ErrorCode::Malformed,
+            "{what}"
+        )
+    };
+    // Positional arrays, for the message and for an Array inside it.
+    let Value::Map(fields) = &step else { panic!() };
+    malformed(
+        &Value::Array(fields.iter().map(|(_, v)| v.clone()).collect()),
+        "a positional message",
+    );
+    let Value::Map(array) = fields
+        .iter()
+        .find(|(k, _)| k.as_str() == Some("actions"))
+        .unwrap()
+        .1
+        .clone()
+    else {
+        panic!()
+    };
+    malformed(
+        &replaced(
+            step.clone(),
+            &["actions"],
+            Value::Array(array.into_iter().map(|(_, v)| v).collect()),
+        ),
+        "a positional Array",
+    );
+    // bin where a struct is expected; data as a string or a list of ints.
+    malformed(
+        &replaced(step.clone(), &["actions"], Value::Binary(vec![0; 8])),
+        "bin for a struct",
+    );
+    malformed(
+        &replaced(step.clone(), &["actions", "data"], Value::from("\0\0\0\0")),
+        "data as a string",
+    );
+    malformed(
+        &replaced(
+            step.clone(),
+            &["actions", "data"],
+            Value::Array(vec![0.into(); 4]),
+        ),
+        "data as integers",
+    );
+    // Trailing bytes.
+    let mut trailing = codec::encode(&golden::step_request()).unwrap();
+    trailing.push(0xc0);
+    assert_eq!(code_of::<StepRequest>(&trailing), ErrorCode::Malformed);
+    // Enum variants by name only; an optional field may be nil.
+    let open_with = |v: Value| {
+        codec::decode_request::<OpenRequest>(&bytes_of(&replaced(open.clone(), &["autoreset"], v)))
+    };
+    assert_eq!(
+        open_with(Value::from(1)).unwrap_err().to_reply().code,
+        ErrorCode::Malformed
+    );
+    assert_eq!(
+        open_with(Value::Nil).unwrap().autoreset,
+        AutoresetMode::Disabled
+    );
+    assert_eq!(
+        open_with(Value::from("next_step")).unwrap().autoreset,
+        AutoresetMode::NextStep
+    );
+    // Any other version, however large, is a version mismatch.
+    let huge = replaced(step.clone(), &["protocol_version"], Value::from(u64::MAX));
+    assert_eq!(
+        code_of::<StepRequest>(&bytes_of(&huge)),
+        ErrorCode::VersionMismatch
+    );
+    // An unknown dtype is a wrong dtype, as the document says.
+    let f16 = replaced(step.clone(), &["actions", "dtype"], Value::from("f16"));
+    assert_eq!(
+        code_of::<StepRequest>(&bytes_of(&f16)),
+        ErrorCode::InvalidShape
+    );
+    // What the document writes still decodes, unknown fields ignored.
+    let Value::Map(mut extra) = step.clone() else {
+        panic!()
+    };
+    extra.push(("from_the_future".into(), Value::from(true)));
+    assert_eq!(
+        codec::decode_request::<StepRequest>(&bytes_of(&Value::Map(extra))).unwrap(),
+        golden::step_request()
+    );
+}

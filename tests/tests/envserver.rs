@@ -928,3 +928,26 @@ fn an_oversized_request_does_not_raise_the_servers_memory_beyond_its_limit() {
     client.info().unwrap();
     assert!(server.is_running());
 }
+
+/// A finite f64 action beyond f32's range is clipped to the action space
+/// like any other, not refused as infinite; session ids stay below 2^53.
+#[test]
+fn huge_finite_f64_actions_are_clipped_and_session_ids_fit_a_double() {
+    let server = EnvServerProcess::start("e2e-huge-action", &["--tasks", "hopper_uni"]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let mut obs = Vec::new();
+    for action in [1e300f64, 1.0] {
+        let o = open(&client, "hopper_uni", 1, 0, AutoresetMode::Disabled);
+        assert!(o.session_id < 1 << 53, "{}", o.session_id);
+        client.reset(o.session_id, Some(vec![9])).unwrap();
+        let r = client
+            .step(
+                o.session_id,
+                Array::from_f64(vec![1, 3], &[action, -action, action]),
+            )
+            .unwrap();
+        obs.push(r.observations.to_f32().unwrap());
+    }
+    assert_eq!(obs[0], obs[1], "1e300 acts as the bound 1.0");
+}
