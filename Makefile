@@ -27,6 +27,7 @@ test: toolchain mujoco
 bench: toolchain mujoco
 	$(CARGO) build --release --workspace --bins
 	$(CARGO) bench -p ccqd-envserver --bench throughput
+	$(CARGO) bench -p ccqd-envserver --bench memory
 	$(CARGO) bench -p ccqd-tests --bench me_generation
 	$(CARGO) bench -p ccqd-tests --bench fleet
 	$(CARGO) bench -p ccqd-optimizer --bench training

@@ -35,6 +35,10 @@ pub struct ServerArgs {
     /// Cap on envs alive at once across all sessions.
     #[arg(long, default_value_t = 16_384)]
     pub max_envs: u64,
+    /// Cap on the memory those envs hold, in bytes (`--list-tasks` prints
+    /// each task's bytes per env). Default: three quarters of the machine's memory.
+    #[arg(long)]
+    pub max_env_bytes: Option<u64>,
     /// Close sessions idle for this many seconds.
     #[arg(long, default_value_t = 600.0)]
     pub idle_timeout: f64,
@@ -70,12 +74,13 @@ pub fn run(
         for t in builtin::all()? {
             let s = &t.spec;
             println!(
-                "{:16} obs {:4} act {:3} desc {} offset {:8.4}  {}",
+                "{:16} obs {:4} act {:3} desc {} offset {:8.4} bytes/env {:8}  {}",
                 s.name,
                 s.observation_space.dim(),
                 s.action_space.dim(),
                 s.descriptor.dim,
                 s.reward_offset,
+                t.bytes_per_env,
                 s.description
             );
         }
@@ -110,6 +115,9 @@ pub fn run(
     let mut config = ServiceConfig {
         server_id: id,
         max_envs: args.max_envs,
+        max_env_bytes: args
+            .max_env_bytes
+            .unwrap_or_else(crate::service::default_max_env_bytes),
         idle_timeout: Duration::from_secs_f64(args.idle_timeout),
         max_request_bytes: args.max_request_bytes,
         ..ServiceConfig::default()

@@ -2,7 +2,6 @@
 
 use std::sync::Arc;
 
-use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_data::MjtWarning;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -35,16 +34,21 @@ pub struct StepFlags {
     pub unstable: bool,
 }
 
-/// The warnings MuJoCo raises (and then resets the data) when the physics diverges.
-const INSTABILITY: [MjtWarning; 3] = [
+/// The warnings that end an episode as unstable: MuJoCo's diverging
+/// physics (after which it resets the data), and a full arena (contacts or
+/// constraints dropped: the step's physics is not the model's).
+const INSTABILITY: [MjtWarning; 5] = [
     MjtWarning::mjWARN_BADQPOS,
     MjtWarning::mjWARN_BADQVEL,
     MjtWarning::mjWARN_BADQACC,
+    MjtWarning::mjWARN_CONTACTFULL,
+    MjtWarning::mjWARN_CNSTRFULL,
 ];
 
 pub struct Env {
     task: Arc<Task>,
-    data: Data,
+    /// Taken from the task's pool, and given back when the env is dropped.
+    data: std::mem::ManuallyDrop<Data>,
     rng: ChaCha8Rng,
     pub phase: Phase,
     pub steps: u32,
@@ -70,7 +74,7 @@ pub fn env_seed(seed: u64, index: u64) -> u64 {
 
 impl Env {
     pub fn new(task: Arc<Task>, seed: u64, episode_len: u32) -> Self {
-        let data = MjData::new(task.model.clone());
+        let data = std::mem::ManuallyDrop::new(task.take_data());
         let (obs_dim, desc_dim) = (task.obs_dim(), task.desc_dim());
         Env {
             task,
@@ -234,5 +238,13 @@ impl Env {
             active: true,
             unstable: false,
         }
+    }
+}
+
+impl Drop for Env {
+    fn drop(&mut self) {
+        // SAFETY: `data` is not used again after this.
+        let data = unsafe { std::mem::ManuallyDrop::take(&mut self.data) };
+        self.task.recycle(data);
     }
 }

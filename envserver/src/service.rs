@@ -23,6 +23,8 @@ pub struct ServiceConfig {
     pub server_id: String,
     /// Cap on envs alive at once across all sessions.
     pub max_envs: u64,
+    /// Cap on the memory those envs hold (`Task::bytes_per_env` each).
+    pub max_env_bytes: u64,
     /// Sessions unused this long are closed.
     pub idle_timeout: Duration,
     /// Requests larger than this are refused (`too_large`).
@@ -36,11 +38,25 @@ impl Default for ServiceConfig {
         ServiceConfig {
             server_id: "local".into(),
             max_envs: 16_384,
+            max_env_bytes: default_max_env_bytes(),
             idle_timeout: Duration::from_secs(600),
             max_request_bytes: 64 << 20,
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
         }
     }
+}
+
+/// Three quarters of the machine's memory (`MemTotal`), or 16 GiB where
+/// it cannot be read.
+pub fn default_max_env_bytes() -> u64 {
+    std::fs::read_to_string("/proc/meminfo")
+        .ok()
+        .and_then(|m| {
+            m.lines()
+                .find_map(|l| l.strip_prefix("MemTotal:"))
+                .and_then(|v| v.trim().trim_end_matches("kB").trim().parse::<u64>().ok())
+        })
+        .map_or(16 << 30, |kb| kb * 1024 / 4 * 3)
 }
 
 struct Entry {
@@ -53,6 +69,7 @@ pub struct Service {
     tasks: Vec<Arc<Task>>,
     sessions: Mutex<HashMap<u64, Arc<Mutex<Entry>>>>,
     live_envs: AtomicU64,
+    live_bytes: AtomicU64,
     next_id: AtomicU64,
     pool: rayon::ThreadPool,
 }
@@ -86,6 +103,7 @@ impl Service {
             tasks,
             sessions: Mutex::new(HashMap::new()),
             live_envs: AtomicU64::new(0),
+            live_bytes: AtomicU64::new(0),
             next_id: AtomicU64::new(base | 1),
             pool,
         })
@@ -193,13 +211,39 @@ impl Service {
         Ok(len)
     }
 
-    /// Reserves `n` envs atomically against the cap before they are built.
-    fn reserve(&self, n: u64) -> Result<(), ErrorReply> {
+    /// Reserves `n` envs of `task` atomically against both caps (envs and
+    /// bytes) before they are built.
+    fn reserve(&self, task: &Task, n: u64) -> Result<(), ErrorReply> {
         let cap = self.config.max_envs;
         self.live_envs
             .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |live| (live + n <= cap).then_some(live + n))
+            .map_err(|live| err(ErrorCode::TooManyEnvs, format!("{n} more envs would exceed this server's cap of {cap} live envs ({live} live now)")))?;
+        let (bytes, cap) = (
+            n.saturating_mul(task.bytes_per_env),
+            self.config.max_env_bytes,
+        );
+        self.live_bytes
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |live| {
+                (live.saturating_add(bytes) <= cap).then_some(live + bytes)
+            })
             .map(|_| ())
-            .map_err(|live| err(ErrorCode::TooManyEnvs, format!("{n} more envs would exceed this server's cap of {cap} live envs ({live} live now)")))
+            .map_err(|live| {
+                self.live_envs.fetch_sub(n, Ordering::SeqCst);
+                err(
+                    ErrorCode::TooManyEnvs,
+                    format!(
+                        "{n} more {} envs ({} bytes each) would exceed this server's cap of {cap} bytes of envs ({live} held now)",
+                        task.spec.name, task.bytes_per_env
+                    ),
+                )
+            })
+    }
+
+    /// Gives back what [`Service::reserve`] took.
+    fn release(&self, task: &Task, n: u64) {
+        self.live_envs.fetch_sub(n, Ordering::SeqCst);
+        self.live_bytes
+            .fetch_sub(n * task.bytes_per_env, Ordering::SeqCst);
     }
 
     fn open(&self, req: OpenRequest) -> Result<OpenReply, ErrorReply> {
@@ -210,7 +254,7 @@ impl Service {
         }
         let episode_len = Self::episode_len(task, req.episode_len)?;
         let n = req.num_envs as u64;
-        self.reserve(n)?;
+        self.reserve(task, n)?;
         let session = Session::new(
             task.clone(),
             req.num_envs as usize,
@@ -314,11 +358,11 @@ impl Service {
         let episode_len = Self::episode_len(task, req.episode_len)?;
         let checked = crate::rollout::validate(task, &req)?;
         let n = req.seeds.len() as u64;
-        self.reserve(n)?;
+        self.reserve(task, n)?;
         let result = catch_unwind(AssertUnwindSafe(|| {
             crate::rollout::run(task, &self.pool, &req, checked, episode_len)
         }));
-        self.live_envs.fetch_sub(n, Ordering::SeqCst);
+        self.release(task, n);
         result.unwrap_or_else(|_| {
             Err(err(
                 ErrorCode::Internal,
@@ -333,11 +377,11 @@ impl Service {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .remove(&id)?;
-        let n = match entry.lock() {
-            Ok(g) => g.session.num_envs(),
-            Err(p) => p.into_inner().session.num_envs(),
-        } as u64;
-        self.live_envs.fetch_sub(n, Ordering::SeqCst);
+        let (n, task) = {
+            let g = entry.lock().unwrap_or_else(|p| p.into_inner());
+            (g.session.num_envs() as u64, g.session.task.clone())
+        };
+        self.release(&task, n);
         Some(n as u32)
     }
 

@@ -135,7 +135,21 @@ pub struct Task {
     rewards: Vec<Reward>,
     ends: Vec<End>,
     features: Features,
+    /// Memory one env's `MjData` holds (its buffer and its arena).
+    pub bytes_per_env: u64,
+    /// `MjData`s of closed sessions, reset and handed to new ones: envs
+    /// come and go by the thousand, and freeing and reallocating their
+    /// memory each time fragments the heap (resident memory climbs).
+    pool: std::sync::Mutex<Vec<Data>>,
 }
+
+/// The arena (contacts, constraints, MuJoCo's stack) each env gets unless
+/// the task sets `arena_bytes`: MuJoCo sizes it at 6 to 15 MiB for these
+/// models, of which the built-in tasks use under 30 kB
+/// (`cargo run --release -p ccqd-envserver --example env_memory`). Should a
+/// state ever need more, MuJoCo's contact- or constraint-full warning ends
+/// the episode as unstable (see `env.rs`), never silently.
+pub const DEFAULT_ARENA_BYTES: u64 = 1 << 20;
 
 fn lookup(
     model: &MjModel,
@@ -492,8 +506,24 @@ impl Task {
             default_episode_len: def.episode_len,
             dt,
         };
+        let arena = def.arena_bytes.unwrap_or(DEFAULT_ARENA_BYTES);
+        if arena < 64 << 10 {
+            return Err(bad(format!("arena_bytes {arena} is below 64 KiB")));
+        }
+        let mut model = model;
+        // SAFETY: the arena size is a plain count that mj_makeData reads; no
+        // MjData of this model exists yet.
+        unsafe {
+            let m = model.ffi_mut();
+            m.narena = m.narena.min(arena as _);
+        }
+        let model = Arc::new(model);
+        let first = MjData::new(model.clone());
+        let bytes_per_env = (first.ffi().nbuffer + first.ffi().narena) as u64;
         Ok(Task {
-            model: Arc::new(model),
+            model,
+            bytes_per_env,
+            pool: std::sync::Mutex::new(vec![first]),
             spec,
             frame_skip: def.frame_skip,
             qpos_init,
@@ -507,6 +537,26 @@ impl Task {
             ends,
             features,
         })
+    }
+
+    /// An `MjData` for a new env: a pooled one, or a fresh one. The env
+    /// resets it before its first step.
+    pub fn take_data(&self) -> Data {
+        let pooled = self.pool.lock().unwrap_or_else(|p| p.into_inner()).pop();
+        pooled.unwrap_or_else(|| MjData::new(self.model.clone()))
+    }
+
+    /// Takes back the `MjData` of an env that is gone.
+    pub fn recycle(&self, data: Data) {
+        self.pool
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(data);
+    }
+
+    /// `MjData`s waiting in the pool.
+    pub fn pooled(&self) -> usize {
+        self.pool.lock().unwrap_or_else(|p| p.into_inner()).len()
     }
 
     pub fn obs_dim(&self) -> usize {

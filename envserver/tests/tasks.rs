@@ -316,3 +316,60 @@ features = [{ name = "x", low = 0, high = 1, of = { source = "body_pos", body = 
         assert!(e.contains(says), "{descriptor}: {e:?} should say {says:?}");
     }
 }
+
+/// The sized arena changes nothing of the physics: the same controls from
+/// the same state give bit-identical trajectories with MuJoCo's own arena
+/// size, for every built-in task; and a pooled `MjData` (a closed session's)
+/// replays a fresh one's episode exactly.
+#[test]
+fn the_sized_arena_and_pooled_data_leave_every_trajectory_bit_identical() {
+    use mujoco_rs::prelude::*;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);
+    for name in builtin::names() {
+        let t = task(name);
+        let toml = builtin::TASKS.iter().find(|(n, _)| *n == name).unwrap().1;
+        let def = ccqd_envserver::taskdef::TaskDef::from_toml(toml, name).unwrap();
+        let xml = builtin::model_xml(&def.model).unwrap();
+        let full = Arc::new(builtin::load_model(xml, name).unwrap());
+        assert!(
+            full.narena() > t.model.narena(),
+            "{name}: the arena is sized down"
+        );
+        let mut a = MjData::new(full.clone());
+        let mut b = MjData::new(t.model.clone());
+        for (d, q) in [(&mut a, 0.01), (&mut b, 0.01)] {
+            d.qpos_mut().iter_mut().for_each(|x| *x += q);
+        }
+        for _ in 0..300 {
+            let ctrl: Vec<f64> = (0..t.act_dim())
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect();
+            a.ctrl_mut().copy_from_slice(&ctrl);
+            b.ctrl_mut().copy_from_slice(&ctrl);
+            a.step();
+            b.step();
+        }
+        assert_eq!(a.qpos(), b.qpos(), "{name}");
+        assert_eq!(a.qvel(), b.qvel(), "{name}");
+        assert_eq!(a.contact().len(), b.contact().len(), "{name}");
+    }
+    // A session built from pooled data replays a fresh session's episodes.
+    let t = task("ant_uni");
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(2)
+        .build()
+        .unwrap();
+    let run = |t: &Arc<Task>| {
+        let mut s = Session::new(t.clone(), 8, 3, 50, AutoresetMode::Disabled);
+        s.reset(&pool, Some(&[1, 2, 3, 4, 5, 6, 7, 8])).unwrap();
+        let mut out = Vec::new();
+        for k in 0..50 {
+            let a = vec![((k % 7) as f32 - 3.0) / 3.0; 8 * 8];
+            out.push(s.step(&pool, &a).unwrap().observations);
+        }
+        out
+    };
+    let fresh = run(&t);
+    assert!(t.pooled() >= 8, "a closed session's data is pooled");
+    assert_eq!(run(&t), fresh);
+}

@@ -913,17 +913,18 @@ fn an_oversized_request_does_not_raise_the_servers_memory_beyond_its_limit() {
     };
     let far_over = get(96 << 20);
     assert!(far_over.is_empty(), "dropped by the transport: no reply");
+    let grown = peak_rss(pid).saturating_sub(before);
+    eprintln!("peak RSS grew by {grown} bytes for a 96 MiB request, limit {limit}");
+    assert!(
+        grown < 2 * limit as u64 + (4 << 20),
+        "a 96 MiB request raised the peak RSS by {grown} bytes for a limit of {limit}"
+    );
     let just_over = get(limit + 1000);
     assert_eq!(just_over.len(), 1);
     let e = codec::decode_reply::<StepReply>(&just_over[0]).unwrap_err();
     assert!(
         matches!(e, CodecError::Remote(ref r) if r.code == ErrorCode::TooLarge),
         "{e:?}"
-    );
-    let grown = peak_rss(pid).saturating_sub(before);
-    assert!(
-        grown < 2 * limit as u64 + (4 << 20),
-        "peak RSS grew by {grown} bytes for a limit of {limit}"
     );
     client.info().unwrap();
     assert!(server.is_running());
@@ -950,4 +951,64 @@ fn huge_finite_f64_actions_are_clipped_and_session_ids_fit_a_double() {
         obs.push(r.observations.to_f32().unwrap());
     }
     assert_eq!(obs[0], obs[1], "1e300 acts as the bound 1.0");
+}
+
+/// Resident memory of process `pid`, in bytes (VmRSS).
+fn resident(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
+    let kb: u64 = status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap();
+    kb * 1024
+}
+
+/// Envs' memory is reused across sessions (resident memory does not climb
+/// over open/close cycles), and the byte cap refuses what would exceed it.
+#[test]
+fn sessions_reuse_env_memory_and_the_cap_counts_bytes() {
+    let per_env = ccqd_envserver::builtin::task("hopper_uni")
+        .unwrap()
+        .bytes_per_env;
+    let cap = 3000 * per_env;
+    let server = EnvServerProcess::start(
+        "e2e-mem",
+        &["--tasks", "hopper_uni", "--max-env-bytes", &cap.to_string()],
+    );
+    let session = server.client_session();
+    let client = server.client(&session);
+    let pid = server.0.child.id();
+    let mut after = Vec::new();
+    for c in 0..5 {
+        let o = open(&client, "hopper_uni", 2000, c, AutoresetMode::NextStep);
+        client.reset(o.session_id, None).unwrap();
+        client
+            .step(o.session_id, Array::from_f32(vec![2000, 3], &[0.1; 6000]))
+            .unwrap();
+        client.close(o.session_id).unwrap();
+        after.push(resident(pid));
+    }
+    let ratio = after[4] as f64 / after[0] as f64;
+    assert!(ratio < 1.5, "resident memory climbs: {after:?}");
+    // 3000 envs' worth of bytes: 2000 fit, 2000 more do not, whatever --max-envs says.
+    let held = open(&client, "hopper_uni", 2000, 9, AutoresetMode::Disabled);
+    let refused = client
+        .open(&OpenRequest {
+            protocol_version: PROTOCOL_VERSION,
+            task: "hopper_uni".into(),
+            num_envs: 2000,
+            seed: 0,
+            episode_len: None,
+            autoreset: AutoresetMode::Disabled,
+        })
+        .unwrap_err();
+    assert_eq!(remote_code(refused), ErrorCode::TooManyEnvs);
+    assert_eq!(
+        client.info().unwrap().live_envs,
+        2000,
+        "a refusal holds nothing"
+    );
+    client.close(held.session_id).unwrap();
+    open(&client, "hopper_uni", 2000, 10, AutoresetMode::Disabled);
 }
