@@ -1012,3 +1012,18 @@ fn sessions_reuse_env_memory_and_the_cap_counts_bytes() {
     client.close(held.session_id).unwrap();
     open(&client, "hopper_uni", 2000, 10, AutoresetMode::Disabled);
 }
+
+/// The golden files hold real hopper_uni values: the spec the server
+/// serves, and its exact reply to the golden rollout request.
+#[test]
+fn the_golden_spec_and_rollout_are_what_the_server_answers() {
+    let server = EnvServerProcess::start("e2e-golden", &["--tasks", "hopper_uni"]);
+    let session = server.client_session();
+    let client = server.client(&session);
+    let info = client.info().unwrap();
+    assert_eq!(info.tasks, ccqd_schemas::golden::server_info().tasks);
+    let reply = client
+        .rollout(&ccqd_schemas::golden::rollout_request())
+        .unwrap();
+    assert_eq!(reply, ccqd_schemas::golden::rollout_reply());
+}
