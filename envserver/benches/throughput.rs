@@ -3,7 +3,10 @@
 //!     our observation/reward code, no server);
 //! (b) the server's batched stepping in process, on all cores;
 //! (c) the same over zenoh, from this process to a `ccqd-envserver` child
-//!     process on loopback.
+//!     process on loopback;
+//! (p) the same envs over zenoh as two half-batch sessions, each stepped by
+//!     its own client thread: one half's request is in flight while the
+//!     other's reply is read and its next request sent (pipelined).
 //! Beside them, the machine's own ceiling: the same envs split over
 //! independent threads that never synchronise ("ideal"); on shared virtual
 //! cores it is often well below 2x, and it bounds (b)/(a).
@@ -89,8 +92,8 @@ fn main() {
     }
 
     println!("{N} envs, {steps} steps x {reps} reps (median), {cores} cores; env-steps/s");
-    println!("| task | (a) 1 thread, no server | (b) in process, {cores} threads | (c) over zenoh | (b)/(a) | (c)/(b) | ideal/(a) |");
-    println!("|---|---:|---:|---:|---:|---:|---:|");
+    println!("| task | (a) 1 thread, no server | (b) in process, {cores} threads | (c) over zenoh | (p) over zenoh, pipelined | (b)/(a) | (c)/(b) | (p)/(b) | ideal/(a) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
     for name in &tasks {
         let task = Arc::new(builtin::task(name).unwrap());
         let a_dim = task.act_dim();
@@ -107,10 +110,14 @@ fn main() {
         // alike; the ratios are medians of per-rep ratios.
         let (mut single, mut batched, mut remote, mut ba, mut cb, mut ia) =
             (vec![], vec![], vec![], vec![], vec![], vec![]);
+        let (mut piped, mut pb) = (vec![], vec![]);
         for rep in 0..reps {
             let a = run_single(&task, &actions, rep as u64);
             let b = run_batched(&task, &pool, &actions, rep as u64);
-            let c = run_remote(&client, name, a_dim, &actions, rep as u64);
+            let c = run_remote(&client, name, a_dim, &actions, rep as u64, 0..N);
+            let p = run_pipelined(&client, name, a_dim, &actions, rep as u64);
+            piped.push(p);
+            pb.push(p / b);
             single.push(a);
             batched.push(b);
             remote.push(c);
@@ -118,11 +125,17 @@ fn main() {
             cb.push(c / b);
             ia.push(run_ideal(&task, &actions, rep as u64, cores) / a);
         }
-        let (a, b, c) = (median(single), median(batched), median(remote));
+        let (a, b, c, p) = (
+            median(single),
+            median(batched),
+            median(remote),
+            median(piped),
+        );
         println!(
-            "| {name} | {a:.0} | {b:.0} | {c:.0} | {:.2} | {:.2} | {:.2} |",
+            "| {name} | {a:.0} | {b:.0} | {c:.0} | {p:.0} | {:.2} | {:.2} | {:.2} | {:.2} |",
             median(ba),
             median(cb),
+            median(pb),
             median(ia)
         );
     }
@@ -201,20 +214,36 @@ fn run_batched(
     count as f64 / start.elapsed().as_secs_f64()
 }
 
-/// (c): the same session stepped over zenoh in the server process.
+/// (c): envs `range` of the batch as one session stepped over zenoh in the
+/// server process; returns env-steps/s.
 fn run_remote(
     client: &EnvClient,
     name: &str,
     a_dim: usize,
     actions: &[Vec<f32>],
     seed: u64,
+    range: std::ops::Range<usize>,
 ) -> f64 {
+    let (steps, secs) = remote_steps(client, name, a_dim, actions, seed, range);
+    steps as f64 / secs
+}
+
+/// (simulated steps, seconds) of envs `range` stepped as one session.
+fn remote_steps(
+    client: &EnvClient,
+    name: &str,
+    a_dim: usize,
+    actions: &[Vec<f32>],
+    seed: u64,
+    range: std::ops::Range<usize>,
+) -> (usize, f64) {
+    let n = range.len();
     let opened = client
         .open(&OpenRequest {
             protocol_version: PROTOCOL_VERSION,
             task: name.to_string(),
-            num_envs: N as u32,
-            seed,
+            num_envs: n as u32,
+            seed: seed.wrapping_add(range.start as u64),
             episode_len: Some(250),
             autoreset: AutoresetMode::NextStep,
         })
@@ -225,12 +254,35 @@ fn run_remote(
         let r = client
             .step(
                 opened.session_id,
-                Array::from_f32(vec![N as u64, a_dim as u64], a),
+                Array::from_f32(
+                    vec![n as u64, a_dim as u64],
+                    &a[range.start * a_dim..range.end * a_dim],
+                ),
             )
             .unwrap();
         count += r.active.data.iter().filter(|&&b| b == 1).count();
     }
-    let rate = count as f64 / start.elapsed().as_secs_f64();
+    let secs = start.elapsed().as_secs_f64();
     client.close(opened.session_id).unwrap();
-    rate
+    (count, secs)
+}
+
+/// (p): two half-batch sessions, each stepped by its own thread.
+fn run_pipelined(
+    client: &EnvClient,
+    name: &str,
+    a_dim: usize,
+    actions: &[Vec<f32>],
+    seed: u64,
+) -> f64 {
+    let start = Instant::now();
+    let steps: usize = std::thread::scope(|s| {
+        let halves = [0..N / 2, N / 2..N];
+        let handles: Vec<_> = halves
+            .into_iter()
+            .map(|r| s.spawn(move || remote_steps(client, name, a_dim, actions, seed, r).0))
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap()).sum()
+    });
+    steps as f64 / start.elapsed().as_secs_f64()
 }

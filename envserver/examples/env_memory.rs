@@ -1,8 +1,8 @@
 //! Memory per env of each built-in task: what MuJoCo would reserve for the
 //! model as written, what an env holds here (its `MjData` buffer and the
 //! sized arena: `Task::bytes_per_env`), and the most arena random
-//! controllers use in whole episodes. The arena is sized from this
-//! (`task::DEFAULT_ARENA_BYTES`).
+//! controllers use in whole episodes. The tasks' `arena_bytes` are sized
+//! from this.
 //! `cargo run --release -p ccqd-envserver --example env_memory [EPISODES]`.
 
 use std::sync::Arc;

@@ -203,7 +203,10 @@ impl Env {
         self.data.com_pos();
         self.steps += 1;
 
-        if self.instability_count() != warnings_before || !self.state_finite() {
+        if self.instability_count() != warnings_before
+            || !self.state_finite()
+            || crate::task::arena_crowded(&self.data)
+        {
             // MuJoCo already reset the data; the episode is over and its last
             // observation stays the one before the blow-up.
             obs_out.copy_from_slice(&self.obs);

@@ -19,6 +19,9 @@ fn invalid(code: ErrorCode, message: String) -> ErrorReply {
     ErrorReply::new(code, message)
 }
 
+/// The widest policy layer a rollout accepts.
+const MAX_WIDTH: usize = 1 << 16;
+
 /// A request checked against its task: the layout and the parameters `[n * P]`.
 pub struct Checked {
     layout: MlpLayout,
@@ -45,6 +48,23 @@ pub fn validate(task: &Task, req: &RolloutRequest) -> Result<Checked, ErrorReply
             ),
         ));
     }
+    // The parameter count is checked before anything is sized from the
+    // layout: a crafted one could overflow it, or ask for vast scratch.
+    let p = layout
+        .layers()
+        .try_fold(0usize, |acc, (i, o)| {
+            i.checked_mul(o)?.checked_add(o)?.checked_add(acc)
+        })
+        .filter(|&p| p <= req.params.data.len() / 4 && layout.widest() <= MAX_WIDTH);
+    let Some(p) = p else {
+        return Err(invalid(
+            ErrorCode::InvalidShape,
+            format!(
+                "layout {:?} has more parameters than the request carries, or a layer wider than {MAX_WIDTH}",
+                req.layout
+            ),
+        ));
+    };
     let n = req.seeds.len();
     if n == 0 {
         return Err(invalid(
@@ -52,7 +72,6 @@ pub fn validate(task: &Task, req: &RolloutRequest) -> Result<Checked, ErrorReply
             "a rollout needs at least one seed (one per policy)".into(),
         ));
     }
-    let p = layout.num_params();
     req.params
         .expect_shape(&[n as u64, p as u64])
         .map_err(|e| {

@@ -239,6 +239,17 @@ impl Service {
             })
     }
 
+    /// Frees pooled `MjData`s so that live and pooled envs together stay
+    /// within the byte cap (pools otherwise keep each task's peak).
+    fn trim_pools(&self) {
+        let live = self.live_bytes.load(Ordering::SeqCst);
+        let mut budget = self.config.max_env_bytes.saturating_sub(live);
+        for task in &self.tasks {
+            let kept = task.trim_pool((budget / task.bytes_per_env.max(1)) as usize);
+            budget = budget.saturating_sub(kept as u64 * task.bytes_per_env);
+        }
+    }
+
     /// Gives back what [`Service::reserve`] took.
     fn release(&self, task: &Task, n: u64) {
         self.live_envs.fetch_sub(n, Ordering::SeqCst);
@@ -255,13 +266,22 @@ impl Service {
         let episode_len = Self::episode_len(task, req.episode_len)?;
         let n = req.num_envs as u64;
         self.reserve(task, n)?;
-        let session = Session::new(
-            task.clone(),
-            req.num_envs as usize,
-            req.seed,
-            episode_len,
-            req.autoreset,
-        );
+        let session = catch_unwind(AssertUnwindSafe(|| {
+            Session::new(
+                task.clone(),
+                req.num_envs as usize,
+                req.seed,
+                episode_len,
+                req.autoreset,
+            )
+        }))
+        .map_err(|_| {
+            self.release(task, n);
+            err(
+                ErrorCode::Internal,
+                format!("could not build {n} envs of {}", task.spec.name),
+            )
+        })?;
         let id = self.next_id.fetch_add(1, Ordering::SeqCst);
         self.sessions
             .lock()
@@ -363,6 +383,7 @@ impl Service {
             crate::rollout::run(task, &self.pool, &req, checked, episode_len)
         }));
         self.release(task, n);
+        self.trim_pools();
         result.unwrap_or_else(|_| {
             Err(err(
                 ErrorCode::Internal,
@@ -382,6 +403,8 @@ impl Service {
             (g.session.num_envs() as u64, g.session.task.clone())
         };
         self.release(&task, n);
+        drop(entry); // its envs give their MjData back to the pool
+        self.trim_pools();
         Some(n as u32)
     }
 

@@ -120,6 +120,13 @@ impl Scalar {
     }
 }
 
+/// Has `data` used more than half its arena? MuJoCo stops the process when
+/// the arena runs out (its stack lives there), so an env that came this
+/// close ends its episode as unstable rather than risk the next step.
+pub fn arena_crowded(data: &Data) -> bool {
+    data.maxuse_arena() > data.narena() / 2
+}
+
 /// A task ready to simulate. Cheap to share (`Arc`) between sessions.
 pub struct Task {
     pub model: Arc<MjModel>,
@@ -142,14 +149,6 @@ pub struct Task {
     /// memory each time fragments the heap (resident memory climbs).
     pool: std::sync::Mutex<Vec<Data>>,
 }
-
-/// The arena (contacts, constraints, MuJoCo's stack) each env gets unless
-/// the task sets `arena_bytes`: MuJoCo sizes it at 6 to 15 MiB for these
-/// models, of which the built-in tasks use under 30 kB
-/// (`cargo run --release -p ccqd-envserver --example env_memory`). Should a
-/// state ever need more, MuJoCo's contact- or constraint-full warning ends
-/// the episode as unstable (see `env.rs`), never silently.
-pub const DEFAULT_ARENA_BYTES: u64 = 1 << 20;
 
 fn lookup(
     model: &MjModel,
@@ -506,16 +505,15 @@ impl Task {
             default_episode_len: def.episode_len,
             dt,
         };
-        let arena = def.arena_bytes.unwrap_or(DEFAULT_ARENA_BYTES);
-        if arena < 64 << 10 {
-            return Err(bad(format!("arena_bytes {arena} is below 64 KiB")));
-        }
         let mut model = model;
-        // SAFETY: the arena size is a plain count that mj_makeData reads; no
-        // MjData of this model exists yet.
-        unsafe {
-            let m = model.ffi_mut();
-            m.narena = m.narena.min(arena as _);
+        if let Some(arena) = def.arena_bytes {
+            let size = i64::try_from(arena)
+                .ok()
+                .filter(|&a| a >= 64 << 10)
+                .ok_or_else(|| bad(format!("arena_bytes {arena}: from 64 KiB to 2^63 - 1")))?;
+            // SAFETY: the arena size is a plain count that mj_makeData reads;
+            // no MjData of this model exists yet.
+            unsafe { model.ffi_mut().narena = size as _ };
         }
         let model = Arc::new(model);
         let first = MjData::new(model.clone());
@@ -546,17 +544,27 @@ impl Task {
         pooled.unwrap_or_else(|| MjData::new(self.model.clone()))
     }
 
-    /// Takes back the `MjData` of an env that is gone.
+    /// Takes back the `MjData` of an env that is gone (one that came near
+    /// its arena's end is freed instead: see `Env::step`).
     pub fn recycle(&self, data: Data) {
-        self.pool
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .push(data);
+        if !arena_crowded(&data) {
+            self.pool
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(data);
+        }
     }
 
     /// `MjData`s waiting in the pool.
     pub fn pooled(&self) -> usize {
         self.pool.lock().unwrap_or_else(|p| p.into_inner()).len()
+    }
+
+    /// Frees pooled `MjData`s beyond `keep`; returns how many stay.
+    pub fn trim_pool(&self, keep: usize) -> usize {
+        let mut pool = self.pool.lock().unwrap_or_else(|p| p.into_inner());
+        pool.truncate(keep);
+        pool.len()
     }
 
     pub fn obs_dim(&self) -> usize {

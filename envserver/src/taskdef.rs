@@ -22,8 +22,10 @@ pub struct TaskDef {
     pub episode_len: u32,
     /// Per-step reward offset so that `fitness + offset * episode_len >= 0`.
     pub reward_offset: f64,
-    /// Bytes of MuJoCo arena per env (contacts, constraints, stack); the
-    /// model's own size when smaller. Default: `task::DEFAULT_ARENA_BYTES`.
+    /// Bytes of MuJoCo arena per env (contacts, constraints, its stack),
+    /// replacing the model's own size (`<size memory>` or MuJoCo's
+    /// estimate); absent: the model's. An env that uses more than half of
+    /// it ends its episode as unstable.
     #[serde(default)]
     pub arena_bytes: Option<u64>,
     #[serde(default)]

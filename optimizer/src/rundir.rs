@@ -164,7 +164,12 @@ impl RunDir {
             path: path.to_path_buf(),
         };
         if dir.holds_run() {
-            let generations = dir.generations_done()?;
+            // Not read when overwriting: the old files may not even load.
+            let generations = if overwrite {
+                0
+            } else {
+                dir.generations_done()?
+            };
             if overwrite {
                 dir.remove_run_files()?;
             } else if generations > 0 {

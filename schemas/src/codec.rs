@@ -42,8 +42,8 @@ pub enum CodecError {
     Decode(#[from] rmp_serde::decode::Error),
     #[error("protocol version mismatch: peer speaks {got}, this side speaks {want}")]
     VersionMismatch { got: u64, want: u32 },
-    #[error("malformed message: no readable protocol_version ({0})")]
-    NoVersion(StrictError),
+    #[error("malformed message: no protocol_version (an unsigned integer) in a map")]
+    NoVersion,
     /// A request that is not what PROTOCOL.md writes (see [`crate::strict`]).
     #[error("malformed message: {0}")]
     Strict(StrictError),
@@ -60,7 +60,8 @@ impl CodecError {
             CodecError::Remote(e) => e.code,
             CodecError::Encode(_) => ErrorCode::Internal,
             CodecError::Strict(StrictError::UnknownDType(_)) => ErrorCode::InvalidShape,
-            CodecError::Decode(_) | CodecError::NoVersion(_) | CodecError::Strict(_) => {
+            CodecError::Strict(StrictError::TooManyValues) => ErrorCode::TooLarge,
+            CodecError::Decode(_) | CodecError::NoVersion | CodecError::Strict(_) => {
                 ErrorCode::Malformed
             }
         };
@@ -83,25 +84,24 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
     Ok(rmp_serde::from_slice(bytes)?)
 }
 
-#[derive(Deserialize)]
-struct VersionProbe {
-    /// Any unsigned integer: every value but ours is a version mismatch.
-    protocol_version: u64,
-}
-
 /// Decodes a request, checking `protocol_version` first so that a peer of
 /// another version gets [`CodecError::VersionMismatch`] even when the rest
 /// of its message has another layout; then strictly, as the document
 /// writes messages ([`crate::strict`]).
 pub fn decode_request<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
-    let probe: VersionProbe = strict::from_slice(bytes).map_err(CodecError::NoVersion)?;
-    if probe.protocol_version != PROTOCOL_VERSION as u64 {
+    let message = strict::Message::parse(bytes).map_err(CodecError::Strict)?;
+    // Any unsigned integer: every value but ours is a version mismatch.
+    let version = message
+        .field("protocol_version")
+        .and_then(|v| v.as_u64())
+        .ok_or(CodecError::NoVersion)?;
+    if version != PROTOCOL_VERSION as u64 {
         return Err(CodecError::VersionMismatch {
-            got: probe.protocol_version,
+            got: version,
             want: PROTOCOL_VERSION,
         });
     }
-    strict::from_slice(bytes).map_err(CodecError::Strict)
+    message.decode().map_err(CodecError::Strict)
 }
 
 /// Decodes a reply envelope into the payload or the peer's typed error.

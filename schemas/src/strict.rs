@@ -24,7 +24,16 @@ pub enum StrictError {
     /// A dtype string the protocol does not have (`invalid_shape`).
     #[error("{0}")]
     UnknownDType(String),
+    /// More values than any request of the protocol holds (`too_large`).
+    #[error("the message holds more than {MAX_VALUES} values")]
+    TooManyValues,
 }
+
+/// Values (map keys, entries, elements) a request may hold. Requests carry
+/// their bulk in `bin` Arrays (one value each); a value tree costs tens of
+/// bytes per value, so an unbounded count would let a message of many tiny
+/// values cost far more memory than its size.
+pub const MAX_VALUES: usize = 1 << 20;
 
 /// Prefix of the message [`crate::DType`]'s decoder gives an unknown name.
 pub(crate) const UNKNOWN_DTYPE: &str = "unknown dtype ";
@@ -46,16 +55,106 @@ fn malformed(m: impl Into<String>) -> StrictError {
 
 /// Decodes one whole message, strictly.
 pub fn from_slice<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, StrictError> {
-    let mut rest = bytes;
-    let value = rmpv::decode::read_value(&mut rest)
-        .map_err(|e| malformed(format!("not a MessagePack value: {e}")))?;
-    if !rest.is_empty() {
-        return Err(malformed(format!(
-            "{} bytes follow the message",
-            rest.len()
-        )));
+    Message::parse(bytes)?.decode()
+}
+
+/// A message read into a value tree, not yet decoded.
+pub struct Message {
+    value: Value,
+    /// Bytes after the first value (refused by [`Message::decode`]).
+    trailing: usize,
+}
+
+impl Message {
+    /// Reads the first MessagePack value of `bytes` (at most [`MAX_VALUES`]).
+    pub fn parse(bytes: &[u8]) -> Result<Message, StrictError> {
+        let end = scan(bytes)?;
+        let mut first = &bytes[..end];
+        let value = rmpv::decode::read_value(&mut first)
+            .map_err(|e| malformed(format!("not a MessagePack value: {e}")))?;
+        Ok(Message {
+            value,
+            trailing: bytes.len() - end,
+        })
     }
-    T::deserialize(Strict(value))
+
+    /// The top-level map's field `name`, if the message is a map holding it.
+    pub fn field(&self, name: &str) -> Option<&Value> {
+        match &self.value {
+            Value::Map(m) => m
+                .iter()
+                .find(|(k, _)| k.as_str() == Some(name))
+                .map(|(_, v)| v),
+            _ => None,
+        }
+    }
+
+    /// The message as a `T`, strictly.
+    pub fn decode<T: DeserializeOwned>(self) -> Result<T, StrictError> {
+        if self.trailing > 0 {
+            return Err(malformed(format!(
+                "{} bytes follow the message",
+                self.trailing
+            )));
+        }
+        T::deserialize(Strict(self.value))
+    }
+}
+
+/// The length of the first MessagePack value of `bytes`, counting its
+/// values without building them; more than [`MAX_VALUES`] is an error.
+fn scan(bytes: &[u8]) -> Result<usize, StrictError> {
+    let short = || malformed("not a MessagePack value: the message ends inside a value");
+    let (mut at, mut pending, mut count) = (0usize, 1usize, 0usize);
+    // The big-endian length of `n` bytes at `at`.
+    let len = |at: usize, n: usize| -> Result<usize, StrictError> {
+        let b = bytes.get(at..at + n).ok_or_else(short)?;
+        Ok(b.iter().fold(0usize, |acc, &x| (acc << 8) | x as usize))
+    };
+    while pending > 0 {
+        pending -= 1;
+        count += 1;
+        if count > MAX_VALUES {
+            return Err(StrictError::TooManyValues);
+        }
+        let m = *bytes.get(at).ok_or_else(short)?;
+        at += 1;
+        // (bytes of payload to skip, values the container adds)
+        let (skip, more) = match m {
+            0x00..=0x7f | 0xe0..=0xff | 0xc0 | 0xc2 | 0xc3 => (0, 0),
+            0x80..=0x8f => (0, 2 * (m & 0x0f) as usize),
+            0x90..=0x9f => (0, (m & 0x0f) as usize),
+            0xa0..=0xbf => ((m & 0x1f) as usize, 0),
+            0xc4 | 0xd9 => (len(at, 1)? + 1, 0),
+            0xc5 | 0xda => (len(at, 2)? + 2, 0),
+            0xc6 | 0xdb => (len(at, 4)? + 4, 0),
+            0xc7 => (len(at, 1)? + 2, 0),
+            0xc8 => (len(at, 2)? + 3, 0),
+            0xc9 => (len(at, 4)? + 5, 0),
+            0xca => (4, 0),
+            0xcb => (8, 0),
+            0xcc | 0xd0 => (1, 0),
+            0xcd | 0xd1 => (2, 0),
+            0xce | 0xd2 => (4, 0),
+            0xcf | 0xd3 => (8, 0),
+            0xd4 => (2, 0),
+            0xd5 => (3, 0),
+            0xd6 => (5, 0),
+            0xd7 => (9, 0),
+            0xd8 => (17, 0),
+            0xdc => (2, len(at, 2)?),
+            0xdd => (4, len(at, 4)?),
+            0xde => (2, 2 * len(at, 2)?),
+            0xdf => (4, 2 * len(at, 4)?),
+            0xc1 => return Err(malformed("not a MessagePack value: byte 0xc1")),
+        };
+        at = at
+            .checked_add(skip)
+            .filter(|&a| a <= bytes.len())
+            .ok_or_else(short)?;
+        pending = pending.saturating_add(more);
+    }
+    Ok(at)
 }
 
 fn kind(v: &Value) -> &'static str {
@@ -503,10 +602,29 @@ mod tests {
                 "1 bytes follow the message",
             ),
             (vec![0x92, 0x01], "not a MessagePack value"),
+            (vec![0xc1], "byte 0xc1"),
         ];
         for (b, says) in cases {
             let e = from_slice::<Msg>(&b).unwrap_err().to_string();
             assert!(e.contains(says), "{e:?} should say {says:?}");
         }
+    }
+
+    #[test]
+    fn a_message_of_many_tiny_values_is_refused_before_it_is_built() {
+        // An array32 of MAX_VALUES + 1 nils: 1 MiB of bytes, far more as a tree.
+        let n = MAX_VALUES as u32 + 1;
+        let mut b = vec![0xdd];
+        b.extend_from_slice(&n.to_be_bytes());
+        b.resize(b.len() + n as usize, 0xc0);
+        assert_eq!(
+            from_slice::<Vec<()>>(&b).unwrap_err(),
+            StrictError::TooManyValues
+        );
+        let e = from_slice::<Vec<()>>(&[0x93, 0xc0]).unwrap_err();
+        assert!(e.to_string().contains("ends inside"), "{e}");
+        // The scan measures exactly what rmpv reads.
+        let ok = rmp_serde::to_vec_named(&vec![vec![1u64, 300, 70_000], vec![u64::MAX]]).unwrap();
+        assert_eq!(scan(&ok).unwrap(), ok.len());
     }
 }

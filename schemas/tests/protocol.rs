@@ -349,3 +349,52 @@ fn requests_are_decoded_as_strictly_as_the_document_writes_them() {
         golden::step_request()
     );
 }
+
+/// Every golden request decodes as a server decodes requests (strictly),
+/// to the documented value.
+#[test]
+fn every_golden_request_passes_the_strict_decoder() {
+    fn check<T: DeserializeOwned + PartialEq + Debug>(name: &str, want: T) {
+        let got: T =
+            codec::decode_request(&golden_bytes(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+        assert_eq!(got, want, "{name}");
+    }
+    check(
+        "spec_request",
+        SpecRequest {
+            protocol_version: PROTOCOL_VERSION,
+        },
+    );
+    check("open_request", golden::open_request());
+    check("reset_request", golden::reset_request());
+    check("step_request", golden::step_request());
+    check(
+        "close_request",
+        CloseRequest {
+            protocol_version: PROTOCOL_VERSION,
+            session_id: 42,
+        },
+    );
+    check("rollout_request", golden::rollout_request());
+    for name in ["list_request", "params_request", "act_request"] {
+        let bytes = golden_bytes(name);
+        let strict = match name {
+            "list_request" => codec::decode_request::<ListRequest>(&bytes).map(|_| ()),
+            "params_request" => codec::decode_request::<ParamsRequest>(&bytes).map(|_| ()),
+            _ => codec::decode_request::<ActRequest>(&bytes).map(|_| ()),
+        };
+        strict.unwrap_or_else(|e| panic!("{name}: {e}"));
+    }
+    for selector in [
+        EliteSelector::Best,
+        EliteSelector::Cell(3),
+        EliteSelector::Nearest(vec![0.5, -1.0]),
+    ] {
+        let req = ParamsRequest {
+            protocol_version: PROTOCOL_VERSION,
+            elite: selector,
+        };
+        let back: ParamsRequest = codec::decode_request(&codec::encode(&req).unwrap()).unwrap();
+        assert_eq!(back, req);
+    }
+}

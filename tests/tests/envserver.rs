@@ -826,6 +826,10 @@ fn a_wildcard_spec_query_sees_every_server_each_on_its_own_key() {
 /// after both were sent.
 #[test]
 fn rollouts_from_two_clients_overlap_in_time() {
+    if std::thread::available_parallelism().map_or(1, |n| n.get()) < 2 {
+        eprintln!("skipped: one core runs one rollout at a time");
+        return;
+    }
     let delay = Duration::from_millis(1500);
     let server = ccqd_tests::faulty_server(
         "e2e-overlap",
@@ -1022,8 +1026,41 @@ fn the_golden_spec_and_rollout_are_what_the_server_answers() {
     let client = server.client(&session);
     let info = client.info().unwrap();
     assert_eq!(info.tasks, ccqd_schemas::golden::server_info().tasks);
-    let reply = client
+    let got = client
         .rollout(&ccqd_schemas::golden::rollout_request())
         .unwrap();
-    assert_eq!(reply, ccqd_schemas::golden::rollout_reply());
+    let want = ccqd_schemas::golden::rollout_reply();
+    // Exact on this machine; to 1e-5 elsewhere (the policy's products take
+    // an FMA path only where the CPU has FMA).
+    let close = |a: &Array, b: &Array, what: &str| {
+        assert_eq!((a.dtype, &a.shape), (b.dtype, &b.shape), "{what}");
+        match a.dtype {
+            ccqd_schemas::DType::F32 | ccqd_schemas::DType::F64 => {
+                for (x, y) in a.to_f64().unwrap().iter().zip(b.to_f64().unwrap()) {
+                    assert!(
+                        (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+                        "{what}: {x} vs {y}"
+                    );
+                }
+            }
+            _ => assert_eq!(a.data, b.data, "{what}"),
+        }
+    };
+    close(&got.fitness, &want.fitness, "fitness");
+    close(&got.descriptors, &want.descriptors, "descriptors");
+    close(&got.env_steps, &want.env_steps, "env_steps");
+    close(&got.unstable, &want.unstable, "unstable");
+    let (g, w) = (got.transitions.unwrap(), want.transitions.unwrap());
+    close(&g.step, &w.step, "step");
+    close(&g.env, &w.env, "env");
+    close(&g.observations, &w.observations, "observations");
+    close(&g.actions, &w.actions, "actions");
+    close(&g.rewards, &w.rewards, "rewards");
+    close(
+        &g.next_observations,
+        &w.next_observations,
+        "next_observations",
+    );
+    close(&g.terminated, &w.terminated, "terminated");
+    close(&g.truncated, &w.truncated, "truncated");
 }
