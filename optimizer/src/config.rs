@@ -64,6 +64,28 @@ pub struct CcqdConfig {
     pub replay_capacity: usize,
 }
 
+/// Which reset states evaluations start from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResetMode {
+    /// Fresh reset noise every generation: a policy's fitness is one draw
+    /// of its return (the harder, more honest setting; the default).
+    #[default]
+    Fresh,
+    /// One fixed reset state per batch position for the whole run, as QDax
+    /// evaluates (one reset key): fitness is deterministic per policy and
+    /// position, as in the paper's results.
+    Fixed,
+}
+
+/// How offspring are evaluated.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    #[serde(default)]
+    pub reset: ResetMode,
+}
+
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ArchiveKind {
@@ -144,6 +166,9 @@ pub struct RunConfig {
     pub device: crate::nn::DeviceKind,
     pub policy: PolicyConfig,
     pub archive: ArchiveConfig,
+    /// Absent in configs written before it existed: fresh resets.
+    #[serde(default)]
+    pub eval: EvalConfig,
     pub me: MeConfig,
     pub td3: Td3Config,
     pub pga: PgaConfig,
@@ -188,6 +213,8 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             cvt_samples = 50000
             cvt_seed = 0
             grid_bins = 32
+            [eval]
+            reset = "fresh"
             [me]
             batch_size = 100
             init_size = 100

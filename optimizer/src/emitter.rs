@@ -212,3 +212,12 @@ pub fn seed_for(seed: u64, generation: u64) -> u64 {
 pub fn reset_seeds(rng: &mut impl Rng, n: usize) -> Vec<u64> {
     (0..n).map(|_| rng.random()).collect()
 }
+
+/// The same `n` reset seeds every generation of a run seeded `seed`
+/// (`eval.reset = "fixed"`): batch position `i` always starts from one state.
+pub fn fixed_reset_seeds(seed: u64, n: usize) -> Vec<u64> {
+    // A stream of its own, apart from the generations' and the emitter's.
+    (0..n as u64)
+        .map(|i| seed_for(seed_for(seed, u64::MAX - 1), i))
+        .collect()
+}

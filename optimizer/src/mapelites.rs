@@ -11,8 +11,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::archive::{AddStatus, Archive, Elite};
-use crate::config::RunConfig;
-use crate::emitter::{self, reset_seeds, seed_for, Emitter, EmitterError, EmitterState, Feedback};
+use crate::config::{ResetMode, RunConfig};
+use crate::emitter::{
+    self, fixed_reset_seeds, reset_seeds, seed_for, Emitter, EmitterError, EmitterState, Feedback,
+};
 use crate::evaluator::{EvalError, Evaluation, Evaluator};
 use crate::metrics::{archive_stats, Metrics};
 use crate::policy::MlpLayout;
@@ -96,7 +98,10 @@ impl MapElites {
                 .ask(&mut self.state.emitter, &self.state.archive, &mut rng)?
         };
         let ask_s = start.elapsed().as_secs_f64();
-        let seeds = reset_seeds(&mut rng, offspring.len());
+        let seeds = match self.config.eval.reset {
+            ResetMode::Fresh => reset_seeds(&mut rng, offspring.len()),
+            ResetMode::Fixed => fixed_reset_seeds(self.config.seed, offspring.len()),
+        };
         let refs: Vec<&[f32]> = offspring.iter().map(|p| p.as_slice()).collect();
         evaluator.keep_transitions = self.emitter.needs_transitions();
         let ev = evaluator.evaluate(&layout, &refs, &seeds)?;

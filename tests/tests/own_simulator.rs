@@ -231,3 +231,45 @@ fn a_task_no_server_has_fails_at_once_saying_where_to_point_and_a_run_dir_says_h
         "the same run again, not appended to the old one"
     );
 }
+
+#[test]
+fn fixed_resets_evaluate_every_batch_position_from_one_state_for_the_whole_run() {
+    let server = EnvServerProcess::start("own-fixed", &["--tasks", "hopper_uni"]);
+    let seeds_of = |mode: &str| {
+        let dir = tmp(&format!("own-reset-{mode}"));
+        ok(run(
+            &[
+                "--task",
+                "hopper_uni",
+                "--budget",
+                "6000",
+                "--seed",
+                "4",
+                "--set",
+                &format!("eval.reset=\"{mode}\""),
+            ],
+            &dir,
+            &server,
+        ));
+        let a = archive(&dir);
+        let elites = a.elites.len();
+        let mut seeds: Vec<u64> = a.elites.iter().map(|e| e.reset_seed.unwrap()).collect();
+        seeds.sort_unstable();
+        seeds.dedup();
+        (seeds, elites, dir)
+    };
+    let (fixed, elites, dir) = seeds_of("fixed");
+    let batch = 32; // SMALL's me.batch_size and init_size
+    let want = ccqd_optimizer::emitter::fixed_reset_seeds(4, batch);
+    assert!(
+        fixed.iter().all(|s| want.contains(s)),
+        "the run's fixed seeds"
+    );
+    let rows = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+    assert!(rows.lines().count() >= 2, "several generations");
+    assert!(fixed.len() <= batch && elites > 0);
+    // Fresh noise: every evaluation its own seed.
+    let (fresh, fresh_elites, _) = seeds_of("fresh");
+    assert_eq!(fresh.len(), fresh_elites);
+    assert!(fresh.iter().all(|s| !want.contains(s)));
+}
