@@ -34,7 +34,7 @@ pub enum RunDirError {
         what: &'static str,
         message: String,
     },
-    #[error("{path} already holds a run ({generations} generations done); continue it with `ccqd resume {path}`, start it over with --overwrite, or choose another --out")]
+    #[error("{path} already holds a run ({generations} generations in its metrics.jsonl); continue it with `ccqd resume {path}`, start it over with --overwrite, or choose another --out")]
     Exists { path: String, generations: u64 },
 }
 
@@ -164,23 +164,19 @@ impl RunDir {
             path: path.to_path_buf(),
         };
         if dir.holds_run() {
-            // Not read when overwriting: the old files may not even load.
-            let generations = if overwrite {
-                0
-            } else {
-                dir.generations_done()?
-            };
-            if overwrite {
-                dir.remove_run_files()?;
-            } else if generations > 0 {
+            let generations = dir.metric_rows();
+            // A checkpoint is written only after a generation.
+            let progressed = generations > 0 || dir.checkpoint_path().exists();
+            if progressed && !overwrite {
                 return Err(RunDirError::Exists {
                     path: path.display().to_string(),
                     generations,
                 });
-            } else {
-                tracing::info!(dir = %path.display(), "the run in this directory did no generation; starting it again");
-                dir.remove_run_files()?;
             }
+            if !progressed {
+                tracing::info!(dir = %path.display(), "the run in this directory did no generation; starting it again");
+            }
+            dir.remove_run_files()?;
         }
         std::fs::create_dir_all(path).map_err(|e| io(path, e))?;
         dir.write_config(config)?;
@@ -191,15 +187,12 @@ impl RunDir {
         self.path.join("checkpoint.msgpack").exists() || self.path.join("config.toml").exists()
     }
 
-    /// Generations this directory has recorded: its checkpoint's, or the
-    /// rows of metrics.jsonl written after it.
-    fn generations_done(&self) -> Result<u64, RunDirError> {
-        let from_checkpoint = self.load_checkpoint()?.map_or(0, |s| s.generation);
-        let rows = match std::fs::read_to_string(self.path.join("metrics.jsonl")) {
-            Ok(text) => text.lines().filter(|l| !l.trim().is_empty()).count() as u64,
-            Err(_) => 0,
-        };
-        Ok(from_checkpoint.max(rows))
+    /// Generations metrics.jsonl records (one row each, never fewer than
+    /// the checkpoint's), without loading the checkpoint itself.
+    fn metric_rows(&self) -> u64 {
+        std::fs::read_to_string(self.path.join("metrics.jsonl")).map_or(0, |t| {
+            t.lines().filter(|l| !l.trim().is_empty()).count() as u64
+        })
     }
 
     /// Removes what a run writes (and nothing else a user may keep there).
