@@ -6,21 +6,14 @@
 //! (`--list-tasks`' bytes per env).
 //! `cargo bench -p ccqd-envserver --bench memory [-- --envs 16000 --cycles 10 --task hopper_uni]`
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use ccqd_envserver::builtin;
 use ccqd_schemas::env::{AutoresetMode, OpenRequest};
-use ccqd_schemas::net::{EnvClient, NetConfig};
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 
-fn arg(name: &str) -> Option<String> {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
-}
+mod support;
+use support::{arg, Server};
 
 /// Resident memory of `pid` in bytes (`VmRSS`).
 fn rss(pid: u32) -> u64 {
@@ -38,46 +31,13 @@ fn main() {
     let cycles: usize = arg("--cycles").and_then(|s| s.parse().ok()).unwrap_or(10);
     let task_name = arg("--task").unwrap_or_else(|| "hopper_uni".into());
     let task = builtin::task(&task_name).unwrap();
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_ccqd-envserver"))
-        .args([
-            "--id",
-            "bench-mem",
-            "--listen",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--tasks",
-            &task_name,
-            "--max-envs",
-            &envs.to_string(),
-            "--exit-with-stdin",
-        ])
-        .stdin(Stdio::piped())
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("start ccqd-envserver");
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    while let Some(Ok(line)) = lines.next() {
-        if line.starts_with("ccqd-envserver ready") {
-            break;
-        }
-    }
-    let net = NetConfig {
-        config_file: None,
-        listen: vec!["tcp/127.0.0.1:0".into()],
-        connect: vec![format!("tcp/127.0.0.1:{port}")],
-    };
-    let zsession = net.open().unwrap();
-    let client = EnvClient::new(&zsession, "bench-mem", Duration::from_secs(120)).unwrap();
-    let t0 = Instant::now();
-    while client.info().is_err() && t0.elapsed() < Duration::from_secs(20) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    let pid = child.id();
+    let server = Server::start(
+        "bench-mem",
+        &["--tasks", &task_name, "--max-envs", &envs.to_string()],
+        Duration::from_secs(120),
+    );
+    let client = &server.client;
+    let pid = server.child.id();
     let idle = rss(pid);
     let actions = Array::from_f32(
         vec![envs as u64, task.act_dim() as u64],
@@ -116,6 +76,4 @@ fn main() {
         task.bytes_per_env * envs as u64 / 1_000_000,
         after[0].saturating_sub(idle) as f64 / envs as f64 / 1e3
     );
-    drop(child.stdin.take());
-    let _ = child.wait();
 }

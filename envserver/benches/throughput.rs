@@ -13,30 +13,24 @@
 //! Random actions, Gymnasium next-step autoreset; only simulated steps count.
 //! `cargo bench -p ccqd-envserver --bench throughput [-- --reps 5 --steps 200 --tasks a,b]`
 
-use std::io::{BufRead, BufReader};
-use std::process::{Command, Stdio};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ccqd_envserver::env::{env_seed, Env};
 use ccqd_envserver::{builtin, session::Session};
 use ccqd_schemas::env::{AutoresetMode, OpenRequest};
-use ccqd_schemas::net::{EnvClient, NetConfig};
+use ccqd_schemas::net::EnvClient;
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 use rand::{Rng, SeedableRng};
+
+mod support;
+use support::{arg, Server};
 
 const N: usize = 100;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
     v[v.len() / 2]
-}
-
-fn arg(name: &str) -> Option<String> {
-    let args: Vec<String> = std::env::args().collect();
-    args.iter()
-        .position(|a| a == name)
-        .and_then(|i| args.get(i + 1).cloned())
 }
 
 fn main() {
@@ -52,44 +46,12 @@ fn main() {
         .unwrap();
 
     // (c)'s server: a separate process on a loopback port.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let mut child = Command::new(env!("CARGO_BIN_EXE_ccqd-envserver"))
-        .args([
-            "--id",
-            "bench",
-            "--listen",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--threads",
-            &cores.to_string(),
-            // The server ends with this process, even when a panic skips the kill below.
-            "--exit-with-stdin",
-        ])
-        .stdin(Stdio::piped())
-        .env("RUST_LOG", "warn")
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("start ccqd-envserver");
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    while let Some(Ok(line)) = lines.next() {
-        if line.starts_with("ccqd-envserver ready") {
-            break;
-        }
-    }
-    let net = NetConfig {
-        config_file: None,
-        listen: vec!["tcp/127.0.0.1:0".into()],
-        connect: vec![format!("tcp/127.0.0.1:{port}")],
-    };
-    let zsession = net.open().unwrap();
-    let client = EnvClient::new(&zsession, "bench", Duration::from_secs(30)).unwrap();
-    let t0 = Instant::now();
-    while client.info().is_err() && t0.elapsed() < Duration::from_secs(20) {
-        std::thread::sleep(Duration::from_millis(50));
-    }
+    let server = Server::start(
+        "bench",
+        &["--threads", &cores.to_string()],
+        Duration::from_secs(30),
+    );
+    let client = &server.client;
 
     println!("{N} envs, {steps} steps x {reps} reps (median), {cores} cores; env-steps/s");
     println!("| task | (a) 1 thread, no server | (b) in process, {cores} threads | (c) over zenoh | (p) over zenoh, pipelined | (b)/(a) | (c)/(b) | (p)/(b) | ideal/(a) |");
@@ -114,8 +76,9 @@ fn main() {
         for rep in 0..reps {
             let a = run_single(&task, &actions, rep as u64);
             let b = run_batched(&task, &pool, &actions, rep as u64);
-            let c = run_remote(&client, name, a_dim, &actions, rep as u64, 0..N);
-            let p = run_pipelined(&client, name, a_dim, &actions, rep as u64);
+            let (steps, secs) = remote_steps(client, name, a_dim, &actions, rep as u64, 0..N);
+            let c = steps as f64 / secs;
+            let p = run_pipelined(client, name, a_dim, &actions, rep as u64);
             piped.push(p);
             pb.push(p / b);
             single.push(a);
@@ -139,8 +102,6 @@ fn main() {
             median(ia)
         );
     }
-    let _ = child.kill();
-    let _ = child.wait();
 }
 
 /// Steps envs `range` of the batch through every action row; returns simulated steps.
@@ -215,20 +176,7 @@ fn run_batched(
 }
 
 /// (c): envs `range` of the batch as one session stepped over zenoh in the
-/// server process; returns env-steps/s.
-fn run_remote(
-    client: &EnvClient,
-    name: &str,
-    a_dim: usize,
-    actions: &[Vec<f32>],
-    seed: u64,
-    range: std::ops::Range<usize>,
-) -> f64 {
-    let (steps, secs) = remote_steps(client, name, a_dim, actions, seed, range);
-    steps as f64 / secs
-}
-
-/// (simulated steps, seconds) of envs `range` stepped as one session.
+/// server process; returns (simulated steps, seconds).
 fn remote_steps(
     client: &EnvClient,
     name: &str,
