@@ -867,12 +867,13 @@ fn rollouts_from_two_clients_overlap_in_time() {
     );
 }
 
-/// Peak resident memory of process `pid`, in bytes (Linux's VmHWM).
-fn peak_rss(pid: u32) -> u64 {
+/// A memory figure of process `pid` in bytes, from Linux's
+/// `/proc/PID/status`: `VmRSS` (resident now) or `VmHWM` (peak resident).
+fn memory(pid: u32, field: &str) -> u64 {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
     let kb: u64 = status
         .lines()
-        .find_map(|l| l.strip_prefix("VmHWM:"))
+        .find_map(|l| l.strip_prefix(field)?.strip_prefix(':'))
         .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
         .unwrap();
     kb * 1024
@@ -898,7 +899,7 @@ fn an_oversized_request_does_not_raise_the_servers_memory_beyond_its_limit() {
     let client = server.client(&session);
     client.info().unwrap();
     let pid = server.0.child.id();
-    let before = peak_rss(pid);
+    let before = memory(pid, "VmHWM");
     let get = |bytes: usize| {
         let replies = session
             .get("ccqd/env/e2e-big/step")
@@ -917,7 +918,7 @@ fn an_oversized_request_does_not_raise_the_servers_memory_beyond_its_limit() {
     };
     let far_over = get(96 << 20);
     assert!(far_over.is_empty(), "dropped by the transport: no reply");
-    let grown = peak_rss(pid).saturating_sub(before);
+    let grown = memory(pid, "VmHWM").saturating_sub(before);
     eprintln!("peak RSS grew by {grown} bytes for a 96 MiB request, limit {limit}");
     assert!(
         grown < 2 * limit as u64 + (4 << 20),
@@ -957,17 +958,6 @@ fn huge_finite_f64_actions_are_clipped_and_session_ids_fit_a_double() {
     assert_eq!(obs[0], obs[1], "1e300 acts as the bound 1.0");
 }
 
-/// Resident memory of process `pid`, in bytes (VmRSS).
-fn resident(pid: u32) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap();
-    let kb: u64 = status
-        .lines()
-        .find_map(|l| l.strip_prefix("VmRSS:"))
-        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
-        .unwrap();
-    kb * 1024
-}
-
 /// Envs' memory is reused across sessions (resident memory does not climb
 /// over open/close cycles), and the byte cap refuses what would exceed it.
 #[test]
@@ -991,7 +981,7 @@ fn sessions_reuse_env_memory_and_the_cap_counts_bytes() {
             .step(o.session_id, Array::from_f32(vec![2000, 3], &[0.1; 6000]))
             .unwrap();
         client.close(o.session_id).unwrap();
-        after.push(resident(pid));
+        after.push(memory(pid, "VmRSS"));
     }
     let ratio = after[4] as f64 / after[0] as f64;
     assert!(ratio < 1.5, "resident memory climbs: {after:?}");
