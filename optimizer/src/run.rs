@@ -58,9 +58,15 @@ pub struct Summary {
     /// Steps per episode, and whether the run set them (else the task's default).
     pub episode_len: u32,
     pub episode_len_set: bool,
-    /// The task's per-step reward offset and the QD-score offset it gave.
+    /// The task's per-step reward offset (the QD-score offset is it times
+    /// `episode_len`).
     pub reward_offset: f64,
-    pub qd_offset: f64,
+}
+
+impl Summary {
+    pub fn qd_offset(&self) -> f64 {
+        self.reward_offset * self.episode_len as f64
+    }
 }
 
 /// Finds the env servers serving `task` (starting one locally when
@@ -285,7 +291,6 @@ pub fn run(
         episode_len,
         episode_len_set,
         reward_offset: spec.reward_offset,
-        qd_offset,
     })
 }
 
@@ -382,6 +387,6 @@ pub fn describe(dir: &Path, s: &Summary) -> String {
     };
     format!(
         "run finished: {} generations, {} env steps in {:.0} s\n  episodes of {} steps ({from}); QD-score offset {} = reward offset {} x {} steps\n  QD-score {:.1} (sum of fitness + offset over {} filled cells), coverage {:.1}% of cells, max fitness {:.1}, mean fitness {:.1}, QD-score AUC {:.3e}\n  results in {}: metrics.csv / metrics.jsonl (per generation), archive.msgpack (final elites with parameters), checkpoint.msgpack (resume with `ccqd resume {}`)",
-        s.generations, m.env_steps, m.wall_s, s.episode_len, s.qd_offset, s.reward_offset, s.episode_len, m.qd_score, m.archive_size, m.coverage, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
+        s.generations, m.env_steps, m.wall_s, s.episode_len, s.qd_offset(), s.reward_offset, s.episode_len, m.qd_score, m.archive_size, m.coverage, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
     )
 }
