@@ -123,8 +123,9 @@ impl Env {
         for (v, &v0) in self.data.qvel_mut().iter_mut().zip(&task.qvel_init) {
             *v = v0 + Self::noise(&mut self.rng, task.qvel_noise);
         }
+        // As Gymnasium's reset (`mj_resetData`, then `mj_forward`): contact
+        // forces stay zero in the first observation.
         self.data.forward();
-        self.data.rne_post_constraint();
         task.observe(&self.data, &mut self.obs);
         task.features(&self.data, &mut self.feat);
         self.phase = Phase::Running;
@@ -195,12 +196,11 @@ impl Env {
         for _ in 0..task.frame_skip {
             self.data.step();
         }
-        // Contact forces (cfrc_ext), as Gymnasium does after its steps; then
-        // positions of the new state, so xpos and the centre of mass are
-        // those of the state the observation describes.
+        // Contact forces (cfrc_ext), as Gymnasium does after its steps.
+        // Nothing else is recomputed: positions (xpos, cinert, the centre of
+        // mass) stay those of the last physics step's start, as Gymnasium
+        // observes and rewards them; qpos and qvel are the new state's.
         self.data.rne_post_constraint();
-        self.data.kinematics();
-        self.data.com_pos();
         self.steps += 1;
 
         if self.instability_count() != warnings_before

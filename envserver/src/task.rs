@@ -10,7 +10,7 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 
 use crate::taskdef::{
-    DescriptorDef, FeatureDef, FeatureSource, Noise, ObsBlock, RewardTerm, TaskDef, Termination,
+    DescriptorDef, Noise, ObsBlock, RewardTerm, StateScalar, TaskDef, Termination,
 };
 use crate::Error;
 
@@ -31,9 +31,8 @@ enum Obs {
 #[derive(Clone, Debug)]
 enum Reward {
     ForwardVelocity {
-        body: usize,
+        of: Scalar,
         weight: f64,
-        axis: usize,
     },
     ComVelocity {
         weight: f64,
@@ -62,6 +61,7 @@ enum End {
         index: usize,
         low: f64,
         high: f64,
+        closed: bool,
     },
     StateRange {
         skip: usize,
@@ -255,25 +255,51 @@ impl Task {
             return Err(bad("the observation is empty".into()));
         }
 
+        // A scalar of the state, resolved; `what` names its use in errors.
+        let scalar = |what: &str, of: &StateScalar| -> Result<Scalar, Error> {
+            Ok(match of {
+                StateScalar::Qpos { index } if *index < nq => Scalar::Qpos(*index),
+                StateScalar::Qvel { index } if *index < nv => Scalar::Qvel(*index),
+                StateScalar::Qpos { index } | StateScalar::Qvel { index } => {
+                    return Err(bad(format!(
+                        "{what}: index {index} is past the model's nq = {nq} / nv = {nv}"
+                    )))
+                }
+                StateScalar::BodyPos { body: b, axis } if *axis <= 2 => Scalar::BodyPos {
+                    body: model
+                        .name_to_id(MjtObjBase::mjOBJ_BODY, b)
+                        .ok_or_else(|| bad(format!("{what}: the model has no body named {b:?}")))?,
+                    axis: *axis,
+                },
+                StateScalar::BodyPos { axis, .. } => {
+                    return Err(bad(format!(
+                        "{what}: body_pos axis {axis} is not 0, 1 or 2"
+                    )))
+                }
+                StateScalar::Sensor { name, index } => {
+                    let id = model
+                        .name_to_id(MjtObjBase::mjOBJ_SENSOR, name)
+                        .ok_or_else(|| {
+                            bad(format!("{what}: the model has no sensor named {name:?}"))
+                        })?;
+                    let dim = model.sensor_dim()[id] as usize;
+                    if *index >= dim {
+                        return Err(bad(format!(
+                            "{what}: sensor {name:?} has {dim} values, index {index} is past them"
+                        )));
+                    }
+                    Scalar::Sensor(model.sensor_adr()[id] as usize + index)
+                }
+            })
+        };
+
         let mut rewards = Vec::new();
         for term in &def.reward {
             rewards.push(match term {
-                RewardTerm::ForwardVelocity {
-                    body: b,
-                    weight,
-                    axis,
-                } => {
-                    if *axis > 2 {
-                        return Err(bad(format!(
-                            "forward_velocity axis {axis} is not 0, 1 or 2"
-                        )));
-                    }
-                    Reward::ForwardVelocity {
-                        body: body(b)?,
-                        weight: *weight,
-                        axis: *axis,
-                    }
-                }
+                RewardTerm::ForwardVelocity { of, weight } => Reward::ForwardVelocity {
+                    of: scalar("forward_velocity", of)?,
+                    weight: *weight,
+                },
                 RewardTerm::ComVelocity { weight, axis } => {
                     if *axis > 2 {
                         return Err(bad(format!("com_velocity axis {axis} is not 0, 1 or 2")));
@@ -304,7 +330,12 @@ impl Task {
         let mut ends = Vec::new();
         for end in &def.termination {
             ends.push(match end {
-                Termination::QposRange { index, low, high } => {
+                Termination::QposRange {
+                    index,
+                    low,
+                    high,
+                    closed,
+                } => {
                     if *index >= nq {
                         return Err(bad(format!("qpos_range index {index} is past nq = {nq}")));
                     }
@@ -312,6 +343,7 @@ impl Task {
                         index: *index,
                         low: *low,
                         high: *high,
+                        closed: *closed,
                     }
                 }
                 Termination::StateRange { skip, low, high } => {
@@ -339,37 +371,6 @@ impl Task {
             });
         }
 
-        let scalar = |f: &FeatureDef| -> Result<Scalar, Error> {
-            let n = &f.name;
-            Ok(match &f.of {
-                FeatureSource::Qpos { index } if *index < nq => Scalar::Qpos(*index),
-                FeatureSource::Qvel { index } if *index < nv => Scalar::Qvel(*index),
-                FeatureSource::Qpos { index } | FeatureSource::Qvel { index } => {
-                    return Err(bad(format!(
-                        "feature {n:?}: index {index} is past the model's nq = {nq} / nv = {nv}"
-                    )))
-                }
-                FeatureSource::BodyPos { body: b, axis } if *axis <= 2 => Scalar::BodyPos {
-                    body: body(b)?,
-                    axis: *axis,
-                },
-                FeatureSource::BodyPos { axis, .. } => {
-                    return Err(bad(format!(
-                        "feature {n:?}: body_pos axis {axis} is not 0, 1 or 2"
-                    )))
-                }
-                FeatureSource::Sensor { name, index } => {
-                    let id = lookup(&model, MjtObjBase::mjOBJ_SENSOR, "sensor", name, t)?;
-                    let dim = model.sensor_dim()[id] as usize;
-                    if *index >= dim {
-                        return Err(bad(format!(
-                            "feature {n:?}: sensor {name:?} has {dim} values, index {index} is past them"
-                        )));
-                    }
-                    Scalar::Sensor(model.sensor_adr()[id] as usize + index)
-                }
-            })
-        };
         let (features, descriptor) = match &def.descriptor {
             DescriptorDef::Mean { .. }
             | DescriptorDef::Last { .. }
@@ -391,7 +392,10 @@ impl Task {
                 }
                 (
                     Features::General {
-                        sources: defs.iter().map(scalar).collect::<Result<_, _>>()?,
+                        sources: defs
+                            .iter()
+                            .map(|f| scalar(&format!("feature {:?}", f.name), &f.of))
+                            .collect::<Result<_, _>>()?,
                         low: spec.low.clone(),
                         high: spec.high.clone(),
                     },
@@ -613,7 +617,7 @@ impl Task {
         out.clear();
         for r in &self.rewards {
             match r {
-                Reward::ForwardVelocity { body, axis, .. } => out.push(data.xpos()[*body][*axis]),
+                Reward::ForwardVelocity { of, .. } => out.push(of.read(data)),
                 Reward::ComVelocity { axis, .. } => out.push(data.subtree_com()[0][*axis]),
                 _ => {}
             }
@@ -628,8 +632,8 @@ impl Task {
         let mut total = 0.0;
         for r in &self.rewards {
             total += match r {
-                Reward::ForwardVelocity { body, weight, axis } => {
-                    weight * (data.xpos()[*body][*axis] - before.next().unwrap()) / dt
+                Reward::ForwardVelocity { of, weight } => {
+                    weight * (of.read(data) - before.next().unwrap()) / dt
                 }
                 Reward::ComVelocity { weight, axis } => {
                     weight * (data.subtree_com()[0][*axis] - before.next().unwrap()) / dt
@@ -657,9 +661,19 @@ impl Task {
     /// Does `data` end the episode (unhealthy, or goal reached)?
     pub fn terminated(&self, data: &Data) -> bool {
         self.ends.iter().any(|e| match e {
-            End::QposRange { index, low, high } => {
+            End::QposRange {
+                index,
+                low,
+                high,
+                closed,
+            } => {
                 let z = data.qpos()[*index];
-                !(*low < z && z < *high)
+                let healthy = if *closed {
+                    *low <= z && z <= *high
+                } else {
+                    *low < z && z < *high
+                };
+                !healthy
             }
             End::StateRange { skip, low, high } => {
                 let (qp, qv) = (data.qpos(), data.qvel());

@@ -110,13 +110,13 @@ pub enum ObsBlock {
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "term", rename_all = "snake_case", deny_unknown_fields)]
 pub enum RewardTerm {
-    /// `weight * (p_after - p_before) / dt` of a body's position along `axis` (0 = x).
+    /// `weight * (s_after - s_before) / dt` of a scalar of the state: the
+    /// root's `qpos` coordinate (Gymnasium's Hopper, Walker2d, HalfCheetah)
+    /// or a body's position (its Ant).
     ForwardVelocity {
-        body: String,
+        of: StateScalar,
         #[serde(default = "one")]
         weight: f64,
-        #[serde(default)]
-        axis: usize,
     },
     /// Same, for the whole model's centre of mass.
     ComVelocity {
@@ -149,8 +149,14 @@ fn one() -> f64 {
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum Termination {
-    /// Healthy while `low < qpos[index] < high`.
-    QposRange { index: usize, low: f64, high: f64 },
+    /// Healthy while `low < qpos[index] < high` (with `closed`, `<=`).
+    QposRange {
+        index: usize,
+        low: f64,
+        high: f64,
+        #[serde(default)]
+        closed: bool,
+    },
     /// Healthy while every element of `[qpos, qvel][skip..]` is in `(low, high)`.
     StateRange { skip: usize, low: f64, high: f64 },
     /// Healthy while `low < z(body) < high`.
@@ -197,13 +203,15 @@ pub struct FeatureDef {
     pub low: f64,
     pub high: f64,
     /// Where the value comes from.
-    pub of: FeatureSource,
+    pub of: StateScalar,
 }
 
-/// A scalar of the simulation state.
+/// A scalar of the simulation state, as the env step leaves it (positions
+/// such as a body's are those MuJoCo computed in the last physics step, as
+/// Gymnasium reads them).
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
-pub enum FeatureSource {
+pub enum StateScalar {
     /// `qpos[index]`.
     Qpos { index: usize },
     /// `qvel[index]`.

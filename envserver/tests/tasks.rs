@@ -190,6 +190,63 @@ fn terminations_follow_the_health_rules() {
 }
 
 #[test]
+fn health_ranges_are_open_except_the_ants_as_in_gymnasium() {
+    // On the bound itself: Gymnasium's Ant (`min_z <= z <= max_z`) is still
+    // healthy, its Hopper (`min_z < z`) is not.
+    for (name, index, bound, healthy) in [
+        ("ant_uni", 2usize, 1.0, true),
+        ("ant_uni", 2, 0.2, true),
+        ("ant_omni", 2, 1.0, true),
+        ("hopper_uni", 1, 0.7, false),
+        ("humanoid_uni", 2, 0.8, false),
+    ] {
+        let t = task(name);
+        let mut data = mujoco_rs::prelude::MjData::new(t.model.clone());
+        data.qpos_mut().copy_from_slice(&t.qpos_init);
+        data.qpos_mut()[index] = bound;
+        data.forward();
+        assert_eq!(
+            !t.terminated(&data),
+            healthy,
+            "{name}: qpos[{index}] = {bound} exactly"
+        );
+    }
+}
+
+#[test]
+fn a_forward_velocity_of_a_missing_scalar_is_a_compile_error() {
+    let hopper = include_str!("../tasks/hopper_uni.toml");
+    for (of, says) in [
+        (
+            r#"{ source = "qpos", index = 6 }"#,
+            "index 6 is past the model's nq = 6",
+        ),
+        (
+            r#"{ source = "body_pos", body = "nose", axis = 0 }"#,
+            "no body named \"nose\"",
+        ),
+        (
+            r#"{ source = "body_pos", body = "torso", axis = 3 }"#,
+            "axis 3 is not 0, 1 or 2",
+        ),
+    ] {
+        let text = hopper.replace(r#"{ source = "qpos", index = 0 }"#, of);
+        assert_ne!(text, hopper, "the hopper task reads qpos[0]");
+        let def = ccqd_envserver::taskdef::TaskDef::from_toml(&text, "test").unwrap();
+        let model =
+            builtin::load_model(builtin::model_xml("hopper.xml").unwrap(), "hopper.xml").unwrap();
+        let err = Task::compile(&def, model)
+            .err()
+            .expect("compile fails")
+            .to_string();
+        assert!(
+            err.contains("forward_velocity") && err.contains(says),
+            "{of}: {err}"
+        );
+    }
+}
+
+#[test]
 fn reward_offsets_cover_random_controllers() {
     let pool = rayon::ThreadPoolBuilder::new().build().unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
