@@ -9,7 +9,11 @@
 //!     other's reply is read and its next request sent (pipelined).
 //! Beside them, the machine's own ceiling: the same envs split over
 //! independent threads that never synchronise ("ideal"); on shared virtual
-//! cores it is often well below 2x, and it bounds (b)/(a).
+//! cores it is often well below 2x, and it bounds (b)/(a). And the ceiling
+//! of (c) and (p) where (b) keeps every core busy: the CPU seconds per
+//! env-step of (b) (this process) over those of (c) (this process and the
+//! server's together), "cpu (b)/(c)": however the transport's work is
+//! overlapped with stepping, it has to run on the same cores.
 //! Random actions, Gymnasium next-step autoreset; only simulated steps count.
 //! `cargo bench -p ccqd-envserver --bench throughput [-- --reps 5 --steps 200 --tasks a,b]`
 
@@ -24,7 +28,7 @@ use ccqd_schemas::{Array, PROTOCOL_VERSION};
 use rand::{Rng, SeedableRng};
 
 mod support;
-use support::{arg, Server};
+use support::{arg, cpu_seconds, Server};
 
 const N: usize = 100;
 
@@ -54,8 +58,9 @@ fn main() {
     let client = &server.client;
 
     println!("{N} envs, {steps} steps x {reps} reps (median), {cores} cores; env-steps/s");
-    println!("| task | (a) 1 thread, no server | (b) in process, {cores} threads | (c) over zenoh | (p) over zenoh, pipelined | (b)/(a) | (c)/(b) | (p)/(b) | ideal/(a) |");
-    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
+    println!("| task | (a) 1 thread, no server | (b) in process, {cores} threads | (c) over zenoh | (p) over zenoh, pipelined | (b)/(a) | (c)/(b) | (p)/(b) | ideal/(a) | (b)/ideal | cpu (b)/(c) |");
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    let (me, server_pid) = (std::process::id(), server.child.id());
     for name in &tasks {
         let task = Arc::new(builtin::task(name).unwrap());
         let a_dim = task.act_dim();
@@ -72,11 +77,20 @@ fn main() {
         // alike; the ratios are medians of per-rep ratios.
         let (mut single, mut batched, mut remote, mut ba, mut cb, mut ia) =
             (vec![], vec![], vec![], vec![], vec![], vec![]);
-        let (mut piped, mut pb) = (vec![], vec![]);
+        let (mut piped, mut pb, mut bi) = (vec![], vec![], vec![]);
+        // CPU seconds and env-steps of (b) and of (c), summed over the reps.
+        let (mut cpu_b, mut cpu_c) = ((0.0, 0usize), (0.0, 0usize));
         for rep in 0..reps {
             let a = run_single(&task, &actions, rep as u64);
-            let b = run_batched(&task, &pool, &actions, rep as u64);
+            let cpu = cpu_seconds(me);
+            let (steps, b) = run_batched(&task, &pool, &actions, rep as u64);
+            cpu_b = (cpu_b.0 + cpu_seconds(me) - cpu, cpu_b.1 + steps);
+            let cpu = cpu_seconds(me) + cpu_seconds(server_pid);
             let (steps, secs) = remote_steps(client, name, a_dim, &actions, rep as u64, 0..N);
+            cpu_c = (
+                cpu_c.0 + cpu_seconds(me) + cpu_seconds(server_pid) - cpu,
+                cpu_c.1 + steps,
+            );
             let c = steps as f64 / secs;
             let p = run_pipelined(client, name, a_dim, &actions, rep as u64);
             piped.push(p);
@@ -86,7 +100,9 @@ fn main() {
             remote.push(c);
             ba.push(b / a);
             cb.push(c / b);
-            ia.push(run_ideal(&task, &actions, rep as u64, cores) / a);
+            let ideal = run_ideal(&task, &actions, rep as u64, cores);
+            ia.push(ideal / a);
+            bi.push(b / ideal);
         }
         let (a, b, c, p) = (
             median(single),
@@ -94,12 +110,15 @@ fn main() {
             median(remote),
             median(piped),
         );
+        let per_step = |(cpu, steps): (f64, usize)| cpu / steps as f64;
         println!(
-            "| {name} | {a:.0} | {b:.0} | {c:.0} | {p:.0} | {:.2} | {:.2} | {:.2} | {:.2} |",
+            "| {name} | {a:.0} | {b:.0} | {c:.0} | {p:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |",
             median(ba),
             median(cb),
             median(pb),
-            median(ia)
+            median(ia),
+            median(bi),
+            per_step(cpu_b) / per_step(cpu_c)
         );
     }
 }
@@ -158,13 +177,13 @@ fn run_ideal(
     count as f64 / start.elapsed().as_secs_f64()
 }
 
-/// (b): the server's batched step, in process.
+/// (b): the server's batched step, in process; (simulated steps, steps/s).
 fn run_batched(
     task: &Arc<ccqd_envserver::task::Task>,
     pool: &rayon::ThreadPool,
     actions: &[Vec<f32>],
     seed: u64,
-) -> f64 {
+) -> (usize, f64) {
     let mut s = Session::new(task.clone(), N, seed, 250, AutoresetMode::NextStep);
     s.reset(pool, None).unwrap();
     let (start, mut count) = (Instant::now(), 0usize);
@@ -172,7 +191,7 @@ fn run_batched(
         let r = s.step(pool, a).unwrap();
         count += r.active.data.iter().filter(|&&b| b == 1).count();
     }
-    count as f64 / start.elapsed().as_secs_f64()
+    (count, count as f64 / start.elapsed().as_secs_f64())
 }
 
 /// (c): envs `range` of the batch as one session stepped over zenoh in the

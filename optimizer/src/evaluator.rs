@@ -7,7 +7,10 @@
 //! [`ccqd_schemas::rollout::Episodes`]. An env's result depends only on its
 //! policy and reset seed, and the merge restores the order of a single
 //! server (transitions step-major, envs ascending), so the evaluation is the
-//! same however the batch was split. When a server fails (no reply in time,
+//! same however the batch was split. That is also what pipelining is: with
+//! `lanes = 2` a server's share goes out as two half-shares on two sessions,
+//! each stepped by its own thread, so that one half's actions are inferred
+//! while the server steps the other (EnvPool's async mode, in effect). When a server fails (no reply in time,
 //! a garbage or inconsistent reply, an error, gone), its whole share is
 //! discarded, nothing of it is counted, and its episodes are rerun from
 //! their reset on the other servers.
@@ -104,6 +107,9 @@ pub struct Evaluator {
     /// Run whole episodes on the servers (one request per share) instead of
     /// one request per step.
     pub server_rollouts: bool,
+    /// Step-by-step shares in flight per server (at least 1; server-side
+    /// rollouts use one).
+    pub lanes: usize,
 }
 
 /// One server's share of a batch, evaluated.
@@ -156,6 +162,7 @@ impl Evaluator {
             keep_transitions: false,
             keep_actions: false,
             server_rollouts: false,
+            lanes: 1,
         }
     }
 
@@ -219,57 +226,91 @@ impl Evaluator {
                 server_rollouts: self.server_rollouts,
             };
             let fleet = &self.fleet;
-            type Run = (
-                usize,
-                Vec<usize>,
-                Option<(u64, usize)>,
-                Result<Share, EvalError>,
-            );
-            let runs: Vec<Run> = std::thread::scope(|scope| {
+            // Per server: its lanes' (indices, session, result).
+            type Lane = (Vec<usize>, Option<(u64, usize)>, Result<Share, EvalError>);
+            let runs: Vec<(usize, Vec<Lane>)> = std::thread::scope(|scope| {
                 let handles: Vec<_> = plan
                     .into_iter()
                     .map(|(m, indices)| {
                         let member = fleet.member(m);
-                        let mut session = member.session;
                         let job = &job;
                         let rollouts = job.server_rollouts && member.rollouts;
-                        scope.spawn(move || {
-                            let r = run_share(
-                                job,
-                                rollouts,
-                                &member.client,
-                                &mut session,
-                                indices.clone(),
-                                params,
-                                seeds,
-                            );
-                            (m, indices, session, r)
-                        })
+                        let lanes = if rollouts {
+                            1
+                        } else {
+                            self.lanes.clamp(1, indices.len())
+                        };
+                        let sizes = apportion(indices.len(), &vec![1.0; lanes]);
+                        let mut rest = indices.as_slice();
+                        let lanes: Vec<_> = sizes
+                            .iter()
+                            .enumerate()
+                            .map(|(lane, &k)| {
+                                let (mine, more) = rest.split_at(k);
+                                rest = more;
+                                let mine = mine.to_vec();
+                                let mut session = member.sessions.get(lane).copied().flatten();
+                                let client = &member.client;
+                                scope.spawn(move || {
+                                    let r = run_share(
+                                        job,
+                                        rollouts,
+                                        client,
+                                        &mut session,
+                                        mine.clone(),
+                                        params,
+                                        seeds,
+                                    );
+                                    (mine, session, r)
+                                })
+                            })
+                            .collect();
+                        (m, lanes)
                     })
                     .collect();
                 handles
                     .into_iter()
-                    .map(|h| h.join().expect("a share's thread does not panic"))
+                    .map(|(m, lanes)| {
+                        let lanes = lanes
+                            .into_iter()
+                            .map(|h| h.join().expect("a share's thread does not panic"))
+                            .collect();
+                        (m, lanes)
+                    })
                     .collect()
             });
             pending.clear();
-            for (m, indices, session, result) in runs {
+            for (m, lanes) in runs {
                 let id = self.fleet.member(m).id.clone();
-                match result {
-                    Ok(share) => {
-                        self.fleet.set_session(m, session);
-                        self.fleet
-                            .report_ok(m, share.indices.len(), share.env_steps, share.wall_s);
-                        done.push(share);
+                let indices: Vec<usize> = lanes.iter().flat_map(|(i, _, _)| i.clone()).collect();
+                let sessions: Vec<_> = lanes.iter().map(|(_, s, _)| *s).collect();
+                let mut shares = Vec::new();
+                let mut failed = None;
+                for (_, _, result) in lanes {
+                    match result {
+                        Ok(share) => shares.push(share),
+                        Err(e @ (EvalError::Policy(_) | EvalError::Layout { .. })) => {
+                            return Err(e)
+                        }
+                        Err(e) => failed = failed.or(Some(e)),
                     }
-                    Err(e @ (EvalError::Policy(_) | EvalError::Layout { .. })) => return Err(e),
-                    Err(EvalError::RolloutsUnsupported) => {
+                }
+                match failed {
+                    None => {
+                        self.fleet.set_sessions(m, sessions);
+                        let steps = shares.iter().map(|s| s.env_steps).sum();
+                        let wall = shares.iter().map(|s| s.wall_s).fold(0.0, f64::max);
+                        self.fleet.report_ok(m, indices.len(), steps, wall);
+                        done.extend(shares);
+                    }
+                    Some(EvalError::RolloutsUnsupported) => {
                         tracing::info!(server = %id, "env server runs no server-side rollouts; stepping its envs one request at a time");
                         self.fleet.no_rollouts(m);
                         pending.extend(indices);
                     }
-                    Err(e) => {
-                        self.fleet.set_session(m, None);
+                    // The whole share is discarded, its lanes that finished too.
+                    Some(e) => {
+                        self.fleet.set_sessions(m, Vec::new());
                         let pause = self.fleet.report_failure(m);
                         reruns += 1;
                         tracing::warn!(
@@ -298,10 +339,11 @@ impl Evaluator {
     /// Closes the sessions (also done when the servers expire them).
     pub fn close(&mut self) {
         for m in 0..self.fleet.members().len() {
-            if let Some((sid, _)) = self.fleet.member(m).session {
-                let _ = self.fleet.member(m).client.close(sid);
-                self.fleet.set_session(m, None);
+            let member = self.fleet.member(m);
+            for (sid, _) in member.sessions.iter().flatten() {
+                let _ = member.client.close(*sid);
             }
+            self.fleet.set_sessions(m, Vec::new());
         }
     }
 }

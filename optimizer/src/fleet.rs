@@ -59,9 +59,10 @@ pub struct Member {
     pub episodes: u64,
     /// Does it run server-side rollouts (until it says it does not)?
     pub rollouts: bool,
-    /// The evaluator's open session on it: (session id, envs). Forgotten
-    /// when the server fails or comes back (a restarted server knows none).
-    pub session: Option<(u64, usize)>,
+    /// The evaluator's open sessions on it, one per share in flight (lane):
+    /// (session id, envs). Forgotten when the server fails or comes back (a
+    /// restarted server knows none).
+    pub sessions: Vec<Option<(u64, usize)>>,
     alive: bool,
     failures: u32,
     benched_until: Option<Instant>,
@@ -182,7 +183,7 @@ impl Fleet {
             Some(m) => {
                 // Back (restarted, or reconnected): a fresh start.
                 m.client = client;
-                m.session = None;
+                m.sessions.clear();
                 m.rollouts = true;
                 m.alive = true;
                 m.failures = 0;
@@ -197,7 +198,7 @@ impl Fleet {
                     throughput: None,
                     episodes: 0,
                     rollouts: true,
-                    session: None,
+                    sessions: Vec::new(),
                     alive: true,
                     failures: 0,
                     benched_until: None,
@@ -303,8 +304,8 @@ impl Fleet {
         }
     }
 
-    pub fn set_session(&mut self, i: usize, session: Option<(u64, usize)>) {
-        self.members[i].session = session;
+    pub fn set_sessions(&mut self, i: usize, sessions: Vec<Option<(u64, usize)>>) {
+        self.members[i].sessions = sessions;
     }
 
     /// The member answered that it runs no server-side rollouts.

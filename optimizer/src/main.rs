@@ -52,6 +52,12 @@ struct EnvArgs {
     /// generation instead of one per step): for slow links.
     #[arg(long)]
     server_rollouts: bool,
+    /// Keep two half-batches in flight per env server (actions for one
+    /// inferred while the server steps the other): for servers on other
+    /// hosts, where the round trip and the inference would otherwise wait on
+    /// each other. Results are identical to lock-step.
+    #[arg(long, conflicts_with = "server_rollouts")]
+    pipeline: bool,
     /// Seconds a server-side rollout may take.
     #[arg(long, default_value_t = 600.0)]
     rollout_timeout: f64,
@@ -76,6 +82,7 @@ impl EnvArgs {
                 wait: secs("env-wait", self.env_wait)?,
             },
             server_rollouts: self.server_rollouts,
+            pipeline: self.pipeline,
         })
     }
 }

@@ -37,6 +37,10 @@ pub struct EnvSource {
     /// Run whole episodes on the servers (one request per share per
     /// generation) instead of one request per step: for slow links.
     pub server_rollouts: bool,
+    /// Step two half-batches per server, so that actions for one are
+    /// inferred while the server steps the other: for servers on other
+    /// hosts. The results are those of lock-step.
+    pub pipeline: bool,
 }
 
 /// Serving the archive while the run goes on (`ccqd run --serve`).
@@ -118,6 +122,10 @@ pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evalu
     let fleet = connect(source, &config.task)?;
     let mut evaluator = Evaluator::new(fleet, config.episode_len, config.seed);
     evaluator.server_rollouts = source.server_rollouts;
+    if source.pipeline {
+        evaluator.lanes = 2;
+        tracing::info!("pipelined steps: two half-batches in flight per env server");
+    }
     Ok(evaluator)
 }
 

@@ -7,6 +7,16 @@
 //! 2. **Link latency**: seconds per evaluation, step by step against
 //!    server-side rollouts, with 0, 1 and 5 ms added to every reply
 //!    (`faulty-envserver --delay-ms`, the same server with a delay in front).
+//! 3. **Pipelining** (`ccqd run --pipeline`): seconds per evaluation of 100
+//!    policies of the paper's (256, 256), lock-step against two half-batches
+//!    in flight, with identical results checked. Once with optimizer and
+//!    server sharing every core, once as two one-core hosts (the optimizer
+//!    pinned to core 0, a one-thread server to core 1, with `taskset`).
+//!    Beside them, the bound: two lanes can at best hide the shorter of the
+//!    lock-step evaluation's inference time I and step round trips S.
+//!    (`--delay-ms` cannot stand in for a link here: the server answers
+//!    steps on zenoh's receiving thread, so a delay inside it holds back the
+//!    other half's request too, which a real link's latency would not.)
 //!
 //! Medians over `--repeats` evaluations (default 5), same policies and seeds.
 //! `cargo build --release --workspace --bins && cargo bench -p ccqd-tests --bench fleet`
@@ -57,6 +67,7 @@ fn evaluator(servers: &[&EnvServerProcess], rollouts: bool) -> Evaluator {
             ..FleetOptions::default()
         },
         server_rollouts: rollouts,
+        pipeline: false,
     };
     let mut ev = run::evaluator(&source, &cfg).expect("connect to the servers");
     // Every server joins before timing starts.
@@ -154,6 +165,79 @@ fn main() {
         println!(
             "| {ms} ms | {s_step:.3} s | {s_roll:.3} s | {:.1} |",
             s_step / s_roll
+        );
+    }
+
+    println!();
+    let big = MlpLayout::new(11, &[256, 256], 3);
+    let params: Vec<Vec<f32>> = (0..100).map(|_| big.init(&mut rng)).collect();
+    println!("Seconds per evaluation of 100 hopper_uni policies (256, 256), one server, lock-step against two half-batches in flight (--pipeline); medians of {repeats}");
+    println!(
+        "| setting | lock-step | pipelined | lock-step / pipelined | bound (I + S) / max(I, S) |"
+    );
+    println!("|---|---:|---:|---:|---:|");
+    let all = cores.to_string();
+    let settings: [(&str, &[&str], bool); 2] = [
+        (
+            "optimizer and server on all cores",
+            &["--threads", &all],
+            false,
+        ),
+        ("two one-core hosts", &["--threads", "1"], true),
+    ];
+    for (i, (what, flags, pinned)) in settings.into_iter().enumerate() {
+        if pinned && cores < 2 {
+            println!("| {what} | needs 2 cores | | |");
+            continue;
+        }
+        let mut args = vec!["--tasks", "hopper_uni"];
+        args.extend_from_slice(flags);
+        let p =
+            EnvServerProcess::start_binary(&server, &format!("bench-pipeline-{i}"), &args).unwrap();
+        let (me, it) = (std::process::id().to_string(), p.child.id().to_string());
+        let pin = |pid: &str, core: &str| {
+            let ok = std::process::Command::new("taskset")
+                .args(["-a", "-p", "-c", core, pid])
+                .stdout(std::process::Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success());
+            assert!(
+                ok,
+                "taskset -a -p -c {core} {pid} failed (util-linux's taskset needed)"
+            );
+        };
+        let all_cores = format!("0-{}", cores - 1);
+        if pinned {
+            pin(&it, "1");
+            pin(&me, "0");
+        }
+        let mut lock = evaluator(&[&p], false);
+        let mut piped = evaluator(&[&p], false);
+        piped.lanes = 2;
+        let (s_lock, s_piped) = (
+            time(&mut lock, &big, &params, repeats).0,
+            time(&mut piped, &big, &params, repeats).0,
+        );
+        let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
+        let seeds: Vec<u64> = (0..100).collect();
+        let (a, b) = (
+            lock.evaluate(&big, &refs, &seeds).unwrap(),
+            piped.evaluate(&big, &refs, &seeds).unwrap(),
+        );
+        assert!(
+            a.fitness == b.fitness && a.descriptors == b.descriptors && a.env_steps == b.env_steps,
+            "pipelined results differ from lock-step"
+        );
+        if pinned {
+            pin(&me, &all_cores);
+        }
+        // Overlap can at best hide the shorter of inference (I) and step
+        // round trips (S), as measured in the lock-step evaluation.
+        let (inf, step) = (a.inference_s, a.step_s);
+        println!(
+            "| {what} | {s_lock:.3} s | {s_piped:.3} s | {:.2} | {:.2} |",
+            s_lock / s_piped,
+            (inf + step) / inf.max(step)
         );
     }
 }

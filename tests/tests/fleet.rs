@@ -108,30 +108,62 @@ fn a_run_over_two_servers_uses_both_and_ends_with_the_one_server_archive() {
     assert_same_archive(&out, "two servers");
 }
 
+/// Two healthy servers and a run with `extra` flags end with the one-server archive.
+fn two_servers_give_the_reference(name: &str, extra: &[&str], what: &str) -> String {
+    let a = EnvServerProcess::start(&format!("{name}-a"), &["--tasks", "hopper_uni"]);
+    let b = EnvServerProcess::start(&format!("{name}-b"), &["--tasks", "hopper_uni"]);
+    let out = tmp(name);
+    let (_, log) = finish(run_on(&out, &[&a, &b], extra));
+    assert_same_archive(&out, what);
+    log
+}
+
 #[test]
 fn server_side_rollouts_end_with_the_step_by_step_archive() {
-    let a = EnvServerProcess::start("fleet-roll-a", &["--tasks", "hopper_uni"]);
-    let b = EnvServerProcess::start("fleet-roll-b", &["--tasks", "hopper_uni"]);
-    let out = tmp("fleet-rollouts");
-    finish(run_on(&out, &[&a, &b], &["--server-rollouts"]));
-    assert_same_archive(&out, "server-side rollouts");
+    two_servers_give_the_reference("fleet-roll", &["--server-rollouts"], "server-side rollouts");
+}
+
+#[test]
+fn pipelined_steps_end_with_the_lock_step_archive() {
+    // Each server with two half-shares in flight: four sessions.
+    let log = two_servers_give_the_reference("fleet-pipe", &["--pipeline"], "pipelined steps");
+    assert!(
+        log.contains("two half-batches in flight"),
+        "the run pipelines its steps:\n{log}"
+    );
+}
+
+/// A healthy server and one that exits without replying at its 300th step
+/// request (mid-generation): the run, with `extra` flags, logs the lost
+/// share's rerun and ends with the one-server archive.
+fn a_dying_server_changes_nothing(name: &str, extra: &[&str]) {
+    let good = EnvServerProcess::start(&format!("{name}-good"), &["--tasks", "hopper_uni"]);
+    let bad = format!("{name}-bad");
+    let dying = faulty_server(
+        &bad,
+        &["--tasks", "hopper_uni", "--fault", "exit", "--after", "300"],
+    );
+    let out = tmp(name);
+    let (_, log) = finish(run_on(&out, &[&good, &dying], extra));
+    assert!(
+        log.contains(&bad) && log.contains("rerunning its"),
+        "the lost share is rerun, with a log line:\n{log}"
+    );
+    assert_same_archive(
+        &out,
+        &format!("a server exiting mid-generation ({extra:?})"),
+    );
 }
 
 #[test]
 fn a_server_dying_mid_generation_changes_nothing() {
-    let good = EnvServerProcess::start("fleet-die-good", &["--tasks", "hopper_uni"]);
-    // Exits without replying at its 300th step request: mid-generation.
-    let dying = faulty_server(
-        "fleet-die-bad",
-        &["--tasks", "hopper_uni", "--fault", "exit", "--after", "300"],
-    );
-    let out = tmp("fleet-die");
-    let (_, log) = finish(run_on(&out, &[&good, &dying], &[]));
-    assert!(
-        log.contains("fleet-die-bad") && log.contains("rerunning its"),
-        "the lost share is rerun, with a log line:\n{log}"
-    );
-    assert_same_archive(&out, "a server exiting mid-generation");
+    a_dying_server_changes_nothing("fleet-die", &[]);
+}
+
+#[test]
+fn a_server_dying_under_pipelined_steps_changes_nothing() {
+    // Both halves of its share are rerun.
+    a_dying_server_changes_nothing("fleet-pipe-die", &["--pipeline"]);
 }
 
 #[test]

@@ -7,6 +7,18 @@ use std::time::{Duration, Instant};
 
 use ccqd_schemas::net::{EnvClient, NetConfig};
 
+/// CPU seconds (user + system, all threads, exited ones too) process `pid`
+/// has used so far, from `/proc/PID/stat` (clock ticks of 1/100 s).
+#[allow(dead_code)] // each bench compiles this module; only throughput reads CPU time
+pub fn cpu_seconds(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap();
+    // Fields after the parenthesised command name: state is field 3, utime 14, stime 15.
+    let rest = &stat[stat.rfind(')').unwrap() + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: u64 = f[11].parse::<u64>().unwrap() + f[12].parse::<u64>().unwrap();
+    ticks as f64 / 100.0
+}
+
 /// The value after `--name` on the bench's command line.
 pub fn arg(name: &str) -> Option<String> {
     let args: Vec<String> = std::env::args().collect();
