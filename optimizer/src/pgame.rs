@@ -4,7 +4,9 @@
 //!   offspring of uniform archive parents (each `pg_steps` Adam steps on
 //!   `-mean Q1(s, pi(s))`, fresh optimiser state), and the greedy actor;
 //! * tell: push the generation's transitions, then `critic_steps` TD3
-//!   steps of the twin critic with the greedy actor every `policy_delay`.
+//!   steps, as QDax's: the twin critic and its targets every step, the
+//!   greedy actor (through the critic before that step's update) and its
+//!   target every `policy_delay`.
 //!
 //! One critic and one greedy actor serve the whole archive.
 

@@ -299,11 +299,13 @@ impl Td3State {
         }
     }
 
-    /// `steps` TD3 steps on minibatches from `buffer`: both critics every
-    /// step (in parallel, one per thread), then every `policy_delay`-th step
-    /// the greedy actor (against the updated Q1) and a soft update of all
-    /// targets. `rng` draws minibatches and target noise in a fixed order,
-    /// so the result does not depend on the thread count.
+    /// `steps` TD3 steps on minibatches from `buffer`, in the order of
+    /// QDax's PGA-ME: both critics (in parallel, one per thread) and a soft
+    /// update of their targets every step; every `policy_delay`-th step the
+    /// greedy actor, against Q1 as it was before the step's critic update,
+    /// and a soft update of its target. `rng` draws minibatches and target
+    /// noise in a fixed order, so the result does not depend on the thread
+    /// count.
     pub fn train(
         &mut self,
         nets: &Nets,
@@ -331,13 +333,20 @@ impl Td3State {
             let mb = MiniBatch::new(nets, &batch)?;
             let next_actions = target_actor_net.forward(&mb.next_obs)?;
             let y = td_targets(config, &next_actions, &twin, &mb, &noise)?;
-            stats.critic_loss = twin.regress(&mb, &y)?;
             self.steps += 1;
-            if self.steps.is_multiple_of(config.policy_delay.max(1) as u64) {
-                let loss = policy_loss(&actor_net, &twin.q1, &mb.obs)?;
-                actor.step(&loss.backward()?)?;
-                stats.actor_loss = loss.to_scalar::<f32>()?;
-                twin.soft_update(config.tau)?;
+            // The actor's gradient goes through Q1 before the critics move.
+            let actor_grads = match self.steps.is_multiple_of(config.policy_delay.max(1) as u64) {
+                true => {
+                    let loss = policy_loss(&actor_net, &twin.q1, &mb.obs)?;
+                    stats.actor_loss = loss.to_scalar::<f32>()?;
+                    Some(loss.backward()?)
+                }
+                false => None,
+            };
+            stats.critic_loss = twin.regress(&mb, &y)?;
+            twin.soft_update(config.tau)?;
+            if let Some(grads) = actor_grads {
+                actor.step(&grads)?;
                 actor_target.soft_update(&actor.params, config.tau)?;
             }
         }

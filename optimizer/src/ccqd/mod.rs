@@ -8,12 +8,16 @@
 //!   every update: per representation `i` a twin TD3 critic `Q_i`, a twin
 //!   PeVFA `P_i`, a greedy decision part `G_i`, and the representation
 //!   itself (from the greedy loss and the PeVFA loss of sampled decision
-//!   parts paired with it). Actor gradients are taken before the step's
-//!   critic updates. The per-representation work runs in parallel, one
-//!   representation per task (the step is in `train.rs`).
+//!   parts paired with it). As in the official code, the PeVFA loss and
+//!   the representations' loss each draw their own sample of cells, and
+//!   every critic and every PeVFA term its own target-policy noise. Actor
+//!   gradients are taken before the step's critic updates. The
+//!   per-representation work runs in parallel, one representation per task
+//!   (the step is in `train.rs`).
 //! * ask: PG offspring (archive decision parts paired with a
-//!   representation, trained on `-P(s, pi(s), chi)`), the greedy policies
-//!   `(rep_i, G_i)`, and Iso-LineDD offspring of full stored policies.
+//!   representation, trained on `-P(s, pi(s), chi)`, all on one shared
+//!   minibatch per PG step), the greedy policies `(rep_i, G_i)`, and
+//!   Iso-LineDD offspring of full stored policies.
 //!
 //! Ablations are config flags (`CcqdConfig`): the split point, the number
 //! of representations, fixed pairing, no survivor check, a single TD3
@@ -38,7 +42,7 @@ use crate::replay::{Batch, ReplayBuffer};
 use crate::td3::{target_noise, MiniBatch, Nets, Td3Config, TwinCritic};
 use crate::variation::iso_line_dd;
 use pevfa::{Pevfa, PolicySplit};
-use train::{policy_value_loss, LiveUnit, Step};
+use train::{policy_value_loss, CellSample, LiveUnit, Step};
 
 /// Everything learned per representation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -140,6 +144,11 @@ impl CcqdEmitter {
         let greedy = if self.cfg.greedy { self.cfg.n_reps } else { 0 };
         let pg = self.cfg.pg_offspring;
         (self.batch_size.saturating_sub(pg + greedy), pg, greedy)
+    }
+
+    /// Does representation `i`'s own twin critic train (ablation: only the first)?
+    fn trains_critic(&self, i: usize) -> bool {
+        !self.cfg.single_critic || i == 0
     }
 
     /// Which unit's critic serves representation `i` (ablation: a single one).
@@ -298,16 +307,15 @@ impl Emitter for CcqdEmitter {
                 .collect::<Vec<_>>(),
         );
         // PG on decision parts, each paired with a (frozen) representation.
-        let pg_jobs: Vec<(usize, usize, u64)> = (0..n_pg)
+        let pg_jobs: Vec<(usize, usize)> = (0..n_pg)
             .map(|_| {
                 let a = rng.random_range(0..filled.len());
-                let r = self.pair(s.assoc[filled[a].0], rng);
-                (a, r, rng.random::<u64>())
+                (a, self.pair(s.assoc[filled[a].0], rng))
             })
             .collect();
-        let trained = self.pg_offspring(split, s, &filled, &pg_jobs)?;
+        let trained = self.pg_offspring(split, s, &filled, &pg_jobs, rng.random())?;
         offspring.extend(trained);
-        assoc.extend(pg_jobs.iter().map(|&(_, r, _)| r as u32));
+        assoc.extend(pg_jobs.iter().map(|&(_, r)| r as u32));
         if n_greedy > 0 {
             for (i, u) in s.units.iter().enumerate() {
                 offspring.push(split.join(&u.rep.0, &u.greedy.0));
@@ -362,14 +370,13 @@ impl Emitter for CcqdEmitter {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let (dev, dec_shapes) = (&self.nets.device, split.dec.shapes());
         let mut batch = Batch::default();
-        for step in 0..self.cfg.train_steps {
-            s.buffer
-                .sample_into(&mut rng, self.td3.batch_size, &mut batch);
-            let noise = target_noise(&self.nets, &self.td3, self.td3.batch_size, &mut rng)?;
+        // `pevfa_cells` cells, uniform over the filled ones with
+        // replacement, each paired with a representation.
+        let sample_cells = |rng: &mut ChaCha8Rng| -> candle_core::Result<CellSample> {
             let pairs: Vec<(usize, usize)> = (0..self.cfg.pevfa_cells)
                 .map(|_| {
                     let cell = filled[rng.random_range(0..filled.len())];
-                    (cell, self.pair(s.assoc[cell], &mut rng))
+                    (cell, self.pair(s.assoc[cell], rng))
                 })
                 .collect();
             let decs = pairs
@@ -381,13 +388,39 @@ impl Emitter for CcqdEmitter {
                         .build(&constants(&dec_shapes, split.parts(policy).1, dev)?)
                 })
                 .collect::<candle_core::Result<Vec<_>>>()?;
+            Ok(CellSample { pairs, decs })
+        };
+        let noise =
+            |rng: &mut ChaCha8Rng| target_noise(&self.nets, &self.td3, self.td3.batch_size, rng);
+        for step in 0..self.cfg.train_steps {
+            // Drawn in one fixed order, so that threads change nothing.
+            s.buffer
+                .sample_into(&mut rng, self.td3.batch_size, &mut batch);
+            let critic_noise = (0..self.cfg.n_reps)
+                .map(|i| self.trains_critic(i).then(|| noise(&mut rng)).transpose())
+                .collect::<candle_core::Result<Vec<_>>>()?;
+            let (pevfa, pevfa_noise) = match self.pevfa_in_use() {
+                Some(_) => {
+                    let cells = sample_cells(&mut rng)?;
+                    let noise = (0..cells.pairs.len())
+                        .map(|_| noise(&mut rng))
+                        .collect::<candle_core::Result<Vec<_>>>()?;
+                    (cells, noise)
+                }
+                None => (CellSample::default(), Vec::new()),
+            };
             let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
+            let rep = match actor_step {
+                true => sample_cells(&mut rng)?,
+                false => CellSample::default(),
+            };
             let mb = MiniBatch::new(&self.nets, &batch)?;
             let step = Step {
                 batch: &mb,
-                noise: &noise,
-                pairs: &pairs,
-                decs: &decs,
+                critic_noise: &critic_noise,
+                pevfa: &pevfa,
+                pevfa_noise: &pevfa_noise,
+                rep: &rep,
                 actor_step,
             };
             self.train_step(&mut live, &step)?;
@@ -401,20 +434,23 @@ impl Emitter for CcqdEmitter {
 }
 
 impl CcqdEmitter {
-    /// PG offspring: for each job (archive index, representation, seed), the
+    /// PG offspring: for each job (archive index, representation), the
     /// archive policy's decision part trained for `pg_steps` Adam steps on
     /// `-V(s, dec(rep(s)))` with the representation and the value frozen;
-    /// returned joined to the representation. Jobs run in parallel.
+    /// returned joined to the representation. As in the official code, all
+    /// jobs see the same minibatch at each step (drawn from `seed`). Jobs
+    /// run in parallel.
     fn pg_offspring(
         &self,
         split: &PolicySplit,
         s: &CcqdState,
         filled: &[(usize, &[f32])],
-        jobs: &[(usize, usize, u64)],
+        jobs: &[(usize, usize)],
+        seed: u64,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
         let dev = &self.nets.device;
         let (rep_shapes, dec_shapes) = (split.rep.shapes(), split.dec.shapes());
-        let needed = |i: usize| jobs.iter().any(|&(_, r, _)| r == i);
+        let needed = |i: usize| jobs.iter().any(|&(_, r)| r == i);
         let mut reps = Vec::with_capacity(s.units.len());
         let mut values = Vec::with_capacity(s.units.len());
         for (i, u) in s.units.iter().enumerate() {
@@ -428,9 +464,23 @@ impl CcqdEmitter {
                 false => None,
             });
         }
+        // The observations of each step's minibatch, shared by every job.
+        let steps = match s.buffer.is_empty() {
+            true => 0,
+            false => self.cfg.pg_steps,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut batch = Batch::default();
+        let minibatches = (0..steps)
+            .map(|_| {
+                s.buffer
+                    .sample_into(&mut rng, self.td3.batch_size, &mut batch);
+                self.nets.rows(&batch.obs, self.nets.obs_dim)
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
         let trained = jobs
             .par_iter()
-            .map_init(Batch::default, |batch, &(a, r, seed)| {
+            .map(|&(a, r)| {
                 let (_, dec) = split.parts(filled[a].1);
                 let (Some(rep), Some(value)) = (&reps[r], &values[r]) else {
                     return Ok(split.join(&s.units[r].rep.0, dec));
@@ -438,12 +488,9 @@ impl CcqdEmitter {
                 let adam = Adam::new(dec.len(), self.pg_lr);
                 let mut dec = Trainable::load(&dec_shapes, dec, &adam, dev)?;
                 let net = split.dec.build(&dec.params.trainable())?;
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                for _ in 0..self.cfg.pg_steps {
-                    s.buffer.sample_into(&mut rng, self.td3.batch_size, batch);
-                    let obs = self.nets.rows(&batch.obs, self.nets.obs_dim)?;
-                    let h = rep.forward(&obs)?;
-                    let loss = policy_value_loss(value.as_value(), &h, &net, &obs)?;
+                for obs in &minibatches {
+                    let h = rep.forward(obs)?;
+                    let loss = policy_value_loss(value.as_value(), &h, &net, obs)?;
                     dec.step(&loss.backward()?)?;
                 }
                 Ok(split.join(&s.units[r].rep.0, &dec.params.to_flat()?))

@@ -45,10 +45,20 @@ fn transitions(n: usize) -> Vec<Transition> {
 /// Runs the initial generation and `gens` more with made-up fitness; returns
 /// the emitter, its state and the archive.
 fn run(c: &RunConfig, gens: usize) -> (CcqdEmitter, EmitterState, Archive) {
+    run_from(c, gens, |_| {})
+}
+
+/// [`run`], with `prepare` applied to the state right before the last tell.
+fn run_from(
+    c: &RunConfig,
+    gens: usize,
+    prepare: impl FnOnce(&mut CcqdState),
+) -> (CcqdEmitter, EmitterState, Archive) {
     let layout = layout();
     let e = CcqdEmitter::new(c, &layout, &candle_core::Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut state = e.init_state(&mut rng);
+    let mut prepare = Some(prepare);
     let mut archive = Archive::new(Tessellation::Grid {
         cells: vec![16],
         low: vec![0.0],
@@ -86,6 +96,11 @@ fn run(c: &RunConfig, gens: usize) -> (CcqdEmitter, EmitterState, Archive) {
             statuses: &statuses,
             cells: &cells,
         };
+        if g == gens {
+            if let Some(p) = prepare.take() {
+                p(state.as_ccqd().unwrap());
+            }
+        }
         e.tell(&mut state, fb, &mut rng).unwrap();
     }
     (e, state, archive)
@@ -464,4 +479,88 @@ fn ablation_flags_change_what_they_name() {
     // Actor every k-th step: fewer representation updates.
     let (_, a3, _) = run(&config(&["ccqd.actor_every=3"]), 1);
     assert!(ccqd(&a3).units[0].rep_adam.step < b.units[0].rep_adam.step);
+}
+
+#[test]
+fn every_pevfa_steps_every_training_step_whether_or_not_a_cell_is_paired_with_it() {
+    // 4 cells per step for 20 PeVFAs: most steps pair none with a given one.
+    let (_, st, _) = run(&config(&["ccqd.survivor_check=false"]), 2);
+    let s = ccqd(&st);
+    assert!(s.train_steps >= 6, "{} training steps", s.train_steps);
+    for (i, u) in s.units.iter().enumerate() {
+        for k in 0..2 {
+            assert_eq!(
+                u.pevfa_adam[k].step as u64, s.train_steps,
+                "PeVFA {i}.{k} took an Adam step on every training step"
+            );
+        }
+    }
+}
+
+#[test]
+fn each_critic_draws_its_own_target_noise() {
+    // Every representation starts as a copy of the first; after one
+    // training step (no actor step, whose samples differ per
+    // representation) their critics' gradients, read from Adam's first
+    // moment, differ only through the target noise.
+    let gap = |noise: &str| {
+        let c = config(&[
+            "ccqd.survivor_check=false",
+            "ccqd.train_steps=1",
+            "ccqd.actor_every=10",
+            &format!("td3.policy_noise={noise}"),
+        ]);
+        let (_, st, _) = run_from(&c, 0, |s| {
+            let first = s.units[0].clone();
+            for u in &mut s.units[1..] {
+                u.copy_from(&first);
+            }
+        });
+        let u = &ccqd(&st).units;
+        let (a, b) = (u[0].q.adam[0].first_moment(), u[1].q.adam[0].first_moment());
+        let scale = a.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        let gap = a
+            .iter()
+            .zip(b)
+            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+        gap / scale
+    };
+    // Without noise the copies differ in the last bits of the products at
+    // most (buffers at other addresses); with it, visibly.
+    let (noisy, quiet) = (gap("0.2"), gap("0.0"));
+    assert!(
+        quiet < 1e-5,
+        "without noise the gradients differ by {quiet}"
+    );
+    assert!(
+        noisy > 1e-3 && noisy > 100.0 * quiet,
+        "two critics drew the same target noise: gradients {noisy} apart ({quiet} without noise)"
+    );
+}
+
+#[test]
+fn pg_offspring_share_each_steps_minibatch() {
+    // The same parent with the same representation twice: one minibatch
+    // sequence for every job gives the same child twice.
+    let (e, mut st, archive) = run(&config(&[]), 1);
+    let s = st.as_ccqd().unwrap();
+    let filled: Vec<(usize, &[f32])> = archive
+        .elites()
+        .map(|(c, el)| (c, el.params.as_slice()))
+        .collect();
+    let split = e.split().unwrap();
+    let kids = e
+        .pg_offspring(split, s, &filled, &[(0, 1), (0, 1), (0, 2)], 9)
+        .unwrap();
+    assert_eq!(kids[0], kids[1], "one minibatch per step for all");
+    assert_ne!(
+        kids[0],
+        split.join(&s.units[1].rep.0, split.parts(filled[0].1).1),
+        "trained"
+    );
+    assert_ne!(
+        split.parts(&kids[0]).1,
+        split.parts(&kids[2]).1,
+        "another representation, another child"
+    );
 }

@@ -1,13 +1,18 @@
 //! CCQD's training step (spec section 4, step 3) on every representation's
 //! networks, live on the device for the length of one `tell`.
 //!
-//! Per step, on one minibatch shared by every update:
+//! Per step, on one minibatch shared by every update, as the official code:
 //! 1. actor gradients, from the critics as they were before the step: the
-//!    greedy loss `-mean Q_i(s, G_i(rep_i(s)))` plus, for each sampled
-//!    archive decision part `d_j` paired with `i`, `-mean V_i(s, d_j(rep_i(s)))`
-//!    (`V_i` the PeVFA `P_i` with `chi(d_j)`, or `Q_i` without PeVFAs);
-//! 2. per representation: the twin PeVFA's TD update over its pairs, the
-//!    twin critic's TD update and the critic targets' soft update;
+//!    greedy loss `-mean Q_i(s, G_i(rep_i(s)))` plus, for each archive
+//!    decision part `d_j` of the representation sample paired with `i`,
+//!    `-mean V_i(s, d_j(rep_i(s)))` (`V_i` the PeVFA `P_i` with `chi(d_j)`,
+//!    or `Q_i` without PeVFAs);
+//! 2. per representation: the twin PeVFA's TD update over its pairs of the
+//!    PeVFA sample (a second, independent sample of cells; a PeVFA with no
+//!    pair still takes its Adam step, with zero gradient, and its target
+//!    update), the twin critic's TD update and the critic targets' soft
+//!    update. Target-policy noise is drawn independently per critic and
+//!    per PeVFA term;
 //! 3. the actor steps (representation and greedy part) and their targets'
 //!    soft updates.
 //!
@@ -152,15 +157,26 @@ impl LiveUnit {
     }
 }
 
+/// Archive decision parts sampled for one loss, each paired with a representation.
+#[derive(Default)]
+pub struct CellSample {
+    /// (cell, representation).
+    pub pairs: Vec<(usize, usize)>,
+    /// Their decision parts, frozen, in the order of `pairs`.
+    pub decs: Vec<MlpNet>,
+}
+
 /// The inputs of one training step.
 pub struct Step<'a> {
     pub batch: &'a MiniBatch,
-    /// Target policy smoothing noise `[batch, A]` (shared by every target).
-    pub noise: &'a Tensor,
-    /// (cell, representation) of the sampled archive decision parts.
-    pub pairs: &'a [(usize, usize)],
-    /// Their decision parts, frozen, in the order of `pairs`.
-    pub decs: &'a [MlpNet],
+    /// Target-policy smoothing noise `[batch, A]` of representation `i`'s
+    /// twin critic (`None` where that critic does not train).
+    pub critic_noise: &'a [Option<Tensor>],
+    /// The PeVFA loss's cells, and each term's own target-policy noise.
+    pub pevfa: &'a CellSample,
+    pub pevfa_noise: &'a [Tensor],
+    /// The representations' loss's cells (empty unless the actors step).
+    pub rep: &'a CellSample,
     /// Whether the actors (representations and greedy parts) step.
     pub actor_step: bool,
 }
@@ -213,9 +229,9 @@ impl CcqdEmitter {
                 let greedy_q = Value::Critic(&shared[self.critic_of(i)].q.q1);
                 let mut loss = policy_value_loss(greedy_q, &h, &u.greedy_net, obs)?;
                 let value = self.live_value(shared, i)?;
-                for (j, &(_, r)) in step.pairs.iter().enumerate() {
+                for (&(_, r), dec) in step.rep.pairs.iter().zip(&step.rep.decs) {
                     if r == i {
-                        loss = (loss + policy_value_loss(value, &h, &step.decs[j], obs)?)?;
+                        loss = (loss + policy_value_loss(value, &h, dec, obs)?)?;
                     }
                 }
                 Ok(Some(loss.backward()?))
@@ -228,16 +244,17 @@ impl CcqdEmitter {
             .enumerate()
             .try_for_each(|(i, u)| -> Result<()> {
                 if self.pevfa_in_use().is_some() && (!self.cfg.single_pevfa || i == 0) {
-                    let group: Vec<usize> = (0..step.pairs.len())
-                        .filter(|&j| self.pevfa_of(step.pairs[j].1) == i)
+                    let pairs = &step.pevfa.pairs;
+                    let group: Vec<usize> = (0..pairs.len())
+                        .filter(|&j| self.pevfa_of(pairs[j].1) == i)
                         .collect();
                     self.pevfa_update(u, &group, step, &rep_targets)?;
                 }
-                if !self.cfg.single_critic || i == 0 {
+                if let Some(noise) = &step.critic_noise[i] {
                     let next = u
                         .greedy_target_net
                         .forward(&u.rep_target_net.forward(&step.batch.next_obs)?)?;
-                    let y = td_targets(&self.td3, &next, &u.q, step.batch, step.noise)?;
+                    let y = td_targets(&self.td3, &next, &u.q, step.batch, noise)?;
                     u.q.regress(step.batch, &y)?;
                     u.q.soft_update(self.td3.tau)?;
                 }
@@ -260,9 +277,11 @@ impl CcqdEmitter {
     }
 
     /// TD update of `u`'s twin PeVFA over the decision parts `group`
-    /// (indices into `step.pairs`), each acting through its paired target
-    /// representation: `P_k(s, a, chi_k(d_j))` regresses to
-    /// `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
+    /// (indices into `step.pevfa`), each acting through its paired target
+    /// representation with its own noise: `P_k(s, a, chi_k(d_j))` regresses
+    /// to `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
+    /// With `group` empty the PeVFA still steps (zero gradient), as in the
+    /// official code, where one Adam update covers every PeVFA.
     fn pevfa_update(
         &self,
         u: &mut LiveUnit,
@@ -273,15 +292,12 @@ impl CcqdEmitter {
         let Some(pv) = u.pevfa.as_mut() else {
             candle_core::bail!("a PeVFA update on a representation without a live PeVFA");
         };
-        if group.is_empty() {
-            return Ok(());
-        }
         let b = step.batch;
         let mut losses: [Option<Tensor>; 2] = [None, None];
         for &j in group {
-            let dec = &step.decs[j];
-            let h = rep_targets[step.pairs[j].1].forward(&b.next_obs)?;
-            let next_a = smoothed_action(&self.td3, &dec.forward(&h)?, step.noise)?;
+            let dec = &step.pevfa.decs[j];
+            let h = rep_targets[step.pevfa.pairs[j].1].forward(&b.next_obs)?;
+            let next_a = smoothed_action(&self.td3, &dec.forward(&h)?, &step.pevfa_noise[j])?;
             let [t1, t2] = &pv.target_nets;
             let next_q = t1
                 .value(&b.next_obs, &next_a, &t1.chi(dec.last())?)?
@@ -297,8 +313,9 @@ impl CcqdEmitter {
             }
         }
         for ((online, target), loss) in pv.online.iter_mut().zip(&pv.target).zip(losses) {
-            if let Some(loss) = loss {
-                online.step(&loss.backward()?)?;
+            match loss {
+                Some(loss) => online.step(&loss.backward()?)?,
+                None => online.step_without_gradient()?,
             }
             target.soft_update(&online.params, self.td3.tau)?;
         }

@@ -30,6 +30,11 @@ const BETA2: f32 = 0.999;
 const EPS: f32 = 1e-8;
 
 impl Adam {
+    /// The first moment: the running mean of the gradients.
+    pub fn first_moment(&self) -> &[f32] {
+        &self.m
+    }
+
     /// Fresh state for `n` parameters.
     pub fn new(n: usize, lr: f32) -> Self {
         Adam {
@@ -131,6 +136,16 @@ impl Trainable {
     /// One Adam step on the gradients `grads` holds for these parameters
     /// (a parameter without one has gradient 0, as in optax).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.apply(|p| grads.get(p.as_tensor()).cloned())
+    }
+
+    /// One Adam step with every gradient 0: what optax does to a network
+    /// that took no part in the step's loss (its moments still move it).
+    pub fn step_without_gradient(&mut self) -> Result<()> {
+        self.apply(|_| None)
+    }
+
+    fn apply(&mut self, grad_of: impl Fn(&Var) -> Option<Tensor>) -> Result<()> {
         self.step += 1;
         let u = AdamUpdate {
             lr: self.lr,
@@ -138,7 +153,7 @@ impl Trainable {
             c2: 1.0 - BETA2.powi(self.step as i32),
         };
         for (k, p) in self.params.vars().iter().enumerate() {
-            let g = match grads.get(p.as_tensor()) {
+            let g = match grad_of(p) {
                 Some(g) => g.contiguous()?,
                 None => p.as_tensor().zeros_like()?,
             };

@@ -405,3 +405,77 @@ fn a_checkpoint_round_trip_continues_training_exactly() {
         .unwrap();
     assert_eq!(back, s);
 }
+
+/// PGA-ME's step order (QDax's): on a minibatch that cannot vary (one
+/// transition in the buffer) and no target noise, two steps with
+/// `policy_delay = 2` equal this sequence written out by hand: critics and
+/// their targets move on both steps; on the second, the actor's gradient
+/// goes through Q1 as the first step left it, before the second critic
+/// update, and the actor's target follows.
+#[test]
+fn td3_steps_follow_qdax_order_critic_targets_every_step_actor_through_the_old_critic() {
+    let layout = MlpLayout::new(3, &[4], 2);
+    let nets = Nets::new(&layout, &[8]);
+    let cfg = Td3Config {
+        critic_hidden: vec![8],
+        batch_size: 4,
+        policy_noise: 0.0,
+        tau: 0.1,
+        critic_lr: 1e-2,
+        greedy_lr: 1e-2,
+        ..config()
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut buf = ReplayBuffer::new(10, 3, 2);
+    buf.push(&[Transition {
+        obs: vec![0.3, -0.2, 0.5],
+        action: vec![0.4, -0.6],
+        reward: 0.7,
+        next_obs: vec![0.1, 0.2, -0.3],
+        terminated: false,
+        truncated: false,
+    }])
+    .unwrap();
+    let init = Td3State::new(&nets, &cfg, layout.init(&mut rng), &mut rng);
+    let mut got = init.clone();
+    got.train(&nets, &cfg, &buf, 2, &mut ChaCha8Rng::seed_from_u64(4))
+        .unwrap();
+
+    // By hand, from the same start.
+    let dev = &nets.device;
+    let mut batch = Batch::default();
+    buf.sample_into(&mut ChaCha8Rng::seed_from_u64(0), 4, &mut batch);
+    let mb = MiniBatch::new(&nets, &batch).unwrap();
+    let zero = nets.rows(&[0.0; 8], 2).unwrap();
+    let mut twin = LiveTwin::load(&nets, &init.critic).unwrap();
+    let shapes = nets.actor.shapes();
+    let mut actor = Trainable::load(&shapes, &init.actor.0, &init.actor_adam, dev).unwrap();
+    let actor_target = ParamSet::from_flat(&shapes, &init.actor_target.0, dev).unwrap();
+    let target_net = nets.actor.build(&actor_target.frozen()).unwrap();
+    let actor_net = nets.actor.build(&actor.params.trainable()).unwrap();
+    for step in 1..=2 {
+        let next = target_net.forward(&mb.next_obs).unwrap();
+        let y = td_targets(&cfg, &next, &twin, &mb, &zero).unwrap();
+        let grads = (step == 2).then(|| {
+            policy_loss(&actor_net, &twin.q1, &mb.obs)
+                .unwrap()
+                .backward()
+                .unwrap()
+        });
+        twin.regress(&mb, &y).unwrap();
+        twin.soft_update(cfg.tau).unwrap();
+        if let Some(g) = grads {
+            actor.step(&g).unwrap();
+            actor_target.soft_update(&actor.params, cfg.tau).unwrap();
+        }
+    }
+    let mut want = init.clone();
+    twin.store(&mut want.critic).unwrap();
+    actor
+        .store(&mut want.actor.0, &mut want.actor_adam)
+        .unwrap();
+    want.actor_target.0 = actor_target.to_flat().unwrap();
+    want.steps = 2;
+    assert_eq!(got, want, "TD3 steps in QDax's order");
+    assert_ne!(got.actor, init.actor, "the actor stepped");
+}
