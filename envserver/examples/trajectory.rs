@@ -27,6 +27,7 @@ fn main() -> anyhow::Result<()> {
             .unwrap_or(Ok(default))
     };
     let (episodes, steps) = (number(1, 3)?, number(2, 200)?);
+    anyhow::ensure!(steps > 0, "{usage}: STEPS must be at least 1");
     let task = Arc::new(builtin::task(name)?);
     let (lo, hi) = (task.act_low.clone(), task.act_high.clone());
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);

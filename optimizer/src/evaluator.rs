@@ -8,12 +8,13 @@
 //! policy and reset seed, and the merge restores the order of a single
 //! server (transitions step-major, envs ascending), so the evaluation is the
 //! same however the batch was split. That is also what pipelining is: with
-//! `lanes = 2` a server's share goes out as two half-shares on two sessions,
-//! each stepped by its own thread, so that one half's actions are inferred
-//! while the server steps the other (EnvPool's async mode, in effect). When a server fails (no reply in time,
-//! a garbage or inconsistent reply, an error, gone), its whole share is
-//! discarded, nothing of it is counted, and its episodes are rerun from
-//! their reset on the other servers.
+//! `lanes = 2` a server's share goes out as two half-shares on two
+//! sessions, each stepped by its own thread, so that one half's actions are
+//! inferred while the server steps the other (EnvPool's async mode, in
+//! effect). When a server fails (no reply in time, a garbage or
+//! inconsistent reply, an error, gone), its whole share is discarded,
+//! nothing of it is counted, and its episodes are rerun from their reset on
+//! the other servers.
 
 use std::time::Instant;
 
@@ -240,15 +241,10 @@ impl Evaluator {
                         } else {
                             self.lanes.clamp(1, indices.len())
                         };
-                        let sizes = apportion(indices.len(), &vec![1.0; lanes]);
-                        let mut rest = indices.as_slice();
-                        let lanes: Vec<_> = sizes
-                            .iter()
+                        let lanes: Vec<_> = split_evenly(&indices, lanes)
+                            .into_iter()
                             .enumerate()
-                            .map(|(lane, &k)| {
-                                let (mine, more) = rest.split_at(k);
-                                rest = more;
-                                let mine = mine.to_vec();
+                            .map(|(lane, mine)| {
                                 let mut session = member.sessions.get(lane).copied().flatten();
                                 let client = &member.client;
                                 scope.spawn(move || {
@@ -279,6 +275,28 @@ impl Evaluator {
                     })
                     .collect()
             });
+            // An error of our own (the policies) ends the evaluation: every
+            // session opened for it is closed first.
+            let own = |r: &Result<Share, EvalError>| {
+                matches!(r, Err(EvalError::Policy(_) | EvalError::Layout { .. }))
+            };
+            if let Some(k) = runs
+                .iter()
+                .flat_map(|(_, l)| l)
+                .position(|(_, _, r)| own(r))
+            {
+                for (m, lanes) in &runs {
+                    let client = &self.fleet.member(*m).client;
+                    for (sid, _) in lanes.iter().filter_map(|(_, s, _)| s.as_ref()) {
+                        let _ = client.close(*sid);
+                    }
+                }
+                self.close();
+                let Some((_, _, Err(e))) = runs.into_iter().flat_map(|(_, l)| l).nth(k) else {
+                    unreachable!("lane {k} holds the error found above")
+                };
+                return Err(e);
+            }
             pending.clear();
             for (m, lanes) in runs {
                 let id = self.fleet.member(m).id.clone();
@@ -289,14 +307,16 @@ impl Evaluator {
                 for (_, _, result) in lanes {
                     match result {
                         Ok(share) => shares.push(share),
-                        Err(e @ (EvalError::Policy(_) | EvalError::Layout { .. })) => {
-                            return Err(e)
-                        }
                         Err(e) => failed = failed.or(Some(e)),
                     }
                 }
                 match failed {
                     None => {
+                        // Lanes this share did not use (a smaller share) close their sessions.
+                        let member = self.fleet.member(m);
+                        for (sid, _) in member.sessions.iter().skip(sessions.len()).flatten() {
+                            let _ = member.client.close(*sid);
+                        }
                         self.fleet.set_sessions(m, sessions);
                         let steps = shares.iter().map(|s| s.env_steps).sum();
                         let wall = shares.iter().map(|s| s.wall_s).fold(0.0, f64::max);
@@ -308,8 +328,14 @@ impl Evaluator {
                         self.fleet.no_rollouts(m);
                         pending.extend(indices);
                     }
-                    // The whole share is discarded, its lanes that finished too.
+                    // The whole share is discarded, its lanes that finished
+                    // too; their sessions are closed (best effort: the
+                    // server may be gone), the others forgotten.
                     Some(e) => {
+                        let member = self.fleet.member(m);
+                        for (sid, _) in sessions.iter().flatten() {
+                            let _ = member.client.close(*sid);
+                        }
                         self.fleet.set_sessions(m, Vec::new());
                         let pause = self.fleet.report_failure(m);
                         reruns += 1;
@@ -352,6 +378,19 @@ impl Drop for Evaluator {
     fn drop(&mut self) {
         self.close();
     }
+}
+
+/// `indices` cut into `parts` contiguous runs of sizes differing by at most one.
+fn split_evenly(indices: &[usize], parts: usize) -> Vec<Vec<usize>> {
+    let mut rest = indices;
+    apportion(indices.len(), &vec![1.0; parts])
+        .into_iter()
+        .map(|k| {
+            let (mine, more) = rest.split_at(k);
+            rest = more;
+            mine.to_vec()
+        })
+        .collect()
 }
 
 /// Evaluates one share on one server; the error of a failed share carries

@@ -333,9 +333,12 @@ impl Td3State {
             let mb = MiniBatch::new(nets, &batch)?;
             let next_actions = target_actor_net.forward(&mb.next_obs)?;
             let y = td_targets(config, &next_actions, &twin, &mb, &noise)?;
+            // As QDax: the counter is tested, then advanced (the actor steps
+            // on the run's first TD3 step, and every `policy_delay`-th after).
+            let actor_step = self.steps.is_multiple_of(config.policy_delay.max(1) as u64);
             self.steps += 1;
             // The actor's gradient goes through Q1 before the critics move.
-            let actor_grads = match self.steps.is_multiple_of(config.policy_delay.max(1) as u64) {
+            let actor_grads = match actor_step {
                 true => {
                     let loss = policy_loss(&actor_net, &twin.q1, &mb.obs)?;
                     stats.actor_loss = loss.to_scalar::<f32>()?;

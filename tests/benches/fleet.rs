@@ -13,7 +13,10 @@
 //!    server sharing every core, once as two one-core hosts (the optimizer
 //!    pinned to core 0, a one-thread server to core 1, with `taskset`).
 //!    Beside them, the bound: two lanes can at best hide the shorter of the
-//!    lock-step evaluation's inference time I and step round trips S.
+//!    lock-step evaluation's inference time I and step round trips S, so
+//!    lock-step T over pipelined is at most T / (T - min(I, S)). The two
+//!    alternate evaluation by evaluation, and every pipelined result is
+//!    checked against its lock-step twin.
 //!    (`--delay-ms` cannot stand in for a link here: the server answers
 //!    steps on zenoh's receiving thread, so a delay inside it holds back the
 //!    other half's request too, which a real link's latency would not.)
@@ -173,7 +176,7 @@ fn main() {
     let params: Vec<Vec<f32>> = (0..100).map(|_| big.init(&mut rng)).collect();
     println!("Seconds per evaluation of 100 hopper_uni policies (256, 256), one server, lock-step against two half-batches in flight (--pipeline); medians of {repeats}");
     println!(
-        "| setting | lock-step | pipelined | lock-step / pipelined | bound (I + S) / max(I, S) |"
+        "| setting | lock-step | pipelined | lock-step / pipelined | overlap bound T / (T - min(I, S)) |"
     );
     println!("|---|---:|---:|---:|---:|");
     let all = cores.to_string();
@@ -187,7 +190,7 @@ fn main() {
     ];
     for (i, (what, flags, pinned)) in settings.into_iter().enumerate() {
         if pinned && cores < 2 {
-            println!("| {what} | needs 2 cores | | |");
+            println!("| {what} | needs 2 cores | | | |");
             continue;
         }
         let mut args = vec!["--tasks", "hopper_uni"];
@@ -214,30 +217,38 @@ fn main() {
         let mut lock = evaluator(&[&p], false);
         let mut piped = evaluator(&[&p], false);
         piped.lanes = 2;
-        let (s_lock, s_piped) = (
-            time(&mut lock, &big, &params, repeats).0,
-            time(&mut piped, &big, &params, repeats).0,
-        );
+        // Alternated evaluation by evaluation, so that drift hits both; each
+        // pipelined result must equal its lock-step twin.
         let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
         let seeds: Vec<u64> = (0..100).collect();
-        let (a, b) = (
-            lock.evaluate(&big, &refs, &seeds).unwrap(),
-            piped.evaluate(&big, &refs, &seeds).unwrap(),
-        );
-        assert!(
-            a.fitness == b.fitness && a.descriptors == b.descriptors && a.env_steps == b.env_steps,
-            "pipelined results differ from lock-step"
-        );
+        lock.evaluate(&big, &refs, &seeds).unwrap(); // warm-up: sessions
+        piped.evaluate(&big, &refs, &seeds).unwrap();
+        let (mut t_lock, mut t_piped, mut hidden) = (Vec::new(), Vec::new(), Vec::new());
+        for _ in 0..repeats {
+            let t = Instant::now();
+            let a = lock.evaluate(&big, &refs, &seeds).unwrap();
+            t_lock.push(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            let b = piped.evaluate(&big, &refs, &seeds).unwrap();
+            t_piped.push(t.elapsed().as_secs_f64());
+            assert!(
+                a.fitness == b.fitness
+                    && a.descriptors == b.descriptors
+                    && a.env_steps == b.env_steps,
+                "pipelined results differ from lock-step"
+            );
+            // Overlap can at best hide the shorter of the lock-step
+            // evaluation's inference (I) and step round trips (S).
+            hidden.push(a.inference_s.min(a.step_s));
+        }
+        let (s_lock, s_piped, hide) = (median(t_lock), median(t_piped), median(hidden));
         if pinned {
             pin(&me, &all_cores);
         }
-        // Overlap can at best hide the shorter of inference (I) and step
-        // round trips (S), as measured in the lock-step evaluation.
-        let (inf, step) = (a.inference_s, a.step_s);
         println!(
             "| {what} | {s_lock:.3} s | {s_piped:.3} s | {:.2} | {:.2} |",
             s_lock / s_piped,
-            (inf + step) / inf.max(step)
+            s_lock / (s_lock - hide)
         );
     }
 }

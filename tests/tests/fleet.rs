@@ -133,6 +133,54 @@ fn pipelined_steps_end_with_the_lock_step_archive() {
     );
 }
 
+#[test]
+fn pipelined_evaluation_keeps_two_sessions_per_server_and_matches_lock_step() {
+    use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
+    use ccqd_optimizer::run::{self, EnvSource};
+    use rand::SeedableRng;
+    let server = EnvServerProcess::start("fleet-lanes", &["--tasks", "hopper_uni"]);
+    let cfg = ccqd_optimizer::config::resolve(
+        "cpu",
+        None,
+        &[ccqd_optimizer::config::parse_override("task=hopper_uni").unwrap()],
+    )
+    .unwrap();
+    let source = EnvSource {
+        endpoints: vec![server.endpoint()],
+        zenoh_config: None,
+        fleet: ccqd_optimizer::fleet::FleetOptions {
+            only: vec!["fleet-lanes".into()],
+            ..Default::default()
+        },
+        server_rollouts: false,
+        pipeline: false,
+    };
+    let layout = MlpLayout::new(11, &[8], 3);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
+    let params: Vec<Vec<f32>> = (0..9).map(|_| layout.init(&mut rng)).collect();
+    let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
+    let seeds: Vec<u64> = (0..9).collect();
+    let mut lock = run::evaluator(&source, &cfg).unwrap();
+    lock.keep_transitions = true;
+    let want = lock.evaluate(&layout, &refs, &seeds).unwrap();
+    let mut piped = run::evaluator(&source, &cfg).unwrap();
+    piped.keep_transitions = true;
+    piped.lanes = 2;
+    let got = piped.evaluate(&layout, &refs, &seeds).unwrap();
+    let sessions = &piped.fleet().member(0).sessions;
+    assert!(
+        sessions.len() == 2 && sessions.iter().all(|s| s.is_some_and(|(_, n)| n >= 4)),
+        "two half-shares (5 + 4 envs), each on its own session: {sessions:?}"
+    );
+    assert_eq!(got.fitness, want.fitness);
+    assert_eq!(got.descriptors, want.descriptors);
+    assert_eq!(got.env_steps, want.env_steps);
+    assert!(
+        got.transitions == want.transitions,
+        "transitions in one server's order"
+    );
+}
+
 /// A healthy server and one that exits without replying at its 300th step
 /// request (mid-generation): the run, with `extra` flags, logs the lost
 /// share's rerun and ends with the one-server archive.

@@ -465,7 +465,7 @@ impl CcqdEmitter {
             });
         }
         // The observations of each step's minibatch, shared by every job.
-        let steps = match s.buffer.is_empty() {
+        let steps = match s.buffer.is_empty() || jobs.is_empty() {
             true => 0,
             false => self.cfg.pg_steps,
         };

@@ -525,15 +525,11 @@ fn each_critic_draws_its_own_target_noise() {
             .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
         gap / scale
     };
-    // Without noise the copies differ in the last bits of the products at
-    // most (buffers at other addresses); with it, visibly.
+    // Without noise the copies train bit for bit alike; with it, apart.
     let (noisy, quiet) = (gap("0.2"), gap("0.0"));
+    assert_eq!(quiet, 0.0, "without noise the gradients differ");
     assert!(
-        quiet < 1e-5,
-        "without noise the gradients differ by {quiet}"
-    );
-    assert!(
-        noisy > 1e-3 && noisy > 100.0 * quiet,
+        noisy > 1e-3,
         "two critics drew the same target noise: gradients {noisy} apart ({quiet} without noise)"
     );
 }

@@ -30,11 +30,6 @@ const BETA2: f32 = 0.999;
 const EPS: f32 = 1e-8;
 
 impl Adam {
-    /// The first moment: the running mean of the gradients.
-    pub fn first_moment(&self) -> &[f32] {
-        &self.m
-    }
-
     /// Fresh state for `n` parameters.
     pub fn new(n: usize, lr: f32) -> Self {
         Adam {
@@ -43,6 +38,14 @@ impl Adam {
             m: vec![0.0; n],
             v: vec![0.0; n],
         }
+    }
+}
+
+#[cfg(test)]
+impl Adam {
+    /// The first moment: the running mean of the gradients.
+    pub(crate) fn first_moment(&self) -> &[f32] {
+        &self.m
     }
 }
 

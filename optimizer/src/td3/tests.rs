@@ -398,7 +398,7 @@ fn a_checkpoint_round_trip_continues_training_exactly() {
     let mut back: Td3State = rmp_serde::from_slice(&bytes).unwrap();
     assert_eq!(back, s);
     assert_eq!(back.critic.adam[1].step, 7);
-    assert_eq!(back.actor_adam.step, 3);
+    assert_eq!(back.actor_adam.step, 4, "actor on TD3 steps 0, 2, 4, 6");
     s.train(&nets, &cfg, &buf, 5, &mut ChaCha8Rng::seed_from_u64(2))
         .unwrap();
     back.train(&nets, &cfg, &buf, 5, &mut ChaCha8Rng::seed_from_u64(2))
@@ -409,9 +409,9 @@ fn a_checkpoint_round_trip_continues_training_exactly() {
 /// PGA-ME's step order (QDax's): on a minibatch that cannot vary (one
 /// transition in the buffer) and no target noise, two steps with
 /// `policy_delay = 2` equal this sequence written out by hand: critics and
-/// their targets move on both steps; on the second, the actor's gradient
-/// goes through Q1 as the first step left it, before the second critic
-/// update, and the actor's target follows.
+/// their targets move on both steps; on the first (QDax tests its step
+/// counter before advancing it), the actor's gradient goes through Q1 as
+/// it was before that step's critic update, and the actor's target follows.
 #[test]
 fn td3_steps_follow_qdax_order_critic_targets_every_step_actor_through_the_old_critic() {
     let layout = MlpLayout::new(3, &[4], 2);
@@ -456,7 +456,7 @@ fn td3_steps_follow_qdax_order_critic_targets_every_step_actor_through_the_old_c
     for step in 1..=2 {
         let next = target_net.forward(&mb.next_obs).unwrap();
         let y = td_targets(&cfg, &next, &twin, &mb, &zero).unwrap();
-        let grads = (step == 2).then(|| {
+        let grads = (step == 1).then(|| {
             policy_loss(&actor_net, &twin.q1, &mb.obs)
                 .unwrap()
                 .backward()
