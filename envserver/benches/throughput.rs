@@ -82,15 +82,13 @@ fn main() {
         let (mut cpu_b, mut cpu_c) = ((0.0, 0usize), (0.0, 0usize));
         for rep in 0..reps {
             let a = run_single(&task, &actions, rep as u64);
-            let cpu = cpu_seconds(me);
+            let both = || cpu_seconds(me) + cpu_seconds(server_pid);
+            let before = cpu_seconds(me);
             let (steps, b) = run_batched(&task, &pool, &actions, rep as u64);
-            cpu_b = (cpu_b.0 + cpu_seconds(me) - cpu, cpu_b.1 + steps);
-            let cpu = cpu_seconds(me) + cpu_seconds(server_pid);
+            cpu_b = (cpu_b.0 + cpu_seconds(me) - before, cpu_b.1 + steps);
+            let before = both();
             let (steps, secs) = remote_steps(client, name, a_dim, &actions, rep as u64, 0..N);
-            cpu_c = (
-                cpu_c.0 + cpu_seconds(me) + cpu_seconds(server_pid) - cpu,
-                cpu_c.1 + steps,
-            );
+            cpu_c = (cpu_c.0 + both() - before, cpu_c.1 + steps);
             let c = steps as f64 / secs;
             let p = run_pipelined(client, name, a_dim, &actions, rep as u64);
             piped.push(p);

@@ -257,6 +257,11 @@ impl Task {
 
         // A scalar of the state, resolved; `what` names its use in errors.
         let scalar = |what: &str, of: &StateScalar| -> Result<Scalar, Error> {
+            let named = |kind, noun: &str, name: &str| {
+                model
+                    .name_to_id(kind, name)
+                    .ok_or_else(|| bad(format!("{what}: the model has no {noun} named {name:?}")))
+            };
             Ok(match of {
                 StateScalar::Qpos { index } if *index < nq => Scalar::Qpos(*index),
                 StateScalar::Qvel { index } if *index < nv => Scalar::Qvel(*index),
@@ -266,9 +271,7 @@ impl Task {
                     )))
                 }
                 StateScalar::BodyPos { body: b, axis } if *axis <= 2 => Scalar::BodyPos {
-                    body: model
-                        .name_to_id(MjtObjBase::mjOBJ_BODY, b)
-                        .ok_or_else(|| bad(format!("{what}: the model has no body named {b:?}")))?,
+                    body: named(MjtObjBase::mjOBJ_BODY, "body", b)?,
                     axis: *axis,
                 },
                 StateScalar::BodyPos { axis, .. } => {
@@ -277,11 +280,7 @@ impl Task {
                     )))
                 }
                 StateScalar::Sensor { name, index } => {
-                    let id = model
-                        .name_to_id(MjtObjBase::mjOBJ_SENSOR, name)
-                        .ok_or_else(|| {
-                            bad(format!("{what}: the model has no sensor named {name:?}"))
-                        })?;
+                    let id = named(MjtObjBase::mjOBJ_SENSOR, "sensor", name)?;
                     let dim = model.sensor_dim()[id] as usize;
                     if *index >= dim {
                         return Err(bad(format!(
