@@ -155,7 +155,15 @@ impl Archive {
 
     /// `n` filled cells, uniformly with replacement; empty when the archive is.
     pub fn sample<'a>(&'a self, rng: &mut impl rand::Rng, n: usize) -> Vec<&'a Elite> {
-        let filled: Vec<&Elite> = self.cells.iter().flatten().collect();
+        self.sample_cells(rng, n)
+            .into_iter()
+            .filter_map(|c| self.cells[c].as_ref())
+            .collect()
+    }
+
+    /// The indices of `n` filled cells, drawn as [`Archive::sample`] draws them.
+    pub fn sample_cells(&self, rng: &mut impl rand::Rng, n: usize) -> Vec<usize> {
+        let filled: Vec<usize> = self.elites().map(|(c, _)| c).collect();
         if filled.is_empty() {
             return Vec::new();
         }

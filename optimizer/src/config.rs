@@ -20,6 +20,8 @@ pub enum Algo {
     QdPg,
     /// OMG-MEGA: Iso-LineDD plus gradient arborescence on critics of fitness and descriptors.
     OmgMega,
+    /// PBT-ME (SAC): a population of SAC agents trained and evolved with MAP-Elites.
+    PbtMe,
 }
 
 /// How CCQD pairs an archive decision part with a representation.
@@ -125,6 +127,49 @@ impl Default for OmgMegaConfig {
         OmgMegaConfig {
             offspring: 50,
             greedy: true,
+        }
+    }
+}
+
+/// PBT-ME's population and its renewal (QDax's `PBTEmitterConfig`). Its
+/// minibatch size and target rate are TD3's (`td3.batch_size`, `td3.tau`),
+/// its critics `td3.critic_hidden`, its actor the policy's layout, its
+/// Iso-LineDD `me.iso_sigma` / `me.line_sigma`; `me.batch_size` is unused
+/// (a generation offers `ga_offspring + agents`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PbtConfig {
+    /// SAC agents, trained every generation and offered as offspring.
+    pub agents: usize,
+    /// Iso-LineDD offspring of whole archived agents per generation.
+    pub ga_offspring: usize,
+    /// Stochastic episodes each agent collects per generation, whole, from
+    /// seeded resets.
+    pub train_episodes: usize,
+    /// SAC updates per env step an agent collected.
+    pub updates_per_step: f32,
+    /// Transitions each agent's own replay buffer holds (FIFO).
+    pub replay_capacity: usize,
+    /// The top fraction of agents that the worst copy.
+    pub best_fraction: f32,
+    /// The bottom fraction replaced by copies of top agents (weights and buffer).
+    pub replace_from_best: f32,
+    /// The next fraction up replaced by agents of archive elites (their own buffers kept).
+    pub replace_from_archive: f32,
+}
+
+impl Default for PbtConfig {
+    /// The paper's counts (320 offspring, 80 of them agents) and QDax's renewal.
+    fn default() -> Self {
+        PbtConfig {
+            agents: 80,
+            ga_offspring: 240,
+            train_episodes: 5,
+            updates_per_step: 1.0,
+            replay_capacity: 100000,
+            best_fraction: 0.1,
+            replace_from_best: 0.2,
+            replace_from_archive: 0.4,
         }
     }
 }
@@ -244,6 +289,9 @@ pub struct RunConfig {
     /// Absent in configs written before OMG-MEGA existed: the paper's values.
     #[serde(default)]
     pub omg: OmgMegaConfig,
+    /// Absent in configs written before PBT-ME existed: the paper's values.
+    #[serde(default)]
+    pub pbt: PbtConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -337,6 +385,15 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             [omg]
             offspring = 50
             greedy = true
+            [pbt]
+            agents = 80
+            ga_offspring = 240
+            train_episodes = 5
+            updates_per_step = 1.0
+            replay_capacity = 100000
+            best_fraction = 0.1
+            replace_from_best = 0.2
+            replace_from_archive = 0.4
             "#
         }
         // Sized for 2 CPU cores: the paper's algorithms and rates with smaller
@@ -366,6 +423,10 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
                 pevfa_cells = 10
                 encoder_hidden = [32, 32, 32]
                 pevfa_hidden = [128, 128]
+                [pbt]
+                agents = 10
+                ga_offspring = 30
+                train_episodes = 2
                 "#,
             )
             .expect("the cpu preset parses");
@@ -507,6 +568,7 @@ impl RunConfig {
         self.validate_ccqd()?;
         self.validate_qdpg()?;
         self.validate_omg()?;
+        self.validate_pbt()?;
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every", "0".into(), "at least 1 generation");
         }
@@ -578,6 +640,53 @@ impl RunConfig {
                 ),
                 allowed: "at most me.batch_size, and at least 1 (the greedy actor) when greedy",
             });
+        }
+        Ok(())
+    }
+
+    fn validate_pbt(&self) -> Result<(), ConfigError> {
+        let p = &self.pbt;
+        let bad = |field, value: String, allowed| {
+            Err(ConfigError::Invalid {
+                field,
+                value,
+                allowed,
+            })
+        };
+        if p.agents == 0 || p.replay_capacity == 0 {
+            return bad(
+                "pbt.agents",
+                format!("{} / replay_capacity {}", p.agents, p.replay_capacity),
+                "both at least 1",
+            );
+        }
+        if self.algo == Algo::PbtMe && p.agents > self.me.init_size {
+            return bad(
+                "pbt.agents",
+                format!("{} (me.init_size {})", p.agents, self.me.init_size),
+                "at most me.init_size: the first generation's first agents become the population",
+            );
+        }
+        if !(p.updates_per_step >= 0.0 && p.updates_per_step.is_finite()) {
+            return bad(
+                "pbt.updates_per_step",
+                p.updates_per_step.to_string(),
+                "finite and >= 0",
+            );
+        }
+        let fractions = [p.best_fraction, p.replace_from_best, p.replace_from_archive];
+        if fractions.iter().any(|f| !(0.0..=1.0).contains(f))
+            || p.replace_from_best + p.replace_from_archive > 1.0
+            || (p.replace_from_best > 0.0 && (p.agents as f32 * p.best_fraction) < 1.0)
+        {
+            return bad(
+                "pbt.best_fraction",
+                format!(
+                    "{} / replace_from_best {} / replace_from_archive {} (agents {})",
+                    p.best_fraction, p.replace_from_best, p.replace_from_archive, p.agents
+                ),
+                "each in [0, 1], the two replaced fractions together at most 1, and at least one top agent (agents x best_fraction >= 1) to copy from",
+            );
         }
         Ok(())
     }
@@ -773,9 +882,29 @@ mod tests {
         let mut old = toml::Table::try_from(resolve("cpu", None, &[]).unwrap()).unwrap();
         old.remove("qdpg");
         old.remove("omg");
+        old.remove("pbt");
         let back: RunConfig = toml::Value::Table(old).try_into().unwrap();
         assert_eq!(back.qdpg, QdPgConfig::default());
         assert_eq!(back.omg, OmgMegaConfig::default());
+        assert_eq!(back.pbt, PbtConfig::default());
+        assert_eq!(
+            resolve("paper", None, &[]).unwrap().pbt,
+            PbtConfig::default()
+        );
+        let e = resolve(
+            "cpu",
+            None,
+            &[
+                parse_override("algo=pbt-me").unwrap(),
+                parse_override("pbt.agents=4").unwrap(),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("pbt.best_fraction") && e.contains("top agent"),
+            "{e}"
+        );
         assert_eq!(
             resolve("paper", None, &[]).unwrap().qdpg,
             QdPgConfig::default()

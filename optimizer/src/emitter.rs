@@ -13,8 +13,9 @@ use serde::{Deserialize, Serialize};
 use crate::archive::{AddStatus, Archive};
 use crate::ccqd::{CcqdEmitter, CcqdState};
 use crate::config::{Algo, RunConfig};
-use crate::evaluator::Evaluation;
+use crate::evaluator::{Envs, EvalError, Evaluation};
 use crate::omg::{OmgMegaEmitter, OmgMegaState};
+use crate::pbt::{PbtMeEmitter, PbtMeState};
 use crate::pgame::{PgaMeEmitter, PgaMeState};
 use crate::policy::{LayoutInit, MlpLayout};
 use crate::qdpg::{QdPgEmitter, QdPgState};
@@ -29,6 +30,7 @@ pub enum EmitterState {
     Ccqd(Box<CcqdState>),
     QdPg(Box<QdPgState>),
     OmgMega(Box<OmgMegaState>),
+    PbtMe(Box<PbtMeState>),
 }
 
 impl EmitterState {
@@ -71,6 +73,14 @@ impl EmitterState {
         }
     }
 
+    /// PBT-ME's state, or a typed error naming what the run holds.
+    pub fn as_pbt_me(&mut self) -> Result<&mut PbtMeState, EmitterError> {
+        match self {
+            EmitterState::PbtMe(s) => Ok(s),
+            other => Err(other.mismatch("pbt-me")),
+        }
+    }
+
     pub fn kind(&self) -> &'static str {
         match self {
             EmitterState::Stateless => "stateless (me)",
@@ -78,6 +88,7 @@ impl EmitterState {
             EmitterState::Ccqd(_) => "ccqd",
             EmitterState::QdPg(_) => "qd-pg",
             EmitterState::OmgMega(_) => "omg-mega",
+            EmitterState::PbtMe(_) => "pbt-me",
         }
     }
 }
@@ -97,15 +108,25 @@ pub enum EmitterError {
     Device(#[from] crate::nn::device::DeviceError),
     #[error("network computation failed: {0}")]
     Nn(#[from] candle_core::Error),
+    #[error("the emitter's own episodes failed: {0}")]
+    Envs(#[from] EvalError),
+    #[error("tell got {got} offspring's results, but ask proposed {want}")]
+    Untold { got: usize, want: usize },
+    #[error(
+        "archive cell {cell} holds an elite but no PBT-ME agent: the run state is inconsistent"
+    )]
+    MissingAgent { cell: usize },
 }
 
 /// What `tell` learns from: the archive after insertion (read only), and
-/// per offspring its evaluation, insertion status and cell.
+/// per offspring its evaluation, insertion status and cell; and the envs,
+/// for emitters whose agents collect experience of their own (PBT-ME).
 pub struct Feedback<'a> {
     pub archive: &'a Archive,
     pub evaluation: &'a Evaluation,
     pub statuses: &'a [AddStatus],
     pub cells: &'a [usize],
+    pub envs: &'a mut dyn Envs,
 }
 
 pub trait Emitter: Send + Sync {
@@ -162,6 +183,7 @@ pub fn for_config(
         Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout, &device)),
         Algo::QdPg => Box::new(QdPgEmitter::new(config, layout, desc_dim, &device)),
         Algo::OmgMega => Box::new(OmgMegaEmitter::new(config, layout, desc_dim, &device)),
+        Algo::PbtMe => Box::new(PbtMeEmitter::new(config, layout, &device)),
     })
 }
 

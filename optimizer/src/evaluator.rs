@@ -23,8 +23,9 @@ use ccqd_schemas::net::{EnvClient, NetError};
 use ccqd_schemas::rollout::{Episodes, RolloutRequest};
 use ccqd_schemas::{Array, CodecError, ErrorCode, PROTOCOL_VERSION};
 
+use crate::explore::{Exploration, ExploringPopulation};
 use crate::fleet::{apportion, Fleet};
-use crate::policy::{MlpLayout, Population};
+use crate::policy::{MlpLayout, PolicyError, Population};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -93,6 +94,8 @@ pub struct Evaluation {
     pub descriptors: Vec<Vec<f32>>,
     pub env_steps: u64,
     pub transitions: Vec<Transition>,
+    /// The env (population index) of each transition.
+    pub transition_envs: Vec<usize>,
     /// Seconds in policy inference, and in step round trips (physics +
     /// transport), on the share that took longest.
     pub inference_s: f64,
@@ -143,6 +146,8 @@ struct Job<'a> {
     keep_transitions: bool,
     keep_actions: bool,
     server_rollouts: bool,
+    /// Exploring evaluations: each env's noise seed, and the std floor.
+    noise: Option<(&'a [u64], f32)>,
 }
 
 impl Job<'_> {
@@ -188,6 +193,36 @@ impl Evaluator {
         params: &[&[f32]],
         seeds: &[u64],
     ) -> Result<Evaluation, EvalError> {
+        self.run(layout, params, seeds, None)
+    }
+
+    /// Runs stochastic actors (see [`crate::explore`]) for one episode per
+    /// env, step by step (server-side rollouts run deterministic policies
+    /// only), keeping the transitions.
+    pub fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError> {
+        assert_eq!(
+            e.actors.len(),
+            e.noise_seeds.len(),
+            "one noise seed per actor"
+        );
+        let keep = std::mem::replace(&mut self.keep_transitions, true);
+        let ev = self.run(
+            e.layout,
+            e.actors,
+            e.reset_seeds,
+            Some((e.noise_seeds, e.min_std)),
+        );
+        self.keep_transitions = keep;
+        ev
+    }
+
+    fn run(
+        &mut self,
+        layout: &MlpLayout,
+        params: &[&[f32]],
+        seeds: &[u64],
+        noise: Option<(&[u64], f32)>,
+    ) -> Result<Evaluation, EvalError> {
         let (obs_dim, act_dim) = (
             self.spec.observation_space.dim(),
             self.spec.action_space.dim(),
@@ -230,6 +265,7 @@ impl Evaluator {
                 keep_transitions: self.keep_transitions,
                 keep_actions: self.keep_actions,
                 server_rollouts: self.server_rollouts,
+                noise,
             };
             let fleet = &self.fleet;
             // Per server: its lanes' (indices, session, result).
@@ -240,7 +276,8 @@ impl Evaluator {
                     .map(|(m, indices)| {
                         let member = fleet.member(m);
                         let job = &job;
-                        let rollouts = job.server_rollouts && member.rollouts;
+                        let rollouts =
+                            job.server_rollouts && member.rollouts && job.noise.is_none();
                         let lanes = if rollouts {
                             1
                         } else {
@@ -379,6 +416,30 @@ impl Evaluator {
     }
 }
 
+/// Env access for emitters whose agents act in the envs themselves
+/// (PBT-ME): the loop hands its evaluator over, counting the steps.
+pub trait Envs {
+    /// Runs one stochastic episode per actor (see [`Evaluator::explore`]).
+    fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError>;
+}
+
+impl Envs for Evaluator {
+    fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError> {
+        Evaluator::explore(self, e)
+    }
+}
+
+/// No envs: for callers of `tell` whose emitters never explore.
+pub struct NoEnvs;
+
+impl Envs for NoEnvs {
+    fn explore(&mut self, _: &Exploration) -> Result<Evaluation, EvalError> {
+        Err(EvalError::Fleet(
+            "this caller offers the emitter no envs to explore in".into(),
+        ))
+    }
+}
+
 impl Drop for Evaluator {
     fn drop(&mut self) {
         self.close();
@@ -422,7 +483,16 @@ fn run_share(
             other => other,
         })?
     } else {
-        step_share(job, client, session, &params, &seeds)?
+        let acting = match job.noise {
+            None => Acting::Greedy(Population::new(job.layout, &params)?),
+            Some((noise, min_std)) => {
+                let noise: Vec<u64> = indices.iter().map(|&i| noise[i]).collect();
+                Acting::Exploring(ExploringPopulation::new(
+                    job.layout, &params, &noise, min_std,
+                )?)
+            }
+        };
+        step_share(job, client, session, acting, &seeds)?
     };
     share.indices = indices;
     share.wall_s = start.elapsed().as_secs_f64();
@@ -474,17 +544,40 @@ fn session_for(
     Ok(opened.session_id)
 }
 
+/// How a share's envs choose actions.
+enum Acting {
+    /// The policies themselves (what fitness is measured with).
+    Greedy(Population),
+    /// Stochastic actors collecting experience.
+    Exploring(ExploringPopulation),
+}
+
+impl Acting {
+    fn len(&self) -> usize {
+        match self {
+            Acting::Greedy(p) => p.len(),
+            Acting::Exploring(p) => p.len(),
+        }
+    }
+
+    fn act(&mut self, obs: &[f32], active: &[bool]) -> Result<Vec<f32>, PolicyError> {
+        match self {
+            Acting::Greedy(p) => p.act(obs, Some(active)),
+            Acting::Exploring(p) => p.act(obs, active),
+        }
+    }
+}
+
 /// Step by step: reset, then one step request per env step until every env is done.
 fn step_share(
     job: &Job,
     client: &EnvClient,
     session: &mut Option<(u64, usize)>,
-    params: &[&[f32]],
+    mut population: Acting,
     seeds: &[u64],
 ) -> Result<Share, EvalError> {
     let (obs_dim, act_dim, desc_dim) = job.dims();
-    let n = params.len();
-    let population = Population::new(job.layout, params)?;
+    let n = population.len();
     let sid = session_for(job, client, session, n)?;
     let reset = client.reset(sid, Some(seeds.to_vec()))?;
     let mut obs = reset.observations.to_f32().map_err(bad)?;
@@ -500,7 +593,7 @@ fn step_share(
     for t in 0..job.episode_len {
         let clock = Instant::now();
         let active: Vec<bool> = episodes.done().iter().map(|d| !d).collect();
-        let actions = population.act(&obs, Some(&active))?;
+        let actions = population.act(&obs, &active)?;
         inference_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
         let r = client.step(
@@ -707,6 +800,7 @@ fn merge(shares: Vec<Share>, n: usize, desc_dim: usize, act_dim: usize) -> Evalu
     if !single {
         transitions.sort_by_key(|(t, g, _)| (*t, *g));
     }
-    ev.transitions = transitions.into_iter().map(|(_, _, tr)| tr).collect();
+    (ev.transition_envs, ev.transitions) =
+        transitions.into_iter().map(|(_, g, tr)| (g, tr)).unzip();
     ev
 }

@@ -14,7 +14,8 @@
 //!   [`pgame`]: PGA-ME's emitter; [`qdpg`]: QD-PG's, with [`novelty`]
 //!   (the archive of visited state descriptors); [`omg`]: OMG-MEGA's
 //!   (gradient arborescence); [`ccqd`]: CCQD's (representations, PeVFAs,
-//!   survivor selection).
+//!   survivor selection); [`pbt`]: PBT-ME's (a population of [`sac`]
+//!   agents that collect their own experience through [`explore`]).
 //! * [`fleet`]: the env servers of a run: discovery, throughput, benching;
 //!   [`evaluator`]: a population split across them, failed shares rerun.
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.
@@ -43,6 +44,7 @@ pub mod cvt;
 pub mod emitter;
 pub mod envproc;
 pub mod evaluator;
+pub mod explore;
 pub mod export;
 pub mod fleet;
 pub mod mapelites;
@@ -50,6 +52,7 @@ pub mod metrics;
 pub mod nn;
 pub mod novelty;
 pub mod omg;
+pub mod pbt;
 pub mod pgame;
 pub mod policy;
 pub mod qdpg;
@@ -57,6 +60,7 @@ pub mod replay;
 pub mod report;
 pub mod run;
 pub mod rundir;
+pub mod sac;
 pub mod serve;
 pub mod stats;
 pub mod study;

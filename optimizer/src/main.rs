@@ -114,7 +114,7 @@ enum Command {
     Run {
         #[arg(long)]
         task: Option<String>,
-        /// Algorithm: me (MAP-Elites), pga-me, qd-pg, omg-mega or ccqd.
+        /// Algorithm: me (MAP-Elites), pga-me, qd-pg, omg-mega, pbt-me or ccqd.
         #[arg(long)]
         algo: Option<String>,
         /// Env-step budget (e.g. 1e6).
@@ -407,7 +407,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                         .try_into::<config::Algo>()
                         .map_err(|_| {
                             anyhow::anyhow!(
-                                "unknown algorithm {a:?} (allowed: me, pga-me, qd-pg, omg-mega, ccqd)"
+                                "unknown algorithm {a:?} (allowed: me, pga-me, qd-pg, omg-mega, pbt-me, ccqd)"
                             )
                         })
                 })

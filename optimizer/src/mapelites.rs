@@ -15,7 +15,8 @@ use crate::config::{ResetMode, RunConfig};
 use crate::emitter::{
     self, fixed_reset_seeds, reset_seeds, seed_for, Emitter, EmitterError, EmitterState, Feedback,
 };
-use crate::evaluator::{EvalError, Evaluation, Evaluator};
+use crate::evaluator::{Envs, EvalError, Evaluation, Evaluator};
+use crate::explore::Exploration;
 use crate::metrics::{archive_stats, Metrics};
 use crate::policy::MlpLayout;
 
@@ -51,6 +52,20 @@ pub struct GenerationTiming {
     /// Emitter ask (PGA-ME: Iso-LineDD + PG variation) and tell (critic training).
     pub ask_s: f64,
     pub tell_s: f64,
+}
+
+/// The evaluator as an emitter's envs, counting the steps it spends.
+struct Counted<'a> {
+    evaluator: &'a mut Evaluator,
+    env_steps: u64,
+}
+
+impl Envs for Counted<'_> {
+    fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError> {
+        let ev = self.evaluator.explore(e)?;
+        self.env_steps += ev.env_steps;
+        Ok(ev)
+    }
 }
 
 pub struct MapElites {
@@ -130,17 +145,23 @@ impl MapElites {
             .count();
         let archive_s = t_archive.elapsed().as_secs_f64();
         let t_tell = Instant::now();
+        let mut envs = Counted {
+            evaluator,
+            env_steps: 0,
+        };
         let feedback = Feedback {
             archive: &self.state.archive,
             evaluation: &ev,
             statuses: &statuses,
             cells: &cells,
+            envs: &mut envs,
         };
         self.emitter
             .tell(&mut self.state.emitter, feedback, &mut rng)?;
         let tell_s = t_tell.elapsed().as_secs_f64();
         self.state.generation += 1;
-        self.state.env_steps += ev.env_steps;
+        // The emitter's own episodes are spent from the budget too.
+        self.state.env_steps += ev.env_steps + envs.env_steps;
         let (qd_score, coverage, max_fitness, mean_fitness, archive_size) =
             archive_stats(&self.state.archive, self.qd_offset);
         self.state.wall_s += start.elapsed().as_secs_f64();

@@ -161,6 +161,7 @@ mod tests {
             evaluation: &ev,
             statuses: &[],
             cells: &[],
+            envs: &mut crate::evaluator::NoEnvs,
         };
         emitter.tell(&mut state, feedback, &mut rng).unwrap();
         assert_eq!(archive, before, "tell only reads the archive");

@@ -229,6 +229,7 @@ mod tests {
             evaluation: &evaluation(40, contact),
             statuses: &[],
             cells: &[],
+            envs: &mut crate::evaluator::NoEnvs,
         };
         emitter.tell(&mut state, feedback, &mut rng).unwrap();
         let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();
@@ -338,6 +339,7 @@ mod tests {
                 evaluation: &ev,
                 statuses: &[],
                 cells: &[],
+                envs: &mut crate::evaluator::NoEnvs,
             };
             let mut r = ChaCha8Rng::seed_from_u64(seed);
             emitter.tell(state, feedback, &mut r).unwrap();
@@ -371,6 +373,7 @@ mod tests {
             evaluation: &ev,
             statuses: &[],
             cells: &[],
+            envs: &mut crate::evaluator::NoEnvs,
         };
         let e = emitter.tell(&mut state, feedback, &mut rng).unwrap_err();
         assert!(e.to_string().contains("state-descriptor"), "{e}");

@@ -58,6 +58,7 @@ pub fn algo_name(a: Algo) -> &'static str {
         Algo::Ccqd => "ccqd",
         Algo::QdPg => "qd-pg",
         Algo::OmgMega => "omg-mega",
+        Algo::PbtMe => "pbt-me",
     }
 }
 

@@ -136,6 +136,26 @@ fn a_killed_and_resumed_omg_mega_run_ends_with_the_archive_of_an_uninterrupted_o
     kill_and_resume("omg", &small_gradient("omg-mega", &["omg.offspring=8"]));
 }
 
+/// PBT-ME's checkpoint holds every agent (actor, critics, temperature,
+/// hyperparameters, its own replay buffer) and every archived elite's
+/// agent; its agents' training episodes are seeded, so they rerun alike.
+#[test]
+fn a_killed_and_resumed_pbt_me_run_ends_with_the_archive_of_an_uninterrupted_one() {
+    // 10 agents (one top agent to copy), 22 children, one training episode each.
+    kill_and_resume(
+        "pbt",
+        &small_gradient(
+            "pbt-me",
+            &[
+                "pbt.agents=10",
+                "pbt.ga_offspring=22",
+                "pbt.train_episodes=1",
+                "pbt.replay_capacity=20000",
+            ],
+        ),
+    );
+}
+
 /// Small CCQD runs: 4 representations, small critics and PeVFAs.
 const SMALL_CCQD: [&str; 18] = [
     "--set",

@@ -96,6 +96,7 @@ fn run_from(
             evaluation: &ev,
             statuses: &statuses,
             cells: &cells,
+            envs: &mut crate::evaluator::NoEnvs,
         };
         if g == gens {
             if let Some(p) = prepare.take() {
@@ -382,6 +383,7 @@ fn a_checkpoint_round_trip_continues_training_exactly() {
             evaluation: &ev,
             statuses: &vec![AddStatus::NotAdded; n],
             cells: &vec![0; n],
+            envs: &mut crate::evaluator::NoEnvs,
         };
         e.tell(s, fb, &mut rng).unwrap();
         off

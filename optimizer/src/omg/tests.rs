@@ -93,6 +93,7 @@ fn offspring_are_iso_then_arborescence_then_the_greedy_actor() {
         evaluation: &ev,
         statuses: &[],
         cells: &[],
+        envs: &mut crate::evaluator::NoEnvs,
     };
     emitter.tell(&mut state, feedback, &mut rng).unwrap();
     let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();
