@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Seconds per generation of ME, PGA-ME and CCQD on hopper_uni at the cpu and
+# Seconds per generation of ME, PGA-ME, CCQD and PBT-ME on hopper_uni at the cpu and
 # paper presets (release build, embedded env server): the median over
 # generations 2..N of each run's metrics.csv (generation 1 is the random
 # initial batch). CCQD at the paper preset takes minutes per generation on
@@ -13,7 +13,7 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 echo "| algo | preset | policies | critic | s / generation (median of generations 2..$gens) |"
 echo "|---|---|---|---|---|"
-combos="cpu:me cpu:pga-me cpu:ccqd paper:me paper:pga-me"
+combos="cpu:me cpu:pga-me cpu:ccqd cpu:pbt-me paper:me paper:pga-me"
 if [ "${CCQD_PAPER:-0}" = 1 ]; then combos="$combos paper:ccqd"; fi
 for combo in $combos; do
     preset=${combo%%:*}

@@ -1,4 +1,4 @@
-//! PGA-ME's and QD-PG's training parts (critics + greedy actors + PG variation) against
+//! PGA-ME's, QD-PG's and PBT-ME's training parts (critics + greedy actors + PG variation) against
 //! QDax's at identical hyperparameters, on hopper_uni's shapes (obs 11,
 //! action 3), policies and critics (256, 256), minibatch 256.
 //!
@@ -12,7 +12,9 @@
 //! ours / QDax is printed. Knobs: `BENCH_REPS` (default 3),
 //! `BENCH_SETTINGS` (default `300/100,30/10`: critic / PG steps).
 //! A second table does the same for QD-PG; its QDax side is
-//! `benches/qdax_qdpg.py` (same `QDAX_PYTHON`).
+//! `benches/qdax_qdpg.py` (same `QDAX_PYTHON`). A third times PBT-ME's
+//! training part, agents x SAC updates (`BENCH_PBT`, default `8/500,8/50`),
+//! against `benches/qdax_pbt.py`.
 
 use std::process::Command;
 use std::time::Instant;
@@ -68,6 +70,11 @@ fn flops(nets: &Nets, batch: usize) -> (f64, f64) {
 }
 
 fn qdax_s_per_gen(python: &str, script: &str, args: &[&str]) -> Option<f64> {
+    qdax_result(python, script, args, "median_s_per_gen")
+}
+
+/// Runs a QDax script with `args` (networks (256, 256)) and reads `key` of the JSON it writes.
+fn qdax_result(python: &str, script: &str, args: &[&str], key: &str) -> Option<f64> {
     let json = std::env::temp_dir().join(format!("ccqd-qdax-{}.json", std::process::id()));
     let status = Command::new(python)
         .arg(script)
@@ -81,7 +88,7 @@ fn qdax_s_per_gen(python: &str, script: &str, args: &[&str]) -> Option<f64> {
         return None;
     }
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).ok()?).ok()?;
-    v["median_s_per_gen"].as_f64()
+    v[key].as_f64()
 }
 
 /// QDax's training part for `algo` at (critic, PG) `steps`: its
@@ -221,6 +228,71 @@ fn main() {
     }
     println!("medians of {reps} repetitions on {threads} threads; QDax training = its PGA-ME generation - its ME generation");
     qd_pg(&nets, &config, &layout, &ts, &settings, reps, qdax.as_ref());
+    pbt_me(&layout, &ts, reps, qdax.as_ref());
+}
+
+/// PBT-ME's training part beside QDax's (`qdax_pbt.py`, next to this file,
+/// with the same `QDAX_PYTHON`): `agents` SAC agents ((256, 256) actors and
+/// critics, minibatch 256) taking `updates` updates each on their own
+/// buffers of 5,000 transitions, side by side as the emitter trains them.
+/// The agents' env steps are not part of it (brax and MuJoCo differ).
+fn pbt_me(layout: &MlpLayout, ts: &[Transition], reps: usize, qdax: Option<&(String, String)>) {
+    use ccqd_optimizer::sac::{self, SacNets, SacSettings};
+    use rayon::prelude::*;
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/qdax_pbt.py");
+    let settings: Vec<(usize, usize)> = std::env::var("BENCH_PBT")
+        .unwrap_or_else(|_| "8/500,8/50".into())
+        .split(',')
+        .filter_map(|s| {
+            let (a, u) = s.split_once('/')?;
+            Some((a.trim().parse().ok()?, u.trim().parse().ok()?))
+        })
+        .collect();
+    let nets = SacNets::new(layout, &[256, 256], &Device::Cpu);
+    let sac_settings = SacSettings {
+        batch_size: 256,
+        tau: 0.005,
+        target_entropy: -0.5 * layout.act_dim() as f32,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    println!();
+    println!("PBT-ME's training part (agents x SAC updates, each agent on its own buffer), against QDax 0.5's PBT-SAC update at the same hyperparameters:");
+    println!();
+    println!("| agents / updates | ours s | ours updates/s | QDax s | ours / QDax |");
+    println!("|---|---|---|---|---|");
+    for &(n_agents, updates) in &settings {
+        let agents: Vec<_> = (0..n_agents)
+            .map(|k| {
+                let mut buffer = ReplayBuffer::new(100_000, 11, 3);
+                buffer.push(&ts[k * 5000 % ts.len()..][..5000]).unwrap();
+                (nets.random_genome(&mut rng), buffer)
+            })
+            .collect();
+        let mut times = Vec::new();
+        for r in 0..reps {
+            let t = Instant::now();
+            agents
+                .par_iter()
+                .enumerate()
+                .for_each(|(k, (genome, buffer))| {
+                    let mut g = genome.clone();
+                    let mut rng = ChaCha8Rng::seed_from_u64((k + 100 * r) as u64);
+                    sac::train(&nets, &sac_settings, &mut g, buffer, updates, &mut rng)
+                        .expect("SAC training");
+                });
+            times.push(t.elapsed().as_secs_f64());
+        }
+        let ours = median(times);
+        let (a, u) = (n_agents.to_string(), updates.to_string());
+        let q = qdax.and_then(|(py, _)| {
+            let args = ["--agents", &a, "--updates", &u, "--reps", "3"];
+            qdax_result(py, script, &args, "median_s")
+        });
+        let (qs, ratio) = against(ours, q);
+        let rate = (n_agents * updates) as f64 / ours;
+        println!("| {n_agents} / {updates} | {ours:.2} | {rate:.0} | {qs} | {ratio} |");
+    }
+    println!("medians of {reps} repetitions (QDax: of 3, after its compile)");
 }
 
 /// QD-PG's training part beside QDax's (`qdax_qdpg.py`, next to this file,

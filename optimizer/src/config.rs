@@ -577,6 +577,27 @@ impl RunConfig {
 }
 
 impl RunConfig {
+    /// Whether `other` configures the same run: equal in everything but
+    /// the sections of other algorithms, which this run never reads (a run
+    /// made before an algorithm existed recorded that algorithm's defaults,
+    /// not the preset's values).
+    pub fn same_run(&self, other: &RunConfig) -> bool {
+        let mut other = other.clone();
+        if self.algo != Algo::Ccqd {
+            other.ccqd = self.ccqd.clone();
+        }
+        if self.algo != Algo::QdPg {
+            other.qdpg = self.qdpg.clone();
+        }
+        if self.algo != Algo::OmgMega {
+            other.omg = self.omg.clone();
+        }
+        if self.algo != Algo::PbtMe {
+            other.pbt = self.pbt.clone();
+        }
+        *self == other
+    }
+
     fn validate_ccqd(&self) -> Result<(), ConfigError> {
         let c = &self.ccqd;
         let bad = |field, value: String, allowed| {
@@ -667,11 +688,14 @@ impl RunConfig {
                 "at most me.init_size: the first generation's first agents become the population",
             );
         }
-        if !(p.updates_per_step >= 0.0 && p.updates_per_step.is_finite()) {
+        if !(0.0..=1000.0).contains(&p.updates_per_step) || p.train_episodes == 0 {
             return bad(
                 "pbt.updates_per_step",
-                p.updates_per_step.to_string(),
-                "finite and >= 0",
+                format!(
+                    "{} / train_episodes {}",
+                    p.updates_per_step, p.train_episodes
+                ),
+                "updates per step in [0, 1000], and at least 1 training episode",
             );
         }
         let fractions = [p.best_fraction, p.replace_from_best, p.replace_from_archive];
@@ -887,6 +911,19 @@ mod tests {
         assert_eq!(back.qdpg, QdPgConfig::default());
         assert_eq!(back.omg, OmgMegaConfig::default());
         assert_eq!(back.pbt, PbtConfig::default());
+        // Such a run is the same run as the preset's now, unless it is PBT-ME's.
+        let now = resolve("cpu", None, &[]).unwrap();
+        assert_ne!(back.pbt, now.pbt);
+        assert!(back.same_run(&now));
+        let pbt = |c: &RunConfig| RunConfig {
+            algo: Algo::PbtMe,
+            ..c.clone()
+        };
+        assert!(!pbt(&back).same_run(&pbt(&now)));
+        assert!(!back.same_run(&RunConfig {
+            seed: 9,
+            ..now.clone()
+        }));
         assert_eq!(
             resolve("paper", None, &[]).unwrap().pbt,
             PbtConfig::default()

@@ -28,7 +28,11 @@
 //! generation); here each agent runs whole episodes from seeded resets
 //! every generation, and trains after collecting them instead of between
 //! steps. QDax's actor has ReLU hidden layers, ours the run's tanh ones
-//! ([`crate::sac`]).
+//! ([`crate::sac`]). The renewal's small differences are listed at
+//! [`PbtMeEmitter::renew`]. The counts: the official CCQD code runs
+//! QDax's PBT-ME with 80 agents, 240 children, 250 training envs per agent
+//! and 5000 // 250 = 20 steps of each per generation
+//! (`src/config/algo_config.py`, `src/main.py`).
 
 use candle_core::Device;
 use rand::{Rng, SeedableRng};
@@ -107,11 +111,15 @@ impl PbtMeEmitter {
     }
 
     /// The population renewed on this generation's `fitness` (one per
-    /// agent), as QDax's `PBTEmitter.state_update`: ranks by value, so that
-    /// agents tied with a boundary value are replaced with it. One
-    /// difference: QDax's archive replacement also takes the agent at the
-    /// copies' upper bound (`>=`), undoing one copy of a top agent each
-    /// generation (with 5 agents, the only one); here it starts above it.
+    /// agent), as QDax's `PBTEmitter.state_update` on one device: ranks by
+    /// value, so that agents tied with a boundary value are replaced with
+    /// it. Two differences: QDax's archive replacement starts at the
+    /// copies' bound (`>=`), so the agents at that bound end with an
+    /// archived agent on a top agent's buffer (here they stay copies); and
+    /// QDax's copies of one top agent share their resampled
+    /// hyperparameters (drawn from the copied agent's key), here each draws
+    /// its own. (QDax's top agents come from an exchange over devices; with
+    /// `agents x 0.1 >= 1` it covers the whole population, as here.)
     fn renew(
         &self,
         s: &mut PbtMeState,
@@ -231,7 +239,8 @@ impl Emitter for PbtMeEmitter {
         }))
     }
 
-    /// `n` random agents.
+    /// `n` random agents; the first `agents` of them become the population
+    /// when told (again, if no policy of an earlier first batch entered).
     fn initial(
         &self,
         state: &mut EmitterState,
@@ -240,6 +249,7 @@ impl Emitter for PbtMeEmitter {
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
         let s = state.as_pbt_me()?;
+        s.agents.clear();
         s.pending = (0..n).map(|_| self.nets.random_genome(rng)).collect();
         Ok(s.pending.iter().map(|g| self.nets.policy(g)).collect())
     }

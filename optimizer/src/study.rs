@@ -107,7 +107,8 @@ fn run_one(
             ..existing.clone()
         };
         anyhow::ensure!(
-            existing == config || (config.episode_len.is_none() && unrecorded == config),
+            existing.same_run(&config)
+                || (config.episode_len.is_none() && unrecorded.same_run(&config)),
             "{} holds a run with another config; remove it or choose another --out",
             path.display()
         );

@@ -302,3 +302,22 @@ fn a_tell_without_its_ask_and_a_cell_without_an_agent_are_errors() {
     let e = emitter.tell(&mut state, feedback, &mut rng).unwrap_err();
     assert!(e.to_string().contains("ask proposed 0"), "{e}");
 }
+
+#[test]
+fn a_second_first_generation_starts_the_population_afresh() {
+    // When no policy of the first batch enters the archive, the loop asks
+    // for a first batch again: its agents replace the earlier ones.
+    let emitter = PbtMeEmitter::new(&config(), &layout(), &Device::Cpu);
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let mut state = emitter.init_state(&mut rng);
+    let mut envs = FakeEnvs::default();
+    generation(&emitter, &mut state, &mut archive(), &mut envs, &mut rng);
+    let again = generation(&emitter, &mut state, &mut archive(), &mut envs, &mut rng);
+    let s = pbt(&state);
+    assert_eq!(s.agents.len(), 5);
+    for (k, a) in s.agents.iter().enumerate() {
+        assert_eq!(emitter.nets.policy(&a.genome), again[k]);
+        assert!(a.buffer.is_empty(), "nothing trained");
+    }
+    assert!(envs.calls.is_empty());
+}
