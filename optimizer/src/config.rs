@@ -398,8 +398,10 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
         }
         // Sized for 2 CPU cores: the paper's algorithms and rates with smaller
         // policies, archive and critics and fewer steps per generation
-        // (`scripts/generation-times.sh` measures them). Only the differences
-        // from `paper` are listed.
+        // (`scripts/generation-times.sh` measures them). Every algorithm's
+        // training steps are cut by the same factor (300 -> 150 critic steps,
+        // 100 -> 50 PG steps and PeVFA cells), so the ratios between them are
+        // the paper's. Only the differences from `paper` are listed.
         "cpu" => {
             let mut t = preset("paper")?;
             let diff: toml::Table = toml::from_str(
@@ -418,9 +420,9 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
                 pg_steps = 50
                 critic_steps = 150
                 [ccqd]
-                train_steps = 100
+                train_steps = 150
                 pg_steps = 50
-                pevfa_cells = 10
+                pevfa_cells = 50
                 encoder_hidden = [32, 32, 32]
                 pevfa_hidden = [128, 128]
                 [pbt]
@@ -846,6 +848,27 @@ mod tests {
         )
         .unwrap();
         assert_eq!((c.me.batch_size, c.task.as_str()), (50, "ant_uni"));
+    }
+
+    #[test]
+    fn the_cpu_preset_scales_ccqd_and_pga_me_alike() {
+        // The paper's ratios between CCQD's and PGA-ME's training (#22):
+        // the same critic steps and PG steps per generation, and the PeVFA's
+        // cells per step cut by the same factor as the steps.
+        let (paper, cpu) = (
+            resolve("paper", None, &[]).unwrap(),
+            resolve("cpu", None, &[]).unwrap(),
+        );
+        for c in [&paper, &cpu] {
+            assert_eq!(c.ccqd.train_steps, c.pga.critic_steps);
+            assert_eq!(c.ccqd.pg_steps, c.pga.pg_steps);
+        }
+        let factor = cpu.pga.critic_steps as f64 / paper.pga.critic_steps as f64;
+        assert_eq!(cpu.pga.pg_steps as f64, paper.pga.pg_steps as f64 * factor);
+        assert_eq!(
+            cpu.ccqd.pevfa_cells as f64,
+            paper.ccqd.pevfa_cells as f64 * factor
+        );
     }
 
     #[test]
