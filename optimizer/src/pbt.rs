@@ -156,7 +156,7 @@ impl PbtMeEmitter {
             }
         }
         if from_archive > 0 {
-            let upper = sorted[n - from_best - from_archive];
+            let upper = sorted[n.saturating_sub(from_best + from_archive)];
             let cells = archive.sample_cells(rng, n);
             for (i, &cell) in cells.iter().enumerate() {
                 if f[i] > lower && f[i] <= upper {
