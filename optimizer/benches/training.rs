@@ -123,19 +123,24 @@ fn against(ours: f64, qdax: Option<f64>) -> (String, String) {
     }
 }
 
+/// The `a/b,c/d` pairs of the environment variable `var`, or of `default`.
+fn pairs(var: &str, default: &str) -> Vec<(usize, usize)> {
+    std::env::var(var)
+        .unwrap_or_else(|_| default.into())
+        .split(',')
+        .filter_map(|s| {
+            let (a, b) = s.split_once('/')?;
+            Some((a.trim().parse().ok()?, b.trim().parse().ok()?))
+        })
+        .collect()
+}
+
 fn main() {
     let reps: usize = std::env::var("BENCH_REPS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
-    let settings: Vec<(usize, usize)> = std::env::var("BENCH_SETTINGS")
-        .unwrap_or_else(|_| "300/100,30/10".into())
-        .split(',')
-        .filter_map(|s| {
-            let (c, p) = s.split_once('/')?;
-            Some((c.trim().parse().ok()?, p.trim().parse().ok()?))
-        })
-        .collect();
+    let settings = pairs("BENCH_SETTINGS", "300/100,30/10");
     let threads = rayon::current_num_threads();
     println!(
         "matmul 256^3 (nn::ops::matmul: gemm, single-threaded products): {:.1} GFLOP/s on 1 thread, {:.1} on {threads} threads side by side",
@@ -240,14 +245,7 @@ fn pbt_me(layout: &MlpLayout, ts: &[Transition], reps: usize, qdax: Option<&(Str
     use ccqd_optimizer::sac::{self, SacNets, SacSettings};
     use rayon::prelude::*;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/qdax_pbt.py");
-    let settings: Vec<(usize, usize)> = std::env::var("BENCH_PBT")
-        .unwrap_or_else(|_| "8/500,8/50".into())
-        .split(',')
-        .filter_map(|s| {
-            let (a, u) = s.split_once('/')?;
-            Some((a.trim().parse().ok()?, u.trim().parse().ok()?))
-        })
-        .collect();
+    let settings = pairs("BENCH_PBT", "8/500,8/50");
     let nets = SacNets::new(layout, &[256, 256], &Device::Cpu);
     let sac_settings = SacSettings {
         batch_size: 256,

@@ -19,7 +19,7 @@ use rayon::prelude::*;
 
 use ccqd_schemas::mlp::{forward, tanh, LayerOffsets};
 
-use crate::policy::{MlpLayout, PolicyError};
+use crate::policy::{stack, MlpLayout, PolicyError};
 
 /// What an exploring evaluation runs: one actor per env, each env reset
 /// from its reset seed and acting on noise from its noise seed.
@@ -90,18 +90,7 @@ impl ExploringPopulation {
         min_std: f32,
     ) -> Result<Self, PolicyError> {
         let full = actor_layout(layout);
-        let p = full.num_params();
-        let mut flat = Vec::with_capacity(actors.len() * p);
-        for (k, x) in actors.iter().enumerate() {
-            if x.len() != p {
-                return Err(PolicyError::ParamCount {
-                    index: k,
-                    got: x.len(),
-                    want: p,
-                });
-            }
-            flat.extend_from_slice(x);
-        }
+        let flat = stack(actors, full.num_params())?;
         assert_eq!(actors.len(), noise_seeds.len(), "one noise seed per actor");
         let mut offsets = full.offsets();
         let last = offsets.pop().expect("a layout has a layer");

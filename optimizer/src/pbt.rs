@@ -141,7 +141,6 @@ impl PbtMeEmitter {
             count(n, self.pbt.replace_from_best),
             count(n, self.pbt.replace_from_archive),
         );
-        let old = s.agents.clone();
         // QDax with no copies would compare with the best value and replace everyone.
         let lower = match from_best {
             0 => f64::NEG_INFINITY,
@@ -149,8 +148,13 @@ impl PbtMeEmitter {
         };
         if from_best > 0 && n_best > 0 {
             let picks: Vec<usize> = (0..n).map(|_| order[rng.random_range(0..n_best)]).collect();
-            for i in (0..n).filter(|&i| f[i] <= lower) {
-                let mut copy = old[picks[i]].clone();
+            // Copies of the agents as they were (buffers are large: only
+            // the copied ones are cloned), taken before any is replaced.
+            let copies: Vec<(usize, Agent)> = (0..n)
+                .filter(|&i| f[i] <= lower)
+                .map(|i| (i, s.agents[picks[i]].clone()))
+                .collect();
+            for (i, mut copy) in copies {
                 copy.genome.hyper = Hyper::sample(rng);
                 s.agents[i] = copy;
             }

@@ -47,22 +47,10 @@ pub struct Population {
 impl Population {
     /// Stacks `params` (each `layout.num_params()` long).
     pub fn new(layout: &MlpLayout, params: &[&[f32]]) -> Result<Self, PolicyError> {
-        let p = layout.num_params();
-        let mut flat = Vec::with_capacity(params.len() * p);
-        for (k, x) in params.iter().enumerate() {
-            if x.len() != p {
-                return Err(PolicyError::ParamCount {
-                    index: k,
-                    got: x.len(),
-                    want: p,
-                });
-            }
-            flat.extend_from_slice(x);
-        }
         Ok(Population {
             layout: layout.clone(),
             n: params.len(),
-            params: flat,
+            params: stack(params, layout.num_params())?,
             layers: layout.offsets(),
         })
     }
@@ -138,6 +126,22 @@ pub fn act_shared(layout: &MlpLayout, params: &[f32], obs: &[f32]) -> Vec<f32> {
             }
         });
     out
+}
+
+/// `params` back to back (`[n, p]`), each checked to hold `p` values.
+pub fn stack(params: &[&[f32]], p: usize) -> Result<Vec<f32>, PolicyError> {
+    let mut flat = Vec::with_capacity(params.len() * p);
+    for (k, x) in params.iter().enumerate() {
+        if x.len() != p {
+            return Err(PolicyError::ParamCount {
+                index: k,
+                got: x.len(),
+                want: p,
+            });
+        }
+        flat.extend_from_slice(x);
+    }
+    Ok(flat)
 }
 
 /// Shape errors of policy parameters and observations.

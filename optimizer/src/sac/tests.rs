@@ -133,27 +133,13 @@ impl Reference<'_> {
             / ROWS as f64
     }
 
+    /// QDax's twin loss, `0.5 mean over [batch, 2]`: the two critics' parts,
+    /// with the targets at the start's critics (fresh targets).
     fn critic_loss(&self, critics: [&[f64]; 2], actor: &[f64], log_alpha: f64) -> f64 {
-        let b = self.batch;
-        let mut sum = 0.0;
-        for r in 0..ROWS {
-            let next = self.row(&b.next_obs, r, OBS);
-            let dist = mlp(&self.actor_sizes, false, actor, &next);
-            let (na, nlp) = sample_ref(&dist, &self.noise[1][r * ACT..(r + 1) * ACT]);
-            // The targets are the critics at the start (fresh targets).
-            let next_q = self
-                .q(critics[0], &next, &na)
-                .min(self.q(critics[1], &next, &na));
-            let next_v = next_q - log_alpha.exp() * nlp;
-            let y = b.rewards[r] as f64 * self.hyper.reward_scale as f64
-                + (1.0 - b.dones[r] as f64) * self.hyper.discount as f64 * next_v;
-            for c in critics {
-                let (obs, a) = (self.row(&b.obs, r, OBS), self.row(&b.actions, r, ACT));
-                let err = (self.q(c, &obs, &a) - y) * (1.0 - b.truncations[r] as f64);
-                sum += err * err;
-            }
-        }
-        0.5 * sum / (2 * ROWS) as f64
+        critics
+            .iter()
+            .map(|c| self.critic_loss_online(c, critics, actor, log_alpha))
+            .sum()
     }
 
     fn actor_loss(&self, actor: &[f64], critics: [&[f64]; 2], log_alpha: f64) -> f64 {
