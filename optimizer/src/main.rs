@@ -200,6 +200,15 @@ enum Command {
         /// Comma-separated algorithms.
         #[arg(long, default_value = "me,pga-me,ccqd", value_delimiter = ',')]
         algos: Vec<String>,
+        /// A variant of an algorithm beside them, for ablations: 'NAME=ALGO
+        /// KEY=VALUE ...' (whitespace-separated overrides of its own, on top
+        /// of --set; runs in OUT/TASK/NAME/), e.g. --arm 'ccqd-paired=ccqd
+        /// ccqd.pevfa_steps_unpaired=false' (repeatable).
+        #[arg(long = "arm")]
+        arms: Vec<String>,
+        /// Comma-separated tasks the --arm variants run on (default: every task).
+        #[arg(long, value_delimiter = ',')]
+        arm_tasks: Vec<String>,
         /// Seeds 1..=SEEDS.
         #[arg(long, default_value_t = 3)]
         seeds: u64,
@@ -385,6 +394,8 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         Command::Study {
             tasks,
             algos,
+            arms,
+            arm_tasks,
             seeds,
             budget,
             preset,
@@ -400,21 +411,24 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 "--budget must be a positive number of env steps, got {budget}"
             );
             anyhow::ensure!(seeds >= 1, "--seeds must be at least 1");
-            let algos = algos
+            let study_arms = algos
                 .iter()
-                .map(|a| {
-                    toml::Value::String(a.clone())
-                        .try_into::<config::Algo>()
-                        .map_err(|_| {
-                            anyhow::anyhow!(
-                                "unknown algorithm {a:?} (allowed: me, pga-me, qd-pg, omg-mega, pbt-me, ccqd)"
-                            )
-                        })
-                })
-                .collect::<anyhow::Result<Vec<_>>>()?;
+                .map(|a| study::parse_algo(a).map(study::Arm::plain))
+                .chain(arms.iter().map(|a| {
+                    study::Arm::parse(a).map(|arm| study::Arm {
+                        tasks: (!arm_tasks.is_empty()).then(|| arm_tasks.clone()),
+                        ..arm
+                    })
+                }))
+                .collect::<Result<Vec<_>, String>>()
+                .map_err(anyhow::Error::msg)?;
+            anyhow::ensure!(
+                !arms.is_empty() || arm_tasks.is_empty(),
+                "--arm-tasks names the tasks of --arm variants, and none is given"
+            );
             let spec = study::StudySpec {
                 tasks,
-                algos,
+                arms: study_arms,
                 seeds: (1..=seeds).collect(),
                 preset,
                 budget: budget as u64,
@@ -426,10 +440,11 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 out: out.clone(),
                 jobs,
             };
+            spec.validate().map_err(anyhow::Error::msg)?;
             std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
             let results = study::run_study(&spec, &env.source()?)?;
             println!("{}", study::summary_table(&spec, &results));
-            println!("study written to {}: summary.md (this table), results.csv (one row per run), one run directory per task/algo/seed", out.display());
+            println!("study written to {}: summary.md (this table), results.csv (one row per run), one run directory per task/arm/seed", out.display());
         }
         Command::Report { run_dirs, out } => {
             let records = run_dirs

@@ -1,8 +1,9 @@
-//! A comparison study: every (task, algorithm, seed) run at one preset and
-//! one env-step budget, then a table of medians and quartiles.
+//! A comparison study: every (task, arm, seed) run at one preset and one
+//! env-step budget, then a table of medians and quartiles. An arm is an
+//! algorithm, or (for ablations) an algorithm with overrides of its own.
 //!
 //! ```text
-//! <out>/<task>/<algo>/s<seed>/   one run directory each (resumed if unfinished)
+//! <out>/<task>/<arm>/s<seed>/    one run directory each (resumed if unfinished)
 //! <out>/results.csv              one row per run
 //! <out>/summary.md               the tables (final metrics with rank-sum p-values
 //!                                against CCQD; average ranks over tasks; time
@@ -19,11 +20,106 @@ use crate::run::{self, EnvSource};
 use crate::rundir::RunDir;
 pub use crate::stats::{quantile, rank_sum_p};
 
+/// One arm of a study: an algorithm, with overrides of its own on top of
+/// the study's (none for an algorithm's plain arm).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Arm {
+    /// Its name in the tables and in its run directories' paths: the
+    /// algorithm's own name for a plain arm.
+    pub name: String,
+    pub algo: Algo,
+    /// The overrides as written (`key=value`), and parsed.
+    pub sets: Vec<String>,
+    pub overrides: Vec<toml::Table>,
+    /// The tasks it runs on (`None`: every task of the study).
+    pub tasks: Option<Vec<String>>,
+}
+
+impl Arm {
+    /// An algorithm as it is.
+    pub fn plain(algo: Algo) -> Arm {
+        Arm {
+            name: algo_name(algo).to_string(),
+            algo,
+            sets: Vec::new(),
+            overrides: Vec::new(),
+            tasks: None,
+        }
+    }
+
+    /// `NAME=ALGO KEY=VALUE ...` (whitespace-separated; a value holds no
+    /// spaces: `[64,64]`), e.g. `ccqd-paired=ccqd ccqd.pevfa_steps_unpaired=false`.
+    pub fn parse(text: &str) -> Result<Arm, String> {
+        let mut words = text.split_whitespace();
+        let head = words.next().unwrap_or("");
+        let usage = || {
+            format!("--arm {text:?}: expected NAME=ALGO KEY=VALUE ..., e.g. 'ccqd-paired=ccqd ccqd.pevfa_steps_unpaired=false'")
+        };
+        let (name, algo) = head.split_once('=').ok_or_else(usage)?;
+        let ok_name = !name.is_empty()
+            && name
+                .chars()
+                .all(|c| c.is_ascii_lowercase() || c.is_ascii_digit() || c == '-' || c == '_');
+        if !ok_name {
+            return Err(format!(
+                "--arm {text:?}: the name {name:?} must be lower-case letters, digits, '-' or '_' (it names run directories)"
+            ));
+        }
+        let algo = parse_algo(algo)?;
+        if parse_algo(name).is_ok() {
+            return Err(format!(
+                "--arm {text:?}: {name:?} is an algorithm's own arm; name the variant otherwise"
+            ));
+        }
+        let sets: Vec<String> = words.map(String::from).collect();
+        let mut overrides = Vec::with_capacity(sets.len());
+        for set in &sets {
+            let key = set.split_once('=').map_or("", |(k, _)| k.trim());
+            if ["task", "algo", "seed", "budget"].contains(&key) {
+                return Err(format!(
+                    "--arm {text:?}: {key} is the study's to set, not an arm's"
+                ));
+            }
+            overrides
+                .push(config::parse_override(set).map_err(|e| format!("--arm {text:?}: {e}"))?);
+        }
+        Ok(Arm {
+            name: name.to_string(),
+            algo,
+            sets,
+            overrides,
+            tasks: None,
+        })
+    }
+
+    fn runs_on(&self, task: &str) -> bool {
+        self.tasks
+            .as_ref()
+            .is_none_or(|t| t.iter().any(|t| t == task))
+    }
+
+    fn is_plain(&self) -> bool {
+        self.overrides.is_empty()
+    }
+}
+
+/// An algorithm by its name on the command line.
+pub fn parse_algo(name: &str) -> Result<Algo, String> {
+    toml::Value::String(name.to_string())
+        .try_into::<Algo>()
+        .map_err(|_| {
+            format!(
+                "unknown algorithm {name:?} (allowed: me, pga-me, qd-pg, omg-mega, pbt-me, ccqd)"
+            )
+        })
+}
+
 /// What to run.
 #[derive(Clone, Debug)]
 pub struct StudySpec {
     pub tasks: Vec<String>,
-    pub algos: Vec<Algo>,
+    /// Every algorithm's plain arm first, then any variants.
+    pub arms: Vec<Arm>,
     pub seeds: Vec<u64>,
     pub preset: String,
     pub budget: u64,
@@ -38,6 +134,8 @@ pub struct StudySpec {
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunResult {
     pub task: String,
+    /// The arm's name.
+    pub arm: String,
     pub algo: Algo,
     pub seed: u64,
     pub env_steps: u64,
@@ -63,28 +161,52 @@ pub fn algo_name(a: Algo) -> &'static str {
 }
 
 impl StudySpec {
-    /// The resolved config of one run.
+    /// The resolved config of one run: the study's overrides, then the arm's.
     pub fn config(
         &self,
         task: &str,
-        algo: Algo,
+        arm: &Arm,
         seed: u64,
     ) -> Result<RunConfig, config::ConfigError> {
         let mut overrides = self.overrides.clone();
+        overrides.extend(arm.overrides.iter().cloned());
         let mut t = toml::Table::new();
         t.insert("task".into(), toml::Value::String(task.into()));
-        t.insert("algo".into(), toml::Value::String(algo_name(algo).into()));
+        t.insert(
+            "algo".into(),
+            toml::Value::String(algo_name(arm.algo).into()),
+        );
         t.insert("seed".into(), toml::Value::Integer(seed as i64));
         t.insert("budget".into(), toml::Value::Integer(self.budget as i64));
         overrides.push(t);
         config::resolve(&self.preset, None, &overrides)
     }
 
-    pub fn run_dir(&self, task: &str, algo: Algo, seed: u64) -> PathBuf {
-        self.out
-            .join(task)
-            .join(algo_name(algo))
-            .join(format!("s{seed}"))
+    pub fn run_dir(&self, task: &str, arm: &str, seed: u64) -> PathBuf {
+        self.out.join(task).join(arm).join(format!("s{seed}"))
+    }
+
+    /// The arm named `name`, if the study has it.
+    fn arm(&self, name: &str) -> Option<&Arm> {
+        self.arms.iter().find(|a| a.name == name)
+    }
+
+    /// Checks the arms: unique names, tasks of the study.
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, a) in self.arms.iter().enumerate() {
+            if self.arms[..k].iter().any(|b| b.name == a.name) {
+                return Err(format!("the arm {:?} is given twice", a.name));
+            }
+            for t in a.tasks.iter().flatten() {
+                if !self.tasks.contains(t) {
+                    return Err(format!(
+                        "the arm {:?} is to run on {t:?}, which is not one of --tasks {:?}",
+                        a.name, self.tasks
+                    ));
+                }
+            }
+        }
+        Ok(())
     }
 }
 
@@ -93,11 +215,11 @@ fn run_one(
     spec: &StudySpec,
     source: &EnvSource,
     task: &str,
-    algo: Algo,
+    arm: &Arm,
     seed: u64,
 ) -> anyhow::Result<RunResult> {
-    let config = spec.config(task, algo, seed)?;
-    let path = spec.run_dir(task, algo, seed);
+    let config = spec.config(task, arm, seed)?;
+    let path = spec.run_dir(task, &arm.name, seed);
     let (dir, resume, config) = if path.join("config.toml").exists() {
         let (dir, existing) = RunDir::open(&path)?;
         // A run records the task's episode length when the config leaves it
@@ -123,7 +245,7 @@ fn run_one(
     let state = match finished {
         Some(s) => s,
         None => {
-            tracing::info!(task, algo = algo_name(algo), seed, "study run");
+            tracing::info!(task, arm = arm.name, seed, "study run");
             run::run(&dir, &config, source, resume, None)?;
             dir.load_checkpoint()?
                 .ok_or_else(|| anyhow::anyhow!("{}: no checkpoint after the run", path.display()))?
@@ -135,7 +257,8 @@ fn run_one(
         .ok_or_else(|| anyhow::anyhow!("{}: no generation", path.display()))?;
     Ok(RunResult {
         task: task.to_string(),
-        algo,
+        arm: arm.name.clone(),
+        algo: arm.algo,
         seed,
         env_steps: last.env_steps,
         generations: last.generation,
@@ -155,15 +278,17 @@ fn run_one(
 /// Runs every run of the study against `source`, `spec.jobs` at a time
 /// (each run spreads over every core, so more than one at once helps only
 /// where cores are to spare), and writes `results.csv` and `summary.md`
-/// after each run (in task, algorithm, seed order) and the curves at the end.
+/// after each run (in task, arm, seed order) and the curves at the end.
 pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<RunResult>> {
-    let jobs: Vec<(String, Algo, u64)> = spec
+    spec.validate().map_err(anyhow::Error::msg)?;
+    let jobs: Vec<(String, &Arm, u64)> = spec
         .tasks
         .iter()
         .flat_map(|t| {
-            spec.algos
+            spec.arms
                 .iter()
-                .flat_map(move |&a| spec.seeds.iter().map(move |&s| (t.clone(), a, s)))
+                .filter(move |a| a.runs_on(t))
+                .flat_map(move |a| spec.seeds.iter().map(move |&s| (t.clone(), a, s)))
         })
         .collect();
     let next = std::sync::atomic::AtomicUsize::new(0);
@@ -176,10 +301,10 @@ pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<Run
                     return;
                 }
                 let k = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
-                let Some((task, algo, seed)) = jobs.get(k) else {
+                let Some((task, arm, seed)) = jobs.get(k) else {
                     return;
                 };
-                match run_one(spec, source, task, *algo, *seed) {
+                match run_one(spec, source, task, arm, *seed) {
                     Ok(r) => {
                         let mut d = done.lock().unwrap();
                         d.push((k, r));
@@ -205,10 +330,13 @@ pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<Run
         .into_iter()
         .map(|(_, r)| r)
         .collect();
-    // QD-score (and coverage, max fitness) against env steps, per task and algorithm.
+    // QD-score (and coverage, max fitness) against env steps, per task and arm.
     let records = results
         .iter()
-        .map(|r| crate::report::RunRecord::load(&spec.run_dir(&r.task, r.algo, r.seed)))
+        .map(|r| {
+            crate::report::RunRecord::load(&spec.run_dir(&r.task, &r.arm, r.seed))
+                .map(|rec| rec.named(&r.arm))
+        })
         .collect::<Result<Vec<_>, _>>()?;
     crate::report::write_comparison(&records, &spec.out)?;
     Ok(results)
@@ -216,14 +344,14 @@ pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<Run
 
 fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow::Result<()> {
     let mut csv = String::from(
-        "task,algo,seed,env_steps,generations,wall_s,qd_score,qd_score_auc,coverage,max_fitness\n",
+        "task,arm,seed,env_steps,generations,wall_s,qd_score,qd_score_auc,coverage,max_fitness,algo\n",
     );
     for r in results {
         writeln!(
             csv,
-            "{},{},{},{},{},{:.1},{},{},{},{}",
+            "{},{},{},{},{},{:.1},{},{},{},{},{}",
             r.task,
-            algo_name(r.algo),
+            r.arm,
             r.seed,
             r.env_steps,
             r.generations,
@@ -231,7 +359,8 @@ fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow:
             r.qd_score,
             r.qd_score_auc,
             r.coverage,
-            r.max_fitness
+            r.max_fitness,
+            algo_name(r.algo)
         )?;
     }
     std::fs::write(out.join("results.csv"), csv)?;
@@ -239,26 +368,38 @@ fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow:
     Ok(())
 }
 
-/// The Markdown table: per task and algorithm, median [q1, q3] over seeds.
+/// The Markdown table: per task and arm, median [q1, q3] over seeds.
 pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     let mut s = format!(
         "Preset `{}`, budget {} env steps per run, seeds {:?}. Median [first quartile, third quartile] over seeds.\n\n",
         spec.preset, spec.budget, spec.seeds
     );
-    let vs_ccqd = spec.algos.contains(&Algo::Ccqd);
+    let variants: Vec<&Arm> = spec.arms.iter().filter(|a| !a.is_plain()).collect();
+    if !variants.is_empty() {
+        s.push_str("Variants (an algorithm with overrides of its own):\n\n");
+        for a in &variants {
+            let on = match &a.tasks {
+                Some(t) => format!(" (on {})", t.join(", ")),
+                None => String::new(),
+            };
+            writeln!(
+                s,
+                "- `{}`: {} with `{}`{on}",
+                a.name,
+                algo_name(a.algo),
+                a.sets.join("`, `")
+            )
+            .unwrap();
+        }
+        s.push('\n');
+    }
+    let vs_ccqd = spec.arm("ccqd").is_some();
     s.push_str(
         "| task | algorithm | runs | QD-score | QD-score AUC | coverage % | max fitness | wall s |",
     );
     s.push_str(if vs_ccqd { " p vs CCQD |\n" } else { "\n" });
     s.push_str("|---|---|---|---|---|---|---|---|");
     s.push_str(if vs_ccqd { "---|\n" } else { "\n" });
-    let finals = |task: &str, algo: Algo| -> Vec<f64> {
-        results
-            .iter()
-            .filter(|r| r.task == task && r.algo == algo)
-            .map(|r| r.qd_score)
-            .collect()
-    };
     let cell = |v: &[f64], digits: usize| {
         format!(
             "{:.d$} [{:.d$}, {:.d$}]",
@@ -269,11 +410,8 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
         )
     };
     for task in &spec.tasks {
-        for &algo in &spec.algos {
-            let rs: Vec<&RunResult> = results
-                .iter()
-                .filter(|r| &r.task == task && r.algo == algo)
-                .collect();
+        for arm in &spec.arms {
+            let rs = runs_of(results, task, &arm.name);
             if rs.is_empty() {
                 continue;
             }
@@ -281,7 +419,7 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
             write!(
                 s,
                 "| {task} | {} | {} | {} | {:.3e} | {} | {} | {:.0} |",
-                algo_name(algo),
+                arm.name,
                 rs.len(),
                 cell(&col(|r| r.qd_score), 0),
                 quantile(&col(|r| r.qd_score_auc), 0.5),
@@ -291,8 +429,13 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
             )
             .unwrap();
             if vs_ccqd {
-                let p = (algo != Algo::Ccqd)
-                    .then(|| rank_sum_p(&finals(task, algo), &finals(task, Algo::Ccqd)))
+                let p = (arm.name != "ccqd")
+                    .then(|| {
+                        rank_sum_p(
+                            &finals(results, task, &arm.name),
+                            &finals(results, task, "ccqd"),
+                        )
+                    })
                     .flatten();
                 match p {
                     Some(p) => write!(s, " {p:.3} |").unwrap(),
@@ -305,13 +448,34 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     if vs_ccqd {
         s.push_str("\np: two-sided exact Wilcoxon rank-sum test of final QD-scores against CCQD's (with 3 seeds per side the smallest possible p is 0.1).\n");
     }
-    if spec.algos.len() > 1 {
+    if spec.arms.iter().filter(|a| a.is_plain()).count() > 1 {
         s.push_str(&average_ranks(spec, results));
+        if !variants.is_empty() {
+            s.push_str(
+                "\nThe ranks are over the algorithms' plain arms; the variants are left out.\n",
+            );
+        }
     }
-    if spec.algos.contains(&Algo::PgaMe) && spec.algos.len() > 1 {
+    if spec.arm("pga-me").is_some() && spec.arms.len() > 1 {
         s.push_str(&time_to_target(spec, results));
     }
     s
+}
+
+/// The runs of one arm on one task.
+fn runs_of<'a>(results: &'a [RunResult], task: &str, arm: &str) -> Vec<&'a RunResult> {
+    results
+        .iter()
+        .filter(|r| r.task == task && r.arm == arm)
+        .collect()
+}
+
+/// The final QD-scores of one arm on one task.
+fn finals(results: &[RunResult], task: &str, arm: &str) -> Vec<f64> {
+    runs_of(results, task, arm)
+        .iter()
+        .map(|r| r.qd_score)
+        .collect()
 }
 
 /// Ranks of `values` (1 = largest), ties sharing the mean of their ranks.
@@ -331,8 +495,8 @@ fn ranks_descending(values: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// The paper's average rank: per task the algorithms ranked by their
-/// median of each metric (1 = best), averaged over the tasks.
+/// The paper's average rank: per task the algorithms (their plain arms)
+/// ranked by their median of each metric (1 = best), averaged over the tasks.
 fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
     type Metric = (&'static str, fn(&RunResult) -> f64);
     let metrics: [Metric; 4] = [
@@ -341,15 +505,12 @@ fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
         ("coverage", |r| r.coverage),
         ("max fitness", |r| r.max_fitness),
     ];
+    let plain: Vec<&Arm> = spec.arms.iter().filter(|a| a.is_plain()).collect();
     // (sum of ranks, tasks ranked) per algorithm and metric.
-    let mut sums = vec![[(0.0, 0usize); 4]; spec.algos.len()];
+    let mut sums = vec![[(0.0, 0usize); 4]; plain.len()];
     for task in &spec.tasks {
-        let present: Vec<usize> = (0..spec.algos.len())
-            .filter(|&a| {
-                results
-                    .iter()
-                    .any(|r| &r.task == task && r.algo == spec.algos[a])
-            })
+        let present: Vec<usize> = (0..plain.len())
+            .filter(|&a| !runs_of(results, task, &plain[a].name).is_empty())
             .collect();
         if present.len() < 2 {
             continue;
@@ -358,9 +519,8 @@ fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
             let medians: Vec<f64> = present
                 .iter()
                 .map(|&a| {
-                    let v: Vec<f64> = results
-                        .iter()
-                        .filter(|r| &r.task == task && r.algo == spec.algos[a])
+                    let v: Vec<f64> = runs_of(results, task, &plain[a].name)
+                        .into_iter()
                         .map(f)
                         .collect();
                     quantile(&v, 0.5)
@@ -379,12 +539,12 @@ fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
         write!(s, " {name} |").unwrap();
     }
     s.push_str("\n|---|---|---|---|---|---|\n");
-    for (a, &algo) in spec.algos.iter().enumerate() {
+    for (a, arm) in plain.iter().enumerate() {
         let tasks = sums[a][0].1;
         if tasks == 0 {
             continue;
         }
-        write!(s, "| {} | {tasks} |", algo_name(algo)).unwrap();
+        write!(s, "| {} | {tasks} |", arm.name).unwrap();
         for (sum, n) in sums[a] {
             write!(s, " {:.2} |", sum / n as f64).unwrap();
         }
@@ -393,51 +553,57 @@ fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
     s
 }
 
-/// For each task: env steps and wall seconds until each algorithm first
-/// reaches PGA-ME's median final QD-score (medians over the runs that
-/// reach it).
+/// For each task: env steps and wall seconds until each arm first reaches
+/// PGA-ME's median final QD-score (medians over the runs that reach it),
+/// and those env steps as a fraction of PGA-ME's own.
 fn time_to_target(spec: &StudySpec, results: &[RunResult]) -> String {
     let mut s = String::from(
-        "\nTime to reach PGA-ME's median final QD-score (medians over the runs that reach it):\n\n| task | target QD-score | algorithm | runs reaching it | env steps | wall s |\n|---|---|---|---|---|---|\n",
+        "\nTime to reach PGA-ME's median final QD-score (medians over the runs that reach it; steps / PGA-ME's: that median over PGA-ME's):\n\n| task | target QD-score | algorithm | runs reaching it | env steps | steps / PGA-ME's | wall s |\n|---|---|---|---|---|---|---|\n",
     );
     for task in &spec.tasks {
-        let pga: Vec<f64> = results
-            .iter()
-            .filter(|r| &r.task == task && r.algo == Algo::PgaMe)
-            .map(|r| r.qd_score)
-            .collect();
+        let pga = finals(results, task, "pga-me");
         if pga.is_empty() {
             continue;
         }
         let target = quantile(&pga, 0.5);
-        for &algo in &spec.algos {
-            let runs: Vec<&RunResult> = results
+        // (runs, the hits' (env steps, wall s)) per arm.
+        let hits = |arm: &str| {
+            let runs = runs_of(results, task, arm);
+            let hits: Vec<(f64, f64)> = runs
                 .iter()
-                .filter(|r| &r.task == task && r.algo == algo)
+                .filter_map(|r| {
+                    r.curve
+                        .iter()
+                        .find(|c| c.2 >= target)
+                        .map(|c| (c.0 as f64, c.1))
+                })
                 .collect();
-            if runs.is_empty() {
+            (runs.len(), hits)
+        };
+        let median_steps = |h: &[(f64, f64)]| {
+            let steps: Vec<f64> = h.iter().map(|h| h.0).collect();
+            (!h.is_empty()).then(|| quantile(&steps, 0.5))
+        };
+        let pga_steps = median_steps(&hits("pga-me").1);
+        for arm in &spec.arms {
+            let (runs, h) = hits(&arm.name);
+            if runs == 0 {
                 continue;
             }
-            let hits: Vec<(u64, f64)> = runs
-                .iter()
-                .filter_map(|r| r.curve.iter().find(|c| c.2 >= target).map(|c| (c.0, c.1)))
-                .collect();
-            let steps: Vec<f64> = hits.iter().map(|h| h.0 as f64).collect();
-            let wall: Vec<f64> = hits.iter().map(|h| h.1).collect();
-            let (st, wl) = if hits.is_empty() {
-                ("-".to_string(), "-".to_string())
-            } else {
-                (
-                    format!("{:.0}", quantile(&steps, 0.5)),
+            let wall: Vec<f64> = h.iter().map(|h| h.1).collect();
+            let (st, ratio, wl) = match (median_steps(&h), pga_steps) {
+                (None, _) => ("-".to_string(), "-".to_string(), "-".to_string()),
+                (Some(st), pga) => (
+                    format!("{st:.0}"),
+                    pga.map_or("-".to_string(), |p| format!("{:.2}", st / p)),
                     format!("{:.0}", quantile(&wall, 0.5)),
-                )
+                ),
             };
             writeln!(
                 s,
-                "| {task} | {target:.0} | {} | {}/{} | {st} | {wl} |",
-                algo_name(algo),
-                hits.len(),
-                runs.len()
+                "| {task} | {target:.0} | {} | {}/{runs} | {st} | {ratio} | {wl} |",
+                arm.name,
+                h.len(),
             )
             .unwrap();
         }
@@ -449,20 +615,23 @@ fn time_to_target(spec: &StudySpec, results: &[RunResult]) -> String {
 mod tests {
     use super::*;
 
-    #[test]
-    fn table_has_one_row_per_task_and_algorithm() {
-        let spec = StudySpec {
+    fn study_of(arms: Vec<Arm>) -> StudySpec {
+        StudySpec {
             tasks: vec!["hopper_uni".into()],
-            algos: vec![Algo::Me, Algo::PgaMe],
+            arms,
             seeds: vec![1, 2],
             preset: "cpu".into(),
             budget: 1000,
             overrides: vec![],
             out: PathBuf::new(),
             jobs: 1,
-        };
-        let r = |algo, seed, qd| RunResult {
+        }
+    }
+
+    fn result(arm: &str, algo: Algo, seed: u64, qd: f64) -> RunResult {
+        RunResult {
             task: "hopper_uni".into(),
+            arm: arm.into(),
             algo,
             seed,
             env_steps: 1000,
@@ -473,7 +642,13 @@ mod tests {
             coverage: 10.0,
             max_fitness: 5.0,
             curve: vec![(500, 0.5, qd / 2.0), (1000, 1.0, qd)],
-        };
+        }
+    }
+
+    #[test]
+    fn table_has_one_row_per_task_and_algorithm() {
+        let spec = study_of(vec![Arm::plain(Algo::Me), Arm::plain(Algo::PgaMe)]);
+        let r = |algo, seed, qd| result(algo_name(algo), algo, seed, qd);
         let t = summary_table(
             &spec,
             &[
@@ -495,18 +670,103 @@ mod tests {
             "{t}"
         );
         // Time to PGA-ME's final (30): ME never, PGA-ME at its last generation.
-        assert!(t.contains("| hopper_uni | 30 | me | 0/2 | - | - |"), "{t}");
         assert!(
-            t.contains("| hopper_uni | 30 | pga-me | 1/1 | 1000 | 1 |"),
+            t.contains("| hopper_uni | 30 | me | 0/2 | - | - | - |"),
             "{t}"
         );
+        assert!(
+            t.contains("| hopper_uni | 30 | pga-me | 1/1 | 1000 | 1.00 | 1 |"),
+            "{t}"
+        );
+        assert!(!t.contains("Variants"), "{t}");
         assert_eq!(
             ranks_descending(&[3.0, 1.0, 3.0, 2.0]),
             vec![1.5, 4.0, 1.5, 3.0]
         );
         assert_eq!(
-            spec.config("walker2d_uni", Algo::PgaMe, 2).unwrap().task,
+            spec.config("walker2d_uni", &Arm::plain(Algo::PgaMe), 2)
+                .unwrap()
+                .task,
             "walker2d_uni"
         );
+    }
+
+    #[test]
+    fn a_variant_arm_runs_with_its_overrides_is_compared_and_left_out_of_the_ranks() {
+        let variant =
+            Arm::parse("ccqd-paired=ccqd ccqd.pevfa_steps_unpaired=false ccqd.n_reps=4").unwrap();
+        assert_eq!(
+            (variant.name.as_str(), variant.algo),
+            ("ccqd-paired", Algo::Ccqd)
+        );
+        let spec = study_of(vec![
+            Arm::plain(Algo::PgaMe),
+            Arm::plain(Algo::Ccqd),
+            variant.clone(),
+        ]);
+        spec.validate().unwrap();
+        let c = spec.config("hopper_uni", &variant, 1).unwrap();
+        assert!(!c.ccqd.pevfa_steps_unpaired);
+        assert_eq!((c.ccqd.n_reps, c.algo), (4, Algo::Ccqd));
+        let plain = spec
+            .config("hopper_uni", &Arm::plain(Algo::Ccqd), 1)
+            .unwrap();
+        assert!(plain.ccqd.pevfa_steps_unpaired);
+        assert_eq!(
+            spec.run_dir("hopper_uni", "ccqd-paired", 2),
+            PathBuf::from("hopper_uni/ccqd-paired/s2")
+        );
+        let t = summary_table(
+            &spec,
+            &[
+                result("pga-me", Algo::PgaMe, 1, 40.0),
+                result("pga-me", Algo::PgaMe, 2, 40.0),
+                result("ccqd", Algo::Ccqd, 1, 80.0),
+                result("ccqd", Algo::Ccqd, 2, 80.0),
+                result("ccqd-paired", Algo::Ccqd, 1, 100.0),
+                result("ccqd-paired", Algo::Ccqd, 2, 100.0),
+            ],
+        );
+        assert!(
+            t.contains(
+                "- `ccqd-paired`: ccqd with `ccqd.pevfa_steps_unpaired=false`, `ccqd.n_reps=4`"
+            ),
+            "{t}"
+        );
+        assert!(
+            t.contains("| hopper_uni | ccqd-paired | 2 | 100 [100, 100] |"),
+            "{t}"
+        );
+        // Ranks among PGA-ME and CCQD only, though the variant scores highest.
+        assert!(t.contains("| ccqd | 1 | 1.50 | 1.00 |"), "{t}");
+        assert!(!t.contains("| ccqd-paired | 1 |"), "{t}");
+        // PGA-ME's 40 is reached at 500 steps by both CCQD arms: half of PGA-ME's 1000.
+        assert!(
+            t.contains("| hopper_uni | 40 | ccqd | 2/2 | 500 | 0.50 | 0 |"),
+            "{t}"
+        );
+        assert!(
+            t.contains("| hopper_uni | 40 | ccqd-paired | 2/2 | 500 | 0.50 | 0 |"),
+            "{t}"
+        );
+        // Bad arms.
+        for (bad, why) in [
+            ("ccqd", "NAME=ALGO"),
+            ("ccqd=ccqd ccqd.n_reps=4", "an algorithm's own arm"),
+            ("Paired=ccqd", "lower-case"),
+            ("x=ccqdd", "unknown algorithm"),
+            ("x=ccqd seed=3", "the study's to set"),
+            ("x=ccqd ccqd.n_reps", "key=value"),
+        ] {
+            let e = Arm::parse(bad).unwrap_err();
+            assert!(e.contains(why), "{bad}: {e}");
+        }
+        let twice = study_of(vec![variant.clone(), variant.clone()]);
+        assert!(twice.validate().unwrap_err().contains("twice"));
+        let elsewhere = study_of(vec![Arm {
+            tasks: Some(vec!["ant_uni".into()]),
+            ..variant
+        }]);
+        assert!(elsewhere.validate().unwrap_err().contains("ant_uni"));
     }
 }

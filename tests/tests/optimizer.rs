@@ -328,7 +328,7 @@ fn an_invalid_config_names_the_field() {
 fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     let out = tmp("study");
     // `ccqd study` of hopper_uni at 4000 steps with the small sizes of every algorithm.
-    let study = |algos: &str, seeds: &str, jobs: &str| {
+    let study_with = |algos: &str, seeds: &str, jobs: &str, extra: &[&str]| {
         ccqd()
             .args([
                 "study",
@@ -339,6 +339,7 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
                 "--seeds",
                 seeds,
             ])
+            .args(extra)
             .args(["--budget", "4000", "--jobs", jobs, "--out"])
             .arg(&out)
             .args(SMALL)
@@ -348,6 +349,7 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
             .status()
             .unwrap()
     };
+    let study = |algos: &str, seeds: &str, jobs: &str| study_with(algos, seeds, jobs, &[]);
     assert!(study("me,pga-me,ccqd", "2", "2").success());
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     let rows: Vec<&str> = csv.lines().skip(1).collect();
@@ -377,4 +379,48 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
         std::fs::metadata(&archive).unwrap().modified().unwrap(),
         before
     );
+    // A variant arm runs beside them with its own overrides, in its own directory.
+    let arm = [
+        "--arm",
+        "me-wide=me me.iso_sigma=0.015625",
+        "--arm-tasks",
+        "hopper_uni",
+    ];
+    assert!(study_with("me", "1", "1", &arm).success());
+    let config = std::fs::read_to_string(out.join("hopper_uni/me-wide/s1/config.toml")).unwrap();
+    assert!(config.contains("iso_sigma = 0.015625"), "{config}");
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    assert!(
+        csv.lines()
+            .nth(2)
+            .unwrap()
+            .starts_with("hopper_uni,me-wide,1,"),
+        "{csv}"
+    );
+    let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    assert!(
+        summary.contains("- `me-wide`: me with `me.iso_sigma=0.015625` (on hopper_uni)"),
+        "{summary}"
+    );
+    assert_eq!(
+        std::fs::metadata(&archive).unwrap().modified().unwrap(),
+        before
+    );
+    // A bad arm is refused before anything runs.
+    let bad = ccqd()
+        .args([
+            "study",
+            "--tasks",
+            "hopper_uni",
+            "--algos",
+            "me",
+            "--arm",
+            "ccqd=ccqd",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("an algorithm's own arm"));
 }

@@ -21,7 +21,9 @@
 //!
 //! Ablations are config flags (`CcqdConfig`): the split point, the number
 //! of representations, fixed pairing, no survivor check, a single TD3
-//! critic, a single PeVFA, no PeVFA.
+//! critic, a single PeVFA, no PeVFA; and, against the official code's
+//! details, PeVFAs that step only when paired, one target-noise draw for
+//! all, one cell sample for both losses, a minibatch stream per PG offspring.
 
 pub mod pevfa;
 pub mod reps;
@@ -307,13 +309,22 @@ impl Emitter for CcqdEmitter {
                 .collect::<Vec<_>>(),
         );
         // PG on decision parts, each paired with a (frozen) representation.
+        let mut own_seeds = Vec::new();
         let pg_jobs: Vec<(usize, usize)> = (0..n_pg)
             .map(|_| {
                 let a = rng.random_range(0..filled.len());
-                (a, self.pair(s.assoc[filled[a].0], rng))
+                let job = (a, self.pair(s.assoc[filled[a].0], rng));
+                if self.cfg.pg_own_minibatches {
+                    own_seeds.push(rng.random::<u64>());
+                }
+                job
             })
             .collect();
-        let trained = self.pg_offspring(split, s, &filled, &pg_jobs, rng.random())?;
+        let draws = match self.cfg.pg_own_minibatches {
+            true => PgDraws::Own(own_seeds),
+            false => PgDraws::Shared(rng.random()),
+        };
+        let trained = self.pg_offspring(split, s, &filled, &pg_jobs, &draws)?;
         offspring.extend(trained);
         assoc.extend(pg_jobs.iter().map(|&(_, r)| r as u32));
         if n_greedy > 0 {
@@ -356,73 +367,17 @@ impl Emitter for CcqdEmitter {
         if s.buffer.is_empty() || archive.filled() == 0 {
             return Ok(());
         }
-        let filled: Vec<usize> = archive.elites().map(|(c, _)| c).collect();
-        // Each filled cell's policy, looked up by cell, once for all steps.
-        let mut by_cell: Vec<Option<&[f32]>> = vec![None; archive.num_cells()];
-        for (c, e) in archive.elites() {
-            by_cell[c] = Some(e.params.as_slice());
-        }
         let split = self.split()?;
         let mut live = s
             .units
             .iter()
             .map(|u| LiveUnit::load(self, split, u))
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let (dev, dec_shapes) = (&self.nets.device, split.dec.shapes());
+        let cells = ArchiveCells::new(archive, &s.assoc);
         let mut batch = Batch::default();
-        // `pevfa_cells` cells, uniform over the filled ones with
-        // replacement, each paired with a representation.
-        let sample_cells = |rng: &mut ChaCha8Rng| -> candle_core::Result<CellSample> {
-            let pairs: Vec<(usize, usize)> = (0..self.cfg.pevfa_cells)
-                .map(|_| {
-                    let cell = filled[rng.random_range(0..filled.len())];
-                    (cell, self.pair(s.assoc[cell], rng))
-                })
-                .collect();
-            let decs = pairs
-                .iter()
-                .map(|&(cell, _)| {
-                    let policy = by_cell[cell].expect("sampled cells are filled");
-                    split
-                        .dec
-                        .build(&constants(&dec_shapes, split.parts(policy).1, dev)?)
-                })
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            Ok(CellSample { pairs, decs })
-        };
-        let noise =
-            |rng: &mut ChaCha8Rng| target_noise(&self.nets, &self.td3, self.td3.batch_size, rng);
         for step in 0..self.cfg.train_steps {
-            // Drawn in one fixed order, so that threads change nothing.
-            s.buffer
-                .sample_into(&mut rng, self.td3.batch_size, &mut batch);
-            let critic_noise = (0..self.cfg.n_reps)
-                .map(|i| self.trains_critic(i).then(|| noise(&mut rng)).transpose())
-                .collect::<candle_core::Result<Vec<_>>>()?;
-            let (pevfa, pevfa_noise) = match self.pevfa_in_use() {
-                Some(_) => {
-                    let cells = sample_cells(&mut rng)?;
-                    let noise = (0..cells.pairs.len())
-                        .map(|_| noise(&mut rng))
-                        .collect::<candle_core::Result<Vec<_>>>()?;
-                    (cells, noise)
-                }
-                None => (CellSample::default(), Vec::new()),
-            };
-            let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
-            let rep = match actor_step {
-                true => sample_cells(&mut rng)?,
-                false => CellSample::default(),
-            };
-            let mb = MiniBatch::new(&self.nets, &batch)?;
-            let step = Step {
-                batch: &mb,
-                critic_noise: &critic_noise,
-                pevfa: &pevfa,
-                pevfa_noise: &pevfa_noise,
-                rep: &rep,
-                actor_step,
-            };
+            let draws = self.draw_step(split, &cells, &s.buffer, step, &mut batch, &mut rng)?;
+            let step = draws.step();
             self.train_step(&mut live, &step)?;
             s.train_steps += 1;
         }
@@ -433,20 +388,163 @@ impl Emitter for CcqdEmitter {
     }
 }
 
+/// The filled cells of the archive at a `tell`, with their policies and
+/// representations, for sampling decision parts.
+struct ArchiveCells<'a> {
+    filled: Vec<usize>,
+    /// Each filled cell's policy, by cell.
+    by_cell: Vec<Option<&'a [f32]>>,
+    assoc: &'a [Option<u32>],
+}
+
+impl<'a> ArchiveCells<'a> {
+    fn new(archive: &'a Archive, assoc: &'a [Option<u32>]) -> Self {
+        let mut by_cell: Vec<Option<&[f32]>> = vec![None; archive.num_cells()];
+        for (c, e) in archive.elites() {
+            by_cell[c] = Some(e.params.as_slice());
+        }
+        ArchiveCells {
+            filled: archive.elites().map(|(c, _)| c).collect(),
+            by_cell,
+            assoc,
+        }
+    }
+}
+
+/// Everything one training step draws at random.
+struct StepDraws {
+    batch: MiniBatch,
+    critic_noise: Vec<Option<candle_core::Tensor>>,
+    pevfa: CellSample,
+    pevfa_noise: Vec<candle_core::Tensor>,
+    /// The representations' loss's own cells; `None` when it reuses the
+    /// PeVFA's (ablation `shared_cell_sample`).
+    rep: Option<CellSample>,
+    actor_step: bool,
+}
+
+impl StepDraws {
+    fn step(&self) -> Step<'_> {
+        Step {
+            batch: &self.batch,
+            critic_noise: &self.critic_noise,
+            pevfa: &self.pevfa,
+            pevfa_noise: &self.pevfa_noise,
+            rep: self.rep.as_ref().unwrap_or(&self.pevfa),
+            actor_step: self.actor_step,
+        }
+    }
+}
+
+impl CcqdEmitter {
+    /// `pevfa_cells` cells, uniform over the filled ones with replacement,
+    /// each paired with a representation, with their decision parts.
+    fn sample_cells(
+        &self,
+        split: &PolicySplit,
+        cells: &ArchiveCells,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<CellSample> {
+        let (dev, dec_shapes) = (&self.nets.device, split.dec.shapes());
+        let pairs: Vec<(usize, usize)> = (0..self.cfg.pevfa_cells)
+            .map(|_| {
+                let cell = cells.filled[rng.random_range(0..cells.filled.len())];
+                (cell, self.pair(cells.assoc[cell], rng))
+            })
+            .collect();
+        let decs = pairs
+            .iter()
+            .map(|&(cell, _)| match cells.by_cell[cell] {
+                Some(policy) => {
+                    split
+                        .dec
+                        .build(&constants(&dec_shapes, split.parts(policy).1, dev)?)
+                }
+                None => candle_core::bail!("sampled cell {cell} is empty"),
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(CellSample { pairs, decs })
+    }
+
+    /// The draws of training step `step`, in one fixed order so that
+    /// threads change nothing: the minibatch, each critic's target noise,
+    /// the PeVFA loss's cells and each term's noise, then (on actor steps)
+    /// the representations' loss's cells. The ablations `shared_target_noise`
+    /// and `shared_cell_sample` draw one noise for all and one cell sample
+    /// for both losses instead.
+    fn draw_step(
+        &self,
+        split: &PolicySplit,
+        cells: &ArchiveCells,
+        buffer: &ReplayBuffer,
+        step: usize,
+        batch: &mut Batch,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<StepDraws> {
+        buffer.sample_into(rng, self.td3.batch_size, batch);
+        let draw =
+            |rng: &mut ChaCha8Rng| target_noise(&self.nets, &self.td3, self.td3.batch_size, rng);
+        let shared_noise = match self.cfg.shared_target_noise {
+            true => Some(draw(rng)?),
+            false => None,
+        };
+        let noise = |rng: &mut ChaCha8Rng| match &shared_noise {
+            Some(n) => Ok(n.clone()),
+            None => draw(rng),
+        };
+        let critic_noise = (0..self.cfg.n_reps)
+            .map(|i| self.trains_critic(i).then(|| noise(rng)).transpose())
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let (pevfa, pevfa_noise) = match self.pevfa_in_use() {
+            Some(_) => {
+                let sample = self.sample_cells(split, cells, rng)?;
+                let noise = (0..sample.pairs.len())
+                    .map(|_| noise(rng))
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                (sample, noise)
+            }
+            None => (CellSample::default(), Vec::new()),
+        };
+        let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
+        let shares_cells = self.cfg.shared_cell_sample && self.pevfa_in_use().is_some();
+        let rep = match (actor_step, shares_cells) {
+            (_, true) => None,
+            (true, false) => Some(self.sample_cells(split, cells, rng)?),
+            (false, false) => Some(CellSample::default()),
+        };
+        Ok(StepDraws {
+            batch: MiniBatch::new(&self.nets, batch)?,
+            critic_noise,
+            pevfa,
+            pevfa_noise,
+            rep,
+            actor_step,
+        })
+    }
+}
+
+/// Where the PG offspring's minibatches come from.
+enum PgDraws {
+    /// One stream (this seed) shared by every job: the official code.
+    Shared(u64),
+    /// A stream per job (ablation `pg_own_minibatches`).
+    Own(Vec<u64>),
+}
+
 impl CcqdEmitter {
     /// PG offspring: for each job (archive index, representation), the
     /// archive policy's decision part trained for `pg_steps` Adam steps on
     /// `-V(s, dec(rep(s)))` with the representation and the value frozen;
     /// returned joined to the representation. As in the official code, all
-    /// jobs see the same minibatch at each step (drawn from `seed`). Jobs
-    /// run in parallel.
+    /// jobs see the same minibatch at each step (unless `draws` gives each
+    /// its own stream). Jobs run in parallel.
     fn pg_offspring(
         &self,
         split: &PolicySplit,
         s: &CcqdState,
         filled: &[(usize, &[f32])],
         jobs: &[(usize, usize)],
-        seed: u64,
+        draws: &PgDraws,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
         let dev = &self.nets.device;
         let (rep_shapes, dec_shapes) = (split.rep.shapes(), split.dec.shapes());
@@ -464,31 +562,46 @@ impl CcqdEmitter {
                 false => None,
             });
         }
-        // The observations of each step's minibatch, shared by every job.
         let steps = match s.buffer.is_empty() || jobs.is_empty() {
             true => 0,
             false => self.cfg.pg_steps,
         };
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let mut batch = Batch::default();
-        let minibatches = (0..steps)
-            .map(|_| {
-                s.buffer
-                    .sample_into(&mut rng, self.td3.batch_size, &mut batch);
-                self.nets.rows(&batch.obs, self.nets.obs_dim)
-            })
-            .collect::<candle_core::Result<Vec<_>>>()?;
+        // The observations of `steps` minibatches drawn from `seed`.
+        let minibatches = |seed: u64| -> candle_core::Result<Vec<candle_core::Tensor>> {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut batch = Batch::default();
+            (0..steps)
+                .map(|_| {
+                    s.buffer
+                        .sample_into(&mut rng, self.td3.batch_size, &mut batch);
+                    self.nets.rows(&batch.obs, self.nets.obs_dim)
+                })
+                .collect()
+        };
+        let shared = match draws {
+            PgDraws::Shared(seed) => minibatches(*seed)?,
+            PgDraws::Own(_) => Vec::new(),
+        };
         let trained = jobs
             .par_iter()
-            .map(|&(a, r)| {
+            .enumerate()
+            .map(|(k, &(a, r))| {
                 let (_, dec) = split.parts(filled[a].1);
                 let (Some(rep), Some(value)) = (&reps[r], &values[r]) else {
                     return Ok(split.join(&s.units[r].rep.0, dec));
                 };
+                let own;
+                let batches = match draws {
+                    PgDraws::Shared(_) => &shared,
+                    PgDraws::Own(seeds) => {
+                        own = minibatches(seeds[k])?;
+                        &own
+                    }
+                };
                 let adam = Adam::new(dec.len(), self.pg_lr);
                 let mut dec = Trainable::load(&dec_shapes, dec, &adam, dev)?;
                 let net = split.dec.build(&dec.params.trainable())?;
-                for obs in &minibatches {
+                for obs in batches {
                     let h = rep.forward(obs)?;
                     let loss = policy_value_loss(value.as_value(), &h, &net, obs)?;
                     dec.step(&loss.backward()?)?;

@@ -501,33 +501,132 @@ fn every_pevfa_steps_every_training_step_whether_or_not_a_cell_is_paired_with_it
 }
 
 #[test]
+fn a_pevfa_steps_only_when_paired_in_the_ablation() {
+    let (_, st, _) = run(
+        &config(&[
+            "ccqd.survivor_check=false",
+            "ccqd.pevfa_steps_unpaired=false",
+        ]),
+        2,
+    );
+    let s = ccqd(&st);
+    let steps: Vec<u64> = s
+        .units
+        .iter()
+        .map(|u| u.pevfa_adam[0].step as u64)
+        .collect();
+    // 4 cells per step reach at most 4 of the 20 PeVFAs.
+    assert!(
+        steps.iter().sum::<u64>() <= 4 * s.train_steps,
+        "{steps:?} over {} steps",
+        s.train_steps
+    );
+    assert!(steps.iter().any(|&n| n > 0), "{steps:?}");
+    for u in &s.units {
+        assert_eq!(u.pevfa_adam[0].step, u.pevfa_adam[1].step);
+    }
+}
+
+/// After one training step of copies of one representation (no actor
+/// step), how far apart representation 0's and 1's critic gradients are
+/// (read from Adam's first moment, relative to the largest).
+fn critic_gradient_gap(noise: &str, extra: &[&str]) -> f32 {
+    let noise = format!("td3.policy_noise={noise}");
+    let mut flags = vec![
+        "ccqd.survivor_check=false",
+        "ccqd.train_steps=1",
+        "ccqd.actor_every=10",
+        noise.as_str(),
+    ];
+    flags.extend_from_slice(extra);
+    let (_, st, _) = run_from(&config(&flags), 0, |s| {
+        let first = s.units[0].clone();
+        for u in &mut s.units[1..] {
+            u.copy_from(&first);
+        }
+    });
+    let u = &ccqd(&st).units;
+    let (a, b) = (u[0].q.adam[0].first_moment(), u[1].q.adam[0].first_moment());
+    let scale = a.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+    let gap = a
+        .iter()
+        .zip(b)
+        .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
+    gap / scale
+}
+
+#[test]
+fn the_shared_noise_ablation_gives_every_critic_the_same_draw() {
+    assert_eq!(
+        critic_gradient_gap("0.2", &["ccqd.shared_target_noise=true"]),
+        0.0,
+        "copies drew different target noise"
+    );
+}
+
+/// One step's draws on a trained state, with `extra` flags.
+fn step_draws(extra: &[&str]) -> StepDraws {
+    let mut flags = vec!["ccqd.pevfa_cells=8"];
+    flags.extend_from_slice(extra);
+    let c = config(&flags);
+    let (e, st, archive) = run(&c, 1);
+    let s = ccqd(&st);
+    let cells = ArchiveCells::new(&archive, &s.assoc);
+    let mut batch = Batch::default();
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    e.draw_step(
+        e.split().unwrap(),
+        &cells,
+        &s.buffer,
+        0,
+        &mut batch,
+        &mut rng,
+    )
+    .unwrap()
+}
+
+fn same_tensor(a: &candle_core::Tensor, b: &candle_core::Tensor) -> bool {
+    let flat = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    flat(a) == flat(b)
+}
+
+#[test]
+fn a_step_draws_noise_per_critic_and_term_and_two_cell_samples_unless_shared() {
+    let d = step_draws(&[]);
+    let step = d.step();
+    let n: Vec<&candle_core::Tensor> = step.critic_noise.iter().flatten().collect();
+    assert_eq!(n.len(), 20);
+    assert!(!same_tensor(n[0], n[1]), "two critics, one noise");
+    assert!(!same_tensor(n[0], &step.pevfa_noise[0]));
+    assert!(!same_tensor(&step.pevfa_noise[0], &step.pevfa_noise[1]));
+    assert_eq!((step.pevfa.pairs.len(), step.rep.pairs.len()), (8, 8));
+    assert_ne!(
+        step.pevfa.pairs, step.rep.pairs,
+        "one sample for both losses"
+    );
+
+    let d = step_draws(&[
+        "ccqd.shared_target_noise=true",
+        "ccqd.shared_cell_sample=true",
+    ]);
+    let step = d.step();
+    let n: Vec<&candle_core::Tensor> = step.critic_noise.iter().flatten().collect();
+    assert!(n.iter().all(|t| same_tensor(t, n[0])));
+    assert!(step.pevfa_noise.iter().all(|t| same_tensor(t, n[0])));
+    assert_eq!(step.pevfa.pairs.len(), 8);
+    assert!(
+        std::ptr::eq(step.rep, step.pevfa),
+        "the PeVFA's cells serve both"
+    );
+}
+
+#[test]
 fn each_critic_draws_its_own_target_noise() {
     // Every representation starts as a copy of the first; after one
     // training step (no actor step, whose samples differ per
-    // representation) their critics' gradients, read from Adam's first
-    // moment, differ only through the target noise.
-    let gap = |noise: &str| {
-        let c = config(&[
-            "ccqd.survivor_check=false",
-            "ccqd.train_steps=1",
-            "ccqd.actor_every=10",
-            &format!("td3.policy_noise={noise}"),
-        ]);
-        let (_, st, _) = run_from(&c, 0, |s| {
-            let first = s.units[0].clone();
-            for u in &mut s.units[1..] {
-                u.copy_from(&first);
-            }
-        });
-        let u = &ccqd(&st).units;
-        let (a, b) = (u[0].q.adam[0].first_moment(), u[1].q.adam[0].first_moment());
-        let scale = a.iter().fold(0.0f32, |m, x| m.max(x.abs()));
-        let gap = a
-            .iter()
-            .zip(b)
-            .fold(0.0f32, |m, (x, y)| m.max((x - y).abs()));
-        gap / scale
-    };
+    // representation) their critics' gradients differ only through the
+    // target noise.
+    let gap = |noise: &str| critic_gradient_gap(noise, &[]);
     // Without noise the copies train bit for bit alike; with it, apart.
     let (noisy, quiet) = (gap("0.2"), gap("0.0"));
     assert_eq!(quiet, 0.0, "without noise the gradients differ");
@@ -549,7 +648,13 @@ fn pg_offspring_share_each_steps_minibatch() {
         .collect();
     let split = e.split().unwrap();
     let kids = e
-        .pg_offspring(split, s, &filled, &[(0, 1), (0, 1), (0, 2)], 9)
+        .pg_offspring(
+            split,
+            s,
+            &filled,
+            &[(0, 1), (0, 1), (0, 2)],
+            &PgDraws::Shared(9),
+        )
         .unwrap();
     assert_eq!(kids[0], kids[1], "one minibatch per step for all");
     assert_ne!(
@@ -562,4 +667,41 @@ fn pg_offspring_share_each_steps_minibatch() {
         split.parts(&kids[2]).1,
         "another representation, another child"
     );
+}
+
+#[test]
+fn pg_offspring_draw_their_own_minibatches_in_the_ablation() {
+    let (e, mut st, archive) = run(&config(&["ccqd.pg_own_minibatches=true"]), 1);
+    let s = st.as_ccqd().unwrap();
+    let filled: Vec<(usize, &[f32])> = archive
+        .elites()
+        .map(|(c, el)| (c, el.params.as_slice()))
+        .collect();
+    let split = e.split().unwrap();
+    let kids = e
+        .pg_offspring(
+            split,
+            s,
+            &filled,
+            &[(0, 1), (0, 1), (0, 1)],
+            &PgDraws::Own(vec![5, 6, 5]),
+        )
+        .unwrap();
+    assert_ne!(
+        kids[0], kids[1],
+        "own streams, other minibatches, other children"
+    );
+    assert_eq!(kids[0], kids[2], "the same stream, the same child");
+    // And `ask` on one state gives the same Iso-LineDD offspring and other
+    // PG offspring than the official code's.
+    let (official_e, base, base_archive) = run(&config(&[]), 1);
+    let ask = |e: &CcqdEmitter| {
+        let mut st = base.clone();
+        e.ask(&mut st, &base_archive, &mut ChaCha8Rng::seed_from_u64(4))
+            .unwrap()
+    };
+    let (official, own) = (ask(&official_e), ask(&e));
+    let (n_iso, n_pg, _) = e.composition();
+    assert!(official[..n_iso] == own[..n_iso], "Iso-LineDD unchanged");
+    assert!(official[n_iso..n_iso + n_pg] != own[n_iso..n_iso + n_pg]);
 }

@@ -281,7 +281,8 @@ impl CcqdEmitter {
     /// representation with its own noise: `P_k(s, a, chi_k(d_j))` regresses
     /// to `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
     /// With `group` empty the PeVFA still steps (zero gradient), as in the
-    /// official code, where one Adam update covers every PeVFA.
+    /// official code, where one Adam update covers every PeVFA (unless the
+    /// ablation `pevfa_steps_unpaired = false` skips it).
     fn pevfa_update(
         &self,
         u: &mut LiveUnit,
@@ -292,6 +293,9 @@ impl CcqdEmitter {
         let Some(pv) = u.pevfa.as_mut() else {
             candle_core::bail!("a PeVFA update on a representation without a live PeVFA");
         };
+        if group.is_empty() && !self.cfg.pevfa_steps_unpaired {
+            return Ok(());
+        }
         let b = step.batch;
         let mut losses: [Option<Tensor>; 2] = [None, None];
         for &j in group {

@@ -57,6 +57,8 @@ pub struct RunRecord {
     pub archive: ArchiveExport,
     /// False when the archive comes from a checkpoint of an unfinished run.
     pub finished: bool,
+    /// What the figures call it: the algorithm, or a study arm's name.
+    pub name: String,
 }
 
 impl RunRecord {
@@ -100,6 +102,7 @@ impl RunRecord {
         };
         Ok(RunRecord {
             dir: dir.to_path_buf(),
+            name: algo_name(config.algo).to_string(),
             config,
             rows,
             archive,
@@ -107,8 +110,16 @@ impl RunRecord {
         })
     }
 
+    /// The record under another name (a study arm's).
+    pub fn named(self, name: &str) -> Self {
+        RunRecord {
+            name: name.to_string(),
+            ..self
+        }
+    }
+
     fn label(&self) -> String {
-        format!("{} {}", self.config.task, algo_name(self.config.algo))
+        format!("{} {}", self.config.task, self.name)
     }
 }
 
@@ -336,7 +347,7 @@ pub fn write_comparison(records: &[RunRecord], out: &Path) -> Result<PathBuf, Re
             "| `{}` | {} | {} | {} | {} | {:.1} | {:.2} | {:.2} | {:.4e} |",
             r.dir.display(),
             r.config.task,
-            algo_name(r.config.algo),
+            r.name,
             r.config.seed,
             m.env_steps,
             m.qd_score,
