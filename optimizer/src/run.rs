@@ -6,6 +6,7 @@ use std::io::IsTerminal;
 use std::path::Path;
 use std::time::Instant;
 
+use ccqd_schemas::array::DType;
 use ccqd_schemas::env::TaskSpec;
 use ccqd_schemas::net;
 
@@ -120,6 +121,7 @@ fn no_local_task(task: &str, e: EnvProcError) -> anyhow::Error {
 /// The evaluator of a run: the fleet, and step-by-step or server-side rollouts.
 pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evaluator> {
     let fleet = connect(source, &config.task)?;
+    drivable(fleet.spec())?;
     let mut evaluator = Evaluator::new(fleet, config.episode_len, config.seed);
     evaluator.server_rollouts = source.server_rollouts;
     if source.pipeline {
@@ -127,6 +129,37 @@ pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evalu
         tracing::info!("pipelined steps: two half-batches in flight per env server");
     }
     Ok(evaluator)
+}
+
+/// Refuses a task whose spaces the policies here cannot drive: they are MLPs
+/// from f32 observation vectors to continuous f32 actions. (The protocol
+/// also carries u8 image observations and discrete actions, which
+/// simulators such as `clients/python/examples/serve_atari_pong.py` serve.)
+pub fn drivable(spec: &TaskSpec) -> anyhow::Result<()> {
+    let (obs, act) = (&spec.observation_space, &spec.action_space);
+    let mut not = Vec::new();
+    if obs.dtype != DType::F32 {
+        not.push(format!(
+            "{} observations of shape {:?}",
+            obs.dtype.name(),
+            obs.shape
+        ));
+    }
+    match act.dtype {
+        DType::F32 => {}
+        DType::I64 => not.push(format!(
+            "discrete actions ({} of them, as i64 indices)",
+            act.high.first().map_or(0.0, |h| h + 1.0)
+        )),
+        other => not.push(format!("{} actions", other.name())),
+    }
+    anyhow::ensure!(
+        not.is_empty(),
+        "task {} has {}: the policies of this build are MLPs from f32 observation vectors to continuous f32 actions, so they cannot drive it",
+        spec.name,
+        not.join(" and ")
+    );
+    Ok(())
 }
 
 /// The archive's tessellation for `config` on a task with these descriptor bounds.
@@ -398,4 +431,46 @@ pub fn describe(dir: &Path, s: &Summary) -> String {
         "run finished: {} generations, {} env steps in {:.0} s\n  episodes of {} steps ({from}); QD-score offset {} = reward offset {} x {} steps\n  QD-score {:.1} (sum of fitness + offset over {} filled cells), coverage {:.1}% of cells, max fitness {:.1}, mean fitness {:.1}, QD-score AUC {:.3e}\n  results in {}: metrics.csv / metrics.jsonl (per generation), archive.msgpack (final elites with parameters), checkpoint.msgpack (resume with `ccqd resume {}`)",
         s.generations, m.env_steps, m.wall_s, s.episode_len, s.qd_offset(), s.reward_offset, s.episode_len, m.qd_score, m.archive_size, m.coverage, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ccqd_schemas::env::BoxSpace;
+
+    #[test]
+    fn image_observations_and_discrete_actions_are_refused_by_name() {
+        let hopper = ccqd_schemas::golden::task_spec();
+        drivable(&hopper).unwrap();
+        let pong = TaskSpec {
+            name: "pong".into(),
+            observation_space: BoxSpace {
+                shape: vec![4, 84, 84],
+                low: vec![0.0; 4 * 84 * 84],
+                high: vec![255.0; 4 * 84 * 84],
+                dtype: DType::U8,
+            },
+            action_space: BoxSpace {
+                shape: vec![1],
+                low: vec![0.0],
+                high: vec![5.0],
+                dtype: DType::I64,
+            },
+            ..hopper.clone()
+        };
+        let e = drivable(&pong).unwrap_err().to_string();
+        assert!(
+            e.contains("task pong has u8 observations of shape [4, 84, 84] and discrete actions (6 of them"),
+            "{e}"
+        );
+        let images = TaskSpec {
+            observation_space: pong.observation_space.clone(),
+            ..hopper
+        };
+        let e = drivable(&images).unwrap_err().to_string();
+        assert!(
+            e.contains("u8 observations") && !e.contains("discrete"),
+            "{e}"
+        );
+    }
 }

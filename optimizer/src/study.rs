@@ -558,7 +558,7 @@ fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
 /// and those env steps as a fraction of PGA-ME's own.
 fn time_to_target(spec: &StudySpec, results: &[RunResult]) -> String {
     let mut s = String::from(
-        "\nTime to reach PGA-ME's median final QD-score (medians over the runs that reach it; steps / PGA-ME's: that median over PGA-ME's):\n\n| task | target QD-score | algorithm | runs reaching it | env steps | steps / PGA-ME's | wall s |\n|---|---|---|---|---|---|---|\n",
+        "\nTime to reach PGA-ME's median final QD-score (medians over the runs that reach it; steps / PGA-ME's: the median env steps over PGA-ME's own):\n\n| task | target QD-score | algorithm | runs reaching it | env steps | steps / PGA-ME's | wall s |\n|---|---|---|---|---|---|---|\n",
     );
     for task in &spec.tasks {
         let pga = finals(results, task, "pga-me");

@@ -131,10 +131,13 @@ class EnvClient:
         return p.decode_array(r["observations"]), p.decode_array(r["features"])
 
     def step(self, session_id: int, actions) -> Dict[str, np.ndarray]:
-        """Keys: observations, rewards, terminated, truncated, features, active, unstable."""
+        """Keys: observations, rewards, terminated, truncated, features, active, unstable.
+        Integer actions travel as i64 (a discrete task's indices), others as f32."""
+        a = np.asarray(actions)
+        dtype = "i64" if np.issubdtype(a.dtype, np.integer) else "f32"
         r = self._c.call(
             "step",
-            {"session_id": int(session_id), "actions": p.encode_array(actions, "f32")},
+            {"session_id": int(session_id), "actions": p.encode_array(a, dtype)},
         )
         return {k: p.decode_array(v) for k, v in r.items()}
 

@@ -96,6 +96,13 @@ def unpack(data: bytes) -> Any:
         raise ProtocolError("malformed", f"not MessagePack: {e}") from e
 
 
+def numpy_dtype(name: str) -> np.dtype:
+    """The numpy dtype of a protocol dtype name (``"f32"``, ``"u8"``, ...)."""
+    if name not in _DTYPES:
+        raise ProtocolError("invalid_shape", f"unknown dtype {name!r}")
+    return _DTYPES[name]
+
+
 def encode_array(a: Any, dtype: Optional[str] = None) -> Dict[str, Any]:
     """A numpy array (or nested sequence) as a protocol Array."""
     arr = np.asarray(a)
@@ -203,13 +210,73 @@ def policy_key(run_id: str, op: str) -> str:
 
 def box_space(low: Sequence[float], high: Sequence[float], shape=None, dtype: str = "f32"):
     """A BoxSpace map."""
-    low, high = list(map(float, low)), list(map(float, high))
+    low, high = list(map(float, np.ravel(low))), list(map(float, np.ravel(high)))
     return {
-        "shape": list(shape) if shape is not None else [len(low)],
+        "shape": [int(d) for d in shape] if shape is not None else [len(low)],
         "low": low,
         "high": high,
         "dtype": dtype,
     }
+
+
+def image_space(shape: Sequence[int]) -> Dict[str, Any]:
+    """An observation space of ``u8`` images (e.g. ``[4, 84, 84]`` stacked
+    grayscale frames), each element in ``[0, 255]``."""
+    n = int(np.prod(shape))
+    return box_space([0.0] * n, [255.0] * n, shape=shape, dtype="u8")
+
+
+def discrete_space(n: int) -> Dict[str, Any]:
+    """An action space of ``n`` discrete actions: shape ``[1]``, bounds
+    ``[0, n - 1]``, dtype ``i64``; actions travel as ``[envs, 1]`` i64 arrays."""
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise ValueError(f"a discrete space needs at least 1 action, not {n!r}")
+    return box_space([0.0], [float(n - 1)], dtype="i64")
+
+
+#: The dtypes a space's arrays may travel in, per role.
+OBSERVATION_DTYPES = ("f32", "u8")
+ACTION_DTYPES = ("f32", "i64")
+
+
+def check_space(space: Any, role: str) -> Dict[str, Any]:
+    """Checks a BoxSpace map as the ``role`` ("observation" or "action")
+    space of a task; raises ``ValueError`` saying what is wrong.
+
+    Observations are ``f32`` vectors or ``u8`` images (bounds within
+    ``[0, 255]``); actions are ``f32`` (continuous, clipped to the bounds)
+    or ``i64`` (discrete: shape ``[1]``, low ``[0]``, high ``[n - 1]``)."""
+    if not isinstance(space, dict) or not {"shape", "low", "high", "dtype"} <= set(space):
+        raise ValueError(f"the {role} space must be a map with shape, low, high and dtype")
+    allowed = OBSERVATION_DTYPES if role == "observation" else ACTION_DTYPES
+    dtype = space["dtype"]
+    if dtype not in allowed:
+        raise ValueError(f"the {role} space's dtype {dtype!r} is not one of {', '.join(allowed)}")
+    shape = space["shape"]
+    if not isinstance(shape, list) or not shape or not all(_uint(d) and d > 0 for d in shape):
+        raise ValueError(f"the {role} space's shape {shape!r} must list positive integers")
+    n = int(np.prod(shape))
+    low = np.asarray(space["low"], dtype=np.float64)
+    high = np.asarray(space["high"], dtype=np.float64)
+    if low.shape != (n,) or high.shape != (n,):
+        raise ValueError(
+            f"the {role} space's low and high must have {n} values (shape {shape}), not {low.size} and {high.size}"
+        )
+    if np.any(np.isnan(low)) or np.any(np.isnan(high)) or np.any(low > high):
+        raise ValueError(f"the {role} space's bounds must be numbers with low <= high")
+    if dtype == "u8" and (np.any(low < 0) or np.any(high > 255)):
+        raise ValueError(f"the {role} space is u8: its bounds must lie in [0, 255]")
+    if dtype == "i64":
+        k = high[0] + 1 if n == 1 else 0
+        if shape != [1] or low[0] != 0 or not (np.isfinite(k) and k == int(k) and k >= 1):
+            raise ValueError(
+                f"a discrete {role} space has shape [1], low [0] and high [n - 1] (n actions; see discrete_space)"
+            )
+    return space
+
+
+def _uint(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 #: Descriptor kinds (DescriptorSpec ``kind``) and how the optimizer makes an
@@ -285,6 +352,9 @@ def task_spec(
 ) -> Dict[str, Any]:
     """A TaskSpec map (see PROTOCOL.md), checked.
 
+    ``observation_space``, ``action_space``: BoxSpace maps
+    (:func:`box_space`, :func:`image_space`, :func:`discrete_space`; see
+    :func:`check_space` for what each may be).
     ``descriptor``: a map with ``kind``, ``low``, ``high``, ``names`` and
     optionally ``dim`` (see :func:`descriptor_spec` for the kinds: per-step
     features averaged (``feet_contact``, ``mean``), taken at the last valid
@@ -307,6 +377,8 @@ def task_spec(
     )
     if not isinstance(name, str) or not name:
         raise ValueError(f"task name must be a non-empty string, not {name!r}")
+    check_space(observation_space, "observation")
+    check_space(action_space, "action")
     reward_offset = float(reward_offset)
     if not np.isfinite(reward_offset):
         raise ValueError(f"reward_offset {reward_offset} must be finite")

@@ -60,13 +60,17 @@ class _Session:
         self.autoreset = autoreset
         self.obs_dim = int(np.prod(spec["observation_space"]["shape"]))
         self.act_dim = int(np.prod(spec["action_space"]["shape"]))
+        # Observations travel in their space's dtype: f32 vectors or u8 images.
+        self.obs_dtype = spec["observation_space"]["dtype"]
+        # Discrete actions: one i64 index per env, in [0, high].
+        self.discrete = spec["action_space"]["dtype"] == "i64"
         self.desc_dim = int(spec["descriptor"]["dim"])
         self.desc_low = np.asarray(spec["descriptor"]["low"], dtype=np.float64)
         self.desc_high = np.asarray(spec["descriptor"]["high"], dtype=np.float64)
         self.desc_names = list(spec["descriptor"]["names"])
         self.low = np.asarray(spec["action_space"]["low"], dtype=np.float64)
         self.high = np.asarray(spec["action_space"]["high"], dtype=np.float64)
-        self.obs = np.zeros((self.n, self.obs_dim), np.float32)
+        self.obs = np.zeros((self.n, self.obs_dim), p.numpy_dtype(self.obs_dtype))
         self.features = np.zeros((self.n, self.desc_dim), np.float32)
         self.steps = np.zeros(self.n, np.int64)
         self.done = np.zeros(self.n, bool)  # finished (disabled) or awaiting autoreset (next_step)
@@ -101,12 +105,21 @@ class _Session:
         # As the Rust server does: every step's features within the descriptor's bounds.
         return np.clip(f, self.desc_low, self.desc_high).astype(np.float32)
 
+    def _flat_obs(self, obs) -> np.ndarray:
+        """One observation, row-major, in the space's dtype."""
+        flat = np.asarray(obs).reshape(-1)
+        if flat.size != self.obs_dim:
+            raise p.ProtocolError(
+                "internal", f"the env returned an observation of {flat.size} values; the task's space has {self.obs_dim}"
+            )
+        return flat.astype(self.obs.dtype, copy=False)
+
     def _reset_one(self, i: int, seed: Optional[int]):
         try:
             obs, info = self.envs[i].reset(seed=seed)
         except Exception as e:
             raise _user_error(f"env.reset() of env {i}", e) from e
-        self.obs[i] = np.asarray(obs, dtype=np.float32).reshape(-1)
+        self.obs[i] = self._flat_obs(obs)
         self.features[i] = self._feats(i, obs, info)
         self.steps[i] = 0
         self.done[i] = self.term[i] = self.trunc[i] = False
@@ -126,7 +139,7 @@ class _Session:
         self.first_reset = False
         self.was_reset = True
         return {
-            "observations": p.encode_array(self.obs, "f32"),
+            "observations": p.encode_array(self.obs, self.obs_dtype),
             "features": p.encode_array(self.features, "f32"),
         }
 
@@ -136,7 +149,10 @@ class _Session:
         active = np.zeros(n, bool)
         unstable = np.zeros(n, bool)
         feats_before = self.features.copy()
-        a = np.clip(actions.astype(np.float64), self.low, self.high)
+        if self.discrete:
+            a = actions  # checked: integers within the bounds
+        else:
+            a = np.clip(actions.astype(np.float64), self.low, self.high)
         for i in range(n):
             if self.done[i]:
                 if self.autoreset == "next_step":
@@ -144,8 +160,9 @@ class _Session:
                     feats_before[i] = self.features[i]
                 continue
             try:
-                obs, r, term, trunc, info = self.envs[i].step(a[i].astype(np.float32))
-                obs = np.asarray(obs, dtype=np.float32).reshape(-1)
+                action = int(a[i, 0]) if self.discrete else a[i].astype(np.float32)
+                obs, r, term, trunc, info = self.envs[i].step(action)
+                obs = self._flat_obs(obs)
                 bad = not (np.all(np.isfinite(obs)) and np.isfinite(r))
             except Exception:
                 # A failing simulator is the protocol's unstable physics; the
@@ -175,7 +192,7 @@ class _Session:
             term[~active] = False
             trunc[~active] = False
         return {
-            "observations": p.encode_array(self.obs, "f32"),
+            "observations": p.encode_array(self.obs, self.obs_dtype),
             "rewards": p.encode_array(rewards, "f64"),
             "terminated": p.encode_array(term, "bool"),
             "truncated": p.encode_array(trunc, "bool"),
@@ -219,6 +236,8 @@ class EnvServer:
                 raise ValueError(f"task {name!r} has a spec named {spec.get('name')!r}")
             d = spec["descriptor"]
             p.descriptor_spec(d["kind"], d["low"], d["high"], d["names"], d.get("dim"))
+            p.check_space(spec["observation_space"], "observation")
+            p.check_space(spec["action_space"], "action")
         self.tasks = tasks  # name -> (make_env, spec, features)
         self.server_id = server_id
         self.max_envs = max_envs
@@ -351,11 +370,21 @@ class EnvServer:
         if "actions" not in req:
             raise p.ProtocolError("malformed", "step needs actions")
         a = p.decode_array(req["actions"])
-        if a.dtype not in (np.float32, np.float64):
+        if s.discrete:
+            if a.dtype != np.int64:
+                raise p.ProtocolError("invalid_shape", f"this task's actions are discrete: i64 indices, not {a.dtype}")
+        elif a.dtype not in (np.float32, np.float64):
             raise p.ProtocolError("invalid_shape", f"actions must be f32 or f64, not {a.dtype}")
         if a.shape != (s.n, s.act_dim):
             raise p.ProtocolError("invalid_shape", f"actions have shape {list(a.shape)}, [{s.n}, {s.act_dim}] expected")
-        if not np.all(np.isfinite(a)):
+        if s.discrete:
+            out = (a < 0) | (a > s.high)
+            if np.any(out):
+                i = int(np.flatnonzero(out.any(axis=1))[0])
+                raise p.ProtocolError(
+                    "invalid_value", f"action {int(a[i, 0])} of env {i} is not one of 0..{int(s.high[0])}"
+                )
+        elif not np.all(np.isfinite(a)):
             raise p.ProtocolError("invalid_value", "actions must be finite")
         with s.lock:
             if not s.was_reset:

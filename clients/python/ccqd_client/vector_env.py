@@ -24,12 +24,24 @@ from .net import EnvClient
 _MODES = {AutoresetMode.NEXT_STEP: "next_step", AutoresetMode.DISABLED: "disabled"}
 
 
-def box(space: Dict[str, Any]) -> gym.spaces.Box:
-    """A protocol BoxSpace as a float32 Gymnasium Box."""
+def box(space: Dict[str, Any]) -> gym.spaces.Space:
+    """A protocol BoxSpace as a Gymnasium space: a float32 Box, a uint8 Box
+    (images) or, for a discrete (``i64``) space of ``n`` actions, ``Discrete(n)``."""
     shape = tuple(space["shape"])
-    low = np.asarray(space["low"], dtype=np.float32).reshape(shape)
-    high = np.asarray(space["high"], dtype=np.float32).reshape(shape)
-    return gym.spaces.Box(low=low, high=high, shape=shape, dtype=np.float32)
+    dtype = space.get("dtype", "f32")
+    if dtype == "i64":
+        return gym.spaces.Discrete(int(space["high"][0]) + 1)
+    np_dtype = np.uint8 if dtype == "u8" else np.float32
+    low = np.asarray(space["low"], dtype=np.float64).reshape(shape).astype(np_dtype)
+    high = np.asarray(space["high"], dtype=np.float64).reshape(shape).astype(np_dtype)
+    return gym.spaces.Box(low=low, high=high, shape=shape, dtype=np_dtype)
+
+
+def _actions(space: gym.spaces.Space, actions, n: int) -> np.ndarray:
+    """Actions as the protocol's ``[n, act_dim]``: i64 indices for a discrete space."""
+    if isinstance(space, gym.spaces.Discrete):
+        return np.asarray(actions, dtype=np.int64).reshape(n, 1)
+    return np.asarray(actions, dtype=np.float32).reshape(n, -1)
 
 
 def _seeds(seed, n: int):
@@ -75,22 +87,26 @@ class RemoteVectorEnv(VectorEnv):
 
     def reset(self, *, seed=None, options: Optional[Dict[str, Any]] = None):
         """Resets every env; an int seed gives env ``i`` the seed ``seed + i``.
-        Returns ``(observations [n, obs_dim], {"features": [n, desc_dim]})``."""
+        Returns ``(observations [n, *shape], {"features": [n, desc_dim]})``."""
         if options and "reset_mask" in options and not np.all(options["reset_mask"]):
             raise NotImplementedError("the protocol resets whole sessions; reset_mask must be all True")
         if seed is not None:
             self._np_random_seed = seed if isinstance(seed, int) else None
         obs, features = self.client.reset(self.session_id, _seeds(seed, self.num_envs))
-        return obs, {"features": features}
+        return self._obs(obs), {"features": features}
+
+    def _obs(self, obs: np.ndarray) -> np.ndarray:
+        """The protocol's flat ``[n, obs_dim]`` observations in the space's shape."""
+        return obs.reshape((self.num_envs,) + self.single_observation_space.shape)
 
     def step(self, actions):
         """One request for all envs: ``(obs, rewards, terminations, truncations,
         infos)`` with infos ``features`` (state before the step), ``active``
         and ``unstable``."""
-        a = np.asarray(actions, dtype=np.float32).reshape(self.num_envs, -1)
+        a = _actions(self.single_action_space, actions, self.num_envs)
         r = self.client.step(self.session_id, a)
         infos = {"features": r["features"], "active": r["active"], "unstable": r["unstable"]}
-        return r["observations"], r["rewards"], r["terminated"], r["truncated"], infos
+        return self._obs(r["observations"]), r["rewards"], r["terminated"], r["truncated"], infos
 
     def close_extras(self, **kwargs):
         if not self._closed_session:
@@ -121,14 +137,14 @@ class RemoteEnv(gym.Env):
         # a seeded reset makes every later reset reproducible too.
         s = seed if seed is not None else int(self.np_random.integers(0, 2**63 - 1))
         obs, features = self.client.reset(self.session_id, [s])
-        return obs[0], {"features": features[0]}
+        return obs[0].reshape(self.observation_space.shape), {"features": features[0]}
 
     def step(self, action):
-        a = np.asarray(action, dtype=np.float32).reshape(1, -1)
+        a = _actions(self.action_space, action, 1)
         r = self.client.step(self.session_id, a)
         info = {"features": r["features"][0], "unstable": bool(r["unstable"][0])}
         return (
-            r["observations"][0],
+            r["observations"][0].reshape(self.observation_space.shape),
             float(r["rewards"][0]),
             bool(r["terminated"][0]),
             bool(r["truncated"][0]),

@@ -1,0 +1,146 @@
+"""Atari Pong served from Python: u8 frames and discrete actions end to end
+(the ROM comes with ale-py)."""
+
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from ccqd_client import EnvClient, RemoteError, RemoteVectorEnv, open_session, serve
+from ccqd_client.protocol import check_space, discrete_space, image_space, task_spec
+from conftest import ccqd, free_port
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
+import serve_atari_pong as pong  # noqa: E402
+
+
+@pytest.fixture
+def pong_server():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = serve(pong.make_env, pong.spec(episode_len=60), pong.paddle_moved, server_id="py-pong-test", listen=[endpoint], max_envs=8)
+    session = open_session(connect=[endpoint])
+    client = EnvClient(session, "py-pong-test", timeout=10.0)
+    yield endpoint, client
+    session.close()
+    server.close()
+    server.zenoh.close()
+
+
+def test_the_pong_spec_has_u8_frames_and_six_discrete_actions():
+    s = pong.spec()
+    assert s["observation_space"]["shape"] == [4, 84, 84]
+    assert s["observation_space"]["dtype"] == "u8"
+    assert s["action_space"] == {"shape": [1], "low": [0.0], "high": [5.0], "dtype": "i64"}
+    assert pong.spec(frame_stack=1)["observation_space"]["shape"] == [84, 84]
+
+
+def test_spaces_are_checked():
+    check_space(image_space([2, 3]), "observation")
+    check_space(discrete_space(3), "action")
+    bad = [
+        ({"shape": [1], "low": [0.0], "high": [2.0], "dtype": "i64"}, "observation", "dtype"),
+        (image_space([2, 3]), "action", "dtype"),
+        ({"shape": [2], "low": [0.0, 0.0], "high": [2.0, 2.0], "dtype": "i64"}, "action", "discrete"),
+        ({"shape": [1], "low": [1.0], "high": [2.0], "dtype": "i64"}, "action", "discrete"),
+        ({"shape": [1], "low": [0.0], "high": [2.5], "dtype": "i64"}, "action", "discrete"),
+        ({"shape": [2], "low": [0.0], "high": [1.0], "dtype": "f32"}, "action", "2 values"),
+        ({"shape": [1], "low": [0.0], "high": [300.0], "dtype": "u8"}, "observation", "[0, 255]"),
+        ({"shape": [], "low": [], "high": [], "dtype": "f32"}, "observation", "positive integers"),
+    ]
+    for space, role, why in bad:
+        with pytest.raises(ValueError) as e:
+            check_space(space, role)
+        assert why in str(e.value), (space, str(e.value))
+    with pytest.raises(ValueError):
+        discrete_space(0)
+    d = {"kind": "mean", "dim": 1, "low": [0.0], "high": [1.0], "names": ["x"]}
+    with pytest.raises(ValueError, match="observation space"):
+        task_spec("t", discrete_space(2), discrete_space(2), d, 0.0, 10, 0.1)
+
+
+def test_served_frames_and_actions_match_the_local_env_step_for_step(pong_server):
+    _, c = pong_server
+    opened = c.open("pong", 2, 0, None, "disabled")
+    sid = opened["session_id"]
+    obs, feats = c.reset(sid, [7, 8])
+    assert obs.dtype == np.uint8 and obs.shape == (2, 4 * 84 * 84)
+    assert feats.tolist() == [[0.0], [0.0]]
+    local = pong.make_env()
+    lo, _ = local.reset(seed=7)
+    assert np.array_equal(obs[0], lo.reshape(-1))
+    rng = np.random.default_rng(0)
+    for _ in range(40):
+        a = rng.integers(0, 6, size=(2, 1), dtype=np.int64)
+        r = c.step(sid, a)
+        lo, lr, lt, _, _ = local.step(int(a[0, 0]))
+        assert r["observations"].dtype == np.uint8
+        assert np.array_equal(r["observations"][0], lo.reshape(-1))
+        assert r["rewards"][0] == lr and bool(r["terminated"][0]) == lt
+    local.close()
+    c.close(sid)
+
+
+def test_the_descriptor_feature_is_the_previous_action_moving_the_paddle(pong_server):
+    _, c = pong_server
+    sid = c.open("pong", 1, 0, None, "disabled")["session_id"]
+    c.reset(sid, [1])
+    actions = [2, 0, 3, 5, 1, 4]
+    got = [c.step(sid, np.array([[a]], dtype=np.int64))["features"][0, 0] for a in actions]
+    # Step k reports the state before it: the reset's NOOP, then each previous action.
+    assert got == [0.0] + [1.0 if a >= 2 else 0.0 for a in actions[:-1]]
+    c.close(sid)
+
+
+def test_bad_actions_get_typed_errors_and_the_server_keeps_serving(pong_server):
+    _, c = pong_server
+    sid = c.open("pong", 2, 0, None, "disabled")["session_id"]
+    c.reset(sid, [1, 2])
+    for actions, code, text in [
+        (np.zeros((2, 1), np.float32), "invalid_shape", "discrete"),
+        (np.array([[0], [6]], np.int64), "invalid_value", "env 1"),
+        (np.array([[-1], [0]], np.int64), "invalid_value", "env 0"),
+        (np.zeros((2, 2), np.int64), "invalid_shape", "[2, 1]"),
+    ]:
+        with pytest.raises(RemoteError) as e:
+            c.step(sid, actions)
+        assert e.value.code == code and text in str(e.value), (code, str(e.value))
+    r = c.step(sid, np.array([[1], [2]], np.int64))
+    assert r["observations"].shape == (2, 4 * 84 * 84)
+    c.close(sid)
+
+
+def test_a_served_pong_is_a_gymnasium_vector_env_with_discrete_actions(pong_server):
+    _, c = pong_server
+    env = RemoteVectorEnv(c, "pong", 2, seed=3)
+    assert env.single_action_space == gym.spaces.Discrete(6)
+    assert env.single_observation_space.dtype == np.uint8
+    obs, info = env.reset(seed=5)
+    assert obs.shape == (2, 4, 84, 84) and obs.dtype == np.uint8
+    obs, rew, term, trunc, info = env.step(env.action_space.sample())
+    assert obs.shape == (2, 4, 84, 84) and rew.shape == (2,)
+    env.close()
+
+
+def test_the_reward_offset_bounds_a_random_players_game_at_every_length():
+    env = pong.make_env()
+    env.reset(seed=11)
+    env.action_space.seed(11)
+    fitness, steps = 0.0, 0
+    for _ in range(pong.EPISODE_LEN):
+        _, r, term, trunc, _ = env.step(env.action_space.sample())
+        fitness += r
+        steps += 1
+        assert fitness + pong.REWARD_OFFSET * steps >= 0, (steps, fitness)
+        if term or trunc:
+            break
+    env.close()
+    assert fitness < -5, "the random player lost points (the bound was tested)"
+
+
+def test_the_rust_optimizer_refuses_pong_with_a_clear_error(pong_server, tmp_path):
+    endpoint, _ = pong_server
+    r = ccqd("run", "--task", "pong", "--algo", "me", "--budget", "1000", "--env-server", endpoint, "--out", tmp_path / "run")
+    assert r.returncode != 0
+    assert "u8" in r.stderr and "discrete" in r.stderr, r.stderr
