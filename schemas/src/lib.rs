@@ -10,6 +10,8 @@
 //!   reset and step).
 //! * [`policy`]: policy-service messages (list elites, fetch parameters, act).
 //! * [`mlp`]: the policy network layout and its reference forward pass.
+//! * [`conv`]: the convolutional policy for image observations (Atari) and
+//!   its reference forward pass.
 //! * [`rollout`]: server-side rollouts (whole episodes per request) and the
 //!   episode accounting every evaluator shares.
 //! * [`error`]: the typed error reply and its codes.
@@ -32,6 +34,7 @@
 
 pub mod array;
 pub mod codec;
+pub mod conv;
 pub mod env;
 pub mod error;
 pub mod golden;

@@ -4,6 +4,8 @@
 //! from candle's autograd.
 //!
 //! * [`mlp`]: the MLP architecture and the network as a `Module`;
+//! * [`conv`]: the conv policy for image observations (its convolutions
+//!   unfolded onto the same products);
 //! * [`ops`]: the two products networks are made of (`matmul`, `dense`);
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
@@ -30,6 +32,7 @@
 
 pub mod activation;
 pub mod adam;
+pub mod conv;
 pub mod device;
 pub mod mlp;
 pub mod ops;

@@ -1,0 +1,238 @@
+use candle_core::{Device, Module, Tensor, Var};
+use ccqd_schemas::conv::{forward, ConvLayer, ConvLayout, Nonlinearity};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+use crate::nn::params::ParamSet;
+
+/// Two convs (4x4 at 2, 3x3 at 1) on 2x12x12 frames, a dense layer of 5, 3 outputs.
+fn small(conv_activation: Nonlinearity, hidden_activation: Nonlinearity) -> ConvLayout {
+    ConvLayout {
+        input: [2, 12, 12],
+        convs: vec![
+            ConvLayer {
+                filters: 3,
+                kernel: 4,
+                stride: 2,
+            },
+            ConvLayer {
+                filters: 4,
+                kernel: 3,
+                stride: 1,
+            },
+        ],
+        hidden: vec![5],
+        outputs: 3,
+        conv_activation,
+        hidden_activation,
+    }
+}
+
+fn frames(layout: &ConvLayout, batch: usize, rng: &mut impl Rng) -> Vec<f32> {
+    (0..batch * layout.obs_dim())
+        .map(|_| rng.random_range(0..=255u8) as f32)
+        .collect()
+}
+
+/// Parameters as trainable variables and the network on them.
+fn net(conv: &Conv, theta: &[f32]) -> (ParamSet, ConvNet) {
+    let vars = ParamSet::from_flat(&conv.shapes(), theta, &Device::Cpu).unwrap();
+    let net = conv.build(&vars.trainable()).unwrap();
+    (vars, net)
+}
+
+#[test]
+fn the_network_computes_the_protocols_reference_forward() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for layout in [
+        small(Nonlinearity::Relu, Nonlinearity::Relu),
+        small(Nonlinearity::Linear, Nonlinearity::LeakyRelu),
+        ConvLayout::dqn([4, 84, 84], 6),
+    ] {
+        let conv = Conv::new(layout.clone()).unwrap();
+        let theta = conv.init(&mut rng);
+        assert_eq!(theta.len(), layout.num_params());
+        let (_, net) = net(&conv, &theta);
+        let batch = 3;
+        let x = frames(&layout, batch, &mut rng);
+        let q = net
+            .forward(&Tensor::from_slice(&x, (batch, layout.obs_dim()), &Device::Cpu).unwrap())
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let places = layout.places().unwrap();
+        for (n, row) in q.iter().enumerate() {
+            let obs = &x[n * layout.obs_dim()..(n + 1) * layout.obs_dim()];
+            let want = forward(&layout, &places, &theta, obs);
+            for (g, w) in row.iter().zip(&want) {
+                assert!(
+                    (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                    "{:?}: {row:?} vs {want:?}",
+                    layout.input
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn unfolded_convolutions_match_candles_conv2d_in_values_and_gradients() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let (c, h, w, f, k, s) = (3, 9, 11, 4, 3, 2);
+    let (ho, wo) = ((h - k) / s + 1, (w - k) / s + 1);
+    let xs: Vec<f32> = (0..2 * c * h * w)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let ws: Vec<f32> = (0..f * c * k * k)
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let bs: Vec<f32> = (0..f).map(|_| rng.random_range(-0.5..0.5)).collect();
+    let coef = Tensor::from_vec(
+        (0..2 * f * ho * wo)
+            .map(|_| rng.random_range(-1.0f32..1.0))
+            .collect::<Vec<_>>(),
+        (2, f, ho, wo),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let run = |unfolded: bool| {
+        let x = Var::from_slice(&xs, (2, c, h, w), &Device::Cpu).unwrap();
+        let wt = Var::from_slice(&ws, (f, c, k, k), &Device::Cpu).unwrap();
+        let b = Var::from_slice(&bs, f, &Device::Cpu).unwrap();
+        let y = match unfolded {
+            true => conv_unfolded(
+                x.as_tensor(),
+                wt.as_tensor(),
+                b.as_tensor(),
+                [c, h, w],
+                k,
+                s,
+                [f, ho, wo],
+                Activation::Relu,
+            ),
+            false => conv_composed(
+                x.as_tensor(),
+                wt.as_tensor(),
+                b.as_tensor(),
+                s,
+                Activation::Relu,
+            ),
+        }
+        .unwrap();
+        let loss = (&y * &coef).unwrap().sum_all().unwrap();
+        let g = loss.backward().unwrap();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        [
+            flat(&y),
+            flat(g.get(x.as_tensor()).unwrap()),
+            flat(g.get(wt.as_tensor()).unwrap()),
+            flat(g.get(b.as_tensor()).unwrap()),
+        ]
+    };
+    let (ours, candle) = (run(true), run(false));
+    for (what, (a, b)) in ["output", "input grad", "weight grad", "bias grad"]
+        .iter()
+        .zip(ours.iter().zip(&candle))
+    {
+        assert_eq!(a.len(), b.len(), "{what}");
+        for (x, y) in a.iter().zip(b) {
+            assert!(
+                (x - y).abs() <= 1e-5 * (1.0 + y.abs()),
+                "{what}: {x} vs {y}"
+            );
+        }
+    }
+}
+
+#[test]
+fn col2im_is_the_adjoint_of_im2col() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let (input, k, s) = ([2, 7, 8], 3, 2);
+    let n = 2 * input.iter().product::<usize>();
+    let x: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let xt = Tensor::from_slice(&x, (2, 2, 7, 8), &Device::Cpu).unwrap();
+    let cols = im2col(&xt, input, k, s).unwrap();
+    let g: Vec<f32> = (0..cols.elem_count())
+        .map(|_| rng.random_range(-1.0..1.0))
+        .collect();
+    let gt = Tensor::from_slice(&g, cols.shape(), &Device::Cpu).unwrap();
+    let folded = col2im(&gt, input, k, s).unwrap();
+    let dot = |a: &Tensor, b: &Tensor| -> f64 {
+        let (a, b) = (
+            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+        );
+        a.iter().zip(&b).map(|(x, y)| *x as f64 * *y as f64).sum()
+    };
+    let (lhs, rhs) = (dot(&cols, &gt), dot(&xt, &folded));
+    assert!(
+        (lhs - rhs).abs() < 1e-4 * lhs.abs().max(1.0),
+        "{lhs} vs {rhs}"
+    );
+    // A window at stride 2 of side 3 overlaps its neighbour: some inputs are read twice.
+    let ones = Tensor::ones(cols.shape(), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let counts = col2im(&ones, input, k, s)
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap();
+    assert!(counts.contains(&2.0) && counts.contains(&4.0), "{counts:?}");
+}
+
+#[test]
+fn parameter_gradients_match_finite_differences() {
+    // Linear everywhere: no kinks, so central differences are exact up to
+    // rounding (the ReLU paths are checked against candle's own autograd).
+    let layout = small(Nonlinearity::Linear, Nonlinearity::Linear);
+    let conv = Conv::new(layout.clone()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let theta = conv.init(&mut rng);
+    let x = frames(&layout, 2, &mut rng);
+    let xt = Tensor::from_slice(&x, (2, layout.obs_dim()), &Device::Cpu).unwrap();
+    let coef =
+        Tensor::from_slice(&[0.3f32, -1.0, 0.7, 1.1, 0.2, -0.4], (2, 3), &Device::Cpu).unwrap();
+    let loss = |theta: &[f32]| -> (f32, Option<Vec<f32>>) {
+        let (vars, net) = net(&conv, theta);
+        let l = (net.forward(&xt).unwrap() * &coef)
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let g = l.backward().unwrap();
+        let grads = vars
+            .vars()
+            .iter()
+            .flat_map(|v| {
+                g.get(v.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect();
+        (l.to_scalar::<f32>().unwrap(), Some(grads))
+    };
+    let (_, grads) = loss(&theta);
+    let grads = grads.unwrap();
+    // Every layer's weights and biases: a few entries of each tensor.
+    let mut off = 0;
+    for (name, shape) in conv.shapes() {
+        let n: usize = shape.iter().product();
+        for j in [0, n / 2, n - 1] {
+            let i = off + j;
+            let eps = 1e-2;
+            let (mut up, mut down) = (theta.clone(), theta.clone());
+            up[i] += eps;
+            down[i] -= eps;
+            let fd = (loss(&up).0 - loss(&down).0) / (2.0 * eps);
+            assert!(
+                (fd - grads[i]).abs() <= 2e-3 + 2e-2 * grads[i].abs(),
+                "{name}[{j}]: autograd {} vs finite differences {fd}",
+                grads[i]
+            );
+        }
+        off += n;
+    }
+}
