@@ -4,10 +4,10 @@
 //! protocol. One concept per module:
 //!
 //! * [`policy`]: the tanh MLP, flat parameters, stacked populations.
-//! * [`nn`]: networks on candle (MLP modules, single-threaded products,
-//!   Adam, flat parameters <-> tensors, the device).
+//! * [`nn`]: networks on candle (MLP and conv modules, single-threaded
+//!   products, Adam, flat parameters <-> tensors, the device).
 //! * [`replay`]: the FIFO replay buffer; [`td3`]: twin critics, TD targets,
-//!   policy gradients, PG variation.
+//!   policy gradients, PG variation; [`dqn`]: double DQN's target and loss.
 //! * [`archive`]: one elite per cell; CVT or grid [`archive::Tessellation`].
 //! * [`cvt`]: seeded k-means centroids, cached.
 //! * [`variation`]: Iso-LineDD; [`emitter`]: ask/tell offspring proposals;
@@ -41,6 +41,7 @@ pub mod archive;
 pub mod ccqd;
 pub mod config;
 pub mod cvt;
+pub mod dqn;
 pub mod emitter;
 pub mod envproc;
 pub mod evaluator;
