@@ -68,28 +68,24 @@ pub struct CcqdConfig {
     /// One PeVFA (representation 0's) for every representation.
     pub single_pevfa: bool,
     pub replay_capacity: usize,
-    /// Every PeVFA takes its Adam step and target update on every training
-    /// step, with zero gradient when no sampled cell is paired with it, as
-    /// the official code (ablation false: it steps only when paired).
-    #[serde(default = "official")]
-    pub pevfa_steps_unpaired: bool,
+    /// Ablation: a PeVFA takes its Adam step and target update only on
+    /// training steps where a sampled cell is paired with it (the official
+    /// code steps every PeVFA on every step, with zero gradient when unpaired).
+    #[serde(default)]
+    pub pevfa_steps_only_when_paired: bool,
     /// Ablation: one target-policy noise draw per training step, shared by
     /// every critic and every PeVFA term (the official code: one each).
     #[serde(default)]
     pub shared_target_noise: bool,
     /// Ablation: one sample of cells per training step for both the PeVFA
     /// loss and the representations' loss (the official code: one each).
+    /// Without PeVFAs (`pevfa = false`) there is only the second: no effect.
     #[serde(default)]
     pub shared_cell_sample: bool,
     /// Ablation: every PG offspring draws its own minibatches (the official
     /// code: one minibatch per PG step, shared by all PG offspring).
     #[serde(default)]
     pub pg_own_minibatches: bool,
-}
-
-/// The official code's setting of a switch absent from configs written before it existed.
-fn official() -> bool {
-    true
 }
 
 /// QD-PG's counts and novelty reward. Its PG steps and rate, critic steps
@@ -396,7 +392,7 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             single_critic = false
             single_pevfa = false
             replay_capacity = 1000000
-            pevfa_steps_unpaired = true
+            pevfa_steps_only_when_paired = false
             shared_target_noise = false
             shared_cell_sample = false
             pg_own_minibatches = false
@@ -959,7 +955,7 @@ mod tests {
         // ... and from before CCQD's switches for the official code's details, to them.
         let ccqd = old.get_mut("ccqd").and_then(|c| c.as_table_mut()).unwrap();
         for k in [
-            "pevfa_steps_unpaired",
+            "pevfa_steps_only_when_paired",
             "shared_target_noise",
             "shared_cell_sample",
             "pg_own_minibatches",

@@ -25,7 +25,8 @@ pub struct DqnTarget {
     pub reward_scale: f32,
 }
 
-/// The values of the taken actions: `q [batch, actions]` at `actions [batch, 1]` (indices).
+/// The values of the taken actions: `q [batch, actions]` at `actions [batch, 1]`
+/// (the indices, which the replay buffer stores exactly as f32).
 fn taken(q: &Tensor, actions: &Tensor) -> Result<Tensor> {
     q.gather(&actions.to_dtype(DType::U32)?, 1)
 }
@@ -116,7 +117,7 @@ mod tests {
         };
         let rule = DqnTarget {
             discount: 0.99,
-            reward_scale: 1.0,
+            reward_scale: 2.0,
         };
         let y = rule.targets(&on, &tg, &batch).unwrap();
         let loss = rule.loss(&on, &batch, &y).unwrap();
@@ -138,7 +139,7 @@ mod tests {
         for n in 0..4 {
             let (s, s2) = (&obs[3 * n..3 * n + 3], &next[3 * n..3 * n + 3]);
             let pick = picks[n];
-            want_y[n] = rewards[n] + (1.0 - done[n]) * 0.99 * q_by_hand(&target, s2)[pick];
+            want_y[n] = 2.0 * rewards[n] + (1.0 - done[n]) * 0.99 * q_by_hand(&target, s2)[pick];
             let err = (q_by_hand(&online, s)[actions[n] as usize] - want_y[n]) * (1.0 - trunc[n]);
             want_loss += err * err / 4.0;
         }

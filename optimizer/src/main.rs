@@ -203,7 +203,7 @@ enum Command {
         /// A variant of an algorithm beside them, for ablations: 'NAME=ALGO
         /// KEY=VALUE ...' (whitespace-separated overrides of its own, on top
         /// of --set; runs in OUT/TASK/NAME/), e.g. --arm 'ccqd-paired=ccqd
-        /// ccqd.pevfa_steps_unpaired=false' (repeatable).
+        /// ccqd.pevfa_steps_only_when_paired=true' (repeatable).
         #[arg(long = "arm")]
         arms: Vec<String>,
         /// Comma-separated tasks the --arm variants run on (default: every task).

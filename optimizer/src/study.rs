@@ -48,12 +48,12 @@ impl Arm {
     }
 
     /// `NAME=ALGO KEY=VALUE ...` (whitespace-separated; a value holds no
-    /// spaces: `[64,64]`), e.g. `ccqd-paired=ccqd ccqd.pevfa_steps_unpaired=false`.
+    /// spaces: `[64,64]`), e.g. `ccqd-paired=ccqd ccqd.pevfa_steps_only_when_paired=true`.
     pub fn parse(text: &str) -> Result<Arm, String> {
         let mut words = text.split_whitespace();
         let head = words.next().unwrap_or("");
         let usage = || {
-            format!("--arm {text:?}: expected NAME=ALGO KEY=VALUE ..., e.g. 'ccqd-paired=ccqd ccqd.pevfa_steps_unpaired=false'")
+            format!("--arm {text:?}: expected NAME=ALGO KEY=VALUE ..., e.g. 'ccqd-paired=ccqd ccqd.pevfa_steps_only_when_paired=true'")
         };
         let (name, algo) = head.split_once('=').ok_or_else(usage)?;
         let ok_name = !name.is_empty()
@@ -72,6 +72,12 @@ impl Arm {
             ));
         }
         let sets: Vec<String> = words.map(String::from).collect();
+        if sets.is_empty() {
+            return Err(format!(
+                "--arm {text:?}: a variant needs at least one KEY=VALUE override (without one it is {}'s own arm: list it in --algos)",
+                algo_name(algo)
+            ));
+        }
         let mut overrides = Vec::with_capacity(sets.len());
         for set in &sets {
             let key = set.split_once('=').map_or("", |(k, _)| k.trim());
@@ -98,8 +104,9 @@ impl Arm {
             .is_none_or(|t| t.iter().any(|t| t == task))
     }
 
+    /// Is this the algorithm's own arm (not a variant)?
     fn is_plain(&self) -> bool {
-        self.overrides.is_empty()
+        self.name == algo_name(self.algo)
     }
 }
 
@@ -191,7 +198,9 @@ impl StudySpec {
         self.arms.iter().find(|a| a.name == name)
     }
 
-    /// Checks the arms: unique names, tasks of the study.
+    /// Checks the arms before anything runs: unique names, tasks of the
+    /// study, and every run's config resolves (an override's typo or bad
+    /// value is found now, not when that arm's first run starts).
     pub fn validate(&self) -> Result<(), String> {
         for (k, a) in self.arms.iter().enumerate() {
             if self.arms[..k].iter().any(|b| b.name == a.name) {
@@ -203,6 +212,12 @@ impl StudySpec {
                         "the arm {:?} is to run on {t:?}, which is not one of --tasks {:?}",
                         a.name, self.tasks
                     ));
+                }
+            }
+            if let Some(&seed) = self.seeds.first() {
+                for t in self.tasks.iter().filter(|t| a.runs_on(t)) {
+                    self.config(t, a, seed)
+                        .map_err(|e| format!("the arm {:?} on {t}: {e}", a.name))?;
                 }
             }
         }
@@ -694,7 +709,8 @@ mod tests {
     #[test]
     fn a_variant_arm_runs_with_its_overrides_is_compared_and_left_out_of_the_ranks() {
         let variant =
-            Arm::parse("ccqd-paired=ccqd ccqd.pevfa_steps_unpaired=false ccqd.n_reps=4").unwrap();
+            Arm::parse("ccqd-paired=ccqd ccqd.pevfa_steps_only_when_paired=true ccqd.n_reps=4")
+                .unwrap();
         assert_eq!(
             (variant.name.as_str(), variant.algo),
             ("ccqd-paired", Algo::Ccqd)
@@ -706,12 +722,12 @@ mod tests {
         ]);
         spec.validate().unwrap();
         let c = spec.config("hopper_uni", &variant, 1).unwrap();
-        assert!(!c.ccqd.pevfa_steps_unpaired);
+        assert!(c.ccqd.pevfa_steps_only_when_paired);
         assert_eq!((c.ccqd.n_reps, c.algo), (4, Algo::Ccqd));
         let plain = spec
             .config("hopper_uni", &Arm::plain(Algo::Ccqd), 1)
             .unwrap();
-        assert!(plain.ccqd.pevfa_steps_unpaired);
+        assert!(!plain.ccqd.pevfa_steps_only_when_paired);
         assert_eq!(
             spec.run_dir("hopper_uni", "ccqd-paired", 2),
             PathBuf::from("hopper_uni/ccqd-paired/s2")
@@ -729,7 +745,7 @@ mod tests {
         );
         assert!(
             t.contains(
-                "- `ccqd-paired`: ccqd with `ccqd.pevfa_steps_unpaired=false`, `ccqd.n_reps=4`"
+                "- `ccqd-paired`: ccqd with `ccqd.pevfa_steps_only_when_paired=true`, `ccqd.n_reps=4`"
             ),
             "{t}"
         );
@@ -752,6 +768,7 @@ mod tests {
         // Bad arms.
         for (bad, why) in [
             ("ccqd", "NAME=ALGO"),
+            ("copy=ccqd", "at least one KEY=VALUE"),
             ("ccqd=ccqd ccqd.n_reps=4", "an algorithm's own arm"),
             ("Paired=ccqd", "lower-case"),
             ("x=ccqdd", "unknown algorithm"),
@@ -761,6 +778,13 @@ mod tests {
             let e = Arm::parse(bad).unwrap_err();
             assert!(e.contains(why), "{bad}: {e}");
         }
+        // A typo in an override is refused before any run.
+        let typo = study_of(vec![Arm::parse("x=ccqd ccqd.nreps=4").unwrap()]);
+        let e = typo.validate().unwrap_err();
+        assert!(
+            e.contains("the arm \"x\" on hopper_uni") && e.contains("nreps"),
+            "{e}"
+        );
         let twice = study_of(vec![variant.clone(), variant.clone()]);
         assert!(twice.validate().unwrap_err().contains("twice"));
         let elsewhere = study_of(vec![Arm {

@@ -154,7 +154,10 @@ impl ConvLayout {
                 (hi - kernel) / stride + 1,
                 (wi - kernel) / stride + 1,
             ];
-            let n_w = filters * ci * kernel * kernel;
+            let n_w = [filters, ci, kernel, kernel]
+                .iter()
+                .try_fold(1usize, |a, &d| a.checked_mul(d))
+                .ok_or_else(|| format!("conv {l}: too many weights"))?;
             out.push(LayerPlace::Conv {
                 w: off,
                 b: off + n_w,
@@ -162,18 +165,25 @@ impl ConvLayout {
                 conv,
                 output,
             });
-            off += n_w + filters;
+            off = off
+                .checked_add(n_w + filters)
+                .ok_or("too many parameters")?;
             shape = output;
         }
-        let mut fan_in = shape.iter().product::<usize>();
+        let too_many = || "too many parameters".to_string();
+        let mut fan_in = shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .ok_or_else(too_many)?;
         for &fan_out in self.hidden.iter().chain(std::iter::once(&self.outputs)) {
+            let n_w = fan_in.checked_mul(fan_out).ok_or_else(too_many)?;
             out.push(LayerPlace::Dense {
                 w: off,
-                b: off + fan_in * fan_out,
+                b: off.checked_add(n_w).ok_or_else(too_many)?,
                 fan_in,
                 fan_out,
             });
-            off += fan_in * fan_out + fan_out;
+            off = off.checked_add(n_w + fan_out).ok_or_else(too_many)?;
             fan_in = fan_out;
         }
         Ok(out)
@@ -195,8 +205,23 @@ impl ConvLayout {
 
 /// Q-values of one observation (`obs`: the frame values, `C * H * W` of
 /// them in `[0, 255]`, channel-major), by the reference arithmetic. `places`
-/// comes from [`ConvLayout::places`] and `theta` must fit it.
-pub fn forward(layout: &ConvLayout, places: &[LayerPlace], theta: &[f32], obs: &[f32]) -> Vec<f32> {
+/// comes from [`ConvLayout::places`]; `theta` must hold exactly the
+/// layout's parameters and `obs` one observation, else an error says which.
+pub fn forward(
+    layout: &ConvLayout,
+    places: &[LayerPlace],
+    theta: &[f32],
+    obs: &[f32],
+) -> Result<Vec<f32>, String> {
+    if theta.len() != layout.num_params() || obs.len() != layout.obs_dim() || places.is_empty() {
+        return Err(format!(
+            "{} parameters and {} observation values for a layout of {} and {}",
+            theta.len(),
+            obs.len(),
+            layout.num_params(),
+            layout.obs_dim()
+        ));
+    }
     let mut x: Vec<f32> = obs.iter().map(|v| v / 255.0).collect();
     let last = places.len().saturating_sub(1);
     for (l, place) in places.iter().enumerate() {
@@ -256,7 +281,7 @@ pub fn forward(layout: &ConvLayout, places: &[LayerPlace], theta: &[f32], obs: &
             }
         };
     }
-    x
+    Ok(x)
 }
 
 /// The greedy action: the first index of the largest Q-value.
@@ -348,7 +373,9 @@ mod tests {
         let want: Vec<f32> = (0..2)
             .map(|j| dense_b[j] + (0..4).map(|k| h[k] * dense_w[k * 2 + j]).sum::<f32>())
             .collect();
-        let got = forward(&l, &places, &theta, &obs);
+        let got = forward(&l, &places, &theta, &obs).unwrap();
+        assert!(forward(&l, &places, &theta[1..], &obs).is_err());
+        assert!(forward(&l, &places, &theta, &obs[1..]).is_err());
         for (g, w) in got.iter().zip(&want) {
             assert!((g - w).abs() < 1e-6, "{got:?} vs {want:?}");
         }

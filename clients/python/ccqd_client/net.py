@@ -87,6 +87,8 @@ class EnvClient:
         self.server_id = server_id
         self.session = session  # kept alive: EnvClient(open_session(...), id) works on its own
         self._c = _Caller(session, {op: p.env_key(server_id, op) for op in p.ENV_OPS}, timeout)
+        # The action dtype of each session this client opened ("i64": discrete).
+        self._action_dtypes: Dict[int, str] = {}
 
     def call_raw(self, op: str, payload: bytes) -> bytes:
         return self._c.call_raw(op, payload)
@@ -108,7 +110,7 @@ class EnvClient:
         episode_len: Optional[int] = None,
         autoreset: str = "disabled",
     ) -> Dict[str, Any]:
-        return self._c.call(
+        opened = self._c.call(
             "open",
             {
                 "task": task,
@@ -118,6 +120,8 @@ class EnvClient:
                 "autoreset": autoreset,
             },
         )
+        self._action_dtypes[opened["session_id"]] = opened["spec"]["action_space"]["dtype"]
+        return opened
 
     def reset(self, session_id: int, seeds: Optional[Sequence[int]] = None):
         """``(observations [n, obs_dim], features [n, desc_dim])``."""
@@ -132,9 +136,11 @@ class EnvClient:
 
     def step(self, session_id: int, actions) -> Dict[str, np.ndarray]:
         """Keys: observations, rewards, terminated, truncated, features, active, unstable.
-        Integer actions travel as i64 (a discrete task's indices), others as f32."""
+        Actions travel as the session's task takes them: i64 indices for a
+        discrete action space, f32 otherwise (sessions this client did not
+        open: f32)."""
         a = np.asarray(actions)
-        dtype = "i64" if np.issubdtype(a.dtype, np.integer) else "f32"
+        dtype = "i64" if self._action_dtypes.get(int(session_id)) == "i64" else "f32"
         r = self._c.call(
             "step",
             {"session_id": int(session_id), "actions": p.encode_array(a, dtype)},
@@ -142,6 +148,7 @@ class EnvClient:
         return {k: p.decode_array(v) for k, v in r.items()}
 
     def close(self, session_id: int) -> Dict[str, Any]:
+        self._action_dtypes.pop(int(session_id), None)
         return self._c.call("close", {"session_id": int(session_id)})
 
     def rollout(

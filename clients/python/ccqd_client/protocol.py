@@ -251,8 +251,13 @@ def check_space(space: Any, role: str) -> Dict[str, Any]:
     allowed = OBSERVATION_DTYPES if role == "observation" else ACTION_DTYPES
     dtype = space["dtype"]
     if dtype not in allowed:
-        raise ValueError(f"the {role} space's dtype {dtype!r} is not one of {', '.join(allowed)}")
+        raise ValueError(
+            f"the {role} space's dtype {dtype!r} is not one of {', '.join(allowed)} "
+            "(the optimizer's networks are f32: give f32 bounds and values)"
+        )
     shape = space["shape"]
+    if isinstance(shape, tuple):
+        shape = list(shape)
     if not isinstance(shape, list) or not shape or not all(_uint(d) and d > 0 for d in shape):
         raise ValueError(f"the {role} space's shape {shape!r} must list positive integers")
     n = int(np.prod(shape))

@@ -105,13 +105,25 @@ class _Session:
         # As the Rust server does: every step's features within the descriptor's bounds.
         return np.clip(f, self.desc_low, self.desc_high).astype(np.float32)
 
-    def _flat_obs(self, obs) -> np.ndarray:
-        """One observation, row-major, in the space's dtype."""
+    def _flat_obs(self, i: int, obs) -> np.ndarray:
+        """Env ``i``'s observation, row-major, in the space's dtype; an
+        ``internal`` error if it does not fit the space (a u8 space takes
+        integers in [0, 255] only: nothing is silently cast)."""
         flat = np.asarray(obs).reshape(-1)
         if flat.size != self.obs_dim:
             raise p.ProtocolError(
-                "internal", f"the env returned an observation of {flat.size} values; the task's space has {self.obs_dim}"
+                "internal",
+                f"env {i} returned an observation of {flat.size} values; the task's observation space has {self.obs_dim}",
             )
+        if self.obs.dtype == np.uint8 and flat.dtype != np.uint8:
+            whole = np.isfinite(flat) & (flat >= 0) & (flat <= 255) & (flat == np.round(flat))
+            if not np.all(whole):
+                j = int(np.flatnonzero(~whole)[0])
+                raise p.ProtocolError(
+                    "internal",
+                    f"env {i} returned {flat[j]} at index {j} of an observation of a u8 space "
+                    "(integers in [0, 255] expected)",
+                )
         return flat.astype(self.obs.dtype, copy=False)
 
     def _reset_one(self, i: int, seed: Optional[int]):
@@ -119,7 +131,7 @@ class _Session:
             obs, info = self.envs[i].reset(seed=seed)
         except Exception as e:
             raise _user_error(f"env.reset() of env {i}", e) from e
-        self.obs[i] = self._flat_obs(obs)
+        self.obs[i] = self._flat_obs(i, obs)
         self.features[i] = self._feats(i, obs, info)
         self.steps[i] = 0
         self.done[i] = self.term[i] = self.trunc[i] = False
@@ -162,8 +174,8 @@ class _Session:
             try:
                 action = int(a[i, 0]) if self.discrete else a[i].astype(np.float32)
                 obs, r, term, trunc, info = self.envs[i].step(action)
-                obs = self._flat_obs(obs)
-                bad = not (np.all(np.isfinite(obs)) and np.isfinite(r))
+                raw = np.asarray(obs).reshape(-1)
+                bad = not (np.all(np.isfinite(raw)) and np.isfinite(r))
             except Exception:
                 # A failing simulator is the protocol's unstable physics; the
                 # request goes on, and the server's operator sees why.
@@ -178,8 +190,11 @@ class _Session:
             if bad:
                 unstable[i], term, r = True, True, 0.0
             else:
-                self.obs[i] = obs
-                self.features[i] = self._feats(i, obs, info)
+                # Outside the try: an observation not fitting the space is the
+                # user's bug (an internal error), not unstable physics.
+                self.obs[i] = self._flat_obs(i, obs)
+                # features() sees the observation as it travels (flat, the space's dtype).
+                self.features[i] = self._feats(i, self.obs[i].copy(), info)
             trunc = bool(trunc) or (not term and self.steps[i] >= self.episode_len)
             rewards[i] = float(r)
             self.term[i], self.trunc[i] = bool(term), trunc

@@ -7,9 +7,9 @@ Preprocessing is Gymnasium's usual Atari one: ``ALE/Pong-v5`` with its
 sticky actions (repeat probability 0.25), ``AtariPreprocessing`` (frame
 skip 4, the maximum of the last two frames, grayscale, 84x84, no no-op
 starts) and ``FrameStackObservation`` (the last ``--frame-stack`` frames,
-default 4). Observations travel as ``u8`` arrays of ``[4, 84, 84]``; the
-6 actions (NOOP, FIRE, RIGHT, LEFT, RIGHTFIRE, LEFTFIRE) as ``i64``
-indices.
+default 4). Observations travel as ``u8`` arrays of ``[K, 84, 84]`` (K
+frames); the 6 actions (NOOP, FIRE, RIGHT, LEFT, RIGHTFIRE, LEFTFIRE) as
+``i64`` indices.
 
 The descriptor is the official CCQD code's for Pong (the paper gives
 none): the fraction of the episode's steps whose previous action moved the
@@ -19,7 +19,13 @@ last action is not counted, as in that code. Fitness is the game score
 summed over the episode (``episode_len`` 2000 steps by default, as there).
 
 The official code differs in its preprocessing: one 84x84 frame
-(``--frame-stack 1``), resized bilinearly without the two-frame maximum.
+(``--frame-stack 1``), ALE's own frame skip without the two-frame maximum,
+grayscale and a bilinear resize of its own, as floats in [0, 1] (here u8
+frames, which the conv policy divides by 255). And in its QD offset: 22
+per cell whatever the episode length, where the protocol's offset is per
+step and must keep every episode's ``fitness + offset * episode_len`` at
+0 or more at any length; this one gives 80 per cell at 2000 steps, so a
+QD-score here is the official one plus 58 per filled cell.
 """
 
 from __future__ import annotations
@@ -37,7 +43,8 @@ gym.register_envs(ale_py)
 
 #: Per step, so that ``fitness + REWARD_OFFSET * episode_len >= 0`` at any
 #: length: a game ends at -21, and a point takes more than 25 agent steps
-#: (``tests/test_atari.py`` checks the bound on a random player's game).
+#: (``tests/test_atari.py`` checks the bound on games of a random player and
+#: of one that never moves).
 REWARD_OFFSET = 0.04
 #: Agent steps per episode, as the official code's Pong.
 EPISODE_LEN = 2000
@@ -64,9 +71,8 @@ class LastAction(gym.Wrapper):
 def make_env(frame_stack: int = 4):
     env = gym.make("ALE/Pong-v5", frameskip=1)  # AtariPreprocessing skips the frames
     env = AtariPreprocessing(env, noop_max=0, frame_skip=4, screen_size=84, grayscale_obs=True)
-    if frame_stack > 1:
-        env = FrameStackObservation(env, stack_size=frame_stack)
-    return LastAction(env)
+    # Also for one frame: observations are always [frames, 84, 84].
+    return LastAction(FrameStackObservation(env, stack_size=frame_stack))
 
 
 def paddle_moved(env, obs, info):

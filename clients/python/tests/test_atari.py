@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from ccqd_client import EnvClient, RemoteError, RemoteVectorEnv, open_session, serve
+from ccqd_client import protocol as p
 from ccqd_client.protocol import check_space, discrete_space, image_space, task_spec
 from conftest import ccqd, free_port
 
@@ -33,7 +34,7 @@ def test_the_pong_spec_has_u8_frames_and_six_discrete_actions():
     assert s["observation_space"]["shape"] == [4, 84, 84]
     assert s["observation_space"]["dtype"] == "u8"
     assert s["action_space"] == {"shape": [1], "low": [0.0], "high": [5.0], "dtype": "i64"}
-    assert pong.spec(frame_stack=1)["observation_space"]["shape"] == [84, 84]
+    assert pong.spec(frame_stack=1)["observation_space"]["shape"] == [1, 84, 84]
 
 
 def test_spaces_are_checked():
@@ -93,12 +94,54 @@ def test_the_descriptor_feature_is_the_previous_action_moving_the_paddle(pong_se
     c.close(sid)
 
 
+def test_integer_actions_still_drive_a_continuous_task():
+    # The action dtype follows the session's task, not the array's: integer
+    # actions for a continuous task travel as f32, as they always did.
+    from test_serve import hopper
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = serve(hopper.make_env, hopper.spec(episode_len=10), hopper.foot_contact, server_id="py-int-test", listen=[endpoint])
+    try:
+        c = EnvClient(open_session(connect=[endpoint]), "py-int-test", timeout=10.0)
+        sid = c.open("gym_hopper", 1, 0, None, "disabled")["session_id"]
+        c.reset(sid, [1])
+        r = c.step(sid, np.zeros((1, 3), dtype=np.int64))
+        assert r["observations"].dtype == np.float32
+        c.close(sid)
+    finally:
+        server.close()
+        server.zenoh.close()
+
+
+def test_a_u8_observation_out_of_range_is_an_internal_error_not_a_silent_cast(pong_server):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+
+    class Scaled(gym.ObservationWrapper):  # a simulator bug: frames as floats in [0, 1]
+        def observation(self, obs):
+            return obs / 255.0 + 0.5
+
+    server = serve(lambda: Scaled(pong.make_env()), pong.spec(), pong.paddle_moved, server_id="py-bad-frames", listen=[endpoint])
+    try:
+        c = EnvClient(open_session(connect=[endpoint]), "py-bad-frames", timeout=10.0)
+        sid = c.open("pong", 1, 0, None, "disabled")["session_id"]
+        with pytest.raises(RemoteError) as e:
+            c.reset(sid, [1])
+        assert e.value.code == "internal" and "u8" in str(e.value), str(e.value)
+    finally:
+        server.close()
+        server.zenoh.close()
+
+
 def test_bad_actions_get_typed_errors_and_the_server_keeps_serving(pong_server):
     _, c = pong_server
     sid = c.open("pong", 2, 0, None, "disabled")["session_id"]
     c.reset(sid, [1, 2])
+    # Floats for a discrete task: sent as they are, past the client's own conversion.
+    raw = {"protocol_version": p.PROTOCOL_VERSION, "session_id": sid, "actions": p.encode_array(np.zeros((2, 1)), "f32")}
+    with pytest.raises(RemoteError) as e:
+        p.unwrap_reply(c.call_raw("step", p.pack(raw)))
+    assert e.value.code == "invalid_shape" and "discrete" in str(e.value), str(e.value)
     for actions, code, text in [
-        (np.zeros((2, 1), np.float32), "invalid_shape", "discrete"),
         (np.array([[0], [6]], np.int64), "invalid_value", "env 1"),
         (np.array([[-1], [0]], np.int64), "invalid_value", "env 0"),
         (np.zeros((2, 2), np.int64), "invalid_shape", "[2, 1]"),
@@ -123,20 +166,22 @@ def test_a_served_pong_is_a_gymnasium_vector_env_with_discrete_actions(pong_serv
     env.close()
 
 
-def test_the_reward_offset_bounds_a_random_players_game_at_every_length():
-    env = pong.make_env()
-    env.reset(seed=11)
-    env.action_space.seed(11)
+@pytest.mark.parametrize("player,seed", [("random", 11), ("random", 12), ("still", 13)])
+def test_the_reward_offset_bounds_a_losing_players_game_at_every_length(player, seed):
+    env = pong.make_env(frame_stack=1)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
     fitness, steps = 0.0, 0
     for _ in range(pong.EPISODE_LEN):
-        _, r, term, trunc, _ = env.step(env.action_space.sample())
+        a = env.action_space.sample() if player == "random" else 0
+        _, r, term, trunc, _ = env.step(a)
         fitness += r
         steps += 1
         assert fitness + pong.REWARD_OFFSET * steps >= 0, (steps, fitness)
         if term or trunc:
             break
     env.close()
-    assert fitness < -5, "the random player lost points (the bound was tested)"
+    assert fitness <= -15, f"the {player} player lost most points (the bound was tested): {fitness}"
 
 
 def test_the_rust_optimizer_refuses_pong_with_a_clear_error(pong_server, tmp_path):

@@ -505,7 +505,7 @@ fn a_pevfa_steps_only_when_paired_in_the_ablation() {
     let (_, st, _) = run(
         &config(&[
             "ccqd.survivor_check=false",
-            "ccqd.pevfa_steps_unpaired=false",
+            "ccqd.pevfa_steps_only_when_paired=true",
         ]),
         2,
     );
@@ -524,6 +524,21 @@ fn a_pevfa_steps_only_when_paired_in_the_ablation() {
     assert!(steps.iter().any(|&n| n > 0), "{steps:?}");
     for u in &s.units {
         assert_eq!(u.pevfa_adam[0].step, u.pevfa_adam[1].step);
+    }
+    // A PeVFA never paired kept its parameters and its target.
+    let (_, init, _) = run(
+        &config(&[
+            "ccqd.survivor_check=false",
+            "ccqd.pevfa_steps_only_when_paired=true",
+            "ccqd.train_steps=0",
+        ]),
+        2,
+    );
+    let never: Vec<usize> = (0..20).filter(|&i| steps[i] == 0).collect();
+    assert!(!never.is_empty(), "{steps:?}");
+    for &i in &never {
+        let (u, u0) = (&s.units[i], &ccqd(&init).units[i]);
+        assert_eq!((&u.pevfa, &u.pevfa_target), (&u0.pevfa, &u0.pevfa_target));
     }
 }
 

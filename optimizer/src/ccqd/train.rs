@@ -282,7 +282,7 @@ impl CcqdEmitter {
     /// to `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
     /// With `group` empty the PeVFA still steps (zero gradient), as in the
     /// official code, where one Adam update covers every PeVFA (unless the
-    /// ablation `pevfa_steps_unpaired = false` skips it).
+    /// ablation `pevfa_steps_only_when_paired` skips it).
     fn pevfa_update(
         &self,
         u: &mut LiveUnit,
@@ -293,7 +293,7 @@ impl CcqdEmitter {
         let Some(pv) = u.pevfa.as_mut() else {
             candle_core::bail!("a PeVFA update on a representation without a live PeVFA");
         };
-        if group.is_empty() && !self.cfg.pevfa_steps_unpaired {
+        if group.is_empty() && self.cfg.pevfa_steps_only_when_paired {
             return Ok(());
         }
         let b = step.batch;

@@ -247,21 +247,13 @@ fn conv_composed(
 /// The patches of `x [batch, C, H, W]` (contiguous): `[batch * H' * W', C * k * k]`,
 /// row `(n, r, c)`, column `(channel, dr, dc)`, as the weights are laid out.
 pub fn im2col(x: &Tensor, input: [usize; 3], kernel: usize, stride: usize) -> Result<Tensor> {
-    x.apply_op1(Im2Col {
-        input,
-        kernel,
-        stride,
-    })
+    x.apply_op1(Im2Col::new(input, kernel, stride)?)
 }
 
 /// [`im2col`]'s adjoint: patch gradients `[batch * H' * W', C * k * k]`
 /// added back into `[batch, C, H, W]`.
 pub fn col2im(cols: &Tensor, input: [usize; 3], kernel: usize, stride: usize) -> Result<Tensor> {
-    cols.apply_op1_no_bwd(&Col2Im(Im2Col {
-        input,
-        kernel,
-        stride,
-    }))
+    cols.apply_op1_no_bwd(&Col2Im(Im2Col::new(input, kernel, stride)?))
 }
 
 #[derive(Clone, Copy)]
@@ -272,6 +264,20 @@ struct Im2Col {
 }
 
 impl Im2Col {
+    fn new(input: [usize; 3], kernel: usize, stride: usize) -> Result<Self> {
+        let [c, h, w] = input;
+        if c == 0 || kernel == 0 || stride == 0 || kernel > h || kernel > w {
+            candle_core::bail!(
+                "unfolding {input:?} by a {kernel}x{kernel} window at stride {stride}: it does not fit"
+            );
+        }
+        Ok(Im2Col {
+            input,
+            kernel,
+            stride,
+        })
+    }
+
     fn out_side(&self) -> (usize, usize) {
         let [_, h, w] = self.input;
         (
@@ -320,10 +326,11 @@ impl CustomOp1 for Im2Col {
         let x = contiguous_f32(s, l, "im2col")?;
         let [c, h, w] = self.input;
         let per = c * h * w;
-        let (batch, dims) = (l.dims()[0], l.dims());
-        if dims != [batch, c, h, w] {
+        let dims = l.dims();
+        if dims.len() != 4 || dims[1..] != [c, h, w] {
             candle_core::bail!("im2col: input {dims:?}, expected [batch, {c}, {h}, {w}]");
         }
+        let batch = dims[0];
         let (ho, wo) = self.out_side();
         let width = c * self.kernel * self.kernel;
         let mut cols = vec![0.0f32; batch * ho * wo * width];

@@ -6,10 +6,11 @@ use rand_chacha::ChaCha8Rng;
 use super::*;
 use crate::nn::params::ParamSet;
 
-/// Two convs (4x4 at 2, 3x3 at 1) on 2x12x12 frames, a dense layer of 5, 3 outputs.
+/// Two convs (4x4 at 2, 3x3 at 1) on 2x12x15 frames (not square, so rows
+/// and columns cannot be mixed up), a dense layer of 5, 3 outputs.
 fn small(conv_activation: Nonlinearity, hidden_activation: Nonlinearity) -> ConvLayout {
     ConvLayout {
-        input: [2, 12, 12],
+        input: [2, 12, 15],
         convs: vec![
             ConvLayer {
                 filters: 3,
@@ -64,7 +65,7 @@ fn the_network_computes_the_protocols_reference_forward() {
         let places = layout.places().unwrap();
         for (n, row) in q.iter().enumerate() {
             let obs = &x[n * layout.obs_dim()..(n + 1) * layout.obs_dim()];
-            let want = forward(&layout, &places, &theta, obs);
+            let want = forward(&layout, &places, &theta, obs).unwrap();
             for (g, w) in row.iter().zip(&want) {
                 assert!(
                     (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
@@ -153,6 +154,15 @@ fn col2im_is_the_adjoint_of_im2col() {
     let x: Vec<f32> = (0..n).map(|_| rng.random_range(-1.0..1.0)).collect();
     let xt = Tensor::from_slice(&x, (2, 2, 7, 8), &Device::Cpu).unwrap();
     let cols = im2col(&xt, input, k, s).unwrap();
+    assert!(
+        im2col(&xt, input, 8, 1).is_err(),
+        "a window wider than the input"
+    );
+    assert!(im2col(&xt, input, 3, 0).is_err(), "stride 0");
+    assert!(
+        im2col(&xt, [2, 8, 7], 3, 2).is_err(),
+        "the tensor is not that shape"
+    );
     let g: Vec<f32> = (0..cols.elem_count())
         .map(|_| rng.random_range(-1.0..1.0))
         .collect();
