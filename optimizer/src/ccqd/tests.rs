@@ -651,30 +651,38 @@ fn each_critic_draws_its_own_target_noise() {
     );
 }
 
-#[test]
-fn pg_offspring_share_each_steps_minibatch() {
-    // The same parent with the same representation twice: one minibatch
-    // sequence for every job gives the same child twice.
-    let (e, mut st, archive) = run(&config(&[]), 1);
+/// PG offspring of the archive's first parent after one generation of a
+/// run with `extra` flags: `(representation)` per job, drawn as `draws`
+/// says; with the emitter, its state and the first parent's decision part.
+fn pg_children(
+    extra: &[&str],
+    reps: &[usize],
+    draws: PgDraws,
+) -> (CcqdEmitter, EmitterState, Archive, Vec<Vec<f32>>) {
+    let (e, mut st, archive) = run(&config(extra), 1);
     let s = st.as_ccqd().unwrap();
     let filled: Vec<(usize, &[f32])> = archive
         .elites()
         .map(|(c, el)| (c, el.params.as_slice()))
         .collect();
-    let split = e.split().unwrap();
+    let jobs: Vec<(usize, usize)> = reps.iter().map(|&r| (0, r)).collect();
     let kids = e
-        .pg_offspring(
-            split,
-            s,
-            &filled,
-            &[(0, 1), (0, 1), (0, 2)],
-            &PgDraws::Shared(9),
-        )
+        .pg_offspring(e.split().unwrap(), s, &filled, &jobs, &draws)
         .unwrap();
+    (e, st, archive, kids)
+}
+
+#[test]
+fn pg_offspring_share_each_steps_minibatch() {
+    // The same parent with the same representation twice: one minibatch
+    // sequence for every job gives the same child twice.
+    let (e, st, archive, kids) = pg_children(&[], &[1, 1, 2], PgDraws::Shared(9));
+    let split = e.split().unwrap();
+    let parent = archive.elites().next().unwrap().1.params.clone();
     assert_eq!(kids[0], kids[1], "one minibatch per step for all");
     assert_ne!(
         kids[0],
-        split.join(&s.units[1].rep.0, split.parts(filled[0].1).1),
+        split.join(&ccqd(&st).units[1].rep.0, split.parts(&parent).1),
         "trained"
     );
     assert_ne!(
@@ -686,22 +694,11 @@ fn pg_offspring_share_each_steps_minibatch() {
 
 #[test]
 fn pg_offspring_draw_their_own_minibatches_in_the_ablation() {
-    let (e, mut st, archive) = run(&config(&["ccqd.pg_own_minibatches=true"]), 1);
-    let s = st.as_ccqd().unwrap();
-    let filled: Vec<(usize, &[f32])> = archive
-        .elites()
-        .map(|(c, el)| (c, el.params.as_slice()))
-        .collect();
-    let split = e.split().unwrap();
-    let kids = e
-        .pg_offspring(
-            split,
-            s,
-            &filled,
-            &[(0, 1), (0, 1), (0, 1)],
-            &PgDraws::Own(vec![5, 6, 5]),
-        )
-        .unwrap();
+    let (e, _, _, kids) = pg_children(
+        &["ccqd.pg_own_minibatches=true"],
+        &[1, 1, 1],
+        PgDraws::Own(vec![5, 6, 5]),
+    );
     assert_ne!(
         kids[0], kids[1],
         "own streams, other minibatches, other children"

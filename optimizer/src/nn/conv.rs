@@ -111,7 +111,7 @@ impl Conv {
                         conv,
                         output,
                         ..
-                    } => Layer::Conv {
+                    } => Layer::Conv(Conv2d {
                         w,
                         b,
                         input,
@@ -119,7 +119,7 @@ impl Conv {
                         stride: conv.stride,
                         output,
                         act: activation(self.layout.conv_activation),
-                    },
+                    }),
                     LayerPlace::Dense { .. } => Layer::Dense {
                         w,
                         b,
@@ -140,20 +140,59 @@ impl Conv {
 
 #[derive(Clone, Debug)]
 enum Layer {
-    Conv {
-        w: Tensor,
-        b: Tensor,
-        input: [usize; 3],
-        kernel: usize,
-        stride: usize,
-        output: [usize; 3],
-        act: Activation,
-    },
+    Conv(Conv2d),
     Dense {
         w: Tensor,
         b: Tensor,
         act: Activation,
     },
+}
+
+/// One convolution layer: `act(conv(x, w) + b)`, `x [batch, C, H, W]` ->
+/// `[batch, F, H', W']`.
+#[derive(Clone, Debug)]
+pub struct Conv2d {
+    /// `[F, C, k, k]`.
+    pub w: Tensor,
+    /// `[F]`.
+    pub b: Tensor,
+    pub input: [usize; 3],
+    pub kernel: usize,
+    pub stride: usize,
+    pub output: [usize; 3],
+    pub act: Activation,
+}
+
+impl Module for Conv2d {
+    /// Unfolded on the CPU, candle's `conv2d` elsewhere.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match x.device().is_cpu() {
+            true => self.unfolded(x),
+            false => self.composed(x),
+        }
+    }
+}
+
+impl Conv2d {
+    /// The convolution as patches times weights, on one thread.
+    fn unfolded(&self, x: &Tensor) -> Result<Tensor> {
+        let batch = x.dim(0)?;
+        let [f, ho, wo] = self.output;
+        let cols = im2col(&x.contiguous()?, self.input, self.kernel, self.stride)?;
+        // [batch * H' * W', C k k] x [C k k, F]: the weights read transposed in place.
+        let y = dense(&cols, &self.w.flatten_from(1)?.t()?, &self.b, self.act)?;
+        y.reshape((batch, ho, wo, f))?
+            .permute((0, 3, 1, 2))?
+            .contiguous()
+    }
+
+    /// The convolution from candle's own ops (the path off the CPU).
+    fn composed(&self, x: &Tensor) -> Result<Tensor> {
+        let f = self.output[0];
+        let z = x.conv2d(&self.w, 0, self.stride, 1, 1)?;
+        self.act
+            .apply_tensor(&z.broadcast_add(&self.b.reshape((1, f, 1, 1))?)?)
+    }
 }
 
 /// A conv policy as a candle module: `frames [batch, C * H * W]` (values in
@@ -171,77 +210,12 @@ impl Module for ConvNet {
         let mut x = (frames / 255.0)?.reshape((batch, c, h, w))?;
         for layer in &self.layers {
             x = match layer {
-                Layer::Conv {
-                    w,
-                    b,
-                    input,
-                    kernel,
-                    stride,
-                    output,
-                    act,
-                } => conv_layer(&x, w, b, *input, *kernel, *stride, *output, *act)?,
-                Layer::Dense { w, b, act } => {
-                    let flat = x.flatten_from(1)?;
-                    dense(&flat, w, b, *act)?
-                }
+                Layer::Conv(conv) => conv.forward(&x)?,
+                Layer::Dense { w, b, act } => dense(&x.flatten_from(1)?, w, b, *act)?,
             };
         }
         Ok(x)
     }
-}
-
-/// `act(conv(x, w) + b)`: `x [batch, C, H, W]` -> `[batch, F, H', W']`,
-/// unfolded on the CPU, candle's `conv2d` elsewhere.
-#[allow(clippy::too_many_arguments)]
-fn conv_layer(
-    x: &Tensor,
-    w: &Tensor,
-    b: &Tensor,
-    input: [usize; 3],
-    kernel: usize,
-    stride: usize,
-    output: [usize; 3],
-    act: Activation,
-) -> Result<Tensor> {
-    match x.device().is_cpu() {
-        true => conv_unfolded(x, w, b, input, kernel, stride, output, act),
-        false => conv_composed(x, w, b, stride, act),
-    }
-}
-
-/// The convolution as patches times weights, on one thread.
-#[allow(clippy::too_many_arguments)]
-fn conv_unfolded(
-    x: &Tensor,
-    w: &Tensor,
-    b: &Tensor,
-    input: [usize; 3],
-    kernel: usize,
-    stride: usize,
-    output: [usize; 3],
-    act: Activation,
-) -> Result<Tensor> {
-    let batch = x.dim(0)?;
-    let [f, ho, wo] = output;
-    let cols = im2col(&x.contiguous()?, input, kernel, stride)?;
-    // [batch * H' * W', C k k] x [C k k, F]: the weights read transposed in place.
-    let y = dense(&cols, &w.flatten_from(1)?.t()?, b, act)?;
-    y.reshape((batch, ho, wo, f))?
-        .permute((0, 3, 1, 2))?
-        .contiguous()
-}
-
-/// The convolution from candle's own ops (the path off the CPU).
-fn conv_composed(
-    x: &Tensor,
-    w: &Tensor,
-    b: &Tensor,
-    stride: usize,
-    act: Activation,
-) -> Result<Tensor> {
-    let f = w.dim(0)?;
-    let z = x.conv2d(w, 0, stride, 1, 1)?;
-    act.apply_tensor(&z.broadcast_add(&b.reshape((1, f, 1, 1))?)?)
 }
 
 /// The patches of `x [batch, C, H, W]` (contiguous): `[batch * H' * W', C * k * k]`,

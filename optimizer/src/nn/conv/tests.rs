@@ -101,24 +101,18 @@ fn unfolded_convolutions_match_candles_conv2d_in_values_and_gradients() {
         let x = Var::from_slice(&xs, (2, c, h, w), &Device::Cpu).unwrap();
         let wt = Var::from_slice(&ws, (f, c, k, k), &Device::Cpu).unwrap();
         let b = Var::from_slice(&bs, f, &Device::Cpu).unwrap();
+        let layer = Conv2d {
+            w: wt.as_tensor().clone(),
+            b: b.as_tensor().clone(),
+            input: [c, h, w],
+            kernel: k,
+            stride: s,
+            output: [f, ho, wo],
+            act: Activation::Relu,
+        };
         let y = match unfolded {
-            true => conv_unfolded(
-                x.as_tensor(),
-                wt.as_tensor(),
-                b.as_tensor(),
-                [c, h, w],
-                k,
-                s,
-                [f, ho, wo],
-                Activation::Relu,
-            ),
-            false => conv_composed(
-                x.as_tensor(),
-                wt.as_tensor(),
-                b.as_tensor(),
-                s,
-                Activation::Relu,
-            ),
+            true => layer.unfolded(x.as_tensor()),
+            false => layer.composed(x.as_tensor()),
         }
         .unwrap();
         let loss = (&y * &coef).unwrap().sum_all().unwrap();
