@@ -277,6 +277,10 @@ pub struct PgaConfig {
 pub struct RunConfig {
     pub task: String,
     pub algo: Algo,
+    /// What tables and figures call the run: a study variant's name
+    /// (absent: the algorithm's). Only a name: [`RunConfig::same_run`] ignores it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub label: Option<String>,
     pub seed: u64,
     /// Stop once this many env steps were spent.
     pub budget: u64,
@@ -607,6 +611,7 @@ impl RunConfig {
     /// not the preset's values).
     pub fn same_run(&self, other: &RunConfig) -> bool {
         let mut other = other.clone();
+        other.label = self.label.clone();
         if self.algo != Algo::Ccqd {
             other.ccqd = self.ccqd.clone();
         }

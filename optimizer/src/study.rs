@@ -81,7 +81,7 @@ impl Arm {
         let mut overrides = Vec::with_capacity(sets.len());
         for set in &sets {
             let key = set.split_once('=').map_or("", |(k, _)| k.trim());
-            if ["task", "algo", "seed", "budget"].contains(&key) {
+            if ["task", "algo", "seed", "budget", "label"].contains(&key) {
                 return Err(format!(
                     "--arm {text:?}: {key} is the study's to set, not an arm's"
                 ));
@@ -185,6 +185,9 @@ impl StudySpec {
         );
         t.insert("seed".into(), toml::Value::Integer(seed as i64));
         t.insert("budget".into(), toml::Value::Integer(self.budget as i64));
+        if !arm.is_plain() {
+            t.insert("label".into(), toml::Value::String(arm.name.clone()));
+        }
         overrides.push(t);
         config::resolve(&self.preset, None, &overrides)
     }
@@ -728,6 +731,14 @@ mod tests {
             .config("hopper_uni", &Arm::plain(Algo::Ccqd), 1)
             .unwrap();
         assert!(!plain.ccqd.pevfa_steps_only_when_paired);
+        // The variant's runs carry its name (for `ccqd report`); the plain ones none.
+        assert_eq!(c.label.as_deref(), Some("ccqd-paired"));
+        assert_eq!(plain.label, None);
+        assert!(RunConfig {
+            label: None,
+            ..c.clone()
+        }
+        .same_run(&c));
         assert_eq!(
             spec.run_dir("hopper_uni", "ccqd-paired", 2),
             PathBuf::from("hopper_uni/ccqd-paired/s2")

@@ -388,6 +388,7 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     ];
     assert!(study_with("me", "1", "1", &arm).success());
     let config = std::fs::read_to_string(out.join("hopper_uni/me-wide/s1/config.toml")).unwrap();
+    assert!(config.contains("label = \"me-wide\""), "{config}");
     assert!(config.contains("iso_sigma = 0.015625"), "{config}");
     let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
     assert!(

@@ -57,7 +57,7 @@ pub struct RunRecord {
     pub archive: ArchiveExport,
     /// False when the archive comes from a checkpoint of an unfinished run.
     pub finished: bool,
-    /// What the figures call it: the algorithm, or a study arm's name.
+    /// What the figures call it: the run's label (a study variant's name), else the algorithm.
     pub name: String,
 }
 
@@ -102,7 +102,10 @@ impl RunRecord {
         };
         Ok(RunRecord {
             dir: dir.to_path_buf(),
-            name: algo_name(config.algo).to_string(),
+            name: config
+                .label
+                .clone()
+                .unwrap_or_else(|| algo_name(config.algo).to_string()),
             config,
             rows,
             archive,
@@ -237,7 +240,7 @@ fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)], ccqd
     let c = &record.config;
     let mut s = format!(
         "# Run report: {} on {}, seed {}\n\nRun directory: `{}`{}.\n\n",
-        algo_name(c.algo),
+        record.name,
         c.task,
         c.seed,
         record.dir.display(),
