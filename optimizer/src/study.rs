@@ -464,7 +464,7 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
         }
     }
     if vs_ccqd {
-        s.push_str("\np: two-sided exact Wilcoxon rank-sum test of final QD-scores against CCQD's (with 3 seeds per side the smallest possible p is 0.1).\n");
+        s.push_str("\np: two-sided exact Wilcoxon rank-sum test of final QD-scores against CCQD's (the smallest possible p, every run of one side above every run of the other, is 0.1 with 3 seeds per side, 0.0079 with 5).\n");
     }
     if spec.arms.iter().filter(|a| a.is_plain()).count() > 1 {
         s.push_str(&average_ranks(spec, results));
