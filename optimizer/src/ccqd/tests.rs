@@ -652,8 +652,9 @@ fn each_critic_draws_its_own_target_noise() {
 }
 
 /// PG offspring of the archive's first parent after one generation of a
-/// run with `extra` flags: `(representation)` per job, drawn as `draws`
-/// says; with the emitter, its state and the first parent's decision part.
+/// run with `extra` flags, one per entry of `reps` (the representation
+/// paired with it), their minibatches drawn as `draws` says; with the
+/// emitter, its state and the archive.
 fn pg_children(
     extra: &[&str],
     reps: &[usize],
