@@ -258,7 +258,7 @@ def check_space(space: Any, role: str) -> Dict[str, Any]:
     shape = space["shape"]
     if isinstance(shape, tuple):
         shape = list(shape)
-    if not isinstance(shape, list) or not shape or not all(_uint(d) and d > 0 for d in shape):
+    if not isinstance(shape, list) or not shape or not all(is_uint(d) and d > 0 for d in shape):
         raise ValueError(f"the {role} space's shape {shape!r} must list positive integers")
     n = int(np.prod(shape))
     low = np.asarray(space["low"], dtype=np.float64)
@@ -280,7 +280,8 @@ def check_space(space: Any, role: str) -> Dict[str, Any]:
     return space
 
 
-def _uint(v) -> bool:
+def is_uint(v) -> bool:
+    """An unsigned integer (not a bool)."""
     return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 

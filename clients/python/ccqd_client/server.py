@@ -221,10 +221,6 @@ class _Session:
             _close_quietly(e)
 
 
-def _uint(v) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
-
-
 def _close_quietly(env):
     try:
         env.close()
@@ -331,10 +327,10 @@ class EnvServer:
         episode_len = req.get("episode_len")
         if episode_len is None:
             episode_len = spec["default_episode_len"]
-        if not _uint(episode_len) or episode_len < 1:
+        if not p.is_uint(episode_len) or episode_len < 1:
             raise p.ProtocolError("invalid_value", f"episode_len {episode_len!r}: an integer >= 1, or absent")
         seed = req.get("seed", 0)
-        if not _uint(seed):
+        if not p.is_uint(seed):
             raise p.ProtocolError("invalid_value", f"seed {seed!r}: an unsigned integer")
         with self._lock:
             if self._live_envs() + self._reserved + n > self.max_envs:
@@ -375,7 +371,7 @@ class EnvServer:
     def _reset(self, req):
         s = self._session(req)
         seeds = req.get("seeds")
-        if seeds is not None and (not isinstance(seeds, list) or len(seeds) != s.n or not all(map(_uint, seeds))):
+        if seeds is not None and (not isinstance(seeds, list) or len(seeds) != s.n or not all(map(p.is_uint, seeds))):
             raise p.ProtocolError("invalid_value", f"seeds must list {s.n} unsigned integers")
         with s.lock:
             return s.reset(seeds)
