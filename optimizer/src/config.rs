@@ -4,6 +4,11 @@
 
 use serde::{Deserialize, Serialize};
 
+use ccqd_schemas::conv::{ConvLayer, ConvLayout, Nonlinearity};
+use ccqd_schemas::env::TaskSpec;
+use ccqd_schemas::layout::{discrete_actions, PolicyLayout};
+use ccqd_schemas::mlp::MlpLayout;
+
 pub use crate::td3::Td3Config;
 
 /// Which QD algorithm a run uses.
@@ -22,6 +27,20 @@ pub enum Algo {
     OmgMega,
     /// PBT-ME (SAC): a population of SAC agents trained and evolved with MAP-Elites.
     PbtMe,
+}
+
+impl Algo {
+    /// The name `--algo` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Me => "me",
+            Algo::PgaMe => "pga-me",
+            Algo::Ccqd => "ccqd",
+            Algo::QdPg => "qd-pg",
+            Algo::OmgMega => "omg-mega",
+            Algo::PbtMe => "pbt-me",
+        }
+    }
 }
 
 /// How CCQD pairs an archive decision part with a representation.
@@ -224,8 +243,67 @@ pub enum ArchiveKind {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
-    /// Hidden layer sizes of the tanh MLP.
+    /// Hidden layer sizes of the tanh MLP (tasks with vector observations).
     pub hidden: Vec<usize>,
+    /// The conv net of tasks with image observations. Absent in configs
+    /// written before conv policies: their runs are MLP runs, which never
+    /// read it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub conv: Option<ConvPolicyConfig>,
+}
+
+/// The conv policy's layers; its input (`[C, H, W]`) and outputs (one per
+/// discrete action) come from the task.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConvPolicyConfig {
+    /// `{filters, kernel, stride}` per convolution ("valid", no padding).
+    pub convs: Vec<ConvLayer>,
+    /// Dense hidden layers after the convolutions.
+    pub hidden: Vec<usize>,
+    pub conv_activation: Nonlinearity,
+    pub hidden_activation: Nonlinearity,
+}
+
+impl PolicyConfig {
+    /// The policy for `spec`'s task: the conv net for `[C, H, W]` image
+    /// observations, else the MLP; or why neither can drive it.
+    pub fn layout_for(&self, spec: &TaskSpec) -> Result<PolicyLayout, String> {
+        let obs = &spec.observation_space;
+        let layout = match obs.shape.as_slice() {
+            &[c, h, w] => {
+                let conv = self.conv.as_ref().ok_or_else(|| {
+                    format!(
+                        "task {} has image observations {:?} and this config no policy.conv",
+                        spec.name, obs.shape
+                    )
+                })?;
+                let outputs = discrete_actions(spec).ok_or_else(|| {
+                    format!(
+                        "task {} has image observations and {} {:?} actions: conv policies choose among discrete actions (i64 of shape [1], bounds [0, k - 1])",
+                        spec.name,
+                        spec.action_space.dtype.name(),
+                        spec.action_space.shape
+                    )
+                })?;
+                PolicyLayout::Conv(ConvLayout {
+                    input: [c as usize, h as usize, w as usize],
+                    convs: conv.convs.clone(),
+                    hidden: conv.hidden.clone(),
+                    outputs,
+                    conv_activation: conv.conv_activation,
+                    hidden_activation: conv.hidden_activation,
+                })
+            }
+            _ => PolicyLayout::Mlp(MlpLayout::new(
+                obs.dim(),
+                &self.hidden,
+                spec.action_space.dim(),
+            )),
+        };
+        layout.fits(spec)?;
+        Ok(layout)
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -348,6 +426,16 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             max_generations = 0
             [policy]
             hidden = [256, 256]
+            # The paper's Atari network (van Hasselt et al. 2016).
+            [policy.conv]
+            convs = [
+                { filters = 32, kernel = 8, stride = 4 },
+                { filters = 64, kernel = 4, stride = 2 },
+                { filters = 64, kernel = 3, stride = 1 },
+            ]
+            hidden = [512]
+            conv_activation = "relu"
+            hidden_activation = "relu"
             [archive]
             kind = "cvt"
             cells = 1024
@@ -436,6 +524,16 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
                 checkpoint_every = 10
                 [policy]
                 hidden = [64, 64]
+                # Half the paper's filters, a quarter of its dense units:
+                # about half its time per DQN update (`cargo bench -p
+                # ccqd-optimizer --bench dqn_step`).
+                [policy.conv]
+                convs = [
+                    { filters = 16, kernel = 8, stride = 4 },
+                    { filters = 32, kernel = 4, stride = 2 },
+                    { filters = 32, kernel = 3, stride = 1 },
+                ]
+                hidden = [256]
                 [archive]
                 cells = 256
                 cvt_samples = 20000
@@ -558,6 +656,20 @@ impl RunConfig {
                 "one or more positive layer sizes",
             );
         }
+        if let Some(c) = &self.policy.conv {
+            if c.convs.is_empty()
+                || c.convs
+                    .iter()
+                    .any(|l| l.filters == 0 || l.kernel == 0 || l.stride == 0)
+                || c.hidden.contains(&0)
+            {
+                return bad(
+                    "policy.conv",
+                    format!("{:?} then {:?}", c.convs, c.hidden),
+                    "one or more convolutions of positive filters, kernel and stride, then positive dense sizes",
+                );
+            }
+        }
         if self.archive.cells == 0 || self.archive.cvt_samples < self.archive.cells {
             return bad(
                 "archive.cells",
@@ -612,6 +724,10 @@ impl RunConfig {
     pub fn same_run(&self, other: &RunConfig) -> bool {
         let mut other = other.clone();
         other.label = self.label.clone();
+        if self.policy.conv.is_none() || other.policy.conv.is_none() {
+            // A config from before conv policies: an MLP run.
+            other.policy.conv = self.policy.conv.clone();
+        }
         if self.algo != Algo::Ccqd {
             other.ccqd = self.ccqd.clone();
         }

@@ -17,7 +17,7 @@ use crate::evaluator::{Envs, EvalError, Evaluation};
 use crate::omg::{OmgMegaEmitter, OmgMegaState};
 use crate::pbt::{PbtMeEmitter, PbtMeState};
 use crate::pgame::{PgaMeEmitter, PgaMeState};
-use crate::policy::{LayoutInit, MlpLayout};
+use crate::policy::{LayoutInit, PolicyLayout};
 use crate::qdpg::{QdPgEmitter, QdPgState};
 use crate::variation::iso_line_dd;
 
@@ -137,7 +137,7 @@ pub trait Emitter: Send + Sync {
     fn initial(
         &self,
         _state: &mut EmitterState,
-        layout: &MlpLayout,
+        layout: &PolicyLayout,
         n: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
@@ -172,13 +172,24 @@ pub trait Emitter: Send + Sync {
 /// descriptors of `desc_dim`, its networks on the config's device.
 pub fn for_config(
     config: &RunConfig,
-    layout: &MlpLayout,
+    layout: &PolicyLayout,
     desc_dim: usize,
 ) -> Result<Box<dyn Emitter>, EmitterError> {
-    let device = config.device.open()?;
     let iso = IsoLineEmitter::from_config(&config.me);
+    if config.algo == Algo::Me {
+        // Iso-LineDD varies flat parameters: any network.
+        return Ok(Box::new(iso));
+    }
+    let Some(layout) = layout.mlp() else {
+        return Err(EmitterError::Layout(format!(
+            "{} trains MLP policies with continuous actions; this run's policy is {} (MAP-Elites, --algo me, varies any policy)",
+            config.algo.name(),
+            layout.describe()
+        )));
+    };
+    let device = config.device.open()?;
     Ok(match config.algo {
-        Algo::Me => Box::new(iso),
+        Algo::Me => unreachable!("returned above"),
         Algo::PgaMe => Box::new(PgaMeEmitter::new(config, layout, &device)),
         Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout, &device)),
         Algo::QdPg => Box::new(QdPgEmitter::new(config, layout, desc_dim, &device)),

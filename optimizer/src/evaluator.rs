@@ -21,11 +21,11 @@ use std::time::Instant;
 use ccqd_schemas::env::{AutoresetMode, OpenRequest, TaskSpec};
 use ccqd_schemas::net::{EnvClient, NetError};
 use ccqd_schemas::rollout::{Episodes, RolloutRequest};
-use ccqd_schemas::{Array, CodecError, ErrorCode, PROTOCOL_VERSION};
+use ccqd_schemas::{Array, CodecError, DType, ErrorCode, PROTOCOL_VERSION};
 
 use crate::explore::{Exploration, ExploringPopulation};
 use crate::fleet::{apportion, Fleet};
-use crate::policy::{MlpLayout, PolicyError, Population};
+use crate::policy::{PolicyError, PolicyLayout, Population};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -39,13 +39,8 @@ pub enum EvalError {
     Fleet(String),
     #[error("the server runs no server-side rollouts")]
     RolloutsUnsupported,
-    #[error("policy layout {policy:?} does not fit task {task} (obs {obs}, act {act})")]
-    Layout {
-        policy: Vec<usize>,
-        task: String,
-        obs: usize,
-        act: usize,
-    },
+    #[error("{0}")]
+    Layout(String),
 }
 
 /// One step of one env, kept for later replay (the gradient-based algorithms).
@@ -140,7 +135,7 @@ struct Share {
 /// What one share needs, borrowed from the evaluator.
 struct Job<'a> {
     spec: &'a TaskSpec,
-    layout: &'a MlpLayout,
+    layout: &'a PolicyLayout,
     episode_len: u32,
     seed: u64,
     keep_transitions: bool,
@@ -189,7 +184,7 @@ impl Evaluator {
     /// Evaluates `params` (one policy per env), env `i` reset with `seeds[i]`.
     pub fn evaluate(
         &mut self,
-        layout: &MlpLayout,
+        layout: &PolicyLayout,
         params: &[&[f32]],
         seeds: &[u64],
     ) -> Result<Evaluation, EvalError> {
@@ -207,7 +202,7 @@ impl Evaluator {
         );
         let keep = std::mem::replace(&mut self.keep_transitions, true);
         let ev = self.run(
-            e.layout,
+            &PolicyLayout::Mlp(e.layout.clone()),
             e.actors,
             e.reset_seeds,
             Some((e.noise_seeds, e.min_std)),
@@ -218,23 +213,13 @@ impl Evaluator {
 
     fn run(
         &mut self,
-        layout: &MlpLayout,
+        layout: &PolicyLayout,
         params: &[&[f32]],
         seeds: &[u64],
         noise: Option<(&[u64], f32)>,
     ) -> Result<Evaluation, EvalError> {
-        let (obs_dim, act_dim) = (
-            self.spec.observation_space.dim(),
-            self.spec.action_space.dim(),
-        );
-        if layout.obs_dim() != obs_dim || layout.act_dim() != act_dim {
-            return Err(EvalError::Layout {
-                policy: layout.sizes.clone(),
-                task: self.spec.name.clone(),
-                obs: obs_dim,
-                act: act_dim,
-            });
-        }
+        let act_dim = self.spec.action_space.dim();
+        layout.fits(&self.spec).map_err(EvalError::Layout)?;
         assert_eq!(params.len(), seeds.len(), "one reset seed per policy");
         let n = params.len();
         let mut pending: Vec<usize> = (0..n).collect();
@@ -276,8 +261,11 @@ impl Evaluator {
                     .map(|(m, indices)| {
                         let member = fleet.member(m);
                         let job = &job;
-                        let rollouts =
-                            job.server_rollouts && member.rollouts && job.noise.is_none();
+                        // Env servers roll out MLPs only.
+                        let rollouts = job.server_rollouts
+                            && member.rollouts
+                            && job.noise.is_none()
+                            && job.layout.mlp().is_some();
                         let lanes = if rollouts {
                             1
                         } else {
@@ -320,7 +308,7 @@ impl Evaluator {
             // An error of our own (the policies) ends the evaluation: every
             // session opened for it is closed first.
             let own = |r: &Result<Share, EvalError>| {
-                matches!(r, Err(EvalError::Policy(_) | EvalError::Layout { .. }))
+                matches!(r, Err(EvalError::Policy(_) | EvalError::Layout(_)))
             };
             if let Some(k) = runs
                 .iter()
@@ -487,8 +475,14 @@ fn run_share(
             None => Acting::Greedy(Population::new(job.layout, &params)?),
             Some((noise, min_std)) => {
                 let noise: Vec<u64> = indices.iter().map(|&i| noise[i]).collect();
+                let Some(layout) = job.layout.mlp() else {
+                    return Err(EvalError::Layout(format!(
+                        "exploring actors are MLPs; {} is not",
+                        job.layout.describe()
+                    )));
+                };
                 Acting::Exploring(ExploringPopulation::new(
-                    job.layout, &params, &noise, min_std,
+                    layout, &params, &noise, min_std,
                 )?)
             }
         };
@@ -568,6 +562,16 @@ impl Acting {
     }
 }
 
+/// The actions of one step as the task takes them: f32 values, or for a
+/// discrete task the policies' f32 action indices as i64.
+fn action_array(spec: &TaskSpec, n: usize, act_dim: usize, actions: &[f32]) -> Array {
+    let shape = vec![n as u64, act_dim as u64];
+    match spec.action_space.dtype {
+        DType::I64 => Array::from_i64(shape, &actions.iter().map(|&a| a as i64).collect::<Vec<_>>()),
+        _ => Array::from_f32(shape, actions),
+    }
+}
+
 /// Step by step: reset, then one step request per env step until every env is done.
 fn step_share(
     job: &Job,
@@ -580,7 +584,7 @@ fn step_share(
     let n = population.len();
     let sid = session_for(job, client, session, n)?;
     let reset = client.reset(sid, Some(seeds.to_vec()))?;
-    let mut obs = reset.observations.to_f32().map_err(bad)?;
+    let mut obs = reset.observations.to_f32_with_u8().map_err(bad)?;
     if obs.len() != n * obs_dim {
         return Err(EvalError::Reply(format!(
             "reset returned {} values for {n} x {obs_dim}",
@@ -596,12 +600,9 @@ fn step_share(
         let actions = population.act(&obs, &active)?;
         inference_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
-        let r = client.step(
-            sid,
-            Array::from_f32(vec![n as u64, act_dim as u64], &actions),
-        )?;
+        let r = client.step(sid, action_array(job.spec, n, act_dim, &actions))?;
         step_s += clock.elapsed().as_secs_f64();
-        let next = r.observations.to_f32().map_err(bad)?;
+        let next = r.observations.to_f32_with_u8().map_err(bad)?;
         let rewards = r.rewards.to_f64().map_err(bad)?;
         let (term, trunc, act) = (
             r.terminated.to_bool().map_err(bad)?,
@@ -675,7 +676,7 @@ fn rollout_share(
     let r = client.rollout(&RolloutRequest {
         protocol_version: PROTOCOL_VERSION,
         task: job.spec.name.clone(),
-        layout: job.layout.sizes.iter().map(|&s| s as u32).collect(),
+        layout: job.layout.mlp_sizes(),
         params: Array::from_f32(vec![n as u64, p as u64], &flat),
         seeds: seeds.to_vec(),
         episode_len: Some(job.episode_len),

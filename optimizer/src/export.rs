@@ -13,7 +13,9 @@
 //!
 //! Tensors (`n` elites, `d` descriptor dimensions, layer `l` of the policy):
 //! `policy.{l}.weight [n, in, out]` and `policy.{l}.bias [n, out]` (f32;
-//! the policy is `a = tanh(... tanh(o @ W_0 + b_0) ... @ W_L + b_L)`),
+//! the MLP is `a = tanh(... tanh(o @ W_0 + b_0) ... @ W_L + b_L)`; a conv
+//! policy's convolutions have `policy.{l}.weight [n, filters, channels, k, k]`,
+//! and the metadata's `policy_layout` holds its whole layout),
 //! `descriptor [n, d]` (f32), `fitness [n]` (f64), `cell [n]` (i64),
 //! `association [n]` (i64, CCQD's representation, -1 for none),
 //! `reset_seed [n]` (u64, the seed of the episode that scored each elite;
@@ -25,6 +27,9 @@ use std::path::{Path, PathBuf};
 use safetensors::tensor::{Dtype, TensorView};
 
 use crate::archive::Tessellation;
+use crate::nn::conv::Conv;
+use crate::nn::Shapes;
+use crate::policy::PolicyLayout;
 use crate::rundir::ArchiveExport;
 
 #[derive(Debug, thiserror::Error)]
@@ -33,13 +38,15 @@ pub enum ExportError {
     Io { path: String, message: String },
     #[error("safetensors: {0}")]
     Safetensors(#[from] safetensors::SafeTensorError),
-    #[error("elite in cell {cell} has {got} parameters; the layout {sizes:?} has {want}")]
+    #[error("elite in cell {cell} has {got} parameters; the layout {layout} has {want}")]
     Params {
         cell: u32,
         got: usize,
         want: usize,
-        sizes: Vec<usize>,
+        layout: String,
     },
+    #[error("the archive's policy layout does not fit together: {0}")]
+    Layout(String),
 }
 
 /// What [`export`] wrote.
@@ -71,12 +78,13 @@ pub fn metadata(a: &ArchiveExport) -> HashMap<String, String> {
         ("task".into(), a.task.clone()),
         (
             "layout_sizes".into(),
-            json(serde_json::json!(a.layout.sizes)),
+            json(serde_json::json!(a.layout.mlp_sizes())),
         ),
         (
-            "policy".into(),
-            "a = tanh(... tanh(o @ W_0 + b_0) ... @ W_L + b_L), W_l [in, out]".into(),
+            "policy_layout".into(),
+            serde_json::to_string(&a.layout).expect("layouts are JSON"),
         ),
+        ("policy".into(), policy_formula(&a.layout).into()),
         ("qd_offset".into(), json(a.qd_offset.into())),
         (
             "qd_score".into(),
@@ -107,6 +115,26 @@ pub fn metadata(a: &ArchiveExport) -> HashMap<String, String> {
     ])
 }
 
+/// How the exported tensors compute an action.
+fn policy_formula(layout: &PolicyLayout) -> &'static str {
+    match layout {
+        PolicyLayout::Mlp(_) => "a = tanh(... tanh(o @ W_0 + b_0) ... @ W_L + b_L), W_l [in, out]",
+        PolicyLayout::Conv(_) => "q = dense layers (W [in, out]) after valid convolutions (W [filters, channels, k, k]) of frames / 255, activations as policy_layout says, none after the last layer; a = argmax q",
+    }
+}
+
+/// The policy's tensors in flat order: `{l}.weight`, `{l}.bias` per layer.
+fn policy_shapes(layout: &PolicyLayout) -> Result<Shapes, ExportError> {
+    Ok(match layout {
+        PolicyLayout::Mlp(m) => m
+            .layers()
+            .enumerate()
+            .flat_map(|(l, (i, o))| [(format!("{l}.weight"), vec![i, o]), (format!("{l}.bias"), vec![o])])
+            .collect(),
+        PolicyLayout::Conv(c) => Conv::new(c.clone()).map_err(ExportError::Layout)?.shapes(),
+    })
+}
+
 fn bytes<T: Copy>(v: &[T], to_le: impl Fn(T) -> Vec<u8>) -> Vec<u8> {
     v.iter().flat_map(|&x| to_le(x)).collect()
 }
@@ -132,31 +160,26 @@ pub fn export(a: &ArchiveExport, out: &Path) -> Result<Exported, ExportError> {
                 cell: e.cell,
                 got: e.params.len(),
                 want,
-                sizes: a.layout.sizes.clone(),
+                layout: a.layout.describe(),
             });
         }
     }
     let d = a.tessellation.dim();
     // (name, dtype, shape, little-endian bytes)
     let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = Vec::new();
-    for (l, (w_off, b_off, fan_in, fan_out)) in a.layout.offsets().into_iter().enumerate() {
-        let (mut w, mut b) = (Vec::new(), Vec::new());
+    let mut offset = 0;
+    for (name, shape) in policy_shapes(&a.layout)? {
+        let len: usize = shape.iter().product();
+        let mut values = Vec::with_capacity(n * len);
         for e in &a.elites {
-            w.extend_from_slice(&e.params[w_off..w_off + fan_in * fan_out]);
-            b.extend_from_slice(&e.params[b_off..b_off + fan_out]);
+            values.extend_from_slice(&e.params[offset..offset + len]);
         }
-        let f32s = |v: &[f32]| bytes(v, |x| x.to_le_bytes().to_vec());
+        offset += len;
         tensors.push((
-            format!("policy.{l}.weight"),
+            format!("policy.{name}"),
             Dtype::F32,
-            vec![n, fan_in, fan_out],
-            f32s(&w),
-        ));
-        tensors.push((
-            format!("policy.{l}.bias"),
-            Dtype::F32,
-            vec![n, fan_out],
-            f32s(&b),
+            [vec![n], shape].concat(),
+            bytes(&values, |x| x.to_le_bytes().to_vec()),
         ));
     }
     let desc: Vec<f32> = a
@@ -289,7 +312,7 @@ mod tests {
         };
         let a = ArchiveExport {
             task: "toy".into(),
-            layout: layout.clone(),
+            layout: layout.clone().into(),
             tessellation: Tessellation::Cvt {
                 centroids: vec![vec![0.0, 0.0], vec![1.0, 1.0], vec![0.5, 0.2]],
             },
@@ -365,6 +388,62 @@ mod tests {
             export(&bad, &dir),
             Err(ExportError::Params { .. })
         ));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn conv_policies_export_their_filters_in_the_protocols_shapes() {
+        use ccqd_schemas::conv::ConvLayout;
+        use rand::SeedableRng;
+        let conv = ConvLayout::dqn([1, 36, 36], 3);
+        let layout = PolicyLayout::Conv(conv.clone());
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let params = crate::policy::LayoutInit::init(&layout, &mut rng);
+        let a = ArchiveExport {
+            task: "pong".into(),
+            layout: layout.clone(),
+            tessellation: Tessellation::Grid {
+                cells: vec![2],
+                low: vec![0.0],
+                high: vec![1.0],
+            },
+            qd_offset: 0.0,
+            elites: vec![ExportedElite {
+                cell: 1,
+                descriptor: vec![0.7],
+                fitness: 3.0,
+                params: params.clone(),
+                association: None,
+                reset_seed: None,
+            }],
+            descriptor_low: vec![0.0],
+            descriptor_high: vec![1.0],
+            descriptor_names: vec!["a".into()],
+            task_spec_hash: None,
+            episode_len: None,
+        };
+        let dir = std::env::temp_dir().join(format!("ccqd-export-conv-{}", std::process::id()));
+        let out = export(&a, &dir).unwrap();
+        let bytes = std::fs::read(&out.safetensors).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        // 36x36 frames: 8x8 at stride 4 -> 8x8, 4x4 at 2 -> 3x3, 3x3 -> 1x1.
+        assert_eq!(st.tensor("policy.0.weight").unwrap().shape(), &[1, 32, 1, 8, 8]);
+        assert_eq!(st.tensor("policy.2.bias").unwrap().shape(), &[1, 64]);
+        assert_eq!(st.tensor("policy.3.weight").unwrap().shape(), &[1, 64, 512]);
+        let last = st.tensor("policy.4.bias").unwrap();
+        assert_eq!(last.shape(), &[1, 3]);
+        let tail: Vec<f32> = last
+            .data()
+            .chunks(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect();
+        assert_eq!(tail, params[params.len() - 3..]);
+        let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
+        let meta = header.metadata().clone().unwrap();
+        assert_eq!(meta["layout_sizes"], "[]");
+        let back: PolicyLayout = serde_json::from_str(&meta["policy_layout"]).unwrap();
+        assert_eq!(back, layout);
+        assert!(meta["policy"].contains("argmax"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -17,7 +17,7 @@ use ccqd_optimizer::{analysis, report, serve, study};
 use ccqd_schemas::keys::PolicyOp;
 use ccqd_schemas::net::{NetConfig, DEFAULT_POLICY_ENDPOINT};
 use ccqd_schemas::policy::{ActReply, ActRequest, EliteSelector};
-use ccqd_schemas::{codec, Array, PROTOCOL_VERSION};
+use ccqd_schemas::{codec, Array, DType, PROTOCOL_VERSION};
 use clap::{Args, Parser, Subcommand};
 
 #[derive(Parser, Debug)]
@@ -173,7 +173,8 @@ enum Command {
         exit_with_stdin: bool,
     },
     /// Actions of one elite for observations read as JSON from stdin
-    /// (`[[o1, o2, ...], ...]`); prints `{"cell": .., "actions": [[..], ..]}`.
+    /// (`[[o1, o2, ...], ...]`; a conv policy's: frame values 0 to 255); prints
+    /// `{"cell": .., "actions": [[..], ..]}` (a conv policy's: `[[index], ..]`).
     /// The same arithmetic as evaluation and the policy service.
     Act {
         run_dir: PathBuf,
@@ -526,11 +527,15 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             };
             let reply: ActReply =
                 codec::decode_reply(&service.handle(PolicyOp::Act, &codec::encode(&req)?))?;
-            let actions = reply.actions.to_f32()?;
             let act_dim = r.archive.layout.act_dim();
+            // Continuous actions as numbers, a conv policy's as action indices.
+            let actions: Vec<serde_json::Value> = match reply.actions.dtype {
+                DType::I64 => reply.actions.to_i64()?.chunks(act_dim).map(|a| a.into()).collect(),
+                _ => reply.actions.to_f32()?.chunks(act_dim).map(|a| a.into()).collect(),
+            };
             let out = serde_json::json!({
                 "cell": reply.elite.cell,
-                "actions": actions.chunks(act_dim).collect::<Vec<_>>(),
+                "actions": actions,
             });
             println!("{out}");
         }
@@ -553,7 +558,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 r.config.algo == config::Algo::Ccqd,
                 "{} is a {} run; only CCQD runs have representations",
                 run_dir.display(),
-                study::algo_name(r.config.algo)
+                r.config.algo.name()
             );
             let n = r.config.ccqd.n_reps;
             let mut count = vec![0usize; n];

@@ -18,7 +18,7 @@ use crate::emitter::{
 use crate::evaluator::{Envs, EvalError, Evaluation, Evaluator};
 use crate::explore::Exploration;
 use crate::metrics::{archive_stats, Metrics};
-use crate::policy::MlpLayout;
+use crate::policy::PolicyLayout;
 
 /// Everything a checkpoint holds.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -26,7 +26,7 @@ pub struct RunState {
     pub generation: u64,
     pub env_steps: u64,
     pub wall_s: f64,
-    pub layout: MlpLayout,
+    pub layout: PolicyLayout,
     pub archive: Archive,
     pub rows: Vec<Metrics>,
     /// What the emitter learned (critics, replay buffer, ...).

@@ -45,7 +45,7 @@ use crate::config::{PbtConfig, RunConfig};
 use crate::emitter::{Emitter, EmitterError, EmitterState, Feedback};
 use crate::evaluator::{Envs, Transition};
 use crate::explore::Exploration;
-use crate::policy::MlpLayout;
+use crate::policy::{MlpLayout, PolicyLayout};
 use crate::replay::ReplayBuffer;
 use crate::sac::{self, Genome, Hyper, SacNets, SacSettings, MIN_STD};
 use crate::variation::iso_line_dd;
@@ -248,7 +248,7 @@ impl Emitter for PbtMeEmitter {
     fn initial(
         &self,
         state: &mut EmitterState,
-        _layout: &MlpLayout,
+        _layout: &PolicyLayout,
         n: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {

@@ -19,7 +19,6 @@ use crate::evaluator::Evaluator;
 use crate::fleet::{Fleet, FleetOptions};
 use crate::mapelites::{MapElites, RunState};
 use crate::metrics::{qd_score_auc, Metrics};
-use crate::policy::MlpLayout;
 use crate::rundir::{export_elites, ArchiveExport, RunDir};
 use crate::serve::{run_id_for, PolicyLimits, PolicyServer, PolicyService, Snapshot};
 use rand::SeedableRng;
@@ -121,7 +120,11 @@ fn no_local_task(task: &str, e: EnvProcError) -> anyhow::Error {
 /// The evaluator of a run: the fleet, and step-by-step or server-side rollouts.
 pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evaluator> {
     let fleet = connect(source, &config.task)?;
-    drivable(fleet.spec())?;
+    // Before any session: a task no policy of this config can drive.
+    config
+        .policy
+        .layout_for(fleet.spec())
+        .map_err(anyhow::Error::msg)?;
     let mut evaluator = Evaluator::new(fleet, config.episode_len, config.seed);
     evaluator.server_rollouts = source.server_rollouts;
     if source.pipeline {
@@ -129,37 +132,6 @@ pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evalu
         tracing::info!("pipelined steps: two half-batches in flight per env server");
     }
     Ok(evaluator)
-}
-
-/// Refuses a task whose spaces the policies here cannot drive: they are MLPs
-/// from f32 observation vectors to continuous f32 actions. (The protocol
-/// also carries u8 image observations and discrete actions, which
-/// simulators such as `clients/python/examples/serve_atari_pong.py` serve.)
-pub fn drivable(spec: &TaskSpec) -> anyhow::Result<()> {
-    let (obs, act) = (&spec.observation_space, &spec.action_space);
-    let mut not = Vec::new();
-    if obs.dtype != DType::F32 {
-        not.push(format!(
-            "{} observations of shape {:?}",
-            obs.dtype.name(),
-            obs.shape
-        ));
-    }
-    match act.dtype {
-        DType::F32 => {}
-        DType::I64 => not.push(format!(
-            "discrete actions ({} of them, as i64 indices)",
-            act.high.first().map_or(0.0, |h| h + 1.0)
-        )),
-        other => not.push(format!("{} actions", other.name())),
-    }
-    anyhow::ensure!(
-        not.is_empty(),
-        "task {} has {}: the policies of this build are MLPs from f32 observation vectors to continuous f32 actions, so they cannot drive it",
-        spec.name,
-        not.join(" and ")
-    );
-    Ok(())
 }
 
 /// The archive's tessellation for `config` on a task with these descriptor bounds.
@@ -187,11 +159,10 @@ pub fn tessellation(config: &RunConfig, low: &[f64], high: &[f64]) -> Tessellati
 
 /// The first state of a run.
 pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, EmitterError> {
-    let layout = MlpLayout::new(
-        spec.observation_space.dim(),
-        &config.policy.hidden,
-        spec.action_space.dim(),
-    );
+    let layout = config
+        .policy
+        .layout_for(spec)
+        .map_err(EmitterError::Layout)?;
     let archive = Archive::new(tessellation(
         config,
         &spec.descriptor.low,
@@ -225,7 +196,7 @@ pub fn run(
     let spec = evaluator.spec.clone();
     let episode_len = evaluator.episode_len();
     let space = &spec.action_space;
-    if space.low.iter().chain(&space.high).any(|v| v.abs() > 1.0) {
+    if space.dtype == DType::F32 && space.low.iter().chain(&space.high).any(|v| v.abs() > 1.0) {
         tracing::warn!(
             task = %spec.name,
             "the policies act in [-1, 1] (tanh) and servers clip, never rescale: the part of the task's action space beyond [-1, 1] ({:?} .. {:?}) is never used; rescale actions in the simulator",
@@ -439,9 +410,11 @@ mod tests {
     use ccqd_schemas::env::BoxSpace;
 
     #[test]
-    fn image_observations_and_discrete_actions_are_refused_by_name() {
+    fn the_policy_is_chosen_by_the_tasks_spaces_and_misfits_are_refused_by_name() {
+        let config = crate::config::resolve("cpu", None, &[]).unwrap();
         let hopper = ccqd_schemas::golden::task_spec();
-        drivable(&hopper).unwrap();
+        let mlp = config.policy.layout_for(&hopper).unwrap();
+        assert_eq!(mlp.mlp().unwrap().sizes, vec![11, 64, 64, 3]);
         let pong = TaskSpec {
             name: "pong".into(),
             observation_space: BoxSpace {
@@ -458,19 +431,23 @@ mod tests {
             },
             ..hopper.clone()
         };
-        let e = drivable(&pong).unwrap_err().to_string();
-        assert!(
-            e.contains("task pong has u8 observations of shape [4, 84, 84] and discrete actions (6 of them"),
-            "{e}"
-        );
+        let conv = config.policy.layout_for(&pong).unwrap();
+        let c = conv.conv().unwrap();
+        assert_eq!((c.input, c.outputs, c.hidden.clone()), ([4, 84, 84], 6, vec![256]));
         let images = TaskSpec {
             observation_space: pong.observation_space.clone(),
+            ..hopper.clone()
+        };
+        let e = config.policy.layout_for(&images).unwrap_err();
+        assert!(e.contains("discrete actions") && e.contains("f32 [3]"), "{e}");
+        let discrete_vectors = TaskSpec {
+            action_space: pong.action_space.clone(),
             ..hopper
         };
-        let e = drivable(&images).unwrap_err().to_string();
-        assert!(
-            e.contains("u8 observations") && !e.contains("discrete"),
-            "{e}"
-        );
+        let e = config.policy.layout_for(&discrete_vectors).unwrap_err();
+        assert!(e.contains("a mlp policy cannot drive") && e.contains("1 i64"), "{e}");
+        let mut old = config.policy.clone();
+        old.conv = None;
+        assert!(old.layout_for(&pong).unwrap_err().contains("no policy.conv"));
     }
 }

@@ -22,7 +22,7 @@ use crate::archive::Tessellation;
 use crate::config::RunConfig;
 use crate::mapelites::RunState;
 use crate::metrics::Metrics;
-use crate::policy::MlpLayout;
+use crate::policy::PolicyLayout;
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunDirError {
@@ -76,7 +76,7 @@ pub fn export_elites(
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ArchiveExport {
     pub task: String,
-    pub layout: MlpLayout,
+    pub layout: PolicyLayout,
     pub tessellation: Tessellation,
     /// QD-score offset of the task (reward_offset * episode_len).
     pub qd_offset: f64,

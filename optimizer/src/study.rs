@@ -39,7 +39,7 @@ impl Arm {
     /// An algorithm as it is.
     pub fn plain(algo: Algo) -> Arm {
         Arm {
-            name: algo_name(algo).to_string(),
+            name: algo.name().to_string(),
             algo,
             sets: Vec::new(),
             overrides: Vec::new(),
@@ -75,7 +75,7 @@ impl Arm {
         if sets.is_empty() {
             return Err(format!(
                 "--arm {text:?}: a variant needs at least one KEY=VALUE override (without one it is {}'s own arm: list it in --algos)",
-                algo_name(algo)
+                algo.name()
             ));
         }
         let mut overrides = Vec::with_capacity(sets.len());
@@ -106,7 +106,7 @@ impl Arm {
 
     /// Is this the algorithm's own arm (not a variant)?
     fn is_plain(&self) -> bool {
-        self.name == algo_name(self.algo)
+        self.name == self.algo.name()
     }
 }
 
@@ -156,16 +156,6 @@ pub struct RunResult {
     pub curve: Vec<(u64, f64, f64)>,
 }
 
-pub fn algo_name(a: Algo) -> &'static str {
-    match a {
-        Algo::Me => "me",
-        Algo::PgaMe => "pga-me",
-        Algo::Ccqd => "ccqd",
-        Algo::QdPg => "qd-pg",
-        Algo::OmgMega => "omg-mega",
-        Algo::PbtMe => "pbt-me",
-    }
-}
 
 impl StudySpec {
     /// The resolved config of one run: the study's overrides, then the arm's.
@@ -181,7 +171,7 @@ impl StudySpec {
         t.insert("task".into(), toml::Value::String(task.into()));
         t.insert(
             "algo".into(),
-            toml::Value::String(algo_name(arm.algo).into()),
+            toml::Value::String(arm.algo.name().into()),
         );
         t.insert("seed".into(), toml::Value::Integer(seed as i64));
         t.insert("budget".into(), toml::Value::Integer(self.budget as i64));
@@ -378,7 +368,7 @@ fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow:
             r.qd_score_auc,
             r.coverage,
             r.max_fitness,
-            algo_name(r.algo)
+            r.algo.name()
         )?;
     }
     std::fs::write(out.join("results.csv"), csv)?;
@@ -404,7 +394,7 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
                 s,
                 "- `{}`: {} with `{}`{on}",
                 a.name,
-                algo_name(a.algo),
+                a.algo.name(),
                 a.sets.join("`, `")
             )
             .unwrap();
@@ -666,7 +656,7 @@ mod tests {
     #[test]
     fn table_has_one_row_per_task_and_algorithm() {
         let spec = study_of(vec![Arm::plain(Algo::Me), Arm::plain(Algo::PgaMe)]);
-        let r = |algo, seed, qd| result(algo_name(algo), algo, seed, qd);
+        let r = |algo: Algo, seed, qd| result(algo.name(), algo, seed, qd);
         let t = summary_table(
             &spec,
             &[

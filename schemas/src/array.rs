@@ -174,6 +174,31 @@ impl Array {
         }
     }
 
+    pub fn from_i64(shape: Vec<u64>, values: &[i64]) -> Self {
+        let data = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        Array {
+            dtype: DType::I64,
+            shape,
+            data,
+        }
+    }
+
+    /// Elements of an i64 array.
+    pub fn to_i64(&self) -> Result<Vec<i64>, ArrayError> {
+        self.validate()?;
+        match self.dtype {
+            DType::I64 => Ok(self
+                .data
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect()),
+            other => Err(ArrayError::DType {
+                want: "i64".into(),
+                got: other.name(),
+            }),
+        }
+    }
+
     /// Elements of an i32 array.
     pub fn to_i32(&self) -> Result<Vec<i32>, ArrayError> {
         self.validate()?;
@@ -209,6 +234,15 @@ impl Array {
                 got: other.name(),
             }),
         }
+    }
+
+    /// As [`Array::to_f32`], and u8 arrays too (exactly: image frames).
+    pub fn to_f32_with_u8(&self) -> Result<Vec<f32>, ArrayError> {
+        if self.dtype != DType::U8 {
+            return self.to_f32();
+        }
+        self.validate()?;
+        Ok(self.data.iter().map(|&v| v as f32).collect())
     }
 
     /// As [`Array::to_f32`], with finite f64 values beyond f32's range
@@ -276,6 +310,27 @@ mod tests {
         assert_eq!(a.to_f32().unwrap(), vec![1.0, -2.5, 3.25, f32::INFINITY]);
         assert_eq!(a.to_f64().unwrap()[1], -2.5f64);
         assert_eq!(&a.data[0..4], &1.0f32.to_le_bytes());
+    }
+
+    #[test]
+    fn frames_widen_exactly_and_actions_encode_as_i64() {
+        let frames = Array {
+            dtype: DType::U8,
+            shape: vec![1, 3],
+            data: vec![0, 128, 255],
+        };
+        assert!(frames.to_f32().is_err(), "plain to_f32 takes floats only");
+        assert_eq!(frames.to_f32_with_u8().unwrap(), vec![0.0, 128.0, 255.0]);
+        let short = Array {
+            shape: vec![1, 4],
+            ..frames
+        };
+        assert!(short.to_f32_with_u8().is_err());
+        let a = Array::from_i64(vec![2, 1], &[3, -1]);
+        assert_eq!((a.dtype, a.data.len()), (DType::I64, 16));
+        assert_eq!(&a.data[8..16], &(-1i64).to_le_bytes());
+        assert_eq!(a.to_i64().unwrap(), vec![3, -1]);
+        assert!(a.to_i32().is_err());
     }
 
     #[test]

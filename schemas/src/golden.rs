@@ -26,6 +26,9 @@ pub fn list_reply() -> ListReply {
         run_id: "hopper_uni-pga-me-s1".into(),
         task: "hopper_uni".into(),
         layout: vec![2, 2, 1],
+        network: Some(crate::layout::PolicyLayout::Mlp(crate::mlp::MlpLayout {
+            sizes: vec![2, 2, 1],
+        })),
         num_cells: 8,
         generation: 40,
         elites: vec![elite_info()],
@@ -43,6 +46,9 @@ pub fn params_reply() -> ParamsReply {
     ParamsReply {
         elite: elite_info(),
         layout: vec![2, 2, 1],
+        network: Some(crate::layout::PolicyLayout::Mlp(crate::mlp::MlpLayout {
+            sizes: vec![2, 2, 1],
+        })),
         // W1 [2, 2], b1 [2], W2 [2, 1], b2 [1]
         params: Array::from_f32(vec![9], &[0.5, -0.5, 0.25, 1.0, 0.0, 0.1, 1.0, -1.0, 0.0]),
     }

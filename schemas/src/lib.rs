@@ -12,6 +12,7 @@
 //! * [`mlp`]: the policy network layout and its reference forward pass.
 //! * [`conv`]: the convolutional policy for image observations (Atari) and
 //!   its reference forward pass.
+//! * [`layout`]: which of the two a policy is.
 //! * [`rollout`]: server-side rollouts (whole episodes per request) and the
 //!   episode accounting every evaluator shares.
 //! * [`error`]: the typed error reply and its codes.
@@ -39,6 +40,7 @@ pub mod env;
 pub mod error;
 pub mod golden;
 pub mod keys;
+pub mod layout;
 pub mod mlp;
 #[cfg(feature = "zenoh")]
 pub mod net;

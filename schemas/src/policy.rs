@@ -3,11 +3,14 @@
 //! compute actions for their observations.
 //!
 //! Policies are the tanh MLP `obs -> Dense(h1) -> tanh -> ... -> Dense(A) -> tanh`
-//! with flat parameters, layer by layer `W [in, out]` row-major then `b [out]`.
+//! with flat parameters, layer by layer `W [in, out]` row-major then `b [out]`,
+//! or the conv net of [`crate::conv`] (frames in, the argmax of its
+//! Q-values out); `network` says which.
 
 use serde::{Deserialize, Serialize};
 
 use crate::array::Array;
+use crate::layout::PolicyLayout;
 
 /// Which elite a request means.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -43,8 +46,12 @@ pub struct EliteInfo {
 pub struct ListReply {
     pub run_id: String,
     pub task: String,
-    /// Layer sizes `[obs_dim, h1, ..., act_dim]`.
+    /// An MLP's layer sizes `[obs_dim, h1, ..., act_dim]`; empty for other networks.
     pub layout: Vec<u32>,
+    /// The policy network, whichever it is (absent from servers that
+    /// predate conv policies: their policies are the MLP of `layout`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub network: Option<PolicyLayout>,
     /// Cells of the archive (filled or not).
     pub num_cells: u32,
     /// Generations done when this archive was current.
@@ -61,7 +68,11 @@ pub struct ParamsRequest {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ParamsReply {
     pub elite: EliteInfo,
+    /// As [`ListReply::layout`].
     pub layout: Vec<u32>,
+    /// As [`ListReply::network`].
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub network: Option<PolicyLayout>,
     /// `[num_params]` f32, in the layout's order.
     pub params: Array,
 }
@@ -70,7 +81,8 @@ pub struct ParamsReply {
 pub struct ActRequest {
     pub protocol_version: u32,
     pub elite: EliteSelector,
-    /// `[n, obs_dim]`, f32 or f64, finite.
+    /// `[n, obs_dim]`, f32 or f64, finite; for a conv policy `obs_dim` is
+    /// `C * H * W` frame values in `[0, 255]`, u8, f32 or f64.
     pub observations: Array,
 }
 
@@ -78,6 +90,6 @@ pub struct ActRequest {
 pub struct ActReply {
     /// The elite that acted.
     pub elite: EliteInfo,
-    /// `[n, act_dim]` f32.
+    /// `[n, act_dim]` f32 for an MLP; `[n, 1]` i64 action indices for a conv policy.
     pub actions: Array,
 }

@@ -31,7 +31,7 @@ use ccqd_optimizer::config;
 use ccqd_optimizer::envproc::EnvServerProcess;
 use ccqd_optimizer::evaluator::Evaluator;
 use ccqd_optimizer::fleet::FleetOptions;
-use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
+use ccqd_optimizer::policy::{LayoutInit, MlpLayout, PolicyLayout};
 use ccqd_optimizer::run::{self, EnvSource};
 use rand::SeedableRng;
 
@@ -76,7 +76,7 @@ fn evaluator(servers: &[&EnvServerProcess], rollouts: bool) -> Evaluator {
     // Every server joins before timing starts.
     let start = Instant::now();
     while ev.fleet().members().len() < servers.len() && start.elapsed() < Duration::from_secs(20) {
-        let _ = ev.evaluate(&MlpLayout::new(11, &[4], 3), &[&[0.0; 63]], &[0]);
+        let _ = ev.evaluate(&MlpLayout::new(11, &[4], 3).into(), &[&[0.0; 63]], &[0]);
         std::thread::sleep(Duration::from_millis(50));
     }
     assert_eq!(
@@ -88,7 +88,7 @@ fn evaluator(servers: &[&EnvServerProcess], rollouts: bool) -> Evaluator {
 }
 
 /// Median seconds and env-steps/s of evaluating `params` `repeats` times.
-fn time(ev: &mut Evaluator, layout: &MlpLayout, params: &[Vec<f32>], repeats: usize) -> (f64, f64) {
+fn time(ev: &mut Evaluator, layout: &PolicyLayout, params: &[Vec<f32>], repeats: usize) -> (f64, f64) {
     let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
     let seeds: Vec<u64> = (0..params.len() as u64).collect();
     ev.evaluate(layout, &refs, &seeds).unwrap(); // warm-up: sessions, throughput estimates
@@ -112,7 +112,7 @@ fn main() {
         .and_then(|s| s.parse().ok())
         .unwrap_or(5);
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
-    let layout = MlpLayout::new(11, &[64, 64], 3);
+    let layout = PolicyLayout::Mlp(MlpLayout::new(11, &[64, 64], 3));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let params: Vec<Vec<f32>> = (0..100).map(|_| layout.init(&mut rng)).collect();
     let server = release("ccqd-envserver");
@@ -172,7 +172,7 @@ fn main() {
     }
 
     println!();
-    let big = MlpLayout::new(11, &[256, 256], 3);
+    let big = PolicyLayout::Mlp(MlpLayout::new(11, &[256, 256], 3));
     let params: Vec<Vec<f32>> = (0..100).map(|_| big.init(&mut rng)).collect();
     println!("Seconds per evaluation of 100 hopper_uni policies (256, 256), one server, lock-step against two half-batches in flight (--pipeline); medians of {repeats}");
     println!(

@@ -135,7 +135,7 @@ fn pipelined_steps_end_with_the_lock_step_archive() {
 
 #[test]
 fn pipelined_evaluation_keeps_two_sessions_per_server_and_matches_lock_step() {
-    use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
+    use ccqd_optimizer::policy::{LayoutInit, MlpLayout, PolicyLayout};
     use ccqd_optimizer::run::{self, EnvSource};
     use rand::SeedableRng;
     let server = EnvServerProcess::start("fleet-lanes", &["--tasks", "hopper_uni"]);
@@ -155,7 +155,7 @@ fn pipelined_evaluation_keeps_two_sessions_per_server_and_matches_lock_step() {
         server_rollouts: false,
         pipeline: false,
     };
-    let layout = MlpLayout::new(11, &[8], 3);
+    let layout = PolicyLayout::Mlp(MlpLayout::new(11, &[8], 3));
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
     let params: Vec<Vec<f32>> = (0..9).map(|_| layout.init(&mut rng)).collect();
     let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();

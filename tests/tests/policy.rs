@@ -101,15 +101,8 @@ fn a_served_archive_lists_fetches_and_acts_like_the_optimizer() {
     let list = client.list().unwrap();
     assert_eq!(list.task, "hopper_uni");
     assert_eq!(list.elites.len(), archive.elites.len());
-    assert_eq!(
-        list.layout,
-        archive
-            .layout
-            .sizes
-            .iter()
-            .map(|&v| v as u32)
-            .collect::<Vec<_>>()
-    );
+    assert_eq!(list.layout, archive.layout.mlp_sizes());
+    assert_eq!(list.network.as_ref(), Some(&archive.layout));
     let best = archive
         .elites
         .iter()
@@ -133,7 +126,7 @@ fn a_served_archive_lists_fetches_and_acts_like_the_optimizer() {
             Array::from_f32(vec![5, 11], &obs),
         )
         .unwrap();
-    let want = act_shared(&archive.layout, &best.params, &obs);
+    let want = act_shared(&archive.layout, &best.params, &obs).unwrap();
     assert_eq!(reply.actions.to_f32().unwrap(), want);
     let mut act = ccqd()
         .arg("act")

@@ -39,7 +39,7 @@ use crate::archive::{AddStatus, Archive};
 use crate::config::{CcqdConfig, Pairing, RunConfig};
 use crate::emitter::{Emitter, EmitterError, EmitterState, Feedback};
 use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
-use crate::policy::MlpLayout;
+use crate::policy::{MlpLayout, PolicyLayout};
 use crate::replay::{Batch, ReplayBuffer};
 use crate::td3::{target_noise, MiniBatch, Nets, Td3Config, TwinCritic};
 use crate::variation::iso_line_dd;
@@ -241,7 +241,7 @@ impl Emitter for CcqdEmitter {
     fn initial(
         &self,
         state: &mut EmitterState,
-        _layout: &MlpLayout,
+        _layout: &PolicyLayout,
         n: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {

@@ -67,7 +67,7 @@ fn run_from(
     });
     for g in 0..=gens {
         let off = if g == 0 {
-            e.initial(&mut state, &layout, c.me.init_size, &mut rng)
+            e.initial(&mut state, &layout.clone().into(), c.me.init_size, &mut rng)
                 .unwrap()
         } else {
             e.ask(&mut state, &archive, &mut rng).unwrap()
@@ -122,7 +122,7 @@ fn initial_population_uses_each_representation_in_a_block() {
     let e = CcqdEmitter::new(&c, &layout, &candle_core::Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = e.init_state(&mut rng);
-    let off = e.initial(&mut state, &layout, 100, &mut rng).unwrap();
+    let off = e.initial(&mut state, &layout.clone().into(), 100, &mut rng).unwrap();
     let s = ccqd(&state);
     assert_eq!(off.len(), 100);
     let want: Vec<u32> = (0..100).map(|k| k / 5).collect();

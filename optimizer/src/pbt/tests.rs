@@ -74,7 +74,7 @@ fn generation(
     rng: &mut ChaCha8Rng,
 ) -> Vec<Vec<f32>> {
     let offspring = if archive.filled() == 0 {
-        emitter.initial(state, &layout(), 8, rng).unwrap()
+        emitter.initial(state, &layout().into(), 8, rng).unwrap()
     } else {
         emitter.ask(state, archive, rng).unwrap()
     };

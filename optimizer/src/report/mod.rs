@@ -24,7 +24,6 @@ use crate::config::RunConfig;
 use crate::metrics::{qd_score_auc, Metrics};
 use crate::rundir::{export_elites, ArchiveExport, RunDir, RunDirError};
 use crate::stats::quantile;
-use crate::study::algo_name;
 use figures::{save, ArchiveMap, ColorBy, Curves, FigureError, MapElite, Profile, Series};
 
 #[derive(Debug, thiserror::Error)]
@@ -105,7 +104,7 @@ impl RunRecord {
             name: config
                 .label
                 .clone()
-                .unwrap_or_else(|| algo_name(config.algo).to_string()),
+                .unwrap_or_else(|| config.algo.name().to_string()),
             config,
             rows,
             archive,

@@ -12,7 +12,7 @@ use ccqd_schemas::{Array, ErrorCode, ErrorReply};
 use serde::Serialize;
 
 use crate::archive::Archive;
-use crate::policy::{act_shared, MlpLayout};
+use crate::policy::{act_shared, PolicyLayout};
 use crate::rundir::ArchiveExport;
 
 /// One served elite.
@@ -29,7 +29,7 @@ struct Served {
 pub struct Snapshot {
     pub run_id: String,
     pub task: String,
-    pub layout: MlpLayout,
+    pub layout: PolicyLayout,
     pub generation: u64,
     cells: Vec<Option<Served>>,
 }
@@ -56,7 +56,7 @@ impl Snapshot {
         }
     }
 
-    pub fn empty(run_id: &str, task: &str, layout: MlpLayout, num_cells: usize) -> Self {
+    pub fn empty(run_id: &str, task: &str, layout: PolicyLayout, num_cells: usize) -> Self {
         Snapshot {
             run_id: run_id.into(),
             task: task.into(),
@@ -229,7 +229,7 @@ impl PolicyService {
         }
         let decode_err = |e: codec::CodecError| e.to_reply();
         let snap = self.read();
-        let layout: Vec<u32> = snap.layout.sizes.iter().map(|&s| s as u32).collect();
+        let (layout, network) = (snap.layout.mlp_sizes(), Some(snap.layout.clone()));
         match op {
             PolicyOp::List => {
                 let _: ListRequest = codec::decode_request(bytes).map_err(decode_err)?;
@@ -237,6 +237,7 @@ impl PolicyService {
                     run_id: snap.run_id.clone(),
                     task: snap.task.clone(),
                     layout,
+                    network,
                     num_cells: snap.cells.len() as u32,
                     generation: snap.generation,
                     elites: snap
@@ -253,6 +254,7 @@ impl PolicyService {
                 ok(ParamsReply {
                     elite: Snapshot::info(cell, s),
                     layout,
+                    network,
                     params: Array::from_f32(vec![s.params.len() as u64], &s.params),
                 })
             }
@@ -276,21 +278,41 @@ impl PolicyService {
                         ),
                     ));
                 }
-                let obs = req
-                    .observations
-                    .to_f32()
-                    .map_err(|e| ErrorReply::new(ErrorCode::InvalidShape, e.to_string()))?;
+                let frames = snap.layout.conv().is_some();
+                let obs = match frames {
+                    true => req.observations.to_f32_with_u8(),
+                    false => req.observations.to_f32(),
+                }
+                .map_err(|e| ErrorReply::new(ErrorCode::InvalidShape, e.to_string()))?;
                 if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
                     return Err(ErrorReply::new(
                         ErrorCode::InvalidValue,
                         format!("observation row {} holds a non-finite value", i / obs_dim),
                     ));
                 }
+                if let Some(i) = obs.iter().position(|v| frames && !(0.0..=255.0).contains(v)) {
+                    return Err(ErrorReply::new(
+                        ErrorCode::InvalidValue,
+                        format!(
+                            "observation row {} holds {}: frame values are 0 to 255",
+                            i / obs_dim,
+                            obs[i]
+                        ),
+                    ));
+                }
                 let (cell, s) = snap.select(&req.elite)?;
-                let actions = act_shared(&snap.layout, &s.params, &obs);
+                let actions = act_shared(&snap.layout, &s.params, &obs)
+                    .map_err(|e| ErrorReply::new(ErrorCode::Internal, e.to_string()))?;
+                let shape = vec![n as u64, act_dim as u64];
                 ok(ActReply {
                     elite: Snapshot::info(cell, s),
-                    actions: Array::from_f32(vec![n as u64, act_dim as u64], &actions),
+                    actions: match frames {
+                        true => Array::from_i64(
+                            shape,
+                            &actions.iter().map(|&a| a as i64).collect::<Vec<_>>(),
+                        ),
+                        false => Array::from_f32(shape, &actions),
+                    },
                 })
             }
         }
