@@ -203,8 +203,10 @@ class PolicyClient:
         self._c = _Caller(session, {op: p.policy_key(run_id, op) for op in p.POLICY_OPS}, timeout)
 
     def list(self) -> Dict[str, Any]:
-        """run_id, task, layout, num_cells, generation and elites (cell,
-        descriptor, fitness, reset_seed: the seed of the episode that scored it)."""
+        """run_id, task, layout (an MLP's sizes), network (the policy network,
+        ``{"kind": "mlp", "sizes"}`` or ``{"kind": "conv", ...}``), num_cells,
+        generation and elites (cell, descriptor, fitness, reset_seed: the seed
+        of the episode that scored it)."""
         return self._c.call("list", {})
 
     def params(self, cell: Optional[int] = None, nearest=None, best: bool = False):
@@ -213,13 +215,25 @@ class PolicyClient:
         return r["elite"], r["layout"], p.decode_array(r["params"])
 
     def act(self, observations, cell: Optional[int] = None, nearest=None, best: bool = False):
-        """``(actions [n, act_dim] float32, elite info)`` computed by the service."""
-        obs = np.asarray(observations, dtype=np.float32)
-        if obs.ndim == 1:
-            obs = obs[None, :]
+        """``(actions, elite info)`` computed by the service: ``[n, act_dim]``
+        float32 for an MLP, ``[n, 1]`` int64 action indices for a conv policy.
+
+        Observations are ``[obs_dim]`` or ``[n, obs_dim]``; a conv policy's
+        frames may also come as ``[C, H, W]`` or ``[n, C, H, W]``, and travel
+        as u8 when they are uint8 (a quarter of f32's bytes)."""
+        obs = np.asarray(observations)
+        frames = obs.dtype == np.uint8
+        if not frames:
+            obs = obs.astype(np.float32)
+        if obs.ndim == 1 or obs.ndim == 3:
+            obs = obs[None]
+        obs = obs.reshape(obs.shape[0], -1)
         r = self._c.call(
             "act",
-            {"elite": _selector(cell, nearest, best), "observations": p.encode_array(obs, "f32")},
+            {
+                "elite": _selector(cell, nearest, best),
+                "observations": p.encode_array(obs, "u8" if frames else "f32"),
+            },
         )
         return p.decode_array(r["actions"]), r["elite"]
 

@@ -184,8 +184,50 @@ def test_the_reward_offset_bounds_a_losing_players_game_at_every_length(player, 
     assert fitness <= -15, f"the {player} player lost most points (the bound was tested): {fitness}"
 
 
-def test_the_rust_optimizer_refuses_pong_with_a_clear_error(pong_server, tmp_path):
+def test_map_elites_evolves_conv_policies_on_the_served_pong_and_serves_them(pong_server, procs, tmp_path):
+    """The u8 frame path end to end: the Rust optimizer drives the served
+    ALE with conv policies (i64 actions), its archive holds them, and the
+    policy service answers uint8 frames with the action indices that
+    ``ccqd act`` computes."""
+    import json
+
+    from ccqd_client import PolicyClient
+    from conftest import binary, wait_for
+
     endpoint, _ = pong_server
-    r = ccqd("run", "--task", "pong", "--algo", "me", "--budget", "1000", "--env-server", endpoint, "--out", tmp_path / "run")
+    run = tmp_path / "pong-me"
+    small = ["--set", "archive.cells=16", "--set", "me.batch_size=8", "--set", "me.init_size=8"]
+    r = ccqd("run", "--task", "pong", "--algo", "me", "--budget", "1000", "--env-server", endpoint, "--out", run, *small)
+    assert r.returncode == 0, r.stderr
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["env_steps"] >= 1000 and rows[-1]["archive_size"] >= 1
+
+    service = f"tcp/127.0.0.1:{free_port()}"
+    procs([binary("ccqd"), "serve", run, "--listen", service, "--run-id", "py-pong-policy", "--exit-with-stdin"])
+    session = open_session(connect=[service])
+    client = PolicyClient(session, "py-pong-policy", timeout=10.0)
+    wait_for(lambda: client.list() is not None, "ccqd serve")
+    listing = client.list()
+    net = listing["network"]
+    assert listing["layout"] == [] and net["kind"] == "conv"
+    assert net["input"] == [4, 84, 84] and net["outputs"] == 6
+    frames = np.random.default_rng(0).integers(0, 256, size=(3, 4, 84, 84), dtype=np.uint8)
+    actions, who = client.act(frames, best=True)
+    assert actions.dtype == np.int64 and actions.shape == (3, 1)
+    assert ((0 <= actions) & (actions < 6)).all()
+    again, _ = client.act(frames.astype(np.float32), best=True)
+    np.testing.assert_array_equal(again, actions)
+    r = ccqd("act", run, "--cell", who["cell"], input=json.dumps(frames.reshape(3, -1).tolist()))
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["actions"] == actions.tolist()
+    with pytest.raises(RemoteError) as e:
+        client.act(np.full((1, 4 * 84 * 84), 300.0), best=True)
+    assert e.value.code == "invalid_value"
+    session.close()
+
+
+def test_gradient_algorithms_refuse_conv_policies_with_a_clear_error(pong_server, tmp_path):
+    endpoint, _ = pong_server
+    r = ccqd("run", "--task", "pong", "--algo", "pga-me", "--budget", "1000", "--env-server", endpoint, "--out", tmp_path / "run")
     assert r.returncode != 0
-    assert "u8" in r.stderr and "discrete" in r.stderr, r.stderr
+    assert "pga-me trains MLP policies" in r.stderr and "conv [4, 84, 84]" in r.stderr, r.stderr
