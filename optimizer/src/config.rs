@@ -27,6 +27,9 @@ pub enum Algo {
     OmgMega,
     /// PBT-ME (SAC): a population of SAC agents trained and evolved with MAP-Elites.
     PbtMe,
+    /// DQN-ME: Iso-LineDD plus double-DQN offspring and a greedy Q-network
+    /// (conv policies on image tasks: Atari).
+    DqnMe,
 }
 
 impl Algo {
@@ -39,6 +42,7 @@ impl Algo {
             Algo::QdPg => "qd-pg",
             Algo::OmgMega => "omg-mega",
             Algo::PbtMe => "pbt-me",
+            Algo::DqnMe => "dqn-me",
         }
     }
 }
@@ -207,6 +211,49 @@ impl Default for PbtConfig {
             best_fraction: 0.1,
             replace_from_best: 0.2,
             replace_from_archive: 0.4,
+        }
+    }
+}
+
+/// DQN-ME's counts and DQN's settings (the official code's `DQNMEConfig`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DqnConfig {
+    /// DQN-mutated offspring per generation (the rest of `me.batch_size`,
+    /// less the greedy network, is Iso-LineDD).
+    pub dqn_offspring: usize,
+    /// Offer the greedy Q-network as one offspring each generation.
+    pub greedy: bool,
+    /// Double-DQN updates of the greedy network per generation.
+    pub greedy_steps: usize,
+    pub greedy_lr: f32,
+    /// Updates per mutated offspring (fresh Adam, its own target copy).
+    pub mutation_steps: usize,
+    pub mutation_lr: f32,
+    pub batch_size: usize,
+    pub discount: f32,
+    pub reward_scale: f32,
+    /// The target network is a hard copy of the online one every this many updates.
+    pub target_period: u64,
+    /// Replay buffer capacity in transitions (FIFO, frames packed).
+    pub replay_capacity: usize,
+}
+
+impl Default for DqnConfig {
+    /// The official code's Pong values.
+    fn default() -> Self {
+        DqnConfig {
+            dqn_offspring: 9,
+            greedy: true,
+            greedy_steps: 300,
+            greedy_lr: 3e-4,
+            mutation_steps: 100,
+            mutation_lr: 1e-3,
+            batch_size: 32,
+            discount: 0.99,
+            reward_scale: 1.0,
+            target_period: 10,
+            replay_capacity: 200_000,
         }
     }
 }
@@ -392,11 +439,14 @@ pub struct RunConfig {
     /// Absent in configs written before PBT-ME existed: the paper's values.
     #[serde(default)]
     pub pbt: PbtConfig,
+    /// Absent in configs written before DQN-ME existed: the official values.
+    #[serde(default)]
+    pub dqn: DqnConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    #[error("unknown preset {0:?} (allowed: paper, cpu)")]
+    #[error("unknown preset {0:?} (allowed: paper, cpu, atari, atari-cpu)")]
     Preset(String),
     #[error("config {origin}: {message}")]
     Parse { origin: String, message: String },
@@ -508,7 +558,48 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             best_fraction = 0.1
             replace_from_best = 0.2
             replace_from_archive = 0.4
+            [dqn]
+            dqn_offspring = 9
+            greedy = true
+            greedy_steps = 300
+            greedy_lr = 3e-4
+            mutation_steps = 100
+            mutation_lr = 1e-3
+            batch_size = 32
+            discount = 0.99
+            reward_scale = 1.0
+            target_period = 10
+            replay_capacity = 200000
             "#
+        }
+        // The paper's Atari experiment (the official code's Pong): 20
+        // offspring per generation (10 Iso-LineDD, 9 DQN, the greedy
+        // network), 100 CVT cells, episodes of 2000 steps, 5 CCQD
+        // representations. Only the differences from `paper` are listed.
+        "atari" => {
+            let mut t = preset("paper")?;
+            merge(&mut t, atari_diff());
+            return Ok(t);
+        }
+        // `atari` on 2 cores: `cpu`'s conv net and fewer steps per episode
+        // and per generation, the same offspring counts.
+        "atari-cpu" => {
+            let mut t = preset("cpu")?;
+            merge(&mut t, atari_diff());
+            let diff: toml::Table = toml::from_str(
+                r#"
+                budget = 400000
+                episode_len = 500
+                checkpoint_every = 5
+                [dqn]
+                greedy_steps = 150
+                mutation_steps = 50
+                replay_capacity = 100000
+                "#,
+            )
+            .expect("the atari-cpu preset parses");
+            merge(&mut t, diff);
+            return Ok(t);
         }
         // Sized for 2 CPU cores: the paper's algorithms and rates with smaller
         // policies, archive and critics and fewer steps per generation
@@ -562,6 +653,24 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
         other => return Err(ConfigError::Preset(other.to_string())),
     };
     Ok(toml::from_str(text).expect("presets parse"))
+}
+
+/// What the Atari presets change: the official code's Pong counts.
+fn atari_diff() -> toml::Table {
+    toml::from_str(
+        r#"
+        task = "pong"
+        episode_len = 2000
+        [archive]
+        cells = 100
+        [me]
+        batch_size = 20
+        init_size = 20
+        [ccqd]
+        n_reps = 5
+        "#,
+    )
+    .expect("the atari presets parse")
 }
 
 /// Merges `over` into `base`, table by table.
@@ -709,6 +818,7 @@ impl RunConfig {
         self.validate_qdpg()?;
         self.validate_omg()?;
         self.validate_pbt()?;
+        self.validate_dqn()?;
         if self.checkpoint_every == 0 {
             return bad("checkpoint_every", "0".into(), "at least 1 generation");
         }
@@ -739,6 +849,9 @@ impl RunConfig {
         }
         if self.algo != Algo::PbtMe {
             other.pbt = self.pbt.clone();
+        }
+        if self.algo != Algo::DqnMe {
+            other.dqn = self.dqn.clone();
         }
         *self == other
     }
@@ -806,6 +919,43 @@ impl RunConfig {
                 ),
                 allowed: "at most me.batch_size, and at least 1 (the greedy actor) when greedy",
             });
+        }
+        Ok(())
+    }
+
+    fn validate_dqn(&self) -> Result<(), ConfigError> {
+        let d = &self.dqn;
+        let bad = |field, value: String, allowed| {
+            Err(ConfigError::Invalid {
+                field,
+                value,
+                allowed,
+            })
+        };
+        for (field, v) in [
+            ("dqn.greedy_lr", d.greedy_lr),
+            ("dqn.mutation_lr", d.mutation_lr),
+        ] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(field, v.to_string(), "a finite learning rate > 0");
+            }
+        }
+        if d.batch_size == 0 || d.replay_capacity == 0 || d.target_period == 0 {
+            return bad(
+                "dqn.batch_size",
+                format!(
+                    "{} (replay_capacity {}, target_period {})",
+                    d.batch_size, d.replay_capacity, d.target_period
+                ),
+                "all at least 1",
+            );
+        }
+        if !(0.0..=1.0).contains(&d.discount) || !d.reward_scale.is_finite() {
+            return bad(
+                "dqn.discount",
+                format!("{} (reward_scale {})", d.discount, d.reward_scale),
+                "a discount in [0, 1] and a finite reward scale",
+            );
         }
         Ok(())
     }

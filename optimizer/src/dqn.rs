@@ -13,9 +13,21 @@
 //! module from observations to one value per action (a conv policy's
 //! [`crate::nn::conv::ConvNet`]); a minibatch's `actions` column holds the
 //! action indices.
+//!
+//! [`DqnLearner`] is a conv policy learning by it (the greedy network of
+//! DQN-ME); [`dqn_variation`] is DQN as a variation operator: each
+//! archived parent takes a few updates with a fresh optimiser and a target
+//! network of its own.
 
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
 
+use crate::frames::FrameReplay;
+use crate::nn::conv::{Conv, ConvNet};
+use crate::nn::{constants, Adam, Param, Trainable};
+use crate::replay::Batch;
 use crate::td3::{regression_loss, MiniBatch};
 
 /// The discount and reward scale of the TD target.
@@ -59,6 +71,146 @@ impl DqnTarget {
         let q = taken(&online.forward(&batch.obs)?, &batch.actions)?;
         regression_loss(&q, batch, targets)
     }
+}
+
+/// DQN's settings for one training call.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct DqnSettings {
+    pub rule: DqnTarget,
+    pub batch_size: usize,
+    /// Updates between hard copies of the online network into the target.
+    pub target_period: u64,
+}
+
+impl DqnSettings {
+    pub fn of(c: &crate::config::DqnConfig) -> Self {
+        DqnSettings {
+            rule: DqnTarget {
+                discount: c.discount,
+                reward_scale: c.reward_scale,
+            },
+            batch_size: c.batch_size,
+            target_period: c.target_period,
+        }
+    }
+}
+
+/// A conv Q-network learning by double DQN: its parameters, its target
+/// copy, its Adam state and its update count (all checkpointed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DqnLearner {
+    pub online: Param,
+    pub target: Param,
+    pub adam: Adam,
+    /// The target becomes a copy of the online network after each update
+    /// that starts with `updates` a multiple of the period. The greedy
+    /// network counts from 0 (it copies after its 1st, 11th, ... update, as
+    /// the official code's global step); a mutated offspring from 1 (after
+    /// its 10th, 20th, ...).
+    pub updates: u64,
+}
+
+impl DqnLearner {
+    /// A learner from `theta`, its target a copy, fresh Adam at rate `lr`.
+    pub fn new(theta: Vec<f32>, lr: f32, updates: u64) -> Self {
+        DqnLearner {
+            adam: Adam::new(theta.len(), lr),
+            target: Param(theta.clone()),
+            online: Param(theta),
+            updates,
+        }
+    }
+
+    /// `steps` updates, each on a minibatch of `buffer` drawn from `rng`;
+    /// returns the last update's loss (0 with no steps or an empty buffer,
+    /// which trains nothing).
+    pub fn train(
+        &mut self,
+        conv: &Conv,
+        dev: &Device,
+        buffer: &FrameReplay,
+        steps: usize,
+        s: DqnSettings,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<f32> {
+        if buffer.is_empty() || steps == 0 {
+            return Ok(0.0);
+        }
+        let shapes = conv.shapes();
+        let mut online = Trainable::load(&shapes, &self.online.0, &self.adam, dev)?;
+        let net = conv.build(&online.params.trainable())?;
+        let frozen =
+            |flat: &[f32]| -> Result<ConvNet> { conv.build(&constants(&shapes, flat, dev)?) };
+        let mut target = frozen(&self.target.0)?;
+        let (mut batch, mut loss) = (Batch::default(), 0.0);
+        for _ in 0..steps {
+            buffer
+                .sample_into(rng, s.batch_size, &mut batch)
+                .map_err(candle_core::Error::msg)?;
+            let mb = minibatch(&batch, buffer.obs_dim, dev)?;
+            let y = s.rule.targets(&net, &target, &mb)?;
+            let l = s.rule.loss(&net, &mb, &y)?;
+            online.step(&l.backward()?)?;
+            loss = l.to_scalar::<f32>()?;
+            if self.updates.is_multiple_of(s.target_period) {
+                self.target.0 = online.params.to_flat()?;
+                target = frozen(&self.target.0)?;
+            }
+            self.updates += 1;
+        }
+        online.store(&mut self.online.0, &mut self.adam)?;
+        Ok(loss)
+    }
+}
+
+/// A minibatch of frames on `dev`: observations `[b, obs_dim]` (0 to 255),
+/// the action indices `[b, 1]`.
+fn minibatch(b: &Batch, obs_dim: usize, dev: &Device) -> Result<MiniBatch> {
+    let rows = |v: &[f32], w: usize| Tensor::from_slice(v, (b.size, w), dev);
+    let one_minus = |v: &[f32]| rows(v, 1)?.affine(-1.0, 1.0);
+    Ok(MiniBatch {
+        obs: rows(&b.obs, obs_dim)?,
+        actions: rows(&b.actions, 1)?,
+        rewards: rows(&b.rewards, 1)?,
+        not_done: one_minus(&b.dones)?,
+        not_truncated: one_minus(&b.truncations)?,
+        next_obs: rows(&b.next_obs, obs_dim)?,
+    })
+}
+
+/// How long and how fast a DQN offspring learns.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Mutation {
+    pub steps: usize,
+    pub lr: f32,
+}
+
+/// DQN as a variation operator: each of `parents` takes `m.steps` updates
+/// (fresh Adam at `m.lr`, its own target network starting as its copy), on
+/// minibatches from its own seed. Offspring are independent, so they are
+/// spread over threads whole: the same result on any core count. With an
+/// empty buffer the parents come back unchanged.
+pub fn dqn_variation(
+    conv: &Conv,
+    dev: &Device,
+    buffer: &FrameReplay,
+    parents: Vec<Vec<f32>>,
+    seeds: &[u64],
+    m: Mutation,
+    s: DqnSettings,
+) -> Result<Vec<Vec<f32>>> {
+    use rayon::prelude::*;
+    assert_eq!(parents.len(), seeds.len(), "one seed per parent");
+    parents
+        .into_par_iter()
+        .zip(seeds.par_iter())
+        .map(|(theta, &seed)| {
+            let mut learner = DqnLearner::new(theta, m.lr, 1);
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            learner.train(conv, dev, buffer, m.steps, s, &mut rng)?;
+            Ok(learner.online.0)
+        })
+        .collect()
 }
 
 #[cfg(test)]

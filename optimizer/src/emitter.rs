@@ -13,6 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::archive::{AddStatus, Archive};
 use crate::ccqd::{CcqdEmitter, CcqdState};
 use crate::config::{Algo, RunConfig};
+use crate::dqnme::{DqnMeEmitter, DqnMeState};
 use crate::evaluator::{Envs, EvalError, Evaluation};
 use crate::omg::{OmgMegaEmitter, OmgMegaState};
 use crate::pbt::{PbtMeEmitter, PbtMeState};
@@ -31,6 +32,7 @@ pub enum EmitterState {
     QdPg(Box<QdPgState>),
     OmgMega(Box<OmgMegaState>),
     PbtMe(Box<PbtMeState>),
+    DqnMe(Box<DqnMeState>),
 }
 
 impl EmitterState {
@@ -81,6 +83,14 @@ impl EmitterState {
         }
     }
 
+    /// DQN-ME's state, or a typed error naming what the run holds.
+    pub fn as_dqn_me(&mut self) -> Result<&mut DqnMeState, EmitterError> {
+        match self {
+            EmitterState::DqnMe(s) => Ok(s),
+            other => Err(other.mismatch("dqn-me")),
+        }
+    }
+
     pub fn kind(&self) -> &'static str {
         match self {
             EmitterState::Stateless => "stateless (me)",
@@ -89,6 +99,7 @@ impl EmitterState {
             EmitterState::QdPg(_) => "qd-pg",
             EmitterState::OmgMega(_) => "omg-mega",
             EmitterState::PbtMe(_) => "pbt-me",
+            EmitterState::DqnMe(_) => "dqn-me",
         }
     }
 }
@@ -102,6 +113,8 @@ pub enum EmitterError {
     },
     #[error("transitions do not fit the replay buffer: {0}")]
     Replay(#[from] crate::replay::ReplayError),
+    #[error("transitions do not fit the frame replay buffer: {0}")]
+    Frames(#[from] crate::frames::FrameError),
     #[error("{0}")]
     Layout(String),
     #[error(transparent)]
@@ -180,6 +193,20 @@ pub fn for_config(
         // Iso-LineDD varies flat parameters: any network.
         return Ok(Box::new(iso));
     }
+    if config.algo == Algo::DqnMe {
+        let Some(conv) = layout.conv() else {
+            return Err(EmitterError::Layout(format!(
+                "dqn-me trains conv Q-networks on image tasks with discrete actions; this run's policy is {}",
+                layout.describe()
+            )));
+        };
+        let conv = crate::nn::conv::Conv::new(conv.clone()).map_err(EmitterError::Layout)?;
+        return Ok(Box::new(DqnMeEmitter::new(
+            config,
+            conv,
+            &config.device.open()?,
+        )));
+    }
     let Some(layout) = layout.mlp() else {
         return Err(EmitterError::Layout(format!(
             "{} trains MLP policies with continuous actions; this run's policy is {} (MAP-Elites, --algo me, varies any policy)",
@@ -189,7 +216,7 @@ pub fn for_config(
     };
     let device = config.device.open()?;
     Ok(match config.algo {
-        Algo::Me => unreachable!("returned above"),
+        Algo::Me | Algo::DqnMe => unreachable!("returned above"),
         Algo::PgaMe => Box::new(PgaMeEmitter::new(config, layout, &device)),
         Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout, &device)),
         Algo::QdPg => Box::new(QdPgEmitter::new(config, layout, desc_dim, &device)),

@@ -25,6 +25,7 @@ use ccqd_schemas::{Array, CodecError, DType, ErrorCode, PROTOCOL_VERSION};
 
 use crate::explore::{Exploration, ExploringPopulation};
 use crate::fleet::{apportion, Fleet};
+use crate::frames::PackedFrames;
 use crate::policy::{PolicyError, PolicyLayout, Population};
 
 #[derive(Debug, thiserror::Error)]
@@ -43,13 +44,65 @@ pub enum EvalError {
     Layout(String),
 }
 
+/// An observation kept for replay.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Observation {
+    /// A vector task's values.
+    Values(Vec<f32>),
+    /// An image task's frames, compressed (shared with the step that
+    /// follows, whose observation it is).
+    Frames(PackedFrames),
+}
+
+impl Observation {
+    /// A vector task's values; `None` for frames.
+    pub fn values(&self) -> Option<&[f32]> {
+        match self {
+            Observation::Values(v) => Some(v),
+            Observation::Frames(_) => None,
+        }
+    }
+
+    pub fn frames(&self) -> Option<&PackedFrames> {
+        match self {
+            Observation::Frames(f) => Some(f),
+            Observation::Values(_) => None,
+        }
+    }
+
+    /// Values in the observation.
+    pub fn len(&self) -> usize {
+        match self {
+            Observation::Values(v) => v.len(),
+            Observation::Frames(f) => f.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+impl FromIterator<f32> for Observation {
+    fn from_iter<I: IntoIterator<Item = f32>>(values: I) -> Self {
+        Observation::Values(values.into_iter().collect())
+    }
+}
+
+impl From<Vec<f32>> for Observation {
+    fn from(v: Vec<f32>) -> Self {
+        Observation::Values(v)
+    }
+}
+
 /// One step of one env, kept for later replay (the gradient-based algorithms).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Transition {
-    pub obs: Vec<f32>,
+    pub obs: Observation,
+    /// The action's values (a discrete task's: its index).
     pub action: Vec<f32>,
     pub reward: f64,
-    pub next_obs: Vec<f32>,
+    pub next_obs: Observation,
     pub terminated: bool,
     pub truncated: bool,
     /// The descriptor features of `obs`'s state (`[desc_dim]`): QD-PG's
@@ -59,6 +112,9 @@ pub struct Transition {
 
 /// Transitions as columns (a step reply's arrays, or a rollout's), row `k` per transition.
 struct Columns<'a> {
+    /// Image tasks: each row's observation and next observation, packed
+    /// (then `obs` and `next` are not read).
+    frames: Option<(&'a [PackedFrames], &'a [PackedFrames])>,
     obs: &'a [f32],
     actions: &'a [f32],
     rewards: &'a [f64],
@@ -70,11 +126,21 @@ struct Columns<'a> {
 
 impl Columns<'_> {
     fn row(&self, k: usize, (obs_dim, act_dim, desc_dim): (usize, usize, usize)) -> Transition {
+        let (obs, next_obs) = match self.frames {
+            Some((obs, next)) => (
+                Observation::Frames(obs[k].clone()),
+                Observation::Frames(next[k].clone()),
+            ),
+            None => (
+                self.obs[k * obs_dim..(k + 1) * obs_dim].to_vec().into(),
+                self.next[k * obs_dim..(k + 1) * obs_dim].to_vec().into(),
+            ),
+        };
         Transition {
-            obs: self.obs[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+            obs,
             action: self.actions[k * act_dim..(k + 1) * act_dim].to_vec(),
             reward: self.rewards[k],
-            next_obs: self.next[k * obs_dim..(k + 1) * obs_dim].to_vec(),
+            next_obs,
             terminated: self.term[k],
             truncated: self.trunc[k],
             state_desc: self.feats[k * desc_dim..(k + 1) * desc_dim].to_vec(),
@@ -481,9 +547,7 @@ fn run_share(
                         job.layout.describe()
                     )));
                 };
-                Acting::Exploring(ExploringPopulation::new(
-                    layout, &params, &noise, min_std,
-                )?)
+                Acting::Exploring(ExploringPopulation::new(layout, &params, &noise, min_std)?)
             }
         };
         step_share(job, client, session, acting, &seeds)?
@@ -567,7 +631,10 @@ impl Acting {
 fn action_array(spec: &TaskSpec, n: usize, act_dim: usize, actions: &[f32]) -> Array {
     let shape = vec![n as u64, act_dim as u64];
     match spec.action_space.dtype {
-        DType::I64 => Array::from_i64(shape, &actions.iter().map(|&a| a as i64).collect::<Vec<_>>()),
+        DType::I64 => Array::from_i64(
+            shape,
+            &actions.iter().map(|&a| a as i64).collect::<Vec<_>>(),
+        ),
         _ => Array::from_f32(shape, actions),
     }
 }
@@ -591,6 +658,19 @@ fn step_share(
             obs.len()
         )));
     }
+    // Image tasks keep their observations packed, each packed once: a
+    // step's next observation is the following step's observation.
+    let pack_frames = job.keep_transitions && job.spec.observation_space.dtype == DType::U8;
+    let pack = |values: &[f32]| -> Result<Vec<PackedFrames>, EvalError> {
+        match pack_frames {
+            true => values
+                .chunks(obs_dim.max(1))
+                .map(|o| PackedFrames::pack(o).map_err(|e| EvalError::Reply(e.to_string())))
+                .collect(),
+            false => Ok(Vec::new()),
+        }
+    };
+    let mut packed = pack(&obs)?;
     let mut episodes = Episodes::new(n, desc_dim, job.spec.descriptor.kind);
     let (mut transitions, mut all_actions) = (Vec::new(), Vec::new());
     let (mut inference_s, mut step_s) = (0.0, 0.0);
@@ -622,7 +702,9 @@ fn step_share(
             ));
         }
         check_finite(job.spec, &feats, "its step reply's features")?;
+        let packed_next = pack(&next)?;
         let columns = Columns {
+            frames: pack_frames.then_some((packed.as_slice(), packed_next.as_slice())),
             obs: &obs,
             actions: &actions,
             rewards: &rewards,
@@ -642,6 +724,7 @@ fn step_share(
             all_actions.push(actions);
         }
         obs = next;
+        packed = packed_next;
         if episodes.all_done() {
             break;
         }
@@ -736,6 +819,7 @@ fn rollout_share(
             ));
         }
         let columns = Columns {
+            frames: None,
             obs: &obs,
             actions: &actions,
             rewards: &rewards,

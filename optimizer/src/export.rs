@@ -129,7 +129,12 @@ fn policy_shapes(layout: &PolicyLayout) -> Result<Shapes, ExportError> {
         PolicyLayout::Mlp(m) => m
             .layers()
             .enumerate()
-            .flat_map(|(l, (i, o))| [(format!("{l}.weight"), vec![i, o]), (format!("{l}.bias"), vec![o])])
+            .flat_map(|(l, (i, o))| {
+                [
+                    (format!("{l}.weight"), vec![i, o]),
+                    (format!("{l}.bias"), vec![o]),
+                ]
+            })
             .collect(),
         PolicyLayout::Conv(c) => Conv::new(c.clone()).map_err(ExportError::Layout)?.shapes(),
     })
@@ -427,7 +432,10 @@ mod tests {
         let bytes = std::fs::read(&out.safetensors).unwrap();
         let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
         // 36x36 frames: 8x8 at stride 4 -> 8x8, 4x4 at 2 -> 3x3, 3x3 -> 1x1.
-        assert_eq!(st.tensor("policy.0.weight").unwrap().shape(), &[1, 32, 1, 8, 8]);
+        assert_eq!(
+            st.tensor("policy.0.weight").unwrap().shape(),
+            &[1, 32, 1, 8, 8]
+        );
         assert_eq!(st.tensor("policy.2.bias").unwrap().shape(), &[1, 64]);
         assert_eq!(st.tensor("policy.3.weight").unwrap().shape(), &[1, 64, 512]);
         let last = st.tensor("policy.4.bias").unwrap();

@@ -3,10 +3,12 @@
 //! Quality-Diversity optimisation against any env server speaking the ccqd
 //! protocol. One concept per module:
 //!
-//! * [`policy`]: the tanh MLP, flat parameters, stacked populations.
+//! * [`policy`]: the policies (the tanh MLP or the conv net), flat
+//!   parameters, populations acting together.
 //! * [`nn`]: networks on candle (MLP and conv modules, single-threaded
 //!   products, Adam, flat parameters <-> tensors, the device).
-//! * [`replay`]: the FIFO replay buffer; [`td3`]: twin critics, TD targets,
+//! * [`replay`]: the FIFO replay buffer; [`frames`]: image observations
+//!   packed for replay, and their buffer; [`td3`]: twin critics, TD targets,
 //!   policy gradients, PG variation; [`dqn`]: double DQN's target and loss.
 //! * [`archive`]: one elite per cell; CVT or grid [`archive::Tessellation`].
 //! * [`cvt`]: seeded k-means centroids, cached.
@@ -15,7 +17,8 @@
 //!   (the archive of visited state descriptors); [`omg`]: OMG-MEGA's
 //!   (gradient arborescence); [`ccqd`]: CCQD's (representations, PeVFAs,
 //!   survivor selection); [`pbt`]: PBT-ME's (a population of [`sac`]
-//!   agents that collect their own experience through [`explore`]).
+//!   agents that collect their own experience through [`explore`]);
+//!   [`dqnme`]: DQN-ME's (double-DQN offspring of conv Q-networks).
 //! * [`fleet`]: the env servers of a run: discovery, throughput, benching;
 //!   [`evaluator`]: a population split across them, failed shares rerun.
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.
@@ -42,12 +45,14 @@ pub mod ccqd;
 pub mod config;
 pub mod cvt;
 pub mod dqn;
+pub mod dqnme;
 pub mod emitter;
 pub mod envproc;
 pub mod evaluator;
 pub mod explore;
 pub mod export;
 pub mod fleet;
+pub mod frames;
 pub mod mapelites;
 pub mod metrics;
 pub mod nn;

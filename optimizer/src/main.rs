@@ -114,7 +114,8 @@ enum Command {
     Run {
         #[arg(long)]
         task: Option<String>,
-        /// Algorithm: me (MAP-Elites), pga-me, qd-pg, omg-mega, pbt-me or ccqd.
+        /// Algorithm: me (MAP-Elites), pga-me, qd-pg, omg-mega, pbt-me or ccqd;
+        /// on image tasks (Atari) me or dqn-me.
         #[arg(long)]
         algo: Option<String>,
         /// Env-step budget (e.g. 1e6).
@@ -122,7 +123,8 @@ enum Command {
         budget: Option<f64>,
         #[arg(long)]
         seed: Option<u64>,
-        /// Preset the config starts from: paper or cpu.
+        /// Preset the config starts from: paper or cpu (MuJoCo), atari or
+        /// atari-cpu (Pong: the official code's counts).
         #[arg(long, default_value = "cpu")]
         preset: String,
         /// A TOML config applied on top of the preset.
@@ -530,8 +532,18 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             let act_dim = r.archive.layout.act_dim();
             // Continuous actions as numbers, a conv policy's as action indices.
             let actions: Vec<serde_json::Value> = match reply.actions.dtype {
-                DType::I64 => reply.actions.to_i64()?.chunks(act_dim).map(|a| a.into()).collect(),
-                _ => reply.actions.to_f32()?.chunks(act_dim).map(|a| a.into()).collect(),
+                DType::I64 => reply
+                    .actions
+                    .to_i64()?
+                    .chunks(act_dim)
+                    .map(|a| a.into())
+                    .collect(),
+                _ => reply
+                    .actions
+                    .to_f32()?
+                    .chunks(act_dim)
+                    .map(|a| a.into())
+                    .collect(),
             };
             let out = serde_json::json!({
                 "cell": reply.elite.cell,

@@ -18,8 +18,8 @@ pub use ccqd_schemas::layout::PolicyLayout;
 pub use ccqd_schemas::mlp::MlpLayout;
 use ccqd_schemas::mlp::{forward, LayerOffsets};
 
-use crate::nn::conv::{Conv, ConvNet};
 use crate::nn::constants;
+use crate::nn::conv::{Conv, ConvNet};
 
 /// LeCun-uniform initialisation of a policy of a layout.
 pub trait LayoutInit {
@@ -65,7 +65,10 @@ fn conv_actions(net: &ConvNet, frames: &[f32], rows: usize) -> Result<Vec<f32>, 
     let x = Tensor::from_slice(frames, (rows, frames.len() / rows.max(1)), &Device::Cpu)
         .map_err(network)?;
     let q = net.forward(&x).map_err(network)?;
-    let picks = q.argmax(1).and_then(|a| a.to_vec1::<u32>()).map_err(network)?;
+    let picks = q
+        .argmax(1)
+        .and_then(|a| a.to_vec1::<u32>())
+        .map_err(network)?;
     Ok(picks.into_iter().map(|a| a as f32).collect())
 }
 
@@ -202,7 +205,7 @@ pub fn act_shared(
 ) -> Result<Vec<f32>, PolicyError> {
     let (d, a) = (layout.obs_dim(), layout.act_dim());
     check_len(0, params, layout.num_params())?;
-    if obs.len() % d.max(1) != 0 {
+    if !obs.len().is_multiple_of(d.max(1)) {
         return Err(PolicyError::ObsShape {
             got: obs.len(),
             n: obs.len() / d.max(1),

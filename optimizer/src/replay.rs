@@ -65,6 +65,10 @@ pub enum ReplayError {
         want_obs: usize,
         want_act: usize,
     },
+    #[error(
+        "an image task's transition (packed frames) cannot enter a buffer of observation vectors"
+    )]
+    Frames,
     #[error("transition has {got} state-descriptor values, the buffer keeps {want} (an env server whose rollout replies carry no `features` cannot serve this algorithm's server-side rollouts; step its sessions instead)")]
     StateDesc { got: usize, want: usize },
 }
@@ -113,6 +117,9 @@ impl ReplayBuffer {
     /// Appends transitions, overwriting the oldest once full.
     pub fn push(&mut self, transitions: &[Transition]) -> Result<(), ReplayError> {
         for t in transitions {
+            if t.obs.values().is_none() || t.next_obs.values().is_none() {
+                return Err(ReplayError::Frames);
+            }
             if t.obs.len() != self.obs_dim
                 || t.next_obs.len() != self.obs_dim
                 || t.action.len() != self.act_dim
@@ -133,12 +140,15 @@ impl ReplayBuffer {
         }
         let (d, a, k) = (self.obs_dim, self.act_dim, self.desc_dim);
         for t in transitions {
+            let (Some(obs), Some(next_obs)) = (t.obs.values(), t.next_obs.values()) else {
+                unreachable!("checked above")
+            };
             let flags = (t.terminated as u8 as f32, t.truncated as u8 as f32);
             if self.len < self.capacity {
-                self.obs.extend_from_slice(&t.obs);
+                self.obs.extend_from_slice(obs);
                 self.actions.extend_from_slice(&t.action);
                 self.rewards.push(t.reward as f32);
-                self.next_obs.extend_from_slice(&t.next_obs);
+                self.next_obs.extend_from_slice(next_obs);
                 self.dones.push(flags.0);
                 self.truncations.push(flags.1);
                 if k > 0 {
@@ -147,10 +157,10 @@ impl ReplayBuffer {
                 self.len += 1;
             } else {
                 let i = self.next;
-                self.obs[i * d..(i + 1) * d].copy_from_slice(&t.obs);
+                self.obs[i * d..(i + 1) * d].copy_from_slice(obs);
                 self.actions[i * a..(i + 1) * a].copy_from_slice(&t.action);
                 self.rewards[i] = t.reward as f32;
-                self.next_obs[i * d..(i + 1) * d].copy_from_slice(&t.next_obs);
+                self.next_obs[i * d..(i + 1) * d].copy_from_slice(next_obs);
                 self.dones[i] = flags.0;
                 self.truncations[i] = flags.1;
                 if k > 0 {
@@ -202,10 +212,10 @@ mod tests {
 
     fn t(k: usize) -> Transition {
         Transition {
-            obs: vec![k as f32; 2],
+            obs: vec![k as f32; 2].into(),
             action: vec![-(k as f32)],
             reward: k as f64,
-            next_obs: vec![k as f32 + 0.5; 2],
+            next_obs: vec![k as f32 + 0.5; 2].into(),
             terminated: k.is_multiple_of(3),
             truncated: k.is_multiple_of(5),
             state_desc: vec![k as f32 * 0.1],

@@ -433,21 +433,33 @@ mod tests {
         };
         let conv = config.policy.layout_for(&pong).unwrap();
         let c = conv.conv().unwrap();
-        assert_eq!((c.input, c.outputs, c.hidden.clone()), ([4, 84, 84], 6, vec![256]));
+        assert_eq!(
+            (c.input, c.outputs, c.hidden.clone()),
+            ([4, 84, 84], 6, vec![256])
+        );
         let images = TaskSpec {
             observation_space: pong.observation_space.clone(),
             ..hopper.clone()
         };
         let e = config.policy.layout_for(&images).unwrap_err();
-        assert!(e.contains("discrete actions") && e.contains("f32 [3]"), "{e}");
+        assert!(
+            e.contains("discrete actions") && e.contains("f32 [3]"),
+            "{e}"
+        );
         let discrete_vectors = TaskSpec {
             action_space: pong.action_space.clone(),
             ..hopper
         };
         let e = config.policy.layout_for(&discrete_vectors).unwrap_err();
-        assert!(e.contains("a mlp policy cannot drive") && e.contains("1 i64"), "{e}");
+        assert!(
+            e.contains("a mlp policy cannot drive") && e.contains("1 i64"),
+            "{e}"
+        );
         let mut old = config.policy.clone();
         old.conv = None;
-        assert!(old.layout_for(&pong).unwrap_err().contains("no policy.conv"));
+        assert!(old
+            .layout_for(&pong)
+            .unwrap_err()
+            .contains("no policy.conv"));
     }
 }

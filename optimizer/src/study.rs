@@ -116,7 +116,7 @@ pub fn parse_algo(name: &str) -> Result<Algo, String> {
         .try_into::<Algo>()
         .map_err(|_| {
             format!(
-                "unknown algorithm {name:?} (allowed: me, pga-me, qd-pg, omg-mega, pbt-me, ccqd)"
+                "unknown algorithm {name:?} (allowed: me, pga-me, qd-pg, omg-mega, pbt-me, ccqd, dqn-me)"
             )
         })
 }
@@ -156,7 +156,6 @@ pub struct RunResult {
     pub curve: Vec<(u64, f64, f64)>,
 }
 
-
 impl StudySpec {
     /// The resolved config of one run: the study's overrides, then the arm's.
     pub fn config(
@@ -169,10 +168,7 @@ impl StudySpec {
         overrides.extend(arm.overrides.iter().cloned());
         let mut t = toml::Table::new();
         t.insert("task".into(), toml::Value::String(task.into()));
-        t.insert(
-            "algo".into(),
-            toml::Value::String(arm.algo.name().into()),
-        );
+        t.insert("algo".into(), toml::Value::String(arm.algo.name().into()));
         t.insert("seed".into(), toml::Value::Integer(seed as i64));
         t.insert("budget".into(), toml::Value::Integer(self.budget as i64));
         if !arm.is_plain() {

@@ -32,10 +32,10 @@ fn layout() -> MlpLayout {
 fn transitions(n: usize) -> Vec<Transition> {
     (0..n)
         .map(|k| Transition {
-            obs: vec![(k as f32 * 0.37).sin(); 3],
+            obs: vec![(k as f32 * 0.37).sin(); 3].into(),
             action: vec![0.1, -0.2],
             reward: 1.0,
-            next_obs: vec![(k as f32 * 0.41).cos(); 3],
+            next_obs: vec![(k as f32 * 0.41).cos(); 3].into(),
             terminated: k % 17 == 0,
             truncated: false,
             state_desc: Vec::new(),
@@ -122,7 +122,9 @@ fn initial_population_uses_each_representation_in_a_block() {
     let e = CcqdEmitter::new(&c, &layout, &candle_core::Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = e.init_state(&mut rng);
-    let off = e.initial(&mut state, &layout.clone().into(), 100, &mut rng).unwrap();
+    let off = e
+        .initial(&mut state, &layout.clone().into(), 100, &mut rng)
+        .unwrap();
     let s = ccqd(&state);
     assert_eq!(off.len(), 100);
     let want: Vec<u32> = (0..100).map(|k| k / 5).collect();

@@ -26,10 +26,10 @@ pub fn evaluation(n: usize, state_desc: impl Fn(usize) -> Vec<f32>) -> Evaluatio
     Evaluation {
         transitions: (0..n)
             .map(|k| Transition {
-                obs: vec![k as f32 / n as f32; 3],
+                obs: vec![k as f32 / n as f32; 3].into(),
                 action: vec![0.1, -0.1],
                 reward: 1.0,
-                next_obs: vec![k as f32 / n as f32; 3],
+                next_obs: vec![k as f32 / n as f32; 3].into(),
                 terminated: false,
                 truncated: k == n - 1,
                 state_desc: state_desc(k),

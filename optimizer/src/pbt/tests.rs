@@ -47,10 +47,10 @@ impl Envs for FakeEnvs {
                 let reward = (x - actor[0]) as f64;
                 ret += reward;
                 ev.transitions.push(Transition {
-                    obs: vec![x, -x, actor[0]],
+                    obs: vec![x, -x, actor[0]].into(),
                     action: vec![actor[1].tanh(), actor[2].tanh()],
                     reward,
-                    next_obs: vec![x + 0.1, -x, actor[0]],
+                    next_obs: vec![x + 0.1, -x, actor[0]].into(),
                     terminated: false,
                     truncated: t + 1 == len,
                     state_desc: Vec::new(),

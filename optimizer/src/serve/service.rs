@@ -290,7 +290,10 @@ impl PolicyService {
                         format!("observation row {} holds a non-finite value", i / obs_dim),
                     ));
                 }
-                if let Some(i) = obs.iter().position(|v| frames && !(0.0..=255.0).contains(v)) {
+                if let Some(i) = obs
+                    .iter()
+                    .position(|v| frames && !(0.0..=255.0).contains(v))
+                {
                     return Err(ErrorReply::new(
                         ErrorCode::InvalidValue,
                         format!(

@@ -431,10 +431,10 @@ fn td3_steps_follow_qdax_order_critic_targets_every_step_actor_through_the_old_c
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut buf = ReplayBuffer::new(10, 3, 2);
     buf.push(&[Transition {
-        obs: vec![0.3, -0.2, 0.5],
+        obs: vec![0.3, -0.2, 0.5].into(),
         action: vec![0.4, -0.6],
         reward: 0.7,
-        next_obs: vec![0.1, 0.2, -0.3],
+        next_obs: vec![0.1, 0.2, -0.3].into(),
         terminated: false,
         truncated: false,
         state_desc: Vec::new(),
