@@ -231,3 +231,64 @@ def test_gradient_algorithms_refuse_conv_policies_with_a_clear_error(pong_server
     r = ccqd("run", "--task", "pong", "--algo", "pga-me", "--budget", "1000", "--env-server", endpoint, "--out", tmp_path / "run")
     assert r.returncode != 0
     assert "pga-me trains MLP policies" in r.stderr and "conv [4, 84, 84]" in r.stderr, r.stderr
+
+
+@pytest.fixture
+def roomy_pong_server():
+    """Room for a killed run's session, which holds its envs until it expires."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = serve(pong.make_env, pong.spec(), pong.paddle_moved, server_id="py-pong-resume", listen=[endpoint], max_envs=16)
+    yield endpoint
+    server.close()
+    server.zenoh.close()
+
+
+def test_a_killed_and_resumed_dqn_me_run_on_the_served_pong_ends_with_the_archive_of_an_uninterrupted_one(roomy_pong_server, tmp_path):
+    """DQN-ME's checkpoint holds the greedy Q-network, its target, Adam
+    state and update count, and the replay buffer of packed frames; ALE's
+    episodes are seeded by their resets, so the resumed run reruns alike."""
+    import subprocess
+    import time
+
+    import msgpack
+
+    from conftest import binary
+
+    endpoint = roomy_pong_server
+    tiny = [
+        "--set", "policy.conv.convs=[{filters=2,kernel=8,stride=4},{filters=4,kernel=4,stride=2}]",
+        "--set", "policy.conv.hidden=[16]",
+        "--set", "archive.cells=16", "--set", "me.batch_size=8", "--set", "me.init_size=8",
+        "--set", "dqn.dqn_offspring=3", "--set", "dqn.greedy_steps=6", "--set", "dqn.mutation_steps=4",
+        "--set", "dqn.batch_size=8", "--set", "episode_len=30", "--set", "checkpoint_every=1",
+    ]
+    args = ["run", "--task", "pong", "--algo", "dqn-me", "--preset", "atari-cpu", "--budget", "2400", "--env-server", endpoint, *tiny]
+    whole, cut = tmp_path / "whole", tmp_path / "cut"
+    r = ccqd(*args, "--out", whole)
+    assert r.returncode == 0, r.stderr
+
+    child = subprocess.Popen([str(binary("ccqd")), *args, "--out", str(cut)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    generation = 0
+    while generation < 2 and time.time() < deadline and child.poll() is None:
+        time.sleep(0.2)
+        try:
+            with open(cut / "checkpoint.msgpack", "rb") as f:
+                generation = msgpack.unpackb(f.read())["generation"]
+        except (OSError, ValueError, KeyError, msgpack.exceptions.ExtraData):
+            pass
+    child.kill()
+    child.wait()
+    assert generation >= 2 and not (cut / "archive.msgpack").exists(), "killed after a checkpoint, before the end"
+    r = ccqd("resume", cut, "--env-server", endpoint)
+    assert r.returncode == 0, r.stderr
+
+    def archive(run):
+        with open(run / "archive.msgpack", "rb") as f:
+            return msgpack.unpackb(f.read())
+
+    a, b = archive(whole), archive(cut)
+    assert a["layout"]["kind"] == "conv" and a["elites"]
+    assert a["elites"] == b["elites"], "the resumed archive differs from the uninterrupted one"
+    rows = lambda run: [line for line in (run / "metrics.csv").read_text().splitlines()[1:]]
+    assert [r.split(",")[3] for r in rows(whole)] == [r.split(",")[3] for r in rows(cut)]
