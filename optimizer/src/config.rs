@@ -4,6 +4,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use ccqd_schemas::array::DType;
 use ccqd_schemas::conv::{ConvLayer, ConvLayout, Nonlinearity};
 use ccqd_schemas::env::TaskSpec;
 use ccqd_schemas::layout::{discrete_actions, PolicyLayout};
@@ -33,7 +34,17 @@ pub enum Algo {
 }
 
 impl Algo {
-    /// The name `--algo` takes.
+    pub const ALL: [Algo; 7] = [
+        Algo::Me,
+        Algo::PgaMe,
+        Algo::Ccqd,
+        Algo::QdPg,
+        Algo::OmgMega,
+        Algo::PbtMe,
+        Algo::DqnMe,
+    ];
+
+    /// The name `--algo` takes (as the config spells it).
     pub fn name(self) -> &'static str {
         match self {
             Algo::Me => "me",
@@ -313,12 +324,13 @@ pub struct ConvPolicyConfig {
 }
 
 impl PolicyConfig {
-    /// The policy for `spec`'s task: the conv net for `[C, H, W]` image
-    /// observations, else the MLP; or why neither can drive it.
+    /// The policy for `spec`'s task: the conv net for u8 `[C, H, W]` image
+    /// observations (channels first), else the MLP over the flattened
+    /// observation; or why neither can drive it.
     pub fn layout_for(&self, spec: &TaskSpec) -> Result<PolicyLayout, String> {
         let obs = &spec.observation_space;
         let layout = match obs.shape.as_slice() {
-            &[c, h, w] => {
+            &[c, h, w] if obs.dtype == DType::U8 => {
                 let conv = self.conv.as_ref().ok_or_else(|| {
                     format!(
                         "task {} has image observations {:?} and this config no policy.conv",
@@ -476,7 +488,10 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
             max_generations = 0
             [policy]
             hidden = [256, 256]
-            # The paper's Atari network (van Hasselt et al. 2016).
+            # The paper's Atari network, ReLU after each layer as van Hasselt
+            # et al. 2016 (the official code's convs are linear and its dense
+            # layer leaky: conv_activation = "linear", hidden_activation =
+            # "leaky_relu").
             [policy.conv]
             convs = [
                 { filters = 32, kernel = 8, stride = 4 },
@@ -574,8 +589,8 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
         }
         // The paper's Atari experiment (the official code's Pong): 20
         // offspring per generation (10 Iso-LineDD, 9 DQN, the greedy
-        // network), 100 CVT cells, episodes of 2000 steps, 5 CCQD
-        // representations. Only the differences from `paper` are listed.
+        // network), 100 CVT cells, episodes of 2000 steps. Only the
+        // differences from `paper` are listed.
         "atari" => {
             let mut t = preset("paper")?;
             merge(&mut t, atari_diff());
@@ -615,7 +630,7 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
                 checkpoint_every = 10
                 [policy]
                 hidden = [64, 64]
-                # Half the paper's filters, a quarter of its dense units:
+                # Half the paper's filters and dense units (a quarter of its dense weights):
                 # about half its time per DQN update (`cargo bench -p
                 # ccqd-optimizer --bench dqn_step`).
                 [policy.conv]
@@ -666,8 +681,6 @@ fn atari_diff() -> toml::Table {
         [me]
         batch_size = 20
         init_size = 20
-        [ccqd]
-        n_reps = 5
         "#,
     )
     .expect("the atari presets parse")
@@ -950,6 +963,16 @@ impl RunConfig {
                 "all at least 1",
             );
         }
+        if self.algo == Algo::DqnMe && d.dqn_offspring + d.greedy as usize > self.me.batch_size {
+            return bad(
+                "dqn.dqn_offspring",
+                format!(
+                    "{} (+ {} greedy; me.batch_size {})",
+                    d.dqn_offspring, d.greedy as usize, self.me.batch_size
+                ),
+                "at most me.batch_size with the greedy network",
+            );
+        }
         if !(0.0..=1.0).contains(&d.discount) || !d.reward_scale.is_finite() {
             return bad(
                 "dqn.discount",
@@ -1165,6 +1188,59 @@ mod tests {
     }
 
     #[test]
+    fn the_atari_presets_have_the_official_pong_counts_and_dqn_me_checks_its_offspring() {
+        let (atari, cpu) = (
+            resolve("atari", None, &[]).unwrap(),
+            resolve("atari-cpu", None, &[]).unwrap(),
+        );
+        for c in [&atari, &cpu] {
+            assert_eq!(c.task, "pong");
+            assert_eq!((c.me.batch_size, c.archive.cells), (20, 100));
+            // 10 Iso-LineDD, 9 DQN, the greedy network.
+            assert_eq!(c.me.batch_size - c.dqn.dqn_offspring - 1, 10);
+            let conv = c.policy.conv.as_ref().unwrap();
+            assert_eq!(conv.convs.len(), 3);
+        }
+        assert_eq!(atari.dqn, DqnConfig::default());
+        assert_eq!(atari.episode_len, Some(2000));
+        assert_eq!(atari.policy.conv.as_ref().unwrap().hidden, vec![512]);
+        // atari-cpu halves the mutation and greedy updates alike.
+        assert_eq!(
+            cpu.dqn.greedy_steps * atari.dqn.mutation_steps,
+            atari.dqn.greedy_steps * cpu.dqn.mutation_steps
+        );
+        let e = resolve(
+            "atari-cpu",
+            None,
+            &[
+                parse_override("algo=dqn-me").unwrap(),
+                parse_override("dqn.dqn_offspring=20").unwrap(),
+            ],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("dqn.dqn_offspring") && e.contains("me.batch_size"),
+            "{e}"
+        );
+        let e = resolve(
+            "atari",
+            None,
+            &[parse_override("policy.conv.convs=[]").unwrap()],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("policy.conv"), "{e}");
+    }
+
+    #[test]
+    fn algorithm_names_are_the_configs() {
+        for a in Algo::ALL {
+            assert_eq!(toml::Value::try_from(a).unwrap().as_str(), Some(a.name()));
+        }
+    }
+
+    #[test]
     fn the_episode_length_is_the_tasks_unless_the_run_sets_one() {
         let c = resolve("cpu", None, &[]).unwrap();
         assert_eq!(c.episode_len, None, "presets leave it to the task");
@@ -1223,6 +1299,13 @@ mod tests {
         old.remove("qdpg");
         old.remove("omg");
         old.remove("pbt");
+        old.remove("dqn");
+        // ... and from before conv policies, without `policy.conv`.
+        let policy = old
+            .get_mut("policy")
+            .and_then(|c| c.as_table_mut())
+            .unwrap();
+        assert!(policy.remove("conv").is_some());
         // ... and from before CCQD's switches for the official code's details, to them.
         let ccqd = old.get_mut("ccqd").and_then(|c| c.as_table_mut()).unwrap();
         for k in [
@@ -1238,6 +1321,8 @@ mod tests {
         assert_eq!(back.qdpg, QdPgConfig::default());
         assert_eq!(back.omg, OmgMegaConfig::default());
         assert_eq!(back.pbt, PbtConfig::default());
+        assert_eq!(back.dqn, DqnConfig::default());
+        assert_eq!(back.policy.conv, None);
         // Such a run is the same run as the preset's now, unless it is PBT-ME's.
         let now = resolve("cpu", None, &[]).unwrap();
         assert_ne!(back.pbt, now.pbt);

@@ -147,7 +147,8 @@ impl DqnLearner {
             buffer
                 .sample_into(rng, s.batch_size, &mut batch)
                 .map_err(candle_core::Error::msg)?;
-            let mb = minibatch(&batch, buffer.obs_dim, dev)?;
+            // The action column holds the indices.
+            let mb = MiniBatch::of(&batch, buffer.obs_dim, 1, dev)?;
             let y = s.rule.targets(&net, &target, &mb)?;
             let l = s.rule.loss(&net, &mb, &y)?;
             online.step(&l.backward()?)?;
@@ -161,21 +162,6 @@ impl DqnLearner {
         online.store(&mut self.online.0, &mut self.adam)?;
         Ok(loss)
     }
-}
-
-/// A minibatch of frames on `dev`: observations `[b, obs_dim]` (0 to 255),
-/// the action indices `[b, 1]`.
-fn minibatch(b: &Batch, obs_dim: usize, dev: &Device) -> Result<MiniBatch> {
-    let rows = |v: &[f32], w: usize| Tensor::from_slice(v, (b.size, w), dev);
-    let one_minus = |v: &[f32]| rows(v, 1)?.affine(-1.0, 1.0);
-    Ok(MiniBatch {
-        obs: rows(&b.obs, obs_dim)?,
-        actions: rows(&b.actions, 1)?,
-        rewards: rows(&b.rewards, 1)?,
-        not_done: one_minus(&b.dones)?,
-        not_truncated: one_minus(&b.truncations)?,
-        next_obs: rows(&b.next_obs, obs_dim)?,
-    })
 }
 
 /// How long and how fast a DQN offspring learns.

@@ -26,7 +26,7 @@ use ccqd_schemas::{Array, CodecError, DType, ErrorCode, PROTOCOL_VERSION};
 use crate::explore::{Exploration, ExploringPopulation};
 use crate::fleet::{apportion, Fleet};
 use crate::frames::PackedFrames;
-use crate::policy::{PolicyError, PolicyLayout, Population};
+use crate::policy::{action_indices, PolicyError, PolicyLayout, Population};
 
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
@@ -631,10 +631,7 @@ impl Acting {
 fn action_array(spec: &TaskSpec, n: usize, act_dim: usize, actions: &[f32]) -> Array {
     let shape = vec![n as u64, act_dim as u64];
     match spec.action_space.dtype {
-        DType::I64 => Array::from_i64(
-            shape,
-            &actions.iter().map(|&a| a as i64).collect::<Vec<_>>(),
-        ),
+        DType::I64 => Array::from_i64(shape, &action_indices(actions)),
         _ => Array::from_f32(shape, actions),
     }
 }

@@ -119,7 +119,7 @@ pub fn metadata(a: &ArchiveExport) -> HashMap<String, String> {
 fn policy_formula(layout: &PolicyLayout) -> &'static str {
     match layout {
         PolicyLayout::Mlp(_) => "a = tanh(... tanh(o @ W_0 + b_0) ... @ W_L + b_L), W_l [in, out]",
-        PolicyLayout::Conv(_) => "q = dense layers (W [in, out]) after valid convolutions (W [filters, channels, k, k]) of frames / 255, activations as policy_layout says, none after the last layer; a = argmax q",
+        PolicyLayout::Conv(_) => "q = dense layers (W [in, out]) after valid convolutions (W [filters, channels, k, k]) of frames [C, H, W] / 255, the last convolution flattened (channel, row, column), activations as policy_layout says, none after the last layer; a = argmax q",
     }
 }
 

@@ -9,7 +9,8 @@
 //! one through the served ALE in `clients/python/tests/test_atari.py`). A
 //! step's next observation is the following step's observation: both hold
 //! the same [`PackedFrames`] (an `Arc`), so a kept episode stores each
-//! observation once in memory.
+//! observation once, in memory and in checkpoints (which write each
+//! distinct frame once and the steps as indices into them).
 
 use std::sync::Arc;
 
@@ -114,7 +115,7 @@ impl<'de> Deserialize<'de> for PackedFrames {
 }
 
 /// One kept step of an image task.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq)]
 struct FrameStep {
     obs: PackedFrames,
     next_obs: PackedFrames,
@@ -129,6 +130,7 @@ struct FrameStep {
 /// uniformly with replacement into f32 columns (a [`crate::replay::Batch`]:
 /// frame values 0 to 255, the action index as one f32 column).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(into = "StoredReplay", try_from = "StoredReplay")]
 pub struct FrameReplay {
     pub capacity: usize,
     /// Values per observation (`C * H * W`).
@@ -160,12 +162,28 @@ impl FrameReplay {
         self.steps.is_empty()
     }
 
-    /// Compressed bytes held (observations shared between steps counted once per step).
+    /// Compressed bytes held (each distinct frame once).
     pub fn packed_bytes(&self) -> usize {
-        self.steps
+        self.distinct().1.iter().map(|f| f.packed_bytes()).sum()
+    }
+
+    /// Each step's (obs, next_obs) as indices into the distinct frames
+    /// (frames shared between steps once), in order of first use.
+    fn distinct(&self) -> (Vec<(u32, u32)>, Vec<PackedFrames>) {
+        let mut index = std::collections::HashMap::new();
+        let mut frames = Vec::new();
+        let mut id = |f: &PackedFrames| -> u32 {
+            *index.entry(Arc::as_ptr(&f.bytes)).or_insert_with(|| {
+                frames.push(f.clone());
+                (frames.len() - 1) as u32
+            })
+        };
+        let pairs = self
+            .steps
             .iter()
-            .map(|s| s.obs.packed_bytes() + s.next_obs.packed_bytes())
-            .sum()
+            .map(|s| (id(&s.obs), id(&s.next_obs)))
+            .collect();
+        (pairs, frames)
     }
 
     /// Appends transitions, overwriting the oldest once full; checks them
@@ -239,6 +257,89 @@ impl FrameReplay {
             out.truncations.push(s.truncated as u8 as f32);
         }
         Ok(())
+    }
+}
+
+/// A [`FrameReplay`] on disk: every distinct frame once, steps by index.
+#[derive(Serialize, Deserialize)]
+struct StoredReplay {
+    capacity: usize,
+    obs_dim: usize,
+    actions: usize,
+    next: usize,
+    frames: Vec<PackedFrames>,
+    /// Per step: obs and next_obs (indices into `frames`), action, reward,
+    /// terminated, truncated.
+    steps: Vec<(u32, u32, u32, f32, bool, bool)>,
+}
+
+impl From<FrameReplay> for StoredReplay {
+    fn from(r: FrameReplay) -> Self {
+        let (pairs, frames) = r.distinct();
+        StoredReplay {
+            capacity: r.capacity,
+            obs_dim: r.obs_dim,
+            actions: r.actions,
+            next: r.next,
+            frames,
+            steps: r
+                .steps
+                .iter()
+                .zip(pairs)
+                .map(|(s, (o, n))| (o, n, s.action, s.reward, s.terminated, s.truncated))
+                .collect(),
+        }
+    }
+}
+
+impl TryFrom<StoredReplay> for FrameReplay {
+    type Error = String;
+
+    fn try_from(s: StoredReplay) -> Result<Self, String> {
+        if s.capacity == 0 || s.steps.len() > s.capacity || s.next >= s.capacity.max(1) {
+            return Err(format!(
+                "a frame buffer of {} steps, capacity {}, next slot {}",
+                s.steps.len(),
+                s.capacity,
+                s.next
+            ));
+        }
+        if let Some(f) = s.frames.iter().find(|f| f.len != s.obs_dim) {
+            return Err(format!(
+                "a frame of {} values in a buffer of {}",
+                f.len, s.obs_dim
+            ));
+        }
+        let frame = |k: u32| {
+            s.frames
+                .get(k as usize)
+                .cloned()
+                .ok_or_else(|| format!("frame {k} of {}", s.frames.len()))
+        };
+        let steps = s
+            .steps
+            .iter()
+            .map(|&(o, n, action, reward, terminated, truncated)| {
+                if action as usize >= s.actions {
+                    return Err(format!("action {action} of {}", s.actions));
+                }
+                Ok(FrameStep {
+                    obs: frame(o)?,
+                    next_obs: frame(n)?,
+                    action,
+                    reward,
+                    terminated,
+                    truncated,
+                })
+            })
+            .collect::<Result<_, String>>()?;
+        Ok(FrameReplay {
+            capacity: s.capacity,
+            obs_dim: s.obs_dim,
+            actions: s.actions,
+            next: s.next,
+            steps,
+        })
     }
 }
 
@@ -331,9 +432,24 @@ mod tests {
             );
         }
         assert_eq!(seen, (1..5).collect(), "transition 0 was overwritten");
-        let back: FrameReplay =
-            rmp_serde::from_slice(&rmp_serde::to_vec_named(&buf).unwrap()).unwrap();
+        // Steps 1..5 hold frames 1..6, each once, in memory and on disk.
+        let one: usize = frames[1..].iter().map(|f| f.packed_bytes()).sum();
+        assert_eq!(buf.packed_bytes(), one);
+        let bytes = rmp_serde::to_vec_named(&buf).unwrap();
+        assert!(
+            bytes.len() < one + 400,
+            "{} bytes for {one} of frames",
+            bytes.len()
+        );
+        let back: FrameReplay = rmp_serde::from_slice(&bytes).unwrap();
         assert_eq!(back, buf);
+        assert_eq!(back.packed_bytes(), one, "shared again after loading");
+        let mut corrupt = StoredReplay::from(buf.clone());
+        corrupt.steps[0].1 = 99;
+        assert!(FrameReplay::try_from(corrupt).is_err());
+        let mut corrupt = StoredReplay::from(buf.clone());
+        corrupt.next = 4;
+        assert!(FrameReplay::try_from(corrupt).is_err());
     }
 
     #[test]

@@ -245,6 +245,11 @@ pub fn act_shared(
     Ok(out)
 }
 
+/// A conv policy's actions as the wire carries them: f32 indices to i64.
+pub fn action_indices(actions: &[f32]) -> Vec<i64> {
+    actions.iter().map(|&a| a as i64).collect()
+}
+
 fn check_len(index: usize, x: &[f32], want: usize) -> Result<(), PolicyError> {
     match x.len() == want {
         true => Ok(()),
@@ -392,26 +397,8 @@ mod tests {
     }
 
     fn small_conv() -> ccqd_schemas::conv::ConvLayout {
-        use ccqd_schemas::conv::{ConvLayer, ConvLayout, Nonlinearity};
-        ConvLayout {
-            input: [2, 12, 10],
-            convs: vec![
-                ConvLayer {
-                    filters: 4,
-                    kernel: 4,
-                    stride: 2,
-                },
-                ConvLayer {
-                    filters: 3,
-                    kernel: 3,
-                    stride: 1,
-                },
-            ],
-            hidden: vec![8],
-            outputs: 5,
-            conv_activation: Nonlinearity::Relu,
-            hidden_activation: Nonlinearity::LeakyRelu,
-        }
+        use ccqd_schemas::conv::Nonlinearity::{LeakyRelu, Relu};
+        crate::nn::conv::small_test_layout(Relu, LeakyRelu)
     }
 
     #[test]

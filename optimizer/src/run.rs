@@ -121,10 +121,13 @@ fn no_local_task(task: &str, e: EnvProcError) -> anyhow::Error {
 pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evaluator> {
     let fleet = connect(source, &config.task)?;
     // Before any session: a task no policy of this config can drive.
-    config
+    let layout = config
         .policy
         .layout_for(fleet.spec())
         .map_err(anyhow::Error::msg)?;
+    if source.server_rollouts && layout.conv().is_some() {
+        tracing::warn!("env servers roll out MLP policies only: this run's conv policies step their envs one request at a time");
+    }
     let mut evaluator = Evaluator::new(fleet, config.episode_len, config.seed);
     evaluator.server_rollouts = source.server_rollouts;
     if source.pipeline {

@@ -115,9 +115,8 @@ pub fn parse_algo(name: &str) -> Result<Algo, String> {
     toml::Value::String(name.to_string())
         .try_into::<Algo>()
         .map_err(|_| {
-            format!(
-                "unknown algorithm {name:?} (allowed: me, pga-me, qd-pg, omg-mega, pbt-me, ccqd, dqn-me)"
-            )
+            let all: Vec<&str> = Algo::ALL.iter().map(|a| a.name()).collect();
+            format!("unknown algorithm {name:?} (allowed: {})", all.join(", "))
         })
 }
 

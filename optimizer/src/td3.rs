@@ -97,14 +97,20 @@ pub struct MiniBatch {
 
 impl MiniBatch {
     pub fn new(nets: &Nets, b: &Batch) -> Result<Self> {
-        let one_minus = |v: &[f32]| nets.rows(v, 1)?.affine(-1.0, 1.0);
+        Self::of(b, nets.obs_dim, nets.act_dim, &nets.device)
+    }
+
+    /// `b` on `dev`: observations `[batch, obs_dim]`, actions `[batch, act_dim]`.
+    pub fn of(b: &Batch, obs_dim: usize, act_dim: usize, dev: &Device) -> Result<Self> {
+        let rows = |v: &[f32], w: usize| Tensor::from_slice(v, (v.len() / w.max(1), w), dev);
+        let one_minus = |v: &[f32]| rows(v, 1)?.affine(-1.0, 1.0);
         Ok(MiniBatch {
-            obs: nets.rows(&b.obs, nets.obs_dim)?,
-            actions: nets.rows(&b.actions, nets.act_dim)?,
-            rewards: nets.rows(&b.rewards, 1)?,
+            obs: rows(&b.obs, obs_dim)?,
+            actions: rows(&b.actions, act_dim)?,
+            rewards: rows(&b.rewards, 1)?,
             not_done: one_minus(&b.dones)?,
             not_truncated: one_minus(&b.truncations)?,
-            next_obs: nets.rows(&b.next_obs, nets.obs_dim)?,
+            next_obs: rows(&b.next_obs, obs_dim)?,
         })
     }
 }

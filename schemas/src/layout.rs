@@ -34,7 +34,14 @@ enum Tagged {
 enum Stored {
     Tagged(Tagged),
     /// Before conv policies: an MLP's `{sizes}` alone.
-    Untagged(MlpLayout),
+    Untagged(LegacyMlp),
+}
+
+/// Exactly `{sizes}`: a map with any other key (an unknown `kind`) is an error.
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct LegacyMlp {
+    sizes: Vec<usize>,
 }
 
 impl From<PolicyLayout> for Tagged {
@@ -49,7 +56,8 @@ impl From<PolicyLayout> for Tagged {
 impl From<Stored> for PolicyLayout {
     fn from(s: Stored) -> Self {
         match s {
-            Stored::Tagged(Tagged::Mlp(m)) | Stored::Untagged(m) => PolicyLayout::Mlp(m),
+            Stored::Tagged(Tagged::Mlp(m)) => PolicyLayout::Mlp(m),
+            Stored::Untagged(LegacyMlp { sizes }) => PolicyLayout::Mlp(MlpLayout { sizes }),
             Stored::Tagged(Tagged::Conv(c)) => PolicyLayout::Conv(c),
         }
     }
@@ -144,9 +152,9 @@ impl PolicyLayout {
     }
 
     /// Why this layout cannot drive `spec`'s task, if it cannot. The MLP
-    /// reads f32 vectors and writes f32 actions; the conv net reads
-    /// `[C, H, W]` frames (u8, or f32 in `[0, 255]`) and writes one action
-    /// index (i64) of `outputs` actions.
+    /// reads f32 vectors and writes f32 actions; the conv net reads u8
+    /// `[C, H, W]` frames and writes one action index (i64) of `outputs`
+    /// actions.
     pub fn fits(&self, spec: &TaskSpec) -> Result<(), String> {
         let (obs, act) = (&spec.observation_space, &spec.action_space);
         let mut not = Vec::new();
@@ -177,9 +185,9 @@ impl PolicyLayout {
                     not.push(e);
                 }
                 let shape: Vec<u64> = c.input.iter().map(|&d| d as u64).collect();
-                if !matches!(obs.dtype, DType::U8 | DType::F32) || obs.shape != shape {
+                if obs.dtype != DType::U8 || obs.shape != shape {
                     not.push(format!(
-                        "it reads {:?} frames (u8 or f32), the task sends {} {:?}",
+                        "it reads u8 frames {:?}, the task sends {} {:?}",
                         c.input,
                         obs.dtype.name(),
                         obs.shape
@@ -256,6 +264,20 @@ mod tests {
             PolicyLayout::Mlp(MlpLayout::new(3, &[8], 2))
         );
         assert!(rmp_serde::from_slice::<PolicyLayout>(&[0x80]).is_err());
+        #[derive(Serialize)]
+        struct Unknown {
+            kind: &'static str,
+            sizes: Vec<usize>,
+        }
+        let unknown = Unknown {
+            kind: "transformer",
+            sizes: vec![3, 2],
+        };
+        let bytes = rmp_serde::to_vec_named(&unknown).unwrap();
+        assert!(
+            rmp_serde::from_slice::<PolicyLayout>(&bytes).is_err(),
+            "an unknown kind is not an MLP"
+        );
     }
 
     #[test]
@@ -265,7 +287,10 @@ mod tests {
         assert!(c.mlp_sizes().is_empty());
         assert!(c.describe().starts_with("conv [4, 84, 84] -> 32x8x8/4"));
         let m = PolicyLayout::Mlp(MlpLayout::new(3, &[8], 2));
-        assert_eq!((m.obs_dim(), m.act_dim(), m.mlp_sizes()), (3, 2, vec![3, 8, 2]));
+        assert_eq!(
+            (m.obs_dim(), m.act_dim(), m.mlp_sizes()),
+            (3, 2, vec![3, 8, 2])
+        );
     }
 
     #[test]
@@ -278,7 +303,10 @@ mod tests {
         assert!(wrong.fits(&hopper).unwrap_err().contains("reads 10 f32"));
         let conv = PolicyLayout::Conv(ConvLayout::dqn([2, 36, 36], 6));
         let err = conv.fits(&hopper).unwrap_err();
-        assert!(err.contains("frames") && err.contains("discrete"), "{err}");
+        assert!(
+            err.contains("u8 frames") && err.contains("discrete"),
+            "{err}"
+        );
         let mut pong = hopper.clone();
         pong.observation_space = BoxSpace {
             shape: vec![2, 36, 36],
@@ -295,6 +323,9 @@ mod tests {
         assert_eq!(discrete_actions(&pong), Some(6));
         assert_eq!(conv.fits(&pong), Ok(()));
         assert!(mlp.fits(&pong).is_err());
+        let mut float_frames = pong.clone();
+        float_frames.observation_space.dtype = DType::F32;
+        assert!(conv.fits(&float_frames).unwrap_err().contains("f32"));
         let five = PolicyLayout::Conv(ConvLayout::dqn([2, 36, 36], 5));
         assert!(five.fits(&pong).unwrap_err().contains("among 5"));
         assert_eq!(discrete_actions(&hopper), None);

@@ -88,7 +88,12 @@ fn evaluator(servers: &[&EnvServerProcess], rollouts: bool) -> Evaluator {
 }
 
 /// Median seconds and env-steps/s of evaluating `params` `repeats` times.
-fn time(ev: &mut Evaluator, layout: &PolicyLayout, params: &[Vec<f32>], repeats: usize) -> (f64, f64) {
+fn time(
+    ev: &mut Evaluator,
+    layout: &PolicyLayout,
+    params: &[Vec<f32>],
+    repeats: usize,
+) -> (f64, f64) {
     let refs: Vec<&[f32]> = params.iter().map(|p| p.as_slice()).collect();
     let seeds: Vec<u64> = (0..params.len() as u64).collect();
     ev.evaluate(layout, &refs, &seeds).unwrap(); // warm-up: sessions, throughput estimates

@@ -210,7 +210,9 @@ class PolicyClient:
         return self._c.call("list", {})
 
     def params(self, cell: Optional[int] = None, nearest=None, best: bool = False):
-        """``(elite info, layout, params as a float32 array)``; with no choice, the best."""
+        """``(elite info, layout, params as a float32 array)``; with no choice,
+        the best. ``layout`` is an MLP's sizes (empty for a conv policy,
+        whose network ``list()["network"]`` describes)."""
         r = self._c.call("params", {"elite": _selector(cell, nearest, best)})
         return r["elite"], r["layout"], p.decode_array(r["params"])
 

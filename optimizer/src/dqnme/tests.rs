@@ -1,32 +1,15 @@
 use super::*;
-use crate::archive::{Elite, Tessellation};
 use crate::evaluator::{Evaluation, Observation, Transition};
 use crate::frames::PackedFrames;
-use ccqd_schemas::conv::{ConvLayer, ConvLayout, Nonlinearity};
 
-/// A small conv Q-network: 2 frames of 12 x 10, 5 actions.
+/// A small conv Q-network: 2 frames of 12 x 15, 3 actions.
 fn conv() -> Conv {
-    Conv::new(ConvLayout {
-        input: [2, 12, 10],
-        convs: vec![
-            ConvLayer {
-                filters: 4,
-                kernel: 4,
-                stride: 2,
-            },
-            ConvLayer {
-                filters: 3,
-                kernel: 3,
-                stride: 1,
-            },
-        ],
-        hidden: vec![8],
-        outputs: 5,
-        conv_activation: Nonlinearity::Relu,
-        hidden_activation: Nonlinearity::LeakyRelu,
-    })
-    .unwrap()
+    use ccqd_schemas::conv::Nonlinearity::{LeakyRelu, Relu};
+    Conv::new(crate::nn::conv::small_test_layout(Relu, LeakyRelu)).unwrap()
 }
+
+const OBS: usize = 2 * 12 * 15;
+const ACTIONS: usize = 3;
 
 fn config() -> RunConfig {
     let mut c = crate::emitter::test_support::small_config("dqn-me");
@@ -43,7 +26,7 @@ fn config() -> RunConfig {
 /// evaluator packs them: each step's next observation is the next step's.
 fn episode(n: usize, seed: u64) -> Evaluation {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let d = 2 * 12 * 10;
+    let d = OBS;
     let frames: Vec<PackedFrames> = (0..=n)
         .map(|_| {
             let v: Vec<f32> = (0..d).map(|_| rng.random_range(0..=255u8) as f32).collect();
@@ -54,7 +37,7 @@ fn episode(n: usize, seed: u64) -> Evaluation {
         transitions: (0..n)
             .map(|k| Transition {
                 obs: Observation::Frames(frames[k].clone()),
-                action: vec![(k % 5) as f32],
+                action: vec![(k % ACTIONS) as f32],
                 reward: if k % 4 == 0 { 1.0 } else { -0.25 },
                 next_obs: Observation::Frames(frames[k + 1].clone()),
                 terminated: k == n - 1,
@@ -67,22 +50,11 @@ fn episode(n: usize, seed: u64) -> Evaluation {
 }
 
 fn one_elite_archive(params: Vec<f32>) -> Archive {
-    let mut archive = Archive::new(Tessellation::Grid {
-        cells: vec![4],
-        low: vec![0.0],
-        high: vec![1.0],
-    });
-    archive.add(vec![Elite {
-        params,
-        fitness: 1.0,
-        descriptor: vec![0.1],
-        reset_seed: None,
-    }]);
-    archive
+    crate::emitter::test_support::archive_of(params, 1)
 }
 
 fn buffer_of(ev: &Evaluation) -> FrameReplay {
-    let mut b = FrameReplay::new(100, 2 * 12 * 10, 5);
+    let mut b = FrameReplay::new(100, OBS, ACTIONS);
     b.push(&ev.transitions).unwrap();
     b
 }
@@ -134,7 +106,7 @@ fn dqn_offspring_depend_on_their_parent_and_seed_only() {
         dqn_variation(&c, &Device::Cpu, &buffer, parents[1..].to_vec(), &[8], m, s).unwrap();
     assert_eq!(both[1], second[0]);
     assert!(both.iter().zip(&parents).all(|(o, p)| o != p));
-    let empty = FrameReplay::new(10, 2 * 12 * 10, 5);
+    let empty = FrameReplay::new(10, OBS, ACTIONS);
     let same = dqn_variation(&c, &Device::Cpu, &empty, parents.clone(), &[7, 8], m, s).unwrap();
     assert_eq!(same, parents, "nothing to learn from yet");
 }

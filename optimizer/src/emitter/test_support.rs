@@ -42,13 +42,18 @@ pub fn evaluation(n: usize, state_desc: impl Fn(usize) -> Vec<f32>) -> Evaluatio
 /// A grid archive of 4 cells per dimension of `[0, 1]^dim` holding one
 /// random policy of `layout` (fitness 100, at 0.1 in every dimension).
 pub fn one_elite_archive(layout: &MlpLayout, dim: usize, rng: &mut ChaCha8Rng) -> Archive {
+    archive_of(layout.init(rng), dim)
+}
+
+/// The same archive holding `params`.
+pub fn archive_of(params: Vec<f32>, dim: usize) -> Archive {
     let mut archive = Archive::new(Tessellation::Grid {
         cells: vec![4; dim],
         low: vec![0.0; dim],
         high: vec![1.0; dim],
     });
     archive.add(vec![Elite {
-        params: layout.init(rng),
+        params,
         fitness: 100.0,
         descriptor: vec![0.1; dim],
         reset_seed: None,

@@ -352,5 +352,33 @@ impl CustomOp1 for Col2Im {
     }
 }
 
+/// Two convs (4x4 at 2, 3x3 at 1) on 2x12x15 frames (not square, so rows
+/// and columns cannot be mixed up), a dense layer of 5, 3 outputs.
+#[cfg(test)]
+pub(crate) fn small_test_layout(
+    conv_activation: Nonlinearity,
+    hidden_activation: Nonlinearity,
+) -> ConvLayout {
+    ConvLayout {
+        input: [2, 12, 15],
+        convs: vec![
+            ccqd_schemas::conv::ConvLayer {
+                filters: 3,
+                kernel: 4,
+                stride: 2,
+            },
+            ccqd_schemas::conv::ConvLayer {
+                filters: 4,
+                kernel: 3,
+                stride: 1,
+            },
+        ],
+        hidden: vec![5],
+        outputs: 3,
+        conv_activation,
+        hidden_activation,
+    }
+}
+
 #[cfg(test)]
 mod tests;

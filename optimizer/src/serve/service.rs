@@ -12,7 +12,7 @@ use ccqd_schemas::{Array, ErrorCode, ErrorReply};
 use serde::Serialize;
 
 use crate::archive::Archive;
-use crate::policy::{act_shared, PolicyLayout};
+use crate::policy::{act_shared, action_indices, PolicyLayout};
 use crate::rundir::ArchiveExport;
 
 /// One served elite.
@@ -310,10 +310,7 @@ impl PolicyService {
                 ok(ActReply {
                     elite: Snapshot::info(cell, s),
                     actions: match frames {
-                        true => Array::from_i64(
-                            shape,
-                            &actions.iter().map(|&a| a as i64).collect::<Vec<_>>(),
-                        ),
+                        true => Array::from_i64(shape, &action_indices(&actions)),
                         false => Array::from_f32(shape, &actions),
                     },
                 })

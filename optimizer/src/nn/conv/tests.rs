@@ -1,34 +1,12 @@
 use candle_core::{Device, Module, Tensor, Var};
-use ccqd_schemas::conv::{forward, ConvLayer, ConvLayout, Nonlinearity};
+use ccqd_schemas::conv::{forward, ConvLayout, Nonlinearity};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
 use crate::nn::params::ParamSet;
 
-/// Two convs (4x4 at 2, 3x3 at 1) on 2x12x15 frames (not square, so rows
-/// and columns cannot be mixed up), a dense layer of 5, 3 outputs.
-fn small(conv_activation: Nonlinearity, hidden_activation: Nonlinearity) -> ConvLayout {
-    ConvLayout {
-        input: [2, 12, 15],
-        convs: vec![
-            ConvLayer {
-                filters: 3,
-                kernel: 4,
-                stride: 2,
-            },
-            ConvLayer {
-                filters: 4,
-                kernel: 3,
-                stride: 1,
-            },
-        ],
-        hidden: vec![5],
-        outputs: 3,
-        conv_activation,
-        hidden_activation,
-    }
-}
+use super::small_test_layout as small;
 
 fn frames(layout: &ConvLayout, batch: usize, rng: &mut impl Rng) -> Vec<f32> {
     (0..batch * layout.obs_dim())
