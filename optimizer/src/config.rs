@@ -610,6 +610,11 @@ pub fn preset(name: &str) -> Result<toml::Table, ConfigError> {
                 greedy_steps = 150
                 mutation_steps = 50
                 replay_capacity = 100000
+                [ccqd]
+                train_steps = 150
+                pg_steps = 50
+                pevfa_cells = 10
+                replay_capacity = 100000
                 "#,
             )
             .expect("the atari-cpu preset parses");
@@ -681,6 +686,16 @@ fn atari_diff() -> toml::Table {
         [me]
         batch_size = 20
         init_size = 20
+        # CCDQN-ME: 5 representations (the 3 convolutions), 5 DQN offspring
+        # and 5 greedy policies, 20 archive decision parts per step, no
+        # survivor selection.
+        [ccqd]
+        n_reps = 5
+        split = 3
+        pg_offspring = 5
+        pevfa_cells = 20
+        survivor_check = false
+        replay_capacity = 200000
         "#,
     )
     .expect("the atari presets parse")
@@ -863,7 +878,8 @@ impl RunConfig {
         if self.algo != Algo::PbtMe {
             other.pbt = self.pbt.clone();
         }
-        if self.algo != Algo::DqnMe {
+        // CCQD on conv policies reads DQN's settings too.
+        if self.algo != Algo::DqnMe && self.algo != Algo::Ccqd {
             other.dqn = self.dqn.clone();
         }
         *self == other
@@ -881,11 +897,18 @@ impl RunConfig {
         if c.n_reps == 0 {
             return bad("ccqd.n_reps", "0".into(), "at least 1 representation");
         }
-        if c.split == 0 || c.split > self.policy.hidden.len() {
+        // The run checks the split against its policy (MLP or conv) before
+        // its first generation; here, against the larger of the two.
+        let conv_layers = self
+            .policy
+            .conv
+            .as_ref()
+            .map_or(0, |c| c.convs.len() + c.hidden.len());
+        if c.split == 0 || c.split > self.policy.hidden.len().max(conv_layers) {
             return bad(
                 "ccqd.split",
                 c.split.to_string(),
-                "1 to the number of hidden layers (1: \"1+2\", 2: \"2+1\")",
+                "1 to the number of hidden layers (MLP 1: \"1+2\", 2: \"2+1\"; conv: convolutions and dense layers)",
             );
         }
         if c.encoder_hidden.is_empty()

@@ -52,9 +52,23 @@ impl DqnTarget {
         target: &impl Module,
         batch: &MiniBatch,
     ) -> Result<Tensor> {
-        let next = online.forward(&batch.next_obs)?.detach();
-        let pick = next.argmax_keepdim(1)?;
-        let next_v = target.forward(&batch.next_obs)?.gather(&pick, 1)?;
+        self.targets_of(
+            &online.forward(&batch.next_obs)?,
+            &target.forward(&batch.next_obs)?,
+            batch,
+        )
+    }
+
+    /// [`Self::targets`] from the two networks' Q-values of the next
+    /// observations (for networks that share a computed representation).
+    pub fn targets_of(
+        &self,
+        next_online: &Tensor,
+        next_target: &Tensor,
+        batch: &MiniBatch,
+    ) -> Result<Tensor> {
+        let pick = next_online.detach().argmax_keepdim(1)?;
+        let next_v = next_target.detach().gather(&pick, 1)?;
         let future = (&batch.not_done * next_v)?.affine(self.discount as f64, 0.0)?;
         (batch.rewards.affine(self.reward_scale as f64, 0.0)? + future)?
             .detach()
@@ -68,8 +82,12 @@ impl DqnTarget {
         batch: &MiniBatch,
         targets: &Tensor,
     ) -> Result<Tensor> {
-        let q = taken(&online.forward(&batch.obs)?, &batch.actions)?;
-        regression_loss(&q, batch, targets)
+        self.loss_of(&online.forward(&batch.obs)?, batch, targets)
+    }
+
+    /// [`Self::loss`] from the online network's Q-values of the observations.
+    pub fn loss_of(&self, q: &Tensor, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
+        regression_loss(&taken(q, &batch.actions)?, batch, targets)
     }
 }
 

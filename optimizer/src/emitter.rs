@@ -11,6 +11,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::archive::{AddStatus, Archive};
+use crate::ccqd::conv::{CcqdConvEmitter, CcqdConvState};
 use crate::ccqd::{CcqdEmitter, CcqdState};
 use crate::config::{Algo, RunConfig};
 use crate::dqnme::{DqnMeEmitter, DqnMeState};
@@ -33,6 +34,7 @@ pub enum EmitterState {
     OmgMega(Box<OmgMegaState>),
     PbtMe(Box<PbtMeState>),
     DqnMe(Box<DqnMeState>),
+    CcqdConv(Box<CcqdConvState>),
 }
 
 impl EmitterState {
@@ -83,6 +85,14 @@ impl EmitterState {
         }
     }
 
+    /// CCQD's state on conv policies, or a typed error naming what the run holds.
+    pub fn as_ccqd_conv(&mut self) -> Result<&mut CcqdConvState, EmitterError> {
+        match self {
+            EmitterState::CcqdConv(s) => Ok(s),
+            other => Err(other.mismatch("ccqd (conv policies)")),
+        }
+    }
+
     /// DQN-ME's state, or a typed error naming what the run holds.
     pub fn as_dqn_me(&mut self) -> Result<&mut DqnMeState, EmitterError> {
         match self {
@@ -100,6 +110,7 @@ impl EmitterState {
             EmitterState::OmgMega(_) => "omg-mega",
             EmitterState::PbtMe(_) => "pbt-me",
             EmitterState::DqnMe(_) => "dqn-me",
+            EmitterState::CcqdConv(_) => "ccqd (conv policies)",
         }
     }
 }
@@ -193,23 +204,24 @@ pub fn for_config(
         // Iso-LineDD varies flat parameters: any network.
         return Ok(Box::new(iso));
     }
-    if config.algo == Algo::DqnMe {
-        let Some(conv) = layout.conv() else {
-            return Err(EmitterError::Layout(format!(
-                "dqn-me trains conv Q-networks on image tasks with discrete actions; this run's policy is {}",
-                layout.describe()
-            )));
-        };
+    if let (Algo::DqnMe | Algo::Ccqd, Some(conv)) = (config.algo, layout.conv()) {
+        // Conv Q-networks, trained by double DQN.
         let conv = crate::nn::conv::Conv::new(conv.clone()).map_err(EmitterError::Layout)?;
-        return Ok(Box::new(DqnMeEmitter::new(
-            config,
-            conv,
-            &config.device.open()?,
+        let device = config.device.open()?;
+        return Ok(match config.algo {
+            Algo::DqnMe => Box::new(DqnMeEmitter::new(config, conv, &device)),
+            _ => Box::new(CcqdConvEmitter::new(config, conv, &device)),
+        });
+    }
+    if config.algo == Algo::DqnMe {
+        return Err(EmitterError::Layout(format!(
+            "dqn-me trains conv Q-networks on image tasks with discrete actions; this run's policy is {}",
+            layout.describe()
         )));
     }
     let Some(layout) = layout.mlp() else {
         return Err(EmitterError::Layout(format!(
-            "{} trains MLP policies with continuous actions; this run's policy is {} (MAP-Elites, --algo me, varies any policy)",
+            "{} trains MLP policies with continuous actions; this run's policy is {} (on image tasks: --algo me, dqn-me or ccqd)",
             config.algo.name(),
             layout.describe()
         )));

@@ -18,7 +18,8 @@
 //!   (gradient arborescence); [`ccqd`]: CCQD's (representations, PeVFAs,
 //!   survivor selection); [`pbt`]: PBT-ME's (a population of [`sac`]
 //!   agents that collect their own experience through [`explore`]);
-//!   [`dqnme`]: DQN-ME's (double-DQN offspring of conv Q-networks).
+//!   [`dqnme`]: DQN-ME's (double-DQN offspring of conv Q-networks;
+//!   CCQD on them is [`ccqd::conv`]).
 //! * [`fleet`]: the env servers of a run: discovery, throughput, benching;
 //!   [`evaluator`]: a population split across them, failed shares rerun.
 //! * [`metrics`]: QD-score, coverage, fitness, AUC.

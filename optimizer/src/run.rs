@@ -310,10 +310,12 @@ pub fn run(
     })
 }
 
-/// CCQD's per-cell associations, if the run is a CCQD run.
+/// CCQD's per-cell associations (MLP or conv policies), if the run is a CCQD run.
 pub fn associations(state: &crate::emitter::EmitterState) -> Option<&[Option<u32>]> {
+    use crate::emitter::EmitterState;
     match state {
-        crate::emitter::EmitterState::Ccqd(s) => Some(&s.assoc),
+        EmitterState::Ccqd(s) => Some(&s.assoc),
+        EmitterState::CcqdConv(s) => Some(&s.assoc),
         _ => None,
     }
 }

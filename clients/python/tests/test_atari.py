@@ -243,9 +243,42 @@ def roomy_pong_server():
     server.zenoh.close()
 
 
-def test_a_killed_and_resumed_dqn_me_run_on_the_served_pong_ends_with_the_archive_of_an_uninterrupted_one(roomy_pong_server, tmp_path):
-    """DQN-ME's checkpoint holds the greedy Q-network, its target, Adam
-    state and update count, and the replay buffer of packed frames; ALE's
+#: Tiny conv policies and counts, so that a run of a few generations takes seconds.
+TINY = [
+    "--set", "policy.conv.convs=[{filters=2,kernel=8,stride=4},{filters=4,kernel=4,stride=2}]",
+    "--set", "policy.conv.hidden=[16]",
+    "--set", "archive.cells=16", "--set", "me.batch_size=8", "--set", "me.init_size=8",
+    "--set", "dqn.dqn_offspring=3", "--set", "dqn.greedy_steps=6", "--set", "dqn.mutation_steps=4",
+    "--set", "dqn.batch_size=8", "--set", "episode_len=30", "--set", "checkpoint_every=1",
+    "--set", "ccqd.n_reps=2", "--set", "ccqd.pg_offspring=2", "--set", "ccqd.train_steps=4",
+    "--set", "ccqd.pg_steps=3", "--set", "ccqd.pevfa_cells=3", "--set", "ccqd.split=2",
+]
+
+
+@pytest.mark.parametrize("split", ["1", "3"])
+def test_ccqd_coevolves_conv_representations_at_each_split(pong_server, tmp_path, split):
+    """The tiny net has 4 layers (2 convolutions, a dense layer, the
+    Q-values): the representation takes 1 to 3 of them (2 in the resume
+    test below); 4 is refused by name before any run starts."""
+    import msgpack
+
+    endpoint, _ = pong_server
+    run = tmp_path / f"ccqd-{split}"
+    r = ccqd("run", "--task", "pong", "--algo", "ccqd", "--preset", "atari-cpu", "--budget", "700", "--env-server", endpoint, "--out", run, *TINY, "--set", f"ccqd.split={split}")
+    assert r.returncode == 0, r.stderr
+    with open(run / "archive.msgpack", "rb") as f:
+        a = msgpack.unpackb(f.read())
+    assert a["layout"]["kind"] == "conv" and a["elites"]
+    assert all("association" in e for e in a["elites"]), "every elite knows its representation"
+    r = ccqd("run", "--task", "pong", "--algo", "ccqd", "--preset", "atari-cpu", "--budget", "700", "--env-server", endpoint, "--out", tmp_path / "bad", *TINY, "--set", "ccqd.split=4")
+    assert r.returncode != 0 and "ccqd.split = 4" in r.stderr and "conv" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("algo", ["dqn-me", "ccqd"])
+def test_a_killed_and_resumed_run_on_the_served_pong_ends_with_the_archive_of_an_uninterrupted_one(roomy_pong_server, tmp_path, algo):
+    """The checkpoint holds the Q-networks (DQN-ME's greedy one; CCQD's
+    representations and greedy decision parts), their targets, Adam states
+    and update counts, and the replay buffer of packed frames; ALE's
     episodes are seeded by their resets, so the resumed run reruns alike."""
     import subprocess
     import time
@@ -255,14 +288,7 @@ def test_a_killed_and_resumed_dqn_me_run_on_the_served_pong_ends_with_the_archiv
     from conftest import binary
 
     endpoint = roomy_pong_server
-    tiny = [
-        "--set", "policy.conv.convs=[{filters=2,kernel=8,stride=4},{filters=4,kernel=4,stride=2}]",
-        "--set", "policy.conv.hidden=[16]",
-        "--set", "archive.cells=16", "--set", "me.batch_size=8", "--set", "me.init_size=8",
-        "--set", "dqn.dqn_offspring=3", "--set", "dqn.greedy_steps=6", "--set", "dqn.mutation_steps=4",
-        "--set", "dqn.batch_size=8", "--set", "episode_len=30", "--set", "checkpoint_every=1",
-    ]
-    args = ["run", "--task", "pong", "--algo", "dqn-me", "--preset", "atari-cpu", "--budget", "2400", "--env-server", endpoint, *tiny]
+    args = ["run", "--task", "pong", "--algo", algo, "--preset", "atari-cpu", "--budget", "2400", "--env-server", endpoint, *TINY]
     whole, cut = tmp_path / "whole", tmp_path / "cut"
     r = ccqd(*args, "--out", whole)
     assert r.returncode == 0, r.stderr

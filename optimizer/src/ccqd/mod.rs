@@ -19,12 +19,16 @@
 //!   minibatch per PG step), the greedy policies `(rep_i, G_i)`, and
 //!   Iso-LineDD offspring of full stored policies.
 //!
+//! On image tasks the policies are conv Q-networks and CCQD is [`conv`]'s
+//! (the official CCDQN-ME: double DQN instead of TD3 and PeVFAs).
+//!
 //! Ablations are config flags (`CcqdConfig`): the split point, the number
 //! of representations, fixed pairing, no survivor check, a single TD3
 //! critic, a single PeVFA, no PeVFA; and, against the official code's
 //! details, PeVFAs that step only when paired, one target-noise draw for
 //! all, one cell sample for both losses, a minibatch stream per PG offspring.
 
+pub mod conv;
 pub mod pevfa;
 pub mod reps;
 mod train;
@@ -280,33 +284,13 @@ impl Emitter for CcqdEmitter {
         }
         s.assoc.resize(archive.num_cells(), None);
         let (n_iso, n_pg, n_greedy) = self.composition();
-        let mut offspring = Vec::with_capacity(n_iso + n_pg + n_greedy);
-        let mut assoc = Vec::with_capacity(offspring.capacity());
-        // Iso-LineDD on full stored policies; association = parent 1's.
-        let jobs: Vec<(usize, usize, u64)> = (0..n_iso)
-            .map(|_| {
-                let a = rng.random_range(0..filled.len());
-                let b = rng.random_range(0..filled.len());
-                (a, b, rng.random::<u64>())
-            })
-            .collect();
-        for &(a, _, _) in &jobs {
-            let cell = filled[a].0;
-            assoc
-                .push(s.assoc[cell].unwrap_or_else(|| rng.random_range(0..self.cfg.n_reps) as u32));
-        }
-        offspring.extend(
-            jobs.par_iter()
-                .map(|&(a, b, seed)| {
-                    iso_line_dd(
-                        filled[a].1,
-                        filled[b].1,
-                        self.iso_sigma,
-                        self.line_sigma,
-                        &mut ChaCha8Rng::seed_from_u64(seed),
-                    )
-                })
-                .collect::<Vec<_>>(),
+        let (mut offspring, mut assoc) = iso_offspring(
+            &filled,
+            &s.assoc,
+            n_iso,
+            self.cfg.n_reps,
+            (self.iso_sigma, self.line_sigma),
+            rng,
         );
         // PG on decision parts, each paired with a (frozen) representation.
         let mut own_seeds = Vec::new();
@@ -349,12 +333,7 @@ impl Emitter for CcqdEmitter {
     ) -> Result<(), EmitterError> {
         let s = state.as_ccqd()?;
         let archive = feedback.archive;
-        s.assoc.resize(archive.num_cells(), None);
-        for (k, (&status, &cell)) in feedback.statuses.iter().zip(feedback.cells).enumerate() {
-            if status != AddStatus::NotAdded {
-                s.assoc[cell] = s.pending.get(k).copied();
-            }
-        }
+        record_associations(&mut s.assoc, &s.pending, &feedback);
         s.buffer.push(&feedback.evaluation.transitions)?;
         let mut rng = ChaCha8Rng::seed_from_u64(rng.random());
         if self.cfg.survivor_check {
@@ -385,6 +364,57 @@ impl Emitter for CcqdEmitter {
             l.store(u)?;
         }
         Ok(())
+    }
+}
+
+/// Iso-LineDD offspring of full stored policies (`filled`: cell and
+/// policy), each associated with its first parent's representation (a
+/// random one where that cell has none), with their associations.
+pub(crate) fn iso_offspring(
+    filled: &[(usize, &[f32])],
+    assoc: &[Option<u32>],
+    n: usize,
+    n_reps: usize,
+    (iso_sigma, line_sigma): (f32, f32),
+    rng: &mut ChaCha8Rng,
+) -> (Vec<Vec<f32>>, Vec<u32>) {
+    let jobs: Vec<(usize, usize, u64)> = (0..n)
+        .map(|_| {
+            let a = rng.random_range(0..filled.len());
+            let b = rng.random_range(0..filled.len());
+            (a, b, rng.random::<u64>())
+        })
+        .collect();
+    let parents: Vec<u32> = jobs
+        .iter()
+        .map(|&(a, _, _)| assoc[filled[a].0].unwrap_or_else(|| rng.random_range(0..n_reps) as u32))
+        .collect();
+    let offspring = jobs
+        .par_iter()
+        .map(|&(a, b, seed)| {
+            iso_line_dd(
+                filled[a].1,
+                filled[b].1,
+                iso_sigma,
+                line_sigma,
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            )
+        })
+        .collect();
+    (offspring, parents)
+}
+
+/// Cells the last offspring entered take their representations.
+pub(crate) fn record_associations(
+    assoc: &mut Vec<Option<u32>>,
+    pending: &[u32],
+    feedback: &Feedback<'_>,
+) {
+    assoc.resize(feedback.archive.num_cells(), None);
+    for (k, (&status, &cell)) in feedback.statuses.iter().zip(feedback.cells).enumerate() {
+        if status != AddStatus::NotAdded {
+            assoc[cell] = pending.get(k).copied();
+        }
     }
 }
 
@@ -617,6 +647,7 @@ impl CcqdEmitter {
 pub fn representation_usage(state: &EmitterState) -> Option<Vec<usize>> {
     match state {
         EmitterState::Ccqd(s) => Some(reps::usage(&s.assoc, s.units.len())),
+        EmitterState::CcqdConv(s) => Some(reps::usage(&s.assoc, s.units.len())),
         _ => None,
     }
 }

@@ -93,15 +93,44 @@ impl Conv {
         p
     }
 
+    /// Layers in the network (convolutions and dense layers).
+    pub fn num_layers(&self) -> usize {
+        self.places.len()
+    }
+
+    /// Parameters of the first `k` layers (a representation's, cut at `k`).
+    pub fn params_before(&self, k: usize) -> usize {
+        self.shapes()
+            .iter()
+            .take(2 * k)
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    }
+
     /// The network on the tensors `vb` holds (names as [`Conv::shapes`]).
     pub fn build(&self, vb: &VarBuilder) -> Result<ConvNet> {
+        self.build_layers(vb, 0..self.places.len())
+    }
+
+    /// Layers `range` of the network, on the tensors `vb` holds for them
+    /// (names as [`Conv::shapes`], `{l}.weight` with `l` the layer's index
+    /// in the whole network). A part from layer 0 takes frames; a later one
+    /// the previous layer's output.
+    pub fn build_layers(&self, vb: &VarBuilder, range: std::ops::Range<usize>) -> Result<ConvNet> {
+        if range.start >= range.end || range.end > self.places.len() {
+            candle_core::bail!(
+                "layers {range:?} of a network of {} layers",
+                self.places.len()
+            );
+        }
         let shapes = self.shapes();
         let last = self.places.len() - 1;
-        let layers = self
-            .places
+        let first = range.start;
+        let layers = self.places[range]
             .iter()
             .enumerate()
-            .map(|(l, place)| {
+            .map(|(k, place)| {
+                let l = first + k;
                 let (wn, ws) = &shapes[2 * l];
                 let (bn, bs) = &shapes[2 * l + 1];
                 let (w, b) = (vb.get(ws.as_slice(), wn)?, vb.get(bs.as_slice(), bn)?);
@@ -133,6 +162,7 @@ impl Conv {
             .collect::<Result<Vec<_>>>()?;
         Ok(ConvNet {
             input: self.layout.input,
+            frames_in: first == 0,
             layers,
         })
     }
@@ -200,6 +230,9 @@ impl Conv2d {
 #[derive(Clone, Debug)]
 pub struct ConvNet {
     input: [usize; 3],
+    /// Whether the first layer is the network's (its input frames), not a
+    /// later part's (see [`Conv::build_layers`]).
+    frames_in: bool,
     layers: Vec<Layer>,
 }
 
@@ -207,10 +240,16 @@ impl Module for ConvNet {
     fn forward(&self, frames: &Tensor) -> Result<Tensor> {
         let batch = frames.dim(0)?;
         let [c, h, w] = self.input;
-        let mut x = (frames / 255.0)?.reshape((batch, c, h, w))?;
+        let mut x = match self.frames_in {
+            true => (frames / 255.0)?.reshape((batch, c, h, w))?,
+            false => frames.clone(),
+        };
         for layer in &self.layers {
             x = match layer {
-                Layer::Conv(conv) => conv.forward(&x)?,
+                Layer::Conv(conv) => {
+                    let [c, h, w] = conv.input;
+                    conv.forward(&x.reshape((batch, c, h, w))?)?
+                }
                 Layer::Dense { w, b, act } => dense(&x.flatten_from(1)?, w, b, *act)?,
             };
         }

@@ -56,6 +56,40 @@ fn the_network_computes_the_protocols_reference_forward() {
 }
 
 #[test]
+fn a_network_cut_into_two_parts_computes_the_whole() {
+    use crate::nn::constants;
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let layout = small(Nonlinearity::Relu, Nonlinearity::LeakyRelu);
+    let conv = Conv::new(layout.clone()).unwrap();
+    let theta = conv.init(&mut rng);
+    let (_, whole) = net(&conv, &theta);
+    let x = Tensor::from_slice(
+        &frames(&layout, 2, &mut rng),
+        (2, layout.obs_dim()),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let want = whole.forward(&x).unwrap().to_vec2::<f32>().unwrap();
+    let shapes = conv.shapes();
+    let l = conv.num_layers();
+    assert_eq!(l, 4);
+    for k in 1..l {
+        let cut = conv.params_before(k);
+        let rep = constants(&shapes[..2 * k].to_vec(), &theta[..cut], &Device::Cpu).unwrap();
+        let dec = constants(&shapes[2 * k..].to_vec(), &theta[cut..], &Device::Cpu).unwrap();
+        let rep = conv.build_layers(&rep, 0..k).unwrap();
+        let dec = conv.build_layers(&dec, k..l).unwrap();
+        let got = dec.forward(&rep.forward(&x).unwrap()).unwrap();
+        assert_eq!(got.to_vec2::<f32>().unwrap(), want, "cut at layer {k}");
+    }
+    assert_eq!(conv.params_before(l), theta.len());
+    assert_eq!(conv.params_before(0), 0);
+    let vb = constants(&shapes, &theta, &Device::Cpu).unwrap();
+    assert!(conv.build_layers(&vb, 2..2).is_err());
+    assert!(conv.build_layers(&vb, 1..9).is_err());
+}
+
+#[test]
 fn unfolded_convolutions_match_candles_conv2d_in_values_and_gradients() {
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let (c, h, w, f, k, s) = (3, 9, 11, 4, 3, 2);
