@@ -1246,6 +1246,15 @@ mod tests {
             e.contains("dqn.dqn_offspring") && e.contains("me.batch_size"),
             "{e}"
         );
+        // CCQD's official Pong counts: 10 Iso-LineDD, 5 DQN, 5 greedy.
+        for preset in ["atari", "atari-cpu"] {
+            let c = resolve(preset, None, &[parse_override("algo=ccqd").unwrap()]).unwrap();
+            assert_eq!(
+                (c.ccqd.n_reps, c.ccqd.pg_offspring, c.ccqd.split),
+                (5, 5, 3)
+            );
+            assert!(!c.ccqd.survivor_check);
+        }
         let e = resolve(
             "atari",
             None,
