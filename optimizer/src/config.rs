@@ -74,11 +74,15 @@ pub enum Pairing {
 pub struct CcqdConfig {
     /// Representations (N_r).
     pub n_reps: usize,
-    /// Policy layers in the representation: 1 ("1+2") or 2 ("2+1").
+    /// Policy layers in the representation: for an MLP of two hidden layers
+    /// 1 ("1+2") or 2 ("2+1"); for a conv policy 1 to its convolutions plus
+    /// dense layers (the paper's 2+3, 3+2, 4+1 are 2, 3, 4).
     pub split: usize,
     /// PG offspring per generation.
     pub pg_offspring: usize,
-    /// Offer the N_r greedy policies (rep_i, G_i) each generation.
+    /// Offer the N_r greedy policies (rep_i, G_i) each generation. On conv
+    /// policies it also gates the representations' training, as the
+    /// official code's `using_greedy`.
     pub greedy: bool,
     /// Training steps per generation.
     pub train_steps: usize,

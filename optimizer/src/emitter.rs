@@ -210,7 +210,7 @@ pub fn for_config(
         let device = config.device.open()?;
         return Ok(match config.algo {
             Algo::DqnMe => Box::new(DqnMeEmitter::new(config, conv, &device)),
-            _ => Box::new(CcqdConvEmitter::new(config, conv, &device)),
+            _ => Box::new(CcqdConvEmitter::new(config, conv, &device)?),
         });
     }
     if config.algo == Algo::DqnMe {
@@ -230,7 +230,7 @@ pub fn for_config(
     Ok(match config.algo {
         Algo::Me | Algo::DqnMe => unreachable!("returned above"),
         Algo::PgaMe => Box::new(PgaMeEmitter::new(config, layout, &device)),
-        Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout, &device)),
+        Algo::Ccqd => Box::new(CcqdEmitter::new(config, layout, &device)?),
         Algo::QdPg => Box::new(QdPgEmitter::new(config, layout, desc_dim, &device)),
         Algo::OmgMega => Box::new(OmgMegaEmitter::new(config, layout, desc_dim, &device)),
         Algo::PbtMe => Box::new(PbtMeEmitter::new(config, layout, &device)),

@@ -188,7 +188,9 @@ impl StudySpec {
 
     /// Checks the arms before anything runs: unique names, tasks of the
     /// study, and every run's config resolves (an override's typo or bad
-    /// value is found now, not when that arm's first run starts).
+    /// value is found now, not when that arm's first run starts). What
+    /// needs the task's spec (`ccqd.split` against an MLP or a conv policy)
+    /// is checked when each run connects, before its first generation.
     pub fn validate(&self) -> Result<(), String> {
         for (k, a) in self.arms.iter().enumerate() {
             if self.arms[..k].iter().any(|b| b.name == a.name) {

@@ -11,10 +11,12 @@
 //!   `i`, its greedy decision part `G_i` and the representation itself
 //!   learn from the double-DQN loss of `(rep_i, G_i)`, and the
 //!   representation also from the loss of `ccqd.pevfa_cells` archive
-//!   decision parts (frozen) paired with random representations, averaged
-//!   over them (the official `decision_factor` 1). Targets `(rep_i', G_i')`
+//!   decision parts (frozen) paired with random representations, their
+//!   losses summed (the official `decision_factor` 1). Targets `(rep_i', G_i')`
 //!   are hard copies every `dqn.target_period` steps, counted over the run
 //!   from 0; an archive part's target is itself on the target representation.
+//!   Without `ccqd.greedy` nothing trains, as in the official code (its
+//!   `using_greedy` gates the whole training loop).
 //! * ask: Iso-LineDD offspring of full stored policies, `ccqd.pg_offspring`
 //!   DQN offspring (an archive decision part paired with a representation,
 //!   which stays frozen and is its own target; `ccqd.pg_steps` updates at
@@ -125,7 +127,7 @@ pub struct CcqdConvEmitter {
     dqn: DqnConfig,
     batch_size: usize,
     sigmas: (f32, f32),
-    split: Result<ConvSplit, String>,
+    split: ConvSplit,
     device: Device,
 }
 
@@ -139,21 +141,16 @@ struct Features {
 }
 
 impl CcqdConvEmitter {
-    pub fn new(config: &RunConfig, conv: Conv, device: &Device) -> Self {
-        CcqdConvEmitter {
+    /// Fails when `ccqd.split` does not fit the conv policy.
+    pub fn new(config: &RunConfig, conv: Conv, device: &Device) -> Result<Self, EmitterError> {
+        Ok(CcqdConvEmitter {
             cfg: config.ccqd.clone(),
             dqn: config.dqn.clone(),
             batch_size: config.me.batch_size,
             sigmas: (config.me.iso_sigma, config.me.line_sigma),
-            split: ConvSplit::new(conv, config.ccqd.split),
+            split: ConvSplit::new(conv, config.ccqd.split).map_err(EmitterError::Layout)?,
             device: device.clone(),
-        }
-    }
-
-    fn split(&self) -> Result<&ConvSplit, EmitterError> {
-        self.split
-            .as_ref()
-            .map_err(|e| EmitterError::Layout(e.clone()))
+        })
     }
 
     /// Offspring counts: (Iso-LineDD, DQN, greedy).
@@ -222,16 +219,7 @@ impl CcqdConvEmitter {
 
 impl Emitter for CcqdConvEmitter {
     fn init_state(&self, rng: &mut ChaCha8Rng) -> EmitterState {
-        let Ok(split) = self.split() else {
-            // Reported by the first `initial`/`ask` as a typed error.
-            return EmitterState::CcqdConv(Box::new(CcqdConvState {
-                units: Vec::new(),
-                buffer: FrameReplay::new(1, 1, 1),
-                assoc: Vec::new(),
-                pending: Vec::new(),
-                train_steps: 0,
-            }));
-        };
+        let split = &self.split;
         let lr = self.dqn.greedy_lr;
         let units = (0..self.cfg.n_reps)
             .map(|_| {
@@ -266,7 +254,7 @@ impl Emitter for CcqdConvEmitter {
         n: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
-        let split = self.split()?;
+        let split = &self.split;
         let s = state.as_ccqd_conv()?;
         let per = n.div_ceil(self.cfg.n_reps).max(1);
         let mut out = Vec::with_capacity(n);
@@ -290,7 +278,7 @@ impl Emitter for CcqdConvEmitter {
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
-        let split = self.split()?;
+        let split = &self.split;
         let s = state.as_ccqd_conv()?;
         let filled: Vec<(usize, &[f32])> = archive
             .elites()
@@ -363,10 +351,10 @@ impl Emitter for CcqdConvEmitter {
                 };
             }
         }
-        if s.buffer.is_empty() || archive.filled() == 0 {
+        if !self.cfg.greedy || s.buffer.is_empty() || archive.filled() == 0 {
             return Ok(());
         }
-        let split = self.split()?;
+        let split = &self.split;
         let dev = &self.device;
         let cells: Vec<(usize, &[f32])> = archive
             .elites()
@@ -388,7 +376,6 @@ impl Emitter for CcqdConvEmitter {
                     (c, self.pair(s.assoc[cells[c].0], &mut rng))
                 })
                 .collect();
-            let n_samples = samples.len().max(1) as f64;
             live.par_iter_mut().enumerate().try_for_each(
                 |(i, unit)| -> Result<(), EmitterError> {
                     let f = unit.features(&mb)?;
@@ -407,7 +394,7 @@ impl Emitter for CcqdConvEmitter {
                             &mb,
                         )?;
                         let l = st.rule.loss_of(&d.forward(&f.obs)?, &mb, &y)?;
-                        loss = (loss + l.affine(1.0 / n_samples, 0.0)?)?;
+                        loss = (loss + l)?;
                     }
                     let grads = loss.backward()?;
                     unit.greedy.step(&grads)?;

@@ -102,14 +102,19 @@ pub struct CcqdEmitter {
     iso_sigma: f32,
     line_sigma: f32,
     layout: MlpLayout,
-    split: Result<PolicySplit, String>,
+    split: PolicySplit,
     nets: Nets,
-    pevfa: Option<Pevfa>,
+    pevfa: Pevfa,
 }
 
 impl CcqdEmitter {
-    pub fn new(config: &RunConfig, layout: &MlpLayout, device: &candle_core::Device) -> Self {
-        let split = PolicySplit::new(layout, config.ccqd.split);
+    /// Fails when `ccqd.split` does not fit the policy.
+    pub fn new(
+        config: &RunConfig,
+        layout: &MlpLayout,
+        device: &candle_core::Device,
+    ) -> Result<Self, EmitterError> {
+        let split = PolicySplit::new(layout, config.ccqd.split).map_err(EmitterError::Layout)?;
         let mut nets = Nets::new(layout, &config.td3.critic_hidden).on(device.clone());
         // code: the per-representation critics use leaky-ReLU 0.01
         nets.critic = Mlp::new(
@@ -117,15 +122,13 @@ impl CcqdEmitter {
             Activation::LeakyRelu(0.01),
             Activation::Linear,
         );
-        let pevfa = split.as_ref().ok().map(|s| {
-            Pevfa::new(
-                s,
-                layout.obs_dim(),
-                &config.ccqd.encoder_hidden,
-                &config.ccqd.pevfa_hidden,
-            )
-        });
-        CcqdEmitter {
+        let pevfa = Pevfa::new(
+            &split,
+            layout.obs_dim(),
+            &config.ccqd.encoder_hidden,
+            &config.ccqd.pevfa_hidden,
+        );
+        Ok(CcqdEmitter {
             cfg: config.ccqd.clone(),
             td3: config.td3.clone(),
             pg_lr: config.pga.pg_lr,
@@ -136,13 +139,7 @@ impl CcqdEmitter {
             split,
             nets,
             pevfa,
-        }
-    }
-
-    fn split(&self) -> Result<&PolicySplit, EmitterError> {
-        self.split
-            .as_ref()
-            .map_err(|e| EmitterError::Layout(e.clone()))
+        })
     }
 
     /// Offspring counts: (Iso-LineDD, PG, greedy).
@@ -184,30 +181,13 @@ impl CcqdEmitter {
 
 impl Emitter for CcqdEmitter {
     fn init_state(&self, rng: &mut ChaCha8Rng) -> EmitterState {
-        let Ok(split) = self.split() else {
-            // Reported by the first `initial`/`ask` as a typed error.
-            return EmitterState::Ccqd(Box::new(CcqdState {
-                units: Vec::new(),
-                buffer: ReplayBuffer::new(1, 1, 1),
-                assoc: Vec::new(),
-                pending: Vec::new(),
-                train_steps: 0,
-            }));
-        };
+        let split = &self.split;
         let units = (0..self.cfg.n_reps)
             .map(|_| {
                 let rep = split.rep.init(rng);
                 let greedy = split.dec.init(rng);
-                let (pev, pev_t): ([Param; 2], [Param; 2]) = match &self.pevfa {
-                    Some(pv) => {
-                        let (a, b) = (pv.init(rng), pv.init(rng));
-                        ([Param(a.clone()), Param(b.clone())], [Param(a), Param(b)])
-                    }
-                    None => (
-                        [Param(vec![]), Param(vec![])],
-                        [Param(vec![]), Param(vec![])],
-                    ),
-                };
+                let (a, b) = (self.pevfa.init(rng), self.pevfa.init(rng));
+                let (pev, pev_t) = ([Param(a.clone()), Param(b.clone())], [Param(a), Param(b)]);
                 let np = pev[0].0.len();
                 RepUnit {
                     rep_adam: Adam::new(rep.len(), self.td3.greedy_lr),
@@ -249,7 +229,7 @@ impl Emitter for CcqdEmitter {
         n: usize,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
-        let split = self.split()?;
+        let split = &self.split;
         let s = state.as_ccqd()?;
         let per = n.div_ceil(self.cfg.n_reps).max(1);
         let mut out = Vec::with_capacity(n);
@@ -273,7 +253,7 @@ impl Emitter for CcqdEmitter {
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
-        let split = self.split()?;
+        let split = &self.split;
         let s = state.as_ccqd()?;
         let filled: Vec<(usize, &[f32])> = archive
             .elites()
@@ -346,7 +326,7 @@ impl Emitter for CcqdEmitter {
         if s.buffer.is_empty() || archive.filled() == 0 {
             return Ok(());
         }
-        let split = self.split()?;
+        let split = &self.split;
         let mut live = s
             .units
             .iter()
@@ -640,15 +620,6 @@ impl CcqdEmitter {
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(trained)
-    }
-}
-
-/// Cells per representation (`n_i`) of a CCQD run state, for `ccqd reps`.
-pub fn representation_usage(state: &EmitterState) -> Option<Vec<usize>> {
-    match state {
-        EmitterState::Ccqd(s) => Some(reps::usage(&s.assoc, s.units.len())),
-        EmitterState::CcqdConv(s) => Some(reps::usage(&s.assoc, s.units.len())),
-        _ => None,
     }
 }
 

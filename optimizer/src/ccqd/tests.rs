@@ -56,7 +56,7 @@ fn run_from(
     prepare: impl FnOnce(&mut CcqdState),
 ) -> (CcqdEmitter, EmitterState, Archive) {
     let layout = layout();
-    let e = CcqdEmitter::new(c, &layout, &candle_core::Device::Cpu);
+    let e = CcqdEmitter::new(c, &layout, &candle_core::Device::Cpu).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut state = e.init_state(&mut rng);
     let mut prepare = Some(prepare);
@@ -119,7 +119,7 @@ fn ccqd(state: &EmitterState) -> &CcqdState {
 fn initial_population_uses_each_representation_in_a_block() {
     let c = config(&[]);
     let layout = layout();
-    let e = CcqdEmitter::new(&c, &layout, &candle_core::Device::Cpu);
+    let e = CcqdEmitter::new(&c, &layout, &candle_core::Device::Cpu).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = e.init_state(&mut rng);
     let off = e
@@ -129,7 +129,7 @@ fn initial_population_uses_each_representation_in_a_block() {
     assert_eq!(off.len(), 100);
     let want: Vec<u32> = (0..100).map(|k| k / 5).collect();
     assert_eq!(s.pending, want, "association [0,0,0,0,0,1,...]");
-    let split = e.split().unwrap();
+    let split = &e.split;
     for (k, p) in off.iter().enumerate() {
         let (rep, dec) = split.parts(p);
         assert_eq!(rep, s.units[k / 5].rep.0.as_slice());
@@ -153,7 +153,7 @@ fn offspring_are_iso_then_pg_then_the_greedy_policies_with_their_associations() 
     let s = ccqd(&state);
     assert_eq!(off.len(), 100);
     assert_eq!(s.pending.len(), 100);
-    let split = e.split().unwrap();
+    let split = &e.split;
     for i in 0..20 {
         let g = &off[80 + i];
         assert_eq!(*g, split.join(&s.units[i].rep.0, &s.units[i].greedy.0));
@@ -405,7 +405,7 @@ fn ablation_flags_change_what_they_name() {
     // Two-plus-one: the representation holds two layers.
     let (e21, s21, _) = run(&config(&["ccqd.split=2"]), 1);
     let l = layout();
-    assert_eq!(e21.split().unwrap().rep_len(), 3 * 6 + 6 + 6 * 5 + 5);
+    assert_eq!(e21.split.rep_len(), 3 * 6 + 6 + 6 * 5 + 5);
     assert_eq!(ccqd(&s21).units[0].rep.0.len(), 3 * 6 + 6 + 6 * 5 + 5);
     assert_eq!(b.units[0].rep.0.len(), 3 * 6 + 6);
     let _ = l;
@@ -591,15 +591,8 @@ fn step_draws(extra: &[&str]) -> StepDraws {
     let cells = ArchiveCells::new(&archive, &s.assoc);
     let mut batch = Batch::default();
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    e.draw_step(
-        e.split().unwrap(),
-        &cells,
-        &s.buffer,
-        0,
-        &mut batch,
-        &mut rng,
-    )
-    .unwrap()
+    e.draw_step(&e.split, &cells, &s.buffer, 0, &mut batch, &mut rng)
+        .unwrap()
 }
 
 fn same_tensor(a: &candle_core::Tensor, b: &candle_core::Tensor) -> bool {
@@ -669,9 +662,7 @@ fn pg_children(
         .map(|(c, el)| (c, el.params.as_slice()))
         .collect();
     let jobs: Vec<(usize, usize)> = reps.iter().map(|&r| (0, r)).collect();
-    let kids = e
-        .pg_offspring(e.split().unwrap(), s, &filled, &jobs, &draws)
-        .unwrap();
+    let kids = e.pg_offspring(&e.split, s, &filled, &jobs, &draws).unwrap();
     (e, st, archive, kids)
 }
 
@@ -680,7 +671,7 @@ fn pg_offspring_share_each_steps_minibatch() {
     // The same parent with the same representation twice: one minibatch
     // sequence for every job gives the same child twice.
     let (e, st, archive, kids) = pg_children(&[], &[1, 1, 2], PgDraws::Shared(9));
-    let split = e.split().unwrap();
+    let split = &e.split;
     let parent = archive.elites().next().unwrap().1.params.clone();
     assert_eq!(kids[0], kids[1], "one minibatch per step for all");
     assert_ne!(

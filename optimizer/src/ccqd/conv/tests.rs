@@ -24,7 +24,7 @@ fn config() -> RunConfig {
 }
 
 fn emitter(c: &RunConfig) -> CcqdConvEmitter {
-    CcqdConvEmitter::new(c, conv(), &Device::Cpu)
+    CcqdConvEmitter::new(c, conv(), &Device::Cpu).unwrap()
 }
 
 fn units(state: &EmitterState) -> &[ConvRepUnit] {
@@ -92,14 +92,12 @@ fn splits_are_checked_against_the_conv_policy() {
         let e = ConvSplit::new(conv(), k).err().unwrap();
         assert!(e.contains("the conv policy has 4 layers"), "{e}");
     }
+    // The emitter is refused at construction, before any generation.
     let mut c = config();
     c.ccqd.split = 4;
-    let e = emitter(&c);
-    let mut state = e.init_state(&mut ChaCha8Rng::seed_from_u64(0));
-    let layout = PolicyLayout::Conv(conv().layout);
-    let err = e
-        .initial(&mut state, &layout, 4, &mut ChaCha8Rng::seed_from_u64(0))
-        .unwrap_err();
+    let err = CcqdConvEmitter::new(&c, conv(), &Device::Cpu)
+        .err()
+        .unwrap();
     assert!(err.to_string().contains("ccqd.split = 4"), "{err}");
 }
 
@@ -111,7 +109,7 @@ fn offspring_are_iso_then_dqn_on_frozen_representations_then_the_greedy_policies
     let parent = archive.elites().next().unwrap().1.params.clone();
     let off = e.ask(&mut state, &archive, &mut rng).unwrap();
     assert_eq!(off.len(), 8);
-    let split = e.split().unwrap();
+    let split = &e.split;
     let EmitterState::CcqdConv(s) = &state else {
         unreachable!()
     };
@@ -154,6 +152,30 @@ fn tell_trains_every_representation_and_copies_the_targets_every_period() {
             assert_eq!(u.rep_target == u.rep, equal, "{steps} steps");
             assert_eq!(u.greedy_target == u.greedy, equal, "{steps} steps");
         }
+    }
+}
+
+#[test]
+fn without_greedy_policies_nothing_trains_as_in_the_official_code() {
+    let mut c = config();
+    c.ccqd.greedy = false;
+    c.ccqd.survivor_check = false; // which would copy representations
+    let e = emitter(&c);
+    assert_eq!(e.composition(), (6, 2, 0));
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let before = units(&e.init_state(&mut rng)).to_vec();
+    let (state, _, _) = first_generation(&e, 5);
+    let EmitterState::CcqdConv(s) = &state else {
+        unreachable!()
+    };
+    assert_eq!(s.train_steps, 0);
+    assert!(
+        !s.buffer.is_empty(),
+        "the DQN offspring's replay still fills"
+    );
+    for (u, b) in s.units.iter().zip(&before) {
+        assert_eq!(u.rep, b.rep);
+        assert_eq!(u.rep_target, b.rep_target);
     }
 }
 
