@@ -318,3 +318,21 @@ def test_a_killed_and_resumed_run_on_the_served_pong_ends_with_the_archive_of_an
     assert a["elites"] == b["elites"], "the resumed archive differs from the uninterrupted one"
     rows = lambda run: [line for line in (run / "metrics.csv").read_text().splitlines()[1:]]
     assert [r.split(",")[3] for r in rows(whole)] == [r.split(",")[3] for r in rows(cut)]
+
+
+def test_the_transport_measurement_runs_and_reports_both_rates_and_the_compressed_size():
+    import subprocess
+
+    script = Path(__file__).resolve().parents[1] / "examples" / "pong_transport.py"
+    r = subprocess.run(
+        [sys.executable, str(script), "--envs", "2", "--steps", "5", "--repeats", "1"],
+        capture_output=True, text=True, timeout=180,
+    )
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    assert "(a) in process" in out and "(b) served (loopback)" in out and "(b)/(a) =" in out, out
+    # Two envs' replies: 2 x 4 x 84 x 84 frame bytes.
+    assert "one step reply: 56448 frame bytes" in out, out
+    assert "zlib level 1:" in out, out
+    bad = subprocess.run([sys.executable, str(script), "--envs", "0"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode != 0 and "at least 1" in bad.stderr

@@ -27,8 +27,9 @@ The harness:
   an earlier block of the section): the README's text must equal the file,
   except the cells of table columns named ``wall s`` (timings). Set
   ``CCQD_README_NUMBERS=structure`` to compare only the lines outside
-  tables, the header rows and each row's first three cells (for a machine
-  whose float kernels give other numbers).
+  tables, the header rows and the cells that are not numbers (for a
+  machine whose float kernels give other numbers: gemm's AVX2 and
+  AVX-512 kernels round differently, and a trained network's run follows).
 * **Ports.** Blocks write the default endpoints ``tcp/127.0.0.1:7457``
   (env server) and ``tcp/127.0.0.1:7460`` (policy service); the harness
   replaces those two ports with free loopback ports, fresh per section, so
@@ -232,9 +233,15 @@ def stop_group(proc):
 # -- pasted output ----------------------------------------------------------------------
 
 
+#: A table cell that holds a number (a value, a median with its quartiles,
+#: a count like 1/1), as opposed to a name.
+NUMBER = re.compile(r"^[-+]?\d")
+
+
 def comparable(text, strict):
     """Lines of pasted output as compared: ``wall s`` cells blanked; with
-    ``strict`` False, only non-table lines, headers and each row's first 3 cells."""
+    ``strict`` False, numbers blanked too (non-table lines, headers and
+    names remain)."""
     out, timing = [], None
     for line in text.strip().splitlines():
         if not line.startswith("|"):
@@ -246,8 +253,8 @@ def comparable(text, strict):
             timing = {k for k, c in enumerate(cells) if c == "wall s"}
             out.append(" | ".join(cells))
             continue
-        cells = ["" if k in timing else c for k, c in enumerate(cells)]
-        out.append(" | ".join(cells if strict or set("".join(cells)) <= set("-: ") else cells[:3]))
+        cells = ["" if k in timing or (not strict and NUMBER.match(c)) else c for k, c in enumerate(cells)]
+        out.append(" | ".join(cells))
     return out
 
 
@@ -279,6 +286,10 @@ def test_pasted_output_is_compared_except_timings():
     b = "| task | algo | runs | QD | wall s |\n|---|---|---|---|---|\n| p | me | 1 | 12 | 18 |\n"
     assert comparable(b, False) == comparable(b.replace("| 12 |", "| 13 |"), False)
     assert comparable(b, False) != comparable(b.replace("| me |", "| pga-me |"), False)
+    # A number anywhere in a row (a target QD-score beside the task) is a number.
+    c = "| task | target | algo |\n|---|---|---|\n| p | 172501 | me |\n| p | -3.5 [-5.0, 2.0] | me |\n"
+    assert comparable(c, False) == comparable(c.replace("172501", "175543").replace("-3.5", "2.0"), False)
+    assert comparable(c, False) != comparable(c.replace("| me |", "| ccqd |"), False)
 
 
 def test_every_readme_block_runs_as_written(tmp_path):
