@@ -1,6 +1,7 @@
 """Atari Pong served from Python: u8 frames and discrete actions end to end
 (the ROM comes with ale-py)."""
 
+import subprocess
 import sys
 from pathlib import Path
 
@@ -321,8 +322,6 @@ def test_a_killed_and_resumed_run_on_the_served_pong_ends_with_the_archive_of_an
 
 
 def test_the_transport_measurement_runs_and_reports_both_rates_and_the_compressed_size():
-    import subprocess
-
     script = Path(__file__).resolve().parents[1] / "examples" / "pong_transport.py"
     r = subprocess.run(
         [sys.executable, str(script), "--envs", "2", "--steps", "5", "--repeats", "1"],

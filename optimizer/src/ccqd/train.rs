@@ -184,7 +184,7 @@ pub struct Step<'a> {
 impl CcqdEmitter {
     /// The PeVFA, if PG and the representation loss go through one.
     pub(super) fn pevfa_in_use(&self) -> Option<&Pevfa> {
-        Some(&self.pevfa).filter(|_| self.cfg.pevfa)
+        self.cfg.pevfa.then_some(&self.pevfa)
     }
 
     /// Representation `i`'s value network among the live units.
