@@ -184,6 +184,8 @@ fn main() {
         .as_ref()
         .and_then(|(py, s)| qdax_s_per_gen(py, s, &["--algo", "me", "--gens", "5"]));
 
+    println!("PGA-ME's training part (a TD3 critic with its greedy actor, 49 PG offspring), against QDax 0.5's at the same hyperparameters:");
+    println!();
     println!("| critic / PG steps | ours: critic + greedy s | ours: PG s | ours: training s | critic GFLOP/s | PG GFLOP/s | QDax training s | ours / QDax |");
     println!("|---|---|---|---|---|---|---|---|");
     for &(critic_steps, pg_steps) in &settings {
