@@ -725,8 +725,39 @@ fn main() -> ExitCode {
     match main_inner(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("ccqd: {e:#}");
+            eprintln!("ccqd: {}", error_chain(&e));
             ExitCode::from(2)
         }
+    }
+}
+
+/// `e` and its causes, `: `-separated, as `{e:#}` but leaving out a cause
+/// whose text its wrapper already shows (errors that embed their source).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut text = e.to_string();
+    for cause in e.chain().skip(1) {
+        let cause = cause.to_string();
+        if !text.ends_with(&cause) {
+            text = format!("{text}: {cause}");
+        }
+    }
+    text
+}
+
+#[cfg(test)]
+mod tests {
+    use super::error_chain;
+
+    #[test]
+    fn an_error_chain_shows_each_cause_once() {
+        let embedded = ccqd_optimizer::emitter::EmitterError::Nn(candle_core::Error::Msg(
+            "training diverged".into(),
+        ));
+        assert_eq!(
+            error_chain(&anyhow::Error::new(embedded).context("generation 3")),
+            "generation 3: network computation failed: training diverged"
+        );
+        let plain = anyhow::anyhow!("no such file").context("reading run.toml");
+        assert_eq!(error_chain(&plain), "reading run.toml: no such file");
     }
 }

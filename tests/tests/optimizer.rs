@@ -324,6 +324,23 @@ fn an_invalid_config_names_the_field() {
     assert!(!out.status.success() && err.contains("tpu"), "{err}");
 }
 
+/// A critic that diverges (a learning rate of 1e30) stops the run with
+/// the reason, once, and exit code 2: no panic, no NaN policy archived.
+#[test]
+fn a_diverging_critic_stops_the_run_with_a_clear_error() {
+    let dir = tmp("diverge");
+    let out = small_run("4000", &dir, &SMALL_PGA)
+        .args(["--set", "td3.critic_lr=1e30"])
+        .env_remove("RUST_BACKTRACE")
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert_eq!(err.matches("training diverged").count(), 1, "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(!dir.join("archive.msgpack").exists(), "{err}");
+}
+
 #[test]
 fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     let out = tmp("study");

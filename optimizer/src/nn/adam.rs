@@ -29,6 +29,9 @@ const BETA1: f32 = 0.9;
 const BETA2: f32 = 0.999;
 const EPS: f32 = 1e-8;
 
+/// Why a step is refused: its gradient holds a NaN or an infinity.
+pub const DIVERGED: &str = "training diverged: a gradient is NaN or infinite, so this Adam step was refused and no parameter moved (the run's last checkpoint is intact; a smaller learning rate or bounded rewards usually cure it)";
+
 impl Adam {
     /// Fresh state for `n` parameters.
     pub fn new(n: usize, lr: f32) -> Self {
@@ -180,14 +183,28 @@ impl Trainable {
     }
 
     fn apply(&mut self, grad_of: impl Fn(&Var) -> Result<Option<Tensor>>) -> Result<()> {
+        let grads = self
+            .params
+            .vars()
+            .iter()
+            .map(&grad_of)
+            .collect::<Result<Vec<_>>>()?;
+        // A NaN or infinite gradient would make every parameter NaN and,
+        // through the archive, every offspring after it: refuse the step
+        // before anything moves, so the run stops with its state intact.
+        for g in grads.iter().flatten() {
+            if !g.sum_all()?.to_scalar::<f32>()?.is_finite() {
+                candle_core::bail!("{DIVERGED}");
+            }
+        }
         self.step += 1;
         let u = AdamUpdate {
             lr: self.lr,
             c1: 1.0 - BETA1.powi(self.step as i32),
             c2: 1.0 - BETA2.powi(self.step as i32),
         };
-        for (k, p) in self.params.vars().iter().enumerate() {
-            let g = match grad_of(p)? {
+        for ((k, p), g) in self.params.vars().iter().enumerate().zip(grads) {
+            let g = match g {
                 Some(g) => g.contiguous()?,
                 None => p.as_tensor().zeros_like()?,
             };
@@ -293,6 +310,27 @@ mod tests {
         t.step(&g).unwrap();
         let p = t.params.to_flat().unwrap();
         assert!((p[0] - 0.9).abs() < 1e-6 && (p[1] - 1.1).abs() < 1e-6 && p[2] == 1.0);
+    }
+
+    #[test]
+    fn a_nan_or_infinite_gradient_is_refused_and_nothing_moves() {
+        for bad in [f32::NAN, f32::INFINITY] {
+            let mut t =
+                Trainable::load(&shapes(3), &[1.0; 3], &Adam::new(3, 0.1), &Device::Cpu).unwrap();
+            let good = grads_of(&t, &[2.0, -0.5, 0.0]);
+            t.step(&good).unwrap();
+            let before = t.params.to_flat().unwrap();
+            let g = grads_of(&t, &[1.0, bad, 1.0]);
+            let err = t.step(&g).unwrap_err().to_string();
+            assert!(err.contains("training diverged"), "{err}");
+            assert_eq!(t.params.to_flat().unwrap(), before);
+            let (mut flat, mut adam) = (Vec::new(), Adam::new(3, 0.1));
+            t.store(&mut flat, &mut adam).unwrap();
+            assert_eq!(adam.step, 1, "the refused step is not counted");
+            // The weighted step (OMG-MEGA's) refuses it too.
+            let err = t.step_weighted(&[(0.5, &good), (0.5, &g)]).unwrap_err();
+            assert!(err.to_string().contains("training diverged"));
+        }
     }
 
     #[test]
