@@ -22,7 +22,10 @@ for line in sys.stdin:
 
 alternate_training() {
     local rounds=$1 label_a=$2 exe_a=$3 label_b=$4 exe_b=$5 out r
+    [ "$rounds" -ge 1 ] || { echo "alternate_training: ROUNDS must be at least 1" >&2; return 1; }
+    [ -x "$exe_a" ] && [ -x "$exe_b" ] || { echo "alternate_training: a bench did not build ('$exe_a', '$exe_b')" >&2; return 1; }
     out=$(mktemp -d)
+    trap "rm -rf '$out'" EXIT
     for r in $(seq "$rounds"); do
         BENCH_REPS=1 "$exe_a" >"$out/a-$r.txt"
         BENCH_REPS=1 "$exe_b" >"$out/b-$r.txt"
@@ -31,19 +34,22 @@ alternate_training() {
 import statistics, sys
 out, rounds, label_a, label_b = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
 def tables(path):
-    """{(table, setting): training seconds}: the table is named by the
-    line before it ("NAME's training part ..."), the column is the one
-    headed "ours: training s" (or "ours s")."""
-    got, name, col = {}, None, None
+    """{(table, setting): training seconds}: a table is named by the
+    line before it ("NAME's training part ..."; benches before 68d2327 left
+    the first, PGA-ME's, untitled), the column is the one headed
+    "ours: training s" (or "ours s")."""
+    got, name, col = {}, "PGA-ME", None
     for line in open(path):
         line = line.strip()
-        if "'s training part" in line:
-            name, col = line.split("'s training part")[0], None
-        elif line.startswith("|") and name is not None:
+        if not line.startswith("|"):
+            col = None  # a table ends at the first line outside it
+            if "'s training part" in line:
+                name = line.split("'s training part")[0]
+        else:
             cells = [c.strip() for c in line.strip("|").split("|")]
             if col is None:
                 col = next((i for i, c in enumerate(cells) if c in ("ours: training s", "ours s")), None)
-            elif col is not None and cells[0][:1].isdigit():
+            elif cells[0][:1].isdigit():
                 got[(name, cells[0])] = float(cells[col])
     return got
 a = [tables(f"{out}/a-{r}.txt") for r in range(1, rounds + 1)]
@@ -58,4 +64,5 @@ for key in a[0]:
 print(f"medians of {rounds} alternated runs of each bench (one repetition each)")
 PY
     rm -rf "$out"
+    trap - EXIT
 }

@@ -28,8 +28,9 @@ The harness:
   except the cells of table columns named ``wall s`` (timings). Set
   ``CCQD_README_NUMBERS=structure`` to compare only the lines outside
   tables, the header rows and the cells that are not numbers (for a
-  machine whose float kernels give other numbers: gemm's AVX2 and
-  AVX-512 kernels round differently, and a trained network's run follows).
+  build whose float kernels give other numbers: one built with
+  ``--features ccqd-optimizer/avx512`` on an AVX-512 machine, or a machine
+  without AVX2 and FMA; a trained network's run follows its kernels).
 * **Ports.** Blocks write the default endpoints ``tcp/127.0.0.1:7457``
   (env server) and ``tcp/127.0.0.1:7460`` (policy service); the harness
   replaces those two ports with free loopback ports, fresh per section, so

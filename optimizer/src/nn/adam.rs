@@ -29,8 +29,10 @@ const BETA1: f32 = 0.9;
 const BETA2: f32 = 0.999;
 const EPS: f32 = 1e-8;
 
-/// Why a step is refused: its gradient holds a NaN or an infinity.
-pub const DIVERGED: &str = "training diverged: a gradient is NaN or infinite, so this Adam step was refused and no parameter moved (the run's last checkpoint is intact; a smaller learning rate or bounded rewards usually cure it)";
+/// Why a step is refused: its gradient holds a NaN or an infinity (the
+/// check sums each gradient, so a finite one summing past f32's range is
+/// refused too: it has diverged as surely).
+pub const DIVERGED: &str = "training diverged: a gradient is NaN or infinite (or too large to sum in f32), so the network's Adam step was refused; the run stops before its next checkpoint, so the last one is intact (a smaller learning rate or bounded rewards usually cure it)";
 
 impl Adam {
     /// Fresh state for `n` parameters.
@@ -319,14 +321,15 @@ mod tests {
                 Trainable::load(&shapes(3), &[1.0; 3], &Adam::new(3, 0.1), &Device::Cpu).unwrap();
             let good = grads_of(&t, &[2.0, -0.5, 0.0]);
             t.step(&good).unwrap();
-            let before = t.params.to_flat().unwrap();
+            let (mut before, mut adam_before) = (Vec::new(), Adam::new(3, 0.1));
+            t.store(&mut before, &mut adam_before).unwrap();
             let g = grads_of(&t, &[1.0, bad, 1.0]);
             let err = t.step(&g).unwrap_err().to_string();
             assert!(err.contains("training diverged"), "{err}");
-            assert_eq!(t.params.to_flat().unwrap(), before);
-            let (mut flat, mut adam) = (Vec::new(), Adam::new(3, 0.1));
-            t.store(&mut flat, &mut adam).unwrap();
-            assert_eq!(adam.step, 1, "the refused step is not counted");
+            let (mut after, mut adam_after) = (Vec::new(), Adam::new(3, 0.1));
+            t.store(&mut after, &mut adam_after).unwrap();
+            assert_eq!(after, before, "no parameter moves");
+            assert_eq!(adam_after, adam_before, "nor the moments or the step count");
             // The weighted step (OMG-MEGA's) refuses it too.
             let err = t.step_weighted(&[(0.5, &good), (0.5, &g)]).unwrap_err();
             assert!(err.to_string().contains("training diverged"));
