@@ -30,8 +30,8 @@ const BETA2: f32 = 0.999;
 const EPS: f32 = 1e-8;
 
 /// Why a step is refused: its gradient holds a NaN or an infinity (the
-/// check sums each gradient, so a finite one summing past f32's range is
-/// refused too: it has diverged as surely).
+/// check sums the gradients, so finite ones summing past f32's range are
+/// refused too: they have diverged as surely).
 pub const DIVERGED: &str = "training diverged: a gradient is NaN or infinite (or too large to sum in f32), so the network's Adam step was refused; the run stops before its next checkpoint, so the last one is intact (a smaller learning rate or bounded rewards usually cure it)";
 
 impl Adam {
@@ -194,8 +194,18 @@ impl Trainable {
         // A NaN or infinite gradient would make every parameter NaN and,
         // through the archive, every offspring after it: refuse the step
         // before anything moves, so the run stops with its state intact.
+        // One sum over all gradients (a NaN or infinity anywhere makes it
+        // non-finite): one read back per step, not one per tensor.
+        let mut total: Option<Tensor> = None;
         for g in grads.iter().flatten() {
-            if !g.sum_all()?.to_scalar::<f32>()?.is_finite() {
+            let sum = g.sum_all()?;
+            total = Some(match total {
+                None => sum,
+                Some(t) => (t + sum)?,
+            });
+        }
+        if let Some(t) = total {
+            if !t.to_scalar::<f32>()?.is_finite() {
                 candle_core::bail!("{DIVERGED}");
             }
         }
