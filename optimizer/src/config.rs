@@ -858,12 +858,53 @@ impl RunConfig {
     }
 }
 
+/// One setting in which two configs differ: its dotted name
+/// (`ccqd.train_steps`) and each side's value, written as JSON.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ConfigChange {
+    pub field: String,
+    pub this: String,
+    pub other: String,
+}
+
+impl std::fmt::Display for ConfigChange {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{} {} -> {}", self.field, self.this, self.other)
+    }
+}
+
+/// The settings a resume may change: how far the run goes, how often it
+/// checkpoints, and where it trains (a resume on another device continues
+/// the run, though not to the digit). Everything else is what the
+/// checkpointed state was made with.
+pub const RESUMABLE_FIELDS: [&str; 4] = ["budget", "max_generations", "checkpoint_every", "device"];
+
 impl RunConfig {
     /// Whether `other` configures the same run: equal in everything but
-    /// the sections of other algorithms, which this run never reads (a run
-    /// made before an algorithm existed recorded that algorithm's defaults,
-    /// not the preset's values).
+    /// the label and the sections of other algorithms, which this run never
+    /// reads (a run made before an algorithm existed recorded that
+    /// algorithm's defaults, not the preset's values).
     pub fn same_run(&self, other: &RunConfig) -> bool {
+        *self == self.as_read_by_this_run(other)
+    }
+
+    /// The settings this run reads in which `other` differs from it
+    /// (empty exactly when [`RunConfig::same_run`]), by name.
+    pub fn differences(&self, other: &RunConfig) -> Vec<ConfigChange> {
+        let as_json = |c: &RunConfig| serde_json::to_value(c).expect("configs serialise");
+        let mut changes = Vec::new();
+        json_differences(
+            "",
+            &as_json(self),
+            &as_json(&self.as_read_by_this_run(other)),
+            &mut changes,
+        );
+        changes
+    }
+
+    /// `other` with what this run never reads (the label, other algorithms'
+    /// sections, an absent conv section) taken from this run.
+    fn as_read_by_this_run(&self, other: &RunConfig) -> RunConfig {
         let mut other = other.clone();
         other.label = self.label.clone();
         if self.policy.conv.is_none() || other.policy.conv.is_none() {
@@ -886,7 +927,7 @@ impl RunConfig {
         if self.algo != Algo::DqnMe && self.algo != Algo::Ccqd {
             other.dqn = self.dqn.clone();
         }
-        *self == other
+        other
     }
 
     fn validate_ccqd(&self) -> Result<(), ConfigError> {
@@ -1170,6 +1211,57 @@ impl RunConfig {
     }
 }
 
+/// Appends the leaves in which `a` and `b` differ, named by their dotted
+/// path under `prefix`; arrays and scalars compare whole.
+fn json_differences(
+    prefix: &str,
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    out: &mut Vec<ConfigChange>,
+) {
+    use serde_json::Value;
+    let name = |k: &str| match prefix {
+        "" => k.to_string(),
+        p => format!("{p}.{k}"),
+    };
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            for (k, va) in x {
+                json_differences(&name(k), va, y.get(k).unwrap_or(&Value::Null), out);
+            }
+            for (k, vb) in y.iter().filter(|(k, _)| !x.contains_key(*k)) {
+                json_differences(&name(k), &Value::Null, vb, out);
+            }
+        }
+        (a, b) if a != b => out.push(ConfigChange {
+            field: prefix.to_string(),
+            this: shown(a),
+            other: shown(b),
+        }),
+        _ => {}
+    }
+}
+
+/// A config value as `config.toml` writes it: arrays with spaces, and the
+/// f32 settings (which JSON widens to f64: 0.005 -> 0.004999999888241291)
+/// at their own precision.
+fn shown(v: &serde_json::Value) -> String {
+    use serde_json::Value;
+    match v {
+        Value::Array(items) => {
+            let items: Vec<String> = items.iter().map(shown).collect();
+            format!("[{}]", items.join(", "))
+        }
+        Value::Number(n) => match n.as_f64() {
+            Some(f) if !n.is_i64() && !n.is_u64() && f64::from(f as f32) == f => {
+                format!("{}", f as f32)
+            }
+            _ => n.to_string(),
+        },
+        other => other.to_string(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -1372,6 +1464,31 @@ mod tests {
             seed: 9,
             ..now.clone()
         }));
+        // What differs is named by its dotted path, both values shown.
+        let mut other = now.clone();
+        other.seed = 9;
+        other.ccqd.train_steps += 1;
+        other.pga.pg_steps += 1;
+        other.label = Some("renamed".into());
+        let names = |a: &RunConfig, b: &RunConfig| -> Vec<String> {
+            a.differences(b).into_iter().map(|c| c.field).collect()
+        };
+        assert_eq!(
+            names(&now, &other),
+            ["pga.pg_steps", "seed"],
+            "ME's run reads no ccqd"
+        );
+        let ccqd = |c: &RunConfig| RunConfig {
+            algo: Algo::Ccqd,
+            ..c.clone()
+        };
+        assert_eq!(
+            names(&ccqd(&now), &ccqd(&other)),
+            ["ccqd.train_steps", "pga.pg_steps", "seed"]
+        );
+        let change = &now.differences(&other)[1];
+        assert_eq!(change.to_string(), format!("seed {} -> 9", now.seed));
+        assert!(now.differences(&now).is_empty());
         assert_eq!(
             resolve("paper", None, &[]).unwrap().pbt,
             PbtConfig::default()

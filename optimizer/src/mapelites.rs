@@ -31,6 +31,11 @@ pub struct RunState {
     pub rows: Vec<Metrics>,
     /// What the emitter learned (critics, replay buffer, ...).
     pub emitter: EmitterState,
+    /// The config the state was last advanced with, so that a resume can
+    /// tell a `config.toml` edited since (absent in checkpoints written
+    /// before it was recorded).
+    #[serde(default)]
+    pub config: Option<RunConfig>,
 }
 
 /// Why a generation failed.
@@ -76,9 +81,14 @@ pub struct MapElites {
 }
 
 impl MapElites {
-    pub fn new(config: RunConfig, state: RunState, qd_offset: f64) -> Result<Self, EmitterError> {
+    pub fn new(
+        config: RunConfig,
+        mut state: RunState,
+        qd_offset: f64,
+    ) -> Result<Self, EmitterError> {
         let emitter =
             emitter::for_config(&config, &state.layout, state.archive.tessellation.dim())?;
+        state.config = Some(config.clone());
         Ok(MapElites {
             config,
             state,

@@ -43,11 +43,27 @@ pub fn archive_stats(archive: &Archive, qd_offset: f64) -> (f64, f64, f64, f64, 
     )
 }
 
-/// Area under QD-score vs env steps (trapezoids, starting from (0, 0)).
-pub fn qd_score_auc(rows: &[Metrics]) -> f64 {
+/// Area under QD-score against env steps, up to `budget` env steps
+/// (trapezoids, starting from (0, 0)). The generation that crosses the
+/// budget counts only up to it, its QD-score interpolated along the
+/// segment: generations spend different numbers of steps (by algorithm and
+/// by how soon episodes end), and integrating each run to its own last
+/// step would credit the runs that overshoot most. A run that stopped short
+/// of the budget (`max_generations`) is integrated to its last row.
+pub fn qd_score_auc(rows: &[Metrics], budget: u64) -> f64 {
     let mut prev = (0u64, 0.0f64);
     let mut area = 0.0;
     for r in rows {
+        if r.env_steps <= prev.0 {
+            prev.1 = r.qd_score; // no steps spent: no area (or a corrupt row)
+            continue;
+        }
+        if r.env_steps > budget {
+            let part = (budget.saturating_sub(prev.0)) as f64;
+            let at_budget = prev.1 + (r.qd_score - prev.1) * part / (r.env_steps - prev.0) as f64;
+            area += part * (prev.1 + at_budget) / 2.0;
+            break;
+        }
         area += (r.env_steps - prev.0) as f64 * (r.qd_score + prev.1) / 2.0;
         prev = (r.env_steps, r.qd_score);
     }
@@ -103,6 +119,18 @@ mod tests {
             archive_size: 0,
         };
         // (0,0) -> (10, 2) -> (30, 4): 10 * 1 + 20 * 3 = 70.
-        assert_eq!(qd_score_auc(&[row(10, 2.0), row(30, 4.0)]), 70.0);
+        let rows = [row(10, 2.0), row(30, 4.0)];
+        assert_eq!(qd_score_auc(&rows, 30), 70.0);
+        // A run that stopped short of the budget: to its last row.
+        assert_eq!(qd_score_auc(&rows, 100), 70.0);
+        // Overshooting a budget of 20: the last segment up to 20 steps,
+        // where the QD-score is 3: 10 * 1 + 10 * 2.5 = 35.
+        assert_eq!(qd_score_auc(&rows, 20), 35.0);
+        assert_eq!(qd_score_auc(&rows, 10), 10.0);
+        // Rows that spend no steps add no area.
+        assert_eq!(
+            qd_score_auc(&[row(10, 2.0), row(10, 6.0), row(30, 4.0)], 30),
+            10.0 + 20.0 * 5.0
+        );
     }
 }

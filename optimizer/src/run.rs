@@ -11,7 +11,7 @@ use ccqd_schemas::env::TaskSpec;
 use ccqd_schemas::net;
 
 use crate::archive::{Archive, Tessellation};
-use crate::config::{ArchiveKind, RunConfig};
+use crate::config::{ArchiveKind, RunConfig, RESUMABLE_FIELDS};
 use crate::cvt::{cache_dir, cached_kmeans_unit, rescale, CvtSpec};
 use crate::emitter::{self, seed_for, EmitterError};
 use crate::envproc::{EnvProcError, EnvServerProcess};
@@ -184,7 +184,42 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
         archive,
         rows: Vec::new(),
         emitter,
+        config: Some(config.clone()),
     })
+}
+
+/// Refuses to resume `state` under a config that changes more than
+/// [`RESUMABLE_FIELDS`] since the state was made: the rest (networks,
+/// counts, seeds) is baked into the checkpoint, and an edited
+/// `config.toml` would otherwise be ignored in part or fail generations
+/// later.
+fn check_resumable(dir: &RunDir, state: &RunState, config: &RunConfig) -> anyhow::Result<()> {
+    let Some(recorded) = &state.config else {
+        return Ok(()); // a checkpoint from before configs were recorded
+    };
+    let changes = recorded.differences(config);
+    let (allowed, refused): (Vec<_>, Vec<_>) = changes
+        .iter()
+        .partition(|c| RESUMABLE_FIELDS.contains(&c.field.as_str()));
+    if !refused.is_empty() {
+        let list: Vec<String> = refused.iter().map(|c| c.to_string()).collect();
+        anyhow::bail!(
+            "{} changes the run since its checkpoint (checkpoint -> now: {}): a resume continues \
+             the run the checkpoint holds, so only {} and {} may change; undo the edit, or start \
+             a new run (`ccqd run ... --overwrite` starts this directory over)",
+            dir.path.join("config.toml").display(),
+            list.join("; "),
+            RESUMABLE_FIELDS[..RESUMABLE_FIELDS.len() - 1].join(", "),
+            RESUMABLE_FIELDS[RESUMABLE_FIELDS.len() - 1]
+        );
+    }
+    if allowed.iter().any(|c| c.field == "device") {
+        tracing::warn!(
+            "resuming on another device than the checkpoint's: the run goes on, but does not \
+             match an uninterrupted run to the digit"
+        );
+    }
+    Ok(())
 }
 
 /// Runs (or, with `resume`, continues) the run in `dir` to its budget.
@@ -230,6 +265,7 @@ pub fn run(
     }
     let state = match (resume, dir.load_checkpoint()?) {
         (true, Some(state)) => {
+            check_resumable(dir, &state, config)?;
             tracing::info!(
                 generation = state.generation,
                 env_steps = state.env_steps,
@@ -301,7 +337,7 @@ pub fn run(
         .cloned()
         .ok_or_else(|| anyhow::anyhow!("the run did no generation"))?;
     Ok(Summary {
-        qd_score_auc: qd_score_auc(&algo.state.rows),
+        qd_score_auc: qd_score_auc(&algo.state.rows, config.budget),
         generations: algo.state.generation,
         last,
         episode_len,

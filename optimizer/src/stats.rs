@@ -1,17 +1,27 @@
 //! Small-sample statistics for comparing runs: quantiles and the Wilcoxon
-//! rank-sum test, exact (every split of the pooled samples is enumerated),
-//! which is right for the handful of seeds a study has.
+//! rank-sum test, exact (the null distribution of the rank sum is counted
+//! over every split of the pooled samples), which is right for the handful
+//! of seeds a study has.
 
-/// Linear-interpolated quantile of `v` (`q` in [0, 1]); NaN when empty.
+/// Quantile `q` (in [0, 1]) of `v`, interpolated linearly between order
+/// statistics (numpy's default, Hyndman and Fan's type 7: with 3 values the
+/// first quartile lies halfway between the smallest and the median). NaN
+/// when `v` is empty or holds a NaN; infinities are order statistics like
+/// any other.
 pub fn quantile(v: &[f64], q: f64) -> f64 {
-    if v.is_empty() {
+    if v.is_empty() || v.iter().any(|x| x.is_nan()) {
         return f64::NAN;
     }
     let mut s = v.to_vec();
     s.sort_by(|a, b| a.total_cmp(b));
-    let pos = q * (s.len() - 1) as f64;
+    let pos = q.clamp(0.0, 1.0) * (s.len() - 1) as f64;
     let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
-    s[lo] + (s[hi] - s[lo]) * (pos - lo as f64)
+    let frac = pos - lo as f64;
+    if lo == hi || s[lo] == s[hi] {
+        s[lo]
+    } else {
+        s[lo] * (1.0 - frac) + s[hi] * frac
+    }
 }
 
 /// Mid-ranks (1-based) of `v`; ties share their average rank.
@@ -37,30 +47,39 @@ fn ranks(v: &[f64]) -> Vec<f64> {
 /// Two-sided exact p-value of the Wilcoxon rank-sum test of `a` against `b`
 /// (ties by mid-ranks): the share of all splits of the pooled ranks whose
 /// rank sum of `a`'s size lies at least as far from its mean as observed.
-/// `None` when a sample is empty or the pool is too large to enumerate (> 24).
+/// `None` when a sample is empty or holds a NaN.
 pub fn rank_sum_p(a: &[f64], b: &[f64]) -> Option<f64> {
     let (n1, n) = (a.len(), a.len() + b.len());
-    if a.is_empty() || b.is_empty() || n > 24 {
+    if a.is_empty() || b.is_empty() || a.iter().chain(b).any(|x| x.is_nan()) {
         return None;
     }
     let pooled: Vec<f64> = a.iter().chain(b).copied().collect();
-    let r = ranks(&pooled);
-    let observed: f64 = r[..n1].iter().sum();
-    let mean = n1 as f64 * (n as f64 + 1.0) / 2.0;
-    let dev = (observed - mean).abs() - 1e-9;
-    let (mut extreme, mut total) = (0u64, 0u64);
-    // Every subset of size n1 as a bit mask.
-    for mask in 0u32..(1u32 << n) {
-        if mask.count_ones() as usize != n1 {
-            continue;
-        }
-        total += 1;
-        let s: f64 = (0..n).filter(|i| mask >> i & 1 == 1).map(|i| r[i]).sum();
-        if (s - mean).abs() >= dev {
-            extreme += 1;
+    // Mid-ranks are multiples of 1/2: doubled, they are integers, and the
+    // number of n1-subsets with each doubled rank sum is a small table.
+    let twice: Vec<usize> = ranks(&pooled).iter().map(|r| (2.0 * r) as usize).collect();
+    let most: usize = twice.iter().sum();
+    // ways[k][s]: subsets of k of the ranks seen so far summing to s.
+    let mut ways = vec![vec![0.0f64; most + 1]; n1 + 1];
+    ways[0][0] = 1.0;
+    for &r in &twice {
+        for k in (1..=n1).rev() {
+            for s in (r..=most).rev() {
+                ways[k][s] += ways[k - 1][s - r];
+            }
         }
     }
-    Some(extreme as f64 / total as f64)
+    let observed: usize = twice[..n1].iter().sum();
+    // Twice the mean rank sum, n1 (n + 1), is an integer too.
+    let mean = n1 * (n + 1);
+    let dev = observed.abs_diff(mean);
+    let (mut extreme, mut total) = (0.0, 0.0);
+    for (s, &w) in ways[n1].iter().enumerate() {
+        total += w;
+        if s.abs_diff(mean) >= dev {
+            extreme += w;
+        }
+    }
+    Some((extreme / total).min(1.0))
 }
 
 #[cfg(test)]
@@ -87,5 +106,30 @@ mod tests {
         assert_eq!(rank_sum_p(&[1.0, 2.0], &[1.0, 2.0]).unwrap(), 1.0);
         assert_eq!(ranks(&[5.0, 1.0, 5.0]), vec![2.5, 1.0, 2.5]);
         assert!(rank_sum_p(&[], &[1.0]).is_none());
+        assert!(rank_sum_p(&[f64::NAN, 1.0], &[1.0]).is_none());
+        // Ties: [0, 0] vs [0, 1, 2] has mid-ranks 2, 2 | 2, 4, 5, a rank sum
+        // of 4 against a mean of 6. Of the 10 pairs of the pooled ranks,
+        // 2 + 2 (3 pairs) and 4 + 5 (1) lie 2 or more from 6; 2 + 4 and 2 + 5
+        // (3 each) do not.
+        assert!((rank_sum_p(&[0.0, 0.0], &[0.0, 1.0, 2.0]).unwrap() - 0.4).abs() < 1e-12);
+        // Pools past what bit masks could enumerate: 13 vs 13 separated is
+        // 2 / C(26, 13).
+        let hi: Vec<f64> = (14..=26).map(f64::from).collect();
+        let lo: Vec<f64> = (1..=13).map(f64::from).collect();
+        let p = rank_sum_p(&hi, &lo).unwrap();
+        assert!((p - 2.0 / 10_400_600.0).abs() < 1e-18, "{p}");
+        // An unequal split, 3 vs 5 separated: 2 / C(8, 3).
+        let p = rank_sum_p(&[7.0, 8.0, 9.0], &[1.0, 2.0, 3.0, 4.0, 5.0]).unwrap();
+        assert!((p - 2.0 / 56.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn quantiles_of_infinite_and_nan_values() {
+        let v = [f64::NEG_INFINITY, 1.0, 3.0];
+        assert_eq!(quantile(&v, 0.5), 1.0);
+        assert_eq!(quantile(&v, 0.0), f64::NEG_INFINITY);
+        assert_eq!(quantile(&v, 0.25), f64::NEG_INFINITY);
+        assert_eq!(quantile(&[f64::INFINITY; 2], 0.5), f64::INFINITY);
+        assert!(quantile(&[1.0, f64::NAN], 0.5).is_nan());
     }
 }

@@ -233,11 +233,20 @@ fn run_one(
             episode_len: config.episode_len,
             ..existing.clone()
         };
+        let changes = match config.episode_len {
+            None => unrecorded.differences(&config),
+            Some(_) => existing.differences(&config),
+        };
         anyhow::ensure!(
-            existing.same_run(&config)
-                || (config.episode_len.is_none() && unrecorded.same_run(&config)),
-            "{} holds a run with another config; remove it or choose another --out",
-            path.display()
+            changes.is_empty(),
+            "{} holds a run with another config ({}, that run -> this study); remove it or \
+             choose another --out",
+            path.display(),
+            changes
+                .iter()
+                .map(|c| c.to_string())
+                .collect::<Vec<_>>()
+                .join("; ")
         );
         (dir, true, existing)
     } else {
@@ -269,7 +278,7 @@ fn run_one(
         generations: last.generation,
         wall_s: last.wall_s,
         qd_score: last.qd_score,
-        qd_score_auc: qd_score_auc(&state.rows),
+        qd_score_auc: qd_score_auc(&state.rows, config.budget),
         coverage: last.coverage,
         max_fitness: last.max_fitness,
         curve: state
@@ -376,7 +385,7 @@ fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow:
 /// The Markdown table: per task and arm, median [q1, q3] over seeds.
 pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     let mut s = format!(
-        "Preset `{}`, budget {} env steps per run, seeds {:?}. Median [first quartile, third quartile] over seeds.\n\n",
+        "Preset `{}`, budget {} env steps per run, seeds {:?}. Median [first quartile, third quartile] over seeds (quartiles interpolated between runs); QD-score AUC (up to the budget) and wall s: medians.\n\n",
         spec.preset, spec.budget, spec.seeds
     );
     let variants: Vec<&Arm> = spec.arms.iter().filter(|a| !a.is_plain()).collect();
@@ -402,9 +411,13 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     s.push_str(
         "| task | algorithm | runs | QD-score | QD-score AUC | coverage % | max fitness | wall s |",
     );
-    s.push_str(if vs_ccqd { " p vs CCQD |\n" } else { "\n" });
+    s.push_str(if vs_ccqd {
+        " p vs CCQD: AUC | p vs CCQD: QD-score |\n"
+    } else {
+        "\n"
+    });
     s.push_str("|---|---|---|---|---|---|---|---|");
-    s.push_str(if vs_ccqd { "---|\n" } else { "\n" });
+    s.push_str(if vs_ccqd { "---|---|\n" } else { "\n" });
     let cell = |v: &[f64], digits: usize| {
         format!(
             "{:.d$} [{:.d$}, {:.d$}]",
@@ -434,24 +447,24 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
             )
             .unwrap();
             if vs_ccqd {
-                let p = (arm.name != "ccqd")
-                    .then(|| {
-                        rank_sum_p(
-                            &finals(results, task, &arm.name),
-                            &finals(results, task, "ccqd"),
-                        )
-                    })
-                    .flatten();
-                match p {
-                    Some(p) => write!(s, " {p:.3} |").unwrap(),
-                    None => s.push_str(" - |"),
+                let ccqd = runs_of(results, task, "ccqd");
+                for metric in [|r: &RunResult| r.qd_score_auc, |r: &RunResult| r.qd_score] {
+                    let values =
+                        |rs: &[&RunResult]| rs.iter().map(|r| metric(r)).collect::<Vec<_>>();
+                    let p = (arm.name != "ccqd")
+                        .then(|| rank_sum_p(&values(&rs), &values(&ccqd)))
+                        .flatten();
+                    match p {
+                        Some(p) => write!(s, " {p:.3} |").unwrap(),
+                        None => s.push_str(" - |"),
+                    }
                 }
             }
             s.push('\n');
         }
     }
     if vs_ccqd {
-        s.push_str("\np: two-sided exact Wilcoxon rank-sum test of final QD-scores against CCQD's (the smallest possible p, every run of one side above every run of the other, is 0.1 with 3 seeds per side, 0.0079 with 5).\n");
+        s.push_str("\np: two-sided exact Wilcoxon rank-sum tests against CCQD's runs on the same task, of QD-score AUC (as the paper's Table 1) and of final QD-score (its Table 4). The smallest possible p, every run of one side above every run of the other, is 2 / C(2n, n) with n seeds a side: 0.1 with 3, 0.0079 with 5.\n");
     }
     if spec.arms.iter().filter(|a| a.is_plain()).count() > 1 {
         s.push_str(&average_ranks(spec, results));
@@ -513,32 +526,42 @@ fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
     let plain: Vec<&Arm> = spec.arms.iter().filter(|a| a.is_plain()).collect();
     // (sum of ranks, tasks ranked) per algorithm and metric.
     let mut sums = vec![[(0.0, 0usize); 4]; plain.len()];
-    for task in &spec.tasks {
-        let present: Vec<usize> = (0..plain.len())
-            .filter(|&a| !runs_of(results, task, &plain[a].name).is_empty())
-            .collect();
-        if present.len() < 2 {
-            continue;
-        }
+    // Only tasks where every algorithm has all its seeds are ranked: a
+    // rank over a part of the runs, or over a part of the algorithms, is
+    // not comparable with the other tasks' (a summary is written after every run).
+    let (complete, partial): (Vec<&String>, Vec<&String>) = spec.tasks.iter().partition(|task| {
+        plain
+            .iter()
+            .all(|a| runs_of(results, task, &a.name).len() == spec.seeds.len())
+    });
+    for task in complete {
         for (m, (_, f)) in metrics.iter().enumerate() {
-            let medians: Vec<f64> = present
+            let medians: Vec<f64> = plain
                 .iter()
-                .map(|&a| {
-                    let v: Vec<f64> = runs_of(results, task, &plain[a].name)
-                        .into_iter()
-                        .map(f)
-                        .collect();
+                .map(|a| {
+                    let v: Vec<f64> = runs_of(results, task, &a.name).into_iter().map(f).collect();
                     quantile(&v, 0.5)
                 })
                 .collect();
-            for (&a, rank) in present.iter().zip(ranks_descending(&medians)) {
+            for (a, rank) in ranks_descending(&medians).into_iter().enumerate() {
                 sums[a][m].0 += rank;
                 sums[a][m].1 += 1;
             }
         }
     }
-    let mut s = String::from(
-        "\nAverage rank over tasks of each algorithm's median (1 = best):\n\n| algorithm | tasks |",
+    let unranked = match partial.is_empty() {
+        true => String::new(),
+        false => format!(
+            " (not ranked until every algorithm has all its runs there: {})",
+            partial
+                .iter()
+                .map(|t| t.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    };
+    let mut s = format!(
+        "\nAverage rank over tasks of each algorithm's median (1 = best){unranked}:\n\n| algorithm | tasks |"
     );
     for (name, _) in &metrics {
         write!(s, " {name} |").unwrap();
@@ -558,12 +581,14 @@ fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
     s
 }
 
-/// For each task: env steps and wall seconds until each arm first reaches
-/// PGA-ME's median final QD-score (medians over the runs that reach it),
-/// and those env steps as a fraction of PGA-ME's own.
+/// For each task: the env steps and wall seconds by which half of each
+/// arm's runs have reached PGA-ME's median final QD-score (the median over
+/// all its runs, a run that never reaches it counting as never, so that
+/// the runs that miss cannot be left out to flatter an arm), and those env
+/// steps as a fraction of PGA-ME's own.
 fn time_to_target(spec: &StudySpec, results: &[RunResult]) -> String {
     let mut s = String::from(
-        "\nTime to reach PGA-ME's median final QD-score (medians over the runs that reach it; steps / PGA-ME's: the median env steps over PGA-ME's own):\n\n| task | target QD-score | algorithm | runs reaching it | env steps | steps / PGA-ME's | wall s |\n|---|---|---|---|---|---|---|\n",
+        "\nTime to reach PGA-ME's median final QD-score: the env steps and wall s by which half of the runs have reached it (-: fewer than half ever do); steps / PGA-ME's: those env steps over PGA-ME's own:\n\n| task | target QD-score | algorithm | runs reaching it | env steps | steps / PGA-ME's | wall s |\n|---|---|---|---|---|---|---|\n",
     );
     for task in &spec.tasks {
         let pga = finals(results, task, "pga-me");
@@ -571,44 +596,45 @@ fn time_to_target(spec: &StudySpec, results: &[RunResult]) -> String {
             continue;
         }
         let target = quantile(&pga, 0.5);
-        // (runs, the hits' (env steps, wall s)) per arm.
-        let hits = |arm: &str| {
-            let runs = runs_of(results, task, arm);
-            let hits: Vec<(f64, f64)> = runs
+        // Per run: (env steps, wall s) at its first generation on target, or infinite.
+        let times = |arm: &str| -> Vec<(f64, f64)> {
+            runs_of(results, task, arm)
                 .iter()
-                .filter_map(|r| {
+                .map(|r| {
                     r.curve
                         .iter()
                         .find(|c| c.2 >= target)
-                        .map(|c| (c.0 as f64, c.1))
+                        .map_or((f64::INFINITY, f64::INFINITY), |c| (c.0 as f64, c.1))
                 })
-                .collect();
-            (runs.len(), hits)
+                .collect()
         };
-        let median_steps = |h: &[(f64, f64)]| {
-            let steps: Vec<f64> = h.iter().map(|h| h.0).collect();
-            (!h.is_empty()).then(|| quantile(&steps, 0.5))
+        // The value by which half of the runs are there: the median of an
+        // odd count, the lower middle one of an even count.
+        let half = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len().div_ceil(2) - 1]
         };
-        let pga_steps = median_steps(&hits("pga-me").1);
+        let medians = |t: &[(f64, f64)]| {
+            let (steps, wall): (Vec<f64>, Vec<f64>) = t.iter().copied().unzip();
+            (half(steps), half(wall))
+        };
+        let (pga_steps, _) = medians(&times("pga-me"));
         for arm in &spec.arms {
-            let (runs, h) = hits(&arm.name);
-            if runs == 0 {
+            let t = times(&arm.name);
+            if t.is_empty() {
                 continue;
             }
-            let wall: Vec<f64> = h.iter().map(|h| h.1).collect();
-            let (st, ratio, wl) = match (median_steps(&h), pga_steps) {
-                (None, _) => ("-".to_string(), "-".to_string(), "-".to_string()),
-                (Some(st), pga) => (
-                    format!("{st:.0}"),
-                    pga.map_or("-".to_string(), |p| format!("{:.2}", st / p)),
-                    format!("{:.0}", quantile(&wall, 0.5)),
-                ),
-            };
+            let reached = t.iter().filter(|t| t.0.is_finite()).count();
+            let (steps, wall) = medians(&t);
+            let shown = |v: f64, text: String| if v.is_finite() { text } else { "-".into() };
             writeln!(
                 s,
-                "| {task} | {target:.0} | {} | {}/{runs} | {st} | {ratio} | {wl} |",
+                "| {task} | {target:.0} | {} | {reached}/{} | {} | {} | {} |",
                 arm.name,
-                h.len(),
+                t.len(),
+                shown(steps, format!("{steps:.0}")),
+                shown(steps / pga_steps, format!("{:.2}", steps / pga_steps)),
+                shown(wall, format!("{wall:.0}")),
             )
             .unwrap();
         }
@@ -654,19 +680,26 @@ mod tests {
     fn table_has_one_row_per_task_and_algorithm() {
         let spec = study_of(vec![Arm::plain(Algo::Me), Arm::plain(Algo::PgaMe)]);
         let r = |algo: Algo, seed, qd| result(algo.name(), algo, seed, qd);
-        let t = summary_table(
-            &spec,
-            &[
-                r(Algo::Me, 1, 10.0),
-                r(Algo::Me, 2, 20.0),
-                r(Algo::PgaMe, 1, 30.0),
-            ],
-        );
+        let mut runs = vec![
+            r(Algo::Me, 1, 10.0),
+            r(Algo::Me, 2, 20.0),
+            r(Algo::PgaMe, 1, 30.0),
+        ];
+        let t = summary_table(&spec, &runs);
         assert!(t.contains("| hopper_uni | me | 2 | 15 [12, 18] |"), "{t}");
         assert!(
             t.contains("| hopper_uni | pga-me | 1 | 30 [30, 30] |"),
             "{t}"
         );
+        // PGA-ME has one of its two runs: the task is not ranked yet.
+        assert!(
+            t.contains("(not ranked until every algorithm has all its runs there: hopper_uni)"),
+            "{t}"
+        );
+        assert!(!t.contains("| me | 1 |"), "{t}");
+        runs.push(r(Algo::PgaMe, 2, 30.0));
+        let t = summary_table(&spec, &runs);
+        assert!(!t.contains("not ranked"), "{t}");
         // One task: ME's medians are below PGA-ME's on QD-score (15 < 30),
         // tie on the rest.
         assert!(t.contains("| me | 1 | 1.50 | 2.00 | 1.50 | 1.50 |"), "{t}");
@@ -680,7 +713,7 @@ mod tests {
             "{t}"
         );
         assert!(
-            t.contains("| hopper_uni | 30 | pga-me | 1/1 | 1000 | 1.00 | 1 |"),
+            t.contains("| hopper_uni | 30 | pga-me | 2/2 | 1000 | 1.00 | 1 |"),
             "{t}"
         );
         assert!(!t.contains("Variants"), "{t}");
@@ -754,6 +787,9 @@ mod tests {
         // Ranks among PGA-ME and CCQD only, though the variant scores highest.
         assert!(t.contains("| ccqd | 1 | 1.50 | 1.00 |"), "{t}");
         assert!(!t.contains("| ccqd-paired | 1 |"), "{t}");
+        // AUC ties everywhere (p = 1); CCQD's QD-scores are above PGA-ME's
+        // in both runs: 2 / C(4, 2).
+        assert!(t.contains("| 1.000 | 0.333 |\n"), "{t}");
         // PGA-ME's 40 is reached at 500 steps by both CCQD arms: half of PGA-ME's 1000.
         assert!(
             t.contains("| hopper_uni | 40 | ccqd | 2/2 | 500 | 0.50 | 0 |"),
@@ -790,5 +826,44 @@ mod tests {
             ..variant
         }]);
         assert!(elsewhere.validate().unwrap_err().contains("ant_uni"));
+    }
+
+    /// Time to target counts the runs that never get there: the steps are
+    /// those by which half of all the runs have reached it.
+    #[test]
+    fn time_to_target_counts_the_runs_that_miss() {
+        let spec = StudySpec {
+            seeds: vec![1, 2, 3],
+            ..study_of(vec![
+                Arm::plain(Algo::Me),
+                Arm::plain(Algo::PgaMe),
+                Arm::plain(Algo::Ccqd),
+            ])
+        };
+        let mut runs = Vec::new();
+        for (algo, finals) in [
+            (Algo::PgaMe, [10.0, 20.0, 30.0]),
+            (Algo::Ccqd, [40.0, 40.0, 15.0]),
+            (Algo::Me, [10.0, 10.0, 25.0]),
+        ] {
+            for (seed, qd) in (1..).zip(finals) {
+                runs.push(result(algo.name(), algo, seed, qd));
+            }
+        }
+        let t = summary_table(&spec, &runs);
+        // Target 20. PGA-ME: 1000, 1000, never. CCQD: 500, 500, never.
+        assert!(
+            t.contains("| hopper_uni | 20 | pga-me | 2/3 | 1000 | 1.00 | 1 |"),
+            "{t}"
+        );
+        assert!(
+            t.contains("| hopper_uni | 20 | ccqd | 2/3 | 500 | 0.50 | 0 |"),
+            "{t}"
+        );
+        // ME: one run of three gets there (at 1000), so half never do.
+        assert!(
+            t.contains("| hopper_uni | 20 | me | 1/3 | - | - | - |"),
+            "{t}"
+        );
     }
 }

@@ -324,6 +324,58 @@ fn an_invalid_config_names_the_field() {
     assert!(!out.status.success() && err.contains("tpu"), "{err}");
 }
 
+/// `ccqd resume` after hand-editing `config.toml`: a longer budget goes on
+/// from the checkpoint; a changed network is refused with the field named,
+/// the checkpoint untouched (it would otherwise be ignored in part: the
+/// checkpoint's policies keep their sizes).
+#[test]
+fn a_resume_takes_a_longer_budget_but_refuses_a_changed_network() {
+    let dir = tmp("edited");
+    let st = small_run("3000", &dir, &[])
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let config = dir.join("config.toml");
+    let original = std::fs::read_to_string(&config).unwrap();
+    let checkpoint = std::fs::read(dir.join("checkpoint.msgpack")).unwrap();
+    let resume = || {
+        ccqd()
+            .args(["resume", dir.to_str().unwrap()])
+            .env_remove("RUST_BACKTRACE")
+            .output()
+            .unwrap()
+    };
+
+    let edited = original.replacen("hidden = [16, 16]", "hidden = [8]", 1);
+    assert_ne!(edited, original, "the policy's sizes are in the config");
+    std::fs::write(&config, &edited).unwrap();
+    let out = resume();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("policy.hidden [16, 16] -> [8]") && err.contains("budget"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(
+        std::fs::read(dir.join("checkpoint.msgpack")).unwrap(),
+        checkpoint
+    );
+
+    let generations = qd_scores(&dir).len();
+    let longer = original.replacen("budget = 3000", "budget = 6000", 1);
+    assert_ne!(longer, original, "the budget is in the config");
+    std::fs::write(&config, &longer).unwrap();
+    let out = resume();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(qd_scores(&dir).len() > generations);
+}
+
 /// A critic that diverges (a learning rate of 1e30) stops the run with
 /// the reason, once, and exit code 2: no panic, no NaN policy archived.
 #[test]
@@ -345,26 +397,28 @@ fn a_diverging_critic_stops_the_run_with_a_clear_error() {
 fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     let out = tmp("study");
     // `ccqd study` of hopper_uni at 4000 steps with the small sizes of every algorithm.
+    let study_command = |algos: &str, seeds: &str, jobs: &str, extra: &[&str]| {
+        let mut c = ccqd();
+        c.args([
+            "study",
+            "--tasks",
+            "hopper_uni",
+            "--algos",
+            algos,
+            "--seeds",
+            seeds,
+        ])
+        .args(extra)
+        .args(["--budget", "4000", "--jobs", jobs, "--out"])
+        .arg(&out)
+        .args(SMALL)
+        .args(&SMALL_PGA[..SMALL_PGA.len() - 2])
+        .args(&SMALL_CCQD[..SMALL_CCQD.len() - 2])
+        .stdout(Stdio::null());
+        c
+    };
     let study_with = |algos: &str, seeds: &str, jobs: &str, extra: &[&str]| {
-        ccqd()
-            .args([
-                "study",
-                "--tasks",
-                "hopper_uni",
-                "--algos",
-                algos,
-                "--seeds",
-                seeds,
-            ])
-            .args(extra)
-            .args(["--budget", "4000", "--jobs", jobs, "--out"])
-            .arg(&out)
-            .args(SMALL)
-            .args(&SMALL_PGA[..SMALL_PGA.len() - 2])
-            .args(&SMALL_CCQD[..SMALL_CCQD.len() - 2])
-            .stdout(Stdio::null())
-            .status()
-            .unwrap()
+        study_command(algos, seeds, jobs, extra).status().unwrap()
     };
     let study = |algos: &str, seeds: &str, jobs: &str| study_with(algos, seeds, jobs, &[]);
     assert!(study("me,pga-me,ccqd", "2", "2").success());
@@ -396,6 +450,13 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
         std::fs::metadata(&archive).unwrap().modified().unwrap(),
         before
     );
+    // A finished run under another setting is refused, the setting named.
+    let other = study_command("me", "1", "1", &["--set", "me.iso_sigma=0.02"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&other.stderr);
+    assert!(!other.status.success(), "{err}");
+    assert!(err.contains("me.iso_sigma 0.005 -> 0.02"), "{err}");
     // A variant arm runs beside them with its own overrides, in its own directory.
     let arm = [
         "--arm",

@@ -261,7 +261,7 @@ fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)], ccqd
         last.max_fitness,
         last.mean_fitness,
         last.archive_size,
-        qd_score_auc(&record.rows)
+        qd_score_auc(&record.rows, record.config.budget)
     )
     .unwrap();
     writeln!(
@@ -355,7 +355,7 @@ pub fn write_comparison(records: &[RunRecord], out: &Path) -> Result<PathBuf, Re
             m.qd_score,
             m.coverage,
             m.max_fitness,
-            qd_score_auc(&r.rows)
+            qd_score_auc(&r.rows, r.config.budget)
         )
         .unwrap();
     }
