@@ -192,10 +192,28 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
 /// [`RESUMABLE_FIELDS`] since the state was made: the rest (networks,
 /// counts, seeds) is baked into the checkpoint, and an edited
 /// `config.toml` would otherwise be ignored in part or fail generations
-/// later.
-fn check_resumable(dir: &RunDir, state: &RunState, config: &RunConfig) -> anyhow::Result<()> {
+/// later. A checkpoint from before configs were recorded is checked for
+/// its policies' layout only.
+fn check_resumable(
+    dir: &RunDir,
+    state: &RunState,
+    config: &RunConfig,
+    spec: &TaskSpec,
+) -> anyhow::Result<()> {
     let Some(recorded) = &state.config else {
-        return Ok(()); // a checkpoint from before configs were recorded
+        // A checkpoint from before configs were recorded: its policies'
+        // layout is what can still be checked.
+        let layout = config.policy.layout_for(spec).map_err(anyhow::Error::msg)?;
+        anyhow::ensure!(
+            layout == state.layout,
+            "{}'s [policy] makes {} policies, the checkpoint's are {}: a resume continues the \
+             run the checkpoint holds; undo the edit, or start a new run (`ccqd run ... \
+             --overwrite`)",
+            dir.path.join("config.toml").display(),
+            layout.describe(),
+            state.layout.describe()
+        );
+        return Ok(());
     };
     let changes = recorded.differences(config);
     let (allowed, refused): (Vec<_>, Vec<_>) = changes
@@ -265,7 +283,7 @@ pub fn run(
     }
     let state = match (resume, dir.load_checkpoint()?) {
         (true, Some(state)) => {
-            check_resumable(dir, &state, config)?;
+            check_resumable(dir, &state, config, &spec)?;
             tracing::info!(
                 generation = state.generation,
                 env_steps = state.env_steps,

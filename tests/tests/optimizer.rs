@@ -363,6 +363,20 @@ fn a_resume_takes_a_longer_budget_but_refuses_a_changed_network() {
         checkpoint
     );
 
+    // A checkpoint from before configs were recorded: the policies'
+    // layout is what can still be checked, and is.
+    let (run_dir, _) = RunDir::open(&dir).unwrap();
+    let mut state = run_dir.load_checkpoint().unwrap().unwrap();
+    state.config = None;
+    run_dir.write_checkpoint(&state).unwrap();
+    let out = resume();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("makes mlp [11, 8, 3] policies, the checkpoint's are mlp [11, 16, 16, 3]"),
+        "{err}"
+    );
+
     let generations = qd_scores(&dir).len();
     let longer = original.replacen("budget = 3000", "budget = 6000", 1);
     assert_ne!(longer, original, "the budget is in the config");
