@@ -859,7 +859,7 @@ impl RunConfig {
 }
 
 /// One setting in which two configs differ: its dotted name
-/// (`ccqd.train_steps`) and each side's value, written as JSON.
+/// (`ccqd.train_steps`) and each side's value, as `config.toml` writes it.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ConfigChange {
     pub field: String,
