@@ -467,11 +467,19 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
         s.push_str("\np: two-sided exact Wilcoxon rank-sum tests against CCQD's runs on the same task, of QD-score AUC (as the paper's Table 1) and of final QD-score (its Table 4). The smallest possible p, every run of one side above every run of the other, is 2 / C(2n, n) with n seeds a side: 0.1 with 3, 0.0079 with 5.\n");
     }
     if spec.arms.iter().filter(|a| a.is_plain()).count() > 1 {
-        s.push_str(&average_ranks(spec, results));
+        let ranks = AverageRanks::of(spec, results);
+        s.push_str(&ranks.table());
         if !variants.is_empty() {
             s.push_str(
                 "\nThe ranks are over the algorithms' plain arms; the variants are left out.\n",
             );
+        }
+        // The paper's grids of tasks by algorithms (with one task, the
+        // rows above say it all).
+        if vs_ccqd && spec.tasks.len() > 1 {
+            for (metric, table, shown) in PAPER_TABLES {
+                s.push_str(&paper_layout(spec, results, &ranks, metric, table, shown));
+            }
         }
     }
     if spec.arm("pga-me").is_some() && spec.arms.len() > 1 {
@@ -513,71 +521,187 @@ fn ranks_descending(values: &[f64]) -> Vec<f64> {
         .collect()
 }
 
-/// The paper's average rank: per task the algorithms (their plain arms)
+/// A compared metric: its name in the tables and its value in a run.
+type Metric = (&'static str, fn(&RunResult) -> f64);
+
+/// The metrics the paper ranks, in its order.
+const METRICS: [Metric; 4] = [
+    ("QD-score AUC", |r| r.qd_score_auc),
+    ("QD-score", |r| r.qd_score),
+    ("coverage", |r| r.coverage),
+    ("max fitness", |r| r.max_fitness),
+];
+
+/// One of the paper's tables of one metric: (the metric's index in
+/// [`METRICS`], the table's name, how its values are written).
+type PaperTable = (usize, &'static str, fn(f64) -> String);
+
+const PAPER_TABLES: [PaperTable; 3] = [
+    (0, "Table 1", |v| format!("{v:.3e}")),
+    (1, "Table 4", |v| format!("{v:.0}")),
+    (3, "Table 9", |v| format!("{v:.1}")),
+];
+
+/// The paper's average ranks: per task the algorithms (their plain arms)
 /// ranked by their median of each metric (1 = best), averaged over the tasks.
-fn average_ranks(spec: &StudySpec, results: &[RunResult]) -> String {
-    type Metric = (&'static str, fn(&RunResult) -> f64);
-    let metrics: [Metric; 4] = [
-        ("QD-score AUC", |r| r.qd_score_auc),
-        ("QD-score", |r| r.qd_score),
-        ("coverage", |r| r.coverage),
-        ("max fitness", |r| r.max_fitness),
-    ];
-    let plain: Vec<&Arm> = spec.arms.iter().filter(|a| a.is_plain()).collect();
-    // (sum of ranks, tasks ranked) per algorithm and metric.
-    let mut sums = vec![[(0.0, 0usize); 4]; plain.len()];
-    // Only tasks where every algorithm has all its seeds are ranked: a
-    // rank over a part of the runs, or over a part of the algorithms, is
-    // not comparable with the other tasks' (a summary is written after every run).
-    let (complete, partial): (Vec<&String>, Vec<&String>) = spec.tasks.iter().partition(|task| {
-        plain
-            .iter()
-            .all(|a| runs_of(results, task, &a.name).len() == spec.seeds.len())
-    });
-    for task in complete {
-        for (m, (_, f)) in metrics.iter().enumerate() {
-            let medians: Vec<f64> = plain
-                .iter()
-                .map(|a| {
-                    let v: Vec<f64> = runs_of(results, task, &a.name).into_iter().map(f).collect();
-                    quantile(&v, 0.5)
-                })
-                .collect();
-            for (a, rank) in ranks_descending(&medians).into_iter().enumerate() {
-                sums[a][m].0 += rank;
-                sums[a][m].1 += 1;
+struct AverageRanks<'a> {
+    plain: Vec<&'a Arm>,
+    /// Per plain arm and metric (as [`METRICS`]); `None` with no task ranked.
+    ranks: Vec<[Option<f64>; 4]>,
+    /// Tasks ranked: those where every algorithm has all its seeds.
+    tasks: usize,
+    /// The other tasks (a summary is written after every run).
+    partial: Vec<&'a str>,
+}
+
+impl<'a> AverageRanks<'a> {
+    fn of(spec: &'a StudySpec, results: &[RunResult]) -> Self {
+        let plain: Vec<&Arm> = spec.arms.iter().filter(|a| a.is_plain()).collect();
+        // A rank over a part of the runs, or over a part of the algorithms,
+        // is not comparable with the other tasks'.
+        let (complete, partial): (Vec<&String>, Vec<&String>) =
+            spec.tasks.iter().partition(|task| {
+                plain
+                    .iter()
+                    .all(|a| runs_of(results, task, &a.name).len() == spec.seeds.len())
+            });
+        let mut sums = vec![[0.0; 4]; plain.len()];
+        for task in &complete {
+            for (m, (_, f)) in METRICS.iter().enumerate() {
+                let medians: Vec<f64> = plain
+                    .iter()
+                    .map(|a| median_of(results, task, &a.name, *f))
+                    .collect();
+                for (a, rank) in ranks_descending(&medians).into_iter().enumerate() {
+                    sums[a][m] += rank;
+                }
             }
         }
-    }
-    let unranked = match partial.is_empty() {
-        true => String::new(),
-        false => format!(
-            " (not ranked until every algorithm has all its runs there: {})",
-            partial
+        let n = complete.len();
+        AverageRanks {
+            ranks: sums
                 .iter()
-                .map(|t| t.as_str())
-                .collect::<Vec<_>>()
-                .join(", ")
-        ),
-    };
-    let mut s = format!(
-        "\nAverage rank over tasks of each algorithm's median (1 = best){unranked}:\n\n| algorithm | tasks |"
-    );
-    for (name, _) in &metrics {
-        write!(s, " {name} |").unwrap();
+                .map(|s| s.map(|sum| (n > 0).then(|| sum / n as f64)))
+                .collect(),
+            plain,
+            tasks: n,
+            partial: partial.into_iter().map(|t| t.as_str()).collect(),
+        }
     }
-    s.push_str("\n|---|---|---|---|---|---|\n");
-    for (a, arm) in plain.iter().enumerate() {
-        let tasks = sums[a][0].1;
-        if tasks == 0 {
+
+    /// " (not ranked until ...: TASKS)" when some tasks are not ranked yet.
+    fn unranked(&self) -> String {
+        match self.partial.is_empty() {
+            true => String::new(),
+            false => format!(
+                " (not ranked until every algorithm has all its runs there: {})",
+                self.partial.join(", ")
+            ),
+        }
+    }
+
+    fn table(&self) -> String {
+        let mut s = format!(
+            "\nAverage rank over tasks of each algorithm's median (1 = best){}:\n\n| algorithm | tasks |",
+            self.unranked()
+        );
+        for (name, _) in &METRICS {
+            write!(s, " {name} |").unwrap();
+        }
+        if self.tasks == 0 {
+            return format!(
+                "\nAverage rank over tasks of each algorithm's median: no task yet{}.\n",
+                self.unranked()
+            );
+        }
+        s.push_str("\n|---|---|---|---|---|---|\n");
+        for (arm, ranks) in self.plain.iter().zip(&self.ranks) {
+            write!(s, "| {} | {} |", arm.name, self.tasks).unwrap();
+            for r in ranks.iter().flatten() {
+                write!(s, " {r:.2} |").unwrap();
+            }
+            s.push('\n');
+        }
+        s
+    }
+}
+
+/// The median of one metric over one arm's runs on one task.
+fn median_of(results: &[RunResult], task: &str, arm: &str, f: fn(&RunResult) -> f64) -> f64 {
+    let v: Vec<f64> = runs_of(results, task, arm).into_iter().map(f).collect();
+    quantile(&v, 0.5)
+}
+
+/// One metric in the layout of the paper's `table` (1: QD-score AUC, 4:
+/// final QD-score, 9: max fitness): a row per task and a column per algorithm, each cell the median over seeds with
+/// the rank-sum verdict against CCQD at the 0.05 level (`+` above, `-`
+/// below, `≈` neither), then each algorithm's count of verdicts and its
+/// average rank.
+fn paper_layout(
+    spec: &StudySpec,
+    results: &[RunResult],
+    ranks: &AverageRanks,
+    metric: usize,
+    table: &str,
+    shown: fn(f64) -> String,
+) -> String {
+    let (name, f) = METRICS[metric];
+    let mut s = format!(
+        "\n{name} in the layout of the paper's {table}: medians over seeds; +, - and ≈: above, below or level with CCQD (two-sided rank-sum test, p < 0.05):\n\n| task |"
+    );
+    for arm in &ranks.plain {
+        write!(s, " {} |", arm.name).unwrap();
+    }
+    s.push_str("\n|---|");
+    s.push_str(&"---|".repeat(ranks.plain.len()));
+    s.push('\n');
+    let mut counts = vec![[0usize; 3]; ranks.plain.len()];
+    for task in &spec.tasks {
+        let ccqd: Vec<f64> = runs_of(results, task, "ccqd").into_iter().map(f).collect();
+        if ccqd.is_empty() {
             continue;
         }
-        write!(s, "| {} | {tasks} |", arm.name).unwrap();
-        for (sum, n) in sums[a] {
-            write!(s, " {:.2} |", sum / n as f64).unwrap();
+        write!(s, "| {task} |").unwrap();
+        for (a, arm) in ranks.plain.iter().enumerate() {
+            let mine: Vec<f64> = runs_of(results, task, &arm.name)
+                .into_iter()
+                .map(f)
+                .collect();
+            if mine.is_empty() {
+                s.push_str(" |");
+                continue;
+            }
+            let median = quantile(&mine, 0.5);
+            let verdict = match rank_sum_p(&mine, &ccqd) {
+                _ if arm.name == "ccqd" => None,
+                Some(p) if p < 0.05 && median > quantile(&ccqd, 0.5) => Some(0),
+                Some(p) if p < 0.05 => Some(1),
+                Some(_) => Some(2),
+                None => None,
+            };
+            if let Some(v) = verdict {
+                counts[a][v] += 1;
+            }
+            let mark = verdict.map_or("", |v| [" +", " -", " ≈"][v]);
+            write!(s, " {}{mark} |", shown(median)).unwrap();
         }
         s.push('\n');
     }
+    s.push_str("| +/-/≈ |");
+    for (arm, c) in ranks.plain.iter().zip(&counts) {
+        match arm.name.as_str() {
+            "ccqd" => s.push_str(" / |"),
+            _ => write!(s, " {}/{}/{} |", c[0], c[1], c[2]).unwrap(),
+        }
+    }
+    s.push_str("\n| average rank |");
+    for r in &ranks.ranks {
+        match r[metric] {
+            Some(r) => write!(s, " {r:.2} |").unwrap(),
+            None => s.push_str(" - |"),
+        }
+    }
+    s.push('\n');
     s
 }
 
@@ -697,6 +821,7 @@ mod tests {
             "{t}"
         );
         assert!(!t.contains("| me | 1 |"), "{t}");
+        assert!(t.contains("median: no task yet (not ranked"), "{t}");
         runs.push(r(Algo::PgaMe, 2, 30.0));
         let t = summary_table(&spec, &runs);
         assert!(!t.contains("not ranked"), "{t}");
@@ -865,5 +990,61 @@ mod tests {
             t.contains("| hopper_uni | 20 | me | 1/3 | - | - | - |"),
             "{t}"
         );
+    }
+
+    /// The paper's layout of a metric: medians per task and algorithm,
+    /// marked against CCQD, the count of marks and the average rank.
+    #[test]
+    fn a_metric_in_the_papers_layout_marks_each_algorithm_against_ccqd() {
+        let spec = StudySpec {
+            seeds: (1..=5).collect(),
+            tasks: vec!["hopper_uni".into(), "walker2d_uni".into()],
+            ..study_of(vec![
+                Arm::plain(Algo::Me),
+                Arm::plain(Algo::PgaMe),
+                Arm::plain(Algo::Ccqd),
+            ])
+        };
+        let mut runs = Vec::new();
+        for (task, me_first) in [("hopper_uni", 6.0), ("walker2d_uni", 11.0)] {
+            for (algo, first) in [(Algo::Me, me_first), (Algo::PgaMe, 1.0), (Algo::Ccqd, 6.0)] {
+                for seed in 1..=5 {
+                    let qd = 10.0 * (first + seed as f64 - 1.0);
+                    runs.push(RunResult {
+                        task: task.into(),
+                        ..result(algo.name(), algo, seed, qd)
+                    });
+                }
+            }
+        }
+        let t = summary_table(&spec, &runs);
+        let table = &t[t
+            .find("QD-score in the layout of the paper's Table 4")
+            .expect(&t)..];
+        assert!(table.contains("| task | me | pga-me | ccqd |"), "{t}");
+        // PGA-ME's five runs all below CCQD's (p = 2/252): "-". ME's equal
+        // CCQD's on hopper (level) and are all above them on walker2d.
+        assert!(table.contains("| hopper_uni | 80 ≈ | 30 - | 80 |"), "{t}");
+        assert!(
+            table.contains("| walker2d_uni | 130 + | 30 - | 80 |"),
+            "{t}"
+        );
+        assert!(table.contains("| +/-/≈ | 1/0/1 | 0/2/0 | / |"), "{t}");
+        // Ranks: hopper 1.5 / 3 / 1.5, walker2d 1 / 3 / 2.
+        assert!(
+            table.contains("| average rank | 1.25 | 3.00 | 1.75 |"),
+            "{t}"
+        );
+        // Every run has the same AUC: level everywhere.
+        assert!(
+            t.contains("| hopper_uni | 1.000e0 ≈ | 1.000e0 ≈ | 1.000e0 |"),
+            "{t}"
+        );
+        // With one task the grids would repeat the rows: left out.
+        let one = StudySpec {
+            tasks: vec!["hopper_uni".into()],
+            ..spec
+        };
+        assert!(!summary_table(&one, &runs).contains("layout of the paper"));
     }
 }
