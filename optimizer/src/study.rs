@@ -385,7 +385,7 @@ fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow:
 /// The Markdown table: per task and arm, median [q1, q3] over seeds.
 pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     let mut s = format!(
-        "Preset `{}`, budget {} env steps per run, seeds {:?}. Median [first quartile, third quartile] over seeds (quartiles interpolated between runs); QD-score AUC (up to the budget) and wall s: medians.\n\n",
+        "Preset `{}`, budget {} env steps per run, seeds {:?}. Median [first quartile, third quartile] over seeds (quartiles interpolated between runs); QD-score AUC up to the budget; wall s: median.\n\n",
         spec.preset, spec.budget, spec.seeds
     );
     let variants: Vec<&Arm> = spec.arms.iter().filter(|a| !a.is_plain()).collect();
@@ -418,13 +418,13 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     });
     s.push_str("|---|---|---|---|---|---|---|---|");
     s.push_str(if vs_ccqd { "---|---|\n" } else { "\n" });
-    let cell = |v: &[f64], digits: usize| {
+    // Median [first quartile, third quartile], each value written by `show`.
+    let cell = |v: &[f64], show: fn(f64) -> String| {
         format!(
-            "{:.d$} [{:.d$}, {:.d$}]",
-            quantile(v, 0.5),
-            quantile(v, 0.25),
-            quantile(v, 0.75),
-            d = digits
+            "{} [{}, {}]",
+            show(quantile(v, 0.5)),
+            show(quantile(v, 0.25)),
+            show(quantile(v, 0.75))
         )
     };
     for task in &spec.tasks {
@@ -436,13 +436,13 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
             let col = |f: fn(&RunResult) -> f64| rs.iter().map(|r| f(r)).collect::<Vec<f64>>();
             write!(
                 s,
-                "| {task} | {} | {} | {} | {:.3e} | {} | {} | {:.0} |",
+                "| {task} | {} | {} | {} | {} | {} | {} | {:.0} |",
                 arm.name,
                 rs.len(),
-                cell(&col(|r| r.qd_score), 0),
-                quantile(&col(|r| r.qd_score_auc), 0.5),
-                cell(&col(|r| r.coverage), 1),
-                cell(&col(|r| r.max_fitness), 1),
+                cell(&col(|r| r.qd_score), |v| format!("{v:.0}")),
+                cell(&col(|r| r.qd_score_auc), |v| format!("{v:.3e}")),
+                cell(&col(|r| r.coverage), |v| format!("{v:.1}")),
+                cell(&col(|r| r.max_fitness), |v| format!("{v:.1}")),
                 quantile(&col(|r| r.wall_s), 0.5),
             )
             .unwrap();
