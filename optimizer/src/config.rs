@@ -885,11 +885,15 @@ impl RunConfig {
     /// reads (a run made before an algorithm existed recorded that
     /// algorithm's defaults, not the preset's values).
     pub fn same_run(&self, other: &RunConfig) -> bool {
-        *self == self.as_read_by_this_run(other)
+        self.differences(other).is_empty()
     }
 
-    /// The settings this run reads in which `other` differs from it
-    /// (empty exactly when [`RunConfig::same_run`]), by name.
+    /// The config as `config.toml` holds it.
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("configs serialise")
+    }
+
+    /// The settings this run reads in which `other` differs from it, by name.
     pub fn differences(&self, other: &RunConfig) -> Vec<ConfigChange> {
         let as_json = |c: &RunConfig| serde_json::to_value(c).expect("configs serialise");
         let mut changes = Vec::new();
@@ -1258,6 +1262,7 @@ fn shown(v: &serde_json::Value) -> String {
             }
             _ => n.to_string(),
         },
+        Value::Null => "(absent)".into(),
         other => other.to_string(),
     }
 }

@@ -31,11 +31,33 @@ pub struct RunState {
     pub rows: Vec<Metrics>,
     /// What the emitter learned (critics, replay buffer, ...).
     pub emitter: EmitterState,
-    /// The config the state was last advanced with, so that a resume can
-    /// tell a `config.toml` edited since (absent in checkpoints written
-    /// before it was recorded).
-    #[serde(default)]
-    pub config: Option<RunConfig>,
+    /// The config the state was last advanced with, as `config.toml`
+    /// text, so that a resume can tell a `config.toml` edited since
+    /// (absent in checkpoints written before it was recorded). Text, not
+    /// a `RunConfig`: configs refuse unknown fields, and a checkpoint must
+    /// still load after a version renames one.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "recorded_config"
+    )]
+    pub config: Option<String>,
+}
+
+/// [`RunState::config`] as text; anything else reads as absent (a
+/// development build of 2026-12-20 wrote it as a map), so that a
+/// checkpoint loads whatever this field holds.
+fn recorded_config<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Recorded {
+        Text(String),
+        Other(serde::de::IgnoredAny),
+    }
+    Ok(match Option::<Recorded>::deserialize(d)? {
+        Some(Recorded::Text(t)) => Some(t),
+        Some(Recorded::Other(_)) | None => None,
+    })
 }
 
 /// Why a generation failed.
@@ -88,7 +110,7 @@ impl MapElites {
     ) -> Result<Self, EmitterError> {
         let emitter =
             emitter::for_config(&config, &state.layout, state.archive.tessellation.dim())?;
-        state.config = Some(config.clone());
+        state.config = Some(config.to_toml());
         Ok(MapElites {
             config,
             state,
@@ -196,5 +218,42 @@ impl MapElites {
             tell_s,
         };
         Ok((row, timing, ev))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use serde::{Deserialize, Serialize};
+    use std::collections::BTreeMap;
+
+    #[derive(Debug, Deserialize)]
+    struct Reader {
+        #[serde(default, deserialize_with = "super::recorded_config")]
+        config: Option<String>,
+    }
+
+    #[derive(Serialize)]
+    struct Writer<T> {
+        config: T,
+    }
+
+    #[derive(Serialize)]
+    struct Empty {}
+
+    fn read<T: Serialize>(v: &T) -> Option<String> {
+        let bytes = rmp_serde::to_vec_named(v).unwrap();
+        rmp_serde::from_slice::<Reader>(&bytes).unwrap().config
+    }
+
+    /// A checkpoint loads whatever its recorded config holds: text is
+    /// kept; a map (an earlier build's), nothing or an absent key read as absent.
+    #[test]
+    fn a_recorded_config_reads_as_text_or_as_absent() {
+        let text = "task = \"hopper_uni\"\n".to_string();
+        assert_eq!(read(&Writer { config: &text }), Some(text.clone()));
+        let map: BTreeMap<&str, u32> = [("seed", 1)].into();
+        assert_eq!(read(&Writer { config: map }), None);
+        assert_eq!(read(&Writer::<Option<String>> { config: None }), None);
+        assert_eq!(read(&Empty {}), None);
     }
 }

@@ -184,7 +184,7 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
         archive,
         rows: Vec::new(),
         emitter,
-        config: Some(config.clone()),
+        config: Some(config.to_toml()),
     })
 }
 
@@ -200,9 +200,21 @@ fn check_resumable(
     config: &RunConfig,
     spec: &TaskSpec,
 ) -> anyhow::Result<()> {
-    let Some(recorded) = &state.config else {
-        // A checkpoint from before configs were recorded: its policies'
-        // layout is what can still be checked.
+    // The recorded config is read leniently: one written by a version
+    // whose settings have since changed no longer parses, and then, as
+    // for a checkpoint from before configs were recorded, the policies'
+    // layout is what can still be checked.
+    let recorded = match state.config.as_deref().map(toml::from_str::<RunConfig>) {
+        Some(Ok(c)) => Some(c),
+        Some(Err(e)) => {
+            tracing::warn!(
+                "the checkpoint's config no longer reads ({e}); checking the policies' layout only"
+            );
+            None
+        }
+        None => None,
+    };
+    let Some(recorded) = recorded else {
         let layout = config.policy.layout_for(spec).map_err(anyhow::Error::msg)?;
         anyhow::ensure!(
             layout == state.layout,
@@ -278,9 +290,6 @@ pub fn run(
         episode_len: Some(episode_len),
         ..config.clone()
     };
-    if !episode_len_set {
-        dir.write_config(config)?;
-    }
     let state = match (resume, dir.load_checkpoint()?) {
         (true, Some(state)) => {
             check_resumable(dir, &state, config, &spec)?;
@@ -297,6 +306,11 @@ pub fn run(
         }
         (false, _) => initial_state(config, &spec)?,
     };
+    // Only once a resume is known to go on: a refused one leaves the
+    // directory as it was.
+    if !episode_len_set {
+        dir.write_config(config)?;
+    }
     // The files start from the state's rows: empty for a new run, and on
     // resume without rows written after the last checkpoint.
     dir.write_metrics(&state.rows)?;

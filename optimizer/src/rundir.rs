@@ -215,12 +215,7 @@ impl RunDir {
 
     /// (Re)writes the resolved config.
     pub fn write_config(&self, config: &RunConfig) -> Result<(), RunDirError> {
-        write_atomic(
-            &self.path.join("config.toml"),
-            toml::to_string(config)
-                .expect("configs serialise")
-                .as_bytes(),
-        )
+        write_atomic(&self.path.join("config.toml"), config.to_toml().as_bytes())
     }
 
     /// Opens an existing run directory for `ccqd resume`.

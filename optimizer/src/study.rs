@@ -447,12 +447,14 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
             )
             .unwrap();
             if vs_ccqd {
-                let ccqd = runs_of(results, task, "ccqd");
-                for metric in [|r: &RunResult| r.qd_score_auc, |r: &RunResult| r.qd_score] {
-                    let values =
-                        |rs: &[&RunResult]| rs.iter().map(|r| metric(r)).collect::<Vec<_>>();
+                for (_, f) in &METRICS[..2] {
                     let p = (arm.name != "ccqd")
-                        .then(|| rank_sum_p(&values(&rs), &values(&ccqd)))
+                        .then(|| {
+                            rank_sum_p(
+                                &values_of(results, task, &arm.name, *f),
+                                &values_of(results, task, "ccqd", *f),
+                            )
+                        })
                         .flatten();
                     match p {
                         Some(p) => write!(s, " {p:.3} |").unwrap(),
@@ -496,12 +498,14 @@ fn runs_of<'a>(results: &'a [RunResult], task: &str, arm: &str) -> Vec<&'a RunRe
         .collect()
 }
 
+/// One metric of each of one arm's runs on one task.
+fn values_of(results: &[RunResult], task: &str, arm: &str, f: fn(&RunResult) -> f64) -> Vec<f64> {
+    runs_of(results, task, arm).into_iter().map(f).collect()
+}
+
 /// The final QD-scores of one arm on one task.
 fn finals(results: &[RunResult], task: &str, arm: &str) -> Vec<f64> {
-    runs_of(results, task, arm)
-        .iter()
-        .map(|r| r.qd_score)
-        .collect()
+    values_of(results, task, arm, |r| r.qd_score)
 }
 
 /// Ranks of `values` (1 = largest), ties sharing the mean of their ranks.
@@ -628,8 +632,18 @@ impl<'a> AverageRanks<'a> {
 
 /// The median of one metric over one arm's runs on one task.
 fn median_of(results: &[RunResult], task: &str, arm: &str, f: fn(&RunResult) -> f64) -> f64 {
-    let v: Vec<f64> = runs_of(results, task, arm).into_iter().map(f).collect();
-    quantile(&v, 0.5)
+    quantile(&values_of(results, task, arm, f), 0.5)
+}
+
+/// Which side of `b` the runs `a` lie on, by the Mann-Whitney count of
+/// pairs (1: above, -1: below, 0: neither): the direction the rank-sum
+/// test's p is about, which the medians alone can miss.
+fn side_of(a: &[f64], b: &[f64]) -> i32 {
+    let u: i64 = a
+        .iter()
+        .flat_map(|x| b.iter().map(move |y| (x > y) as i64 - (x < y) as i64))
+        .sum();
+    u.signum() as i32
 }
 
 /// One metric in the layout of the paper's `table` (1: QD-score AUC, 4:
@@ -647,7 +661,11 @@ fn paper_layout(
 ) -> String {
     let (name, f) = METRICS[metric];
     let mut s = format!(
-        "\n{name} in the layout of the paper's {table}: medians over seeds; +, - and ≈: above, below or level with CCQD (two-sided rank-sum test, p < 0.05):\n\n| task |"
+        "\n{name} in the layout of the paper's {table}: medians over seeds; +, - and ≈: above, below or level with CCQD (two-sided rank-sum test, p < 0.05); average ranks{}:\n\n| task |",
+        match ranks.partial.is_empty() {
+            true => " over every task".to_string(),
+            false => ranks.unranked(),
+        }
     );
     for arm in &ranks.plain {
         write!(s, " {} |", arm.name).unwrap();
@@ -657,24 +675,20 @@ fn paper_layout(
     s.push('\n');
     let mut counts = vec![[0usize; 3]; ranks.plain.len()];
     for task in &spec.tasks {
-        let ccqd: Vec<f64> = runs_of(results, task, "ccqd").into_iter().map(f).collect();
+        let ccqd = values_of(results, task, "ccqd", f);
         if ccqd.is_empty() {
             continue;
         }
         write!(s, "| {task} |").unwrap();
         for (a, arm) in ranks.plain.iter().enumerate() {
-            let mine: Vec<f64> = runs_of(results, task, &arm.name)
-                .into_iter()
-                .map(f)
-                .collect();
+            let mine = values_of(results, task, &arm.name, f);
             if mine.is_empty() {
                 s.push_str(" |");
                 continue;
             }
-            let median = quantile(&mine, 0.5);
             let verdict = match rank_sum_p(&mine, &ccqd) {
                 _ if arm.name == "ccqd" => None,
-                Some(p) if p < 0.05 && median > quantile(&ccqd, 0.5) => Some(0),
+                Some(p) if p < 0.05 && side_of(&mine, &ccqd) > 0 => Some(0),
                 Some(p) if p < 0.05 => Some(1),
                 Some(_) => Some(2),
                 None => None,
@@ -683,7 +697,7 @@ fn paper_layout(
                 counts[a][v] += 1;
             }
             let mark = verdict.map_or("", |v| [" +", " -", " ≈"][v]);
-            write!(s, " {}{mark} |", shown(median)).unwrap();
+            write!(s, " {}{mark} |", shown(quantile(&mine, 0.5))).unwrap();
         }
         s.push('\n');
     }
@@ -1046,5 +1060,10 @@ mod tests {
             ..spec
         };
         assert!(!summary_table(&one, &runs).contains("layout of the paper"));
+        // The side comes from the pairs, not the medians: equal medians,
+        // yet most pairs favour the first sample.
+        assert_eq!(side_of(&[1.0, 5.0, 9.0], &[0.0, 5.0, 6.0]), 1);
+        assert_eq!(side_of(&[0.0, 5.0, 6.0], &[1.0, 5.0, 9.0]), -1);
+        assert_eq!(side_of(&[1.0, 2.0], &[2.0, 1.0]), 0);
     }
 }

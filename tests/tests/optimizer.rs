@@ -363,8 +363,9 @@ fn a_resume_takes_a_longer_budget_but_refuses_a_changed_network() {
         checkpoint
     );
 
-    // A checkpoint from before configs were recorded: the policies'
-    // layout is what can still be checked, and is.
+    // A checkpoint from before configs were recorded (no `config` key at
+    // all: an absent one is not written): the policies' layout is what can
+    // still be checked, and is.
     let (run_dir, _) = RunDir::open(&dir).unwrap();
     let mut state = run_dir.load_checkpoint().unwrap().unwrap();
     state.config = None;
@@ -378,8 +379,10 @@ fn a_resume_takes_a_longer_budget_but_refuses_a_changed_network() {
     );
 
     let generations = qd_scores(&dir).len();
-    let longer = original.replacen("budget = 3000", "budget = 6000", 1);
-    assert_ne!(longer, original, "the budget is in the config");
+    let longer = original
+        .replacen("budget = 3000", "budget = 6000", 1)
+        .replacen("checkpoint_every = 1", "checkpoint_every = 2", 1);
+    assert_eq!(longer.lines().filter(|l| !original.contains(l)).count(), 2);
     std::fs::write(&config, &longer).unwrap();
     let out = resume();
     assert!(
