@@ -433,7 +433,7 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
             if rs.is_empty() {
                 continue;
             }
-            let col = |f: fn(&RunResult) -> f64| rs.iter().map(|r| f(r)).collect::<Vec<f64>>();
+            let col = |f: fn(&RunResult) -> f64| values_of(results, task, &arm.name, f);
             write!(
                 s,
                 "| {task} | {} | {} | {} | {} | {} | {} | {:.0} |",
@@ -605,18 +605,18 @@ impl<'a> AverageRanks<'a> {
     }
 
     fn table(&self) -> String {
+        if self.tasks == 0 {
+            return format!(
+                "\nAverage rank over tasks of each algorithm's median: no task yet{}.\n",
+                self.unranked()
+            );
+        }
         let mut s = format!(
             "\nAverage rank over tasks of each algorithm's median (1 = best){}:\n\n| algorithm | tasks |",
             self.unranked()
         );
         for (name, _) in &METRICS {
             write!(s, " {name} |").unwrap();
-        }
-        if self.tasks == 0 {
-            return format!(
-                "\nAverage rank over tasks of each algorithm's median: no task yet{}.\n",
-                self.unranked()
-            );
         }
         s.push_str("\n|---|---|---|---|---|---|\n");
         for (arm, ranks) in self.plain.iter().zip(&self.ranks) {
