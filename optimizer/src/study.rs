@@ -7,7 +7,7 @@
 //! <out>/results.csv              one row per run
 //! <out>/summary.md               the tables (final metrics with rank-sum p-values
 //!                                against CCQD; average ranks over tasks; time
-//!                                to PGA-ME's final QD-score)
+//!                                to PGA-ME's final QD-score; run time)
 //! <out>/comparison.png/.svg/.md  median curves with interquartile bands
 //! ```
 
@@ -487,6 +487,30 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
     if spec.arm("pga-me").is_some() && spec.arms.len() > 1 {
         s.push_str(&time_to_target(spec, results));
     }
+    s.push_str(&run_time(spec, results));
+    s
+}
+
+/// What the study cost: each arm's wall seconds summed over its runs
+/// (every sitting of a resumed run counted), and the whole study's, so
+/// that a study's length can be read off its summary when sizing another.
+fn run_time(spec: &StudySpec, results: &[RunResult]) -> String {
+    let mut s = String::from(
+        "\nRun time: wall s summed over each algorithm's runs, all tasks (run one at a time, as with the default `--jobs 1`, the study takes the total):\n\n| algorithm | runs | wall s |\n|---|---|---|\n",
+    );
+    for arm in &spec.arms {
+        let wall: Vec<f64> = results
+            .iter()
+            .filter(|r| r.arm == arm.name)
+            .map(|r| r.wall_s)
+            .collect();
+        if !wall.is_empty() {
+            let total: f64 = wall.iter().sum();
+            writeln!(s, "| {} | {} | {total:.0} |", arm.name, wall.len()).unwrap();
+        }
+    }
+    let total: f64 = results.iter().map(|r| r.wall_s).sum();
+    writeln!(s, "| all | {} | {total:.0} |", results.len()).unwrap();
     s
 }
 
@@ -856,6 +880,11 @@ mod tests {
             "{t}"
         );
         assert!(!t.contains("Variants"), "{t}");
+        // Run time: one second per run (`result`), summed per arm and in all.
+        assert!(
+            t.ends_with("| me | 2 | 2 |\n| pga-me | 2 | 2 |\n| all | 4 | 4 |\n"),
+            "{t}"
+        );
         assert_eq!(
             ranks_descending(&[3.0, 1.0, 3.0, 2.0]),
             vec![1.5, 4.0, 1.5, 3.0]
