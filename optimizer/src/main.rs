@@ -459,7 +459,8 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 println!("report: {}", rep.page.display());
             }
             if records.len() > 1 {
-                let page = report::write_comparison(&records, &out)?;
+                let histories: Vec<_> = records.iter().map(|r| r.history()).collect();
+                let page = report::write_comparison(&histories, &out)?;
                 println!("comparison: {}", page.display());
             }
         }

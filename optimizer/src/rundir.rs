@@ -274,6 +274,28 @@ impl RunDir {
         write_atomic(&self.path.join("metrics.jsonl"), jsonl.as_bytes())
     }
 
+    /// The rows metrics.jsonl records (none when it is absent). A finished
+    /// run is its config.toml and these rows: what a study reads of it.
+    pub fn read_metrics(&self) -> Result<Vec<Metrics>, RunDirError> {
+        let p = self.path.join("metrics.jsonl");
+        let text = match std::fs::read_to_string(&p) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(io(&p, e)),
+        };
+        text.lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(i, l)| {
+                serde_json::from_str::<Metrics>(l).map_err(|e| RunDirError::Format {
+                    path: p.display().to_string(),
+                    what: "metrics file",
+                    message: format!("line {}: {e}", i + 1),
+                })
+            })
+            .collect()
+    }
+
     /// Appends one generation's row to both metrics files.
     pub fn append_metrics(&self, row: &Metrics) -> Result<(), RunDirError> {
         use std::io::Write;
@@ -310,5 +332,49 @@ impl RunDir {
             what: "archive",
             message: e.to_string(),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_read_back_as_written_and_a_bad_line_is_named() {
+        let path = std::env::temp_dir().join(format!("ccqd-rundir-{}", std::process::id()));
+        std::fs::create_dir_all(&path).unwrap();
+        let dir = RunDir { path: path.clone() };
+        assert!(
+            dir.read_metrics().unwrap().is_empty(),
+            "no metrics.jsonl yet"
+        );
+        let rows: Vec<Metrics> = (1..=3)
+            .map(|g| Metrics {
+                generation: g,
+                env_steps: 1000 * g,
+                wall_s: 0.1 * g as f64,
+                qd_score: 1.0 / 3.0 * g as f64,
+                coverage: 12.5,
+                max_fitness: -2.0e-7,
+                mean_fitness: 1e300,
+                archive_size: g as usize,
+            })
+            .collect();
+        dir.write_metrics(&rows[..2]).unwrap();
+        dir.append_metrics(&rows[2]).unwrap();
+        assert_eq!(dir.read_metrics().unwrap(), rows, "to the last bit");
+        let jsonl = path.join("metrics.jsonl");
+        let text = std::fs::read_to_string(&jsonl).unwrap();
+        std::fs::write(
+            &jsonl,
+            text.replacen("\"generation\":2", "\"generation\":", 1),
+        )
+        .unwrap();
+        let err = dir.read_metrics().unwrap_err().to_string();
+        assert!(
+            err.contains("metrics.jsonl") && err.contains("line 2"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&path).unwrap();
     }
 }

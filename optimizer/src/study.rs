@@ -252,23 +252,26 @@ fn run_one(
     } else {
         (RunDir::create(&path, &config, false)?, false, config)
     };
-    let finished = dir.load_checkpoint()?.filter(|s| {
-        s.env_steps >= config.budget
-            || (config.max_generations > 0 && s.generation >= config.max_generations)
-    });
-    let state = match finished {
-        Some(s) => s,
-        None => {
-            tracing::info!(task, arm = arm.name, seed, "study run");
-            run::run(&dir, &config, source, resume, None)?;
-            dir.load_checkpoint()?
-                .ok_or_else(|| anyhow::anyhow!("{}: no checkpoint after the run", path.display()))?
-        }
+    // A finished run is its config and metrics: reused without its
+    // checkpoint or archive (so runs copied in from other hosts count).
+    let finished = |rows: &[crate::metrics::Metrics]| {
+        rows.last().is_some_and(|m| {
+            m.env_steps >= config.budget
+                || (config.max_generations > 0 && m.generation >= config.max_generations)
+        })
     };
-    let last = state
-        .rows
-        .last()
-        .ok_or_else(|| anyhow::anyhow!("{}: no generation", path.display()))?;
+    let mut rows = dir.read_metrics()?;
+    if !finished(&rows) {
+        tracing::info!(task, arm = arm.name, seed, "study run");
+        run::run(&dir, &config, source, resume, None)?;
+        rows = dir.read_metrics()?;
+        anyhow::ensure!(
+            finished(&rows),
+            "{}: the run ended before its budget",
+            path.display()
+        );
+    }
+    let last = rows.last().expect("a finished run has rows");
     Ok(RunResult {
         task: task.to_string(),
         arm: arm.name.clone(),
@@ -278,11 +281,10 @@ fn run_one(
         generations: last.generation,
         wall_s: last.wall_s,
         qd_score: last.qd_score,
-        qd_score_auc: qd_score_auc(&state.rows, config.budget),
+        qd_score_auc: qd_score_auc(&rows, config.budget),
         coverage: last.coverage,
         max_fitness: last.max_fitness,
-        curve: state
-            .rows
+        curve: rows
             .iter()
             .map(|m| (m.env_steps, m.wall_s, m.qd_score))
             .collect(),
@@ -348,8 +350,8 @@ pub fn run_study(spec: &StudySpec, source: &EnvSource) -> anyhow::Result<Vec<Run
     let records = results
         .iter()
         .map(|r| {
-            crate::report::RunRecord::load(&spec.run_dir(&r.task, &r.arm, r.seed))
-                .map(|rec| rec.named(&r.arm))
+            crate::report::RunHistory::load(&spec.run_dir(&r.task, &r.arm, r.seed))
+                .map(|h| h.named(&r.arm))
         })
         .collect::<Result<Vec<_>, _>>()?;
     crate::report::write_comparison(&records, &spec.out)?;

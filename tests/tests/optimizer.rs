@@ -459,6 +459,22 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     let summary = std::fs::read_to_string(out.join("summary.md")).unwrap();
     assert!(summary.contains("p vs CCQD") && summary.contains("Time to reach PGA-ME"));
     assert!(out.join("comparison.png").exists());
+    // A finished run is its config.toml and metrics.jsonl: without its
+    // checkpoint and archive (copied in from another host) it is reused as it
+    // was and the tables come out the same.
+    let copied = out.join("hopper_uni/pga-me/s2");
+    std::fs::remove_file(copied.join("checkpoint.msgpack")).unwrap();
+    std::fs::remove_file(copied.join("archive.msgpack")).unwrap();
+    assert!(study("me,pga-me,ccqd", "2", "2").success());
+    assert!(!copied.join("checkpoint.msgpack").exists(), "rerun");
+    assert_eq!(
+        std::fs::read_to_string(out.join("summary.md")).unwrap(),
+        summary
+    );
+    assert_eq!(
+        std::fs::read_to_string(out.join("results.csv")).unwrap(),
+        csv
+    );
     // Finished runs are reused, not rerun.
     let archive = out.join("hopper_uni/me/s1/archive.msgpack");
     let before = std::fs::metadata(&archive).unwrap().modified().unwrap();

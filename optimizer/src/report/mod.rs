@@ -62,17 +62,13 @@ pub struct RunRecord {
 
 impl RunRecord {
     pub fn load(dir: &Path) -> Result<Self, ReportError> {
-        let (run, config) = RunDir::open(dir)?;
-        let jsonl = dir.join("metrics.jsonl");
-        let text = std::fs::read_to_string(&jsonl).map_err(|e| io(&jsonl, e))?;
-        let rows = text
-            .lines()
-            .filter(|l| !l.trim().is_empty())
-            .map(|l| serde_json::from_str::<Metrics>(l).map_err(|e| io(&jsonl, e)))
-            .collect::<Result<Vec<_>, _>>()?;
-        if rows.is_empty() {
-            return Err(ReportError::NoMetrics(dir.display().to_string()));
-        }
+        let RunHistory {
+            dir: _,
+            config,
+            rows,
+            name,
+        } = RunHistory::load(dir)?;
+        let run = RunDir::open(dir)?.0;
         let final_path = dir.join("archive.msgpack");
         let (archive, finished) = if final_path.exists() {
             (RunDir::read_archive(&final_path)?, true)
@@ -101,10 +97,7 @@ impl RunRecord {
         };
         Ok(RunRecord {
             dir: dir.to_path_buf(),
-            name: config
-                .label
-                .clone()
-                .unwrap_or_else(|| config.algo.name().to_string()),
+            name,
             config,
             rows,
             archive,
@@ -115,6 +108,59 @@ impl RunRecord {
     /// The record under another name (a study arm's).
     pub fn named(self, name: &str) -> Self {
         RunRecord {
+            name: name.to_string(),
+            ..self
+        }
+    }
+
+    /// What a comparison needs of it.
+    pub fn history(&self) -> RunHistory {
+        RunHistory {
+            dir: self.dir.clone(),
+            config: self.config.clone(),
+            rows: self.rows.clone(),
+            name: self.name.clone(),
+        }
+    }
+
+    fn label(&self) -> String {
+        format!("{} {}", self.config.task, self.name)
+    }
+}
+
+/// What a comparison needs of one run: its config and metrics, no archive
+/// (so a finished run's config.toml and metrics.jsonl, copied from the host
+/// that ran it, are enough).
+#[derive(Clone, Debug)]
+pub struct RunHistory {
+    pub dir: PathBuf,
+    pub config: RunConfig,
+    pub rows: Vec<Metrics>,
+    /// The run's label (a study variant's name), else the algorithm.
+    pub name: String,
+}
+
+impl RunHistory {
+    pub fn load(dir: &Path) -> Result<Self, ReportError> {
+        let (run, config) = RunDir::open(dir)?;
+        let rows = run.read_metrics()?;
+        if rows.is_empty() {
+            return Err(ReportError::NoMetrics(dir.display().to_string()));
+        }
+        Ok(RunHistory {
+            dir: dir.to_path_buf(),
+            name: config
+                .label
+                .clone()
+                .unwrap_or_else(|| config.algo.name().to_string()),
+            config,
+            rows,
+        })
+    }
+
+    /// The history under another name (a study arm's).
+    pub fn named(self, name: &str) -> Self {
+        RunHistory {
             name: name.to_string(),
             ..self
         }
@@ -294,7 +340,7 @@ fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)], ccqd
 /// Per group of runs (task and algorithm), the median and interquartile
 /// band of a metric on a common env-step grid (up to the shortest run of
 /// the group; each run holds its last value between generations).
-pub fn grouped_series(records: &[RunRecord], metric: fn(&Metrics) -> f64) -> Vec<Series> {
+pub fn grouped_series(records: &[RunHistory], metric: fn(&Metrics) -> f64) -> Vec<Series> {
     let mut labels: Vec<String> = records.iter().map(|r| r.label()).collect();
     labels.dedup();
     let mut seen = std::collections::BTreeSet::new();
@@ -302,7 +348,7 @@ pub fn grouped_series(records: &[RunRecord], metric: fn(&Metrics) -> f64) -> Vec
     labels
         .into_iter()
         .map(|label| {
-            let group: Vec<&RunRecord> = records.iter().filter(|r| r.label() == label).collect();
+            let group: Vec<&RunHistory> = records.iter().filter(|r| r.label() == label).collect();
             let end = group
                 .iter()
                 .map(|r| r.rows.last().unwrap().env_steps)
@@ -312,7 +358,7 @@ pub fn grouped_series(records: &[RunRecord], metric: fn(&Metrics) -> f64) -> Vec
             let xs: Vec<f64> = (0..=100)
                 .map(|i| start + (end - start) * i as f64 / 100.0)
                 .collect();
-            let at = |r: &RunRecord, x: f64| {
+            let at = |r: &RunHistory, x: f64| {
                 let k = r.rows.partition_point(|m| (m.env_steps as f64) <= x);
                 metric(&r.rows[k.saturating_sub(1)])
             };
@@ -334,7 +380,7 @@ pub fn grouped_series(records: &[RunRecord], metric: fn(&Metrics) -> f64) -> Vec
 }
 
 /// Writes `comparison.png/.svg` and `comparison.md` for several runs.
-pub fn write_comparison(records: &[RunRecord], out: &Path) -> Result<PathBuf, ReportError> {
+pub fn write_comparison(records: &[RunHistory], out: &Path) -> Result<PathBuf, ReportError> {
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let curves = Curves {
         title: "median over runs, interquartile band".into(),
