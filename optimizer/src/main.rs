@@ -455,11 +455,11 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 .map(|d| report::RunRecord::load(d))
                 .collect::<Result<Vec<_>, _>>()?;
             for r in &records {
-                let rep = report::write_run_report(r, &r.dir.join("report"))?;
+                let rep = report::write_run_report(r, &r.history.dir.join("report"))?;
                 println!("report: {}", rep.page.display());
             }
             if records.len() > 1 {
-                let histories: Vec<_> = records.iter().map(|r| r.history()).collect();
+                let histories: Vec<_> = records.into_iter().map(|r| r.history).collect();
                 let page = report::write_comparison(&histories, &out)?;
                 println!("comparison: {}", page.display());
             }
@@ -473,7 +473,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         } => {
             let r = report::RunRecord::load(&run_dir)?;
             let id = run_id.unwrap_or_else(|| serve::run_id_for(&run_dir));
-            let generation = r.rows.last().map_or(0, |m| m.generation);
+            let generation = r.history.rows.last().map_or(0, |m| m.generation);
             let snapshot = serve::Snapshot::from_export(&id, &r.archive, generation);
             let net = NetConfig {
                 config_file: zenoh_config,
@@ -568,12 +568,12 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         Command::Reps { run_dir } => {
             let r = report::RunRecord::load(&run_dir)?;
             anyhow::ensure!(
-                r.config.algo == config::Algo::Ccqd,
+                r.history.config.algo == config::Algo::Ccqd,
                 "{} is a {} run; only CCQD runs have representations",
                 run_dir.display(),
-                r.config.algo.name()
+                r.history.config.algo.name()
             );
-            let n = r.config.ccqd.n_reps;
+            let n = r.history.config.ccqd.n_reps;
             let mut count = vec![0usize; n];
             let mut best = vec![f64::NEG_INFINITY; n];
             let mut sum = vec![0.0; n];
@@ -626,7 +626,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                     .max_by(|&a, &b| elites[a].fitness.total_cmp(&elites[b].fitness))
                     .expect("non-empty")],
             };
-            let mut evaluator = run::evaluator(&env.source()?, &r.config)?;
+            let mut evaluator = run::evaluator(&env.source()?, &r.history.config)?;
             let served = evaluator.spec.hash_hex();
             match &r.archive.task_spec_hash {
                 Some(h) if *h != served => tracing::warn!(
@@ -654,11 +654,11 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         } => {
             anyhow::ensure!(repeats >= 1, "--repeats must be at least 1");
             let r = report::RunRecord::load(&run_dir)?;
-            let mut evaluator = run::evaluator(&env.source()?, &r.config)?;
+            let mut evaluator = run::evaluator(&env.source()?, &r.history.config)?;
             let c = analysis::corrected_archive(&r.archive, &mut evaluator, repeats, seed)?;
             let path = run_dir.join("corrected_archive.msgpack");
             RunDir::write_archive_to(&path, &c.archive)?;
-            let last = r.rows.last().expect("rows are non-empty");
+            let last = r.history.rows.last().expect("rows are non-empty");
             println!("metric,original,corrected");
             println!("qd_score,{},{}", last.qd_score, c.qd_score);
             println!("coverage,{},{}", last.coverage, c.coverage);

@@ -47,28 +47,19 @@ fn io(path: &Path, e: impl std::fmt::Display) -> ReportError {
     }
 }
 
-/// What a report needs of one run.
+/// What a report needs of one run: its history and its archive.
 #[derive(Clone, Debug)]
 pub struct RunRecord {
-    pub dir: PathBuf,
-    pub config: RunConfig,
-    pub rows: Vec<Metrics>,
+    pub history: RunHistory,
     pub archive: ArchiveExport,
     /// False when the archive comes from a checkpoint of an unfinished run.
     pub finished: bool,
-    /// What the figures call it: the run's label (a study variant's name), else the algorithm.
-    pub name: String,
 }
 
 impl RunRecord {
     pub fn load(dir: &Path) -> Result<Self, ReportError> {
-        let RunHistory {
-            dir: _,
-            config,
-            rows,
-            name,
-        } = RunHistory::load(dir)?;
-        let run = RunDir::open(dir)?.0;
+        let (run, history) = RunHistory::open(dir)?;
+        let config = &history.config;
         let final_path = dir.join("archive.msgpack");
         let (archive, finished) = if final_path.exists() {
             (RunDir::read_archive(&final_path)?, true)
@@ -96,35 +87,10 @@ impl RunRecord {
             (export, false)
         };
         Ok(RunRecord {
-            dir: dir.to_path_buf(),
-            name,
-            config,
-            rows,
+            history,
             archive,
             finished,
         })
-    }
-
-    /// The record under another name (a study arm's).
-    pub fn named(self, name: &str) -> Self {
-        RunRecord {
-            name: name.to_string(),
-            ..self
-        }
-    }
-
-    /// What a comparison needs of it.
-    pub fn history(&self) -> RunHistory {
-        RunHistory {
-            dir: self.dir.clone(),
-            config: self.config.clone(),
-            rows: self.rows.clone(),
-            name: self.name.clone(),
-        }
-    }
-
-    fn label(&self) -> String {
-        format!("{} {}", self.config.task, self.name)
     }
 }
 
@@ -136,18 +102,23 @@ pub struct RunHistory {
     pub dir: PathBuf,
     pub config: RunConfig,
     pub rows: Vec<Metrics>,
-    /// The run's label (a study variant's name), else the algorithm.
+    /// What the figures call it: the run's label (a study variant's name), else the algorithm.
     pub name: String,
 }
 
 impl RunHistory {
     pub fn load(dir: &Path) -> Result<Self, ReportError> {
+        Ok(Self::open(dir)?.1)
+    }
+
+    /// The run directory and its history.
+    fn open(dir: &Path) -> Result<(RunDir, Self), ReportError> {
         let (run, config) = RunDir::open(dir)?;
         let rows = run.read_metrics()?;
         if rows.is_empty() {
             return Err(ReportError::NoMetrics(dir.display().to_string()));
         }
-        Ok(RunHistory {
+        let history = RunHistory {
             dir: dir.to_path_buf(),
             name: config
                 .label
@@ -155,7 +126,8 @@ impl RunHistory {
                 .unwrap_or_else(|| config.algo.name().to_string()),
             config,
             rows,
-        })
+        };
+        Ok((run, history))
     }
 
     /// The history under another name (a study arm's).
@@ -225,7 +197,7 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
         (a.descriptor_low.clone(), a.descriptor_high.clone())
     };
     let map = ArchiveMap {
-        title: format!("{} archive", record.label()),
+        title: format!("{} archive", record.history.label()),
         tessellation: &a.tessellation,
         low,
         high,
@@ -246,15 +218,19 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
     let ccqd = a.elites.iter().any(|e| e.association.is_some());
     if ccqd {
         let by_rep = ArchiveMap {
-            title: format!("{} archive", record.label()),
+            title: format!("{} archive", record.history.label()),
             color_by: ColorBy::Representation,
             ..map.clone_parts()
         };
         figures.extend(save(&by_rep, &out.join("representations"))?);
     }
-    let rows = &record.rows;
+    let rows = &record.history.rows;
     let curves = Curves {
-        title: format!("{} (seed {})", record.label(), record.config.seed),
+        title: format!(
+            "{} (seed {})",
+            record.history.label(),
+            record.history.config.seed
+        ),
         panels: metric_panels(|f, name| {
             vec![Series {
                 label: name.to_string(),
@@ -269,7 +245,7 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
     let profile = archive_profile(&fitness, 50);
     figures.extend(save(
         &Profile {
-            title: format!("{}: archive profile", record.label()),
+            title: format!("{}: archive profile", record.history.label()),
             points: profile.clone(),
         },
         &out.join("profile"),
@@ -281,14 +257,14 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
 }
 
 fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)], ccqd: bool) -> String {
-    let last = record.rows.last().expect("rows are non-empty");
-    let c = &record.config;
+    let last = record.history.rows.last().expect("rows are non-empty");
+    let c = &record.history.config;
     let mut s = format!(
         "# Run report: {} on {}, seed {}\n\nRun directory: `{}`{}.\n\n",
-        record.name,
+        record.history.name,
         c.task,
         c.seed,
-        record.dir.display(),
+        record.history.dir.display(),
         if record.finished {
             ""
         } else {
@@ -307,7 +283,7 @@ fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)], ccqd
         last.max_fitness,
         last.mean_fitness,
         last.archive_size,
-        qd_score_auc(&record.rows, record.config.budget)
+        qd_score_auc(&record.history.rows, record.history.config.budget)
     )
     .unwrap();
     writeln!(
