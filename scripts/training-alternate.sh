@@ -4,11 +4,12 @@
 # (`cargo bench -p ccqd-optimizer --bench training`) of the checkout in DIR
 # (with CARGO_TARGET_DIR as the caller sets it) and prints its executable.
 #
-# `alternate_training ROUNDS LABEL_A EXE_A LABEL_B EXE_B` runs the two
-# executables alternately, ROUNDS times each (the machine's speed drifts, so
-# only runs side by side compare), and prints, per table of the bench
+# `alternate_training ROUNDS LABEL_A EXE_A LABEL_B EXE_B [LABEL EXE ...]` runs
+# the executables alternately, ROUNDS times each (the machine's speed drifts,
+# so only runs side by side compare), and prints, per table of the bench
 # (PGA-ME, QD-PG, PBT-ME: each titled "NAME's training part ...") and per
-# setting, the median training seconds of each and the ratio B / A.
+# setting, the median training seconds of each and the ratio of each later
+# one to each earlier one (B / A; with a third, C / A and C / B).
 training_bench() {
     local dir=$1
     shift
@@ -21,18 +22,27 @@ for line in sys.stdin:
 }
 
 alternate_training() {
-    local rounds=$1 label_a=$2 exe_a=$3 label_b=$4 exe_b=$5 out r
+    local rounds=$1 out r i
+    shift
     [ "$rounds" -ge 1 ] || { echo "alternate_training: ROUNDS must be at least 1" >&2; return 1; }
-    [ -x "$exe_a" ] && [ -x "$exe_b" ] || { echo "alternate_training: a bench did not build ('$exe_a', '$exe_b')" >&2; return 1; }
+    [ $# -ge 4 ] && [ $(($# % 2)) = 0 ] || { echo "alternate_training: needs LABEL EXE pairs, at least two" >&2; return 1; }
+    local -a labels=() exes=()
+    while [ $# -gt 0 ]; do
+        [ -x "$2" ] || { echo "alternate_training: the bench of '$1' did not build ('$2')" >&2; return 1; }
+        labels+=("$1")
+        exes+=("$2")
+        shift 2
+    done
     out=$(mktemp -d)
     trap "rm -rf '$out'" EXIT
     for r in $(seq "$rounds"); do
-        BENCH_REPS=1 "$exe_a" >"$out/a-$r.txt"
-        BENCH_REPS=1 "$exe_b" >"$out/b-$r.txt"
+        for i in "${!exes[@]}"; do
+            BENCH_REPS=1 "${exes[$i]}" >"$out/$i-$r.txt"
+        done
     done
-    python3 - "$out" "$rounds" "$label_a" "$label_b" <<'PY'
+    python3 - "$out" "$rounds" "${labels[@]}" <<'PY'
 import statistics, sys
-out, rounds, label_a, label_b = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+out, rounds, labels = sys.argv[1], int(sys.argv[2]), sys.argv[3:]
 def tables(path):
     """{(table, setting): training seconds}: a table is named by the
     line before it ("NAME's training part ..."; benches before 68d2327 left
@@ -52,15 +62,16 @@ def tables(path):
             elif cells[0][:1].isdigit():
                 got[(name, cells[0])] = float(cells[col])
     return got
-a = [tables(f"{out}/a-{r}.txt") for r in range(1, rounds + 1)]
-b = [tables(f"{out}/b-{r}.txt") for r in range(1, rounds + 1)]
-print(f"| training part | setting | {label_a}: s | {label_b}: s | {label_b} / {label_a} |")
-print("|---|---|---|---|---|")
-for key in a[0]:
-    if all(key in r for r in b):
-        ta = statistics.median(r[key] for r in a)
-        tb = statistics.median(r[key] for r in b)
-        print(f"| {key[0]} | {key[1]} | {ta:.2f} | {tb:.2f} | {tb / ta:.2f} |")
+runs = [[tables(f"{out}/{i}-{r}.txt") for r in range(1, rounds + 1)] for i in range(len(labels))]
+pairs = [(j, i) for j in range(1, len(labels)) for i in range(j)]  # each later side / each earlier one
+print("| training part | setting | " + " | ".join(f"{l}: s" for l in labels) + " | "
+      + " | ".join(f"{labels[j]} / {labels[i]}" for j, i in pairs) + " |")
+print("|---|---|" + "---|" * (len(labels) + len(pairs)))
+for key in runs[0][0]:
+    if all(key in t for side in runs for t in side):
+        s = [statistics.median(t[key] for t in side) for side in runs]
+        print(f"| {key[0]} | {key[1]} | " + " | ".join(f"{x:.2f}" for x in s) + " | "
+              + " | ".join(f"{s[j] / s[i]:.2f}" for j, i in pairs) + " |")
 print(f"medians of {rounds} alternated runs of each bench (one repetition each)")
 PY
     rm -rf "$out"
