@@ -30,37 +30,33 @@ def sub(m):
     return f"{lead}{between.lstrip()}{indent}{call}" if between else f"{lead}{call}"
 
 out, n = pat.subn(sub, src)
-helpers = '''    /// Adds `grad` into the gradient of `tensor`; the first is stored as is.
-    fn accumulate(&mut self, tensor: &Tensor, grad: &Tensor) -> Result<()> {
+if n == 0:
+    sys.exit("candle-first-grad.py: no gradient site matched: this rewrite is for candle-core 0.10.2's backprop.rs")
+# The two GradStore methods the rewritten sites call: the same body, with
+# `add` or `sub` for a later gradient and what a first one is stored as.
+helper = '''    /// {doc}
+    fn {name}(&mut self, tensor: &Tensor, grad: &Tensor) -> Result<()> {{
         use std::collections::hash_map::Entry;
-        match self.0.entry(tensor.id()) {
-            Entry::Occupied(mut e) => {
+        match self.0.entry(tensor.id()) {{
+            Entry::Occupied(mut e) => {{
                 let sum = e.get_mut();
-                *sum = sum.add(grad)?;
-            }
-            Entry::Vacant(e) => {
-                e.insert(grad.contiguous()?);
-            }
-        }
+                *sum = sum.{op}(grad)?;
+            }}
+            Entry::Vacant(e) => {{
+                e.insert(grad.{first}()?);
+            }}
+        }}
         Ok(())
-    }
-
-    /// Subtracts `grad` from the gradient of `tensor`; the first is stored negated.
-    fn accumulate_neg(&mut self, tensor: &Tensor, grad: &Tensor) -> Result<()> {
-        use std::collections::hash_map::Entry;
-        match self.0.entry(tensor.id()) {
-            Entry::Occupied(mut e) => {
-                let sum = e.get_mut();
-                *sum = sum.sub(grad)?;
-            }
-            Entry::Vacant(e) => {
-                e.insert(grad.neg()?);
-            }
-        }
-        Ok(())
-    }
+    }}
 
 '''
+helpers = helper.format(
+    doc="Adds `grad` into the gradient of `tensor`; the first is stored as is.",
+    name="accumulate", op="add", first="contiguous",
+) + helper.format(
+    doc="Subtracts `grad` from the gradient of `tensor`; the first is stored negated.",
+    name="accumulate_neg", op="sub", first="neg",
+)
 anchor = "    fn or_insert(&mut self, tensor: &Tensor) -> Result<&mut Tensor> {"
 assert out.count(anchor) == 1, "candle's GradStore::or_insert moved: this rewrite is for candle-core 0.10.2"
 out = out.replace(anchor, helpers + anchor)
