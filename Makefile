@@ -3,7 +3,7 @@
 CARGO ?= cargo
 export CARGO_TERM_COLOR ?= never
 
-.PHONY: demo test bench mujoco toolchain
+.PHONY: demo test bench dist mujoco toolchain
 
 toolchain:
 	@command -v $(CARGO) >/dev/null 2>&1 || { echo "make: cargo not found; install Rust >= 1.95 from https://rustup.rs" >&2; exit 1; }
@@ -22,6 +22,12 @@ test: toolchain mujoco
 	$(CARGO) build --workspace --bins
 	$(CARGO) test --workspace
 	scripts/python-tests.sh
+
+# The release bundle: dist/ccqd-VERSION-x86_64-linux.tar.gz (release binaries
+# that find libmujoco in the bundle's lib/, configs, certificates script) and
+# the Python client's wheel beside it. docs/deployment.md installs from it.
+dist: toolchain mujoco
+	scripts/dist.sh
 
 # Speed checks; they print ratios measured in one run.
 bench: toolchain mujoco
