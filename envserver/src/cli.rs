@@ -29,6 +29,10 @@ pub struct ServerArgs {
     /// A zenoh JSON5 config file; --listen/--connect apply on top of it.
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
+    /// zenoh mode over the config file's: peer, or client for a server that
+    /// only connects out to a router (docs/deployment.md).
+    #[arg(long, value_parser = ["peer", "client", "router"])]
+    pub zenoh_mode: Option<String>,
     /// Threads stepping envs (default: all cores).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -42,9 +46,14 @@ pub struct ServerArgs {
     /// Close sessions idle for this many seconds.
     #[arg(long, default_value_t = 600.0)]
     pub idle_timeout: f64,
-    /// Refuse requests larger than this many bytes.
+    /// Refuse requests larger than this many bytes (advertised to clients,
+    /// which then refuse larger ones before sending).
     #[arg(long, default_value_t = 64 << 20)]
     pub max_request_bytes: usize,
+    /// Free pooled env memory after this many seconds with no session and
+    /// no request (closed envs' memory is kept for reuse until then).
+    #[arg(long, default_value_t = 60.0)]
+    pub pool_idle_timeout: f64,
     /// Serve only these built-in tasks (comma separated; default: all).
     #[arg(long, value_delimiter = ',')]
     pub tasks: Vec<String>,
@@ -92,6 +101,12 @@ pub fn run(
             args.idle_timeout
         );
     }
+    if !(args.pool_idle_timeout.is_finite() && args.pool_idle_timeout >= 0.0) {
+        bail!(
+            "--pool-idle-timeout must be a number of seconds >= 0, got {}",
+            args.pool_idle_timeout
+        );
+    }
     let tasks = match (&args.model, &args.task) {
         (Some(model), Some(task)) => vec![Arc::new(builtin::custom(model, task)?)],
         _ if args.tasks.is_empty() => builtin::all()?,
@@ -120,6 +135,7 @@ pub fn run(
             .unwrap_or_else(crate::service::default_max_env_bytes),
         idle_timeout: Duration::from_secs_f64(args.idle_timeout),
         max_request_bytes: args.max_request_bytes,
+        pool_idle: Duration::from_secs_f64(args.pool_idle_timeout),
         ..ServiceConfig::default()
     };
     if let Some(t) = args.threads {
@@ -131,6 +147,7 @@ pub fn run(
         args.listen
     };
     let net = NetConfig {
+        mode: args.zenoh_mode,
         config_file: args.zenoh_config,
         listen,
         connect: args.connect,

@@ -76,6 +76,7 @@ impl Server {
                     while !stop.load(Ordering::Relaxed) {
                         std::thread::sleep(Duration::from_millis(250));
                         service.expire_idle();
+                        service.free_idle_pools();
                     }
                 })
                 .map_err(|e| Error::Config(format!("cannot spawn janitor: {e}")))?

@@ -29,6 +29,10 @@ pub struct ServiceConfig {
     pub idle_timeout: Duration,
     /// Requests larger than this are refused (`too_large`).
     pub max_request_bytes: usize,
+    /// Pooled `MjData`s are freed once the server has had no session and no
+    /// request for this long, so that one burst of envs does not hold its
+    /// memory for the life of the process.
+    pub pool_idle: Duration,
     /// Threads stepping envs.
     pub threads: usize,
 }
@@ -41,6 +45,7 @@ impl Default for ServiceConfig {
             max_env_bytes: default_max_env_bytes(),
             idle_timeout: Duration::from_secs(600),
             max_request_bytes: 64 << 20,
+            pool_idle: Duration::from_secs(60),
             threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
         }
     }
@@ -72,6 +77,8 @@ pub struct Service {
     live_bytes: AtomicU64,
     next_id: AtomicU64,
     pool: rayon::ThreadPool,
+    /// When the last request arrived (pooled memory is freed after `pool_idle` without one).
+    last_request: Mutex<Instant>,
 }
 
 fn err(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
@@ -106,6 +113,7 @@ impl Service {
             live_bytes: AtomicU64::new(0),
             next_id: AtomicU64::new(base | 1),
             pool,
+            last_request: Mutex::new(Instant::now()),
         })
     }
 
@@ -130,6 +138,7 @@ impl Service {
 
     /// Answers one request: always returns an encoded [`Reply`].
     pub fn handle(&self, op: EnvOp, bytes: &[u8]) -> Vec<u8> {
+        *self.last_request.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
         let result = catch_unwind(AssertUnwindSafe(|| self.dispatch(op, bytes)));
         let encoded = match result {
             Ok(Ok(reply_bytes)) => return reply_bytes,
@@ -178,6 +187,7 @@ impl Service {
             max_envs: self.config.max_envs,
             live_envs: self.live_envs(),
             threads: self.config.threads as u32,
+            max_request_bytes: Some(self.config.max_request_bytes as u64),
         }
     }
 
@@ -420,6 +430,38 @@ impl Service {
             session_id: req.session_id,
             num_envs: n,
         })
+    }
+
+    /// `MjData`s pooled across all tasks.
+    pub fn pooled(&self) -> usize {
+        self.tasks.iter().map(|t| t.pooled()).sum()
+    }
+
+    /// Frees every pooled `MjData` once no session is open, no env is live
+    /// (a rollout holds its envs) and no request came for `pool_idle`, and
+    /// hands the freed pages back to the OS; returns how many were freed.
+    pub fn free_idle_pools(&self) -> usize {
+        let quiet = self
+            .last_request
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .elapsed()
+            >= self.config.pool_idle;
+        if !quiet || self.live_envs() > 0 || self.num_sessions() > 0 {
+            return 0;
+        }
+        let freed: usize = self.tasks.iter().map(|t| t.pooled() - t.trim_pool(0)).sum();
+        if freed > 0 {
+            // MuJoCo allocates with the C allocator: without a trim, glibc
+            // keeps the freed arenas mapped and the resident set stays.
+            #[cfg(target_env = "gnu")]
+            // SAFETY: malloc_trim only walks glibc's own heap; it takes no pointers.
+            unsafe {
+                libc::malloc_trim(0);
+            }
+            tracing::info!(freed, idle_s = self.config.pool_idle.as_secs_f64(), "freed pooled envs after an idle period");
+        }
+        freed
     }
 
     /// Closes sessions idle longer than the timeout; returns how many.

@@ -15,14 +15,14 @@ use zenoh::Session;
 /// Why a local env server could not be started or reached.
 #[derive(Debug, thiserror::Error)]
 pub enum EnvProcError {
-    #[error("cannot find the ccqd-envserver binary at {0} (build the workspace binaries: cargo build --workspace --bins)")]
+    #[error("cannot find the ccqd-envserver binary at {0} (in a clone, build the workspace binaries: make demo, or make mujoco then cargo build --workspace --bins; in the release bundle it is bin/ccqd-envserver, beside bin/ccqd)")]
     Missing(PathBuf),
     #[error("cannot start {path}: {message}")]
     Spawn { path: PathBuf, message: String },
     #[error("ccqd-envserver did not report ready within {0:?}")]
     NotReady(Duration),
-    #[error("ccqd-envserver exited before it was ready ({status}; its error is above)")]
-    Exited { status: String },
+    #[error("ccqd-envserver exited before it was ready ({status}; its error is above){hint}")]
+    Exited { status: String, hint: String },
     #[error("env server {id} does not answer: {source}")]
     NoAnswer { id: String, source: NetError },
     #[error("no free loopback port: {0}")]
@@ -72,10 +72,30 @@ pub fn builtin_tasks() -> Result<Vec<String>, EnvProcError> {
             path: path.clone(),
             message: e.to_string(),
         })?;
+    if !out.status.success() {
+        return Err(EnvProcError::Exited {
+            status: out.status.to_string(),
+            hint: loader_hint(&path, out.status),
+        });
+    }
     Ok(String::from_utf8_lossy(&out.stdout)
         .lines()
         .filter_map(|l| l.split_whitespace().next().map(String::from))
         .collect())
+}
+
+/// What an env server's exit status says beyond itself: 127 is the dynamic
+/// loader's, when a library the binary needs is missing.
+fn loader_hint(path: &std::path::Path, status: std::process::ExitStatus) -> String {
+    if status.code() != Some(127) {
+        return String::new();
+    }
+    format!(
+        "; {} could not load a shared library, most likely libmujoco.so.3.17.0: the release \
+         bundle keeps it in lib/ beside bin/, a clone's build in .mujoco/ (make mujoco); \
+         docs/troubleshooting.md",
+        path.display()
+    )
 }
 
 /// A free TCP port on 127.0.0.1 (bound, then released).
@@ -148,10 +168,11 @@ impl EnvServerProcess {
         match rx.recv_timeout(limit) {
             Ok(true) => {}
             Ok(false) => {
-                let status = child
-                    .wait()
-                    .map_or_else(|e| e.to_string(), |s| s.to_string());
-                return Err(EnvProcError::Exited { status });
+                let (status, hint) = match child.wait() {
+                    Ok(s) => (s.to_string(), loader_hint(&path, s)),
+                    Err(e) => (e.to_string(), String::new()),
+                };
+                return Err(EnvProcError::Exited { status, hint });
             }
             Err(_) => {
                 let _ = child.kill();
@@ -186,6 +207,7 @@ impl Drop for EnvServerProcess {
 /// A zenoh peer connecting to `endpoints`, listening only on loopback.
 pub fn client_session(endpoints: &[String]) -> Result<Session, NetError> {
     NetConfig {
+        mode: None,
         config_file: None,
         listen: vec!["tcp/127.0.0.1:0".into()],
         connect: endpoints.to_vec(),

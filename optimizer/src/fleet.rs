@@ -238,6 +238,7 @@ impl Fleet {
             None => self.spec = Some(task),
         }
         let client = EnvClient::with_timeouts(&self.session, id, timeout, rollout)?;
+        client.limit_requests(info.max_request_bytes);
         Ok(Some((client, info.threads)))
     }
 

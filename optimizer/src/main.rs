@@ -15,7 +15,7 @@ use ccqd_optimizer::run::{self, EnvSource};
 use ccqd_optimizer::rundir::RunDir;
 use ccqd_optimizer::{analysis, report, serve, study};
 use ccqd_schemas::keys::PolicyOp;
-use ccqd_schemas::net::{NetConfig, DEFAULT_POLICY_ENDPOINT};
+use ccqd_schemas::net::{NetConfig, DEFAULT_POLICY_ENDPOINT, DEFAULT_ROUTER_ENDPOINT};
 use ccqd_schemas::policy::{ActReply, ActRequest, EliteSelector};
 use ccqd_schemas::{codec, Array, DType, PROTOCOL_VERSION};
 use clap::{Args, Parser, Subcommand};
@@ -108,31 +108,58 @@ impl ServeArgs {
     }
 }
 
+/// What a run is: the preset, a file on top, then flags and --set overrides.
+#[derive(Args, Debug, Clone)]
+struct ConfigArgs {
+    #[arg(long)]
+    task: Option<String>,
+    /// Algorithm: me (MAP-Elites), pga-me, qd-pg, omg-mega, pbt-me or ccqd;
+    /// on image tasks (Atari) me, dqn-me or ccqd.
+    #[arg(long)]
+    algo: Option<String>,
+    /// Env-step budget (e.g. 1e6).
+    #[arg(long)]
+    budget: Option<f64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Preset the config starts from: paper or cpu (MuJoCo), atari or
+    /// atari-cpu (Pong: the official code's counts).
+    #[arg(long, default_value = "cpu")]
+    preset: String,
+    /// A TOML config applied on top of the preset (e.g. configs/example-run.toml).
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override any config field: --set me.batch_size=50 (repeatable). Every
+    /// field and its default: `ccqd config`, or docs/configuration.md.
+    #[arg(long = "set")]
+    set: Vec<String>,
+    /// Where the networks train: cpu, the only device supported so far (cuda
+    /// is refused with an error: ccqd has no CUDA support yet).
+    #[arg(long)]
+    device: Option<String>,
+}
+
+impl ConfigArgs {
+    fn resolve(&self) -> anyhow::Result<RunConfig> {
+        resolve(
+            self.task.clone(),
+            self.algo.clone(),
+            self.budget,
+            self.seed,
+            self.device.clone(),
+            &self.preset,
+            self.config.as_deref(),
+            &self.set,
+        )
+    }
+}
+
 #[derive(Subcommand, Debug)]
 enum Command {
     /// Start a run.
     Run {
-        #[arg(long)]
-        task: Option<String>,
-        /// Algorithm: me (MAP-Elites), pga-me, qd-pg, omg-mega, pbt-me or ccqd;
-        /// on image tasks (Atari) me or dqn-me.
-        #[arg(long)]
-        algo: Option<String>,
-        /// Env-step budget (e.g. 1e6).
-        #[arg(long)]
-        budget: Option<f64>,
-        #[arg(long)]
-        seed: Option<u64>,
-        /// Preset the config starts from: paper or cpu (MuJoCo), atari or
-        /// atari-cpu (Pong: the official code's counts).
-        #[arg(long, default_value = "cpu")]
-        preset: String,
-        /// A TOML config applied on top of the preset.
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// Override any field: --set me.batch_size=50 (repeatable).
-        #[arg(long = "set")]
-        set: Vec<String>,
+        #[command(flatten)]
+        config: ConfigArgs,
         /// Run directory (default: runs/<task>-<algo>-s<seed>).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -140,14 +167,16 @@ enum Command {
         /// files are removed; a run that did no generation is always restarted).
         #[arg(long)]
         overwrite: bool,
-        /// Where the networks train: cpu (default) or cuda (builds without CUDA support, as
-        /// this one, refuse it with an error).
-        #[arg(long)]
-        device: Option<String>,
         #[command(flatten)]
         env: EnvArgs,
         #[command(flatten)]
         serve: ServeArgs,
+    },
+    /// Print the whole config a run with these flags would use, as TOML
+    /// (every key and its value; docs/configuration.md says what each means).
+    Config {
+        #[command(flatten)]
+        config: ConfigArgs,
     },
     /// Continue a run from its last checkpoint.
     Resume {
@@ -161,25 +190,56 @@ enum Command {
     /// until stopped; see schemas/PROTOCOL.md, "Policy service".
     Serve {
         run_dir: PathBuf,
-        /// zenoh endpoint to listen on (repeatable).
-        #[arg(long, default_values_t = [DEFAULT_POLICY_ENDPOINT.to_string()])]
+        /// zenoh endpoint to listen on (repeatable). Default: the config
+        /// file's, or without one tcp/127.0.0.1:7460 (loopback only).
+        #[arg(long)]
         listen: Vec<String>,
+        /// zenoh endpoints to connect to (a router, docs/deployment.md).
+        #[arg(long)]
+        connect: Vec<String>,
         /// Run id in the key expressions (default: the run directory's name).
         #[arg(long)]
         run_id: Option<String>,
         /// A zenoh JSON5 config file for the service's session.
         #[arg(long)]
         zenoh_config: Option<PathBuf>,
+        /// zenoh mode over the config file's: peer, or client for a service
+        /// that only connects out to a router (docs/deployment.md).
+        #[arg(long, value_parser = ["peer", "client", "router"])]
+        zenoh_mode: Option<String>,
         /// Exit when standard input closes (for launchers and tests).
         #[arg(long)]
         exit_with_stdin: bool,
     },
-    /// Actions of one elite for observations read as JSON from stdin
-    /// (`[[o1, o2, ...], ...]`; a conv policy's: frame values 0 to 255); prints
-    /// `{"cell": .., "actions": [[..], ..]}` (a conv policy's: `[[index], ..]`).
+    /// A zenoh router and nothing else: the one address that env servers,
+    /// optimizers, policy services and their clients on other networks
+    /// connect to (docs/deployment.md). Runs until stopped.
+    Router {
+        /// A zenoh JSON5 config file (e.g. configs/zenoh/secure-router.json5);
+        /// its mode is set to router.
+        #[arg(long)]
+        zenoh_config: Option<PathBuf>,
+        /// zenoh endpoints to listen on (repeatable). Default: the config
+        /// file's, or without one tcp/127.0.0.1:7447 (loopback only).
+        #[arg(long)]
+        listen: Vec<String>,
+        /// Other routers to connect to.
+        #[arg(long)]
+        connect: Vec<String>,
+        /// Exit when standard input closes (for launchers and tests).
+        #[arg(long)]
+        exit_with_stdin: bool,
+    },
+    /// Actions of one elite for observations given as JSON with --obs, or read
+    /// from standard input until it closes (`[[o1, o2, ...], ...]`, or one
+    /// `[o1, o2, ...]`; a conv policy's: frame values 0 to 255); prints
+    /// `{"actions": [[..], ..], "cell": ..}` (a conv policy's actions: `[[index], ..]`).
     /// The same arithmetic as evaluation and the policy service.
     Act {
         run_dir: PathBuf,
+        /// The observations as JSON (instead of standard input).
+        #[arg(long)]
+        obs: Option<String>,
         /// The elite of this cell.
         #[arg(long, conflicts_with_all = ["nearest", "best"])]
         cell: Option<u32>,
@@ -229,7 +289,7 @@ enum Command {
         /// helps only where cores are to spare.
         #[arg(long, default_value_t = 1)]
         jobs: usize,
-        /// Where the networks train: cpu (default) or cuda.
+        /// Where the networks train: cpu, the only device supported so far.
         #[arg(long)]
         device: Option<String>,
         #[command(flatten)]
@@ -346,32 +406,16 @@ fn resolve(
 fn main_inner(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Run {
-            task,
-            algo,
-            budget,
-            seed,
-            preset,
             config,
-            set,
             out,
             overwrite,
-            device,
             env,
             serve,
         } => {
-            let config = resolve(
-                task,
-                algo,
-                budget,
-                seed,
-                device,
-                &preset,
-                config.as_deref(),
-                &set,
-            )?;
+            let config = config.resolve()?;
             let out = out.unwrap_or_else(|| {
                 PathBuf::from(
-                    format!("runs/{}-{:?}-s{}", config.task, config.algo, config.seed)
+                    format!("runs/{}-{}-s{}", config.task, config.algo.name(), config.seed)
                         .to_lowercase(),
                 )
             });
@@ -379,6 +423,9 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             let opts = serve.options(env.zenoh_config.clone());
             let summary = run::run(&dir, &config, &env.source()?, false, opts.as_ref())?;
             println!("{}", run::describe(&out, &summary));
+        }
+        Command::Config { config } => {
+            print!("{}", toml::to_string(&config.resolve()?)?);
         }
         Command::Resume {
             run_dir,
@@ -467,38 +514,78 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
         Command::Serve {
             run_dir,
             listen,
+            connect,
             run_id,
             zenoh_config,
+            zenoh_mode,
             exit_with_stdin,
         } => {
             let r = report::RunRecord::load(&run_dir)?;
             let id = run_id.unwrap_or_else(|| serve::run_id_for(&run_dir));
             let generation = r.history.rows.last().map_or(0, |m| m.generation);
             let snapshot = serve::Snapshot::from_export(&id, &r.archive, generation);
+            let listen = if listen.is_empty() && zenoh_config.is_none() {
+                vec![DEFAULT_POLICY_ENDPOINT.to_string()]
+            } else {
+                listen
+            };
             let net = NetConfig {
+                mode: zenoh_mode,
                 config_file: zenoh_config,
-                listen: listen.clone(),
-                connect: Vec::new(),
+                listen,
+                connect,
             };
             let _server = serve::PolicyServer::start(
                 serve::PolicyService::new(snapshot, Default::default()),
                 &net,
             )?;
-            println!(
-                "serving {} elites of {} as run {id} on {listen:?} (keys ccqd/policy/{id}/{{list,params,act}})",
-                r.archive.elites.len(),
-                run_dir.display()
-            );
-            if exit_with_stdin {
-                let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
-            } else {
-                loop {
-                    std::thread::sleep(std::time::Duration::from_secs(3600));
-                }
+            let mut reach = Vec::new();
+            if !net.listen.is_empty() {
+                reach.push(format!("listening on {}", net.listen.join(", ")));
             }
+            if !net.connect.is_empty() {
+                reach.push(format!("connected to {}", net.connect.join(", ")));
+            }
+            if let (true, Some(f)) = (reach.is_empty(), &net.config_file) {
+                reach.push(format!("on the endpoints of {}", f.display()));
+            }
+            println!(
+                "serving {} elites of {} as run {id}, {} (keys ccqd/policy/{id}/{{list,params,act}})",
+                r.archive.elites.len(),
+                run_dir.display(),
+                reach.join(", ")
+            );
+            wait_until_stopped(exit_with_stdin);
+        }
+        Command::Router {
+            zenoh_config,
+            listen,
+            connect,
+            exit_with_stdin,
+        } => {
+            let listen = if listen.is_empty() && zenoh_config.is_none() {
+                vec![DEFAULT_ROUTER_ENDPOINT.to_string()]
+            } else {
+                listen
+            };
+            let net = NetConfig {
+                mode: Some("router".into()),
+                config_file: zenoh_config,
+                listen,
+                connect,
+            };
+            let session = net.open()?;
+            println!(
+                "ccqd router ready zid={} listen={}",
+                session.zid(),
+                net.listen.join(",")
+            );
+            wait_until_stopped(exit_with_stdin);
+            drop(session);
         }
         Command::Act {
             run_dir,
+            obs,
             cell,
             nearest,
             best: _,
@@ -509,10 +596,18 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 (None, Some(d)) => EliteSelector::Nearest(d),
                 (None, None) => EliteSelector::Best,
             };
-            let mut text = String::new();
-            std::io::Read::read_to_string(&mut std::io::stdin(), &mut text)?;
-            let rows: Vec<Vec<f32>> =
-                serde_json::from_str(&text).context("observations: a JSON array of arrays")?;
+            let text = match obs {
+                Some(text) => text,
+                None => {
+                    if std::io::IsTerminal::is_terminal(&std::io::stdin()) {
+                        eprintln!("ccqd act: reading observations as JSON from standard input until it closes (Ctrl-D), or pass --obs '[[...]]'");
+                    }
+                    let mut text = String::new();
+                    std::io::Read::read_to_string(&mut std::io::stdin(), &mut text)?;
+                    text
+                }
+            };
+            let rows = observation_rows(&text)?;
             let obs_dim = r.archive.layout.obs_dim();
             let flat: Vec<f32> = rows.concat();
             anyhow::ensure!(
@@ -760,5 +855,27 @@ mod tests {
         );
         let plain = anyhow::anyhow!("no such file").context("reading run.toml");
         assert_eq!(error_chain(&plain), "reading run.toml: no such file");
+    }
+}
+
+/// `ccqd act`'s observations: a JSON array of observations, or one observation.
+fn observation_rows(text: &str) -> anyhow::Result<Vec<Vec<f32>>> {
+    let value: serde_json::Value = serde_json::from_str(text)
+        .context("observations: JSON, an array of observations ([[o1, o2, ...], ...]) or one ([o1, o2, ...])")?;
+    let one = value.as_array().is_some_and(|a| a.iter().all(|v| v.is_number()));
+    let value = if one { serde_json::Value::Array(vec![value]) } else { value };
+    serde_json::from_value(value)
+        .context("observations: an array of arrays of numbers ([[o1, o2, ...], ...])")
+}
+
+/// Blocks until the process is stopped, or with `exit_with_stdin` until
+/// standard input closes (a launcher that dies takes the service along).
+fn wait_until_stopped(exit_with_stdin: bool) {
+    if exit_with_stdin {
+        let _ = std::io::copy(&mut std::io::stdin(), &mut std::io::sink());
+    } else {
+        loop {
+            std::thread::sleep(std::time::Duration::from_secs(3600));
+        }
     }
 }

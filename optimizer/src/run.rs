@@ -90,6 +90,7 @@ pub fn connect(source: &EnvSource, task: &str) -> anyhow::Result<Fleet> {
         (Vec::new(), source.endpoints.clone())
     };
     let session = net::NetConfig {
+        mode: None,
         config_file: source.zenoh_config.clone(),
         listen: if source.zenoh_config.is_some() {
             Vec::new()
@@ -326,6 +327,7 @@ pub fn run(
             );
             snapshot.update(&algo.state.archive, algo.state.generation);
             let net = net::NetConfig {
+                mode: None,
                 config_file: opts.zenoh_config.clone(),
                 listen: opts.listen.clone(),
                 connect: Vec::new(),

@@ -160,6 +160,10 @@ pub struct ServerInfo {
     pub live_envs: u64,
     /// Worker threads stepping envs.
     pub threads: u32,
+    /// Largest request (encoded bytes) the server answers; clients refuse
+    /// larger ones before sending. Absent from servers written before it.
+    #[serde(default)]
+    pub max_request_bytes: Option<u64>,
 }
 
 /// What happens to an env after it terminates or truncates.

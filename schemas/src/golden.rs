@@ -368,6 +368,7 @@ pub fn server_info() -> ServerInfo {
         max_envs: 4096,
         live_envs: 2,
         threads: 2,
+        max_request_bytes: Some(64 << 20),
     }
 }
 

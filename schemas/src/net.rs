@@ -21,12 +21,20 @@ use crate::PROTOCOL_VERSION;
 pub const DEFAULT_ENV_ENDPOINT: &str = "tcp/127.0.0.1:7457";
 /// Where `ccqd serve` listens unless told otherwise.
 pub const DEFAULT_POLICY_ENDPOINT: &str = "tcp/127.0.0.1:7460";
+/// Where `ccqd router` listens unless told otherwise.
+pub const DEFAULT_ROUTER_ENDPOINT: &str = "tcp/127.0.0.1:7447";
 
 /// Failures talking to a peer.
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {
     #[error("zenoh: {0}")]
     Zenoh(String),
+    #[error("cannot open a zenoh session ({tried}): {message}{hint}")]
+    Open {
+        tried: String,
+        message: String,
+        hint: String,
+    },
     #[error("invalid zenoh configuration {what}: {message}")]
     Config { what: String, message: String },
     #[error(transparent)]
@@ -35,6 +43,8 @@ pub enum NetError {
     NoReply { key: String, timeout: Duration },
     #[error("{key} answered with a zenoh error: {message}")]
     ReplyError { key: String, message: String },
+    #[error("request to {key} is {bytes} bytes, over the server's limit of {limit} (its --max-request-bytes): not sent; send fewer envs or parameters per request, or raise the server's limit")]
+    TooLarge { key: String, bytes: usize, limit: u64 },
 }
 
 impl NetError {
@@ -46,6 +56,10 @@ impl NetError {
 /// How to join the zenoh network.
 #[derive(Clone, Debug, Default)]
 pub struct NetConfig {
+    /// zenoh's mode, over the file's: `peer` (listens, and connects to
+    /// peers), `client` (connects to a router or peer only: what a host
+    /// behind a router uses) or `router`.
+    pub mode: Option<String>,
     /// A zenoh JSON5 config file; the other fields are applied on top of it.
     pub config_file: Option<std::path::PathBuf>,
     /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7457`.
@@ -67,6 +81,15 @@ impl NetConfig {
                 c
             }
         };
+        if let Some(mode) = &self.mode {
+            if !matches!(mode.as_str(), "peer" | "client" | "router") {
+                return Err(NetError::Config {
+                    what: format!("mode {mode:?}"),
+                    message: "the zenoh mode is peer, client or router".into(),
+                });
+            }
+            insert(&mut config, "mode", &format!("{mode:?}"))?;
+        }
         if !self.listen.is_empty() {
             insert(&mut config, "listen/endpoints", &json_list(&self.listen))?;
         }
@@ -80,7 +103,47 @@ impl NetConfig {
     pub fn open(&self) -> Result<Session, NetError> {
         zenoh::open(self.to_zenoh()?)
             .wait()
-            .map_err(NetError::zenoh)
+            .map_err(|e| self.open_error(e))
+    }
+
+    /// What went wrong opening a session, with what was tried and, for the
+    /// failures newcomers meet, what to do.
+    fn open_error(&self, e: impl std::fmt::Display) -> NetError {
+        let message = e.to_string();
+        let mut tried = Vec::new();
+        if let Some(f) = &self.config_file {
+            tried.push(format!("config {}", f.display()));
+        }
+        if !self.listen.is_empty() {
+            tried.push(format!("listen on {}", self.listen.join(", ")));
+        }
+        if !self.connect.is_empty() {
+            tried.push(format!("connect to {}", self.connect.join(", ")));
+        }
+        if let Some(m) = &self.mode {
+            tried.push(format!("mode {m}"));
+        }
+        let lower = message.to_lowercase();
+        let hint: &str = if lower.contains("address already in use") || lower.contains("address in use") {
+            "; the port is in use: another process (another ccqd-envserver or ccqd serve?) listens on it; stop it or listen on another port (--listen)"
+        } else if (lower.contains("unable to connect") || lower.contains("connection refused"))
+            && self.connect.iter().any(|e| e.starts_with("tls/"))
+        {
+            "; no TLS session came up: check that the server runs and listens there (docs/deployment.md, Ports), that its certificate names the address connected to (subjectAltName) and that one CA signed both certificates (certs/ca.pem; scripts/make-certs.sh)"
+        } else if lower.contains("unable to connect") || lower.contains("connection refused") {
+            "; nothing accepted the connection: check that the router or server runs, listens on that address and port, and that a firewall lets the port through (docs/deployment.md, Ports)"
+        } else if lower.contains("cannot assign requested address") {
+            "; this host has no such address: listen on one of its own addresses (ip addr)"
+        } else if lower.contains("certificate") || lower.contains("private key") || lower.contains("tls") {
+            "; check the certificate, key and CA paths in the config (relative to the working directory) and that the CA signed the certificate (scripts/make-certs.sh)"
+        } else {
+            ""
+        };
+        NetError::Open {
+            tried: if tried.is_empty() { "defaults".into() } else { tried.join("; ") },
+            message,
+            hint: hint.into(),
+        }
     }
 
     /// Opens a session whose transport drops any incoming message larger
@@ -94,7 +157,7 @@ impl NetConfig {
             "transport/link/rx/max_message_size",
             &max_message_bytes.to_string(),
         )?;
-        zenoh::open(config).wait().map_err(NetError::zenoh)
+        zenoh::open(config).wait().map_err(|e| self.open_error(e))
     }
 }
 
@@ -119,14 +182,23 @@ fn json_list(items: &[String]) -> String {
     format!("[{}]", quoted.join(","))
 }
 
-/// Sends one request and decodes the single reply.
+/// Sends one request (refused unsent when over `limit` bytes encoded) and
+/// decodes the single reply.
 fn request<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
     querier: &Querier<'_>,
     key: &str,
     timeout: Duration,
+    limit: Option<u64>,
     req: &Req,
 ) -> Result<Rep, NetError> {
     let bytes = codec::encode(req)?;
+    if let Some(limit) = limit.filter(|&l| bytes.len() as u64 > l) {
+        return Err(NetError::TooLarge {
+            key: key.to_string(),
+            bytes: bytes.len(),
+            limit,
+        });
+    }
     let replies = querier
         .get()
         .payload(bytes)
@@ -202,10 +274,11 @@ impl<Op: Copy + PartialEq> Queriers<Op> {
     fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
         &self,
         op: Op,
+        limit: Option<u64>,
         req: &Req,
     ) -> Result<Rep, NetError> {
         let (key, timeout, q) = self.get(op);
-        request(q, key, timeout, req)
+        request(q, key, timeout, limit, req)
     }
 }
 
@@ -290,6 +363,8 @@ pub fn declare_service<Op: Copy + PartialEq + Send + Sync + 'static>(
 pub struct EnvClient {
     server_id: String,
     q: Queriers<EnvOp>,
+    /// The server's `max_request_bytes` once an `info()` reply told it (0: not known).
+    request_limit: std::sync::atomic::AtomicU64,
 }
 
 impl EnvClient {
@@ -316,7 +391,22 @@ impl EnvClient {
         Ok(EnvClient {
             server_id: server_id.to_string(),
             q: Queriers::new(session, ops)?,
+            request_limit: Default::default(),
         })
+    }
+
+    /// Refuse requests over `limit` encoded bytes before sending them (a
+    /// server's `ServerInfo::max_request_bytes`; `None` checks nothing).
+    /// [`EnvClient::info`] sets it from the server's own answer.
+    pub fn limit_requests(&self, limit: Option<u64>) {
+        let l = limit.unwrap_or(0);
+        self.request_limit
+            .store(l, std::sync::atomic::Ordering::Relaxed);
+    }
+
+    /// The limit requests are checked against, if known.
+    pub fn request_limit(&self) -> Option<u64> {
+        Some(self.request_limit.load(std::sync::atomic::Ordering::Relaxed)).filter(|&l| l > 0)
     }
 
     pub fn server_id(&self) -> &str {
@@ -328,7 +418,7 @@ impl EnvClient {
         op: EnvOp,
         req: &Req,
     ) -> Result<Rep, NetError> {
-        self.q.call(op, req)
+        self.q.call(op, self.request_limit(), req)
     }
 
     /// Sends raw bytes to an operation and returns the raw reply (for tests of bad input).
@@ -339,13 +429,17 @@ impl EnvClient {
         one_reply(replies.recv(), &key, timeout)
     }
 
+    /// The server's [`ServerInfo`]; from then on requests over its
+    /// advertised size limit are refused here, unsent.
     pub fn info(&self) -> Result<ServerInfo, NetError> {
-        self.call(
+        let info: ServerInfo = self.call(
             EnvOp::Spec,
             &SpecRequest {
                 protocol_version: PROTOCOL_VERSION,
             },
-        )
+        )?;
+        self.limit_requests(info.max_request_bytes);
+        Ok(info)
     }
 
     pub fn open(&self, req: &OpenRequest) -> Result<OpenReply, NetError> {
@@ -415,7 +509,7 @@ impl PolicyClient {
         op: PolicyOp,
         req: &Req,
     ) -> Result<Rep, NetError> {
-        self.q.call(op, req)
+        self.q.call(op, None, req)
     }
 
     /// Every elite (cell, descriptor, fitness) and the policy layout.

@@ -1,5 +1,6 @@
 //! Deployments beyond one loopback peer: the documented zenoh
-//! configurations of `configs/zenoh/`, used verbatim. TLS with access
+//! configurations of `configs/zenoh/`, used verbatim, and the deployment
+//! guide run from the release bundle ([`guide`]). TLS with access
 //! control admits the optimizer and refuses an outsider; an optimizer in
 //! one network namespace uses env servers in another through a router.
 
@@ -10,6 +11,10 @@ use std::time::Duration;
 use ccqd_optimizer::envproc::{self, EnvServerProcess};
 use ccqd_schemas::net::{self, EnvClient, NetConfig, NetError};
 use ccqd_tests::{ccqd, tmp, SMALL};
+
+/// docs/deployment.md, run from the release bundle.
+#[path = "deploy/guide.rs"]
+mod guide;
 
 fn configs() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/zenoh")
@@ -31,86 +36,40 @@ fn sh(cmd: &mut Command) -> Result<(), String> {
     }
 }
 
-/// A CA, and certificates it signed for `names` (with 127.0.0.1 as subjectAltName).
-fn make_certs(dir: &Path, names: &[&str]) -> Result<(), String> {
-    std::fs::create_dir_all(dir).map_err(|e| e.to_string())?;
-    let ossl = |args: &[&str]| {
-        sh(Command::new("openssl")
-            .args(args)
-            .current_dir(dir)
-            .stdout(Stdio::null()))
-    };
-    ossl(&[
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.pem",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=ccqd-test-ca",
-    ])?;
-    std::fs::write(
-        dir.join("ext.cnf"),
-        "subjectAltName=IP:127.0.0.1,DNS:localhost\nextendedKeyUsage=serverAuth,clientAuth\n",
-    )
-    .map_err(|e| e.to_string())?;
-    for n in names {
-        ossl(&[
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            &format!("{n}.key"),
-            "-out",
-            &format!("{n}.csr"),
-            "-subj",
-            &format!("/CN={n}"),
-        ])?;
-        ossl(&[
-            "x509",
-            "-req",
-            "-in",
-            &format!("{n}.csr"),
-            "-CA",
-            "ca.pem",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-out",
-            &format!("{n}.pem"),
-            "-days",
-            "2",
-            "-extfile",
-            "ext.cnf",
-        ])?;
+/// Certificates from the shipped script (docs/deployment.md): for each
+/// `(host, role)` a folder `work/<host>/certs` holding the CA's certificate
+/// and the role's, with 127.0.0.1 as subjectAltName.
+fn make_certs(work: &Path, hosts: &[(&str, &str)]) -> Result<(), String> {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scripts/make-certs.sh");
+    for (host, role) in hosts {
+        sh(Command::new(&script)
+            .arg(work.join("pki"))
+            .args([host, role, "127.0.0.1"])
+            .stdout(Stdio::null()))?;
+        let certs = work.join(host).join("certs");
+        std::fs::create_dir_all(work.join(host)).map_err(|e| e.to_string())?;
+        let _ = std::fs::remove_dir_all(&certs);
+        std::fs::rename(work.join("pki").join(host), &certs).map_err(|e| e.to_string())?;
     }
     Ok(())
 }
 
-/// A session and client for `server_id` over TLS with the named certificate.
+/// A session and client for `server_id` over TLS, from host `host`'s
+/// folder with the shipped config `config`.
 fn tls_client(
     work: &Path,
-    cert: &str,
+    host: &str,
+    config: &str,
     endpoint: &str,
     server_id: &str,
 ) -> (zenoh::Session, EnvClient) {
-    let config = std::fs::read_to_string(configs().join("secure-optimizer.json5"))
+    let text = std::fs::read_to_string(configs().join(config))
         .unwrap()
-        .replace(
-            "certs/ccqd-optimizer",
-            &format!("{}/certs/{cert}", work.display()),
-        )
-        .replace("certs/ca.pem", &format!("{}/certs/ca.pem", work.display()));
-    let path = work.join(format!("client-{cert}.json5"));
-    std::fs::write(&path, config).unwrap();
+        .replace("\"certs/", &format!("\"{}/certs/", work.join(host).display()));
+    let path = work.join(format!("client-{host}.json5"));
+    std::fs::write(&path, text).unwrap();
     let session = NetConfig {
+        mode: None,
         config_file: Some(path),
         listen: Vec::new(),
         connect: vec![endpoint.to_string()],
@@ -125,8 +84,13 @@ fn tls_client(
 fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
     let work = tmp("deploy-tls");
     if let Err(e) = make_certs(
-        &work.join("certs"),
-        &["envserver", "ccqd-optimizer", "intruder"],
+        &work,
+        &[
+            ("env", "ccqd-envserver"),
+            ("opt", "ccqd-optimizer"),
+            // Signed by the same CA, in the read-only role that env servers refuse.
+            ("reader", "ccqd-policy-client"),
+        ],
     ) {
         eprintln!("skipping: cannot make test certificates with openssl ({e})");
         return;
@@ -134,7 +98,7 @@ fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
     let port = envproc::free_port().unwrap();
     let endpoint = format!("tls/127.0.0.1:{port}");
     let mut cmd = Command::new(envserver());
-    cmd.current_dir(&work)
+    cmd.current_dir(work.join("env"))
         .arg("--zenoh-config")
         .arg(configs().join("secure-envserver.json5"))
         .args([
@@ -149,7 +113,13 @@ fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
         EnvServerProcess::spawn(cmd, "secure-env", port).unwrap_or_else(|e| panic!("{e}"));
 
     // The optimizer's certificate: the server answers, and a run goes through.
-    let (s1, ok) = tls_client(&work, "ccqd-optimizer", &endpoint, "secure-env");
+    let (s1, ok) = tls_client(
+        &work,
+        "opt",
+        "secure-optimizer.json5",
+        &endpoint,
+        "secure-env",
+    );
     let start = std::time::Instant::now();
     let info = loop {
         match ok.info() {
@@ -163,7 +133,7 @@ fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
     assert_eq!(info.server_id, "secure-env");
     let out = work.join("run");
     let run = ccqd()
-        .current_dir(&work)
+        .current_dir(work.join("opt"))
         .args([
             "run",
             "--task",
@@ -189,8 +159,14 @@ fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
     assert!(out.join("archive.msgpack").exists());
     drop(s1);
 
-    // Another certificate the same CA signed: connected, but refused.
-    let (s2, outsider) = tls_client(&work, "intruder", &endpoint, "secure-env");
+    // Another role's certificate the same CA signed: connected, but refused.
+    let (s2, outsider) = tls_client(
+        &work,
+        "reader",
+        "secure-policy-client.json5",
+        &endpoint,
+        "secure-env",
+    );
     std::thread::sleep(Duration::from_millis(500));
     for _ in 0..3 {
         match outsider.info() {
@@ -206,6 +182,7 @@ fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
     );
     // Plain TCP, no certificate: no connection at all.
     let plain = NetConfig {
+        mode: None,
         config_file: None,
         listen: vec!["tcp/127.0.0.1:0".into()],
         connect: vec![format!("tcp/127.0.0.1:{port}")],
@@ -344,4 +321,60 @@ fn an_optimizer_in_one_namespace_uses_env_servers_in_another_through_a_router() 
             "every server evaluated episodes: {s}"
         );
     }
+}
+
+/// The mistakes of a first deployment get errors that say what to check:
+/// a certificate from another CA, a port in use, nothing at the address.
+#[test]
+fn a_foreign_certificate_a_port_in_use_and_an_absent_server_are_explained() {
+    let work = tmp("deploy-mistakes");
+    if let Err(e) = make_certs(&work, &[("env", "ccqd-envserver")]) {
+        eprintln!("skipping: cannot make test certificates with openssl ({e})");
+        return;
+    }
+    // An optimizer's certificate from a CA of its own.
+    let other = tmp("deploy-mistakes-other-ca");
+    if let Err(e) = make_certs(&other, &[("opt", "ccqd-optimizer")]) {
+        panic!("{e}");
+    }
+    let port = envproc::free_port().unwrap();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let mut cmd = Command::new(envserver());
+    cmd.current_dir(work.join("env"))
+        .arg("--zenoh-config")
+        .arg(configs().join("secure-envserver.json5"))
+        .args(["--id", "mistakes", "--listen", &endpoint, "--tasks", "hopper_uni"]);
+    let _server = EnvServerProcess::spawn(cmd, "mistakes", port).unwrap_or_else(|e| panic!("{e}"));
+    let run = |dir: &Path, config: &str, env_server: &str| {
+        let out = ccqd()
+            .current_dir(dir)
+            .args(["run", "--task", "hopper_uni", "--budget", "1000", "--out"])
+            .arg(dir.join("run"))
+            .arg("--zenoh-config")
+            .arg(configs().join(config))
+            .args(["--env-server", env_server, "--env-wait", "5"])
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(!err.contains("panicked"), "{err}");
+        err
+    };
+    let foreign = run(&other.join("opt"), "secure-optimizer.json5", &endpoint);
+    assert!(
+        foreign.contains(&endpoint) && foreign.contains("one CA signed both certificates"),
+        "{foreign}"
+    );
+    let absent = run(&work, "client.json5", &format!("tcp/127.0.0.1:{}", envproc::free_port().unwrap()));
+    assert!(absent.contains("nothing accepted the connection"), "{absent}");
+    // The env server's port, taken.
+    let busy = Command::new(envserver())
+        .current_dir(work.join("env"))
+        .arg("--zenoh-config")
+        .arg(configs().join("secure-envserver.json5"))
+        .args(["--listen", &endpoint, "--tasks", "hopper_uni"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&busy.stderr);
+    assert!(!busy.status.success() && err.contains("the port is in use"), "{err}");
 }

@@ -1063,3 +1063,66 @@ fn the_golden_spec_and_rollout_are_what_the_server_answers() {
         "features",
     );
 }
+
+/// A server advertises its request size limit, and the client refuses a
+/// larger request unsent, naming both sizes; the server serves on.
+#[test]
+fn a_client_refuses_a_request_over_the_servers_advertised_limit_before_sending_it() {
+    let (mut server, session) = bad_input_server("bad-limit");
+    let client = server.client(&session);
+    assert_eq!(client.info().unwrap().max_request_bytes, Some(65536));
+    assert_eq!(client.request_limit(), Some(65536));
+    let good = hopper(&client, 2);
+    let big = Array::from_f32(vec![10_000, 3], &vec![0.0; 30_000]);
+    match client.step(good.session_id, big) {
+        Err(e @ NetError::TooLarge { .. }) => {
+            let text = e.to_string();
+            assert!(text.contains("65536"), "{text}");
+            assert!(text.contains("120"), "names the request's size: {text}");
+        }
+        other => panic!("expected a local too-large refusal, got {other:?}"),
+    }
+    still_serves(&mut server, &client, &good);
+}
+
+/// Closed envs' memory stays pooled for reuse, and is handed back to the
+/// OS once the server has been idle for `--pool-idle-timeout`: measured as
+/// the memory bench measures it, by the server process's resident set.
+#[test]
+fn an_idle_server_gives_pooled_env_memory_back() {
+    let server = EnvServerProcess::start(
+        "e2e-pool-idle",
+        &["--tasks", "hopper_uni", "--pool-idle-timeout", "1"],
+    );
+    let session = server.client_session();
+    let client = server.client(&session);
+    let pid = server.0.child.id();
+    let idle = memory(pid, "VmRSS");
+    let n = 4000;
+    let o = open(&client, "hopper_uni", n, 0, AutoresetMode::Disabled);
+    client.reset(o.session_id, None).unwrap();
+    client.step(o.session_id, zeros(n, &o.spec)).unwrap();
+    let busy = memory(pid, "VmRSS");
+    client.close(o.session_id).unwrap();
+    let held = busy.saturating_sub(idle);
+    assert!(held > 100 << 20, "{n} hopper envs hold {held} bytes: too few to measure");
+    let start = std::time::Instant::now();
+    let mut now = memory(pid, "VmRSS");
+    while now.saturating_sub(idle) > held / 4 && start.elapsed() < Duration::from_secs(15) {
+        std::thread::sleep(Duration::from_millis(250));
+        now = memory(pid, "VmRSS");
+    }
+    eprintln!(
+        "resident: idle {idle}, with {n} envs {busy}, {:?} after closing {now}",
+        start.elapsed()
+    );
+    assert!(
+        now.saturating_sub(idle) <= held / 4,
+        "after {:?} idle the server still holds {} of the {held} bytes its envs took",
+        start.elapsed(),
+        now.saturating_sub(idle)
+    );
+    // The pool refills on demand: the server still serves.
+    let again = open(&client, "hopper_uni", 2, 1, AutoresetMode::Disabled);
+    client.reset(again.session_id, None).unwrap();
+}

@@ -536,3 +536,34 @@ fn a_study_runs_every_combination_two_at_a_time_and_writes_its_tables() {
     assert!(!bad.status.success());
     assert!(String::from_utf8_lossy(&bad.stderr).contains("an algorithm's own arm"));
 }
+
+/// A local env server that the dynamic loader cannot start (libmujoco
+/// missing: exit status 127) is explained, with where the library belongs.
+#[test]
+fn a_local_env_server_without_libmujoco_is_explained() {
+    use std::os::unix::fs::PermissionsExt;
+    let dir = ccqd_tests::tmp("no-libmujoco");
+    std::fs::create_dir_all(&dir).unwrap();
+    // What ld.so does when libmujoco is not where the RUNPATH says.
+    let fake = dir.join("ccqd-envserver");
+    std::fs::write(
+        &fake,
+        "#!/bin/sh\necho \"$0: error while loading shared libraries: libmujoco.so.3.17.0: cannot open shared object file: No such file or directory\" >&2\nexit 127\n",
+    )
+    .unwrap();
+    std::fs::set_permissions(&fake, std::fs::Permissions::from_mode(0o755)).unwrap();
+    let out = ccqd_tests::ccqd()
+        .args(["run", "--task", "hopper_uni", "--budget", "1000", "--out"])
+        .arg(dir.join("run"))
+        .env("CCQD_ENVSERVER", &fake)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("could not load a shared library, most likely libmujoco.so.3.17.0")
+            && err.contains("lib/ beside bin/"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"), "{err}");
+}

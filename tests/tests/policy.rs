@@ -15,6 +15,7 @@ use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL};
 
 fn session(endpoint: &str) -> zenoh::Session {
     NetConfig {
+        mode: None,
         config_file: None,
         listen: Vec::new(),
         connect: vec![endpoint.to_string()],
@@ -157,6 +158,33 @@ fn a_served_archive_lists_fetches_and_acts_like_the_optimizer() {
         })
         .collect();
     assert_eq!(printed, want);
+    // The same observations as --obs, and one observation on its own.
+    let flag = ccqd()
+        .arg("act")
+        .arg(&dir)
+        .args(["--cell", &best.cell.to_string()])
+        .arg("--obs")
+        .arg(serde_json::to_string(&rows).unwrap())
+        .output()
+        .unwrap();
+    assert!(flag.status.success(), "{}", String::from_utf8_lossy(&flag.stderr));
+    assert_eq!(flag.stdout, out.stdout, "--obs prints what stdin gave");
+    let one = ccqd()
+        .arg("act")
+        .arg(&dir)
+        .args(["--cell", &best.cell.to_string()])
+        .arg("--obs")
+        .arg(serde_json::to_string(&rows[0]).unwrap())
+        .output()
+        .unwrap();
+    let v: serde_json::Value = serde_json::from_slice(&one.stdout).unwrap();
+    assert_eq!(v["actions"].as_array().unwrap().len(), 1);
+    for bad in ["[[1, 2]]", "not json", "[[\"a\"]]"] {
+        let r = ccqd().arg("act").arg(&dir).args(["--obs", bad]).output().unwrap();
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success() && err.contains("observation"), "{bad}: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
 
     // Bad input: typed errors, and the service keeps answering.
     let empty = (0..list.num_cells)

@@ -10,7 +10,7 @@
 """
 
 from .net import EnvClient, PolicyClient, discover, mlp_forward, open_session
-from .protocol import PROTOCOL_VERSION, ProtocolError, RemoteError
+from .protocol import PROTOCOL_VERSION, ProtocolError, RemoteError, RequestTooLarge
 from .server import EnvServer, serve
 from .vector_env import RemoteEnv, RemoteVectorEnv
 
@@ -23,6 +23,7 @@ __all__ = [
     "RemoteEnv",
     "RemoteError",
     "RemoteVectorEnv",
+    "RequestTooLarge",
     "discover",
     "mlp_forward",
     "open_session",

@@ -61,6 +61,28 @@ class RemoteError(Exception):
         self.message = message
 
 
+class RequestTooLarge(ValueError):
+    """A request refused before sending: its encoded size is over the limit
+    the server advertised (ServerInfo ``max_request_bytes``). The server
+    would answer ``too_large``, or, far enough over the limit, drop it in
+    the transport and leave the client to time out; ``code`` is
+    ``"too_large"`` as a :class:`RemoteError`'s would be."""
+
+    code = "too_large"
+
+    def __init__(self, key: str, request_bytes: int, limit: int):
+        super().__init__(
+            f"request to {key} is {request_bytes} bytes, over the server's limit of {limit} bytes "
+            "(its max_request_bytes): not sent. Send fewer envs or policies per request (a smaller "
+            "num_envs, or the rollout's batch in parts), or raise the server's limit "
+            "(ccqd-envserver --max-request-bytes, serve(..., max_request_bytes=N))"
+        )
+        self.key = key
+        self.request_bytes = request_bytes
+        self.limit = limit
+        self.message = str(self)
+
+
 def pack(msg: Any) -> bytes:
     """Any message as MessagePack (dicts become maps with named fields)."""
     return msgpack.packb(msg, use_bin_type=True)

@@ -242,6 +242,8 @@ class EnvServer:
     ):
         if not p.valid_id(server_id):
             raise ValueError(f"invalid server id {server_id!r}")
+        if not p.is_uint(max_request_bytes) or max_request_bytes < 1:
+            raise ValueError(f"max_request_bytes {max_request_bytes!r} must be an integer >= 1")
         for name, (_, spec, _) in tasks.items():
             if spec.get("name") != name:
                 raise ValueError(f"task {name!r} has a spec named {spec.get('name')!r}")
@@ -311,6 +313,8 @@ class EnvServer:
             "max_envs": self.max_envs,
             "live_envs": self._live_envs(),
             "threads": 1,
+            # Clients refuse larger requests before sending them.
+            "max_request_bytes": self.max_request_bytes,
         }
 
     def _open(self, req):
@@ -473,7 +477,9 @@ def serve(
 ) -> EnvServer:
     """Serves ``make_env()`` copies as task ``spec["name"]`` (see
     :func:`ccqd_client.protocol.task_spec`). ``limits``: ``max_envs``,
-    ``idle_timeout`` (s), ``max_request_bytes``."""
+    ``idle_timeout`` (s), ``max_request_bytes`` (the largest request
+    answered, in encoded bytes; advertised in the ServerInfo, so that
+    clients refuse larger ones unsent)."""
     session = open_session(connect=connect, listen=listen, config_file=config_file)
     try:
         return EnvServer({spec["name"]: (make_env, spec, features)}, server_id, session, **limits)

@@ -1,6 +1,6 @@
 """What serving Pong over zenoh costs against stepping it in process, and
 what compressing its frames would save and cost: the measurement behind
-"frames travel uncompressed" in the main README.
+"Frames travel uncompressed" in docs/results.md (Atari Pong).
 
     python examples/pong_transport.py --envs 20 --steps 100
 

@@ -218,6 +218,8 @@ def test_map_elites_evolves_conv_policies_on_the_served_pong_and_serves_them(pon
     assert ((0 <= actions) & (actions < 6)).all()
     again, _ = client.act(frames.astype(np.float32), best=True)
     np.testing.assert_array_equal(again, actions)
+    none, nobody = client.act(frames[:0], best=True)  # an empty batch: no action indices, the same elite
+    assert none.dtype == np.int64 and none.shape == (0, 1) and nobody == who
     r = ccqd("act", run, "--cell", who["cell"], input=json.dumps(frames.reshape(3, -1).tolist()))
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["actions"] == actions.tolist()

@@ -49,6 +49,72 @@ def test_policy_queries_return_the_optimizers_actions(served_run):
     assert who["descriptor"] == pytest.approx(best["descriptor"])
 
 
+def test_an_empty_batch_gets_no_actions_from_the_elite_it_selects(served_run):
+    """``act`` of ``[0, obs_dim]`` observations: ``[0, act_dim]`` float32
+    actions and the elite a batch would get; a wrong obs_dim or selector
+    still fails as for any batch."""
+    _, client, _ = served_run
+    listing = client.list()
+    best = max(listing["elites"], key=lambda e: e["fitness"])
+    actions, who = client.act(np.zeros((0, 11)), best=True)
+    assert actions.shape == (0, 3) and actions.dtype == np.float32
+    assert who["cell"] == best["cell"]
+    actions, who = client.act(np.zeros((0, 11), np.float32), cell=best["cell"])
+    assert actions.shape == (0, 3) and who["cell"] == best["cell"]
+    empty = next(c for c in range(listing["num_cells"]) if c not in {e["cell"] for e in listing["elites"]})
+    for call, code in [
+        (lambda: client.act(np.zeros((0, 5)), best=True), "invalid_shape"),
+        (lambda: client.act(np.zeros((0, 11)), cell=empty), "unknown_elite"),
+    ]:
+        with pytest.raises(RemoteError) as e:
+            call()
+        assert e.value.code == code
+    with pytest.raises(ValueError, match="not a scalar"):
+        client.act(np.float32(0.5), best=True)
+
+
+def test_an_empty_batch_is_no_request_of_zero_rows():
+    """Without the Rust binaries: a stand-in service that refuses ``n`` of 0,
+    as the protocol says the service does, still answers an empty batch."""
+    from ccqd_client import protocol as p
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    service = open_session(listen=[endpoint])
+    asked = []
+    elite = {"cell": 4, "descriptor": [0.5], "fitness": 1.0, "reset_seed": 7}
+
+    def act(query):
+        req = p.decode_request(query.payload.to_bytes())
+        obs = p.decode_array(req["observations"])
+        asked.append(obs.shape)
+        if obs.shape[0] == 0:
+            reply = p.error("invalid_value", "n of 0 observations")
+        elif obs.shape[1] != 3:
+            reply = p.error("invalid_shape", f"observations are [n, 3], not {list(obs.shape)}")
+        else:
+            reply = p.ok({"elite": elite, "actions": p.encode_array(np.tanh(obs[:, :2] + 0.5), "f32")})
+        query.reply(p.policy_key("fake", "act"), reply)
+        query.drop()
+
+    queryable = service.declare_queryable(p.policy_key("fake", "act"), act)
+    session = open_session(connect=[endpoint])
+    try:
+        client = PolicyClient(session, "fake", timeout=5.0)
+        wait_for(lambda: client.act(np.zeros(3)) is not None, "the stand-in service")
+        actions, who = client.act(np.zeros((0, 3)), best=True)
+        assert actions.shape == (0, 2) and actions.dtype == np.float32 and who == elite
+        assert asked[-1] == (1, 3), "one row asked about, never zero"
+        with pytest.raises(RemoteError) as e:
+            client.act(np.zeros((0, 4)))
+        assert e.value.code == "invalid_shape"
+        actions, _ = client.act(np.ones((2, 3)))
+        np.testing.assert_allclose(actions, np.tanh(np.full((2, 2), 1.5)), rtol=1e-6)
+    finally:
+        session.close()
+        queryable.undeclare()
+        service.close()
+
+
 def test_bad_policy_queries_are_typed_errors(served_run):
     _, client, _ = served_run
     listing = client.list()

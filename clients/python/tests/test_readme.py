@@ -22,7 +22,14 @@ The harness:
   in another terminal; the harness waits until a ccqd liveliness token
   (``ccqd/alive/**``) is reachable at the block's endpoint, and stops the
   process (its process group) when the section ends; it must still be
-  running then. ``<!-- readme-test: output FILE -->`` ... ``<!--
+  running then. ``<!-- readme-test: setup -->`` marks a block of one-time
+  setup of the reader's machine that the test's own environment stands in
+  for, and so does not run: making and activating the virtualenv, or
+  installing the package from a release wheel instead of the clone. Only
+  the preamble (before the first section) may hold setup blocks, so no
+  section's story is left unrun; the test checks that it runs in a
+  virtualenv with its interpreter's ``python`` and ``pip`` first on
+  ``PATH``, which is what the setup blocks make. ``<!-- readme-test: output FILE -->`` ... ``<!--
   readme-test: end output -->`` encloses text pasted from FILE (written by
   an earlier block of the section): the README's text must equal the file,
   except the cells of table columns named ``wall s`` (timings). Set
@@ -31,21 +38,24 @@ The harness:
   build whose float kernels give other numbers: one built with
   ``--features ccqd-optimizer/avx512`` on an AVX-512 machine, or a machine
   without AVX2 and FMA; a trained network's run follows its kernels).
-* **Ports.** Blocks write the default endpoints ``tcp/127.0.0.1:7457``
-  (env server) and ``tcp/127.0.0.1:7460`` (policy service); the harness
-  replaces those two ports with free loopback ports, fresh per section, so
-  that the test never meets another process on the defaults. Every
-  background block must name its endpoint explicitly (``127.0.0.1:PORT``).
-* **Install.** The install block runs as written, in this interpreter's
-  virtualenv (``pip install -e`` of the already installed package takes
-  seconds); outside a virtualenv the test fails rather than install into
-  the system's Python.
+* **Ports.** Every section's servers listen on ports of their own
+  (``tcp/127.0.0.1:PORT``, each background block naming its endpoint
+  explicitly), so that a reader who leaves every server running meets no
+  "address in use"; the test checks that no two background blocks share a
+  port. The harness replaces every loopback port a block names
+  (``127.0.0.1:PORT``) with a free loopback port, fresh per section, so
+  that the test never meets another process on the README's ports.
+* **Install.** The install block from the clone runs as written, in this
+  interpreter's virtualenv (``pip install -e`` of the already installed
+  package takes seconds); outside a virtualenv the test fails rather than
+  install into the system's Python.
 """
 
 import json
 import os
 import re
 import select
+import shutil
 import signal
 import socket
 import subprocess
@@ -61,14 +71,15 @@ from conftest import BIN, REPO, binary, free_port
 README = REPO / "clients" / "python" / "README.md"
 BLOCK_TIMEOUT = 300.0  # seconds, any one block
 READY_TIMEOUT = 60.0  # seconds for a background server to come up
-DEFAULT_PORTS = (7457, 7460)
 LANGS = ("sh", "python")
 MARKER = re.compile(r"^<!--\s*readme-test:\s*(.*?)\s*-->\s*$")
+BLOCK_MARKERS = ("background", "setup")  # markers that qualify the block right after them
+LOOPBACK_PORT = re.compile(r"127\.0\.0\.1:(\d+)\b")
 
 
 class Block:
-    def __init__(self, lang, code, line, background):
-        self.lang, self.code, self.line, self.background = lang, code, line, background
+    def __init__(self, lang, code, line, background, setup=False):
+        self.lang, self.code, self.line, self.background, self.setup = lang, code, line, background, setup
 
     def where(self):
         return f"README.md:{self.line} ({self.lang} block)"
@@ -102,13 +113,20 @@ def parse(text):
                 i += 1
             if i == len(lines):
                 raise ValueError(f"README.md:{start + 1}: unclosed fence")
-            if pending not in (None, "background"):
-                raise ValueError(f"README.md:{start}: marker {pending!r} before a block (only 'background')")
-            sections[-1][1].append(Block(lang, "\n".join(body) + "\n", start + 2, pending == "background"))
+            if pending not in (None,) + BLOCK_MARKERS:
+                raise ValueError(f"README.md:{start}: marker {pending!r} before a block (only {', '.join(BLOCK_MARKERS)})")
+            if pending == "setup" and (len(sections) > 1 or lang != "sh"):
+                raise ValueError(
+                    f"README.md:{start}: a setup block is sh, in the preamble (one-time setup the test stands in for); "
+                    "a section's blocks all run"
+                )
+            sections[-1][1].append(
+                Block(lang, "\n".join(body) + "\n", start + 2, pending == "background", pending == "setup")
+            )
             pending = None
         elif m:
             what = m.group(1)
-            if what == "background":
+            if what in BLOCK_MARKERS:
                 pending = what
             elif what.startswith("output "):
                 path, start = what[len("output "):].strip(), i
@@ -123,7 +141,7 @@ def parse(text):
             else:
                 raise ValueError(f"README.md:{i + 1}: unknown marker {what!r}")
         elif pending is not None and line.strip():
-            raise ValueError(f"README.md:{i}: a background marker must be right before its block")
+            raise ValueError(f"README.md:{i}: a {pending} marker must be right before its block")
         i += 1
     return [s for s in sections if s[1]]
 
@@ -268,9 +286,31 @@ def test_the_readme_parses_into_runnable_sections():
     assert names[0] == "(preamble)" and "Your own simulator in ten lines" in names
     blocks = [b for _, items in sections for b in items if isinstance(b, Block)]
     assert {b.lang for b in blocks} == {"sh", "python"} and sum(b.background for b in blocks) >= 3
+    # The venv and the wheel install are set up, not run; everything else runs.
+    setup = [b for b in blocks if b.setup]
+    assert any("-m venv" in b.code for b in setup) and any(".whl" in b.code for b in setup)
+    assert any("pip install -e" in b.code for b in blocks if not b.setup), "the install from the clone runs"
+    # Every server left running has a port of its own: reading top to bottom
+    # with every server still up meets no "address in use".
+    servers = {}
     for b in blocks:
         if b.background:
-            assert re.search(r"127\.0\.0\.1:(7457|7460)\b", b.code), f"{b.where()}: a background block names its endpoint"
+            ports = LOOPBACK_PORT.findall(b.code)
+            assert ports, f"{b.where()}: a background block names its endpoint (tcp/127.0.0.1:PORT)"
+            assert ports[0] not in servers, f"{b.where()} listens on {ports[0]}, as {servers.get(ports[0])} does"
+            servers[ports[0]] = b.where()
+    with pytest.raises(ValueError, match="fence language 'pyhton'"):
+        parse("## x\n```pyhton\nprint(1)\n```\n")
+    with pytest.raises(ValueError, match="unknown marker 'backgroud'"):
+        parse("## x\n<!-- readme-test: backgroud -->\n```sh\ntrue\n```\n")
+    with pytest.raises(ValueError, match="right before its block"):
+        parse("## x\n<!-- readme-test: background -->\ntext\n```sh\ntrue\n```\n")
+    with pytest.raises(ValueError, match="a setup block is sh, in the preamble"):
+        parse("intro\n## x\n<!-- readme-test: setup -->\n```sh\ntrue\n```\n")
+    with pytest.raises(ValueError, match="a setup block is sh, in the preamble"):
+        parse("intro\n<!-- readme-test: setup -->\n```python\nprint(1)\n```\n")
+    pre = parse("intro\n<!-- readme-test: setup -->\n```sh\npython3 -m venv .venv\n```\n```sh\ntrue\n```\n")
+    assert [(b.setup, b.code) for b in pre[0][1]] == [(True, "python3 -m venv .venv\n"), (False, "true\n")]
     with pytest.raises(ValueError, match="fence language 'pyhton'"):
         parse("## x\n```pyhton\nprint(1)\n```\n")
     with pytest.raises(ValueError, match="unknown marker 'backgroud'"):
@@ -311,13 +351,20 @@ def test_every_readme_block_runs_as_written(tmp_path):
     strict = os.environ.get("CCQD_README_NUMBERS", "exact") != "structure"
     logs = tmp_path / "logs"
     logs.mkdir()
+    # What the setup blocks make, the test runs in: this virtualenv's python and pip first.
+    for tool in ("python", "pip"):
+        found = shutil.which(tool, path=env["PATH"])
+        assert found and Path(found).parent == Path(sys.executable).parent, f"{tool} on PATH is {found}, not this venv's"
     for s, (name, items) in enumerate(parse(README.read_text())):
-        ports = {d: free_port() for d in DEFAULT_PORTS}
+        ports = {}  # the README's port -> this section's free port
 
         def local(code):
-            for d, p in ports.items():
-                code = code.replace(f"127.0.0.1:{d}", f"127.0.0.1:{p}")
-            return code
+            def port(m):
+                if m.group(1) not in ports:
+                    ports[m.group(1)] = free_port()
+                return f"127.0.0.1:{ports[m.group(1)]}"
+
+            return LOOPBACK_PORT.sub(port, code)
 
         background, interpreter = [], None
         try:
@@ -334,6 +381,8 @@ def test_every_readme_block_runs_as_written(tmp_path):
                             f"machine whose numbers differ:\n--- README\n{item.text}--- this run\n{fresh}"
                         )
                     continue
+                if item.setup:
+                    continue  # one-time setup, stood in for by this virtualenv (checked above)
                 code = local(item.code)
                 if item.background:
                     script = logs / f"s{s}-b{k}.{'py' if item.lang == 'python' else 'sh'}"

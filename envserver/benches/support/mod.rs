@@ -59,6 +59,7 @@ impl Server {
             }
         }
         let session = NetConfig {
+            mode: None,
             config_file: None,
             listen: vec!["tcp/127.0.0.1:0".into()],
             connect: vec![format!("tcp/127.0.0.1:{port}")],

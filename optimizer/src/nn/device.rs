@@ -14,7 +14,7 @@ pub enum DeviceKind {
 #[derive(Debug, thiserror::Error)]
 pub enum DeviceError {
     #[error(
-        "device = \"cuda\": this build of ccqd has no CUDA support; use device = \"cpu\" (the default)"
+        "device = \"cuda\": ccqd has no CUDA support yet (networks train on the CPU only); use device = \"cpu\" (the default)"
     )]
     NotBuilt,
 }
