@@ -1,5 +1,10 @@
-//! The shell blocks of the Rust-side READMEs, checked as written: every
-//! command in a ```sh block must be one this checkout accepts.
+//! The shell blocks of the Rust-side READMEs and of docs/, checked as
+//! written: every command in a ```sh block must be one this checkout
+//! accepts (docs/deployment.md's blocks are run for real instead, by
+//! tests/tests/deploy/guide.rs). Then the references that docs/ keeps by
+//! hand, checked against the code: docs/configuration.md against the
+//! presets' RunConfig, and docs/own-simulator.md's task-file fields against
+//! envserver/src/taskdef.rs.
 //!
 //! Most of them are long jobs (a 20-minute study, `make test` itself), so
 //! they are not run here; instead each one is checked as far as it can be
@@ -11,7 +16,9 @@
 //!   repository) must exist;
 //! * `make T`: T is a target of the Makefile;
 //! * `scripts/X`: an executable script of the repository;
-//! * `cargo bench|run -p P --bench|--example N`: P has that bench or example;
+//! * `cargo bench|run|test -p P --bench|--example|--test N`: P has that
+//!   bench, example or test; `cargo install --path P`: P is a crate;
+//! * `export VAR=value`: an assignment, nothing run;
 //! * `python F.py ...`: F.py is a script of the repository (the Python
 //!   suite runs clients/python's examples themselves).
 //!
@@ -25,13 +32,35 @@ fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// The READMEs whose shell blocks this test checks.
+/// The READMEs whose shell blocks this test checks, besides every page of
+/// docs/ but those in [`RUN_ELSEWHERE`].
 const READMES: &[&str] = &[
     "README.md",
+    "CONTRIBUTING.md",
     "envserver/tasks/README.md",
     "envserver/assets/README.md",
     "optimizer/testdata/README.md",
 ];
+
+/// Pages of docs/ whose blocks another test runs for real.
+const RUN_ELSEWHERE: &[(&str, &str)] = &[(
+    "docs/deployment.md",
+    "tests/tests/deploy/guide.rs runs every block from the release bundle",
+)];
+
+/// Every file whose shell blocks this test checks.
+fn documents() -> Vec<String> {
+    let mut docs: Vec<String> = READMES.iter().map(|s| s.to_string()).collect();
+    let mut pages: Vec<String> = std::fs::read_dir(root().join("docs"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| format!("docs/{}", e.file_name().to_string_lossy()))
+        .filter(|p| p.ends_with(".md") && !RUN_ELSEWHERE.iter().any(|(r, _)| r == p))
+        .collect();
+    pages.sort();
+    docs.extend(pages);
+    docs
+}
 
 /// (file, line number, line) of every line in a ```sh block.
 fn sh_lines(file: &str) -> Vec<(String, usize, String)> {
@@ -115,6 +144,11 @@ fn problem(argv: &[String]) -> Option<String> {
     let (program, args) = argv.split_first()?;
     let name = program.rsplit('/').next().unwrap();
     match name {
+        // Only assignments (e.g. PATH), each to a value without a command in it.
+        "export" => args
+            .iter()
+            .find(|a| !a.contains('=') || a.contains("$(") || a.contains('`'))
+            .map(|a| format!("export {a}: only VAR=value assignments are checked")),
         "ccqd" | "ccqd-envserver" => {
             let out = std::process::Command::new(binary(name))
                 .args(args)
@@ -158,12 +192,25 @@ fn problem(argv: &[String]) -> Option<String> {
                     .find(|p| p[0] == flag)
                     .map(|p| p[1].to_string())
             };
+            if args.first() == Some(&"install") {
+                return match value("--path") {
+                    Some(p) if root().join(&p).join("Cargo.toml").is_file() => None,
+                    Some(p) => Some(format!("cargo install --path {p}: no crate there")),
+                    None => Some("cargo install without --path".into()),
+                };
+            }
+            if args.first() == Some(&"build") {
+                // A build of this workspace, in either profile.
+                return (!args.iter().all(|a| ["build", "--release", "--workspace", "--bins"].contains(a)))
+                    .then(|| format!("cargo {}: only builds of the workspace's binaries are checked", args.join(" ")));
+            }
             let package = value("-p")?;
             let dir = root().join(package.trim_start_matches("ccqd-"));
-            let (kind, dir, name) = match (value("--bench"), value("--example")) {
-                (Some(b), _) => ("bench", dir.join("benches"), b),
-                (None, Some(e)) => ("example", dir.join("examples"), e),
-                (None, None) => return Some("a cargo command this test does not know".into()),
+            let (kind, dir, name) = match (value("--bench"), value("--example"), value("--test")) {
+                (Some(b), _, _) => ("bench", dir.join("benches"), b),
+                (None, Some(e), _) => ("example", dir.join("examples"), e),
+                (None, None, Some(t)) => ("test", dir.join("tests"), t),
+                _ => return Some("a cargo command this test does not know".into()),
             };
             (!dir.join(format!("{name}.rs")).exists())
                 .then(|| format!("{package} has no {kind} {name}"))
@@ -183,8 +230,8 @@ fn problem(argv: &[String]) -> Option<String> {
 fn every_command_in_the_readmes_shell_blocks_is_accepted_as_written() {
     let mut checked = 0;
     let mut bad = Vec::new();
-    for file in READMES {
-        for (file, n, line) in sh_lines(file) {
+    for file in documents() {
+        for (file, n, line) in sh_lines(&file) {
             for argv in commands(&line) {
                 checked += 1;
                 if let Some(p) = problem(&argv) {
@@ -217,7 +264,15 @@ fn the_checker_itself_rejects_what_would_not_run() {
         "python clients/python/examples/serve_pendulum.py --listen tcp/127.0.0.1:7457 &"
     ));
     assert!(bad("cargo bench -p ccqd-optimizer --bench no_such_bench"));
+    assert!(!bad("cargo test -p ccqd-tests --test readme"));
+    assert!(bad("cargo test -p ccqd-tests --test no_such_test"));
     assert!(bad("rm -rf /"));
+    assert!(!bad(r#"export PATH="$PWD/target/debug:$PATH""#));
+    assert!(bad("export $(cat secrets)"));
+    assert!(!bad("cargo install --path optimizer"));
+    assert!(!bad("cargo build --release --workspace --bins"));
+    assert!(bad("cargo build --release --features evil"));
+    assert!(bad("cargo install --path no-such-crate"));
     assert!(!bad(
         "ccqd run --task hopper_uni --set me.batch_size=2   # a comment"
     ));
@@ -226,4 +281,277 @@ fn the_checker_itself_rejects_what_would_not_run() {
         words(r#"ccqd run --set "policy.hidden=[16, 16]" 'a b'"#),
         ["ccqd", "run", "--set", "policy.hidden=[16, 16]", "a b"]
     );
+}
+
+/// Every key of a config table, dotted, with its value as TOML writes it inline.
+fn flatten(prefix: &str, value: &toml::Value, out: &mut Vec<(String, String)>) {
+    match value {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{prefix}.{k}")
+                };
+                flatten(&key, v, out);
+            }
+        }
+        v => out.push((prefix.to_string(), v.to_string())),
+    }
+}
+
+fn preset_keys(name: &str) -> Vec<(String, String)> {
+    let config = ccqd_optimizer::config::resolve(name, None, &[]).unwrap();
+    let mut out = Vec::new();
+    flatten("", &toml::Value::try_from(&config).unwrap(), &mut out);
+    out
+}
+
+/// Do two inline TOML values say the same? Floats match where they round
+/// to the same f32 (the config's floats are f32: `0.005` is the
+/// 0.004999999888241291 that `ccqd config` prints).
+fn same_value(doc: &str, config: &str) -> bool {
+    fn parse(v: &str) -> Option<toml::Value> {
+        toml::from_str::<toml::Table>(&format!("v = {v}")).ok()?.remove("v")
+    }
+    fn eq(a: &toml::Value, b: &toml::Value) -> bool {
+        use toml::Value::*;
+        match (a, b) {
+            (Float(x), Float(y)) => *x as f32 == *y as f32,
+            (Integer(x), Float(y)) | (Float(y), Integer(x)) => *x as f32 == *y as f32,
+            (Array(x), Array(y)) => x.len() == y.len() && x.iter().zip(y).all(|(a, b)| eq(a, b)),
+            (Table(x), Table(y)) => {
+                x.len() == y.len() && x.iter().all(|(k, a)| y.get(k).is_some_and(|b| eq(a, b)))
+            }
+            (a, b) => a == b,
+        }
+    }
+    matches!((parse(doc), parse(config)), (Some(a), Some(b)) if eq(&a, &b))
+}
+
+/// `(key, cpu, paper)` of every row of docs/configuration.md's tables
+/// (`| `key` | `cpu value` | `paper value` | meaning |`).
+fn reference_rows(text: &str) -> Vec<(String, String, String)> {
+    let cell = |c: &str| c.trim().trim_matches('`').to_string();
+    text.lines()
+        .filter(|l| l.starts_with("| `"))
+        .map(|l| {
+            let cells: Vec<&str> = l.trim_matches('|').split(" | ").collect();
+            assert!(cells.len() >= 4, "a row without 4 cells: {l}");
+            (cell(cells[0]), cell(cells[1]), cell(cells[2]))
+        })
+        .collect()
+}
+
+/// docs/configuration.md lists every key a run's config has, with the
+/// `cpu` and `paper` presets' values as `ccqd config` prints them, and no
+/// key that a config does not have (keys absent from both presets, the
+/// optional ones, say `unset`).
+#[test]
+fn the_configuration_reference_lists_every_key_with_both_presets_defaults() {
+    let text = std::fs::read_to_string(root().join("docs/configuration.md")).unwrap();
+    let rows = reference_rows(&text);
+    let (cpu, paper) = (preset_keys("cpu"), preset_keys("paper"));
+    let mut bad = Vec::new();
+    for (key, value) in &cpu {
+        let paper_value = paper.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str());
+        match rows.iter().find(|(k, _, _)| k == key) {
+            None => bad.push(format!("{key}: not in docs/configuration.md")),
+            Some((_, c, p)) => {
+                if !same_value(c, value) {
+                    bad.push(format!("{key}: the cpu preset has {value}, the reference says {c}"));
+                }
+                if !paper_value.is_some_and(|v| same_value(p, v)) {
+                    bad.push(format!("{key}: the paper preset has {paper_value:?}, the reference says {p}"));
+                }
+            }
+        }
+    }
+    for (key, c, _) in &rows {
+        if !cpu.iter().any(|(k, _)| k == key) && c != "unset" {
+            bad.push(format!("{key}: in the reference but not in a run's config"));
+        }
+    }
+    assert!(cpu.len() > 50, "only {} keys: is flatten broken?", cpu.len());
+    assert!(bad.is_empty(), "docs/configuration.md is out of date:\n{}", bad.join("\n"));
+}
+
+/// A struct or tagged enum of envserver/src/taskdef.rs: its serde tag (enums),
+/// and per variant (one, unnamed, for a struct) its snake_case name and fields.
+#[derive(Debug, Default)]
+struct DefType {
+    tag: Option<String>,
+    variants: Vec<(String, Vec<String>)>,
+}
+
+fn snake(camel: &str) -> String {
+    let mut out = String::new();
+    for (i, c) in camel.chars().enumerate() {
+        if c.is_uppercase() && i > 0 {
+            out.push('_');
+        }
+        out.push(c.to_ascii_lowercase());
+    }
+    out
+}
+
+/// The task-definition types of taskdef.rs, read from its source (rustfmt's
+/// layout: structs' `pub field:` lines, enums' variants at 4 spaces with
+/// their fields inline or at 8).
+fn taskdef_types(src: &str) -> std::collections::BTreeMap<String, DefType> {
+    let mut types = std::collections::BTreeMap::new();
+    let mut tag = None;
+    let mut current: Option<(String, DefType, bool)> = None;
+    let field = |s: &str| -> Option<String> {
+        let s = s.trim().trim_start_matches("pub ");
+        let (name, _) = s.split_once(':')?;
+        (!name.contains(' ') && !name.starts_with("//") && !name.starts_with('#'))
+            .then(|| name.to_string())
+    };
+    for line in src.lines() {
+        if let Some(t) = line.split("tag = \"").nth(1) {
+            tag = t.split('"').next().map(String::from);
+        }
+        if let Some(rest) = line.strip_prefix("pub struct ").or(line.strip_prefix("pub enum ")) {
+            let name = rest.split_whitespace().next().unwrap().to_string();
+            let is_enum = line.starts_with("pub enum");
+            let mut def = DefType {
+                tag: if is_enum { tag.take() } else { None },
+                ..Default::default()
+            };
+            if !is_enum {
+                def.variants.push((String::new(), Vec::new()));
+            }
+            current = Some((name, def, is_enum));
+            continue;
+        }
+        let Some((name, def, is_enum)) = current.as_mut() else {
+            continue;
+        };
+        if line == "}" {
+            let (name, def, _) = current.take().unwrap();
+            types.insert(name, def);
+            tag = None;
+            continue;
+        }
+        let t = line.trim();
+        if t.starts_with("///") || t.starts_with("#[") || t.is_empty() {
+            continue;
+        }
+        if *is_enum && line.starts_with("    ") && !line.starts_with("     ") {
+            let variant = t.split(|c: char| !c.is_alphanumeric()).next().unwrap();
+            if variant.is_empty() {
+                continue; // the `},` closing a variant's fields
+            }
+            let mut fields = Vec::new();
+            if let Some(inner) = t.split_once('{').map(|(_, r)| r) {
+                fields.extend(inner.trim_end_matches([',', '}', ' ']).split(',').filter_map(field));
+            }
+            def.variants.push((snake(variant), fields));
+        } else if let Some(f) = field(t) {
+            let _ = name;
+            def.variants.last_mut().expect("a field inside a type").1.push(f);
+        }
+    }
+    types
+}
+
+/// docs/own-simulator.md's "Task-file fields" table names every field of
+/// every task-definition type at its path, each enum's tag with every
+/// variant, and for each field the variants that have it; and nothing else.
+#[test]
+fn the_task_file_reference_matches_taskdef_rs() {
+    let src = std::fs::read_to_string(root().join("envserver/src/taskdef.rs")).unwrap();
+    let types = taskdef_types(&src);
+    // Where each type sits in a task file.
+    let paths: &[(&str, &[&str])] = &[
+        ("TaskDef", &[""]),
+        ("ResetDef", &["reset."]),
+        ("Noise", &["reset.qpos_noise.", "reset.qvel_noise."]),
+        ("ObsBlock", &["observation[]."]),
+        ("RewardTerm", &["reward[]."]),
+        ("Termination", &["termination[]."]),
+        ("DescriptorDef", &["descriptor."]),
+        ("FeatureDef", &["descriptor.features[]."]),
+        ("StateScalar", &["of."]),
+    ];
+    assert_eq!(
+        types.keys().collect::<Vec<_>>(),
+        {
+            let mut k: Vec<&str> = paths.iter().map(|(t, _)| *t).collect();
+            k.sort();
+            k
+        },
+        "taskdef.rs has other types than this test knows: place each in `paths`"
+    );
+    let doc = std::fs::read_to_string(root().join("docs/own-simulator.md")).unwrap();
+    let table = doc
+        .split("## Task-file fields")
+        .nth(1)
+        .expect("docs/own-simulator.md has a \"## Task-file fields\" section");
+    // (field path, "for" cell, meaning) of each row.
+    let rows: Vec<(String, String, String)> = table
+        .lines()
+        .take_while(|l| !l.starts_with("## "))
+        .filter(|l| l.starts_with("| `"))
+        .map(|l| {
+            // `\|` is a bar inside a cell.
+            let l = l.replace("\\|", "\u{1}");
+            let cells: Vec<&str> = l.trim().trim_matches('|').split('|').map(str::trim).collect();
+            assert!(cells.len() == 5, "a row without 5 cells: {l}");
+            (cells[0].trim_matches('`').to_string(), cells[3].to_string(), cells[4].to_string())
+        })
+        .collect();
+    let mut expected = std::collections::BTreeSet::new();
+    let mut bad = Vec::new();
+    for (ty, prefixes) in paths {
+        let def = &types[*ty];
+        for prefix in *prefixes {
+            if let Some(tag) = &def.tag {
+                let path = format!("{prefix}{tag}");
+                expected.insert(path.clone());
+                match rows.iter().find(|(p, _, _)| *p == path) {
+                    None => bad.push(format!("{path}: no row")),
+                    Some((_, _, meaning)) => {
+                        for (v, _) in &def.variants {
+                            if !meaning.contains(&format!("\"{v}\"")) {
+                                bad.push(format!("{path}: the meaning does not name \"{v}\""));
+                            }
+                        }
+                    }
+                }
+            }
+            let mut fields: Vec<&String> = def.variants.iter().flat_map(|(_, f)| f).collect();
+            fields.sort();
+            fields.dedup();
+            for f in fields {
+                let path = format!("{prefix}{f}");
+                expected.insert(path.clone());
+                let having: Vec<&str> = def
+                    .variants
+                    .iter()
+                    .filter(|(_, fs)| fs.contains(f))
+                    .map(|(v, _)| v.as_str())
+                    .collect();
+                let Some((_, for_cell, _)) = rows.iter().find(|(p, _, _)| *p == path) else {
+                    bad.push(format!("{path}: no row"));
+                    continue;
+                };
+                let all = having.len() == def.variants.len();
+                let listed: Vec<&str> =
+                    for_cell.split(',').map(|v| v.trim().trim_matches('`')).filter(|v| !v.is_empty()).collect();
+                if !(all && listed.is_empty()) && listed != having {
+                    bad.push(format!("{path}: for {listed:?}, but taskdef.rs has it in {having:?}"));
+                }
+            }
+        }
+    }
+    // Fields of a type that holds another (`reset`, `observation`, `of`, ...) are rows too.
+    for (path, _, _) in &rows {
+        if !expected.contains(path) {
+            bad.push(format!("{path}: a row for no field of taskdef.rs"));
+        }
+    }
+    assert!(rows.len() > 40, "only {} rows: is the table's parser broken?", rows.len());
+    assert!(bad.is_empty(), "docs/own-simulator.md, Task-file fields:\n{}", bad.join("\n"));
 }
