@@ -54,6 +54,20 @@ fn make_certs(work: &Path, hosts: &[(&str, &str)]) -> Result<(), String> {
     Ok(())
 }
 
+/// An env server as `id` under the shipped secure config, run from host
+/// "env"'s folder, on a fresh loopback port: (process, port, endpoint).
+fn secure_envserver(work: &Path, id: &str) -> (EnvServerProcess, u16, String) {
+    let port = envproc::free_port().unwrap();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let mut cmd = Command::new(envserver());
+    cmd.current_dir(work.join("env"))
+        .arg("--zenoh-config")
+        .arg(configs().join("secure-envserver.json5"))
+        .args(["--id", id, "--listen", &endpoint, "--tasks", "hopper_uni"]);
+    let server = EnvServerProcess::spawn(cmd, id, port).unwrap_or_else(|e| panic!("{e}"));
+    (server, port, endpoint)
+}
+
 /// A session and client for `server_id` over TLS, from host `host`'s
 /// folder with the shipped config `config`.
 fn tls_client(
@@ -95,22 +109,7 @@ fn tls_with_access_control_admits_the_optimizer_and_refuses_an_outsider() {
         eprintln!("skipping: cannot make test certificates with openssl ({e})");
         return;
     }
-    let port = envproc::free_port().unwrap();
-    let endpoint = format!("tls/127.0.0.1:{port}");
-    let mut cmd = Command::new(envserver());
-    cmd.current_dir(work.join("env"))
-        .arg("--zenoh-config")
-        .arg(configs().join("secure-envserver.json5"))
-        .args([
-            "--id",
-            "secure-env",
-            "--listen",
-            &endpoint,
-            "--tasks",
-            "hopper_uni",
-        ]);
-    let _server =
-        EnvServerProcess::spawn(cmd, "secure-env", port).unwrap_or_else(|e| panic!("{e}"));
+    let (_server, port, endpoint) = secure_envserver(&work, "secure-env");
 
     // The optimizer's certificate: the server answers, and a run goes through.
     let (s1, ok) = tls_client(
@@ -337,14 +336,7 @@ fn a_foreign_certificate_a_port_in_use_and_an_absent_server_are_explained() {
     if let Err(e) = make_certs(&other, &[("opt", "ccqd-optimizer")]) {
         panic!("{e}");
     }
-    let port = envproc::free_port().unwrap();
-    let endpoint = format!("tls/127.0.0.1:{port}");
-    let mut cmd = Command::new(envserver());
-    cmd.current_dir(work.join("env"))
-        .arg("--zenoh-config")
-        .arg(configs().join("secure-envserver.json5"))
-        .args(["--id", "mistakes", "--listen", &endpoint, "--tasks", "hopper_uni"]);
-    let _server = EnvServerProcess::spawn(cmd, "mistakes", port).unwrap_or_else(|e| panic!("{e}"));
+    let (_server, _, endpoint) = secure_envserver(&work, "mistakes");
     let run = |dir: &Path, config: &str, env_server: &str| {
         let out = ccqd()
             .current_dir(dir)

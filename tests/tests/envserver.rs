@@ -741,9 +741,17 @@ fn bad_input_rollouts() {
     // 2 envs are live; 63 more would pass the cap of 64.
     let many = rollout_request(63, &mut rng);
     check("more envs than the cap", many, ErrorCode::TooManyEnvs);
-    // 100 policies of (8, 8) are ~78 kB, over this server's 64 KiB limit.
+    // 100 policies of (8, 8) are ~78 kB, over this server's 64 KiB limit:
+    // the client refuses it unsent, and sent anyway it gets `too_large`.
     let big = rollout_request(100, &mut rng);
-    check("oversized request", big, ErrorCode::TooLarge);
+    assert!(matches!(client.rollout(&big), Err(NetError::TooLarge { .. })));
+    let reply = client
+        .call_raw(EnvOp::Rollout, codec::encode(&big).unwrap())
+        .unwrap();
+    match codec::decode_reply::<()>(&reply).unwrap_err() {
+        CodecError::Remote(r) => assert_eq!(r.code, ErrorCode::TooLarge),
+        other => panic!("{other}"),
+    }
     client.rollout(&base).expect("a good rollout still runs");
     still_serves(&mut server, &client, &good);
 }

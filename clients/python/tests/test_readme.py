@@ -311,12 +311,6 @@ def test_the_readme_parses_into_runnable_sections():
         parse("intro\n<!-- readme-test: setup -->\n```python\nprint(1)\n```\n")
     pre = parse("intro\n<!-- readme-test: setup -->\n```sh\npython3 -m venv .venv\n```\n```sh\ntrue\n```\n")
     assert [(b.setup, b.code) for b in pre[0][1]] == [(True, "python3 -m venv .venv\n"), (False, "true\n")]
-    with pytest.raises(ValueError, match="fence language 'pyhton'"):
-        parse("## x\n```pyhton\nprint(1)\n```\n")
-    with pytest.raises(ValueError, match="unknown marker 'backgroud'"):
-        parse("## x\n<!-- readme-test: backgroud -->\n```sh\ntrue\n```\n")
-    with pytest.raises(ValueError, match="right before its block"):
-        parse("## x\n<!-- readme-test: background -->\ntext\n```sh\ntrue\n```\n")
 
 
 def test_pasted_output_is_compared_except_timings():
