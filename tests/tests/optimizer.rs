@@ -567,3 +567,106 @@ fn a_local_env_server_without_libmujoco_is_explained() {
     );
     assert!(!err.contains("panicked"), "{err}");
 }
+
+/// The goldens of tests/golden/ (tests/golden/README.md): archives and a
+/// checkpoint written before the optimizer's modules were laid out anew, so
+/// that every move of code can show it changed no byte.
+fn golden(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("golden").join(name)
+}
+
+/// Compares `bytes` with the golden file `name`, or (re)writes it when
+/// CCQD_BLESS_GOLDENS=1; returns what differs.
+fn check_golden(name: &str, bytes: &[u8]) -> Option<String> {
+    let path = golden(name);
+    if std::env::var_os("CCQD_BLESS_GOLDENS").is_some_and(|v| v == "1") {
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(&path, bytes).unwrap();
+        eprintln!("wrote {}", path.display());
+        return None;
+    }
+    match std::fs::read(&path) {
+        Ok(want) if want == bytes => None,
+        Ok(want) => Some(format!(
+            "{name}: {} bytes differ from the golden's {} (first at byte {})",
+            bytes.len(),
+            want.len(),
+            bytes.iter().zip(&want).position(|(a, b)| a != b).unwrap_or(bytes.len().min(want.len()))
+        )),
+        Err(e) => Some(format!("{name}: no golden ({e}); CCQD_BLESS_GOLDENS=1 writes it")),
+    }
+}
+
+/// Every algorithm that runs on MuJoCo tasks, at the small sizes of the
+/// kill-and-resume tests above (conv policies on an image task are the
+/// Python suite's: clients/python/tests/test_atari.py).
+fn golden_algorithms() -> Vec<(&'static str, Vec<&'static str>)> {
+    vec![
+        ("me", vec!["--algo", "me"]),
+        ("pga-me", SMALL_PGA.to_vec()),
+        ("qd-pg", small_qdpg()),
+        ("omg-mega", small_gradient("omg-mega", &["omg.offspring=8"])),
+        (
+            "pbt-me",
+            small_gradient(
+                "pbt-me",
+                &["pbt.agents=10", "pbt.ga_offspring=22", "pbt.train_episodes=1", "pbt.replay_capacity=20000"],
+            ),
+        ),
+        ("ccqd", SMALL_CCQD.to_vec()),
+    ]
+}
+
+/// Three generations of each algorithm from fixed seeds write, byte for
+/// byte, the archive they wrote when the goldens were made. Draws may not
+/// be reordered, nor any sum: any change to what a run computes shows here.
+#[test]
+fn three_generations_of_every_algorithm_write_the_golden_archives() {
+    let mut bad = Vec::new();
+    for (name, args) in golden_algorithms() {
+        let out = tmp(&format!("golden-{name}"));
+        let st = small_run("1000000", &out, &args)
+            .args(["--set", "max_generations=3"])
+            .stdout(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success(), "{name}");
+        let bytes = std::fs::read(out.join("archive.msgpack")).unwrap();
+        bad.extend(check_golden(&format!("archives/{name}.msgpack"), &bytes));
+        if name == "ccqd" && std::env::var_os("CCQD_BLESS_GOLDENS").is_some_and(|v| v == "1") {
+            // The checkpoint golden: the same run, stopped after two generations.
+            let two = tmp("golden-ccqd-two");
+            let st = small_run("1000000", &two, &args)
+                .args(["--set", "max_generations=2"])
+                .stdout(Stdio::null())
+                .status()
+                .unwrap();
+            assert!(st.success());
+            for file in ["config.toml", "checkpoint.msgpack"] {
+                check_golden(&format!("ccqd-checkpoint/{file}"), &std::fs::read(two.join(file)).unwrap());
+            }
+        }
+        let _ = std::fs::remove_dir_all(&out);
+    }
+    assert!(bad.is_empty(), "archives differ from tests/golden/:\n{}", bad.join("\n"));
+}
+
+/// A checkpoint written before the layout moved (CCQD's: every network,
+/// Adam state, association and the replay buffer) still resumes, to the
+/// golden archive of the uninterrupted run.
+#[test]
+fn a_committed_ccqd_checkpoint_resumes_to_the_golden_archive() {
+    let dir = tmp("golden-resume");
+    std::fs::create_dir_all(&dir).unwrap();
+    let config = std::fs::read_to_string(golden("ccqd-checkpoint/config.toml")).unwrap();
+    assert!(config.contains("max_generations = 2"), "the golden checkpoint is of a two-generation run");
+    // A resume may raise max_generations (and the budget): one more generation.
+    std::fs::write(dir.join("config.toml"), config.replace("max_generations = 2", "max_generations = 3")).unwrap();
+    std::fs::copy(golden("ccqd-checkpoint/checkpoint.msgpack"), dir.join("checkpoint.msgpack")).unwrap();
+    let out = ccqd().arg("resume").arg(&dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let bytes = std::fs::read(dir.join("archive.msgpack")).unwrap();
+    if std::env::var_os("CCQD_BLESS_GOLDENS").is_none() {
+        assert_eq!(check_golden("archives/ccqd.msgpack", &bytes), None);
+    }
+}

@@ -40,6 +40,7 @@ const READMES: &[&str] = &[
     "envserver/tasks/README.md",
     "envserver/assets/README.md",
     "optimizer/testdata/README.md",
+    "tests/golden/README.md",
 ];
 
 /// Pages of docs/ whose blocks another test runs for real.

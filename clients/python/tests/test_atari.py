@@ -1,6 +1,7 @@
 """Atari Pong served from Python: u8 frames and discrete actions end to end
 (the ROM comes with ale-py)."""
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -275,6 +276,28 @@ def test_ccqd_coevolves_conv_representations_at_each_split(pong_server, tmp_path
     assert all("association" in e for e in a["elites"]), "every elite knows its representation"
     r = ccqd("run", "--task", "pong", "--algo", "ccqd", "--preset", "atari-cpu", "--budget", "700", "--env-server", endpoint, "--out", tmp_path / "bad", *TINY, "--set", "ccqd.split=4")
     assert r.returncode != 0 and "ccqd.split = 4" in r.stderr and "conv" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("algo", ["dqn-me", "ccqd"])
+def test_three_generations_on_the_served_pong_write_the_golden_archive(pong_server, tmp_path, algo):
+    """The image-task half of tests/golden/ (tests/golden/README.md): conv
+    policies, from a fixed seed, give the archive they gave when the goldens
+    were made, byte for byte. CCQD_BLESS_GOLDENS=1 rewrites it."""
+    from conftest import REPO
+
+    endpoint, _ = pong_server
+    run = tmp_path / algo
+    r = ccqd("run", "--task", "pong", "--algo", algo, "--preset", "atari-cpu", "--budget", "1000000", "--seed", "7",
+             "--env-server", endpoint, "--out", run, *TINY, "--set", "max_generations=3")
+    assert r.returncode == 0, r.stderr
+    got = (run / "archive.msgpack").read_bytes()
+    path = REPO / "tests" / "golden" / "archives" / f"pong-{algo}.msgpack"
+    if os.environ.get("CCQD_BLESS_GOLDENS") == "1":
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(got)
+    assert path.exists(), f"no golden {path}; CCQD_BLESS_GOLDENS=1 writes it"
+    want = path.read_bytes()
+    assert got == want, f"{algo} on pong: {len(got)} bytes differ from the golden's {len(want)}"
 
 
 @pytest.mark.parametrize("algo", ["dqn-me", "ccqd"])
