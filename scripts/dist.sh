@@ -60,6 +60,10 @@ trap 'rm -rf "$stage"' EXIT
 dir="$stage/$name"
 mkdir -p "$dir/bin" "$dir/lib" "$dir/scripts" "$dir/docs" "$dir/python" "$out"
 cp "$target/ccqd" "$target/ccqd-envserver" "$dir/bin/"
+# Line tables are for developers; the symbols stay, for backtraces.
+if command -v strip >/dev/null; then
+  strip --strip-debug "$dir"/bin/*
+fi
 for b in "$dir"/bin/*; do
   # Only ccqd-envserver links libmujoco; a binary with no rpath keeps none.
   if [ -n "$("$patchelf" --print-rpath "$b")" ]; then

@@ -80,9 +80,13 @@ pub fn run(
     wrap: impl FnOnce(Handler<EnvOp>) -> Handler<EnvOp>,
 ) -> anyhow::Result<()> {
     if args.list_tasks {
+        use std::io::Write;
+        let mut out = std::io::stdout().lock();
         for t in builtin::all()? {
             let s = &t.spec;
-            println!(
+            // A reader that stops early (`| head`) ends the listing, not the process with a panic.
+            let line = writeln!(
+                out,
                 "{:16} obs {:4} act {:3} desc {} offset {:8.4} bytes/env {:8}  {}",
                 s.name,
                 s.observation_space.dim(),
@@ -92,6 +96,9 @@ pub fn run(
                 t.bytes_per_env,
                 s.description
             );
+            if line.is_err() {
+                break;
+            }
         }
         return Ok(());
     }

@@ -425,7 +425,9 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             println!("{}", run::describe(&out, &summary));
         }
         Command::Config { config } => {
-            print!("{}", toml::to_string(&config.resolve()?)?);
+            let text = toml::to_string(&config.resolve()?)?;
+            // A reader that stops early (`| head`) is no error.
+            let _ = std::io::Write::write_all(&mut std::io::stdout(), text.as_bytes());
         }
         Command::Resume {
             run_dir,
