@@ -459,7 +459,11 @@ impl Service {
             unsafe {
                 libc::malloc_trim(0);
             }
-            tracing::info!(freed, idle_s = self.config.pool_idle.as_secs_f64(), "freed pooled envs after an idle period");
+            tracing::info!(
+                freed,
+                idle_s = self.config.pool_idle.as_secs_f64(),
+                "freed pooled envs after an idle period"
+            );
         }
         freed
     }

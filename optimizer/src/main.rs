@@ -415,8 +415,13 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             let config = config.resolve()?;
             let out = out.unwrap_or_else(|| {
                 PathBuf::from(
-                    format!("runs/{}-{}-s{}", config.task, config.algo.name(), config.seed)
-                        .to_lowercase(),
+                    format!(
+                        "runs/{}-{}-s{}",
+                        config.task,
+                        config.algo.name(),
+                        config.seed
+                    )
+                    .to_lowercase(),
                 )
             });
             let dir = RunDir::create(&out, &config, overwrite)?;
@@ -864,8 +869,14 @@ mod tests {
 fn observation_rows(text: &str) -> anyhow::Result<Vec<Vec<f32>>> {
     let value: serde_json::Value = serde_json::from_str(text)
         .context("observations: JSON, an array of observations ([[o1, o2, ...], ...]) or one ([o1, o2, ...])")?;
-    let one = value.as_array().is_some_and(|a| a.iter().all(|v| v.is_number()));
-    let value = if one { serde_json::Value::Array(vec![value]) } else { value };
+    let one = value
+        .as_array()
+        .is_some_and(|a| a.iter().all(|v| v.is_number()));
+    let value = if one {
+        serde_json::Value::Array(vec![value])
+    } else {
+        value
+    };
     serde_json::from_value(value)
         .context("observations: an array of arrays of numbers ([[o1, o2, ...], ...])")
 }

@@ -44,7 +44,11 @@ pub enum NetError {
     #[error("{key} answered with a zenoh error: {message}")]
     ReplyError { key: String, message: String },
     #[error("request to {key} is {bytes} bytes, over the server's limit of {limit} (its --max-request-bytes): not sent; send fewer envs or parameters per request, or raise the server's limit")]
-    TooLarge { key: String, bytes: usize, limit: u64 },
+    TooLarge {
+        key: String,
+        bytes: usize,
+        limit: u64,
+    },
 }
 
 impl NetError {
@@ -124,7 +128,9 @@ impl NetConfig {
             tried.push(format!("mode {m}"));
         }
         let lower = message.to_lowercase();
-        let hint: &str = if lower.contains("address already in use") || lower.contains("address in use") {
+        let hint: &str = if lower.contains("address already in use")
+            || lower.contains("address in use")
+        {
             "; the port is in use: another process (another ccqd-envserver or ccqd serve?) listens on it; stop it or listen on another port (--listen)"
         } else if (lower.contains("unable to connect") || lower.contains("connection refused"))
             && self.connect.iter().any(|e| e.starts_with("tls/"))
@@ -134,13 +140,20 @@ impl NetConfig {
             "; nothing accepted the connection: check that the router or server runs, listens on that address and port, and that a firewall lets the port through (docs/deployment.md, Ports)"
         } else if lower.contains("cannot assign requested address") {
             "; this host has no such address: listen on one of its own addresses (ip addr)"
-        } else if lower.contains("certificate") || lower.contains("private key") || lower.contains("tls") {
+        } else if lower.contains("certificate")
+            || lower.contains("private key")
+            || lower.contains("tls")
+        {
             "; check the certificate, key and CA paths in the config (relative to the working directory) and that the CA signed the certificate (scripts/make-certs.sh)"
         } else {
             ""
         };
         NetError::Open {
-            tried: if tried.is_empty() { "defaults".into() } else { tried.join("; ") },
+            tried: if tried.is_empty() {
+                "defaults".into()
+            } else {
+                tried.join("; ")
+            },
             message,
             hint: hint.into(),
         }
@@ -406,7 +419,11 @@ impl EnvClient {
 
     /// The limit requests are checked against, if known.
     pub fn request_limit(&self) -> Option<u64> {
-        Some(self.request_limit.load(std::sync::atomic::Ordering::Relaxed)).filter(|&l| l > 0)
+        Some(
+            self.request_limit
+                .load(std::sync::atomic::Ordering::Relaxed),
+        )
+        .filter(|&l| l > 0)
     }
 
     pub fn server_id(&self) -> &str {

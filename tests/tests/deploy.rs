@@ -79,7 +79,10 @@ fn tls_client(
 ) -> (zenoh::Session, EnvClient) {
     let text = std::fs::read_to_string(configs().join(config))
         .unwrap()
-        .replace("\"certs/", &format!("\"{}/certs/", work.join(host).display()));
+        .replace(
+            "\"certs/",
+            &format!("\"{}/certs/", work.join(host).display()),
+        );
     let path = work.join(format!("client-{host}.json5"));
     std::fs::write(&path, text).unwrap();
     let session = NetConfig {
@@ -357,8 +360,15 @@ fn a_foreign_certificate_a_port_in_use_and_an_absent_server_are_explained() {
         foreign.contains(&endpoint) && foreign.contains("one CA signed both certificates"),
         "{foreign}"
     );
-    let absent = run(&work, "client.json5", &format!("tcp/127.0.0.1:{}", envproc::free_port().unwrap()));
-    assert!(absent.contains("nothing accepted the connection"), "{absent}");
+    let absent = run(
+        &work,
+        "client.json5",
+        &format!("tcp/127.0.0.1:{}", envproc::free_port().unwrap()),
+    );
+    assert!(
+        absent.contains("nothing accepted the connection"),
+        "{absent}"
+    );
     // The env server's port, taken.
     let busy = Command::new(envserver())
         .current_dir(work.join("env"))
@@ -368,5 +378,8 @@ fn a_foreign_certificate_a_port_in_use_and_an_absent_server_are_explained() {
         .output()
         .unwrap();
     let err = String::from_utf8_lossy(&busy.stderr);
-    assert!(!busy.status.success() && err.contains("the port is in use"), "{err}");
+    assert!(
+        !busy.status.success() && err.contains("the port is in use"),
+        "{err}"
+    );
 }

@@ -744,7 +744,10 @@ fn bad_input_rollouts() {
     // 100 policies of (8, 8) are ~78 kB, over this server's 64 KiB limit:
     // the client refuses it unsent, and sent anyway it gets `too_large`.
     let big = rollout_request(100, &mut rng);
-    assert!(matches!(client.rollout(&big), Err(NetError::TooLarge { .. })));
+    assert!(matches!(
+        client.rollout(&big),
+        Err(NetError::TooLarge { .. })
+    ));
     let reply = client
         .call_raw(EnvOp::Rollout, codec::encode(&big).unwrap())
         .unwrap();
@@ -1113,7 +1116,10 @@ fn an_idle_server_gives_pooled_env_memory_back() {
     let busy = memory(pid, "VmRSS");
     client.close(o.session_id).unwrap();
     let held = busy.saturating_sub(idle);
-    assert!(held > 100 << 20, "{n} hopper envs hold {held} bytes: too few to measure");
+    assert!(
+        held > 100 << 20,
+        "{n} hopper envs hold {held} bytes: too few to measure"
+    );
     let start = std::time::Instant::now();
     let mut now = memory(pid, "VmRSS");
     while now.saturating_sub(idle) > held / 4 && start.elapsed() < Duration::from_secs(15) {

@@ -572,7 +572,9 @@ fn a_local_env_server_without_libmujoco_is_explained() {
 /// checkpoint written before the optimizer's modules were laid out anew, so
 /// that every move of code can show it changed no byte.
 fn golden(name: &str) -> std::path::PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("golden").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("golden")
+        .join(name)
 }
 
 /// Compares `bytes` with the golden file `name`, or (re)writes it when
@@ -591,9 +593,15 @@ fn check_golden(name: &str, bytes: &[u8]) -> Option<String> {
             "{name}: {} bytes differ from the golden's {} (first at byte {})",
             bytes.len(),
             want.len(),
-            bytes.iter().zip(&want).position(|(a, b)| a != b).unwrap_or(bytes.len().min(want.len()))
+            bytes
+                .iter()
+                .zip(&want)
+                .position(|(a, b)| a != b)
+                .unwrap_or(bytes.len().min(want.len()))
         )),
-        Err(e) => Some(format!("{name}: no golden ({e}); CCQD_BLESS_GOLDENS=1 writes it")),
+        Err(e) => Some(format!(
+            "{name}: no golden ({e}); CCQD_BLESS_GOLDENS=1 writes it"
+        )),
     }
 }
 
@@ -610,7 +618,12 @@ fn golden_algorithms() -> Vec<(&'static str, Vec<&'static str>)> {
             "pbt-me",
             small_gradient(
                 "pbt-me",
-                &["pbt.agents=10", "pbt.ga_offspring=22", "pbt.train_episodes=1", "pbt.replay_capacity=20000"],
+                &[
+                    "pbt.agents=10",
+                    "pbt.ga_offspring=22",
+                    "pbt.train_episodes=1",
+                    "pbt.replay_capacity=20000",
+                ],
             ),
         ),
         ("ccqd", SMALL_CCQD.to_vec()),
@@ -643,12 +656,19 @@ fn three_generations_of_every_algorithm_write_the_golden_archives() {
                 .unwrap();
             assert!(st.success());
             for file in ["config.toml", "checkpoint.msgpack"] {
-                check_golden(&format!("ccqd-checkpoint/{file}"), &std::fs::read(two.join(file)).unwrap());
+                check_golden(
+                    &format!("ccqd-checkpoint/{file}"),
+                    &std::fs::read(two.join(file)).unwrap(),
+                );
             }
         }
         let _ = std::fs::remove_dir_all(&out);
     }
-    assert!(bad.is_empty(), "archives differ from tests/golden/:\n{}", bad.join("\n"));
+    assert!(
+        bad.is_empty(),
+        "archives differ from tests/golden/:\n{}",
+        bad.join("\n")
+    );
 }
 
 /// A checkpoint written before the layout moved (CCQD's: every network,
@@ -659,12 +679,27 @@ fn a_committed_ccqd_checkpoint_resumes_to_the_golden_archive() {
     let dir = tmp("golden-resume");
     std::fs::create_dir_all(&dir).unwrap();
     let config = std::fs::read_to_string(golden("ccqd-checkpoint/config.toml")).unwrap();
-    assert!(config.contains("max_generations = 2"), "the golden checkpoint is of a two-generation run");
+    assert!(
+        config.contains("max_generations = 2"),
+        "the golden checkpoint is of a two-generation run"
+    );
     // A resume may raise max_generations (and the budget): one more generation.
-    std::fs::write(dir.join("config.toml"), config.replace("max_generations = 2", "max_generations = 3")).unwrap();
-    std::fs::copy(golden("ccqd-checkpoint/checkpoint.msgpack"), dir.join("checkpoint.msgpack")).unwrap();
+    std::fs::write(
+        dir.join("config.toml"),
+        config.replace("max_generations = 2", "max_generations = 3"),
+    )
+    .unwrap();
+    std::fs::copy(
+        golden("ccqd-checkpoint/checkpoint.msgpack"),
+        dir.join("checkpoint.msgpack"),
+    )
+    .unwrap();
     let out = ccqd().arg("resume").arg(&dir).output().unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let bytes = std::fs::read(dir.join("archive.msgpack")).unwrap();
     if std::env::var_os("CCQD_BLESS_GOLDENS").is_none() {
         assert_eq!(check_golden("archives/ccqd.msgpack", &bytes), None);

@@ -167,7 +167,11 @@ fn a_served_archive_lists_fetches_and_acts_like_the_optimizer() {
         .arg(serde_json::to_string(&rows).unwrap())
         .output()
         .unwrap();
-    assert!(flag.status.success(), "{}", String::from_utf8_lossy(&flag.stderr));
+    assert!(
+        flag.status.success(),
+        "{}",
+        String::from_utf8_lossy(&flag.stderr)
+    );
     assert_eq!(flag.stdout, out.stdout, "--obs prints what stdin gave");
     let one = ccqd()
         .arg("act")
@@ -180,9 +184,17 @@ fn a_served_archive_lists_fetches_and_acts_like_the_optimizer() {
     let v: serde_json::Value = serde_json::from_slice(&one.stdout).unwrap();
     assert_eq!(v["actions"].as_array().unwrap().len(), 1);
     for bad in ["[[1, 2]]", "not json", "[[\"a\"]]"] {
-        let r = ccqd().arg("act").arg(&dir).args(["--obs", bad]).output().unwrap();
+        let r = ccqd()
+            .arg("act")
+            .arg(&dir)
+            .args(["--obs", bad])
+            .output()
+            .unwrap();
         let err = String::from_utf8_lossy(&r.stderr);
-        assert!(!r.status.success() && err.contains("observation"), "{bad}: {err}");
+        assert!(
+            !r.status.success() && err.contains("observation"),
+            "{bad}: {err}"
+        );
         assert!(!err.contains("panicked"), "{err}");
     }
 

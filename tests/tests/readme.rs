@@ -202,8 +202,15 @@ fn problem(argv: &[String]) -> Option<String> {
             }
             if args.first() == Some(&"build") {
                 // A build of this workspace, in either profile.
-                return (!args.iter().all(|a| ["build", "--release", "--workspace", "--bins"].contains(a)))
-                    .then(|| format!("cargo {}: only builds of the workspace's binaries are checked", args.join(" ")));
+                return (!args
+                    .iter()
+                    .all(|a| ["build", "--release", "--workspace", "--bins"].contains(a)))
+                .then(|| {
+                    format!(
+                        "cargo {}: only builds of the workspace's binaries are checked",
+                        args.join(" ")
+                    )
+                });
             }
             let package = value("-p")?;
             let dir = root().join(package.trim_start_matches("ccqd-"));
@@ -313,7 +320,9 @@ fn preset_keys(name: &str) -> Vec<(String, String)> {
 /// 0.004999999888241291 that `ccqd config` prints).
 fn same_value(doc: &str, config: &str) -> bool {
     fn parse(v: &str) -> Option<toml::Value> {
-        toml::from_str::<toml::Table>(&format!("v = {v}")).ok()?.remove("v")
+        toml::from_str::<toml::Table>(&format!("v = {v}"))
+            .ok()?
+            .remove("v")
     }
     fn eq(a: &toml::Value, b: &toml::Value) -> bool {
         use toml::Value::*;
@@ -355,15 +364,22 @@ fn the_configuration_reference_lists_every_key_with_both_presets_defaults() {
     let (cpu, paper) = (preset_keys("cpu"), preset_keys("paper"));
     let mut bad = Vec::new();
     for (key, value) in &cpu {
-        let paper_value = paper.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str());
+        let paper_value = paper
+            .iter()
+            .find(|(k, _)| k == key)
+            .map(|(_, v)| v.as_str());
         match rows.iter().find(|(k, _, _)| k == key) {
             None => bad.push(format!("{key}: not in docs/configuration.md")),
             Some((_, c, p)) => {
                 if !same_value(c, value) {
-                    bad.push(format!("{key}: the cpu preset has {value}, the reference says {c}"));
+                    bad.push(format!(
+                        "{key}: the cpu preset has {value}, the reference says {c}"
+                    ));
                 }
                 if !paper_value.is_some_and(|v| same_value(p, v)) {
-                    bad.push(format!("{key}: the paper preset has {paper_value:?}, the reference says {p}"));
+                    bad.push(format!(
+                        "{key}: the paper preset has {paper_value:?}, the reference says {p}"
+                    ));
                 }
             }
         }
@@ -373,8 +389,16 @@ fn the_configuration_reference_lists_every_key_with_both_presets_defaults() {
             bad.push(format!("{key}: in the reference but not in a run's config"));
         }
     }
-    assert!(cpu.len() > 50, "only {} keys: is flatten broken?", cpu.len());
-    assert!(bad.is_empty(), "docs/configuration.md is out of date:\n{}", bad.join("\n"));
+    assert!(
+        cpu.len() > 50,
+        "only {} keys: is flatten broken?",
+        cpu.len()
+    );
+    assert!(
+        bad.is_empty(),
+        "docs/configuration.md is out of date:\n{}",
+        bad.join("\n")
+    );
 }
 
 /// A struct or tagged enum of envserver/src/taskdef.rs: its serde tag (enums),
@@ -413,7 +437,10 @@ fn taskdef_types(src: &str) -> std::collections::BTreeMap<String, DefType> {
         if let Some(t) = line.split("tag = \"").nth(1) {
             tag = t.split('"').next().map(String::from);
         }
-        if let Some(rest) = line.strip_prefix("pub struct ").or(line.strip_prefix("pub enum ")) {
+        if let Some(rest) = line
+            .strip_prefix("pub struct ")
+            .or(line.strip_prefix("pub enum "))
+        {
             let name = rest.split_whitespace().next().unwrap().to_string();
             let is_enum = line.starts_with("pub enum");
             let mut def = DefType {
@@ -446,12 +473,21 @@ fn taskdef_types(src: &str) -> std::collections::BTreeMap<String, DefType> {
             }
             let mut fields = Vec::new();
             if let Some(inner) = t.split_once('{').map(|(_, r)| r) {
-                fields.extend(inner.trim_end_matches([',', '}', ' ']).split(',').filter_map(field));
+                fields.extend(
+                    inner
+                        .trim_end_matches([',', '}', ' '])
+                        .split(',')
+                        .filter_map(field),
+                );
             }
             def.variants.push((snake(variant), fields));
         } else if let Some(f) = field(t) {
             let _ = name;
-            def.variants.last_mut().expect("a field inside a type").1.push(f);
+            def.variants
+                .last_mut()
+                .expect("a field inside a type")
+                .1
+                .push(f);
         }
     }
     types
@@ -498,9 +534,18 @@ fn the_task_file_reference_matches_taskdef_rs() {
         .map(|l| {
             // `\|` is a bar inside a cell.
             let l = l.replace("\\|", "\u{1}");
-            let cells: Vec<&str> = l.trim().trim_matches('|').split('|').map(str::trim).collect();
+            let cells: Vec<&str> = l
+                .trim()
+                .trim_matches('|')
+                .split('|')
+                .map(str::trim)
+                .collect();
             assert!(cells.len() == 5, "a row without 5 cells: {l}");
-            (cells[0].trim_matches('`').to_string(), cells[3].to_string(), cells[4].to_string())
+            (
+                cells[0].trim_matches('`').to_string(),
+                cells[3].to_string(),
+                cells[4].to_string(),
+            )
         })
         .collect();
     let mut expected = std::collections::BTreeSet::new();
@@ -539,10 +584,15 @@ fn the_task_file_reference_matches_taskdef_rs() {
                     continue;
                 };
                 let all = having.len() == def.variants.len();
-                let listed: Vec<&str> =
-                    for_cell.split(',').map(|v| v.trim().trim_matches('`')).filter(|v| !v.is_empty()).collect();
+                let listed: Vec<&str> = for_cell
+                    .split(',')
+                    .map(|v| v.trim().trim_matches('`'))
+                    .filter(|v| !v.is_empty())
+                    .collect();
                 if !(all && listed.is_empty()) && listed != having {
-                    bad.push(format!("{path}: for {listed:?}, but taskdef.rs has it in {having:?}"));
+                    bad.push(format!(
+                        "{path}: for {listed:?}, but taskdef.rs has it in {having:?}"
+                    ));
                 }
             }
         }
@@ -553,6 +603,14 @@ fn the_task_file_reference_matches_taskdef_rs() {
             bad.push(format!("{path}: a row for no field of taskdef.rs"));
         }
     }
-    assert!(rows.len() > 40, "only {} rows: is the table's parser broken?", rows.len());
-    assert!(bad.is_empty(), "docs/own-simulator.md, Task-file fields:\n{}", bad.join("\n"));
+    assert!(
+        rows.len() > 40,
+        "only {} rows: is the table's parser broken?",
+        rows.len()
+    );
+    assert!(
+        bad.is_empty(),
+        "docs/own-simulator.md, Task-file fields:\n{}",
+        bad.join("\n")
+    );
 }

@@ -57,15 +57,20 @@ fn blocks(text: &str) -> Result<Vec<Block>, String> {
         if let Some(h) = line.strip_prefix("## ") {
             section = h.trim().to_string();
         } else if let Some(m) = line.trim().strip_prefix("<!-- deploy-test:") {
-            let m = m.strip_suffix("-->").ok_or(format!("line {}: unclosed marker", i + 1))?;
+            let m = m
+                .strip_suffix("-->")
+                .ok_or(format!("line {}: unclosed marker", i + 1))?;
             marker = Some((i + 1, m.trim().to_string()));
         } else if line.trim_start().starts_with("```sh") {
-            let (at, m) = marker
-                .take()
-                .ok_or(format!("line {}: a sh block without a deploy-test marker", i + 1))?;
+            let (at, m) = marker.take().ok_or(format!(
+                "line {}: a sh block without a deploy-test marker",
+                i + 1
+            ))?;
             let mut code = String::new();
             loop {
-                let (_, l) = lines.next().ok_or(format!("line {}: unclosed block", i + 1))?;
+                let (_, l) = lines
+                    .next()
+                    .ok_or(format!("line {}: unclosed block", i + 1))?;
                 if l.trim_start().starts_with("```") {
                     break;
                 }
@@ -102,11 +107,15 @@ fn parse_marker(line: usize, m: &str, section: &str, code: String) -> Result<Blo
             b.hosts = r[..end].split(',').map(str::to_string).collect();
             rest = r[end..].trim_start();
         } else if let Some(r) = rest.strip_prefix("background=\"") {
-            let end = r.find('"').ok_or(format!("line {line}: unclosed background text"))?;
+            let end = r
+                .find('"')
+                .ok_or(format!("line {line}: unclosed background text"))?;
             b.background = Some(r[..end].to_string());
             rest = r[end + 1..].trim_start();
         } else if let Some(r) = rest.strip_prefix("expect=\"") {
-            let end = r.find('"').ok_or(format!("line {line}: unclosed expect text"))?;
+            let end = r
+                .find('"')
+                .ok_or(format!("line {line}: unclosed expect text"))?;
             b.expect.push(r[..end].to_string());
             rest = r[end + 1..].trim_start();
         } else if let Some(r) = rest.strip_prefix("online") {
@@ -129,7 +138,10 @@ fn sh(cmd: &mut Command) -> Result<(), String> {
     if out.status.success() {
         Ok(())
     } else {
-        Err(format!("{cmd:?}: {}", String::from_utf8_lossy(&out.stderr).trim()))
+        Err(format!(
+            "{cmd:?}: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        ))
     }
 }
 
@@ -160,8 +172,8 @@ impl Lan {
             ipn(&ns, &["link", "set", "lo", "up"])?;
             let (inner, outer) = (format!("h{k}"), format!("p{k}"));
             sh(Command::new("ip").args([
-                "link", "add", &inner, "netns", &ns, "type", "veth", "peer", "name", &outer, "netns",
-                &bridge,
+                "link", "add", &inner, "netns", &ns, "type", "veth", "peer", "name", &outer,
+                "netns", &bridge,
             ]))?;
             ipn(&bridge, &["link", "set", &outer, "master", "br0"])?;
             ipn(&bridge, &["link", "set", &outer, "up"])?;
@@ -181,7 +193,9 @@ impl Drop for Lan {
         for (ns, _) in self.hosts.values() {
             let _ = Command::new("ip").args(["netns", "del", ns]).status();
         }
-        let _ = Command::new("ip").args(["netns", "del", &self.bridge]).status();
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.bridge])
+            .status();
     }
 }
 
@@ -223,7 +237,10 @@ impl Running {
                 return Ok(());
             }
             if let Some(status) = self.child.try_wait().map_err(|e| e.to_string())? {
-                return Err(format!("exited with {status} before {text:?}:\n{}", self.output()));
+                return Err(format!(
+                    "exited with {status} before {text:?}:\n{}",
+                    self.output()
+                ));
             }
             std::thread::sleep(Duration::from_millis(100));
         }
@@ -275,7 +292,10 @@ impl Site {
         // Hide the clone's MuJoCo and builds, then forget the environment.
         let mut hide = String::new();
         for (k, _) in self.hidden.iter().enumerate() {
-            hide.push_str(&format!("mount -t tmpfs -o size=1m ccqd-hidden \"${}\" && ", k + 1));
+            hide.push_str(&format!(
+                "mount -t tmpfs -o size=1m ccqd-hidden \"${}\" && ",
+                k + 1
+            ));
         }
         cmd.args(["--mount", "--propagation", "private", "--", "sh", "-c"])
             .arg(format!("{hide}shift {} && exec \"$@\"", self.hidden.len()))
@@ -285,7 +305,12 @@ impl Site {
             .arg(format!("HOME={}", home.display()))
             .arg("PATH=/usr/local/bin:/usr/bin:/bin")
             .arg("LANG=C.UTF-8");
-        for (name, var) in [("A", "A_IP"), ("B", "B_IP"), ("C", "C_IP"), ("R", "ROUTER_IP")] {
+        for (name, var) in [
+            ("A", "A_IP"),
+            ("B", "B_IP"),
+            ("C", "C_IP"),
+            ("R", "ROUTER_IP"),
+        ] {
             cmd.arg(format!("{var}={}", self.lan.ip(name)));
         }
         if let (true, Some(cache)) = (online, &self.pip_cache) {
@@ -300,8 +325,14 @@ impl Site {
         let mut child = cmd.spawn().map_err(|e| format!("{cmd:?}: {e}"))?;
         let output = Arc::new(Mutex::new(String::new()));
         for pipe in [
-            child.stdout.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
-            child.stderr.take().map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
+            child
+                .stdout
+                .take()
+                .map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
+            child
+                .stderr
+                .take()
+                .map(|p| Box::new(p) as Box<dyn std::io::Read + Send>),
         ]
         .into_iter()
         .flatten()
@@ -376,7 +407,9 @@ fn the_deployment_guide_runs_as_written_from_the_bundle() {
     let lan = match Lan::create(&["A", "B", "C", "R"]) {
         Ok(lan) => lan,
         Err(e) => {
-            eprintln!("skipping: this machine does not let the test create network namespaces ({e})");
+            eprintln!(
+                "skipping: this machine does not let the test create network namespaces ({e})"
+            );
             return;
         }
     };
@@ -417,7 +450,10 @@ fn the_deployment_guide_runs_as_written_from_the_bundle() {
                     let from = site.home("A").join("pki").join(host);
                     let to = site.home(&host.to_uppercase()).join("ccqd/certs");
                     let copied = Command::new("cp").arg("-r").arg(&from).arg(&to).status();
-                    assert!(copied.is_ok_and(|s| s.success()), "{at}: copying {from:?} to {to:?}");
+                    assert!(
+                        copied.is_ok_and(|s| s.success()),
+                        "{at}: copying {from:?} to {to:?}"
+                    );
                 }
             }
             continue;
@@ -437,22 +473,37 @@ fn the_deployment_guide_runs_as_written_from_the_bundle() {
                     Ok(out) => {
                         eprintln!("{at} on {host}:\n{out}");
                         for e in &b.expect {
-                            assert!(out.contains(e.as_str()), "{at} on {host}: no {e:?} in its output");
+                            assert!(
+                                out.contains(e.as_str()),
+                                "{at} on {host}: no {e:?} in its output"
+                            );
                         }
                         // Every env server a run used evaluated episodes.
-                        let idle = out.lines().find(|l| l.contains("env server summary") && l.contains("episodes=0 "));
-                        assert!(idle.is_none(), "{at} on {host}: {}", idle.unwrap_or_default());
+                        let idle = out.lines().find(|l| {
+                            l.contains("env server summary") && l.contains("episodes=0 ")
+                        });
+                        assert!(
+                            idle.is_none(),
+                            "{at} on {host}: {}",
+                            idle.unwrap_or_default()
+                        );
                     }
                     Err(e) => {
                         let logs: Vec<String> = background.iter().map(Running::output).collect();
-                        panic!("{at} on {host}: {e}\nbackground processes:\n{}", logs.join("\n---\n"));
+                        panic!(
+                            "{at} on {host}: {e}\nbackground processes:\n{}",
+                            logs.join("\n---\n")
+                        );
                     }
                 }
             }
         }
     }
     drop(background);
-    assert!(ran >= 12, "only {ran} block runs: did the guide's markers change?");
+    assert!(
+        ran >= 12,
+        "only {ran} block runs: did the guide's markers change?"
+    );
     let _ = std::fs::remove_dir_all(&work);
 }
 
