@@ -291,6 +291,16 @@ fn the_checker_itself_rejects_what_would_not_run() {
     );
 }
 
+/// A reference test's verdict: it read more than `least` entries (else
+/// its parser is broken and it proves nothing), and found nothing `bad`.
+fn verdict(what: &str, read: usize, least: usize, bad: &[String]) {
+    assert!(
+        read > least,
+        "{what}: only {read} entries read: is the parser broken?"
+    );
+    assert!(bad.is_empty(), "{what}:\n{}", bad.join("\n"));
+}
+
 /// Every key of a config table, dotted, with its value as TOML writes it inline.
 fn flatten(prefix: &str, value: &toml::Value, out: &mut Vec<(String, String)>) {
     match value {
@@ -389,16 +399,7 @@ fn the_configuration_reference_lists_every_key_with_both_presets_defaults() {
             bad.push(format!("{key}: in the reference but not in a run's config"));
         }
     }
-    assert!(
-        cpu.len() > 50,
-        "only {} keys: is flatten broken?",
-        cpu.len()
-    );
-    assert!(
-        bad.is_empty(),
-        "docs/configuration.md is out of date:\n{}",
-        bad.join("\n")
-    );
+    verdict("docs/configuration.md is out of date", cpu.len(), 50, &bad);
 }
 
 /// A struct or tagged enum of envserver/src/taskdef.rs: its serde tag (enums),
@@ -603,14 +604,10 @@ fn the_task_file_reference_matches_taskdef_rs() {
             bad.push(format!("{path}: a row for no field of taskdef.rs"));
         }
     }
-    assert!(
-        rows.len() > 40,
-        "only {} rows: is the table's parser broken?",
-        rows.len()
-    );
-    assert!(
-        bad.is_empty(),
-        "docs/own-simulator.md, Task-file fields:\n{}",
-        bad.join("\n")
+    verdict(
+        "docs/own-simulator.md, Task-file fields",
+        rows.len(),
+        40,
+        &bad,
     );
 }
