@@ -487,3 +487,190 @@ impl Service {
         stale.len()
     }
 }
+
+/// The service without a transport or a process: request bytes in, reply
+/// bytes out, as `Server` calls it.
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use ccqd_schemas::Array;
+
+    fn service(pool_idle: Duration) -> Service {
+        let config = ServiceConfig {
+            server_id: "unit".into(),
+            max_envs: 64,
+            max_request_bytes: 65536,
+            pool_idle,
+            threads: 1,
+            ..ServiceConfig::default()
+        };
+        let task = crate::builtin::task("hopper_uni").expect("a built-in task");
+        Service::new(config, vec![Arc::new(task)]).expect("a service")
+    }
+
+    fn call<Req: serde::Serialize, Rep: serde::de::DeserializeOwned>(
+        s: &Service,
+        op: EnvOp,
+        req: &Req,
+    ) -> Result<Rep, ErrorReply> {
+        let bytes = codec::encode(req).expect("requests encode");
+        codec::decode_reply(&s.handle(op, &bytes)).map_err(|e| match e {
+            codec::CodecError::Remote(r) => r,
+            other => panic!("not a reply of the protocol: {other}"),
+        })
+    }
+
+    fn open(s: &Service, n: u32) -> Result<OpenReply, ErrorReply> {
+        call(
+            s,
+            EnvOp::Open,
+            &OpenRequest {
+                protocol_version: PROTOCOL_VERSION,
+                task: "hopper_uni".into(),
+                num_envs: n,
+                seed: 1,
+                episode_len: None,
+                autoreset: AutoresetMode::Disabled,
+            },
+        )
+    }
+
+    fn step(s: &Service, id: u64, actions: Array) -> Result<StepReply, ErrorReply> {
+        call(
+            s,
+            EnvOp::Step,
+            &StepRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id: id,
+                actions,
+            },
+        )
+    }
+
+    #[test]
+    fn the_spec_advertises_the_limits() {
+        let s = service(Duration::from_secs(60));
+        let info: ServerInfo = call(
+            &s,
+            EnvOp::Spec,
+            &SpecRequest {
+                protocol_version: PROTOCOL_VERSION,
+            },
+        )
+        .unwrap();
+        assert_eq!(info.server_id, "unit");
+        assert_eq!((info.max_envs, info.max_request_bytes), (64, Some(65536)));
+    }
+
+    #[test]
+    fn bad_bytes_get_typed_errors_for_every_operation() {
+        let s = service(Duration::from_secs(60));
+        for op in EnvOp::ALL {
+            for bytes in [
+                vec![],
+                vec![0xc1],
+                b"hello".to_vec(),
+                vec![0x81, 0xa1, b'x', 0x01],
+            ] {
+                let e = codec::decode_reply::<()>(&s.handle(op, &bytes)).unwrap_err();
+                assert!(
+                    matches!(e, codec::CodecError::Remote(ref r) if r.code == ErrorCode::Malformed),
+                    "{}: {e}",
+                    op.as_str()
+                );
+            }
+            let big = codec::decode_reply::<()>(&s.handle(op, &vec![0u8; 70_000])).unwrap_err();
+            assert!(
+                matches!(big, codec::CodecError::Remote(ref r) if r.code == ErrorCode::TooLarge)
+            );
+        }
+    }
+
+    #[test]
+    fn sessions_refuse_wrong_versions_ids_shapes_and_values_and_serve_on() {
+        let s = service(Duration::from_secs(60));
+        let o = open(&s, 2).unwrap();
+        let version: Result<ResetReply, _> = call(
+            &s,
+            EnvOp::Reset,
+            &ResetRequest {
+                protocol_version: 99,
+                session_id: o.session_id,
+                seeds: None,
+            },
+        );
+        assert_eq!(version.unwrap_err().code, ErrorCode::VersionMismatch);
+        let reset: ResetReply = call(
+            &s,
+            EnvOp::Reset,
+            &ResetRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id: o.session_id,
+                seeds: None,
+            },
+        )
+        .unwrap();
+        assert_eq!(reset.observations.shape, [2, 11]);
+        let zeros = |n: u64, a: u64| Array::from_f32(vec![n, a], &vec![0.0; (n * a) as usize]);
+        let unknown = step(&s, o.session_id + 1000, zeros(2, 3)).unwrap_err();
+        assert_eq!(unknown.code, ErrorCode::UnknownSession);
+        assert_eq!(
+            step(&s, o.session_id, zeros(2, 4)).unwrap_err().code,
+            ErrorCode::InvalidShape
+        );
+        let nan = Array::from_f32(vec![2, 3], &[0.0, f32::NAN, 0.0, 0.0, 0.0, 0.0]);
+        assert_eq!(
+            step(&s, o.session_id, nan).unwrap_err().code,
+            ErrorCode::InvalidValue
+        );
+        assert_eq!(
+            open(&s, 63).unwrap_err().code,
+            ErrorCode::TooManyEnvs,
+            "2 live + 63 > 64"
+        );
+        assert_eq!(open(&s, 0).unwrap_err().code, ErrorCode::InvalidValue);
+        // The good session still steps, and nothing leaked from the refusals.
+        step(&s, o.session_id, zeros(2, 3)).unwrap();
+        assert_eq!(s.live_envs(), 2);
+    }
+
+    #[test]
+    fn pooled_envs_are_freed_only_once_the_server_is_idle() {
+        let s = service(Duration::ZERO);
+        let o = open(&s, 8).unwrap();
+        // A session is open: nothing is freed, whatever the idle time.
+        assert_eq!(s.free_idle_pools(), 0);
+        let closed: CloseReply = call(
+            &s,
+            EnvOp::Close,
+            &CloseRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id: o.session_id,
+            },
+        )
+        .unwrap();
+        assert_eq!(closed.num_envs, 8);
+        let pooled = s.pooled();
+        assert!(
+            pooled >= 8,
+            "closed envs' MjData wait in the pool ({pooled})"
+        );
+        assert_eq!(s.free_idle_pools(), pooled);
+        assert_eq!(s.pooled(), 0);
+        // The pool refills on demand.
+        assert!(open(&s, 2).is_ok());
+        let busy = service(Duration::from_secs(3600));
+        let o = open(&busy, 4).unwrap();
+        let _: CloseReply = call(
+            &busy,
+            EnvOp::Close,
+            &CloseRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id: o.session_id,
+            },
+        )
+        .unwrap();
+        assert_eq!(busy.free_idle_pools(), 0, "not idle for an hour yet");
+        assert!(busy.pooled() >= 4);
+    }
+}
