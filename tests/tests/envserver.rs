@@ -436,26 +436,18 @@ fn bad_input_too_many_envs() {
     still_serves(&mut server, &client, &good);
 }
 
+/// Over zenoh, one malformed request per operation (every kind of bad
+/// bytes, per operation, is envserver's `Service` unit tests' matter).
 #[test]
 fn bad_input_malformed_bytes_and_oversized_requests() {
     let (mut server, session) = bad_input_server("bad-bytes");
     let client = server.client(&session);
     let good = hopper(&client, 2);
     for op in EnvOp::ALL {
-        for bytes in [
-            vec![],
-            vec![0xc1],
-            b"hello".to_vec(),
-            vec![0x81, 0xa1, b'x', 0x01],
-        ] {
-            let reply = client.call_raw(op, bytes).unwrap();
-            let e = codec::decode_reply::<()>(&reply).unwrap_err();
-            match e {
-                CodecError::Remote(r) => {
-                    assert_eq!(r.code, ErrorCode::Malformed, "{}", op.as_str())
-                }
-                other => panic!("{other}"),
-            }
+        let reply = client.call_raw(op, vec![0xc1]).unwrap();
+        match codec::decode_reply::<()>(&reply).unwrap_err() {
+            CodecError::Remote(r) => assert_eq!(r.code, ErrorCode::Malformed, "{}", op.as_str()),
+            other => panic!("{other}"),
         }
     }
     let huge = client.call_raw(EnvOp::Step, vec![0u8; 70_000]).unwrap();
