@@ -148,17 +148,13 @@ pub fn run(
     if let Some(t) = args.threads {
         config.threads = t;
     }
-    let listen = if args.listen.is_empty() && args.zenoh_config.is_none() {
-        vec![DEFAULT_ENV_ENDPOINT.to_string()]
-    } else {
-        args.listen
-    };
     let net = NetConfig {
         mode: args.zenoh_mode,
         config_file: args.zenoh_config,
-        listen,
+        listen: args.listen,
         connect: args.connect,
-    };
+    }
+    .listening_by_default(DEFAULT_ENV_ENDPOINT);
     let service = Service::new(config, tasks)?;
     let server = Server::start_wrapped(service, &net, wrap).context("starting the env server")?;
     let info = server.service().info();

@@ -77,8 +77,12 @@ pub struct Service {
     live_bytes: AtomicU64,
     next_id: AtomicU64,
     pool: rayon::ThreadPool,
-    /// When the last request arrived (pooled memory is freed after `pool_idle` without one).
-    last_request: Mutex<Instant>,
+    /// When the service started; `last_request` counts milliseconds from it.
+    started: Instant,
+    /// When the last request arrived, in ms since `started` (pooled memory
+    /// is freed after `pool_idle` without one). An atomic: every request
+    /// stores it, on zenoh's receiving thread.
+    last_request: AtomicU64,
 }
 
 fn err(code: ErrorCode, message: impl Into<String>) -> ErrorReply {
@@ -113,7 +117,8 @@ impl Service {
             live_bytes: AtomicU64::new(0),
             next_id: AtomicU64::new(base | 1),
             pool,
-            last_request: Mutex::new(Instant::now()),
+            started: Instant::now(),
+            last_request: AtomicU64::new(0),
         })
     }
 
@@ -138,7 +143,8 @@ impl Service {
 
     /// Answers one request: always returns an encoded [`Reply`].
     pub fn handle(&self, op: EnvOp, bytes: &[u8]) -> Vec<u8> {
-        *self.last_request.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
+        let now = self.started.elapsed().as_millis() as u64;
+        self.last_request.store(now, Ordering::Relaxed);
         let result = catch_unwind(AssertUnwindSafe(|| self.dispatch(op, bytes)));
         let encoded = match result {
             Ok(Ok(reply_bytes)) => return reply_bytes,
@@ -441,12 +447,8 @@ impl Service {
     /// (a rollout holds its envs) and no request came for `pool_idle`, and
     /// hands the freed pages back to the OS; returns how many were freed.
     pub fn free_idle_pools(&self) -> usize {
-        let quiet = self
-            .last_request
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .elapsed()
-            >= self.config.pool_idle;
+        let last = Duration::from_millis(self.last_request.load(Ordering::Relaxed));
+        let quiet = self.started.elapsed().saturating_sub(last) >= self.config.pool_idle;
         if !quiet || self.live_envs() > 0 || self.num_sessions() > 0 {
             return 0;
         }
@@ -547,6 +549,17 @@ mod tests {
         )
     }
 
+    fn close(s: &Service, id: u64) -> Result<CloseReply, ErrorReply> {
+        call(
+            s,
+            EnvOp::Close,
+            &CloseRequest {
+                protocol_version: PROTOCOL_VERSION,
+                session_id: id,
+            },
+        )
+    }
+
     #[test]
     fn the_spec_advertises_the_limits() {
         let s = service(Duration::from_secs(60));
@@ -640,16 +653,7 @@ mod tests {
         let o = open(&s, 8).unwrap();
         // A session is open: nothing is freed, whatever the idle time.
         assert_eq!(s.free_idle_pools(), 0);
-        let closed: CloseReply = call(
-            &s,
-            EnvOp::Close,
-            &CloseRequest {
-                protocol_version: PROTOCOL_VERSION,
-                session_id: o.session_id,
-            },
-        )
-        .unwrap();
-        assert_eq!(closed.num_envs, 8);
+        assert_eq!(close(&s, o.session_id).unwrap().num_envs, 8);
         let pooled = s.pooled();
         assert!(
             pooled >= 8,
@@ -661,15 +665,7 @@ mod tests {
         assert!(open(&s, 2).is_ok());
         let busy = service(Duration::from_secs(3600));
         let o = open(&busy, 4).unwrap();
-        let _: CloseReply = call(
-            &busy,
-            EnvOp::Close,
-            &CloseRequest {
-                protocol_version: PROTOCOL_VERSION,
-                session_id: o.session_id,
-            },
-        )
-        .unwrap();
+        close(&busy, o.session_id).unwrap();
         assert_eq!(busy.free_idle_pools(), 0, "not idle for an hour yet");
         assert!(busy.pooled() >= 4);
     }

@@ -531,17 +531,13 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             let id = run_id.unwrap_or_else(|| serve::run_id_for(&run_dir));
             let generation = r.history.rows.last().map_or(0, |m| m.generation);
             let snapshot = serve::Snapshot::from_export(&id, &r.archive, generation);
-            let listen = if listen.is_empty() && zenoh_config.is_none() {
-                vec![DEFAULT_POLICY_ENDPOINT.to_string()]
-            } else {
-                listen
-            };
             let net = NetConfig {
                 mode: zenoh_mode,
                 config_file: zenoh_config,
                 listen,
                 connect,
-            };
+            }
+            .listening_by_default(DEFAULT_POLICY_ENDPOINT);
             let _server = serve::PolicyServer::start(
                 serve::PolicyService::new(snapshot, Default::default()),
                 &net,
@@ -570,17 +566,13 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             connect,
             exit_with_stdin,
         } => {
-            let listen = if listen.is_empty() && zenoh_config.is_none() {
-                vec![DEFAULT_ROUTER_ENDPOINT.to_string()]
-            } else {
-                listen
-            };
             let net = NetConfig {
                 mode: Some("router".into()),
                 config_file: zenoh_config,
                 listen,
                 connect,
-            };
+            }
+            .listening_by_default(DEFAULT_ROUTER_ENDPOINT);
             let session = net.open()?;
             println!(
                 "ccqd router ready zid={} listen={}",

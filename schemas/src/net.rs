@@ -103,6 +103,16 @@ impl NetConfig {
         Ok(config)
     }
 
+    /// A service's config: with neither `listen` endpoints nor a config
+    /// file, it listens on `default` (a loopback endpoint, so that nothing
+    /// is reachable from another host until told where to listen).
+    pub fn listening_by_default(mut self, default: &str) -> Self {
+        if self.listen.is_empty() && self.config_file.is_none() {
+            self.listen = vec![default.to_string()];
+        }
+        self
+    }
+
     /// Opens a zenoh session with this config.
     pub fn open(&self) -> Result<Session, NetError> {
         zenoh::open(self.to_zenoh()?)

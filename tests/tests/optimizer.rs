@@ -577,11 +577,16 @@ fn golden(name: &str) -> std::path::PathBuf {
         .join(name)
 }
 
+/// CCQD_BLESS_GOLDENS=1: the goldens are rewritten, not compared.
+fn blessing() -> bool {
+    std::env::var_os("CCQD_BLESS_GOLDENS").is_some_and(|v| v == "1")
+}
+
 /// Compares `bytes` with the golden file `name`, or (re)writes it when
-/// CCQD_BLESS_GOLDENS=1; returns what differs.
+/// blessing; returns what differs.
 fn check_golden(name: &str, bytes: &[u8]) -> Option<String> {
     let path = golden(name);
-    if std::env::var_os("CCQD_BLESS_GOLDENS").is_some_and(|v| v == "1") {
+    if blessing() {
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
         std::fs::write(&path, bytes).unwrap();
         eprintln!("wrote {}", path.display());
@@ -646,7 +651,7 @@ fn three_generations_of_every_algorithm_write_the_golden_archives() {
         assert!(st.success(), "{name}");
         let bytes = std::fs::read(out.join("archive.msgpack")).unwrap();
         bad.extend(check_golden(&format!("archives/{name}.msgpack"), &bytes));
-        if name == "ccqd" && std::env::var_os("CCQD_BLESS_GOLDENS").is_some_and(|v| v == "1") {
+        if name == "ccqd" && blessing() {
             // The checkpoint golden: the same run, stopped after two generations.
             let two = tmp("golden-ccqd-two");
             let st = small_run("1000000", &two, &args)
@@ -701,7 +706,7 @@ fn a_committed_ccqd_checkpoint_resumes_to_the_golden_archive() {
         String::from_utf8_lossy(&out.stderr)
     );
     let bytes = std::fs::read(dir.join("archive.msgpack")).unwrap();
-    if std::env::var_os("CCQD_BLESS_GOLDENS").is_none() {
+    if !blessing() {
         assert_eq!(check_golden("archives/ccqd.msgpack", &bytes), None);
     }
 }

@@ -454,7 +454,7 @@ fn taskdef_types(src: &str) -> std::collections::BTreeMap<String, DefType> {
             current = Some((name, def, is_enum));
             continue;
         }
-        let Some((name, def, is_enum)) = current.as_mut() else {
+        let Some((_, def, is_enum)) = current.as_mut() else {
             continue;
         };
         if line == "}" {
@@ -483,7 +483,6 @@ fn taskdef_types(src: &str) -> std::collections::BTreeMap<String, DefType> {
             }
             def.variants.push((snake(variant), fields));
         } else if let Some(f) = field(t) {
-            let _ = name;
             def.variants
                 .last_mut()
                 .expect("a field inside a type")
