@@ -10,10 +10,10 @@
 use std::time::Instant;
 
 use candle_core::{Device, Module, Tensor};
-use ccqd_optimizer::dqn::DqnTarget;
+use ccqd_optimizer::learn::dqn::DqnTarget;
+use ccqd_optimizer::learn::td3::MiniBatch;
 use ccqd_optimizer::nn::conv::Conv;
 use ccqd_optimizer::nn::{Adam, Trainable};
-use ccqd_optimizer::td3::MiniBatch;
 use ccqd_schemas::conv::{ConvLayer, ConvLayout, Nonlinearity};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

@@ -20,11 +20,11 @@ use std::process::Command;
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use ccqd_optimizer::evaluator::Transition;
+use ccqd_optimizer::learn::replay::buffer::ReplayBuffer;
+use ccqd_optimizer::learn::replay::transition::Transition;
+use ccqd_optimizer::learn::td3::{pg_variation, Nets, PgSettings, Td3State};
 use ccqd_optimizer::nn::ops::matmul;
 use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
-use ccqd_optimizer::replay::ReplayBuffer;
-use ccqd_optimizer::td3::{pg_variation, Nets, PgSettings, Td3State};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -150,7 +150,7 @@ fn main() {
 
     let layout = MlpLayout::new(11, &[256, 256], 3);
     // The paper preset's TD3 hyperparameters (Table 2).
-    let config = ccqd_optimizer::config::resolve("paper", None, &[])
+    let config = ccqd_optimizer::runs::config::resolve("paper", None, &[])
         .expect("the paper preset resolves")
         .td3;
     let nets = Nets::new(&layout, &config.critic_hidden);
@@ -244,7 +244,7 @@ fn main() {
 /// buffers of 5,000 transitions, side by side as the emitter trains them.
 /// The agents' env steps are not part of it (brax and MuJoCo differ).
 fn pbt_me(layout: &MlpLayout, ts: &[Transition], reps: usize, qdax: Option<&(String, String)>) {
-    use ccqd_optimizer::sac::{self, SacNets, SacSettings};
+    use ccqd_optimizer::learn::sac::{self, SacNets, SacSettings};
     use rayon::prelude::*;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/qdax_pbt.py");
     let settings = pairs("BENCH_PBT", "8/500,8/50");
@@ -301,14 +301,14 @@ fn pbt_me(layout: &MlpLayout, ts: &[Transition], reps: usize, qdax: Option<&(Str
 /// PG offspring, as QDax's 34 / 33 / 33 split with its two greedy actors.
 fn qd_pg(
     nets: &Nets,
-    config: &ccqd_optimizer::config::Td3Config,
+    config: &ccqd_optimizer::runs::config::Td3Config,
     layout: &MlpLayout,
     ts: &[Transition],
     settings: &[(usize, usize)],
     reps: usize,
     qdax: Option<&(String, String)>,
 ) {
-    use ccqd_optimizer::novelty::NoveltyArchive;
+    use ccqd_optimizer::qd::novelty::NoveltyArchive;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/qdax_qdpg.py");
     let python = qdax.map(|(py, _)| py.as_str());
     let qdax_me =
@@ -346,7 +346,7 @@ fn qd_pg(
                 .expect("TD3 training");
             diversity
                 .train_relabelled(nets, config, &buffer, critic_steps, &mut seed(2), |b| {
-                    ccqd_optimizer::qdpg::novelty_rewards(&novelty, b)
+                    ccqd_optimizer::algos::qd_pg::novelty_rewards(&novelty, b)
                 })
                 .expect("TD3 training");
             tc.push(t.elapsed().as_secs_f64() + insert_s);

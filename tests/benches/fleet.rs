@@ -27,12 +27,12 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use ccqd_optimizer::config;
-use ccqd_optimizer::envproc::EnvServerProcess;
-use ccqd_optimizer::evaluator::Evaluator;
-use ccqd_optimizer::fleet::FleetOptions;
+use ccqd_optimizer::eval::envproc::EnvServerProcess;
+use ccqd_optimizer::eval::evaluator::Evaluator;
+use ccqd_optimizer::eval::fleet::FleetOptions;
 use ccqd_optimizer::policy::{LayoutInit, MlpLayout, PolicyLayout};
-use ccqd_optimizer::run::{self, EnvSource};
+use ccqd_optimizer::runs::config;
+use ccqd_optimizer::runs::run::{self, EnvSource};
 use rand::SeedableRng;
 
 fn median(mut v: Vec<f64>) -> f64 {

@@ -13,9 +13,8 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use ccqd_envserver::{builtin, session::Session};
-use ccqd_optimizer::config;
-use ccqd_optimizer::mapelites::MapElites;
-use ccqd_optimizer::run;
+use ccqd_optimizer::runs::config;
+use ccqd_optimizer::runs::run;
 use ccqd_schemas::env::AutoresetMode;
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -46,7 +45,7 @@ fn main() {
     let spec = evaluator.spec.clone();
     let state = run::initial_state(&cfg, &spec).expect("the initial state");
     let qd_offset = spec.reward_offset * evaluator.episode_len() as f64;
-    let mut me = MapElites::new(cfg.clone(), state, qd_offset).expect("the emitter");
+    let mut me = run::generation_loop(&cfg, state, qd_offset).expect("the emitter");
     evaluator.keep_actions = true;
 
     let task = Arc::new(builtin::task(&cfg.task).unwrap());

@@ -1,10 +1,10 @@
 //! Helpers for tests that span processes. Starting a server and connecting
-//! to it is the optimizer's embedded default ([`ccqd_optimizer::envproc`]);
+//! to it is the optimizer's embedded default ([`ccqd_optimizer::eval::envproc`]);
 //! tests use the same code, with panics in place of errors.
 
 use std::time::Duration;
 
-use ccqd_optimizer::envproc;
+use ccqd_optimizer::eval::envproc;
 use ccqd_schemas::net::EnvClient;
 use zenoh::Session;
 
@@ -76,7 +76,7 @@ pub fn wait_for_checkpoint(
     generation: u64,
     mut child: Option<&mut std::process::Child>,
 ) {
-    let run = ccqd_optimizer::rundir::RunDir {
+    let run = ccqd_optimizer::runs::rundir::RunDir {
         path: dir.to_path_buf(),
     };
     let start = std::time::Instant::now();

@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use ccqd_optimizer::envproc::{self, EnvServerProcess};
+use ccqd_optimizer::eval::envproc::{self, EnvServerProcess};
 use ccqd_schemas::net::{self, EnvClient, NetConfig, NetError};
 use ccqd_tests::{ccqd, tmp, SMALL};
 

@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 
-use ccqd_optimizer::rundir::{ArchiveExport, RunDir};
+use ccqd_optimizer::runs::rundir::{ArchiveExport, RunDir};
 use ccqd_tests::{
     ccqd, faulty_server, tmp, wait_for_checkpoint, EnvServerProcess, SMALL, SMALL_PGA,
 };
@@ -136,19 +136,19 @@ fn pipelined_steps_end_with_the_lock_step_archive() {
 #[test]
 fn pipelined_evaluation_keeps_two_sessions_per_server_and_matches_lock_step() {
     use ccqd_optimizer::policy::{LayoutInit, MlpLayout, PolicyLayout};
-    use ccqd_optimizer::run::{self, EnvSource};
+    use ccqd_optimizer::runs::run::{self, EnvSource};
     use rand::SeedableRng;
     let server = EnvServerProcess::start("fleet-lanes", &["--tasks", "hopper_uni"]);
-    let cfg = ccqd_optimizer::config::resolve(
+    let cfg = ccqd_optimizer::runs::config::resolve(
         "cpu",
         None,
-        &[ccqd_optimizer::config::parse_override("task=hopper_uni").unwrap()],
+        &[ccqd_optimizer::runs::config::parse_override("task=hopper_uni").unwrap()],
     )
     .unwrap();
     let source = EnvSource {
         endpoints: vec![server.endpoint()],
         zenoh_config: None,
-        fleet: ccqd_optimizer::fleet::FleetOptions {
+        fleet: ccqd_optimizer::eval::fleet::FleetOptions {
             only: vec!["fleet-lanes".into()],
             ..Default::default()
         },

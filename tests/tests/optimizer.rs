@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::process::{Command, Stdio};
 
-use ccqd_optimizer::rundir::RunDir;
+use ccqd_optimizer::runs::rundir::RunDir;
 use ccqd_tests::{ccqd, tmp, wait_for_checkpoint, EnvServerProcess, SMALL, SMALL_PGA};
 
 fn qd_scores(dir: &Path) -> Vec<f64> {

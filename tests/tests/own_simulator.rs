@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Output, Stdio};
 use std::time::{Duration, Instant};
 
-use ccqd_optimizer::rundir::{ArchiveExport, RunDir};
+use ccqd_optimizer::runs::rundir::{ArchiveExport, RunDir};
 use ccqd_schemas::env::{AutoresetMode, DescriptorKind, OpenRequest};
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL};
@@ -260,7 +260,7 @@ fn fixed_resets_evaluate_every_batch_position_from_one_state_for_the_whole_run()
     };
     let (fixed, elites, dir) = seeds_of("fixed");
     let batch = 32; // SMALL's me.batch_size and init_size
-    let want = ccqd_optimizer::emitter::fixed_reset_seeds(4, batch);
+    let want = ccqd_optimizer::qd::seeds::fixed_reset_seeds(4, batch);
     assert!(
         fixed.iter().all(|s| want.contains(s)),
         "the run's fixed seeds"

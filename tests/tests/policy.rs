@@ -5,9 +5,9 @@ use std::io::Write;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use ccqd_optimizer::envproc::free_port;
+use ccqd_optimizer::eval::envproc::free_port;
 use ccqd_optimizer::policy::act_shared;
-use ccqd_optimizer::rundir::RunDir;
+use ccqd_optimizer::runs::rundir::RunDir;
 use ccqd_schemas::net::{NetConfig, NetError, PolicyClient};
 use ccqd_schemas::policy::EliteSelector;
 use ccqd_schemas::{Array, ErrorCode};
@@ -225,7 +225,7 @@ fn a_served_archive_lists_fetches_and_acts_like_the_optimizer() {
     );
 
     // The Rust example against the same service (`cargo test --workspace` builds examples).
-    let example = ccqd_optimizer::envproc::envserver_binary()
+    let example = ccqd_optimizer::eval::envproc::envserver_binary()
         .unwrap()
         .with_file_name("examples")
         .join("query_policy");

@@ -126,7 +126,7 @@ fn commands(line: &str) -> Vec<Vec<String>> {
 }
 
 fn binary(name: &str) -> PathBuf {
-    let dir = ccqd_optimizer::envproc::envserver_binary()
+    let dir = ccqd_optimizer::eval::envproc::envserver_binary()
         .expect("ccqd-envserver built")
         .parent()
         .unwrap()
@@ -319,7 +319,7 @@ fn flatten(prefix: &str, value: &toml::Value, out: &mut Vec<(String, String)>) {
 }
 
 fn preset_keys(name: &str) -> Vec<(String, String)> {
-    let config = ccqd_optimizer::config::resolve(name, None, &[]).unwrap();
+    let config = ccqd_optimizer::runs::config::resolve(name, None, &[]).unwrap();
     let mut out = Vec::new();
     flatten("", &toml::Value::try_from(&config).unwrap(), &mut out);
     out

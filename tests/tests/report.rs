@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::process::Stdio;
 
-use ccqd_optimizer::rundir::RunDir;
+use ccqd_optimizer::runs::rundir::RunDir;
 use ccqd_tests::{ccqd, slider_server, tmp, EnvServerProcess, SMALL};
 
 /// Width and height from a PNG's IHDR chunk.

@@ -1,0 +1,626 @@
+//! CCQD (Xue et al., ICLR 2024; spec section 4): policies cut into a
+//! representation (shared by many elites) and a decision part, coevolved.
+//!
+//! Per generation:
+//! * tell: written cells take their offspring's representation; transitions
+//!   go to the replay buffer; survivor selection of representations
+//!   ([`reps`]); then `train_steps` steps, each on one minibatch shared by
+//!   every update: per representation `i` a twin TD3 critic `Q_i`, a twin
+//!   PeVFA `P_i`, a greedy decision part `G_i`, and the representation
+//!   itself (from the greedy loss and the PeVFA loss of sampled decision
+//!   parts paired with it). As in the official code, the PeVFA loss and
+//!   the representations' loss each draw their own sample of cells, and
+//!   every critic and every PeVFA term its own target-policy noise. Actor
+//!   gradients are taken before the step's critic updates. The
+//!   per-representation work runs in parallel, one representation per task
+//!   (the step is in `train.rs`).
+//! * ask: PG offspring (archive decision parts paired with a
+//!   representation, trained on `-P(s, pi(s), chi)`, all on one shared
+//!   minibatch per PG step), the greedy policies `(rep_i, G_i)`, and
+//!   Iso-LineDD offspring of full stored policies.
+//!
+//! On image tasks the policies are conv Q-networks and CCQD is [`conv`]'s
+//! (the official CCDQN-ME: double DQN instead of TD3 and PeVFAs).
+//!
+//! Ablations are config flags (`CcqdConfig`): the split point, the number
+//! of representations, fixed pairing, no survivor check, a single TD3
+//! critic, a single PeVFA, no PeVFA; and, against the official code's
+//! details, PeVFAs that step only when paired, one target-noise draw for
+//! all, one cell sample for both losses, a minibatch stream per PG offspring.
+
+pub mod conv;
+pub mod pevfa;
+pub mod reps;
+mod train;
+
+use candle_core::Module;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::learn::replay::buffer::{Batch, ReplayBuffer};
+use crate::learn::td3::{target_noise, MiniBatch, Nets, Td3Config, TwinCritic};
+use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
+use crate::policy::{MlpLayout, PolicyLayout};
+use crate::qd::archive::{AddStatus, Archive};
+use crate::qd::emitter::{Emitter, EmitterError, Feedback};
+use crate::qd::variation::iso_line_dd;
+use crate::runs::config::{CcqdConfig, Pairing, RunConfig};
+use pevfa::{Pevfa, PolicySplit};
+use train::{policy_value_loss, CellSample, LiveUnit, Step};
+
+/// Everything learned per representation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RepUnit {
+    pub rep: Param,
+    pub rep_target: Param,
+    pub rep_adam: Adam,
+    pub greedy: Param,
+    pub greedy_target: Param,
+    pub greedy_adam: Adam,
+    pub q: TwinCritic,
+    pub pevfa: [Param; 2],
+    pub pevfa_target: [Param; 2],
+    pub pevfa_adam: [Adam; 2],
+}
+
+impl RepUnit {
+    /// `self` becomes a copy of `other`, keeping its own optimiser moments.
+    fn copy_from(&mut self, other: &RepUnit) {
+        let (ra, ga, qa, pa) = (
+            self.rep_adam.clone(),
+            self.greedy_adam.clone(),
+            self.q.adam.clone(),
+            self.pevfa_adam.clone(),
+        );
+        *self = other.clone();
+        self.rep_adam = ra;
+        self.greedy_adam = ga;
+        self.q.adam = qa;
+        self.pevfa_adam = pa;
+    }
+}
+
+/// CCQD's state (all of it checkpointed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CcqdState {
+    pub units: Vec<RepUnit>,
+    pub buffer: ReplayBuffer,
+    /// The representation each archive cell is associated with.
+    pub assoc: Vec<Option<u32>>,
+    /// Associations of the offspring last proposed, in order.
+    pub pending: Vec<u32>,
+    pub train_steps: u64,
+}
+
+pub struct CcqdEmitter {
+    cfg: CcqdConfig,
+    td3: Td3Config,
+    pg_lr: f32,
+    batch_size: usize,
+    iso_sigma: f32,
+    line_sigma: f32,
+    layout: MlpLayout,
+    split: PolicySplit,
+    nets: Nets,
+    pevfa: Pevfa,
+}
+
+impl CcqdEmitter {
+    /// Fails when `ccqd.split` does not fit the policy.
+    pub fn new(
+        config: &RunConfig,
+        layout: &MlpLayout,
+        device: &candle_core::Device,
+    ) -> Result<Self, EmitterError> {
+        let split = PolicySplit::new(layout, config.ccqd.split).map_err(EmitterError::Layout)?;
+        let mut nets = Nets::new(layout, &config.td3.critic_hidden).on(device.clone());
+        // code: the per-representation critics use leaky-ReLU 0.01
+        nets.critic = Mlp::new(
+            nets.critic.sizes.clone(),
+            Activation::LeakyRelu(0.01),
+            Activation::Linear,
+        );
+        let pevfa = Pevfa::new(
+            &split,
+            layout.obs_dim(),
+            &config.ccqd.encoder_hidden,
+            &config.ccqd.pevfa_hidden,
+        );
+        Ok(CcqdEmitter {
+            cfg: config.ccqd.clone(),
+            td3: config.td3.clone(),
+            pg_lr: config.pga.pg_lr,
+            batch_size: config.me.batch_size,
+            iso_sigma: config.me.iso_sigma,
+            line_sigma: config.me.line_sigma,
+            layout: layout.clone(),
+            split,
+            nets,
+            pevfa,
+        })
+    }
+
+    /// Offspring counts: (Iso-LineDD, PG, greedy).
+    pub fn composition(&self) -> (usize, usize, usize) {
+        let greedy = if self.cfg.greedy { self.cfg.n_reps } else { 0 };
+        let pg = self.cfg.pg_offspring;
+        (self.batch_size.saturating_sub(pg + greedy), pg, greedy)
+    }
+
+    /// Does representation `i`'s own twin critic train (ablation: only the first)?
+    fn trains_critic(&self, i: usize) -> bool {
+        !self.cfg.single_critic || i == 0
+    }
+
+    /// Which unit's critic serves representation `i` (ablation: a single one).
+    fn critic_of(&self, i: usize) -> usize {
+        if self.cfg.single_critic {
+            0
+        } else {
+            i
+        }
+    }
+
+    fn pevfa_of(&self, i: usize) -> usize {
+        if self.cfg.single_pevfa {
+            0
+        } else {
+            i
+        }
+    }
+
+    fn pair(&self, assoc: Option<u32>, rng: &mut impl Rng) -> usize {
+        match (self.cfg.pairing, assoc) {
+            (Pairing::Fixed, Some(a)) => a as usize,
+            _ => rng.random_range(0..self.cfg.n_reps),
+        }
+    }
+}
+
+impl Emitter for CcqdEmitter {
+    type State = CcqdState;
+
+    fn init_state(&self, rng: &mut ChaCha8Rng) -> CcqdState {
+        let split = &self.split;
+        let units = (0..self.cfg.n_reps)
+            .map(|_| {
+                let rep = split.rep.init(rng);
+                let greedy = split.dec.init(rng);
+                let (a, b) = (self.pevfa.init(rng), self.pevfa.init(rng));
+                let (pev, pev_t) = ([Param(a.clone()), Param(b.clone())], [Param(a), Param(b)]);
+                let np = pev[0].0.len();
+                RepUnit {
+                    rep_adam: Adam::new(rep.len(), self.td3.greedy_lr),
+                    rep_target: Param(rep.clone()),
+                    rep: Param(rep),
+                    greedy_adam: Adam::new(greedy.len(), self.td3.greedy_lr),
+                    greedy_target: Param(greedy.clone()),
+                    greedy: Param(greedy),
+                    q: TwinCritic::new(&self.nets, self.td3.critic_lr, rng),
+                    pevfa_adam: [
+                        Adam::new(np, self.td3.critic_lr),
+                        Adam::new(np, self.td3.critic_lr),
+                    ],
+                    pevfa: pev,
+                    pevfa_target: pev_t,
+                }
+            })
+            .collect();
+        CcqdState {
+            units,
+            buffer: ReplayBuffer::new(
+                self.cfg.replay_capacity,
+                self.layout.obs_dim(),
+                self.layout.act_dim(),
+            ),
+            assoc: Vec::new(),
+            pending: Vec::new(),
+            train_steps: 0,
+        }
+    }
+
+    /// `n_reps` random representations, each used by a block of the `n`
+    /// random decision parts (association `[0, 0, .., 1, ..]`); greedy part
+    /// `i` starts as the decision part of the first policy using `i`.
+    fn initial(
+        &self,
+        s: &mut CcqdState,
+        _layout: &PolicyLayout,
+        n: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        let split = &self.split;
+        let per = n.div_ceil(self.cfg.n_reps).max(1);
+        let mut out = Vec::with_capacity(n);
+        s.pending.clear();
+        for k in 0..n {
+            let i = (k / per).min(self.cfg.n_reps - 1);
+            let dec = split.dec.init(rng);
+            if k % per == 0 {
+                s.units[i].greedy = Param(dec.clone());
+                s.units[i].greedy_target = Param(dec.clone());
+            }
+            out.push(split.join(&s.units[i].rep.0, &dec));
+            s.pending.push(i as u32);
+        }
+        Ok(out)
+    }
+
+    fn ask(
+        &self,
+        s: &mut CcqdState,
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        let split = &self.split;
+        let filled: Vec<(usize, &[f32])> = archive
+            .elites()
+            .map(|(c, e)| (c, e.params.as_slice()))
+            .collect();
+        if filled.is_empty() {
+            return Err(EmitterError::Layout("ask on an empty archive".into()));
+        }
+        s.assoc.resize(archive.num_cells(), None);
+        let (n_iso, n_pg, n_greedy) = self.composition();
+        let (mut offspring, mut assoc) = iso_offspring(
+            &filled,
+            &s.assoc,
+            n_iso,
+            self.cfg.n_reps,
+            (self.iso_sigma, self.line_sigma),
+            rng,
+        );
+        // PG on decision parts, each paired with a (frozen) representation.
+        let mut own_seeds = Vec::new();
+        let pg_jobs: Vec<(usize, usize)> = (0..n_pg)
+            .map(|_| {
+                let a = rng.random_range(0..filled.len());
+                let job = (a, self.pair(s.assoc[filled[a].0], rng));
+                if self.cfg.pg_own_minibatches {
+                    own_seeds.push(rng.random::<u64>());
+                }
+                job
+            })
+            .collect();
+        let draws = match self.cfg.pg_own_minibatches {
+            true => PgDraws::Own(own_seeds),
+            false => PgDraws::Shared(rng.random()),
+        };
+        let trained = self.pg_offspring(split, s, &filled, &pg_jobs, &draws)?;
+        offspring.extend(trained);
+        assoc.extend(pg_jobs.iter().map(|&(_, r)| r as u32));
+        if n_greedy > 0 {
+            for (i, u) in s.units.iter().enumerate() {
+                offspring.push(split.join(&u.rep.0, &u.greedy.0));
+                assoc.push(i as u32);
+            }
+        }
+        s.pending = assoc;
+        Ok(offspring)
+    }
+
+    fn needs_transitions(&self) -> bool {
+        true
+    }
+
+    fn tell(
+        &self,
+        s: &mut CcqdState,
+        feedback: Feedback<'_>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EmitterError> {
+        let archive = feedback.archive;
+        record_associations(&mut s.assoc, &s.pending, &feedback);
+        s.buffer.push(&feedback.evaluation.transitions)?;
+        let mut rng = ChaCha8Rng::seed_from_u64(rng.random());
+        if self.cfg.survivor_check {
+            let (k, replaced) = reps::survivor_selection(&mut s.assoc, self.cfg.n_reps, &mut rng);
+            let source = s.units[k].clone();
+            for i in replaced {
+                s.units[i].copy_from(&source);
+            }
+        }
+        if s.buffer.is_empty() || archive.filled() == 0 {
+            return Ok(());
+        }
+        let split = &self.split;
+        let mut live = s
+            .units
+            .iter()
+            .map(|u| LiveUnit::load(self, split, u))
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let cells = ArchiveCells::new(archive, &s.assoc);
+        let mut batch = Batch::default();
+        for step in 0..self.cfg.train_steps {
+            let draws = self.draw_step(split, &cells, &s.buffer, step, &mut batch, &mut rng)?;
+            let step = draws.step();
+            self.train_step(&mut live, &step)?;
+            s.train_steps += 1;
+        }
+        for (u, l) in s.units.iter_mut().zip(&live) {
+            l.store(u)?;
+        }
+        Ok(())
+    }
+}
+
+/// Iso-LineDD offspring of full stored policies (`filled`: cell and
+/// policy), each associated with its first parent's representation (a
+/// random one where that cell has none), with their associations.
+pub(crate) fn iso_offspring(
+    filled: &[(usize, &[f32])],
+    assoc: &[Option<u32>],
+    n: usize,
+    n_reps: usize,
+    (iso_sigma, line_sigma): (f32, f32),
+    rng: &mut ChaCha8Rng,
+) -> (Vec<Vec<f32>>, Vec<u32>) {
+    let jobs: Vec<(usize, usize, u64)> = (0..n)
+        .map(|_| {
+            let a = rng.random_range(0..filled.len());
+            let b = rng.random_range(0..filled.len());
+            (a, b, rng.random::<u64>())
+        })
+        .collect();
+    let parents: Vec<u32> = jobs
+        .iter()
+        .map(|&(a, _, _)| assoc[filled[a].0].unwrap_or_else(|| rng.random_range(0..n_reps) as u32))
+        .collect();
+    let offspring = jobs
+        .par_iter()
+        .map(|&(a, b, seed)| {
+            iso_line_dd(
+                filled[a].1,
+                filled[b].1,
+                iso_sigma,
+                line_sigma,
+                &mut ChaCha8Rng::seed_from_u64(seed),
+            )
+        })
+        .collect();
+    (offspring, parents)
+}
+
+/// Cells the last offspring entered take their representations.
+pub(crate) fn record_associations(
+    assoc: &mut Vec<Option<u32>>,
+    pending: &[u32],
+    feedback: &Feedback<'_>,
+) {
+    assoc.resize(feedback.archive.num_cells(), None);
+    for (k, (&status, &cell)) in feedback.statuses.iter().zip(feedback.cells).enumerate() {
+        if status != AddStatus::NotAdded {
+            assoc[cell] = pending.get(k).copied();
+        }
+    }
+}
+
+/// The filled cells of the archive at a `tell`, with their policies and
+/// representations, for sampling decision parts.
+struct ArchiveCells<'a> {
+    filled: Vec<usize>,
+    /// Each filled cell's policy, by cell.
+    by_cell: Vec<Option<&'a [f32]>>,
+    assoc: &'a [Option<u32>],
+}
+
+impl<'a> ArchiveCells<'a> {
+    fn new(archive: &'a Archive, assoc: &'a [Option<u32>]) -> Self {
+        let mut by_cell: Vec<Option<&[f32]>> = vec![None; archive.num_cells()];
+        for (c, e) in archive.elites() {
+            by_cell[c] = Some(e.params.as_slice());
+        }
+        ArchiveCells {
+            filled: archive.elites().map(|(c, _)| c).collect(),
+            by_cell,
+            assoc,
+        }
+    }
+}
+
+/// Everything one training step draws at random.
+struct StepDraws {
+    batch: MiniBatch,
+    critic_noise: Vec<Option<candle_core::Tensor>>,
+    pevfa: CellSample,
+    pevfa_noise: Vec<candle_core::Tensor>,
+    /// The representations' loss's own cells; `None` when it reuses the
+    /// PeVFA's (ablation `shared_cell_sample`).
+    rep: Option<CellSample>,
+    actor_step: bool,
+}
+
+impl StepDraws {
+    fn step(&self) -> Step<'_> {
+        Step {
+            batch: &self.batch,
+            critic_noise: &self.critic_noise,
+            pevfa: &self.pevfa,
+            pevfa_noise: &self.pevfa_noise,
+            rep: self.rep.as_ref().unwrap_or(&self.pevfa),
+            actor_step: self.actor_step,
+        }
+    }
+}
+
+impl CcqdEmitter {
+    /// `pevfa_cells` cells, uniform over the filled ones with replacement,
+    /// each paired with a representation, with their decision parts.
+    fn sample_cells(
+        &self,
+        split: &PolicySplit,
+        cells: &ArchiveCells,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<CellSample> {
+        let (dev, dec_shapes) = (&self.nets.device, split.dec.shapes());
+        let pairs: Vec<(usize, usize)> = (0..self.cfg.pevfa_cells)
+            .map(|_| {
+                let cell = cells.filled[rng.random_range(0..cells.filled.len())];
+                (cell, self.pair(cells.assoc[cell], rng))
+            })
+            .collect();
+        let decs = pairs
+            .iter()
+            .map(|&(cell, _)| match cells.by_cell[cell] {
+                Some(policy) => {
+                    split
+                        .dec
+                        .build(&constants(&dec_shapes, split.parts(policy).1, dev)?)
+                }
+                None => candle_core::bail!("sampled cell {cell} is empty"),
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(CellSample { pairs, decs })
+    }
+
+    /// The draws of training step `step`, in one fixed order so that
+    /// threads change nothing: the minibatch, each critic's target noise,
+    /// the PeVFA loss's cells and each term's noise, then (on actor steps)
+    /// the representations' loss's cells. The ablations `shared_target_noise`
+    /// and `shared_cell_sample` draw one noise for all and one cell sample
+    /// for both losses instead.
+    fn draw_step(
+        &self,
+        split: &PolicySplit,
+        cells: &ArchiveCells,
+        buffer: &ReplayBuffer,
+        step: usize,
+        batch: &mut Batch,
+        rng: &mut ChaCha8Rng,
+    ) -> candle_core::Result<StepDraws> {
+        buffer.sample_into(rng, self.td3.batch_size, batch);
+        let draw =
+            |rng: &mut ChaCha8Rng| target_noise(&self.nets, &self.td3, self.td3.batch_size, rng);
+        let shared_noise = match self.cfg.shared_target_noise {
+            true => Some(draw(rng)?),
+            false => None,
+        };
+        let noise = |rng: &mut ChaCha8Rng| match &shared_noise {
+            Some(n) => Ok(n.clone()),
+            None => draw(rng),
+        };
+        let critic_noise = (0..self.cfg.n_reps)
+            .map(|i| self.trains_critic(i).then(|| noise(rng)).transpose())
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let (pevfa, pevfa_noise) = match self.pevfa_in_use() {
+            Some(_) => {
+                let sample = self.sample_cells(split, cells, rng)?;
+                let noise = (0..sample.pairs.len())
+                    .map(|_| noise(rng))
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                (sample, noise)
+            }
+            None => (CellSample::default(), Vec::new()),
+        };
+        let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
+        let shares_cells = self.cfg.shared_cell_sample && self.pevfa_in_use().is_some();
+        let rep = match (actor_step, shares_cells) {
+            (_, true) => None,
+            (true, false) => Some(self.sample_cells(split, cells, rng)?),
+            (false, false) => Some(CellSample::default()),
+        };
+        Ok(StepDraws {
+            batch: MiniBatch::new(&self.nets, batch)?,
+            critic_noise,
+            pevfa,
+            pevfa_noise,
+            rep,
+            actor_step,
+        })
+    }
+}
+
+/// Where the PG offspring's minibatches come from.
+enum PgDraws {
+    /// One stream (this seed) shared by every job: the official code.
+    Shared(u64),
+    /// A stream per job (ablation `pg_own_minibatches`).
+    Own(Vec<u64>),
+}
+
+impl CcqdEmitter {
+    /// PG offspring: for each job (archive index, representation), the
+    /// archive policy's decision part trained for `pg_steps` Adam steps on
+    /// `-V(s, dec(rep(s)))` with the representation and the value frozen;
+    /// returned joined to the representation. As in the official code, all
+    /// jobs see the same minibatch at each step (unless `draws` gives each
+    /// its own stream). Jobs run in parallel.
+    fn pg_offspring(
+        &self,
+        split: &PolicySplit,
+        s: &CcqdState,
+        filled: &[(usize, &[f32])],
+        jobs: &[(usize, usize)],
+        draws: &PgDraws,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        let dev = &self.nets.device;
+        let (rep_shapes, dec_shapes) = (split.rep.shapes(), split.dec.shapes());
+        let needed = |i: usize| jobs.iter().any(|&(_, r)| r == i);
+        let mut reps = Vec::with_capacity(s.units.len());
+        let mut values = Vec::with_capacity(s.units.len());
+        for (i, u) in s.units.iter().enumerate() {
+            let used = needed(i) && !s.buffer.is_empty();
+            reps.push(match used {
+                true => Some(split.rep.build(&constants(&rep_shapes, &u.rep.0, dev)?)?),
+                false => None,
+            });
+            values.push(match used {
+                true => Some(self.frozen_value(&s.units, i)?),
+                false => None,
+            });
+        }
+        let steps = match s.buffer.is_empty() || jobs.is_empty() {
+            true => 0,
+            false => self.cfg.pg_steps,
+        };
+        // The observations of `steps` minibatches drawn from `seed`.
+        let minibatches = |seed: u64| -> candle_core::Result<Vec<candle_core::Tensor>> {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut batch = Batch::default();
+            (0..steps)
+                .map(|_| {
+                    s.buffer
+                        .sample_into(&mut rng, self.td3.batch_size, &mut batch);
+                    self.nets.rows(&batch.obs, self.nets.obs_dim)
+                })
+                .collect()
+        };
+        let shared = match draws {
+            PgDraws::Shared(seed) => minibatches(*seed)?,
+            PgDraws::Own(_) => Vec::new(),
+        };
+        let trained = jobs
+            .par_iter()
+            .enumerate()
+            .map(|(k, &(a, r))| {
+                let (_, dec) = split.parts(filled[a].1);
+                let (Some(rep), Some(value)) = (&reps[r], &values[r]) else {
+                    return Ok(split.join(&s.units[r].rep.0, dec));
+                };
+                let own;
+                let batches = match draws {
+                    PgDraws::Shared(_) => &shared,
+                    PgDraws::Own(seeds) => {
+                        own = minibatches(seeds[k])?;
+                        &own
+                    }
+                };
+                let adam = Adam::new(dec.len(), self.pg_lr);
+                let mut dec = Trainable::load(&dec_shapes, dec, &adam, dev)?;
+                let net = split.dec.build(&dec.params.trainable())?;
+                for obs in batches {
+                    let h = rep.forward(obs)?;
+                    let loss = policy_value_loss(value.as_value(), &h, &net, obs)?;
+                    dec.step(&loss.backward()?)?;
+                }
+                Ok(split.join(&s.units[r].rep.0, &dec.params.to_flat()?))
+            })
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(trained)
+    }
+}
+
+#[cfg(test)]
+mod tests;

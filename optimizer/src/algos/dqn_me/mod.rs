@@ -1,0 +1,141 @@
+//! DQN-ME's emitter: the paper's Atari baseline, PGA-ME with double DQN in
+//! place of TD3, as the official CCQD code's `DQNMEEmitter`. Per generation:
+//!
+//! * ask: `batch - dqn - 1` Iso-LineDD offspring, `dqn` DQN offspring of
+//!   uniform archive parents (each `mutation_steps` double-DQN updates of
+//!   the parent as a Q-network: fresh Adam, a target network of its own,
+//!   hard-copied every `target_period` updates), and the greedy network;
+//! * tell: push the generation's transitions (their frames packed), then
+//!   `greedy_steps` double-DQN updates of the greedy network.
+//!
+//! Policies act greedily (the argmax of their Q-values) in evaluation and
+//! collection alike: as in the official code, there is no epsilon. The
+//! greedy network starts random, as PGA-ME's greedy actor (the official
+//! code starts it as the first initial policy), and the buffer keeps the
+//! valid steps of every offspring's episode (the official code's fixed
+//! 2000-step scans also keep steps after an episode ended, from the
+//! vector env's automatic resets).
+
+use candle_core::Device;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::algos::me::IsoLineEmitter;
+use crate::learn::dqn::{dqn_variation, DqnLearner, DqnSettings, Mutation};
+use crate::learn::replay::frames::FrameReplay;
+use crate::nn::conv::Conv;
+use crate::qd::archive::Archive;
+use crate::qd::emitter::{Emitter, EmitterError, Feedback};
+use crate::qd::variation::parents_and_seeds;
+use crate::runs::config::{DqnConfig, RunConfig};
+
+/// What DQN-ME learns across generations (all of it is checkpointed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DqnMeState {
+    pub greedy: DqnLearner,
+    pub buffer: FrameReplay,
+}
+
+pub struct DqnMeEmitter {
+    conv: Conv,
+    device: Device,
+    dqn: DqnConfig,
+    iso: IsoLineEmitter,
+    batch_size: usize,
+}
+
+impl DqnMeEmitter {
+    pub fn new(config: &RunConfig, conv: Conv, device: &Device) -> Self {
+        DqnMeEmitter {
+            conv,
+            device: device.clone(),
+            dqn: config.dqn.clone(),
+            iso: IsoLineEmitter::from_config(&config.me),
+            batch_size: config.me.batch_size,
+        }
+    }
+
+    /// Offspring counts: (Iso-LineDD, DQN, greedy).
+    pub fn composition(&self) -> (usize, usize, usize) {
+        let greedy = self.dqn.greedy as usize;
+        let dqn = self.dqn.dqn_offspring;
+        (self.batch_size.saturating_sub(dqn + greedy), dqn, greedy)
+    }
+}
+
+impl Emitter for DqnMeEmitter {
+    type State = DqnMeState;
+
+    fn init_state(&self, rng: &mut ChaCha8Rng) -> DqnMeState {
+        DqnMeState {
+            greedy: DqnLearner::new(self.conv.init(rng), self.dqn.greedy_lr, 0),
+            buffer: FrameReplay::new(
+                self.dqn.replay_capacity,
+                self.conv.layout.obs_dim(),
+                self.conv.layout.outputs,
+            ),
+        }
+    }
+
+    fn ask(
+        &self,
+        s: &mut DqnMeState,
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        let (n_iso, n_dqn, n_greedy) = self.composition();
+        let mut offspring = self.iso.offspring(archive, n_iso, rng);
+        let (parents, seeds) = parents_and_seeds(archive, n_dqn, rng);
+        offspring.extend(dqn_variation(
+            &self.conv,
+            &self.device,
+            &s.buffer,
+            parents,
+            &seeds,
+            Mutation {
+                steps: self.dqn.mutation_steps,
+                lr: self.dqn.mutation_lr,
+            },
+            DqnSettings::of(&self.dqn),
+        )?);
+        if n_greedy == 1 {
+            offspring.push(s.greedy.online.0.clone());
+        }
+        Ok(offspring)
+    }
+
+    fn needs_transitions(&self) -> bool {
+        true
+    }
+
+    fn tell(
+        &self,
+        s: &mut DqnMeState,
+        feedback: Feedback<'_>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EmitterError> {
+        s.buffer.push(&feedback.evaluation.transitions)?;
+        // A stream of its own, so the minibatches do not depend on how many
+        // numbers ask drew.
+        let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
+        let loss = s.greedy.train(
+            &self.conv,
+            &self.device,
+            &s.buffer,
+            self.dqn.greedy_steps,
+            DqnSettings::of(&self.dqn),
+            &mut train_rng,
+        )?;
+        tracing::debug!(
+            loss,
+            buffer = s.buffer.len(),
+            packed_mb = s.buffer.packed_bytes() as f64 / 1e6,
+            "greedy network trained"
+        );
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,84 @@
+//! MAP-Elites (Mouret & Clune 2015; spec section 2): Iso-LineDD between
+//! two uniformly drawn archive parents, and nothing learned.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use crate::qd::archive::Archive;
+use crate::qd::emitter::{Emitter, EmitterError};
+use crate::qd::variation::iso_line_dd;
+
+/// MAP-Elites' settings (`me.*`); every algorithm's batch is `batch_size`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MeConfig {
+    /// Offspring per generation.
+    pub batch_size: usize,
+    /// Random policies in the first generation.
+    pub init_size: usize,
+    pub iso_sigma: f32,
+    pub line_sigma: f32,
+}
+
+/// Iso-LineDD between two uniformly drawn archive parents (MAP-Elites).
+pub struct IsoLineEmitter {
+    pub batch_size: usize,
+    pub iso_sigma: f32,
+    pub line_sigma: f32,
+}
+
+impl IsoLineEmitter {
+    /// MAP-Elites' operator as the config sets it (`me.*`).
+    pub fn from_config(me: &MeConfig) -> Self {
+        IsoLineEmitter {
+            batch_size: me.batch_size,
+            iso_sigma: me.iso_sigma,
+            line_sigma: me.line_sigma,
+        }
+    }
+
+    /// `n` Iso-LineDD offspring of uniform parent pairs. Parents and one
+    /// seed per offspring are drawn in order, then the offspring are built
+    /// in parallel: the same result on any core count.
+    pub fn offspring(
+        &self,
+        archive: &Archive,
+        n: usize,
+        mut rng: &mut ChaCha8Rng,
+    ) -> Vec<Vec<f32>> {
+        let jobs: Vec<(&[f32], &[f32], u64)> = (0..n)
+            .map(|_| {
+                let p = archive.sample(&mut rng, 2);
+                (
+                    p[0].params.as_slice(),
+                    p[1].params.as_slice(),
+                    rng.random::<u64>(),
+                )
+            })
+            .collect();
+        let (iso, line) = (self.iso_sigma, self.line_sigma);
+        jobs.into_par_iter()
+            .map(|(x1, x2, seed)| {
+                iso_line_dd(x1, x2, iso, line, &mut ChaCha8Rng::seed_from_u64(seed))
+            })
+            .collect()
+    }
+}
+
+impl Emitter for IsoLineEmitter {
+    /// Iso-LineDD learns nothing.
+    type State = ();
+
+    fn init_state(&self, _rng: &mut ChaCha8Rng) {}
+
+    fn ask(
+        &self,
+        _state: &mut (),
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        Ok(self.offspring(archive, self.batch_size, rng))
+    }
+}

@@ -1,0 +1,297 @@
+//! The algorithms, one folder each, every one an [`Emitter`] for the
+//! generation loop of [`crate::qd::mapelites`].
+//!
+//! * [`me`]: MAP-Elites, Iso-LineDD and nothing learned;
+//! * [`pga_me`]: PGA-ME, Iso-LineDD plus TD3 policy-gradient offspring;
+//! * [`qd_pg`]: QD-PG, quality and diversity (novelty) policy gradients;
+//! * [`omg_mega`]: OMG-MEGA, gradient arborescence on fitness and descriptor critics;
+//! * [`pbt_me`]: PBT-ME, a population of SAC agents that collect their own experience;
+//! * [`dqn_me`]: DQN-ME, double-DQN offspring of conv Q-networks;
+//! * [`ccqd`]: CCQD, coevolved representations and decision parts with PeVFAs.
+//!
+//! This module is the registry: the [`Algo`] a config names, the emitter
+//! [`emitter_for`] builds for it, and the [`EmitterState`] a run's
+//! checkpoint holds whichever algorithm it runs.
+
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::policy::PolicyLayout;
+use crate::qd::archive::Archive;
+use crate::qd::emitter::{Emitter, EmitterError, Feedback};
+
+pub mod ccqd;
+pub mod dqn_me;
+pub mod me;
+pub mod omg_mega;
+pub mod pbt_me;
+pub mod pga_me;
+pub mod qd_pg;
+
+/// Which QD algorithm a run uses.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// MAP-Elites with Iso-LineDD variation.
+    Me,
+    /// PGA-ME: Iso-LineDD plus TD3 policy-gradient offspring and a greedy actor.
+    PgaMe,
+    /// CCQD: coevolved representations and decision parts with PeVFA critics.
+    Ccqd,
+    /// QD-PG: Iso-LineDD plus quality and diversity (novelty) policy-gradient offspring.
+    QdPg,
+    /// OMG-MEGA: Iso-LineDD plus gradient arborescence on critics of fitness and descriptors.
+    OmgMega,
+    /// PBT-ME (SAC): a population of SAC agents trained and evolved with MAP-Elites.
+    PbtMe,
+    /// DQN-ME: Iso-LineDD plus double-DQN offspring and a greedy Q-network
+    /// (conv policies on image tasks: Atari).
+    DqnMe,
+}
+
+impl Algo {
+    pub const ALL: [Algo; 7] = [
+        Algo::Me,
+        Algo::PgaMe,
+        Algo::Ccqd,
+        Algo::QdPg,
+        Algo::OmgMega,
+        Algo::PbtMe,
+        Algo::DqnMe,
+    ];
+
+    /// The name `--algo` takes (as the config spells it).
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Me => "me",
+            Algo::PgaMe => "pga-me",
+            Algo::Ccqd => "ccqd",
+            Algo::QdPg => "qd-pg",
+            Algo::OmgMega => "omg-mega",
+            Algo::PbtMe => "pbt-me",
+            Algo::DqnMe => "dqn-me",
+        }
+    }
+}
+
+/// One algorithm's emitter state, as the run state's [`EmitterState`] holds it.
+pub trait Stored: Sized {
+    /// What errors call it.
+    const KIND: &'static str;
+    fn store(self) -> EmitterState;
+    /// The state, if `state` holds this algorithm's.
+    fn find(state: &mut EmitterState) -> Option<&mut Self>;
+
+    /// The state, or a typed error naming what the run holds.
+    fn of(state: &mut EmitterState) -> Result<&mut Self, EmitterError> {
+        let found = state.kind();
+        Self::find(state).ok_or(EmitterError::StateMismatch {
+            found,
+            want: Self::KIND,
+        })
+    }
+}
+
+/// The emitter states of the registered algorithms: [`EmitterState`]'s
+/// variants (in the order checkpoints have always written them) and how
+/// each algorithm's state is found in it.
+macro_rules! emitter_states {
+    ($($(#[$doc:meta])* $variant:ident($state:ty) = $kind:literal,)*) => {
+        /// What the run's emitter carries between generations, whichever
+        /// algorithm it is: the part of a checkpoint the algorithm owns.
+        #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+        pub enum EmitterState {
+            /// MAP-Elites learns nothing.
+            Stateless,
+            $($(#[$doc])* $variant(Box<$state>),)*
+        }
+
+        impl EmitterState {
+            /// The algorithm whose state this is, as errors name it.
+            pub fn kind(&self) -> &'static str {
+                match self {
+                    EmitterState::Stateless => <() as Stored>::KIND,
+                    $(EmitterState::$variant(_) => $kind,)*
+                }
+            }
+        }
+
+        $(impl Stored for $state {
+            const KIND: &'static str = $kind;
+
+            fn store(self) -> EmitterState {
+                EmitterState::$variant(Box::new(self))
+            }
+
+            fn find(state: &mut EmitterState) -> Option<&mut Self> {
+                match state {
+                    EmitterState::$variant(s) => Some(s),
+                    _ => None,
+                }
+            }
+        })*
+    };
+}
+
+emitter_states! {
+    PgaMe(pga_me::PgaMeState) = "pga-me",
+    Ccqd(ccqd::CcqdState) = "ccqd",
+    QdPg(qd_pg::QdPgState) = "qd-pg",
+    OmgMega(omg_mega::OmgMegaState) = "omg-mega",
+    PbtMe(pbt_me::PbtMeState) = "pbt-me",
+    DqnMe(dqn_me::DqnMeState) = "dqn-me",
+    /// CCQD on conv policies.
+    CcqdConv(ccqd::conv::CcqdConvState) = "ccqd (conv policies)",
+}
+
+impl Stored for () {
+    const KIND: &'static str = "stateless (me)";
+
+    fn store(self) -> EmitterState {
+        EmitterState::Stateless
+    }
+
+    fn find(state: &mut EmitterState) -> Option<&mut ()> {
+        // A zero-sized value: leaking its box allocates nothing.
+        matches!(state, EmitterState::Stateless).then(|| Box::leak(Box::new(())))
+    }
+}
+
+/// An algorithm's emitter over the run state's [`EmitterState`]: what the
+/// generation loop of a run drives, whichever algorithm it is.
+struct Registered<E>(E);
+
+impl<E> Emitter for Registered<E>
+where
+    E: Emitter,
+    E::State: Stored,
+{
+    type State = EmitterState;
+
+    fn init_state(&self, rng: &mut ChaCha8Rng) -> EmitterState {
+        self.0.init_state(rng).store()
+    }
+
+    fn initial(
+        &self,
+        state: &mut EmitterState,
+        layout: &PolicyLayout,
+        n: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        self.0.initial(E::State::of(state)?, layout, n, rng)
+    }
+
+    fn ask(
+        &self,
+        state: &mut EmitterState,
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        self.0.ask(E::State::of(state)?, archive, rng)
+    }
+
+    fn needs_transitions(&self) -> bool {
+        self.0.needs_transitions()
+    }
+
+    fn tell(
+        &self,
+        state: &mut EmitterState,
+        feedback: Feedback<'_>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EmitterError> {
+        self.0.tell(E::State::of(state)?, feedback, rng)
+    }
+}
+
+/// A run's emitter, boxed for the generation loop.
+pub type RunEmitter = Box<dyn Emitter<State = EmitterState>>;
+
+fn registered<E>(emitter: E) -> RunEmitter
+where
+    E: Emitter + 'static,
+    E::State: Stored,
+{
+    Box::new(Registered(emitter))
+}
+
+/// The emitter of the config's algorithm for policies of `layout` and
+/// descriptors of `desc_dim`, its networks on the config's device.
+pub fn emitter_for(
+    config: &crate::runs::config::RunConfig,
+    layout: &PolicyLayout,
+    desc_dim: usize,
+) -> Result<RunEmitter, EmitterError> {
+    let algo = config.algo;
+    if algo == Algo::Me {
+        // Iso-LineDD varies flat parameters: any network.
+        return Ok(registered(me::IsoLineEmitter::from_config(&config.me)));
+    }
+    if let (Algo::DqnMe | Algo::Ccqd, Some(conv)) = (algo, layout.conv()) {
+        // Conv Q-networks, trained by double DQN.
+        let conv = crate::nn::conv::Conv::new(conv.clone()).map_err(EmitterError::Layout)?;
+        let device = config.device.open()?;
+        return Ok(match algo {
+            Algo::DqnMe => registered(dqn_me::DqnMeEmitter::new(config, conv, &device)),
+            _ => registered(ccqd::conv::CcqdConvEmitter::new(config, conv, &device)?),
+        });
+    }
+    if algo == Algo::DqnMe {
+        return Err(EmitterError::Layout(format!(
+            "dqn-me trains conv Q-networks on image tasks with discrete actions; this run's policy is {}",
+            layout.describe()
+        )));
+    }
+    let Some(layout) = layout.mlp() else {
+        return Err(EmitterError::Layout(format!(
+            "{} trains MLP policies with continuous actions; this run's policy is {} (on image tasks: --algo me, dqn-me or ccqd)",
+            algo.name(),
+            layout.describe()
+        )));
+    };
+    let device = config.device.open()?;
+    Ok(match algo {
+        Algo::Me | Algo::DqnMe => unreachable!("returned above"),
+        Algo::PgaMe => registered(pga_me::PgaMeEmitter::new(config, layout, &device)),
+        Algo::Ccqd => registered(ccqd::CcqdEmitter::new(config, layout, &device)?),
+        Algo::QdPg => registered(qd_pg::QdPgEmitter::new(config, layout, desc_dim, &device)),
+        Algo::OmgMega => registered(omg_mega::OmgMegaEmitter::new(
+            config, layout, desc_dim, &device,
+        )),
+        Algo::PbtMe => registered(pbt_me::PbtMeEmitter::new(config, layout, &device)),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::SeedableRng;
+
+    use super::*;
+    use crate::policy::MlpLayout;
+    use crate::qd::archive::Tessellation;
+
+    /// A checkpoint of another algorithm's run is a typed error naming both.
+    #[test]
+    fn a_foreign_state_is_a_typed_error() {
+        let layout = PolicyLayout::Mlp(MlpLayout::new(3, &[4], 2));
+        let emitter = emitter_for(&crate::testing::small_config("pga-me"), &layout, 1).unwrap();
+        let archive = Archive::new(Tessellation::Grid {
+            cells: vec![2],
+            low: vec![0.0],
+            high: vec![1.0],
+        });
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let e = emitter
+            .ask(&mut EmitterState::Stateless, &archive, &mut rng)
+            .unwrap_err();
+        assert!(
+            e.to_string().contains("stateless (me)") && e.to_string().contains("pga-me"),
+            "{e}"
+        );
+        let mut state = emitter.init_state(&mut rng);
+        assert_eq!(state.kind(), "pga-me");
+        assert!(<() as Stored>::find(&mut state).is_none());
+        assert!(<()>::find(&mut EmitterState::Stateless).is_some());
+    }
+}

@@ -1,0 +1,195 @@
+//! PGA-ME's emitter (Nilsson & Cully 2021; spec section 3). Per generation:
+//!
+//! * ask: `batch - pg - 1` Iso-LineDD offspring, `pg` policy-gradient
+//!   offspring of uniform archive parents (each `pg_steps` Adam steps on
+//!   `-mean Q1(s, pi(s))`, fresh optimiser state), and the greedy actor;
+//! * tell: push the generation's transitions, then `critic_steps` TD3
+//!   steps, as QDax's: the twin critic and its targets every step, the
+//!   greedy actor (through the critic before that step's update) and its
+//!   target every `policy_delay`.
+//!
+//! One critic and one greedy actor serve the whole archive.
+
+use candle_core::Device;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::algos::me::IsoLineEmitter;
+use crate::learn::replay::buffer::ReplayBuffer;
+use crate::learn::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
+use crate::policy::{LayoutInit, MlpLayout};
+use crate::qd::archive::Archive;
+use crate::qd::emitter::{Emitter, EmitterError, Feedback};
+use crate::qd::variation::parents_and_seeds;
+use crate::runs::config::{PgaConfig, RunConfig};
+
+/// What PGA-ME learns across generations (all of it is checkpointed).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PgaMeState {
+    pub td3: Td3State,
+    pub buffer: ReplayBuffer,
+}
+
+pub struct PgaMeEmitter {
+    nets: Nets,
+    td3: Td3Config,
+    pga: PgaConfig,
+    pg: PgSettings,
+    iso: IsoLineEmitter,
+    batch_size: usize,
+    layout: MlpLayout,
+}
+
+impl PgaMeEmitter {
+    pub fn new(config: &RunConfig, layout: &MlpLayout, device: &Device) -> Self {
+        PgaMeEmitter {
+            nets: Nets::new(layout, &config.td3.critic_hidden).on(device.clone()),
+            td3: config.td3.clone(),
+            pga: config.pga.clone(),
+            pg: PgSettings::of(config),
+            iso: IsoLineEmitter::from_config(&config.me),
+            batch_size: config.me.batch_size,
+            layout: layout.clone(),
+        }
+    }
+
+    /// Offspring counts: (Iso-LineDD, policy gradient, greedy).
+    pub fn composition(&self) -> (usize, usize, usize) {
+        let greedy = self.pga.greedy as usize;
+        let pg = self.pga.pg_offspring;
+        (self.batch_size.saturating_sub(pg + greedy), pg, greedy)
+    }
+}
+
+impl Emitter for PgaMeEmitter {
+    type State = PgaMeState;
+
+    fn init_state(&self, rng: &mut ChaCha8Rng) -> PgaMeState {
+        let actor = self.layout.init(rng);
+        PgaMeState {
+            td3: Td3State::new(&self.nets, &self.td3, actor, rng),
+            buffer: ReplayBuffer::new(
+                self.pga.replay_capacity,
+                self.layout.obs_dim(),
+                self.layout.act_dim(),
+            ),
+        }
+    }
+
+    fn ask(
+        &self,
+        s: &mut PgaMeState,
+        archive: &Archive,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Vec<Vec<f32>>, EmitterError> {
+        let (n_iso, n_pg, n_greedy) = self.composition();
+        let mut offspring = self.iso.offspring(archive, n_iso, rng);
+        let (parents, seeds) = parents_and_seeds(archive, n_pg, rng);
+        offspring.extend(pg_variation(
+            &self.nets,
+            &s.td3.critic.online[0].0,
+            &s.buffer,
+            parents,
+            &seeds,
+            self.pg,
+        )?);
+        if n_greedy == 1 {
+            offspring.push(s.td3.actor.0.clone());
+        }
+        Ok(offspring)
+    }
+
+    fn needs_transitions(&self) -> bool {
+        true
+    }
+
+    fn tell(
+        &self,
+        s: &mut PgaMeState,
+        feedback: Feedback<'_>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EmitterError> {
+        let evaluation = feedback.evaluation;
+        s.buffer.push(&evaluation.transitions)?;
+        // A stream of its own, so the critic's minibatches do not depend on
+        // how many numbers ask drew.
+        let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
+        let stats = s.td3.train(
+            &self.nets,
+            &self.td3,
+            &s.buffer,
+            self.pga.critic_steps,
+            &mut train_rng,
+        )?;
+        tracing::debug!(
+            critic_loss = stats.critic_loss,
+            actor_loss = stats.actor_loss,
+            buffer = s.buffer.len(),
+            "td3 trained"
+        );
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::qd::archive::{AddStatus, Elite};
+    use crate::testing::{evaluation, one_elite_archive, small_config, the_elite};
+
+    fn config() -> RunConfig {
+        let mut c = small_config("pga-me");
+        c.pga.pg_offspring = 4;
+        c
+    }
+
+    #[test]
+    fn offspring_are_iso_then_pg_then_the_greedy_actor_which_enters_only_by_insertion() {
+        let layout = MlpLayout::new(3, &[4], 2);
+        let emitter = PgaMeEmitter::new(&config(), &layout, &Device::Cpu);
+        assert_eq!(emitter.composition(), (5, 4, 1));
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut state = emitter.init_state(&mut rng);
+        let mut archive = one_elite_archive(&layout, 1, &mut rng);
+        let parent = the_elite(&archive).to_vec();
+        // Learn from one evaluation's transitions.
+        let ev = evaluation(50, |k| vec![(k % 2) as f32]);
+        let before = archive.clone();
+        let feedback = Feedback {
+            archive: &archive,
+            evaluation: &ev,
+            statuses: &[],
+            cells: &[],
+            envs: &mut crate::eval::evaluator::NoEnvs,
+        };
+        emitter.tell(&mut state, feedback, &mut rng).unwrap();
+        assert_eq!(archive, before, "tell only reads the archive");
+        let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();
+        assert_eq!(off.len(), 10);
+        let s = &state;
+        assert_eq!(s.buffer.len(), 50);
+        assert_eq!(off[9], s.td3.actor.0, "the greedy actor comes last");
+        assert!(
+            off[5..9].iter().all(|p| *p != parent),
+            "PG moved every parent"
+        );
+        // Offered like any offspring: a worse greedy actor in an occupied cell is not added,
+        // a better one is.
+        let status = archive.add(vec![Elite {
+            params: off[9].clone(),
+            fitness: 5.0,
+            descriptor: vec![0.1],
+            reset_seed: None,
+        }]);
+        assert_eq!(status, vec![AddStatus::NotAdded]);
+        assert_eq!(archive, before);
+        let status = archive.add(vec![Elite {
+            params: off[9].clone(),
+            fitness: 500.0,
+            descriptor: vec![0.1],
+            reset_seed: None,
+        }]);
+        assert_eq!(status, vec![AddStatus::Improved]);
+    }
+}

@@ -1,0 +1,472 @@
+//! TD3 pieces shared by the gradient-based algorithms, as candle graphs: the twin
+//! critic with target networks, the TD target, the critic regression loss,
+//! and the deterministic policy gradient loss `-mean Q1(s, pi(s))`.
+//!
+//! Networks: the policy is the run's tanh MLP; each critic is
+//! `[s, a] -> Dense(256) -> ReLU -> Dense(256) -> ReLU -> Dense(1)`.
+//! Shapes: `obs [batch, obs_dim]`, `actions [batch, act_dim]`, per-row
+//! scalars `[batch, 1]`.
+
+use candle_core::{Device, Module, Result, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rand_distr::StandardNormal;
+use serde::{Deserialize, Serialize};
+
+use crate::learn::replay::buffer::{Batch, ReplayBuffer};
+use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
+use crate::policy::MlpLayout;
+
+/// TD3 hyperparameters (paper Table 2 in the `paper` preset).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Td3Config {
+    /// Hidden sizes of each critic.
+    pub critic_hidden: Vec<usize>,
+    pub critic_lr: f32,
+    /// Learning rate of the greedy actor.
+    pub greedy_lr: f32,
+    /// Minibatch size of every critic, greedy and PG step.
+    pub batch_size: usize,
+    pub discount: f32,
+    pub reward_scale: f32,
+    /// Std of the target policy smoothing noise, and its clip.
+    pub policy_noise: f32,
+    pub noise_clip: f32,
+    /// Polyak rate of the target networks.
+    pub tau: f32,
+    /// Greedy actor and target updates every this many critic steps.
+    pub policy_delay: u32,
+}
+
+/// The actor and critic architectures of one run, and their device.
+#[derive(Clone, Debug)]
+pub struct Nets {
+    pub actor: Mlp,
+    pub critic: Mlp,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub device: Device,
+}
+
+impl Nets {
+    /// The networks of `layout` with critics of `critic_hidden`, on the CPU.
+    pub fn new(layout: &MlpLayout, critic_hidden: &[usize]) -> Self {
+        let (obs_dim, act_dim) = (layout.obs_dim(), layout.act_dim());
+        let mut sizes = vec![obs_dim + act_dim];
+        sizes.extend_from_slice(critic_hidden);
+        sizes.push(1);
+        Nets {
+            actor: Mlp::new(layout.sizes.clone(), Activation::Tanh, Activation::Tanh),
+            critic: Mlp::new(sizes, Activation::Relu, Activation::Linear),
+            obs_dim,
+            act_dim,
+            device: Device::Cpu,
+        }
+    }
+
+    pub fn on(self, device: Device) -> Self {
+        Nets { device, ..self }
+    }
+
+    /// Rows of `width` values as a `[rows, width]` tensor on the device.
+    pub fn rows(&self, values: &[f32], width: usize) -> Result<Tensor> {
+        Tensor::from_slice(values, (values.len() / width.max(1), width), &self.device)
+    }
+
+    /// A frozen critic (no gradients) from its flat parameters.
+    pub fn frozen_critic(&self, params: &[f32]) -> Result<MlpNet> {
+        self.critic
+            .build(&constants(&self.critic.shapes(), params, &self.device)?)
+    }
+}
+
+/// A replay minibatch as tensors on the networks' device (a clone shares them).
+#[derive(Clone)]
+pub struct MiniBatch {
+    pub obs: Tensor,
+    pub actions: Tensor,
+    /// `[batch, 1]` each.
+    pub rewards: Tensor,
+    /// `1 - done`: 0 where the episode terminated.
+    pub not_done: Tensor,
+    /// `1 - truncation`: 0 where the time limit cut the episode.
+    pub not_truncated: Tensor,
+    pub next_obs: Tensor,
+}
+
+impl MiniBatch {
+    pub fn new(nets: &Nets, b: &Batch) -> Result<Self> {
+        Self::of(b, nets.obs_dim, nets.act_dim, &nets.device)
+    }
+
+    /// `b` on `dev`: observations `[batch, obs_dim]`, actions `[batch, act_dim]`.
+    pub fn of(b: &Batch, obs_dim: usize, act_dim: usize, dev: &Device) -> Result<Self> {
+        let rows = |v: &[f32], w: usize| Tensor::from_slice(v, (v.len() / w.max(1), w), dev);
+        let one_minus = |v: &[f32]| rows(v, 1)?.affine(-1.0, 1.0);
+        Ok(MiniBatch {
+            obs: rows(&b.obs, obs_dim)?,
+            actions: rows(&b.actions, act_dim)?,
+            rewards: rows(&b.rewards, 1)?,
+            not_done: one_minus(&b.dones)?,
+            not_truncated: one_minus(&b.truncations)?,
+            next_obs: rows(&b.next_obs, obs_dim)?,
+        })
+    }
+}
+
+/// `Q(s, a)` of one critic, `[batch, 1]`.
+pub fn q_value(critic: &MlpNet, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
+    critic.forward(&Tensor::cat(&[obs, actions], 1)?)
+}
+
+/// The target policy's smoothed action `clip(pi'(s') + clip(noise, -c, c), -1, 1)`
+/// (`noise [batch, act_dim]`, already scaled by the policy noise std).
+pub fn smoothed_action(
+    config: &Td3Config,
+    next_actions: &Tensor,
+    noise: &Tensor,
+) -> Result<Tensor> {
+    let c = config.noise_clip;
+    (next_actions + noise.clamp(-c, c)?)?.clamp(-1f32, 1f32)
+}
+
+/// `y = scale * r + (1 - done) * discount * next_q` per row (no gradient).
+pub fn bellman_target(config: &Td3Config, batch: &MiniBatch, next_q: &Tensor) -> Result<Tensor> {
+    let future = (&batch.not_done * next_q)?.affine(config.discount as f64, 0.0)?;
+    Ok((batch.rewards.affine(config.reward_scale as f64, 0.0)? + future)?.detach())
+}
+
+/// The TD target per row `[batch, 1]`:
+/// `y = scale * r + (1 - done) * discount * min(Q1', Q2')(s', a')` with `a'`
+/// the [`smoothed_action`] of the target policy's `next_actions = pi'(s')`.
+pub fn td_targets(
+    config: &Td3Config,
+    next_actions: &Tensor,
+    twin: &LiveTwin,
+    batch: &MiniBatch,
+    noise: &Tensor,
+) -> Result<Tensor> {
+    let next_a = smoothed_action(config, next_actions, noise)?;
+    bellman_target(config, batch, &twin.target_min(&batch.next_obs, &next_a)?)
+}
+
+/// One critic's loss `mean((Q(s, a) - y)^2 * (1 - truncation))`. Time-limit
+/// steps carry no target, so they are masked out (the mean still divides
+/// by the whole batch, as QDax does).
+pub fn critic_loss(critic: &MlpNet, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
+    regression_loss(
+        &q_value(critic, &batch.obs, &batch.actions)?,
+        batch,
+        targets,
+    )
+}
+
+/// [`critic_loss`] for values `q [batch, 1]` of any value network.
+pub fn regression_loss(q: &Tensor, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
+    ((q - targets)? * &batch.not_truncated)?.sqr()?.mean_all()
+}
+
+/// The deterministic policy gradient loss `L = -mean Q1(s, pi(s))`
+/// (differentiate it with the critic frozen).
+pub fn policy_loss(actor: &MlpNet, q1: &MlpNet, obs: &Tensor) -> Result<Tensor> {
+    q_value(q1, obs, &actor.forward(obs)?)?.mean_all()?.neg()
+}
+
+/// `config.policy_noise * N(0, 1)` for `[batch, act_dim]`, drawn from `rng`.
+pub fn target_noise(
+    nets: &Nets,
+    config: &Td3Config,
+    batch: usize,
+    rng: &mut impl Rng,
+) -> Result<Tensor> {
+    let noise: Vec<f32> = (0..batch * nets.act_dim)
+        .map(|_| config.policy_noise * rng.sample::<f32, _>(StandardNormal))
+        .collect();
+    nets.rows(&noise, nets.act_dim)
+}
+
+/// Twin critics, their targets and optimiser states.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TwinCritic {
+    pub online: [Param; 2],
+    pub target: [Param; 2],
+    pub adam: [Adam; 2],
+}
+
+impl TwinCritic {
+    pub fn new(nets: &Nets, lr: f32, rng: &mut impl Rng) -> Self {
+        let q1 = nets.critic.init(rng);
+        let q2 = nets.critic.init(rng);
+        let n = q1.len();
+        TwinCritic {
+            target: [Param(q1.clone()), Param(q2.clone())],
+            online: [Param(q1), Param(q2)],
+            adam: [Adam::new(n, lr), Adam::new(n, lr)],
+        }
+    }
+}
+
+/// A twin critic live on the device for one training call, with its
+/// networks built once (in-place updates keep every view current).
+pub struct LiveTwin {
+    pub online: [Trainable; 2],
+    pub target: [ParamSet; 2],
+    online_nets: [MlpNet; 2],
+    /// The target critics: frozen views that follow [`LiveTwin::soft_update`].
+    pub target_nets: [MlpNet; 2],
+    /// Q1 as a frozen view: the critic a policy gradient goes through.
+    pub q1: MlpNet,
+}
+
+impl LiveTwin {
+    pub fn load(nets: &Nets, c: &TwinCritic) -> Result<Self> {
+        let shapes = nets.critic.shapes();
+        let online = |k: usize| Trainable::load(&shapes, &c.online[k].0, &c.adam[k], &nets.device);
+        let target = |k: usize| ParamSet::from_flat(&shapes, &c.target[k].0, &nets.device);
+        let (online, target) = ([online(0)?, online(1)?], [target(0)?, target(1)?]);
+        let build = |vb| nets.critic.build(&vb);
+        Ok(LiveTwin {
+            online_nets: [
+                build(online[0].params.trainable())?,
+                build(online[1].params.trainable())?,
+            ],
+            target_nets: [build(target[0].frozen())?, build(target[1].frozen())?],
+            q1: build(online[0].params.frozen())?,
+            online,
+            target,
+        })
+    }
+
+    pub fn store(&self, c: &mut TwinCritic) -> Result<()> {
+        for k in 0..2 {
+            self.online[k].store(&mut c.online[k].0, &mut c.adam[k])?;
+            c.target[k].0 = self.target[k].to_flat()?;
+        }
+        Ok(())
+    }
+
+    /// `min(Q1', Q2')(s', a')` of the target critics, `[batch, 1]`.
+    pub fn target_min(&self, next_obs: &Tensor, next_actions: &Tensor) -> Result<Tensor> {
+        let [t1, t2] = &self.target_nets;
+        q_value(t1, next_obs, next_actions)?.minimum(&q_value(t2, next_obs, next_actions)?)
+    }
+
+    /// One Adam step of both critics on the regression to `targets`, side
+    /// by side (one thread each); returns the sum of the two losses.
+    pub fn regress(&mut self, batch: &MiniBatch, targets: &Tensor) -> Result<f32> {
+        let step = |c: &mut Trainable, net: &MlpNet| -> Result<f32> {
+            let loss = critic_loss(net, batch, targets)?;
+            c.step(&loss.backward()?)?;
+            loss.to_scalar::<f32>()
+        };
+        let [c1, c2] = &mut self.online;
+        let [n1, n2] = &self.online_nets;
+        let (l1, l2) = rayon::join(|| step(c1, n1), || step(c2, n2));
+        Ok(l1? + l2?)
+    }
+
+    pub fn soft_update(&self, tau: f32) -> Result<()> {
+        for k in 0..2 {
+            self.target[k].soft_update(&self.online[k].params, tau)?;
+        }
+        Ok(())
+    }
+}
+
+/// The state TD3 training carries from generation to generation: the twin
+/// critic and the greedy actor, with targets and optimiser states.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Td3State {
+    pub critic: TwinCritic,
+    pub actor: Param,
+    pub actor_target: Param,
+    pub actor_adam: Adam,
+    /// Critic steps taken so far (drives the policy delay).
+    pub steps: u64,
+}
+
+/// Loss values of a training call, for logs and tests.
+#[derive(Clone, Debug, Default)]
+pub struct TrainStats {
+    pub critic_loss: f32,
+    pub actor_loss: f32,
+}
+
+impl Td3State {
+    /// Fresh critics; the greedy actor starts from `actor`.
+    pub fn new(nets: &Nets, config: &Td3Config, actor: Vec<f32>, rng: &mut impl Rng) -> Self {
+        let n = actor.len();
+        Td3State {
+            critic: TwinCritic::new(nets, config.critic_lr, rng),
+            actor_target: Param(actor.clone()),
+            actor: Param(actor),
+            actor_adam: Adam::new(n, config.greedy_lr),
+            steps: 0,
+        }
+    }
+
+    /// `steps` TD3 steps on minibatches from `buffer`, in the order of
+    /// QDax's PGA-ME: both critics (in parallel, one per thread) and a soft
+    /// update of their targets every step; every `policy_delay`-th step the
+    /// greedy actor, against Q1 as it was before the step's critic update,
+    /// and a soft update of its target. `rng` draws minibatches and target
+    /// noise in a fixed order, so the result does not depend on the thread
+    /// count.
+    pub fn train(
+        &mut self,
+        nets: &Nets,
+        config: &Td3Config,
+        buffer: &ReplayBuffer,
+        steps: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<TrainStats> {
+        self.train_relabelled(nets, config, buffer, steps, rng, |_| ())
+    }
+
+    /// [`Td3State::train`] on rewards `relabel` writes into each minibatch
+    /// after it is drawn (QD-PG's diversity critic learns novelty this way:
+    /// computed when sampled, never stored).
+    pub fn train_relabelled(
+        &mut self,
+        nets: &Nets,
+        config: &Td3Config,
+        buffer: &ReplayBuffer,
+        steps: usize,
+        rng: &mut ChaCha8Rng,
+        relabel: impl Fn(&mut Batch),
+    ) -> Result<TrainStats> {
+        let mut stats = TrainStats::default();
+        if buffer.is_empty() {
+            return Ok(stats);
+        }
+        let dev = &nets.device;
+        let shapes = nets.actor.shapes();
+        let mut twin = LiveTwin::load(nets, &self.critic)?;
+        let mut actor = Trainable::load(&shapes, &self.actor.0, &self.actor_adam, dev)?;
+        let actor_target = ParamSet::from_flat(&shapes, &self.actor_target.0, dev)?;
+        // Built once: in-place updates keep every view current.
+        let target_actor_net = nets.actor.build(&actor_target.frozen())?;
+        let actor_net = nets.actor.build(&actor.params.trainable())?;
+        let mut batch = Batch::default();
+        for _ in 0..steps {
+            buffer.sample_into(rng, config.batch_size, &mut batch);
+            relabel(&mut batch);
+            let noise = target_noise(nets, config, config.batch_size, rng)?;
+            let mb = MiniBatch::new(nets, &batch)?;
+            let next_actions = target_actor_net.forward(&mb.next_obs)?;
+            let y = td_targets(config, &next_actions, &twin, &mb, &noise)?;
+            // As QDax: the counter is tested, then advanced (the actor steps
+            // on the run's first TD3 step, and every `policy_delay`-th after).
+            let actor_step = self.steps.is_multiple_of(config.policy_delay.max(1) as u64);
+            self.steps += 1;
+            // The actor's gradient goes through Q1 before the critics move.
+            let actor_grads = match actor_step {
+                true => {
+                    let loss = policy_loss(&actor_net, &twin.q1, &mb.obs)?;
+                    stats.actor_loss = loss.to_scalar::<f32>()?;
+                    Some(loss.backward()?)
+                }
+                false => None,
+            };
+            stats.critic_loss = twin.regress(&mb, &y)?;
+            twin.soft_update(config.tau)?;
+            if let Some(grads) = actor_grads {
+                actor.step(&grads)?;
+                actor_target.soft_update(&actor.params, config.tau)?;
+            }
+        }
+        twin.store(&mut self.critic)?;
+        actor.store(&mut self.actor.0, &mut self.actor_adam)?;
+        self.actor_target.0 = actor_target.to_flat()?;
+        Ok(stats)
+    }
+}
+
+/// How PG variation trains each offspring.
+#[derive(Clone, Copy, Debug)]
+pub struct PgSettings {
+    /// Adam steps per offspring (fresh optimiser state each).
+    pub steps: usize,
+    pub lr: f32,
+    /// Minibatch size of every step.
+    pub batch_size: usize,
+}
+
+impl PgSettings {
+    /// PGA-ME's steps and rate (`pga.*`), on TD3's minibatch size: every
+    /// gradient variation operator trains its offspring so.
+    pub fn of(config: &crate::runs::config::RunConfig) -> Self {
+        PgSettings {
+            steps: config.pga.pg_steps,
+            lr: config.pga.pg_lr,
+            batch_size: config.td3.batch_size,
+        }
+    }
+}
+
+/// Trains each of `parents` for `pg.steps` Adam steps (fresh state, rate `pg.lr`)
+/// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
+/// minibatches drawn with its own seed.
+pub fn pg_variation(
+    nets: &Nets,
+    q1: &[f32],
+    buffer: &ReplayBuffer,
+    parents: Vec<Vec<f32>>,
+    seeds: &[u64],
+    pg: PgSettings,
+) -> Result<Vec<Vec<f32>>> {
+    let critic = nets.frozen_critic(q1)?;
+    train_offspring(
+        nets,
+        buffer,
+        parents,
+        seeds,
+        pg,
+        |_| (),
+        |_, actor, net, obs| actor.step(&policy_loss(net, &critic, obs)?.backward()?),
+    )
+}
+
+/// The loop of every gradient variation operator: each of `parents` takes
+/// `pg.steps` Adam steps (fresh state, rate `pg.lr`), each `step(own,
+/// actor, net, obs)` on a minibatch of its own; `own` is what `init` draws
+/// for the offspring first (OMG-MEGA: its coefficients), from the
+/// offspring's seed like its minibatches. Offspring are independent, so
+/// they are spread over threads whole: the same result on any core count.
+pub fn train_offspring<S>(
+    nets: &Nets,
+    buffer: &ReplayBuffer,
+    parents: Vec<Vec<f32>>,
+    seeds: &[u64],
+    pg: PgSettings,
+    init: impl Fn(&mut ChaCha8Rng) -> S + Sync,
+    step: impl Fn(&S, &mut Trainable, &MlpNet, &Tensor) -> Result<()> + Sync,
+) -> Result<Vec<Vec<f32>>> {
+    use rayon::prelude::*;
+    assert_eq!(parents.len(), seeds.len(), "one seed per parent");
+    if buffer.is_empty() {
+        return Ok(parents);
+    }
+    let shapes = nets.actor.shapes();
+    parents
+        .into_par_iter()
+        .zip(seeds.par_iter())
+        .map_init(Batch::default, |batch, (theta, &seed)| {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let own = init(&mut rng);
+            let adam = Adam::new(theta.len(), pg.lr);
+            let mut actor = Trainable::load(&shapes, &theta, &adam, &nets.device)?;
+            let net = nets.actor.build(&actor.params.trainable())?;
+            for _ in 0..pg.steps {
+                buffer.sample_into(&mut rng, pg.batch_size, batch);
+                let obs = nets.rows(&batch.obs, nets.obs_dim)?;
+                step(&own, &mut actor, &net, &obs)?;
+            }
+            actor.params.to_flat()
+        })
+        .collect()
+}
+
+#[cfg(test)]
+pub(crate) mod tests;

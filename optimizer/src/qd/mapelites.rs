@@ -1,0 +1,311 @@
+//! The MAP-Elites loop, composed as QDax composes it: ask the emitter ->
+//! evaluate -> add to the archive -> tell the emitter. ME and PGA-ME differ
+//! only in the emitter. One generation is a pure function of the run state,
+//! the seed and the generation number, so a resumed run continues exactly
+//! as an uninterrupted one.
+
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::eval::evaluator::{Envs, EvalError, Evaluation, Evaluator};
+use crate::policy::stochastic::Exploration;
+use crate::policy::PolicyLayout;
+use crate::qd::archive::{AddStatus, Archive, Elite};
+use crate::qd::emitter::{Emitter, EmitterError, Feedback};
+use crate::qd::metrics::{archive_stats, Metrics};
+use crate::qd::seeds::{fixed_reset_seeds, reset_seeds, seed_for};
+
+/// Which reset states evaluations start from.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ResetMode {
+    /// Fresh reset noise every generation: a policy's fitness is one draw
+    /// of its return (the harder, more honest setting; the default).
+    #[default]
+    Fresh,
+    /// One fixed reset state per batch position for the whole run, as QDax
+    /// evaluates (one reset key): fitness is deterministic per policy and
+    /// position, as in the paper's results.
+    Fixed,
+}
+
+/// How offspring are evaluated.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    #[serde(default)]
+    pub reset: ResetMode,
+}
+
+/// When a run is done: after `budget` env steps, or (when not 0) after
+/// `max_generations` generations, whichever comes first.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Stop {
+    pub budget: u64,
+    pub max_generations: u64,
+}
+
+impl Stop {
+    pub fn reached(&self, env_steps: u64, generation: u64) -> bool {
+        env_steps >= self.budget || (self.max_generations > 0 && generation >= self.max_generations)
+    }
+}
+
+/// What the generation loop reads of a run's settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LoopConfig {
+    /// The run's seed: every generation's stream derives from it.
+    pub seed: u64,
+    /// Random policies in the first generation.
+    pub init_size: usize,
+    pub reset: ResetMode,
+    pub stop: Stop,
+}
+
+/// Everything the generation loop carries, and so everything a
+/// checkpoint holds; `S` is the emitter's state.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct LoopState<S> {
+    pub generation: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub layout: PolicyLayout,
+    pub archive: Archive,
+    pub rows: Vec<Metrics>,
+    /// What the emitter learned (critics, replay buffer, ...).
+    pub emitter: S,
+    /// The config the state was last advanced with, as `config.toml`
+    /// text, so that a resume can tell a `config.toml` edited since
+    /// (absent in checkpoints written before it was recorded). Text, not
+    /// a `RunConfig`: configs refuse unknown fields, and a checkpoint must
+    /// still load after a version renames one.
+    #[serde(
+        default,
+        skip_serializing_if = "Option::is_none",
+        deserialize_with = "recorded_config"
+    )]
+    pub config: Option<String>,
+}
+
+/// [`LoopState::config`] as text; anything else reads as absent (a
+/// development build of 2026-12-20 wrote it as a map), so that a
+/// checkpoint loads whatever this field holds.
+fn recorded_config<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Option<String>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum Recorded {
+        Text(String),
+        Other(serde::de::IgnoredAny),
+    }
+    Ok(match Option::<Recorded>::deserialize(d)? {
+        Some(Recorded::Text(t)) => Some(t),
+        Some(Recorded::Other(_)) | None => None,
+    })
+}
+
+/// Why a generation failed.
+#[derive(Debug, thiserror::Error)]
+pub enum StepError {
+    #[error(transparent)]
+    Eval(#[from] EvalError),
+    #[error(transparent)]
+    Emitter(#[from] EmitterError),
+}
+
+/// Time spent in the parts of one generation.
+#[derive(Clone, Debug, Default)]
+pub struct GenerationTiming {
+    pub total_s: f64,
+    pub inference_s: f64,
+    pub step_s: f64,
+    pub archive_s: f64,
+    /// Emitter ask (PGA-ME: Iso-LineDD + PG variation) and tell (critic training).
+    pub ask_s: f64,
+    pub tell_s: f64,
+}
+
+/// The evaluator as an emitter's envs, counting the steps it spends.
+struct Counted<'a> {
+    evaluator: &'a mut Evaluator,
+    env_steps: u64,
+}
+
+impl Envs for Counted<'_> {
+    fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError> {
+        let ev = self.evaluator.explore(e)?;
+        self.env_steps += ev.env_steps;
+        Ok(ev)
+    }
+}
+
+/// The MAP-Elites loop of one run: its settings, its state and its
+/// emitter. A generation asks the emitter for offspring (random policies
+/// while the archive is empty), evaluates them, offers them to the
+/// archive, and tells the emitter how they did. It never names an
+/// algorithm: that is the emitter's.
+pub struct MapElites<S> {
+    pub config: LoopConfig,
+    pub state: LoopState<S>,
+    /// Added to every fitness in the QD-score (the task's reward offset
+    /// times the episode length), so that the score is not negative.
+    pub qd_offset: f64,
+    emitter: Box<dyn Emitter<State = S>>,
+}
+
+impl<S> MapElites<S> {
+    pub fn new(
+        config: LoopConfig,
+        state: LoopState<S>,
+        qd_offset: f64,
+        emitter: Box<dyn Emitter<State = S>>,
+    ) -> Self {
+        MapElites {
+            config,
+            state,
+            qd_offset,
+            emitter,
+        }
+    }
+
+    /// Whether the run has spent its budget (or its generations).
+    pub fn done(&self) -> bool {
+        self.config
+            .stop
+            .reached(self.state.env_steps, self.state.generation)
+    }
+
+    /// Runs one generation; returns the metrics row, timing and the evaluation.
+    pub fn step(
+        &mut self,
+        evaluator: &mut Evaluator,
+    ) -> Result<(Metrics, GenerationTiming, Evaluation), StepError> {
+        let start = Instant::now();
+        let g = self.state.generation;
+        let mut rng = ChaCha8Rng::seed_from_u64(seed_for(self.config.seed, g));
+        let layout = self.state.layout.clone();
+        let offspring: Vec<Vec<f32>> = if self.state.archive.filled() == 0 {
+            self.emitter.initial(
+                &mut self.state.emitter,
+                &layout,
+                self.config.init_size,
+                &mut rng,
+            )?
+        } else {
+            self.emitter
+                .ask(&mut self.state.emitter, &self.state.archive, &mut rng)?
+        };
+        let ask_s = start.elapsed().as_secs_f64();
+        let seeds = match self.config.reset {
+            ResetMode::Fresh => reset_seeds(&mut rng, offspring.len()),
+            ResetMode::Fixed => fixed_reset_seeds(self.config.seed, offspring.len()),
+        };
+        let refs: Vec<&[f32]> = offspring.iter().map(|p| p.as_slice()).collect();
+        evaluator.keep_transitions = self.emitter.needs_transitions();
+        let ev = evaluator.evaluate(&layout, &refs, &seeds)?;
+        let t_archive = Instant::now();
+        let cells: Vec<usize> = ev
+            .descriptors
+            .iter()
+            .map(|d| self.state.archive.tessellation.cell_of(d))
+            .collect();
+        let batch: Vec<Elite> = offspring
+            .into_iter()
+            .zip(ev.fitness.iter().zip(&ev.descriptors))
+            .zip(&seeds)
+            .map(|((params, (&fitness, d)), &seed)| Elite {
+                params,
+                fitness,
+                descriptor: d.clone(),
+                reset_seed: Some(seed),
+            })
+            .collect();
+        let statuses = self.state.archive.add(batch);
+        let added = statuses
+            .iter()
+            .filter(|s| **s != AddStatus::NotAdded)
+            .count();
+        let archive_s = t_archive.elapsed().as_secs_f64();
+        let t_tell = Instant::now();
+        let mut envs = Counted {
+            evaluator,
+            env_steps: 0,
+        };
+        let feedback = Feedback {
+            archive: &self.state.archive,
+            evaluation: &ev,
+            statuses: &statuses,
+            cells: &cells,
+            envs: &mut envs,
+        };
+        self.emitter
+            .tell(&mut self.state.emitter, feedback, &mut rng)?;
+        let tell_s = t_tell.elapsed().as_secs_f64();
+        self.state.generation += 1;
+        // The emitter's own episodes are spent from the budget too.
+        self.state.env_steps += ev.env_steps + envs.env_steps;
+        let (qd_score, coverage, max_fitness, mean_fitness, archive_size) =
+            archive_stats(&self.state.archive, self.qd_offset);
+        self.state.wall_s += start.elapsed().as_secs_f64();
+        let row = Metrics {
+            generation: self.state.generation,
+            env_steps: self.state.env_steps,
+            wall_s: self.state.wall_s,
+            qd_score,
+            coverage,
+            max_fitness,
+            mean_fitness,
+            archive_size,
+        };
+        self.state.rows.push(row.clone());
+        tracing::debug!(generation = g, added, "generation done");
+        let timing = GenerationTiming {
+            total_s: start.elapsed().as_secs_f64(),
+            inference_s: ev.inference_s,
+            step_s: ev.step_s,
+            archive_s,
+            ask_s,
+            tell_s,
+        };
+        Ok((row, timing, ev))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use serde::{Deserialize, Serialize};
+    use std::collections::BTreeMap;
+
+    #[derive(Debug, Deserialize)]
+    struct Reader {
+        #[serde(default, deserialize_with = "super::recorded_config")]
+        config: Option<String>,
+    }
+
+    #[derive(Serialize)]
+    struct Writer<T> {
+        config: T,
+    }
+
+    #[derive(Serialize)]
+    struct Empty {}
+
+    fn read<T: Serialize>(v: &T) -> Option<String> {
+        let bytes = rmp_serde::to_vec_named(v).unwrap();
+        rmp_serde::from_slice::<Reader>(&bytes).unwrap().config
+    }
+
+    /// A checkpoint loads whatever its recorded config holds: text is
+    /// kept; a map (an earlier build's), nothing or an absent key read as absent.
+    #[test]
+    fn a_recorded_config_reads_as_text_or_as_absent() {
+        let text = "task = \"hopper_uni\"\n".to_string();
+        assert_eq!(read(&Writer { config: &text }), Some(text.clone()));
+        let map: BTreeMap<&str, u32> = [("seed", 1)].into();
+        assert_eq!(read(&Writer { config: map }), None);
+        assert_eq!(read(&Writer::<Option<String>> { config: None }), None);
+        assert_eq!(read(&Empty {}), None);
+    }
+}

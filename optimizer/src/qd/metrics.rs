@@ -1,0 +1,136 @@
+//! QD metrics of an archive: QD-score with the task's offset, coverage, max
+//! and mean fitness; and the QD-score AUC over env steps.
+
+use serde::{Deserialize, Serialize};
+
+use crate::qd::archive::Archive;
+
+/// One row of a run's metrics (one per generation).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Metrics {
+    pub generation: u64,
+    pub env_steps: u64,
+    pub wall_s: f64,
+    pub qd_score: f64,
+    pub coverage: f64,
+    pub max_fitness: f64,
+    pub mean_fitness: f64,
+    pub archive_size: usize,
+}
+
+/// (qd_score, coverage %, max fitness, mean fitness, filled cells).
+/// QD-score = sum over filled cells of (fitness + qd_offset), with
+/// `qd_offset = reward_offset * episode_len`. Empty archive: 0, 0, -inf, -inf.
+pub fn archive_stats(archive: &Archive, qd_offset: f64) -> (f64, f64, f64, f64, usize) {
+    let (mut qd, mut max, mut sum, mut n) = (0.0, f64::NEG_INFINITY, 0.0, 0usize);
+    for (_, e) in archive.elites() {
+        qd += e.fitness + qd_offset;
+        max = max.max(e.fitness);
+        sum += e.fitness;
+        n += 1;
+    }
+    let mean = if n == 0 {
+        f64::NEG_INFINITY
+    } else {
+        sum / n as f64
+    };
+    (
+        qd,
+        100.0 * n as f64 / archive.num_cells() as f64,
+        max,
+        mean,
+        n,
+    )
+}
+
+/// Area under QD-score against env steps, up to `budget` env steps
+/// (trapezoids, starting from (0, 0)). The generation that crosses the
+/// budget counts only up to it, its QD-score interpolated along the
+/// segment: generations spend different numbers of steps (by algorithm and
+/// by how soon episodes end), and integrating each run to its own last
+/// step would credit the runs that overshoot most. A run that stopped short
+/// of the budget (`max_generations`) is integrated to its last row.
+pub fn qd_score_auc(rows: &[Metrics], budget: u64) -> f64 {
+    let mut prev = (0u64, 0.0f64);
+    let mut area = 0.0;
+    for r in rows {
+        if r.env_steps <= prev.0 {
+            prev.1 = r.qd_score; // no steps spent: no area (or a corrupt row)
+            continue;
+        }
+        if r.env_steps > budget {
+            let part = (budget.saturating_sub(prev.0)) as f64;
+            let at_budget = prev.1 + (r.qd_score - prev.1) * part / (r.env_steps - prev.0) as f64;
+            area += part * (prev.1 + at_budget) / 2.0;
+            break;
+        }
+        area += (r.env_steps - prev.0) as f64 * (r.qd_score + prev.1) / 2.0;
+        prev = (r.env_steps, r.qd_score);
+    }
+    area
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::qd::archive::{Elite, Tessellation};
+
+    #[test]
+    fn stats_of_a_hand_made_archive() {
+        let mut a = Archive::new(Tessellation::Grid {
+            cells: vec![4],
+            low: vec![0.0],
+            high: vec![1.0],
+        });
+        a.add(vec![
+            Elite {
+                params: vec![],
+                fitness: -2.0,
+                descriptor: vec![0.1],
+                reset_seed: None,
+            },
+            Elite {
+                params: vec![],
+                fitness: 4.0,
+                descriptor: vec![0.6],
+                reset_seed: None,
+            },
+        ]);
+        let (qd, cov, max, mean, n) = archive_stats(&a, 10.0);
+        assert_eq!((qd, cov, max, mean, n), (8.0 + 14.0, 50.0, 4.0, 1.0, 2));
+        let empty = Archive::new(Tessellation::Grid {
+            cells: vec![2],
+            low: vec![0.0],
+            high: vec![1.0],
+        });
+        assert_eq!(archive_stats(&empty, 3.0).0, 0.0);
+    }
+
+    #[test]
+    fn auc_is_the_trapezoid_area() {
+        let row = |s, q| Metrics {
+            generation: 0,
+            env_steps: s,
+            wall_s: 0.0,
+            qd_score: q,
+            coverage: 0.0,
+            max_fitness: 0.0,
+            mean_fitness: 0.0,
+            archive_size: 0,
+        };
+        // (0,0) -> (10, 2) -> (30, 4): 10 * 1 + 20 * 3 = 70.
+        let rows = [row(10, 2.0), row(30, 4.0)];
+        assert_eq!(qd_score_auc(&rows, 30), 70.0);
+        // A run that stopped short of the budget: to its last row.
+        assert_eq!(qd_score_auc(&rows, 100), 70.0);
+        // Overshooting a budget of 20: the last segment up to 20 steps,
+        // where the QD-score is 3: 10 * 1 + 10 * 2.5 = 35.
+        assert_eq!(qd_score_auc(&rows, 20), 35.0);
+        assert_eq!(qd_score_auc(&rows, 10), 10.0);
+        // Rows that spend no steps add no area.
+        assert_eq!(
+            qd_score_auc(&[row(10, 2.0), row(10, 6.0), row(30, 4.0)], 30),
+            10.0 + 20.0 * 5.0
+        );
+    }
+}

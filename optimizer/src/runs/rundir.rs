@@ -1,0 +1,385 @@
+//! A run directory:
+//!
+//! ```text
+//! config.toml        the resolved config
+//! metrics.csv        one row per generation (header first)
+//! metrics.jsonl      the same rows as JSON lines
+//! checkpoint.msgpack RunState (generation, env steps, archive, rows, emitter
+//!                    state: critics, greedy actor, Adam moments, replay buffer), atomically replaced
+//! archive.msgpack    the final archive (see ArchiveExport), written at the end
+//! report/            `ccqd report`: figures and report.md
+//! corrected_archive.msgpack  `ccqd corrected`: the re-evaluated archive
+//! export/            `ccqd export`: the archive as safetensors, CSV and JSON
+//! ```
+//! Files are written to a temporary name and renamed, so a killed run never
+//! leaves a half-written checkpoint.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::algos::EmitterState;
+use crate::policy::PolicyLayout;
+use crate::qd::archive::Tessellation;
+use crate::qd::mapelites::LoopState;
+use crate::qd::metrics::Metrics;
+use crate::runs::config::RunConfig;
+
+/// What `checkpoint.msgpack` holds: the generation loop's state with
+/// the run's emitter state, whichever algorithm it runs.
+pub type RunState = LoopState<EmitterState>;
+
+#[derive(Debug, thiserror::Error)]
+pub enum RunDirError {
+    #[error("{path}: {message}")]
+    Io { path: String, message: String },
+    #[error("{path} is not a readable {what}: {message}")]
+    Format {
+        path: String,
+        what: &'static str,
+        message: String,
+    },
+    #[error("{path} already holds a run ({generations} generations in its metrics.jsonl); continue it with `ccqd resume {path}`, start it over with --overwrite, or choose another --out")]
+    Exists { path: String, generations: u64 },
+}
+
+/// One elite in the exported archive.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExportedElite {
+    pub cell: u32,
+    pub descriptor: Vec<f32>,
+    pub fitness: f64,
+    /// Flat policy parameters in the layout's order (see `policy.rs`).
+    pub params: Vec<f32>,
+    /// CCQD: the representation this elite is associated with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub association: Option<u32>,
+    /// The reset seed of the episode that scored `fitness` (see `Elite`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reset_seed: Option<u64>,
+}
+
+/// The elites of `archive` for export; `assoc` (per cell) adds CCQD's associations.
+pub fn export_elites(
+    archive: &crate::qd::archive::Archive,
+    assoc: Option<&[Option<u32>]>,
+) -> Vec<ExportedElite> {
+    archive
+        .elites()
+        .map(|(cell, e)| ExportedElite {
+            cell: cell as u32,
+            descriptor: e.descriptor.clone(),
+            fitness: e.fitness,
+            params: e.params.clone(),
+            association: assoc.and_then(|a| a.get(cell).copied().flatten()),
+            reset_seed: e.reset_seed,
+        })
+        .collect()
+}
+
+/// `archive.msgpack`: MessagePack with named fields.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ArchiveExport {
+    pub task: String,
+    pub layout: PolicyLayout,
+    pub tessellation: Tessellation,
+    /// QD-score offset of the task (reward_offset * episode_len).
+    pub qd_offset: f64,
+    pub elites: Vec<ExportedElite>,
+    /// The task's descriptor bounds and names, per dimension (empty in
+    /// archives written before they were recorded).
+    #[serde(default)]
+    pub descriptor_low: Vec<f64>,
+    #[serde(default)]
+    pub descriptor_high: Vec<f64>,
+    #[serde(default)]
+    pub descriptor_names: Vec<String>,
+    /// `TaskSpec::hash_hex` of the task as the env server described it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_spec_hash: Option<String>,
+    /// Steps per episode the elites were scored with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_len: Option<u32>,
+}
+
+const CSV_HEADER: &str =
+    "generation,env_steps,wall_s,qd_score,coverage,max_fitness,mean_fitness,archive_size\n";
+
+fn csv_line(r: &Metrics) -> String {
+    format!(
+        "{},{},{:.3},{},{},{},{},{}\n",
+        r.generation,
+        r.env_steps,
+        r.wall_s,
+        r.qd_score,
+        r.coverage,
+        r.max_fitness,
+        r.mean_fitness,
+        r.archive_size
+    )
+}
+
+fn json_line(r: &Metrics) -> String {
+    serde_json::to_string(r).expect("rows serialise") + "\n"
+}
+
+pub struct RunDir {
+    pub path: PathBuf,
+}
+
+/// Everything a run and its commands write into the directory (see the module docs).
+const RUN_FILES: &[&str] = &[
+    "config.toml",
+    "metrics.csv",
+    "metrics.jsonl",
+    "checkpoint.msgpack",
+    "archive.msgpack",
+    "corrected_archive.msgpack",
+    // write_atomic's temporary names, left by a killed process
+    "config.tmp",
+    "metrics.tmp",
+    "checkpoint.tmp",
+    "archive.tmp",
+    "corrected_archive.tmp",
+    "report",
+    "export",
+];
+
+fn io(path: &Path, e: impl std::fmt::Display) -> RunDirError {
+    RunDirError::Io {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file and a rename.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunDirError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| io(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+}
+
+impl RunDir {
+    /// Creates a new run directory and writes the resolved config. A
+    /// directory holding a run is refused, unless the run did no generation
+    /// (it failed at its start: nothing is lost by starting it again) or
+    /// `overwrite` is set (its run files are removed first).
+    pub fn create(path: &Path, config: &RunConfig, overwrite: bool) -> Result<Self, RunDirError> {
+        let dir = RunDir {
+            path: path.to_path_buf(),
+        };
+        if dir.holds_run() {
+            let generations = dir.metric_rows();
+            // A checkpoint is written only after a generation.
+            let progressed = generations > 0 || dir.checkpoint_path().exists();
+            if progressed && !overwrite {
+                return Err(RunDirError::Exists {
+                    path: path.display().to_string(),
+                    generations,
+                });
+            }
+            if !progressed {
+                tracing::info!(dir = %path.display(), "the run in this directory did no generation; starting it again");
+            }
+            dir.remove_run_files()?;
+        }
+        std::fs::create_dir_all(path).map_err(|e| io(path, e))?;
+        dir.write_config(config)?;
+        Ok(dir)
+    }
+
+    fn holds_run(&self) -> bool {
+        self.path.join("checkpoint.msgpack").exists() || self.path.join("config.toml").exists()
+    }
+
+    /// Generations metrics.jsonl records (one row each, never fewer than
+    /// the checkpoint's), without loading the checkpoint itself.
+    fn metric_rows(&self) -> u64 {
+        std::fs::read_to_string(self.path.join("metrics.jsonl")).map_or(0, |t| {
+            t.lines().filter(|l| !l.trim().is_empty()).count() as u64
+        })
+    }
+
+    /// Removes what a run writes (and nothing else a user may keep there).
+    fn remove_run_files(&self) -> Result<(), RunDirError> {
+        for name in RUN_FILES {
+            let p = self.path.join(name);
+            let removed = if p.is_dir() {
+                std::fs::remove_dir_all(&p)
+            } else {
+                std::fs::remove_file(&p)
+            };
+            match removed {
+                Ok(()) => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(io(&p, e)),
+            }
+        }
+        Ok(())
+    }
+
+    /// (Re)writes the resolved config.
+    pub fn write_config(&self, config: &RunConfig) -> Result<(), RunDirError> {
+        write_atomic(&self.path.join("config.toml"), config.to_toml().as_bytes())
+    }
+
+    /// Opens an existing run directory for `ccqd resume`.
+    pub fn open(path: &Path) -> Result<(Self, RunConfig), RunDirError> {
+        let cfg_path = path.join("config.toml");
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| io(&cfg_path, e))?;
+        let config: RunConfig = toml::from_str(&text).map_err(|e| RunDirError::Format {
+            path: cfg_path.display().to_string(),
+            what: "run config",
+            message: e.to_string(),
+        })?;
+        Ok((
+            RunDir {
+                path: path.to_path_buf(),
+            },
+            config,
+        ))
+    }
+
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.path.join("checkpoint.msgpack")
+    }
+
+    pub fn load_checkpoint(&self) -> Result<Option<RunState>, RunDirError> {
+        let p = self.checkpoint_path();
+        match std::fs::read(&p) {
+            Ok(bytes) => rmp_serde::from_slice(&bytes)
+                .map(Some)
+                .map_err(|e| RunDirError::Format {
+                    path: p.display().to_string(),
+                    what: "checkpoint",
+                    message: e.to_string(),
+                }),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            Err(e) => Err(io(&p, e)),
+        }
+    }
+
+    pub fn write_checkpoint(&self, state: &RunState) -> Result<(), RunDirError> {
+        write_atomic(
+            &self.checkpoint_path(),
+            &rmp_serde::to_vec_named(state).expect("states serialise"),
+        )
+    }
+
+    /// Rewrites metrics.csv and metrics.jsonl from `rows`: at the start of a
+    /// run, and on resume (dropping rows written after the last checkpoint).
+    pub fn write_metrics(&self, rows: &[Metrics]) -> Result<(), RunDirError> {
+        let mut csv = String::from(CSV_HEADER);
+        let mut jsonl = String::new();
+        for r in rows {
+            csv.push_str(&csv_line(r));
+            jsonl.push_str(&json_line(r));
+        }
+        write_atomic(&self.path.join("metrics.csv"), csv.as_bytes())?;
+        write_atomic(&self.path.join("metrics.jsonl"), jsonl.as_bytes())
+    }
+
+    /// The rows metrics.jsonl records (none when it is absent). A finished
+    /// run is its config.toml and these rows: what a study reads of it.
+    pub fn read_metrics(&self) -> Result<Vec<Metrics>, RunDirError> {
+        let p = self.path.join("metrics.jsonl");
+        let text = match std::fs::read_to_string(&p) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+            Err(e) => return Err(io(&p, e)),
+        };
+        text.lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+            .map(|(i, l)| {
+                serde_json::from_str::<Metrics>(l).map_err(|e| RunDirError::Format {
+                    path: p.display().to_string(),
+                    what: "metrics file",
+                    message: format!("line {}: {e}", i + 1),
+                })
+            })
+            .collect()
+    }
+
+    /// Appends one generation's row to both metrics files.
+    pub fn append_metrics(&self, row: &Metrics) -> Result<(), RunDirError> {
+        use std::io::Write;
+        for (name, line) in [
+            ("metrics.csv", csv_line(row)),
+            ("metrics.jsonl", json_line(row)),
+        ] {
+            let path = self.path.join(name);
+            let mut f = std::fs::OpenOptions::new()
+                .append(true)
+                .open(&path)
+                .map_err(|e| io(&path, e))?;
+            f.write_all(line.as_bytes()).map_err(|e| io(&path, e))?;
+        }
+        Ok(())
+    }
+
+    pub fn write_archive(&self, export: &ArchiveExport) -> Result<(), RunDirError> {
+        Self::write_archive_to(&self.path.join("archive.msgpack"), export)
+    }
+
+    /// Writes an archive in the `archive.msgpack` format to any path (atomically).
+    pub fn write_archive_to(path: &Path, export: &ArchiveExport) -> Result<(), RunDirError> {
+        write_atomic(
+            path,
+            &rmp_serde::to_vec_named(export).expect("archives serialise"),
+        )
+    }
+
+    pub fn read_archive(path: &Path) -> Result<ArchiveExport, RunDirError> {
+        let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
+        rmp_serde::from_slice(&bytes).map_err(|e| RunDirError::Format {
+            path: path.display().to_string(),
+            what: "archive",
+            message: e.to_string(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn metrics_read_back_as_written_and_a_bad_line_is_named() {
+        let path = std::env::temp_dir().join(format!("ccqd-rundir-{}", std::process::id()));
+        std::fs::create_dir_all(&path).unwrap();
+        let dir = RunDir { path: path.clone() };
+        assert!(
+            dir.read_metrics().unwrap().is_empty(),
+            "no metrics.jsonl yet"
+        );
+        let rows: Vec<Metrics> = (1..=3)
+            .map(|g| Metrics {
+                generation: g,
+                env_steps: 1000 * g,
+                wall_s: 0.1 * g as f64,
+                qd_score: 1.0 / 3.0 * g as f64,
+                coverage: 12.5,
+                max_fitness: -2.0e-7,
+                mean_fitness: 1e300,
+                archive_size: g as usize,
+            })
+            .collect();
+        dir.write_metrics(&rows[..2]).unwrap();
+        dir.append_metrics(&rows[2]).unwrap();
+        assert_eq!(dir.read_metrics().unwrap(), rows, "to the last bit");
+        let jsonl = path.join("metrics.jsonl");
+        let text = std::fs::read_to_string(&jsonl).unwrap();
+        std::fs::write(
+            &jsonl,
+            text.replacen("\"generation\":2", "\"generation\":", 1),
+        )
+        .unwrap();
+        let err = dir.read_metrics().unwrap_err().to_string();
+        assert!(
+            err.contains("metrics.jsonl") && err.contains("line 2"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&path).unwrap();
+    }
+}

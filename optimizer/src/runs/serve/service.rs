@@ -1,0 +1,320 @@
+//! The policy service without a transport: a snapshot of a run's archive
+//! and one function from request bytes to reply bytes. Every failure is a
+//! typed error reply; nothing a client sends can stop the service.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::RwLock;
+
+use ccqd_schemas::codec::{self, Reply};
+use ccqd_schemas::keys::PolicyOp;
+use ccqd_schemas::policy::*;
+use ccqd_schemas::{Array, ErrorCode, ErrorReply};
+use serde::Serialize;
+
+use crate::policy::{act_shared, action_indices, PolicyLayout};
+use crate::qd::archive::Archive;
+use crate::runs::rundir::ArchiveExport;
+
+/// One served elite.
+#[derive(Clone, Debug, PartialEq)]
+struct Served {
+    descriptor: Vec<f32>,
+    fitness: f64,
+    params: Vec<f32>,
+    reset_seed: Option<u64>,
+}
+
+/// The archive as served: one slot per cell.
+#[derive(Clone, Debug)]
+pub struct Snapshot {
+    pub run_id: String,
+    pub task: String,
+    pub layout: PolicyLayout,
+    pub generation: u64,
+    cells: Vec<Option<Served>>,
+}
+
+impl Snapshot {
+    pub fn from_export(run_id: &str, export: &ArchiveExport, generation: u64) -> Self {
+        let mut cells = vec![None; export.tessellation.num_cells()];
+        for e in &export.elites {
+            if let Some(slot) = cells.get_mut(e.cell as usize) {
+                *slot = Some(Served {
+                    descriptor: e.descriptor.clone(),
+                    fitness: e.fitness,
+                    params: e.params.clone(),
+                    reset_seed: e.reset_seed,
+                });
+            }
+        }
+        Snapshot {
+            run_id: run_id.into(),
+            task: export.task.clone(),
+            layout: export.layout.clone(),
+            generation,
+            cells,
+        }
+    }
+
+    pub fn empty(run_id: &str, task: &str, layout: PolicyLayout, num_cells: usize) -> Self {
+        Snapshot {
+            run_id: run_id.into(),
+            task: task.into(),
+            layout,
+            generation: 0,
+            cells: vec![None; num_cells],
+        }
+    }
+
+    /// Brings the snapshot up to `archive`, copying only cells whose elite
+    /// changed (insertion is strictly improving, so a changed elite has a
+    /// different fitness).
+    pub fn update(&mut self, archive: &Archive, generation: u64) {
+        self.generation = generation;
+        self.cells.resize(archive.num_cells(), None);
+        for (cell, e) in archive.elites() {
+            let stale = self.cells[cell]
+                .as_ref()
+                .is_none_or(|s| s.fitness != e.fitness || s.descriptor != e.descriptor);
+            if stale {
+                self.cells[cell] = Some(Served {
+                    descriptor: e.descriptor.clone(),
+                    fitness: e.fitness,
+                    params: e.params.clone(),
+                    reset_seed: e.reset_seed,
+                });
+            }
+        }
+    }
+
+    fn info(cell: usize, s: &Served) -> EliteInfo {
+        EliteInfo {
+            cell: cell as u32,
+            descriptor: s.descriptor.clone(),
+            fitness: s.fitness,
+            reset_seed: s.reset_seed,
+        }
+    }
+
+    fn select(&self, sel: &EliteSelector) -> Result<(usize, &Served), ErrorReply> {
+        let filled = || {
+            self.cells
+                .iter()
+                .enumerate()
+                .filter_map(|(c, s)| s.as_ref().map(|s| (c, s)))
+        };
+        let none = |what: String| ErrorReply::new(ErrorCode::UnknownElite, what);
+        match sel {
+            EliteSelector::Cell(c) => {
+                let c = *c as usize;
+                if c >= self.cells.len() {
+                    return Err(none(format!(
+                        "cell {c} is out of range: the archive has {} cells",
+                        self.cells.len()
+                    )));
+                }
+                self.cells[c]
+                    .as_ref()
+                    .map(|s| (c, s))
+                    .ok_or_else(|| none(format!("cell {c} is empty")))
+            }
+            EliteSelector::Best => filled()
+                .max_by(|a, b| a.1.fitness.total_cmp(&b.1.fitness))
+                .ok_or_else(|| none("the archive is empty".into())),
+            EliteSelector::Nearest(d) => {
+                let dim = filled().next().map_or(d.len(), |(_, s)| s.descriptor.len());
+                if d.len() != dim {
+                    return Err(ErrorReply::new(
+                        ErrorCode::InvalidShape,
+                        format!(
+                            "target descriptor has {} values, the archive's have {dim}",
+                            d.len()
+                        ),
+                    ));
+                }
+                if d.iter().any(|v| !v.is_finite()) {
+                    return Err(ErrorReply::new(
+                        ErrorCode::InvalidValue,
+                        "target descriptor is not finite",
+                    ));
+                }
+                let dist = |s: &Served| -> f32 {
+                    s.descriptor
+                        .iter()
+                        .zip(d)
+                        .map(|(a, b)| (a - b) * (a - b))
+                        .sum()
+                };
+                filled()
+                    .min_by(|a, b| dist(a.1).total_cmp(&dist(b.1)))
+                    .ok_or_else(|| none("the archive is empty".into()))
+            }
+        }
+    }
+}
+
+/// Limits of a policy service.
+#[derive(Clone, Debug)]
+pub struct PolicyLimits {
+    /// Requests larger than this are refused (`too_large`).
+    pub max_request_bytes: usize,
+    /// Observation rows per act request.
+    pub max_rows: usize,
+}
+
+impl Default for PolicyLimits {
+    fn default() -> Self {
+        PolicyLimits {
+            max_request_bytes: 64 << 20,
+            max_rows: 100_000,
+        }
+    }
+}
+
+pub struct PolicyService {
+    snapshot: RwLock<Snapshot>,
+    limits: PolicyLimits,
+}
+
+fn ok<T: Serialize>(t: T) -> Result<Vec<u8>, ErrorReply> {
+    codec::encode(&Reply::Ok(t)).map_err(|e| ErrorReply::new(ErrorCode::Internal, e.to_string()))
+}
+
+impl PolicyService {
+    pub fn new(snapshot: Snapshot, limits: PolicyLimits) -> Self {
+        PolicyService {
+            snapshot: RwLock::new(snapshot),
+            limits,
+        }
+    }
+
+    /// Replaces what is served by the state of `archive` (while a run goes on).
+    pub fn update(&self, archive: &Archive, generation: u64) {
+        let mut s = self.snapshot.write().unwrap_or_else(|p| p.into_inner());
+        s.update(archive, generation);
+    }
+
+    pub fn run_id(&self) -> String {
+        self.read().run_id.clone()
+    }
+
+    fn read(&self) -> std::sync::RwLockReadGuard<'_, Snapshot> {
+        self.snapshot.read().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Answers one request: always returns an encoded reply.
+    pub fn handle(&self, op: PolicyOp, bytes: &[u8]) -> Vec<u8> {
+        let result = catch_unwind(AssertUnwindSafe(|| self.dispatch(op, bytes)));
+        let e = match result {
+            Ok(Ok(reply)) => return reply,
+            Ok(Err(e)) => e,
+            Err(_) => ErrorReply::new(
+                ErrorCode::Internal,
+                format!("internal error answering {}", op.as_str()),
+            ),
+        };
+        codec::encode(&Reply::<()>::Error(e)).expect("error replies always encode")
+    }
+
+    fn dispatch(&self, op: PolicyOp, bytes: &[u8]) -> Result<Vec<u8>, ErrorReply> {
+        if bytes.len() > self.limits.max_request_bytes {
+            return Err(ErrorReply::new(
+                ErrorCode::TooLarge,
+                format!(
+                    "request of {} bytes exceeds this service's limit of {}",
+                    bytes.len(),
+                    self.limits.max_request_bytes
+                ),
+            ));
+        }
+        let decode_err = |e: codec::CodecError| e.to_reply();
+        let snap = self.read();
+        let (layout, network) = (snap.layout.mlp_sizes(), Some(snap.layout.clone()));
+        match op {
+            PolicyOp::List => {
+                let _: ListRequest = codec::decode_request(bytes).map_err(decode_err)?;
+                ok(ListReply {
+                    run_id: snap.run_id.clone(),
+                    task: snap.task.clone(),
+                    layout,
+                    network,
+                    num_cells: snap.cells.len() as u32,
+                    generation: snap.generation,
+                    elites: snap
+                        .cells
+                        .iter()
+                        .enumerate()
+                        .filter_map(|(c, s)| s.as_ref().map(|s| Snapshot::info(c, s)))
+                        .collect(),
+                })
+            }
+            PolicyOp::Params => {
+                let req: ParamsRequest = codec::decode_request(bytes).map_err(decode_err)?;
+                let (cell, s) = snap.select(&req.elite)?;
+                ok(ParamsReply {
+                    elite: Snapshot::info(cell, s),
+                    layout,
+                    network,
+                    params: Array::from_f32(vec![s.params.len() as u64], &s.params),
+                })
+            }
+            PolicyOp::Act => {
+                let req: ActRequest = codec::decode_request(bytes).map_err(decode_err)?;
+                let (obs_dim, act_dim) = (snap.layout.obs_dim(), snap.layout.act_dim());
+                let shape = &req.observations.shape;
+                if shape.len() != 2 || shape[1] != obs_dim as u64 {
+                    return Err(ErrorReply::new(
+                        ErrorCode::InvalidShape,
+                        format!("observations have shape {shape:?}, [n, {obs_dim}] expected"),
+                    ));
+                }
+                let n = shape[0] as usize;
+                if n == 0 || n > self.limits.max_rows {
+                    return Err(ErrorReply::new(
+                        ErrorCode::InvalidValue,
+                        format!(
+                            "{n} observation rows: 1 to {} allowed",
+                            self.limits.max_rows
+                        ),
+                    ));
+                }
+                let frames = snap.layout.conv().is_some();
+                let obs = match frames {
+                    true => req.observations.to_f32_with_u8(),
+                    false => req.observations.to_f32(),
+                }
+                .map_err(|e| ErrorReply::new(ErrorCode::InvalidShape, e.to_string()))?;
+                if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
+                    return Err(ErrorReply::new(
+                        ErrorCode::InvalidValue,
+                        format!("observation row {} holds a non-finite value", i / obs_dim),
+                    ));
+                }
+                if let Some(i) = obs
+                    .iter()
+                    .position(|v| frames && !(0.0..=255.0).contains(v))
+                {
+                    return Err(ErrorReply::new(
+                        ErrorCode::InvalidValue,
+                        format!(
+                            "observation row {} holds {}: frame values are 0 to 255",
+                            i / obs_dim,
+                            obs[i]
+                        ),
+                    ));
+                }
+                let (cell, s) = snap.select(&req.elite)?;
+                let actions = act_shared(&snap.layout, &s.params, &obs)
+                    .map_err(|e| ErrorReply::new(ErrorCode::Internal, e.to_string()))?;
+                let shape = vec![n as u64, act_dim as u64];
+                ok(ActReply {
+                    elite: Snapshot::info(cell, s),
+                    actions: match frames {
+                        true => Array::from_i64(shape, &action_indices(&actions)),
+                        false => Array::from_f32(shape, &actions),
+                    },
+                })
+            }
+        }
+    }
+}
