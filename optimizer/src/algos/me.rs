@@ -6,6 +6,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::algos::config::{ensure, Invalid};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError};
 use crate::qd::variation::iso_line_dd;
@@ -20,6 +21,24 @@ pub struct MeConfig {
     pub init_size: usize,
     pub iso_sigma: f32,
     pub line_sigma: f32,
+}
+
+impl MeConfig {
+    pub fn validate(&self) -> Result<(), Invalid> {
+        ensure(
+            self.batch_size > 0 && self.init_size > 0,
+            "me.batch_size",
+            || format!("{} (init_size {})", self.batch_size, self.init_size),
+            "both at least 1",
+        )?;
+        let (iso, line) = (self.iso_sigma, self.line_sigma);
+        ensure(
+            iso >= 0.0 && line >= 0.0 && iso.is_finite() && line.is_finite(),
+            "me.iso_sigma",
+            || format!("{iso} / line_sigma {line}"),
+            "finite and >= 0",
+        )
+    }
 }
 
 /// Iso-LineDD between two uniformly drawn archive parents (MAP-Elites).

@@ -21,6 +21,7 @@ use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 
 pub mod ccqd;
+pub mod config;
 pub mod dqn_me;
 pub mod me;
 pub mod omg_mega;
@@ -219,11 +220,11 @@ where
 /// The emitter of the config's algorithm for policies of `layout` and
 /// descriptors of `desc_dim`, its networks on the config's device.
 pub fn emitter_for(
-    config: &crate::runs::config::RunConfig,
+    algo: Algo,
+    config: &config::Configs<'_>,
     layout: &PolicyLayout,
     desc_dim: usize,
 ) -> Result<RunEmitter, EmitterError> {
-    let algo = config.algo;
     if algo == Algo::Me {
         // Iso-LineDD varies flat parameters: any network.
         return Ok(registered(me::IsoLineEmitter::from_config(&config.me)));
@@ -275,7 +276,8 @@ mod tests {
     #[test]
     fn a_foreign_state_is_a_typed_error() {
         let layout = PolicyLayout::Mlp(MlpLayout::new(3, &[4], 2));
-        let emitter = emitter_for(&crate::testing::small_config("pga-me"), &layout, 1).unwrap();
+        let config = crate::testing::small_config("pga-me");
+        let emitter = emitter_for(config.algo, &config.algo_configs(), &layout, 1).unwrap();
         let archive = Archive::new(Tessellation::Grid {
             cells: vec![2],
             low: vec![0.0],

@@ -100,19 +100,6 @@ pub struct DqnSettings {
     pub target_period: u64,
 }
 
-impl DqnSettings {
-    pub fn of(c: &crate::runs::config::DqnConfig) -> Self {
-        DqnSettings {
-            rule: DqnTarget {
-                discount: c.discount,
-                reward_scale: c.reward_scale,
-            },
-            batch_size: c.batch_size,
-            target_period: c.target_period,
-        }
-    }
-}
-
 /// A conv Q-network learning by double DQN: its parameters, its target
 /// copy, its Adam state and its update count (all checkpointed).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -178,7 +178,13 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
     // The emitter's initial state (critics, greedy actor) has a stream of
     // its own, apart from the generations' streams.
     let mut rng = ChaCha8Rng::seed_from_u64(seed_for(config.seed, u64::MAX));
-    let emitter = emitter_for(config, &layout, archive.tessellation.dim())?.init_state(&mut rng);
+    let emitter = emitter_for(
+        config.algo,
+        &config.algo_configs(),
+        &layout,
+        archive.tessellation.dim(),
+    )?
+    .init_state(&mut rng);
     Ok(RunState {
         generation: 0,
         env_steps: 0,
@@ -198,7 +204,12 @@ pub fn generation_loop(
     mut state: RunState,
     qd_offset: f64,
 ) -> Result<MapElites<EmitterState>, EmitterError> {
-    let emitter = emitter_for(config, &state.layout, state.archive.tessellation.dim())?;
+    let emitter = emitter_for(
+        config.algo,
+        &config.algo_configs(),
+        &state.layout,
+        state.archive.tessellation.dim(),
+    )?;
     state.config = Some(config.to_toml());
     Ok(MapElites::new(
         config.loop_config(),

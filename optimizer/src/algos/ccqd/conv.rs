@@ -39,6 +39,9 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{iso_offspring, record_associations, reps};
+use crate::algos::ccqd::{CcqdConfig, Pairing};
+use crate::algos::config::{Composition, Configs};
+use crate::algos::dqn_me::DqnConfig;
 use crate::learn::dqn::DqnSettings;
 use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::frames::FrameReplay;
@@ -48,7 +51,6 @@ use crate::nn::{constants, Adam, Param, Shapes, Trainable};
 use crate::policy::PolicyLayout;
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
-use crate::runs::config::{CcqdConfig, DqnConfig, Pairing, RunConfig};
 
 /// What one representation carries.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -142,7 +144,7 @@ struct Features {
 
 impl CcqdConvEmitter {
     /// Fails when `ccqd.split` does not fit the conv policy.
-    pub fn new(config: &RunConfig, conv: Conv, device: &Device) -> Result<Self, EmitterError> {
+    pub fn new(config: &Configs<'_>, conv: Conv, device: &Device) -> Result<Self, EmitterError> {
         Ok(CcqdConvEmitter {
             cfg: config.ccqd.clone(),
             dqn: config.dqn.clone(),
@@ -154,10 +156,8 @@ impl CcqdConvEmitter {
     }
 
     /// Offspring counts: (Iso-LineDD, DQN, greedy).
-    pub fn composition(&self) -> (usize, usize, usize) {
-        let greedy = if self.cfg.greedy { self.cfg.n_reps } else { 0 };
-        let dqn = self.cfg.pg_offspring;
-        (self.batch_size.saturating_sub(dqn + greedy), dqn, greedy)
+    pub fn composition(&self) -> Composition {
+        self.cfg.composition(self.batch_size)
     }
 
     fn pair(&self, assoc: Option<u32>, rng: &mut impl Rng) -> usize {
@@ -168,7 +168,7 @@ impl CcqdConvEmitter {
     }
 
     fn settings(&self) -> DqnSettings {
-        DqnSettings::of(&self.dqn)
+        self.dqn.settings()
     }
 
     fn minibatch(
@@ -288,7 +288,11 @@ impl Emitter for CcqdConvEmitter {
             return Err(EmitterError::Layout("ask on an empty archive".into()));
         }
         s.assoc.resize(archive.num_cells(), None);
-        let (n_iso, n_dqn, n_greedy) = self.composition();
+        let Composition {
+            iso: n_iso,
+            gradient: n_dqn,
+            greedy: n_greedy,
+        } = self.composition();
         let (mut offspring, mut assoc) =
             iso_offspring(&filled, &s.assoc, n_iso, self.cfg.n_reps, self.sigmas, rng);
         // DQN on decision parts, each paired with a (frozen) representation.

@@ -46,7 +46,10 @@ use crate::policy::{MlpLayout, PolicyLayout};
 use crate::qd::archive::{AddStatus, Archive};
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::iso_line_dd;
-use crate::runs::config::{CcqdConfig, Pairing, RunConfig};
+mod config;
+
+use crate::algos::config::{Composition, Configs};
+pub use config::{CcqdConfig, Pairing};
 use pevfa::{Pevfa, PolicySplit};
 use train::{policy_value_loss, CellSample, LiveUnit, Step};
 
@@ -110,7 +113,7 @@ pub struct CcqdEmitter {
 impl CcqdEmitter {
     /// Fails when `ccqd.split` does not fit the policy.
     pub fn new(
-        config: &RunConfig,
+        config: &Configs<'_>,
         layout: &MlpLayout,
         device: &candle_core::Device,
     ) -> Result<Self, EmitterError> {
@@ -143,10 +146,8 @@ impl CcqdEmitter {
     }
 
     /// Offspring counts: (Iso-LineDD, PG, greedy).
-    pub fn composition(&self) -> (usize, usize, usize) {
-        let greedy = if self.cfg.greedy { self.cfg.n_reps } else { 0 };
-        let pg = self.cfg.pg_offspring;
-        (self.batch_size.saturating_sub(pg + greedy), pg, greedy)
+    pub fn composition(&self) -> Composition {
+        self.cfg.composition(self.batch_size)
     }
 
     /// Does representation `i`'s own twin critic train (ablation: only the first)?
@@ -263,7 +264,11 @@ impl Emitter for CcqdEmitter {
             return Err(EmitterError::Layout("ask on an empty archive".into()));
         }
         s.assoc.resize(archive.num_cells(), None);
-        let (n_iso, n_pg, n_greedy) = self.composition();
+        let Composition {
+            iso: n_iso,
+            gradient: n_pg,
+            greedy: n_greedy,
+        } = self.composition();
         let (mut offspring, mut assoc) = iso_offspring(
             &filled,
             &s.assoc,

@@ -1,9 +1,11 @@
 use super::train::Value;
 use super::*;
+use crate::algos::config::Composition;
 use crate::eval::evaluator::Evaluation;
 use crate::learn::replay::transition::Transition;
 use crate::nn::ParamSet;
 use crate::qd::archive::{Elite, Tessellation};
+use crate::runs::config::RunConfig;
 use crate::runs::config::{parse_override, resolve};
 
 /// Small networks and counts, then `extra` overrides on top.
@@ -57,7 +59,7 @@ fn run_from(
     prepare: impl FnOnce(&mut CcqdState),
 ) -> (CcqdEmitter, CcqdState, Archive) {
     let layout = layout();
-    let e = CcqdEmitter::new(c, &layout, &candle_core::Device::Cpu).unwrap();
+    let e = CcqdEmitter::new(&c.algo_configs(), &layout, &candle_core::Device::Cpu).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(3);
     let mut state = e.init_state(&mut rng);
     let mut prepare = Some(prepare);
@@ -120,7 +122,7 @@ fn ccqd(state: &CcqdState) -> &CcqdState {
 fn initial_population_uses_each_representation_in_a_block() {
     let c = config(&[]);
     let layout = layout();
-    let e = CcqdEmitter::new(&c, &layout, &candle_core::Device::Cpu).unwrap();
+    let e = CcqdEmitter::new(&c.algo_configs(), &layout, &candle_core::Device::Cpu).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = e.init_state(&mut rng);
     let off = e
@@ -148,7 +150,14 @@ fn initial_population_uses_each_representation_in_a_block() {
 fn offspring_are_iso_then_pg_then_the_greedy_policies_with_their_associations() {
     let c = config(&[]);
     let (e, mut state, archive) = run(&c, 1);
-    assert_eq!(e.composition(), (50, 30, 20));
+    assert_eq!(
+        e.composition(),
+        Composition {
+            iso: 50,
+            gradient: 30,
+            greedy: 20
+        }
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let off = e.ask(&mut state, &archive, &mut rng).unwrap();
     let s = ccqd(&state);
@@ -708,7 +717,11 @@ fn pg_offspring_draw_their_own_minibatches_in_the_ablation() {
             .unwrap()
     };
     let (official, own) = (ask(&official_e), ask(&e));
-    let (n_iso, n_pg, _) = e.composition();
+    let Composition {
+        iso: n_iso,
+        gradient: n_pg,
+        ..
+    } = e.composition();
     assert!(official[..n_iso] == own[..n_iso], "Iso-LineDD unchanged");
     assert!(official[n_iso..n_iso + n_pg] != own[n_iso..n_iso + n_pg]);
 }

@@ -22,13 +22,16 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::algos::me::IsoLineEmitter;
-use crate::learn::dqn::{dqn_variation, DqnLearner, DqnSettings, Mutation};
+use crate::learn::dqn::{dqn_variation, DqnLearner, Mutation};
 use crate::learn::replay::frames::FrameReplay;
 use crate::nn::conv::Conv;
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::parents_and_seeds;
-use crate::runs::config::{DqnConfig, RunConfig};
+mod config;
+
+use crate::algos::config::{Composition, Configs};
+pub use config::DqnConfig;
 
 /// What DQN-ME learns across generations (all of it is checkpointed).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -46,7 +49,7 @@ pub struct DqnMeEmitter {
 }
 
 impl DqnMeEmitter {
-    pub fn new(config: &RunConfig, conv: Conv, device: &Device) -> Self {
+    pub fn new(config: &Configs<'_>, conv: Conv, device: &Device) -> Self {
         DqnMeEmitter {
             conv,
             device: device.clone(),
@@ -57,10 +60,8 @@ impl DqnMeEmitter {
     }
 
     /// Offspring counts: (Iso-LineDD, DQN, greedy).
-    pub fn composition(&self) -> (usize, usize, usize) {
-        let greedy = self.dqn.greedy as usize;
-        let dqn = self.dqn.dqn_offspring;
-        (self.batch_size.saturating_sub(dqn + greedy), dqn, greedy)
+    pub fn composition(&self) -> Composition {
+        self.dqn.composition(self.batch_size)
     }
 }
 
@@ -84,7 +85,11 @@ impl Emitter for DqnMeEmitter {
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
-        let (n_iso, n_dqn, n_greedy) = self.composition();
+        let Composition {
+            iso: n_iso,
+            gradient: n_dqn,
+            greedy: n_greedy,
+        } = self.composition();
         let mut offspring = self.iso.offspring(archive, n_iso, rng);
         let (parents, seeds) = parents_and_seeds(archive, n_dqn, rng);
         offspring.extend(dqn_variation(
@@ -97,7 +102,7 @@ impl Emitter for DqnMeEmitter {
                 steps: self.dqn.mutation_steps,
                 lr: self.dqn.mutation_lr,
             },
-            DqnSettings::of(&self.dqn),
+            self.dqn.settings(),
         )?);
         if n_greedy == 1 {
             offspring.push(s.greedy.online.0.clone());
@@ -124,7 +129,7 @@ impl Emitter for DqnMeEmitter {
             &self.device,
             &s.buffer,
             self.dqn.greedy_steps,
-            DqnSettings::of(&self.dqn),
+            self.dqn.settings(),
             &mut train_rng,
         )?;
         tracing::debug!(

@@ -1,7 +1,9 @@
 use super::*;
+use crate::algos::config::Composition;
 use crate::eval::evaluator::Evaluation;
 use crate::learn::replay::frames::PackedFrames;
 use crate::learn::replay::transition::{Observation, Transition};
+use crate::runs::config::RunConfig;
 
 /// A small conv Q-network: 2 frames of 12 x 15, 3 actions.
 fn conv() -> Conv {
@@ -64,7 +66,7 @@ fn buffer_of(ev: &Evaluation) -> FrameReplay {
 fn the_target_is_a_hard_copy_after_every_update_that_starts_at_a_multiple_of_the_period() {
     let c = conv();
     let buffer = buffer_of(&episode(20, 1));
-    let s = DqnSettings::of(&config().dqn);
+    let s = config().dqn.settings();
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     // The greedy network counts from 0: copies after updates 1, 4, 7 (period 3).
     let mut greedy = DqnLearner::new(c.init(&mut rng), 1e-2, 0);
@@ -98,7 +100,7 @@ fn the_target_is_a_hard_copy_after_every_update_that_starts_at_a_multiple_of_the
 fn dqn_offspring_depend_on_their_parent_and_seed_only() {
     let c = conv();
     let buffer = buffer_of(&episode(20, 3));
-    let s = DqnSettings::of(&config().dqn);
+    let s = config().dqn.settings();
     let m = Mutation { steps: 4, lr: 1e-3 };
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let parents = vec![c.init(&mut rng), c.init(&mut rng)];
@@ -114,8 +116,15 @@ fn dqn_offspring_depend_on_their_parent_and_seed_only() {
 
 #[test]
 fn offspring_are_iso_then_dqn_then_the_greedy_network_and_tell_trains_it() {
-    let emitter = DqnMeEmitter::new(&config(), conv(), &Device::Cpu);
-    assert_eq!(emitter.composition(), (4, 3, 1));
+    let emitter = DqnMeEmitter::new(&config().algo_configs(), conv(), &Device::Cpu);
+    assert_eq!(
+        emitter.composition(),
+        Composition {
+            iso: 4,
+            gradient: 3,
+            greedy: 1
+        }
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mut state = emitter.init_state(&mut rng);
     let parent = conv().init(&mut rng);
@@ -148,7 +157,7 @@ fn offspring_are_iso_then_dqn_then_the_greedy_network_and_tell_trains_it() {
 
 #[test]
 fn the_state_through_msgpack_continues_exactly() {
-    let emitter = DqnMeEmitter::new(&config(), conv(), &Device::Cpu);
+    let emitter = DqnMeEmitter::new(&config().algo_configs(), conv(), &Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut state = emitter.init_state(&mut rng);
     let archive = one_elite_archive(conv().init(&mut rng));
@@ -179,9 +188,14 @@ fn the_state_through_msgpack_continues_exactly() {
 #[test]
 fn vector_tasks_and_foreign_states_are_typed_errors() {
     let layout = crate::policy::PolicyLayout::Mlp(crate::policy::MlpLayout::new(3, &[4], 2));
-    let e = crate::algos::emitter_for(&config(), &layout, 1)
-        .err()
-        .unwrap();
+    let e = crate::algos::emitter_for(
+        crate::algos::Algo::DqnMe,
+        &config().algo_configs(),
+        &layout,
+        1,
+    )
+    .err()
+    .unwrap();
     assert!(
         e.to_string().contains("dqn-me trains conv Q-networks"),
         "{e}"
@@ -189,11 +203,11 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
     let conv_layout = crate::policy::PolicyLayout::Conv(conv().layout);
     let mut pga = config();
     pga.algo = crate::runs::config::Algo::PgaMe;
-    let e = crate::algos::emitter_for(&pga, &conv_layout, 1)
+    let e = crate::algos::emitter_for(pga.algo, &pga.algo_configs(), &conv_layout, 1)
         .err()
         .unwrap();
     assert!(e.to_string().contains("pga-me trains MLP policies"), "{e}");
-    let emitter = DqnMeEmitter::new(&config(), conv(), &Device::Cpu);
+    let emitter = DqnMeEmitter::new(&config().algo_configs(), conv(), &Device::Cpu);
     // A vector task's transitions cannot enter the frame buffer.
     let mut state = emitter.init_state(&mut ChaCha8Rng::seed_from_u64(1));
     let ev = crate::testing::evaluation(3, |_| vec![0.0]);

@@ -34,18 +34,20 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::algos::me::IsoLineEmitter;
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::{
-    q_value, target_noise, td_targets, train_offspring, LiveTwin, MiniBatch, Nets, PgSettings,
-    Td3Config, TwinCritic,
+    q_value, target_noise, td_targets, train_offspring, LiveTwin, MiniBatch, TwinCritic,
 };
 use crate::nn::{Adam, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::{LayoutInit, MlpLayout};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::parents_and_seeds;
-use crate::runs::config::{OmgMegaConfig, PgaConfig, RunConfig};
+mod config;
+
+use crate::algos::config::{Composition, Configs};
+use crate::algos::pga_me::Td3Base;
+pub use config::OmgMegaConfig;
 
 /// What OMG-MEGA learns across generations (all of it is checkpointed).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -115,37 +117,23 @@ fn descriptor_rewards(batch: &Batch, desc_dim: usize, j: usize) -> Vec<f32> {
 }
 
 pub struct OmgMegaEmitter {
-    nets: Nets,
-    td3: Td3Config,
-    pga: PgaConfig,
-    pg: PgSettings,
+    base: Td3Base,
     omg: OmgMegaConfig,
-    iso: IsoLineEmitter,
-    batch_size: usize,
-    layout: MlpLayout,
     desc_dim: usize,
 }
 
 impl OmgMegaEmitter {
-    pub fn new(config: &RunConfig, layout: &MlpLayout, desc_dim: usize, device: &Device) -> Self {
+    pub fn new(config: &Configs<'_>, layout: &MlpLayout, desc_dim: usize, device: &Device) -> Self {
         OmgMegaEmitter {
-            nets: Nets::new(layout, &config.td3.critic_hidden).on(device.clone()),
-            td3: config.td3.clone(),
-            pga: config.pga.clone(),
-            pg: PgSettings::of(config),
+            base: Td3Base::new(config, layout, device),
             omg: config.omg.clone(),
-            iso: IsoLineEmitter::from_config(&config.me),
-            batch_size: config.me.batch_size,
-            layout: layout.clone(),
             desc_dim,
         }
     }
 
     /// Offspring counts: (Iso-LineDD, gradient arborescence, greedy).
-    pub fn composition(&self) -> (usize, usize, usize) {
-        let greedy = self.omg.greedy as usize;
-        let n = self.omg.offspring;
-        (self.batch_size.saturating_sub(n), n - greedy, greedy)
+    pub fn composition(&self) -> Composition {
+        self.omg.composition(self.base.batch_size)
     }
 
     /// Each parent after `pg.steps` arborescence steps along coefficients
@@ -159,14 +147,14 @@ impl OmgMegaEmitter {
     ) -> Result<Vec<Vec<f32>>> {
         let q1s = critics
             .iter()
-            .map(|c| self.nets.frozen_critic(&c.online[0].0))
+            .map(|c| self.base.nets.frozen_critic(&c.online[0].0))
             .collect::<Result<Vec<_>>>()?;
         train_offspring(
-            &self.nets,
+            &self.base.nets,
             buffer,
             parents,
             seeds,
-            self.pg,
+            self.base.pg,
             |rng| coefficients(q1s.len(), rng),
             |c, actor, net, obs| arborescence_step(actor, net, &q1s, obs, c),
         )
@@ -177,7 +165,7 @@ impl OmgMegaEmitter {
         if s.buffer.is_empty() {
             return Ok(());
         }
-        let (nets, config, d) = (&self.nets, &self.td3, self.desc_dim);
+        let (nets, config, d) = (&self.base.nets, &self.base.td3, self.desc_dim);
         let dev = &nets.device;
         let shapes = nets.actor.shapes();
         let mut twins = s
@@ -243,20 +231,20 @@ impl Emitter for OmgMegaEmitter {
     type State = OmgMegaState;
 
     fn init_state(&self, rng: &mut ChaCha8Rng) -> OmgMegaState {
-        let actor = self.layout.init(rng);
+        let actor = self.base.layout.init(rng);
         let n = actor.len();
         OmgMegaState {
             critics: (0..1 + self.desc_dim)
-                .map(|_| TwinCritic::new(&self.nets, self.td3.critic_lr, rng))
+                .map(|_| TwinCritic::new(&self.base.nets, self.base.td3.critic_lr, rng))
                 .collect(),
             actor_target: Param(actor.clone()),
             actor: Param(actor),
-            actor_adam: Adam::new(n, self.td3.greedy_lr),
+            actor_adam: Adam::new(n, self.base.td3.greedy_lr),
             steps: 0,
             buffer: ReplayBuffer::with_state_descs(
-                self.pga.replay_capacity,
-                self.layout.obs_dim(),
-                self.layout.act_dim(),
+                self.base.pga.replay_capacity,
+                self.base.layout.obs_dim(),
+                self.base.layout.act_dim(),
                 self.desc_dim,
             ),
         }
@@ -268,8 +256,12 @@ impl Emitter for OmgMegaEmitter {
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> std::result::Result<Vec<Vec<f32>>, EmitterError> {
-        let (n_iso, n_grad, n_greedy) = self.composition();
-        let mut offspring = self.iso.offspring(archive, n_iso, rng);
+        let Composition {
+            iso: n_iso,
+            gradient: n_grad,
+            greedy: n_greedy,
+        } = self.composition();
+        let mut offspring = self.base.iso.offspring(archive, n_iso, rng);
         let (parents, seeds) = parents_and_seeds(archive, n_grad, rng);
         offspring.extend(self.arborescence(&s.critics, &s.buffer, parents, &seeds)?);
         if n_greedy == 1 {
@@ -292,7 +284,7 @@ impl Emitter for OmgMegaEmitter {
         // A stream of its own, so the critics' minibatches do not depend on
         // how many numbers ask drew.
         let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
-        self.train(s, self.pga.critic_steps, &mut train_rng)?;
+        self.train(s, self.base.pga.critic_steps, &mut train_rng)?;
         Ok(())
     }
 }

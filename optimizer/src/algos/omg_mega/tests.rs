@@ -1,5 +1,7 @@
 use super::*;
+use crate::algos::config::Composition;
 use crate::nn::Shapes;
+use crate::runs::config::RunConfig;
 use crate::testing::{evaluation, one_elite_archive, small_config, the_elite};
 
 fn config() -> RunConfig {
@@ -80,8 +82,15 @@ fn descriptor_critics_learn_their_feature_and_fitness_the_reward() {
 #[test]
 fn offspring_are_iso_then_arborescence_then_the_greedy_actor() {
     let layout = MlpLayout::new(3, &[4], 2);
-    let emitter = OmgMegaEmitter::new(&config(), &layout, 2, &Device::Cpu);
-    assert_eq!(emitter.composition(), (5, 4, 1));
+    let emitter = OmgMegaEmitter::new(&config().algo_configs(), &layout, 2, &Device::Cpu);
+    assert_eq!(
+        emitter.composition(),
+        Composition {
+            iso: 5,
+            gradient: 4,
+            greedy: 1
+        }
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = emitter.init_state(&mut rng);
     let archive = one_elite_archive(&layout, 2, &mut rng);
@@ -123,7 +132,7 @@ fn each_critic_regresses_on_its_own_objective() {
     c.td3.discount = 0.0;
     c.td3.critic_lr = 1e-2;
     let layout = MlpLayout::new(3, &[4], 2);
-    let emitter = OmgMegaEmitter::new(&c, &layout, 2, &Device::Cpu);
+    let emitter = OmgMegaEmitter::new(&c.algo_configs(), &layout, 2, &Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let mut state = emitter.init_state(&mut rng);
     let s = &mut state;
@@ -134,7 +143,7 @@ fn each_critic_regresses_on_its_own_objective() {
     }
     s.buffer.push(&ev.transitions).unwrap();
     emitter.train(s, 400, &mut rng).unwrap();
-    let nets = &emitter.nets;
+    let nets = &emitter.base.nets;
     let obs = nets.rows(&[0.5; 3], 3).unwrap();
     let act = nets.rows(&[0.1, -0.1], 2).unwrap();
     for (critic, want) in s.critics.iter().zip([1.0, 0.25, -0.5]) {

@@ -49,7 +49,10 @@ use crate::policy::{MlpLayout, PolicyLayout};
 use crate::qd::archive::{AddStatus, Archive};
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::iso_line_dd;
-use crate::runs::config::{PbtConfig, RunConfig};
+mod config;
+
+use crate::algos::config::Configs;
+pub use config::PbtConfig;
 
 /// One member of the population.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -84,7 +87,7 @@ fn count(n: usize, fraction: f32) -> usize {
 }
 
 impl PbtMeEmitter {
-    pub fn new(config: &RunConfig, layout: &MlpLayout, device: &Device) -> Self {
+    pub fn new(config: &Configs<'_>, layout: &MlpLayout, device: &Device) -> Self {
         PbtMeEmitter {
             nets: SacNets::new(layout, &config.td3.critic_hidden, device),
             pbt: config.pbt.clone(),

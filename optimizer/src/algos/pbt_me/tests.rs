@@ -1,6 +1,7 @@
 use super::*;
 use crate::eval::evaluator::{EvalError, Evaluation};
 use crate::qd::archive::{Elite, Tessellation};
+use crate::runs::config::RunConfig;
 use crate::testing::small_config;
 
 fn config() -> RunConfig {
@@ -128,7 +129,7 @@ fn pbt(state: &PbtMeState) -> &PbtMeState {
 
 #[test]
 fn offspring_are_children_of_archived_agents_then_the_agents_and_every_elite_keeps_its_agent() {
-    let emitter = PbtMeEmitter::new(&config(), &layout(), &Device::Cpu);
+    let emitter = PbtMeEmitter::new(&config().algo_configs(), &layout(), &Device::Cpu);
     assert_eq!(emitter.composition(), (6, 5));
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = emitter.init_state(&mut rng);
@@ -183,7 +184,7 @@ fn offspring_are_children_of_archived_agents_then_the_agents_and_every_elite_kee
 
 #[test]
 fn the_worst_copy_the_best_with_its_buffer_and_the_next_take_archived_agents() {
-    let emitter = PbtMeEmitter::new(&config(), &layout(), &Device::Cpu);
+    let emitter = PbtMeEmitter::new(&config().algo_configs(), &layout(), &Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(2);
     let mut state = emitter.init_state(&mut rng);
     let mut archive = archive();
@@ -244,7 +245,7 @@ fn the_worst_copy_the_best_with_its_buffer_and_the_next_take_archived_agents() {
 
 #[test]
 fn the_state_continues_exactly_through_a_checkpoint() {
-    let emitter = PbtMeEmitter::new(&config(), &layout(), &Device::Cpu);
+    let emitter = PbtMeEmitter::new(&config().algo_configs(), &layout(), &Device::Cpu);
     let run = |through_msgpack: bool| {
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut state = emitter.init_state(&mut rng);
@@ -271,7 +272,7 @@ fn the_state_continues_exactly_through_a_checkpoint() {
 
 #[test]
 fn a_tell_without_its_ask_and_a_cell_without_an_agent_are_errors() {
-    let emitter = PbtMeEmitter::new(&config(), &layout(), &Device::Cpu);
+    let emitter = PbtMeEmitter::new(&config().algo_configs(), &layout(), &Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let mut state = emitter.init_state(&mut rng);
     let archive = {
@@ -305,7 +306,7 @@ fn a_tell_without_its_ask_and_a_cell_without_an_agent_are_errors() {
 fn a_second_first_generation_starts_the_population_afresh() {
     // When no policy of the first batch enters the archive, the loop asks
     // for a first batch again: its agents replace the earlier ones.
-    let emitter = PbtMeEmitter::new(&config(), &layout(), &Device::Cpu);
+    let emitter = PbtMeEmitter::new(&config().algo_configs(), &layout(), &Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let mut state = emitter.init_state(&mut rng);
     let mut envs = FakeEnvs::default();

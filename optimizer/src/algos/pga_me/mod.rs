@@ -22,7 +22,10 @@ use crate::policy::{LayoutInit, MlpLayout};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::parents_and_seeds;
-use crate::runs::config::{PgaConfig, RunConfig};
+mod config;
+
+use crate::algos::config::{Composition, Configs};
+pub use config::{validate_td3, PgaConfig};
 
 /// What PGA-ME learns across generations (all of it is checkpointed).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -31,34 +34,47 @@ pub struct PgaMeState {
     pub buffer: ReplayBuffer,
 }
 
-pub struct PgaMeEmitter {
-    nets: Nets,
-    td3: Td3Config,
-    pga: PgaConfig,
-    pg: PgSettings,
-    iso: IsoLineEmitter,
-    batch_size: usize,
-    layout: MlpLayout,
+/// What PGA-ME and the emitters built like it (QD-PG, OMG-MEGA) are made
+/// of: the networks, TD3's and PG variation's settings, Iso-LineDD for the
+/// rest of the batch, the batch size and the policies' layout.
+pub struct Td3Base {
+    pub nets: Nets,
+    pub td3: Td3Config,
+    pub pga: PgaConfig,
+    pub pg: PgSettings,
+    pub iso: IsoLineEmitter,
+    pub batch_size: usize,
+    pub layout: MlpLayout,
 }
 
-impl PgaMeEmitter {
-    pub fn new(config: &RunConfig, layout: &MlpLayout, device: &Device) -> Self {
-        PgaMeEmitter {
+impl Td3Base {
+    pub fn new(config: &Configs<'_>, layout: &MlpLayout, device: &Device) -> Self {
+        Td3Base {
             nets: Nets::new(layout, &config.td3.critic_hidden).on(device.clone()),
             td3: config.td3.clone(),
             pga: config.pga.clone(),
-            pg: PgSettings::of(config),
-            iso: IsoLineEmitter::from_config(&config.me),
+            pg: config.pga.pg_settings(config.td3),
+            iso: IsoLineEmitter::from_config(config.me),
             batch_size: config.me.batch_size,
             layout: layout.clone(),
         }
     }
+}
 
-    /// Offspring counts: (Iso-LineDD, policy gradient, greedy).
-    pub fn composition(&self) -> (usize, usize, usize) {
-        let greedy = self.pga.greedy as usize;
-        let pg = self.pga.pg_offspring;
-        (self.batch_size.saturating_sub(pg + greedy), pg, greedy)
+pub struct PgaMeEmitter {
+    base: Td3Base,
+}
+
+impl PgaMeEmitter {
+    pub fn new(config: &Configs<'_>, layout: &MlpLayout, device: &Device) -> Self {
+        PgaMeEmitter {
+            base: Td3Base::new(config, layout, device),
+        }
+    }
+
+    /// Offspring counts: Iso-LineDD, policy gradient, greedy.
+    pub fn composition(&self) -> Composition {
+        self.base.pga.composition(self.base.batch_size)
     }
 }
 
@@ -66,13 +82,13 @@ impl Emitter for PgaMeEmitter {
     type State = PgaMeState;
 
     fn init_state(&self, rng: &mut ChaCha8Rng) -> PgaMeState {
-        let actor = self.layout.init(rng);
+        let actor = self.base.layout.init(rng);
         PgaMeState {
-            td3: Td3State::new(&self.nets, &self.td3, actor, rng),
+            td3: Td3State::new(&self.base.nets, &self.base.td3, actor, rng),
             buffer: ReplayBuffer::new(
-                self.pga.replay_capacity,
-                self.layout.obs_dim(),
-                self.layout.act_dim(),
+                self.base.pga.replay_capacity,
+                self.base.layout.obs_dim(),
+                self.base.layout.act_dim(),
             ),
         }
     }
@@ -83,16 +99,20 @@ impl Emitter for PgaMeEmitter {
         archive: &Archive,
         rng: &mut ChaCha8Rng,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
-        let (n_iso, n_pg, n_greedy) = self.composition();
-        let mut offspring = self.iso.offspring(archive, n_iso, rng);
+        let Composition {
+            iso: n_iso,
+            gradient: n_pg,
+            greedy: n_greedy,
+        } = self.composition();
+        let mut offspring = self.base.iso.offspring(archive, n_iso, rng);
         let (parents, seeds) = parents_and_seeds(archive, n_pg, rng);
         offspring.extend(pg_variation(
-            &self.nets,
+            &self.base.nets,
             &s.td3.critic.online[0].0,
             &s.buffer,
             parents,
             &seeds,
-            self.pg,
+            self.base.pg,
         )?);
         if n_greedy == 1 {
             offspring.push(s.td3.actor.0.clone());
@@ -116,10 +136,10 @@ impl Emitter for PgaMeEmitter {
         // how many numbers ask drew.
         let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
         let stats = s.td3.train(
-            &self.nets,
-            &self.td3,
+            &self.base.nets,
+            &self.base.td3,
             &s.buffer,
-            self.pga.critic_steps,
+            self.base.pga.critic_steps,
             &mut train_rng,
         )?;
         tracing::debug!(
@@ -136,6 +156,7 @@ impl Emitter for PgaMeEmitter {
 mod tests {
     use super::*;
     use crate::qd::archive::{AddStatus, Elite};
+    use crate::runs::config::RunConfig;
     use crate::testing::{evaluation, one_elite_archive, small_config, the_elite};
 
     fn config() -> RunConfig {
@@ -147,8 +168,15 @@ mod tests {
     #[test]
     fn offspring_are_iso_then_pg_then_the_greedy_actor_which_enters_only_by_insertion() {
         let layout = MlpLayout::new(3, &[4], 2);
-        let emitter = PgaMeEmitter::new(&config(), &layout, &Device::Cpu);
-        assert_eq!(emitter.composition(), (5, 4, 1));
+        let emitter = PgaMeEmitter::new(&config().algo_configs(), &layout, &Device::Cpu);
+        assert_eq!(
+            emitter.composition(),
+            Composition {
+                iso: 5,
+                gradient: 4,
+                greedy: 1
+            }
+        );
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut state = emitter.init_state(&mut rng);
         let mut archive = one_elite_archive(&layout, 1, &mut rng);

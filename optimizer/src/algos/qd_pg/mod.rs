@@ -21,15 +21,18 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::algos::me::IsoLineEmitter;
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
-use crate::learn::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
+use crate::learn::td3::{pg_variation, Td3State};
 use crate::policy::{LayoutInit, MlpLayout};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::novelty::NoveltyArchive;
 use crate::qd::variation::parents_and_seeds;
-use crate::runs::config::{PgaConfig, QdPgConfig, RunConfig};
+mod config;
+
+use crate::algos::config::Configs;
+use crate::algos::pga_me::Td3Base;
+pub use config::QdPgConfig;
 
 /// What QD-PG learns across generations (all of it is checkpointed).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -45,28 +48,16 @@ pub struct QdPgState {
 }
 
 pub struct QdPgEmitter {
-    nets: Nets,
-    td3: Td3Config,
-    pga: PgaConfig,
-    pg: PgSettings,
+    base: Td3Base,
     qdpg: QdPgConfig,
-    iso: IsoLineEmitter,
-    batch_size: usize,
-    layout: MlpLayout,
     desc_dim: usize,
 }
 
 impl QdPgEmitter {
-    pub fn new(config: &RunConfig, layout: &MlpLayout, desc_dim: usize, device: &Device) -> Self {
+    pub fn new(config: &Configs<'_>, layout: &MlpLayout, desc_dim: usize, device: &Device) -> Self {
         QdPgEmitter {
-            nets: Nets::new(layout, &config.td3.critic_hidden).on(device.clone()),
-            td3: config.td3.clone(),
-            pga: config.pga.clone(),
-            pg: PgSettings::of(config),
+            base: Td3Base::new(config, layout, device),
             qdpg: config.qdpg.clone(),
-            iso: IsoLineEmitter::from_config(&config.me),
-            batch_size: config.me.batch_size,
-            layout: layout.clone(),
             desc_dim,
         }
     }
@@ -76,7 +67,7 @@ impl QdPgEmitter {
     pub fn composition(&self) -> (usize, usize, usize, usize, usize) {
         let greedy = self.qdpg.greedy as usize;
         let (q, d) = (self.qdpg.quality_offspring, self.qdpg.diversity_offspring);
-        let iso = self.batch_size.saturating_sub(q + d);
+        let iso = self.base.batch_size.saturating_sub(q + d);
         (q - greedy, greedy, d - greedy, greedy, iso)
     }
 
@@ -91,12 +82,12 @@ impl QdPgEmitter {
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
         let (parents, seeds) = parents_and_seeds(archive, n, rng);
         Ok(pg_variation(
-            &self.nets,
+            &self.base.nets,
             &critic.critic.online[0].0,
             buffer,
             parents,
             &seeds,
-            self.pg,
+            self.base.pg,
         )?)
     }
 }
@@ -110,15 +101,15 @@ impl Emitter for QdPgEmitter {
     type State = QdPgState;
 
     fn init_state(&self, rng: &mut ChaCha8Rng) -> QdPgState {
-        let (q_actor, d_actor) = (self.layout.init(rng), self.layout.init(rng));
+        let (q_actor, d_actor) = (self.base.layout.init(rng), self.base.layout.init(rng));
         let q = &self.qdpg;
         QdPgState {
-            quality: Td3State::new(&self.nets, &self.td3, q_actor, rng),
-            diversity: Td3State::new(&self.nets, &self.td3, d_actor, rng),
+            quality: Td3State::new(&self.base.nets, &self.base.td3, q_actor, rng),
+            diversity: Td3State::new(&self.base.nets, &self.base.td3, d_actor, rng),
             buffer: ReplayBuffer::with_state_descs(
-                self.pga.replay_capacity,
-                self.layout.obs_dim(),
-                self.layout.act_dim(),
+                self.base.pga.replay_capacity,
+                self.base.layout.obs_dim(),
+                self.base.layout.act_dim(),
                 self.desc_dim,
             ),
             novelty: NoveltyArchive::new(
@@ -146,7 +137,7 @@ impl Emitter for QdPgEmitter {
         if d_greedy == 1 {
             offspring.push(s.diversity.actor.0.clone());
         }
-        offspring.extend(self.iso.offspring(archive, n_iso, rng));
+        offspring.extend(self.base.iso.offspring(archive, n_iso, rng));
         Ok(offspring)
     }
 
@@ -173,14 +164,18 @@ impl Emitter for QdPgEmitter {
         // on how many numbers ask drew.
         let mut quality_rng = ChaCha8Rng::seed_from_u64(rng.random());
         let mut diversity_rng = ChaCha8Rng::seed_from_u64(rng.random());
-        let steps = self.pga.critic_steps;
-        let quality = s
-            .quality
-            .train(&self.nets, &self.td3, &s.buffer, steps, &mut quality_rng)?;
+        let steps = self.base.pga.critic_steps;
+        let quality = s.quality.train(
+            &self.base.nets,
+            &self.base.td3,
+            &s.buffer,
+            steps,
+            &mut quality_rng,
+        )?;
         let novelty = &s.novelty;
         let diversity = s.diversity.train_relabelled(
-            &self.nets,
-            &self.td3,
+            &self.base.nets,
+            &self.base.td3,
             &s.buffer,
             steps,
             &mut diversity_rng,
@@ -201,6 +196,7 @@ impl Emitter for QdPgEmitter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::runs::config::RunConfig;
     use crate::testing::{evaluation, one_elite_archive, small_config, the_elite};
 
     fn config() -> RunConfig {
@@ -219,7 +215,7 @@ mod tests {
     #[test]
     fn offspring_are_quality_pg_then_diversity_pg_each_with_its_greedy_actor_then_iso() {
         let layout = MlpLayout::new(3, &[4], 2);
-        let emitter = QdPgEmitter::new(&config(), &layout, 1, &Device::Cpu);
+        let emitter = QdPgEmitter::new(&config().algo_configs(), &layout, 1, &Device::Cpu);
         assert_eq!(emitter.composition(), (3, 1, 2, 1, 5));
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut state = emitter.init_state(&mut rng);
@@ -257,7 +253,7 @@ mod tests {
         let mut c = config();
         c.qdpg.greedy = false;
         assert_eq!(
-            QdPgEmitter::new(&c, &layout, 1, &Device::Cpu).composition(),
+            QdPgEmitter::new(&c.algo_configs(), &layout, 1, &Device::Cpu).composition(),
             (4, 0, 3, 0, 5)
         );
     }
@@ -265,7 +261,7 @@ mod tests {
     #[test]
     fn the_novelty_critic_learns_novelty_not_fitness() {
         let layout = MlpLayout::new(3, &[4], 2);
-        let emitter = QdPgEmitter::new(&config(), &layout, 1, &Device::Cpu);
+        let emitter = QdPgEmitter::new(&config().algo_configs(), &layout, 1, &Device::Cpu);
         let mut rng = ChaCha8Rng::seed_from_u64(2);
         let mut state = emitter.init_state(&mut rng);
         let s = &mut state;
@@ -285,11 +281,18 @@ mod tests {
         let novelty = s.novelty.clone();
         let train = |t: &mut Td3State, relabel: bool| {
             let mut r = ChaCha8Rng::seed_from_u64(9);
-            t.train_relabelled(&emitter.nets, &emitter.td3, &s.buffer, 3, &mut r, |b| {
-                if relabel {
-                    novelty_rewards(&novelty, b)
-                }
-            })
+            t.train_relabelled(
+                &emitter.base.nets,
+                &emitter.base.td3,
+                &s.buffer,
+                3,
+                &mut r,
+                |b| {
+                    if relabel {
+                        novelty_rewards(&novelty, b)
+                    }
+                },
+            )
             .unwrap();
         };
         train(&mut a, true);
@@ -298,8 +301,8 @@ mod tests {
         let mut plain = s.diversity.clone();
         plain
             .train(
-                &emitter.nets,
-                &emitter.td3,
+                &emitter.base.nets,
+                &emitter.base.td3,
                 &s.buffer,
                 3,
                 &mut ChaCha8Rng::seed_from_u64(9),
@@ -316,7 +319,7 @@ mod tests {
         let mut c = config();
         c.qdpg.state_archive_size = 30;
         c.qdpg.state_threshold = 0.01;
-        let emitter = QdPgEmitter::new(&c, &layout, 2, &Device::Cpu);
+        let emitter = QdPgEmitter::new(&c.algo_configs(), &layout, 2, &Device::Cpu);
         let mut rng = ChaCha8Rng::seed_from_u64(4);
         let archive = one_elite_archive(&layout, 1, &mut rng);
         // Continuous 2-D state descriptors: the archive fills and wraps.
@@ -355,7 +358,7 @@ mod tests {
     #[test]
     fn transitions_without_state_descriptors_are_refused_before_anything_is_learned() {
         let layout = MlpLayout::new(3, &[4], 2);
-        let emitter = QdPgEmitter::new(&config(), &layout, 1, &Device::Cpu);
+        let emitter = QdPgEmitter::new(&config().algo_configs(), &layout, 1, &Device::Cpu);
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut state = emitter.init_state(&mut rng);
         let before = state.clone();

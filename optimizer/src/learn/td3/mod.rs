@@ -393,18 +393,6 @@ pub struct PgSettings {
     pub batch_size: usize,
 }
 
-impl PgSettings {
-    /// PGA-ME's steps and rate (`pga.*`), on TD3's minibatch size: every
-    /// gradient variation operator trains its offspring so.
-    pub fn of(config: &crate::runs::config::RunConfig) -> Self {
-        PgSettings {
-            steps: config.pga.pg_steps,
-            lr: config.pga.pg_lr,
-            batch_size: config.td3.batch_size,
-        }
-    }
-}
-
 /// Trains each of `parents` for `pg.steps` Adam steps (fresh state, rate `pg.lr`)
 /// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
 /// minibatches drawn with its own seed.

@@ -1,7 +1,9 @@
 use super::*;
+use crate::algos::config::Composition;
 use crate::eval::evaluator::Evaluation;
 use crate::learn::replay::frames::PackedFrames;
 use crate::learn::replay::transition::{Observation, Transition};
+use crate::runs::config::RunConfig;
 use crate::testing::{archive_of, small_config};
 use ccqd_schemas::conv::Nonlinearity::{LeakyRelu, Relu};
 
@@ -25,7 +27,7 @@ fn config() -> RunConfig {
 }
 
 fn emitter(c: &RunConfig) -> CcqdConvEmitter {
-    CcqdConvEmitter::new(c, conv(), &Device::Cpu).unwrap()
+    CcqdConvEmitter::new(&c.algo_configs(), conv(), &Device::Cpu).unwrap()
 }
 
 fn units(state: &CcqdConvState) -> &[ConvRepUnit] {
@@ -96,7 +98,7 @@ fn splits_are_checked_against_the_conv_policy() {
     // The emitter is refused at construction, before any generation.
     let mut c = config();
     c.ccqd.split = 4;
-    let err = CcqdConvEmitter::new(&c, conv(), &Device::Cpu)
+    let err = CcqdConvEmitter::new(&c.algo_configs(), conv(), &Device::Cpu)
         .err()
         .unwrap();
     assert!(err.to_string().contains("ccqd.split = 4"), "{err}");
@@ -105,7 +107,14 @@ fn splits_are_checked_against_the_conv_policy() {
 #[test]
 fn offspring_are_iso_then_dqn_on_frozen_representations_then_the_greedy_policies() {
     let e = emitter(&config());
-    assert_eq!(e.composition(), (4, 2, 2));
+    assert_eq!(
+        e.composition(),
+        Composition {
+            iso: 4,
+            gradient: 2,
+            greedy: 2
+        }
+    );
     let (mut state, archive, mut rng) = first_generation(&e, 3);
     let parent = archive.elites().next().unwrap().1.params.clone();
     let off = e.ask(&mut state, &archive, &mut rng).unwrap();
@@ -158,7 +167,14 @@ fn without_greedy_policies_nothing_trains_as_in_the_official_code() {
     c.ccqd.greedy = false;
     c.ccqd.survivor_check = false; // which would copy representations
     let e = emitter(&c);
-    assert_eq!(e.composition(), (6, 2, 0));
+    assert_eq!(
+        e.composition(),
+        Composition {
+            iso: 6,
+            gradient: 2,
+            greedy: 0
+        }
+    );
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let before = units(&e.init_state(&mut rng)).to_vec();
     let (state, _, _) = first_generation(&e, 5);
