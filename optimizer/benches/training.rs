@@ -22,7 +22,7 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 use ccqd_optimizer::learn::replay::buffer::ReplayBuffer;
 use ccqd_optimizer::learn::replay::transition::Transition;
-use ccqd_optimizer::learn::td3::{pg_variation, Nets, PgSettings, Td3State};
+use ccqd_optimizer::learn::td3::{pg_variation, PgSettings, Td3Nets, Td3State};
 use ccqd_optimizer::nn::ops::matmul;
 use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
 use rand::{Rng, SeedableRng};
@@ -58,7 +58,7 @@ fn matmul_gflops(threads: usize) -> f64 {
 /// Multiply-add FLOPs of one critic step (target actor + twin targets
 /// forward, twin forward + backward) and of one policy-gradient step
 /// (actor forward/backward, Q1 forward/backward to the input only).
-fn flops(nets: &Nets, batch: usize) -> (f64, f64) {
+fn flops(nets: &Td3Nets, batch: usize) -> (f64, f64) {
     let (fa, fc) = (
         nets.actor.flops_per_row() as f64,
         nets.critic.flops_per_row() as f64,
@@ -153,7 +153,7 @@ fn main() {
     let config = ccqd_optimizer::runs::config::resolve("paper", None, &[])
         .expect("the paper preset resolves")
         .td3;
-    let nets = Nets::new(&layout, &config.critic_hidden);
+    let nets = Td3Nets::new(&layout, &config.critic_hidden);
     let mut rng = ChaCha8Rng::seed_from_u64(0);
     // One ME generation's worth of transitions (100 episodes x 250 steps).
     let mut buffer = ReplayBuffer::new(1_000_000, 11, 3);
@@ -300,7 +300,7 @@ fn pbt_me(layout: &MlpLayout, ts: &[Transition], reps: usize, qdax: Option<&(Str
 /// of feet-contact state descriptors, recomputed per minibatch) and 33 + 32
 /// PG offspring, as QDax's 34 / 33 / 33 split with its two greedy actors.
 fn qd_pg(
-    nets: &Nets,
+    nets: &Td3Nets,
     config: &ccqd_optimizer::runs::config::Td3Config,
     layout: &MlpLayout,
     ts: &[Transition],

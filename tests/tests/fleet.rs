@@ -7,7 +7,7 @@ use std::path::Path;
 use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 
-use ccqd_optimizer::runs::rundir::{ArchiveExport, RunDir};
+use ccqd_optimizer::runs::rundir::{ArchiveFile, RunDir};
 use ccqd_tests::{
     ccqd, faulty_server, tmp, wait_for_checkpoint, EnvServerProcess, SMALL, SMALL_PGA,
 };
@@ -54,13 +54,13 @@ fn finish(mut c: Command) -> (Output, String) {
     (out, log)
 }
 
-fn archive(dir: &Path) -> ArchiveExport {
+fn archive(dir: &Path) -> ArchiveFile {
     RunDir::read_archive(&dir.join("archive.msgpack")).unwrap()
 }
 
 /// The reference: the same run on one healthy server (computed once).
-fn reference() -> &'static ArchiveExport {
-    static REF: OnceLock<ArchiveExport> = OnceLock::new();
+fn reference() -> &'static ArchiveFile {
+    static REF: OnceLock<ArchiveFile> = OnceLock::new();
     REF.get_or_init(|| {
         let server = EnvServerProcess::start("fleet-ref", &["--tasks", "hopper_uni"]);
         let out = tmp("fleet-ref");

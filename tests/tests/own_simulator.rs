@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Output, Stdio};
 use std::time::{Duration, Instant};
 
-use ccqd_optimizer::runs::rundir::{ArchiveExport, RunDir};
+use ccqd_optimizer::runs::rundir::{ArchiveFile, RunDir};
 use ccqd_schemas::env::{AutoresetMode, DescriptorKind, OpenRequest};
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL};
@@ -53,7 +53,7 @@ fn ok(out: Output) -> String {
     String::from_utf8(out.stdout).unwrap()
 }
 
-fn archive(dir: &Path) -> ArchiveExport {
+fn archive(dir: &Path) -> ArchiveFile {
     RunDir::read_archive(&dir.join("archive.msgpack")).unwrap()
 }
 
@@ -142,7 +142,7 @@ fn every_elite_replays_from_its_reset_seed_to_exactly_its_stored_fitness() {
     let a = archive(&dir);
     assert!(a.elites.len() > 5);
     let out = ok(ccqd()
-        .arg("replay")
+        .arg("rerun")
         .arg(&dir)
         .args(["--all", "--env-server", &server.endpoint()])
         .output()
@@ -155,7 +155,7 @@ fn every_elite_replays_from_its_reset_seed_to_exactly_its_stored_fitness() {
         assert_eq!(row["reset_seed"], e.reset_seed.unwrap());
         // The number as printed (serde_json's own parse may miss the last bit).
         let printed = line
-            .split("\"replayed_fitness\":")
+            .split("\"rerun_fitness\":")
             .nth(1)
             .and_then(|rest| rest.split([',', '}']).next())
             .unwrap();
@@ -169,6 +169,7 @@ fn every_elite_replays_from_its_reset_seed_to_exactly_its_stored_fitness() {
         .max_by(|x, y| x.fitness.total_cmp(&y.fitness))
         .unwrap();
     let one = ok(ccqd()
+        // `replay`, the command's name before 0.2, still runs it.
         .arg("replay")
         .arg(&dir)
         .args(["--env-server", &server.endpoint()])

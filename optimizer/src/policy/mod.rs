@@ -87,10 +87,12 @@ fn conv_actions(net: &ConvNet, frames: &[f32], rows: usize) -> Result<Vec<f32>, 
 pub struct Population {
     layout: PolicyLayout,
     n: usize,
-    nets: Nets,
+    params: Stacked,
 }
 
-enum Nets {
+/// A population's parameters as inference reads them: the MLPs' stacked
+/// flat, or one conv network per policy.
+enum Stacked {
     Mlp {
         layout: MlpLayout,
         params: Vec<f32>,
@@ -104,8 +106,8 @@ impl Population {
     /// The policies of `params` (each `layout.num_params()` long).
     pub fn new(layout: &PolicyLayout, params: &[&[f32]]) -> Result<Self, PolicyError> {
         let p = layout.num_params();
-        let nets = match layout {
-            PolicyLayout::Mlp(m) => Nets::Mlp {
+        let stacked = match layout {
+            PolicyLayout::Mlp(m) => Stacked::Mlp {
                 layout: m.clone(),
                 params: stack(params, p)?,
                 layers: m.offsets(),
@@ -115,7 +117,7 @@ impl Population {
                 for (k, x) in params.iter().enumerate() {
                     check_len(k, x, p)?;
                 }
-                Nets::Conv(
+                Stacked::Conv(
                     params
                         .par_iter()
                         .map(|x| conv_net(&conv, x))
@@ -126,7 +128,7 @@ impl Population {
         Ok(Population {
             layout: layout.clone(),
             n: params.len(),
-            nets,
+            params: stacked,
         })
     }
 
@@ -152,8 +154,8 @@ impl Population {
         }
         let mut out = vec![0.0f32; self.n * a];
         let skip = |k: usize| active.is_some_and(|m| !m[k]);
-        match &self.nets {
-            Nets::Mlp {
+        match &self.params {
+            Stacked::Mlp {
                 layout,
                 params,
                 layers,
@@ -179,7 +181,7 @@ impl Population {
                         }
                     });
             }
-            Nets::Conv(nets) => {
+            Stacked::Conv(nets) => {
                 out.par_iter_mut()
                     .zip(nets.par_iter())
                     .enumerate()

@@ -88,6 +88,15 @@ pub struct LoopState<S> {
         deserialize_with = "recorded_config"
     )]
     pub config: Option<String>,
+    /// The format version of the checkpoint that holds this state (the
+    /// run directory's; absent in checkpoints written before versions
+    /// were recorded: 1).
+    #[serde(default = "first_format")]
+    pub format_version: u32,
+}
+
+fn first_format() -> u32 {
+    1
 }
 
 /// [`LoopState::config`] as text; anything else reads as absent (a

@@ -6,7 +6,7 @@
 //!   archive of the same cells (an elite may move cell, or lose it to
 //!   another), and the metrics of that archive. A lucky single evaluation
 //!   no longer counts;
-//! * replay: elites run again from the reset seeds that scored them, which
+//! * rerun: elites run again from the reset seeds that scored them, which
 //!   reproduces their episodes exactly on the same task.
 
 use rand::SeedableRng;
@@ -16,7 +16,7 @@ use crate::eval::evaluator::{EvalError, Evaluator};
 use crate::qd::archive::{Archive, Elite};
 use crate::qd::metrics::archive_stats;
 use crate::qd::seeds::reset_seeds;
-use crate::runs::rundir::{export_elites, ArchiveExport};
+use crate::runs::rundir::{archive_elites, ArchiveFile};
 
 /// `(threshold, elites with fitness >= threshold)` at `points` thresholds
 /// evenly spaced from the lowest to the highest elite fitness.
@@ -43,7 +43,7 @@ pub fn archive_profile(fitness: &[f64], points: usize) -> Vec<(f64, usize)> {
 /// The corrected archive and its metrics.
 #[derive(Clone, Debug)]
 pub struct Corrected {
-    pub archive: ArchiveExport,
+    pub archive: ArchiveFile,
     pub qd_score: f64,
     pub coverage: f64,
     pub max_fitness: f64,
@@ -54,7 +54,7 @@ pub struct Corrected {
 /// Re-evaluates every elite of `original` `repeats` times (all elites in
 /// one batch per repeat, reset seeds drawn from `seed`) and refills.
 pub fn corrected_archive(
-    original: &ArchiveExport,
+    original: &ArchiveFile,
     evaluator: &mut Evaluator,
     repeats: usize,
     seed: u64,
@@ -113,9 +113,9 @@ pub fn corrected_archive(
             assoc[archive.tessellation.cell_of(d)] = e.association;
         }
     }
-    let elites = export_elites(&archive, Some(&assoc));
+    let elites = archive_elites(&archive, Some(&assoc));
     Ok(Corrected {
-        archive: ArchiveExport {
+        archive: ArchiveFile {
             elites,
             ..original.clone()
         },
@@ -129,19 +129,19 @@ pub fn corrected_archive(
 
 /// One elite run again from its recorded reset seed.
 #[derive(Clone, Debug, serde::Serialize)]
-pub struct Replayed {
+pub struct Rerun {
     pub cell: u32,
     pub reset_seed: u64,
     pub stored_fitness: f64,
-    pub replayed_fitness: f64,
+    pub rerun_fitness: f64,
     pub stored_descriptor: Vec<f32>,
-    pub replayed_descriptor: Vec<f32>,
+    pub rerun_descriptor: Vec<f32>,
     /// Fitness and descriptor equal to the stored ones, bit for bit.
     pub identical: bool,
 }
 
 #[derive(Debug, thiserror::Error)]
-pub enum ReplayError {
+pub enum RerunError {
     #[error(transparent)]
     Eval(#[from] EvalError),
     #[error("the elite in cell {0} has no recorded reset seed (its archive was written before seeds were recorded, or re-evaluated)")]
@@ -150,17 +150,17 @@ pub enum ReplayError {
     EpisodeLen { archive: u32, evaluator: u32 },
 }
 
-/// Replays `elites` of `archive` (indices into `archive.elites`), all in one batch.
-pub fn replay(
-    archive: &ArchiveExport,
+/// Runs `elites` of `archive` again (indices into `archive.elites`), all in one batch.
+pub fn rerun(
+    archive: &ArchiveFile,
     elites: &[usize],
     evaluator: &mut Evaluator,
-) -> Result<Vec<Replayed>, ReplayError> {
+) -> Result<Vec<Rerun>, RerunError> {
     if let Some(len) = archive
         .episode_len
         .filter(|&l| l != evaluator.episode_len())
     {
-        return Err(ReplayError::EpisodeLen {
+        return Err(RerunError::EpisodeLen {
             archive: len,
             evaluator: evaluator.episode_len(),
         });
@@ -168,7 +168,7 @@ pub fn replay(
     let chosen: Vec<_> = elites.iter().map(|&i| &archive.elites[i]).collect();
     let seeds = chosen
         .iter()
-        .map(|e| e.reset_seed.ok_or(ReplayError::NoSeed(e.cell)))
+        .map(|e| e.reset_seed.ok_or(RerunError::NoSeed(e.cell)))
         .collect::<Result<Vec<_>, _>>()?;
     let params: Vec<&[f32]> = chosen.iter().map(|e| e.params.as_slice()).collect();
     let ev = evaluator.evaluate(&archive.layout, &params, &seeds)?;
@@ -176,13 +176,13 @@ pub fn replay(
         .iter()
         .zip(&seeds)
         .zip(ev.fitness.iter().zip(&ev.descriptors))
-        .map(|((e, &seed), (&f, d))| Replayed {
+        .map(|((e, &seed), (&f, d))| Rerun {
             cell: e.cell,
             reset_seed: seed,
             stored_fitness: e.fitness,
-            replayed_fitness: f,
+            rerun_fitness: f,
             stored_descriptor: e.descriptor.clone(),
-            replayed_descriptor: d.clone(),
+            rerun_descriptor: d.clone(),
             identical: f.to_bits() == e.fitness.to_bits()
                 && d.iter()
                     .map(|x| x.to_bits())

@@ -30,7 +30,7 @@ use crate::nn::conv::Conv;
 use crate::nn::Shapes;
 use crate::policy::PolicyLayout;
 use crate::qd::archive::Tessellation;
-use crate::runs::rundir::ArchiveExport;
+use crate::runs::rundir::ArchiveFile;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ExportError {
@@ -66,7 +66,7 @@ fn io(path: &Path, e: impl std::fmt::Display) -> ExportError {
 
 /// The metadata every exported file carries (all values strings, as
 /// safetensors' header requires).
-pub fn metadata(a: &ArchiveExport) -> HashMap<String, String> {
+pub fn metadata(a: &ArchiveFile) -> HashMap<String, String> {
     let json = |v: serde_json::Value| v.to_string();
     let (kind, cells) = match &a.tessellation {
         Tessellation::Cvt { centroids } => ("cvt", json(centroids.len().into())),
@@ -155,7 +155,7 @@ fn csv_field(s: &str) -> String {
 }
 
 /// Writes `a` into `out` (created if missing).
-pub fn export(a: &ArchiveExport, out: &Path) -> Result<Exported, ExportError> {
+pub fn export(a: &ArchiveFile, out: &Path) -> Result<Exported, ExportError> {
     std::fs::create_dir_all(out).map_err(|e| io(out, e))?;
     let n = a.elites.len();
     let want = a.layout.num_params();
@@ -315,7 +315,8 @@ mod tests {
                 .map(|i| i as f32 + k)
                 .collect::<Vec<_>>()
         };
-        let a = ArchiveExport {
+        let a = ArchiveFile {
+            format_version: crate::runs::rundir::ARCHIVE_FORMAT,
             task: "toy".into(),
             layout: layout.clone().into(),
             tessellation: Tessellation::Cvt {
@@ -382,7 +383,7 @@ mod tests {
         assert_eq!(meta["episode_len"], "250");
         assert_eq!(csv_field("speed, x"), "\"speed, x\"");
         assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
-        let bad = ArchiveExport {
+        let bad = ArchiveFile {
             elites: vec![ExportedElite {
                 params: vec![0.0],
                 ..a.elites[0].clone()
@@ -404,7 +405,8 @@ mod tests {
         let layout = PolicyLayout::Conv(conv.clone());
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let params = crate::policy::LayoutInit::init(&layout, &mut rng);
-        let a = ArchiveExport {
+        let a = ArchiveFile {
+            format_version: crate::runs::rundir::ARCHIVE_FORMAT,
             task: "pong".into(),
             layout: layout.clone(),
             tessellation: Tessellation::Grid {

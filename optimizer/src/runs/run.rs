@@ -21,8 +21,8 @@ use crate::qd::mapelites::MapElites;
 use crate::qd::metrics::{qd_score_auc, Metrics};
 use crate::qd::seeds::seed_for;
 use crate::runs::config::{ArchiveKind, RunConfig, RESUMABLE_FIELDS};
-use crate::runs::rundir::RunState;
-use crate::runs::rundir::{export_elites, ArchiveExport, RunDir};
+use crate::runs::rundir::{archive_elites, ArchiveFile, RunDir};
+use crate::runs::rundir::{RunState, ARCHIVE_FORMAT, CHECKPOINT_FORMAT};
 use crate::runs::serve::{run_id_for, PolicyLimits, PolicyServer, PolicyService, Snapshot};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -186,6 +186,7 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
     )?
     .init_state(&mut rng);
     Ok(RunState {
+        format_version: CHECKPOINT_FORMAT,
         generation: 0,
         env_steps: 0,
         wall_s: 0.0,
@@ -393,7 +394,7 @@ pub fn run(
     progress.finish();
     evaluator.fleet().log_summary();
     dir.write_checkpoint(&algo.state)?;
-    dir.write_archive(&export(&algo.state, &spec, episode_len))?;
+    dir.write_archive(&archive_file(&algo.state, &spec, episode_len))?;
     let last = algo
         .state
         .rows
@@ -421,8 +422,9 @@ pub fn associations(state: &crate::algos::EmitterState) -> Option<&[Option<u32>]
 }
 
 /// The exported archive of a run state, scored with episodes of `episode_len` steps.
-pub fn export(state: &RunState, spec: &TaskSpec, episode_len: u32) -> ArchiveExport {
-    ArchiveExport {
+pub fn archive_file(state: &RunState, spec: &TaskSpec, episode_len: u32) -> ArchiveFile {
+    ArchiveFile {
+        format_version: ARCHIVE_FORMAT,
         task: spec.name.clone(),
         descriptor_low: spec.descriptor.low.clone(),
         descriptor_high: spec.descriptor.high.clone(),
@@ -430,7 +432,7 @@ pub fn export(state: &RunState, spec: &TaskSpec, episode_len: u32) -> ArchiveExp
         layout: state.layout.clone(),
         tessellation: state.archive.tessellation.clone(),
         qd_offset: spec.reward_offset * episode_len as f64,
-        elites: export_elites(&state.archive, associations(&state.emitter)),
+        elites: archive_elites(&state.archive, associations(&state.emitter)),
         task_spec_hash: Some(spec.hash_hex()),
         episode_len: Some(episode_len),
     }

@@ -6,13 +6,16 @@
 //! metrics.jsonl      the same rows as JSON lines
 //! checkpoint.msgpack RunState (generation, env steps, archive, rows, emitter
 //!                    state: critics, greedy actor, Adam moments, replay buffer), atomically replaced
-//! archive.msgpack    the final archive (see ArchiveExport), written at the end
+//! archive.msgpack    the final archive (see ArchiveFile), written at the end
 //! report/            `ccqd report`: figures and report.md
 //! corrected_archive.msgpack  `ccqd corrected`: the re-evaluated archive
 //! export/            `ccqd export`: the archive as safetensors, CSV and JSON
 //! ```
-//! Files are written to a temporary name and renamed, so a killed run never
-//! leaves a half-written checkpoint.
+//! Files are written to a temporary name, synced to disk and renamed, so a
+//! killed run (or a machine that loses power) never leaves a half-written
+//! checkpoint. The checkpoint and the archive carry a format version
+//! ([`CHECKPOINT_FORMAT`], [`ARCHIVE_FORMAT`]); a file of a version this
+//! build does not know is refused with an error that says so.
 
 use std::path::{Path, PathBuf};
 
@@ -28,6 +31,50 @@ use crate::runs::config::RunConfig;
 /// What `checkpoint.msgpack` holds: the generation loop's state with
 /// the run's emitter state, whichever algorithm it runs.
 pub type RunState = LoopState<EmitterState>;
+
+/// The version of `checkpoint.msgpack`'s format that this build writes
+/// and the newest it reads (files written before versions were recorded
+/// have none, and are version 1).
+pub const CHECKPOINT_FORMAT: u32 = 1;
+
+/// The version of `archive.msgpack`'s format (`schemas/ARCHIVE.md`) that
+/// this build writes and the newest it reads; absent, 1.
+pub const ARCHIVE_FORMAT: u32 = 1;
+
+/// A file's format version, read before the rest of it, so that a newer
+/// format is refused as such rather than as whatever field it changed.
+#[derive(Deserialize)]
+struct FormatVersion {
+    #[serde(default)]
+    format_version: Option<u32>,
+}
+
+/// Refuses `bytes` (a MessagePack map) of a format newer than `newest`.
+fn check_format(
+    path: &Path,
+    bytes: &[u8],
+    what: &'static str,
+    newest: u32,
+) -> Result<(), RunDirError> {
+    // A file whose head does not even parse fails below, on its contents.
+    let Ok(FormatVersion {
+        format_version: Some(v),
+    }) = rmp_serde::from_slice::<FormatVersion>(bytes)
+    else {
+        return Ok(());
+    };
+    if v > newest {
+        return Err(RunDirError::Format {
+            path: path.display().to_string(),
+            what,
+            message: format!(
+                "it is of format version {v}, and this build of ccqd reads versions 1 to \
+                 {newest}: read it with the newer ccqd that wrote it"
+            ),
+        });
+    }
+    Ok(())
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum RunDirError {
@@ -60,7 +107,7 @@ pub struct ExportedElite {
 }
 
 /// The elites of `archive` for export; `assoc` (per cell) adds CCQD's associations.
-pub fn export_elites(
+pub fn archive_elites(
     archive: &crate::qd::archive::Archive,
     assoc: Option<&[Option<u32>]>,
 ) -> Vec<ExportedElite> {
@@ -79,7 +126,7 @@ pub fn export_elites(
 
 /// `archive.msgpack`: MessagePack with named fields.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ArchiveExport {
+pub struct ArchiveFile {
     pub task: String,
     pub layout: PolicyLayout,
     pub tessellation: Tessellation,
@@ -100,6 +147,14 @@ pub struct ArchiveExport {
     /// Steps per episode the elites were scored with.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episode_len: Option<u32>,
+    /// The file's format version ([`ARCHIVE_FORMAT`]; absent in files
+    /// written before versions were recorded: 1).
+    #[serde(default = "first_format")]
+    pub format_version: u32,
+}
+
+fn first_format() -> u32 {
+    1
 }
 
 const CSV_HEADER: &str =
@@ -152,11 +207,44 @@ fn io(path: &Path, e: impl std::fmt::Display) -> RunDirError {
     }
 }
 
-/// Writes `bytes` to `path` through a temporary file and a rename.
+/// Writes `bytes` to `path` whole or not at all (see [`write_atomic_with`]).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), RunDirError> {
+    write_atomic_with(path, |w| w.write_all(bytes))
+}
+
+/// Writes `path` whole or not at all: `write` fills a temporary file beside
+/// it (buffered, so large states stream to disk instead of into memory
+/// first), which is synced to disk and renamed over `path`; the directory
+/// is synced too, so the rename itself survives a crash.
+pub fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut dyn std::io::Write) -> std::io::Result<()>,
+) -> Result<(), RunDirError> {
+    use std::io::Write;
     let tmp = path.with_extension("tmp");
-    std::fs::write(&tmp, bytes).map_err(|e| io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+    let file = std::fs::File::create(&tmp).map_err(|e| io(&tmp, e))?;
+    let mut out = std::io::BufWriter::with_capacity(1 << 20, file);
+    write(&mut out)
+        .and_then(|()| out.flush())
+        .map_err(|e| io(&tmp, e))?;
+    let file = out.into_inner().map_err(|e| io(&tmp, e.error()))?;
+    file.sync_all().map_err(|e| io(&tmp, e))?;
+    drop(file);
+    std::fs::rename(&tmp, path).map_err(|e| io(path, e))?;
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        // Not every file system can sync a directory; the data is synced.
+        if let Ok(d) = std::fs::File::open(dir) {
+            let _ = d.sync_all();
+        }
+    }
+    Ok(())
+}
+
+/// `value` as named MessagePack, streamed into `w`.
+fn write_msgpack<T: Serialize>(w: &mut dyn std::io::Write, value: &T) -> std::io::Result<()> {
+    value
+        .serialize(&mut rmp_serde::Serializer::new(w).with_struct_map())
+        .map_err(std::io::Error::other)
 }
 
 impl RunDir {
@@ -247,23 +335,29 @@ impl RunDir {
     pub fn load_checkpoint(&self) -> Result<Option<RunState>, RunDirError> {
         let p = self.checkpoint_path();
         match std::fs::read(&p) {
-            Ok(bytes) => rmp_serde::from_slice(&bytes)
-                .map(Some)
-                .map_err(|e| RunDirError::Format {
-                    path: p.display().to_string(),
-                    what: "checkpoint",
-                    message: e.to_string(),
-                }),
+            Ok(bytes) => {
+                check_format(&p, &bytes, "checkpoint", CHECKPOINT_FORMAT)?;
+                let mut state: RunState =
+                    rmp_serde::from_slice(&bytes).map_err(|e| RunDirError::Format {
+                        path: p.display().to_string(),
+                        what: "checkpoint",
+                        message: e.to_string(),
+                    })?;
+                // Every version read is held as the current one (there is
+                // one so far; a migration from an older one goes here).
+                state.format_version = CHECKPOINT_FORMAT;
+                Ok(Some(state))
+            }
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
             Err(e) => Err(io(&p, e)),
         }
     }
 
+    /// Writes the checkpoint, streamed to disk (a replay buffer alone can
+    /// be 100 MB), as format [`CHECKPOINT_FORMAT`].
     pub fn write_checkpoint(&self, state: &RunState) -> Result<(), RunDirError> {
-        write_atomic(
-            &self.checkpoint_path(),
-            &rmp_serde::to_vec_named(state).expect("states serialise"),
-        )
+        debug_assert_eq!(state.format_version, CHECKPOINT_FORMAT);
+        write_atomic_with(&self.checkpoint_path(), |w| write_msgpack(w, state))
     }
 
     /// Rewrites metrics.csv and metrics.jsonl from `rows`: at the start of a
@@ -318,20 +412,18 @@ impl RunDir {
         Ok(())
     }
 
-    pub fn write_archive(&self, export: &ArchiveExport) -> Result<(), RunDirError> {
+    pub fn write_archive(&self, export: &ArchiveFile) -> Result<(), RunDirError> {
         Self::write_archive_to(&self.path.join("archive.msgpack"), export)
     }
 
     /// Writes an archive in the `archive.msgpack` format to any path (atomically).
-    pub fn write_archive_to(path: &Path, export: &ArchiveExport) -> Result<(), RunDirError> {
-        write_atomic(
-            path,
-            &rmp_serde::to_vec_named(export).expect("archives serialise"),
-        )
+    pub fn write_archive_to(path: &Path, export: &ArchiveFile) -> Result<(), RunDirError> {
+        write_atomic_with(path, |w| write_msgpack(w, export))
     }
 
-    pub fn read_archive(path: &Path) -> Result<ArchiveExport, RunDirError> {
+    pub fn read_archive(path: &Path) -> Result<ArchiveFile, RunDirError> {
         let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
+        check_format(path, &bytes, "archive", ARCHIVE_FORMAT)?;
         rmp_serde::from_slice(&bytes).map_err(|e| RunDirError::Format {
             path: path.display().to_string(),
             what: "archive",
@@ -378,6 +470,115 @@ mod tests {
         let err = dir.read_metrics().unwrap_err().to_string();
         assert!(
             err.contains("metrics.jsonl") && err.contains("line 2"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&path).unwrap();
+    }
+
+    fn small_archive() -> ArchiveFile {
+        ArchiveFile {
+            task: "t".into(),
+            layout: PolicyLayout::Mlp(crate::policy::MlpLayout::new(2, &[3], 1)),
+            tessellation: Tessellation::Grid {
+                cells: vec![2],
+                low: vec![0.0],
+                high: vec![1.0],
+            },
+            qd_offset: 1.5,
+            elites: vec![ExportedElite {
+                cell: 1,
+                descriptor: vec![0.75],
+                fitness: 2.0,
+                params: vec![0.5; 13],
+                association: None,
+                reset_seed: Some(7),
+            }],
+            descriptor_low: vec![0.0],
+            descriptor_high: vec![1.0],
+            descriptor_names: vec!["x".into()],
+            task_spec_hash: None,
+            episode_len: Some(10),
+            format_version: ARCHIVE_FORMAT,
+        }
+    }
+
+    /// Streamed to disk, an archive is the bytes `to_vec_named` makes, and
+    /// reads back; one of a newer format is refused as such, one written
+    /// before versions were recorded reads as version 1.
+    #[test]
+    fn archives_stream_to_disk_and_carry_their_format_version() {
+        let path = std::env::temp_dir().join(format!("ccqd-archive-{}", std::process::id()));
+        std::fs::create_dir_all(&path).unwrap();
+        let file = path.join("archive.msgpack");
+        let a = small_archive();
+        RunDir::write_archive_to(&file, &a).unwrap();
+        let bytes = std::fs::read(&file).unwrap();
+        assert_eq!(bytes, rmp_serde::to_vec_named(&a).unwrap());
+        assert_eq!(RunDir::read_archive(&file).unwrap(), a);
+        assert!(
+            !path.join("archive.tmp").exists(),
+            "the temporary file is renamed"
+        );
+
+        let newer = ArchiveFile {
+            format_version: ARCHIVE_FORMAT + 1,
+            ..a.clone()
+        };
+        RunDir::write_archive_to(&file, &newer).unwrap();
+        let err = RunDir::read_archive(&file).unwrap_err().to_string();
+        assert!(
+            err.contains("archive.msgpack")
+                && err.contains(&format!("format version {}", ARCHIVE_FORMAT + 1))
+                && err.contains("newer ccqd"),
+            "{err}"
+        );
+
+        // A file of before versions: the same map without the key.
+        #[derive(Serialize)]
+        struct Old<'a> {
+            task: &'a str,
+            layout: &'a PolicyLayout,
+            tessellation: &'a Tessellation,
+            qd_offset: f64,
+            elites: &'a [ExportedElite],
+        }
+        let old = Old {
+            task: &a.task,
+            layout: &a.layout,
+            tessellation: &a.tessellation,
+            qd_offset: a.qd_offset,
+            elites: &a.elites,
+        };
+        std::fs::write(&file, rmp_serde::to_vec_named(&old).unwrap()).unwrap();
+        let read = RunDir::read_archive(&file).unwrap();
+        assert_eq!((read.format_version, read.elites), (1, a.elites));
+        std::fs::remove_dir_all(&path).unwrap();
+    }
+
+    /// A checkpoint of a newer format is refused before its contents are read.
+    #[test]
+    fn a_checkpoint_of_a_newer_format_is_refused() {
+        let path = std::env::temp_dir().join(format!("ccqd-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(&path).unwrap();
+        let dir = RunDir { path: path.clone() };
+        #[derive(Serialize)]
+        struct Newer {
+            generation: u64,
+            format_version: u32,
+        }
+        let newer = Newer {
+            generation: 3,
+            format_version: CHECKPOINT_FORMAT + 1,
+        };
+        std::fs::write(
+            dir.checkpoint_path(),
+            rmp_serde::to_vec_named(&newer).unwrap(),
+        )
+        .unwrap();
+        let err = dir.load_checkpoint().unwrap_err().to_string();
+        assert!(
+            err.contains("checkpoint")
+                && err.contains(&format!("format version {}", CHECKPOINT_FORMAT + 1)),
             "{err}"
         );
         std::fs::remove_dir_all(&path).unwrap();

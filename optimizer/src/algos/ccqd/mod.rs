@@ -40,7 +40,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
-use crate::learn::td3::{target_noise, MiniBatch, Nets, Td3Config, TwinCritic};
+use crate::learn::td3::{target_noise, MiniBatch, Td3Config, Td3Nets, TwinCritic};
 use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
 use crate::policy::{MlpLayout, PolicyLayout};
 use crate::qd::archive::{AddStatus, Archive};
@@ -106,7 +106,7 @@ pub struct CcqdEmitter {
     line_sigma: f32,
     layout: MlpLayout,
     split: PolicySplit,
-    nets: Nets,
+    nets: Td3Nets,
     pevfa: Pevfa,
 }
 
@@ -118,7 +118,7 @@ impl CcqdEmitter {
         device: &candle_core::Device,
     ) -> Result<Self, EmitterError> {
         let split = PolicySplit::new(layout, config.ccqd.split).map_err(EmitterError::Layout)?;
-        let mut nets = Nets::new(layout, &config.td3.critic_hidden).on(device.clone());
+        let mut nets = Td3Nets::new(layout, &config.td3.critic_hidden).on(device.clone());
         // code: the per-representation critics use leaky-ReLU 0.01
         nets.critic = Mlp::new(
             nets.critic.sizes.clone(),

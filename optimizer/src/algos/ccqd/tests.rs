@@ -325,7 +325,7 @@ fn policy_losses_equal_the_previous_implementation() {
     let layout = MlpLayout::new(3, &[6, 5], 2);
     let split = PolicySplit::new(&layout, 1).unwrap();
     let pv = Pevfa::new(&split, 3, &[6, 5], &[8]);
-    let mut nets = Nets::new(&layout, &[6, 4]);
+    let mut nets = Td3Nets::new(&layout, &[6, 4]);
     nets.critic = Mlp::new(
         nets.critic.sizes.clone(),
         Activation::LeakyRelu(0.01),

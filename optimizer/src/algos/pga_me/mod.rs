@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algos::me::IsoLineEmitter;
 use crate::learn::replay::buffer::ReplayBuffer;
-use crate::learn::td3::{pg_variation, Nets, PgSettings, Td3Config, Td3State};
+use crate::learn::td3::{pg_variation, PgSettings, Td3Config, Td3Nets, Td3State};
 use crate::policy::{LayoutInit, MlpLayout};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
@@ -38,7 +38,7 @@ pub struct PgaMeState {
 /// of: the networks, TD3's and PG variation's settings, Iso-LineDD for the
 /// rest of the batch, the batch size and the policies' layout.
 pub struct Td3Base {
-    pub nets: Nets,
+    pub nets: Td3Nets,
     pub td3: Td3Config,
     pub pga: PgaConfig,
     pub pg: PgSettings,
@@ -50,7 +50,7 @@ pub struct Td3Base {
 impl Td3Base {
     pub fn new(config: &Configs<'_>, layout: &MlpLayout, device: &Device) -> Self {
         Td3Base {
-            nets: Nets::new(layout, &config.td3.critic_hidden).on(device.clone()),
+            nets: Td3Nets::new(layout, &config.td3.critic_hidden).on(device.clone()),
             td3: config.td3.clone(),
             pga: config.pga.clone(),
             pg: config.pga.pg_settings(config.td3),

@@ -338,8 +338,9 @@ enum Command {
     },
     /// Run elites again from the reset seeds that scored them and compare:
     /// on the same task the episodes, fitness and descriptors are the same.
-    /// Prints one JSON line per elite.
-    Replay {
+    /// Prints one JSON line per elite. (`ccqd replay` before 0.2.)
+    #[command(alias = "replay")]
+    Rerun {
         run_dir: PathBuf,
         /// The elite of this cell.
         #[arg(long, conflicts_with_all = ["all", "best"])]
@@ -701,7 +702,7 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
                 println!("{t},{n}");
             }
         }
-        Command::Replay {
+        Command::Rerun {
             run_dir,
             cell,
             all,
@@ -724,20 +725,20 @@ fn main_inner(cli: Cli) -> anyhow::Result<()> {
             let served = evaluator.spec.hash_hex();
             match &r.archive.task_spec_hash {
                 Some(h) if *h != served => tracing::warn!(
-                    "the env server's {} is not the task this archive was scored on (spec hash {served}, archive {h}); the replays may differ",
+                    "the env server's {} is not the task this archive was scored on (spec hash {served}, archive {h}); the reruns may differ",
                     r.archive.task
                 ),
                 None => tracing::warn!("the archive records no task spec hash; cannot check the task is the same"),
                 _ => {}
             }
-            let replayed = analysis::replay(&r.archive, &chosen, &mut evaluator)?;
-            for x in &replayed {
+            let reruns = analysis::rerun(&r.archive, &chosen, &mut evaluator)?;
+            for x in &reruns {
                 println!("{}", serde_json::to_string(x)?);
             }
-            let same = replayed.iter().filter(|x| x.identical).count();
+            let same = reruns.iter().filter(|x| x.identical).count();
             eprintln!(
-                "{same} of {} replayed elites scored exactly their stored fitness and descriptor",
-                replayed.len()
+                "{same} of {} elites run again scored exactly their stored fitness and descriptor",
+                reruns.len()
             );
         }
         Command::Corrected {

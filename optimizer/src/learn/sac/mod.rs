@@ -5,7 +5,7 @@
 //!
 //! Networks: the actor is the run's policy MLP with its last layer doubled
 //! ([`crate::policy::stochastic`]: mean and pre-std, `std = softplus + 1e-3`, actions
-//! `tanh`-squashed); the critics are TD3's (`td3::Nets::critic`). QDax's
+//! `tanh`-squashed); the critics are TD3's (`td3::Td3Nets::critic`). QDax's
 //! actor has ReLU hidden layers; ours has the run's tanh ones, so that the
 //! archived policy `tanh(mean)` is the protocol's MLP like every other
 //! method's.
@@ -26,7 +26,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
-use crate::learn::td3::{q_value, regression_loss, LiveTwin, MiniBatch, Nets, TwinCritic};
+use crate::learn::td3::{q_value, regression_loss, LiveTwin, MiniBatch, Td3Nets, TwinCritic};
 use crate::nn::{Activation, Adam, Mlp, MlpNet, Param, Trainable};
 use crate::policy::stochastic::{actor_layout, policy_of};
 use crate::policy::MlpLayout;
@@ -104,7 +104,7 @@ impl Genome {
 #[derive(Clone, Debug)]
 pub struct SacNets {
     /// Critics, shapes and device (TD3's).
-    pub td3: Nets,
+    pub td3: Td3Nets,
     /// `obs -> ... -> Dense(2A)`, linear output.
     pub actor: Mlp,
     pub layout: MlpLayout,
@@ -113,7 +113,7 @@ pub struct SacNets {
 impl SacNets {
     pub fn new(layout: &MlpLayout, critic_hidden: &[usize], device: &Device) -> Self {
         SacNets {
-            td3: Nets::new(layout, critic_hidden).on(device.clone()),
+            td3: Td3Nets::new(layout, critic_hidden).on(device.clone()),
             actor: Mlp::new(
                 actor_layout(layout).sizes,
                 Activation::Tanh,

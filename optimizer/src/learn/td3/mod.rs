@@ -41,7 +41,7 @@ pub struct Td3Config {
 
 /// The actor and critic architectures of one run, and their device.
 #[derive(Clone, Debug)]
-pub struct Nets {
+pub struct Td3Nets {
     pub actor: Mlp,
     pub critic: Mlp,
     pub obs_dim: usize,
@@ -49,14 +49,14 @@ pub struct Nets {
     pub device: Device,
 }
 
-impl Nets {
+impl Td3Nets {
     /// The networks of `layout` with critics of `critic_hidden`, on the CPU.
     pub fn new(layout: &MlpLayout, critic_hidden: &[usize]) -> Self {
         let (obs_dim, act_dim) = (layout.obs_dim(), layout.act_dim());
         let mut sizes = vec![obs_dim + act_dim];
         sizes.extend_from_slice(critic_hidden);
         sizes.push(1);
-        Nets {
+        Td3Nets {
             actor: Mlp::new(layout.sizes.clone(), Activation::Tanh, Activation::Tanh),
             critic: Mlp::new(sizes, Activation::Relu, Activation::Linear),
             obs_dim,
@@ -66,7 +66,7 @@ impl Nets {
     }
 
     pub fn on(self, device: Device) -> Self {
-        Nets { device, ..self }
+        Td3Nets { device, ..self }
     }
 
     /// Rows of `width` values as a `[rows, width]` tensor on the device.
@@ -96,7 +96,7 @@ pub struct MiniBatch {
 }
 
 impl MiniBatch {
-    pub fn new(nets: &Nets, b: &Batch) -> Result<Self> {
+    pub fn new(nets: &Td3Nets, b: &Batch) -> Result<Self> {
         Self::of(b, nets.obs_dim, nets.act_dim, &nets.device)
     }
 
@@ -175,7 +175,7 @@ pub fn policy_loss(actor: &MlpNet, q1: &MlpNet, obs: &Tensor) -> Result<Tensor> 
 
 /// `config.policy_noise * N(0, 1)` for `[batch, act_dim]`, drawn from `rng`.
 pub fn target_noise(
-    nets: &Nets,
+    nets: &Td3Nets,
     config: &Td3Config,
     batch: usize,
     rng: &mut impl Rng,
@@ -195,7 +195,7 @@ pub struct TwinCritic {
 }
 
 impl TwinCritic {
-    pub fn new(nets: &Nets, lr: f32, rng: &mut impl Rng) -> Self {
+    pub fn new(nets: &Td3Nets, lr: f32, rng: &mut impl Rng) -> Self {
         let q1 = nets.critic.init(rng);
         let q2 = nets.critic.init(rng);
         let n = q1.len();
@@ -220,7 +220,7 @@ pub struct LiveTwin {
 }
 
 impl LiveTwin {
-    pub fn load(nets: &Nets, c: &TwinCritic) -> Result<Self> {
+    pub fn load(nets: &Td3Nets, c: &TwinCritic) -> Result<Self> {
         let shapes = nets.critic.shapes();
         let online = |k: usize| Trainable::load(&shapes, &c.online[k].0, &c.adam[k], &nets.device);
         let target = |k: usize| ParamSet::from_flat(&shapes, &c.target[k].0, &nets.device);
@@ -295,7 +295,7 @@ pub struct TrainStats {
 
 impl Td3State {
     /// Fresh critics; the greedy actor starts from `actor`.
-    pub fn new(nets: &Nets, config: &Td3Config, actor: Vec<f32>, rng: &mut impl Rng) -> Self {
+    pub fn new(nets: &Td3Nets, config: &Td3Config, actor: Vec<f32>, rng: &mut impl Rng) -> Self {
         let n = actor.len();
         Td3State {
             critic: TwinCritic::new(nets, config.critic_lr, rng),
@@ -315,7 +315,7 @@ impl Td3State {
     /// count.
     pub fn train(
         &mut self,
-        nets: &Nets,
+        nets: &Td3Nets,
         config: &Td3Config,
         buffer: &ReplayBuffer,
         steps: usize,
@@ -329,7 +329,7 @@ impl Td3State {
     /// computed when sampled, never stored).
     pub fn train_relabelled(
         &mut self,
-        nets: &Nets,
+        nets: &Td3Nets,
         config: &Td3Config,
         buffer: &ReplayBuffer,
         steps: usize,
@@ -397,7 +397,7 @@ pub struct PgSettings {
 /// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
 /// minibatches drawn with its own seed.
 pub fn pg_variation(
-    nets: &Nets,
+    nets: &Td3Nets,
     q1: &[f32],
     buffer: &ReplayBuffer,
     parents: Vec<Vec<f32>>,
@@ -423,7 +423,7 @@ pub fn pg_variation(
 /// offspring's seed like its minibatches. Offspring are independent, so
 /// they are spread over threads whole: the same result on any core count.
 pub fn train_offspring<S>(
-    nets: &Nets,
+    nets: &Td3Nets,
     buffer: &ReplayBuffer,
     parents: Vec<Vec<f32>>,
     seeds: &[u64],

@@ -56,7 +56,7 @@ fn batch_of(rows: &[(f32, f32, f32, f32)]) -> Batch {
 }
 
 /// A twin whose target critics are `q1` and `q2`.
-fn twin_of(nets: &Nets, q1: Vec<f32>, q2: Vec<f32>) -> LiveTwin {
+fn twin_of(nets: &Td3Nets, q1: Vec<f32>, q2: Vec<f32>) -> LiveTwin {
     let n = q1.len();
     let c = TwinCritic {
         online: [Param(q1.clone()), Param(q2.clone())],
@@ -69,7 +69,7 @@ fn twin_of(nets: &Nets, q1: Vec<f32>, q2: Vec<f32>) -> LiveTwin {
 #[test]
 fn td_target_takes_the_twin_minimum_masks_dones_and_clips_noise() {
     let layout = MlpLayout::new(1, &[], 1);
-    let nets = Nets::new(&layout, &[1]);
+    let nets = Td3Nets::new(&layout, &[1]);
     let twin = twin_of(&nets, linear_in_action(1.0), linear_in_action(2.0));
     let batch = batch_of(&[
         (1.0, 0.0, 0.0, 0.3),
@@ -107,7 +107,7 @@ fn td_target_takes_the_twin_minimum_masks_dones_and_clips_noise() {
 #[test]
 fn truncated_steps_are_masked_out_of_the_critic_loss() {
     let layout = MlpLayout::new(1, &[], 1);
-    let nets = Nets::new(&layout, &[1]);
+    let nets = Td3Nets::new(&layout, &[1]);
     let q = nets.frozen_critic(&linear_in_action(1.0)).unwrap(); // Q(s, 0) = 0
     let mb = MiniBatch::new(
         &nets,
@@ -133,7 +133,7 @@ fn truncated_steps_are_masked_out_of_the_critic_loss() {
 }
 
 /// `L(theta) = -mean Q1(s, pi_theta(s))` and its gradient, with Q1 frozen.
-fn policy_loss_and_grad(nets: &Nets, theta: &[f32], q1: &[f32], obs: &[f32]) -> (f32, Vec<f32>) {
+fn policy_loss_and_grad(nets: &Td3Nets, theta: &[f32], q1: &[f32], obs: &[f32]) -> (f32, Vec<f32>) {
     let actor = ParamSet::from_flat(&nets.actor.shapes(), theta, &nets.device).unwrap();
     let net = nets.actor.build(&actor.trainable()).unwrap();
     let critic = nets.frozen_critic(q1).unwrap();
@@ -145,7 +145,7 @@ fn policy_loss_and_grad(nets: &Nets, theta: &[f32], q1: &[f32], obs: &[f32]) -> 
 #[test]
 fn policy_gradient_through_the_critic_matches_finite_differences() {
     let layout = MlpLayout::new(3, &[5], 2);
-    let nets = Nets::new(&layout, &[6, 4]);
+    let nets = Td3Nets::new(&layout, &[6, 4]);
     let mut rng = ChaCha8Rng::seed_from_u64(4);
     let mut theta = layout.init(&mut rng);
     theta
@@ -216,7 +216,7 @@ pub(crate) fn reference_batch() -> Batch {
 #[test]
 fn losses_and_gradients_equal_the_previous_implementation() {
     let layout = MlpLayout::new(3, &[5], 2);
-    let nets = Nets::new(&layout, &[6, 4]);
+    let nets = Td3Nets::new(&layout, &[6, 4]);
     let theta = fill(layout.num_params(), 0.1, 0.5);
     let q1 = fill(nets.critic.num_params(), 0.2, 0.5);
     let q2 = fill(nets.critic.num_params(), 0.3, 0.5);
@@ -260,7 +260,7 @@ fn losses_and_gradients_equal_the_previous_implementation() {
 #[test]
 fn critic_regression_converges_on_a_known_function() {
     let layout = MlpLayout::new(2, &[], 1);
-    let nets = Nets::new(&layout, &[64, 64]);
+    let nets = Td3Nets::new(&layout, &[64, 64]);
     let mut rng = ChaCha8Rng::seed_from_u64(5);
     let q0 = nets.critic.init(&mut rng);
     let mut q = Trainable::load(
@@ -315,7 +315,7 @@ fn buffer_of(n: usize, rng: &mut ChaCha8Rng) -> ReplayBuffer {
 #[test]
 fn pg_steps_raise_q_under_a_fixed_critic() {
     let layout = MlpLayout::new(3, &[16], 2);
-    let nets = Nets::new(&layout, &[32, 32]);
+    let nets = Td3Nets::new(&layout, &[32, 32]);
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let q1 = nets.critic.init(&mut rng);
     let buf = buffer_of(500, &mut rng);
@@ -345,7 +345,7 @@ fn pg_steps_raise_q_under_a_fixed_critic() {
 #[test]
 fn training_is_deterministic_across_thread_counts_and_lowers_the_critic_loss() {
     let layout = MlpLayout::new(3, &[16], 2);
-    let nets = Nets::new(&layout, &[32, 32]);
+    let nets = Td3Nets::new(&layout, &[32, 32]);
     let mut cfg = config();
     cfg.critic_hidden = vec![32, 32];
     cfg.batch_size = 64;
@@ -386,7 +386,7 @@ fn training_is_deterministic_across_thread_counts_and_lowers_the_critic_loss() {
 #[test]
 fn a_checkpoint_round_trip_continues_training_exactly() {
     let layout = MlpLayout::new(3, &[8], 2);
-    let nets = Nets::new(&layout, &[16]);
+    let nets = Td3Nets::new(&layout, &[16]);
     let cfg = Td3Config {
         critic_hidden: vec![16],
         batch_size: 32,
@@ -418,7 +418,7 @@ fn a_checkpoint_round_trip_continues_training_exactly() {
 #[test]
 fn td3_steps_follow_qdax_order_critic_targets_every_step_actor_through_the_old_critic() {
     let layout = MlpLayout::new(3, &[4], 2);
-    let nets = Nets::new(&layout, &[8]);
+    let nets = Td3Nets::new(&layout, &[8]);
     let cfg = Td3Config {
         critic_hidden: vec![8],
         batch_size: 4,

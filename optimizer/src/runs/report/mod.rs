@@ -22,7 +22,7 @@ use std::path::{Path, PathBuf};
 use crate::qd::metrics::{qd_score_auc, Metrics};
 use crate::runs::analysis::archive_profile;
 use crate::runs::config::RunConfig;
-use crate::runs::rundir::{export_elites, ArchiveExport, RunDir, RunDirError};
+use crate::runs::rundir::{archive_elites, ArchiveFile, RunDir, RunDirError};
 use crate::runs::stats::quantile;
 use figures::{save, ArchiveMap, ColorBy, Curves, FigureError, MapElite, Profile, Series};
 
@@ -51,7 +51,7 @@ fn io(path: &Path, e: impl std::fmt::Display) -> ReportError {
 #[derive(Clone, Debug)]
 pub struct RunRecord {
     pub history: RunHistory,
-    pub archive: ArchiveExport,
+    pub archive: ArchiveFile,
     /// False when the archive comes from a checkpoint of an unfinished run.
     pub finished: bool,
 }
@@ -72,12 +72,13 @@ impl RunRecord {
             let n = state.archive.filled().max(1) as f64;
             let qd_offset = state.rows.last().map_or(0.0, |r| (r.qd_score - sum) / n);
             let (low, high) = bounds_of(&state.archive.tessellation);
-            let export = ArchiveExport {
+            let export = ArchiveFile {
+                format_version: crate::runs::rundir::ARCHIVE_FORMAT,
                 task: config.task.clone(),
                 layout: state.layout.clone(),
                 tessellation: state.archive.tessellation.clone(),
                 qd_offset,
-                elites: export_elites(
+                elites: archive_elites(
                     &state.archive,
                     crate::runs::run::associations(&state.emitter),
                 ),

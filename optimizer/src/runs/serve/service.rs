@@ -13,7 +13,7 @@ use serde::Serialize;
 
 use crate::policy::{act_shared, action_indices, PolicyLayout};
 use crate::qd::archive::Archive;
-use crate::runs::rundir::ArchiveExport;
+use crate::runs::rundir::ArchiveFile;
 
 /// One served elite.
 #[derive(Clone, Debug, PartialEq)]
@@ -35,7 +35,7 @@ pub struct Snapshot {
 }
 
 impl Snapshot {
-    pub fn from_export(run_id: &str, export: &ArchiveExport, generation: u64) -> Self {
+    pub fn from_export(run_id: &str, export: &ArchiveFile, generation: u64) -> Self {
         let mut cells = vec![None; export.tessellation.num_cells()];
         for e in &export.elites {
             if let Some(slot) = cells.get_mut(e.cell as usize) {
