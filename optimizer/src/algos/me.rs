@@ -1,5 +1,31 @@
 //! MAP-Elites (Mouret & Clune 2015; spec section 2): Iso-LineDD between
-//! two uniformly drawn archive parents, and nothing learned.
+//! two uniformly drawn archive parents, and nothing learned. The first
+//! generation is `me.init_size` random policies.
+//!
+//! # What a generation does
+//!
+//! * ask: `me.batch_size` offspring. Each draws two parents `x1`, `x2`
+//!   uniformly, with replacement, from the filled cells, and is
+//!   `x1 + iso_sigma * N(0, I) + line_sigma * n * (x2 - x1)`, with one
+//!   `n ~ N(0, 1)` per offspring and no clipping.
+//! * tell: nothing; the emitter has no state.
+//!
+//! # Deviations from QDax
+//!
+//! None known. Checked against QDax 0.5's `MixingEmitter` with
+//! `isoline_variation` (`qdax/core/emitters/standard_emitters.py`,
+//! `qdax/core/emitters/mutation_operators.py`): parents uniform with
+//! replacement over filled cells (`MapElitesRepertoire.select`), one line
+//! noise per offspring, iso noise per parameter, no clipping (`minval`
+//! and `maxval` unset). QDax draws all first parents, then all second
+//! parents; here the pairs are drawn in turn. The distribution is the same.
+//!
+//! # Deviations from the official code
+//!
+//! None known. The official CCQD code runs QDax 0.2.2's `MixingEmitter`
+//! with `isoline_variation`, `iso_sigma` 0.005 and `line_sigma` 0.05
+//! (`src/main.py`, `src/config/algo_config.py`). That operator is the same
+//! in QDax 0.2.2 and 0.5.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

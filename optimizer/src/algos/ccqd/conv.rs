@@ -2,35 +2,57 @@
 //! the official code's `CCDQNMEEmitter`: the conv policy cut after layer
 //! `ccqd.split` into a representation (shared by many elites) and a
 //! decision part, coevolved, with double DQN in place of TD3 and PeVFAs.
-//!
-//! Per generation:
-//! * tell: written cells take their offspring's representation; transitions
-//!   (frames packed) go to the replay buffer; survivor selection if
-//!   `ccqd.survivor_check` (the official CCDQN has none); then
-//!   `ccqd.train_steps` steps, each on one minibatch: per representation
-//!   `i`, its greedy decision part `G_i` and the representation itself
-//!   learn from the double-DQN loss of `(rep_i, G_i)`, and the
-//!   representation also from the loss of `ccqd.pevfa_cells` archive
-//!   decision parts (frozen) paired with random representations, their
-//!   losses summed (the official `decision_factor` 1). Targets `(rep_i', G_i')`
-//!   are hard copies every `dqn.target_period` steps, counted over the run
-//!   from 0; an archive part's target is itself on the target representation.
-//!   Without `ccqd.greedy` nothing trains, as in the official code (its
-//!   `using_greedy` gates the whole training loop).
-//! * ask: Iso-LineDD offspring of full stored policies, `ccqd.pg_offspring`
-//!   DQN offspring (an archive decision part paired with a representation,
-//!   which stays frozen and is its own target; `ccqd.pg_steps` updates at
-//!   `dqn.mutation_lr`, fresh Adam, a target decision part of its own), and
-//!   the greedy policies `(rep_i, G_i)`.
-//!
 //! Each representation's losses involve only its own networks, so the
 //! representations train side by side, one per thread.
 //!
-//! The archive term is the paper's: read as written, the official code's
-//! adds nothing to the representations' gradients (it builds each sampled
-//! policy from the archived genotype whole, whose own stored
-//! representation replaces the trained one). Here the sampled decision
-//! parts act on the trained representation.
+//! # What a generation does
+//!
+//! * ask, in batch order:
+//!   1. Iso-LineDD offspring of full stored policies, each associated with
+//!      its first parent's representation;
+//!   2. `ccqd.pg_offspring` DQN offspring: an archive decision part paired
+//!      with a representation, which stays frozen and is its own target;
+//!      `ccqd.pg_steps` updates at `dqn.mutation_lr`, fresh Adam, a target
+//!      decision part of its own;
+//!   3. the greedy policies `(rep_i, G_i)` (when `ccqd.greedy`).
+//! * tell:
+//!   1. written cells take their offspring's representation;
+//!   2. transitions (frames packed) go to the replay buffer;
+//!   3. survivor selection, if `ccqd.survivor_check`;
+//!   4. `ccqd.train_steps` steps, each on one minibatch. Per
+//!      representation `i`, its greedy decision part `G_i` and the
+//!      representation itself learn from the double-DQN loss of
+//!      `(rep_i, G_i)`. The representation also learns from the loss of
+//!      `ccqd.pevfa_cells` archive decision parts (frozen) paired with
+//!      representations, the losses summed (the official
+//!      `decision_factor` 1). Targets `(rep_i', G_i')` are hard copies
+//!      every `dqn.target_period` steps, counted over the run from 0. An
+//!      archive part's target is itself on the target representation.
+//!      Without `ccqd.greedy` nothing trains.
+//!
+//! # Deviations from QDax
+//!
+//! None to list: QDax 0.5 has neither CCQD nor a DQN emitter (none under
+//! `qdax/core/emitters/`). The reference is the official code, below.
+//!
+//! # Deviations from the official code
+//!
+//! Against `src/emitters/ccdqn_emitter.py` of the official CCQD code. As
+//! there: the losses and target copies above, a key per DQN offspring,
+//! and no training without `ccqd.greedy` (its `using_greedy` gates the
+//! whole training loop). The differences:
+//!
+//! * The archive term is the paper's. Read as written, the official code's
+//!   adds nothing to the representations' gradients: it builds each
+//!   sampled policy from the archived genotype whole, whose own stored
+//!   representation replaces the trained one. Here the sampled decision
+//!   parts act on the trained representation.
+//! * The official CCDQN keeps no associations and has no survivor
+//!   selection; every pairing there is uniformly random. Here cells keep
+//!   associations, as CCQD's, for survivor selection (off in the `atari`
+//!   preset) and fixed pairing; random pairing draws uniformly, as there.
+//! * Batch order. The official `MultiEmitter` puts the DQN offspring and
+//!   the greedy policies before the Iso-LineDD offspring.
 
 use candle_core::{Device, Module, Tensor};
 use rand::{Rng, SeedableRng};

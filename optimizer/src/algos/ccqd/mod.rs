@@ -1,32 +1,78 @@
 //! CCQD (Xue et al., ICLR 2024; spec section 4): policies cut into a
 //! representation (shared by many elites) and a decision part, coevolved.
-//!
-//! Per generation:
-//! * tell: written cells take their offspring's representation; transitions
-//!   go to the replay buffer; survivor selection of representations
-//!   ([`reps`]); then `train_steps` steps, each on one minibatch shared by
-//!   every update: per representation `i` a twin TD3 critic `Q_i`, a twin
-//!   PeVFA `P_i`, a greedy decision part `G_i`, and the representation
-//!   itself (from the greedy loss and the PeVFA loss of sampled decision
-//!   parts paired with it). As in the official code, the PeVFA loss and
-//!   the representations' loss each draw their own sample of cells, and
-//!   every critic and every PeVFA term its own target-policy noise. Actor
-//!   gradients are taken before the step's critic updates. The
-//!   per-representation work runs in parallel, one representation per task
-//!   (the step is in `train.rs`).
-//! * ask: PG offspring (archive decision parts paired with a
-//!   representation, trained on `-P(s, pi(s), chi)`, all on one shared
-//!   minibatch per PG step), the greedy policies `(rep_i, G_i)`, and
-//!   Iso-LineDD offspring of full stored policies.
-//!
-//! On image tasks the policies are conv Q-networks and CCQD is [`conv`]'s
+//! Per representation `i` it learns a twin TD3 critic `Q_i`, a twin PeVFA
+//! `P_i`, a greedy decision part `G_i`, and the representation itself. On
+//! image tasks the policies are conv Q-networks and CCQD is [`conv`]'s
 //! (the official CCDQN-ME: double DQN instead of TD3 and PeVFAs).
 //!
-//! Ablations are config flags (`CcqdConfig`): the split point, the number
-//! of representations, fixed pairing, no survivor check, a single TD3
-//! critic, a single PeVFA, no PeVFA; and, against the official code's
-//! details, PeVFAs that step only when paired, one target-noise draw for
-//! all, one cell sample for both losses, a minibatch stream per PG offspring.
+//! # What a generation does
+//!
+//! * ask, in batch order:
+//!   1. Iso-LineDD offspring of full stored policies, each associated with
+//!      its first parent's representation;
+//!   2. PG offspring: an archive decision part paired with a
+//!      representation (uniformly random; the cell's own under fixed
+//!      pairing), trained `pg_steps` Adam steps on `-P(s, pi(s), chi)` with
+//!      the representation frozen, all on one shared minibatch per PG
+//!      step; associated with that representation;
+//!   3. the greedy policies `(rep_i, G_i)` (when `ccqd.greedy`), each
+//!      associated with its `i`.
+//! * tell:
+//!   1. written cells take their offspring's representation;
+//!   2. transitions go to the replay buffer;
+//!   3. survivor selection of representations ([`reps`]);
+//!   4. `train_steps` steps, each on one minibatch shared by every update
+//!      (the step is in `train.rs`):
+//!      1. actor gradients, from the critics before this step's updates:
+//!         `G_i` and `rep_i` from the greedy loss through `Q_i`, `rep_i`
+//!         also from the PeVFA loss of sampled decision parts paired with
+//!         it;
+//!      2. per representation, the twin PeVFA on its pairs of another
+//!         sample of cells, then the twin critic; their targets follow;
+//!      3. the representations and greedy parts step; their targets
+//!         follow.
+//!
+//! The per-representation work runs in parallel, one representation per
+//! task.
+//!
+//! # Deviations from QDax
+//!
+//! None to list: QDax 0.5 has no CCQD (no such emitter under
+//! `qdax/core/emitters/`). The reference is the official code, below.
+//!
+//! # Deviations from the official code
+//!
+//! Against `src/emitters/ccqd_emitter.py` of the official CCQD code (with
+//! `src/neuroevolution/losses.py`, `critics.py`, `actor.py` and the
+//! defaults of `src/config/algo_config.py`). As there, by default:
+//!
+//! * the actors step on every training step (`ccqd.actor_every = 1`): the
+//!   official code tests `steps % policy_delay`, but `_train` never
+//!   advances `steps`;
+//! * the PeVFA loss and the representations' loss each draw their own
+//!   sample of cells, and every critic and every PeVFA term its own
+//!   target-policy noise;
+//! * every PeVFA takes its Adam step and target update on every step, one
+//!   Adam update covering them all (zero gradient when unpaired);
+//! * the PeVFAs' targets act through the target representations;
+//! * all PG offspring share each step's minibatch;
+//! * survivor selection copies every network and target, not the
+//!   optimiser moments.
+//!
+//! The differences:
+//!
+//! * Batch order. The official code emits the PG offspring, then the
+//!   greedy policies, then the Iso-LineDD offspring.
+//! * The first generation. When `n` is not a multiple of N_r, each
+//!   representation's block holds `ceil(n / N_r)` policies here; the
+//!   official `get_init_representation_indices` repeats each index
+//!   `round(n / N_r)` times, then fills or cuts to `n`.
+//! * Ablations are config flags (`CcqdConfig`): the split point, the
+//!   number of representations, fixed pairing, no survivor check, a single
+//!   TD3 critic, a single PeVFA, no PeVFA; and, against the official
+//!   code's details, PeVFAs that step only when paired, one target-noise
+//!   draw for all, one cell sample for both losses, a minibatch stream per
+//!   PG offspring. These four default to off: the official code's way.
 
 pub mod conv;
 pub mod pevfa;

@@ -1,20 +1,47 @@
 //! DQN-ME's emitter: the paper's Atari baseline, PGA-ME with double DQN in
-//! place of TD3, as the official CCQD code's `DQNMEEmitter`. Per generation:
+//! place of TD3 ([`crate::learn::dqn`]), as the official CCQD code's
+//! `DQNMEEmitter`. Policies act greedily (the argmax of their Q-values) in
+//! evaluation and collection alike: as in the official code, there is no
+//! epsilon.
 //!
-//! * ask: `batch - dqn - 1` Iso-LineDD offspring, `dqn` DQN offspring of
-//!   uniform archive parents (each `mutation_steps` double-DQN updates of
-//!   the parent as a Q-network: fresh Adam, a target network of its own,
-//!   hard-copied every `target_period` updates), and the greedy network;
-//! * tell: push the generation's transitions (their frames packed), then
-//!   `greedy_steps` double-DQN updates of the greedy network.
+//! # What a generation does
 //!
-//! Policies act greedily (the argmax of their Q-values) in evaluation and
-//! collection alike: as in the official code, there is no epsilon. The
-//! greedy network starts random, as PGA-ME's greedy actor (the official
-//! code starts it as the first initial policy), and the buffer keeps the
-//! valid steps of every offspring's episode (the official code's fixed
-//! 2000-step scans also keep steps after an episode ended, from the
-//! vector env's automatic resets).
+//! * ask, in batch order:
+//!   1. `batch - dqn - 1` Iso-LineDD offspring of uniform archive parents;
+//!   2. `dqn` DQN offspring of uniform archive parents: each takes
+//!      `mutation_steps` double-DQN updates of the parent as a Q-network
+//!      (fresh Adam, a target network of its own, hard-copied every
+//!      `target_period` updates, its own minibatches);
+//!   3. the greedy network (when `dqn.greedy`).
+//! * tell:
+//!   1. push the generation's transitions (their frames packed);
+//!   2. `greedy_steps` double-DQN updates of the greedy network, whether
+//!      or not it is offered.
+//!
+//! # Deviations from QDax
+//!
+//! None to list: QDax 0.5 has no DQN-ME and no DQN emitter (none under
+//! `qdax/core/emitters/`). The Iso-LineDD part is QDax's
+//! `isoline_variation`, as in MAP-Elites ([`crate::algos::me`]).
+//!
+//! # Deviations from the official code
+//!
+//! Against `src/emitters/dqn_emitter.py` and `make_dqn_loss_fn`
+//! (`src/neuroevolution/losses.py`) of the official CCQD code. As there:
+//! the loss, a key per DQN offspring, the target copies (the greedy
+//! network's after its 1st, 11th, ... update, an offspring's after its
+//! 10th, 20th, ...) and the Pong counts (`DqnConfig`'s defaults). The
+//! differences:
+//!
+//! * The greedy network starts random, as PGA-ME's greedy actor. The
+//!   official code starts it as the first initial policy.
+//! * The buffer keeps the valid steps of every offspring's episode. The
+//!   official code's fixed 2000-step scans also keep steps after an
+//!   episode ended, from the vector env's automatic resets.
+//! * Without `dqn.greedy` the greedy network still trains here, unoffered.
+//!   The official `using_greedy` gates its training too.
+//! * Batch order. The official `MultiEmitter` puts the DQN offspring and
+//!   the greedy network before the Iso-LineDD offspring.
 
 use candle_core::Device;
 use rand::{Rng, SeedableRng};

@@ -1,30 +1,65 @@
 //! OMG-MEGA's emitter (Fontaine & Nikolaidis 2021) as the paper runs it:
 //! the gradients of fitness and of each descriptor dimension come from TD3
 //! critics instead of the simulator (the official code's
-//! `omg_mega_rl_emitter`). Per generation:
+//! `omg_mega_rl_emitter`). Objective 0 is fitness, objective `1 + j`
+//! descriptor dimension `j`.
 //!
-//! * ask: Iso-LineDD for `batch - offspring`; `offspring - 1` gradient
-//!   arborescence offspring of uniform archive parents, and the greedy
-//!   actor. An offspring draws its [`coefficients`] `c` once, then takes
-//!   `pg_steps` Adam steps (fresh state, rate `pga.pg_lr`) along
-//!   `sum_i c_i g_i / rms(g_i)`, `g_i` the gradient of
-//!   `-mean Q1_i(s, pi(s))` on its minibatch: objective 0 is fitness,
-//!   objective `1 + j` descriptor dimension `j`;
-//! * tell: the transitions enter the replay buffer, then `critic_steps`
-//!   TD3 steps of every objective's twin critic (fitness on the rewards,
-//!   descriptor dimension `j` on feature `j` of the state descriptor, the
-//!   per-step part of the descriptor), each with its own target noise,
-//!   all valuing the one greedy actor. Every `policy_delay`-th step the
-//!   greedy actor moves along a combination with fresh coefficients,
-//!   through the critics as they were before the step's update.
+//! # What a generation does
 //!
-//! The official code learns the descriptor with one single critic of `d`
-//! outputs on a reward that is the episode's descriptor at its last step
-//! (discount 1). Here each dimension has a twin critic (the TD3 piece the
-//! fitness critic is) on the per-step features, the terms the descriptor
-//! averages, discounted by `td3.discount` as the fitness critic's rewards:
-//! `Q_j` values the discounted sum of feature `j` to come, which rises with
-//! the descriptor without waiting for the episode's end.
+//! * ask, in batch order:
+//!   1. Iso-LineDD for `batch - offspring`;
+//!   2. `offspring - 1` gradient-arborescence offspring of uniform archive
+//!      parents (`offspring` without `omg.greedy`). Each draws its
+//!      [`coefficients`] `c` once, then takes `pg_steps` Adam steps (fresh
+//!      state, rate `pga.pg_lr`) along `sum_i c_i g_i / rms(g_i)`, `g_i`
+//!      the gradient of `-mean Q1_i(s, pi(s))` on its own minibatch;
+//!   3. the greedy actor (when `omg.greedy`).
+//! * tell:
+//!   1. the transitions enter the replay buffer;
+//!   2. `critic_steps` TD3 steps, one minibatch each, of every objective's
+//!      twin critic: fitness on the rewards, dimension `j` on feature `j`
+//!      of the state descriptor (the per-step part of the descriptor).
+//!      Each has its own target noise; all value the one greedy actor;
+//!   3. on every `policy_delay`-th step (the first included), the greedy
+//!      actor moves along a combination with fresh coefficients, through
+//!      the critics as they were before the step's update.
+//!
+//! # Deviations from QDax
+//!
+//! QDax 0.5's `OMGMEGAEmitter` (`qdax/core/emitters/omg_mega_emitter.py`)
+//! is the original, differentiable form. The scoring function returns the
+//! gradients of fitness and descriptors (`extra_scores["gradients"]`),
+//! kept in a second repertoire. Every offspring of the batch is one step
+//! from its parent, `x + sum_i c_i g_i`, with each `g_i` divided by its
+//! L2 norm, `c ~ N(0, sigma_g I)` and `c_0 = |c_0|`. It has no critics,
+//! no Adam steps, no Iso-LineDD and no greedy actor. This emitter is the
+//! official CCQD code's RL form instead (below). Its TD3 steps keep QDax
+//! 0.2.2's order and its offspring their own minibatches, as PGA-ME's
+//! ([`crate::algos::pga_me`]).
+//!
+//! # Deviations from the official code
+//!
+//! The reference is the official CCQD code's `OMGMEGARLEmitter`
+//! (`src/emitters/omg_mega_rl_emitter.py`, `src/env.py`). As there: the
+//! coefficients (`_get_grad_dir`), the RMS over all parameters
+//! (`_reduce_gradients`), a key per offspring, and the greedy actor's
+//! step through the critics before their update, on fresh coefficients.
+//! The differences:
+//!
+//! * The descriptor critic. The official code learns the descriptor with
+//!   one single critic of `d` outputs on a reward that is the episode's
+//!   descriptor at its last step (discount 1). Here each dimension has a
+//!   twin critic (the TD3 piece the fitness critic is) on the per-step
+//!   features, the terms the descriptor averages, discounted by
+//!   `td3.discount` as the fitness critic's rewards: `Q_j` values the
+//!   discounted sum of feature `j` to come, which rises with the
+//!   descriptor without waiting for the episode's end.
+//! * A zero gradient stays zero here. The official code divides by its
+//!   RMS unguarded.
+//! * The greedy actor starts as a random policy; the official code starts
+//!   it as the first initial policy (QDax 0.2.2's `QualityPGEmitter.init`).
+//! * Batch order. The official `MultiEmitter` puts the arborescence
+//!   offspring and the greedy actor before the Iso-LineDD offspring.
 
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Module, Result, Tensor};

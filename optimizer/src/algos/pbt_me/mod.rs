@@ -4,35 +4,62 @@
 //! evolved with MAP-Elites. The archive holds agents: its elites' policies
 //! are the agents' deterministic policies `tanh(mean)`, and the rest of
 //! each elite's agent ([`Genome`]: actor, critics, temperature,
-//! hyperparameters) is kept here, per cell. Per generation:
+//! hyperparameters) is kept here, per cell.
 //!
-//! * ask: `ga_offspring` Iso-LineDD children of two uniform archived
-//!   agents (policy, critics and temperature varied together, the first
-//!   parent's hyperparameters kept; never trained), then the `agents`;
-//! * tell: every offspring that entered the archive leaves its agent in
-//!   its cell; then the population is renewed on the agents' fitness this
-//!   generation: the bottom `replace_from_best` take a copy of a random
-//!   top-`best_fraction` agent, replay buffer included; the next
-//!   `replace_from_archive` up take the agent of a uniform archive elite
-//!   and keep their own buffer; both with resampled hyperparameters.
-//!   Then each agent collects `train_episodes` stochastic episodes into its
-//!   buffer and takes `updates_per_step` SAC updates per step collected,
-//!   from fresh optimiser states and target critics.
+//! # What a generation does
+//!
+//! * ask, in batch order:
+//!   1. `ga_offspring` Iso-LineDD children of two uniform archived agents
+//!      (policy, critics and temperature varied together, the first
+//!      parent's hyperparameters kept; never trained);
+//!   2. the `agents`.
+//! * tell:
+//!   1. every offspring that entered the archive leaves its agent in its
+//!      cell;
+//!   2. the population is renewed on the agents' fitness this generation:
+//!      the bottom `replace_from_best` take a copy of a random
+//!      top-`best_fraction` agent, replay buffer included; the next
+//!      `replace_from_archive` up take the agent of a uniform archive
+//!      elite and keep their own buffer; both resample their
+//!      hyperparameters;
+//!   3. each agent collects `train_episodes` stochastic episodes into its
+//!      buffer;
+//!   4. each takes `updates_per_step` SAC updates per step collected, from
+//!      fresh optimiser states and target critics ([`crate::learn::sac`]).
 //!
 //! In the first generation the random agents are evaluated and the first
 //! `agents` of them become the population (untrained, as QDax's init).
 //! The training episodes count towards the run's budget.
 //!
-//! Deviations from QDax, for exact resumes with envs on a server: QDax's
-//! agents step 250 envs each that persist across generations (20 steps a
-//! generation); here each agent runs whole episodes from seeded resets
-//! every generation, and trains after collecting them instead of between
-//! steps. QDax's actor has ReLU hidden layers, ours the run's tanh ones
-//! ([`crate::learn::sac`]). The renewal's small differences are listed at
-//! [`PbtMeEmitter::renew`]. The counts: the official CCQD code runs
-//! QDax's PBT-ME with 80 agents, 240 children, 250 training envs per agent
-//! and 5000 // 250 = 20 steps of each per generation
-//! (`src/config/algo_config.py`, `src/main.py`).
+//! # Deviations from QDax
+//!
+//! Against QDax 0.5's `PBTEmitter` and `PBTSAC`
+//! (`qdax/core/emitters/pbt_me_emitter.py`, `qdax/baselines/sac_pbt.py`,
+//! `qdax/core/neuroevolution/sac_td3_utils.py`):
+//!
+//! * Experience, for exact resumes with envs on a server. QDax's agents
+//!   each step `env_batch_size` envs (250 in the official code) that
+//!   persist across generations, `num_training_iterations` steps a
+//!   generation (20 there), with `grad_updates_per_step * env_batch_size`
+//!   updates after each step (`do_iteration_fn`). Here each agent runs
+//!   whole episodes from seeded resets every generation, and trains after
+//!   collecting them.
+//! * QDax's actor has ReLU hidden layers, ours the run's tanh ones
+//!   ([`crate::learn::sac`]).
+//! * The renewal's two small differences (which agents the archive
+//!   replaces at the copies' bound, and the copies' hyperparameters) are
+//!   listed at `PbtMeEmitter::renew`.
+//!
+//! # Deviations from the official code
+//!
+//! The reference is the official CCQD code, which runs QDax 0.2.2's
+//! PBT-ME. Its `src/emitters/pbt_me_emitter.py` rewrites `state_update`
+//! only to replace `jax.lax.all_gather` over devices with one device's
+//! arrays. So the deviations from QDax above hold against it too. Its
+//! counts: 80 agents, 240 children, 250 training envs per agent and
+//! 5000 // 250 = 20 steps of each per generation
+//! (`src/config/algo_config.py`, `src/main.py`). It adds the training env
+//! steps to the run's step count (`src/main.py`), as here.
 
 use candle_core::Device;
 use rand::{Rng, SeedableRng};

@@ -1,14 +1,53 @@
-//! PGA-ME's emitter (Nilsson & Cully 2021; spec section 3). Per generation:
+//! PGA-ME's emitter (Nilsson & Cully 2021; spec section 3). One twin
+//! critic and one greedy actor serve the whole archive; the rest of the
+//! batch is MAP-Elites' Iso-LineDD.
 //!
-//! * ask: `batch - pg - 1` Iso-LineDD offspring, `pg` policy-gradient
-//!   offspring of uniform archive parents (each `pg_steps` Adam steps on
-//!   `-mean Q1(s, pi(s))`, fresh optimiser state), and the greedy actor;
-//! * tell: push the generation's transitions, then `critic_steps` TD3
-//!   steps, as QDax's: the twin critic and its targets every step, the
-//!   greedy actor (through the critic before that step's update) and its
-//!   target every `policy_delay`.
+//! # What a generation does
 //!
-//! One critic and one greedy actor serve the whole archive.
+//! * ask, in batch order:
+//!   1. `batch - pg - 1` Iso-LineDD offspring of uniform archive parents;
+//!   2. `pg` policy-gradient offspring of uniform archive parents: each
+//!      takes `pg_steps` Adam steps (fresh optimiser state) on
+//!      `-mean Q1(s, pi(s))`, on minibatches of its own ([`pg_variation`]);
+//!   3. the greedy actor (when `pga.greedy`).
+//! * tell:
+//!   1. push the generation's transitions into the replay buffer;
+//!   2. `critic_steps` TD3 steps ([`Td3State::train`]), one minibatch
+//!      each: the twin critic and its targets every step; on every
+//!      `policy_delay`-th step (the first included) the greedy actor,
+//!      through Q1 as it was before that step's critic update, and its
+//!      target.
+//!
+//! # Deviations from QDax
+//!
+//! Against QDax 0.5's `PGAMEEmitter` (`qdax/core/emitters/pga_me_emitter.py`,
+//! `qdax/core/emitters/qpg_emitter.py`, `qdax/core/map_elites.py`):
+//!
+//! * TD3 schedule. QDax 0.5 runs `critic_steps / policy_delay` iterations.
+//!   Each draws `policy_delay + 1` minibatches, takes `policy_delay` critic
+//!   steps with the target actor fixed, then one greedy-actor step on the
+//!   last minibatch, through the updated critic. Here the schedule is QDax
+//!   0.2.2's `_train_critics`, which the official CCQD code keeps.
+//! * PG minibatches. QDax (0.5 and 0.2.2) gives every PG offspring the
+//!   same minibatch at each step. Here each offspring draws its own, as in
+//!   the official CCQD code (one key per offspring).
+//! * The greedy actor starts as a random policy. QDax starts it, and its
+//!   target, as the first initial policy.
+//! * After the first generation, `tell` trains as after any other, as
+//!   QDax 0.2.2's `MAPElites.init` does (it calls `state_update`). QDax
+//!   0.5's `init` only fills the replay buffer.
+//! * Batch order. QDax's `MultiEmitter` puts the PG offspring and the
+//!   greedy actor before the Iso-LineDD offspring.
+//! * `pga.greedy = false` (no greedy offspring) has no QDax counterpart.
+//!
+//! # Deviations from the official code
+//!
+//! The PGA-ME authors' own code was not compared. The reference is the
+//! official CCQD code's PGA-ME, which the paper's results use
+//! (`src/emitters/pga_me_emitter.py`): QDax 0.2.2's `QualityPGEmitter`
+//! with `_train_critics` as QDax 0.2.2's and one key per PG offspring.
+//! Against it, the known differences are two of those above: the greedy
+//! actor's random start and the batch order.
 
 use candle_core::Device;
 use rand::{Rng, SeedableRng};

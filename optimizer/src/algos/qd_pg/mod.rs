@@ -1,20 +1,63 @@
 //! QD-PG's emitter (Pierrot et al. 2022, as QDax's `QDPGEmitter`: a
-//! quality PG, a diversity PG and a GA emitter side by side). Per generation:
+//! quality PG, a diversity PG and a GA emitter side by side). Everything
+//! but the novelty reward is PGA-ME's pieces: the same TD3 training, PG
+//! variation and Iso-LineDD.
 //!
-//! * ask: `quality - 1` policy-gradient offspring of uniform archive
-//!   parents through the fitness critic's Q1, and its greedy actor;
-//!   `diversity - 1` through the novelty critic's Q1, and its greedy actor
-//!   (without greedy actors, `quality` and `diversity` PG offspring);
-//!   Iso-LineDD for the rest of the batch;
-//! * tell: the generation's state descriptors enter the novelty archive
-//!   (before any training, as QDax), its transitions the replay buffer;
-//!   then `critic_steps` TD3 steps of the fitness critic and greedy actor
-//!   on the rewards, and as many of the novelty critic and its greedy
-//!   actor on the novelty of each sampled transition's state descriptor,
-//!   computed against the novelty archive when the minibatch is drawn.
+//! # What a generation does
 //!
-//! Everything but the novelty reward is PGA-ME's pieces: the same TD3
-//! training, PG variation and Iso-LineDD.
+//! * ask, in batch order (QDax's):
+//!   1. `quality - 1` policy-gradient offspring of uniform archive parents
+//!      through the fitness critic's Q1, then its greedy actor;
+//!   2. `diversity - 1` through the novelty critic's Q1, then its greedy
+//!      actor (without `qdpg.greedy`: `quality` and `diversity` PG
+//!      offspring, no greedy actors);
+//!   3. Iso-LineDD for the rest of the batch.
+//! * tell:
+//!   1. the generation's transitions enter the one replay buffer, their
+//!      state descriptors the novelty archive (before any training, as
+//!      QDax);
+//!   2. `critic_steps` TD3 steps of the fitness critic and its greedy
+//!      actor on the rewards ([`Td3State::train`]);
+//!   3. as many of the novelty critic and its greedy actor on the novelty
+//!      of each sampled transition's state descriptor, computed against
+//!      the novelty archive when the minibatch is drawn
+//!      ([`Td3State::train_relabelled`]).
+//!
+//! # Deviations from QDax
+//!
+//! Against QDax 0.5 (`qdax/core/emitters/qdpg_emitter.py`,
+//! `dpg_emitter.py`, `qpg_emitter.py`, `qdax/core/containers/archive.py`):
+//!
+//! * The TD3 schedule and the PG minibatches are PGA-ME's, with the same
+//!   deviations ([`crate::algos::pga_me`]): QDax 0.2.2's step order, and a
+//!   minibatch stream per PG offspring.
+//! * Both greedy actors start as random policies. QDax starts both as the
+//!   first initial policy.
+//! * After the first generation, `tell` trains as after any other (QDax
+//!   0.2.2's `MAPElites.init`); QDax 0.5's `init` only fills the buffers
+//!   and the novelty archive.
+//! * While the novelty archive holds fewer than `k` points, the novelty
+//!   averages over those held; QDax's empty rows make it huge or infinite.
+//!   The archive's candidates also come in another order. Both are in
+//!   [`crate::qd::novelty`].
+//! * QDax keeps a replay buffer per emitter, each fed every transition;
+//!   here one buffer serves both critics. They hold the same.
+//! * `qdpg.greedy = false` has no QDax counterpart.
+//!
+//! # Deviations from the official code
+//!
+//! The QD-PG authors' own code was not compared. The reference is the
+//! official CCQD code's QD-PG (`src/emitters/qdpg_emitter.py`). Its
+//! `QDPGEmitter` is built as QDax's, on that code's `QualityPGEmitter`
+//! (PGA-ME's, with one key per PG offspring) and a `DiversityPGEmitter`
+//! over it. That one rewrites the rewards of each drawn minibatch with
+//! their novelty (`_transform_transitions`) and fills the novelty archive
+//! before training, as here. Its counts are
+//! `round(100 * 0.34)` quality and `round(100 * 0.33)` diversity offspring
+//! (`src/main.py`), as `qdpg.*` defaults. It uses QDax 0.2.2's novelty
+//! archive, which scores as QDax 0.5's. Against it, the known differences
+//! are the greedy actors' start and the novelty archive's two points,
+//! above.
 
 use candle_core::Device;
 use rand::{Rng, SeedableRng};
