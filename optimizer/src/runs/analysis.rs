@@ -12,6 +12,7 @@
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
+use crate::algos::ccqd::reps::usage;
 use crate::eval::evaluator::{EvalError, Evaluator};
 use crate::qd::archive::{Archive, Elite};
 use crate::qd::metrics::archive_stats;
@@ -189,6 +190,40 @@ pub fn rerun(
                     .eq(e.descriptor.iter().map(|x| x.to_bits())),
         })
         .collect())
+}
+
+/// One CCQD representation's share of an archive.
+#[derive(Clone, Debug, PartialEq)]
+pub struct RepresentationUse {
+    /// Elites associated with it.
+    pub elites: usize,
+    /// Their best and mean fitness (-inf and NaN when it has none).
+    pub best_fitness: f64,
+    pub mean_fitness: f64,
+}
+
+/// How the elites of a CCQD run's `archive` use each of its `n_reps`
+/// representations (`ccqd reps`); associations out of range are left out.
+pub fn representation_use(archive: &ArchiveFile, n_reps: usize) -> Vec<RepresentationUse> {
+    let assoc: Vec<Option<u32>> = archive.elites.iter().map(|e| e.association).collect();
+    usage(&assoc, n_reps)
+        .into_iter()
+        .enumerate()
+        .map(|(i, elites)| {
+            let fitness = || {
+                archive
+                    .elites
+                    .iter()
+                    .filter(move |e| e.association == Some(i as u32))
+                    .map(|e| e.fitness)
+            };
+            RepresentationUse {
+                elites,
+                best_fitness: fitness().fold(f64::NEG_INFINITY, f64::max),
+                mean_fitness: fitness().sum::<f64>() / elites as f64,
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]

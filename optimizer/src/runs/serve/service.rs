@@ -216,6 +216,67 @@ impl PolicyService {
         codec::encode(&Reply::<()>::Error(e)).expect("error replies always encode")
     }
 
+    /// The actions of the requested elite for the request's observations,
+    /// as `act` answers them; for a caller in this process (`ccqd act`),
+    /// no encoding on the way.
+    pub fn act(&self, req: &ActRequest) -> Result<ActReply, ErrorReply> {
+        let snap = self.read();
+        let (obs_dim, act_dim) = (snap.layout.obs_dim(), snap.layout.act_dim());
+        let shape = &req.observations.shape;
+        if shape.len() != 2 || shape[1] != obs_dim as u64 {
+            return Err(ErrorReply::new(
+                ErrorCode::InvalidShape,
+                format!("observations have shape {shape:?}, [n, {obs_dim}] expected"),
+            ));
+        }
+        let n = shape[0] as usize;
+        if n == 0 || n > self.limits.max_rows {
+            return Err(ErrorReply::new(
+                ErrorCode::InvalidValue,
+                format!(
+                    "{n} observation rows: 1 to {} allowed",
+                    self.limits.max_rows
+                ),
+            ));
+        }
+        let frames = snap.layout.conv().is_some();
+        let obs = match frames {
+            true => req.observations.to_f32_with_u8(),
+            false => req.observations.to_f32(),
+        }
+        .map_err(|e| ErrorReply::new(ErrorCode::InvalidShape, e.to_string()))?;
+        if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
+            return Err(ErrorReply::new(
+                ErrorCode::InvalidValue,
+                format!("observation row {} holds a non-finite value", i / obs_dim),
+            ));
+        }
+        if let Some(i) = obs
+            .iter()
+            .position(|v| frames && !(0.0..=255.0).contains(v))
+        {
+            return Err(ErrorReply::new(
+                ErrorCode::InvalidValue,
+                format!(
+                    "observation row {} holds {}: frame values are 0 to 255",
+                    i / obs_dim,
+                    obs[i]
+                ),
+            ));
+        }
+        let (cell, s) = snap.select(&req.elite)?;
+        let actions = act_shared(&snap.layout, &s.params, &obs)
+            .map_err(|e| ErrorReply::new(ErrorCode::Internal, e.to_string()))?;
+        let shape = vec![n as u64, act_dim as u64];
+        Ok(ActReply {
+            elite: Snapshot::info(cell, s),
+            actions: match frames {
+                true => Array::from_i64(shape, &action_indices(&actions)),
+                false => Array::from_f32(shape, &actions),
+            },
+        })
+    }
+
     fn dispatch(&self, op: PolicyOp, bytes: &[u8]) -> Result<Vec<u8>, ErrorReply> {
         if bytes.len() > self.limits.max_request_bytes {
             return Err(ErrorReply::new(
@@ -260,60 +321,8 @@ impl PolicyService {
             }
             PolicyOp::Act => {
                 let req: ActRequest = codec::decode_request(bytes).map_err(decode_err)?;
-                let (obs_dim, act_dim) = (snap.layout.obs_dim(), snap.layout.act_dim());
-                let shape = &req.observations.shape;
-                if shape.len() != 2 || shape[1] != obs_dim as u64 {
-                    return Err(ErrorReply::new(
-                        ErrorCode::InvalidShape,
-                        format!("observations have shape {shape:?}, [n, {obs_dim}] expected"),
-                    ));
-                }
-                let n = shape[0] as usize;
-                if n == 0 || n > self.limits.max_rows {
-                    return Err(ErrorReply::new(
-                        ErrorCode::InvalidValue,
-                        format!(
-                            "{n} observation rows: 1 to {} allowed",
-                            self.limits.max_rows
-                        ),
-                    ));
-                }
-                let frames = snap.layout.conv().is_some();
-                let obs = match frames {
-                    true => req.observations.to_f32_with_u8(),
-                    false => req.observations.to_f32(),
-                }
-                .map_err(|e| ErrorReply::new(ErrorCode::InvalidShape, e.to_string()))?;
-                if let Some(i) = obs.iter().position(|v| !v.is_finite()) {
-                    return Err(ErrorReply::new(
-                        ErrorCode::InvalidValue,
-                        format!("observation row {} holds a non-finite value", i / obs_dim),
-                    ));
-                }
-                if let Some(i) = obs
-                    .iter()
-                    .position(|v| frames && !(0.0..=255.0).contains(v))
-                {
-                    return Err(ErrorReply::new(
-                        ErrorCode::InvalidValue,
-                        format!(
-                            "observation row {} holds {}: frame values are 0 to 255",
-                            i / obs_dim,
-                            obs[i]
-                        ),
-                    ));
-                }
-                let (cell, s) = snap.select(&req.elite)?;
-                let actions = act_shared(&snap.layout, &s.params, &obs)
-                    .map_err(|e| ErrorReply::new(ErrorCode::Internal, e.to_string()))?;
-                let shape = vec![n as u64, act_dim as u64];
-                ok(ActReply {
-                    elite: Snapshot::info(cell, s),
-                    actions: match frames {
-                        true => Array::from_i64(shape, &action_indices(&actions)),
-                        false => Array::from_f32(shape, &actions),
-                    },
-                })
+                drop(snap);
+                ok(self.act(&req)?)
             }
         }
     }
