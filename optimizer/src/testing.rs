@@ -1,9 +1,15 @@
-//! Fixtures the gradient-based emitters' unit tests share.
+//! What unit tests share, in one place: small configs and evaluations for
+//! the emitters, and for the networks' tests flat gradients, closed-form
+//! inputs and the hand-written implementation's reference values.
 
+use candle_core::backprop::GradStore;
+use candle_core::Tensor;
 use rand_chacha::ChaCha8Rng;
 
 use crate::eval::evaluator::Evaluation;
+use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::transition::Transition;
+use crate::nn::ParamSet;
 use crate::policy::{LayoutInit, MlpLayout};
 use crate::qd::archive::{Archive, Elite, Tessellation};
 use crate::runs::config::RunConfig;
@@ -65,4 +71,64 @@ pub fn archive_of(params: Vec<f32>, dim: usize) -> Archive {
 /// The one elite's parameters.
 pub fn the_elite(archive: &Archive) -> &[f32] {
     &archive.elites().next().expect("one elite").1.params
+}
+
+/// The gradients `grads` holds for `params`, flat (0 where there is none).
+pub fn flat_grads(params: &ParamSet, grads: &GradStore) -> Vec<f32> {
+    params
+        .vars()
+        .iter()
+        .flat_map(|v| match grads.get(v.as_tensor()) {
+            Some(g) => g.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
+            None => vec![0.0; v.as_tensor().elem_count()],
+        })
+        .collect()
+}
+
+pub fn column(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+/// Closed-form inputs shared with the previous implementation's dump.
+pub fn fill(n: usize, k: f32, s: f32) -> Vec<f32> {
+    (0..n)
+        .map(|i| ((i as f32 + 1.0) * 0.7 + k).sin() * s)
+        .collect()
+}
+
+/// The hand-written implementation's losses and gradients on a fixed
+/// minibatch, recorded at commit 5d006b2 (`testdata/README.md` says how).
+pub fn reference(name: &str) -> Vec<f32> {
+    let all: serde_json::Value =
+        serde_json::from_str(include_str!("../testdata/hand-written-5d006b2.json")).unwrap();
+    all[name]
+        .as_array()
+        .unwrap_or_else(|| panic!("{name} is not in the reference"))
+        .iter()
+        .map(|v| v.as_f64().unwrap() as f32)
+        .collect()
+}
+
+pub fn assert_close(got: &[f32], want: &[f32], what: &str) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    for (k, (g, w)) in got.iter().zip(want).enumerate() {
+        assert!(
+            (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+            "{what}[{k}]: {g} vs {w}"
+        );
+    }
+}
+
+pub fn reference_batch() -> Batch {
+    let b = 4;
+    Batch {
+        size: b,
+        obs: fill(b * 3, 0.4, 1.0),
+        actions: fill(b * 2, 0.5, 0.9),
+        rewards: fill(b, 0.6, 2.0),
+        dones: vec![0.0, 1.0, 0.0, 0.0],
+        truncations: vec![0.0, 0.0, 1.0, 0.0],
+        next_obs: fill(b * 3, 0.7, 1.0),
+        state_descs: Vec::new(),
+    }
 }

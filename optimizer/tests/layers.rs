@@ -1,7 +1,7 @@
 //! The optimizer's layers import only downwards: runs -> algos -> qd ->
 //! eval -> learn -> policy -> nn. A module may use its own layer and those
 //! below it; an upward `use crate::...` fails this test, named by file and
-//! line. Test code (`tests.rs`, `mod tests`, `testing.rs`) may build its
+//! line. Test code (`tests.rs`, `#[cfg(test)] mod`s, `testing.rs`) may build its
 //! fixtures from any layer, and the `ccqd` binary sits above them all.
 
 use std::path::{Path, PathBuf};
@@ -27,10 +27,10 @@ fn sources(dir: &Path, out: &mut Vec<PathBuf>) {
 /// The lines of a source file that are not test code or comments, numbered from 1.
 fn code_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
     let mut lines: Vec<&str> = text.lines().collect();
-    // A unit-test module ends the file it is in.
+    // Unit-test modules end the file they are in.
     if let Some(at) = lines
         .windows(2)
-        .position(|w| w[0].trim() == "#[cfg(test)]" && w[1].trim().starts_with("mod tests"))
+        .position(|w| w[0].trim() == "#[cfg(test)]" && w[1].trim().starts_with("mod "))
     {
         lines.truncate(at);
     }

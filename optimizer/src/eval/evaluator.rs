@@ -418,6 +418,33 @@ impl Envs for Evaluator {
     }
 }
 
+/// What the generation loop evaluates its offspring with: the
+/// [`Evaluator`] on env servers, or in a test a stand-in in process.
+pub trait Evaluate: Envs {
+    /// One episode per policy from its reset seed (see
+    /// [`Evaluator::evaluate`]); the transitions are kept when asked.
+    fn evaluate_policies(
+        &mut self,
+        layout: &PolicyLayout,
+        params: &[&[f32]],
+        reset_seeds: &[u64],
+        keep_transitions: bool,
+    ) -> Result<Evaluation, EvalError>;
+}
+
+impl Evaluate for Evaluator {
+    fn evaluate_policies(
+        &mut self,
+        layout: &PolicyLayout,
+        params: &[&[f32]],
+        reset_seeds: &[u64],
+        keep_transitions: bool,
+    ) -> Result<Evaluation, EvalError> {
+        self.keep_transitions = keep_transitions;
+        self.evaluate(layout, params, reset_seeds)
+    }
+}
+
 /// No envs: for callers of `tell` whose emitters never explore.
 pub struct NoEnvs;
 

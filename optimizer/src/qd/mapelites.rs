@@ -10,7 +10,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::eval::evaluator::{Envs, EvalError, Evaluation, Evaluator};
+use crate::eval::evaluator::{Envs, EvalError, Evaluate, Evaluation};
 use crate::policy::stochastic::Exploration;
 use crate::policy::PolicyLayout;
 use crate::qd::archive::{AddStatus, Archive, Elite};
@@ -138,7 +138,7 @@ pub struct GenerationTiming {
 
 /// The evaluator as an emitter's envs, counting the steps it spends.
 struct Counted<'a> {
-    evaluator: &'a mut Evaluator,
+    evaluator: &'a mut dyn Evaluate,
     env_steps: u64,
 }
 
@@ -189,7 +189,7 @@ impl<S> MapElites<S> {
     /// Runs one generation; returns the metrics row, timing and the evaluation.
     pub fn step(
         &mut self,
-        evaluator: &mut Evaluator,
+        evaluator: &mut dyn Evaluate,
     ) -> Result<(Metrics, GenerationTiming, Evaluation), StepError> {
         let start = Instant::now();
         let g = self.state.generation;
@@ -212,8 +212,8 @@ impl<S> MapElites<S> {
             ResetMode::Fixed => fixed_reset_seeds(self.config.seed, offspring.len()),
         };
         let refs: Vec<&[f32]> = offspring.iter().map(|p| p.as_slice()).collect();
-        evaluator.keep_transitions = self.emitter.needs_transitions();
-        let ev = evaluator.evaluate(&layout, &refs, &seeds)?;
+        let keep = self.emitter.needs_transitions();
+        let ev = evaluator.evaluate_policies(&layout, &refs, &seeds, keep)?;
         let t_archive = Instant::now();
         let cells: Vec<usize> = ev
             .descriptors
@@ -279,6 +279,251 @@ impl<S> MapElites<S> {
             tell_s,
         };
         Ok((row, timing, ev))
+    }
+}
+
+/// The generation loop in process: a toy evaluator (fitness and
+/// descriptors closed-form in the parameters and the reset seed) and an
+/// emitter that records what `tell` is told.
+#[cfg(test)]
+mod loop_tests {
+    use rand::Rng;
+    use rand_chacha::ChaCha8Rng;
+
+    use super::*;
+    use crate::policy::stochastic::Exploration;
+    use crate::policy::MlpLayout;
+    use crate::qd::archive::Tessellation;
+    use crate::qd::variation::iso_line_dd;
+
+    const STEPS: u64 = 7;
+
+    /// Fitness `-|p - 0.3|^2` plus a trace of the reset seed, descriptor
+    /// the first two parameters; each episode `STEPS` steps.
+    struct Toy {
+        transitions_asked: Vec<bool>,
+    }
+
+    impl Envs for Toy {
+        fn explore(&mut self, _: &Exploration) -> Result<Evaluation, EvalError> {
+            Err(EvalError::Fleet("the toy explores nothing".into()))
+        }
+    }
+
+    impl Evaluate for Toy {
+        fn evaluate_policies(
+            &mut self,
+            _layout: &PolicyLayout,
+            params: &[&[f32]],
+            reset_seeds: &[u64],
+            keep_transitions: bool,
+        ) -> Result<Evaluation, EvalError> {
+            self.transitions_asked.push(keep_transitions);
+            Ok(Evaluation {
+                fitness: params
+                    .iter()
+                    .zip(reset_seeds)
+                    .map(|(p, s)| {
+                        let d: f64 = p.iter().map(|&v| (v as f64 - 0.3).powi(2)).sum();
+                        -d + (s % 1000) as f64 * 1e-9
+                    })
+                    .collect(),
+                descriptors: params
+                    .iter()
+                    .map(|p| p[..2].iter().map(|v| v.clamp(0.0, 1.0)).collect())
+                    .collect(),
+                env_steps: STEPS * params.len() as u64,
+                ..Evaluation::default()
+            })
+        }
+    }
+
+    /// Iso-LineDD offspring; its state counts what each `tell` was told:
+    /// (offspring, inserted).
+    struct Recording {
+        batch: usize,
+    }
+
+    impl Emitter for Recording {
+        type State = Vec<(usize, usize)>;
+
+        fn init_state(&self, _rng: &mut ChaCha8Rng) -> Self::State {
+            Vec::new()
+        }
+
+        fn ask(
+            &self,
+            _state: &mut Self::State,
+            archive: &Archive,
+            rng: &mut ChaCha8Rng,
+        ) -> Result<Vec<Vec<f32>>, EmitterError> {
+            Ok((0..self.batch)
+                .map(|_| {
+                    let p = archive.sample(rng, 2);
+                    iso_line_dd(&p[0].params, &p[1].params, 0.05, 0.1, rng)
+                })
+                .collect())
+        }
+
+        fn needs_transitions(&self) -> bool {
+            true
+        }
+
+        fn tell(
+            &self,
+            state: &mut Self::State,
+            feedback: Feedback<'_>,
+            rng: &mut ChaCha8Rng,
+        ) -> Result<(), EmitterError> {
+            assert_eq!(feedback.statuses.len(), feedback.cells.len());
+            let _: u64 = rng.random();
+            let added = feedback
+                .statuses
+                .iter()
+                .filter(|s| **s != AddStatus::NotAdded)
+                .count();
+            state.push((feedback.statuses.len(), added));
+            Ok(())
+        }
+    }
+
+    fn config(reset: ResetMode) -> LoopConfig {
+        LoopConfig {
+            seed: 11,
+            init_size: 6,
+            reset,
+            stop: Stop {
+                budget: 1_000_000,
+                max_generations: 3,
+            },
+        }
+    }
+
+    fn new_loop(reset: ResetMode) -> MapElites<Vec<(usize, usize)>> {
+        let layout = PolicyLayout::Mlp(MlpLayout::new(2, &[2], 1));
+        let state = LoopState {
+            generation: 0,
+            env_steps: 0,
+            wall_s: 0.0,
+            layout,
+            archive: Archive::new(Tessellation::Grid {
+                cells: vec![4, 4],
+                low: vec![0.0, 0.0],
+                high: vec![1.0, 1.0],
+            }),
+            rows: Vec::new(),
+            emitter: Vec::new(),
+            config: None,
+            format_version: 1,
+        };
+        MapElites::new(config(reset), state, 5.0, Box::new(Recording { batch: 4 }))
+    }
+
+    #[test]
+    fn three_generations_ask_evaluate_insert_and_tell_then_stop() {
+        let mut toy = Toy {
+            transitions_asked: Vec::new(),
+        };
+        let mut me = new_loop(ResetMode::Fresh);
+        let mut evaluated = Vec::new();
+        while !me.done() {
+            let (row, _, ev) = me.step(&mut toy).unwrap();
+            assert_eq!(row.generation, me.state.generation);
+            evaluated.push(ev.fitness.len());
+        }
+        // The first generation is init_size random policies, then batches.
+        assert_eq!(evaluated, vec![6, 4, 4]);
+        assert_eq!(me.state.generation, 3);
+        assert_eq!(me.state.env_steps, STEPS * 14);
+        assert_eq!(me.state.rows.len(), 3);
+        assert_eq!(toy.transitions_asked, vec![true; 3]);
+        // tell saw every offspring, and what it inserted is in the archive.
+        let told: Vec<usize> = me.state.emitter.iter().map(|t| t.0).collect();
+        assert_eq!(told, evaluated);
+        let inserted_first = me.state.emitter[0].1;
+        assert!(inserted_first >= 1 && me.state.archive.filled() >= inserted_first);
+        let last = me.state.rows.last().unwrap();
+        assert_eq!(last.archive_size, me.state.archive.filled());
+        // The QD-score counts the offset for every filled cell.
+        let sum: f64 = me
+            .state
+            .archive
+            .elites()
+            .map(|(_, e)| e.fitness + 5.0)
+            .sum();
+        assert!(
+            (last.qd_score - sum).abs() < 1e-9,
+            "{} vs {sum}",
+            last.qd_score
+        );
+    }
+
+    /// A generation is a pure function of the state, the seed and its
+    /// number: a loop rebuilt from generation 2's state (as a resume
+    /// rebuilds it from a checkpoint) makes generation 3 as the
+    /// uninterrupted loop does.
+    #[test]
+    fn a_rebuilt_loop_continues_exactly() {
+        let toy = || Toy {
+            transitions_asked: Vec::new(),
+        };
+        let mut whole = new_loop(ResetMode::Fresh);
+        let mut t = toy();
+        for _ in 0..3 {
+            whole.step(&mut t).unwrap();
+        }
+        let mut first = new_loop(ResetMode::Fresh);
+        let mut t = toy();
+        first.step(&mut t).unwrap();
+        first.step(&mut t).unwrap();
+        let mut resumed = MapElites::new(
+            config(ResetMode::Fresh),
+            first.state.clone(),
+            5.0,
+            Box::new(Recording { batch: 4 }),
+        );
+        resumed.step(&mut toy()).unwrap();
+        assert_eq!(resumed.state.archive, whole.state.archive);
+        assert_eq!(resumed.state.emitter, whole.state.emitter);
+        assert_eq!(resumed.state.env_steps, whole.state.env_steps);
+    }
+
+    /// `eval.reset = "fixed"`: every generation's batch position starts
+    /// from the same reset seed; fresh resets differ per generation.
+    #[test]
+    fn fixed_resets_repeat_and_fresh_ones_do_not() {
+        struct Seeds(Vec<Vec<u64>>);
+        impl Envs for Seeds {
+            fn explore(&mut self, _: &Exploration) -> Result<Evaluation, EvalError> {
+                unreachable!()
+            }
+        }
+        impl Evaluate for Seeds {
+            fn evaluate_policies(
+                &mut self,
+                l: &PolicyLayout,
+                p: &[&[f32]],
+                seeds: &[u64],
+                k: bool,
+            ) -> Result<Evaluation, EvalError> {
+                self.0.push(seeds.to_vec());
+                Toy {
+                    transitions_asked: Vec::new(),
+                }
+                .evaluate_policies(l, p, seeds, k)
+            }
+        }
+        for (mode, same) in [(ResetMode::Fixed, true), (ResetMode::Fresh, false)] {
+            let mut seen = Seeds(Vec::new());
+            let mut me = new_loop(mode);
+            for _ in 0..3 {
+                me.step(&mut seen).unwrap();
+            }
+            assert_eq!(seen.0[1] == seen.0[2], same, "{mode:?}");
+            if same {
+                assert_eq!(seen.0[1], fixed_reset_seeds(11, 4));
+            }
+        }
     }
 }
 

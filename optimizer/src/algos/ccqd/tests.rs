@@ -269,8 +269,8 @@ fn policy_value_grads(
     let g = loss.backward().unwrap();
     (
         loss.to_scalar::<f32>().unwrap(),
-        crate::learn::td3::tests::flat_grads(&r, &g),
-        crate::learn::td3::tests::flat_grads(&d, &g),
+        crate::testing::flat_grads(&r, &g),
+        crate::testing::flat_grads(&d, &g),
     )
 }
 
@@ -320,7 +320,7 @@ fn policy_gradients_through_the_pevfa_and_chi_match_finite_differences() {
 /// loss through the PeVFA equal the hand-written implementation's.
 #[test]
 fn policy_losses_equal_the_previous_implementation() {
-    use crate::learn::td3::tests::{assert_close, fill, reference, reference_batch};
+    use crate::testing::{assert_close, fill, reference, reference_batch};
     let dev = candle_core::Device::Cpu;
     let layout = MlpLayout::new(3, &[6, 5], 2);
     let split = PolicySplit::new(&layout, 1).unwrap();

@@ -3,10 +3,10 @@
 
 use std::path::PathBuf;
 
+use ccqd_optimizer::algos::Algo;
 use ccqd_optimizer::eval::fleet::FleetOptions;
 use ccqd_optimizer::runs::config::{self, RunConfig};
 use ccqd_optimizer::runs::run::{self, EnvSource};
-use ccqd_optimizer::algos::Algo;
 use clap::builder::PossibleValuesParser;
 use clap::Args;
 

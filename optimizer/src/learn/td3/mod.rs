@@ -457,4 +457,4 @@ pub fn train_offspring<S>(
 }
 
 #[cfg(test)]
-pub(crate) mod tests;
+mod tests;
