@@ -10,9 +10,10 @@ use crate::eval::evaluator::Evaluation;
 use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::transition::Transition;
 use crate::nn::ParamSet;
-use crate::policy::{LayoutInit, MlpLayout};
+use crate::policy::{LayoutInit, MlpLayout, PolicyLayout};
 use crate::qd::archive::{Archive, Elite, Tessellation};
 use crate::runs::config::RunConfig;
+use crate::runs::rundir::{ArchiveFile, ExportedElite, ARCHIVE_FORMAT};
 
 /// The cpu preset for `algo`, sized for unit tests: 10 offspring, (8, 8)
 /// critics, minibatches of 16, 3 PG and 4 critic steps.
@@ -130,5 +131,34 @@ pub fn reference_batch() -> Batch {
         truncations: vec![0.0, 0.0, 1.0, 0.0],
         next_obs: fill(b * 3, 0.7, 1.0),
         state_descs: Vec::new(),
+    }
+}
+
+/// An archive file of `layout`'s policies with one elite, `params`, in
+/// cell 1 of a 2-cell grid (descriptor 0.7, fitness 3).
+pub fn one_elite_archive_file(layout: PolicyLayout, params: Vec<f32>) -> ArchiveFile {
+    ArchiveFile {
+        task: "pong".into(),
+        layout,
+        tessellation: Tessellation::Grid {
+            cells: vec![2],
+            low: vec![0.0],
+            high: vec![1.0],
+        },
+        qd_offset: 0.0,
+        elites: vec![ExportedElite {
+            cell: 1,
+            descriptor: vec![0.7],
+            fitness: 3.0,
+            params,
+            association: None,
+            reset_seed: None,
+        }],
+        descriptor_low: vec![0.0],
+        descriptor_high: vec![1.0],
+        descriptor_names: vec!["a".into()],
+        task_spec_hash: None,
+        episode_len: None,
+        format_version: ARCHIVE_FORMAT,
     }
 }

@@ -41,6 +41,19 @@ pub fn ensure(
     }
 }
 
+/// `Ok` when each learning rate of `rates` is finite and positive.
+pub fn ensure_rates(rates: &[(&'static str, f32)]) -> Result<(), Invalid> {
+    for &(field, v) in rates {
+        ensure(
+            v > 0.0 && v.is_finite(),
+            field,
+            || v.to_string(),
+            "a finite learning rate > 0",
+        )?;
+    }
+    Ok(())
+}
+
 /// The sections of a run's config that the algorithms read, borrowed
 /// from it (`RunConfig::algo_configs`).
 #[derive(Clone, Copy, Debug)]

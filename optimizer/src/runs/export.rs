@@ -405,30 +405,7 @@ mod tests {
         let layout = PolicyLayout::Conv(conv.clone());
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
         let params = crate::policy::LayoutInit::init(&layout, &mut rng);
-        let a = ArchiveFile {
-            format_version: crate::runs::rundir::ARCHIVE_FORMAT,
-            task: "pong".into(),
-            layout: layout.clone(),
-            tessellation: Tessellation::Grid {
-                cells: vec![2],
-                low: vec![0.0],
-                high: vec![1.0],
-            },
-            qd_offset: 0.0,
-            elites: vec![ExportedElite {
-                cell: 1,
-                descriptor: vec![0.7],
-                fitness: 3.0,
-                params: params.clone(),
-                association: None,
-                reset_seed: None,
-            }],
-            descriptor_low: vec![0.0],
-            descriptor_high: vec![1.0],
-            descriptor_names: vec!["a".into()],
-            task_spec_hash: None,
-            episode_len: None,
-        };
+        let a = crate::testing::one_elite_archive_file(layout.clone(), params.clone());
         let dir = std::env::temp_dir().join(format!("ccqd-export-conv-{}", std::process::id()));
         let out = export(&a, &dir).unwrap();
         let bytes = std::fs::read(&out.safetensors).unwrap();

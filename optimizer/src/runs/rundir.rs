@@ -476,30 +476,8 @@ mod tests {
     }
 
     fn small_archive() -> ArchiveFile {
-        ArchiveFile {
-            task: "t".into(),
-            layout: PolicyLayout::Mlp(crate::policy::MlpLayout::new(2, &[3], 1)),
-            tessellation: Tessellation::Grid {
-                cells: vec![2],
-                low: vec![0.0],
-                high: vec![1.0],
-            },
-            qd_offset: 1.5,
-            elites: vec![ExportedElite {
-                cell: 1,
-                descriptor: vec![0.75],
-                fitness: 2.0,
-                params: vec![0.5; 13],
-                association: None,
-                reset_seed: Some(7),
-            }],
-            descriptor_low: vec![0.0],
-            descriptor_high: vec![1.0],
-            descriptor_names: vec!["x".into()],
-            task_spec_hash: None,
-            episode_len: Some(10),
-            format_version: ARCHIVE_FORMAT,
-        }
+        let layout = PolicyLayout::Mlp(crate::policy::MlpLayout::new(2, &[3], 1));
+        crate::testing::one_elite_archive_file(layout, vec![0.5; 13])
     }
 
     /// Streamed to disk, an archive is the bytes `to_vec_named` makes, and

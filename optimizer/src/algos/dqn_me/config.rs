@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::algos::config::{ensure, Composition, Context, Invalid};
+use crate::algos::config::{ensure, ensure_rates, Composition, Context, Invalid};
 use crate::learn::dqn::{DqnSettings, DqnTarget};
 
 /// DQN-ME's counts and DQN's settings (the official code's `DQNMEConfig`).
@@ -67,17 +67,10 @@ impl DqnConfig {
     }
 
     pub fn validate(&self, run: &Context) -> Result<(), Invalid> {
-        for (field, v) in [
+        ensure_rates(&[
             ("dqn.greedy_lr", self.greedy_lr),
             ("dqn.mutation_lr", self.mutation_lr),
-        ] {
-            ensure(
-                v > 0.0 && v.is_finite(),
-                field,
-                || v.to_string(),
-                "a finite learning rate > 0",
-            )?;
-        }
+        ])?;
         ensure(
             self.batch_size > 0 && self.replay_capacity > 0 && self.target_period > 0,
             "dqn.batch_size",

@@ -3,7 +3,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::algos::config::{ensure, Composition, Context, Invalid};
+use crate::algos::config::{ensure, ensure_rates, Composition, Context, Invalid};
 use crate::learn::td3::{PgSettings, Td3Config};
 
 /// PGA-ME's counts and rates (the TD3 ones are in [`Td3Config`]).
@@ -42,12 +42,7 @@ impl PgaConfig {
     }
 
     pub fn validate(&self, run: &Context) -> Result<(), Invalid> {
-        ensure(
-            self.pg_lr > 0.0 && self.pg_lr.is_finite(),
-            "pga.pg_lr",
-            || self.pg_lr.to_string(),
-            "a finite learning rate > 0",
-        )?;
+        ensure_rates(&[("pga.pg_lr", self.pg_lr)])?;
         ensure(
             self.replay_capacity > 0,
             "pga.replay_capacity",
@@ -77,17 +72,10 @@ pub fn validate_td3(t: &Td3Config) -> Result<(), Invalid> {
         || format!("{:?}", t.critic_hidden),
         "one or more positive layer sizes",
     )?;
-    for (field, v) in [
+    ensure_rates(&[
         ("td3.critic_lr", t.critic_lr),
         ("td3.greedy_lr", t.greedy_lr),
-    ] {
-        ensure(
-            v > 0.0 && v.is_finite(),
-            field,
-            || v.to_string(),
-            "a finite learning rate > 0",
-        )?;
-    }
+    ])?;
     ensure(
         t.batch_size > 0,
         "td3.batch_size",

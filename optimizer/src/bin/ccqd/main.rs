@@ -20,52 +20,23 @@ struct Cli {
     command: Command,
 }
 
+/// The commands; each one's help is its struct's doc comment (`commands/`).
 #[derive(Subcommand, Debug)]
 enum Command {
-    /// Start a run.
     Run(commands::runs::Run),
-    /// Print the whole config a run with these flags would use, as TOML
-    /// (every key and its value; docs/configuration.md says what each means).
     Config(commands::runs::Config),
-    /// Continue a run from its last checkpoint.
     Resume(commands::runs::Resume),
-    /// Serve a run's archive over zenoh (list elites, fetch parameters, act)
-    /// until stopped; see schemas/PROTOCOL.md, "Policy service".
     Serve(commands::serve::Serve),
-    /// A zenoh router and nothing else: the one address that env servers,
-    /// optimizers, policy services and their clients on other networks
-    /// connect to (docs/deployment.md). Runs until stopped.
     Router(commands::serve::Router),
-    /// Actions of one elite for observations given as JSON with --obs, or read
-    /// from standard input until it closes (`[[o1, o2, ...], ...]`, or one
-    /// `[o1, o2, ...]`; a conv policy's: frame values 0 to 255); prints
-    /// `{"actions": [[..], ..], "cell": ..}` (a conv policy's actions: `[[index], ..]`).
-    /// The same arithmetic as evaluation and the policy service.
     Act(commands::serve::Act),
-    /// Run every algorithm on every task for several seeds at one preset and
-    /// budget, and write a table (medians and quartiles) to OUT/summary.md.
     Study(commands::study::Study),
-    /// Figures (PNG + SVG) and a summary page per run in RUN_DIR/report/; with
-    /// several runs, also a comparison (median and interquartile band).
     Report(commands::archive::Report),
-    /// The archive in formats other tools read: OUT/archive.safetensors
-    /// (every elite's policy tensors, descriptor and fitness; layout and
-    /// task as metadata), OUT/cells.csv and OUT/cells.json.
     Export(commands::archive::Export),
-    /// CCQD's representation archive: how many elites use each representation.
     Reps(commands::archive::Reps),
-    /// The archive profile: elites at or above each fitness threshold (CSV on stdout).
     Profile(commands::archive::Profile),
-    /// Corrected metrics: re-evaluate every elite with fresh reset noise,
-    /// refill an archive with the mean fitness and descriptor, and report it.
-    /// Writes RUN_DIR/corrected_archive.msgpack.
     Corrected(commands::archive::Corrected),
-    /// Run elites again from the reset seeds that scored them and compare:
-    /// on the same task the episodes, fitness and descriptors are the same.
-    /// Prints one JSON line per elite. (`ccqd replay` before 0.2.)
     #[command(alias = "replay")]
     Rerun(commands::archive::Rerun),
-    /// The README's demo: MAP-Elites on hopper_uni for a small budget, on loopback.
     Demo(commands::runs::Demo),
 }
 
