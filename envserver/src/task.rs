@@ -1,6 +1,11 @@
 //! A compiled task: a [`TaskDef`] resolved against its MuJoCo model, with
 //! the functions that read observations, rewards, terminations and
 //! descriptor features out of an `MjData`.
+//!
+//! Each definition type of [`crate::taskdef`] compiles to the type of the
+//! same name without `Def` (`ObsBlockDef` to `ObsBlock`, `TerminationDef`
+//! to `Termination`, ...), one `Compiler` method per section of the
+//! definition.
 
 use std::sync::Arc;
 
@@ -10,7 +15,7 @@ use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;
 
 use crate::taskdef::{
-    DescriptorDef, Noise, ObsBlock, RewardTerm, StateScalar, TaskDef, Termination,
+    DescriptorDef, Noise, ObsBlockDef, RewardTermDef, StateScalarDef, TaskDef, TerminationDef,
 };
 use crate::Error;
 
@@ -18,7 +23,7 @@ pub type Data = MjData<Arc<MjModel>>;
 
 /// Observation blocks with sizes resolved.
 #[derive(Clone, Debug)]
-enum Obs {
+enum ObsBlock {
     Qpos { skip: usize, clip: Option<f64> },
     Qvel { skip: usize, clip: Option<f64> },
     QfrcActuator { skip: usize },
@@ -29,9 +34,9 @@ enum Obs {
 }
 
 #[derive(Clone, Debug)]
-enum Reward {
+enum RewardTerm {
     ForwardVelocity {
-        of: Scalar,
+        of: StateScalar,
         weight: f64,
     },
     ComVelocity {
@@ -56,7 +61,7 @@ enum Reward {
 }
 
 #[derive(Clone, Debug)]
-enum End {
+enum Termination {
     QposRange {
         index: usize,
         low: f64,
@@ -81,7 +86,7 @@ enum End {
 }
 
 #[derive(Clone, Debug)]
-enum Features {
+enum Descriptor {
     /// Geom ids of the feet, and of what counts as ground (empty: anything).
     FeetContact {
         feet: Vec<usize>,
@@ -94,7 +99,7 @@ enum Features {
     },
     /// One scalar per dimension, clipped to `[low, high]`.
     General {
-        sources: Vec<Scalar>,
+        sources: Vec<StateScalar>,
         low: Vec<f64>,
         high: Vec<f64>,
     },
@@ -102,20 +107,20 @@ enum Features {
 
 /// A scalar of `MjData`, resolved.
 #[derive(Clone, Copy, Debug)]
-enum Scalar {
+enum StateScalar {
     Qpos(usize),
     Qvel(usize),
     BodyPos { body: usize, axis: usize },
     Sensor(usize),
 }
 
-impl Scalar {
+impl StateScalar {
     fn read(self, data: &Data) -> f64 {
         match self {
-            Scalar::Qpos(i) => data.qpos()[i],
-            Scalar::Qvel(i) => data.qvel()[i],
-            Scalar::BodyPos { body, axis } => data.xpos()[body][axis],
-            Scalar::Sensor(adr) => data.sensordata()[adr],
+            StateScalar::Qpos(i) => data.qpos()[i],
+            StateScalar::Qvel(i) => data.qvel()[i],
+            StateScalar::BodyPos { body, axis } => data.xpos()[body][axis],
+            StateScalar::Sensor(adr) => data.sensordata()[adr],
         }
     }
 }
@@ -138,10 +143,10 @@ pub struct Task {
     pub qvel_noise: Noise,
     pub act_low: Vec<f64>,
     pub act_high: Vec<f64>,
-    obs: Vec<Obs>,
-    rewards: Vec<Reward>,
-    ends: Vec<End>,
-    features: Features,
+    obs: Vec<ObsBlock>,
+    rewards: Vec<RewardTerm>,
+    terminations: Vec<Termination>,
+    descriptor: Descriptor,
     /// Memory one env's `MjData` holds (its buffer and its arena).
     pub bytes_per_env: u64,
     /// `MjData`s of closed sessions, reset and handed to new ones: envs
@@ -163,221 +168,260 @@ fn lookup(
     })
 }
 
-impl Task {
-    /// Resolves `def` against `model` (already compiled MJCF).
-    pub fn compile(def: &TaskDef, model: MjModel) -> Result<Task, Error> {
-        let t = def.name.as_str();
-        let bad = |message: String| Error::Compile {
-            task: t.to_string(),
-            message,
-        };
-        if def.frame_skip == 0 {
-            return Err(bad("frame_skip must be at least 1".into()));
-        }
-        if def.episode_len == 0 {
-            return Err(bad("episode_len must be at least 1".into()));
-        }
-        let (nq, nv, nu, nbody) = (
-            model.ffi().nq as usize,
-            model.ffi().nv as usize,
-            model.ffi().nu as usize,
-            model.ffi().nbody as usize,
-        );
-        if nu == 0 {
-            return Err(bad("the model has no actuators".into()));
-        }
-        let body = |name: &str| lookup(&model, MjtObjBase::mjOBJ_BODY, "body", name, t);
-        let geom = |name: &str| lookup(&model, MjtObjBase::mjOBJ_GEOM, "geom", name, t);
-        let skip_check = |what: &str, skip: usize, len: usize| {
-            if skip > len {
-                Err(bad(format!(
-                    "observation {what} skips {skip} of only {len}"
-                )))
-            } else {
-                Ok(len - skip)
-            }
-        };
+/// What compiling one task definition reads: the definition, its model,
+/// and the model's sizes. One method per section of the definition.
+#[derive(Clone, Copy)]
+struct Compiler<'a> {
+    def: &'a TaskDef,
+    model: &'a MjModel,
+    nq: usize,
+    nv: usize,
+    nu: usize,
+    nbody: usize,
+}
 
+impl Compiler<'_> {
+    fn bad(&self, message: String) -> Error {
+        Error::Compile {
+            task: self.def.name.clone(),
+            message,
+        }
+    }
+
+    fn body(&self, name: &str) -> Result<usize, Error> {
+        lookup(
+            self.model,
+            MjtObjBase::mjOBJ_BODY,
+            "body",
+            name,
+            &self.def.name,
+        )
+    }
+
+    fn geom(&self, name: &str) -> Result<usize, Error> {
+        lookup(
+            self.model,
+            MjtObjBase::mjOBJ_GEOM,
+            "geom",
+            name,
+            &self.def.name,
+        )
+    }
+
+    /// What is left of `len` values after skipping `skip`.
+    fn skip_check(&self, what: &str, skip: usize, len: usize) -> Result<usize, Error> {
+        if skip > len {
+            Err(self.bad(format!("observation {what} skips {skip} of only {len}")))
+        } else {
+            Ok(len - skip)
+        }
+    }
+
+    /// `observation`: the blocks with their sizes resolved, and the total.
+    fn observation(&self) -> Result<(Vec<ObsBlock>, usize), Error> {
+        let Compiler {
+            def,
+            model,
+            nq,
+            nv,
+            nbody,
+            ..
+        } = *self;
+        let t = def.name.as_str();
         let mut obs = Vec::new();
         let mut obs_dim = 0usize;
         for block in &def.observation {
             let (o, n) = match block {
-                ObsBlock::Qpos { skip, clip } => (
-                    Obs::Qpos {
+                ObsBlockDef::Qpos { skip, clip } => (
+                    ObsBlock::Qpos {
                         skip: *skip,
                         clip: *clip,
                     },
-                    skip_check("qpos", *skip, nq)?,
+                    self.skip_check("qpos", *skip, nq)?,
                 ),
-                ObsBlock::Qvel { skip, clip } => (
-                    Obs::Qvel {
+                ObsBlockDef::Qvel { skip, clip } => (
+                    ObsBlock::Qvel {
                         skip: *skip,
                         clip: *clip,
                     },
-                    skip_check("qvel", *skip, nv)?,
+                    self.skip_check("qvel", *skip, nv)?,
                 ),
-                ObsBlock::QfrcActuator { skip } => (
-                    Obs::QfrcActuator { skip: *skip },
-                    skip_check("qfrc_actuator", *skip, nv)?,
+                ObsBlockDef::QfrcActuator { skip } => (
+                    ObsBlock::QfrcActuator { skip: *skip },
+                    self.skip_check("qfrc_actuator", *skip, nv)?,
                 ),
-                ObsBlock::Cinert { skip } => (
-                    Obs::Cinert { skip: *skip },
-                    10 * skip_check("cinert", *skip, nbody)?,
+                ObsBlockDef::Cinert { skip } => (
+                    ObsBlock::Cinert { skip: *skip },
+                    10 * self.skip_check("cinert", *skip, nbody)?,
                 ),
-                ObsBlock::Cvel { skip } => (
-                    Obs::Cvel { skip: *skip },
-                    6 * skip_check("cvel", *skip, nbody)?,
+                ObsBlockDef::Cvel { skip } => (
+                    ObsBlock::Cvel { skip: *skip },
+                    6 * self.skip_check("cvel", *skip, nbody)?,
                 ),
-                ObsBlock::CfrcExt { skip, clip } => (
-                    Obs::CfrcExt {
+                ObsBlockDef::CfrcExt { skip, clip } => (
+                    ObsBlock::CfrcExt {
                         skip: *skip,
                         clip: *clip,
                     },
-                    6 * skip_check("cfrc_ext", *skip, nbody)?,
+                    6 * self.skip_check("cfrc_ext", *skip, nbody)?,
                 ),
-                ObsBlock::Sensors { names } => {
+                ObsBlockDef::Sensors { names } => {
                     let mut ranges = Vec::new();
                     let mut n = 0;
                     for name in names {
-                        let id = lookup(&model, MjtObjBase::mjOBJ_SENSOR, "sensor", name, t)?;
+                        let id = lookup(model, MjtObjBase::mjOBJ_SENSOR, "sensor", name, t)?;
                         let adr = model.sensor_adr()[id] as usize;
                         let dim = model.sensor_dim()[id] as usize;
                         ranges.push((adr, dim));
                         n += dim;
                     }
-                    (Obs::Sensors { ranges }, n)
+                    (ObsBlock::Sensors { ranges }, n)
                 }
             };
             obs.push(o);
             obs_dim += n;
         }
         if obs_dim == 0 {
-            return Err(bad("the observation is empty".into()));
+            return Err(self.bad("the observation is empty".into()));
         }
+        Ok((obs, obs_dim))
+    }
 
-        // A scalar of the state, resolved; `what` names its use in errors.
-        let scalar = |what: &str, of: &StateScalar| -> Result<Scalar, Error> {
-            let named = |kind, noun: &str, name: &str| {
-                model
-                    .name_to_id(kind, name)
-                    .ok_or_else(|| bad(format!("{what}: the model has no {noun} named {name:?}")))
-            };
-            Ok(match of {
-                StateScalar::Qpos { index } if *index < nq => Scalar::Qpos(*index),
-                StateScalar::Qvel { index } if *index < nv => Scalar::Qvel(*index),
-                StateScalar::Qpos { index } | StateScalar::Qvel { index } => {
-                    return Err(bad(format!(
-                        "{what}: index {index} is past the model's nq = {nq} / nv = {nv}"
-                    )))
-                }
-                StateScalar::BodyPos { body: b, axis } if *axis <= 2 => Scalar::BodyPos {
-                    body: named(MjtObjBase::mjOBJ_BODY, "body", b)?,
-                    axis: *axis,
-                },
-                StateScalar::BodyPos { axis, .. } => {
-                    return Err(bad(format!(
-                        "{what}: body_pos axis {axis} is not 0, 1 or 2"
-                    )))
-                }
-                StateScalar::Sensor { name, index } => {
-                    let id = named(MjtObjBase::mjOBJ_SENSOR, "sensor", name)?;
-                    let dim = model.sensor_dim()[id] as usize;
-                    if *index >= dim {
-                        return Err(bad(format!(
-                            "{what}: sensor {name:?} has {dim} values, index {index} is past them"
-                        )));
-                    }
-                    Scalar::Sensor(model.sensor_adr()[id] as usize + index)
-                }
-            })
+    /// A scalar of the state, resolved; `what` names its use in errors.
+    fn scalar(&self, what: &str, of: &StateScalarDef) -> Result<StateScalar, Error> {
+        let Compiler { model, nq, nv, .. } = *self;
+        let named = |kind, noun: &str, name: &str| {
+            model
+                .name_to_id(kind, name)
+                .ok_or_else(|| self.bad(format!("{what}: the model has no {noun} named {name:?}")))
         };
+        Ok(match of {
+            StateScalarDef::Qpos { index } if *index < nq => StateScalar::Qpos(*index),
+            StateScalarDef::Qvel { index } if *index < nv => StateScalar::Qvel(*index),
+            StateScalarDef::Qpos { index } | StateScalarDef::Qvel { index } => {
+                return Err(self.bad(format!(
+                    "{what}: index {index} is past the model's nq = {nq} / nv = {nv}"
+                )))
+            }
+            StateScalarDef::BodyPos { body: b, axis } if *axis <= 2 => StateScalar::BodyPos {
+                body: named(MjtObjBase::mjOBJ_BODY, "body", b)?,
+                axis: *axis,
+            },
+            StateScalarDef::BodyPos { axis, .. } => {
+                return Err(self.bad(format!("{what}: body_pos axis {axis} is not 0, 1 or 2")))
+            }
+            StateScalarDef::Sensor { name, index } => {
+                let id = named(MjtObjBase::mjOBJ_SENSOR, "sensor", name)?;
+                let dim = model.sensor_dim()[id] as usize;
+                if *index >= dim {
+                    return Err(self.bad(format!(
+                        "{what}: sensor {name:?} has {dim} values, index {index} is past them"
+                    )));
+                }
+                StateScalar::Sensor(model.sensor_adr()[id] as usize + index)
+            }
+        })
+    }
 
+    /// `reward`: the terms.
+    fn rewards(&self) -> Result<Vec<RewardTerm>, Error> {
+        let Compiler { def, .. } = *self;
         let mut rewards = Vec::new();
         for term in &def.reward {
             rewards.push(match term {
-                RewardTerm::ForwardVelocity { of, weight } => Reward::ForwardVelocity {
-                    of: scalar("forward_velocity", of)?,
+                RewardTermDef::ForwardVelocity { of, weight } => RewardTerm::ForwardVelocity {
+                    of: self.scalar("forward_velocity", of)?,
                     weight: *weight,
                 },
-                RewardTerm::ComVelocity { weight, axis } => {
+                RewardTermDef::ComVelocity { weight, axis } => {
                     if *axis > 2 {
-                        return Err(bad(format!("com_velocity axis {axis} is not 0, 1 or 2")));
+                        return Err(self.bad(format!("com_velocity axis {axis} is not 0, 1 or 2")));
                     }
-                    Reward::ComVelocity {
+                    RewardTerm::ComVelocity {
                         weight: *weight,
                         axis: *axis,
                     }
                 }
-                RewardTerm::Healthy { value } => Reward::Healthy { value: *value },
-                RewardTerm::CtrlCost { weight } => Reward::CtrlCost { weight: *weight },
-                RewardTerm::ContactCost { weight, clip } => Reward::ContactCost {
+                RewardTermDef::Healthy { value } => RewardTerm::Healthy { value: *value },
+                RewardTermDef::CtrlCost { weight } => RewardTerm::CtrlCost { weight: *weight },
+                RewardTermDef::ContactCost { weight, clip } => RewardTerm::ContactCost {
                     weight: *weight,
                     clip: *clip,
                 },
-                RewardTerm::GoalDistance {
+                RewardTermDef::GoalDistance {
                     body: b,
                     goal,
                     weight,
-                } => Reward::GoalDistance {
-                    body: body(b)?,
+                } => RewardTerm::GoalDistance {
+                    body: self.body(b)?,
                     goal: *goal,
                     weight: *weight,
                 },
             });
         }
+        Ok(rewards)
+    }
 
+    /// `termination`: the conditions.
+    fn terminations(&self) -> Result<Vec<Termination>, Error> {
+        let Compiler { def, nq, nv, .. } = *self;
         let mut ends = Vec::new();
         for end in &def.termination {
             ends.push(match end {
-                Termination::QposRange {
+                TerminationDef::QposRange {
                     index,
                     low,
                     high,
                     closed,
                 } => {
                     if *index >= nq {
-                        return Err(bad(format!("qpos_range index {index} is past nq = {nq}")));
+                        return Err(self.bad(format!("qpos_range index {index} is past nq = {nq}")));
                     }
-                    End::QposRange {
+                    Termination::QposRange {
                         index: *index,
                         low: *low,
                         high: *high,
                         closed: *closed,
                     }
                 }
-                Termination::StateRange { skip, low, high } => {
-                    skip_check("state_range", *skip, nq + nv)?;
-                    End::StateRange {
+                TerminationDef::StateRange { skip, low, high } => {
+                    self.skip_check("state_range", *skip, nq + nv)?;
+                    Termination::StateRange {
                         skip: *skip,
                         low: *low,
                         high: *high,
                     }
                 }
-                Termination::BodyHeight { body: b, low, high } => End::BodyHeight {
-                    body: body(b)?,
+                TerminationDef::BodyHeight { body: b, low, high } => Termination::BodyHeight {
+                    body: self.body(b)?,
                     low: *low,
                     high: *high,
                 },
-                Termination::GoalReached {
+                TerminationDef::GoalReached {
                     body: b,
                     goal,
                     radius,
-                } => End::GoalReached {
-                    body: body(b)?,
+                } => Termination::GoalReached {
+                    body: self.body(b)?,
                     goal: *goal,
                     radius: *radius,
                 },
             });
         }
+        Ok(ends)
+    }
 
-        let (features, descriptor) = match &def.descriptor {
+    /// `descriptor`: what computes it, and its spec.
+    fn descriptor(&self) -> Result<(Descriptor, DescriptorSpec), Error> {
+        let Compiler { def, .. } = *self;
+        Ok(match &def.descriptor {
             DescriptorDef::Mean { .. }
             | DescriptorDef::Last { .. }
             | DescriptorDef::Max { .. }
             | DescriptorDef::Min { .. } => {
                 let (kind, defs) = def.descriptor.general().expect("a general kind");
                 if defs.is_empty() {
-                    return Err(bad("the descriptor needs at least one feature".into()));
+                    return Err(self.bad("the descriptor needs at least one feature".into()));
                 }
                 let spec = DescriptorSpec {
                     kind,
@@ -387,13 +431,13 @@ impl Task {
                     names: defs.iter().map(|f| f.name.clone()).collect(),
                 };
                 if let Some(problem) = spec.problem() {
-                    return Err(bad(problem));
+                    return Err(self.bad(problem));
                 }
                 (
-                    Features::General {
+                    Descriptor::General {
                         sources: defs
                             .iter()
-                            .map(|f| scalar(&format!("feature {:?}", f.name), &f.of))
+                            .map(|f| self.scalar(&format!("feature {:?}", f.name), &f.of))
                             .collect::<Result<_, _>>()?,
                         low: spec.low.clone(),
                         high: spec.high.clone(),
@@ -403,19 +447,19 @@ impl Task {
             }
             DescriptorDef::FeetContact { geoms, against } => {
                 if geoms.is_empty() {
-                    return Err(bad("feet_contact needs at least one geom".into()));
+                    return Err(self.bad("feet_contact needs at least one geom".into()));
                 }
                 let feet = geoms
                     .iter()
-                    .map(|g| geom(g))
+                    .map(|g| self.geom(g))
                     .collect::<Result<Vec<_>, _>>()?;
                 let against_ids = against
                     .iter()
-                    .map(|g| geom(g))
+                    .map(|g| self.geom(g))
                     .collect::<Result<Vec<_>, _>>()?;
                 let d = geoms.len();
                 (
-                    Features::FeetContact {
+                    Descriptor::FeetContact {
                         feet,
                         against: against_ids,
                     },
@@ -430,13 +474,13 @@ impl Task {
             }
             DescriptorDef::BodyXy { body: b, low, high } => {
                 if !(low[0] < high[0] && low[1] < high[1]) {
-                    return Err(bad(format!(
+                    return Err(self.bad(format!(
                         "body_xy bounds low {low:?} must be below high {high:?}"
                     )));
                 }
                 (
-                    Features::BodyXy {
-                        body: body(b)?,
+                    Descriptor::BodyXy {
+                        body: self.body(b)?,
                         low: *low,
                         high: *high,
                     },
@@ -449,12 +493,19 @@ impl Task {
                     },
                 )
             }
-        };
+        })
+    }
 
+    /// `reset`: the state resets start from (before noise).
+    fn reset_state(&self) -> Result<(Vec<f64>, Vec<f64>), Error> {
+        let Compiler {
+            def, model, nq, nv, ..
+        } = *self;
+        let t = def.name.as_str();
         let (qpos_init, qvel_init) = match &def.reset.keyframe {
             None => (model.qpos0().to_vec(), vec![0.0; nv]),
             Some(name) => {
-                let k = lookup(&model, MjtObjBase::mjOBJ_KEY, "keyframe", name, t)?;
+                let k = lookup(model, MjtObjBase::mjOBJ_KEY, "keyframe", name, t)?;
                 (
                     model.key_qpos()[k * nq..(k + 1) * nq].to_vec(),
                     model.key_qvel()[k * nv..(k + 1) * nv].to_vec(),
@@ -464,13 +515,18 @@ impl Task {
         for noise in [def.reset.qpos_noise, def.reset.qvel_noise] {
             if let Noise::Uniform { scale } | Noise::Normal { scale } = noise {
                 if !(scale.is_finite() && scale >= 0.0) {
-                    return Err(bad(format!(
-                        "reset noise scale {scale} must be finite and >= 0"
-                    )));
+                    return Err(
+                        self.bad(format!("reset noise scale {scale} must be finite and >= 0"))
+                    );
                 }
             }
         }
+        Ok((qpos_init, qvel_init))
+    }
 
+    /// The action space: the actuators' control ranges.
+    fn action_space(&self) -> (Vec<f64>, Vec<f64>) {
+        let Compiler { model, nu, .. } = *self;
         // Action space: the actuators' control ranges (unlimited actuators: [-1, 1]).
         let (mut act_low, mut act_high) = (Vec::with_capacity(nu), Vec::with_capacity(nu));
         for i in 0..nu {
@@ -483,9 +539,50 @@ impl Task {
                 act_high.push(1.0);
             }
         }
-        if !def.reward_offset.is_finite() {
-            return Err(bad("reward_offset must be finite".into()));
+        (act_low, act_high)
+    }
+}
+
+impl Task {
+    /// Resolves `def` against `model` (already compiled MJCF), one
+    /// section of the definition at a time.
+    pub fn compile(def: &TaskDef, model: MjModel) -> Result<Task, Error> {
+        let c = Compiler {
+            def,
+            model: &model,
+            nq: model.ffi().nq as usize,
+            nv: model.ffi().nv as usize,
+            nu: model.ffi().nu as usize,
+            nbody: model.ffi().nbody as usize,
+        };
+        if def.frame_skip == 0 {
+            return Err(c.bad("frame_skip must be at least 1".into()));
         }
+        if def.episode_len == 0 {
+            return Err(c.bad("episode_len must be at least 1".into()));
+        }
+        if c.nu == 0 {
+            return Err(c.bad("the model has no actuators".into()));
+        }
+        let (obs, obs_dim) = c.observation()?;
+        let rewards = c.rewards()?;
+        let terminations = c.terminations()?;
+        let (descriptor, descriptor_spec) = c.descriptor()?;
+        let (qpos_init, qvel_init) = c.reset_state()?;
+        let (act_low, act_high) = c.action_space();
+        if !def.reward_offset.is_finite() {
+            return Err(c.bad("reward_offset must be finite".into()));
+        }
+        let arena = def
+            .arena_bytes
+            .map(|arena| {
+                i64::try_from(arena)
+                    .ok()
+                    .filter(|&a| a >= 64 << 10)
+                    .ok_or_else(|| c.bad(format!("arena_bytes {arena}: from 64 KiB to 2^63 - 1")))
+            })
+            .transpose()?;
+        let nu = c.nu;
 
         let dt = model.opt().timestep * def.frame_skip as f64;
         let spec = TaskSpec {
@@ -503,17 +600,13 @@ impl Task {
                 high: act_high.clone(),
                 dtype: DType::F32,
             },
-            descriptor,
+            descriptor: descriptor_spec,
             reward_offset: def.reward_offset,
             default_episode_len: def.episode_len,
             dt,
         };
         let mut model = model;
-        if let Some(arena) = def.arena_bytes {
-            let size = i64::try_from(arena)
-                .ok()
-                .filter(|&a| a >= 64 << 10)
-                .ok_or_else(|| bad(format!("arena_bytes {arena}: from 64 KiB to 2^63 - 1")))?;
+        if let Some(size) = arena {
             // SAFETY: the arena size is a plain count that mj_makeData reads;
             // no MjData of this model exists yet.
             unsafe { model.ffi_mut().narena = size as _ };
@@ -535,8 +628,8 @@ impl Task {
             act_high,
             obs,
             rewards,
-            ends,
-            features,
+            terminations,
+            descriptor,
         })
     }
 
@@ -596,13 +689,15 @@ impl Task {
         };
         for block in &self.obs {
             match block {
-                Obs::Qpos { skip, clip } => put(&data.qpos()[*skip..], *clip),
-                Obs::Qvel { skip, clip } => put(&data.qvel()[*skip..], *clip),
-                Obs::QfrcActuator { skip } => put(&data.qfrc_actuator()[*skip..], None),
-                Obs::Cinert { skip } => put(data.cinert()[*skip..].as_flattened(), None),
-                Obs::Cvel { skip } => put(data.cvel()[*skip..].as_flattened(), None),
-                Obs::CfrcExt { skip, clip } => put(data.cfrc_ext()[*skip..].as_flattened(), *clip),
-                Obs::Sensors { ranges } => {
+                ObsBlock::Qpos { skip, clip } => put(&data.qpos()[*skip..], *clip),
+                ObsBlock::Qvel { skip, clip } => put(&data.qvel()[*skip..], *clip),
+                ObsBlock::QfrcActuator { skip } => put(&data.qfrc_actuator()[*skip..], None),
+                ObsBlock::Cinert { skip } => put(data.cinert()[*skip..].as_flattened(), None),
+                ObsBlock::Cvel { skip } => put(data.cvel()[*skip..].as_flattened(), None),
+                ObsBlock::CfrcExt { skip, clip } => {
+                    put(data.cfrc_ext()[*skip..].as_flattened(), *clip)
+                }
+                ObsBlock::Sensors { ranges } => {
                     for &(adr, dim) in ranges {
                         put(&data.sensordata()[adr..adr + dim], None);
                     }
@@ -616,14 +711,14 @@ impl Task {
         out.clear();
         for r in &self.rewards {
             match r {
-                Reward::ForwardVelocity { of, .. } => out.push(of.read(data)),
-                Reward::ComVelocity { axis, .. } => out.push(data.subtree_com()[0][*axis]),
+                RewardTerm::ForwardVelocity { of, .. } => out.push(of.read(data)),
+                RewardTerm::ComVelocity { axis, .. } => out.push(data.subtree_com()[0][*axis]),
                 _ => {}
             }
         }
     }
 
-    /// Reward of the step that moved `before` (from [`Task::positions`]) to `data`.
+    /// RewardTerm of the step that moved `before` (from [`Task::positions`]) to `data`.
     /// `action` is already clipped to the action space.
     pub fn reward(&self, before: &[f64], data: &Data, action: &[f64]) -> f64 {
         let dt = self.spec.dt;
@@ -631,15 +726,17 @@ impl Task {
         let mut total = 0.0;
         for r in &self.rewards {
             total += match r {
-                Reward::ForwardVelocity { of, weight } => {
+                RewardTerm::ForwardVelocity { of, weight } => {
                     weight * (of.read(data) - before.next().unwrap()) / dt
                 }
-                Reward::ComVelocity { weight, axis } => {
+                RewardTerm::ComVelocity { weight, axis } => {
                     weight * (data.subtree_com()[0][*axis] - before.next().unwrap()) / dt
                 }
-                Reward::Healthy { value } => *value,
-                Reward::CtrlCost { weight } => -weight * action.iter().map(|a| a * a).sum::<f64>(),
-                Reward::ContactCost { weight, clip } => {
+                RewardTerm::Healthy { value } => *value,
+                RewardTerm::CtrlCost { weight } => {
+                    -weight * action.iter().map(|a| a * a).sum::<f64>()
+                }
+                RewardTerm::ContactCost { weight, clip } => {
                     -weight
                         * data
                             .cfrc_ext()
@@ -648,7 +745,7 @@ impl Task {
                             .map(|f| f.clamp(-clip, *clip).powi(2))
                             .sum::<f64>()
                 }
-                Reward::GoalDistance { body, goal, weight } => {
+                RewardTerm::GoalDistance { body, goal, weight } => {
                     let p = data.xpos()[*body];
                     -weight * ((p[0] - goal[0]).powi(2) + (p[1] - goal[1]).powi(2)).sqrt()
                 }
@@ -659,8 +756,8 @@ impl Task {
 
     /// Does `data` end the episode (unhealthy, or goal reached)?
     pub fn terminated(&self, data: &Data) -> bool {
-        self.ends.iter().any(|e| match e {
-            End::QposRange {
+        self.terminations.iter().any(|e| match e {
+            Termination::QposRange {
                 index,
                 low,
                 high,
@@ -674,18 +771,18 @@ impl Task {
                 };
                 !healthy
             }
-            End::StateRange { skip, low, high } => {
+            Termination::StateRange { skip, low, high } => {
                 let (qp, qv) = (data.qpos(), data.qvel());
                 qp.iter()
                     .chain(qv.iter())
                     .skip(*skip)
                     .any(|&v| !(*low < v && v < *high))
             }
-            End::BodyHeight { body, low, high } => {
+            Termination::BodyHeight { body, low, high } => {
                 let z = data.xpos()[*body][2];
                 !(*low < z && z < *high)
             }
-            End::GoalReached { body, goal, radius } => {
+            Termination::GoalReached { body, goal, radius } => {
                 let p = data.xpos()[*body];
                 ((p[0] - goal[0]).powi(2) + (p[1] - goal[1]).powi(2)).sqrt() <= *radius
             }
@@ -694,8 +791,8 @@ impl Task {
 
     /// Writes the descriptor features of `data` into `out` (`[desc_dim]`).
     pub fn features(&self, data: &Data, out: &mut [f32]) {
-        match &self.features {
-            Features::FeetContact { feet, against } => {
+        match &self.descriptor {
+            Descriptor::FeetContact { feet, against } => {
                 out.fill(0.0);
                 for c in data.contact() {
                     let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
@@ -713,17 +810,112 @@ impl Task {
                     }
                 }
             }
-            Features::BodyXy { body, low, high } => {
+            Descriptor::BodyXy { body, low, high } => {
                 let p = data.xpos()[*body];
                 out[0] = p[0].clamp(low[0], high[0]) as f32;
                 out[1] = p[1].clamp(low[1], high[1]) as f32;
             }
-            Features::General { sources, low, high } => {
+            Descriptor::General { sources, low, high } => {
                 for (k, s) in sources.iter().enumerate() {
                     // Read only from finite states: unstable steps end before.
                     out[k] = s.read(data).clamp(low[k], high[k]) as f32;
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::builtin;
+
+    /// hopper_uni's definition with `edit` applied to its TOML, compiled.
+    fn hopper_with(edit: impl FnOnce(String) -> String) -> Result<Task, Error> {
+        let text = edit(include_str!("../tasks/hopper_uni.toml").to_string());
+        let def = TaskDef::from_toml(&text, "test")?;
+        let xml = builtin::model_xml(&def.model).expect("the hopper model is built in");
+        Task::compile(&def, builtin::load_model(xml, &def.model)?)
+    }
+
+    fn compile_error(edit: impl FnOnce(String) -> String) -> String {
+        match hopper_with(edit) {
+            Err(e @ Error::Compile { .. }) => e.to_string(),
+            Err(other) => panic!("not a compile error: {other}"),
+            Ok(_) => panic!("compiled"),
+        }
+    }
+
+    /// Each section resolves to the sizes Gymnasium's Hopper-v5 has.
+    #[test]
+    fn hopper_compiles_to_gymnasiums_sizes() {
+        let t = hopper_with(|s| s).unwrap();
+        assert_eq!((t.obs_dim(), t.act_dim(), t.desc_dim()), (11, 3, 1));
+        assert_eq!((t.rewards.len(), t.terminations.len()), (3, 3));
+        assert!(
+            matches!(t.descriptor, Descriptor::FeetContact { ref feet, .. } if feet.len() == 1)
+        );
+        assert_eq!(t.qpos_init.len(), t.model.ffi().nq as usize);
+        assert_eq!(t.spec.dt, 0.008);
+        assert_eq!(t.spec.descriptor.names, vec!["foot_geom".to_string()]);
+    }
+
+    /// Every section's errors name the task and what is wrong in it.
+    #[test]
+    fn each_section_names_what_is_wrong() {
+        let cases: [(&str, Box<dyn FnOnce(String) -> String>); 7] = [
+            (
+                "observation qpos skips 9 of only 6",
+                Box::new(|s| s.replacen("skip = 1", "skip = 9", 1)),
+            ),
+            (
+                "qpos_range index 40 is past nq = 6",
+                Box::new(|s| s.replacen("index = 1\n", "index = 40\n", 1)),
+            ),
+            (
+                "the model has no geom named \"hand\"",
+                Box::new(|s| s.replace("geoms = [\"foot_geom\"]", "geoms = [\"hand\"]")),
+            ),
+            (
+                "forward_velocity: index 30 is past the model's nq = 6",
+                Box::new(|s| {
+                    s.replace(
+                        "of = { source = \"qpos\", index = 0 }",
+                        "of = { source = \"qpos\", index = 30 }",
+                    )
+                }),
+            ),
+            (
+                "arena_bytes 1000: from 64 KiB",
+                Box::new(|s| s.replace("arena_bytes = 1048576", "arena_bytes = 1000")),
+            ),
+            (
+                "frame_skip must be at least 1",
+                Box::new(|s| s.replace("frame_skip = 4", "frame_skip = 0")),
+            ),
+            (
+                "reset noise scale -1 must be finite and >= 0",
+                Box::new(|s| s.replacen("scale = 5e-3", "scale = -1.0", 1)),
+            ),
+        ];
+        for (want, edit) in cases {
+            let e = compile_error(edit);
+            assert!(
+                e.starts_with("task hopper_uni: ") && e.contains(want),
+                "{e}"
+            );
+        }
+    }
+
+    /// Every built-in task compiles, and its spec agrees with the compiled task.
+    #[test]
+    fn every_built_in_task_compiles() {
+        for name in builtin::names() {
+            let t = builtin::task(name).unwrap();
+            assert_eq!(t.spec.name, name);
+            assert_eq!(t.spec.observation_space.dim(), t.obs_dim());
+            assert_eq!(t.spec.action_space.dim(), t.act_dim());
+            assert_eq!(t.act_low.len(), t.model.ffi().nu as usize);
         }
     }
 }

@@ -30,10 +30,10 @@ pub struct TaskDef {
     pub arena_bytes: Option<u64>,
     #[serde(default)]
     pub reset: ResetDef,
-    pub observation: Vec<ObsBlock>,
-    pub reward: Vec<RewardTerm>,
+    pub observation: Vec<ObsBlockDef>,
+    pub reward: Vec<RewardTermDef>,
     #[serde(default)]
-    pub termination: Vec<Termination>,
+    pub termination: Vec<TerminationDef>,
     pub descriptor: DescriptorDef,
 }
 
@@ -65,7 +65,7 @@ pub enum Noise {
 /// A block of the observation vector; blocks are concatenated in order.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
-pub enum ObsBlock {
+pub enum ObsBlockDef {
     /// `qpos[skip..]`: skip excludes the first coordinates (e.g. the x position).
     Qpos {
         #[serde(default)]
@@ -109,12 +109,12 @@ pub enum ObsBlock {
 /// One additive reward term, evaluated after the env step.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "term", rename_all = "snake_case", deny_unknown_fields)]
-pub enum RewardTerm {
+pub enum RewardTermDef {
     /// `weight * (s_after - s_before) / dt` of a scalar of the state: the
     /// root's `qpos` coordinate (Gymnasium's Hopper, Walker2d, HalfCheetah)
     /// or a body's position (its Ant).
     ForwardVelocity {
-        of: StateScalar,
+        of: StateScalarDef,
         #[serde(default = "one")]
         weight: f64,
     },
@@ -148,7 +148,7 @@ fn one() -> f64 {
 /// physics always ends it too, flagged `unstable`.
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum Termination {
+pub enum TerminationDef {
     /// Healthy while `low < qpos[index] < high` (with `closed`, `<=`).
     QposRange {
         index: usize,
@@ -203,7 +203,7 @@ pub struct FeatureDef {
     pub low: f64,
     pub high: f64,
     /// Where the value comes from.
-    pub of: StateScalar,
+    pub of: StateScalarDef,
 }
 
 /// A scalar of the simulation state, as the env step leaves it (positions
@@ -211,7 +211,7 @@ pub struct FeatureDef {
 /// Gymnasium reads them).
 #[derive(Clone, Debug, PartialEq, Deserialize)]
 #[serde(tag = "source", rename_all = "snake_case", deny_unknown_fields)]
-pub enum StateScalar {
+pub enum StateScalarDef {
     /// `qpos[index]`.
     Qpos { index: usize },
     /// `qvel[index]`.

@@ -505,12 +505,12 @@ fn the_task_file_reference_matches_taskdef_rs() {
         ("TaskDef", &[""]),
         ("ResetDef", &["reset."]),
         ("Noise", &["reset.qpos_noise.", "reset.qvel_noise."]),
-        ("ObsBlock", &["observation[]."]),
-        ("RewardTerm", &["reward[]."]),
-        ("Termination", &["termination[]."]),
+        ("ObsBlockDef", &["observation[]."]),
+        ("RewardTermDef", &["reward[]."]),
+        ("TerminationDef", &["termination[]."]),
         ("DescriptorDef", &["descriptor."]),
         ("FeatureDef", &["descriptor.features[]."]),
-        ("StateScalar", &["of."]),
+        ("StateScalarDef", &["of."]),
     ];
     assert_eq!(
         types.keys().collect::<Vec<_>>(),
