@@ -9,7 +9,7 @@
 use std::time::Duration;
 
 use ccqd_envserver::builtin;
-use ccqd_schemas::env::{AutoresetMode, OpenRequest};
+use ccqd_schemas::messages::env::{AutoresetMode, OpenRequest};
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 
 mod support;

@@ -22,8 +22,8 @@ use std::time::{Duration, Instant};
 
 use ccqd_envserver::env::{env_seed, Env};
 use ccqd_envserver::{builtin, session::Session};
-use ccqd_schemas::env::{AutoresetMode, OpenRequest};
-use ccqd_schemas::net::EnvClient;
+use ccqd_schemas::messages::env::{AutoresetMode, OpenRequest};
+use ccqd_schemas::wire::net::EnvClient;
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 use rand::{Rng, SeedableRng};
 

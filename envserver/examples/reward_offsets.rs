@@ -7,7 +7,7 @@
 use std::sync::Arc;
 
 use ccqd_envserver::{builtin, session::Session};
-use ccqd_schemas::env::AutoresetMode;
+use ccqd_schemas::messages::env::AutoresetMode;
 use rand::{Rng, SeedableRng};
 
 fn main() {

@@ -6,8 +6,8 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use anyhow::{bail, Context};
-use ccqd_schemas::keys::EnvOp;
-use ccqd_schemas::net::{Handler, NetConfig, DEFAULT_ENV_ENDPOINT};
+use ccqd_schemas::wire::keys::EnvOp;
+use ccqd_schemas::wire::net::{Handler, NetConfig, DEFAULT_ENV_ENDPOINT};
 use clap::Args;
 
 use crate::service::{Service, ServiceConfig};

@@ -19,7 +19,7 @@
 //! ```
 //! use std::sync::Arc;
 //! use ccqd_envserver::{builtin, session::Session};
-//! use ccqd_schemas::env::AutoresetMode;
+//! use ccqd_schemas::messages::env::AutoresetMode;
 //! let task = Arc::new(builtin::task("hopper_uni").unwrap());
 //! let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
 //! let mut s = Session::new(task, 4, 0, 250, AutoresetMode::Disabled);
@@ -54,5 +54,5 @@ pub enum Error {
     #[error("invalid server setting: {0}")]
     Config(String),
     #[error(transparent)]
-    Net(#[from] ccqd_schemas::net::NetError),
+    Net(#[from] ccqd_schemas::wire::net::NetError),
 }

@@ -1,14 +1,15 @@
 //! Server-side rollouts: whole episodes of policies sent as parameters,
 //! one request per batch (for slow links). Inference is the protocol's
-//! reference MLP ([`ccqd_schemas::mlp`]) and the accounting is
-//! [`ccqd_schemas::rollout::Episodes`], the same as the optimizer's
+//! reference MLP ([`ccqd_schemas::nets::mlp`]) and the accounting is
+//! [`ccqd_schemas::episodes::Episodes`], the same as the optimizer's
 //! step-by-step evaluation, so both give the same fitness and descriptors.
 
 use std::sync::Arc;
 
-use ccqd_schemas::env::AutoresetMode;
-use ccqd_schemas::mlp::{self, MlpLayout};
-use ccqd_schemas::rollout::{Episodes, RolloutReply, RolloutRequest, Transitions};
+use ccqd_schemas::episodes::Episodes;
+use ccqd_schemas::messages::env::AutoresetMode;
+use ccqd_schemas::messages::rollout::{RolloutReply, RolloutRequest, Transitions};
+use ccqd_schemas::nets::mlp::{self, MlpLayout};
 use ccqd_schemas::{Array, ErrorCode, ErrorReply};
 use rayon::prelude::*;
 

@@ -13,8 +13,8 @@ use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use ccqd_schemas::keys::{self, EnvOp};
-use ccqd_schemas::net::{self, Handler, NetConfig, NetError};
+use ccqd_schemas::wire::keys::{self, EnvOp};
+use ccqd_schemas::wire::net::{self, Handler, NetConfig, NetError};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::query::Queryable;
 use zenoh::{Session, Wait};

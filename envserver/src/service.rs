@@ -8,10 +8,10 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use ccqd_schemas::codec::{self, Reply};
-use ccqd_schemas::env::*;
-use ccqd_schemas::keys::EnvOp;
-use ccqd_schemas::rollout::{RolloutReply, RolloutRequest};
+use ccqd_schemas::messages::env::*;
+use ccqd_schemas::messages::rollout::{RolloutReply, RolloutRequest};
+use ccqd_schemas::wire::codec::{self, Reply};
+use ccqd_schemas::wire::keys::EnvOp;
 use ccqd_schemas::{ErrorCode, ErrorReply, PROTOCOL_VERSION};
 
 use crate::session::Session;

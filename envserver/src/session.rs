@@ -4,7 +4,7 @@
 
 use std::sync::Arc;
 
-use ccqd_schemas::env::{AutoresetMode, ResetReply, StepReply};
+use ccqd_schemas::messages::env::{AutoresetMode, ResetReply, StepReply};
 use ccqd_schemas::{Array, ErrorCode, ErrorReply};
 use rayon::prelude::*;
 

@@ -9,7 +9,7 @@
 
 use std::sync::Arc;
 
-use ccqd_schemas::env::{BoxSpace, DescriptorKind, DescriptorSpec, TaskSpec};
+use ccqd_schemas::messages::env::{BoxSpace, DescriptorKind, DescriptorSpec, TaskSpec};
 use ccqd_schemas::DType;
 use mujoco_rs::prelude::*;
 use mujoco_rs::wrappers::mj_model::MjtObjBase;

@@ -228,8 +228,8 @@ pub enum StateScalarDef {
 
 impl DescriptorDef {
     /// The general kinds: (kind, features).
-    pub fn general(&self) -> Option<(ccqd_schemas::env::DescriptorKind, &[FeatureDef])> {
-        use ccqd_schemas::env::DescriptorKind as K;
+    pub fn general(&self) -> Option<(ccqd_schemas::messages::env::DescriptorKind, &[FeatureDef])> {
+        use ccqd_schemas::messages::env::DescriptorKind as K;
         match self {
             DescriptorDef::Mean { features } => Some((K::Mean, features)),
             DescriptorDef::Last { features } => Some((K::Last, features)),

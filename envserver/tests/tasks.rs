@@ -6,7 +6,7 @@ use std::sync::Arc;
 use ccqd_envserver::env::Env;
 use ccqd_envserver::task::{Data, Task};
 use ccqd_envserver::{builtin, session::Session};
-use ccqd_schemas::env::AutoresetMode;
+use ccqd_schemas::messages::env::AutoresetMode;
 use rand::{Rng, SeedableRng};
 
 fn task(name: &str) -> Arc<Task> {
@@ -335,7 +335,7 @@ fn a_general_descriptor_names_what_is_wrong_with_it() {
 features = [{ name = "z", low = 0, high = 1, of = { source = "body_pos", body = "cart", axis = 2 } }]"#,
     )
     .unwrap();
-    assert_eq!(ok.kind, ccqd_schemas::env::DescriptorKind::Min);
+    assert_eq!(ok.kind, ccqd_schemas::messages::env::DescriptorKind::Min);
     assert_eq!((ok.dim, ok.names), (1, vec!["z".to_string()]));
     for (descriptor, says) in [
         (

@@ -14,7 +14,7 @@ use ccqd_optimizer::learn::dqn::DqnTarget;
 use ccqd_optimizer::learn::td3::MiniBatch;
 use ccqd_optimizer::nn::conv::Conv;
 use ccqd_optimizer::nn::{Adam, Trainable};
-use ccqd_schemas::conv::{ConvLayer, ConvLayout, Nonlinearity};
+use ccqd_schemas::nets::conv::{ConvLayer, ConvLayout, Nonlinearity};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -16,10 +16,10 @@
 use std::time::Duration;
 
 use anyhow::Context;
-use ccqd_schemas::layout::PolicyLayout;
-use ccqd_schemas::mlp::MlpLayout;
-use ccqd_schemas::net::{NetConfig, PolicyClient, DEFAULT_POLICY_ENDPOINT};
-use ccqd_schemas::policy::EliteSelector;
+use ccqd_schemas::messages::policy::EliteSelector;
+use ccqd_schemas::nets::layout::PolicyLayout;
+use ccqd_schemas::nets::mlp::MlpLayout;
+use ccqd_schemas::wire::net::{NetConfig, PolicyClient, DEFAULT_POLICY_ENDPOINT};
 use ccqd_schemas::{Array, DType};
 
 const USAGE: &str = "usage: query_policy [RUN_ID [ENDPOINT [ZENOH_CONFIG]]]";

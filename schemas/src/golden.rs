@@ -3,12 +3,12 @@
 //! the files and compare them with these values; regenerate the files with
 //! `cargo run -p ccqd-schemas --example write_golden` after a deliberate change.
 
-use crate::array::{Array, DType};
-use crate::codec::Reply;
-use crate::env::*;
-use crate::error::{ErrorCode, ErrorReply};
-use crate::policy::*;
-use crate::rollout::*;
+use crate::messages::env::*;
+use crate::messages::error::{ErrorCode, ErrorReply};
+use crate::messages::policy::*;
+use crate::messages::rollout::*;
+use crate::wire::array::{Array, DType};
+use crate::wire::codec::Reply;
 use crate::PROTOCOL_VERSION;
 
 fn elite_info() -> EliteInfo {
@@ -26,9 +26,11 @@ pub fn list_reply() -> ListReply {
         run_id: "hopper_uni-pga-me-s1".into(),
         task: "hopper_uni".into(),
         layout: vec![2, 2, 1],
-        network: Some(crate::layout::PolicyLayout::Mlp(crate::mlp::MlpLayout {
-            sizes: vec![2, 2, 1],
-        })),
+        network: Some(crate::nets::layout::PolicyLayout::Mlp(
+            crate::nets::mlp::MlpLayout {
+                sizes: vec![2, 2, 1],
+            },
+        )),
         num_cells: 8,
         generation: 40,
         elites: vec![elite_info()],
@@ -46,9 +48,11 @@ pub fn params_reply() -> ParamsReply {
     ParamsReply {
         elite: elite_info(),
         layout: vec![2, 2, 1],
-        network: Some(crate::layout::PolicyLayout::Mlp(crate::mlp::MlpLayout {
-            sizes: vec![2, 2, 1],
-        })),
+        network: Some(crate::nets::layout::PolicyLayout::Mlp(
+            crate::nets::mlp::MlpLayout {
+                sizes: vec![2, 2, 1],
+            },
+        )),
         // W1 [2, 2], b1 [2], W2 [2, 1], b2 [1]
         params: Array::from_f32(vec![9], &[0.5, -0.5, 0.25, 1.0, 0.0, 0.1, 1.0, -1.0, 0.0]),
     }
@@ -295,7 +299,7 @@ pub fn task_spec() -> TaskSpec {
 /// Every golden message: file stem and its encoded bytes.
 pub fn all() -> Vec<(&'static str, Vec<u8>, String)> {
     fn item<T: serde::Serialize>(name: &'static str, msg: T) -> (&'static str, Vec<u8>, String) {
-        let bytes = crate::codec::encode(&msg).expect("golden messages encode");
+        let bytes = crate::wire::codec::encode(&msg).expect("golden messages encode");
         let json = serde_json_like(&bytes);
         (name, bytes, json)
     }

@@ -1,8 +1,8 @@
 //! Round trips, golden files, version and malformed-input handling.
 
-use ccqd_schemas::codec::{self, CodecError, Reply};
-use ccqd_schemas::env::*;
-use ccqd_schemas::policy::*;
+use ccqd_schemas::messages::env::*;
+use ccqd_schemas::messages::policy::*;
+use ccqd_schemas::wire::codec::{self, CodecError, Reply};
 use ccqd_schemas::{golden, ErrorCode, ErrorReply, PROTOCOL_VERSION};
 use serde::{de::DeserializeOwned, Serialize};
 use std::fmt::Debug;

@@ -15,7 +15,7 @@ use std::time::Instant;
 use ccqd_envserver::{builtin, session::Session};
 use ccqd_optimizer::runs::config;
 use ccqd_optimizer::runs::run;
-use ccqd_schemas::env::AutoresetMode;
+use ccqd_schemas::messages::env::AutoresetMode;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());

@@ -5,7 +5,7 @@
 use std::time::Duration;
 
 use ccqd_optimizer::eval::envproc;
-use ccqd_schemas::net::EnvClient;
+use ccqd_schemas::wire::net::EnvClient;
 use zenoh::Session;
 
 /// A `ccqd-envserver` child process, killed when dropped.

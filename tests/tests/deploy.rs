@@ -9,7 +9,7 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use ccqd_optimizer::eval::envproc::{self, EnvServerProcess};
-use ccqd_schemas::net::{self, EnvClient, NetConfig, NetError};
+use ccqd_schemas::wire::net::{self, EnvClient, NetConfig, NetError};
 use ccqd_tests::{ccqd, tmp, SMALL};
 
 /// docs/deployment.md, run from the release bundle.

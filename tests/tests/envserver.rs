@@ -2,10 +2,10 @@
 
 use std::time::Duration;
 
-use ccqd_schemas::codec::{self, CodecError};
-use ccqd_schemas::env::*;
-use ccqd_schemas::keys::EnvOp;
-use ccqd_schemas::net::{EnvClient, NetError};
+use ccqd_schemas::messages::env::*;
+use ccqd_schemas::wire::codec::{self, CodecError};
+use ccqd_schemas::wire::keys::EnvOp;
+use ccqd_schemas::wire::net::{EnvClient, NetError};
 use ccqd_schemas::{Array, ErrorCode, PROTOCOL_VERSION};
 use ccqd_tests::EnvServerProcess;
 use rand::{Rng, SeedableRng};
@@ -556,11 +556,14 @@ fn exploding_physics_ends_the_env_with_a_flag_and_a_custom_model_is_served() {
 }
 
 /// A rollout request of `n` (8, 8) policies on hopper_uni, parameters from `rng`.
-fn rollout_request(n: usize, rng: &mut impl Rng) -> ccqd_schemas::rollout::RolloutRequest {
-    let layout = ccqd_schemas::mlp::MlpLayout::new(11, &[8, 8], 3);
+fn rollout_request(
+    n: usize,
+    rng: &mut impl Rng,
+) -> ccqd_schemas::messages::rollout::RolloutRequest {
+    let layout = ccqd_schemas::nets::mlp::MlpLayout::new(11, &[8, 8], 3);
     let p = layout.num_params();
     let params: Vec<f32> = (0..n * p).map(|_| rng.random_range(-0.6..0.6)).collect();
-    ccqd_schemas::rollout::RolloutRequest {
+    ccqd_schemas::messages::rollout::RolloutRequest {
         protocol_version: PROTOCOL_VERSION,
         task: "hopper_uni".into(),
         layout: layout.sizes.iter().map(|&s| s as u32).collect(),
@@ -576,8 +579,8 @@ fn rollout_request(n: usize, rng: &mut impl Rng) -> ccqd_schemas::rollout::Rollo
 /// step counts and every transition, in step-major order.
 #[test]
 fn a_rollout_equals_the_same_episodes_stepped_one_request_at_a_time() {
-    use ccqd_schemas::mlp::{forward, MlpLayout};
-    use ccqd_schemas::rollout::Episodes;
+    use ccqd_schemas::episodes::Episodes;
+    use ccqd_schemas::nets::mlp::{forward, MlpLayout};
     let server = EnvServerProcess::start("e2e-rollout", &["--tasks", "hopper_uni"]);
     let session = server.client_session();
     let client = server.client(&session);
@@ -665,7 +668,7 @@ fn server_live_envs(client: &EnvClient) -> u64 {
 
 #[test]
 fn bad_input_rollouts() {
-    use ccqd_schemas::rollout::RolloutRequest;
+    use ccqd_schemas::messages::rollout::RolloutRequest;
     let (mut server, session) = bad_input_server("bad-rollout");
     let client = server.client(&session);
     let good = hopper(&client, 2);
@@ -823,7 +826,7 @@ fn a_wildcard_spec_query_sees_every_server_each_on_its_own_key() {
     }
     keys.sort();
     assert_eq!(keys, ids);
-    let found = ccqd_schemas::net::discover(&session, Duration::from_secs(3)).unwrap();
+    let found = ccqd_schemas::wire::net::discover(&session, Duration::from_secs(3)).unwrap();
     let found: Vec<&str> = found.iter().map(|i| i.server_id.as_str()).collect();
     assert_eq!(found, ids);
 }

@@ -7,7 +7,7 @@ use std::process::{Output, Stdio};
 use std::time::{Duration, Instant};
 
 use ccqd_optimizer::runs::rundir::{ArchiveFile, RunDir};
-use ccqd_schemas::env::{AutoresetMode, DescriptorKind, OpenRequest};
+use ccqd_schemas::messages::env::{AutoresetMode, DescriptorKind, OpenRequest};
 use ccqd_schemas::{Array, PROTOCOL_VERSION};
 use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL};
 

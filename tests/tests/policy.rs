@@ -8,8 +8,8 @@ use std::time::{Duration, Instant};
 use ccqd_optimizer::eval::envproc::free_port;
 use ccqd_optimizer::policy::act_shared;
 use ccqd_optimizer::runs::rundir::RunDir;
-use ccqd_schemas::net::{NetConfig, NetError, PolicyClient};
-use ccqd_schemas::policy::EliteSelector;
+use ccqd_schemas::messages::policy::EliteSelector;
+use ccqd_schemas::wire::net::{NetConfig, NetError, PolicyClient};
 use ccqd_schemas::{Array, ErrorCode};
 use ccqd_tests::{ccqd, tmp, EnvServerProcess, SMALL};
 

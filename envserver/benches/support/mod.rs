@@ -5,7 +5,7 @@ use std::io::{BufRead, BufReader};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-use ccqd_schemas::net::{EnvClient, NetConfig};
+use ccqd_schemas::wire::net::{EnvClient, NetConfig};
 
 /// CPU seconds (user + system, all threads, exited ones too) process `pid`
 /// has used so far, from `/proc/PID/stat` (clock ticks of 1/100 s).

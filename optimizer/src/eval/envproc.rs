@@ -9,7 +9,7 @@ use std::process::{Child, Command, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
-use ccqd_schemas::net::{EnvClient, NetConfig, NetError};
+use ccqd_schemas::wire::net::{EnvClient, NetConfig, NetError};
 use zenoh::Session;
 
 /// Why a local env server could not be started or reached.

@@ -4,7 +4,7 @@
 //! server-side rollout), and the shares are merged back in population order.
 //!
 //! Fitness and descriptors follow the spec through
-//! [`ccqd_schemas::rollout::Episodes`]. An env's result depends only on its
+//! [`ccqd_schemas::episodes::Episodes`]. An env's result depends only on its
 //! policy and reset seed, and the merge restores the order of a single
 //! server (transitions step-major, envs ascending), so the evaluation is the
 //! same however the batch was split. That is also what pipelining is: with
@@ -18,9 +18,10 @@
 
 use std::time::Instant;
 
-use ccqd_schemas::env::{AutoresetMode, OpenRequest, TaskSpec};
-use ccqd_schemas::net::{EnvClient, NetError};
-use ccqd_schemas::rollout::{Episodes, RolloutRequest};
+use ccqd_schemas::episodes::Episodes;
+use ccqd_schemas::messages::env::{AutoresetMode, OpenRequest, TaskSpec};
+use ccqd_schemas::messages::rollout::RolloutRequest;
+use ccqd_schemas::wire::net::{EnvClient, NetError};
 use ccqd_schemas::{Array, CodecError, DType, ErrorCode, PROTOCOL_VERSION};
 
 use crate::eval::fleet::{apportion, Fleet};

@@ -9,9 +9,9 @@ use std::sync::mpsc;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use ccqd_schemas::env::TaskSpec;
-use ccqd_schemas::keys;
-use ccqd_schemas::net::{EnvClient, NetError};
+use ccqd_schemas::messages::env::TaskSpec;
+use ccqd_schemas::wire::keys;
+use ccqd_schemas::wire::net::{EnvClient, NetError};
 use zenoh::sample::SampleKind;
 use zenoh::{Session, Wait};
 

@@ -95,7 +95,7 @@ fn scale_where_not_positive(g: &[f32], y: &[f32], s: f32) -> Vec<f32> {
 
 /// `tanh`, to a few ulp, for one value: the protocol's own (shared with
 /// policy inference everywhere).
-pub use ccqd_schemas::mlp::tanh;
+pub use ccqd_schemas::nets::mlp::tanh;
 
 /// `tanh` over a slice; compiled for AVX-512 / AVX2 and picked at run time.
 pub fn tanh_in_place(x: &mut [f32]) {

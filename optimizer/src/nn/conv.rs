@@ -1,4 +1,4 @@
-//! Convolutional networks (the Atari policy, `ccqd_schemas::conv`): [`Conv`]
+//! Convolutional networks (the Atari policy, `ccqd_schemas::nets::conv`): [`Conv`]
 //! is the architecture (its flat parameter layout, the protocol's, and
 //! initialisation); [`ConvNet`] the network as a candle `Module`, its
 //! tensors taken from a `VarBuilder`.
@@ -14,7 +14,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Module, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
-use ccqd_schemas::conv::{ConvLayout, LayerPlace, Nonlinearity};
+use ccqd_schemas::nets::conv::{ConvLayout, LayerPlace, Nonlinearity};
 use rand::Rng;
 
 use super::activation::Activation;
@@ -401,12 +401,12 @@ pub(crate) fn small_test_layout(
     ConvLayout {
         input: [2, 12, 15],
         convs: vec![
-            ccqd_schemas::conv::ConvLayer {
+            ccqd_schemas::nets::conv::ConvLayer {
                 filters: 3,
                 kernel: 4,
                 stride: 2,
             },
-            ccqd_schemas::conv::ConvLayer {
+            ccqd_schemas::nets::conv::ConvLayer {
                 filters: 4,
                 kernel: 3,
                 stride: 1,

@@ -2,10 +2,10 @@
 //! `Vec<f32>` per policy, and a [`Population`] of them for batched
 //! inference.
 //!
-//! * The MLP ([`ccqd_schemas::mlp`]: `obs -> Dense -> tanh -> ... -> Dense(A)
+//! * The MLP ([`ccqd_schemas::nets::mlp`]: `obs -> Dense -> tanh -> ... -> Dense(A)
 //!   -> tanh`) acts through the protocol's reference forward pass, so env
 //!   servers running rollouts act exactly as evaluation here does.
-//! * The conv net ([`ccqd_schemas::conv`]) acts by the argmax of its
+//! * The conv net ([`ccqd_schemas::nets::conv`]) acts by the argmax of its
 //!   Q-values, computed by [`crate::nn::conv::ConvNet`] (one network per
 //!   thread, as everywhere). Its action is one index, carried as an f32
 //!   value (exact below 2^24) until it goes on the wire as i64.
@@ -16,9 +16,9 @@ use candle_core::{Device, Module, Tensor};
 use rand::Rng;
 use rayon::prelude::*;
 
-pub use ccqd_schemas::layout::PolicyLayout;
-pub use ccqd_schemas::mlp::MlpLayout;
-use ccqd_schemas::mlp::{forward, LayerOffsets};
+pub use ccqd_schemas::nets::layout::PolicyLayout;
+pub use ccqd_schemas::nets::mlp::MlpLayout;
+use ccqd_schemas::nets::mlp::{forward, LayerOffsets};
 
 use crate::nn::constants;
 use crate::nn::conv::{Conv, ConvNet};
@@ -400,14 +400,14 @@ mod tests {
         assert!(max > 0.9 * lim, "uniform up to the bound");
     }
 
-    fn small_conv() -> ccqd_schemas::conv::ConvLayout {
-        use ccqd_schemas::conv::Nonlinearity::{LeakyRelu, Relu};
+    fn small_conv() -> ccqd_schemas::nets::conv::ConvLayout {
+        use ccqd_schemas::nets::conv::Nonlinearity::{LeakyRelu, Relu};
         crate::nn::conv::small_test_layout(Relu, LeakyRelu)
     }
 
     #[test]
     fn conv_policies_act_by_the_argmax_of_the_reference_q_values() {
-        use ccqd_schemas::conv::{argmax, forward};
+        use ccqd_schemas::nets::conv::{argmax, forward};
         let c = small_conv();
         let layout = PolicyLayout::Conv(c.clone());
         let places = c.places().unwrap();

@@ -17,7 +17,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 
-use ccqd_schemas::mlp::{forward, tanh, LayerOffsets};
+use ccqd_schemas::nets::mlp::{forward, tanh, LayerOffsets};
 
 use crate::policy::{stack, MlpLayout, PolicyError};
 

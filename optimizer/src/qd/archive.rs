@@ -34,60 +34,7 @@ pub struct Elite {
     pub reset_seed: Option<u64>,
 }
 
-/// How descriptors map to cells.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub enum Tessellation {
-    /// Nearest centroid (squared Euclidean), `centroids[k]` of length d.
-    Cvt { centroids: Vec<Vec<f32>> },
-    /// `cells[i]` equal bins of `[low[i], high[i]]` per dimension; values
-    /// outside are clipped into the edge bins. Cell index is row-major.
-    Grid {
-        cells: Vec<usize>,
-        low: Vec<f32>,
-        high: Vec<f32>,
-    },
-}
-
-impl Tessellation {
-    pub fn num_cells(&self) -> usize {
-        match self {
-            Tessellation::Cvt { centroids } => centroids.len(),
-            Tessellation::Grid { cells, .. } => cells.iter().product(),
-        }
-    }
-
-    pub fn dim(&self) -> usize {
-        match self {
-            Tessellation::Cvt { centroids } => centroids.first().map_or(0, |c| c.len()),
-            Tessellation::Grid { cells, .. } => cells.len(),
-        }
-    }
-
-    /// The cell of descriptor `d` (length `dim()`).
-    pub fn cell_of(&self, d: &[f32]) -> usize {
-        match self {
-            Tessellation::Cvt { centroids } => {
-                let mut best = (f32::INFINITY, 0);
-                for (k, c) in centroids.iter().enumerate() {
-                    let dist: f32 = c.iter().zip(d).map(|(a, b)| (a - b) * (a - b)).sum();
-                    if dist < best.0 {
-                        best = (dist, k);
-                    }
-                }
-                best.1
-            }
-            Tessellation::Grid { cells, low, high } => {
-                let mut index = 0;
-                for i in 0..cells.len() {
-                    let t = ((d[i] - low[i]) / (high[i] - low[i])).clamp(0.0, 1.0);
-                    let bin = ((t * cells[i] as f32) as usize).min(cells[i] - 1);
-                    index = index * cells[i] + bin;
-                }
-                index
-            }
-        }
-    }
-}
+pub use ccqd_schemas::archive::Tessellation;
 
 /// One elite per cell.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

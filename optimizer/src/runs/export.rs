@@ -399,7 +399,7 @@ mod tests {
 
     #[test]
     fn conv_policies_export_their_filters_in_the_protocols_shapes() {
-        use ccqd_schemas::conv::ConvLayout;
+        use ccqd_schemas::nets::conv::ConvLayout;
         use rand::SeedableRng;
         let conv = ConvLayout::dqn([1, 36, 36], 3);
         let layout = PolicyLayout::Conv(conv.clone());

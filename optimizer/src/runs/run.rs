@@ -6,9 +6,9 @@ use std::io::IsTerminal;
 use std::path::Path;
 use std::time::Instant;
 
-use ccqd_schemas::array::DType;
-use ccqd_schemas::env::TaskSpec;
-use ccqd_schemas::net;
+use ccqd_schemas::messages::env::TaskSpec;
+use ccqd_schemas::wire::array::DType;
+use ccqd_schemas::wire::net;
 
 use crate::algos::{emitter_for, EmitterState};
 use crate::eval::envproc::{EnvProcError, EnvServerProcess};
@@ -514,7 +514,7 @@ pub fn describe(dir: &Path, s: &Summary) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use ccqd_schemas::env::BoxSpace;
+    use ccqd_schemas::messages::env::BoxSpace;
 
     #[test]
     fn the_policy_is_chosen_by_the_tasks_spaces_and_misfits_are_refused_by_name() {

@@ -21,9 +21,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+pub use ccqd_schemas::archive::{ArchiveFile, ExportedElite, ARCHIVE_FORMAT};
+
 use crate::algos::EmitterState;
-use crate::policy::PolicyLayout;
-use crate::qd::archive::Tessellation;
 use crate::qd::mapelites::LoopState;
 use crate::qd::metrics::Metrics;
 use crate::runs::config::RunConfig;
@@ -36,10 +36,6 @@ pub type RunState = LoopState<EmitterState>;
 /// and the newest it reads (files written before versions were recorded
 /// have none, and are version 1).
 pub const CHECKPOINT_FORMAT: u32 = 1;
-
-/// The version of `archive.msgpack`'s format (`schemas/ARCHIVE.md`) that
-/// this build writes and the newest it reads; absent, 1.
-pub const ARCHIVE_FORMAT: u32 = 1;
 
 /// A file's format version, read before the rest of it, so that a newer
 /// format is refused as such rather than as whatever field it changed.
@@ -90,22 +86,6 @@ pub enum RunDirError {
     Exists { path: String, generations: u64 },
 }
 
-/// One elite in the exported archive.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ExportedElite {
-    pub cell: u32,
-    pub descriptor: Vec<f32>,
-    pub fitness: f64,
-    /// Flat policy parameters in the layout's order (see `policy.rs`).
-    pub params: Vec<f32>,
-    /// CCQD: the representation this elite is associated with.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub association: Option<u32>,
-    /// The reset seed of the episode that scored `fitness` (see `Elite`).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub reset_seed: Option<u64>,
-}
-
 /// The elites of `archive` for export; `assoc` (per cell) adds CCQD's associations.
 pub fn archive_elites(
     archive: &crate::qd::archive::Archive,
@@ -122,39 +102,6 @@ pub fn archive_elites(
             reset_seed: e.reset_seed,
         })
         .collect()
-}
-
-/// `archive.msgpack`: MessagePack with named fields.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ArchiveFile {
-    pub task: String,
-    pub layout: PolicyLayout,
-    pub tessellation: Tessellation,
-    /// QD-score offset of the task (reward_offset * episode_len).
-    pub qd_offset: f64,
-    pub elites: Vec<ExportedElite>,
-    /// The task's descriptor bounds and names, per dimension (empty in
-    /// archives written before they were recorded).
-    #[serde(default)]
-    pub descriptor_low: Vec<f64>,
-    #[serde(default)]
-    pub descriptor_high: Vec<f64>,
-    #[serde(default)]
-    pub descriptor_names: Vec<String>,
-    /// `TaskSpec::hash_hex` of the task as the env server described it.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub task_spec_hash: Option<String>,
-    /// Steps per episode the elites were scored with.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub episode_len: Option<u32>,
-    /// The file's format version ([`ARCHIVE_FORMAT`]; absent in files
-    /// written before versions were recorded: 1).
-    #[serde(default = "first_format")]
-    pub format_version: u32,
-}
-
-fn first_format() -> u32 {
-    1
 }
 
 const CSV_HEADER: &str =
@@ -435,6 +382,8 @@ impl RunDir {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::policy::PolicyLayout;
+    use crate::qd::archive::Tessellation;
 
     #[test]
     fn metrics_read_back_as_written_and_a_bad_line_is_named() {

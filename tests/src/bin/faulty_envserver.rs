@@ -15,9 +15,9 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use ccqd_envserver::cli::{self, ServerArgs};
-use ccqd_schemas::codec::{self, Reply};
-use ccqd_schemas::env::StepReply;
-use ccqd_schemas::keys::EnvOp;
+use ccqd_schemas::messages::env::StepReply;
+use ccqd_schemas::wire::codec::{self, Reply};
+use ccqd_schemas::wire::keys::EnvOp;
 use ccqd_schemas::Array;
 use clap::{Parser, ValueEnum};
 

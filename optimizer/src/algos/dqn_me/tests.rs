@@ -7,7 +7,7 @@ use crate::runs::config::RunConfig;
 
 /// A small conv Q-network: 2 frames of 12 x 15, 3 actions.
 fn conv() -> Conv {
-    use ccqd_schemas::conv::Nonlinearity::{LeakyRelu, Relu};
+    use ccqd_schemas::nets::conv::Nonlinearity::{LeakyRelu, Relu};
     Conv::new(crate::nn::conv::small_test_layout(Relu, LeakyRelu)).unwrap()
 }
 

@@ -1,5 +1,5 @@
 use candle_core::{Device, Module, Tensor, Var};
-use ccqd_schemas::conv::{forward, ConvLayout, Nonlinearity};
+use ccqd_schemas::nets::conv::{forward, ConvLayout, Nonlinearity};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 

@@ -4,11 +4,11 @@
 
 use serde::{Deserialize, Serialize};
 
-use ccqd_schemas::array::DType;
-use ccqd_schemas::conv::{ConvLayer, ConvLayout, Nonlinearity};
-use ccqd_schemas::env::TaskSpec;
-use ccqd_schemas::layout::{discrete_actions, PolicyLayout};
-use ccqd_schemas::mlp::MlpLayout;
+use ccqd_schemas::messages::env::TaskSpec;
+use ccqd_schemas::nets::conv::{ConvLayer, ConvLayout, Nonlinearity};
+use ccqd_schemas::nets::layout::{discrete_actions, PolicyLayout};
+use ccqd_schemas::nets::mlp::MlpLayout;
+use ccqd_schemas::wire::array::DType;
 
 pub use crate::learn::td3::Td3Config;
 

@@ -4,8 +4,8 @@
 
 use std::sync::Arc;
 
-use ccqd_schemas::keys::{self, PolicyOp};
-use ccqd_schemas::net::{self, NetConfig, NetError};
+use ccqd_schemas::wire::keys::{self, PolicyOp};
+use ccqd_schemas::wire::net::{self, NetConfig, NetError};
 use zenoh::liveliness::LivelinessToken;
 use zenoh::query::Queryable;
 use zenoh::{Session, Wait};

@@ -5,9 +5,9 @@
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::RwLock;
 
-use ccqd_schemas::codec::{self, Reply};
-use ccqd_schemas::keys::PolicyOp;
-use ccqd_schemas::policy::*;
+use ccqd_schemas::messages::policy::*;
+use ccqd_schemas::wire::codec::{self, Reply};
+use ccqd_schemas::wire::keys::PolicyOp;
 use ccqd_schemas::{Array, ErrorCode, ErrorReply};
 use serde::Serialize;
 

@@ -5,7 +5,7 @@ use crate::learn::replay::frames::PackedFrames;
 use crate::learn::replay::transition::{Observation, Transition};
 use crate::runs::config::RunConfig;
 use crate::testing::{archive_of, small_config};
-use ccqd_schemas::conv::Nonlinearity::{LeakyRelu, Relu};
+use ccqd_schemas::nets::conv::Nonlinearity::{LeakyRelu, Relu};
 
 /// 2 convs, a dense layer, the outputs: 4 layers on 2 x 12 x 15 frames, 3 actions.
 fn conv() -> Conv {

@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use ccqd_optimizer::runs::{report, serve};
-use ccqd_schemas::net::{NetConfig, DEFAULT_POLICY_ENDPOINT, DEFAULT_ROUTER_ENDPOINT};
-use ccqd_schemas::policy::{ActRequest, EliteSelector};
+use ccqd_schemas::messages::policy::{ActRequest, EliteSelector};
+use ccqd_schemas::wire::net::{NetConfig, DEFAULT_POLICY_ENDPOINT, DEFAULT_ROUTER_ENDPOINT};
 use ccqd_schemas::{Array, DType, PROTOCOL_VERSION};
 use clap::Args;
 

@@ -5,7 +5,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::array::{Array, DType};
+use crate::wire::array::{Array, DType};
 
 /// A box space: every element in `[low, high]` (bounds may be infinite).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -4,13 +4,13 @@
 //!
 //! Policies are the tanh MLP `obs -> Dense(h1) -> tanh -> ... -> Dense(A) -> tanh`
 //! with flat parameters, layer by layer `W [in, out]` row-major then `b [out]`,
-//! or the conv net of [`crate::conv`] (frames in, the argmax of its
+//! or the conv net of [`crate::nets::conv`] (frames in, the argmax of its
 //! Q-values out); `network` says which.
 
 use serde::{Deserialize, Serialize};
 
-use crate::array::Array;
-use crate::layout::PolicyLayout;
+use crate::nets::layout::PolicyLayout;
+use crate::wire::array::Array;
 
 /// Which elite a request means.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

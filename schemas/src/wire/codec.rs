@@ -3,8 +3,8 @@
 
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
 
-use crate::error::{ErrorCode, ErrorReply};
-use crate::strict::{self, StrictError};
+use crate::messages::error::{ErrorCode, ErrorReply};
+use crate::wire::strict::{self, StrictError};
 use crate::PROTOCOL_VERSION;
 
 /// Every reply is `{"ok": <reply>}` or `{"error": {"code", "message"}}`.
@@ -44,7 +44,7 @@ pub enum CodecError {
     VersionMismatch { got: u64, want: u32 },
     #[error("malformed message: no protocol_version (an unsigned integer) in a map")]
     NoVersion,
-    /// A request that is not what PROTOCOL.md writes (see [`crate::strict`]).
+    /// A request that is not what PROTOCOL.md writes (see [`crate::wire::strict`]).
     #[error("malformed message: {0}")]
     Strict(StrictError),
     /// The peer answered with a typed error.
@@ -87,7 +87,7 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
 /// Decodes a request, checking `protocol_version` first so that a peer of
 /// another version gets [`CodecError::VersionMismatch`] even when the rest
 /// of its message has another layout; then strictly, as the document
-/// writes messages ([`crate::strict`]).
+/// writes messages ([`crate::wire::strict`]).
 pub fn decode_request<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, CodecError> {
     let message = strict::Message::parse(bytes).map_err(CodecError::Strict)?;
     // Any unsigned integer: every value but ours is a version mismatch.

@@ -58,7 +58,7 @@ impl<'de> Deserialize<'de> for DType {
             .ok_or_else(|| {
                 serde::de::Error::custom(format!(
                     "{}{name:?} (allowed: f32, f64, i32, i64, u8, bool)",
-                    crate::strict::UNKNOWN_DTYPE
+                    crate::wire::strict::UNKNOWN_DTYPE
                 ))
             })
     }

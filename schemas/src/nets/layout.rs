@@ -1,5 +1,5 @@
-//! Which network a policy is: the tanh MLP of [`crate::mlp`] (vector
-//! observations, continuous actions) or the conv net of [`crate::conv`]
+//! Which network a policy is: the tanh MLP of [`crate::nets::mlp`] (vector
+//! observations, continuous actions) or the conv net of [`crate::nets::conv`]
 //! (image observations, one Q-value per discrete action, acting by argmax).
 //!
 //! Encoded as a map with a `kind` tag: `{kind: "mlp", sizes: [...]}` or
@@ -9,10 +9,10 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::array::DType;
-use crate::conv::ConvLayout;
-use crate::env::TaskSpec;
-use crate::mlp::MlpLayout;
+use crate::messages::env::TaskSpec;
+use crate::nets::conv::ConvLayout;
+use crate::nets::mlp::MlpLayout;
+use crate::wire::array::DType;
 
 /// A policy network's layout.
 #[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -295,7 +295,7 @@ mod tests {
 
     #[test]
     fn fits_says_what_does_not_match() {
-        use crate::env::BoxSpace;
+        use crate::messages::env::BoxSpace;
         let hopper = crate::golden::task_spec();
         let mlp = PolicyLayout::Mlp(MlpLayout::new(11, &[8], 3));
         assert_eq!(mlp.fits(&hopper), Ok(()));

@@ -11,7 +11,7 @@
 //! `(n - k) / s + 1` (rounded down). Parameters are one flat `f32` vector,
 //! layer by layer: a conv's `W [filters, in_channels, k, k]` row-major then
 //! `b [filters]`; a dense layer's `W [in, out]` row-major then `b [out]`
-//! (as [`crate::mlp`]). [`forward`] is the reference arithmetic, in plain
+//! (as [`crate::nets::mlp`]). [`forward`] is the reference arithmetic, in plain
 //! loops: the optimizer's batched networks agree with it to about 1e-5.
 //!
 //! The paper's Pong network (van Hasselt et al. 2016, as the paper cites

@@ -10,11 +10,11 @@ use std::time::Duration;
 use zenoh::query::Querier;
 use zenoh::{Config, Session, Wait};
 
-use crate::codec::{self, CodecError};
-use crate::env::*;
-use crate::keys::{self, EnvOp, PolicyOp};
-use crate::policy::*;
-use crate::rollout::{RolloutReply, RolloutRequest};
+use crate::messages::env::*;
+use crate::messages::policy::*;
+use crate::messages::rollout::{RolloutReply, RolloutRequest};
+use crate::wire::codec::{self, CodecError};
+use crate::wire::keys::{self, EnvOp, PolicyOp};
 use crate::PROTOCOL_VERSION;
 
 /// The endpoint an env server listens on when told nothing else.
@@ -496,7 +496,7 @@ impl EnvClient {
         )
     }
 
-    /// Whole episodes run by the server (see [`crate::rollout`]).
+    /// Whole episodes run by the server (see [`crate::messages::rollout`]).
     pub fn rollout(&self, req: &RolloutRequest) -> Result<RolloutReply, NetError> {
         self.call(EnvOp::Rollout, req)
     }

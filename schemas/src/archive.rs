@@ -1,0 +1,116 @@
+//! The archive file's plain data: what `archive.msgpack` holds, as
+//! `schemas/ARCHIVE.md` specifies it for readers in any language, and how
+//! its descriptors map to cells ([`Tessellation`]).
+
+use serde::{Deserialize, Serialize};
+
+use crate::nets::layout::PolicyLayout;
+
+/// The version of `archive.msgpack`'s format (`schemas/ARCHIVE.md`) that
+/// this build writes and the newest it reads; absent, 1.
+pub const ARCHIVE_FORMAT: u32 = 1;
+
+/// How descriptors map to cells.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub enum Tessellation {
+    /// Nearest centroid (squared Euclidean), `centroids[k]` of length d.
+    Cvt { centroids: Vec<Vec<f32>> },
+    /// `cells[i]` equal bins of `[low[i], high[i]]` per dimension; values
+    /// outside are clipped into the edge bins. Cell index is row-major.
+    Grid {
+        cells: Vec<usize>,
+        low: Vec<f32>,
+        high: Vec<f32>,
+    },
+}
+
+impl Tessellation {
+    pub fn num_cells(&self) -> usize {
+        match self {
+            Tessellation::Cvt { centroids } => centroids.len(),
+            Tessellation::Grid { cells, .. } => cells.iter().product(),
+        }
+    }
+
+    pub fn dim(&self) -> usize {
+        match self {
+            Tessellation::Cvt { centroids } => centroids.first().map_or(0, |c| c.len()),
+            Tessellation::Grid { cells, .. } => cells.len(),
+        }
+    }
+
+    /// The cell of descriptor `d` (length `dim()`).
+    pub fn cell_of(&self, d: &[f32]) -> usize {
+        match self {
+            Tessellation::Cvt { centroids } => {
+                let mut best = (f32::INFINITY, 0);
+                for (k, c) in centroids.iter().enumerate() {
+                    let dist: f32 = c.iter().zip(d).map(|(a, b)| (a - b) * (a - b)).sum();
+                    if dist < best.0 {
+                        best = (dist, k);
+                    }
+                }
+                best.1
+            }
+            Tessellation::Grid { cells, low, high } => {
+                let mut index = 0;
+                for i in 0..cells.len() {
+                    let t = ((d[i] - low[i]) / (high[i] - low[i])).clamp(0.0, 1.0);
+                    let bin = ((t * cells[i] as f32) as usize).min(cells[i] - 1);
+                    index = index * cells[i] + bin;
+                }
+                index
+            }
+        }
+    }
+}
+
+/// One elite in the exported archive.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ExportedElite {
+    pub cell: u32,
+    pub descriptor: Vec<f32>,
+    pub fitness: f64,
+    /// Flat policy parameters in the layout's order (see [`crate::nets`]).
+    pub params: Vec<f32>,
+    /// CCQD: the representation this elite is associated with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub association: Option<u32>,
+    /// The reset seed of the episode that scored `fitness`: the policy run
+    /// from it on the same task replays that episode exactly.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reset_seed: Option<u64>,
+}
+
+/// `archive.msgpack`: MessagePack with named fields.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ArchiveFile {
+    pub task: String,
+    pub layout: PolicyLayout,
+    pub tessellation: Tessellation,
+    /// QD-score offset of the task (reward_offset * episode_len).
+    pub qd_offset: f64,
+    pub elites: Vec<ExportedElite>,
+    /// The task's descriptor bounds and names, per dimension (empty in
+    /// archives written before they were recorded).
+    #[serde(default)]
+    pub descriptor_low: Vec<f64>,
+    #[serde(default)]
+    pub descriptor_high: Vec<f64>,
+    #[serde(default)]
+    pub descriptor_names: Vec<String>,
+    /// `TaskSpec::hash_hex` of the task as the env server described it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task_spec_hash: Option<String>,
+    /// Steps per episode the elites were scored with.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episode_len: Option<u32>,
+    /// The file's format version ([`ARCHIVE_FORMAT`]; absent in files
+    /// written before versions were recorded: 1).
+    #[serde(default = "first_format")]
+    pub format_version: u32,
+}
+
+fn first_format() -> u32 {
+    1
+}
