@@ -255,19 +255,14 @@ impl<S> MapElites<S> {
         self.state.generation += 1;
         // The emitter's own episodes are spent from the budget too.
         self.state.env_steps += ev.env_steps + envs.env_steps;
-        let (qd_score, coverage, max_fitness, mean_fitness, archive_size) =
-            archive_stats(&self.state.archive, self.qd_offset);
+        let stats = archive_stats(&self.state.archive, self.qd_offset);
         self.state.wall_s += start.elapsed().as_secs_f64();
-        let row = Metrics {
-            generation: self.state.generation,
-            env_steps: self.state.env_steps,
-            wall_s: self.state.wall_s,
-            qd_score,
-            coverage,
-            max_fitness,
-            mean_fitness,
-            archive_size,
-        };
+        let row = Metrics::new(
+            self.state.generation,
+            self.state.env_steps,
+            self.state.wall_s,
+            stats,
+        );
         self.state.rows.push(row.clone());
         tracing::debug!(generation = g, added, "generation done");
         let timing = GenerationTiming {

@@ -5,7 +5,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::qd::archive::Archive;
 
-/// One row of a run's metrics (one per generation).
+/// One row of a run's metrics (one per generation): when, and the
+/// archive's [`ArchiveStats`] then. Flat, as `metrics.csv` and
+/// `metrics.jsonl` write it.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Metrics {
     pub generation: u64,
@@ -18,10 +20,48 @@ pub struct Metrics {
     pub archive_size: usize,
 }
 
-/// (qd_score, coverage %, max fitness, mean fitness, filled cells).
-/// QD-score = sum over filled cells of (fitness + qd_offset), with
-/// `qd_offset = reward_offset * episode_len`. Empty archive: 0, 0, -inf, -inf.
-pub fn archive_stats(archive: &Archive, qd_offset: f64) -> (f64, f64, f64, f64, usize) {
+impl Metrics {
+    /// The row of generation `generation`, after `env_steps` env steps and
+    /// `wall_s` seconds, of an archive of `stats`.
+    pub fn new(generation: u64, env_steps: u64, wall_s: f64, stats: ArchiveStats) -> Self {
+        let ArchiveStats {
+            qd_score,
+            coverage,
+            max_fitness,
+            mean_fitness,
+            archive_size,
+        } = stats;
+        Metrics {
+            generation,
+            env_steps,
+            wall_s,
+            qd_score,
+            coverage,
+            max_fitness,
+            mean_fitness,
+            archive_size,
+        }
+    }
+}
+
+/// An archive's QD metrics.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ArchiveStats {
+    /// Sum over filled cells of (fitness + qd_offset), with `qd_offset =
+    /// reward_offset * episode_len`; 0 when empty.
+    pub qd_score: f64,
+    /// Filled cells, in % of all cells.
+    pub coverage: f64,
+    /// -inf when empty.
+    pub max_fitness: f64,
+    /// -inf when empty.
+    pub mean_fitness: f64,
+    /// Filled cells.
+    pub archive_size: usize,
+}
+
+/// The [`ArchiveStats`] of `archive`, its QD-score offset by `qd_offset` per elite.
+pub fn archive_stats(archive: &Archive, qd_offset: f64) -> ArchiveStats {
     let (mut qd, mut max, mut sum, mut n) = (0.0, f64::NEG_INFINITY, 0.0, 0usize);
     for (_, e) in archive.elites() {
         qd += e.fitness + qd_offset;
@@ -34,13 +74,13 @@ pub fn archive_stats(archive: &Archive, qd_offset: f64) -> (f64, f64, f64, f64, 
     } else {
         sum / n as f64
     };
-    (
-        qd,
-        100.0 * n as f64 / archive.num_cells() as f64,
-        max,
-        mean,
-        n,
-    )
+    ArchiveStats {
+        qd_score: qd,
+        coverage: 100.0 * n as f64 / archive.num_cells() as f64,
+        max_fitness: max,
+        mean_fitness: mean,
+        archive_size: n,
+    }
 }
 
 /// Area under QD-score against env steps, up to `budget` env steps
@@ -96,14 +136,22 @@ mod tests {
                 reset_seed: None,
             },
         ]);
-        let (qd, cov, max, mean, n) = archive_stats(&a, 10.0);
-        assert_eq!((qd, cov, max, mean, n), (8.0 + 14.0, 50.0, 4.0, 1.0, 2));
+        assert_eq!(
+            archive_stats(&a, 10.0),
+            ArchiveStats {
+                qd_score: 8.0 + 14.0,
+                coverage: 50.0,
+                max_fitness: 4.0,
+                mean_fitness: 1.0,
+                archive_size: 2
+            }
+        );
         let empty = Archive::new(Tessellation::Grid {
             cells: vec![2],
             low: vec![0.0],
             high: vec![1.0],
         });
-        assert_eq!(archive_stats(&empty, 3.0).0, 0.0);
+        assert_eq!(archive_stats(&empty, 3.0).qd_score, 0.0);
     }
 
     #[test]

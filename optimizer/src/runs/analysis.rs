@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use crate::algos::ccqd::reps::usage;
 use crate::eval::evaluator::{EvalError, Evaluator};
 use crate::qd::archive::{Archive, Elite};
-use crate::qd::metrics::archive_stats;
+use crate::qd::metrics::{archive_stats, ArchiveStats};
 use crate::qd::seeds::reset_seeds;
 use crate::runs::rundir::{archive_elites, ArchiveFile};
 
@@ -45,10 +45,8 @@ pub fn archive_profile(fitness: &[f64], points: usize) -> Vec<(f64, usize)> {
 #[derive(Clone, Debug)]
 pub struct Corrected {
     pub archive: ArchiveFile,
-    pub qd_score: f64,
-    pub coverage: f64,
-    pub max_fitness: f64,
-    pub mean_fitness: f64,
+    /// The refilled archive's metrics.
+    pub stats: ArchiveStats,
     pub env_steps: u64,
 }
 
@@ -105,8 +103,7 @@ pub fn corrected_archive(
             })
             .collect(),
     );
-    let (qd_score, coverage, max_fitness, mean_fitness, _) =
-        archive_stats(&archive, original.qd_offset);
+    let stats = archive_stats(&archive, original.qd_offset);
     // An elite keeps its CCQD association wherever it lands.
     let mut assoc = vec![None; archive.num_cells()];
     for ((e, d), s) in original.elites.iter().zip(&means).zip(&statuses) {
@@ -120,10 +117,7 @@ pub fn corrected_archive(
             elites,
             ..original.clone()
         },
-        qd_score,
-        coverage,
-        max_fitness,
-        mean_fitness,
+        stats,
         env_steps,
     })
 }

@@ -14,7 +14,7 @@
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use crate::qd::metrics::qd_score_auc;
+use crate::qd::metrics::{qd_score_auc, Metrics};
 use crate::runs::config::{self, Algo, RunConfig};
 use crate::runs::run::{self, EnvSource};
 use crate::runs::rundir::RunDir;
@@ -144,13 +144,9 @@ pub struct RunResult {
     pub arm: String,
     pub algo: Algo,
     pub seed: u64,
-    pub env_steps: u64,
-    pub generations: u64,
-    pub wall_s: f64,
-    pub qd_score: f64,
+    /// Its last generation's row.
+    pub last: Metrics,
     pub qd_score_auc: f64,
-    pub coverage: f64,
-    pub max_fitness: f64,
     /// (env steps, wall seconds, QD-score) after each generation.
     pub curve: Vec<(u64, f64, f64)>,
 }
@@ -254,7 +250,7 @@ fn run_one(
     };
     // A finished run is its config and metrics: reused without its
     // checkpoint or archive (so runs copied in from other hosts count).
-    let finished = |rows: &[crate::qd::metrics::Metrics]| {
+    let finished = |rows: &[Metrics]| {
         rows.last()
             .is_some_and(|m| config.stop().reached(m.env_steps, m.generation))
     };
@@ -275,13 +271,8 @@ fn run_one(
         arm: arm.name.clone(),
         algo: arm.algo,
         seed,
-        env_steps: last.env_steps,
-        generations: last.generation,
-        wall_s: last.wall_s,
-        qd_score: last.qd_score,
+        last: last.clone(),
         qd_score_auc: qd_score_auc(&rows, config.budget),
-        coverage: last.coverage,
-        max_fitness: last.max_fitness,
         curve: rows
             .iter()
             .map(|m| (m.env_steps, m.wall_s, m.qd_score))
@@ -367,13 +358,13 @@ fn write_outputs(out: &Path, spec: &StudySpec, results: &[RunResult]) -> anyhow:
             r.task,
             r.arm,
             r.seed,
-            r.env_steps,
-            r.generations,
-            r.wall_s,
-            r.qd_score,
+            r.last.env_steps,
+            r.last.generation,
+            r.last.wall_s,
+            r.last.qd_score,
             r.qd_score_auc,
-            r.coverage,
-            r.max_fitness,
+            r.last.coverage,
+            r.last.max_fitness,
             r.algo.name()
         )?;
     }
@@ -439,11 +430,11 @@ pub fn summary_table(spec: &StudySpec, results: &[RunResult]) -> String {
                 "| {task} | {} | {} | {} | {} | {} | {} | {:.0} |",
                 arm.name,
                 rs.len(),
-                cell(&col(|r| r.qd_score), |v| format!("{v:.0}")),
+                cell(&col(|r| r.last.qd_score), |v| format!("{v:.0}")),
                 cell(&col(|r| r.qd_score_auc), |v| format!("{v:.3e}")),
-                cell(&col(|r| r.coverage), |v| format!("{v:.1}")),
-                cell(&col(|r| r.max_fitness), |v| format!("{v:.1}")),
-                quantile(&col(|r| r.wall_s), 0.5),
+                cell(&col(|r| r.last.coverage), |v| format!("{v:.1}")),
+                cell(&col(|r| r.last.max_fitness), |v| format!("{v:.1}")),
+                quantile(&col(|r| r.last.wall_s), 0.5),
             )
             .unwrap();
             if vs_ccqd {
@@ -502,14 +493,14 @@ fn run_time(spec: &StudySpec, results: &[RunResult]) -> String {
         let wall: Vec<f64> = results
             .iter()
             .filter(|r| r.arm == arm.name)
-            .map(|r| r.wall_s)
+            .map(|r| r.last.wall_s)
             .collect();
         if !wall.is_empty() {
             let total: f64 = wall.iter().sum();
             writeln!(s, "| {} | {} | {total:.0} |", arm.name, wall.len()).unwrap();
         }
     }
-    let total: f64 = results.iter().map(|r| r.wall_s).sum();
+    let total: f64 = results.iter().map(|r| r.last.wall_s).sum();
     writeln!(s, "| all | {} | {total:.0} |", results.len()).unwrap();
     s
 }
@@ -529,7 +520,7 @@ fn values_of(results: &[RunResult], task: &str, arm: &str, f: fn(&RunResult) -> 
 
 /// The final QD-scores of one arm on one task.
 fn finals(results: &[RunResult], task: &str, arm: &str) -> Vec<f64> {
-    values_of(results, task, arm, |r| r.qd_score)
+    values_of(results, task, arm, |r| r.last.qd_score)
 }
 
 /// Ranks of `values` (1 = largest), ties sharing the mean of their ranks.
@@ -555,9 +546,9 @@ type Metric = (&'static str, fn(&RunResult) -> f64);
 /// The metrics the paper ranks, in its order.
 const METRICS: [Metric; 4] = [
     ("QD-score AUC", |r| r.qd_score_auc),
-    ("QD-score", |r| r.qd_score),
-    ("coverage", |r| r.coverage),
-    ("max fitness", |r| r.max_fitness),
+    ("QD-score", |r| r.last.qd_score),
+    ("coverage", |r| r.last.coverage),
+    ("max fitness", |r| r.last.max_fitness),
 ];
 
 /// One of the paper's tables of one metric: (the metric's index in
@@ -827,13 +818,17 @@ mod tests {
             arm: arm.into(),
             algo,
             seed,
-            env_steps: 1000,
-            generations: 3,
-            wall_s: 1.0,
-            qd_score: qd,
+            last: Metrics {
+                generation: 3,
+                env_steps: 1000,
+                wall_s: 1.0,
+                qd_score: qd,
+                coverage: 10.0,
+                max_fitness: 5.0,
+                mean_fitness: 2.0,
+                archive_size: 7,
+            },
             qd_score_auc: 1.0,
-            coverage: 10.0,
-            max_fitness: 5.0,
             curve: vec![(500, 0.5, qd / 2.0), (1000, 1.0, qd)],
         }
     }

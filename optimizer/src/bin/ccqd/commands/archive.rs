@@ -159,10 +159,13 @@ impl Corrected {
         RunDir::write_archive_to(&path, &c.archive)?;
         let last = r.history.rows.last().expect("rows are non-empty");
         println!("metric,original,corrected");
-        println!("qd_score,{},{}", last.qd_score, c.qd_score);
-        println!("coverage,{},{}", last.coverage, c.coverage);
-        println!("max_fitness,{},{}", last.max_fitness, c.max_fitness);
-        println!("mean_fitness,{},{}", last.mean_fitness, c.mean_fitness);
+        println!("qd_score,{},{}", last.qd_score, c.stats.qd_score);
+        println!("coverage,{},{}", last.coverage, c.stats.coverage);
+        println!("max_fitness,{},{}", last.max_fitness, c.stats.max_fitness);
+        println!(
+            "mean_fitness,{},{}",
+            last.mean_fitness, c.stats.mean_fitness
+        );
         println!(
             "archive_size,{},{}",
             r.archive.elites.len(),
