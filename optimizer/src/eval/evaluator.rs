@@ -849,3 +849,109 @@ fn merge(shares: Vec<Share>, n: usize, desc_dim: usize, act_dim: usize) -> Evalu
         transitions.into_iter().map(|(_, g, tr)| (g, tr)).unzip();
     ev
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A transition whose reward tells which (step, env) it was.
+    fn tr(step: u32, env: usize) -> Transition {
+        Transition {
+            obs: vec![env as f32].into(),
+            action: vec![0.0],
+            reward: (step * 100) as f64 + env as f64,
+            next_obs: vec![env as f32].into(),
+            terminated: false,
+            truncated: false,
+            state_desc: vec![],
+        }
+    }
+
+    /// A share of envs `indices` (population indices) that ran `steps`
+    /// steps each; fitness and descriptor are the population index.
+    fn share(indices: &[usize], steps: u32) -> Share {
+        let n = indices.len();
+        Share {
+            indices: indices.to_vec(),
+            fitness: indices.iter().map(|&g| g as f64).collect(),
+            descriptors: indices.iter().map(|&g| g as f32 / 10.0).collect(),
+            env_steps: steps as u64 * n as u64,
+            transitions: (0..steps)
+                .flat_map(|t| (0..n).map(move |l| (t, l, tr(t, indices[l]))))
+                .collect(),
+            actions: (0..steps)
+                .map(|_| indices.iter().map(|&g| g as f32).collect())
+                .collect(),
+            inference_s: n as f64,
+            step_s: 0.0,
+            wall_s: 0.0,
+        }
+    }
+
+    /// Shares merged back give what one server running the whole batch
+    /// gives: per-env results by population index, transitions step-major
+    /// with envs ascending.
+    #[test]
+    fn shares_merge_into_a_single_servers_order() {
+        let whole = merge(vec![share(&[0, 1, 2, 3, 4], 3)], 5, 1, 1);
+        let split = merge(vec![share(&[3, 4], 3), share(&[0, 1, 2], 3)], 5, 1, 1);
+        assert_eq!(split.fitness, vec![0.0, 1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(split.fitness, whole.fitness);
+        assert_eq!(split.descriptors, whole.descriptors);
+        assert_eq!(split.transitions, whole.transitions);
+        assert_eq!(split.transition_envs, whole.transition_envs);
+        assert_eq!(split.transition_envs[..5], [0, 1, 2, 3, 4]);
+        assert_eq!(split.actions, whole.actions);
+        assert_eq!(split.env_steps, 15);
+        // The slowest share's times are the evaluation's.
+        assert_eq!(split.inference_s, 3.0);
+    }
+
+    #[test]
+    fn a_batch_splits_into_contiguous_runs_differing_by_at_most_one() {
+        let parts = split_evenly(&[5, 6, 7, 8, 9, 10, 11], 3);
+        assert_eq!(parts.concat(), vec![5, 6, 7, 8, 9, 10, 11]);
+        let sizes: Vec<usize> = parts.iter().map(|p| p.len()).collect();
+        assert_eq!(sizes.iter().sum::<usize>(), 7);
+        assert!(sizes.iter().max().unwrap() - sizes.iter().min().unwrap() <= 1);
+    }
+
+    /// A non-finite descriptor is a bad reply naming the env and the
+    /// descriptor dimension.
+    #[test]
+    fn a_non_finite_descriptor_is_a_bad_reply() {
+        let spec = ccqd_schemas::golden::task_spec();
+        let d = spec.descriptor.dim as usize;
+        let mut values = vec![0.5; 3 * d];
+        assert!(check_finite(&spec, &values, "the rollout's episodes").is_ok());
+        values[d] = f32::NAN;
+        let e = check_finite(&spec, &values, "the rollout's episodes")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(&spec.descriptor.names[0]) && e.contains("of env 1") && e.contains("NaN"),
+            "{e}"
+        );
+    }
+
+    /// A step reply's columns become transitions row by row.
+    #[test]
+    fn columns_become_transitions() {
+        let cols = Columns {
+            frames: None,
+            obs: &[1.0, 2.0, 3.0, 4.0],
+            actions: &[0.5, -0.5],
+            rewards: &[1.5, 2.5],
+            next: &[5.0, 6.0, 7.0, 8.0],
+            term: &[false, true],
+            trunc: &[true, false],
+            feats: &[0.1, 0.2],
+        };
+        let t = cols.row(1, (2, 1, 1));
+        assert_eq!(t.obs.values(), Some(&[3.0, 4.0][..]));
+        assert_eq!(t.next_obs.values(), Some(&[7.0, 8.0][..]));
+        assert_eq!((t.action, t.reward), (vec![-0.5], 2.5));
+        assert_eq!((t.terminated, t.truncated), (true, false));
+        assert_eq!(t.state_desc, vec![0.2]);
+    }
+}
