@@ -25,9 +25,9 @@
 //! * [`episodes`]: how per-step results become fitness and descriptors,
 //!   the accounting every evaluator shares.
 //! * [`archive`]: the archive file's plain data (`schemas/ARCHIVE.md`).
-//! * [`golden`] (feature `golden`): the example messages of `schemas/golden/`.
+//! * `golden` (feature `golden`): the example messages of `schemas/golden/`.
 //!
-//! Every request carries `protocol_version`; [`codec::decode_request`]
+//! Every request carries `protocol_version`; [`wire::codec::decode_request`]
 //! checks it before decoding anything else, so a peer speaking another
 //! version gets [`ErrorCode::VersionMismatch`], not a confusing decode error.
 //!

@@ -103,6 +103,12 @@ pub struct Evaluation {
     pub actions: Vec<Vec<f32>>,
 }
 
+/// A run's evaluations on its fleet of env servers. `evaluate` runs one
+/// episode per policy from its reset seed, the batch split across the
+/// usable servers by their throughput, a failed share rerun on the others,
+/// and returns fitness, descriptors and env steps (and the transitions
+/// when `keep_transitions`) in population order, the same however the
+/// batch was split. `explore` does the same for stochastic actors.
 pub struct Evaluator {
     fleet: Fleet,
     pub spec: TaskSpec,

@@ -1,6 +1,6 @@
 //! CVT centroids: k-means (k-means++ seeding, at most 300 iterations, stop
 //! when the summed squared centre shift is <= 1e-4, an empty cluster
-//! re-seeded with a random sample) over uniform samples of [0,1]^d,
+//! re-seeded with a random sample) over uniform samples of `[0, 1]^d`,
 //! rescaled to the descriptor bounds. Seeded; cached on disk per
 //! (k, d, samples, seed) since they are identical for every run.
 
@@ -30,7 +30,7 @@ fn nearest(centres: &[f32], dim: usize, x: &[f32]) -> (usize, f32) {
     best
 }
 
-/// Centroids in [0,1]^d, `k` of them.
+/// Centroids in `[0, 1]^d`, `k` of them.
 pub fn kmeans_unit(spec: CvtSpec) -> Vec<Vec<f32>> {
     let CvtSpec {
         k,

@@ -10,6 +10,11 @@ use serde::{Deserialize, Serialize};
 use crate::learn::replay::transition::Transition;
 use crate::nn::params::serde_bytes_f32;
 
+/// The last `capacity` transitions of vector observations, as columns
+/// (observations, actions, rewards, next observations, termination and
+/// truncation flags, and optionally state descriptors). `push` appends a
+/// generation's transitions, overwriting the oldest once full; `sample_into`
+/// draws a minibatch uniformly with replacement. Checkpointed whole.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ReplayBuffer {
     pub capacity: usize,

@@ -114,7 +114,13 @@ pub struct ArchiveConfig {
     pub grid_bins: usize,
 }
 
-/// Everything a run needs; written resolved into the run directory.
+/// Everything a run needs, resolved from a preset, a file, `--set`
+/// overrides and flags ([`resolve`]), and written whole into the run
+/// directory's `config.toml`. The top-level keys say what runs where and
+/// for how long; the tables configure the policy, the archive, the
+/// evaluation, MAP-Elites' variation, and each algorithm's section (each
+/// defined beside its algorithm in `algos/`). A resume may change only
+/// [`RESUMABLE_FIELDS`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RunConfig {
