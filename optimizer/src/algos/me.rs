@@ -33,6 +33,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::algos::config::{ensure, Invalid};
+use crate::algos::{registered, RunEmitter, Setup};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError};
 use crate::qd::variation::iso_line_dd;
@@ -65,6 +66,11 @@ impl MeConfig {
             "finite and >= 0",
         )
     }
+}
+
+/// MAP-Elites' emitter: Iso-LineDD varies flat parameters, any network's.
+pub fn emitter(s: &Setup) -> Result<RunEmitter, EmitterError> {
+    Ok(registered(IsoLineEmitter::from_config(s.config.me)))
 }
 
 /// Iso-LineDD between two uniformly drawn archive parents (MAP-Elites).

@@ -16,7 +16,7 @@
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::policy::PolicyLayout;
+use crate::policy::{MlpLayout, PolicyLayout};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 
@@ -209,7 +209,8 @@ where
 /// A run's emitter, boxed for the generation loop.
 pub type RunEmitter = Box<dyn Emitter<State = EmitterState>>;
 
-fn registered<E>(emitter: E) -> RunEmitter
+/// `emitter`, driven over the run state's [`EmitterState`].
+pub fn registered<E>(emitter: E) -> RunEmitter
 where
     E: Emitter + 'static,
     E::State: Stored,
@@ -217,51 +218,59 @@ where
     Box::new(Registered(emitter))
 }
 
-/// The emitter of the config's algorithm for policies of `layout` and
-/// descriptors of `desc_dim`, its networks on the config's device.
+/// What an algorithm's emitter is built from: the config's sections, the
+/// run's policies and descriptors, and the device its networks train on.
+pub struct Setup<'a> {
+    pub config: &'a config::Configs<'a>,
+    pub layout: &'a PolicyLayout,
+    pub desc_dim: usize,
+    pub device: candle_core::Device,
+}
+
+impl Setup<'_> {
+    /// The MLP policies `algo` trains, or an error saying it trains no other.
+    pub fn mlp(&self, algo: Algo) -> Result<&MlpLayout, EmitterError> {
+        self.layout.mlp().ok_or_else(|| {
+            EmitterError::Layout(format!(
+                "{} trains MLP policies with continuous actions; this run's policy is {} (on image tasks: --algo me, dqn-me or ccqd)",
+                algo.name(),
+                self.layout.describe()
+            ))
+        })
+    }
+
+    /// The conv Q-networks of an image task's policies, if they are conv nets.
+    pub fn conv(&self) -> Option<Result<crate::nn::conv::Conv, EmitterError>> {
+        self.layout
+            .conv()
+            .map(|c| crate::nn::conv::Conv::new(c.clone()).map_err(EmitterError::Layout))
+    }
+}
+
+/// The emitter of `algo` for policies of `layout` and descriptors of
+/// `desc_dim`, its networks on the config's device. Each algorithm's
+/// module says which policies it trains.
 pub fn emitter_for(
     algo: Algo,
     config: &config::Configs<'_>,
     layout: &PolicyLayout,
     desc_dim: usize,
 ) -> Result<RunEmitter, EmitterError> {
-    if algo == Algo::Me {
-        // Iso-LineDD varies flat parameters: any network.
-        return Ok(registered(me::IsoLineEmitter::from_config(&config.me)));
-    }
-    if let (Algo::DqnMe | Algo::Ccqd, Some(conv)) = (algo, layout.conv()) {
-        // Conv Q-networks, trained by double DQN.
-        let conv = crate::nn::conv::Conv::new(conv.clone()).map_err(EmitterError::Layout)?;
-        let device = config.device.open()?;
-        return Ok(match algo {
-            Algo::DqnMe => registered(dqn_me::DqnMeEmitter::new(config, conv, &device)),
-            _ => registered(ccqd::conv::CcqdConvEmitter::new(config, conv, &device)?),
-        });
-    }
-    if algo == Algo::DqnMe {
-        return Err(EmitterError::Layout(format!(
-            "dqn-me trains conv Q-networks on image tasks with discrete actions; this run's policy is {}",
-            layout.describe()
-        )));
-    }
-    let Some(layout) = layout.mlp() else {
-        return Err(EmitterError::Layout(format!(
-            "{} trains MLP policies with continuous actions; this run's policy is {} (on image tasks: --algo me, dqn-me or ccqd)",
-            algo.name(),
-            layout.describe()
-        )));
+    let setup = Setup {
+        config,
+        layout,
+        desc_dim,
+        device: config.device.open()?,
     };
-    let device = config.device.open()?;
-    Ok(match algo {
-        Algo::Me | Algo::DqnMe => unreachable!("returned above"),
-        Algo::PgaMe => registered(pga_me::PgaMeEmitter::new(config, layout, &device)),
-        Algo::Ccqd => registered(ccqd::CcqdEmitter::new(config, layout, &device)?),
-        Algo::QdPg => registered(qd_pg::QdPgEmitter::new(config, layout, desc_dim, &device)),
-        Algo::OmgMega => registered(omg_mega::OmgMegaEmitter::new(
-            config, layout, desc_dim, &device,
-        )),
-        Algo::PbtMe => registered(pbt_me::PbtMeEmitter::new(config, layout, &device)),
-    })
+    match algo {
+        Algo::Me => me::emitter(&setup),
+        Algo::PgaMe => pga_me::emitter(&setup),
+        Algo::Ccqd => ccqd::emitter(&setup),
+        Algo::QdPg => qd_pg::emitter(&setup),
+        Algo::OmgMega => omg_mega::emitter(&setup),
+        Algo::PbtMe => pbt_me::emitter(&setup),
+        Algo::DqnMe => dqn_me::emitter(&setup),
+    }
 }
 
 #[cfg(test)]

@@ -85,6 +85,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::{target_noise, MiniBatch, Td3Config, Td3Nets, TwinCritic};
 use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
@@ -141,6 +142,18 @@ pub struct CcqdState {
     /// Associations of the offspring last proposed, in order.
     pub pending: Vec<u32>,
     pub train_steps: u64,
+}
+
+/// CCQD's emitter: on conv policies (image tasks) [`conv`]'s, with double
+/// DQN; on MLP policies TD3's with PeVFAs.
+pub fn emitter(s: &Setup) -> Result<RunEmitter, EmitterError> {
+    if let Some(conv) = s.conv() {
+        return Ok(registered(conv::CcqdConvEmitter::new(
+            s.config, conv?, &s.device,
+        )?));
+    }
+    let layout = s.mlp(Algo::Ccqd)?;
+    Ok(registered(CcqdEmitter::new(s.config, layout, &s.device)?))
 }
 
 pub struct CcqdEmitter {

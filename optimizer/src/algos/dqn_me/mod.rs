@@ -49,6 +49,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::algos::me::IsoLineEmitter;
+use crate::algos::{registered, RunEmitter, Setup};
 use crate::learn::dqn::{dqn_variation, DqnLearner, Mutation};
 use crate::learn::replay::frames::FrameReplay;
 use crate::nn::conv::Conv;
@@ -65,6 +66,17 @@ pub use config::DqnConfig;
 pub struct DqnMeState {
     pub greedy: DqnLearner,
     pub buffer: FrameReplay,
+}
+
+/// DQN-ME's emitter: conv Q-networks on image tasks, and nothing else.
+pub fn emitter(s: &Setup) -> Result<RunEmitter, EmitterError> {
+    let conv = s.conv().ok_or_else(|| {
+        EmitterError::Layout(format!(
+            "dqn-me trains conv Q-networks on image tasks with discrete actions; this run's policy is {}",
+            s.layout.describe()
+        ))
+    })??;
+    Ok(registered(DqnMeEmitter::new(s.config, conv, &s.device)))
 }
 
 pub struct DqnMeEmitter {

@@ -69,6 +69,7 @@ use rand_distr::StandardNormal;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::{
     q_value, target_noise, td_targets, train_offspring, LiveTwin, MiniBatch, TwinCritic,
@@ -149,6 +150,14 @@ fn step_along(actor: &mut Trainable, grads: &[GradStore], c: &[f32]) -> Result<(
 /// Descriptor dimension `j` of each row's state descriptor: its critic's rewards.
 fn descriptor_rewards(batch: &Batch, desc_dim: usize, j: usize) -> Vec<f32> {
     batch.state_descs.chunks(desc_dim).map(|d| d[j]).collect()
+}
+
+/// OMG-MEGA's emitter, for MLP policies.
+pub fn emitter(s: &Setup) -> std::result::Result<RunEmitter, EmitterError> {
+    let layout = s.mlp(Algo::OmgMega)?;
+    Ok(registered(OmgMegaEmitter::new(
+        s.config, layout, s.desc_dim, &s.device,
+    )))
 }
 
 pub struct OmgMegaEmitter {

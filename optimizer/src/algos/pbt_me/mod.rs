@@ -67,6 +67,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
+use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::eval::evaluator::Envs;
 use crate::learn::replay::buffer::ReplayBuffer;
 use crate::learn::replay::transition::Transition;
@@ -97,6 +98,12 @@ pub struct PbtMeState {
     pub genomes: Vec<Option<Genome>>,
     /// This generation's offspring as agents, between ask and tell.
     pub pending: Vec<Genome>,
+}
+
+/// PBT-ME's emitter, for MLP policies.
+pub fn emitter(s: &Setup) -> Result<RunEmitter, EmitterError> {
+    let layout = s.mlp(Algo::PbtMe)?;
+    Ok(registered(PbtMeEmitter::new(s.config, layout, &s.device)))
 }
 
 pub struct PbtMeEmitter {

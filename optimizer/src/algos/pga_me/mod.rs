@@ -55,6 +55,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::algos::me::IsoLineEmitter;
+use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::learn::replay::buffer::ReplayBuffer;
 use crate::learn::td3::{pg_variation, PgSettings, Td3Config, Td3Nets, Td3State};
 use crate::policy::{LayoutInit, MlpLayout};
@@ -71,6 +72,12 @@ pub use config::{validate_td3, PgaConfig};
 pub struct PgaMeState {
     pub td3: Td3State,
     pub buffer: ReplayBuffer,
+}
+
+/// PGA-ME's emitter, for MLP policies.
+pub fn emitter(s: &Setup) -> Result<RunEmitter, EmitterError> {
+    let layout = s.mlp(Algo::PgaMe)?;
+    Ok(registered(PgaMeEmitter::new(s.config, layout, &s.device)))
 }
 
 /// What PGA-ME and the emitters built like it (QD-PG, OMG-MEGA) are made

@@ -64,6 +64,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
+use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::{pg_variation, Td3State};
 use crate::policy::{LayoutInit, MlpLayout};
@@ -88,6 +89,14 @@ pub struct QdPgState {
     /// its two buffers always hold the same.
     pub buffer: ReplayBuffer,
     pub novelty: NoveltyArchive,
+}
+
+/// QD-PG's emitter, for MLP policies.
+pub fn emitter(s: &Setup) -> Result<RunEmitter, EmitterError> {
+    let layout = s.mlp(Algo::QdPg)?;
+    Ok(registered(QdPgEmitter::new(
+        s.config, layout, s.desc_dim, &s.device,
+    )))
 }
 
 pub struct QdPgEmitter {
