@@ -37,7 +37,6 @@ impl Report {
             let page = report::write_comparison(&histories, &out)?;
             println!("comparison: {}", page.display());
         }
-
         Ok(())
     }
 }
@@ -67,7 +66,6 @@ impl Export {
                 e.csv.display(),
                 e.json.display()
             );
-
         Ok(())
     }
 }
@@ -99,7 +97,6 @@ impl Reps {
             uses.iter().filter(|u| u.elites > 0).count(),
             uses.len()
         );
-
         Ok(())
     }
 }
@@ -122,7 +119,6 @@ impl Profile {
         for (t, n) in analysis::archive_profile(&fitness, points) {
             println!("{t},{n}");
         }
-
         Ok(())
     }
 }
@@ -177,7 +173,6 @@ impl Corrected {
             c.env_steps,
             path.display()
         );
-
         Ok(())
     }
 }
@@ -241,7 +236,6 @@ impl Rerun {
             "{same} of {} elites run again scored exactly their stored fitness and descriptor",
             reruns.len()
         );
-
         Ok(())
     }
 }

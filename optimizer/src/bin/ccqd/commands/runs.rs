@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::Context;
+use ccqd_optimizer::runs::config::RunConfig;
 use ccqd_optimizer::runs::report;
 use ccqd_optimizer::runs::run::{self, EnvSource};
 use ccqd_optimizer::runs::rundir::RunDir;
@@ -50,12 +51,22 @@ impl Run {
             )
         });
         let dir = RunDir::create(&out, &config, overwrite)?;
-        let opts = serve.options(env.zenoh_config.clone());
-        let summary = run::run(&dir, &config, &env.source()?, false, opts.as_ref())?;
-        println!("{}", run::describe(&out, &summary));
-
-        Ok(())
+        run_to_its_budget(&dir, &config, &env, &serve, false)
     }
+}
+
+/// Runs (or with `resume` continues) the run in `dir` and prints its summary.
+fn run_to_its_budget(
+    dir: &RunDir,
+    config: &RunConfig,
+    env: &EnvArgs,
+    serve: &ServeArgs,
+    resume: bool,
+) -> anyhow::Result<()> {
+    let opts = serve.options(env.zenoh_config.clone());
+    let summary = run::run(dir, config, &env.source()?, resume, opts.as_ref())?;
+    println!("{}", run::describe(&dir.path, &summary));
+    Ok(())
 }
 
 /// Print the whole config a run with these flags would use, as TOML
@@ -72,7 +83,6 @@ impl Config {
         let text = toml::to_string(&config.resolve()?)?;
         // A reader that stops early (`| head`) is no error.
         let _ = std::io::Write::write_all(&mut std::io::stdout(), text.as_bytes());
-
         Ok(())
     }
 }
@@ -99,11 +109,7 @@ impl Resume {
         config
             .validate()
             .map_err(|e| anyhow::anyhow!("{}: {e}", run_dir.join("config.toml").display()))?;
-        let opts = serve.options(env.zenoh_config.clone());
-        let summary = run::run(&dir, &config, &env.source()?, true, opts.as_ref())?;
-        println!("{}", run::describe(&run_dir, &summary));
-
-        Ok(())
+        run_to_its_budget(&dir, &config, &env, &serve, true)
     }
 }
 
@@ -148,7 +154,6 @@ impl Demo {
             "  report (archive heatmap, learning curves, archive profile): {}",
             rep.page.display()
         );
-
         Ok(())
     }
 }

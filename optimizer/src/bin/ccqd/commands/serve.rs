@@ -79,7 +79,6 @@ impl Serve {
             reach.join(", ")
         );
         wait_until_stopped(exit_with_stdin);
-
         Ok(())
     }
 }
@@ -128,7 +127,6 @@ impl Router {
         );
         wait_until_stopped(exit_with_stdin);
         drop(session);
-
         Ok(())
     }
 }
@@ -219,7 +217,6 @@ impl Act {
             "actions": actions,
         });
         println!("{out}");
-
         Ok(())
     }
 }

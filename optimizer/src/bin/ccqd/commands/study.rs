@@ -112,7 +112,6 @@ impl Study {
         let results = study::run_study(&spec, &env.source()?)?;
         println!("{}", study::summary_table(&spec, &results));
         println!("study written to {}: summary.md (this table), results.csv (one row per run), one run directory per task/arm/seed", out.display());
-
         Ok(())
     }
 }
