@@ -6,7 +6,7 @@
 //! `tanh` is the rational approximation XLA and Eigen use on CPU (a 13/6
 //! polynomial ratio on [-7.9, 7.9], within a few ulp of `f32::tanh`):
 //! `f32::tanh` is a scalar libm call and cost more than the 256 x 256 matmul
-//! it follows. Policy inference (`policy.rs`) uses the same function, so a
+//! it follows. Policy inference ([`crate::policy`]) uses the same function, so a
 //! policy acts identically while trained and while evaluated.
 
 use serde::{Deserialize, Serialize};

@@ -2,7 +2,7 @@
 //! flat parameter layout and initialisation); [`MlpNet`] is the network as
 //! a candle `Module`, its tensors taken from a `VarBuilder`.
 //!
-//! The flat layout is the one `policy.rs` uses for policies (per layer
+//! The flat layout is the one [`crate::policy`] uses for policies (per layer
 //! `W [in, out]` row-major, then `b [out]`), so a policy's parameter vector
 //! trains as it is stored.
 

@@ -19,7 +19,7 @@ use crate::policy::MlpLayout;
 /// A policy `[obs, h1, ..., A]` cut after `split` layers: the representation
 /// is the first `split` dense + tanh layers, the decision part the rest.
 /// Flat parameters are the representation's, then the decision part's (the
-/// policy layout of `policy.rs`, so `full = rep ++ dec`).
+/// policy layout of [`crate::policy`], so `full = rep ++ dec`).
 #[derive(Clone, Debug)]
 pub struct PolicySplit {
     pub rep: Mlp,
