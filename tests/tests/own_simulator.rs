@@ -169,7 +169,7 @@ fn every_elite_replays_from_its_reset_seed_to_exactly_its_stored_fitness() {
         .max_by(|x, y| x.fitness.total_cmp(&y.fitness))
         .unwrap();
     let one = ok(ccqd()
-        // `replay`, the command's name before 0.2, still runs it.
+        // `replay`, the command's former name, still runs it.
         .arg("replay")
         .arg(&dir)
         .args(["--env-server", &server.endpoint()])

@@ -203,7 +203,7 @@ def decode_request(data: bytes) -> Dict[str, Any]:
     return msg
 
 
-# Key expressions (keys.rs).
+# Key expressions (schemas/src/wire/keys.rs).
 ENV_PREFIX = "ccqd/env"
 ENV_ALIVE_PREFIX = "ccqd/alive/env"
 POLICY_PREFIX = "ccqd/policy"

@@ -51,7 +51,7 @@ pub enum Algo {
 }
 
 impl Algo {
-    pub const ALL: [Algo; 7] = [
+    pub const ALL: &[Algo] = &[
         Algo::Me,
         Algo::PgaMe,
         Algo::Ccqd,
@@ -94,7 +94,7 @@ pub trait Stored: Sized {
 }
 
 /// The emitter states of the registered algorithms: [`EmitterState`]'s
-/// variants (in the order checkpoints have always written them) and how
+/// variants (checkpoints name them: a variant is never renamed) and how
 /// each algorithm's state is found in it.
 macro_rules! emitter_states {
     ($($(#[$doc:meta])* $variant:ident($state:ty) = $kind:literal,)*) => {

@@ -98,7 +98,7 @@ pub struct ConfigArgs {
     task: Option<String>,
     /// Algorithm (docs/algorithms.md). On image tasks (Atari), those that
     /// train conv policies: me, dqn-me or ccqd.
-    #[arg(long, value_parser = PossibleValuesParser::new(Algo::ALL.map(Algo::name)))]
+    #[arg(long, value_parser = PossibleValuesParser::new(Algo::ALL.iter().map(|a| a.name())))]
     algo: Option<String>,
     /// Env-step budget (e.g. 1e6).
     #[arg(long)]

@@ -1,4 +1,5 @@
-//! Run configuration: presets (`paper`, `cpu`), a TOML file on top, then
+//! Run configuration: presets (`paper`, `cpu`, `atari`, `atari-cpu`), a
+//! TOML file on top, then
 //! `--set key=value` overrides, then explicit flags. Unknown fields and bad
 //! values are errors that name the field and the allowed values.
 
@@ -182,7 +183,6 @@ pub enum ConfigError {
     Invalid(#[from] Invalid),
 }
 
-/// The preset as a TOML table.
 /// The presets, each a stack of `optimizer/presets/*.toml` files merged in
 /// order: `paper` is whole, the others list only what they change.
 const PRESETS: [(&str, &[&str]); 4] = [

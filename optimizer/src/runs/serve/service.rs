@@ -218,8 +218,18 @@ impl PolicyService {
 
     /// The actions of the requested elite for the request's observations,
     /// as `act` answers them; for a caller in this process (`ccqd act`),
-    /// no encoding on the way.
+    /// no encoding on the way. A panic is an `internal` error, as in `handle`.
     pub fn act(&self, req: &ActRequest) -> Result<ActReply, ErrorReply> {
+        catch_unwind(AssertUnwindSafe(|| self.act_checked(req))).unwrap_or_else(|_| {
+            Err(ErrorReply::new(
+                ErrorCode::Internal,
+                "internal error answering act",
+            ))
+        })
+    }
+
+    /// [`Self::act`], unguarded: `handle` guards the whole dispatch.
+    fn act_checked(&self, req: &ActRequest) -> Result<ActReply, ErrorReply> {
         let snap = self.read();
         let (obs_dim, act_dim) = (snap.layout.obs_dim(), snap.layout.act_dim());
         let shape = &req.observations.shape;
@@ -322,7 +332,7 @@ impl PolicyService {
             PolicyOp::Act => {
                 let req: ActRequest = codec::decode_request(bytes).map_err(decode_err)?;
                 drop(snap);
-                ok(self.act(&req)?)
+                ok(self.act_checked(&req)?)
             }
         }
     }

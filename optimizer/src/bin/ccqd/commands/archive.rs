@@ -179,7 +179,7 @@ impl Corrected {
 
 /// Run elites again from the reset seeds that scored them and compare:
 /// on the same task the episodes, fitness and descriptors are the same.
-/// Prints one JSON line per elite. (`ccqd replay` before 0.2.)
+/// Prints one JSON line per elite. (`ccqd replay`, its former name, still runs it.)
 #[derive(Args, Debug)]
 pub struct Rerun {
     run_dir: PathBuf,
