@@ -640,10 +640,43 @@ fn golden_algorithms() -> Vec<(&'static str, Vec<&'static str>)> {
 /// be reordered, nor any sum: any change to what a run computes shows here.
 #[test]
 fn three_generations_of_every_algorithm_write_the_golden_archives() {
+    let bad = golden_differences(None);
+    assert!(
+        bad.is_empty(),
+        "archives differ from tests/golden/:\n{}",
+        bad.join("\n")
+    );
+}
+
+/// The same on one thread (the optimizer's and its env server's): every
+/// product runs on one thread and independent networks are only spread
+/// over the pool, so the thread count changes no number.
+#[test]
+fn on_one_thread_every_algorithm_writes_the_same_golden_archives() {
+    if blessing() {
+        return; // the goldens are written at the default thread count
+    }
+    let bad = golden_differences(Some("1"));
+    assert!(
+        bad.is_empty(),
+        "on one thread, archives differ from tests/golden/:\n{}",
+        bad.join("\n")
+    );
+}
+
+/// Runs every golden algorithm for three generations (with
+/// `RAYON_NUM_THREADS=threads` when given) and lists the archives that
+/// differ from their goldens; blessing, writes them.
+fn golden_differences(threads: Option<&str>) -> Vec<String> {
     let mut bad = Vec::new();
+    let tag = threads.map_or(String::new(), |t| format!("-t{t}"));
     for (name, args) in golden_algorithms() {
-        let out = tmp(&format!("golden-{name}"));
-        let st = small_run("1000000", &out, &args)
+        let out = tmp(&format!("golden-{name}{tag}"));
+        let mut run = small_run("1000000", &out, &args);
+        if let Some(t) = threads {
+            run.env("RAYON_NUM_THREADS", t);
+        }
+        let st = run
             .args(["--set", "max_generations=3"])
             .stdout(Stdio::null())
             .status()
@@ -669,11 +702,7 @@ fn three_generations_of_every_algorithm_write_the_golden_archives() {
         }
         let _ = std::fs::remove_dir_all(&out);
     }
-    assert!(
-        bad.is_empty(),
-        "archives differ from tests/golden/:\n{}",
-        bad.join("\n")
-    );
+    bad
 }
 
 /// A checkpoint written before the layout moved (CCQD's: every network,
