@@ -648,9 +648,10 @@ fn three_generations_of_every_algorithm_write_the_golden_archives() {
     );
 }
 
-/// The same on one thread (the optimizer's and its env server's): every
-/// product runs on one thread and independent networks are only spread
-/// over the pool, so the thread count changes no number.
+/// The same on one thread as on the machine's two (the optimizer's and its
+/// env server's): every product runs on one thread and independent
+/// networks are only spread over the pool, so the count should change no
+/// number.
 #[test]
 fn on_one_thread_every_algorithm_writes_the_same_golden_archives() {
     if blessing() {
