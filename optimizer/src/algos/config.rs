@@ -126,8 +126,9 @@ impl Composition {
         }
     }
 
-    /// Whether the gradient and greedy offspring fit in `batch`.
-    pub fn fits(batch: usize, gradient: usize, greedy: usize) -> bool {
-        gradient + greedy <= batch
+    /// Whether the gradient and greedy offspring fit in `batch` (`of`
+    /// leaves no Iso-LineDD then, but does not say whether they overflowed).
+    pub fn fits(&self, batch: usize) -> bool {
+        self.gradient + self.greedy <= batch
     }
 }

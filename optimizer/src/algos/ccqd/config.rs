@@ -119,9 +119,10 @@ impl CcqdConfig {
             },
             "both at least 1",
         )?;
-        let greedy = if self.greedy { self.n_reps } else { 0 };
+        let c = self.composition(run.batch_size);
+        let greedy = c.greedy;
         ensure(
-            !run.active || Composition::fits(run.batch_size, self.pg_offspring, greedy),
+            !run.active || c.fits(run.batch_size),
             "ccqd.pg_offspring",
             || {
                 format!(

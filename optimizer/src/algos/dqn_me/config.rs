@@ -83,8 +83,7 @@ impl DqnConfig {
             "all at least 1",
         )?;
         ensure(
-            !run.active
-                || Composition::fits(run.batch_size, self.dqn_offspring, self.greedy as usize),
+            !run.active || self.composition(run.batch_size).fits(run.batch_size),
             "dqn.dqn_offspring",
             || {
                 format!(

@@ -50,8 +50,7 @@ impl PgaConfig {
             "at least 1 transition",
         )?;
         ensure(
-            !run.active
-                || Composition::fits(run.batch_size, self.pg_offspring, self.greedy as usize),
+            !run.active || self.composition(run.batch_size).fits(run.batch_size),
             "pga.pg_offspring",
             || {
                 format!(
