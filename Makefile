@@ -37,3 +37,4 @@ bench: toolchain mujoco
 	$(CARGO) bench -p ccqd-tests --bench me_generation
 	$(CARGO) bench -p ccqd-tests --bench fleet
 	$(CARGO) bench -p ccqd-optimizer --bench training
+	$(CARGO) bench -p ccqd-optimizer --bench generation

@@ -16,44 +16,22 @@
 //! training part, agents x SAC updates (`BENCH_PBT`, default `8/500,8/50`),
 //! against `benches/qdax_pbt.py`.
 
+mod common;
+
 use std::process::Command;
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
 use ccqd_optimizer::learn::replay::buffer::ReplayBuffer;
 use ccqd_optimizer::learn::replay::transition::Transition;
 use ccqd_optimizer::learn::td3::{pg_variation, PgSettings, Td3Nets, Td3State};
-use ccqd_optimizer::nn::ops::matmul;
 use ccqd_optimizer::policy::{LayoutInit, MlpLayout};
+use common::{matmul_gflops, median};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 // As the `ccqd` binary: candle allocates per op.
 #[global_allocator]
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
-
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
-    v[v.len() / 2]
-}
-
-fn matmul_gflops(threads: usize) -> f64 {
-    let n = 256;
-    let a: Vec<f32> = (0..n * n).map(|i| (i % 7) as f32 * 0.1).collect();
-    let a = Tensor::from_vec(a, (n, n), &Device::Cpu).expect("a tensor");
-    let reps = 400;
-    let t = Instant::now();
-    std::thread::scope(|s| {
-        for _ in 0..threads {
-            s.spawn(|| {
-                for _ in 0..reps {
-                    matmul(&a, &a).expect("a product");
-                }
-            });
-        }
-    });
-    (threads * reps) as f64 * 2.0 * (n * n * n) as f64 / t.elapsed().as_secs_f64() / 1e9
-}
 
 /// Multiply-add FLOPs of one critic step (target actor + twin targets
 /// forward, twin forward + backward) and of one policy-gradient step
@@ -248,7 +226,7 @@ fn pbt_me(layout: &MlpLayout, ts: &[Transition], reps: usize, qdax: Option<&(Str
     use rayon::prelude::*;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/qdax_pbt.py");
     let settings = pairs("BENCH_PBT", "8/500,8/50");
-    let nets = SacNets::new(layout, &[256, 256], &Device::Cpu);
+    let nets = SacNets::new(layout, &[256, 256], &candle_core::Device::Cpu);
     let sac_settings = SacSettings {
         batch_size: 256,
         tau: 0.005,

@@ -277,6 +277,7 @@ impl InplaceOp2 for FusedStep<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
+        super::count::in_place();
         let (p, g) = in_place_operands(s1, l1, s2, l2, "Adam step")?;
         let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
         if p.len() != m.len() || p.len() != v.len() {

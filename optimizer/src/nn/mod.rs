@@ -10,6 +10,7 @@
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
 //! * [`adam`]: Adam, its checkpointed state and its step;
+//! * [`count`]: FLOPs and candle ops done so far, for benchmarks;
 //! * [`device`]: cpu or cuda.
 //!
 //! # Threading
@@ -33,6 +34,7 @@
 pub mod activation;
 pub mod adam;
 pub mod conv;
+pub mod count;
 pub mod device;
 pub mod mlp;
 pub mod ops;

@@ -103,6 +103,7 @@ unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
     if m == 0 || n == 0 {
         return;
     }
+    super::count::product(m, k, n);
     // SAFETY: `view` checked that every (row, col) of `a` and `b` lies in
     // its slice; the caller vouches for `c`.
     unsafe {

@@ -167,6 +167,7 @@ impl InplaceOp2 for Polyak {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
+        super::count::in_place();
         let (t, o) = in_place_operands(s1, l1, s2, l2, "soft update")?;
         let tau = self.0;
         t.iter_mut()

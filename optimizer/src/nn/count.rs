@@ -1,0 +1,85 @@
+//! What the networks have done so far, for benchmarks: the FLOPs of the
+//! CPU products (2 m k n each, counted from their shapes as they run) and
+//! the candle ops issued (every tensor candle created, views included,
+//! plus the in-place steps of Adam and Polyak, which create none).
+//!
+//! Counters are process-wide: read them around one piece of work with
+//! nothing else running. Products off the CPU are candle's own and are not
+//! counted.
+
+use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+
+use candle_core::{DType, Device, Tensor};
+
+static PRODUCT_FLOPS: AtomicU64 = AtomicU64::new(0);
+static IN_PLACE_OPS: AtomicU64 = AtomicU64::new(0);
+
+/// Records one `[m, k] @ [k, n]` product.
+pub(crate) fn product(m: usize, k: usize, n: usize) {
+    PRODUCT_FLOPS.fetch_add(2 * (m * k * n) as u64, Relaxed);
+}
+
+/// Records one in-place op (it creates no tensor, so the id count misses it).
+pub(crate) fn in_place() {
+    IN_PLACE_OPS.fetch_add(1, Relaxed);
+}
+
+/// A reading of the counters; [`Counts::since`] gives the work in between.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Counts {
+    /// FLOPs of CPU products.
+    pub flops: u64,
+    /// candle ops: tensors created plus in-place ops.
+    pub ops: u64,
+}
+
+impl Counts {
+    pub fn now() -> Counts {
+        Counts {
+            flops: PRODUCT_FLOPS.load(Relaxed),
+            ops: tensors_created() + IN_PLACE_OPS.load(Relaxed),
+        }
+    }
+
+    /// The work done between `earlier` and `self` (the reading's own probe
+    /// tensor not counted).
+    pub fn since(self, earlier: Counts) -> Counts {
+        Counts {
+            flops: self.flops - earlier.flops,
+            ops: self.ops.saturating_sub(earlier.ops + 1),
+        }
+    }
+}
+
+/// Tensors candle has created: its ids count up from 1, one per tensor, so
+/// a new tensor's id is the count. candle shows the id only through
+/// `Debug` (`TensorId(17)`), which is read here.
+fn tensors_created() -> u64 {
+    let probe = Tensor::zeros((), DType::F32, &Device::Cpu).expect("a scalar on the CPU");
+    let id = format!("{:?}", probe.id());
+    id.trim_start_matches("TensorId(")
+        .trim_end_matches(')')
+        .parse()
+        .unwrap_or_else(|_| panic!("candle's tensor id reads {id}, not TensorId(n)"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::ops::matmul;
+
+    #[test]
+    fn a_product_counts_its_flops_and_each_op_one() {
+        let a = Tensor::ones((3, 4), DType::F32, &Device::Cpu).unwrap();
+        let b = Tensor::ones((4, 5), DType::F32, &Device::Cpu).unwrap();
+        let before = Counts::now();
+        let c = matmul(&a, &b).unwrap();
+        let _d = (c.t().unwrap() + 1.0).unwrap();
+        let done = Counts::now().since(before);
+        // Tests run side by side, so others' work may land in between: at least ours.
+        assert!(done.flops >= 2 * 3 * 4 * 5, "{done:?}");
+        assert!(done.ops >= 3, "matmul, t, add: {done:?}");
+        let quiet = Counts::now();
+        assert_eq!(quiet.since(quiet), Counts { flops: 0, ops: 0 });
+    }
+}
