@@ -9,7 +9,7 @@
 use candle_core::backprop::GradStore;
 use std::cell::RefCell;
 
-use candle_core::{CpuStorage, InplaceOp2, Layout, Result, Tensor, Var};
+use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, Layout, Result, Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use super::params::{in_place_operands, serde_bytes_f32, ParamSet, Shapes};
@@ -29,10 +29,10 @@ const BETA1: f32 = 0.9;
 const BETA2: f32 = 0.999;
 const EPS: f32 = 1e-8;
 
-/// Why a step is refused: its gradient holds a NaN or an infinity (the
-/// check sums the gradients, so finite ones summing past f32's range are
-/// refused too: they have diverged as surely).
-pub const DIVERGED: &str = "training diverged: a gradient is NaN or infinite (or too large to sum in f32), so the network's Adam step was refused; the run stops before its next checkpoint, so the last one is intact (a smaller learning rate or bounded rewards usually cure it)";
+/// Why a step is refused: its gradient holds a NaN or an infinity (off
+/// the CPU the check sums the gradients, so finite ones summing past
+/// f32's range are refused too).
+pub const DIVERGED: &str = "training diverged: a gradient is NaN or infinite, so the network's Adam step was refused; the run stops before its next checkpoint, so the last one is intact (a smaller learning rate or bounded rewards usually cure it)";
 
 impl Adam {
     /// Fresh state for `n` parameters.
@@ -189,25 +189,13 @@ impl Trainable {
             .params
             .vars()
             .iter()
-            .map(&grad_of)
+            .map(|p| grad_of(p)?.map(|g| g.contiguous()).transpose())
             .collect::<Result<Vec<_>>>()?;
         // A NaN or infinite gradient would make every parameter NaN and,
         // through the archive, every offspring after it: refuse the step
         // before anything moves, so the run stops with its state intact.
-        // One sum over all gradients (a NaN or infinity anywhere makes it
-        // non-finite): one read back per step, not one per tensor.
-        let mut total: Option<Tensor> = None;
-        for g in grads.iter().flatten() {
-            let sum = g.sum_all()?;
-            total = Some(match total {
-                None => sum,
-                Some(t) => (t + sum)?,
-            });
-        }
-        if let Some(t) = total {
-            if !t.to_scalar::<f32>()?.is_finite() {
-                candle_core::bail!("{DIVERGED}");
-            }
+        if !all_finite(&grads)? {
+            candle_core::bail!("{DIVERGED}");
         }
         self.step += 1;
         let u = AdamUpdate {
@@ -216,10 +204,6 @@ impl Trainable {
             c2: 1.0 - BETA2.powi(self.step as i32),
         };
         for ((k, p), g) in self.params.vars().iter().enumerate().zip(grads) {
-            let g = match g {
-                Some(g) => g.contiguous()?,
-                None => p.as_tensor().zeros_like()?,
-            };
             match &mut self.moments {
                 Moments::Host { m, v, ranges } => {
                     let r = ranges[k].clone();
@@ -228,14 +212,59 @@ impl Trainable {
                         v: RefCell::new(&mut v[r]),
                         u: &u,
                     };
-                    p.as_tensor().inplace_op2(&g, &op)?;
+                    // No gradient is a zero one, stepped without a tensor of zeros.
+                    match g {
+                        Some(g) => p.as_tensor().inplace_op2(&g, &op)?,
+                        None => p.as_tensor().inplace_op1(&op)?,
+                    }
                 }
                 Moments::Device { m, v } => {
+                    let g = match g {
+                        Some(g) => g,
+                        None => p.as_tensor().zeros_like()?,
+                    };
                     step_with_tensor_ops(p, &m.vars()[k], &v.vars()[k], &g, &u)?;
                 }
             }
         }
         Ok(())
+    }
+}
+
+/// Whether every gradient is finite. On the CPU each one is read where it
+/// lies, with no candle op; elsewhere their sum is read back once per
+/// step (a NaN or infinity anywhere makes it non-finite, and so do finite
+/// gradients summing past f32's range: they have diverged as surely).
+fn all_finite(grads: &[Option<Tensor>]) -> Result<bool> {
+    let mut total: Option<Tensor> = None;
+    for g in grads.iter().flatten() {
+        if let Some(finite) = host_finite(g) {
+            if !finite {
+                return Ok(false);
+            }
+            continue;
+        }
+        let sum = g.sum_all()?;
+        total = Some(match total {
+            None => sum,
+            Some(t) => (t + sum)?,
+        });
+    }
+    match total {
+        Some(t) => Ok(t.to_scalar::<f32>()?.is_finite()),
+        None => Ok(true),
+    }
+}
+
+/// Whether a contiguous f32 CPU tensor's values are all finite; `None`
+/// for any other tensor.
+fn host_finite(t: &Tensor) -> Option<bool> {
+    let (storage, layout) = t.storage_and_layout();
+    match (&*storage, layout.contiguous_offsets()) {
+        (candle_core::Storage::Cpu(CpuStorage::F32(v)), Some((a, b))) => {
+            Some(v[a..b].iter().all(|x| x.is_finite()))
+        }
+        _ => None,
     }
 }
 
@@ -265,6 +294,45 @@ struct FusedStep<'a> {
     u: &'a AdamUpdate,
 }
 
+impl FusedStep<'_> {
+    /// The step of `p` on gradient `g` (`None`: zeros).
+    fn run(&self, p: &mut [f32], g: Option<&[f32]>) -> Result<()> {
+        super::count::in_place();
+        let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
+        if p.len() != m.len() || p.len() != v.len() || g.is_some_and(|g| g.len() != p.len()) {
+            candle_core::bail!(
+                "Adam: {} parameters, {} / {} moments, {:?} gradients",
+                p.len(),
+                m.len(),
+                v.len(),
+                g.map(|g| g.len())
+            );
+        }
+        let AdamUpdate { lr, c1, c2 } = *self.u;
+        let step = |(((p, g), m), v): (((&mut f32, f32), &mut f32), &mut f32)| {
+            *m = BETA1 * *m + (1.0 - BETA1) * g;
+            *v = BETA2 * *v + (1.0 - BETA2) * g * g;
+            *p -= lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
+        };
+        let (m, v) = (m.iter_mut(), v.iter_mut());
+        match g {
+            Some(g) => p
+                .iter_mut()
+                .zip(g.iter().copied())
+                .zip(m)
+                .zip(v)
+                .for_each(step),
+            None => p
+                .iter_mut()
+                .zip(std::iter::repeat(0.0))
+                .zip(m)
+                .zip(v)
+                .for_each(step),
+        }
+        Ok(())
+    }
+}
+
 impl InplaceOp2 for FusedStep<'_> {
     fn name(&self) -> &'static str {
         "ccqd-adam-step"
@@ -277,24 +345,22 @@ impl InplaceOp2 for FusedStep<'_> {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<()> {
-        super::count::in_place();
         let (p, g) = in_place_operands(s1, l1, s2, l2, "Adam step")?;
-        let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
-        if p.len() != m.len() || p.len() != v.len() {
-            candle_core::bail!(
-                "Adam: {} parameters, {} / {} moments",
-                p.len(),
-                m.len(),
-                v.len()
-            );
+        self.run(p, Some(g))
+    }
+}
+
+/// The step on a zero gradient.
+impl InplaceOp1 for FusedStep<'_> {
+    fn name(&self) -> &'static str {
+        "ccqd-adam-step-no-gradient"
+    }
+
+    fn cpu_fwd(&self, s: &mut CpuStorage, l: &Layout) -> Result<()> {
+        match (s, l.contiguous_offsets()) {
+            (CpuStorage::F32(p), Some((a, b))) => self.run(&mut p[a..b], None),
+            _ => candle_core::bail!("Adam step: a contiguous f32 tensor is required"),
         }
-        let AdamUpdate { lr, c1, c2 } = *self.u;
-        for (((p, g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
-            *m = BETA1 * *m + (1.0 - BETA1) * g;
-            *v = BETA2 * *v + (1.0 - BETA2) * g * g;
-            *p -= lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
-        }
-        Ok(())
     }
 }
 
@@ -345,6 +411,30 @@ mod tests {
             let err = t.step_weighted(&[(0.5, &good), (0.5, &g)]).unwrap_err();
             assert!(err.to_string().contains("training diverged"));
         }
+    }
+
+    /// A step without gradients (a PeVFA left unpaired) is a step on
+    /// zero gradients, moments and all, without a tensor of zeros.
+    #[test]
+    fn a_step_without_gradient_is_a_step_on_zeros() {
+        let load =
+            || Trainable::load(&shapes(3), &[1.0; 3], &Adam::new(3, 0.1), &Device::Cpu).unwrap();
+        let (mut a, mut b) = (load(), load());
+        for t in [&mut a, &mut b] {
+            let g = grads_of(t, &[2.0, -0.5, 0.0]);
+            t.step(&g).unwrap();
+        }
+        a.step_without_gradient().unwrap();
+        let zeros = grads_of(&b, &[0.0; 3]);
+        b.step(&zeros).unwrap();
+        let stored = |t: &Trainable| {
+            let (mut p, mut adam) = (Vec::new(), Adam::new(3, 0.1));
+            t.store(&mut p, &mut adam).unwrap();
+            (p, adam)
+        };
+        let (sa, sb) = (stored(&a), stored(&b));
+        assert_eq!(sa, sb);
+        assert_ne!(sa.0, vec![1.0; 3], "the moments still move the parameters");
     }
 
     #[test]

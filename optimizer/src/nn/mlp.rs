@@ -81,19 +81,62 @@ impl Mlp {
 
     /// The network on the tensors `vb` holds (names as [`Mlp::shapes`]).
     pub fn build(&self, vb: &VarBuilder) -> Result<MlpNet> {
-        let n = self.sizes.len() - 1;
-        let layers = self
-            .layers()
-            .enumerate()
-            .map(|(l, (i, o))| {
-                Ok(Dense {
-                    w: vb.get((i, o), &format!("{l}.weight"))?,
-                    b: vb.get(o, &format!("{l}.bias"))?,
-                    act: if l + 1 == n { self.output } else { self.hidden },
-                })
-            })
+        let layers = (0..self.sizes.len() - 1)
+            .map(|l| self.dense(vb, l, &format!("{l}.weight")))
             .collect::<Result<Vec<_>>>()?;
         Ok(MlpNet { layers })
+    }
+
+    /// Layer `l`, its weight named `weight`.
+    fn dense(&self, vb: &VarBuilder, l: usize, weight: &str) -> Result<Dense> {
+        let (i, o) = (self.sizes[l], self.sizes[l + 1]);
+        Ok(Dense {
+            w: vb.get((i, o), weight)?,
+            b: vb.get(o, &format!("{l}.bias"))?,
+            act: self.activation(l),
+        })
+    }
+
+    fn activation(&self, l: usize) -> Activation {
+        match l + 2 == self.sizes.len() {
+            true => self.output,
+            false => self.hidden,
+        }
+    }
+
+    /// [`Mlp::shapes`] with the first weight held as two tensors: its first
+    /// `in - c` rows `0.weight.x` and its last `c` rows `0.weight.shared`
+    /// (the flat layout is the same: the rows are contiguous). For inputs
+    /// whose last `c` values are the same on every row ([`SharedSuffixNet`]).
+    pub fn shapes_with_shared_suffix(&self, c: usize) -> Shapes {
+        let mut shapes = self.shapes();
+        let h = self.sizes[1];
+        shapes.splice(
+            0..1,
+            [
+                ("0.weight.x".to_string(), vec![self.sizes[0] - c, h]),
+                ("0.weight.shared".to_string(), vec![c, h]),
+            ],
+        );
+        shapes
+    }
+
+    /// The network on the tensors `vb` holds, named as
+    /// [`Mlp::shapes_with_shared_suffix`] with suffix size `c`.
+    pub fn build_with_shared_suffix(&self, vb: &VarBuilder, c: usize) -> Result<SharedSuffixNet> {
+        let h = self.sizes[1];
+        let first = Dense {
+            w: vb.get((self.sizes[0] - c, h), "0.weight.x")?,
+            b: vb.get(h, "0.bias")?,
+            act: self.activation(0),
+        };
+        Ok(SharedSuffixNet {
+            w_shared: vb.get((c, h), "0.weight.shared")?,
+            first,
+            rest: (1..self.sizes.len() - 1)
+                .map(|l| self.dense(vb, l, &format!("{l}.weight")))
+                .collect::<Result<_>>()?,
+        })
     }
 }
 
@@ -126,23 +169,33 @@ impl Module for MlpNet {
 }
 
 impl MlpNet {
-    /// The forward pass where every input row is `[x_r, shared]`: `x [batch,
-    /// in - c]` varies by row, `shared [c]` is the same for all of them (a
-    /// PeVFA's policy embedding). `shared`'s product with the first layer is
-    /// computed once, as part of that layer's bias, instead of once per row.
-    pub fn forward_with_shared(&self, x: &Tensor, shared: &Tensor) -> Result<Tensor> {
-        let first = &self.layers[0];
-        let k = x.dim(1)?;
-        let c = shared.dim(0)?;
-        let (w_x, w_shared) = (first.w.narrow(0, 0, k)?, first.w.narrow(0, k, c)?);
-        let bias = (&first.b + matmul(&shared.unsqueeze(0)?, &w_shared)?.squeeze(0)?)?;
-        let h = dense(x, &w_x, &bias, first.act)?;
-        self.layers[1..].iter().try_fold(h, |h, l| l.forward(&h))
-    }
-
     /// The last layer (a PeVFA reads a policy's through it).
     pub fn last(&self) -> &Dense {
         self.layers.last().expect("an MLP has a layer")
+    }
+}
+
+/// An MLP on inputs whose every row is `[x_r, shared]`: `x [batch, in -
+/// c]` varies by row, `shared [c]` is the same for all of them (a PeVFA's
+/// policy embedding). `shared`'s product with the first layer is computed
+/// once, as part of that layer's bias, instead of once per row; the first
+/// weight is two tensors, so nothing cuts it, forward or backward.
+#[derive(Clone, Debug)]
+pub struct SharedSuffixNet {
+    /// The first layer on `x` (its weight: the first `in - c` rows).
+    first: Dense,
+    /// The first weight's last `c` rows.
+    w_shared: Tensor,
+    rest: Vec<Dense>,
+}
+
+impl SharedSuffixNet {
+    /// `[batch, out]` of the rows `[x_r, shared]`.
+    pub fn forward(&self, x: &Tensor, shared: &Tensor) -> Result<Tensor> {
+        let f = &self.first;
+        let bias = (&f.b + matmul(&shared.unsqueeze(0)?, &self.w_shared)?.squeeze(0)?)?;
+        let h = dense(x, &f.w, &bias, f.act)?;
+        self.rest.iter().try_fold(h, |h, l| l.forward(&h))
     }
 }
 
@@ -238,8 +291,8 @@ mod tests {
     }
 
     /// A row-constant input suffix gives what the concatenated input gives:
-    /// outputs, parameter gradients, the per-row input gradient, and the
-    /// suffix's gradient summed over rows.
+    /// outputs, parameter gradients (in the same flat order), the per-row
+    /// input gradient, and the suffix's gradient summed over rows.
     #[test]
     fn a_shared_input_suffix_matches_the_concatenated_input() {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(5);
@@ -258,14 +311,22 @@ mod tests {
         let xv = Var::from_tensor(&tensor(x.clone(), batch)).unwrap();
         let sv = Var::from_slice(&shared, c, &dev).unwrap();
         let run = |suffix: bool| {
-            let params = ParamSet::from_flat(&mlp.shapes(), &p, &dev).unwrap();
-            let net = mlp.build(&params.trainable()).unwrap();
-            let y = if suffix {
-                net.forward_with_shared(&xv, &sv).unwrap()
+            let (params, y) = if suffix {
+                let shapes = mlp.shapes_with_shared_suffix(c);
+                let params = ParamSet::from_flat(&shapes, &p, &dev).unwrap();
+                let net = mlp
+                    .build_with_shared_suffix(&params.trainable(), c)
+                    .unwrap();
+                let y = net.forward(&xv, &sv).unwrap();
+                (params, y)
             } else {
+                let params = ParamSet::from_flat(&mlp.shapes(), &p, &dev).unwrap();
+                let net = mlp.build(&params.trainable()).unwrap();
                 let rows = sv.unsqueeze(0).unwrap().broadcast_as((batch, c)).unwrap();
-                net.forward(&Tensor::cat(&[xv.as_tensor(), &rows], 1).unwrap())
-                    .unwrap()
+                let y = net
+                    .forward(&Tensor::cat(&[xv.as_tensor(), &rows], 1).unwrap())
+                    .unwrap();
+                (params, y)
             };
             let w: Vec<f32> = (0..batch).map(|r| r as f32 * 0.3 - 0.7).collect();
             let grads = loss(&y, &w).backward().unwrap();

@@ -97,7 +97,7 @@ mod config;
 
 use crate::algos::config::{Composition, Configs};
 pub use config::{CcqdConfig, Pairing};
-use pevfa::{Pevfa, PolicySplit};
+use pevfa::{DecisionPart, Pevfa, PolicySplit};
 use train::{policy_value_loss, CellSample, LiveUnit, Step};
 
 /// Everything learned per representation.
@@ -395,10 +395,10 @@ impl Emitter for CcqdEmitter {
             .iter()
             .map(|u| LiveUnit::load(self, split, u))
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let cells = ArchiveCells::new(archive, &s.assoc);
+        let cells = ArchiveCells::new(archive, &s.assoc, split, &self.nets.device)?;
         let mut batch = Batch::default();
         for step in 0..self.cfg.train_steps {
-            let draws = self.draw_step(split, &cells, &s.buffer, step, &mut batch, &mut rng)?;
+            let draws = self.draw_step(&cells, &s.buffer, step, &mut batch, &mut rng)?;
             let step = draws.step();
             self.train_step(&mut live, &step)?;
             s.train_steps += 1;
@@ -461,26 +461,36 @@ pub(crate) fn record_associations(
     }
 }
 
-/// The filled cells of the archive at a `tell`, with their policies and
-/// representations, for sampling decision parts.
+/// The filled cells of the archive at a `tell`, with their decision parts
+/// (built once per `tell`, not once per sample) and representations, for
+/// sampling decision parts.
 struct ArchiveCells<'a> {
     filled: Vec<usize>,
-    /// Each filled cell's policy, by cell.
-    by_cell: Vec<Option<&'a [f32]>>,
+    /// Each filled cell's decision part, by cell.
+    decisions: Vec<Option<DecisionPart>>,
     assoc: &'a [Option<u32>],
 }
 
 impl<'a> ArchiveCells<'a> {
-    fn new(archive: &'a Archive, assoc: &'a [Option<u32>]) -> Self {
-        let mut by_cell: Vec<Option<&[f32]>> = vec![None; archive.num_cells()];
+    fn new(
+        archive: &Archive,
+        assoc: &'a [Option<u32>],
+        split: &PolicySplit,
+        dev: &candle_core::Device,
+    ) -> candle_core::Result<Self> {
+        let shapes = split.dec.shapes();
+        let mut decisions = vec![None; archive.num_cells()];
         for (c, e) in archive.elites() {
-            by_cell[c] = Some(e.params.as_slice());
+            let net = split
+                .dec
+                .build(&constants(&shapes, split.parts(&e.params).1, dev)?)?;
+            decisions[c] = Some(DecisionPart::frozen(net)?);
         }
-        ArchiveCells {
+        Ok(ArchiveCells {
             filled: archive.elites().map(|(c, _)| c).collect(),
-            by_cell,
+            decisions,
             assoc,
-        }
+        })
     }
 }
 
@@ -514,11 +524,9 @@ impl CcqdEmitter {
     /// each paired with a representation, with their decision parts.
     fn sample_cells(
         &self,
-        split: &PolicySplit,
         cells: &ArchiveCells,
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<CellSample> {
-        let (dev, dec_shapes) = (&self.nets.device, split.dec.shapes());
         let pairs: Vec<(usize, usize)> = (0..self.cfg.pevfa_cells)
             .map(|_| {
                 let cell = cells.filled[rng.random_range(0..cells.filled.len())];
@@ -527,12 +535,8 @@ impl CcqdEmitter {
             .collect();
         let decs = pairs
             .iter()
-            .map(|&(cell, _)| match cells.by_cell[cell] {
-                Some(policy) => {
-                    split
-                        .dec
-                        .build(&constants(&dec_shapes, split.parts(policy).1, dev)?)
-                }
+            .map(|&(cell, _)| match &cells.decisions[cell] {
+                Some(dec) => Ok(dec.clone()),
                 None => candle_core::bail!("sampled cell {cell} is empty"),
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
@@ -547,7 +551,6 @@ impl CcqdEmitter {
     /// for both losses instead.
     fn draw_step(
         &self,
-        split: &PolicySplit,
         cells: &ArchiveCells,
         buffer: &ReplayBuffer,
         step: usize,
@@ -570,7 +573,7 @@ impl CcqdEmitter {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let (pevfa, pevfa_noise) = match self.pevfa_in_use() {
             Some(_) => {
-                let sample = self.sample_cells(split, cells, rng)?;
+                let sample = self.sample_cells(cells, rng)?;
                 let noise = (0..sample.pairs.len())
                     .map(|_| noise(rng))
                     .collect::<candle_core::Result<Vec<_>>>()?;
@@ -582,7 +585,7 @@ impl CcqdEmitter {
         let shares_cells = self.cfg.shared_cell_sample && self.pevfa_in_use().is_some();
         let rep = match (actor_step, shares_cells) {
             (_, true) => None,
-            (true, false) => Some(self.sample_cells(split, cells, rng)?),
+            (true, false) => Some(self.sample_cells(cells, rng)?),
             (false, false) => Some(CellSample::default()),
         };
         Ok(StepDraws {
@@ -673,7 +676,7 @@ impl CcqdEmitter {
                 };
                 let adam = Adam::new(dec.len(), self.pg_lr);
                 let mut dec = Trainable::load(&dec_shapes, dec, &adam, dev)?;
-                let net = split.dec.build(&dec.params.trainable())?;
+                let net = DecisionPart::live(split.dec.build(&dec.params.trainable())?);
                 for obs in batches {
                     let h = rep.forward(obs)?;
                     let loss = policy_value_loss(value.as_value(), &h, &net, obs)?;

@@ -12,7 +12,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use rand::Rng;
 
-use crate::nn::mlp::Dense;
+use crate::nn::mlp::{Dense, SharedSuffixNet};
 use crate::nn::{Activation, Mlp, MlpNet, Shapes};
 use crate::policy::MlpLayout;
 
@@ -115,23 +115,29 @@ impl Pevfa {
         p
     }
 
-    /// Tensor names and shapes in flat order: `encoder.*`, then `head.*`.
+    /// Tensor names and shapes in flat order: `encoder.*`, then `head.*`,
+    /// the head's first weight in two (its rows for `[s, a]`, then for `chi`).
     pub fn shapes(&self) -> Shapes {
-        let prefixed = |p: &str, m: &Mlp| {
-            m.shapes()
+        let prefixed = |p: &str, shapes: Shapes| {
+            shapes
                 .into_iter()
                 .map(|(n, s)| (format!("{p}.{n}"), s))
                 .collect::<Shapes>()
         };
-        let mut s = prefixed("encoder", &self.encoder);
-        s.extend(prefixed("head", &self.head));
+        let mut s = prefixed("encoder", self.encoder.shapes());
+        s.extend(prefixed(
+            "head",
+            self.head.shapes_with_shared_suffix(self.chi_dim()),
+        ));
         s
     }
 
     pub fn build(&self, vb: &VarBuilder) -> Result<PevfaNet> {
         Ok(PevfaNet {
             encoder: self.encoder.build(&vb.pp("encoder"))?,
-            head: self.head.build(&vb.pp("head"))?,
+            head: self
+                .head
+                .build_with_shared_suffix(&vb.pp("head"), self.chi_dim())?,
         })
     }
 }
@@ -139,22 +145,54 @@ impl Pevfa {
 /// A PeVFA as candle modules.
 pub struct PevfaNet {
     pub encoder: MlpNet,
-    pub head: MlpNet,
+    pub head: SharedSuffixNet,
 }
 
 impl PevfaNet {
-    /// `chi(theta)` `[chi_dim]` from the decision part's last layer (`W [h, A]`,
-    /// `b [A]`): the mean over the `A` rows `[W[:, j], b[j]]` of the encoder.
-    pub fn chi(&self, last: &Dense) -> Result<Tensor> {
-        let rows = Tensor::cat(&[&last.w.t()?, &last.b.unsqueeze(1)?], 1)?;
-        self.encoder.forward(&rows)?.mean(0)
+    /// `chi(theta)` `[chi_dim]` from a decision part's rows ([`chi_rows`]):
+    /// their mean through the encoder.
+    pub fn chi(&self, rows: &Tensor) -> Result<Tensor> {
+        self.encoder.forward(rows)?.mean(0)
     }
 
     /// `P(s, a, chi)` `[batch, 1]`. `chi` is the same for every row, so its
-    /// share of the head's first layer is computed once
-    /// ([`MlpNet::forward_with_shared`]).
+    /// share of the head's first layer is computed once ([`SharedSuffixNet`]).
     pub fn value(&self, obs: &Tensor, actions: &Tensor, chi: &Tensor) -> Result<Tensor> {
-        self.head
-            .forward_with_shared(&Tensor::cat(&[obs, actions], 1)?, chi)
+        self.head.forward(&Tensor::cat(&[obs, actions], 1)?, chi)
+    }
+}
+
+/// What `chi` reads of a decision part: its last layer (`W [h, A]`, `b
+/// [A]`) as the `A` rows `[W[:, j], b[j]]`, `[A, h + 1]`.
+pub fn chi_rows(last: &Dense) -> Result<Tensor> {
+    Tensor::cat(&[&last.w.t()?, &last.b.unsqueeze(1)?], 1)
+}
+
+/// A decision part as the policy losses read it: its network and, for a
+/// frozen one (an archive cell's), `chi`'s rows computed once, not once per
+/// use; a trained one's rows are read from its current weights.
+#[derive(Clone)]
+pub struct DecisionPart {
+    pub net: MlpNet,
+    rows: Option<Tensor>,
+}
+
+impl DecisionPart {
+    /// A decision part whose weights change as it trains.
+    pub fn live(net: MlpNet) -> Self {
+        DecisionPart { net, rows: None }
+    }
+
+    /// A decision part that stays as it is.
+    pub fn frozen(net: MlpNet) -> Result<Self> {
+        let rows = Some(chi_rows(net.last())?);
+        Ok(DecisionPart { net, rows })
+    }
+
+    pub fn chi_rows(&self) -> Result<Tensor> {
+        match &self.rows {
+            Some(rows) => Ok(rows.clone()),
+            None => chi_rows(self.net.last()),
+        }
     }
 }

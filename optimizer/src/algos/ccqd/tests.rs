@@ -215,7 +215,8 @@ fn chi_of(split: &PolicySplit, pv: &Pevfa, params: &[f32], dec: &[f32]) -> Vec<f
         .dec
         .build(&constants(&split.dec.shapes(), dec, &dev).unwrap())
         .unwrap();
-    net.chi(d.last()).unwrap().to_vec1::<f32>().unwrap()
+    let rows = super::pevfa::chi_rows(d.last()).unwrap();
+    net.chi(&rows).unwrap().to_vec1::<f32>().unwrap()
 }
 
 #[test]
@@ -265,6 +266,7 @@ fn policy_value_grads(
         split.dec.build(&d.trainable()).unwrap(),
     );
     let obs = candle_core::Tensor::from_slice(obs, (obs.len() / 3, 3), &dev).unwrap();
+    let dn = super::pevfa::DecisionPart::live(dn);
     let loss = policy_value_loss(value, &rn.forward(&obs).unwrap(), &dn, &obs).unwrap();
     let g = loss.backward().unwrap();
     (
@@ -598,10 +600,10 @@ fn step_draws(extra: &[&str]) -> StepDraws {
     let c = config(&flags);
     let (e, st, archive) = run(&c, 1);
     let s = ccqd(&st);
-    let cells = ArchiveCells::new(&archive, &s.assoc);
+    let cells = ArchiveCells::new(&archive, &s.assoc, &e.split, &e.nets.device).unwrap();
     let mut batch = Batch::default();
     let mut rng = ChaCha8Rng::seed_from_u64(11);
-    e.draw_step(&e.split, &cells, &s.buffer, 0, &mut batch, &mut rng)
+    e.draw_step(&cells, &s.buffer, 0, &mut batch, &mut rng)
         .unwrap()
 }
 

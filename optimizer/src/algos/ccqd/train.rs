@@ -24,7 +24,7 @@ use candle_core::backprop::GradStore;
 use candle_core::{Device, Module, Result, Tensor};
 use rayon::prelude::*;
 
-use super::pevfa::{Pevfa, PevfaNet, PolicySplit};
+use super::pevfa::{DecisionPart, Pevfa, PevfaNet, PolicySplit};
 use super::{CcqdEmitter, RepUnit};
 use crate::learn::td3::{
     bellman_target, q_value, regression_loss, smoothed_action, td_targets, LiveTwin, MiniBatch,
@@ -55,10 +55,15 @@ impl FrozenValue {
 
 /// `-mean V(s, dec(h))` for a representation's output `h = rep(s)` and a
 /// decision part `dec`; through a PeVFA the value also reads `chi(dec)`.
-pub fn policy_value_loss(value: Value, h: &Tensor, dec: &MlpNet, obs: &Tensor) -> Result<Tensor> {
-    let actions = dec.forward(h)?;
+pub fn policy_value_loss(
+    value: Value,
+    h: &Tensor,
+    dec: &DecisionPart,
+    obs: &Tensor,
+) -> Result<Tensor> {
+    let actions = dec.net.forward(h)?;
     let v = match value {
-        Value::Pevfa(p) => p.value(obs, &actions, &p.chi(dec.last())?)?,
+        Value::Pevfa(p) => p.value(obs, &actions, &p.chi(&dec.chi_rows()?)?)?,
         Value::Critic(q) => q_value(q, obs, &actions)?,
     };
     v.mean_all()?.neg()
@@ -113,7 +118,7 @@ pub struct LiveUnit {
     q: LiveTwin,
     pevfa: Option<LivePevfa>,
     rep_net: MlpNet,
-    greedy_net: MlpNet,
+    greedy_net: DecisionPart,
     rep_target_net: MlpNet,
     greedy_target_net: MlpNet,
 }
@@ -132,7 +137,7 @@ impl LiveUnit {
         };
         Ok(LiveUnit {
             rep_net: split.rep.build(&rep.params.trainable())?,
-            greedy_net: split.dec.build(&greedy.params.trainable())?,
+            greedy_net: DecisionPart::live(split.dec.build(&greedy.params.trainable())?),
             rep_target_net: split.rep.build(&rep_target.frozen())?,
             greedy_target_net: split.dec.build(&greedy_target.frozen())?,
             q: LiveTwin::load(&e.nets, &u.q)?,
@@ -163,7 +168,7 @@ pub struct CellSample {
     /// (cell, representation).
     pub pairs: Vec<(usize, usize)>,
     /// Their decision parts, frozen, in the order of `pairs`.
-    pub decs: Vec<MlpNet>,
+    pub decs: Vec<DecisionPart>,
 }
 
 /// The inputs of one training step.
@@ -237,8 +242,10 @@ impl CcqdEmitter {
                 Ok(Some(loss.backward()?))
             })
             .collect::<Result<_>>()?;
-        // Phase 2: PeVFAs and critics; every representation's target stays as it was.
-        let rep_targets: Vec<MlpNet> = units.iter().map(|u| u.rep_target_net.clone()).collect();
+        // Phase 2: PeVFAs and critics; every representation's target stays
+        // as it was, so each one's features of s' are computed once, for its
+        // critic's target and every PeVFA term paired with it.
+        let next_h = self.next_features(units, step)?;
         units
             .par_iter_mut()
             .enumerate()
@@ -248,12 +255,13 @@ impl CcqdEmitter {
                     let group: Vec<usize> = (0..pairs.len())
                         .filter(|&j| self.pevfa_of(pairs[j].1) == i)
                         .collect();
-                    self.pevfa_update(u, &group, step, &rep_targets)?;
+                    self.pevfa_update(u, &group, step, &next_h)?;
                 }
                 if let Some(noise) = &step.critic_noise[i] {
-                    let next = u
-                        .greedy_target_net
-                        .forward(&u.rep_target_net.forward(&step.batch.next_obs)?)?;
+                    let Some(h) = &next_h[i] else {
+                        candle_core::bail!("representation {i}'s features of s' were not computed");
+                    };
+                    let next = u.greedy_target_net.forward(h)?;
                     let y = td_targets(&self.td3, &next, &u.q, step.batch, noise)?;
                     u.q.regress(step.batch, &y)?;
                     u.q.soft_update(self.td3.tau)?;
@@ -276,9 +284,23 @@ impl CcqdEmitter {
             })
     }
 
+    /// `rep'_i(s')` of each representation `i` whose critic trains this
+    /// step or that a PeVFA term is paired with (`None` for the others).
+    fn next_features(&self, units: &[LiveUnit], step: &Step) -> Result<Vec<Option<Tensor>>> {
+        let paired = |i: usize| step.pevfa.pairs.iter().any(|&(_, r)| r == i);
+        units
+            .par_iter()
+            .enumerate()
+            .map(|(i, u)| match step.critic_noise[i].is_some() || paired(i) {
+                true => u.rep_target_net.forward(&step.batch.next_obs).map(Some),
+                false => Ok(None),
+            })
+            .collect()
+    }
+
     /// TD update of `u`'s twin PeVFA over the decision parts `group`
     /// (indices into `step.pevfa`), each acting through its paired target
-    /// representation with its own noise: `P_k(s, a, chi_k(d_j))` regresses
+    /// representation (its features of s' in `next_h`) with its own noise: `P_k(s, a, chi_k(d_j))` regresses
     /// to `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
     /// With `group` empty the PeVFA still steps (zero gradient), as in the
     /// official code, where one Adam update covers every PeVFA (unless the
@@ -288,7 +310,7 @@ impl CcqdEmitter {
         u: &mut LiveUnit,
         group: &[usize],
         step: &Step,
-        rep_targets: &[MlpNet],
+        next_h: &[Option<Tensor>],
     ) -> Result<()> {
         let Some(pv) = u.pevfa.as_mut() else {
             candle_core::bail!("a PeVFA update on a representation without a live PeVFA");
@@ -300,15 +322,19 @@ impl CcqdEmitter {
         let mut losses: [Option<Tensor>; 2] = [None, None];
         for &j in group {
             let dec = &step.pevfa.decs[j];
-            let h = rep_targets[step.pevfa.pairs[j].1].forward(&b.next_obs)?;
-            let next_a = smoothed_action(&self.td3, &dec.forward(&h)?, &step.pevfa_noise[j])?;
+            let r = step.pevfa.pairs[j].1;
+            let Some(h) = &next_h[r] else {
+                candle_core::bail!("representation {r}'s features of s' were not computed");
+            };
+            let next_a = smoothed_action(&self.td3, &dec.net.forward(h)?, &step.pevfa_noise[j])?;
+            let rows = dec.chi_rows()?;
             let [t1, t2] = &pv.target_nets;
             let next_q = t1
-                .value(&b.next_obs, &next_a, &t1.chi(dec.last())?)?
-                .minimum(&t2.value(&b.next_obs, &next_a, &t2.chi(dec.last())?)?)?;
+                .value(&b.next_obs, &next_a, &t1.chi(&rows)?)?
+                .minimum(&t2.value(&b.next_obs, &next_a, &t2.chi(&rows)?)?)?;
             let y = bellman_target(&self.td3, b, &next_q)?;
             for (net, loss) in pv.online_nets.iter().zip(losses.iter_mut()) {
-                let q = net.value(&b.obs, &b.actions, &net.chi(dec.last())?)?;
+                let q = net.value(&b.obs, &b.actions, &net.chi(&rows)?)?;
                 let l = regression_loss(&q, b, &y)?;
                 *loss = Some(match loss.take() {
                     Some(sum) => (sum + l)?,
