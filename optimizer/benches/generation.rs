@@ -16,15 +16,24 @@
 //! `BENCH_GENERATIONS` generations (default 3), after a first one of
 //! random policies; the algorithms alternate generation by generation, so
 //! that the machine's drift falls on both.
+//!
+//! A second table times the products alone: one more generation records
+//! every product's shape and layout (`nn::count::recording`), and each
+//! distinct one is run on its own, on every thread at once, on operands of
+//! its layout. Their sum is the floor for any way of running the same
+//! products (stacking networks over today's per-network products, say):
+//! it says how much of the time is the products and how much everything
+//! around them.
 
 mod common;
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use ccqd_optimizer::algos::{emitter_for, Algo, EmitterState, RunEmitter};
 use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
 use ccqd_optimizer::learn::replay::transition::Transition;
-use ccqd_optimizer::nn::count::Counts;
+use ccqd_optimizer::nn::count::{recording, Counts, Product};
 use ccqd_optimizer::policy::{MlpLayout, PolicyLayout};
 use ccqd_optimizer::qd::archive::{Archive, Elite, Tessellation};
 use ccqd_optimizer::qd::emitter::Feedback;
@@ -53,6 +62,8 @@ struct Side {
     rng: ChaCha8Rng,
     /// Per measured generation: (ask s, tell s, ask counts, tell counts).
     rows: Vec<(f64, f64, Counts, Counts)>,
+    /// The products of one recorded generation, by shape.
+    products: BTreeMap<Product, u64>,
 }
 
 impl Side {
@@ -80,6 +91,7 @@ impl Side {
             layout,
             rng,
             rows: Vec::new(),
+            products: BTreeMap::new(),
         }
     }
 
@@ -144,6 +156,69 @@ impl Side {
     }
 }
 
+/// Seconds `products` take alone on `threads` threads: each shape run
+/// `reps` times on every thread at once (each thread on its own operands),
+/// its time per product weighted by its count, shared over the threads.
+fn products_alone_s(products: &BTreeMap<Product, u64>, threads: usize) -> f64 {
+    products
+        .iter()
+        .map(|(p, &count)| {
+            let reps = count.clamp(20, 400) as usize;
+            let t = Instant::now();
+            std::thread::scope(|s| {
+                for _ in 0..threads {
+                    s.spawn(|| run_product(p, reps));
+                }
+            });
+            count as f64 * t.elapsed().as_secs_f64() / reps as f64 / threads as f64
+        })
+        .sum()
+}
+
+/// `reps` products of `p`'s shape and layout, as `nn::ops` calls gemm.
+fn run_product(p: &Product, reps: usize) {
+    let (m, k, n) = (p.m, p.k, p.n);
+    let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+    let mut c = vec![0.0f32; m * n];
+    // (column stride, row stride) of a row-major matrix of `cols`
+    // columns, or of the transpose view of a row-major `[cols, rows]` one.
+    let strides = |transposed: bool, rows: usize, cols: usize| match transposed {
+        false => (1, cols as isize),
+        true => (rows as isize, 1),
+    };
+    let (a_cs, a_rs) = strides(p.a_transposed, m, k);
+    let (b_cs, b_rs) = strides(p.b_transposed, k, n);
+    for _ in 0..reps {
+        // SAFETY: a, b and c hold m k, k n and m n values, read with the
+        // strides of their layouts.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                c.as_mut_ptr(),
+                1,
+                n as isize,
+                p.accumulate,
+                a.as_ptr(),
+                a_cs,
+                a_rs,
+                b.as_ptr(),
+                b_cs,
+                b_rs,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+    }
+    std::hint::black_box(&c);
+}
+
 /// Random fitness and descriptors, and `EPISODE` random transitions per policy.
 fn synthetic_evaluation(n: usize, rng: &mut ChaCha8Rng) -> Evaluation {
     let mut values =
@@ -182,6 +257,11 @@ fn main() {
             side.generation();
         }
     }
+    for side in &mut sides {
+        let ((), products) = recording(|| side.generation());
+        side.rows.pop();
+        side.products = products;
+    }
     let ceiling = median(vec![ceiling_before, matmul_gflops(threads)]);
     println!("One generation's training part at the cpu preset (hopper_uni's shapes, env replaced by random data), on {threads} threads:");
     println!();
@@ -205,4 +285,23 @@ fn main() {
     }
     println!();
     println!("ceiling: matmul 256^3 on {threads} threads side by side, {ceiling:.0} GFLOP/s (median of a reading before and after); medians over {generations} generations after a random first one");
+    println!();
+    println!("The same generations' products alone (one recorded generation's shapes and layouts, each timed on its own on {threads} threads):");
+    println!();
+    println!("| algo | products | distinct shapes | products alone s | their GFLOP/s | / ceiling | training s / products alone s |");
+    println!("|---|---|---|---|---|---|---|");
+    for side in &sides {
+        let alone = products_alone_s(&side.products, threads);
+        let flops: u64 = side.products.iter().map(|(p, c)| p.flops() * c).sum();
+        let count: u64 = side.products.values().sum();
+        let gflops = flops as f64 / 1e9 / alone;
+        let seconds = median(side.rows.iter().map(|r| r.0 + r.1).collect());
+        println!(
+            "| {} | {count} | {} | {alone:.2} | {gflops:.0} | {:.2} | {:.2} |",
+            side.algo.name(),
+            side.products.len(),
+            gflops / ceiling,
+            seconds / alone,
+        );
+    }
 }

@@ -3,20 +3,62 @@
 //! the candle ops issued (every tensor candle created, views included,
 //! plus the in-place steps of Adam and Polyak, which create none).
 //!
+//! [`recording`] also lists the products' shapes, so that a bench can time
+//! the products alone at the shapes a piece of work used: what anything
+//! that keeps those products (and so their results) can at best reach.
+//!
 //! Counters are process-wide: read them around one piece of work with
 //! nothing else running. Products off the CPU are candle's own and are not
 //! counted.
 
-use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering::Relaxed};
+use std::sync::Mutex;
 
 use candle_core::{DType, Device, Tensor};
 
 static PRODUCT_FLOPS: AtomicU64 = AtomicU64::new(0);
 static IN_PLACE_OPS: AtomicU64 = AtomicU64::new(0);
+static RECORDING: AtomicBool = AtomicBool::new(false);
+static PRODUCTS: Mutex<BTreeMap<Product, u64>> = Mutex::new(BTreeMap::new());
 
-/// Records one `[m, k] @ [k, n]` product.
-pub(crate) fn product(m: usize, k: usize, n: usize) {
-    PRODUCT_FLOPS.fetch_add(2 * (m * k * n) as u64, Relaxed);
+/// One product `c (+)= a @ b`, `a [m, k]`, `b [k, n]`, as the kernel ran it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Product {
+    pub m: usize,
+    pub k: usize,
+    pub n: usize,
+    /// Whether the operand was read column-major (a transposed view).
+    pub a_transposed: bool,
+    pub b_transposed: bool,
+    /// Whether the product was added onto `c` (a dense layer's bias).
+    pub accumulate: bool,
+}
+
+impl Product {
+    pub fn flops(&self) -> u64 {
+        2 * (self.m * self.k * self.n) as u64
+    }
+}
+
+/// Records one product.
+pub(crate) fn product(p: Product) {
+    PRODUCT_FLOPS.fetch_add(p.flops(), Relaxed);
+    if RECORDING.load(Relaxed) {
+        let mut all = PRODUCTS.lock().unwrap_or_else(|e| e.into_inner());
+        *all.entry(p).or_insert(0) += 1;
+    }
+}
+
+/// Runs `work`, and returns with its result how many products of each
+/// shape it ran (on every thread).
+pub fn recording<T>(work: impl FnOnce() -> T) -> (T, BTreeMap<Product, u64>) {
+    PRODUCTS.lock().unwrap_or_else(|e| e.into_inner()).clear();
+    RECORDING.store(true, Relaxed);
+    let out = work();
+    RECORDING.store(false, Relaxed);
+    let all = std::mem::take(&mut *PRODUCTS.lock().unwrap_or_else(|e| e.into_inner()));
+    (out, all)
 }
 
 /// Records one in-place op (it creates no tensor, so the id count misses it).
@@ -81,5 +123,26 @@ mod tests {
         assert!(done.ops >= 3, "matmul, t, add: {done:?}");
         let quiet = Counts::now();
         assert_eq!(quiet.since(quiet), Counts { flops: 0, ops: 0 });
+    }
+
+    #[test]
+    fn recording_lists_each_product_with_its_layout() {
+        let a = Tensor::ones((3, 4), DType::F32, &Device::Cpu).unwrap();
+        let b = Tensor::ones((5, 4), DType::F32, &Device::Cpu).unwrap();
+        let ((), seen) = recording(|| {
+            matmul(&a, &b.t().unwrap()).unwrap();
+            matmul(&a, &b.t().unwrap()).unwrap();
+        });
+        let ours = Product {
+            m: 3,
+            k: 4,
+            n: 5,
+            a_transposed: false,
+            b_transposed: true,
+            accumulate: false,
+        };
+        // Others' products may land in the map too (tests run side by side).
+        assert!(seen.get(&ours).is_some_and(|&c| c >= 2), "{seen:?}");
+        assert_eq!(ours.flops(), 120);
     }
 }

@@ -103,7 +103,15 @@ unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
     if m == 0 || n == 0 {
         return;
     }
-    super::count::product(m, k, n);
+    // Column-major views are the transposes the backward passes read.
+    super::count::product(super::count::Product {
+        m,
+        k,
+        n,
+        a_transposed: a.rs == 1 && a.cs != 1,
+        b_transposed: b.rs == 1 && b.cs != 1,
+        accumulate,
+    });
     // SAFETY: `view` checked that every (row, col) of `a` and `b` lies in
     // its slice; the caller vouches for `c`.
     unsafe {
