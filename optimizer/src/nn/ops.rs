@@ -37,6 +37,71 @@ pub fn dense(x: &Tensor, w: &Tensor, bias: &Tensor, act: Activation) -> Result<T
     }
 }
 
+/// `[a, b]` side by side: `a [rows, ka]`, `b [rows, kb]` -> `[rows, ka + kb]`
+/// (a critic's `[s, a]`). Unlike `Tensor::cat`, whose backward pass gives
+/// every input a gradient, it gives one only to inputs that autograd
+/// tracks: the observations beside a policy's actions get none.
+pub fn cat_columns(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if a.device().is_cpu() {
+        a.apply_op2(b, CatColumns)
+    } else {
+        Tensor::cat(&[a, b], 1)
+    }
+}
+
+struct CatColumns;
+
+impl CustomOp2 for CatColumns {
+    fn name(&self) -> &'static str {
+        "ccqd-cat-columns"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (view(s1, l1, "cat")?, view(s2, l2, "cat")?);
+        if a.rows != b.rows {
+            candle_core::bail!(
+                "cat: [{}, {}] beside [{}, {}]",
+                a.rows,
+                a.cols,
+                b.rows,
+                b.cols
+            );
+        }
+        let mut out = Vec::with_capacity(a.rows * (a.cols + b.cols));
+        for r in 0..a.rows {
+            for v in [&a, &b] {
+                out.extend((0..v.cols).map(|c| v.data[r * v.rs + c * v.cs]));
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from((a.rows, a.cols + b.cols))))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let ka = a.dim(1)?;
+        let da = match wants_grad(a) {
+            true => Some(grad.narrow(1, 0, ka)?),
+            false => None,
+        };
+        let db = match wants_grad(b) {
+            true => Some(grad.narrow(1, ka, b.dim(1)?)?),
+            false => None,
+        };
+        Ok((da, db))
+    }
+}
+
 /// [`dense`] from candle's own ops (the path off the CPU).
 pub(crate) fn dense_composed(
     x: &Tensor,
@@ -419,6 +484,39 @@ mod tests {
             assert!(g.get(w.as_tensor()).is_none(), "no gradient for a constant");
             assert!(g.get(&x).is_some());
         }
+    }
+
+    /// `cat_columns` is `Tensor::cat` on columns, values and gradients,
+    /// on plain and transposed views; an input autograd does not track
+    /// gets no gradient.
+    #[test]
+    fn cat_columns_matches_cat_and_leaves_constants_without_gradients() {
+        let (obs, act) = (
+            tensor(4, 3, 0.1),
+            Var::from_tensor(&tensor(4, 2, 0.2)).unwrap(),
+        );
+        let weights = tensor(4, 5, 0.3);
+        let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
+        let ours = cat_columns(&obs, &act).unwrap();
+        let theirs = Tensor::cat(&[&obs, act.as_tensor()], 1).unwrap();
+        close(&ours, &theirs, 0.0);
+        let (go, gt) = (
+            loss(ours).backward().unwrap(),
+            loss(theirs).backward().unwrap(),
+        );
+        close(go.get(&act).unwrap(), gt.get(&act).unwrap(), 0.0);
+        assert!(go.get(&obs).is_none(), "no gradient for the constant");
+        assert!(gt.get(&obs).is_some(), "which candle's cat gives it");
+        let t = tensor(2, 4, 0.4).t().unwrap();
+        close(
+            &cat_columns(&t, &obs).unwrap(),
+            &Tensor::cat(&[&t.contiguous().unwrap(), &obs], 1).unwrap(),
+            0.0,
+        );
+        assert!(
+            cat_columns(&obs, &tensor(3, 2, 0.0)).is_err(),
+            "rows differ"
+        );
     }
 
     #[test]

@@ -13,6 +13,7 @@ use candle_nn::VarBuilder;
 use rand::Rng;
 
 use crate::nn::mlp::{Dense, SharedSuffixNet};
+use crate::nn::ops::cat_columns;
 use crate::nn::{Activation, Mlp, MlpNet, Shapes};
 use crate::policy::MlpLayout;
 
@@ -158,7 +159,7 @@ impl PevfaNet {
     /// `P(s, a, chi)` `[batch, 1]`. `chi` is the same for every row, so its
     /// share of the head's first layer is computed once ([`SharedSuffixNet`]).
     pub fn value(&self, obs: &Tensor, actions: &Tensor, chi: &Tensor) -> Result<Tensor> {
-        self.head.forward(&Tensor::cat(&[obs, actions], 1)?, chi)
+        self.head.forward(&cat_columns(obs, actions)?, chi)
     }
 }
 

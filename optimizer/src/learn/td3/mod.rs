@@ -14,6 +14,7 @@ use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
+use crate::nn::ops::cat_columns;
 use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::MlpLayout;
 
@@ -117,7 +118,7 @@ impl MiniBatch {
 
 /// `Q(s, a)` of one critic, `[batch, 1]`.
 pub fn q_value(critic: &MlpNet, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
-    critic.forward(&Tensor::cat(&[obs, actions], 1)?)
+    critic.forward(&cat_columns(obs, actions)?)
 }
 
 /// The target policy's smoothed action `clip(pi'(s') + clip(noise, -c, c), -1, 1)`
