@@ -6,9 +6,11 @@
 //! * [`mlp`]: the MLP architecture and the network as a `Module`;
 //! * [`conv`]: the conv policy for image observations (its convolutions
 //!   unfolded onto the same products);
-//! * [`ops`]: the two products networks are made of (`matmul`, `dense`);
+//! * [`ops`]: the products networks are made of (`matmul`, `dense`, and
+//!   their grouped forms for stacked networks);
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
+//! * [`stacked`]: `n` same-shaped networks trained as one;
 //! * [`adam`]: Adam, its checkpointed state and its step;
 //! * [`count`]: FLOPs and candle ops done so far, for benchmarks;
 //! * [`device`]: cpu or cuda.
@@ -39,6 +41,7 @@ pub mod device;
 pub mod mlp;
 pub mod ops;
 pub mod params;
+pub mod stacked;
 
 pub use activation::Activation;
 pub use adam::{Adam, Trainable};

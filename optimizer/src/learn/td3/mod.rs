@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::nn::ops::cat_columns;
+use crate::nn::stacked::{Stack, StackedMlp};
 use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::MlpLayout;
 
@@ -396,7 +397,9 @@ pub struct PgSettings {
 
 /// Trains each of `parents` for `pg.steps` Adam steps (fresh state, rate `pg.lr`)
 /// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
-/// minibatches drawn with its own seed.
+/// minibatches drawn with its own seed. The offspring train as one
+/// stacked network ([`crate::nn::stacked`]), each as it would alone, bit
+/// for bit.
 pub fn pg_variation(
     nets: &Td3Nets,
     q1: &[f32],
@@ -405,19 +408,42 @@ pub fn pg_variation(
     seeds: &[u64],
     pg: PgSettings,
 ) -> Result<Vec<Vec<f32>>> {
-    let critic = nets.frozen_critic(q1)?;
-    train_offspring(
-        nets,
-        buffer,
-        parents,
-        seeds,
-        pg,
-        |_| (),
-        |_, actor, net, obs| actor.step(&policy_loss(net, &critic, obs)?.backward()?),
-    )
+    assert_eq!(parents.len(), seeds.len(), "one seed per parent");
+    let n = parents.len();
+    if buffer.is_empty() || n == 0 {
+        return Ok(parents);
+    }
+    let stack = Stack::new("PG offspring", nets.actor.shapes(), n);
+    let flat = stack.join(&parents)?;
+    let adam = Adam::new(flat.len(), pg.lr);
+    let mut actor = Trainable::load(&stack.shapes(), &flat, &adam, &nets.device)?;
+    let net = StackedMlp::build(&nets.actor, &actor.params.trainable(), n)?;
+    let critic = StackedMlp::repeated(&nets.frozen_critic(q1)?, n)?;
+    let mut rngs: Vec<ChaCha8Rng> = seeds
+        .iter()
+        .map(|&s| ChaCha8Rng::seed_from_u64(s))
+        .collect();
+    let (mut batch, mut obs) = (Batch::default(), Vec::new());
+    for _ in 0..pg.steps {
+        obs.clear();
+        for rng in &mut rngs {
+            buffer.sample_into(rng, pg.batch_size, &mut batch);
+            obs.extend_from_slice(&batch.obs);
+        }
+        let rows = obs.len() / n / nets.obs_dim.max(1);
+        let obs = Tensor::from_slice(&obs, (n, rows, nets.obs_dim), &nets.device)?;
+        let q = critic.forward(&cat_columns(&obs, &net.forward(&obs)?)?)?;
+        // Each offspring's loss is its own -mean Q1 over its rows.
+        let loss = q.sum_all()?.affine(-1.0 / rows as f64, 0.0)?;
+        let grads = loss.backward()?;
+        stack.check_gradients(&actor.params, &grads)?;
+        actor.step(&grads)?;
+    }
+    stack.split(&actor.params.to_flat()?)
 }
 
-/// The loop of every gradient variation operator: each of `parents` takes
+/// The loop of a gradient variation operator whose step is its own
+/// (OMG-MEGA's): each of `parents` takes
 /// `pg.steps` Adam steps (fresh state, rate `pg.lr`), each `step(own,
 /// actor, net, obs)` on a minibatch of its own; `own` is what `init` draws
 /// for the offspring first (OMG-MEGA: its coefficients), from the
