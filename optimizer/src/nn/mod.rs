@@ -6,11 +6,10 @@
 //! * [`mlp`]: the MLP architecture and the network as a `Module`;
 //! * [`conv`]: the conv policy for image observations (its convolutions
 //!   unfolded onto the same products);
-//! * [`ops`]: the products networks are made of (`matmul`, `dense`, and
-//!   their grouped forms for stacked networks);
+//! * [`ops`]: the two products networks are made of (`matmul`, `dense`);
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
-//! * [`stacked`]: `n` same-shaped networks trained as one;
+//! * [`stacked`]: `n` same-shaped MLPs trained as one, one op per pass;
 //! * [`adam`]: Adam, its checkpointed state and its step;
 //! * [`count`]: FLOPs and candle ops done so far, for benchmarks;
 //! * [`device`]: cpu or cuda.

@@ -119,32 +119,9 @@ pub(crate) fn dense_composed(
     act.apply_tensor(&x.matmul(w)?.broadcast_add(bias)?)
 }
 
-/// `a[i] @ b[i]` for every slice `i`: `a [n, m, k]`, `b [n, k, p]` ->
-/// `[n, m, p]`. Each slice's product is [`matmul`]'s (one thread, the same
-/// gemm call, so the same bits); the slices run side by side on rayon's
-/// pool. A stride-0 first dimension (`broadcast_as`) repeats one matrix.
-pub fn grouped_matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    if a.device().is_cpu() {
-        a.apply_op2(b, GroupedMatMul)
-    } else {
-        a.matmul(b)
-    }
-}
-
-/// `act(x[i] @ w[i] + bias[i])` for every slice `i`: `x [n, batch, in]`,
-/// `w [n, in, out]`, `bias [n, out]` -> `[n, batch, out]`; slice `i` is
-/// [`dense`]'s result on `(x[i], w[i], bias[i])`, bit for bit.
-pub fn grouped_dense(x: &Tensor, w: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
-    if x.device().is_cpu() {
-        x.apply_op3(w, bias, GroupedDense(act))
-    } else {
-        act.apply_tensor(&x.matmul(w)?.broadcast_add(&bias.unsqueeze(1)?)?)
-    }
-}
-
 /// The 2-D views of the slices of a 3-D f32 CPU storage `[n, rows, cols]`
 /// (any strides), each checked to lie in the storage.
-fn slices<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<Vec<View<'a>>> {
+pub(super) fn slices<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<Vec<View<'a>>> {
     let CpuStorage::F32(data) = s else {
         candle_core::bail!("{what}: the networks are f32");
     };
@@ -171,232 +148,38 @@ fn slices<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<Vec<View<'a>>
         .collect()
 }
 
-/// The slice views of two stacked operands, their counts and inner
-/// dimensions checked.
-fn grouped_operands<'a>(
-    s1: &'a CpuStorage,
-    l1: &Layout,
-    s2: &'a CpuStorage,
-    l2: &Layout,
-    what: &str,
-) -> Result<(Vec<View<'a>>, Vec<View<'a>>)> {
-    let (a, b) = (slices(s1, l1, what)?, slices(s2, l2, what)?);
-    if a.len() != b.len() {
-        candle_core::bail!("{what}: {} slices against {}", a.len(), b.len());
-    }
-    if let (Some(x), Some(y)) = (a.first(), b.first()) {
-        if x.cols != y.rows {
-            candle_core::bail!(
-                "{what}: [{}, {}] @ [{}, {}] per slice",
-                x.rows,
-                x.cols,
-                y.rows,
-                y.cols
-            );
-        }
-    }
-    Ok((a, b))
-}
-
-/// A raw output pointer that the slices' threads share; each writes its
-/// own disjoint range.
-struct Output(*mut f32);
-// SAFETY: every thread writes a range of its own (slice i at i * m * p).
-unsafe impl Sync for Output {}
-
-impl Output {
-    /// Where the value `offset` goes (a method, so that closures capture
-    /// the `Sync` wrapper, not the pointer).
-    fn at(&self, offset: usize) -> *mut f32 {
-        self.0.wrapping_add(offset)
-    }
-}
-
-/// `a[i] @ b[i]` for every slice, into one row-major vector.
-fn grouped_product(a: &[View], b: &[View]) -> Vec<f32> {
-    use rayon::prelude::*;
-    let (m, p) = match (a.first(), b.first()) {
-        (Some(x), Some(y)) => (x.rows, y.cols),
-        _ => return Vec::new(),
-    };
-    let total = a.len() * m * p;
-    if a[0].cols == 0 {
-        return vec![0.0; total];
-    }
-    let mut c: Vec<f32> = Vec::with_capacity(total);
-    let out = Output(c.as_mut_ptr());
-    (0..a.len()).into_par_iter().for_each(|i| {
-        // SAFETY: slice i's m * p outputs are its own; with k > 0 and no
-        // accumulation gemm writes all of them without reading (as
-        // `product`), and `grouped_operands` checked shapes and extents.
-        unsafe { gemm_raw(out.at(i * m * p), &a[i], &b[i], false) }
-    });
-    // SAFETY: every slice's outputs were written above.
-    unsafe { c.set_len(total) };
-    c
-}
-
-struct GroupedMatMul;
-
-impl CustomOp2 for GroupedMatMul {
-    fn name(&self) -> &'static str {
-        "ccqd-grouped-matmul"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (a, b) = grouped_operands(s1, l1, s2, l2, "grouped matmul")?;
-        let (m, p) = (l1.shape().dims3()?.1, l2.shape().dims3()?.2);
-        Ok((
-            CpuStorage::F32(grouped_product(&a, &b)),
-            Shape::from((a.len(), m, p)),
-        ))
-    }
-
-    fn bwd(
-        &self,
-        a: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        grouped_product_grads(a, b, grad)
-    }
-}
-
-/// [`product_grads`] slice by slice.
-fn grouped_product_grads(
-    a: &Tensor,
-    b: &Tensor,
-    grad: &Tensor,
-) -> Result<(Option<Tensor>, Option<Tensor>)> {
-    let da = match wants_grad(a) {
-        true => Some(grad.apply_op2_no_bwd(&b.transpose(1, 2)?, &GroupedMatMul)?),
-        false => None,
-    };
-    let db = match wants_grad(b) {
-        true => Some(a.transpose(1, 2)?.apply_op2_no_bwd(grad, &GroupedMatMul)?),
-        false => None,
-    };
-    Ok((da, db))
-}
-
-struct GroupedDense(Activation);
-
-impl CustomOp3 for GroupedDense {
-    fn name(&self) -> &'static str {
-        "ccqd-grouped-dense"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        use rayon::prelude::*;
-        let (x, w) = grouped_operands(s1, l1, s2, l2, "grouped dense")?;
-        let (n, batch, _) = l1.shape().dims3()?;
-        let out = l2.shape().dims3()?.2;
-        let CpuStorage::F32(b) = s3 else {
-            candle_core::bail!("grouped dense: the networks are f32");
-        };
-        let (bn, bo) = l3.shape().dims2()?;
-        if (bn, bo) != (n, out) || l3.stride()[1] != 1 {
-            candle_core::bail!(
-                "grouped dense: bias {:?} for {n} slices of {out} outputs (rows must be contiguous)",
-                l3.shape()
-            );
-        }
-        let row = |i: usize| {
-            let at = l3.start_offset() + i * l3.stride()[0];
-            b.get(at..at + out)
-        };
-        if (0..n).any(|i| row(i).is_none()) {
-            candle_core::bail!("grouped dense: the bias reaches past its storage");
-        }
-        // Each slice as `Dense`: its bias first, the product added onto it,
-        // the activation in place.
-        let mut y = Vec::with_capacity(n * batch * out);
-        for i in 0..n {
-            let bias = row(i).unwrap_or_default();
-            for _ in 0..batch {
-                y.extend_from_slice(bias);
-            }
-        }
-        y.par_chunks_mut((batch * out).max(1))
-            .zip(x.par_iter().zip(w.par_iter()))
-            .for_each(|(y, (x, w))| {
-                gemm_into(y, x, w, true);
-                self.0.apply(y);
-            });
-        Ok((CpuStorage::F32(y), Shape::from((n, batch, out))))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        bias: &Tensor,
-        res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let dz = match self.0 {
-            Activation::Linear => grad.contiguous()?,
-            act => grad
-                .contiguous()?
-                .apply_op2_no_bwd(res, &ActivationGrad(act))?,
-        };
-        let (dx, dw) = grouped_product_grads(x, w, &dz)?;
-        let db = match wants_grad(bias) {
-            true => Some(dz.apply_op1_no_bwd(&GroupedColumnSums)?),
-            false => None,
-        };
-        Ok((dx, dw, db))
-    }
-}
-
-/// `[n, rows, cols] -> [n, cols]`: each slice's [`ColumnSums`].
-struct GroupedColumnSums;
-
-impl CustomOp1 for GroupedColumnSums {
-    fn name(&self) -> &'static str {
-        "ccqd-grouped-column-sums"
-    }
-
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (n, rows, cols) = l.shape().dims3()?;
-        let (CpuStorage::F32(v), Some((a, b))) = (s, l.contiguous_offsets()) else {
-            candle_core::bail!("grouped column sums: a contiguous f32 stack is required");
-        };
-        let v = &v[a..b];
-        let mut sums = vec![0.0f32; n * cols];
-        for (i, out) in sums.chunks_exact_mut(cols.max(1)).enumerate().take(n) {
-            let slice = &v[i * rows * cols..(i + 1) * rows * cols];
-            for row in slice.chunks_exact(cols.max(1)).take(rows) {
-                out.iter_mut().zip(row).for_each(|(s, x)| *s += x);
-            }
-        }
-        Ok((CpuStorage::F32(sums), Shape::from((n, cols))))
-    }
-}
-
 /// A 2-D view of an f32 CPU storage: (data from the view's first element,
 /// rows, cols, row stride, column stride).
-struct View<'a> {
-    data: &'a [f32],
-    rows: usize,
-    cols: usize,
-    rs: usize,
-    cs: usize,
+pub(super) struct View<'a> {
+    pub(super) data: &'a [f32],
+    pub(super) rows: usize,
+    pub(super) cols: usize,
+    pub(super) rs: usize,
+    pub(super) cs: usize,
+}
+
+impl<'a> View<'a> {
+    /// A row-major `[rows, cols]` matrix.
+    pub(super) fn rows(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        View {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    /// The transpose, read in place.
+    pub(super) fn t(&self) -> View<'a> {
+        View {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
 }
 
 fn view<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<View<'a>> {
@@ -424,7 +207,7 @@ fn view<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<View<'a>> {
 }
 
 /// `c (+)= a @ b` on one thread; `c` is row-major `[a.rows, b.cols]`.
-fn gemm_into(c: &mut [f32], a: &View, b: &View, accumulate: bool) {
+pub(super) fn gemm_into(c: &mut [f32], a: &View, b: &View, accumulate: bool) {
     assert_eq!(b.rows, a.cols, "inner dimensions");
     assert_eq!(c.len(), a.rows * b.cols, "output size");
     if a.cols == 0 {
@@ -483,7 +266,7 @@ unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
 
 /// `a @ b` into a new row-major vector, written once (no zero fill first:
 /// a tenth of a PG step was memset before).
-fn product(a: &View, b: &View) -> Vec<f32> {
+pub(super) fn product(a: &View, b: &View) -> Vec<f32> {
     let n = a.rows * b.cols;
     if a.cols == 0 {
         return vec![0.0; n];

@@ -408,35 +408,40 @@ pub fn pg_variation(
     seeds: &[u64],
     pg: PgSettings,
 ) -> Result<Vec<Vec<f32>>> {
+    use rayon::prelude::*;
     assert_eq!(parents.len(), seeds.len(), "one seed per parent");
     let n = parents.len();
     if buffer.is_empty() || n == 0 {
         return Ok(parents);
     }
-    let stack = Stack::new("PG offspring", nets.actor.shapes(), n);
+    let stack = Stack::new("PG offspring", nets.actor.num_params(), n);
     let flat = stack.join(&parents)?;
     let adam = Adam::new(flat.len(), pg.lr);
     let mut actor = Trainable::load(&stack.shapes(), &flat, &adam, &nets.device)?;
-    let net = StackedMlp::build(&nets.actor, &actor.params.trainable(), n)?;
-    let critic = StackedMlp::repeated(&nets.frozen_critic(q1)?, n)?;
+    let params = actor.params.vars()[0].as_tensor().clone();
+    let net = StackedMlp::new(&nets.actor, params.clone())?;
+    let q1 = Tensor::from_slice(q1, q1.len(), &nets.device)?;
+    let critic = StackedMlp::repeated(&nets.critic, &q1, n)?;
     let mut rngs: Vec<ChaCha8Rng> = seeds
         .iter()
         .map(|&s| ChaCha8Rng::seed_from_u64(s))
         .collect();
-    let (mut batch, mut obs) = (Batch::default(), Vec::new());
+    let (rows, width) = (pg.batch_size, pg.batch_size * nets.obs_dim);
+    let mut obs = vec![0.0f32; n * width];
     for _ in 0..pg.steps {
-        obs.clear();
-        for rng in &mut rngs {
-            buffer.sample_into(rng, pg.batch_size, &mut batch);
-            obs.extend_from_slice(&batch.obs);
-        }
-        let rows = obs.len() / n / nets.obs_dim.max(1);
+        // Each offspring's minibatch from its own stream, side by side.
+        obs.par_chunks_mut(width.max(1))
+            .zip(rngs.par_iter_mut())
+            .for_each_init(Batch::default, |batch, (rows, rng)| {
+                buffer.sample_into(rng, pg.batch_size, batch);
+                rows.copy_from_slice(&batch.obs);
+            });
         let obs = Tensor::from_slice(&obs, (n, rows, nets.obs_dim), &nets.device)?;
         let q = critic.forward(&cat_columns(&obs, &net.forward(&obs)?)?)?;
         // Each offspring's loss is its own -mean Q1 over its rows.
         let loss = q.sum_all()?.affine(-1.0 / rows as f64, 0.0)?;
         let grads = loss.backward()?;
-        stack.check_gradients(&actor.params, &grads)?;
+        stack.check_gradients(&params, &grads)?;
         actor.step(&grads)?;
     }
     stack.split(&actor.params.to_flat()?)
