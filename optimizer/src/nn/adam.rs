@@ -46,18 +46,6 @@ impl Adam {
     }
 }
 
-impl Adam {
-    /// The state as its parts: rate, step count and the two moments.
-    pub(crate) fn parts(&self) -> (f32, u32, &[f32], &[f32]) {
-        (self.lr, self.step, &self.m, &self.v)
-    }
-
-    /// A state from its parts; `None` unless the moments are as long.
-    pub(crate) fn from_parts(lr: f32, step: u32, m: Vec<f32>, v: Vec<f32>) -> Option<Self> {
-        (m.len() == v.len()).then_some(Adam { lr, step, m, v })
-    }
-}
-
 #[cfg(test)]
 impl Adam {
     /// The first moment: the running mean of the gradients.
@@ -326,29 +314,6 @@ impl FusedStep<'_> {
             *v = BETA2 * *v + (1.0 - BETA2) * g * g;
             *p -= lr * (*m / c1) / ((*v / c2).sqrt() + EPS);
         };
-        // A stacked network's tensor is large: its chunks step side by side
-        // (element by element, so the same values on any thread count).
-        const CHUNK: usize = 1 << 14;
-        if p.len() >= 2 * CHUNK {
-            use rayon::prelude::*;
-            let zeros = [0.0f32; CHUNK];
-            p.par_chunks_mut(CHUNK)
-                .zip(m.par_chunks_mut(CHUNK))
-                .zip(v.par_chunks_mut(CHUNK))
-                .enumerate()
-                .for_each(|(k, ((p, m), v))| {
-                    let g = match g {
-                        Some(g) => &g[k * CHUNK..k * CHUNK + p.len()],
-                        None => &zeros[..p.len()],
-                    };
-                    p.iter_mut()
-                        .zip(g.iter().copied())
-                        .zip(m.iter_mut())
-                        .zip(v.iter_mut())
-                        .for_each(step);
-                });
-            return Ok(());
-        }
         let (m, v) = (m.iter_mut(), v.iter_mut());
         match g {
             Some(g) => p

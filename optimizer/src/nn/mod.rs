@@ -9,7 +9,6 @@
 //! * [`ops`]: the two products networks are made of (`matmul`, `dense`);
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
-//! * [`stacked`]: `n` same-shaped MLPs trained as one, one op per pass;
 //! * [`adam`]: Adam, its checkpointed state and its step;
 //! * [`count`]: FLOPs and candle ops done so far, for benchmarks;
 //! * [`device`]: cpu or cuda.
@@ -40,7 +39,6 @@ pub mod device;
 pub mod mlp;
 pub mod ops;
 pub mod params;
-pub mod stacked;
 
 pub use activation::Activation;
 pub use adam::{Adam, Trainable};

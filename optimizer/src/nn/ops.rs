@@ -41,14 +41,7 @@ pub fn dense(x: &Tensor, w: &Tensor, bias: &Tensor, act: Activation) -> Result<T
 /// (a critic's `[s, a]`). Unlike `Tensor::cat`, whose backward pass gives
 /// every input a gradient, it gives one only to inputs that autograd
 /// tracks: the observations beside a policy's actions get none.
-/// On `[n, rows, k]` stacks (of [`super::stacked`]) it joins the last dimension.
 pub fn cat_columns(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    if a.rank() == 3 {
-        let (n, rows, ka) = a.dims3()?;
-        let kb = b.dim(2)?;
-        let flat = |t: &Tensor, k| t.reshape((n * rows, k));
-        return cat_columns(&flat(a, ka)?, &flat(b, kb)?)?.reshape((n, rows, ka + kb));
-    }
     if a.device().is_cpu() {
         a.apply_op2(b, CatColumns)
     } else {
@@ -119,67 +112,14 @@ pub(crate) fn dense_composed(
     act.apply_tensor(&x.matmul(w)?.broadcast_add(bias)?)
 }
 
-/// The 2-D views of the slices of a 3-D f32 CPU storage `[n, rows, cols]`
-/// (any strides), each checked to lie in the storage.
-pub(super) fn slices<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<Vec<View<'a>>> {
-    let CpuStorage::F32(data) = s else {
-        candle_core::bail!("{what}: the networks are f32");
-    };
-    let (n, rows, cols) = l.shape().dims3()?;
-    let st = l.stride();
-    (0..n)
-        .map(|i| {
-            let start = l.start_offset() + i * st[0];
-            let last = match rows == 0 || cols == 0 {
-                true => 0,
-                false => (rows - 1) * st[1] + (cols - 1) * st[2] + 1,
-            };
-            if start + last > data.len() {
-                candle_core::bail!("{what}: slice {i} reaches past its storage");
-            }
-            Ok(View {
-                data: &data[start..],
-                rows,
-                cols,
-                rs: st[1],
-                cs: st[2],
-            })
-        })
-        .collect()
-}
-
 /// A 2-D view of an f32 CPU storage: (data from the view's first element,
 /// rows, cols, row stride, column stride).
-pub(super) struct View<'a> {
-    pub(super) data: &'a [f32],
-    pub(super) rows: usize,
-    pub(super) cols: usize,
-    pub(super) rs: usize,
-    pub(super) cs: usize,
-}
-
-impl<'a> View<'a> {
-    /// A row-major `[rows, cols]` matrix.
-    pub(super) fn rows(data: &'a [f32], rows: usize, cols: usize) -> Self {
-        View {
-            data,
-            rows,
-            cols,
-            rs: cols,
-            cs: 1,
-        }
-    }
-
-    /// The transpose, read in place.
-    pub(super) fn t(&self) -> View<'a> {
-        View {
-            data: self.data,
-            rows: self.cols,
-            cols: self.rows,
-            rs: self.cs,
-            cs: self.rs,
-        }
-    }
+struct View<'a> {
+    data: &'a [f32],
+    rows: usize,
+    cols: usize,
+    rs: usize,
+    cs: usize,
 }
 
 fn view<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<View<'a>> {
@@ -207,7 +147,7 @@ fn view<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<View<'a>> {
 }
 
 /// `c (+)= a @ b` on one thread; `c` is row-major `[a.rows, b.cols]`.
-pub(super) fn gemm_into(c: &mut [f32], a: &View, b: &View, accumulate: bool) {
+fn gemm_into(c: &mut [f32], a: &View, b: &View, accumulate: bool) {
     assert_eq!(b.rows, a.cols, "inner dimensions");
     assert_eq!(c.len(), a.rows * b.cols, "output size");
     if a.cols == 0 {
@@ -266,7 +206,7 @@ unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
 
 /// `a @ b` into a new row-major vector, written once (no zero fill first:
 /// a tenth of a PG step was memset before).
-pub(super) fn product(a: &View, b: &View) -> Vec<f32> {
+fn product(a: &View, b: &View) -> Vec<f32> {
     let n = a.rows * b.cols;
     if a.cols == 0 {
         return vec![0.0; n];

@@ -15,7 +15,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::nn::ops::cat_columns;
-use crate::nn::stacked::{Stack, StackedMlp};
 use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::MlpLayout;
 
@@ -397,9 +396,7 @@ pub struct PgSettings {
 
 /// Trains each of `parents` for `pg.steps` Adam steps (fresh state, rate `pg.lr`)
 /// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
-/// minibatches drawn with its own seed. The offspring train as one
-/// stacked network ([`crate::nn::stacked`]), each as it would alone, bit
-/// for bit.
+/// minibatches drawn with its own seed.
 pub fn pg_variation(
     nets: &Td3Nets,
     q1: &[f32],
@@ -408,47 +405,19 @@ pub fn pg_variation(
     seeds: &[u64],
     pg: PgSettings,
 ) -> Result<Vec<Vec<f32>>> {
-    use rayon::prelude::*;
-    assert_eq!(parents.len(), seeds.len(), "one seed per parent");
-    let n = parents.len();
-    if buffer.is_empty() || n == 0 {
-        return Ok(parents);
-    }
-    let stack = Stack::new("PG offspring", nets.actor.num_params(), n);
-    let flat = stack.join(&parents)?;
-    let adam = Adam::new(flat.len(), pg.lr);
-    let mut actor = Trainable::load(&stack.shapes(), &flat, &adam, &nets.device)?;
-    let params = actor.params.vars()[0].as_tensor().clone();
-    let net = StackedMlp::new(&nets.actor, params.clone())?;
-    let q1 = Tensor::from_slice(q1, q1.len(), &nets.device)?;
-    let critic = StackedMlp::repeated(&nets.critic, &q1, n)?;
-    let mut rngs: Vec<ChaCha8Rng> = seeds
-        .iter()
-        .map(|&s| ChaCha8Rng::seed_from_u64(s))
-        .collect();
-    let (rows, width) = (pg.batch_size, pg.batch_size * nets.obs_dim);
-    let mut obs = vec![0.0f32; n * width];
-    for _ in 0..pg.steps {
-        // Each offspring's minibatch from its own stream, side by side.
-        obs.par_chunks_mut(width.max(1))
-            .zip(rngs.par_iter_mut())
-            .for_each_init(Batch::default, |batch, (rows, rng)| {
-                buffer.sample_into(rng, pg.batch_size, batch);
-                rows.copy_from_slice(&batch.obs);
-            });
-        let obs = Tensor::from_slice(&obs, (n, rows, nets.obs_dim), &nets.device)?;
-        let q = critic.forward(&cat_columns(&obs, &net.forward(&obs)?)?)?;
-        // Each offspring's loss is its own -mean Q1 over its rows.
-        let loss = q.sum_all()?.affine(-1.0 / rows as f64, 0.0)?;
-        let grads = loss.backward()?;
-        stack.check_gradients(&params, &grads)?;
-        actor.step(&grads)?;
-    }
-    stack.split(&actor.params.to_flat()?)
+    let critic = nets.frozen_critic(q1)?;
+    train_offspring(
+        nets,
+        buffer,
+        parents,
+        seeds,
+        pg,
+        |_| (),
+        |_, actor, net, obs| actor.step(&policy_loss(net, &critic, obs)?.backward()?),
+    )
 }
 
-/// The loop of a gradient variation operator whose step is its own
-/// (OMG-MEGA's): each of `parents` takes
+/// The loop of every gradient variation operator: each of `parents` takes
 /// `pg.steps` Adam steps (fresh state, rate `pg.lr`), each `step(own,
 /// actor, net, obs)` on a minibatch of its own; `own` is what `init` draws
 /// for the offspring first (OMG-MEGA: its coefficients), from the
