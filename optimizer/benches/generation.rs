@@ -12,18 +12,20 @@
 //! (counted as they run, from their shapes: `nn::count`), the GFLOP/s
 //! achieved beside the machine's matmul ceiling measured in the same run,
 //! and the candle ops per training step (tensors created plus in-place
-//! steps, during `tell`, over its training steps). Medians over
-//! `BENCH_GENERATIONS` generations (default 3), after a first one of
-//! random policies; the algorithms alternate generation by generation, so
-//! that the machine's drift falls on both.
+//! steps, during `tell`, over its training steps). `BENCH_GENERATIONS`
+//! rounds (default 3), after a first generation of random policies and a
+//! recorded one.
 //!
-//! A second table times the products alone: one more generation records
-//! every product's shape and layout (`nn::count::recording`), and each
-//! distinct one is run on its own, on every thread at once, on operands of
-//! its layout. Their sum is the floor for any way of running the same
-//! products (stacking networks over today's per-network products, say):
-//! it says how much of the time is the products and how much everything
-//! around them.
+//!
+//! The last columns time the products alone: one generation records every
+//! product's shape and layout (`nn::count::recording`), and in each round
+//! each distinct one is run on its own, on every thread at once, on
+//! operands of its layout, weighted by its count. That sum is the floor
+//! for any way of running the same products (stacking networks over
+//! today's per-network products, say): it says how much of the time is
+//! the products and how much everything around them. Every column is a
+//! median over rounds of (ceiling, one generation of each algorithm, its
+//! products alone), measured close together because the machine drifts.
 
 mod common;
 
@@ -34,6 +36,7 @@ use ccqd_optimizer::algos::{emitter_for, Algo, EmitterState, RunEmitter};
 use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
 use ccqd_optimizer::learn::replay::transition::Transition;
 use ccqd_optimizer::nn::count::{recording, Counts, Product};
+use ccqd_optimizer::nn::ops::run_products;
 use ccqd_optimizer::policy::{MlpLayout, PolicyLayout};
 use ccqd_optimizer::qd::archive::{Archive, Elite, Tessellation};
 use ccqd_optimizer::qd::emitter::Feedback;
@@ -167,56 +170,12 @@ fn products_alone_s(products: &BTreeMap<Product, u64>, threads: usize) -> f64 {
             let t = Instant::now();
             std::thread::scope(|s| {
                 for _ in 0..threads {
-                    s.spawn(|| run_product(p, reps));
+                    s.spawn(|| run_products(p, reps));
                 }
             });
             count as f64 * t.elapsed().as_secs_f64() / reps as f64 / threads as f64
         })
         .sum()
-}
-
-/// `reps` products of `p`'s shape and layout, as `nn::ops` calls gemm.
-fn run_product(p: &Product, reps: usize) {
-    let (m, k, n) = (p.m, p.k, p.n);
-    let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
-    let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
-    let mut c = vec![0.0f32; m * n];
-    // (column stride, row stride) of a row-major matrix of `cols`
-    // columns, or of the transpose view of a row-major `[cols, rows]` one.
-    let strides = |transposed: bool, rows: usize, cols: usize| match transposed {
-        false => (1, cols as isize),
-        true => (rows as isize, 1),
-    };
-    let (a_cs, a_rs) = strides(p.a_transposed, m, k);
-    let (b_cs, b_rs) = strides(p.b_transposed, k, n);
-    for _ in 0..reps {
-        // SAFETY: a, b and c hold m k, k n and m n values, read with the
-        // strides of their layouts.
-        unsafe {
-            gemm::gemm(
-                m,
-                n,
-                k,
-                c.as_mut_ptr(),
-                1,
-                n as isize,
-                p.accumulate,
-                a.as_ptr(),
-                a_cs,
-                a_rs,
-                b.as_ptr(),
-                b_cs,
-                b_rs,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
-    }
-    std::hint::black_box(&c);
 }
 
 /// Random fitness and descriptors, and `EPISODE` random transitions per policy.
@@ -245,63 +204,66 @@ fn synthetic_evaluation(n: usize, rng: &mut ChaCha8Rng) -> Evaluation {
 }
 
 fn main() {
-    let generations: usize = std::env::var("BENCH_GENERATIONS")
+    let rounds: usize = std::env::var("BENCH_GENERATIONS")
         .ok()
         .and_then(|v| v.parse().ok())
         .unwrap_or(3);
     let threads = rayon::current_num_threads();
-    let ceiling_before = matmul_gflops(threads);
     let mut sides = [Side::new(Algo::PgaMe), Side::new(Algo::Ccqd)];
-    for _ in 0..=generations {
-        for side in &mut sides {
-            side.generation();
-        }
-    }
+    // The random first generation, then one whose products are recorded
+    // (every later generation runs the same ones).
     for side in &mut sides {
+        side.generation();
         let ((), products) = recording(|| side.generation());
-        side.rows.pop();
+        side.rows.clear();
         side.products = products;
     }
-    let ceiling = median(vec![ceiling_before, matmul_gflops(threads)]);
+    // Each round: the ceiling, a generation of each, and each one's
+    // products alone, close together, since the machine's speed drifts.
+    let mut ceilings = Vec::new();
+    let mut alone: Vec<Vec<f64>> = vec![Vec::new(); sides.len()];
+    for _ in 0..rounds {
+        ceilings.push(matmul_gflops(threads));
+        for (side, alone) in sides.iter_mut().zip(&mut alone) {
+            side.generation();
+            alone.push(products_alone_s(&side.products, threads));
+        }
+    }
     println!("One generation's training part at the cpu preset (hopper_uni's shapes, env replaced by random data), on {threads} threads:");
     println!();
-    println!("| algo | ask s | tell s | training s | GFLOP | GFLOP/s | / ceiling | candle ops per training step | ops per generation |");
-    println!("|---|---|---|---|---|---|---|---|---|");
-    for side in &sides {
-        let col = |f: &dyn Fn(&(f64, f64, Counts, Counts)) -> f64| {
-            median(side.rows.iter().map(f).collect())
+    println!("| algo | ask s | tell s | training s | GFLOP | GFLOP/s | / ceiling | candle ops per training step | ops per generation | products alone s | their / ceiling | training s / products alone s |");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
+    for (side, alone) in sides.iter().zip(&alone) {
+        let rounds = side.rows.iter().zip(alone).zip(&ceilings);
+        let per_round = |f: &dyn Fn(&(f64, f64, Counts, Counts), f64, f64) -> f64| {
+            median(rounds.clone().map(|((r, &a), &c)| f(r, a, c)).collect())
         };
-        let (ask_s, tell_s) = (col(&|r| r.0), col(&|r| r.1));
-        let seconds = col(&|r| r.0 + r.1);
-        let gflop = col(&|r| (r.2.flops + r.3.flops) as f64 / 1e9);
-        let gflops = col(&|r| (r.2.flops + r.3.flops) as f64 / 1e9 / (r.0 + r.1));
-        let per_step = col(&|r| r.3.ops as f64) / side.train_steps() as f64;
-        let ops = col(&|r| (r.2.ops + r.3.ops) as f64);
+        let flops = |r: &(f64, f64, Counts, Counts)| (r.2.flops + r.3.flops) as f64 / 1e9;
+        let recorded: u64 = side.products.iter().map(|(p, c)| p.flops() * c).sum();
+        let recorded = recorded as f64 / 1e9;
         println!(
-            "| {} | {ask_s:.2} | {tell_s:.2} | {seconds:.2} | {gflop:.0} | {gflops:.0} | {:.2} | {per_step:.0} | {ops:.0} |",
+            "| {} | {:.2} | {:.2} | {:.2} | {:.0} | {:.0} | {:.2} | {:.0} | {:.0} | {:.2} | {:.2} | {:.2} |",
             side.algo.name(),
-            gflops / ceiling,
+            per_round(&|r, _, _| r.0),
+            per_round(&|r, _, _| r.1),
+            per_round(&|r, _, _| r.0 + r.1),
+            per_round(&|r, _, _| flops(r)),
+            per_round(&|r, _, _| flops(r) / (r.0 + r.1)),
+            per_round(&|r, _, c| flops(r) / (r.0 + r.1) / c),
+            per_round(&|r, _, _| r.3.ops as f64) / side.train_steps() as f64,
+            per_round(&|r, _, _| (r.2.ops + r.3.ops) as f64),
+            per_round(&|_, a, _| a),
+            per_round(&|_, a, c| recorded / a / c),
+            per_round(&|r, a, _| (r.0 + r.1) / a),
         );
     }
     println!();
-    println!("ceiling: matmul 256^3 on {threads} threads side by side, {ceiling:.0} GFLOP/s (median of a reading before and after); medians over {generations} generations after a random first one");
-    println!();
-    println!("The same generations' products alone (one recorded generation's shapes and layouts, each timed on its own on {threads} threads):");
-    println!();
-    println!("| algo | products | distinct shapes | products alone s | their GFLOP/s | / ceiling | training s / products alone s |");
-    println!("|---|---|---|---|---|---|---|");
-    for side in &sides {
-        let alone = products_alone_s(&side.products, threads);
-        let flops: u64 = side.products.iter().map(|(p, c)| p.flops() * c).sum();
-        let count: u64 = side.products.values().sum();
-        let gflops = flops as f64 / 1e9 / alone;
-        let seconds = median(side.rows.iter().map(|r| r.0 + r.1).collect());
-        println!(
-            "| {} | {count} | {} | {alone:.2} | {gflops:.0} | {:.2} | {:.2} |",
-            side.algo.name(),
-            side.products.len(),
-            gflops / ceiling,
-            seconds / alone,
-        );
-    }
+    println!(
+        "ceiling: matmul 256^3 on {threads} threads side by side, median {:.0} GFLOP/s; products alone: one recorded generation's {} and {} products ({} and {} distinct shapes and layouts), each shape timed on its own on {threads} threads; every column a median over {rounds} rounds of (ceiling, a generation of each algorithm, its products alone)",
+        median(ceilings.clone()),
+        sides[0].products.values().sum::<u64>(),
+        sides[1].products.values().sum::<u64>(),
+        sides[0].products.len(),
+        sides[1].products.len(),
+    );
 }

@@ -122,6 +122,30 @@ struct View<'a> {
     cs: usize,
 }
 
+impl<'a> View<'a> {
+    /// A row-major `[rows, cols]` matrix.
+    fn rows(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        View {
+            data,
+            rows,
+            cols,
+            rs: cols,
+            cs: 1,
+        }
+    }
+
+    /// The transpose, read in place.
+    fn t(&self) -> View<'a> {
+        View {
+            data: self.data,
+            rows: self.cols,
+            cols: self.rows,
+            rs: self.cs,
+            cs: self.rs,
+        }
+    }
+}
+
 fn view<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<View<'a>> {
     let CpuStorage::F32(data) = s else {
         candle_core::bail!("{what}: the networks are f32");
@@ -201,6 +225,33 @@ unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
             false,
             gemm::Parallelism::None,
         );
+    }
+}
+
+/// `reps` products of `p`'s shape and operand layouts on the calling
+/// thread, as the networks' products run (gemm on one thread), on operands
+/// of their own: for benches that time the products alone.
+pub fn run_products(p: &super::count::Product, reps: usize) {
+    let (m, k, n) = (p.m, p.k, p.n);
+    let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
+    let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
+    let (a, b) = (
+        layout(&a, m, k, p.a_transposed),
+        layout(&b, k, n, p.b_transposed),
+    );
+    let mut c = vec![0.0f32; m * n];
+    for _ in 0..reps {
+        gemm_into(&mut c, &a, &b, p.accumulate);
+    }
+    std::hint::black_box(&c);
+}
+
+/// A `[rows, cols]` operand over `data`: row-major, or (`transposed`) the
+/// column-major view of a row-major transpose, as backward passes read.
+fn layout(data: &[f32], rows: usize, cols: usize, transposed: bool) -> View<'_> {
+    match transposed {
+        false => View::rows(data, rows, cols),
+        true => View::rows(data, cols, rows).t(),
     }
 }
 
