@@ -16,11 +16,11 @@
 //! rounds (default 3), after a first generation of random policies and a
 //! recorded one.
 //!
-//!
 //! The last columns time the products alone: one generation records every
 //! product's shape and layout (`nn::count::recording`), and in each round
 //! each distinct one is run on its own, on every thread at once, on
-//! operands of its layout, weighted by its count. That sum is the floor
+//! operands of its layout (a narrowed one replayed compact), weighted by
+//! its count. That sum is the floor
 //! for any way of running the same products (stacking networks over
 //! today's per-network products, say): it says how much of the time is
 //! the products and how much everything around them. Every column is a
@@ -36,7 +36,7 @@ use ccqd_optimizer::algos::{emitter_for, Algo, EmitterState, RunEmitter};
 use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
 use ccqd_optimizer::learn::replay::transition::Transition;
 use ccqd_optimizer::nn::count::{recording, Counts, Product};
-use ccqd_optimizer::nn::ops::run_products;
+use ccqd_optimizer::nn::ops::time_products;
 use ccqd_optimizer::policy::{MlpLayout, PolicyLayout};
 use ccqd_optimizer::qd::archive::{Archive, Elite, Tessellation};
 use ccqd_optimizer::qd::emitter::Feedback;
@@ -167,13 +167,17 @@ fn products_alone_s(products: &BTreeMap<Product, u64>, threads: usize) -> f64 {
         .iter()
         .map(|(p, &count)| {
             let reps = count.clamp(20, 400) as usize;
-            let t = Instant::now();
-            std::thread::scope(|s| {
-                for _ in 0..threads {
-                    s.spawn(|| run_products(p, reps));
-                }
+            // Each thread's own clock, started once its operands are made.
+            let seconds: Vec<f64> = std::thread::scope(|s| {
+                let runs: Vec<_> = (0..threads)
+                    .map(|_| s.spawn(|| time_products(p, reps)))
+                    .collect();
+                runs.into_iter()
+                    .map(|r| r.join().expect("a product thread"))
+                    .collect()
             });
-            count as f64 * t.elapsed().as_secs_f64() / reps as f64 / threads as f64
+            let per_product = seconds.iter().sum::<f64>() / (threads * reps) as f64;
+            count as f64 * per_product / threads as f64
         })
         .sum()
 }
@@ -207,7 +211,8 @@ fn main() {
     let rounds: usize = std::env::var("BENCH_GENERATIONS")
         .ok()
         .and_then(|v| v.parse().ok())
-        .unwrap_or(3);
+        .unwrap_or(3)
+        .max(1);
     let threads = rayon::current_num_threads();
     let mut sides = [Side::new(Algo::PgaMe), Side::new(Algo::Ccqd)];
     // The random first generation, then one whose products are recorded

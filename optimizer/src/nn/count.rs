@@ -51,12 +51,21 @@ pub(crate) fn product(p: Product) {
 }
 
 /// Runs `work`, and returns with its result how many products of each
-/// shape it ran (on every thread).
+/// shape it ran (on every thread). One recording at a time: a second one
+/// running beside it would share its map.
 pub fn recording<T>(work: impl FnOnce() -> T) -> (T, BTreeMap<Product, u64>) {
+    /// Stops the recording however `work` ends (a panic included).
+    struct Stop;
+    impl Drop for Stop {
+        fn drop(&mut self) {
+            RECORDING.store(false, Relaxed);
+        }
+    }
     PRODUCTS.lock().unwrap_or_else(|e| e.into_inner()).clear();
     RECORDING.store(true, Relaxed);
+    let stop = Stop;
     let out = work();
-    RECORDING.store(false, Relaxed);
+    drop(stop);
     let all = std::mem::take(&mut *PRODUCTS.lock().unwrap_or_else(|e| e.into_inner()));
     (out, all)
 }
@@ -87,7 +96,7 @@ impl Counts {
     /// tensor not counted).
     pub fn since(self, earlier: Counts) -> Counts {
         Counts {
-            flops: self.flops - earlier.flops,
+            flops: self.flops.saturating_sub(earlier.flops),
             ops: self.ops.saturating_sub(earlier.ops + 1),
         }
     }

@@ -1,6 +1,8 @@
 //! Dense MLPs: [`Mlp`] is the architecture (sizes and activations, its
 //! flat parameter layout and initialisation); [`MlpNet`] is the network as
-//! a candle `Module`, its tensors taken from a `VarBuilder`.
+//! a candle `Module`, its tensors taken from a `VarBuilder`;
+//! [`SharedSuffixNet`] is one whose inputs end in values every row shares
+//! (a PeVFA's head).
 //!
 //! The flat layout is the one [`crate::policy`] uses for policies (per layer
 //! `W [in, out]` row-major, then `b [out]`), so a policy's parameter vector
@@ -82,16 +84,16 @@ impl Mlp {
     /// The network on the tensors `vb` holds (names as [`Mlp::shapes`]).
     pub fn build(&self, vb: &VarBuilder) -> Result<MlpNet> {
         let layers = (0..self.sizes.len() - 1)
-            .map(|l| self.dense(vb, l, &format!("{l}.weight")))
+            .map(|l| self.dense(vb, l))
             .collect::<Result<Vec<_>>>()?;
         Ok(MlpNet { layers })
     }
 
-    /// Layer `l`, its weight named `weight`.
-    fn dense(&self, vb: &VarBuilder, l: usize, weight: &str) -> Result<Dense> {
+    /// Layer `l` (`{l}.weight`, `{l}.bias`).
+    fn dense(&self, vb: &VarBuilder, l: usize) -> Result<Dense> {
         let (i, o) = (self.sizes[l], self.sizes[l + 1]);
         Ok(Dense {
-            w: vb.get((i, o), weight)?,
+            w: vb.get((i, o), &format!("{l}.weight"))?,
             b: vb.get(o, &format!("{l}.bias"))?,
             act: self.activation(l),
         })
@@ -109,6 +111,11 @@ impl Mlp {
     /// (the flat layout is the same: the rows are contiguous). For inputs
     /// whose last `c` values are the same on every row ([`SharedSuffixNet`]).
     pub fn shapes_with_shared_suffix(&self, c: usize) -> Shapes {
+        assert!(
+            c <= self.sizes[0],
+            "a suffix of {c} of {} inputs",
+            self.sizes[0]
+        );
         let mut shapes = self.shapes();
         let h = self.sizes[1];
         shapes.splice(
@@ -124,6 +131,9 @@ impl Mlp {
     /// The network on the tensors `vb` holds, named as
     /// [`Mlp::shapes_with_shared_suffix`] with suffix size `c`.
     pub fn build_with_shared_suffix(&self, vb: &VarBuilder, c: usize) -> Result<SharedSuffixNet> {
+        if c > self.sizes[0] {
+            candle_core::bail!("a shared suffix of {c} of {} inputs", self.sizes[0]);
+        }
         let h = self.sizes[1];
         let first = Dense {
             w: vb.get((self.sizes[0] - c, h), "0.weight.x")?,
@@ -134,7 +144,7 @@ impl Mlp {
             w_shared: vb.get((c, h), "0.weight.shared")?,
             first,
             rest: (1..self.sizes.len() - 1)
-                .map(|l| self.dense(vb, l, &format!("{l}.weight")))
+                .map(|l| self.dense(vb, l))
                 .collect::<Result<_>>()?,
         })
     }

@@ -6,7 +6,8 @@
 //! * [`mlp`]: the MLP architecture and the network as a `Module`;
 //! * [`conv`]: the conv policy for image observations (its convolutions
 //!   unfolded onto the same products);
-//! * [`ops`]: the two products networks are made of (`matmul`, `dense`);
+//! * [`ops`]: the two products networks are made of (`matmul`, `dense`),
+//!   and `cat_columns`;
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
 //! * [`adam`]: Adam, its checkpointed state and its step;

@@ -14,6 +14,10 @@
 //! Shapes: `a [m, k]`, `b [k, n]`, `x [batch, in]`, `w [in, out]` (the
 //! protocol's layout), `bias [out]`; any strides (transposed and narrowed
 //! views are read in place).
+//!
+//! Beside them: [`cat_columns`] (a critic's `[s, a]`, with gradients only
+//! for tracked inputs) and [`time_products`] (the products alone, for
+//! benches).
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
@@ -125,6 +129,7 @@ struct View<'a> {
 impl<'a> View<'a> {
     /// A row-major `[rows, cols]` matrix.
     fn rows(data: &'a [f32], rows: usize, cols: usize) -> Self {
+        assert!(data.len() >= rows * cols, "a view past its data");
         View {
             data,
             rows,
@@ -201,8 +206,9 @@ unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
         b_transposed: b.rs == 1 && b.cs != 1,
         accumulate,
     });
-    // SAFETY: `view` checked that every (row, col) of `a` and `b` lies in
-    // its slice; the caller vouches for `c`.
+    // SAFETY: every `View` is made by `view` or `View::rows`, which check
+    // that each (row, col) lies in its slice (`t` keeps the extent); the
+    // caller vouches for `c`.
     unsafe {
         gemm::gemm(
             m,
@@ -228,10 +234,11 @@ unsafe fn gemm_raw(c: *mut f32, a: &View, b: &View, accumulate: bool) {
     }
 }
 
-/// `reps` products of `p`'s shape and operand layouts on the calling
-/// thread, as the networks' products run (gemm on one thread), on operands
-/// of their own: for benches that time the products alone.
-pub fn run_products(p: &super::count::Product, reps: usize) {
+/// The seconds of `reps` products of `p`'s shape and operand layouts on
+/// the calling thread, as the networks' products run (gemm on one
+/// thread), on operands of their own made before the clock starts: for
+/// benches that time the products alone.
+pub fn time_products(p: &super::count::Product, reps: usize) -> f64 {
     let (m, k, n) = (p.m, p.k, p.n);
     let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
     let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
@@ -240,10 +247,12 @@ pub fn run_products(p: &super::count::Product, reps: usize) {
         layout(&b, k, n, p.b_transposed),
     );
     let mut c = vec![0.0f32; m * n];
+    let t = std::time::Instant::now();
     for _ in 0..reps {
         gemm_into(&mut c, &a, &b, p.accumulate);
     }
     std::hint::black_box(&c);
+    t.elapsed().as_secs_f64()
 }
 
 /// A `[rows, cols]` operand over `data`: row-major, or (`transposed`) the

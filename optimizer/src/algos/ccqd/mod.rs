@@ -386,7 +386,7 @@ impl Emitter for CcqdEmitter {
                 s.units[i].copy_from(&source);
             }
         }
-        if s.buffer.is_empty() || archive.filled() == 0 {
+        if s.buffer.is_empty() || archive.filled() == 0 || self.cfg.train_steps == 0 {
             return Ok(());
         }
         let split = &self.split;

@@ -300,8 +300,9 @@ impl CcqdEmitter {
 
     /// TD update of `u`'s twin PeVFA over the decision parts `group`
     /// (indices into `step.pevfa`), each acting through its paired target
-    /// representation (its features of s' in `next_h`) with its own noise: `P_k(s, a, chi_k(d_j))` regresses
-    /// to `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
+    /// representation (its features of s' in `next_h`) with its own noise:
+    /// `P_k(s, a, chi_k(d_j))` regresses to
+    /// `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
     /// With `group` empty the PeVFA still steps (zero gradient), as in the
     /// official code, where one Adam update covers every PeVFA (unless the
     /// ablation `pevfa_steps_only_when_paired` skips it).
