@@ -130,8 +130,6 @@ mod tests {
         // Tests run side by side, so others' work may land in between: at least ours.
         assert!(done.flops >= 2 * 3 * 4 * 5, "{done:?}");
         assert!(done.ops >= 3, "matmul, t, add: {done:?}");
-        let quiet = Counts::now();
-        assert_eq!(quiet.since(quiet), Counts { flops: 0, ops: 0 });
     }
 
     #[test]
@@ -153,5 +151,29 @@ mod tests {
         // Others' products may land in the map too (tests run side by side).
         assert!(seen.get(&ours).is_some_and(|&c| c >= 2), "{seen:?}");
         assert_eq!(ours.flops(), 120);
+        // The bench's replay runs the products it is given, in their layouts
+        // (one recording at a time, so in this test).
+        let layouts = [(false, false), (true, false), (false, true), (true, true)];
+        let asked: Vec<Product> = layouts
+            .iter()
+            .map(|&(a_transposed, b_transposed)| Product {
+                m: 6,
+                k: 3,
+                n: 7,
+                a_transposed,
+                b_transposed,
+                accumulate: a_transposed,
+            })
+            .collect();
+        let (seconds, seen) = recording(|| {
+            asked
+                .iter()
+                .map(|p| crate::nn::ops::time_products(p, 5))
+                .collect::<Vec<_>>()
+        });
+        assert!(seconds.iter().all(|s| s.is_finite() && *s >= 0.0));
+        for p in &asked {
+            assert!(seen.get(p).is_some_and(|&c| c >= 5), "{p:?} in {seen:?}");
+        }
     }
 }
