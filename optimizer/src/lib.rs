@@ -19,8 +19,8 @@
 //! ```
 //! use ccqd_optimizer::qd::archive::{Archive, Elite, Tessellation, AddStatus};
 //! let mut a = Archive::new(Tessellation::Grid { cells: vec![10], low: vec![0.0], high: vec![1.0] });
-//! let s = a.add(vec![Elite { params: vec![], fitness: 1.0, descriptor: vec![0.33], reset_seed: None }]);
-//! assert_eq!(s, vec![AddStatus::New]);
+//! let added = a.add(vec![Elite { params: vec![], fitness: 1.0, descriptor: vec![0.33], reset_seed: None }]).unwrap();
+//! assert_eq!((added.statuses, added.slots), (vec![AddStatus::New], vec![Some(3)]));
 //! ```
 
 pub mod algos;

@@ -13,7 +13,7 @@ use crate::nn::ParamSet;
 use crate::policy::{LayoutInit, MlpLayout, PolicyLayout};
 use crate::qd::archive::{Archive, Elite, Tessellation};
 use crate::runs::config::RunConfig;
-use crate::runs::rundir::{ArchiveFile, ExportedElite, ARCHIVE_FORMAT};
+use crate::runs::rundir::{ArchiveFile, ExportedElite};
 
 /// The cpu preset for `algo`, sized for unit tests: 10 offspring, (8, 8)
 /// critics, minibatches of 16, 3 PG and 4 critic steps.
@@ -65,7 +65,8 @@ pub fn archive_of(params: Vec<f32>, dim: usize) -> Archive {
         fitness: 100.0,
         descriptor: vec![0.1; dim],
         reset_seed: None,
-    }]);
+    }])
+    .expect("a descriptor of the archive's length");
     archive
 }
 
@@ -159,6 +160,7 @@ pub fn one_elite_archive_file(layout: PolicyLayout, params: Vec<f32>) -> Archive
         descriptor_names: vec!["a".into()],
         task_spec_hash: None,
         episode_len: None,
-        format_version: ARCHIVE_FORMAT,
+        format_version: 1,
+        competition: Default::default(),
     }
 }

@@ -6,9 +6,29 @@ use serde::{Deserialize, Serialize};
 
 use crate::nets::layout::PolicyLayout;
 
-/// The version of `archive.msgpack`'s format (`schemas/ARCHIVE.md`) that
-/// this build writes and the newest it reads; absent, 1.
-pub const ARCHIVE_FORMAT: u32 = 1;
+/// The newest version of `archive.msgpack`'s format (`schemas/ARCHIVE.md`)
+/// that this build reads; absent, 1. It writes 1 for MAP-Elites archives
+/// and 2 for Dominated Novelty Search populations
+/// ([`ArchiveFile::format_for`]), so a reader that knows only 1 refuses a
+/// population instead of reading it as one elite per cell.
+pub const ARCHIVE_FORMAT: u32 = 2;
+
+/// How an archive's elites compete for its slots.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Competition {
+    /// MAP-Elites: one elite per cell of the tessellation, the fittest.
+    #[default]
+    Cells,
+    /// Dominated Novelty Search: a population of one slot per cell, ranked
+    /// by the mean distance to each solution's `k` nearest fitter ones.
+    Dominated { k: usize },
+}
+
+impl Competition {
+    pub fn is_cells(&self) -> bool {
+        *self == Competition::Cells
+    }
+}
 
 /// How descriptors map to cells.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -105,10 +125,25 @@ pub struct ArchiveFile {
     /// Steps per episode the elites were scored with.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episode_len: Option<u32>,
-    /// The file's format version ([`ARCHIVE_FORMAT`]; absent in files
-    /// written before versions were recorded: 1).
+    /// The file's format version ([`ArchiveFile::format_for`]; absent in
+    /// files written before versions were recorded: 1).
     #[serde(default = "first_format")]
     pub format_version: u32,
+    /// How the elites competed (absent: `Cells`, one elite per cell).
+    /// `Dominated`: the elites are a DNS population, each `cell` the
+    /// tessellation's cell of its descriptor, which several may share.
+    #[serde(default, skip_serializing_if = "Competition::is_cells")]
+    pub competition: Competition,
+}
+
+impl ArchiveFile {
+    /// The format version a file of `competition` is written with.
+    pub fn format_for(competition: Competition) -> u32 {
+        match competition {
+            Competition::Cells => 1,
+            Competition::Dominated { .. } => 2,
+        }
+    }
 }
 
 fn first_format() -> u32 {

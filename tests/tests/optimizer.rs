@@ -257,6 +257,46 @@ fn kill_and_resume(name: &str, extra: &[&str]) -> std::path::PathBuf {
     whole
 }
 
+/// PGA-ME on a Dominated Novelty Search population (`archive.kind =
+/// "dns"`): its checkpoint holds the population, so a killed and resumed
+/// run ends as the uninterrupted one; the archive file says it is a
+/// population, each elite placed in its descriptor's CVT cell.
+#[test]
+fn a_killed_and_resumed_pga_me_run_on_a_dns_population_ends_as_an_uninterrupted_one() {
+    let mut extra = SMALL_PGA.to_vec();
+    extra.extend(["--set", "archive.kind=\"dns\"", "--set", "archive.dns_k=3"]);
+    let whole = kill_and_resume("pga-me-dns", &extra);
+    let a = RunDir::read_archive(&whole.join("archive.msgpack")).unwrap();
+    assert_eq!(
+        a.competition,
+        ccqd_schemas::archive::Competition::Dominated { k: 3 }
+    );
+    assert_eq!(a.format_version, 2);
+    // The population fills its 64 slots (the first generation alone has 32).
+    assert_eq!(a.elites.len(), 64);
+    for e in &a.elites {
+        assert_eq!(e.cell as usize, a.tessellation.cell_of(&e.descriptor));
+    }
+    // QD-score and coverage are those of the fittest per cell.
+    let mut best: std::collections::BTreeMap<u32, f64> = Default::default();
+    for e in &a.elites {
+        let b = best.entry(e.cell).or_insert(f64::NEG_INFINITY);
+        *b = b.max(e.fitness);
+    }
+    let row: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(whole.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .last()
+            .unwrap(),
+    )
+    .unwrap();
+    let qd: f64 = best.values().map(|f| f + a.qd_offset).sum();
+    assert!((row["qd_score"].as_f64().unwrap() - qd).abs() < 1e-6 * qd.abs().max(1.0), "{row}");
+    assert_eq!(row["coverage"].as_f64().unwrap(), 100.0 * best.len() as f64 / 64.0);
+    assert_eq!(row["archive_size"].as_u64().unwrap(), 64);
+}
+
 #[test]
 fn an_invalid_config_names_the_field() {
     let out = ccqd()

@@ -27,6 +27,8 @@ pub enum EmitterError {
     Layout(String),
     #[error(transparent)]
     Device(#[from] crate::nn::device::DeviceError),
+    #[error("the archive: {0}")]
+    Archive(#[from] crate::qd::archive::ArchiveError),
     #[error("network computation failed: {0}")]
     Nn(#[from] candle_core::Error),
     #[error("the emitter's own episodes failed: {0}")]
@@ -34,19 +36,20 @@ pub enum EmitterError {
     #[error("tell got {got} offspring's results, but ask proposed {want}")]
     Untold { got: usize, want: usize },
     #[error(
-        "archive cell {cell} holds an elite but no PBT-ME agent: the run state is inconsistent"
+        "archive slot {cell} holds an elite but no PBT-ME agent: the run state is inconsistent"
     )]
     MissingAgent { cell: usize },
 }
 
 /// What `tell` learns from: the archive after insertion (read only), and
-/// per offspring its evaluation, insertion status and cell; and the envs,
+/// per offspring its evaluation, insertion status and the slot it entered
+/// (`None` when not added); and the envs,
 /// for emitters whose agents collect experience of their own (PBT-ME).
 pub struct Feedback<'a> {
     pub archive: &'a Archive,
     pub evaluation: &'a Evaluation,
     pub statuses: &'a [AddStatus],
-    pub cells: &'a [usize],
+    pub slots: &'a [Option<usize>],
     pub envs: &'a mut dyn Envs,
 }
 

@@ -13,7 +13,7 @@ use serde::{Deserialize, Serialize};
 use crate::eval::evaluator::{Envs, EvalError, Evaluate, Evaluation};
 use crate::policy::stochastic::Exploration;
 use crate::policy::PolicyLayout;
-use crate::qd::archive::{AddStatus, Archive, Elite};
+use crate::qd::archive::{Added, Archive, ArchiveError, Elite};
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::metrics::{archive_stats, Metrics};
 use crate::qd::seeds::{fixed_reset_seeds, reset_seeds, seed_for};
@@ -122,6 +122,8 @@ pub enum StepError {
     Eval(#[from] EvalError),
     #[error(transparent)]
     Emitter(#[from] EmitterError),
+    #[error("the archive refused the generation's offspring: {0}")]
+    Archive(#[from] ArchiveError),
 }
 
 /// Time spent in the parts of one generation.
@@ -215,11 +217,6 @@ impl<S> MapElites<S> {
         let keep = self.emitter.needs_transitions();
         let ev = evaluator.evaluate_policies(&layout, &refs, &seeds, keep)?;
         let t_archive = Instant::now();
-        let cells: Vec<usize> = ev
-            .descriptors
-            .iter()
-            .map(|d| self.state.archive.tessellation.cell_of(d))
-            .collect();
         let batch: Vec<Elite> = offspring
             .into_iter()
             .zip(ev.fitness.iter().zip(&ev.descriptors))
@@ -231,11 +228,8 @@ impl<S> MapElites<S> {
                 reset_seed: Some(seed),
             })
             .collect();
-        let statuses = self.state.archive.add(batch);
-        let added = statuses
-            .iter()
-            .filter(|s| **s != AddStatus::NotAdded)
-            .count();
+        let Added { statuses, slots } = self.state.archive.add(batch)?;
+        let added = slots.iter().flatten().count();
         let archive_s = t_archive.elapsed().as_secs_f64();
         let t_tell = Instant::now();
         let mut envs = Counted {
@@ -246,7 +240,7 @@ impl<S> MapElites<S> {
             archive: &self.state.archive,
             evaluation: &ev,
             statuses: &statuses,
-            cells: &cells,
+            slots: &slots,
             envs: &mut envs,
         };
         self.emitter
@@ -288,7 +282,7 @@ mod loop_tests {
     use super::*;
     use crate::policy::stochastic::Exploration;
     use crate::policy::MlpLayout;
-    use crate::qd::archive::Tessellation;
+    use crate::qd::archive::{AddStatus, Tessellation};
     use crate::qd::variation::iso_line_dd;
 
     const STEPS: u64 = 7;
@@ -370,7 +364,7 @@ mod loop_tests {
             feedback: Feedback<'_>,
             rng: &mut ChaCha8Rng,
         ) -> Result<(), EmitterError> {
-            assert_eq!(feedback.statuses.len(), feedback.cells.len());
+            assert_eq!(feedback.statuses.len(), feedback.slots.len());
             let _: u64 = rng.random();
             let added = feedback
                 .statuses

@@ -44,7 +44,10 @@ impl Metrics {
     }
 }
 
-/// An archive's QD metrics.
+/// An archive's QD metrics. QD-score and coverage are of its
+/// [`Archive::cell_elites`]: a MAP-Elites archive's own cells; a Dominated
+/// Novelty Search population as the MAP-Elites archive of its tessellation
+/// (a CVT of as many cells as the population has slots) would keep it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ArchiveStats {
     /// Sum over filled cells of (fitness + qd_offset), with `qd_offset =
@@ -52,19 +55,24 @@ pub struct ArchiveStats {
     pub qd_score: f64,
     /// Filled cells, in % of all cells.
     pub coverage: f64,
-    /// -inf when empty.
+    /// Over all elites (DNS: the whole population); -inf when empty.
     pub max_fitness: f64,
-    /// -inf when empty.
+    /// Over all elites; -inf when empty.
     pub mean_fitness: f64,
-    /// Filled cells.
+    /// Filled slots: cells (MAP-Elites), or the population's size (DNS).
     pub archive_size: usize,
 }
 
 /// The [`ArchiveStats`] of `archive`, its QD-score offset by `qd_offset` per elite.
 pub fn archive_stats(archive: &Archive, qd_offset: f64) -> ArchiveStats {
-    let (mut qd, mut max, mut sum, mut n) = (0.0, f64::NEG_INFINITY, 0.0, 0usize);
-    for (_, e) in archive.elites() {
+    let cells = archive.cell_elites();
+    let (mut qd, mut covered) = (0.0, 0usize);
+    for e in cells.iter().flatten() {
         qd += e.fitness + qd_offset;
+        covered += 1;
+    }
+    let (mut max, mut sum, mut n) = (f64::NEG_INFINITY, 0.0, 0usize);
+    for (_, e) in archive.elites() {
         max = max.max(e.fitness);
         sum += e.fitness;
         n += 1;
@@ -76,7 +84,7 @@ pub fn archive_stats(archive: &Archive, qd_offset: f64) -> ArchiveStats {
     };
     ArchiveStats {
         qd_score: qd,
-        coverage: 100.0 * n as f64 / archive.num_cells() as f64,
+        coverage: 100.0 * covered as f64 / cells.len() as f64,
         max_fitness: max,
         mean_fitness: mean,
         archive_size: n,
@@ -135,7 +143,8 @@ mod tests {
                 descriptor: vec![0.6],
                 reset_seed: None,
             },
-        ]);
+        ])
+        .unwrap();
         assert_eq!(
             archive_stats(&a, 10.0),
             ArchiveStats {
@@ -152,6 +161,36 @@ mod tests {
             high: vec![1.0],
         });
         assert_eq!(archive_stats(&empty, 3.0).qd_score, 0.0);
+    }
+
+    /// A DNS population is measured on its tessellation: QD-score and
+    /// coverage of the fittest per cell, fitness over the whole population.
+    #[test]
+    fn stats_of_a_population_are_those_of_its_fittest_per_cell() {
+        let grid = Tessellation::Grid {
+            cells: vec![4],
+            low: vec![0.0],
+            high: vec![1.0],
+        };
+        let mut a = Archive::dominated(grid, 2).unwrap();
+        let e = |fitness: f64, d: f32| Elite {
+            params: vec![],
+            fitness,
+            descriptor: vec![d],
+            reset_seed: None,
+        };
+        // Two in cell 0 (fitness 1 and 3), one in cell 3 (fitness 2).
+        a.add(vec![e(1.0, 0.1), e(3.0, 0.2), e(2.0, 0.9)]).unwrap();
+        assert_eq!(
+            archive_stats(&a, 10.0),
+            ArchiveStats {
+                qd_score: 13.0 + 12.0,
+                coverage: 50.0,
+                max_fitness: 3.0,
+                mean_fitness: 2.0,
+                archive_size: 3
+            }
+        );
     }
 
     #[test]

@@ -10,6 +10,7 @@
 
 pub mod archive;
 pub mod cvt;
+pub mod dns;
 pub mod emitter;
 pub mod mapelites;
 pub mod metrics;

@@ -14,7 +14,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::algos::ccqd::reps::usage;
 use crate::eval::evaluator::{EvalError, Evaluator};
-use crate::qd::archive::{Archive, Elite};
+use crate::qd::archive::{Archive, Competition, Elite};
 use crate::qd::metrics::{archive_stats, ArchiveStats};
 use crate::qd::seeds::reset_seeds;
 use crate::runs::rundir::{archive_elites, ArchiveFile};
@@ -89,8 +89,10 @@ pub fn corrected_archive(
         .iter()
         .map(|d| d.iter().map(|x| x / r as f32).collect())
         .collect();
+    // A MAP-Elites archive of the tessellation, whichever the original's
+    // competition: a DNS population is corrected as its metrics measure it.
     let mut archive = Archive::new(original.tessellation.clone());
-    let statuses = archive.add(
+    let added = archive.add(
         original
             .elites
             .iter()
@@ -102,19 +104,22 @@ pub fn corrected_archive(
                 reset_seed: None,
             })
             .collect(),
-    );
+    )
+    .map_err(|e| EvalError::Reply(format!("the re-evaluated elites: {e}")))?;
     let stats = archive_stats(&archive, original.qd_offset);
     // An elite keeps its CCQD association wherever it lands.
-    let mut assoc = vec![None; archive.num_cells()];
-    for ((e, d), s) in original.elites.iter().zip(&means).zip(&statuses) {
-        if *s != crate::qd::archive::AddStatus::NotAdded {
-            assoc[archive.tessellation.cell_of(d)] = e.association;
+    let mut assoc = vec![None; archive.num_slots()];
+    for (e, slot) in original.elites.iter().zip(&added.slots) {
+        if let Some(slot) = *slot {
+            assoc[slot] = e.association;
         }
     }
     let elites = archive_elites(&archive, Some(&assoc));
     Ok(Corrected {
         archive: ArchiveFile {
             elites,
+            competition: Competition::Cells,
+            format_version: ArchiveFile::format_for(Competition::Cells),
             ..original.clone()
         },
         stats,

@@ -29,7 +29,7 @@ use safetensors::tensor::{Dtype, TensorView};
 use crate::nn::conv::Conv;
 use crate::nn::Shapes;
 use crate::policy::PolicyLayout;
-use crate::qd::archive::Tessellation;
+use crate::qd::archive::{Competition, Tessellation};
 use crate::runs::rundir::ArchiveFile;
 
 #[derive(Debug, thiserror::Error)]
@@ -74,7 +74,7 @@ pub fn metadata(a: &ArchiveFile) -> HashMap<String, String> {
     };
     HashMap::from([
         ("format".into(), "ccqd-archive".into()),
-        ("format_version".into(), "1".into()),
+        ("format_version".into(), a.format_version.to_string()),
         ("task".into(), a.task.clone()),
         (
             "layout_sizes".into(),
@@ -88,7 +88,14 @@ pub fn metadata(a: &ArchiveFile) -> HashMap<String, String> {
         ("qd_offset".into(), json(a.qd_offset.into())),
         (
             "qd_score".into(),
-            "sum over elites of (fitness + qd_offset)".into(),
+            "sum over cells of (fitness + qd_offset) of the cell's fittest elite".into(),
+        ),
+        (
+            "competition".into(),
+            match a.competition {
+                Competition::Cells => "cells".into(),
+                Competition::Dominated { k } => format!("dns, k = {k}"),
+            },
         ),
         ("tessellation".into(), kind.into()),
         ("cells".into(), cells),
@@ -316,7 +323,8 @@ mod tests {
                 .collect::<Vec<_>>()
         };
         let a = ArchiveFile {
-            format_version: crate::runs::rundir::ARCHIVE_FORMAT,
+            format_version: 1,
+            competition: Default::default(),
             task: "toy".into(),
             layout: layout.clone().into(),
             tessellation: Tessellation::Cvt {

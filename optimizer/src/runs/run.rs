@@ -22,7 +22,7 @@ use crate::qd::metrics::{qd_score_auc, Metrics};
 use crate::qd::seeds::seed_for;
 use crate::runs::config::{ArchiveKind, RunConfig, RESUMABLE_FIELDS};
 use crate::runs::rundir::{archive_elites, ArchiveFile, RunDir};
-use crate::runs::rundir::{RunState, ARCHIVE_FORMAT, CHECKPOINT_FORMAT};
+use crate::runs::rundir::{RunState, CHECKPOINT_FORMAT};
 use crate::runs::serve::{run_id_for, PolicyLimits, PolicyServer, PolicyService, Snapshot};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -145,7 +145,8 @@ pub fn evaluator(source: &EnvSource, config: &RunConfig) -> anyhow::Result<Evalu
 pub fn tessellation(config: &RunConfig, low: &[f64], high: &[f64]) -> Tessellation {
     let dim = low.len();
     match config.archive.kind {
-        ArchiveKind::Cvt => {
+        // A DNS population is measured on the CVT of as many cells.
+        ArchiveKind::Cvt | ArchiveKind::Dns => {
             let spec = CvtSpec {
                 k: config.archive.cells,
                 dim,
@@ -170,11 +171,11 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
         .policy
         .layout_for(spec)
         .map_err(EmitterError::Layout)?;
-    let archive = Archive::new(tessellation(
-        config,
-        &spec.descriptor.low,
-        &spec.descriptor.high,
-    ));
+    let tessellation = tessellation(config, &spec.descriptor.low, &spec.descriptor.high);
+    let archive = match config.archive.kind {
+        ArchiveKind::Cvt | ArchiveKind::Grid => Archive::new(tessellation),
+        ArchiveKind::Dns => Archive::dominated(tessellation, config.archive.dns_k)?,
+    };
     // The emitter's initial state (critics, greedy actor) has a stream of
     // its own, apart from the generations' streams.
     let mut rng = ChaCha8Rng::seed_from_u64(seed_for(config.seed, u64::MAX));
@@ -354,7 +355,7 @@ pub fn run(
                 &id,
                 &config.task,
                 algo.state.layout.clone(),
-                algo.state.archive.num_cells(),
+                algo.state.archive.tessellation.num_cells(),
             );
             snapshot.update(&algo.state.archive, algo.state.generation);
             let net = net::NetConfig {
@@ -423,8 +424,10 @@ pub fn associations(state: &crate::algos::EmitterState) -> Option<&[Option<u32>]
 
 /// The exported archive of a run state, scored with episodes of `episode_len` steps.
 pub fn archive_file(state: &RunState, spec: &TaskSpec, episode_len: u32) -> ArchiveFile {
+    let competition = state.archive.competition;
     ArchiveFile {
-        format_version: ARCHIVE_FORMAT,
+        format_version: ArchiveFile::format_for(competition),
+        competition,
         task: spec.name.clone(),
         descriptor_low: spec.descriptor.low.clone(),
         descriptor_high: spec.descriptor.high.clone(),

@@ -86,19 +86,20 @@ pub enum RunDirError {
     Exists { path: String, generations: u64 },
 }
 
-/// The elites of `archive` for export; `assoc` (per cell) adds CCQD's associations.
+/// The elites of `archive` for export, each with the cell it is measured
+/// in; `assoc` (per slot) adds CCQD's associations.
 pub fn archive_elites(
     archive: &crate::qd::archive::Archive,
     assoc: Option<&[Option<u32>]>,
 ) -> Vec<ExportedElite> {
     archive
         .elites()
-        .map(|(cell, e)| ExportedElite {
-            cell: cell as u32,
+        .map(|(slot, e)| ExportedElite {
+            cell: archive.cell_of_slot(slot, e) as u32,
             descriptor: e.descriptor.clone(),
             fitness: e.fitness,
             params: e.params.clone(),
-            association: assoc.and_then(|a| a.get(cell).copied().flatten()),
+            association: assoc.and_then(|a| a.get(slot).copied().flatten()),
             reset_seed: e.reset_seed,
         })
         .collect()

@@ -309,7 +309,7 @@ impl Emitter for CcqdConvEmitter {
         if filled.is_empty() {
             return Err(EmitterError::Layout("ask on an empty archive".into()));
         }
-        s.assoc.resize(archive.num_cells(), None);
+        s.assoc.resize(archive.num_slots(), None);
         let Composition {
             iso: n_iso,
             gradient: n_dqn,

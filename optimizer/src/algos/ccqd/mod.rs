@@ -90,7 +90,7 @@ use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::{target_noise, MiniBatch, Td3Config, Td3Nets, TwinCritic};
 use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
 use crate::policy::{MlpLayout, PolicyLayout};
-use crate::qd::archive::{AddStatus, Archive};
+use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::iso_line_dd;
 mod config;
@@ -322,7 +322,7 @@ impl Emitter for CcqdEmitter {
         if filled.is_empty() {
             return Err(EmitterError::Layout("ask on an empty archive".into()));
         }
-        s.assoc.resize(archive.num_cells(), None);
+        s.assoc.resize(archive.num_slots(), None);
         let Composition {
             iso: n_iso,
             gradient: n_pg,
@@ -447,16 +447,16 @@ pub(crate) fn iso_offspring(
     (offspring, parents)
 }
 
-/// Cells the last offspring entered take their representations.
+/// Slots the last offspring entered take their representations.
 pub(crate) fn record_associations(
     assoc: &mut Vec<Option<u32>>,
     pending: &[u32],
     feedback: &Feedback<'_>,
 ) {
-    assoc.resize(feedback.archive.num_cells(), None);
-    for (k, (&status, &cell)) in feedback.statuses.iter().zip(feedback.cells).enumerate() {
-        if status != AddStatus::NotAdded {
-            assoc[cell] = pending.get(k).copied();
+    assoc.resize(feedback.archive.num_slots(), None);
+    for (k, slot) in feedback.slots.iter().enumerate() {
+        if let Some(slot) = *slot {
+            assoc[slot] = pending.get(k).copied();
         }
     }
 }
@@ -479,7 +479,7 @@ impl<'a> ArchiveCells<'a> {
         dev: &candle_core::Device,
     ) -> candle_core::Result<Self> {
         let shapes = split.dec.shapes();
-        let mut decisions = vec![None; archive.num_cells()];
+        let mut decisions = vec![None; archive.num_slots()];
         for (c, e) in archive.elites() {
             let net = split
                 .dec

@@ -1,5 +1,6 @@
 use super::train::Value;
 use super::*;
+use crate::qd::archive::AddStatus;
 use crate::algos::config::Composition;
 use crate::eval::evaluator::Evaluation;
 use crate::learn::replay::transition::Transition;
@@ -85,11 +86,7 @@ fn run_from(
                 reset_seed: None,
             })
             .collect();
-        let cells: Vec<usize> = batch
-            .iter()
-            .map(|e| archive.tessellation.cell_of(&e.descriptor))
-            .collect();
-        let statuses = archive.add(batch);
+        let added = archive.add(batch).unwrap();
         let ev = Evaluation {
             transitions: transitions(64),
             ..Default::default()
@@ -97,8 +94,8 @@ fn run_from(
         let fb = Feedback {
             archive: &archive,
             evaluation: &ev,
-            statuses: &statuses,
-            cells: &cells,
+            statuses: &added.statuses,
+            slots: &added.slots,
             envs: &mut crate::eval::evaluator::NoEnvs,
         };
         if g == gens {
@@ -396,7 +393,7 @@ fn a_checkpoint_round_trip_continues_training_exactly() {
             archive: &archive,
             evaluation: &ev,
             statuses: &vec![AddStatus::NotAdded; n],
-            cells: &vec![0; n],
+            slots: &vec![None; n],
             envs: &mut crate::eval::evaluator::NoEnvs,
         };
         e.tell(s, fb, &mut rng).unwrap();

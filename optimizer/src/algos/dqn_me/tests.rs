@@ -135,7 +135,7 @@ fn offspring_are_iso_then_dqn_then_the_greedy_network_and_tell_trains_it() {
         archive: &archive,
         evaluation: &ev,
         statuses: &[],
-        cells: &[],
+        slots: &[],
         envs: &mut crate::eval::evaluator::NoEnvs,
     };
     emitter.tell(&mut state, feedback, &mut rng).unwrap();
@@ -166,7 +166,7 @@ fn the_state_through_msgpack_continues_exactly() {
             archive: &archive,
             evaluation: ev,
             statuses: &[],
-            cells: &[],
+            slots: &[],
             envs: &mut crate::eval::evaluator::NoEnvs,
         };
         emitter.tell(state, feedback, rng).unwrap();
@@ -216,7 +216,7 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
         archive: &archive,
         evaluation: &ev,
         statuses: &[],
-        cells: &[],
+        slots: &[],
         envs: &mut crate::eval::evaluator::NoEnvs,
     };
     let e = emitter

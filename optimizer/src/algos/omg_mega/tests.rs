@@ -101,7 +101,7 @@ fn offspring_are_iso_then_arborescence_then_the_greedy_actor() {
         archive: &archive,
         evaluation: &ev,
         statuses: &[],
-        cells: &[],
+        slots: &[],
         envs: &mut crate::eval::evaluator::NoEnvs,
     };
     emitter.tell(&mut state, feedback, &mut rng).unwrap();

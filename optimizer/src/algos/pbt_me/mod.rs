@@ -74,7 +74,7 @@ use crate::learn::replay::transition::Transition;
 use crate::learn::sac::{self, Genome, Hyper, SacNets, SacSettings, MIN_STD};
 use crate::policy::stochastic::Exploration;
 use crate::policy::{MlpLayout, PolicyLayout};
-use crate::qd::archive::{AddStatus, Archive};
+use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::iso_line_dd;
 mod config;
@@ -199,7 +199,7 @@ impl PbtMeEmitter {
         }
         if from_archive > 0 {
             let upper = sorted[n.saturating_sub(from_best + from_archive)];
-            let cells = archive.sample_cells(rng, n);
+            let cells = archive.sample_slots(rng, n);
             for (i, &cell) in cells.iter().enumerate() {
                 if f[i] > lower && f[i] <= upper {
                     let mut g = s.genomes[cell]
@@ -306,7 +306,7 @@ impl Emitter for PbtMeEmitter {
         let (n_ga, _) = self.composition();
         let mut parents = Vec::with_capacity(n_ga);
         for _ in 0..n_ga {
-            let cells = archive.sample_cells(rng, 2);
+            let cells = archive.sample_slots(rng, 2);
             let genome = |k: usize| {
                 let cell = cells[k];
                 match s.genomes.get(cell) {
@@ -343,10 +343,10 @@ impl Emitter for PbtMeEmitter {
                 want: pending.len(),
             });
         }
-        s.genomes.resize(feedback.archive.num_cells(), None);
-        for (k, genome) in pending.iter().enumerate() {
-            if feedback.statuses[k] != AddStatus::NotAdded {
-                s.genomes[feedback.cells[k]] = Some(genome.clone());
+        s.genomes.resize(feedback.archive.num_slots(), None);
+        for (genome, slot) in pending.iter().zip(feedback.slots) {
+            if let Some(slot) = *slot {
+                s.genomes[slot] = Some(genome.clone());
             }
         }
         if s.agents.is_empty() {

@@ -1,6 +1,6 @@
 use super::*;
 use crate::eval::evaluator::{EvalError, Evaluation};
-use crate::qd::archive::{Elite, Tessellation};
+use crate::qd::archive::{AddStatus, Elite, Tessellation};
 use crate::runs::config::RunConfig;
 use crate::testing::small_config;
 
@@ -87,11 +87,7 @@ fn generation(
         .iter()
         .map(|p| vec![(p[0] * 7.3).rem_euclid(1.0)])
         .collect();
-    let cells: Vec<usize> = descriptors
-        .iter()
-        .map(|d| archive.tessellation.cell_of(d))
-        .collect();
-    let statuses = archive.add(
+    let added = archive.add(
         offspring
             .iter()
             .zip(&fitness)
@@ -103,7 +99,8 @@ fn generation(
                 reset_seed: None,
             })
             .collect(),
-    );
+    )
+    .unwrap();
     let ev = Evaluation {
         fitness,
         descriptors,
@@ -112,8 +109,8 @@ fn generation(
     let feedback = Feedback {
         archive,
         evaluation: &ev,
-        statuses: &statuses,
-        cells: &cells,
+        statuses: &added.statuses,
+        slots: &added.slots,
         envs,
     };
     emitter.tell(state, feedback, rng).unwrap();
@@ -282,7 +279,8 @@ fn a_tell_without_its_ask_and_a_cell_without_an_agent_are_errors() {
             fitness: 1.0,
             descriptor: vec![0.5],
             reset_seed: None,
-        }]);
+        }])
+        .unwrap();
         a
     };
     let e = emitter.ask(&mut state, &archive, &mut rng).unwrap_err();
@@ -295,7 +293,7 @@ fn a_tell_without_its_ask_and_a_cell_without_an_agent_are_errors() {
         archive: &archive,
         evaluation: &ev,
         statuses: &[AddStatus::New],
-        cells: &[3],
+        slots: &[Some(3)],
         envs: &mut crate::eval::evaluator::NoEnvs,
     };
     let e = emitter.tell(&mut state, feedback, &mut rng).unwrap_err();

@@ -234,7 +234,7 @@ mod tests {
             archive: &archive,
             evaluation: &ev,
             statuses: &[],
-            cells: &[],
+            slots: &[],
             envs: &mut crate::eval::evaluator::NoEnvs,
         };
         emitter.tell(&mut state, feedback, &mut rng).unwrap();
@@ -256,7 +256,7 @@ mod tests {
             descriptor: vec![0.1],
             reset_seed: None,
         }]);
-        assert_eq!(status, vec![AddStatus::NotAdded]);
+        assert_eq!(status.unwrap().statuses, vec![AddStatus::NotAdded]);
         assert_eq!(archive, before);
         let status = archive.add(vec![Elite {
             params: off[9].clone(),
@@ -264,6 +264,6 @@ mod tests {
             descriptor: vec![0.1],
             reset_seed: None,
         }]);
-        assert_eq!(status, vec![AddStatus::Improved]);
+        assert_eq!(status.unwrap().statuses, vec![AddStatus::Improved]);
     }
 }

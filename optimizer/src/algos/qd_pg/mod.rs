@@ -276,7 +276,7 @@ mod tests {
             archive: &archive,
             evaluation: &evaluation(40, contact),
             statuses: &[],
-            cells: &[],
+            slots: &[],
             envs: &mut crate::eval::evaluator::NoEnvs,
         };
         emitter.tell(&mut state, feedback, &mut rng).unwrap();
@@ -389,7 +389,7 @@ mod tests {
                 archive: &archive,
                 evaluation: &ev,
                 statuses: &[],
-                cells: &[],
+                slots: &[],
                 envs: &mut crate::eval::evaluator::NoEnvs,
             };
             let mut r = ChaCha8Rng::seed_from_u64(seed);
@@ -421,7 +421,7 @@ mod tests {
             archive: &archive,
             evaluation: &ev,
             statuses: &[],
-            cells: &[],
+            slots: &[],
             envs: &mut crate::eval::evaluator::NoEnvs,
         };
         let e = emitter.tell(&mut state, feedback, &mut rng).unwrap_err();

@@ -30,8 +30,13 @@ use crate::qd::mapelites::{LoopConfig, Stop};
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ArchiveKind {
+    /// MAP-Elites on CVT cells (`cells` centroids).
     Cvt,
+    /// MAP-Elites on a grid of `grid_bins` per dimension.
     Grid,
+    /// Dominated Novelty Search: a population of `cells` solutions,
+    /// measured on the CVT of `cells` centroids.
+    Dns,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -105,7 +110,8 @@ impl PolicyConfig {
 #[serde(deny_unknown_fields)]
 pub struct ArchiveConfig {
     pub kind: ArchiveKind,
-    /// CVT: number of centroids.
+    /// CVT: number of centroids. DNS: the population's size, and the
+    /// centroids of the CVT that measures it.
     pub cells: usize,
     /// CVT: uniform samples k-means runs on.
     pub cvt_samples: usize,
@@ -113,6 +119,14 @@ pub struct ArchiveConfig {
     pub cvt_seed: u64,
     /// Grid: bins per descriptor dimension.
     pub grid_bins: usize,
+    /// DNS: each solution competes by the mean distance to its `dns_k`
+    /// nearest fitter ones (absent in configs written before DNS: 3).
+    #[serde(default = "default_dns_k")]
+    pub dns_k: usize,
+}
+
+fn default_dns_k() -> usize {
+    3
 }
 
 /// Everything a run needs, resolved from a preset, a file, `--set`
@@ -365,6 +379,12 @@ impl RunConfig {
             "archive.grid_bins",
             || "0".into(),
             "at least 1",
+        )?;
+        ensure(
+            a.kind != ArchiveKind::Dns || (a.dns_k >= 1 && a.dns_k < a.cells),
+            "archive.dns_k",
+            || format!("{} (archive.cells {})", a.dns_k, a.cells),
+            "at least 1 and less than archive.cells, the population's size",
         )?;
         self.device.check().map_err(ConfigError::Device)?;
         let conv_layers = self
@@ -673,6 +693,24 @@ mod tests {
             e.contains("qdpg.quality_offspring") && e.contains("me.batch_size"),
             "{e}"
         );
+        // A DNS population must compare each solution with fewer than all the others.
+        for (k, cells) in [("128", "128"), ("0", "128")] {
+            let e = resolve(
+                "cpu",
+                None,
+                &[
+                    parse_override("archive.kind=dns").unwrap(),
+                    parse_override(&format!("archive.dns_k={k}")).unwrap(),
+                    parse_override(&format!("archive.cells={cells}")).unwrap(),
+                ],
+            )
+            .unwrap_err()
+            .to_string();
+            assert!(
+                e.contains("archive.dns_k") && e.contains(&format!("archive.cells {cells}")),
+                "{e}"
+            );
+        }
         // Configs written before QD-PG existed resolve to its paper values.
         let mut old = toml::Table::try_from(resolve("cpu", None, &[]).unwrap()).unwrap();
         old.remove("qdpg");
@@ -685,6 +723,9 @@ mod tests {
             .and_then(|c| c.as_table_mut())
             .unwrap();
         assert!(policy.remove("conv").is_some());
+        // ... and from before DNS, without `archive.dns_k`.
+        let archive = old.get_mut("archive").and_then(|c| c.as_table_mut()).unwrap();
+        assert!(archive.remove("dns_k").is_some());
         // ... and from before CCQD's switches for the official code's details, to them.
         let ccqd = old.get_mut("ccqd").and_then(|c| c.as_table_mut()).unwrap();
         for k in [
@@ -702,6 +743,7 @@ mod tests {
         assert_eq!(back.pbt, PbtConfig::default());
         assert_eq!(back.dqn, DqnConfig::default());
         assert_eq!(back.policy.conv, None);
+        assert_eq!(back.archive.dns_k, 3);
         // Such a run is the same run as the preset's now, unless it is PBT-ME's.
         let now = resolve("cpu", None, &[]).unwrap();
         assert_ne!(back.pbt, now.pbt);

@@ -153,12 +153,14 @@ impl<'a> ArchiveMap<'a> {
             })
     }
 
-    /// The elite per cell (None = empty).
+    /// The elite per cell (None = empty); of several (a DNS population's), the fittest.
     fn cell_elites(&self) -> Vec<Option<&MapElite>> {
-        let mut f = vec![None; self.tessellation.num_cells()];
+        let mut f: Vec<Option<&MapElite>> = vec![None; self.tessellation.num_cells()];
         for e in &self.elites {
             if let Some(slot) = f.get_mut(e.cell) {
-                *slot = Some(e);
+                if slot.is_none_or(|s| e.fitness > s.fitness) {
+                    *slot = Some(e);
+                }
             }
         }
         f

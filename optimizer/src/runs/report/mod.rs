@@ -67,13 +67,16 @@ impl RunRecord {
             let state = run
                 .load_checkpoint()?
                 .ok_or_else(|| ReportError::NoArchive(dir.display().to_string()))?;
-            // The checkpoint's own last row matches its archive: recover the offset from it.
-            let sum: f64 = state.archive.elites().map(|(_, e)| e.fitness).sum();
-            let n = state.archive.filled().max(1) as f64;
+            // The checkpoint's own last row matches its archive: recover
+            // the offset from it (the QD-score sums the cells' elites).
+            let cells = state.archive.cell_elites();
+            let sum: f64 = cells.iter().flatten().map(|e| e.fitness).sum();
+            let n = cells.iter().flatten().count().max(1) as f64;
             let qd_offset = state.rows.last().map_or(0.0, |r| (r.qd_score - sum) / n);
             let (low, high) = bounds_of(&state.archive.tessellation);
             let export = ArchiveFile {
-                format_version: crate::runs::rundir::ARCHIVE_FORMAT,
+                format_version: ArchiveFile::format_for(state.archive.competition),
+                competition: state.archive.competition,
                 task: config.task.clone(),
                 layout: state.layout.clone(),
                 tessellation: state.archive.tessellation.clone(),

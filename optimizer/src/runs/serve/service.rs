@@ -36,9 +36,13 @@ pub struct Snapshot {
 
 impl Snapshot {
     pub fn from_export(run_id: &str, export: &ArchiveFile, generation: u64) -> Self {
-        let mut cells = vec![None; export.tessellation.num_cells()];
+        let mut cells: Vec<Option<Served>> = vec![None; export.tessellation.num_cells()];
+        // A DNS population may hold several elites of one cell: the fittest is served.
         for e in &export.elites {
-            if let Some(slot) = cells.get_mut(e.cell as usize) {
+            let Some(slot) = cells.get_mut(e.cell as usize) else {
+                continue;
+            };
+            if slot.as_ref().is_none_or(|s| e.fitness > s.fitness) {
                 *slot = Some(Served {
                     descriptor: e.descriptor.clone(),
                     fitness: e.fitness,
@@ -66,13 +70,19 @@ impl Snapshot {
         }
     }
 
-    /// Brings the snapshot up to `archive`, copying only cells whose elite
-    /// changed (insertion is strictly improving, so a changed elite has a
-    /// different fitness).
+    /// Brings the snapshot up to `archive`'s elite per cell
+    /// ([`Archive::cell_elites`]), copying only cells whose elite changed
+    /// (one of another fitness or descriptor), and emptying cells a DNS
+    /// population left.
     pub fn update(&mut self, archive: &Archive, generation: u64) {
         self.generation = generation;
-        self.cells.resize(archive.num_cells(), None);
-        for (cell, e) in archive.elites() {
+        let cells = archive.cell_elites();
+        self.cells.resize(cells.len(), None);
+        for (cell, e) in cells.into_iter().enumerate() {
+            let Some(e) = e else {
+                self.cells[cell] = None;
+                continue;
+            };
             let stale = self.cells[cell]
                 .as_ref()
                 .is_none_or(|s| s.fitness != e.fitness || s.descriptor != e.descriptor);

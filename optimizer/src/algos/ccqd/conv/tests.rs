@@ -78,7 +78,7 @@ fn first_generation(e: &CcqdConvEmitter, seed: u64) -> (CcqdConvState, Archive, 
         archive: &archive,
         evaluation: &ev,
         statuses: &[New, NotAdded, NotAdded, NotAdded],
-        cells: &[0, 0, 0, 0],
+        slots: &[Some(0), None, None, None],
         envs: &mut crate::eval::evaluator::NoEnvs,
     };
     e.tell(&mut state, feedback, &mut rng).unwrap();
