@@ -32,7 +32,7 @@ mod common;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use ccqd_optimizer::algos::{emitter_for, Algo, EmitterState, RunEmitter};
+use ccqd_optimizer::algos::{emitter_for, Algo, EmitterState, RunEmitter, TaskFacts};
 use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
 use ccqd_optimizer::learn::replay::transition::Transition;
 use ccqd_optimizer::nn::count::{recording, Counts, Product};
@@ -81,8 +81,8 @@ impl Side {
             .map(|k| vec![(k as f32 + 0.5) / cells as f32])
             .collect();
         let archive = Archive::new(Tessellation::Cvt { centroids });
-        let emitter =
-            emitter_for(algo, &config.algo_configs(), &layout, 1).expect("the emitter builds");
+        let emitter = emitter_for(algo, &config.algo_configs(), &layout, &TaskFacts::unit(1))
+            .expect("the emitter builds");
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let state = emitter.init_state(&mut rng);
         Side {
@@ -124,11 +124,6 @@ impl Side {
         .expect("ask");
         let (ask_s, ask) = (t0.elapsed().as_secs_f64(), Counts::now().since(c0));
         let evaluation = synthetic_evaluation(offspring.len(), &mut self.rng);
-        let cells: Vec<usize> = evaluation
-            .descriptors
-            .iter()
-            .map(|d| self.archive.tessellation.cell_of(d))
-            .collect();
         let batch = offspring
             .into_iter()
             .zip(&evaluation.fitness)
@@ -140,13 +135,16 @@ impl Side {
                 reset_seed: None,
             })
             .collect();
-        let statuses = self.archive.add(batch);
+        let added = self
+            .archive
+            .add(batch)
+            .expect("descriptors of the archive's length");
         let (c1, t1) = (Counts::now(), Instant::now());
         let feedback = Feedback {
             archive: &self.archive,
             evaluation: &evaluation,
-            statuses: &statuses,
-            cells: &cells,
+            statuses: &added.statuses,
+            slots: &added.slots,
             envs: &mut NoEnvs,
         };
         self.emitter

@@ -60,13 +60,14 @@ pub fn archive_of(params: Vec<f32>, dim: usize) -> Archive {
         low: vec![0.0; dim],
         high: vec![1.0; dim],
     });
-    archive.add(vec![Elite {
-        params,
-        fitness: 100.0,
-        descriptor: vec![0.1; dim],
-        reset_seed: None,
-    }])
-    .expect("a descriptor of the archive's length");
+    archive
+        .add(vec![Elite {
+            params,
+            fitness: 100.0,
+            descriptor: vec![0.1; dim],
+            reset_seed: None,
+        }])
+        .expect("a descriptor of the archive's length");
     archive
 }
 

@@ -45,7 +45,7 @@ fn main() {
     let spec = evaluator.spec.clone();
     let state = run::initial_state(&cfg, &spec).expect("the initial state");
     let qd_offset = spec.reward_offset * evaluator.episode_len() as f64;
-    let mut me = run::generation_loop(&cfg, state, qd_offset).expect("the emitter");
+    let mut me = run::generation_loop(&cfg, &spec, state, qd_offset).expect("the emitter");
     evaluator.keep_actions = true;
 
     let task = Arc::new(builtin::task(&cfg.task).unwrap());

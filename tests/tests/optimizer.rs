@@ -156,6 +156,29 @@ fn a_killed_and_resumed_pbt_me_run_ends_with_the_archive_of_an_uninterrupted_one
     );
 }
 
+/// Small DCRL-ME runs: 8 conditioned PG offspring and 4 injected actors,
+/// small critics and few steps.
+fn small_dcrl() -> Vec<&'static str> {
+    small_gradient(
+        "dcrl-me",
+        &[
+            "dcrl.pg_offspring=8",
+            "dcrl.ai_offspring=4",
+            "dcrl.critic_steps=20",
+            "dcrl.pg_steps=5",
+            "dcrl.batch_size=64",
+            "dcrl.replay_capacity=20000",
+        ],
+    )
+}
+
+/// DCRL-ME's checkpoint holds the conditioned critics and actor, their
+/// Adam states and the replay buffer of conditioned transitions.
+#[test]
+fn a_killed_and_resumed_dcrl_me_run_ends_with_the_archive_of_an_uninterrupted_one() {
+    kill_and_resume("dcrl", &small_dcrl());
+}
+
 /// Small CCQD runs: 4 representations, small critics and PeVFAs.
 const SMALL_CCQD: [&str; 18] = [
     "--set",
@@ -292,8 +315,14 @@ fn a_killed_and_resumed_pga_me_run_on_a_dns_population_ends_as_an_uninterrupted_
     )
     .unwrap();
     let qd: f64 = best.values().map(|f| f + a.qd_offset).sum();
-    assert!((row["qd_score"].as_f64().unwrap() - qd).abs() < 1e-6 * qd.abs().max(1.0), "{row}");
-    assert_eq!(row["coverage"].as_f64().unwrap(), 100.0 * best.len() as f64 / 64.0);
+    assert!(
+        (row["qd_score"].as_f64().unwrap() - qd).abs() < 1e-6 * qd.abs().max(1.0),
+        "{row}"
+    );
+    assert_eq!(
+        row["coverage"].as_f64().unwrap(),
+        100.0 * best.len() as f64 / 64.0
+    );
     assert_eq!(row["archive_size"].as_u64().unwrap(), 64);
 }
 
@@ -672,6 +701,7 @@ fn golden_algorithms() -> Vec<(&'static str, Vec<&'static str>)> {
             ),
         ),
         ("ccqd", SMALL_CCQD.to_vec()),
+        ("dcrl-me", small_dcrl()),
     ]
 }
 

@@ -4,6 +4,7 @@
 //! ([`Composition`]).
 
 use crate::algos::ccqd::CcqdConfig;
+use crate::algos::dcrl_me::DcrlConfig;
 use crate::algos::dqn_me::DqnConfig;
 use crate::algos::me::MeConfig;
 use crate::algos::omg_mega::OmgMegaConfig;
@@ -66,6 +67,7 @@ pub struct Configs<'a> {
     pub omg: &'a OmgMegaConfig,
     pub pbt: &'a PbtConfig,
     pub dqn: &'a DqnConfig,
+    pub dcrl: &'a DcrlConfig,
     /// Where the networks train.
     pub device: DeviceKind,
 }
@@ -102,6 +104,7 @@ impl Configs<'_> {
         self.omg.validate(&at(Algo::OmgMega))?;
         self.pbt.validate(&at(Algo::PbtMe))?;
         self.dqn.validate(&at(Algo::DqnMe))?;
+        self.dcrl.validate(&at(Algo::DcrlMe))?;
         Ok(())
     }
 }

@@ -3,6 +3,7 @@
 //!
 //! * [`me`]: MAP-Elites, Iso-LineDD and nothing learned;
 //! * [`pga_me`]: PGA-ME, Iso-LineDD plus TD3 policy-gradient offspring;
+//! * [`dcrl_me`]: DCRL-ME, Iso-LineDD plus descriptor-conditioned PG offspring and actors;
 //! * [`qd_pg`]: QD-PG, quality and diversity (novelty) policy gradients;
 //! * [`omg_mega`]: OMG-MEGA, gradient arborescence on fitness and descriptor critics;
 //! * [`pbt_me`]: PBT-ME, a population of SAC agents that collect their own experience;
@@ -22,6 +23,7 @@ use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 
 pub mod ccqd;
 pub mod config;
+pub mod dcrl_me;
 pub mod dqn_me;
 pub mod me;
 pub mod omg_mega;
@@ -48,6 +50,9 @@ pub enum Algo {
     /// DQN-ME: Iso-LineDD plus double-DQN offspring and a greedy Q-network
     /// (conv policies on image tasks: Atari).
     DqnMe,
+    /// DCRL-ME: Iso-LineDD plus descriptor-conditioned PG offspring and
+    /// the conditioned actor injected at archive descriptors.
+    DcrlMe,
 }
 
 impl Algo {
@@ -59,6 +64,7 @@ impl Algo {
         Algo::OmgMega,
         Algo::PbtMe,
         Algo::DqnMe,
+        Algo::DcrlMe,
     ];
 
     /// The name `--algo` takes (as the config spells it).
@@ -71,6 +77,7 @@ impl Algo {
             Algo::OmgMega => "omg-mega",
             Algo::PbtMe => "pbt-me",
             Algo::DqnMe => "dqn-me",
+            Algo::DcrlMe => "dcrl-me",
         }
     }
 }
@@ -143,6 +150,7 @@ emitter_states! {
     DqnMe(dqn_me::DqnMeState) = "dqn-me",
     /// CCQD on conv policies.
     CcqdConv(ccqd::conv::CcqdConvState) = "ccqd (conv policies)",
+    DcrlMe(dcrl_me::DcrlMeState) = "dcrl-me",
 }
 
 impl Stored for () {
@@ -218,16 +226,53 @@ where
     Box::new(Registered(emitter))
 }
 
+/// What an emitter knows of its task: the descriptors' bounds and the
+/// reward offset (the TaskSpec's).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TaskFacts {
+    pub desc_low: Vec<f64>,
+    pub desc_high: Vec<f64>,
+    /// A bound on how negative one step's reward gets (`TaskSpec.reward_offset`).
+    pub reward_offset: f64,
+}
+
+impl TaskFacts {
+    pub fn of(spec: &ccqd_schemas::messages::env::TaskSpec) -> Self {
+        TaskFacts {
+            desc_low: spec.descriptor.low.clone(),
+            desc_high: spec.descriptor.high.clone(),
+            reward_offset: spec.reward_offset,
+        }
+    }
+
+    /// Descriptors in `[0, 1]^dim` and no reward offset (tests, benches).
+    pub fn unit(dim: usize) -> Self {
+        TaskFacts {
+            desc_low: vec![0.0; dim],
+            desc_high: vec![1.0; dim],
+            reward_offset: 0.0,
+        }
+    }
+
+    pub fn desc_dim(&self) -> usize {
+        self.desc_low.len()
+    }
+}
+
 /// What an algorithm's emitter is built from: the config's sections, the
-/// run's policies and descriptors, and the device its networks train on.
+/// run's policies and task, and the device its networks train on.
 pub struct Setup<'a> {
     pub config: &'a config::Configs<'a>,
     pub layout: &'a PolicyLayout,
-    pub desc_dim: usize,
+    pub task: &'a TaskFacts,
     pub device: candle_core::Device,
 }
 
 impl Setup<'_> {
+    pub fn desc_dim(&self) -> usize {
+        self.task.desc_dim()
+    }
+
     /// The MLP policies `algo` trains, or an error saying it trains no other.
     pub fn mlp(&self, algo: Algo) -> Result<&MlpLayout, EmitterError> {
         self.layout.mlp().ok_or_else(|| {
@@ -247,19 +292,18 @@ impl Setup<'_> {
     }
 }
 
-/// The emitter of `algo` for policies of `layout` and descriptors of
-/// `desc_dim`, its networks on the config's device. Each algorithm's
-/// module says which policies it trains.
+/// The emitter of `algo` for policies of `layout` on `task`, its networks
+/// on the config's device. Each algorithm's module says which policies it trains.
 pub fn emitter_for(
     algo: Algo,
     config: &config::Configs<'_>,
     layout: &PolicyLayout,
-    desc_dim: usize,
+    task: &TaskFacts,
 ) -> Result<RunEmitter, EmitterError> {
     let setup = Setup {
         config,
         layout,
-        desc_dim,
+        task,
         device: config.device.open()?,
     };
     match algo {
@@ -270,6 +314,7 @@ pub fn emitter_for(
         Algo::OmgMega => omg_mega::emitter(&setup),
         Algo::PbtMe => pbt_me::emitter(&setup),
         Algo::DqnMe => dqn_me::emitter(&setup),
+        Algo::DcrlMe => dcrl_me::emitter(&setup),
     }
 }
 
@@ -286,7 +331,13 @@ mod tests {
     fn a_foreign_state_is_a_typed_error() {
         let layout = PolicyLayout::Mlp(MlpLayout::new(3, &[4], 2));
         let config = crate::testing::small_config("pga-me");
-        let emitter = emitter_for(config.algo, &config.algo_configs(), &layout, 1).unwrap();
+        let emitter = emitter_for(
+            config.algo,
+            &config.algo_configs(),
+            &layout,
+            &TaskFacts::unit(1),
+        )
+        .unwrap();
         let archive = Archive::new(Tessellation::Grid {
             cells: vec![2],
             low: vec![0.0],

@@ -46,7 +46,11 @@ pub struct Added {
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]
 pub enum ArchiveError {
     #[error("candidate {index} of the batch has {got} descriptor values; the archive's descriptors have {want}")]
-    DescriptorLength { index: usize, got: usize, want: usize },
+    DescriptorLength {
+        index: usize,
+        got: usize,
+        want: usize,
+    },
     #[error("candidate {index} of the batch has a non-finite descriptor {descriptor:?}")]
     NonFiniteDescriptor { index: usize, descriptor: Vec<f32> },
     #[error(transparent)]
@@ -324,10 +328,16 @@ mod tests {
         let mut a = grid();
         a.add(vec![e(1.0, 0.1)]).unwrap();
         let same = a.add(vec![e(1.0, 0.2)]).unwrap();
-        assert_eq!((same.statuses, same.slots), (vec![AddStatus::NotAdded], vec![None]));
+        assert_eq!(
+            (same.statuses, same.slots),
+            (vec![AddStatus::NotAdded], vec![None])
+        );
         assert_eq!(a.slots[0].as_ref().unwrap().params, vec![1.0]);
         let better = a.add(vec![e(1.5, 0.2)]).unwrap();
-        assert_eq!((better.statuses, better.slots), (vec![AddStatus::Improved], vec![Some(0)]));
+        assert_eq!(
+            (better.statuses, better.slots),
+            (vec![AddStatus::Improved], vec![Some(0)])
+        );
         assert_eq!(a.slots[0].as_ref().unwrap().descriptor, vec![0.2]);
     }
 
@@ -423,10 +433,19 @@ mod tests {
             let mut short = e(1.0, 0.5);
             short.descriptor.clear();
             let err = a.add(vec![e(3.0, 0.1), short]).unwrap_err().to_string();
-            assert!(err.contains("candidate 1") && err.contains("0 descriptor values"), "{err}");
+            assert!(
+                err.contains("candidate 1") && err.contains("0 descriptor values"),
+                "{err}"
+            );
             for bad in [f32::NAN, f32::INFINITY] {
-                let err = a.add(vec![e(3.0, 0.1), e(1.0, bad)]).unwrap_err().to_string();
-                assert!(err.contains("candidate 1") && err.contains("non-finite"), "{err}");
+                let err = a
+                    .add(vec![e(3.0, 0.1), e(1.0, bad)])
+                    .unwrap_err()
+                    .to_string();
+                assert!(
+                    err.contains("candidate 1") && err.contains("non-finite"),
+                    "{err}"
+                );
             }
             assert_eq!(a, before);
         }
@@ -457,12 +476,23 @@ mod tests {
         // is dominated (close to a fitter one) and goes; the offspring at 0.4
         // takes its slot; the one at 0.12 is not added.
         let second = a.add(vec![e(3.0, 0.4), e(0.0, 0.12)]).unwrap();
-        assert_eq!(second.statuses, vec![AddStatus::Improved, AddStatus::NotAdded]);
+        assert_eq!(
+            second.statuses,
+            vec![AddStatus::Improved, AddStatus::NotAdded]
+        );
         assert_eq!(second.slots, vec![Some(1), None]);
-        let held: Vec<f64> = a.slots.iter().map(|s| s.as_ref().unwrap().fitness).collect();
+        let held: Vec<f64> = a
+            .slots
+            .iter()
+            .map(|s| s.as_ref().unwrap().fitness)
+            .collect();
         assert_eq!(held, vec![5.0, 3.0, 1.0, 2.0]);
         // Measured on the grid: cells 0, 1, 2, 3 hold 5, 3 (at 0.4), 1 (at 0.6), 2.
-        let cells: Vec<Option<f64>> = a.cell_elites().iter().map(|c| c.map(|e| e.fitness)).collect();
+        let cells: Vec<Option<f64>> = a
+            .cell_elites()
+            .iter()
+            .map(|c| c.map(|e| e.fitness))
+            .collect();
         assert_eq!(cells, vec![Some(5.0), Some(3.0), Some(1.0), Some(2.0)]);
         assert_eq!(a.cell_of_slot(1, a.slots[1].as_ref().unwrap()), 1);
     }
@@ -474,22 +504,40 @@ mod tests {
     fn a_crowded_population_is_measured_by_its_fittest_per_cell() {
         let mut a = dns(2);
         let added = a
-            .add(vec![e(1.0, 0.01), e(3.0, 0.02), e(2.0, 0.03), e(f64::NAN, 0.5)])
+            .add(vec![
+                e(1.0, 0.01),
+                e(3.0, 0.02),
+                e(2.0, 0.03),
+                e(f64::NAN, 0.5),
+            ])
             .unwrap();
         assert_eq!(added.slots, vec![Some(0), Some(1), Some(2), None]);
-        let cells: Vec<Option<f64>> = a.cell_elites().iter().map(|c| c.map(|e| e.fitness)).collect();
+        let cells: Vec<Option<f64>> = a
+            .cell_elites()
+            .iter()
+            .map(|c| c.map(|e| e.fitness))
+            .collect();
         assert_eq!(cells, vec![Some(3.0), None, None, None]);
         assert_eq!(a.filled(), 3);
     }
 
     #[test]
     fn a_population_needs_k_below_its_size() {
-        let err = Archive::dominated(grid().tessellation, 4).unwrap_err().to_string();
-        assert!(err.contains("4 solutions") && err.contains("k = 4"), "{err}");
+        let err = Archive::dominated(grid().tessellation, 4)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("4 solutions") && err.contains("k = 4"),
+            "{err}"
+        );
         // A checkpoint edited to an impossible k is refused at the next add.
         let mut a = dns(1);
         a.competition = Competition::Dominated { k: 9 };
-        assert!(a.add(vec![e(1.0, 0.1)]).unwrap_err().to_string().contains("k = 9"));
+        assert!(a
+            .add(vec![e(1.0, 0.1)])
+            .unwrap_err()
+            .to_string()
+            .contains("k = 9"));
     }
 
     /// MAP-Elites archives checkpoint as before DNS (no `competition`

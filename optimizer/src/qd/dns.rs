@@ -93,11 +93,19 @@ mod tests {
         // Candidate 2: fitter only 1, at 2 -> 2. Candidate 3 (f 0.5): all
         // fitter, nearest two at 7 and 9 -> 8.
         let d = [vec![0.0], vec![1.0], vec![3.0], vec![10.0]];
-        assert_eq!(competition_fitness(&f, &refs(&d), 2), vec![2.0, 2.0, 2.0, 8.0]);
+        assert_eq!(
+            competition_fitness(&f, &refs(&d), 2),
+            vec![2.0, 2.0, 2.0, 8.0]
+        );
         // 2-D at (0,0), (1,0), (0,2), (4,0). Candidate 0: fitter 1 and 2 at
         // 1 and 2 -> 1.5. Candidates 1 and 2 have each other only: sqrt(5).
         // Candidate 3: nearest fitter (1,0) at 3 and (0,0) at 4 -> 3.5.
-        let d = [vec![0.0, 0.0], vec![1.0, 0.0], vec![0.0, 2.0], vec![4.0, 0.0]];
+        let d = [
+            vec![0.0, 0.0],
+            vec![1.0, 0.0],
+            vec![0.0, 2.0],
+            vec![4.0, 0.0],
+        ];
         let s = competition_fitness(&f, &refs(&d), 2);
         assert_eq!(s[0], 1.5);
         assert_eq!(s[1], 5f64.sqrt());
@@ -146,7 +154,10 @@ mod tests {
         assert!(check_k(3, 4).is_ok());
         for (k, size) in [(4, 4), (5, 4), (0, 4)] {
             let e = check_k(k, size).unwrap_err().to_string();
-            assert!(e.contains(&format!("k = {k}")) && e.contains(&format!("{size} solutions")), "{e}");
+            assert!(
+                e.contains(&format!("k = {k}")) && e.contains(&format!("{size} solutions")),
+                "{e}"
+            );
         }
     }
 }

@@ -33,6 +33,8 @@ pub enum EmitterError {
     Nn(#[from] candle_core::Error),
     #[error("the emitter's own episodes failed: {0}")]
     Envs(#[from] EvalError),
+    #[error("the evaluation's transitions do not fit its offspring: {0}")]
+    Transitions(String),
     #[error("tell got {got} offspring's results, but ask proposed {want}")]
     Untold { got: usize, want: usize },
     #[error(

@@ -92,20 +92,21 @@ pub fn corrected_archive(
     // A MAP-Elites archive of the tessellation, whichever the original's
     // competition: a DNS population is corrected as its metrics measure it.
     let mut archive = Archive::new(original.tessellation.clone());
-    let added = archive.add(
-        original
-            .elites
-            .iter()
-            .zip(fitness.iter().zip(&means))
-            .map(|(e, (&f, d))| Elite {
-                params: e.params.clone(),
-                fitness: f / r as f64,
-                descriptor: d.clone(),
-                reset_seed: None,
-            })
-            .collect(),
-    )
-    .map_err(|e| EvalError::Reply(format!("the re-evaluated elites: {e}")))?;
+    let added = archive
+        .add(
+            original
+                .elites
+                .iter()
+                .zip(fitness.iter().zip(&means))
+                .map(|(e, (&f, d))| Elite {
+                    params: e.params.clone(),
+                    fitness: f / r as f64,
+                    descriptor: d.clone(),
+                    reset_seed: None,
+                })
+                .collect(),
+        )
+        .map_err(|e| EvalError::Reply(format!("the re-evaluated elites: {e}")))?;
     let stats = archive_stats(&archive, original.qd_offset);
     // An elite keeps its CCQD association wherever it lands.
     let mut assoc = vec![None; archive.num_slots()];

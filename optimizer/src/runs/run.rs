@@ -10,7 +10,7 @@ use ccqd_schemas::messages::env::TaskSpec;
 use ccqd_schemas::wire::array::DType;
 use ccqd_schemas::wire::net;
 
-use crate::algos::{emitter_for, EmitterState};
+use crate::algos::{emitter_for, EmitterState, TaskFacts};
 use crate::eval::envproc::{EnvProcError, EnvServerProcess};
 use crate::eval::evaluator::Evaluator;
 use crate::eval::fleet::{Fleet, FleetOptions};
@@ -183,7 +183,7 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
         config.algo,
         &config.algo_configs(),
         &layout,
-        archive.tessellation.dim(),
+        &TaskFacts::of(spec),
     )?
     .init_state(&mut rng);
     Ok(RunState {
@@ -199,10 +199,11 @@ pub fn initial_state(config: &RunConfig, spec: &TaskSpec) -> Result<RunState, Em
     })
 }
 
-/// The generation loop of a run of `config` from `state`, which records
-/// the config it is advanced with.
+/// The generation loop of a run of `config` on `spec`'s task from
+/// `state`, which records the config it is advanced with.
 pub fn generation_loop(
     config: &RunConfig,
+    spec: &TaskSpec,
     mut state: RunState,
     qd_offset: f64,
 ) -> Result<MapElites<EmitterState>, EmitterError> {
@@ -210,7 +211,7 @@ pub fn generation_loop(
         config.algo,
         &config.algo_configs(),
         &state.layout,
-        state.archive.tessellation.dim(),
+        &TaskFacts::of(spec),
     )?;
     state.config = Some(config.to_toml());
     Ok(MapElites::new(
@@ -347,7 +348,7 @@ pub fn run(
     // The files start from the state's rows: empty for a new run, and on
     // resume without rows written after the last checkpoint.
     dir.write_metrics(&state.rows)?;
-    let mut algo = generation_loop(config, state, qd_offset)?;
+    let mut algo = generation_loop(config, &spec, state, qd_offset)?;
     let policy_server = match serve {
         Some(opts) => {
             let id = opts.run_id.clone().unwrap_or_else(|| run_id_for(&dir.path));

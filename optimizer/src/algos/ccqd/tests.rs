@@ -1,10 +1,10 @@
 use super::train::Value;
 use super::*;
-use crate::qd::archive::AddStatus;
 use crate::algos::config::Composition;
 use crate::eval::evaluator::Evaluation;
 use crate::learn::replay::transition::Transition;
 use crate::nn::ParamSet;
+use crate::qd::archive::AddStatus;
 use crate::qd::archive::{Elite, Tessellation};
 use crate::runs::config::RunConfig;
 use crate::runs::config::{parse_override, resolve};

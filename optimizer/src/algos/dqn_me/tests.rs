@@ -192,7 +192,7 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
         crate::algos::Algo::DqnMe,
         &config().algo_configs(),
         &layout,
-        1,
+        &crate::algos::TaskFacts::unit(1),
     )
     .err()
     .unwrap();
@@ -203,9 +203,14 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
     let conv_layout = crate::policy::PolicyLayout::Conv(conv().layout);
     let mut pga = config();
     pga.algo = crate::runs::config::Algo::PgaMe;
-    let e = crate::algos::emitter_for(pga.algo, &pga.algo_configs(), &conv_layout, 1)
-        .err()
-        .unwrap();
+    let e = crate::algos::emitter_for(
+        pga.algo,
+        &pga.algo_configs(),
+        &conv_layout,
+        &crate::algos::TaskFacts::unit(1),
+    )
+    .err()
+    .unwrap();
     assert!(e.to_string().contains("pga-me trains MLP policies"), "{e}");
     let emitter = DqnMeEmitter::new(&config().algo_configs(), conv(), &Device::Cpu);
     // A vector task's transitions cannot enter the frame buffer.

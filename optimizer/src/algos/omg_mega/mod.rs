@@ -156,7 +156,10 @@ fn descriptor_rewards(batch: &Batch, desc_dim: usize, j: usize) -> Vec<f32> {
 pub fn emitter(s: &Setup) -> std::result::Result<RunEmitter, EmitterError> {
     let layout = s.mlp(Algo::OmgMega)?;
     Ok(registered(OmgMegaEmitter::new(
-        s.config, layout, s.desc_dim, &s.device,
+        s.config,
+        layout,
+        s.desc_dim(),
+        &s.device,
     )))
 }
 
@@ -199,7 +202,7 @@ impl OmgMegaEmitter {
             parents,
             seeds,
             self.base.pg,
-            |rng| coefficients(q1s.len(), rng),
+            |_, rng| coefficients(q1s.len(), rng),
             |c, actor, net, obs| arborescence_step(actor, net, &q1s, obs, c),
         )
     }

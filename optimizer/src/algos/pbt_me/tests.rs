@@ -87,20 +87,21 @@ fn generation(
         .iter()
         .map(|p| vec![(p[0] * 7.3).rem_euclid(1.0)])
         .collect();
-    let added = archive.add(
-        offspring
-            .iter()
-            .zip(&fitness)
-            .zip(&descriptors)
-            .map(|((p, &fitness), d)| Elite {
-                params: p.clone(),
-                fitness,
-                descriptor: d.clone(),
-                reset_seed: None,
-            })
-            .collect(),
-    )
-    .unwrap();
+    let added = archive
+        .add(
+            offspring
+                .iter()
+                .zip(&fitness)
+                .zip(&descriptors)
+                .map(|((p, &fitness), d)| Elite {
+                    params: p.clone(),
+                    fitness,
+                    descriptor: d.clone(),
+                    reset_seed: None,
+                })
+                .collect(),
+        )
+        .unwrap();
     let ev = Evaluation {
         fitness,
         descriptors,

@@ -95,7 +95,10 @@ pub struct QdPgState {
 pub fn emitter(s: &Setup) -> Result<RunEmitter, EmitterError> {
     let layout = s.mlp(Algo::QdPg)?;
     Ok(registered(QdPgEmitter::new(
-        s.config, layout, s.desc_dim, &s.device,
+        s.config,
+        layout,
+        s.desc_dim(),
+        &s.device,
     )))
 }
 

@@ -412,24 +412,25 @@ pub fn pg_variation(
         parents,
         seeds,
         pg,
-        |_| (),
+        |_, _| (),
         |_, actor, net, obs| actor.step(&policy_loss(net, &critic, obs)?.backward()?),
     )
 }
 
 /// The loop of every gradient variation operator: each of `parents` takes
 /// `pg.steps` Adam steps (fresh state, rate `pg.lr`), each `step(own,
-/// actor, net, obs)` on a minibatch of its own; `own` is what `init` draws
-/// for the offspring first (OMG-MEGA: its coefficients), from the
-/// offspring's seed like its minibatches. Offspring are independent, so
-/// they are spread over threads whole: the same result on any core count.
+/// actor, net, obs)` on a minibatch of its own; `own` is what `init(k,
+/// rng)` makes for offspring `k` first (OMG-MEGA: coefficients drawn from
+/// the offspring's seed, like its minibatches; DCRL-ME: its parent's
+/// descriptor). Offspring are independent, so they are spread over
+/// threads whole: the same result on any core count.
 pub fn train_offspring<S>(
     nets: &Td3Nets,
     buffer: &ReplayBuffer,
     parents: Vec<Vec<f32>>,
     seeds: &[u64],
     pg: PgSettings,
-    init: impl Fn(&mut ChaCha8Rng) -> S + Sync,
+    init: impl Fn(usize, &mut ChaCha8Rng) -> S + Sync,
     step: impl Fn(&S, &mut Trainable, &MlpNet, &Tensor) -> Result<()> + Sync,
 ) -> Result<Vec<Vec<f32>>> {
     use rayon::prelude::*;
@@ -441,9 +442,10 @@ pub fn train_offspring<S>(
     parents
         .into_par_iter()
         .zip(seeds.par_iter())
-        .map_init(Batch::default, |batch, (theta, &seed)| {
+        .enumerate()
+        .map_init(Batch::default, |batch, (k, (theta, &seed))| {
             let mut rng = ChaCha8Rng::seed_from_u64(seed);
-            let own = init(&mut rng);
+            let own = init(k, &mut rng);
             let adam = Adam::new(theta.len(), pg.lr);
             let mut actor = Trainable::load(&shapes, &theta, &adam, &nets.device)?;
             let net = nets.actor.build(&actor.params.trainable())?;

@@ -16,6 +16,7 @@ pub use crate::learn::td3::Td3Config;
 pub use crate::algos::ccqd::{CcqdConfig, Pairing};
 pub use crate::algos::config::Invalid;
 use crate::algos::config::{ensure, Configs};
+pub use crate::algos::dcrl_me::DcrlConfig;
 pub use crate::algos::dqn_me::DqnConfig;
 pub use crate::algos::me::MeConfig;
 pub use crate::algos::omg_mega::OmgMegaConfig;
@@ -181,6 +182,9 @@ pub struct RunConfig {
     /// Absent in configs written before DQN-ME existed: the official values.
     #[serde(default)]
     pub dqn: DqnConfig,
+    /// Absent in configs written before DCRL-ME existed: the paper preset's values.
+    #[serde(default)]
+    pub dcrl: DcrlConfig,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -331,6 +335,7 @@ impl RunConfig {
             omg: &self.omg,
             pbt: &self.pbt,
             dqn: &self.dqn,
+            dcrl: &self.dcrl,
             device: self.device,
         }
     }
@@ -453,7 +458,8 @@ impl RunConfig {
     }
 
     /// `other` with what this run never reads (the label, other algorithms'
-    /// sections, an absent conv section) taken from this run.
+    /// sections, an absent conv section, DNS's k unless it is a DNS run)
+    /// taken from this run.
     fn as_read_by_this_run(&self, other: &RunConfig) -> RunConfig {
         let mut other = other.clone();
         other.label = self.label.clone();
@@ -472,6 +478,12 @@ impl RunConfig {
         }
         if self.algo != Algo::PbtMe {
             other.pbt = self.pbt.clone();
+        }
+        if self.algo != Algo::DcrlMe {
+            other.dcrl = self.dcrl.clone();
+        }
+        if self.archive.kind != ArchiveKind::Dns {
+            other.archive.dns_k = self.archive.dns_k;
         }
         // CCQD on conv policies reads DQN's settings too.
         if self.algo != Algo::DqnMe && self.algo != Algo::Ccqd {
@@ -717,6 +729,7 @@ mod tests {
         old.remove("omg");
         old.remove("pbt");
         old.remove("dqn");
+        old.remove("dcrl");
         // ... and from before conv policies, without `policy.conv`.
         let policy = old
             .get_mut("policy")
@@ -724,7 +737,10 @@ mod tests {
             .unwrap();
         assert!(policy.remove("conv").is_some());
         // ... and from before DNS, without `archive.dns_k`.
-        let archive = old.get_mut("archive").and_then(|c| c.as_table_mut()).unwrap();
+        let archive = old
+            .get_mut("archive")
+            .and_then(|c| c.as_table_mut())
+            .unwrap();
         assert!(archive.remove("dns_k").is_some());
         // ... and from before CCQD's switches for the official code's details, to them.
         let ccqd = old.get_mut("ccqd").and_then(|c| c.as_table_mut()).unwrap();
@@ -742,6 +758,7 @@ mod tests {
         assert_eq!(back.omg, OmgMegaConfig::default());
         assert_eq!(back.pbt, PbtConfig::default());
         assert_eq!(back.dqn, DqnConfig::default());
+        assert_eq!(back.dcrl, DcrlConfig::default());
         assert_eq!(back.policy.conv, None);
         assert_eq!(back.archive.dns_k, 3);
         // Such a run is the same run as the preset's now, unless it is PBT-ME's.
