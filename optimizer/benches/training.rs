@@ -14,7 +14,8 @@
 //! A second table does the same for QD-PG; its QDax side is
 //! `benches/qdax_qdpg.py` (same `QDAX_PYTHON`). A third times PBT-ME's
 //! training part, agents x SAC updates (`BENCH_PBT`, default `8/500,8/50`),
-//! against `benches/qdax_pbt.py`.
+//! against `benches/qdax_pbt.py`. A fourth times DCRL-ME's (`BENCH_DCRL`,
+//! default `3000/150`: critic / PG steps) against `benches/qdax_dcrl.py`.
 
 mod common;
 
@@ -214,6 +215,133 @@ fn main() {
     println!("medians of {reps} repetitions on {threads} threads; QDax training = its PGA-ME generation - its ME generation");
     qd_pg(&nets, &config, &layout, &ts, &settings, reps, qdax.as_ref());
     pbt_me(&layout, &ts, reps, qdax.as_ref());
+    dcrl_me(&layout, reps, qdax.as_ref());
+}
+
+/// DCRL-ME's training part beside QDax's (`qdax_dcrl.py`, next to this
+/// file, with the same `QDAX_PYTHON`), at QDax's `DCRLMEConfig` and our
+/// paper preset: 256 offspring (128 Iso-LineDD, 64 conditioned PG, 64
+/// injected actors), (256, 256) policies, actor and critic, minibatch 100,
+/// PG rate 5e-3. Ours is the emitter's `tell` (256 episodes of 250 steps
+/// into the buffer, then the critic and actor steps) plus its `ask` (the
+/// PG offspring and the injected actors) on a 1-D task; QDax's is its
+/// DCRL-ME generation minus its ME generation of 256.
+fn dcrl_me(layout: &MlpLayout, reps: usize, qdax: Option<&(String, String)>) {
+    use ccqd_optimizer::algos::{emitter_for, Algo, TaskFacts};
+    use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
+    use ccqd_optimizer::policy::PolicyLayout;
+    use ccqd_optimizer::qd::archive::{Archive, Elite, Tessellation};
+    use ccqd_optimizer::qd::emitter::Feedback;
+    use ccqd_optimizer::runs::config::{parse_override, resolve};
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/benches/qdax_dcrl.py");
+    let python = qdax.map(|(py, _)| py.as_str());
+    let (batch, episode) = (256, 250);
+    let qdax_me =
+        python.and_then(|py| qdax_s_per_gen(py, script, &["--algo", "me", "--gens", "5"]));
+    println!();
+    println!("DCRL-ME's training part (the conditioned critic and actor, 64 conditioned PG offspring, 64 injected actors), against QDax 0.5's at the same hyperparameters:");
+    println!();
+    println!("| critic / PG steps | ours: tell s | ours: ask s | ours: training s | QDax training s | ours / QDax |");
+    println!("|---|---|---|---|---|---|");
+    for (critic_steps, pg_steps) in pairs("BENCH_DCRL", "3000/150") {
+        let sets = [
+            "algo=dcrl-me".to_string(),
+            "policy.hidden=[256, 256]".into(),
+            format!("me.batch_size={batch}"),
+            "dcrl.pg_offspring=64".into(),
+            "dcrl.ai_offspring=64".into(),
+            format!("dcrl.critic_steps={critic_steps}"),
+            format!("dcrl.pg_steps={pg_steps}"),
+        ];
+        let sets: Vec<_> = sets.iter().map(|s| parse_override(s).unwrap()).collect();
+        let config = resolve("paper", None, &sets).expect("the DCRL-ME settings resolve");
+        let policies = PolicyLayout::Mlp(layout.clone());
+        let emitter = emitter_for(
+            Algo::DcrlMe,
+            &config.algo_configs(),
+            &policies,
+            &TaskFacts::unit(1),
+        )
+        .expect("the DCRL-ME emitter builds");
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut state = emitter.init_state(&mut rng);
+        let first = emitter
+            .initial(&mut state, &policies, batch, &mut rng)
+            .expect("initial");
+        let cells = 1024;
+        let mut archive = Archive::new(Tessellation::Cvt {
+            centroids: (0..cells)
+                .map(|k| vec![(k as f32 + 0.5) / cells as f32])
+                .collect(),
+        });
+        let mut evaluation = || -> Evaluation {
+            let mut values =
+                |k: usize| -> Vec<f32> { (0..k).map(|_| rng.random_range(-1.0..1.0)).collect() };
+            let transitions = (0..batch * episode)
+                .map(|_| Transition {
+                    obs: values(11).into(),
+                    action: values(3),
+                    reward: 1.0,
+                    next_obs: values(11).into(),
+                    terminated: false,
+                    truncated: false,
+                    state_desc: Vec::new(),
+                })
+                .collect();
+            Evaluation {
+                fitness: (0..batch).map(|k| k as f64).collect(),
+                descriptors: (0..batch).map(|k| vec![k as f32 / batch as f32]).collect(),
+                transition_envs: (0..batch * episode).map(|k| k / episode).collect(),
+                transitions,
+                ..Evaluation::default()
+            }
+        };
+        let ev = evaluation();
+        archive
+            .add(
+                first
+                    .into_iter()
+                    .zip(ev.descriptors.iter().zip(&ev.fitness))
+                    .map(|(params, (d, &fitness))| Elite {
+                        params,
+                        fitness,
+                        descriptor: d.clone(),
+                        reset_seed: None,
+                    })
+                    .collect(),
+            )
+            .expect("descriptors of the archive's length");
+        let (mut tells, mut asks) = (Vec::new(), Vec::new());
+        for _ in 0..reps {
+            let feedback = Feedback {
+                archive: &archive,
+                evaluation: &ev,
+                statuses: &[],
+                slots: &[],
+                envs: &mut NoEnvs,
+            };
+            let t = Instant::now();
+            emitter
+                .tell(&mut state, feedback, &mut rng)
+                .expect("DCRL-ME tell");
+            tells.push(t.elapsed().as_secs_f64());
+            let t = Instant::now();
+            let off = emitter
+                .ask(&mut state, &archive, &mut rng)
+                .expect("DCRL-ME ask");
+            asks.push(t.elapsed().as_secs_f64());
+            assert_eq!(off.len(), batch);
+        }
+        let (tell, ask) = (median(tells), median(asks));
+        let q = python
+            .and_then(|py| qdax_training(py, script, "dcrlme", (critic_steps, pg_steps), qdax_me?));
+        let (qs, ratio) = against(tell + ask, q);
+        println!(
+            "| {critic_steps} / {pg_steps} | {tell:.2} | {ask:.2} | {:.2} | {qs} | {ratio} |",
+            tell + ask
+        );
+    }
+    println!("medians of {reps} repetitions; QDax training = its DCRL-ME generation - its ME generation of 256 (qdax_dcrl.py)");
 }
 
 /// PBT-ME's training part beside QDax's (`qdax_pbt.py`, next to this file,

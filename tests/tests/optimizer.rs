@@ -179,6 +179,39 @@ fn a_killed_and_resumed_dcrl_me_run_ends_with_the_archive_of_an_uninterrupted_on
     kill_and_resume("dcrl", &small_dcrl());
 }
 
+/// DCG-ME's settings: no injected actors, and 4 episodes of the
+/// conditioned actor per generation that only feed the buffer, their
+/// steps spent from the budget.
+#[test]
+fn a_killed_and_resumed_dcg_me_run_ends_as_an_uninterrupted_one_and_spends_its_actor_steps() {
+    let mut args = small_dcrl();
+    args.extend([
+        "--set",
+        "dcrl.ai_offspring=0",
+        "--set",
+        "dcrl.actor_episodes=4",
+    ]);
+    let whole = kill_and_resume("dcg", &args);
+    // The same first generation without actor episodes: the same 32
+    // random policies and archive, fewer steps spent.
+    let plain = tmp("dcg-plain");
+    let mut plain_args = small_dcrl();
+    plain_args.extend(["--set", "dcrl.ai_offspring=0", "--set", "max_generations=1"]);
+    let st = small_run("60000", &plain, &plain_args)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let first = |dir: &Path| -> serde_json::Value {
+        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        serde_json::from_str(text.lines().next().unwrap()).unwrap()
+    };
+    let (with, without) = (first(&whole), first(&plain));
+    assert_eq!(with["qd_score"], without["qd_score"]);
+    let steps = |v: &serde_json::Value| v["env_steps"].as_u64().unwrap();
+    assert!(steps(&with) > steps(&without), "{with} vs {without}");
+}
+
 /// Small CCQD runs: 4 representations, small critics and PeVFAs.
 const SMALL_CCQD: [&str; 18] = [
     "--set",

@@ -413,15 +413,38 @@ impl Evaluator {
 }
 
 /// Env access for emitters whose agents act in the envs themselves
-/// (PBT-ME): the loop hands its evaluator over, counting the steps.
+/// (PBT-ME, DCG-ME's actor): the loop hands its evaluator over, counting the steps.
 pub trait Envs {
     /// Runs one stochastic episode per actor (see [`Evaluator::explore`]).
     fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError>;
+
+    /// Runs one episode per policy from its reset seed and keeps the
+    /// transitions (see [`Evaluator::evaluate`]): episodes an emitter
+    /// learns from, whose policies never enter the archive.
+    fn rollouts(
+        &mut self,
+        _layout: &PolicyLayout,
+        _params: &[&[f32]],
+        _reset_seeds: &[u64],
+    ) -> Result<Evaluation, EvalError> {
+        Err(EvalError::Fleet(
+            "this caller offers the emitter no envs to run its own policies in".into(),
+        ))
+    }
 }
 
 impl Envs for Evaluator {
     fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError> {
         Evaluator::explore(self, e)
+    }
+
+    fn rollouts(
+        &mut self,
+        layout: &PolicyLayout,
+        params: &[&[f32]],
+        reset_seeds: &[u64],
+    ) -> Result<Evaluation, EvalError> {
+        self.evaluate_policies(layout, params, reset_seeds, true)
     }
 }
 

@@ -150,6 +150,19 @@ impl Envs for Counted<'_> {
         self.env_steps += ev.env_steps;
         Ok(ev)
     }
+
+    fn rollouts(
+        &mut self,
+        layout: &PolicyLayout,
+        params: &[&[f32]],
+        reset_seeds: &[u64],
+    ) -> Result<Evaluation, EvalError> {
+        let ev = self
+            .evaluator
+            .evaluate_policies(layout, params, reset_seeds, true)?;
+        self.env_steps += ev.env_steps;
+        Ok(ev)
+    }
 }
 
 /// The MAP-Elites loop of one run: its settings, its state and its

@@ -30,6 +30,11 @@ pub struct DcrlConfig {
     pub batch_size: usize,
     /// Replay buffer capacity in transitions (FIFO).
     pub replay_capacity: usize,
+    /// Episodes of the conditioned actor per generation, at the descriptors
+    /// of uniformly drawn elites, that only feed the buffer (DCG-ME's
+    /// "active" transitions; DCRL-ME: 0). Their steps count against the budget.
+    #[serde(default)]
+    pub actor_episodes: usize,
 }
 
 impl Default for DcrlConfig {
@@ -44,6 +49,7 @@ impl Default for DcrlConfig {
             pg_lr: 5e-3,
             batch_size: 100,
             replay_capacity: 1_000_000,
+            actor_episodes: 0,
         }
     }
 }

@@ -22,8 +22,19 @@
 //!      achieved descriptor for the rest and the first generation), with
 //!      reward `max(r + reward_offset, 0) * exp(-|d^_i - d^'_i| / lengthscale)`,
 //!      `d^_i` its achieved descriptor;
-//!   2. `dcrl.critic_steps` TD3 steps of the conditioned critic and actor
+//!   2. with `dcrl.actor_episodes` (DCG-ME), that many episodes of the
+//!      conditioned actor at the descriptors of uniformly drawn elites,
+//!      which enter the buffer alike and never the archive;
+//!   3. `dcrl.critic_steps` TD3 steps of the conditioned critic and actor
 //!      ([`Td3State::train`], PGA-ME's schedule).
+//!
+//! # DCG-ME
+//!
+//! DCG-ME (GECCO 2023), which DCRL-ME extends, is these settings:
+//! `dcrl.pg_offspring = 50`, `dcrl.ai_offspring = 0`, `dcrl.actor_episodes
+//! = 25` (the authors' `dcg_me_gecco.yaml`: 128 PG offspring of 256, no
+//! injection, 64 actor episodes, in proportion to the batch). Its TD3
+//! step is the one used here for both.
 //!
 //! # Deviations from QDax
 //!
@@ -153,6 +164,50 @@ impl DcrlMeEmitter {
     /// Offspring counts: Iso-LineDD, conditioned PG, actor injection.
     pub fn composition(&self) -> Composition {
         self.dcrl.composition(self.batch_size)
+    }
+
+    /// DCG-ME's active transitions: `dcrl.actor_episodes` episodes of the
+    /// conditioned actor at the descriptors of uniformly drawn elites, each
+    /// transition in the augmented MDP of its episode's target.
+    fn actor_episodes(
+        &self,
+        s: &mut DcrlMeState,
+        archive: &Archive,
+        envs: &mut dyn crate::eval::evaluator::Envs,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(), EmitterError> {
+        let goals: Vec<Vec<f32>> = archive
+            .sample(rng, self.dcrl.actor_episodes)
+            .into_iter()
+            .map(|e| self.scale.normalise(&e.descriptor))
+            .collect();
+        let policies: Vec<Vec<f32>> = goals
+            .iter()
+            .map(|g| fold_actor(&self.actor_layout.sizes, &s.td3.actor.0, g))
+            .collect();
+        let seeds = crate::qd::seeds::reset_seeds(rng, policies.len());
+        let refs: Vec<&[f32]> = policies.iter().map(|p| p.as_slice()).collect();
+        let layout = PolicyLayout::Mlp(self.layout.clone());
+        let ev = envs.rollouts(&layout, &refs, &seeds)?;
+        let achieved: Vec<Vec<f32>> = ev
+            .descriptors
+            .iter()
+            .map(|d| self.scale.normalise(d))
+            .collect();
+        let mut augmented = Vec::with_capacity(ev.transitions.len());
+        for (t, &i) in ev.transitions.iter().zip(&ev.transition_envs) {
+            let (Some(own), Some(goal)) = (achieved.get(i), goals.get(i)) else {
+                return Err(EmitterError::Transitions(format!(
+                    "a transition of actor episode {i}, of {} run",
+                    goals.len()
+                )));
+            };
+            let t = conditioned(t, own, goal, self.reward_offset, self.dcrl.lengthscale)
+                .ok_or(EmitterError::Replay(ReplayError::Frames))?;
+            augmented.push(t);
+        }
+        s.buffer.push(&augmented)?;
+        Ok(())
     }
 
     /// Each of `parents` trained on `-mean Q1([s, goal], pi(s))` at its
@@ -305,6 +360,9 @@ impl Emitter for DcrlMeEmitter {
         // A stream of its own, so the critic's minibatches do not depend on
         // how many numbers ask drew.
         let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
+        if self.dcrl.actor_episodes > 0 {
+            self.actor_episodes(s, feedback.archive, feedback.envs, rng)?;
+        }
         let stats = s.td3.train(
             &self.nets,
             &self.td3,

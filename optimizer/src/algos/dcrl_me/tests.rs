@@ -525,3 +525,83 @@ fn results_that_do_not_fit_the_offspring_are_typed_errors_that_change_nothing() 
     assert!(err.contains("offspring 7, of 3"), "{err}");
     assert_eq!(s, before);
 }
+
+/// Envs that run each policy for three steps (reward 2, achieved
+/// descriptor 0.75) and record what they were given.
+#[derive(Default)]
+struct ActorEnvs {
+    runs: Vec<Vec<Vec<f32>>>,
+}
+
+impl crate::eval::evaluator::Envs for ActorEnvs {
+    fn explore(
+        &mut self,
+        _: &crate::policy::stochastic::Exploration,
+    ) -> Result<Evaluation, crate::eval::evaluator::EvalError> {
+        unreachable!("DCRL-ME explores nothing")
+    }
+
+    fn rollouts(
+        &mut self,
+        _layout: &PolicyLayout,
+        params: &[&[f32]],
+        _reset_seeds: &[u64],
+    ) -> Result<Evaluation, crate::eval::evaluator::EvalError> {
+        self.runs.push(params.iter().map(|p| p.to_vec()).collect());
+        let mut ev = evaluation(params.len(), |_| 2.0, |_| vec![0.75]);
+        ev.transitions
+            .iter_mut()
+            .for_each(|t| t.obs = vec![9.0, 9.0, 9.0].into());
+        Ok(ev)
+    }
+}
+
+/// DCG-ME's actor episodes (`dcrl.actor_episodes`): the folded actor at
+/// archive descriptors runs in the envs, and its transitions enter the
+/// buffer with their targets; without envs to run them, a typed error.
+#[test]
+fn actor_episodes_run_the_folded_actor_and_feed_only_the_buffer() {
+    let mut c = config();
+    c.dcrl.actor_episodes = 3;
+    let task = TaskFacts::unit(1);
+    let e = emitter(&c, &task);
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let mut s = e.init_state(&mut rng);
+    let archive = one_elite_archive(&layout(), 1, &mut rng);
+    let goal = vec![2.0 * archive.elites().next().unwrap().1.descriptor[0] - 1.0];
+    e.initial(&mut s, &PolicyLayout::Mlp(layout()), 2, &mut rng)
+        .unwrap();
+    let actor = s.td3.actor.0.clone();
+    let mut envs = ActorEnvs::default();
+    let ev = evaluation(2, |_| 1.0, |_| vec![0.5]);
+    let feedback = Feedback {
+        archive: &archive,
+        evaluation: &ev,
+        statuses: &[],
+        slots: &[],
+        envs: &mut envs,
+    };
+    e.tell(&mut s, feedback, &mut rng).unwrap();
+    assert_eq!(envs.runs.len(), 1);
+    let folded = fold_actor(&e.actor_layout.sizes, &actor, &goal);
+    assert_eq!(envs.runs[0], vec![folded; 3]);
+    // 2 offspring x 2 steps, then 3 actor episodes x 2 steps.
+    assert_eq!(s.buffer.len(), 4 + 6);
+    let mut batch = Batch::default();
+    s.buffer.sample_into(&mut rng, 300, &mut batch);
+    let shaped = 2.0 * (-(0.5 - goal[0] as f64).abs() / 0.5).exp();
+    let actor_rows: Vec<usize> = (0..batch.size)
+        .filter(|&k| batch.obs[k * 4] == 9.0)
+        .collect();
+    assert!(!actor_rows.is_empty());
+    for k in actor_rows {
+        assert_eq!(batch.obs[k * 4 + 3], goal[0]);
+        assert!((batch.rewards[k] as f64 - shaped).abs() < 1e-5);
+    }
+    e.initial(&mut s, &PolicyLayout::Mlp(layout()), 2, &mut rng)
+        .unwrap();
+    let err = tell(&e, &mut s, &archive, &ev, &mut rng)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("no envs to run its own policies"), "{err}");
+}
