@@ -510,8 +510,8 @@ pub fn describe(dir: &Path, s: &Summary) -> String {
         "the task's default; set another with --set episode_len=N"
     };
     format!(
-        "run finished: {} generations, {} env steps in {:.0} s\n  episodes of {} steps ({from}); QD-score offset {} = reward offset {} x {} steps\n  QD-score {:.1} (sum of fitness + offset over {} filled cells), coverage {:.1}% of cells, max fitness {:.1}, mean fitness {:.1}, QD-score AUC {:.3e}\n  results in {}: metrics.csv / metrics.jsonl (per generation), archive.msgpack (final elites with parameters), checkpoint.msgpack (resume with `ccqd resume {}`)",
-        s.generations, m.env_steps, m.wall_s, s.episode_len, s.qd_offset(), s.reward_offset, s.episode_len, m.qd_score, m.archive_size, m.coverage, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
+        "run finished: {} generations, {} env steps in {:.0} s\n  episodes of {} steps ({from}); QD-score offset {} = reward offset {} x {} steps\n  QD-score {:.1} (sum of fitness + offset over the filled cells, each its fittest elite), coverage {:.1}% of cells, {} elites, max fitness {:.1}, mean fitness {:.1}, QD-score AUC {:.3e}\n  results in {}: metrics.csv / metrics.jsonl (per generation), archive.msgpack (final elites with parameters), checkpoint.msgpack (resume with `ccqd resume {}`)",
+        s.generations, m.env_steps, m.wall_s, s.episode_len, s.qd_offset(), s.reward_offset, s.episode_len, m.qd_score, m.coverage, m.archive_size, m.max_fitness, m.mean_fitness, s.qd_score_auc, dir.display(), dir.display()
     )
 }
 

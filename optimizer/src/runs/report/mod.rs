@@ -299,6 +299,14 @@ fn run_page(record: &RunRecord, map_method: &str, profile: &[(f64, usize)], ccqd
         record.archive.qd_offset
     )
     .unwrap();
+    if let ccqd_schemas::archive::Competition::Dominated { k } = record.archive.competition {
+        writeln!(
+            s,
+            "The archive is a Dominated Novelty Search population of {} solutions (k = {k}); each filled cell counts its fittest.\n",
+            record.archive.elites.len()
+        )
+        .unwrap();
+    }
     writeln!(s, "## Archive\n\n![archive](archive.png)\n\nDrawn as {map_method}; colour is fitness ([SVG](archive.svg)).\n").unwrap();
     if ccqd {
         s.push_str("## Representations\n\n![representations](representations.png)\n\nEach cell coloured by the representation its elite is associated with (the paper's Figure 4b); `ccqd reps RUN_DIR` counts them.\n\n");

@@ -347,3 +347,62 @@ impl PolicyService {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::MlpLayout;
+    use crate::qd::archive::{Elite, Tessellation};
+
+    fn e(fitness: f64, d: f32) -> Elite {
+        Elite {
+            params: vec![fitness as f32],
+            fitness,
+            descriptor: vec![d],
+            reset_seed: None,
+        }
+    }
+
+    fn fitness(s: &Snapshot) -> Vec<Option<f64>> {
+        s.cells
+            .iter()
+            .map(|c| c.as_ref().map(|c| c.fitness))
+            .collect()
+    }
+
+    /// A DNS population is served per cell: the fittest of each, and a
+    /// cell its last solution left is emptied.
+    #[test]
+    fn a_population_is_served_by_its_fittest_per_cell() {
+        let grid = Tessellation::Grid {
+            cells: vec![4],
+            low: vec![0.0],
+            high: vec![1.0],
+        };
+        let mut a = Archive::dominated(grid, 1).unwrap();
+        let layout = PolicyLayout::Mlp(MlpLayout::new(1, &[], 1));
+        let mut s = Snapshot::empty("r", "t", layout, 4);
+        a.add(vec![e(5.0, 0.05), e(4.0, 0.49), e(1.0, 0.51), e(2.0, 0.9)])
+            .unwrap();
+        s.update(&a, 1);
+        assert_eq!(
+            fitness(&s),
+            vec![Some(5.0), Some(4.0), Some(1.0), Some(2.0)]
+        );
+        // k = 1: the solution at 0.51 is 0.02 from a fitter one, the least
+        // of all, and gives its slot to the offspring at 0.2 (cell 0, where
+        // 5 stays the fittest): cell 2 empties.
+        let added = a.add(vec![e(3.0, 0.2)]).unwrap();
+        assert_eq!(added.slots, vec![Some(2)]);
+        s.update(&a, 2);
+        assert_eq!(fitness(&s), vec![Some(5.0), Some(4.0), None, Some(2.0)]);
+        // An export of the population serves the same.
+        let file = crate::runs::rundir::ArchiveFile {
+            elites: crate::runs::rundir::archive_elites(&a, None),
+            tessellation: a.tessellation.clone(),
+            competition: a.competition,
+            ..crate::testing::one_elite_archive_file(s.layout.clone(), vec![])
+        };
+        assert_eq!(fitness(&Snapshot::from_export("r", &file, 2)), fitness(&s));
+    }
+}
