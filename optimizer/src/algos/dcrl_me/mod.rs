@@ -72,8 +72,10 @@ use serde::{Deserialize, Serialize};
 use crate::algos::config::{Composition, Configs};
 use crate::algos::me::IsoLineEmitter;
 use crate::algos::{registered, Algo, RunEmitter, Setup, TaskFacts};
+use crate::eval::evaluator::{Envs, Evaluation};
 use crate::learn::conditioned::{conditioned, fold_actor, policy_loss_at, DescriptorScale};
 use crate::learn::replay::buffer::{ReplayBuffer, ReplayError};
+use crate::learn::replay::transition::Transition;
 use crate::learn::td3::{train_offspring, PgSettings, Td3Config, Td3Nets, Td3State};
 use crate::nn::{Activation, Mlp};
 use crate::policy::{LayoutInit, MlpLayout, PolicyLayout};
@@ -173,7 +175,7 @@ impl DcrlMeEmitter {
         &self,
         s: &mut DcrlMeState,
         archive: &Archive,
-        envs: &mut dyn crate::eval::evaluator::Envs,
+        envs: &mut dyn Envs,
         rng: &mut ChaCha8Rng,
     ) -> Result<(), EmitterError> {
         let goals: Vec<Vec<f32>> = archive
@@ -189,6 +191,28 @@ impl DcrlMeEmitter {
         let refs: Vec<&[f32]> = policies.iter().map(|p| p.as_slice()).collect();
         let layout = PolicyLayout::Mlp(self.layout.clone());
         let ev = envs.rollouts(&layout, &refs, &seeds)?;
+        let targets: Vec<Option<Vec<f32>>> = goals.into_iter().map(Some).collect();
+        let augmented = self.conditioned_transitions(&ev, &targets, "actor episode")?;
+        s.buffer.push(&augmented)?;
+        Ok(())
+    }
+
+    /// `ev`'s transitions in the augmented MDP: those of episode `i` at
+    /// target `targets[i]` (`None`: its own achieved descriptor), with
+    /// their shaped rewards. `what` names an episode in errors.
+    fn conditioned_transitions(
+        &self,
+        ev: &Evaluation,
+        targets: &[Option<Vec<f32>>],
+        what: &str,
+    ) -> Result<Vec<Transition>, EmitterError> {
+        if ev.transition_envs.len() != ev.transitions.len() {
+            return Err(EmitterError::Transitions(format!(
+                "{} transitions, but {} name their {what}",
+                ev.transitions.len(),
+                ev.transition_envs.len()
+            )));
+        }
         let achieved: Vec<Vec<f32>> = ev
             .descriptors
             .iter()
@@ -196,18 +220,18 @@ impl DcrlMeEmitter {
             .collect();
         let mut augmented = Vec::with_capacity(ev.transitions.len());
         for (t, &i) in ev.transitions.iter().zip(&ev.transition_envs) {
-            let (Some(own), Some(goal)) = (achieved.get(i), goals.get(i)) else {
+            let (Some(own), Some(target)) = (achieved.get(i), targets.get(i)) else {
                 return Err(EmitterError::Transitions(format!(
-                    "a transition of actor episode {i}, of {} run",
-                    goals.len()
+                    "a transition of {what} {i}, of {} evaluated",
+                    achieved.len().min(targets.len())
                 )));
             };
+            let goal = target.as_deref().unwrap_or(own);
             let t = conditioned(t, own, goal, self.reward_offset, self.dcrl.lengthscale)
                 .ok_or(EmitterError::Replay(ReplayError::Frames))?;
             augmented.push(t);
         }
-        s.buffer.push(&augmented)?;
-        Ok(())
+        Ok(augmented)
     }
 
     /// Each of `parents` trained on `-mean Q1([s, goal], pi(s))` at its
@@ -330,31 +354,7 @@ impl Emitter for DcrlMeEmitter {
                 want: targets.len(),
             });
         }
-        if ev.transition_envs.len() != ev.transitions.len() {
-            return Err(EmitterError::Transitions(format!(
-                "{} transitions name {} offspring",
-                ev.transitions.len(),
-                ev.transition_envs.len()
-            )));
-        }
-        let achieved: Vec<Vec<f32>> = ev
-            .descriptors
-            .iter()
-            .map(|d| self.scale.normalise(d))
-            .collect();
-        let mut augmented = Vec::with_capacity(ev.transitions.len());
-        for (t, &i) in ev.transitions.iter().zip(&ev.transition_envs) {
-            let own = achieved.get(i).ok_or_else(|| {
-                EmitterError::Transitions(format!(
-                    "a transition of offspring {i}, of {} evaluated",
-                    achieved.len()
-                ))
-            })?;
-            let goal = targets[i].as_deref().unwrap_or(own);
-            let t = conditioned(t, own, goal, self.reward_offset, self.dcrl.lengthscale)
-                .ok_or(EmitterError::Replay(ReplayError::Frames))?;
-            augmented.push(t);
-        }
+        let augmented = self.conditioned_transitions(ev, targets, "offspring")?;
         s.buffer.push(&augmented)?;
         s.targets.clear();
         // A stream of its own, so the critic's minibatches do not depend on

@@ -516,7 +516,10 @@ fn results_that_do_not_fit_the_offspring_are_typed_errors_that_change_nothing() 
     let err = tell(&e, &mut s, &archive, &unnamed, &mut rng)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("6 transitions name 5"), "{err}");
+    assert!(
+        err.contains("6 transitions, but 5 name their offspring"),
+        "{err}"
+    );
     let mut stray = evaluation(3, |_| 1.0, |_| vec![0.5]);
     stray.transition_envs[4] = 7;
     let err = tell(&e, &mut s, &archive, &stray, &mut rng)
