@@ -137,6 +137,20 @@ pub struct ArchiveFile {
 }
 
 impl ArchiveFile {
+    /// The fittest elite of each filled cell, in cell order (ties: the
+    /// earlier elite): every elite of a MAP-Elites archive; of a DNS
+    /// population, the ones its QD-score counts.
+    pub fn cell_elites(&self) -> Vec<&ExportedElite> {
+        let mut best: std::collections::BTreeMap<u32, &ExportedElite> = Default::default();
+        for e in &self.elites {
+            let b = best.entry(e.cell).or_insert(e);
+            if e.fitness > b.fitness {
+                *b = e;
+            }
+        }
+        best.into_values().collect()
+    }
+
     /// The format version a file of `competition` is written with.
     pub fn format_for(competition: Competition) -> u32 {
         match competition {

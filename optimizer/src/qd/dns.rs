@@ -7,7 +7,9 @@
 //! greater or equal fitness (ties count as fitter, as in QDax 0.5's
 //! `DominatedNoveltyRepertoire` and pyribs 0.10's `DNSArchive`). With
 //! fewer than `k` fitter candidates the mean is over those there are; with
-//! none it is `+inf`, so the fittest candidate always survives. The
+//! none it is `+inf`, so a unique fittest candidate always survives (two
+//! that tie at the top count each other as fitter, and may both go, as in
+//! QDax: a population's best fitness can fall). The
 //! `size` candidates of highest competition fitness survive; of equal
 //! scores the later candidate ranks first (QDax sorts stably ascending,
 //! then reverses), so an offspring beats the population member it ties.

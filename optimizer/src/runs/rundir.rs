@@ -377,11 +377,21 @@ impl RunDir {
     pub fn read_archive(path: &Path) -> Result<ArchiveFile, RunDirError> {
         let bytes = std::fs::read(path).map_err(|e| io(path, e))?;
         check_format(path, &bytes, "archive", ARCHIVE_FORMAT)?;
-        rmp_serde::from_slice(&bytes).map_err(|e| RunDirError::Format {
+        let format = |message: String| RunDirError::Format {
             path: path.display().to_string(),
             what: "archive",
-            message: e.to_string(),
-        })
+            message,
+        };
+        let file: ArchiveFile = rmp_serde::from_slice(&bytes).map_err(|e| format(e.to_string()))?;
+        // Version 1 is one elite per cell; a DNS population is version 2.
+        let want = ArchiveFile::format_for(file.competition);
+        if file.format_version != want {
+            return Err(format(format!(
+                "format version {} but competition {:?}, which is version {want}",
+                file.format_version, file.competition
+            )));
+        }
+        Ok(file)
     }
 }
 
@@ -389,7 +399,7 @@ impl RunDir {
 mod tests {
     use super::*;
     use crate::policy::PolicyLayout;
-    use crate::qd::archive::Tessellation;
+    use crate::qd::archive::{Competition, Tessellation};
 
     #[test]
     fn metrics_read_back_as_written_and_a_bad_line_is_named() {
@@ -484,7 +494,31 @@ mod tests {
         };
         std::fs::write(&file, rmp_serde::to_vec_named(&old).unwrap()).unwrap();
         let read = RunDir::read_archive(&file).unwrap();
-        assert_eq!((read.format_version, read.elites), (1, a.elites));
+        assert_eq!((read.format_version, read.elites), (1, a.elites.clone()));
+
+        // A DNS population is version 2; a version that contradicts the
+        // competition is refused.
+        let population = ArchiveFile {
+            competition: Competition::Dominated { k: 3 },
+            format_version: 2,
+            ..a.clone()
+        };
+        RunDir::write_archive_to(&file, &population).unwrap();
+        assert_eq!(RunDir::read_archive(&file).unwrap(), population);
+        for bad in [
+            ArchiveFile {
+                format_version: 1,
+                ..population.clone()
+            },
+            ArchiveFile {
+                format_version: 2,
+                ..a.clone()
+            },
+        ] {
+            RunDir::write_archive_to(&file, &bad).unwrap();
+            let err = RunDir::read_archive(&file).unwrap_err().to_string();
+            assert!(err.contains("but competition"), "{err}");
+        }
         std::fs::remove_dir_all(&path).unwrap();
     }
 

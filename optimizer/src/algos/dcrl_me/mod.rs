@@ -169,20 +169,24 @@ impl DcrlMeEmitter {
     }
 
     /// DCG-ME's active transitions: `dcrl.actor_episodes` episodes of the
-    /// conditioned actor at the descriptors of uniformly drawn elites, each
-    /// transition in the augmented MDP of its episode's target.
+    /// conditioned actor at the descriptors of uniformly drawn elites (from
+    /// fresh reset seeds, whatever `eval.reset`), each transition in the
+    /// augmented MDP of its episode's target.
     fn actor_episodes(
         &self,
-        s: &mut DcrlMeState,
+        s: &DcrlMeState,
         archive: &Archive,
         envs: &mut dyn Envs,
         rng: &mut ChaCha8Rng,
-    ) -> Result<(), EmitterError> {
+    ) -> Result<Vec<Transition>, EmitterError> {
         let goals: Vec<Vec<f32>> = archive
             .sample(rng, self.dcrl.actor_episodes)
             .into_iter()
             .map(|e| self.scale.normalise(&e.descriptor))
             .collect();
+        if goals.is_empty() {
+            return Ok(Vec::new()); // an empty archive: no targets yet
+        }
         let policies: Vec<Vec<f32>> = goals
             .iter()
             .map(|g| fold_actor(&self.actor_layout.sizes, &s.td3.actor.0, g))
@@ -192,9 +196,7 @@ impl DcrlMeEmitter {
         let layout = PolicyLayout::Mlp(self.layout.clone());
         let ev = envs.rollouts(&layout, &refs, &seeds)?;
         let targets: Vec<Option<Vec<f32>>> = goals.into_iter().map(Some).collect();
-        let augmented = self.conditioned_transitions(&ev, &targets, "actor episode")?;
-        s.buffer.push(&augmented)?;
-        Ok(())
+        self.conditioned_transitions(&ev, &targets, "actor episode")
     }
 
     /// `ev`'s transitions in the augmented MDP: those of episode `i` at
@@ -346,7 +348,7 @@ impl Emitter for DcrlMeEmitter {
         rng: &mut ChaCha8Rng,
     ) -> Result<(), EmitterError> {
         let ev = feedback.evaluation;
-        // Everything is checked before anything is learned or forgotten.
+        // Everything is checked and run before anything is learned or forgotten.
         let targets = &s.targets;
         if targets.len() != ev.descriptors.len() {
             return Err(EmitterError::Untold {
@@ -354,15 +356,15 @@ impl Emitter for DcrlMeEmitter {
                 want: targets.len(),
             });
         }
-        let augmented = self.conditioned_transitions(ev, targets, "offspring")?;
-        s.buffer.push(&augmented)?;
-        s.targets.clear();
+        let mut augmented = self.conditioned_transitions(ev, targets, "offspring")?;
         // A stream of its own, so the critic's minibatches do not depend on
-        // how many numbers ask drew.
+        // how many numbers the actor's episodes draw.
         let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
         if self.dcrl.actor_episodes > 0 {
-            self.actor_episodes(s, feedback.archive, feedback.envs, rng)?;
+            augmented.extend(self.actor_episodes(s, feedback.archive, feedback.envs, rng)?);
         }
+        s.buffer.push(&augmented)?;
+        s.targets.clear();
         let stats = s.td3.train(
             &self.nets,
             &self.td3,

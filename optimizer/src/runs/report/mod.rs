@@ -248,7 +248,8 @@ pub fn write_run_report(record: &RunRecord, out: &Path) -> Result<RunReport, Rep
         }),
     };
     figures.extend(save(&curves, &out.join("curves"))?);
-    let fitness: Vec<f64> = a.elites.iter().map(|e| e.fitness).collect();
+    // Of a DNS population, the fittest per cell, as its QD-score counts.
+    let fitness: Vec<f64> = a.cell_elites().iter().map(|e| e.fitness).collect();
     let profile = archive_profile(&fitness, 50);
     figures.extend(save(
         &Profile {

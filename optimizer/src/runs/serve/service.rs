@@ -38,11 +38,8 @@ impl Snapshot {
     pub fn from_export(run_id: &str, export: &ArchiveFile, generation: u64) -> Self {
         let mut cells: Vec<Option<Served>> = vec![None; export.tessellation.num_cells()];
         // A DNS population may hold several elites of one cell: the fittest is served.
-        for e in &export.elites {
-            let Some(slot) = cells.get_mut(e.cell as usize) else {
-                continue;
-            };
-            if slot.as_ref().is_none_or(|s| e.fitness > s.fitness) {
+        for e in export.cell_elites() {
+            if let Some(slot) = cells.get_mut(e.cell as usize) {
                 *slot = Some(Served {
                     descriptor: e.descriptor.clone(),
                     fitness: e.fitness,

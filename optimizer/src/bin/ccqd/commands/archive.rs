@@ -154,19 +154,17 @@ impl Corrected {
         let path = run_dir.join("corrected_archive.msgpack");
         RunDir::write_archive_to(&path, &c.archive)?;
         let last = r.history.rows.last().expect("rows are non-empty");
+        // Like with like: the original's elites as its QD-score counts them
+        // (of a DNS population, the fittest per cell), as the corrected
+        // archive holds them.
+        let cells = r.archive.cell_elites();
+        let mean = cells.iter().map(|e| e.fitness).sum::<f64>() / cells.len().max(1) as f64;
         println!("metric,original,corrected");
         println!("qd_score,{},{}", last.qd_score, c.stats.qd_score);
         println!("coverage,{},{}", last.coverage, c.stats.coverage);
         println!("max_fitness,{},{}", last.max_fitness, c.stats.max_fitness);
-        println!(
-            "mean_fitness,{},{}",
-            last.mean_fitness, c.stats.mean_fitness
-        );
-        println!(
-            "archive_size,{},{}",
-            r.archive.elites.len(),
-            c.archive.elites.len()
-        );
+        println!("mean_fitness,{},{}", mean, c.stats.mean_fitness);
+        println!("archive_size,{},{}", cells.len(), c.archive.elites.len());
         eprintln!(
             "{} elites x {repeats} evaluations ({} env steps); corrected archive in {}",
             r.archive.elites.len(),
@@ -210,9 +208,18 @@ impl Rerun {
         anyhow::ensure!(!elites.is_empty(), "{} has no elites", run_dir.display());
         let chosen: Vec<usize> = match cell {
             _ if all => (0..elites.len()).collect(),
-            Some(c) => vec![elites.iter().position(|e| e.cell == c).ok_or_else(|| {
-                anyhow::anyhow!("cell {c} of {} holds no elite", run_dir.display())
-            })?],
+            // A DNS population may hold several: the fittest, as served.
+            Some(c) => vec![(0..elites.len())
+                .filter(|&i| elites[i].cell == c)
+                .max_by(|&a, &b| {
+                    elites[a]
+                        .fitness
+                        .total_cmp(&elites[b].fitness)
+                        .then(b.cmp(&a))
+                })
+                .ok_or_else(|| {
+                    anyhow::anyhow!("cell {c} of {} holds no elite", run_dir.display())
+                })?],
             None => vec![(0..elites.len())
                 .max_by(|&a, &b| elites[a].fitness.total_cmp(&elites[b].fitness))
                 .expect("non-empty")],

@@ -74,7 +74,7 @@ impl Serve {
         }
         println!(
             "serving {} elites of {} as run {id}, {} (keys ccqd/policy/{id}/{{list,params,act}})",
-            r.archive.elites.len(),
+            r.archive.cell_elites().len(),
             run_dir.display(),
             reach.join(", ")
         );
