@@ -359,6 +359,43 @@ fn a_killed_and_resumed_pga_me_run_on_a_dns_population_ends_as_an_uninterrupted_
     assert_eq!(row["archive_size"].as_u64().unwrap(), 64);
 }
 
+/// Per-slot emitter state follows a DNS population's solutions: CCQD's
+/// associations (every elite keeps one) and PBT-ME's agents (its ask fails
+/// on a slot whose elite has none), over generations that replace members.
+#[test]
+fn ccqd_and_pbt_me_on_a_dns_population_keep_their_per_slot_state() {
+    let dns = [
+        "--set",
+        "archive.kind=\"dns\"",
+        "--set",
+        "max_generations=4",
+    ];
+    let pbt = small_gradient(
+        "pbt-me",
+        &[
+            "pbt.agents=10",
+            "pbt.ga_offspring=22",
+            "pbt.train_episodes=1",
+            "pbt.replay_capacity=20000",
+        ],
+    );
+    for (name, args) in [("ccqd", SMALL_CCQD.to_vec()), ("pbt-me", pbt)] {
+        let out = tmp(&format!("dns-{name}"));
+        let st = small_run("1000000", &out, &args)
+            .args(dns)
+            .stdout(Stdio::null())
+            .status()
+            .unwrap();
+        assert!(st.success(), "{name}");
+        let a = RunDir::read_archive(&out.join("archive.msgpack")).unwrap();
+        assert_eq!(a.elites.len(), 64, "{name}: the population is full");
+        if name == "ccqd" {
+            assert!(a.elites.iter().all(|e| e.association.is_some()));
+        }
+        let _ = std::fs::remove_dir_all(&out);
+    }
+}
+
 #[test]
 fn an_invalid_config_names_the_field() {
     let out = ccqd()
