@@ -50,7 +50,7 @@
 //!   gives all offspring the same minibatch at each step.
 //! * The shaped reward is computed when a transition enters the buffer
 //!   (everything it reads is fixed by then); QDax computes it when a
-//!   minibatch is drawn. The same numbers.
+//!   minibatch is drawn: the same values, up to rounding.
 //! * Fitness and the archive's QD-score use the env's own rewards. QDax
 //!   runs DCRL-ME on `max(r + offset, 0)` rewards (its `ClipRewardWrapper`
 //!   over `OffsetRewardWrapper`); here only the critic learns those.
