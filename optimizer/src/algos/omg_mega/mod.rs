@@ -328,8 +328,8 @@ impl Emitter for OmgMegaEmitter {
         rng: &mut ChaCha8Rng,
     ) -> std::result::Result<(), EmitterError> {
         s.buffer.push(&feedback.evaluation.transitions)?;
-        // A stream of its own, so the critics' minibatches do not depend on
-        // how many numbers ask drew.
+        // A stream of its own, seeded by one number of the generation's,
+        // however many the critics' minibatches draw.
         let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
         self.train(s, self.base.pga.critic_steps, &mut train_rng)?;
         Ok(())

@@ -178,8 +178,8 @@ impl Emitter for PgaMeEmitter {
     ) -> Result<(), EmitterError> {
         let evaluation = feedback.evaluation;
         s.buffer.push(&evaluation.transitions)?;
-        // A stream of its own, so the critic's minibatches do not depend on
-        // how many numbers ask drew.
+        // A stream of its own, seeded by one number of the generation's,
+        // however many the critic's minibatches draw.
         let mut train_rng = ChaCha8Rng::seed_from_u64(rng.random());
         let stats = s.td3.train(
             &self.base.nets,

@@ -215,8 +215,8 @@ impl Emitter for QdPgEmitter {
             .flat_map(|t| t.state_desc.iter().copied())
             .collect();
         let entered = s.novelty.insert(&descs);
-        // Streams of their own, so the critics' minibatches do not depend
-        // on how many numbers ask drew.
+        // Streams of their own, each seeded by one number of the
+        // generation's, however many the critics' minibatches draw.
         let mut quality_rng = ChaCha8Rng::seed_from_u64(rng.random());
         let mut diversity_rng = ChaCha8Rng::seed_from_u64(rng.random());
         let steps = self.base.pga.critic_steps;
