@@ -137,18 +137,26 @@ pub struct ArchiveFile {
 }
 
 impl ArchiveFile {
-    /// The fittest elite of each filled cell, in cell order (ties: the
-    /// earlier elite): every elite of a MAP-Elites archive; of a DNS
-    /// population, the ones its QD-score counts.
-    pub fn cell_elites(&self) -> Vec<&ExportedElite> {
-        let mut best: std::collections::BTreeMap<u32, &ExportedElite> = Default::default();
-        for e in &self.elites {
-            let b = best.entry(e.cell).or_insert(e);
-            if e.fitness > b.fitness {
-                *b = e;
+    /// The index in `elites` of the fittest elite of each filled cell, in
+    /// cell order (ties: the earlier elite): every elite of a MAP-Elites
+    /// archive; of a DNS population, the ones its QD-score counts.
+    pub fn cell_elite_indices(&self) -> Vec<usize> {
+        let mut best: std::collections::BTreeMap<u32, usize> = Default::default();
+        for (i, e) in self.elites.iter().enumerate() {
+            let b = best.entry(e.cell).or_insert(i);
+            if e.fitness > self.elites[*b].fitness {
+                *b = i;
             }
         }
         best.into_values().collect()
+    }
+
+    /// The elites of [`ArchiveFile::cell_elite_indices`].
+    pub fn cell_elites(&self) -> Vec<&ExportedElite> {
+        self.cell_elite_indices()
+            .into_iter()
+            .map(|i| &self.elites[i])
+            .collect()
     }
 
     /// The format version a file of `competition` is written with.

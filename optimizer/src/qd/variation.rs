@@ -6,7 +6,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
 
-use crate::qd::archive::Archive;
+use crate::qd::archive::{Archive, Elite};
 
 pub fn iso_line_dd(
     x1: &[f32],
@@ -32,11 +32,21 @@ pub fn parents_and_seeds(
     n: usize,
     rng: &mut ChaCha8Rng,
 ) -> (Vec<Vec<f32>>, Vec<u64>) {
-    let parents: Vec<Vec<f32>> = archive
-        .sample(rng, n)
-        .into_iter()
-        .map(|e| e.params.clone())
-        .collect();
+    let (parents, seeds) = parent_elites_and_seeds(archive, n, rng);
+    (
+        parents.into_iter().map(|e| e.params.clone()).collect(),
+        seeds,
+    )
+}
+
+/// [`parents_and_seeds`] with the parents' whole elites (DCRL-ME reads
+/// their descriptors too).
+pub fn parent_elites_and_seeds<'a>(
+    archive: &'a Archive,
+    n: usize,
+    rng: &mut ChaCha8Rng,
+) -> (Vec<&'a Elite>, Vec<u64>) {
+    let parents = archive.sample(rng, n);
     let seeds = (0..parents.len()).map(|_| rng.random()).collect();
     (parents, seeds)
 }

@@ -81,6 +81,7 @@ use crate::nn::{Activation, Mlp};
 use crate::policy::{LayoutInit, MlpLayout, PolicyLayout};
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
+use crate::qd::variation::parent_elites_and_seeds;
 
 mod config;
 pub use config::DcrlConfig;
@@ -312,9 +313,7 @@ impl Emitter for DcrlMeEmitter {
         } = self.composition();
         let mut offspring = self.iso.offspring(archive, n_iso, rng);
         let mut targets = vec![None; offspring.len()];
-        // Parents, then one seed each (as every gradient operator draws them).
-        let parents = archive.sample(rng, n_pg);
-        let seeds: Vec<u64> = parents.iter().map(|_| rng.random()).collect();
+        let (parents, seeds) = parent_elites_and_seeds(archive, n_pg, rng);
         let goals: Vec<Vec<f32>> = parents
             .iter()
             .map(|e| self.scale.normalise(&e.descriptor))

@@ -209,14 +209,11 @@ impl Rerun {
         let chosen: Vec<usize> = match cell {
             _ if all => (0..elites.len()).collect(),
             // A DNS population may hold several: the fittest, as served.
-            Some(c) => vec![(0..elites.len())
-                .filter(|&i| elites[i].cell == c)
-                .max_by(|&a, &b| {
-                    elites[a]
-                        .fitness
-                        .total_cmp(&elites[b].fitness)
-                        .then(b.cmp(&a))
-                })
+            Some(c) => vec![r
+                .archive
+                .cell_elite_indices()
+                .into_iter()
+                .find(|&i| elites[i].cell == c)
                 .ok_or_else(|| {
                     anyhow::anyhow!("cell {c} of {} holds no elite", run_dir.display())
                 })?],
