@@ -613,7 +613,8 @@ impl CcqdEmitter {
     /// `-V(s, dec(rep(s)))` with the representation and the value frozen;
     /// returned joined to the representation. As in the official code, all
     /// jobs see the same minibatch at each step (unless `draws` gives each
-    /// its own stream). Jobs run in parallel.
+    /// its own stream). Jobs run in parallel, those of one representation
+    /// on one stream together.
     fn pg_offspring(
         &self,
         split: &PolicySplit,
@@ -658,35 +659,78 @@ impl CcqdEmitter {
             PgDraws::Shared(seed) => minibatches(*seed)?,
             PgDraws::Own(_) => Vec::new(),
         };
-        let trained = jobs
+        // Jobs whose representation and minibatches are the same share
+        // `rep(obs)`: each group computes it once per step (the
+        // representation is frozen), and each job's own ops are as before.
+        let groups = pg_job_groups(jobs, matches!(draws, PgDraws::Shared(_)));
+        let trained = groups
             .par_iter()
-            .enumerate()
-            .map(|(k, &(a, r))| {
-                let (_, dec) = split.parts(filled[a].1);
+            .map(|group| -> candle_core::Result<Vec<(usize, Vec<f32>)>> {
+                let r = jobs[group[0]].1;
+                let parent_dec = |k: usize| split.parts(filled[jobs[k].0].1).1;
                 let (Some(rep), Some(value)) = (&reps[r], &values[r]) else {
-                    return Ok(split.join(&s.units[r].rep.0, dec));
+                    let kept = |&k: &usize| (k, split.join(&s.units[r].rep.0, parent_dec(k)));
+                    return Ok(group.iter().map(kept).collect());
                 };
                 let own;
                 let batches = match draws {
                     PgDraws::Shared(_) => &shared,
                     PgDraws::Own(seeds) => {
-                        own = minibatches(seeds[k])?;
+                        own = minibatches(seeds[group[0]])?;
                         &own
                     }
                 };
-                let adam = Adam::new(dec.len(), self.pg_lr);
-                let mut dec = Trainable::load(&dec_shapes, dec, &adam, dev)?;
-                let net = DecisionPart::live(split.dec.build(&dec.params.trainable())?);
+                let mut decs = group
+                    .iter()
+                    .map(|&k| -> candle_core::Result<_> {
+                        let dec = parent_dec(k);
+                        let dec = Trainable::load(
+                            &dec_shapes,
+                            dec,
+                            &Adam::new(dec.len(), self.pg_lr),
+                            dev,
+                        )?;
+                        let net = DecisionPart::live(split.dec.build(&dec.params.trainable())?);
+                        Ok((dec, net))
+                    })
+                    .collect::<candle_core::Result<Vec<_>>>()?;
                 for obs in batches {
                     let h = rep.forward(obs)?;
-                    let loss = policy_value_loss(value.as_value(), &h, &net, obs)?;
-                    dec.step(&loss.backward()?)?;
+                    for (dec, net) in &mut decs {
+                        let loss = policy_value_loss(value.as_value(), &h, net, obs)?;
+                        dec.step(&loss.backward()?)?;
+                    }
                 }
-                Ok(split.join(&s.units[r].rep.0, &dec.params.to_flat()?))
+                group
+                    .iter()
+                    .zip(&decs)
+                    .map(|(&k, (dec, _))| {
+                        Ok((k, split.join(&s.units[r].rep.0, &dec.params.to_flat()?)))
+                    })
+                    .collect()
             })
             .collect::<candle_core::Result<Vec<_>>>()?;
-        Ok(trained)
+        let mut children = vec![Vec::new(); jobs.len()];
+        for (k, child) in trained.into_iter().flatten() {
+            children[k] = child;
+        }
+        Ok(children)
     }
+}
+
+/// The PG jobs (archive index, representation) as groups that can share
+/// `rep(obs)`: with `shared_minibatches`, every job of one representation,
+/// in order of first appearance; otherwise each job alone.
+fn pg_job_groups(jobs: &[(usize, usize)], shared_minibatches: bool) -> Vec<Vec<usize>> {
+    let mut groups: Vec<Vec<usize>> = Vec::new();
+    for (k, &(_, r)) in jobs.iter().enumerate() {
+        let same_rep = groups.iter_mut().find(|g| jobs[g[0]].1 == r);
+        match same_rep {
+            Some(g) if shared_minibatches => g.push(k),
+            _ => groups.push(vec![k]),
+        }
+    }
+    groups
 }
 
 #[cfg(test)]

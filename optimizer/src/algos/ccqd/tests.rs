@@ -696,6 +696,26 @@ fn pg_offspring_share_each_steps_minibatch() {
 }
 
 #[test]
+fn a_pg_child_is_the_same_trained_with_its_representations_group_or_alone() {
+    assert_eq!(
+        pg_job_groups(&[(0, 1), (3, 2), (4, 1), (0, 1)], true),
+        vec![vec![0, 2, 3], vec![1]]
+    );
+    assert_eq!(
+        pg_job_groups(&[(0, 1), (3, 2), (4, 1)], false),
+        vec![vec![0], vec![1], vec![2]]
+    );
+    let (_, _, _, grouped) = pg_children(&[], &[2, 1, 2], PgDraws::Shared(9));
+    let (_, _, _, alone) = pg_children(&[], &[2], PgDraws::Shared(9));
+    assert_eq!(grouped[0], alone[0]);
+    assert_eq!(grouped[2], alone[0]);
+    assert_ne!(
+        grouped[1], alone[0],
+        "another representation, another child"
+    );
+}
+
+#[test]
 fn pg_offspring_draw_their_own_minibatches_in_the_ablation() {
     let (e, _, _, kids) = pg_children(
         &["ccqd.pg_own_minibatches=true"],
