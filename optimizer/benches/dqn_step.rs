@@ -66,14 +66,14 @@ fn main() -> candle_core::Result<()> {
             Tensor::from_vec(v, (n, layout.obs_dim()), &dev)
         };
         let col = |v: Vec<f32>| Tensor::from_vec(v, (batch, 1), &dev);
-        let mb = MiniBatch {
-            obs: frames(batch, &mut rng)?,
-            actions: col((0..batch).map(|k| (k % 6) as f32).collect())?,
-            rewards: col((0..batch).map(|k| (k % 3) as f32 - 1.0).collect())?,
-            not_done: col(vec![1.0; batch])?,
-            not_truncated: col(vec![1.0; batch])?,
-            next_obs: frames(batch, &mut rng)?,
-        };
+        let mb = MiniBatch::from_tensors(
+            frames(batch, &mut rng)?,
+            col((0..batch).map(|k| (k % 6) as f32).collect())?,
+            col((0..batch).map(|k| (k % 3) as f32 - 1.0).collect())?,
+            col(vec![1.0; batch])?,
+            col(vec![1.0; batch])?,
+            frames(batch, &mut rng)?,
+        );
         let rule = DqnTarget {
             discount: 0.99,
             reward_scale: 1.0,

@@ -250,14 +250,14 @@ mod tests {
         let trunc = [0.0f32, 0.0, 1.0, 0.0];
         let t = |v: &[f32], w: usize| Tensor::from_slice(v, (v.len() / w, w), &dev).unwrap();
         let one_minus = |v: &[f32]| t(v, 1).affine(-1.0, 1.0).unwrap();
-        let batch = MiniBatch {
-            obs: t(&obs, 3),
-            actions: t(&actions, 1),
-            rewards: t(&rewards, 1),
-            not_done: one_minus(&done),
-            not_truncated: one_minus(&trunc),
-            next_obs: t(&next, 3),
-        };
+        let batch = MiniBatch::from_tensors(
+            t(&obs, 3),
+            t(&actions, 1),
+            t(&rewards, 1),
+            one_minus(&done),
+            one_minus(&trunc),
+            t(&next, 3),
+        );
         let rule = DqnTarget {
             discount: 0.99,
             reward_scale: 2.0,

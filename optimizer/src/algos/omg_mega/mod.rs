@@ -246,10 +246,7 @@ impl OmgMegaEmitter {
             let batches = (0..twins.len())
                 .map(|i| match i {
                     0 => Ok(mb.clone()),
-                    i => Ok(MiniBatch {
-                        rewards: nets.rows(&descriptor_rewards(&batch, d, i - 1), 1)?,
-                        ..mb.clone()
-                    }),
+                    i => Ok(mb.with_rewards(nets.rows(&descriptor_rewards(&batch, d, i - 1), 1)?)),
                 })
                 .collect::<Result<Vec<_>>>()?;
             twins

@@ -7,6 +7,8 @@
 //! Shapes: `obs [batch, obs_dim]`, `actions [batch, act_dim]`, per-row
 //! scalars `[batch, 1]`.
 
+use std::sync::OnceLock;
+
 use candle_core::{Device, Module, Result, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -94,6 +96,9 @@ pub struct MiniBatch {
     /// `1 - truncation`: 0 where the time limit cut the episode.
     pub not_truncated: Tensor,
     pub next_obs: Tensor,
+    /// `[s, a]`, made on first use: every critic and PeVFA term of a step
+    /// reads the same one (only value networks on `[s, a]` need it).
+    obs_actions: OnceLock<Tensor>,
 }
 
 impl MiniBatch {
@@ -105,14 +110,53 @@ impl MiniBatch {
     pub fn of(b: &Batch, obs_dim: usize, act_dim: usize, dev: &Device) -> Result<Self> {
         let rows = |v: &[f32], w: usize| Tensor::from_slice(v, (v.len() / w.max(1), w), dev);
         let one_minus = |v: &[f32]| rows(v, 1)?.affine(-1.0, 1.0);
-        Ok(MiniBatch {
-            obs: rows(&b.obs, obs_dim)?,
-            actions: rows(&b.actions, act_dim)?,
-            rewards: rows(&b.rewards, 1)?,
-            not_done: one_minus(&b.dones)?,
-            not_truncated: one_minus(&b.truncations)?,
-            next_obs: rows(&b.next_obs, obs_dim)?,
-        })
+        Ok(Self::from_tensors(
+            rows(&b.obs, obs_dim)?,
+            rows(&b.actions, act_dim)?,
+            rows(&b.rewards, 1)?,
+            one_minus(&b.dones)?,
+            one_minus(&b.truncations)?,
+            rows(&b.next_obs, obs_dim)?,
+        ))
+    }
+
+    /// A minibatch of these tensors (`not_done` and `not_truncated`: `1 -`
+    /// the flags).
+    pub fn from_tensors(
+        obs: Tensor,
+        actions: Tensor,
+        rewards: Tensor,
+        not_done: Tensor,
+        not_truncated: Tensor,
+        next_obs: Tensor,
+    ) -> Self {
+        MiniBatch {
+            obs,
+            actions,
+            rewards,
+            not_done,
+            not_truncated,
+            next_obs,
+            obs_actions: OnceLock::new(),
+        }
+    }
+
+    /// The same transitions with other rewards `[batch, 1]`.
+    pub fn with_rewards(&self, rewards: Tensor) -> Self {
+        MiniBatch {
+            rewards,
+            ..self.clone()
+        }
+    }
+
+    /// `[s, a]` `[batch, obs_dim + act_dim]`, the input of a critic.
+    pub fn obs_actions(&self) -> Result<&Tensor> {
+        if let Some(sa) = self.obs_actions.get() {
+            return Ok(sa);
+        }
+        // Two threads may both make it; they make the same values.
+        let sa = cat_columns(&self.obs, &self.actions)?;
+        Ok(self.obs_actions.get_or_init(|| sa))
     }
 }
 
@@ -156,11 +200,7 @@ pub fn td_targets(
 /// steps carry no target, so they are masked out (the mean still divides
 /// by the whole batch, as QDax does).
 pub fn critic_loss(critic: &MlpNet, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
-    regression_loss(
-        &q_value(critic, &batch.obs, &batch.actions)?,
-        batch,
-        targets,
-    )
+    regression_loss(&critic.forward(batch.obs_actions()?)?, batch, targets)
 }
 
 /// [`critic_loss`] for values `q [batch, 1]` of any value network.

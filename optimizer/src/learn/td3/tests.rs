@@ -88,6 +88,25 @@ fn td_target_takes_the_twin_minimum_masks_dones_and_clips_noise() {
 }
 
 #[test]
+fn a_minibatch_makes_its_obs_actions_once_and_its_clones_share_them() {
+    let layout = MlpLayout::new(1, &[], 1);
+    let nets = Td3Nets::new(&layout, &[1]);
+    let mut batch = batch_of(&[(1.0, 0.0, 0.0, 0.3), (2.0, 1.0, 0.0, -0.7)]);
+    (batch.obs, batch.actions) = (vec![0.25, -1.5], vec![0.5, 0.75]);
+    let mb = MiniBatch::new(&nets, &batch).unwrap();
+    let sa = mb.obs_actions().unwrap().clone();
+    assert_eq!(sa.to_vec2::<f32>().unwrap(), [[0.25, 0.5], [-1.5, 0.75]]);
+    assert_eq!(mb.obs_actions().unwrap().id(), sa.id(), "made once");
+    let other = mb.with_rewards(nets.rows(&[9.0, 9.0], 1).unwrap());
+    assert_eq!(
+        other.obs_actions().unwrap().id(),
+        sa.id(),
+        "a clone shares it"
+    );
+    assert_eq!(other.rewards.to_vec2::<f32>().unwrap(), [[9.0], [9.0]]);
+}
+
+#[test]
 fn truncated_steps_are_masked_out_of_the_critic_loss() {
     let layout = MlpLayout::new(1, &[], 1);
     let nets = Td3Nets::new(&layout, &[1]);
