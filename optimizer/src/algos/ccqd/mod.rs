@@ -675,6 +675,7 @@ impl CcqdEmitter {
                 let own;
                 let batches = match draws {
                     PgDraws::Shared(_) => &shared,
+                    // Each job is a group of its own here (`pg_job_groups`).
                     PgDraws::Own(seeds) => {
                         own = minibatches(seeds[group[0]])?;
                         &own
@@ -722,12 +723,14 @@ impl CcqdEmitter {
 /// `rep(obs)`: with `shared_minibatches`, every job of one representation,
 /// in order of first appearance; otherwise each job alone.
 fn pg_job_groups(jobs: &[(usize, usize)], shared_minibatches: bool) -> Vec<Vec<usize>> {
+    if !shared_minibatches {
+        return (0..jobs.len()).map(|k| vec![k]).collect();
+    }
     let mut groups: Vec<Vec<usize>> = Vec::new();
     for (k, &(_, r)) in jobs.iter().enumerate() {
-        let same_rep = groups.iter_mut().find(|g| jobs[g[0]].1 == r);
-        match same_rep {
-            Some(g) if shared_minibatches => g.push(k),
-            _ => groups.push(vec![k]),
+        match groups.iter_mut().find(|g| jobs[g[0]].1 == r) {
+            Some(g) => g.push(k),
+            None => groups.push(vec![k]),
         }
     }
     groups

@@ -159,11 +159,11 @@ impl PevfaNet {
     /// `P(s, a, chi)` `[batch, 1]`. `chi` is the same for every row, so its
     /// share of the head's first layer is computed once ([`SharedSuffixNet`]).
     pub fn value(&self, obs: &Tensor, actions: &Tensor, chi: &Tensor) -> Result<Tensor> {
-        self.value_at(&cat_columns(obs, actions)?, chi)
+        self.value_of_obs_actions(&cat_columns(obs, actions)?, chi)
     }
 
     /// [`PevfaNet::value`] of the rows `obs_actions = [s, a]`.
-    pub fn value_at(&self, obs_actions: &Tensor, chi: &Tensor) -> Result<Tensor> {
+    pub fn value_of_obs_actions(&self, obs_actions: &Tensor, chi: &Tensor) -> Result<Tensor> {
         self.head.forward(obs_actions, chi)
     }
 }

@@ -655,13 +655,13 @@ fn each_critic_draws_its_own_target_noise() {
     );
 }
 
-/// PG offspring of the archive's first parent after one generation of a
-/// run with `extra` flags, one per entry of `reps` (the representation
-/// paired with it), their minibatches drawn as `draws` says; with the
-/// emitter, its state and the archive.
+/// PG offspring after one generation of a run with `extra` flags, one per
+/// job (index of its parent among the archive's elites, representation),
+/// their minibatches drawn as `draws` says; with the emitter, its state
+/// and the archive.
 fn pg_children(
     extra: &[&str],
-    reps: &[usize],
+    jobs: &[(usize, usize)],
     draws: PgDraws,
 ) -> (CcqdEmitter, CcqdState, Archive, Vec<Vec<f32>>) {
     let (e, mut st, archive) = run(&config(extra), 1);
@@ -670,8 +670,7 @@ fn pg_children(
         .elites()
         .map(|(c, el)| (c, el.params.as_slice()))
         .collect();
-    let jobs: Vec<(usize, usize)> = reps.iter().map(|&r| (0, r)).collect();
-    let kids = e.pg_offspring(&e.split, s, &filled, &jobs, &draws).unwrap();
+    let kids = e.pg_offspring(&e.split, s, &filled, jobs, &draws).unwrap();
     (e, st, archive, kids)
 }
 
@@ -679,7 +678,7 @@ fn pg_children(
 fn pg_offspring_share_each_steps_minibatch() {
     // The same parent with the same representation twice: one minibatch
     // sequence for every job gives the same child twice.
-    let (e, st, archive, kids) = pg_children(&[], &[1, 1, 2], PgDraws::Shared(9));
+    let (e, st, archive, kids) = pg_children(&[], &[(0, 1), (0, 1), (0, 2)], PgDraws::Shared(9));
     let split = &e.split;
     let parent = archive.elites().next().unwrap().1.params.clone();
     assert_eq!(kids[0], kids[1], "one minibatch per step for all");
@@ -705,21 +704,22 @@ fn a_pg_child_is_the_same_trained_with_its_representations_group_or_alone() {
         pg_job_groups(&[(0, 1), (3, 2), (4, 1)], false),
         vec![vec![0], vec![1], vec![2]]
     );
-    let (_, _, _, grouped) = pg_children(&[], &[2, 1, 2], PgDraws::Shared(9));
-    let (_, _, _, alone) = pg_children(&[], &[2], PgDraws::Shared(9));
-    assert_eq!(grouped[0], alone[0]);
-    assert_eq!(grouped[2], alone[0]);
-    assert_ne!(
-        grouped[1], alone[0],
-        "another representation, another child"
-    );
+    // Two parents in one group, each against the same job trained alone.
+    let jobs = [(0, 2), (1, 1), (1, 2)];
+    let (_, _, _, grouped) = pg_children(&[], &jobs, PgDraws::Shared(9));
+    let alone = |job| pg_children(&[], &[job], PgDraws::Shared(9)).3.remove(0);
+    let (first, second) = (alone((0, 2)), alone((1, 2)));
+    assert_ne!(first, second, "another parent, another child");
+    assert_eq!(grouped[0], first);
+    assert_eq!(grouped[2], second);
+    assert_eq!(grouped[1], alone((1, 1)));
 }
 
 #[test]
 fn pg_offspring_draw_their_own_minibatches_in_the_ablation() {
     let (e, _, _, kids) = pg_children(
         &["ccqd.pg_own_minibatches=true"],
-        &[1, 1, 1],
+        &[(0, 1), (0, 1), (0, 1)],
         PgDraws::Own(vec![5, 6, 5]),
     );
     assert_ne!(

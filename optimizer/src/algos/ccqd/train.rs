@@ -335,7 +335,7 @@ impl CcqdEmitter {
                 .minimum(&t2.value(&b.next_obs, &next_a, &t2.chi(&rows)?)?)?;
             let y = bellman_target(&self.td3, b, &next_q)?;
             for (net, loss) in pv.online_nets.iter().zip(losses.iter_mut()) {
-                let q = net.value_at(b.obs_actions()?, &net.chi(&rows)?)?;
+                let q = net.value_of_obs_actions(&b.obs_actions()?, &net.chi(&rows)?)?;
                 let l = regression_loss(&q, b, &y)?;
                 *loss = Some(match loss.take() {
                     Some(sum) => (sum + l)?,

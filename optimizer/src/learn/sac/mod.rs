@@ -207,7 +207,7 @@ pub fn soft_targets(
 /// One critic's share of QDax's twin loss `0.5 mean over [batch, 2]`:
 /// `0.25 mean((Q(s, a) - y)^2 (1 - truncation))`.
 pub fn critic_loss(critic: &MlpNet, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
-    regression_loss(&critic.forward(batch.obs_actions()?)?, batch, targets)? * 0.25
+    regression_loss(&critic.forward(&batch.obs_actions()?)?, batch, targets)? * 0.25
 }
 
 /// `L = mean(alpha log pi(a~|s) - min(Q1, Q2)(s, a~))` for `dist = actor(s)`.

@@ -9,7 +9,7 @@
 
 use std::sync::OnceLock;
 
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor, TensorId};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::StandardNormal;
@@ -96,14 +96,24 @@ pub struct MiniBatch {
     /// `1 - truncation`: 0 where the time limit cut the episode.
     pub not_truncated: Tensor,
     pub next_obs: Tensor,
-    /// `[s, a]`, made on first use: every critic and PeVFA term of a step
-    /// reads the same one (only value networks on `[s, a]` need it).
-    obs_actions: OnceLock<Tensor>,
+    /// `[s, a]` once made: every critic and PeVFA term of a step reads the
+    /// same one, not a copy each.
+    obs_actions: OnceLock<ObsActions>,
+}
+
+/// A minibatch's `[s, a]`, with the tensors it was made of.
+#[derive(Clone)]
+struct ObsActions {
+    of: (TensorId, TensorId),
+    rows: Tensor,
 }
 
 impl MiniBatch {
+    /// A vector task's minibatch, its `[s, a]` made (its critics read it).
     pub fn new(nets: &Td3Nets, b: &Batch) -> Result<Self> {
-        Self::of(b, nets.obs_dim, nets.act_dim, &nets.device)
+        let mb = Self::of(b, nets.obs_dim, nets.act_dim, &nets.device)?;
+        mb.obs_actions()?;
+        Ok(mb)
     }
 
     /// `b` on `dev`: observations `[batch, obs_dim]`, actions `[batch, act_dim]`.
@@ -149,14 +159,22 @@ impl MiniBatch {
         }
     }
 
-    /// `[s, a]` `[batch, obs_dim + act_dim]`, the input of a critic.
-    pub fn obs_actions(&self) -> Result<&Tensor> {
-        if let Some(sa) = self.obs_actions.get() {
-            return Ok(sa);
+    /// `[s, a]` `[batch, obs_dim + act_dim]`, the input of a critic: made
+    /// once, and made anew if `obs` or `actions` were replaced since.
+    pub fn obs_actions(&self) -> Result<Tensor> {
+        let of = (self.obs.id(), self.actions.id());
+        match self.obs_actions.get() {
+            Some(made) if made.of == of => return Ok(made.rows.clone()),
+            Some(_) => return cat_columns(&self.obs, &self.actions),
+            None => {}
         }
         // Two threads may both make it; they make the same values.
-        let sa = cat_columns(&self.obs, &self.actions)?;
-        Ok(self.obs_actions.get_or_init(|| sa))
+        let rows = cat_columns(&self.obs, &self.actions)?;
+        Ok(self
+            .obs_actions
+            .get_or_init(|| ObsActions { of, rows })
+            .rows
+            .clone())
     }
 }
 
@@ -200,7 +218,7 @@ pub fn td_targets(
 /// steps carry no target, so they are masked out (the mean still divides
 /// by the whole batch, as QDax does).
 pub fn critic_loss(critic: &MlpNet, batch: &MiniBatch, targets: &Tensor) -> Result<Tensor> {
-    regression_loss(&critic.forward(batch.obs_actions()?)?, batch, targets)
+    regression_loss(&critic.forward(&batch.obs_actions()?)?, batch, targets)
 }
 
 /// [`critic_loss`] for values `q [batch, 1]` of any value network.

@@ -88,13 +88,13 @@ fn td_target_takes_the_twin_minimum_masks_dones_and_clips_noise() {
 }
 
 #[test]
-fn a_minibatch_makes_its_obs_actions_once_and_its_clones_share_them() {
+fn a_minibatch_makes_its_obs_actions_once_and_anew_for_replaced_actions() {
     let layout = MlpLayout::new(1, &[], 1);
     let nets = Td3Nets::new(&layout, &[1]);
     let mut batch = batch_of(&[(1.0, 0.0, 0.0, 0.3), (2.0, 1.0, 0.0, -0.7)]);
     (batch.obs, batch.actions) = (vec![0.25, -1.5], vec![0.5, 0.75]);
-    let mb = MiniBatch::new(&nets, &batch).unwrap();
-    let sa = mb.obs_actions().unwrap().clone();
+    let mut mb = MiniBatch::new(&nets, &batch).unwrap();
+    let sa = mb.obs_actions().unwrap();
     assert_eq!(sa.to_vec2::<f32>().unwrap(), [[0.25, 0.5], [-1.5, 0.75]]);
     assert_eq!(mb.obs_actions().unwrap().id(), sa.id(), "made once");
     let other = mb.with_rewards(nets.rows(&[9.0, 9.0], 1).unwrap());
@@ -104,6 +104,12 @@ fn a_minibatch_makes_its_obs_actions_once_and_its_clones_share_them() {
         "a clone shares it"
     );
     assert_eq!(other.rewards.to_vec2::<f32>().unwrap(), [[9.0], [9.0]]);
+    mb.actions = nets.rows(&[-1.0, 1.0], 1).unwrap();
+    assert_eq!(
+        mb.obs_actions().unwrap().to_vec2::<f32>().unwrap(),
+        [[0.25, -1.0], [-1.5, 1.0]],
+        "replaced actions"
+    );
 }
 
 #[test]
