@@ -147,7 +147,8 @@ impl DqnLearner {
         let frozen =
             |flat: &[f32]| -> Result<ConvNet> { conv.build(&constants(&shapes, flat, dev)?) };
         let mut target = frozen(&self.target.0)?;
-        let (mut batch, mut loss) = (Batch::default(), 0.0);
+        // The last step's loss, read once the steps are done.
+        let (mut batch, mut loss) = (Batch::default(), None);
         for _ in 0..steps {
             buffer
                 .sample_into(rng, s.batch_size, &mut batch)
@@ -157,15 +158,15 @@ impl DqnLearner {
             let y = s.rule.targets(&net, &target, &mb)?;
             let l = s.rule.loss(&net, &mb, &y)?;
             online.step(&l.backward()?)?;
-            loss = l.to_scalar::<f32>()?;
+            loss = Some(l.detach());
             if self.updates.is_multiple_of(s.target_period) {
-                self.target.0 = online.params.to_flat()?;
+                self.target.0 = online.flat()?;
                 target = frozen(&self.target.0)?;
             }
             self.updates += 1;
         }
         online.store(&mut self.online.0, &mut self.adam)?;
-        Ok(loss)
+        loss.map_or(Ok(0.0), |l| l.to_scalar::<f32>())
     }
 }
 

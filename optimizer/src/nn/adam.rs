@@ -4,7 +4,10 @@
 //! [`Adam`] is the checkpointed state (flat moments, as the parameters);
 //! [`Trainable`] is a network's parameters and moments on the device for
 //! the length of a training call. On the CPU a step is one fused in-place
-//! pass per tensor; elsewhere it is candle's element-wise ops.
+//! pass per tensor; elsewhere it is candle's element-wise ops, with no
+//! read back to the host: a non-finite gradient there is found on the
+//! device, turns every later step into none, and is reported when the
+//! parameters are read back ([`Trainable::flat`], [`Trainable::store`]).
 
 use candle_core::backprop::GradStore;
 use std::cell::RefCell;
@@ -31,7 +34,8 @@ const EPS: f32 = 1e-8;
 
 /// Why a step is refused: its gradient holds a NaN or an infinity (off
 /// the CPU the check sums the gradients, so finite ones summing past
-/// f32's range are refused too).
+/// f32's range are refused too, and the error comes when the parameters
+/// are read back, with them as they were before that step).
 pub const DIVERGED: &str = "training diverged: a gradient is NaN or infinite, so the network's Adam step was refused; the run stops before its next checkpoint, so the last one is intact (a smaller learning rate or bounded rewards usually cure it)";
 
 impl Adam {
@@ -75,6 +79,9 @@ enum Moments {
     Device {
         m: ParamSet,
         v: ParamSet,
+        /// A u8 scalar: 1 until a step's gradient is non-finite, then 0,
+        /// and every step after leaves parameters and moments as they are.
+        healthy: Tensor,
     },
 }
 
@@ -86,6 +93,18 @@ impl Trainable {
         adam: &Adam,
         dev: &candle_core::Device,
     ) -> Result<Self> {
+        Self::load_with(shapes, flat, adam, dev, dev.is_cpu())
+    }
+
+    /// As [`Self::load`], with the CPU's fused step (`host`) or candle's
+    /// element-wise ops (`!host`, which off the CPU is the only choice).
+    fn load_with(
+        shapes: &Shapes,
+        flat: &[f32],
+        adam: &Adam,
+        dev: &candle_core::Device,
+        host: bool,
+    ) -> Result<Self> {
         let params = ParamSet::from_flat(shapes, flat, dev)?;
         if adam.m.len() != flat.len() || adam.v.len() != flat.len() {
             candle_core::bail!(
@@ -95,7 +114,7 @@ impl Trainable {
                 flat.len()
             );
         }
-        let moments = if dev.is_cpu() {
+        let moments = if host {
             let mut start = 0;
             let ranges = shapes
                 .iter()
@@ -114,6 +133,7 @@ impl Trainable {
             Moments::Device {
                 m: ParamSet::from_flat(shapes, &adam.m, dev)?,
                 v: ParamSet::from_flat(shapes, &adam.v, dev)?,
+                healthy: Tensor::ones((), candle_core::DType::U8, dev)?,
             }
         };
         Ok(Trainable {
@@ -124,15 +144,26 @@ impl Trainable {
         })
     }
 
-    /// Writes the parameters and moments back.
+    /// The trained parameters, flat; an error if a step diverged (on the
+    /// CPU the step itself refused, elsewhere this is where it shows).
+    pub fn flat(&self) -> Result<Vec<f32>> {
+        if let Moments::Device { healthy, .. } = &self.moments {
+            if healthy.to_scalar::<u8>()? == 0 {
+                candle_core::bail!("{DIVERGED}");
+            }
+        }
+        self.params.to_flat()
+    }
+
+    /// Writes the parameters and moments back (nothing, if a step diverged).
     pub fn store(&self, flat: &mut Vec<f32>, adam: &mut Adam) -> Result<()> {
-        *flat = self.params.to_flat()?;
+        *flat = self.flat()?;
         match &self.moments {
             Moments::Host { m, v, .. } => {
                 adam.m.clone_from(m);
                 adam.v.clone_from(v);
             }
-            Moments::Device { m, v } => {
+            Moments::Device { m, v, .. } => {
                 adam.m = m.to_flat()?;
                 adam.v = v.to_flat()?;
             }
@@ -194,8 +225,19 @@ impl Trainable {
         // A NaN or infinite gradient would make every parameter NaN and,
         // through the archive, every offspring after it: refuse the step
         // before anything moves, so the run stops with its state intact.
-        if !all_finite(&grads)? {
-            candle_core::bail!("{DIVERGED}");
+        // Off the CPU the check stays on the device (a read back would wait
+        // for every queued op, each step): it masks this step and the rest.
+        match &mut self.moments {
+            Moments::Host { .. } => {
+                if !host_all_finite(&grads)? {
+                    candle_core::bail!("{DIVERGED}");
+                }
+            }
+            Moments::Device { healthy, .. } => {
+                if let Some(finite) = device_finite(&grads)? {
+                    *healthy = (&*healthy * finite)?;
+                }
+            }
         }
         self.step += 1;
         let u = AdamUpdate {
@@ -218,12 +260,12 @@ impl Trainable {
                         None => p.as_tensor().inplace_op1(&op)?,
                     }
                 }
-                Moments::Device { m, v } => {
+                Moments::Device { m, v, healthy } => {
                     let g = match g {
                         Some(g) => g,
                         None => p.as_tensor().zeros_like()?,
                     };
-                    step_with_tensor_ops(p, &m.vars()[k], &v.vars()[k], &g, &u)?;
+                    step_with_tensor_ops(p, &m.vars()[k], &v.vars()[k], &g, &u, healthy)?;
                 }
             }
         }
@@ -231,29 +273,36 @@ impl Trainable {
     }
 }
 
-/// Whether every gradient is finite. On the CPU each one is read where it
-/// lies, with no candle op; elsewhere their sum is read back once per
-/// step (a NaN or infinity anywhere makes it non-finite, and so do finite
-/// gradients summing past f32's range: they have diverged as surely).
-fn all_finite(grads: &[Option<Tensor>]) -> Result<bool> {
+/// Whether every gradient (host tensors) is finite, each read where it
+/// lies, with no candle op.
+fn host_all_finite(grads: &[Option<Tensor>]) -> Result<bool> {
+    for g in grads.iter().flatten() {
+        let finite = match host_finite(g) {
+            Some(f) => f,
+            None => g.sum_all()?.to_scalar::<f32>()?.is_finite(),
+        };
+        if !finite {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// A u8 scalar on the gradients' device: 1 if their sum is finite, else 0
+/// (a NaN or infinity anywhere makes it non-finite, and so do finite
+/// gradients summing past f32's range: they have diverged as surely);
+/// `None` for a step without gradients.
+fn device_finite(grads: &[Option<Tensor>]) -> Result<Option<Tensor>> {
     let mut total: Option<Tensor> = None;
     for g in grads.iter().flatten() {
-        if let Some(finite) = host_finite(g) {
-            if !finite {
-                return Ok(false);
-            }
-            continue;
-        }
         let sum = g.sum_all()?;
         total = Some(match total {
             None => sum,
             Some(t) => (t + sum)?,
         });
     }
-    match total {
-        Some(t) => Ok(t.to_scalar::<f32>()?.is_finite()),
-        None => Ok(true),
-    }
+    // NaN compares false, and infinity is above f32::MAX.
+    total.map(|t| t.abs()?.le(f32::MAX as f64)).transpose()
 }
 
 /// Whether a contiguous f32 CPU tensor's values are all finite; `None`
@@ -268,15 +317,24 @@ fn host_finite(t: &Tensor) -> Option<bool> {
     }
 }
 
-/// The step from candle's element-wise ops (off the CPU).
-fn step_with_tensor_ops(p: &Var, m: &Var, v: &Var, g: &Tensor, u: &AdamUpdate) -> Result<()> {
+/// The step from candle's element-wise ops (off the CPU), taken where
+/// `keep` (a u8 scalar) is 1 and not taken where it is 0.
+fn step_with_tensor_ops(
+    p: &Var,
+    m: &Var,
+    v: &Var,
+    g: &Tensor,
+    u: &AdamUpdate,
+    keep: &Tensor,
+) -> Result<()> {
     let m_new = ((m.as_tensor() * BETA1 as f64)? + (g * (1.0 - BETA1) as f64)?)?;
     let v_new = ((v.as_tensor() * BETA2 as f64)? + (g.sqr()? * (1.0 - BETA2) as f64)?)?;
     let denom = ((&v_new / u.c2 as f64)?.sqrt()? + EPS as f64)?;
     let p_new = (p.as_tensor() - ((&m_new / u.c1 as f64)? / denom)?.affine(u.lr as f64, 0.0)?)?;
-    m.set(&m_new)?;
-    v.set(&v_new)?;
-    p.set(&p_new)
+    let keep = keep.broadcast_as(p.shape())?;
+    m.set(&keep.where_cond(&m_new, m.as_tensor())?)?;
+    v.set(&keep.where_cond(&v_new, v.as_tensor())?)?;
+    p.set(&keep.where_cond(&p_new, p.as_tensor())?)
 }
 
 /// The step's rate and bias corrections.
@@ -413,6 +471,54 @@ mod tests {
         }
     }
 
+    /// Off the CPU a non-finite gradient is found on the device, with no
+    /// read back: the step and every one after it leave the parameters and
+    /// moments as they were, and reading them back is the error.
+    #[test]
+    fn off_the_cpu_a_nan_gradient_stops_the_steps_and_reading_back_fails() {
+        let load = || {
+            Trainable::load_with(
+                &shapes(3),
+                &[1.0; 3],
+                &Adam::new(3, 0.1),
+                &Device::Cpu,
+                false,
+            )
+            .unwrap()
+        };
+        let mut t = load();
+        let good = grads_of(&t, &[2.0, -0.5, 0.0]);
+        t.step(&good).unwrap();
+        let before = t.flat().unwrap();
+        let bad = grads_of(&t, &[1.0, f32::NAN, 1.0]);
+        t.step(&bad).unwrap(); // no read back, so no error yet
+        let good = grads_of(&t, &[2.0, -0.5, 0.0]);
+        t.step(&good).unwrap();
+        t.step_without_gradient().unwrap();
+        assert_eq!(
+            t.params.to_flat().unwrap(),
+            before,
+            "nothing moved after the NaN"
+        );
+        let err = t.flat().unwrap_err().to_string();
+        assert!(err.contains("training diverged"), "{err}");
+        let (mut flat, mut adam) = (vec![7.0], Adam::new(1, 0.1));
+        assert!(t.store(&mut flat, &mut adam).is_err());
+        assert_eq!(
+            (flat, adam),
+            (vec![7.0], Adam::new(1, 0.1)),
+            "store writes nothing"
+        );
+        // An infinite gradient, and finite ones summing past f32's range.
+        for g in [[f32::INFINITY, 0.0, 0.0], [3e38, 3e38, 0.0]] {
+            let mut t = load();
+            let bad = grads_of(&t, &g);
+            t.step(&bad).unwrap();
+            assert_eq!(t.params.to_flat().unwrap(), vec![1.0; 3]);
+            assert!(t.flat().is_err());
+        }
+    }
+
     /// A step without gradients (a PeVFA left unpaired) is a step on
     /// zero gradients, moments and all, without a tensor of zeros.
     #[test]
@@ -460,33 +566,29 @@ mod tests {
         let w: Vec<f32> = (0..n).map(|i| (i as f32).sin()).collect();
         let mut fused =
             Trainable::load(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu).unwrap();
-        let plain = Trainable::load(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu).unwrap();
-        // The tensor-op path's moments, as off the CPU.
-        let (m, v) = (
-            ParamSet::from_flat(&shapes(n), &[0.0; 5], &Device::Cpu).unwrap(),
-            ParamSet::from_flat(&shapes(n), &[0.0; 5], &Device::Cpu).unwrap(),
-        );
-        for k in 1..=3u32 {
+        // The tensor-op path, as off the CPU.
+        let mut plain =
+            Trainable::load_with(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu, false)
+                .unwrap();
+        for _ in 1..=3u32 {
             let g = grads_of(&fused, &w);
             fused.step(&g).unwrap();
-            let gp = grads_of(&plain, &w);
-            let gt = gp.get(plain.params.vars()[0].as_tensor()).unwrap();
-            let (c1, c2) = (1.0 - BETA1.powi(k as i32), 1.0 - BETA2.powi(k as i32));
-            let u = AdamUpdate { lr: 1e-2, c1, c2 };
-            let p = &plain.params.vars()[0];
-            step_with_tensor_ops(p, &m.vars()[0], &v.vars()[0], gt, &u).unwrap();
+            let g = grads_of(&plain, &w);
+            plain.step(&g).unwrap();
         }
-        let (a, b) = (
-            fused.params.to_flat().unwrap(),
-            plain.params.to_flat().unwrap(),
-        );
+        plain.step_without_gradient().unwrap();
+        fused.step_without_gradient().unwrap();
+        let (a, b) = (fused.flat().unwrap(), plain.flat().unwrap());
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < 1e-6, "{x} vs {y}");
         }
+        let (mut pb, mut sb) = (Vec::new(), Adam::new(n, 1e-2));
+        plain.store(&mut pb, &mut sb).unwrap();
+        assert_eq!((pb, sb.step), (b, 4));
         let (mut back, mut state) = (Vec::new(), Adam::new(n, 1e-2));
         fused.store(&mut back, &mut state).unwrap();
         assert_eq!(back, a);
-        assert_eq!(state.step, 3);
+        assert_eq!(state.step, 4);
         let bytes = rmp_serde::to_vec_named(&state).unwrap();
         let state2: Adam = rmp_serde::from_slice(&bytes).unwrap();
         assert_eq!(state2, state);

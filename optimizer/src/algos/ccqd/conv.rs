@@ -232,10 +232,10 @@ impl CcqdConvEmitter {
             let loss = s.rule.loss_of(&net.forward(&f)?, &mb, &y)?;
             online.step(&loss.backward()?)?;
             if update.is_multiple_of(s.target_period) {
-                target = split.frozen_dec(&online.params.to_flat()?, dev)?;
+                target = split.frozen_dec(&online.flat()?, dev)?;
             }
         }
-        Ok(online.params.to_flat()?)
+        Ok(online.flat()?)
     }
 }
 
@@ -481,7 +481,7 @@ impl LiveRep {
 
     /// Targets become copies of the online networks.
     fn copy_targets(&mut self, split: &ConvSplit, dev: &Device) -> candle_core::Result<()> {
-        let (rep, greedy) = (self.rep.params.to_flat()?, self.greedy.params.to_flat()?);
+        let (rep, greedy) = (self.rep.flat()?, self.greedy.flat()?);
         self.rep_target = (rep.clone(), split.frozen_rep(&rep, dev)?);
         self.greedy_target = (greedy.clone(), split.frozen_dec(&greedy, dev)?);
         Ok(())

@@ -705,9 +705,7 @@ impl CcqdEmitter {
                 group
                     .iter()
                     .zip(&decs)
-                    .map(|(&k, (dec, _))| {
-                        Ok((k, split.join(&s.units[r].rep.0, &dec.params.to_flat()?)))
-                    })
+                    .map(|(&k, (dec, _))| Ok((k, split.join(&s.units[r].rep.0, &dec.flat()?))))
                     .collect()
             })
             .collect::<candle_core::Result<Vec<_>>>()?;

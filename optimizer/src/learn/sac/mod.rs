@@ -191,15 +191,15 @@ pub fn alpha_loss(log_alpha: &Tensor, log_prob: &Tensor, target_entropy: f32) ->
 }
 
 /// The soft TD target `y = scale r + (1 - done) discount (next_min_q - alpha
-/// next_log_prob)` `[batch, 1]`, without gradient.
+/// next_log_prob)` `[batch, 1]`, without gradient; `alpha [1]`.
 pub fn soft_targets(
     hyper: &Hyper,
-    alpha: f32,
+    alpha: &Tensor,
     batch: &MiniBatch,
     next_min_q: &Tensor,
     next_log_prob: &Tensor,
 ) -> Result<Tensor> {
-    let next_v = (next_min_q - next_log_prob.affine(alpha as f64, 0.0)?)?;
+    let next_v = (next_min_q - next_log_prob.broadcast_mul(alpha)?)?;
     let future = (&batch.not_done * next_v)?.affine(hyper.discount as f64, 0.0)?;
     Ok((batch.rewards.affine(hyper.reward_scale as f64, 0.0)? + future)?.detach())
 }
@@ -210,17 +210,18 @@ pub fn critic_loss(critic: &MlpNet, batch: &MiniBatch, targets: &Tensor) -> Resu
     regression_loss(&critic.forward(&batch.obs_actions()?)?, batch, targets)? * 0.25
 }
 
-/// `L = mean(alpha log pi(a~|s) - min(Q1, Q2)(s, a~))` for `dist = actor(s)`.
+/// `L = mean(alpha log pi(a~|s) - min(Q1, Q2)(s, a~))` for `dist = actor(s)`;
+/// `alpha [1]`, without gradient.
 pub fn actor_loss(
     dist: &Tensor,
     noise: &Tensor,
     critics: [&MlpNet; 2],
     obs: &Tensor,
-    alpha: f32,
+    alpha: &Tensor,
 ) -> Result<Tensor> {
     let (action, log_prob) = squashed_sample(dist, noise)?;
     let q = q_value(critics[0], obs, &action)?.minimum(&q_value(critics[1], obs, &action)?)?;
-    (log_prob.affine(alpha as f64, 0.0)? - q)?.mean_all()
+    (log_prob.broadcast_mul(alpha)? - q)?.mean_all()
 }
 
 /// What one agent's training shares with every other.
@@ -292,6 +293,9 @@ pub fn train(
         dev,
     )?;
     let mut batch = Batch::default();
+    // The last update's losses and temperature, read once the updates are
+    // done (a read is a wait for the device).
+    let mut last = None;
     for _ in 0..steps {
         buffer.sample_into(rng, settings.batch_size, &mut batch);
         let noise: [Tensor; 3] = [
@@ -301,7 +305,7 @@ pub fn train(
         ];
         let mb = MiniBatch::new(&nets.td3, &batch)?;
         let la = log_alpha.params.vars()[0].as_tensor().clone();
-        let alpha = la.exp()?.to_vec1::<f32>()?[0];
+        let alpha = la.exp()?.detach();
         // Every gradient from the state before the update.
         let (_, log_prob) = squashed_sample(&actor_frozen.forward(&mb.obs)?, &noise[0])?;
         let l_alpha = alpha_loss(&la, &log_prob, settings.target_entropy)?;
@@ -309,33 +313,33 @@ pub fn train(
         let next_dist = actor_frozen.forward(&mb.next_obs)?;
         let (next_a, next_log_prob) = squashed_sample(&next_dist, &noise[1])?;
         let next_min_q = twin.target_min(&mb.next_obs, &next_a)?;
-        let y = soft_targets(&h, alpha, &mb, &next_min_q, &next_log_prob)?;
+        let y = soft_targets(&h, &alpha, &mb, &next_min_q, &next_log_prob)?;
         let l_critic = [
             critic_loss(&online[0], &mb, &y)?,
             critic_loss(&online[1], &mb, &y)?,
         ];
         let g_critic = [l_critic[0].backward()?, l_critic[1].backward()?];
         let dist = actor_net.forward(&mb.obs)?;
-        let l_actor = actor_loss(&dist, &noise[2], [&frozen[0], &frozen[1]], &mb.obs, alpha)?;
+        let l_actor = actor_loss(&dist, &noise[2], [&frozen[0], &frozen[1]], &mb.obs, &alpha)?;
         let g_actor = l_actor.backward()?;
         log_alpha.step(&g_alpha)?;
         twin.online[0].step(&g_critic[0])?;
         twin.online[1].step(&g_critic[1])?;
         twin.soft_update(settings.tau)?;
         actor.step(&g_actor)?;
+        last = Some([&l_critic[0], &l_critic[1], &l_actor, &l_alpha, &alpha].map(Tensor::detach));
+    }
+    if let Some([c1, c2, actor, alpha_loss, alpha]) = last {
         stats = SacStats {
-            critic_loss: l_critic[0].to_scalar::<f32>()? + l_critic[1].to_scalar::<f32>()?,
-            actor_loss: l_actor.to_scalar::<f32>()?,
-            alpha_loss: l_alpha.to_scalar::<f32>()?,
-            alpha,
+            critic_loss: c1.to_scalar::<f32>()? + c2.to_scalar::<f32>()?,
+            actor_loss: actor.to_scalar::<f32>()?,
+            alpha_loss: alpha_loss.to_scalar::<f32>()?,
+            alpha: alpha.to_vec1::<f32>()?[0],
         };
     }
-    genome.critic = [
-        Param(twin.online[0].params.to_flat()?),
-        Param(twin.online[1].params.to_flat()?),
-    ];
-    genome.actor = Param(actor.params.to_flat()?);
-    genome.log_alpha = log_alpha.params.to_flat()?[0];
+    genome.critic = [Param(twin.online[0].flat()?), Param(twin.online[1].flat()?)];
+    genome.actor = Param(actor.flat()?);
+    genome.log_alpha = log_alpha.flat()?[0];
     Ok(stats)
 }
 

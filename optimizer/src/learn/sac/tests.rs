@@ -275,7 +275,7 @@ fn the_three_losses_and_their_gradients_match_the_reference_and_finite_differenc
         f64s(&f.genome.critic[1].0),
     );
     let la0 = f.genome.log_alpha as f64;
-    let alpha = f.genome.log_alpha.exp();
+    let alpha = Tensor::new(&[f.genome.log_alpha.exp()], &dev).unwrap();
 
     // Temperature.
     let actor = f.net(&f.nets.actor, &f.genome.actor.0);
@@ -308,7 +308,7 @@ fn the_three_losses_and_their_gradients_match_the_reference_and_finite_differenc
         .unwrap()
         .minimum(&q_value(&t[1], &mb.next_obs, &na).unwrap())
         .unwrap();
-    let y = soft_targets(&f.genome.hyper, alpha, &mb, &next_q, &nlp).unwrap();
+    let y = soft_targets(&f.genome.hyper, &alpha, &mb, &next_q, &nlp).unwrap();
     let l0 = critic_loss(&q0, &mb, &y).unwrap();
     let l1 = critic_loss(&t[1], &mb, &y).unwrap();
     let total = (l0.to_scalar::<f32>().unwrap() + l1.to_scalar::<f32>().unwrap()) as f64;
@@ -325,7 +325,7 @@ fn the_three_losses_and_their_gradients_match_the_reference_and_finite_differenc
     let pa = ParamSet::from_flat(&f.nets.actor.shapes(), &f.genome.actor.0, &dev).unwrap();
     let actor_t = f.nets.actor.build(&pa.trainable()).unwrap();
     let dist = actor_t.forward(&mb.obs).unwrap();
-    let loss = actor_loss(&dist, &f.noise(2), [&t[0], &t[1]], &mb.obs, alpha).unwrap();
+    let loss = actor_loss(&dist, &f.noise(2), [&t[0], &t[1]], &mb.obs, &alpha).unwrap();
     close(
         &[loss.to_scalar::<f32>().unwrap() as f64],
         &[r.actor_loss(&actor0, [&c0, &c1], la0)],

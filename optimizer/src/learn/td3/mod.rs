@@ -312,17 +312,19 @@ impl LiveTwin {
     }
 
     /// One Adam step of both critics on the regression to `targets`, side
-    /// by side (one thread each); returns the sum of the two losses.
-    pub fn regress(&mut self, batch: &MiniBatch, targets: &Tensor) -> Result<f32> {
-        let step = |c: &mut Trainable, net: &MlpNet| -> Result<f32> {
+    /// by side (one thread each); returns the two losses, on the device
+    /// (reading them is a wait for the device: [`critic_losses`] does it
+    /// once, after the last step).
+    pub fn regress(&mut self, batch: &MiniBatch, targets: &Tensor) -> Result<[Tensor; 2]> {
+        let step = |c: &mut Trainable, net: &MlpNet| -> Result<Tensor> {
             let loss = critic_loss(net, batch, targets)?;
             c.step(&loss.backward()?)?;
-            loss.to_scalar::<f32>()
+            Ok(loss.detach())
         };
         let [c1, c2] = &mut self.online;
         let [n1, n2] = &self.online_nets;
         let (l1, l2) = rayon::join(|| step(c1, n1), || step(c2, n2));
-        Ok(l1? + l2?)
+        Ok([l1?, l2?])
     }
 
     pub fn soft_update(&self, tau: f32) -> Result<()> {
@@ -408,6 +410,8 @@ impl Td3State {
         let target_actor_net = nets.actor.build(&actor_target.frozen())?;
         let actor_net = nets.actor.build(&actor.params.trainable())?;
         let mut batch = Batch::default();
+        // The last step's losses, read once the steps are done.
+        let (mut critic_loss, mut actor_loss) = (None, None);
         for _ in 0..steps {
             buffer.sample_into(rng, config.batch_size, &mut batch);
             relabel(&mut batch);
@@ -423,12 +427,13 @@ impl Td3State {
             let actor_grads = match actor_step {
                 true => {
                     let loss = policy_loss(&actor_net, &twin.q1, &mb.obs)?;
-                    stats.actor_loss = loss.to_scalar::<f32>()?;
-                    Some(loss.backward()?)
+                    let grads = loss.backward()?;
+                    actor_loss = Some(loss.detach());
+                    Some(grads)
                 }
                 false => None,
             };
-            stats.critic_loss = twin.regress(&mb, &y)?;
+            critic_loss = Some(twin.regress(&mb, &y)?);
             twin.soft_update(config.tau)?;
             if let Some(grads) = actor_grads {
                 actor.step(&grads)?;
@@ -438,8 +443,19 @@ impl Td3State {
         twin.store(&mut self.critic)?;
         actor.store(&mut self.actor.0, &mut self.actor_adam)?;
         self.actor_target.0 = actor_target.to_flat()?;
+        if let Some(l) = critic_loss {
+            stats.critic_loss = critic_losses(&l)?;
+        }
+        if let Some(l) = actor_loss {
+            stats.actor_loss = l.to_scalar::<f32>()?;
+        }
         Ok(stats)
     }
+}
+
+/// The sum of a twin's two losses ([`LiveTwin::regress`]), read back.
+fn critic_losses([l1, l2]: &[Tensor; 2]) -> Result<f32> {
+    Ok(l1.to_scalar::<f32>()? + l2.to_scalar::<f32>()?)
 }
 
 /// How PG variation trains each offspring.
@@ -512,7 +528,7 @@ pub fn train_offspring<S>(
                 let obs = nets.rows(&batch.obs, nets.obs_dim)?;
                 step(&own, &mut actor, &net, &obs)?;
             }
-            actor.params.to_flat()
+            actor.flat()
         })
         .collect()
 }
