@@ -26,6 +26,12 @@
 //! the products and how much everything around them. Every column is a
 //! median over rounds of (ceiling, one generation of each algorithm, its
 //! products alone), measured close together because the machine drifts.
+//!
+//! `BENCH_DEVICE=cuda` (or `cuda-tf32`, in a build with `--features cuda`:
+//! CONTRIBUTING.md, "The CUDA path") adds a table of each algorithm's
+//! generation on that device beside one on the CPU, in alternation: the
+//! seconds, their ratio, and the GFLOP/s of the CPU side's counted GFLOP
+//! (the same products, which the count sees on the CPU only).
 
 mod common;
 
@@ -37,6 +43,7 @@ use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
 use ccqd_optimizer::learn::replay::transition::Transition;
 use ccqd_optimizer::nn::count::{recording, Counts, Product};
 use ccqd_optimizer::nn::ops::time_products;
+use ccqd_optimizer::nn::DeviceKind;
 use ccqd_optimizer::policy::{MlpLayout, PolicyLayout};
 use ccqd_optimizer::qd::archive::{Archive, Elite, Tessellation};
 use ccqd_optimizer::qd::emitter::Feedback;
@@ -70,10 +77,11 @@ struct Side {
 }
 
 impl Side {
-    fn new(algo: Algo) -> Side {
+    fn new(algo: Algo, device: DeviceKind) -> Side {
         let mut config =
             ccqd_optimizer::runs::config::resolve("cpu", None, &[]).expect("the cpu preset");
         config.algo = algo;
+        config.device = device;
         let layout = PolicyLayout::Mlp(MlpLayout::new(OBS, &config.policy.hidden, ACT));
         // A 1-D CVT converges to equal cells: their centres.
         let cells = config.archive.cells;
@@ -82,7 +90,7 @@ impl Side {
             .collect();
         let archive = Archive::new(Tessellation::Cvt { centroids });
         let emitter = emitter_for(algo, &config.algo_configs(), &layout, &TaskFacts::unit(1))
-            .expect("the emitter builds");
+            .unwrap_or_else(|e| panic!("the emitter builds: {e}"));
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let state = emitter.init_state(&mut rng);
         Side {
@@ -212,7 +220,16 @@ fn main() {
         .unwrap_or(3)
         .max(1);
     let threads = rayon::current_num_threads();
-    let mut sides = [Side::new(Algo::PgaMe), Side::new(Algo::Ccqd)];
+    let device: DeviceKind = match std::env::var("BENCH_DEVICE") {
+        Ok(name) => toml::Value::String(name.clone())
+            .try_into()
+            .unwrap_or_else(|_| panic!("BENCH_DEVICE={name:?}: cpu, cuda or cuda-tf32")),
+        Err(_) => DeviceKind::Cpu,
+    };
+    let mut sides = [
+        Side::new(Algo::PgaMe, DeviceKind::Cpu),
+        Side::new(Algo::Ccqd, DeviceKind::Cpu),
+    ];
     // The random first generation, then one whose products are recorded
     // (every later generation runs the same ones).
     for side in &mut sides {
@@ -269,4 +286,45 @@ fn main() {
         sides[0].products.len(),
         sides[1].products.len(),
     );
+    if device != DeviceKind::Cpu {
+        device_table(&mut sides, device, rounds);
+    }
+}
+
+/// Each algorithm's generation on `device` beside one on the CPU, in
+/// alternation over `rounds` rounds (after a first one on the device).
+fn device_table(cpu: &mut [Side; 2], device: DeviceKind, rounds: usize) {
+    let name = device.name();
+    println!();
+    println!("The same generations on {name}, each beside one on the CPU ({} threads), medians over {rounds} rounds:", rayon::current_num_threads());
+    println!();
+    println!(
+        "| algo | cpu training s | {name} training s | {name} / cpu | GFLOP | {name} GFLOP/s |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for side in cpu.iter_mut() {
+        let mut on = Side::new(side.algo, device);
+        on.generation();
+        on.generation();
+        on.rows.clear();
+        side.rows.clear();
+        for _ in 0..rounds {
+            side.generation();
+            on.generation();
+        }
+        let seconds = |s: &Side| -> Vec<f64> { s.rows.iter().map(|r| r.0 + r.1).collect() };
+        let (c, d) = (median(seconds(side)), median(seconds(&on)));
+        let gflop = median(
+            side.rows
+                .iter()
+                .map(|r| (r.2.flops + r.3.flops) as f64 / 1e9)
+                .collect(),
+        );
+        println!(
+            "| {} | {c:.2} | {d:.2} | {:.2} | {gflop:.0} | {:.0} |",
+            side.algo.name(),
+            d / c,
+            gflop / d,
+        );
+    }
 }

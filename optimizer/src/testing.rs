@@ -6,10 +6,11 @@ use candle_core::backprop::GradStore;
 use candle_core::Tensor;
 use rand_chacha::ChaCha8Rng;
 
-use crate::eval::evaluator::Evaluation;
+use crate::eval::evaluator::{Envs, EvalError, Evaluation};
 use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::transition::Transition;
 use crate::nn::ParamSet;
+use crate::policy::stochastic::Exploration;
 use crate::policy::{LayoutInit, MlpLayout, PolicyLayout};
 use crate::qd::archive::{Archive, Elite, Tessellation};
 use crate::runs::config::RunConfig;
@@ -163,5 +164,44 @@ pub fn one_elite_archive_file(layout: PolicyLayout, params: Vec<f32>) -> Archive
         episode_len: None,
         format_version: 1,
         competition: Default::default(),
+    }
+}
+
+/// Envs that run a made-up episode per actor: its length and rewards
+/// follow from the reset seed, its actions from the actor (its first
+/// parameters), so that every agent's data is its own. For policies of
+/// obs 3, act 2 (PBT-ME's and the CUDA check's).
+#[derive(Default)]
+pub struct FakeEnvs {
+    /// The number of actors of each call.
+    pub calls: Vec<usize>,
+}
+
+impl Envs for FakeEnvs {
+    fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError> {
+        self.calls.push(e.actors.len());
+        let mut ev = Evaluation::default();
+        for (k, (actor, &seed)) in e.actors.iter().zip(e.reset_seeds).enumerate() {
+            let len = 3 + (seed % 4) as usize;
+            let mut ret = 0.0;
+            for t in 0..len {
+                let x = (seed % 1000) as f32 / 1000.0 + t as f32 * 0.1;
+                let reward = (x - actor[0]) as f64;
+                ret += reward;
+                ev.transitions.push(Transition {
+                    obs: vec![x, -x, actor[0]].into(),
+                    action: vec![actor[1].tanh(), actor[2].tanh()],
+                    reward,
+                    next_obs: vec![x + 0.1, -x, actor[0]].into(),
+                    terminated: false,
+                    truncated: t + 1 == len,
+                    state_desc: Vec::new(),
+                });
+                ev.transition_envs.push(k);
+            }
+            ev.fitness.push(ret);
+            ev.env_steps += len as u64;
+        }
+        Ok(ev)
     }
 }

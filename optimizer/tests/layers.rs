@@ -1,8 +1,9 @@
 //! The optimizer's layers import only downwards: runs -> algos -> qd ->
 //! eval -> learn -> policy -> nn. A module may use its own layer and those
 //! below it; an upward `use crate::...` fails this test, named by file and
-//! line. Test code (`tests.rs`, `#[cfg(test)] mod`s, `testing.rs`) may build its
-//! fixtures from any layer, and the `ccqd` binary sits above them all.
+//! line. Test code (`tests.rs` and `*_tests.rs`, `#[cfg(test)] mod`s,
+//! `testing.rs`) may build its fixtures from any layer, and the `ccqd`
+//! binary sits above them all.
 
 use std::path::{Path, PathBuf};
 
@@ -137,7 +138,11 @@ fn imports_go_only_downwards() {
             // lib.rs, testing.rs and the binary.
             continue;
         };
-        if rel.file_name().is_some_and(|n| n == "tests.rs") {
+        if rel
+            .file_name()
+            .and_then(|n| n.to_str())
+            .is_some_and(|n| n == "tests.rs" || n.ends_with("_tests.rs"))
+        {
             continue;
         }
         checked += 1;

@@ -445,7 +445,7 @@ fn an_invalid_config_names_the_field() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
-        !out.status.success() && err.contains("no CUDA support") && err.contains("cpu"),
+        !out.status.success() && err.contains("built without CUDA") && err.contains("cpu"),
         "{err}"
     );
     assert!(!dir.exists(), "no run directory for a refused config");

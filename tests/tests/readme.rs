@@ -17,7 +17,8 @@
 //! * `make T`: T is a target of the Makefile;
 //! * `scripts/X`: an executable script of the repository;
 //! * `cargo bench|run|test -p P --bench|--example|--test N`: P has that
-//!   bench, example or test; `cargo install --path P`: P is a crate;
+//!   bench, example or test; `cargo test -p P --lib ...`: P has a library;
+//!   `cargo install --path P`: P is a crate;
 //! * `export VAR=value`: an assignment, nothing run;
 //! * `python F.py ...`: F.py is a script of the repository (the Python
 //!   suite runs clients/python's examples themselves).
@@ -214,6 +215,11 @@ fn problem(argv: &[String]) -> Option<String> {
             }
             let package = value("-p")?;
             let dir = root().join(package.trim_start_matches("ccqd-"));
+            if args.first() == Some(&"test") && args.contains(&"--lib") {
+                // A crate's unit tests (any name filter and test flags).
+                return (!dir.join("src/lib.rs").is_file())
+                    .then(|| format!("{package} has no library"));
+            }
             let (kind, dir, name) = match (value("--bench"), value("--example"), value("--test")) {
                 (Some(b), _, _) => ("bench", dir.join("benches"), b),
                 (None, Some(e), _) => ("example", dir.join("examples"), e),
@@ -274,6 +280,10 @@ fn the_checker_itself_rejects_what_would_not_run() {
     assert!(bad("cargo bench -p ccqd-optimizer --bench no_such_bench"));
     assert!(!bad("cargo test -p ccqd-tests --test readme"));
     assert!(bad("cargo test -p ccqd-tests --test no_such_test"));
+    assert!(!bad(
+        "cargo test -p ccqd-optimizer --lib algos::cuda_tests -- --ignored"
+    ));
+    assert!(bad("cargo test -p ccqd-no-such-crate --lib"));
     assert!(bad("rm -rf /"));
     assert!(!bad(r#"export PATH="$PWD/target/debug:$PATH""#));
     assert!(bad("export $(cat secrets)"));

@@ -23,6 +23,8 @@ use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 
 pub mod ccqd;
 pub mod config;
+#[cfg(test)]
+mod cuda_tests;
 pub mod dcrl_me;
 pub mod dqn_me;
 pub mod me;

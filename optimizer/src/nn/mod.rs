@@ -12,7 +12,8 @@
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
 //! * [`adam`]: Adam, its checkpointed state and its step;
 //! * [`count`]: FLOPs and candle ops done so far, for benchmarks;
-//! * [`device`]: cpu or cuda.
+//! * [`device`]: cpu or cuda (`cuda_tests`: the CUDA path against the
+//!   CPU, on a GPU host).
 //!
 //! # Threading
 //!
@@ -36,6 +37,8 @@ pub mod activation;
 pub mod adam;
 pub mod conv;
 pub mod count;
+#[cfg(test)]
+mod cuda_tests;
 pub mod device;
 pub mod mlp;
 pub mod ops;

@@ -1,8 +1,8 @@
 use super::*;
-use crate::eval::evaluator::{EvalError, Evaluation};
+use crate::eval::evaluator::Evaluation;
 use crate::qd::archive::{AddStatus, Elite, Tessellation};
 use crate::runs::config::RunConfig;
-use crate::testing::small_config;
+use crate::testing::{small_config, FakeEnvs};
 
 fn config() -> RunConfig {
     let mut c = small_config("pbt-me");
@@ -26,43 +26,6 @@ fn archive() -> Archive {
         low: vec![0.0],
         high: vec![1.0],
     })
-}
-
-/// Envs that run a made-up episode per actor: its length and rewards
-/// follow from the reset seed, its actions from the actor (its first
-/// parameters), so that every agent's data is its own.
-#[derive(Default)]
-struct FakeEnvs {
-    calls: Vec<usize>,
-}
-
-impl Envs for FakeEnvs {
-    fn explore(&mut self, e: &Exploration) -> Result<Evaluation, EvalError> {
-        self.calls.push(e.actors.len());
-        let mut ev = Evaluation::default();
-        for (k, (actor, &seed)) in e.actors.iter().zip(e.reset_seeds).enumerate() {
-            let len = 3 + (seed % 4) as usize;
-            let mut ret = 0.0;
-            for t in 0..len {
-                let x = (seed % 1000) as f32 / 1000.0 + t as f32 * 0.1;
-                let reward = (x - actor[0]) as f64;
-                ret += reward;
-                ev.transitions.push(Transition {
-                    obs: vec![x, -x, actor[0]].into(),
-                    action: vec![actor[1].tanh(), actor[2].tanh()],
-                    reward,
-                    next_obs: vec![x + 0.1, -x, actor[0]].into(),
-                    terminated: false,
-                    truncated: t + 1 == len,
-                    state_desc: Vec::new(),
-                });
-                ev.transition_envs.push(k);
-            }
-            ev.fitness.push(ret);
-            ev.env_steps += len as u64;
-        }
-        Ok(ev)
-    }
 }
 
 /// One generation on a made-up task: fitness is the policy's parameter

@@ -116,8 +116,8 @@ pub struct ConfigArgs {
     /// field and its default: `ccqd config`, or docs/configuration.md.
     #[arg(long = "set")]
     set: Vec<String>,
-    /// Where the networks train: cpu, the only device supported so far (cuda
-    /// is refused with an error: ccqd has no CUDA support yet).
+    /// Where the networks train: cpu (the default), cuda or cuda-tf32 (the
+    /// CUDA ones in a build with `--features cuda` only; CONTRIBUTING.md).
     #[arg(long)]
     device: Option<String>,
 }
