@@ -96,6 +96,18 @@ impl Trainable {
         Self::load_with(shapes, flat, adam, dev, dev.is_cpu())
     }
 
+    /// As [`Self::load`], stepped by candle's element-wise ops on any
+    /// device (and so with the divergence check of the paths off the CPU):
+    /// for those paths, which tests run on the CPU too.
+    pub(crate) fn load_elementwise(
+        shapes: &Shapes,
+        flat: &[f32],
+        adam: &Adam,
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        Self::load_with(shapes, flat, adam, dev, false)
+    }
+
     /// As [`Self::load`], with the CPU's fused step (`host`) or candle's
     /// element-wise ops (`!host`, which off the CPU is the only choice).
     fn load_with(
@@ -477,14 +489,8 @@ mod tests {
     #[test]
     fn off_the_cpu_a_nan_gradient_stops_the_steps_and_reading_back_fails() {
         let load = || {
-            Trainable::load_with(
-                &shapes(3),
-                &[1.0; 3],
-                &Adam::new(3, 0.1),
-                &Device::Cpu,
-                false,
-            )
-            .unwrap()
+            Trainable::load_elementwise(&shapes(3), &[1.0; 3], &Adam::new(3, 0.1), &Device::Cpu)
+                .unwrap()
         };
         let mut t = load();
         let good = grads_of(&t, &[2.0, -0.5, 0.0]);
@@ -568,7 +574,7 @@ mod tests {
             Trainable::load(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu).unwrap();
         // The tensor-op path, as off the CPU.
         let mut plain =
-            Trainable::load_with(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu, false)
+            Trainable::load_elementwise(&shapes(n), &flat, &Adam::new(n, 1e-2), &Device::Cpu)
                 .unwrap();
         for _ in 1..=3u32 {
             let g = grads_of(&fused, &w);

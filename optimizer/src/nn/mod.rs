@@ -11,6 +11,7 @@
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
 //! * [`adam`]: Adam, its checkpointed state and its step;
+//! * [`stacked`]: `n` same-shaped MLPs as one, for the paths off the CPU;
 //! * [`count`]: FLOPs and candle ops done so far, for benchmarks;
 //! * [`device`]: cpu or cuda (`cuda_tests`: the CUDA path against the
 //!   CPU, on a GPU host).
@@ -43,6 +44,7 @@ pub mod device;
 pub mod mlp;
 pub mod ops;
 pub mod params;
+pub mod stacked;
 
 pub use activation::Activation;
 pub use adam::{Adam, Trainable};

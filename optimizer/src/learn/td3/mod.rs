@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::nn::ops::cat_columns;
+use crate::nn::stacked::Stack;
 use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::MlpLayout;
 
@@ -470,7 +471,8 @@ pub struct PgSettings {
 
 /// Trains each of `parents` for `pg.steps` Adam steps (fresh state, rate `pg.lr`)
 /// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
-/// minibatches drawn with its own seed.
+/// minibatches drawn with its own seed. On the CPU each offspring is its
+/// own task; elsewhere they train as one [`Stack`].
 pub fn pg_variation(
     nets: &Td3Nets,
     q1: &[f32],
@@ -480,6 +482,9 @@ pub fn pg_variation(
     pg: PgSettings,
 ) -> Result<Vec<Vec<f32>>> {
     let critic = nets.frozen_critic(q1)?;
+    if !nets.device.is_cpu() {
+        return stacked_pg_variation(nets, &critic, buffer, parents, seeds, pg);
+    }
     train_offspring(
         nets,
         buffer,
@@ -489,6 +494,67 @@ pub fn pg_variation(
         |_, _| (),
         |_, actor, net, obs| actor.step(&policy_loss(net, &critic, obs)?.backward()?),
     )
+}
+
+/// [`pg_variation`]'s offspring as one [`Stack`]: per step, each one's
+/// minibatch drawn with its own seed as on the CPU, one pass of the stack
+/// over all of them, the frozen critic over all their rows at once, and
+/// one Adam step of the stacked tensors. The loss is the sum of the
+/// offspring's own, so each one's gradient is its own. Nothing is read
+/// back until the end, where a non-finite gradient is named by offspring.
+fn stacked_pg_variation(
+    nets: &Td3Nets,
+    critic: &MlpNet,
+    buffer: &ReplayBuffer,
+    parents: Vec<Vec<f32>>,
+    seeds: &[u64],
+    pg: PgSettings,
+) -> Result<Vec<Vec<f32>>> {
+    assert_eq!(parents.len(), seeds.len(), "one seed per parent");
+    if buffer.is_empty() || parents.is_empty() {
+        return Ok(parents);
+    }
+    let stack = Stack::new(nets.actor.clone(), parents.len(), "PG offspring");
+    let flat = stack.join(&parents)?;
+    let adam = Adam::new(flat.len(), pg.lr);
+    let mut actors = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, &nets.device)?;
+    let net = stack.build(&actors.params.trainable())?;
+    let mut rngs: Vec<ChaCha8Rng> = seeds
+        .iter()
+        .map(|&s| ChaCha8Rng::seed_from_u64(s))
+        .collect();
+    let (mut batch, mut obs) = (Batch::default(), Vec::new());
+    let mut finite: Option<Tensor> = None;
+    for _ in 0..pg.steps {
+        obs.clear();
+        for rng in &mut rngs {
+            buffer.sample_into(rng, pg.batch_size, &mut batch);
+            obs.extend_from_slice(&batch.obs);
+        }
+        let rows = batch.size;
+        let x = Tensor::from_slice(&obs, (stack.len(), rows, nets.obs_dim), &nets.device)?;
+        let actions = net.forward(&x)?;
+        let all = |t: &Tensor, width: usize| t.reshape((stack.len() * rows, width));
+        let q = q_value(
+            critic,
+            &all(&x, nets.obs_dim)?,
+            &all(&actions, nets.act_dim)?,
+        )?;
+        let grads = (q.sum_all()? * (-1.0 / rows as f64))?.backward()?;
+        if let Some(f) = stack.finite_members(actors.params.vars(), &grads)? {
+            finite = Some(match finite {
+                None => f,
+                Some(t) => (t * f)?,
+            });
+        }
+        actors.step(&grads)?;
+    }
+    if let Some(f) = finite {
+        if let Some(e) = stack.diverged(&f.to_vec1::<u8>()?) {
+            return Err(e);
+        }
+    }
+    stack.split(&actors.flat()?)
 }
 
 /// The loop of every gradient variation operator: each of `parents` takes

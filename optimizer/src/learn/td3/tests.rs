@@ -306,6 +306,57 @@ fn pg_steps_raise_q_under_a_fixed_critic() {
     }
 }
 
+/// The stacked offspring (the path off the CPU, run here on the CPU) are
+/// the offspring trained one by one, to rounding: each draws the same
+/// minibatches and steps on its own gradient. A NaN observation in the
+/// buffer is named by the offspring it reaches.
+#[test]
+fn stacked_pg_offspring_are_the_offspring_trained_alone() {
+    let layout = MlpLayout::new(3, &[16], 2);
+    let nets = Td3Nets::new(&layout, &[32, 32]);
+    let mut rng = ChaCha8Rng::seed_from_u64(6);
+    let q1 = nets.critic.init(&mut rng);
+    let buf = buffer_of(500, &mut rng);
+    let parents: Vec<Vec<f32>> = (0..5).map(|_| layout.init(&mut rng)).collect();
+    let seeds: Vec<u64> = (10..15).collect();
+    let pg = PgSettings {
+        steps: 20,
+        lr: 1e-3,
+        batch_size: 64,
+    };
+    let alone = pg_variation(&nets, &q1, &buf, parents.clone(), &seeds, pg).unwrap();
+    let critic = nets.frozen_critic(&q1).unwrap();
+    let stacked = stacked_pg_variation(&nets, &critic, &buf, parents.clone(), &seeds, pg).unwrap();
+    let mut worst = 0f32;
+    for (a, s) in alone.iter().zip(&stacked) {
+        for (x, y) in a.iter().zip(s) {
+            worst = worst.max((x - y).abs());
+        }
+    }
+    assert!(
+        worst < 1e-4,
+        "stacked offspring {worst} from their lone selves"
+    );
+    assert_ne!(stacked, parents, "they trained");
+    let mut bad = ReplayBuffer::new(10, 3, 2);
+    bad.push(&[Transition {
+        obs: vec![f32::NAN, 0.0, 0.0].into(),
+        action: vec![0.0, 0.0],
+        reward: 0.0,
+        next_obs: vec![0.0; 3].into(),
+        terminated: false,
+        truncated: false,
+        state_desc: Vec::new(),
+    }])
+    .unwrap();
+    let e = stacked_pg_variation(&nets, &critic, &bad, parents, &seeds, pg).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("PG offspring 0, 1, 2, 3, 4 of a stack of 5"),
+        "{e}"
+    );
+}
+
 #[test]
 fn training_is_deterministic_across_thread_counts_and_lowers_the_critic_loss() {
     let layout = MlpLayout::new(3, &[16], 2);
