@@ -221,6 +221,59 @@ impl Trainable {
         })
     }
 
+    /// One Adam step along `sum_i c_i g_i / rms(g_i)` for the `(c_i, g_i)`
+    /// of `grads` (OMG-MEGA's arborescence); a zero gradient stays zero, with
+    /// no division by its zero RMS. On the CPU the RMS are read back (the
+    /// sum in f64); elsewhere they stay on the device.
+    pub fn step_normalised(&mut self, grads: &[(f32, &GradStore)]) -> Result<()> {
+        if matches!(self.moments, Moments::Host { .. }) {
+            let mut weighted = Vec::with_capacity(grads.len());
+            for &(c, g) in grads {
+                let rms = self.grad_rms(g)?;
+                let w = if rms > 0.0 { c / rms } else { 0.0 };
+                weighted.push((w, g));
+            }
+            return self.step_weighted(&weighted);
+        }
+        let n: usize = self
+            .params
+            .vars()
+            .iter()
+            .map(|p| p.as_tensor().elem_count())
+            .sum();
+        let mut weights = Vec::with_capacity(grads.len());
+        for &(c, g) in grads {
+            let mut squares: Option<Tensor> = None;
+            for p in self.params.vars() {
+                if let Some(g) = g.get(p.as_tensor()) {
+                    let s = g.sqr()?.sum_all()?;
+                    squares = Some(match squares {
+                        None => s,
+                        Some(t) => (t + s)?,
+                    });
+                }
+            }
+            if let Some(sq) = squares {
+                let rms = (sq / n.max(1) as f64)?.sqrt()?;
+                let w = (rms.recip()? * c as f64)?;
+                weights.push((rms.gt(0.0)?.where_cond(&w, &w.zeros_like()?)?, g));
+            }
+        }
+        self.apply(|p| {
+            let mut sum: Option<Tensor> = None;
+            for (w, g) in &weights {
+                if let Some(g) = g.get(p.as_tensor()) {
+                    let term = g.broadcast_mul(w)?;
+                    sum = Some(match sum {
+                        None => term,
+                        Some(s) => (s + term)?,
+                    });
+                }
+            }
+            Ok(sum)
+        })
+    }
+
     /// One Adam step with every gradient 0: what optax does to a network
     /// that took no part in the step's loss (its moments still move it).
     pub fn step_without_gradient(&mut self) -> Result<()> {
@@ -523,6 +576,37 @@ mod tests {
             assert_eq!(t.params.to_flat().unwrap(), vec![1.0; 3]);
             assert!(t.flat().is_err());
         }
+    }
+
+    /// The normalised step (OMG-MEGA's) reads its RMS back on the CPU and
+    /// keeps them on the device elsewhere: the two agree, and a zero
+    /// gradient adds nothing.
+    #[test]
+    fn normalised_steps_agree_on_both_paths() {
+        let flat = [0.5, -1.0, 2.0];
+        let mut host =
+            Trainable::load(&shapes(3), &flat, &Adam::new(3, 0.1), &Device::Cpu).unwrap();
+        let mut dev =
+            Trainable::load_elementwise(&shapes(3), &flat, &Adam::new(3, 0.1), &Device::Cpu)
+                .unwrap();
+        for _ in 0..3 {
+            let step = |t: &mut Trainable| {
+                let (g1, g2, g0) = (
+                    grads_of(t, &[3.0, -4.0, 0.0]),
+                    grads_of(t, &[0.1, 0.2, 0.3]),
+                    grads_of(t, &[0.0; 3]),
+                );
+                t.step_normalised(&[(0.6, &g1), (-0.8, &g2), (0.5, &g0)])
+                    .unwrap();
+            };
+            step(&mut host);
+            step(&mut dev);
+        }
+        let (a, b) = (host.flat().unwrap(), dev.flat().unwrap());
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+        }
+        assert_ne!(a, flat.to_vec());
     }
 
     /// A step without gradients (a PeVFA left unpaired) is a step on

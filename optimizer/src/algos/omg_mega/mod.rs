@@ -138,13 +138,8 @@ fn arborescence_grads(net: &MlpNet, q1s: &[MlpNet], obs: &Tensor) -> Result<Vec<
 }
 
 fn step_along(actor: &mut Trainable, grads: &[GradStore], c: &[f32]) -> Result<()> {
-    let mut weighted = Vec::with_capacity(grads.len());
-    for (g, &ci) in grads.iter().zip(c) {
-        let rms = actor.grad_rms(g)?;
-        let w = if rms > 0.0 { ci / rms } else { 0.0 };
-        weighted.push((w, g));
-    }
-    actor.step_weighted(&weighted)
+    let weighted: Vec<(f32, &GradStore)> = c.iter().copied().zip(grads).collect();
+    actor.step_normalised(&weighted)
 }
 
 /// Descriptor dimension `j` of each row's state descriptor: its critic's rewards.
