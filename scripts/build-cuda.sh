@@ -14,11 +14,10 @@
 set -euo pipefail
 root=$(cd "$(dirname "$0")/.." && pwd)
 cuda=$("$root/scripts/provision-cuda.sh")
-mujoco=$("$root/scripts/provision-mujoco.sh")
 export CUDA_HOME="$cuda" PATH="$cuda/bin:$PATH"
 export CUDA_COMPUTE_CAP=${CUDA_COMPUTE_CAP:-90}
 export CARGO_TARGET_DIR="$root/target/cuda"
-export MUJOCO_DYNAMIC_LINK_DIR="$mujoco"
+mkdir -p "$CARGO_TARGET_DIR"
 cd "$root"
 cargo build --release -p ccqd-optimizer --features cuda --bin ccqd --lib --tests \
   --bench generation --message-format=json-render-diagnostics >"$CARGO_TARGET_DIR/artifacts.json"

@@ -226,6 +226,10 @@ fn main() {
             .unwrap_or_else(|_| panic!("BENCH_DEVICE={name:?}: cpu, cuda or cuda-tf32")),
         Err(_) => DeviceKind::Cpu,
     };
+    // Before the CPU's table, which takes minutes.
+    if let Err(e) = device.check() {
+        panic!("BENCH_DEVICE: {e}");
+    }
     let mut sides = [
         Side::new(Algo::PgaMe, DeviceKind::Cpu),
         Side::new(Algo::Ccqd, DeviceKind::Cpu),

@@ -216,9 +216,23 @@ fn problem(argv: &[String]) -> Option<String> {
             let package = value("-p")?;
             let dir = root().join(package.trim_start_matches("ccqd-"));
             if args.first() == Some(&"test") && args.contains(&"--lib") {
-                // A crate's unit tests (any name filter and test flags).
-                return (!dir.join("src/lib.rs").is_file())
-                    .then(|| format!("{package} has no library"));
+                // A crate's unit tests; a name filter's first segment is
+                // one of its modules.
+                if !dir.join("src/lib.rs").is_file() {
+                    return Some(format!("{package} has no library"));
+                }
+                let filter = args
+                    .iter()
+                    .skip_while(|a| **a != "--lib")
+                    .skip(1)
+                    .take_while(|a| **a != "--")
+                    .find(|a| !a.starts_with('-'));
+                return filter.and_then(|f| {
+                    let module = f.split("::").next().unwrap_or(f);
+                    let src = dir.join("src");
+                    (!src.join(format!("{module}.rs")).is_file() && !src.join(module).is_dir())
+                        .then(|| format!("{package} has no module {module}"))
+                });
             }
             let (kind, dir, name) = match (value("--bench"), value("--example"), value("--test")) {
                 (Some(b), _, _) => ("bench", dir.join("benches"), b),
@@ -284,6 +298,9 @@ fn the_checker_itself_rejects_what_would_not_run() {
         "cargo test -p ccqd-optimizer --lib algos::cuda_tests -- --ignored"
     ));
     assert!(bad("cargo test -p ccqd-no-such-crate --lib"));
+    assert!(bad(
+        "cargo test -p ccqd-optimizer --lib no_such_module::x -- --ignored"
+    ));
     assert!(bad("rm -rf /"));
     assert!(!bad(r#"export PATH="$PWD/target/debug:$PATH""#));
     assert!(bad("export $(cat secrets)"));

@@ -27,8 +27,8 @@ use serde::{Deserialize, Serialize};
 use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::frames::FrameReplay;
 use crate::learn::td3::{regression_loss, MiniBatch};
-use crate::nn::conv::{Conv, ConvNet};
-use crate::nn::{constants, Adam, Param, Trainable};
+use crate::nn::conv::Conv;
+use crate::nn::{Adam, Param, ParamSet, Trainable};
 
 /// The discount and reward scale of the TD target.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -144,9 +144,8 @@ impl DqnLearner {
         let shapes = conv.shapes();
         let mut online = Trainable::load(&shapes, &self.online.0, &self.adam, dev)?;
         let net = conv.build(&online.params.trainable())?;
-        let frozen =
-            |flat: &[f32]| -> Result<ConvNet> { conv.build(&constants(&shapes, flat, dev)?) };
-        let mut target = frozen(&self.target.0)?;
+        let mut target_params = ParamSet::from_flat(&shapes, &self.target.0, dev)?;
+        let mut target = conv.build(&target_params.frozen())?;
         // The last step's loss, read once the steps are done.
         let (mut batch, mut loss) = (Batch::default(), None);
         for _ in 0..steps {
@@ -160,12 +159,14 @@ impl DqnLearner {
             online.step(&l.backward()?)?;
             loss = Some(l.detach());
             if self.updates.is_multiple_of(s.target_period) {
-                self.target.0 = online.flat()?;
-                target = frozen(&self.target.0)?;
+                // Copied on the device; read back once, after the steps.
+                target_params = online.params.copy()?;
+                target = conv.build(&target_params.frozen())?;
             }
             self.updates += 1;
         }
         online.store(&mut self.online.0, &mut self.adam)?;
+        self.target.0 = target_params.to_flat()?;
         loss.map_or(Ok(0.0), |l| l.to_scalar::<f32>())
     }
 }

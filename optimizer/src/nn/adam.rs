@@ -191,7 +191,8 @@ impl Trainable {
     }
 
     /// The root mean square of `grads` over every parameter (a parameter
-    /// without a gradient counts as zeros).
+    /// without a gradient counts as zeros), read back to the host: a wait
+    /// for the device off the CPU ([`Self::step_normalised`] keeps it there).
     pub fn grad_rms(&self, grads: &GradStore) -> Result<f32> {
         let (mut sum, mut n) = (0f64, 0usize);
         for p in self.params.vars() {
@@ -222,9 +223,10 @@ impl Trainable {
     }
 
     /// One Adam step along `sum_i c_i g_i / rms(g_i)` for the `(c_i, g_i)`
-    /// of `grads` (OMG-MEGA's arborescence); a zero gradient stays zero, with
-    /// no division by its zero RMS. On the CPU the RMS are read back (the
-    /// sum in f64); elsewhere they stay on the device.
+    /// of `grads` (OMG-MEGA's arborescence); a zero gradient stays zero (on
+    /// the CPU it is skipped, elsewhere its infinite weight is masked). On
+    /// the CPU the RMS are read back (the sum in f64); elsewhere they stay
+    /// on the device.
     pub fn step_normalised(&mut self, grads: &[(f32, &GradStore)]) -> Result<()> {
         if matches!(self.moments, Moments::Host { .. }) {
             let mut weighted = Vec::with_capacity(grads.len());

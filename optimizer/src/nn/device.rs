@@ -58,7 +58,16 @@ impl DeviceKind {
         // candle holds this per process, not per device: a process trains
         // on one CUDA device kind at a time.
         candle_core::cuda::set_gemm_reduced_precision_f32(self == DeviceKind::CudaTf32);
-        candle_core::Device::new_cuda(0).map_err(|e| DeviceError::Open {
+        let open = || -> candle_core::Result<candle_core::Device> {
+            let dev = candle_core::Device::new_cuda(0)?;
+            // One kernel and one read back: a driver too old for the build's
+            // kernels fails here, before a run starts, not at its first step.
+            candle_core::Tensor::ones(4, candle_core::DType::F32, &dev)?
+                .sum_all()?
+                .to_scalar::<f32>()?;
+            Ok(dev)
+        };
+        open().map_err(|e| DeviceError::Open {
             name: self.name(),
             // The driver's reason, without the backtrace candle may add.
             message: match e {

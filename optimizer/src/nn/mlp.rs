@@ -99,7 +99,8 @@ impl Mlp {
         })
     }
 
-    fn activation(&self, l: usize) -> Activation {
+    /// Layer `l`'s activation.
+    pub(crate) fn activation(&self, l: usize) -> Activation {
         match l + 2 == self.sizes.len() {
             true => self.output,
             false => self.hidden,

@@ -111,6 +111,21 @@ impl ParamSet {
         Ok(out)
     }
 
+    /// A set of new variables holding these values now, made on the device
+    /// (a target network's copy: nothing is read back to the host).
+    pub fn copy(&self) -> Result<Self> {
+        let vars = self
+            .vars
+            .iter()
+            .map(|v| Var::from_tensor(&v.as_tensor().detach().copy()?))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(ParamSet {
+            names: self.names.clone(),
+            vars,
+            device: self.device.clone(),
+        })
+    }
+
     /// Polyak averaging in place: `self = (1 - tau) * self + tau * online`.
     pub fn soft_update(&self, online: &ParamSet, tau: f32) -> Result<()> {
         if self.vars.len() != online.vars.len() {

@@ -2,13 +2,15 @@
 //! weights as one `[n, in, out]` tensor and its biases as `[n, 1, out]`, so
 //! a pass is one batched product per layer for all `n` networks, each on
 //! its own rows `[n, batch, in]`. On a GPU that is one kernel where there
-//! were `n`. Members stay independent: no product, sum or Adam step mixes
-//! two of them.
+//! were `n`. Members' values and gradients stay independent: no product or
+//! sum mixes two of them, and Adam's step is element-wise. Only the
+//! divergence check is the stack's: one member's non-finite gradient stops
+//! the whole stack, and [`Stack::finite_members`] says which it was.
 //!
 //! The CPU trains such networks one task each instead: there that measured
-//! faster on 2 cores and keeps each network's bits (the sixth sitting's
-//! stacked offspring, 1009fa5 and 957937c), so only paths off the CPU use
-//! this (candle's batched products there are cuBLAS's).
+//! faster on 2 cores and keeps each network's bits (stacked offspring were
+//! built and taken out again, 1009fa5 and 957937c), so only paths off the
+//! CPU use this (candle's batched products there are cuBLAS's).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -128,14 +130,10 @@ impl Stack {
             .chunks(2)
             .enumerate()
             .map(|(l, wb)| {
-                let act = match l + 2 == self.mlp.sizes.len() {
-                    true => self.mlp.output,
-                    false => self.mlp.hidden,
-                };
                 Ok((
                     vb.get(wb[0].1.as_slice(), &wb[0].0)?,
                     vb.get(wb[1].1.as_slice(), &wb[1].0)?,
-                    act,
+                    self.mlp.activation(l),
                 ))
             })
             .collect::<Result<Vec<_>>>()?;

@@ -69,7 +69,7 @@ use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::frames::FrameReplay;
 use crate::learn::td3::MiniBatch;
 use crate::nn::conv::{Conv, ConvNet};
-use crate::nn::{constants, Adam, Param, Shapes, Trainable};
+use crate::nn::{constants, Adam, Param, ParamSet, Shapes, Trainable};
 use crate::policy::PolicyLayout;
 use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
@@ -232,7 +232,7 @@ impl CcqdConvEmitter {
             let loss = s.rule.loss_of(&net.forward(&f)?, &mb, &y)?;
             online.step(&loss.backward()?)?;
             if update.is_multiple_of(s.target_period) {
-                target = split.frozen_dec(&online.flat()?, dev)?;
+                target = split.dec(&online.params.copy()?.frozen())?;
             }
         }
         Ok(online.flat()?)
@@ -407,7 +407,7 @@ impl Emitter for CcqdConvEmitter {
                     let greedy = &unit.greedy_net;
                     let y = st.rule.targets_of(
                         &greedy.forward(&f.next)?,
-                        &unit.greedy_target.1.forward(&f.next_target)?,
+                        &unit.greedy_target.0.forward(&f.next_target)?,
                         &mb,
                     )?;
                     let mut loss = st.rule.loss_of(&greedy.forward(&f.obs)?, &mb, &y)?;
@@ -429,7 +429,7 @@ impl Emitter for CcqdConvEmitter {
             )?;
             if s.train_steps.is_multiple_of(st.target_period) {
                 for unit in &mut live {
-                    unit.copy_targets(split, dev)?;
+                    unit.copy_targets(split)?;
                 }
             }
             s.train_steps += 1;
@@ -447,25 +447,22 @@ struct LiveRep {
     greedy: Trainable,
     rep_net: ConvNet,
     greedy_net: ConvNet,
-    rep_target: (Vec<f32>, ConvNet),
-    greedy_target: (Vec<f32>, ConvNet),
+    /// Each target network, and the copy of the parameters it runs on.
+    rep_target: (ConvNet, ParamSet),
+    greedy_target: (ConvNet, ParamSet),
 }
 
 impl LiveRep {
     fn load(split: &ConvSplit, u: &ConvRepUnit, dev: &Device) -> candle_core::Result<Self> {
         let rep = Trainable::load(&split.rep_shapes, &u.rep.0, &u.rep_adam, dev)?;
         let greedy = Trainable::load(&split.dec_shapes, &u.greedy.0, &u.greedy_adam, dev)?;
+        let rep_target = ParamSet::from_flat(&split.rep_shapes, &u.rep_target.0, dev)?;
+        let greedy_target = ParamSet::from_flat(&split.dec_shapes, &u.greedy_target.0, dev)?;
         Ok(LiveRep {
             rep_net: split.rep(&rep.params.trainable())?,
             greedy_net: split.dec(&greedy.params.trainable())?,
-            rep_target: (
-                u.rep_target.0.clone(),
-                split.frozen_rep(&u.rep_target.0, dev)?,
-            ),
-            greedy_target: (
-                u.greedy_target.0.clone(),
-                split.frozen_dec(&u.greedy_target.0, dev)?,
-            ),
+            rep_target: (split.rep(&rep_target.frozen())?, rep_target),
+            greedy_target: (split.dec(&greedy_target.frozen())?, greedy_target),
             rep,
             greedy,
         })
@@ -475,23 +472,23 @@ impl LiveRep {
         Ok(Features {
             obs: self.rep_net.forward(&mb.obs)?,
             next: self.rep_net.forward(&mb.next_obs)?.detach(),
-            next_target: self.rep_target.1.forward(&mb.next_obs)?,
+            next_target: self.rep_target.0.forward(&mb.next_obs)?,
         })
     }
 
-    /// Targets become copies of the online networks.
-    fn copy_targets(&mut self, split: &ConvSplit, dev: &Device) -> candle_core::Result<()> {
-        let (rep, greedy) = (self.rep.flat()?, self.greedy.flat()?);
-        self.rep_target = (rep.clone(), split.frozen_rep(&rep, dev)?);
-        self.greedy_target = (greedy.clone(), split.frozen_dec(&greedy, dev)?);
+    /// Targets become copies of the online networks, made on the device.
+    fn copy_targets(&mut self, split: &ConvSplit) -> candle_core::Result<()> {
+        let (rep, greedy) = (self.rep.params.copy()?, self.greedy.params.copy()?);
+        self.rep_target = (split.rep(&rep.frozen())?, rep);
+        self.greedy_target = (split.dec(&greedy.frozen())?, greedy);
         Ok(())
     }
 
     fn store(&self, u: &mut ConvRepUnit) -> candle_core::Result<()> {
         self.rep.store(&mut u.rep.0, &mut u.rep_adam)?;
         self.greedy.store(&mut u.greedy.0, &mut u.greedy_adam)?;
-        u.rep_target.0.clone_from(&self.rep_target.0);
-        u.greedy_target.0.clone_from(&self.greedy_target.0);
+        u.rep_target.0 = self.rep_target.1.to_flat()?;
+        u.greedy_target.0 = self.greedy_target.1.to_flat()?;
         Ok(())
     }
 }

@@ -314,7 +314,7 @@ impl LiveTwin {
 
     /// One Adam step of both critics on the regression to `targets`, side
     /// by side (one thread each); returns the two losses, on the device
-    /// (reading them is a wait for the device: [`critic_losses`] does it
+    /// (reading them is a wait for the device: [`sum_of_losses`] does it
     /// once, after the last step).
     pub fn regress(&mut self, batch: &MiniBatch, targets: &Tensor) -> Result<[Tensor; 2]> {
         let step = |c: &mut Trainable, net: &MlpNet| -> Result<Tensor> {
@@ -445,7 +445,7 @@ impl Td3State {
         actor.store(&mut self.actor.0, &mut self.actor_adam)?;
         self.actor_target.0 = actor_target.to_flat()?;
         if let Some(l) = critic_loss {
-            stats.critic_loss = critic_losses(&l)?;
+            stats.critic_loss = sum_of_losses(&l)?;
         }
         if let Some(l) = actor_loss {
             stats.actor_loss = l.to_scalar::<f32>()?;
@@ -455,7 +455,7 @@ impl Td3State {
 }
 
 /// The sum of a twin's two losses ([`LiveTwin::regress`]), read back.
-fn critic_losses([l1, l2]: &[Tensor; 2]) -> Result<f32> {
+fn sum_of_losses([l1, l2]: &[Tensor; 2]) -> Result<f32> {
     Ok(l1.to_scalar::<f32>()? + l2.to_scalar::<f32>()?)
 }
 
@@ -534,11 +534,11 @@ fn stacked_pg_variation(
         let rows = batch.size;
         let x = Tensor::from_slice(&obs, (stack.len(), rows, nets.obs_dim), &nets.device)?;
         let actions = net.forward(&x)?;
-        let all = |t: &Tensor, width: usize| t.reshape((stack.len() * rows, width));
+        let member_rows = |t: &Tensor, width: usize| t.reshape((stack.len() * rows, width));
         let q = q_value(
             critic,
-            &all(&x, nets.obs_dim)?,
-            &all(&actions, nets.act_dim)?,
+            &member_rows(&x, nets.obs_dim)?,
+            &member_rows(&actions, nets.act_dim)?,
         )?;
         let grads = (q.sum_all()? * (-1.0 / rows as f64))?.backward()?;
         if let Some(f) = stack.finite_members(actors.params.vars(), &grads)? {

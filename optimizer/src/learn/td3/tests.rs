@@ -338,6 +338,15 @@ fn stacked_pg_offspring_are_the_offspring_trained_alone() {
         "stacked offspring {worst} from their lone selves"
     );
     assert_ne!(stacked, parents, "they trained");
+    // One offspring's parameters NaN: only it is named.
+    let mut sick = parents.clone();
+    sick[3][0] = f32::NAN;
+    let e = stacked_pg_variation(&nets, &critic, &buf, sick, &seeds, pg).unwrap_err();
+    assert!(
+        e.to_string().contains("PG offspring 3 of a stack of 5"),
+        "{e}"
+    );
+    // A NaN observation in every minibatch: all of them.
     let mut bad = ReplayBuffer::new(10, 3, 2);
     bad.push(&[Transition {
         obs: vec![f32::NAN, 0.0, 0.0].into(),
