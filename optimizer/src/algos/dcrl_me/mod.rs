@@ -76,7 +76,9 @@ use crate::eval::evaluator::{Envs, Evaluation};
 use crate::learn::conditioned::{conditioned, fold_actor, policy_loss_at, DescriptorScale};
 use crate::learn::replay::buffer::{ReplayBuffer, ReplayError};
 use crate::learn::replay::transition::Transition;
-use crate::learn::td3::{train_offspring, PgSettings, Td3Config, Td3Nets, Td3State};
+use crate::learn::td3::{
+    stacked_pg_variation, train_offspring, PgSettings, Td3Config, Td3Nets, Td3State,
+};
 use crate::nn::{Activation, Mlp};
 use crate::policy::{LayoutInit, MlpLayout, PolicyLayout};
 use crate::qd::archive::Archive;
@@ -239,7 +241,7 @@ impl DcrlMeEmitter {
 
     /// Each of `parents` trained on `-mean Q1([s, goal], pi(s))` at its
     /// goal (normalised), Q1 (`q1`, flat) frozen, each on minibatches of
-    /// its own seed.
+    /// its own seed: one task each on the CPU, one stack elsewhere.
     fn conditioned_pg(
         &self,
         q1: &[f32],
@@ -250,6 +252,10 @@ impl DcrlMeEmitter {
     ) -> candle_core::Result<Vec<Vec<f32>>> {
         let nets = &self.pg_nets;
         let critic = nets.frozen_critic(q1)?;
+        if !nets.device.is_cpu() {
+            let (pg, goals) = (self.pg, Some(goals));
+            return stacked_pg_variation(nets, &critic, buffer, parents, seeds, pg, goals);
+        }
         let (obs_dim, rows) = (self.layout.obs_dim(), self.pg.batch_size);
         // Each goal on every row of a minibatch.
         let goals = goals

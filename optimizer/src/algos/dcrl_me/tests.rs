@@ -608,3 +608,66 @@ fn actor_episodes_run_the_folded_actor_and_feed_only_the_buffer() {
         .to_string();
     assert!(err.contains("no envs to run its own policies"), "{err}");
 }
+
+/// Off the CPU the conditioned offspring train as one stack; run here on
+/// the CPU, that stack gives the offspring the CPU's own path gives, to
+/// rounding. Goals that do not fit are an error.
+#[test]
+fn stacked_conditioned_offspring_are_the_offspring_trained_alone() {
+    let e = emitter(&config(), &task());
+    let nets = &e.pg_nets;
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    let mut buf = ReplayBuffer::new(200, nets.obs_dim, nets.act_dim);
+    let rows: Vec<Transition> = (0..200)
+        .map(|_| Transition {
+            obs: (0..nets.obs_dim)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
+            action: (0..2).map(|_| rng.random_range(-1.0..1.0)).collect(),
+            reward: rng.random_range(-1.0..1.0),
+            next_obs: (0..nets.obs_dim)
+                .map(|_| rng.random_range(-1.0..1.0))
+                .collect(),
+            terminated: false,
+            truncated: false,
+            state_desc: Vec::new(),
+        })
+        .collect();
+    buf.push(&rows).unwrap();
+    let q1 = nets.critic.init(&mut rng);
+    let parents: Vec<Vec<f32>> = (0..3).map(|_| e.layout.init(&mut rng)).collect();
+    let (seeds, goals) = (
+        [4, 5, 6],
+        vec![vec![0.1, -0.5], vec![0.7, 0.2], vec![-0.9, 0.9]],
+    );
+    let alone = e
+        .conditioned_pg(&q1, &buf, parents.clone(), &seeds, &goals)
+        .unwrap();
+    let critic = nets.frozen_critic(&q1).unwrap();
+    let stacked = stacked_pg_variation(
+        nets,
+        &critic,
+        &buf,
+        parents.clone(),
+        &seeds,
+        e.pg,
+        Some(&goals),
+    )
+    .unwrap();
+    let worst = alone
+        .iter()
+        .flatten()
+        .zip(stacked.iter().flatten())
+        .map(|(a, s)| (a - s).abs())
+        .fold(0f32, f32::max);
+    assert!(
+        worst < 1e-4,
+        "stacked offspring {worst} from their lone selves"
+    );
+    assert_ne!(stacked, parents, "they trained");
+    let short = [goals[0].clone(), goals[1].clone(), vec![0.5]];
+    let err = stacked_pg_variation(nets, &critic, &buf, parents, &seeds, e.pg, Some(&short))
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("critic reads 2"), "{err}");
+}

@@ -483,7 +483,7 @@ pub fn pg_variation(
 ) -> Result<Vec<Vec<f32>>> {
     let critic = nets.frozen_critic(q1)?;
     if !nets.device.is_cpu() {
-        return stacked_pg_variation(nets, &critic, buffer, parents, seeds, pg);
+        return stacked_pg_variation(nets, &critic, buffer, parents, seeds, pg, None);
     }
     train_offspring(
         nets,
@@ -502,19 +502,46 @@ pub fn pg_variation(
 /// one Adam step of the stacked tensors. The loss is the sum of the
 /// offspring's own, so each one's gradient is its own. Nothing is read
 /// back until the end, where a non-finite gradient is named by offspring.
-fn stacked_pg_variation(
+///
+/// With `goals` (DCRL-ME's conditioned PG), offspring `k` trains on
+/// `-mean Q1([s, goals[k]], pi_k(s))`: the buffer's rows are `[s, goal]`
+/// wide (`nets.obs_dim`), the actors see their first
+/// `nets.actor.input_dim()` columns, and the critic reads offspring `k`'s
+/// goal in their place.
+pub(crate) fn stacked_pg_variation(
     nets: &Td3Nets,
     critic: &MlpNet,
     buffer: &ReplayBuffer,
     parents: Vec<Vec<f32>>,
     seeds: &[u64],
     pg: PgSettings,
+    goals: Option<&[Vec<f32>]>,
 ) -> Result<Vec<Vec<f32>>> {
     assert_eq!(parents.len(), seeds.len(), "one seed per parent");
     if buffer.is_empty() || parents.is_empty() {
         return Ok(parents);
     }
-    let stack = Stack::new(nets.actor.clone(), parents.len(), "PG offspring");
+    let n = parents.len();
+    let actor_obs = nets.actor.input_dim();
+    let goal_dim = nets.obs_dim.saturating_sub(actor_obs);
+    // Each offspring's goal on each of its rows, `[n * rows, D]`, made once.
+    let goal_rows = match goals {
+        None if goal_dim == 0 => None,
+        Some(g) if g.len() == n && g.iter().all(|g| g.len() == goal_dim) => {
+            let rows: Vec<f32> = g.iter().flat_map(|g| g.repeat(pg.batch_size)).collect();
+            Some(Tensor::from_vec(
+                rows,
+                (n * pg.batch_size, goal_dim),
+                &nets.device,
+            )?)
+        }
+        _ => candle_core::bail!(
+            "PG offspring: {} goals of {:?} values for {n} offspring whose critic reads {goal_dim}",
+            goals.map_or(0, |g| g.len()),
+            goals.map(|g| g.iter().map(Vec::len).collect::<Vec<_>>()),
+        ),
+    };
+    let stack = Stack::new(nets.actor.clone(), n, "PG offspring");
     let flat = stack.join(&parents)?;
     let adam = Adam::new(flat.len(), pg.lr);
     let mut actors = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, &nets.device)?;
@@ -532,14 +559,24 @@ fn stacked_pg_variation(
             obs.extend_from_slice(&batch.obs);
         }
         let rows = batch.size;
-        let x = Tensor::from_slice(&obs, (stack.len(), rows, nets.obs_dim), &nets.device)?;
+        if rows != pg.batch_size {
+            candle_core::bail!(
+                "PG offspring: minibatches of {rows} rows, not {}",
+                pg.batch_size
+            );
+        }
+        let mut x = Tensor::from_slice(&obs, (n, rows, nets.obs_dim), &nets.device)?;
+        if goal_rows.is_some() {
+            x = x.narrow(2, 0, actor_obs)?.contiguous()?;
+        }
         let actions = net.forward(&x)?;
-        let member_rows = |t: &Tensor, width: usize| t.reshape((stack.len() * rows, width));
-        let q = q_value(
-            critic,
-            &member_rows(&x, nets.obs_dim)?,
-            &member_rows(&actions, nets.act_dim)?,
-        )?;
+        let member_rows = |t: &Tensor, width: usize| t.reshape((n * rows, width));
+        let s = member_rows(&x, actor_obs)?;
+        let critic_obs = match &goal_rows {
+            Some(g) => cat_columns(&s, g)?,
+            None => s,
+        };
+        let q = q_value(critic, &critic_obs, &member_rows(&actions, nets.act_dim)?)?;
         let grads = (q.sum_all()? * (-1.0 / rows as f64))?.backward()?;
         if let Some(f) = stack.finite_members(actors.params.vars(), &grads)? {
             finite = Some(match finite {

@@ -276,14 +276,37 @@ fn buffer_of(n: usize, rng: &mut ChaCha8Rng) -> ReplayBuffer {
     buf
 }
 
-#[test]
-fn pg_steps_raise_q_under_a_fixed_critic() {
+/// Five parents of (16) under a (32, 32) critic, and a buffer of 500.
+struct PgFixture {
+    nets: Td3Nets,
+    q1: Vec<f32>,
+    buf: ReplayBuffer,
+    parents: Vec<Vec<f32>>,
+}
+
+fn pg_fixture() -> PgFixture {
     let layout = MlpLayout::new(3, &[16], 2);
     let nets = Td3Nets::new(&layout, &[32, 32]);
     let mut rng = ChaCha8Rng::seed_from_u64(6);
     let q1 = nets.critic.init(&mut rng);
     let buf = buffer_of(500, &mut rng);
     let parents: Vec<Vec<f32>> = (0..5).map(|_| layout.init(&mut rng)).collect();
+    PgFixture {
+        nets,
+        q1,
+        buf,
+        parents,
+    }
+}
+
+#[test]
+fn pg_steps_raise_q_under_a_fixed_critic() {
+    let PgFixture {
+        nets,
+        q1,
+        buf,
+        parents,
+    } = pg_fixture();
     let mean_q = |theta: &[f32]| {
         let mut b = Batch::default();
         buf.sample_into(&mut ChaCha8Rng::seed_from_u64(99), 400, &mut b);
@@ -308,16 +331,16 @@ fn pg_steps_raise_q_under_a_fixed_critic() {
 
 /// The stacked offspring (the path off the CPU, run here on the CPU) are
 /// the offspring trained one by one, to rounding: each draws the same
-/// minibatches and steps on its own gradient. A NaN observation in the
-/// buffer is named by the offspring it reaches.
+/// minibatches and steps on its own gradient. A non-finite gradient is
+/// named by the offspring it reaches.
 #[test]
 fn stacked_pg_offspring_are_the_offspring_trained_alone() {
-    let layout = MlpLayout::new(3, &[16], 2);
-    let nets = Td3Nets::new(&layout, &[32, 32]);
-    let mut rng = ChaCha8Rng::seed_from_u64(6);
-    let q1 = nets.critic.init(&mut rng);
-    let buf = buffer_of(500, &mut rng);
-    let parents: Vec<Vec<f32>> = (0..5).map(|_| layout.init(&mut rng)).collect();
+    let PgFixture {
+        nets,
+        q1,
+        buf,
+        parents,
+    } = pg_fixture();
     let seeds: Vec<u64> = (10..15).collect();
     let pg = PgSettings {
         steps: 20,
@@ -326,7 +349,8 @@ fn stacked_pg_offspring_are_the_offspring_trained_alone() {
     };
     let alone = pg_variation(&nets, &q1, &buf, parents.clone(), &seeds, pg).unwrap();
     let critic = nets.frozen_critic(&q1).unwrap();
-    let stacked = stacked_pg_variation(&nets, &critic, &buf, parents.clone(), &seeds, pg).unwrap();
+    let stacked =
+        stacked_pg_variation(&nets, &critic, &buf, parents.clone(), &seeds, pg, None).unwrap();
     let mut worst = 0f32;
     for (a, s) in alone.iter().zip(&stacked) {
         for (x, y) in a.iter().zip(s) {
@@ -341,7 +365,7 @@ fn stacked_pg_offspring_are_the_offspring_trained_alone() {
     // One offspring's parameters NaN: only it is named.
     let mut sick = parents.clone();
     sick[3][0] = f32::NAN;
-    let e = stacked_pg_variation(&nets, &critic, &buf, sick, &seeds, pg).unwrap_err();
+    let e = stacked_pg_variation(&nets, &critic, &buf, sick, &seeds, pg, None).unwrap_err();
     assert!(
         e.to_string().contains("PG offspring 3 of a stack of 5"),
         "{e}"
@@ -358,7 +382,7 @@ fn stacked_pg_offspring_are_the_offspring_trained_alone() {
         state_desc: Vec::new(),
     }])
     .unwrap();
-    let e = stacked_pg_variation(&nets, &critic, &bad, parents, &seeds, pg).unwrap_err();
+    let e = stacked_pg_variation(&nets, &critic, &bad, parents, &seeds, pg, None).unwrap_err();
     assert!(
         e.to_string()
             .contains("PG offspring 0, 1, 2, 3, 4 of a stack of 5"),
