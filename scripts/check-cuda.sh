@@ -7,7 +7,8 @@
 #      Adam, Polyak and every MLP algorithm's generations on the GPU against
 #      the CPU's, and TF32 off unless asked for;
 #   2. the generation bench with BENCH_DEVICE (default cuda): CCQD's and
-#      PGA-ME's generation on the GPU beside the CPU, in one run.
+#      PGA-ME's generation on the GPU beside the CPU, in one run, over
+#      BENCH_GENERATIONS rounds (default 1 here, to fit a short lease).
 #
 #   scripts/check-cuda.sh [DIR]    DIR: the packed folder (default .cuda-check)
 #

@@ -92,6 +92,14 @@ fn adam_polyak_and_the_divergence_check_match_the_cpu() {
         (p, adam, tp.to_flat().unwrap())
     };
     let ((pc, ac, tc), (pg, ag, tg)) = (train(&Device::Cpu), train(&gpu));
+    // A target network's copy on the GPU keeps its values while the online
+    // network steps.
+    let mut t = Trainable::load(&shapes, &flat, &Adam::new(40, 1e-2), &gpu).unwrap();
+    let copy = t.params.copy().unwrap();
+    let w = t.params.vars()[0].as_tensor();
+    t.step(&w.sum_all().unwrap().backward().unwrap()).unwrap();
+    assert_eq!(copy.to_flat().unwrap(), flat);
+    assert_ne!(t.flat().unwrap(), flat);
     let cpu = |v: &[f32]| Tensor::new(v, &Device::Cpu).unwrap();
     close(&cpu(&pg), &cpu(&pc), 1e-5, "Adam's parameters");
     close(&cpu(&tg), &cpu(&tc), 1e-5, "Polyak's target");

@@ -117,7 +117,8 @@ impl ParamSet {
         let vars = self
             .vars
             .iter()
-            .map(|v| Var::from_tensor(&v.as_tensor().detach().copy()?))
+            // A variable made from a plain tensor holds a copy of its storage.
+            .map(|v| Var::from_tensor(&v.as_detached_tensor()))
             .collect::<Result<Vec<_>>>()?;
         Ok(ParamSet {
             names: self.names.clone(),
@@ -250,5 +251,20 @@ mod tests {
         assert_eq!(t.to_flat().unwrap(), vec![0.75 * 1.0 + 0.25 * 3.0; 9]);
         let read = |vb: &VarBuilder| vb.get(3, "0.bias").unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(read(&frozen), vec![1.5; 3]);
+    }
+
+    /// A copy (a target network's) keeps its values while the original
+    /// moves in place, and so do networks built on it.
+    #[test]
+    fn a_copy_does_not_follow_the_original() {
+        let t = ParamSet::from_flat(&shapes(), &[1.0; 9], &Device::Cpu).unwrap();
+        let o = ParamSet::from_flat(&shapes(), &[3.0; 9], &Device::Cpu).unwrap();
+        let copy = t.copy().unwrap();
+        let built = copy.frozen();
+        t.soft_update(&o, 0.5).unwrap();
+        assert_eq!(copy.to_flat().unwrap(), vec![1.0; 9]);
+        let bias = built.get(3, "0.bias").unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(bias, vec![1.0; 3]);
+        assert_eq!(t.to_flat().unwrap(), vec![2.0; 9]);
     }
 }
