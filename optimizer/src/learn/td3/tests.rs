@@ -299,6 +299,15 @@ fn pg_fixture() -> PgFixture {
     }
 }
 
+/// `steps` PG steps at rate 1e-3 on minibatches of 64.
+fn pg_settings(steps: usize) -> PgSettings {
+    PgSettings {
+        steps,
+        lr: 1e-3,
+        batch_size: 64,
+    }
+}
+
 #[test]
 fn pg_steps_raise_q_under_a_fixed_critic() {
     let PgFixture {
@@ -313,11 +322,7 @@ fn pg_steps_raise_q_under_a_fixed_critic() {
         -policy_loss_and_grad(&nets, theta, &q1, &b.obs).0
     };
     let seeds: Vec<u64> = (0..5).collect();
-    let pg = PgSettings {
-        steps: 50,
-        lr: 1e-3,
-        batch_size: 64,
-    };
+    let pg = pg_settings(50);
     let children = pg_variation(&nets, &q1, &buf, parents.clone(), &seeds, pg).unwrap();
     for (p, c) in parents.iter().zip(&children) {
         assert!(
@@ -342,11 +347,7 @@ fn stacked_pg_offspring_are_the_offspring_trained_alone() {
         parents,
     } = pg_fixture();
     let seeds: Vec<u64> = (10..15).collect();
-    let pg = PgSettings {
-        steps: 20,
-        lr: 1e-3,
-        batch_size: 64,
-    };
+    let pg = pg_settings(20);
     let alone = pg_variation(&nets, &q1, &buf, parents.clone(), &seeds, pg).unwrap();
     let critic = nets.frozen_critic(&q1).unwrap();
     let stacked =
