@@ -221,9 +221,8 @@ fn main() {
         .max(1);
     let threads = rayon::current_num_threads();
     let device: DeviceKind = match std::env::var("BENCH_DEVICE") {
-        Ok(name) => toml::Value::String(name.clone())
-            .try_into()
-            .unwrap_or_else(|_| panic!("BENCH_DEVICE={name:?}: cpu, cuda or cuda-tf32")),
+        Ok(name) => DeviceKind::from_name(&name)
+            .unwrap_or_else(|| panic!("BENCH_DEVICE={name:?}: cpu, cuda or cuda-tf32")),
         Err(_) => DeviceKind::Cpu,
     };
     // Before the CPU's table, which takes minutes.

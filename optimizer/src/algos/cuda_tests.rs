@@ -24,9 +24,8 @@ const EPISODE: usize = 20;
 
 fn device_under_test() -> DeviceKind {
     let name = std::env::var("CCQD_TEST_DEVICE").unwrap_or_else(|_| "cuda".into());
-    toml::Value::String(name.clone())
-        .try_into()
-        .unwrap_or_else(|_| panic!("CCQD_TEST_DEVICE={name:?}: cpu, cuda or cuda-tf32"))
+    DeviceKind::from_name(&name)
+        .unwrap_or_else(|| panic!("CCQD_TEST_DEVICE={name:?}: cpu, cuda or cuda-tf32"))
 }
 
 /// The initial generation and `gens` more of `algo` on `device`; every

@@ -41,6 +41,13 @@ impl DeviceKind {
         }
     }
 
+    /// The kind a config or command line names (`cpu`, `cuda`, `cuda-tf32`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        [DeviceKind::Cpu, DeviceKind::Cuda, DeviceKind::CudaTf32]
+            .into_iter()
+            .find(|d| d.name() == name)
+    }
+
     /// Whether the device can be opened here: by this build, and (for CUDA)
     /// on this machine.
     pub fn check(self) -> Result<(), DeviceError> {
@@ -92,7 +99,9 @@ mod tests {
                 device: DeviceKind,
             }
             assert_eq!(toml::from_str::<C>(&toml).unwrap().device, d);
+            assert_eq!(DeviceKind::from_name(d.name()), Some(d));
         }
+        assert_eq!(DeviceKind::from_name("gpu"), None);
     }
 
     /// Without a GPU both builds refuse: the default one because it has no

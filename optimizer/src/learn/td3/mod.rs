@@ -517,7 +517,13 @@ pub(crate) fn stacked_pg_variation(
     pg: PgSettings,
     goals: Option<&[Vec<f32>]>,
 ) -> Result<Vec<Vec<f32>>> {
-    assert_eq!(parents.len(), seeds.len(), "one seed per parent");
+    if parents.len() != seeds.len() {
+        candle_core::bail!(
+            "PG offspring: {} parents, {} seeds",
+            parents.len(),
+            seeds.len()
+        );
+    }
     if buffer.is_empty() || parents.is_empty() {
         return Ok(parents);
     }
@@ -558,13 +564,7 @@ pub(crate) fn stacked_pg_variation(
             buffer.sample_into(rng, pg.batch_size, &mut batch);
             obs.extend_from_slice(&batch.obs);
         }
-        let rows = batch.size;
-        if rows != pg.batch_size {
-            candle_core::bail!(
-                "PG offspring: minibatches of {rows} rows, not {}",
-                pg.batch_size
-            );
-        }
+        let rows = pg.batch_size; // sample_into draws exactly this many
         let mut x = Tensor::from_slice(&obs, (n, rows, nets.obs_dim), &nets.device)?;
         if goal_rows.is_some() {
             x = x.narrow(2, 0, actor_obs)?.contiguous()?;

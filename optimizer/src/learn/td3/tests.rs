@@ -340,12 +340,8 @@ fn pg_steps_raise_q_under_a_fixed_critic() {
 /// named by the offspring it reaches.
 #[test]
 fn stacked_pg_offspring_are_the_offspring_trained_alone() {
-    let PgFixture {
-        nets,
-        q1,
-        buf,
-        parents,
-    } = pg_fixture();
+    let f = pg_fixture();
+    let (nets, q1, buf, parents) = (f.nets, f.q1, f.buf, f.parents);
     let seeds: Vec<u64> = (10..15).collect();
     let pg = pg_settings(20);
     let alone = pg_variation(&nets, &q1, &buf, parents.clone(), &seeds, pg).unwrap();
