@@ -38,7 +38,8 @@ mod common;
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use ccqd_optimizer::algos::{emitter_for, Algo, EmitterState, RunEmitter, TaskFacts};
+use ccqd_optimizer::algos::ccqd::CcqdEmitter;
+use ccqd_optimizer::algos::{emitter_for, registered, Algo, EmitterState, RunEmitter, TaskFacts};
 use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
 use ccqd_optimizer::learn::replay::transition::Transition;
 use ccqd_optimizer::nn::count::{recording, Counts, Product};
@@ -78,6 +79,29 @@ struct Side {
 
 impl Side {
     fn new(algo: Algo, device: DeviceKind) -> Side {
+        Self::with(algo, device, |config, layout| {
+            emitter_for(algo, &config.algo_configs(), layout, &TaskFacts::unit(1))
+                .unwrap_or_else(|e| panic!("the emitter builds: {e}"))
+        })
+    }
+
+    /// CCQD on the CPU, trained on stacks as off the CPU.
+    fn ccqd_stacked() -> Side {
+        Self::with(Algo::Ccqd, DeviceKind::Cpu, |config, layout| {
+            let PolicyLayout::Mlp(mlp) = layout else {
+                unreachable!("the bench's policies are MLPs")
+            };
+            let e = CcqdEmitter::new(&config.algo_configs(), mlp, &candle_core::Device::Cpu)
+                .unwrap_or_else(|e| panic!("the emitter builds: {e}"));
+            registered(e.stacking_on_any_device())
+        })
+    }
+
+    fn with(
+        algo: Algo,
+        device: DeviceKind,
+        emitter: impl FnOnce(&RunConfig, &PolicyLayout) -> RunEmitter,
+    ) -> Side {
         let mut config =
             ccqd_optimizer::runs::config::resolve("cpu", None, &[]).expect("the cpu preset");
         config.algo = algo;
@@ -89,8 +113,7 @@ impl Side {
             .map(|k| vec![(k as f32 + 0.5) / cells as f32])
             .collect();
         let archive = Archive::new(Tessellation::Cvt { centroids });
-        let emitter = emitter_for(algo, &config.algo_configs(), &layout, &TaskFacts::unit(1))
-            .unwrap_or_else(|e| panic!("the emitter builds: {e}"));
+        let emitter = emitter(&config, &layout);
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let state = emitter.init_state(&mut rng);
         Side {
@@ -289,8 +312,37 @@ fn main() {
         sides[0].products.len(),
         sides[1].products.len(),
     );
+    stacked_table(&mut sides[1]);
     if device != DeviceKind::Cpu {
         device_table(&mut sides, device, rounds);
+    }
+}
+
+/// CCQD's tell per representation (the CPU's path) beside its tell on
+/// stacked networks (the path off the CPU), both run here on the CPU, one
+/// generation each after a first: the seconds, and the candle ops per
+/// training step, which off the CPU are kernel launches. The counts are
+/// exact, so one generation says them; the stacked path's CPU seconds are
+/// candle's own CPU kernels (about 10x the per-unit path's), which is why
+/// the CPU does not take it.
+fn stacked_table(per_unit: &mut Side) {
+    let mut stacked = Side::ccqd_stacked();
+    stacked.generation();
+    stacked.rows.clear();
+    per_unit.rows.clear();
+    per_unit.generation();
+    stacked.generation();
+    println!();
+    println!("CCQD's tell on the CPU per representation (the CPU's path) and on stacked networks (the path off the CPU), one generation each:");
+    println!();
+    println!("| ccqd tell | tell s | candle ops per training step |");
+    println!("|---|---|---|");
+    for (name, side) in [("per representation", &*per_unit), ("stacked", &stacked)] {
+        let (_, tell_s, _, tell) = side.rows[0];
+        println!(
+            "| {name} | {tell_s:.2} | {:.0} |",
+            tell.ops as f64 / side.train_steps() as f64,
+        );
     }
 }
 

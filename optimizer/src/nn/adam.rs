@@ -16,6 +16,7 @@ use candle_core::{CpuStorage, InplaceOp1, InplaceOp2, Layout, Result, Tensor, Va
 use serde::{Deserialize, Serialize};
 
 use super::params::{in_place_operands, serde_bytes_f32, ParamSet, Shapes};
+use super::stacked::Stack;
 
 /// Moments of one parameter vector.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -47,6 +48,53 @@ impl Adam {
             m: vec![0.0; n],
             v: vec![0.0; n],
         }
+    }
+}
+
+impl Adam {
+    /// The states of a [`Stack`]'s members as the stack's, laid out as its
+    /// parameters. A stack steps its members together, so they must share
+    /// their step count and rate.
+    pub fn join(stack: &Stack, members: &[&Adam]) -> Result<Adam> {
+        let Some(first) = members.first() else {
+            candle_core::bail!("{}: no optimiser states to stack", stack.what());
+        };
+        if let Some((k, a)) = members
+            .iter()
+            .enumerate()
+            .find(|(_, a)| a.step != first.step || a.lr != first.lr)
+        {
+            candle_core::bail!(
+                "{} {k}: its optimiser is at step {} with rate {}, member 0's at step {} with rate {}; a stack steps its members together",
+                stack.what(),
+                a.step,
+                a.lr,
+                first.step,
+                first.lr
+            );
+        }
+        let m: Vec<&[f32]> = members.iter().map(|a| a.m.as_slice()).collect();
+        let v: Vec<&[f32]> = members.iter().map(|a| a.v.as_slice()).collect();
+        Ok(Adam {
+            lr: first.lr,
+            step: first.step,
+            m: stack.join(&m)?,
+            v: stack.join(&v)?,
+        })
+    }
+
+    /// [`Adam::join`]'s inverse.
+    pub fn split(&self, stack: &Stack) -> Result<Vec<Adam>> {
+        let (m, v) = (stack.split(&self.m)?, stack.split(&self.v)?);
+        Ok(m.into_iter()
+            .zip(v)
+            .map(|(m, v)| Adam {
+                lr: self.lr,
+                step: self.step,
+                m,
+                v,
+            })
+            .collect())
     }
 }
 

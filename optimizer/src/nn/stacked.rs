@@ -19,18 +19,24 @@ use super::activation::Activation;
 use super::mlp::Mlp;
 use super::params::Shapes;
 
-/// `n` networks of architecture `mlp`, and their flat layout as one.
+/// `n` networks of one flat layout (`member`'s tensors), as one.
 #[derive(Clone, Debug)]
 pub struct Stack {
-    mlp: Mlp,
+    member: Shapes,
     n: usize,
     /// What the stack is of, for errors ("PG offspring").
     what: &'static str,
 }
 
 impl Stack {
-    pub fn new(mlp: Mlp, n: usize, what: &'static str) -> Self {
-        Stack { mlp, n, what }
+    /// `n` networks whose tensors are `member`'s (a network's [`Shapes`]).
+    pub fn new(member: Shapes, n: usize, what: &'static str) -> Self {
+        Stack { member, n, what }
+    }
+
+    /// `n` MLPs of architecture `mlp`.
+    pub fn of_mlp(mlp: &Mlp, n: usize, what: &'static str) -> Self {
+        Self::new(mlp.shapes(), n, what)
     }
 
     pub fn len(&self) -> usize {
@@ -41,27 +47,31 @@ impl Stack {
         self.n == 0
     }
 
-    /// The stack's tensors, in its flat order: per layer `{l}.weight
-    /// [n, in, out]`, then `{l}.bias [n, 1, out]`.
+    pub fn what(&self) -> &'static str {
+        self.what
+    }
+
+    /// The stack's tensors, in its flat order: each member tensor's name
+    /// with the members first, `[n, ...]`; a vector (a bias) becomes
+    /// `[n, 1, len]`, a row that broadcasts over each member's batch.
     pub fn shapes(&self) -> Shapes {
-        self.mlp
-            .shapes()
-            .into_iter()
+        self.member
+            .iter()
             .map(|(name, s)| {
                 let mut shape = vec![self.n];
                 if s.len() == 1 {
                     shape.push(1);
                 }
                 shape.extend(s);
-                (name, shape)
+                (name.clone(), shape)
             })
             .collect()
     }
 
-    /// The members' flat vectors (each [`Mlp::shapes`]'s layout) as the
+    /// The members' flat vectors (each in the member layout) as the
     /// stack's: each tensor's members back to back.
-    pub fn join(&self, members: &[Vec<f32>]) -> Result<Vec<f32>> {
-        let p = self.mlp.num_params();
+    pub fn join<M: AsRef<[f32]>>(&self, members: &[M]) -> Result<Vec<f32>> {
+        let p = self.member_len();
         if members.len() != self.n {
             candle_core::bail!(
                 "{}: {} networks for a stack of {}",
@@ -70,17 +80,21 @@ impl Stack {
                 self.n
             );
         }
-        if let Some((k, m)) = members.iter().enumerate().find(|(_, m)| m.len() != p) {
+        if let Some((k, m)) = members
+            .iter()
+            .enumerate()
+            .find(|(_, m)| m.as_ref().len() != p)
+        {
             candle_core::bail!(
                 "{} {k}: {} parameters, where the network has {p}",
                 self.what,
-                m.len()
+                m.as_ref().len()
             );
         }
         let mut flat = Vec::with_capacity(p * self.n);
         for r in self.ranges() {
             for m in members {
-                flat.extend_from_slice(&m[r.clone()]);
+                flat.extend_from_slice(&m.as_ref()[r.clone()]);
             }
         }
         Ok(flat)
@@ -88,7 +102,7 @@ impl Stack {
 
     /// [`Stack::join`]'s inverse.
     pub fn split(&self, flat: &[f32]) -> Result<Vec<Vec<f32>>> {
-        let p = self.mlp.num_params();
+        let p = self.member_len();
         if flat.len() != p * self.n {
             candle_core::bail!(
                 "{}: {} stacked parameters for {} networks of {p}",
@@ -108,11 +122,14 @@ impl Stack {
         Ok(members)
     }
 
+    fn member_len(&self) -> usize {
+        super::params::num_values(&self.member)
+    }
+
     /// Each tensor's range in a member's flat vector.
     fn ranges(&self) -> Vec<std::ops::Range<usize>> {
         let mut start = 0;
-        self.mlp
-            .shapes()
+        self.member
             .iter()
             .map(|(_, s)| {
                 let r = start..start + s.iter().product::<usize>();
@@ -122,25 +139,57 @@ impl Stack {
             .collect()
     }
 
-    /// The stacked network on the tensors `vb` holds (names and shapes as
-    /// [`Stack::shapes`]).
-    pub fn build(&self, vb: &VarBuilder) -> Result<StackedMlpNet> {
-        let shapes = self.shapes();
-        let layers = shapes
-            .chunks(2)
-            .enumerate()
-            .map(|(l, wb)| {
-                Ok((
-                    vb.get(wb[0].1.as_slice(), &wb[0].0)?,
-                    vb.get(wb[1].1.as_slice(), &wb[1].0)?,
-                    self.mlp.activation(l),
-                ))
-            })
+    /// The stacked MLP `mlp` on the tensors `vb` holds (named as `mlp`'s,
+    /// shaped as a stack of `self.len()`).
+    pub fn build_mlp(&self, mlp: &Mlp, vb: &VarBuilder) -> Result<StackedMlpNet> {
+        let layers = (0..mlp.sizes.len() - 1)
+            .map(|l| self.dense(mlp, vb, l))
             .collect::<Result<Vec<_>>>()?;
         Ok(StackedMlpNet {
             layers,
             n: self.n,
             what: self.what,
+        })
+    }
+
+    /// The stacked [`crate::nn::mlp::SharedSuffixNet`] of `mlp` with a
+    /// shared suffix of `c` inputs (tensors named as
+    /// [`Mlp::shapes_with_shared_suffix`]'s).
+    pub fn build_shared_suffix(
+        &self,
+        mlp: &Mlp,
+        vb: &VarBuilder,
+        c: usize,
+    ) -> Result<StackedSharedSuffixNet> {
+        let (n, i, h) = (self.n, mlp.sizes[0], mlp.sizes[1]);
+        if c > i {
+            candle_core::bail!("a shared suffix of {c} of {i} inputs");
+        }
+        let first = StackedDense {
+            w: vb.get((n, i - c, h), "0.weight.x")?,
+            b: vb.get((n, 1, h), "0.bias")?,
+            act: mlp.activation(0),
+        };
+        let rest = (1..mlp.sizes.len() - 1)
+            .map(|l| self.dense(mlp, vb, l))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(StackedSharedSuffixNet {
+            first,
+            w_shared: vb.get((n, c, h), "0.weight.shared")?,
+            rest: StackedMlpNet {
+                layers: rest,
+                n,
+                what: self.what,
+            },
+        })
+    }
+
+    fn dense(&self, mlp: &Mlp, vb: &VarBuilder, l: usize) -> Result<StackedDense> {
+        let (i, o) = (mlp.sizes[l], mlp.sizes[l + 1]);
+        Ok(StackedDense {
+            w: vb.get((self.n, i, o), &format!("{l}.weight"))?,
+            b: vb.get((self.n, 1, o), &format!("{l}.bias"))?,
+            act: mlp.activation(l),
         })
     }
 
@@ -187,13 +236,111 @@ impl Stack {
     }
 }
 
+/// One stacked layer: `act(x W + b)` per member, `x [n, batch, in]`, `W
+/// [n, in, out]`, `b [n, 1, out]`.
+#[derive(Clone, Debug)]
+pub struct StackedDense {
+    pub w: Tensor,
+    pub b: Tensor,
+    pub act: Activation,
+}
+
+impl StackedDense {
+    /// The layer of the members `ids` (a u32 `[k]`, repeats allowed), in
+    /// that order: gradients flow back to each one's own slice.
+    fn select(&self, ids: &Tensor) -> Result<Self> {
+        Ok(StackedDense {
+            w: self.w.index_select(ids, 0)?,
+            b: self.b.index_select(ids, 0)?,
+            act: self.act,
+        })
+    }
+
+    fn detach(&self) -> Self {
+        StackedDense {
+            w: self.w.detach(),
+            b: self.b.detach(),
+            act: self.act,
+        }
+    }
+}
+
+impl Module for StackedDense {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.act
+            .apply_tensor(&x.matmul(&self.w)?.broadcast_add(&self.b)?)
+    }
+}
+
 /// The `n` networks as one module: `x [n, batch, in]` -> `[n, batch, out]`,
 /// member `k`'s rows through member `k`'s weights.
+#[derive(Clone, Debug)]
 pub struct StackedMlpNet {
-    /// `(w [n, in, out], b [n, 1, out], activation)` per layer.
-    layers: Vec<(Tensor, Tensor, Activation)>,
+    layers: Vec<StackedDense>,
     n: usize,
     what: &'static str,
+}
+
+impl StackedMlpNet {
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// The members `ids` (a u32 `[k]` on the stack's device, repeats
+    /// allowed) as a stack of `k`: one gather per tensor, and each
+    /// member's gradient is the sum of its copies'.
+    pub fn select(&self, ids: &Tensor) -> Result<Self> {
+        Ok(StackedMlpNet {
+            layers: self
+                .layers
+                .iter()
+                .map(|l| l.select(ids))
+                .collect::<Result<_>>()?,
+            n: ids.dim(0)?,
+            what: self.what,
+        })
+    }
+
+    /// The members `start..start + len` as a stack of `len`: views of the
+    /// same storage, so they follow in-place updates of the whole.
+    pub fn narrow(&self, start: usize, len: usize) -> Result<Self> {
+        let view = |t: &Tensor| t.narrow(0, start, len);
+        Ok(StackedMlpNet {
+            layers: self
+                .layers
+                .iter()
+                .map(|l| {
+                    Ok(StackedDense {
+                        w: view(&l.w)?,
+                        b: view(&l.b)?,
+                        act: l.act,
+                    })
+                })
+                .collect::<Result<_>>()?,
+            n: len,
+            what: self.what,
+        })
+    }
+
+    /// The same weights as constants: a pass differentiates none of them.
+    pub fn detach(&self) -> Self {
+        StackedMlpNet {
+            layers: self.layers.iter().map(StackedDense::detach).collect(),
+            ..self.clone()
+        }
+    }
+
+    /// The last layer (a PeVFA reads a policy's through it).
+    pub fn last(&self) -> Result<&StackedDense> {
+        match self.layers.last() {
+            Some(l) => Ok(l),
+            None => candle_core::bail!("{}: a stack of MLPs without layers", self.what),
+        }
+    }
 }
 
 impl Module for StackedMlpNet {
@@ -207,11 +354,53 @@ impl Module for StackedMlpNet {
                 self.n
             );
         }
-        let mut x = x.clone();
-        for (w, b, act) in &self.layers {
-            x = act.apply_tensor(&x.matmul(w)?.broadcast_add(b)?)?;
+        self.layers.iter().try_fold(x.clone(), |h, l| l.forward(&h))
+    }
+}
+
+/// Stacked [`crate::nn::mlp::SharedSuffixNet`]s: member `k`'s rows are
+/// `[x_r, shared_k]`, `shared [n, 1, c]` the same on each of its rows, so
+/// its product with the first layer is part of that layer's bias.
+#[derive(Clone, Debug)]
+pub struct StackedSharedSuffixNet {
+    /// The first layer on `x` (its weight: the first `in - c` rows).
+    pub first: StackedDense,
+    /// The first weight's last `c` rows, `[n, c, h]`.
+    pub w_shared: Tensor,
+    /// The layers after the first.
+    pub rest: StackedMlpNet,
+}
+
+impl StackedSharedSuffixNet {
+    /// `[n, batch, out]` of the rows `[x_r, shared]`.
+    pub fn forward(&self, x: &Tensor, shared: &Tensor) -> Result<Tensor> {
+        self.forward_from(&x.matmul(&self.first.w)?, shared)
+    }
+
+    /// [`Self::forward`] from the first layer's product `x W_x` (`[n,
+    /// batch, h]`), which callers whose members share `x` and weights
+    /// compute once.
+    pub fn forward_from(&self, x_w: &Tensor, shared: &Tensor) -> Result<Tensor> {
+        let bias = (shared.matmul(&self.w_shared)? + &self.first.b)?;
+        let h = self.first.act.apply_tensor(&x_w.broadcast_add(&bias)?)?;
+        self.rest.forward(&h)
+    }
+
+    /// The members `ids`, as [`StackedMlpNet::select`].
+    pub fn select(&self, ids: &Tensor) -> Result<Self> {
+        Ok(StackedSharedSuffixNet {
+            first: self.first.select(ids)?,
+            w_shared: self.w_shared.index_select(ids, 0)?,
+            rest: self.rest.select(ids)?,
+        })
+    }
+
+    pub fn detach(&self) -> Self {
+        StackedSharedSuffixNet {
+            first: self.first.detach(),
+            w_shared: self.w_shared.detach(),
+            rest: self.rest.detach(),
         }
-        Ok(x)
     }
 }
 
@@ -234,7 +423,7 @@ mod tests {
 
     #[test]
     fn join_and_split_are_inverses_and_bad_members_are_named() {
-        let s = Stack::new(mlp(), 3, "PG offspring");
+        let s = Stack::of_mlp(&mlp(), 3, "PG offspring");
         let m = members(3);
         let flat = s.join(&m).unwrap();
         assert_eq!(flat.len(), 3 * mlp().num_params());
@@ -256,10 +445,13 @@ mod tests {
     #[test]
     fn a_stacked_pass_is_each_members_own_pass() {
         let (dev, n) = (Device::Cpu, 3);
-        let s = Stack::new(mlp(), n, "PG offspring");
+        let s = Stack::of_mlp(&mlp(), n, "PG offspring");
         let m = members(n);
         let stacked = s
-            .build(&constants(&s.shapes(), &s.join(&m).unwrap(), &dev).unwrap())
+            .build_mlp(
+                &mlp(),
+                &constants(&s.shapes(), &s.join(&m).unwrap(), &dev).unwrap(),
+            )
             .unwrap();
         let x: Vec<f32> = (0..n * 4 * 3).map(|i| (i as f32 * 0.3).sin()).collect();
         let xs = Tensor::from_slice(&x, (n, 4, 3), &dev).unwrap();
@@ -283,11 +475,11 @@ mod tests {
     #[test]
     fn a_non_finite_gradient_is_found_per_member() {
         let (dev, n) = (Device::Cpu, 3);
-        let s = Stack::new(mlp(), n, "PG offspring");
+        let s = Stack::of_mlp(&mlp(), n, "PG offspring");
         let params =
             crate::nn::ParamSet::from_flat(&s.shapes(), &s.join(&members(n)).unwrap(), &dev)
                 .unwrap();
-        let net = s.build(&params.trainable()).unwrap();
+        let net = s.build_mlp(&mlp(), &params.trainable()).unwrap();
         let mut x = vec![0.5f32; n * 2 * 3];
         x[2 * 3] = f32::NAN; // member 1's first row
         let xs = Tensor::from_slice(&x, (n, 2, 3), &dev).unwrap();

@@ -77,6 +77,7 @@
 pub mod conv;
 pub mod pevfa;
 pub mod reps;
+mod stacked;
 mod train;
 
 use candle_core::Module;
@@ -98,6 +99,7 @@ mod config;
 use crate::algos::config::{Composition, Configs};
 pub use config::{CcqdConfig, Pairing};
 use pevfa::{DecisionPart, Pevfa, PolicySplit};
+use stacked::{StackedCells, StackedUnits};
 use train::{policy_value_loss, CellSample, LiveUnit, Step};
 
 /// Everything learned per representation.
@@ -167,6 +169,9 @@ pub struct CcqdEmitter {
     split: PolicySplit,
     nets: Td3Nets,
     pevfa: Pevfa,
+    /// Train on stacked networks where the config allows (`stacked.rs`):
+    /// off the CPU, or in tests that compare the two paths.
+    stacked: bool,
 }
 
 impl CcqdEmitter {
@@ -199,9 +204,20 @@ impl CcqdEmitter {
             line_sigma: config.me.line_sigma,
             layout: layout.clone(),
             split,
+            stacked: !device.is_cpu(),
             nets,
             pevfa,
         })
+    }
+
+    /// Trains on stacked networks wherever the config allows, on the CPU
+    /// too (whose default is a task per representation): for benches that
+    /// count the ops of the path off the CPU.
+    pub fn stacking_on_any_device(self) -> Self {
+        CcqdEmitter {
+            stacked: true,
+            ..self
+        }
     }
 
     /// Offspring counts: (Iso-LineDD, PG, greedy).
@@ -390,21 +406,42 @@ impl Emitter for CcqdEmitter {
             return Ok(());
         }
         let split = &self.split;
-        let mut live = s
-            .units
-            .iter()
-            .map(|u| LiveUnit::load(self, split, u))
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let cells = ArchiveCells::new(archive, &s.assoc, split, &self.nets.device)?;
+        let stacks = self.stacks(&s.units);
+        let dev = &self.nets.device;
+        let cells = ArchiveCells::new(archive, &s.assoc, split, dev, stacks)?;
         let mut batch = Batch::default();
+        let mut live = match &cells.parts {
+            CellParts::Stacked(_) => {
+                Live::Stacked(Box::new(StackedUnits::load(self, split, &s.units)?))
+            }
+            CellParts::Each(_) => Live::Each(
+                s.units
+                    .iter()
+                    .map(|u| LiveUnit::load(self, split, u))
+                    .collect::<candle_core::Result<_>>()?,
+            ),
+        };
         for step in 0..self.cfg.train_steps {
             let draws = self.draw_step(&cells, &s.buffer, step, &mut batch, &mut rng)?;
             let step = draws.step();
-            self.train_step(&mut live, &step)?;
+            match (&mut live, &cells.parts) {
+                (Live::Each(units), _) => self.train_step(units, &step)?,
+                (Live::Stacked(units), CellParts::Stacked(c)) => {
+                    self.stacked_train_step(units, c, &step)?
+                }
+                (Live::Stacked(_), CellParts::Each(_)) => {
+                    unreachable!("stacked units are loaded with stacked cells")
+                }
+            }
             s.train_steps += 1;
         }
-        for (u, l) in s.units.iter_mut().zip(&live) {
-            l.store(u)?;
+        match &live {
+            Live::Each(units) => {
+                for (u, l) in s.units.iter_mut().zip(units) {
+                    l.store(u)?;
+                }
+            }
+            Live::Stacked(units) => units.store(&mut s.units)?,
         }
         Ok(())
     }
@@ -466,9 +503,22 @@ pub(crate) fn record_associations(
 /// sampling decision parts.
 struct ArchiveCells<'a> {
     filled: Vec<usize>,
-    /// Each filled cell's decision part, by cell.
-    decisions: Vec<Option<DecisionPart>>,
+    parts: CellParts,
     assoc: &'a [Option<u32>],
+}
+
+/// The archive's decision parts, as the training step reads them.
+enum CellParts {
+    /// Each filled cell's own, by cell (`train.rs`).
+    Each(Vec<Option<DecisionPart>>),
+    /// All of them as one stack (`stacked.rs`).
+    Stacked(StackedCells),
+}
+
+/// The units live on the device for one `tell`, as [`CellParts`].
+enum Live {
+    Each(Vec<LiveUnit>),
+    Stacked(Box<StackedUnits>),
 }
 
 impl<'a> ArchiveCells<'a> {
@@ -477,18 +527,26 @@ impl<'a> ArchiveCells<'a> {
         assoc: &'a [Option<u32>],
         split: &PolicySplit,
         dev: &candle_core::Device,
+        stacked: bool,
     ) -> candle_core::Result<Self> {
-        let shapes = split.dec.shapes();
-        let mut decisions = vec![None; archive.num_slots()];
-        for (c, e) in archive.elites() {
-            let net = split
-                .dec
-                .build(&constants(&shapes, split.parts(&e.params).1, dev)?)?;
-            decisions[c] = Some(DecisionPart::frozen(net)?);
-        }
+        let parts = match stacked {
+            true => CellParts::Stacked(StackedCells::new(archive, split, dev)?),
+            false => {
+                let shapes = split.dec.shapes();
+                let mut decisions = vec![None; archive.num_slots()];
+                for (c, e) in archive.elites() {
+                    let net =
+                        split
+                            .dec
+                            .build(&constants(&shapes, split.parts(&e.params).1, dev)?)?;
+                    decisions[c] = Some(DecisionPart::frozen(net)?);
+                }
+                CellParts::Each(decisions)
+            }
+        };
         Ok(ArchiveCells {
             filled: archive.elites().map(|(c, _)| c).collect(),
-            decisions,
+            parts,
             assoc,
         })
     }
@@ -521,7 +579,8 @@ impl StepDraws {
 
 impl CcqdEmitter {
     /// `pevfa_cells` cells, uniform over the filled ones with replacement,
-    /// each paired with a representation, with their decision parts.
+    /// each paired with a representation, with their decision parts (for
+    /// the per-unit step).
     fn sample_cells(
         &self,
         cells: &ArchiveCells,
@@ -533,13 +592,17 @@ impl CcqdEmitter {
                 (cell, self.pair(cells.assoc[cell], rng))
             })
             .collect();
-        let decs = pairs
-            .iter()
-            .map(|&(cell, _)| match &cells.decisions[cell] {
-                Some(dec) => Ok(dec.clone()),
-                None => candle_core::bail!("sampled cell {cell} is empty"),
-            })
-            .collect::<candle_core::Result<Vec<_>>>()?;
+        // The stacked step gathers the cells' decision parts itself.
+        let decs = match &cells.parts {
+            CellParts::Each(decisions) => pairs
+                .iter()
+                .map(|&(cell, _)| match &decisions[cell] {
+                    Some(dec) => Ok(dec.clone()),
+                    None => candle_core::bail!("sampled cell {cell} is empty"),
+                })
+                .collect::<candle_core::Result<Vec<_>>>()?,
+            CellParts::Stacked(_) => Vec::new(),
+        };
         Ok(CellSample { pairs, decs })
     }
 

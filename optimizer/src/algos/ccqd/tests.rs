@@ -597,7 +597,7 @@ fn step_draws(extra: &[&str]) -> StepDraws {
     let c = config(&flags);
     let (e, st, archive) = run(&c, 1);
     let s = ccqd(&st);
-    let cells = ArchiveCells::new(&archive, &s.assoc, &e.split, &e.nets.device).unwrap();
+    let cells = ArchiveCells::new(&archive, &s.assoc, &e.split, &e.nets.device, false).unwrap();
     let mut batch = Batch::default();
     let mut rng = ChaCha8Rng::seed_from_u64(11);
     e.draw_step(&cells, &s.buffer, 0, &mut batch, &mut rng)
@@ -743,4 +743,120 @@ fn pg_offspring_draw_their_own_minibatches_in_the_ablation() {
     } = e.composition();
     assert!(official[..n_iso] == own[..n_iso], "Iso-LineDD unchanged");
     assert!(official[n_iso..n_iso + n_pg] != own[n_iso..n_iso + n_pg]);
+}
+
+/// The largest difference between two states' networks, relative to the
+/// values' size, naming the worst.
+fn largest_gap(a: &CcqdState, b: &CcqdState) -> (f32, String) {
+    let mut worst = (0f32, String::new());
+    let mut cmp = |what: String, x: &[f32], y: &[f32]| {
+        assert_eq!(x.len(), y.len(), "{what}: length");
+        for (k, (p, q)) in x.iter().zip(y).enumerate() {
+            let gap = (p - q).abs() / (1.0 + q.abs());
+            if gap > worst.0 || gap.is_nan() {
+                worst = (gap, format!("{what}[{k}]: {p} vs {q}"));
+            }
+        }
+    };
+    for (i, (u, v)) in a.units.iter().zip(&b.units).enumerate() {
+        cmp(format!("rep {i}"), &u.rep.0, &v.rep.0);
+        cmp(format!("rep target {i}"), &u.rep_target.0, &v.rep_target.0);
+        cmp(format!("greedy {i}"), &u.greedy.0, &v.greedy.0);
+        cmp(
+            format!("greedy target {i}"),
+            &u.greedy_target.0,
+            &v.greedy_target.0,
+        );
+        for k in 0..2 {
+            cmp(
+                format!("critic {i}.{k}"),
+                &u.q.online[k].0,
+                &v.q.online[k].0,
+            );
+            cmp(
+                format!("critic target {i}.{k}"),
+                &u.q.target[k].0,
+                &v.q.target[k].0,
+            );
+            cmp(format!("pevfa {i}.{k}"), &u.pevfa[k].0, &v.pevfa[k].0);
+            cmp(
+                format!("pevfa target {i}.{k}"),
+                &u.pevfa_target[k].0,
+                &v.pevfa_target[k].0,
+            );
+            assert_eq!(u.q.adam[k].step, v.q.adam[k].step, "critic {i}.{k}'s steps");
+            assert_eq!(
+                u.pevfa_adam[k].step, v.pevfa_adam[k].step,
+                "pevfa {i}.{k}'s steps"
+            );
+        }
+        assert_eq!(u.rep_adam.step, v.rep_adam.step, "rep {i}'s steps");
+    }
+    worst
+}
+
+/// One more `tell` of the state `run(c, 1)` leaves, per unit and stacked
+/// (forced on the CPU): (per unit, stacked, whether it stacked).
+fn tell_both_ways(extra: &[&str]) -> (CcqdState, CcqdState, bool) {
+    let c = config(extra);
+    let (mut e, state, archive) = run(&c, 1);
+    let mut go = |stacked: bool| {
+        e.stacked = stacked;
+        let mut s = state.clone();
+        let stacks = e.stacks(&s.units);
+        let ev = Evaluation {
+            transitions: transitions(32),
+            ..Default::default()
+        };
+        let fb = Feedback {
+            archive: &archive,
+            evaluation: &ev,
+            statuses: &[],
+            slots: &[],
+            envs: &mut crate::eval::evaluator::NoEnvs,
+        };
+        e.tell(&mut s, fb, &mut ChaCha8Rng::seed_from_u64(5))
+            .unwrap();
+        (s, stacks)
+    };
+    let ((each, _), (stacked, stacks)) = (go(false), go(true));
+    (each, stacked, stacks)
+}
+
+/// The stacked step is the per-unit step's math: after a `tell` of 3 steps
+/// every network of every representation agrees within float rounding
+/// (sums run in another order), with PeVFAs and without, and at either split.
+#[test]
+fn a_stacked_tell_trains_every_network_as_the_per_unit_one() {
+    for extra in [
+        &[][..],
+        &["ccqd.split=2"],
+        &["ccqd.pevfa=false"],
+        &["ccqd.shared_cell_sample=true", "ccqd.actor_every=2"],
+    ] {
+        let (each, stacked, stacks) = tell_both_ways(extra);
+        assert!(stacks, "{extra:?} stacks");
+        assert_ne!(
+            each.units,
+            ccqd(&run(&config(extra), 1).1).units,
+            "{extra:?}: the tell trained"
+        );
+        let (gap, at) = largest_gap(&stacked, &each);
+        assert!(gap < 1e-6, "{extra:?}: {at}");
+    }
+}
+
+/// Where a family's members do not step together, the tell takes the
+/// per-unit path, whatever the device.
+#[test]
+fn ablations_whose_members_step_apart_train_per_unit() {
+    for extra in [
+        "ccqd.single_critic=true",
+        "ccqd.single_pevfa=true",
+        "ccqd.pevfa_steps_only_when_paired=true",
+    ] {
+        let (each, stacked, stacks) = tell_both_ways(&[extra]);
+        assert!(!stacks, "{extra}");
+        assert_eq!(each, stacked, "{extra}");
+    }
 }

@@ -547,11 +547,11 @@ pub(crate) fn stacked_pg_variation(
             goals.map(|g| g.iter().map(Vec::len).collect::<Vec<_>>()),
         ),
     };
-    let stack = Stack::new(nets.actor.clone(), n, "PG offspring");
+    let stack = Stack::of_mlp(&nets.actor, n, "PG offspring");
     let flat = stack.join(&parents)?;
     let adam = Adam::new(flat.len(), pg.lr);
     let mut actors = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, &nets.device)?;
-    let net = stack.build(&actors.params.trainable())?;
+    let net = stack.build_mlp(&nets.actor, &actors.params.trainable())?;
     let mut rngs: Vec<ChaCha8Rng> = seeds
         .iter()
         .map(|&s| ChaCha8Rng::seed_from_u64(s))

@@ -1,0 +1,559 @@
+//! CCQD's training step of `train.rs`, the same math, on stacked networks
+//! (`nn::stacked`): each family of the `n` representations' networks is
+//! one stack, so a step is a few batched products per layer instead of a
+//! few per representation, PeVFA term and decision part. This is the path
+//! off the CPU, where each op is a kernel launch; the CPU keeps one task
+//! per representation (faster on its cores, and bit-stable).
+//!
+//! The stacks, `n` representations, twins twin-major (member `k * n + i`
+//! is twin `k` of representation `i`):
+//! * representations, greedy parts and their targets: `n` each;
+//! * twin critics and their targets: `2n`;
+//! * twin PeVFAs and their targets: `2n`;
+//! * the archive's decision parts, frozen, one per filled cell
+//!   ([`StackedCells`], built once per `tell`).
+//!
+//! A loss over several members is the sum of their own losses, and no
+//! product or sum mixes two members, so each member's gradient is what
+//! `train.rs` gives it, up to the order of float sums. A PeVFA term reads
+//! its decision part, representation and PeVFA by gathering their members
+//! (`index_select`, whose backward pass adds each term's gradient to its
+//! member's). Every PeVFA steps on every step (zero gradient when no term
+//! is paired with it), as in `train.rs`.
+//!
+//! What stacks: every member of a family steps together, with one step
+//! count. The ablations where some do not (`single_critic`,
+//! `single_pevfa`, `pevfa_steps_only_when_paired`) take `train.rs`'s path
+//! on every device ([`CcqdEmitter::stacks`]).
+
+use candle_core::backprop::GradStore;
+use candle_core::{Device, Module, Result, Tensor};
+
+use super::pevfa::{Pevfa, PolicySplit};
+use super::train::Step;
+use super::{CcqdEmitter, RepUnit};
+use crate::learn::td3::{smoothed_action, MiniBatch, Td3Config};
+use crate::nn::stacked::{Stack, StackedMlpNet, StackedSharedSuffixNet};
+use crate::nn::{constants, Adam, ParamSet, Trainable};
+use crate::qd::archive::Archive;
+
+/// One family's stacked networks, live on the device: parameters with
+/// their moments, targets, and whether each member's gradients have all
+/// been finite so far (`[members]` u8, on the device).
+struct Family {
+    stack: Stack,
+    /// The members' (shared) learning rate.
+    lr: f32,
+    online: Trainable,
+    target: ParamSet,
+    finite: Option<Tensor>,
+}
+
+impl Family {
+    /// `members` (flat, in the layout of `stack`'s member) with their
+    /// optimiser states and targets.
+    fn load(
+        stack: Stack,
+        members: &[&[f32]],
+        adams: &[&Adam],
+        targets: &[&[f32]],
+        dev: &Device,
+    ) -> Result<Self> {
+        let shapes = stack.shapes();
+        let adam = Adam::join(&stack, adams)?;
+        let online = Trainable::load_elementwise(&shapes, &stack.join(members)?, &adam, dev)?;
+        let target = ParamSet::from_flat(&shapes, &stack.join(targets)?, dev)?;
+        Ok(Family {
+            stack,
+            lr: adam.lr,
+            online,
+            target,
+            finite: None,
+        })
+    }
+
+    /// One Adam step on `grads`, then the targets' soft update.
+    fn step(&mut self, grads: &GradStore, tau: f32) -> Result<()> {
+        if let Some(f) = self
+            .stack
+            .finite_members(self.online.params.vars(), grads)?
+        {
+            self.finite = Some(match self.finite.take() {
+                None => f,
+                Some(t) => (t * f)?,
+            });
+        }
+        self.online.step(grads)?;
+        self.target.soft_update(&self.online.params, tau)
+    }
+
+    /// The members' parameters, moments and targets, read back; an error
+    /// naming the members whose gradients were not all finite.
+    #[allow(clippy::type_complexity)]
+    fn read(&self) -> Result<(Vec<Vec<f32>>, Vec<Adam>, Vec<Vec<f32>>)> {
+        if let Some(f) = &self.finite {
+            if let Some(e) = self.stack.diverged(&f.to_vec1::<u8>()?) {
+                return Err(e);
+            }
+        }
+        let mut adam = Adam::new(0, self.lr);
+        let mut flat = Vec::new();
+        self.online.store(&mut flat, &mut adam)?;
+        Ok((
+            self.stack.split(&flat)?,
+            adam.split(&self.stack)?,
+            self.stack.split(&self.target.to_flat()?)?,
+        ))
+    }
+}
+
+/// A stack of twin PeVFAs as modules.
+struct StackedPevfa {
+    encoder: StackedMlpNet,
+    head: StackedSharedSuffixNet,
+}
+
+impl StackedPevfa {
+    fn build(pv: &Pevfa, stack: &Stack, vb: &candle_nn::VarBuilder) -> Result<Self> {
+        Ok(StackedPevfa {
+            encoder: stack.build_mlp(&pv.encoder, &vb.pp("encoder"))?,
+            head: stack.build_shared_suffix(&pv.head, &vb.pp("head"), pv.chi_dim())?,
+        })
+    }
+
+    /// Each member's `chi` `[k, 1, chi]` of its decision part's rows `[k, A, h + 1]`.
+    fn chi(&self, rows: &Tensor) -> Result<Tensor> {
+        self.encoder.forward(rows)?.mean_keepdim(1)
+    }
+
+    fn select(&self, ids: &Tensor) -> Result<Self> {
+        Ok(StackedPevfa {
+            encoder: self.encoder.select(ids)?,
+            head: self.head.select(ids)?,
+        })
+    }
+}
+
+/// Every representation's networks, stacked, live on the device for the
+/// length of one `tell`.
+pub struct StackedUnits {
+    n: usize,
+    rep: Family,
+    greedy: Family,
+    critic: Family,
+    pevfa: Option<Family>,
+    rep_net: StackedMlpNet,
+    rep_target_net: StackedMlpNet,
+    greedy_net: StackedMlpNet,
+    greedy_target_net: StackedMlpNet,
+    critic_net: StackedMlpNet,
+    critic_target_net: StackedMlpNet,
+    /// The `Q_1`s, frozen views (the critics as they were before a step
+    /// are what the actors' losses go through).
+    q1: StackedMlpNet,
+    pevfa_net: Option<StackedPevfa>,
+    pevfa_target_net: Option<StackedPevfa>,
+    /// The online PeVFAs as frozen views, for the representations' loss.
+    pevfa_frozen: Option<StackedPevfa>,
+}
+
+impl StackedUnits {
+    pub fn load(e: &CcqdEmitter, split: &PolicySplit, units: &[RepUnit]) -> Result<Self> {
+        let (n, dev) = (units.len(), &e.nets.device);
+        let rep = Family::load(
+            Stack::of_mlp(&split.rep, n, "CCQD representation"),
+            &units.iter().map(|u| u.rep.0.as_slice()).collect::<Vec<_>>(),
+            &units.iter().map(|u| &u.rep_adam).collect::<Vec<_>>(),
+            &units
+                .iter()
+                .map(|u| u.rep_target.0.as_slice())
+                .collect::<Vec<_>>(),
+            dev,
+        )?;
+        let greedy = Family::load(
+            Stack::of_mlp(&split.dec, n, "CCQD greedy part"),
+            &units
+                .iter()
+                .map(|u| u.greedy.0.as_slice())
+                .collect::<Vec<_>>(),
+            &units.iter().map(|u| &u.greedy_adam).collect::<Vec<_>>(),
+            &units
+                .iter()
+                .map(|u| u.greedy_target.0.as_slice())
+                .collect::<Vec<_>>(),
+            dev,
+        )?;
+        // Twin-major: every twin 0, then every twin 1.
+        let twins = |k: usize| units.iter().map(move |u| (u, k));
+        let both = || twins(0).chain(twins(1));
+        let critic = Family::load(
+            Stack::of_mlp(&e.nets.critic, 2 * n, "CCQD critic (twin-major)"),
+            &both()
+                .map(|(u, k)| u.q.online[k].0.as_slice())
+                .collect::<Vec<_>>(),
+            &both().map(|(u, k)| &u.q.adam[k]).collect::<Vec<_>>(),
+            &both()
+                .map(|(u, k)| u.q.target[k].0.as_slice())
+                .collect::<Vec<_>>(),
+            dev,
+        )?;
+        let pevfa = match e.pevfa_in_use() {
+            Some(pv) => Some(Family::load(
+                Stack::new(pv.shapes(), 2 * n, "CCQD PeVFA (twin-major)"),
+                &both()
+                    .map(|(u, k)| u.pevfa[k].0.as_slice())
+                    .collect::<Vec<_>>(),
+                &both().map(|(u, k)| &u.pevfa_adam[k]).collect::<Vec<_>>(),
+                &both()
+                    .map(|(u, k)| u.pevfa_target[k].0.as_slice())
+                    .collect::<Vec<_>>(),
+                dev,
+            )?),
+            None => None,
+        };
+        let mlp = |f: &Family, mlp: &crate::nn::Mlp, trained: bool| {
+            let vb = match trained {
+                true => f.online.params.trainable(),
+                false => f.online.params.frozen(),
+            };
+            f.stack.build_mlp(mlp, &vb)
+        };
+        let target = |f: &Family, m: &crate::nn::Mlp| f.stack.build_mlp(m, &f.target.frozen());
+        let critic_frozen = mlp(&critic, &e.nets.critic, false)?;
+        let pevfa_nets = match (&pevfa, e.pevfa_in_use()) {
+            (Some(f), Some(pv)) => Some((
+                StackedPevfa::build(pv, &f.stack, &f.online.params.trainable())?,
+                StackedPevfa::build(pv, &f.stack, &f.target.frozen())?,
+                StackedPevfa::build(pv, &f.stack, &f.online.params.frozen())?,
+            )),
+            _ => None,
+        };
+        let (pevfa_net, pevfa_target_net, pevfa_frozen) = match pevfa_nets {
+            Some((a, b, c)) => (Some(a), Some(b), Some(c)),
+            None => (None, None, None),
+        };
+        Ok(StackedUnits {
+            n,
+            rep_net: mlp(&rep, &split.rep, true)?,
+            rep_target_net: target(&rep, &split.rep)?,
+            greedy_net: mlp(&greedy, &split.dec, true)?,
+            greedy_target_net: target(&greedy, &split.dec)?,
+            critic_net: mlp(&critic, &e.nets.critic, true)?,
+            critic_target_net: target(&critic, &e.nets.critic)?,
+            q1: critic_frozen.narrow(0, n)?,
+            pevfa_net,
+            pevfa_target_net,
+            pevfa_frozen,
+            rep,
+            greedy,
+            critic,
+            pevfa,
+        })
+    }
+
+    /// Writes every member back to its unit, or nothing if any family
+    /// diverged.
+    pub fn store(&self, units: &mut [RepUnit]) -> Result<()> {
+        let n = self.n;
+        let (rep, rep_adam, rep_target) = self.rep.read()?;
+        let (greedy, greedy_adam, greedy_target) = self.greedy.read()?;
+        let (q, q_adam, q_target) = self.critic.read()?;
+        let pevfa = self.pevfa.as_ref().map(Family::read).transpose()?;
+        let (rep, greedy, q) = (rep.into_iter(), greedy.into_iter(), q);
+        for ((((i, u), rep), (ra, rt)), (greedy, (ga, gt))) in units
+            .iter_mut()
+            .enumerate()
+            .zip(rep)
+            .zip(rep_adam.into_iter().zip(rep_target))
+            .zip(
+                greedy
+                    .into_iter()
+                    .zip(greedy_adam.into_iter().zip(greedy_target)),
+            )
+        {
+            u.rep.0 = rep;
+            u.rep_adam = ra;
+            u.rep_target.0 = rt;
+            u.greedy.0 = greedy;
+            u.greedy_adam = ga;
+            u.greedy_target.0 = gt;
+            for k in 0..2 {
+                u.q.online[k].0.clone_from(&q[k * n + i]);
+                u.q.adam[k] = q_adam[k * n + i].clone();
+                u.q.target[k].0.clone_from(&q_target[k * n + i]);
+                if let Some((p, pa, pt)) = &pevfa {
+                    u.pevfa[k].0.clone_from(&p[k * n + i]);
+                    u.pevfa_adam[k] = pa[k * n + i].clone();
+                    u.pevfa_target[k].0.clone_from(&pt[k * n + i]);
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The archive's decision parts at a `tell`, stacked and frozen: one
+/// member per filled cell, with `chi`'s rows of each.
+pub struct StackedCells {
+    net: StackedMlpNet,
+    /// `[cells, A, h + 1]`.
+    rows: Tensor,
+    /// Each cell's member (`None`: empty).
+    member: Vec<Option<u32>>,
+    dev: Device,
+}
+
+impl StackedCells {
+    pub fn new(archive: &Archive, split: &PolicySplit, dev: &Device) -> Result<Self> {
+        let decs: Vec<&[f32]> = archive
+            .elites()
+            .map(|(_, e)| split.parts(&e.params).1)
+            .collect();
+        let mut member = vec![None; archive.num_slots()];
+        for (k, (c, _)) in archive.elites().enumerate() {
+            member[c] = Some(k as u32);
+        }
+        let stack = Stack::of_mlp(&split.dec, decs.len(), "archive decision part");
+        let net = stack.build_mlp(
+            &split.dec,
+            &constants(&stack.shapes(), &stack.join(&decs)?, dev)?,
+        )?;
+        let last = net.last()?;
+        // Each member's `chi_rows`, `[W^T, b^T]`: `[cells, A, h + 1]`.
+        let rows =
+            Tensor::cat(&[&last.w.transpose(1, 2)?, &last.b.transpose(1, 2)?], 2)?.contiguous()?;
+        Ok(StackedCells {
+            net,
+            rows,
+            member,
+            dev: dev.clone(),
+        })
+    }
+
+    /// The members of `cells`, as a u32 tensor.
+    fn ids(&self, cells: impl Iterator<Item = usize>) -> Result<Tensor> {
+        let ids = cells
+            .map(|c| match self.member.get(c).copied().flatten() {
+                Some(m) => Ok(m),
+                None => candle_core::bail!("sampled cell {c} is empty"),
+            })
+            .collect::<Result<Vec<u32>>>()?;
+        let k = ids.len();
+        Tensor::from_vec(ids, k, &self.dev)
+    }
+}
+
+/// `range` as a u32 tensor of member ids.
+fn ids(range: impl Iterator<Item = usize>, dev: &Device) -> Result<Tensor> {
+    let v: Vec<u32> = range.map(|i| i as u32).collect();
+    let k = v.len();
+    Tensor::from_vec(v, k, dev)
+}
+
+/// `x [rows, d]` once per member: `[k, rows, d]`, its own copy each (a
+/// product reads no stride-0 batch).
+fn per_member(x: &Tensor, k: usize) -> Result<Tensor> {
+    let (rows, d) = x.dims2()?;
+    x.unsqueeze(0)?.broadcast_as((k, rows, d))?.contiguous()
+}
+
+/// `[s, a]` per member: `[k, rows, O + A]`.
+fn obs_actions(obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
+    Tensor::cat(&[obs, actions], 2)
+}
+
+/// `x` twice along the members: `[2k, ...]` (both twins' inputs).
+fn twice(x: &Tensor) -> Result<Tensor> {
+    Tensor::cat(&[x, x], 0)
+}
+
+/// `min` of the twins of a twin-major `[2k, rows, 1]`: `[k, rows, 1]`.
+fn twin_min(q: &Tensor) -> Result<Tensor> {
+    let k = q.dim(0)? / 2;
+    q.narrow(0, 0, k)?.minimum(&q.narrow(0, k, k)?)
+}
+
+/// `bellman_target` per member: `y = scale * r + (1 - done) * discount *
+/// next_q`, `next_q [k, rows, 1]` (no gradient).
+fn bellman(config: &Td3Config, b: &MiniBatch, next_q: &Tensor) -> Result<Tensor> {
+    let future = next_q
+        .broadcast_mul(&b.not_done)?
+        .affine(config.discount as f64, 0.0)?;
+    Ok(future
+        .broadcast_add(&b.rewards.affine(config.reward_scale as f64, 0.0)?)?
+        .detach())
+}
+
+/// The sum over members of each one's `regression_loss`:
+/// `sum_k mean((q_k - y_k)^2 * (1 - truncation))`.
+fn regression_losses(q: &Tensor, b: &MiniBatch, y: &Tensor) -> Result<Tensor> {
+    let rows = q.dim(1)? as f64;
+    (q - y)?.broadcast_mul(&b.not_truncated)?.sqr()?.sum_all()? / rows
+}
+
+impl CcqdEmitter {
+    /// Whether this `tell` trains on stacks: off the CPU (or when a test
+    /// asks), unless a family's members do not all step together.
+    pub(super) fn stacks(&self, units: &[RepUnit]) -> bool {
+        let lockstep =
+            |f: &dyn Fn(&RepUnit) -> (u32, u32)| units.windows(2).all(|w| f(&w[0]) == f(&w[1]));
+        self.stacked
+            && !self.cfg.single_critic
+            && !self.cfg.single_pevfa
+            && !self.cfg.pevfa_steps_only_when_paired
+            && lockstep(&|u| (u.rep_adam.step, u.greedy_adam.step))
+            && lockstep(&|u| (u.q.adam[0].step, u.q.adam[1].step))
+            && lockstep(&|u| (u.pevfa_adam[0].step, u.pevfa_adam[1].step))
+            && units.iter().all(|u| {
+                u.q.adam[0].step == u.q.adam[1].step && u.pevfa_adam[0].step == u.pevfa_adam[1].step
+            })
+    }
+
+    /// One training step of every representation on the stacks (the
+    /// phases of `train.rs`).
+    pub(super) fn stacked_train_step(
+        &self,
+        u: &mut StackedUnits,
+        cells: &StackedCells,
+        step: &Step,
+    ) -> Result<()> {
+        let (n, b) = (u.n, step.batch);
+        let obs = per_member(&b.obs, n)?;
+        // Phase 1: actor gradients from the critics as they were before this step.
+        let actor_grads = match step.actor_step {
+            true => Some(self.actor_loss(u, cells, step, &obs)?.backward()?),
+            false => None,
+        };
+        // Phase 2: PeVFAs and critics, on each representation's target features of s'.
+        let next_obs = per_member(&b.next_obs, n)?;
+        let next_h = u.rep_target_net.forward(&next_obs)?;
+        if u.pevfa.is_some() {
+            self.stacked_pevfa_update(u, cells, step, &next_h)?;
+        }
+        let noise = step
+            .critic_noise
+            .iter()
+            .enumerate()
+            .map(|(i, t)| match t {
+                Some(t) => Ok(t),
+                None => candle_core::bail!("representation {i}'s critic drew no target noise"),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let next_a = smoothed_action(
+            &self.td3,
+            &u.greedy_target_net.forward(&next_h)?,
+            &Tensor::stack(&noise, 0)?,
+        )?;
+        let next_q = u
+            .critic_target_net
+            .forward(&twice(&obs_actions(&next_obs, &next_a)?)?)?;
+        let y = twice(&bellman(&self.td3, b, &twin_min(&next_q)?)?)?;
+        let q = u
+            .critic_net
+            .forward(&per_member(&b.obs_actions()?, 2 * n)?)?;
+        let grads = regression_losses(&q, b, &y)?.backward()?;
+        u.critic.step(&grads, self.td3.tau)?;
+        // Phase 3: the actors, then their targets.
+        if let Some(g) = actor_grads {
+            u.rep.step(&g, self.td3.tau)?;
+            u.greedy.step(&g, self.td3.tau)?;
+        }
+        Ok(())
+    }
+
+    /// The actors' loss, summed over representations: each one's greedy
+    /// loss `-mean Q1_i(s, G_i(rep_i(s)))` and, per pair `(cell, i)` of the
+    /// representations' cell sample, `-mean V_i(s, d_cell(rep_i(s)))`.
+    fn actor_loss(
+        &self,
+        u: &StackedUnits,
+        cells: &StackedCells,
+        step: &Step,
+        obs: &Tensor,
+    ) -> Result<Tensor> {
+        let rows = step.batch.obs.dim(0)? as f64;
+        let h = u.rep_net.forward(obs)?;
+        let greedy =
+            u.q1.forward(&obs_actions(obs, &u.greedy_net.forward(&h)?)?)?;
+        let mut sum = greedy.sum_all()?;
+        let pairs = &step.rep.pairs;
+        if !pairs.is_empty() {
+            let dev = &self.nets.device;
+            let reps = ids(pairs.iter().map(|&(_, r)| r), dev)?;
+            let cell_ids = cells.ids(pairs.iter().map(|&(c, _)| c))?;
+            let actions = cells
+                .net
+                .select(&cell_ids)?
+                .forward(&h.index_select(&reps, 0)?)?;
+            let obs = per_member(&step.batch.obs, pairs.len())?;
+            let values = match &u.pevfa_frozen {
+                // P_1 of the paired representation (twin 0: members 0..n).
+                Some(p) => {
+                    let p = p.select(&reps)?;
+                    let chi = p.chi(&cells.rows.index_select(&cell_ids, 0)?)?;
+                    p.head.forward(&obs_actions(&obs, &actions)?, &chi)?
+                }
+                None => u.q1.select(&reps)?.forward(&obs_actions(&obs, &actions)?)?,
+            };
+            sum = (sum + values.sum_all()?)?;
+        }
+        sum.affine(-1.0 / rows, 0.0)
+    }
+
+    /// The twin PeVFAs' TD update over the PeVFA sample's terms, all terms
+    /// as one stacked batch: term `j` (cell `c`, representation `r`)
+    /// regresses `P_k,r(s, a, chi_k,r(d_c))` to `r + (1 - done) * discount
+    /// * min_k P'_k,r(s', a'_j, chi'_k,r(d_c))`, `a'_j` the smoothed
+    /// `d_c(rep'_r(s'))` with the term's own noise. Every PeVFA steps.
+    fn stacked_pevfa_update(
+        &self,
+        u: &mut StackedUnits,
+        cells: &StackedCells,
+        step: &Step,
+        next_h: &Tensor,
+    ) -> Result<()> {
+        let (Some(family), Some(online), Some(target)) =
+            (u.pevfa.as_mut(), &u.pevfa_net, &u.pevfa_target_net)
+        else {
+            candle_core::bail!("a PeVFA update without live PeVFAs");
+        };
+        let (n, b, pairs) = (u.n, step.batch, &step.pevfa.pairs);
+        let dev = &self.nets.device;
+        if pairs.is_empty() {
+            family.online.step_without_gradient()?;
+            return family
+                .target
+                .soft_update(&family.online.params, self.td3.tau);
+        }
+        let j = pairs.len();
+        let reps = ids(pairs.iter().map(|&(_, r)| r), dev)?;
+        // Both twins of each term's PeVFA, twin-major.
+        let twins = ids(
+            (0..2).flat_map(|k| pairs.iter().map(move |&(_, r)| k * n + r)),
+            dev,
+        )?;
+        let cell_ids = cells.ids(pairs.iter().map(|&(c, _)| c))?;
+        let rows = cells.rows.index_select(&twice(&cell_ids)?, 0)?;
+        let noise: Vec<&Tensor> = step.pevfa_noise.iter().collect();
+        let next_a = smoothed_action(
+            &self.td3,
+            &cells
+                .net
+                .select(&cell_ids)?
+                .forward(&next_h.index_select(&reps, 0)?)?,
+            &Tensor::stack(&noise, 0)?,
+        )?;
+        let t = target.select(&twins)?;
+        let next_sa = twice(&obs_actions(&per_member(&b.next_obs, j)?, &next_a)?)?;
+        let next_q = t.head.forward(&next_sa, &t.chi(&rows)?)?;
+        let y = twice(&bellman(&self.td3, b, &twin_min(&next_q)?)?)?;
+        // `[s, a] W_x` is the same for every term of one PeVFA: once per member.
+        let sa_w = per_member(&b.obs_actions()?, 2 * n)?.matmul(&online.head.first.w)?;
+        let on = online.select(&twins)?;
+        let q = on
+            .head
+            .forward_from(&sa_w.index_select(&twins, 0)?, &on.chi(&rows)?)?;
+        let grads = regression_losses(&q, b, &y)?.backward()?;
+        family.step(&grads, self.td3.tau)
+    }
+}
