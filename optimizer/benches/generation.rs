@@ -318,13 +318,14 @@ fn main() {
     }
 }
 
-/// CCQD's tell per representation (the CPU's path) beside its tell on
+/// CCQD's generation per representation (the CPU's path) beside one on
 /// stacked networks (the path off the CPU), both run here on the CPU, one
-/// generation each after a first: the seconds, and the candle ops per
-/// training step, which off the CPU are kernel launches. The counts are
-/// exact, so one generation says them; the stacked path's CPU seconds are
-/// candle's own CPU kernels (about 10x the per-unit path's), which is why
-/// the CPU does not take it.
+/// generation each after a first: the seconds, and the candle ops of the
+/// ask (the PG offspring) and per training step of the tell, which off
+/// the CPU are kernel launches. The counts are exact, so one generation
+/// says them; the stacked path's CPU seconds are candle's own CPU kernels
+/// (about 10x the per-unit path's tell), which is why the CPU does not
+/// take it.
 fn stacked_table(per_unit: &mut Side) {
     let mut stacked = Side::ccqd_stacked();
     stacked.generation();
@@ -333,14 +334,15 @@ fn stacked_table(per_unit: &mut Side) {
     per_unit.generation();
     stacked.generation();
     println!();
-    println!("CCQD's tell on the CPU per representation (the CPU's path) and on stacked networks (the path off the CPU), one generation each:");
+    println!("CCQD's generation on the CPU per representation (the CPU's path) and on stacked networks (the path off the CPU: the tell's networks and the PG offspring), one generation each:");
     println!();
-    println!("| ccqd tell | tell s | candle ops per training step |");
-    println!("|---|---|---|");
+    println!("| ccqd | ask s | candle ops per ask | tell s | candle ops per training step |");
+    println!("|---|---|---|---|---|");
     for (name, side) in [("per representation", &*per_unit), ("stacked", &stacked)] {
-        let (_, tell_s, _, tell) = side.rows[0];
+        let (ask_s, tell_s, ask, tell) = side.rows[0];
         println!(
-            "| {name} | {tell_s:.2} | {:.0} |",
+            "| {name} | {ask_s:.2} | {} | {tell_s:.2} | {:.0} |",
+            ask.ops,
             tell.ops as f64 / side.train_steps() as f64,
         );
     }

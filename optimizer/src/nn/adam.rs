@@ -324,6 +324,15 @@ impl Trainable {
         })
     }
 
+    /// One Adam step on the gradient `grad_of` gives each parameter
+    /// (`None`: 0), for steps along a combination the caller makes.
+    pub(crate) fn step_with(
+        &mut self,
+        grad_of: impl Fn(&Var) -> Result<Option<Tensor>>,
+    ) -> Result<()> {
+        self.apply(grad_of)
+    }
+
     /// One Adam step with every gradient 0: what optax does to a network
     /// that took no part in the step's loss (its moments still move it).
     pub fn step_without_gradient(&mut self) -> Result<()> {

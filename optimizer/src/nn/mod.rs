@@ -11,7 +11,8 @@
 //! * [`activation`]: the nonlinearities and their element-wise kernels;
 //! * [`params`]: flat parameter vectors <-> candle tensors, in one place;
 //! * [`adam`]: Adam, its checkpointed state and its step;
-//! * [`stacked`]: `n` same-shaped MLPs as one, for the paths off the CPU;
+//! * [`stacked`]: `n` same-shaped MLPs as one (gathered, narrowed,
+//!   with a shared-suffix head), for the paths off the CPU;
 //! * [`count`]: FLOPs and candle ops done so far, for benchmarks;
 //! * [`device`]: cpu or cuda (`cuda_tests`: the CUDA path against the
 //!   CPU, on a GPU host).

@@ -32,8 +32,10 @@
 //!      3. the representations and greedy parts step; their targets
 //!         follow.
 //!
-//! The per-representation work runs in parallel, one representation per
-//! task.
+//! On the CPU the per-representation work runs in parallel, one
+//! representation per task (`train.rs`). Off the CPU each family of
+//! networks (representations, greedy parts, critics, PeVFAs, the PG
+//! offspring) trains as one stack (`stacked.rs`), the same math.
 //!
 //! # Deviations from QDax
 //!
@@ -677,7 +679,8 @@ impl CcqdEmitter {
     /// returned joined to the representation. As in the official code, all
     /// jobs see the same minibatch at each step (unless `draws` gives each
     /// its own stream). Jobs run in parallel, those of one representation
-    /// on one stream together.
+    /// on one stream together; off the CPU, all of them as one stack
+    /// (`stacked.rs`).
     fn pg_offspring(
         &self,
         split: &PolicySplit,
@@ -687,21 +690,6 @@ impl CcqdEmitter {
         draws: &PgDraws,
     ) -> Result<Vec<Vec<f32>>, EmitterError> {
         let dev = &self.nets.device;
-        let (rep_shapes, dec_shapes) = (split.rep.shapes(), split.dec.shapes());
-        let needed = |i: usize| jobs.iter().any(|&(_, r)| r == i);
-        let mut reps = Vec::with_capacity(s.units.len());
-        let mut values = Vec::with_capacity(s.units.len());
-        for (i, u) in s.units.iter().enumerate() {
-            let used = needed(i) && !s.buffer.is_empty();
-            reps.push(match used {
-                true => Some(split.rep.build(&constants(&rep_shapes, &u.rep.0, dev)?)?),
-                false => None,
-            });
-            values.push(match used {
-                true => Some(self.frozen_value(&s.units, i)?),
-                false => None,
-            });
-        }
         let steps = match s.buffer.is_empty() || jobs.is_empty() {
             true => 0,
             false => self.cfg.pg_steps,
@@ -718,6 +706,51 @@ impl CcqdEmitter {
                 })
                 .collect()
         };
+        if self.stacked && steps > 0 {
+            let obs = match draws {
+                PgDraws::Shared(seed) => minibatches(*seed)?,
+                // Each step's minibatches, one per job: `[jobs, batch, O]`.
+                PgDraws::Own(seeds) => {
+                    let own = seeds
+                        .iter()
+                        .map(|&seed| minibatches(seed))
+                        .collect::<candle_core::Result<Vec<_>>>()?;
+                    (0..steps)
+                        .map(|t| {
+                            candle_core::Tensor::stack(
+                                &own.iter().map(|o| &o[t]).collect::<Vec<_>>(),
+                                0,
+                            )
+                        })
+                        .collect::<candle_core::Result<_>>()?
+                }
+            };
+            let parents: Vec<&[f32]> = jobs
+                .iter()
+                .map(|&(a, _)| split.parts(filled[a].1).1)
+                .collect();
+            let decs = self.stacked_pg_decisions(split, &s.units, &parents, jobs, &obs)?;
+            return Ok(jobs
+                .iter()
+                .zip(decs)
+                .map(|(&(_, r), dec)| split.join(&s.units[r].rep.0, &dec))
+                .collect());
+        }
+        let (rep_shapes, dec_shapes) = (split.rep.shapes(), split.dec.shapes());
+        let needed = |i: usize| jobs.iter().any(|&(_, r)| r == i);
+        let mut reps = Vec::with_capacity(s.units.len());
+        let mut values = Vec::with_capacity(s.units.len());
+        for (i, u) in s.units.iter().enumerate() {
+            let used = needed(i) && !s.buffer.is_empty();
+            reps.push(match used {
+                true => Some(split.rep.build(&constants(&rep_shapes, &u.rep.0, dev)?)?),
+                false => None,
+            });
+            values.push(match used {
+                true => Some(self.frozen_value(&s.units, i)?),
+                false => None,
+            });
+        }
         let shared = match draws {
             PgDraws::Shared(seed) => minibatches(*seed)?,
             PgDraws::Own(_) => Vec::new(),

@@ -33,7 +33,7 @@ use super::pevfa::{Pevfa, PolicySplit};
 use super::train::Step;
 use super::{CcqdEmitter, RepUnit};
 use crate::learn::td3::{smoothed_action, MiniBatch, Td3Config};
-use crate::nn::stacked::{Stack, StackedMlpNet, StackedSharedSuffixNet};
+use crate::nn::stacked::{Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet};
 use crate::nn::{constants, Adam, ParamSet, Trainable};
 use crate::qd::archive::Archive;
 
@@ -343,6 +343,12 @@ impl StackedCells {
     }
 }
 
+/// Each member's `chi_rows` (`pevfa::chi_rows`) of its last layer `[W^T,
+/// b^T]`: `[n, A, h + 1]`.
+fn stacked_chi_rows(last: &StackedDense) -> Result<Tensor> {
+    Tensor::cat(&[&last.w.transpose(1, 2)?, &last.b.transpose(1, 2)?], 2)
+}
+
 /// `range` as a u32 tensor of member ids.
 fn ids(range: impl Iterator<Item = usize>, dev: &Device) -> Result<Tensor> {
     let v: Vec<u32> = range.map(|i| i as u32).collect();
@@ -556,4 +562,96 @@ impl CcqdEmitter {
         let grads = regression_losses(&q, b, &y)?.backward()?;
         family.step(&grads, self.td3.tau)
     }
+}
+
+impl CcqdEmitter {
+    /// `pg_offspring`'s children with every job's decision part in one
+    /// stack: per PG step one pass of the jobs' frozen representations
+    /// (job `k`'s through its representation's), of the stacked decision
+    /// parts and of the frozen values (job `k`'s through its
+    /// representation's PeVFA `P_1`, with `chi` of its own live decision
+    /// part, or its `Q_1`), and one Adam step of the stack. Each job's
+    /// minibatches are `pg_offspring`'s: `obs[step]` is `[batch, O]`
+    /// shared by every job or `[jobs, batch, O]`, one stream each.
+    /// Returns each job's trained decision part.
+    pub(super) fn stacked_pg_decisions(
+        &self,
+        split: &PolicySplit,
+        units: &[RepUnit],
+        parents: &[&[f32]],
+        jobs: &[(usize, usize)],
+        obs: &[Tensor],
+    ) -> Result<Vec<Vec<f32>>> {
+        let (j, dev) = (jobs.len(), &self.nets.device);
+        let frozen = |what, shapes: crate::nn::Shapes, members: Vec<&[f32]>| {
+            let stack = Stack::new(shapes, j, what);
+            let vb = constants(&stack.shapes(), &stack.join(&members)?, dev)?;
+            Ok::<_, candle_core::Error>((stack, vb))
+        };
+        let (rep_stack, vb) = frozen(
+            "CCQD representation",
+            split.rep.shapes(),
+            jobs.iter()
+                .map(|&(_, r)| units[r].rep.0.as_slice())
+                .collect(),
+        )?;
+        let rep = rep_stack.build_mlp(&split.rep, &vb)?;
+        let value = match self.pevfa_in_use() {
+            Some(pv) => {
+                let members = jobs
+                    .iter()
+                    .map(|&(_, r)| units[self.pevfa_of(r)].pevfa[0].0.as_slice());
+                let (stack, vb) = frozen("CCQD PeVFA", pv.shapes(), members.collect())?;
+                FrozenValues::Pevfa(StackedPevfa::build(pv, &stack, &vb)?)
+            }
+            None => {
+                let critic = &self.nets.critic;
+                let members = jobs
+                    .iter()
+                    .map(|&(_, r)| units[self.critic_of(r)].q.online[0].0.as_slice());
+                let (stack, vb) = frozen("CCQD critic", critic.shapes(), members.collect())?;
+                FrozenValues::Critic(stack.build_mlp(critic, &vb)?)
+            }
+        };
+        let stack = Stack::of_mlp(&split.dec, j, "CCQD PG offspring");
+        let flat = stack.join(parents)?;
+        let adam = Adam::new(flat.len(), self.pg_lr);
+        let mut decs = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, dev)?;
+        let net = stack.build_mlp(&split.dec, &decs.params.trainable())?;
+        let mut finite: Option<Tensor> = None;
+        for obs in obs {
+            let (obs, rows) = match obs.rank() {
+                2 => (per_member(obs, j)?, obs.dim(0)?),
+                _ => (obs.clone(), obs.dim(1)?),
+            };
+            let actions = net.forward(&rep.forward(&obs)?)?;
+            let sa = obs_actions(&obs, &actions)?;
+            let v = match &value {
+                FrozenValues::Pevfa(p) => p
+                    .head
+                    .forward(&sa, &p.chi(&stacked_chi_rows(net.last()?)?)?)?,
+                FrozenValues::Critic(q) => q.forward(&sa)?,
+            };
+            let grads = v.sum_all()?.affine(-1.0 / rows as f64, 0.0)?.backward()?;
+            if let Some(f) = stack.finite_members(decs.params.vars(), &grads)? {
+                finite = Some(match finite {
+                    None => f,
+                    Some(t) => (t * f)?,
+                });
+            }
+            decs.step(&grads)?;
+        }
+        if let Some(f) = finite {
+            if let Some(e) = stack.diverged(&f.to_vec1::<u8>()?) {
+                return Err(e);
+            }
+        }
+        stack.split(&decs.flat()?)
+    }
+}
+
+/// Each job's frozen value network, stacked.
+enum FrozenValues {
+    Pevfa(StackedPevfa),
+    Critic(StackedMlpNet),
 }

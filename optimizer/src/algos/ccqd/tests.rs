@@ -860,3 +860,35 @@ fn ablations_whose_members_step_apart_train_per_unit() {
         assert_eq!(each, stacked, "{extra}");
     }
 }
+
+/// Stacked PG offspring are the per-unit ones within float rounding:
+/// through PeVFAs and through critics, on shared and on own minibatches.
+#[test]
+fn stacked_pg_offspring_are_the_per_unit_ones() {
+    let jobs = [(0, 1), (1, 1), (0, 3), (2, 0)];
+    for (extra, draws) in [
+        (&[][..], PgDraws::Shared(9)),
+        (&["ccqd.pevfa=false"], PgDraws::Shared(9)),
+        (
+            &["ccqd.pg_own_minibatches=true"],
+            PgDraws::Own(vec![5, 6, 7, 8]),
+        ),
+    ] {
+        let (mut e, st, archive) = run(&config(extra), 1);
+        let filled: Vec<(usize, &[f32])> = archive
+            .elites()
+            .map(|(c, el)| (c, el.params.as_slice()))
+            .collect();
+        let mut kids = |stacked: bool| {
+            e.stacked = stacked;
+            e.pg_offspring(&e.split, &st, &filled, &jobs, &draws)
+                .unwrap()
+        };
+        let (each, stacked) = (kids(false), kids(true));
+        for (k, (a, b)) in stacked.iter().zip(&each).enumerate() {
+            let parent = e.split.parts(filled[jobs[k].0].1).1;
+            assert_ne!(e.split.parts(b).1, parent, "{extra:?}: child {k} trained");
+            crate::testing::assert_close(a, b, &format!("{extra:?}: child {k}"));
+        }
+    }
+}

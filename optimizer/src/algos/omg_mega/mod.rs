@@ -80,6 +80,7 @@ use crate::qd::archive::Archive;
 use crate::qd::emitter::{Emitter, EmitterError, Feedback};
 use crate::qd::variation::parents_and_seeds;
 mod config;
+mod stacked;
 
 use crate::algos::config::{Composition, Configs};
 use crate::algos::pga_me::Td3Base;
@@ -179,7 +180,9 @@ impl OmgMegaEmitter {
     }
 
     /// Each parent after `pg.steps` arborescence steps along coefficients
-    /// of its own (drawn first from its seed, then its minibatches).
+    /// of its own (drawn first from its seed, then its minibatches). On
+    /// the CPU each is its own task; elsewhere they train as one stack
+    /// (`stacked.rs`).
     fn arborescence(
         &self,
         critics: &[TwinCritic],
@@ -191,6 +194,9 @@ impl OmgMegaEmitter {
             .iter()
             .map(|c| self.base.nets.frozen_critic(&c.online[0].0))
             .collect::<Result<Vec<_>>>()?;
+        if !self.base.nets.device.is_cpu() {
+            return self.stacked_arborescence(&q1s, buffer, parents, seeds);
+        }
         train_offspring(
             &self.base.nets,
             buffer,

@@ -152,3 +152,47 @@ fn each_critic_regresses_on_its_own_objective() {
         assert!((v - want).abs() < 0.05, "{v} for {want}");
     }
 }
+
+/// The stacked arborescence (the path off the CPU) gives each offspring
+/// what its own task gives it on the CPU, within float rounding.
+#[test]
+fn stacked_offspring_are_the_per_task_ones() {
+    let layout = MlpLayout::new(3, &[4], 2);
+    let emitter = OmgMegaEmitter::new(&config().algo_configs(), &layout, 2, &Device::Cpu);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut state = emitter.init_state(&mut rng);
+    let archive = one_elite_archive(&layout, 2, &mut rng);
+    let ev = evaluation(40, features);
+    let feedback = Feedback {
+        archive: &archive,
+        evaluation: &ev,
+        statuses: &[],
+        slots: &[],
+        envs: &mut crate::eval::evaluator::NoEnvs,
+    };
+    emitter.tell(&mut state, feedback, &mut rng).unwrap();
+    let parent = the_elite(&archive).to_vec();
+    let parents = vec![parent.clone(); 3];
+    let seeds = [4, 5, 4];
+    let q1s = state
+        .critics
+        .iter()
+        .map(|c| emitter.base.nets.frozen_critic(&c.online[0].0))
+        .collect::<Result<Vec<_>>>()
+        .unwrap();
+    let each = emitter
+        .arborescence(&state.critics, &state.buffer, parents.clone(), &seeds)
+        .unwrap();
+    let stacked = emitter
+        .stacked_arborescence(&q1s, &state.buffer, parents, &seeds)
+        .unwrap();
+    assert_ne!(each[0], parent, "trained");
+    assert_ne!(each[0], each[1], "other seeds, other children");
+    for (k, (a, b)) in stacked.iter().zip(&each).enumerate() {
+        crate::testing::assert_close(a, b, &format!("offspring {k}"));
+    }
+    let e = emitter
+        .stacked_arborescence(&q1s, &state.buffer, vec![parent], &seeds)
+        .unwrap_err();
+    assert!(e.to_string().contains("1 parents, 3 seeds"), "{e}");
+}
