@@ -124,9 +124,14 @@ enum Moments {
         /// Each tensor's range in the flat vectors.
         ranges: Vec<std::ops::Range<usize>>,
     },
+    /// The moments as one flat tensor each, in the parameters' order, so
+    /// that a step is a few element-wise kernels over the whole network,
+    /// not a few per tensor (each a launch on a GPU).
     Device {
-        m: ParamSet,
-        v: ParamSet,
+        m: Tensor,
+        v: Tensor,
+        /// Each tensor's range in the flat vectors.
+        ranges: Vec<std::ops::Range<usize>>,
         /// A u8 scalar: 1 until a step's gradient is non-finite, then 0,
         /// and every step after leaves parameters and moments as they are.
         healthy: Tensor,
@@ -175,24 +180,16 @@ impl Trainable {
             );
         }
         let moments = if host {
-            let mut start = 0;
-            let ranges = shapes
-                .iter()
-                .map(|(_, s)| {
-                    let r = start..start + s.iter().product::<usize>();
-                    start = r.end;
-                    r
-                })
-                .collect();
             Moments::Host {
                 m: adam.m.clone(),
                 v: adam.v.clone(),
-                ranges,
+                ranges: ranges_of(shapes),
             }
         } else {
             Moments::Device {
-                m: ParamSet::from_flat(shapes, &adam.m, dev)?,
-                v: ParamSet::from_flat(shapes, &adam.v, dev)?,
+                m: Tensor::from_slice(&adam.m, adam.m.len(), dev)?,
+                v: Tensor::from_slice(&adam.v, adam.v.len(), dev)?,
+                ranges: ranges_of(shapes),
                 healthy: Tensor::ones((), candle_core::DType::U8, dev)?,
             }
         };
@@ -224,8 +221,8 @@ impl Trainable {
                 adam.v.clone_from(v);
             }
             Moments::Device { m, v, .. } => {
-                adam.m = m.to_flat()?;
-                adam.v = v.to_flat()?;
+                adam.m = m.to_vec1()?;
+                adam.v = v.to_vec1()?;
             }
         }
         adam.step = self.step;
@@ -351,16 +348,9 @@ impl Trainable {
         // before anything moves, so the run stops with its state intact.
         // Off the CPU the check stays on the device (a read back would wait
         // for every queued op, each step): it masks this step and the rest.
-        match &mut self.moments {
-            Moments::Host { .. } => {
-                if !host_all_finite(&grads)? {
-                    candle_core::bail!("{DIVERGED}");
-                }
-            }
-            Moments::Device { healthy, .. } => {
-                if let Some(finite) = device_finite(&grads)? {
-                    *healthy = (&*healthy * finite)?;
-                }
+        if let Moments::Host { .. } = &self.moments {
+            if !host_all_finite(&grads)? {
+                candle_core::bail!("{DIVERGED}");
             }
         }
         self.step += 1;
@@ -369,13 +359,12 @@ impl Trainable {
             c1: 1.0 - BETA1.powi(self.step as i32),
             c2: 1.0 - BETA2.powi(self.step as i32),
         };
-        for ((k, p), g) in self.params.vars().iter().enumerate().zip(grads) {
-            match &mut self.moments {
-                Moments::Host { m, v, ranges } => {
-                    let r = ranges[k].clone();
+        match &mut self.moments {
+            Moments::Host { m, v, ranges } => {
+                for ((p, g), r) in self.params.vars().iter().zip(grads).zip(ranges.iter()) {
                     let op = FusedStep {
                         m: RefCell::new(&mut m[r.clone()]),
-                        v: RefCell::new(&mut v[r]),
+                        v: RefCell::new(&mut v[r.clone()]),
                         u: &u,
                     };
                     // No gradient is a zero one, stepped without a tensor of zeros.
@@ -384,17 +373,56 @@ impl Trainable {
                         None => p.as_tensor().inplace_op1(&op)?,
                     }
                 }
-                Moments::Device { m, v, healthy } => {
-                    let g = match g {
-                        Some(g) => g,
-                        None => p.as_tensor().zeros_like()?,
-                    };
-                    step_with_tensor_ops(p, &m.vars()[k], &v.vars()[k], &g, &u, healthy)?;
+            }
+            Moments::Device {
+                m,
+                v,
+                ranges,
+                healthy,
+            } => {
+                let vars = self.params.vars();
+                let flat = |ts: Vec<Tensor>| -> Result<Tensor> {
+                    let ts = ts
+                        .iter()
+                        .map(Tensor::flatten_all)
+                        .collect::<Result<Vec<_>>>()?;
+                    Tensor::cat(&ts, 0)
+                };
+                let g = flat(
+                    vars.iter()
+                        .zip(grads)
+                        .map(|(p, g)| g.map_or_else(|| p.as_tensor().zeros_like(), Ok))
+                        .collect::<Result<_>>()?,
+                )?;
+                // NaN compares false, and infinity is above f32::MAX.
+                let finite = g.sum_all()?.abs()?.le(f32::MAX as f64)?;
+                *healthy = (&*healthy * finite)?;
+                let p = flat(vars.iter().map(|v| v.as_tensor().clone()).collect())?;
+                let (p_new, m_new, v_new) = step_with_tensor_ops(&p, m, v, &g, &u)?;
+                let keep = healthy.broadcast_as(p.shape())?;
+                *m = keep.where_cond(&m_new, m)?;
+                *v = keep.where_cond(&v_new, v)?;
+                let p_new = keep.where_cond(&p_new, &p)?;
+                for (var, r) in vars.iter().zip(ranges.iter()) {
+                    var.set(&p_new.narrow(0, r.start, r.len())?.reshape(var.shape())?)?;
                 }
             }
         }
         Ok(())
     }
+}
+
+/// Each tensor's range in a network's flat vector.
+fn ranges_of(shapes: &Shapes) -> Vec<std::ops::Range<usize>> {
+    let mut start = 0;
+    shapes
+        .iter()
+        .map(|(_, s)| {
+            let r = start..start + s.iter().product::<usize>();
+            start = r.end;
+            r
+        })
+        .collect()
 }
 
 /// Whether every gradient (host tensors) is finite, each read where it
@@ -412,23 +440,6 @@ fn host_all_finite(grads: &[Option<Tensor>]) -> Result<bool> {
     Ok(true)
 }
 
-/// A u8 scalar on the gradients' device: 1 if their sum is finite, else 0
-/// (a NaN or infinity anywhere makes it non-finite, and so do finite
-/// gradients summing past f32's range: they have diverged as surely);
-/// `None` for a step without gradients.
-fn device_finite(grads: &[Option<Tensor>]) -> Result<Option<Tensor>> {
-    let mut total: Option<Tensor> = None;
-    for g in grads.iter().flatten() {
-        let sum = g.sum_all()?;
-        total = Some(match total {
-            None => sum,
-            Some(t) => (t + sum)?,
-        });
-    }
-    // NaN compares false, and infinity is above f32::MAX.
-    total.map(|t| t.abs()?.le(f32::MAX as f64)).transpose()
-}
-
 /// Whether a contiguous f32 CPU tensor's values are all finite; `None`
 /// for any other tensor.
 fn host_finite(t: &Tensor) -> Option<bool> {
@@ -441,24 +452,20 @@ fn host_finite(t: &Tensor) -> Option<bool> {
     }
 }
 
-/// The step from candle's element-wise ops (off the CPU), taken where
-/// `keep` (a u8 scalar) is 1 and not taken where it is 0.
+/// The step from candle's element-wise ops (off the CPU), on flat tensors:
+/// the new `(p, m, v)`, as [`FusedStep`] computes them per value.
 fn step_with_tensor_ops(
-    p: &Var,
-    m: &Var,
-    v: &Var,
+    p: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
     g: &Tensor,
     u: &AdamUpdate,
-    keep: &Tensor,
-) -> Result<()> {
-    let m_new = ((m.as_tensor() * BETA1 as f64)? + (g * (1.0 - BETA1) as f64)?)?;
-    let v_new = ((v.as_tensor() * BETA2 as f64)? + (g.sqr()? * (1.0 - BETA2) as f64)?)?;
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let m_new = ((m * BETA1 as f64)? + (g * (1.0 - BETA1) as f64)?)?;
+    let v_new = ((v * BETA2 as f64)? + (g.sqr()? * (1.0 - BETA2) as f64)?)?;
     let denom = ((&v_new / u.c2 as f64)?.sqrt()? + EPS as f64)?;
-    let p_new = (p.as_tensor() - ((&m_new / u.c1 as f64)? / denom)?.affine(u.lr as f64, 0.0)?)?;
-    let keep = keep.broadcast_as(p.shape())?;
-    m.set(&keep.where_cond(&m_new, m.as_tensor())?)?;
-    v.set(&keep.where_cond(&v_new, v.as_tensor())?)?;
-    p.set(&keep.where_cond(&p_new, p.as_tensor())?)
+    let p_new = (p - ((&m_new / u.c1 as f64)? / denom)?.affine(u.lr as f64, 0.0)?)?;
+    Ok((p_new, m_new, v_new))
 }
 
 /// The step's rate and bias corrections.
@@ -703,6 +710,49 @@ mod tests {
         }
         let p = t.params.to_flat().unwrap();
         assert!(p.iter().all(|x| (x - 0.5).abs() < 1e-2), "{p:?}");
+    }
+
+    /// Off the CPU a network's tensors step as one flat vector: with two
+    /// tensors of other shapes, one of them without a gradient, it gives
+    /// each tensor what the fused per-tensor step gives it.
+    #[test]
+    fn the_flat_step_of_several_tensors_is_each_tensors_own() {
+        let shapes: Shapes = vec![("w".into(), vec![2, 3]), ("b".into(), vec![3])];
+        let flat: Vec<f32> = (0..9).map(|i| (i as f32 * 0.7).cos()).collect();
+        let mut fused = Trainable::load(&shapes, &flat, &Adam::new(9, 1e-2), &Device::Cpu).unwrap();
+        let mut plain =
+            Trainable::load_elementwise(&shapes, &flat, &Adam::new(9, 1e-2), &Device::Cpu).unwrap();
+        for k in 0..3 {
+            for t in [&mut fused, &mut plain] {
+                // `sum(w * x)`: a gradient for `w` only, the next step one for both.
+                let [w, b] = t.params.vars() else {
+                    unreachable!()
+                };
+                let x =
+                    Tensor::new(&[[1.0f32, -2.0, 0.5], [0.3, 0.0, -1.0]], &Device::Cpu).unwrap();
+                let mut loss = (w.as_tensor() * x).unwrap().sum_all().unwrap();
+                if k > 0 {
+                    loss = (loss + b.as_tensor().sqr().unwrap().sum_all().unwrap()).unwrap();
+                }
+                t.step(&loss.backward().unwrap()).unwrap();
+            }
+        }
+        let store = |t: &Trainable| {
+            let (mut p, mut adam) = (Vec::new(), Adam::new(9, 1e-2));
+            t.store(&mut p, &mut adam).unwrap();
+            (p, adam)
+        };
+        let ((pa, aa), (pb, ab)) = (store(&fused), store(&plain));
+        for (x, y) in pa
+            .iter()
+            .zip(&pb)
+            .chain(aa.m.iter().zip(&ab.m))
+            .chain(aa.v.iter().zip(&ab.v))
+        {
+            assert!((x - y).abs() < 1e-6, "{x} vs {y}");
+        }
+        assert_ne!(pa, flat);
+        assert_ne!(pa[6..], flat[6..], "the bias moved once it had a gradient");
     }
 
     /// The fused CPU step and the tensor-op step give the same parameters
