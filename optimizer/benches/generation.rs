@@ -27,6 +27,11 @@
 //! median over rounds of (ceiling, one generation of each algorithm, its
 //! products alone), measured close together because the machine drifts.
 //!
+//! A last CPU table runs one more generation of CCQD beside one of CCQD
+//! trained on stacked networks (`algos/ccqd/stacked.rs`, the path off the
+//! CPU, forced onto the CPU here): the seconds and the candle ops of each
+//! one's ask and tell, the counts that off the CPU are kernel launches.
+//!
 //! `BENCH_DEVICE=cuda` (or `cuda-tf32`, in a build with `--features cuda`:
 //! CONTRIBUTING.md, "The CUDA path") adds a table of each algorithm's
 //! generation on that device beside one on the CPU, in alternation: the

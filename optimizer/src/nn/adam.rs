@@ -124,9 +124,10 @@ enum Moments {
         /// Each tensor's range in the flat vectors.
         ranges: Vec<std::ops::Range<usize>>,
     },
-    /// The moments as one flat tensor each, in the parameters' order, so
-    /// that a step is a few element-wise kernels over the whole network,
-    /// not a few per tensor (each a launch on a GPU).
+    /// The moments as one flat tensor each, in the parameters' order: the
+    /// update and its masks are a few element-wise kernels over the whole
+    /// network, where they were a few per tensor (each a launch on a GPU);
+    /// gathering the tensors and writing them back is a copy each.
     Device {
         m: Tensor,
         v: Tensor,
@@ -341,7 +342,10 @@ impl Trainable {
             .params
             .vars()
             .iter()
-            .map(|p| grad_of(p)?.map(|g| g.contiguous()).transpose())
+            // A variable's gradient records the ops that made it (from the
+            // forward pass's activations): detached, nothing kept of this
+            // step holds that graph alive into the next.
+            .map(|p| grad_of(p)?.map(|g| g.detach().contiguous()).transpose())
             .collect::<Result<Vec<_>>>()?;
         // A NaN or infinite gradient would make every parameter NaN and,
         // through the archive, every offspring after it: refuse the step
@@ -710,6 +714,37 @@ mod tests {
         }
         let p = t.params.to_flat().unwrap();
         assert!(p.iter().all(|x| (x - 0.5).abs() < 1e-2), "{p:?}");
+    }
+
+    /// Off the CPU nothing a step keeps (moments, the health flag) holds
+    /// the step's graph: a gradient through a tracked input records the
+    /// ops that made it, and keeping those would keep every step's
+    /// activations alive until the network is dropped.
+    #[test]
+    fn a_device_step_keeps_no_graph() {
+        let mut t =
+            Trainable::load_elementwise(&shapes(3), &[1.0; 3], &Adam::new(3, 0.1), &Device::Cpu)
+                .unwrap();
+        let x = Var::new(&[0.5f32, -1.0, 2.0], &Device::Cpu).unwrap();
+        for _ in 0..2 {
+            let p = t.params.vars()[0].as_tensor();
+            let loss = (p * x.as_tensor())
+                .unwrap()
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap();
+            let grads = loss.backward().unwrap();
+            assert!(
+                grads.get(p).unwrap().track_op(),
+                "the gradient records its ops"
+            );
+            t.step(&grads).unwrap();
+        }
+        let Moments::Device { m, v, healthy, .. } = &t.moments else {
+            unreachable!("load_elementwise keeps the moments on the device")
+        };
+        assert!(!m.track_op() && !v.track_op() && !healthy.track_op());
     }
 
     /// Off the CPU a network's tensors step as one flat vector: with two

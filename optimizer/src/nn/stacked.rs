@@ -204,7 +204,9 @@ impl Stack {
         let mut sums: Option<Tensor> = None;
         for v in vars {
             if let Some(g) = grads.get(v.as_tensor()) {
-                let s = g.flatten_from(1)?.sum(1)?;
+                // Detached: a variable's gradient records its graph, which
+                // an accumulated check would otherwise keep alive.
+                let s = g.detach().flatten_from(1)?.sum(1)?;
                 sums = Some(match sums {
                     None => s,
                     Some(t) => (t + s)?,
@@ -491,6 +493,7 @@ mod tests {
             .backward()
             .unwrap();
         let finite = s.finite_members(params.vars(), &grads).unwrap().unwrap();
+        assert!(!finite.track_op(), "an accumulated check keeps no graph");
         let finite = finite.to_vec1::<u8>().unwrap();
         assert_eq!(finite, vec![1, 0, 1]);
         let e = s.diverged(&finite).unwrap().to_string();

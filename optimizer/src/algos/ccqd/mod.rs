@@ -412,11 +412,12 @@ impl Emitter for CcqdEmitter {
         let dev = &self.nets.device;
         let cells = ArchiveCells::new(archive, &s.assoc, split, dev, stacks)?;
         let mut batch = Batch::default();
-        let mut live = match &cells.parts {
-            CellParts::Stacked(_) => {
-                Live::Stacked(Box::new(StackedUnits::load(self, split, &s.units)?))
-            }
-            CellParts::Each(_) => Live::Each(
+        let mut live = match stacks {
+            true => Live::Stacked {
+                units: Box::new(StackedUnits::load(self, split, &s.units)?),
+                cells: StackedCells::new(archive, split, dev)?,
+            },
+            false => Live::Each(
                 s.units
                     .iter()
                     .map(|u| LiveUnit::load(self, split, u))
@@ -426,14 +427,9 @@ impl Emitter for CcqdEmitter {
         for step in 0..self.cfg.train_steps {
             let draws = self.draw_step(&cells, &s.buffer, step, &mut batch, &mut rng)?;
             let step = draws.step();
-            match (&mut live, &cells.parts) {
-                (Live::Each(units), _) => self.train_step(units, &step)?,
-                (Live::Stacked(units), CellParts::Stacked(c)) => {
-                    self.stacked_train_step(units, c, &step)?
-                }
-                (Live::Stacked(_), CellParts::Each(_)) => {
-                    unreachable!("stacked units are loaded with stacked cells")
-                }
+            match &mut live {
+                Live::Each(units) => self.train_step(units, &step)?,
+                Live::Stacked { units, cells } => self.stacked_train_step(units, cells, &step)?,
             }
             s.train_steps += 1;
         }
@@ -443,7 +439,7 @@ impl Emitter for CcqdEmitter {
                     l.store(u)?;
                 }
             }
-            Live::Stacked(units) => units.store(&mut s.units)?,
+            Live::Stacked { units, .. } => units.store(&mut s.units)?,
         }
         Ok(())
     }
@@ -509,18 +505,23 @@ struct ArchiveCells<'a> {
     assoc: &'a [Option<u32>],
 }
 
-/// The archive's decision parts, as the training step reads them.
+/// The archive's decision parts, as the per-unit step reads them.
 enum CellParts {
     /// Each filled cell's own, by cell (`train.rs`).
     Each(Vec<Option<DecisionPart>>),
-    /// All of them as one stack (`stacked.rs`).
-    Stacked(StackedCells),
+    /// None: the stacked step gathers them from its own stack
+    /// ([`Live::Stacked`]).
+    Stacked,
 }
 
-/// The units live on the device for one `tell`, as [`CellParts`].
+/// The units live on the device for one `tell`.
 enum Live {
     Each(Vec<LiveUnit>),
-    Stacked(Box<StackedUnits>),
+    /// The stacks, with the archive's decision parts as one more.
+    Stacked {
+        units: Box<StackedUnits>,
+        cells: StackedCells,
+    },
 }
 
 impl<'a> ArchiveCells<'a> {
@@ -532,7 +533,7 @@ impl<'a> ArchiveCells<'a> {
         stacked: bool,
     ) -> candle_core::Result<Self> {
         let parts = match stacked {
-            true => CellParts::Stacked(StackedCells::new(archive, split, dev)?),
+            true => CellParts::Stacked,
             false => {
                 let shapes = split.dec.shapes();
                 let mut decisions = vec![None; archive.num_slots()];
@@ -603,7 +604,7 @@ impl CcqdEmitter {
                     None => candle_core::bail!("sampled cell {cell} is empty"),
                 })
                 .collect::<candle_core::Result<Vec<_>>>()?,
-            CellParts::Stacked(_) => Vec::new(),
+            CellParts::Stacked => Vec::new(),
         };
         Ok(CellSample { pairs, decs })
     }

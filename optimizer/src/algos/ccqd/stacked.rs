@@ -33,6 +33,7 @@ use super::pevfa::{Pevfa, PolicySplit};
 use super::train::Step;
 use super::{CcqdEmitter, RepUnit};
 use crate::learn::td3::{smoothed_action, MiniBatch, Td3Config};
+use crate::nn::adam::DIVERGED;
 use crate::nn::stacked::{Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet};
 use crate::nn::{constants, Adam, ParamSet, Trainable};
 use crate::qd::archive::Archive;
@@ -42,6 +43,8 @@ use crate::qd::archive::Archive;
 /// been finite so far (`[members]` u8, on the device).
 struct Family {
     stack: Stack,
+    /// Twin-major (`2n` members: twin `k` of representation `i` is `k * n + i`).
+    twins: bool,
     /// The members' (shared) learning rate.
     lr: f32,
     online: Trainable,
@@ -54,6 +57,7 @@ impl Family {
     /// optimiser states and targets.
     fn load(
         stack: Stack,
+        twins: bool,
         members: &[&[f32]],
         adams: &[&Adam],
         targets: &[&[f32]],
@@ -65,6 +69,7 @@ impl Family {
         let target = ParamSet::from_flat(&shapes, &stack.join(targets)?, dev)?;
         Ok(Family {
             stack,
+            twins,
             lr: adam.lr,
             online,
             target,
@@ -92,8 +97,17 @@ impl Family {
     #[allow(clippy::type_complexity)]
     fn read(&self) -> Result<(Vec<Vec<f32>>, Vec<Adam>, Vec<Vec<f32>>)> {
         if let Some(f) = &self.finite {
-            if let Some(e) = self.stack.diverged(&f.to_vec1::<u8>()?) {
-                return Err(e);
+            let f = f.to_vec1::<u8>()?;
+            let n = if self.twins { f.len() / 2 } else { f.len() };
+            let bad: Vec<String> = (0..f.len())
+                .filter(|&m| f[m] == 0)
+                .map(|m| match self.twins {
+                    true => format!("twin {} of representation {}", m / n + 1, m % n),
+                    false => format!("representation {m}'s"),
+                })
+                .collect();
+            if !bad.is_empty() {
+                candle_core::bail!("{}: {}: {DIVERGED}", self.stack.what(), bad.join(", "));
             }
         }
         let mut adam = Adam::new(0, self.lr);
@@ -161,7 +175,8 @@ impl StackedUnits {
     pub fn load(e: &CcqdEmitter, split: &PolicySplit, units: &[RepUnit]) -> Result<Self> {
         let (n, dev) = (units.len(), &e.nets.device);
         let rep = Family::load(
-            Stack::of_mlp(&split.rep, n, "CCQD representation"),
+            Stack::of_mlp(&split.rep, n, "CCQD representations"),
+            false,
             &units.iter().map(|u| u.rep.0.as_slice()).collect::<Vec<_>>(),
             &units.iter().map(|u| &u.rep_adam).collect::<Vec<_>>(),
             &units
@@ -171,7 +186,8 @@ impl StackedUnits {
             dev,
         )?;
         let greedy = Family::load(
-            Stack::of_mlp(&split.dec, n, "CCQD greedy part"),
+            Stack::of_mlp(&split.dec, n, "CCQD greedy parts"),
+            false,
             &units
                 .iter()
                 .map(|u| u.greedy.0.as_slice())
@@ -187,7 +203,8 @@ impl StackedUnits {
         let twins = |k: usize| units.iter().map(move |u| (u, k));
         let both = || twins(0).chain(twins(1));
         let critic = Family::load(
-            Stack::of_mlp(&e.nets.critic, 2 * n, "CCQD critic (twin-major)"),
+            Stack::of_mlp(&e.nets.critic, 2 * n, "CCQD critics"),
+            true,
             &both()
                 .map(|(u, k)| u.q.online[k].0.as_slice())
                 .collect::<Vec<_>>(),
@@ -199,7 +216,8 @@ impl StackedUnits {
         )?;
         let pevfa = match e.pevfa_in_use() {
             Some(pv) => Some(Family::load(
-                Stack::new(pv.shapes(), 2 * n, "CCQD PeVFA (twin-major)"),
+                Stack::new(pv.shapes(), 2 * n, "CCQD PeVFAs"),
+                true,
                 &both()
                     .map(|(u, k)| u.pevfa[k].0.as_slice())
                     .collect::<Vec<_>>(),
@@ -349,6 +367,15 @@ fn stacked_chi_rows(last: &StackedDense) -> Result<Tensor> {
     Tensor::cat(&[&last.w.transpose(1, 2)?, &last.b.transpose(1, 2)?], 2)
 }
 
+/// An error unless every representation of `reps` is one of the `n`: a
+/// gather off the CPU does not check its ids.
+fn in_range(mut reps: impl Iterator<Item = usize>, n: usize) -> Result<()> {
+    match reps.find(|&r| r >= n) {
+        Some(r) => candle_core::bail!("representation {r} of {n}"),
+        None => Ok(()),
+    }
+}
+
 /// `range` as a u32 tensor of member ids.
 fn ids(range: impl Iterator<Item = usize>, dev: &Device) -> Result<Tensor> {
     let v: Vec<u32> = range.map(|i| i as u32).collect();
@@ -401,18 +428,20 @@ impl CcqdEmitter {
     /// Whether this `tell` trains on stacks: off the CPU (or when a test
     /// asks), unless a family's members do not all step together.
     pub(super) fn stacks(&self, units: &[RepUnit]) -> bool {
-        let lockstep =
-            |f: &dyn Fn(&RepUnit) -> (u32, u32)| units.windows(2).all(|w| f(&w[0]) == f(&w[1]));
+        // Every optimiser of a family at one step count and rate.
+        let together = |of: &dyn Fn(&RepUnit) -> Vec<&Adam>| {
+            let all: Vec<&Adam> = units.iter().flat_map(of).collect();
+            all.windows(2)
+                .all(|w| (w[0].step, w[0].lr) == (w[1].step, w[1].lr))
+        };
         self.stacked
             && !self.cfg.single_critic
             && !self.cfg.single_pevfa
             && !self.cfg.pevfa_steps_only_when_paired
-            && lockstep(&|u| (u.rep_adam.step, u.greedy_adam.step))
-            && lockstep(&|u| (u.q.adam[0].step, u.q.adam[1].step))
-            && lockstep(&|u| (u.pevfa_adam[0].step, u.pevfa_adam[1].step))
-            && units.iter().all(|u| {
-                u.q.adam[0].step == u.q.adam[1].step && u.pevfa_adam[0].step == u.pevfa_adam[1].step
-            })
+            && together(&|u| vec![&u.rep_adam])
+            && together(&|u| vec![&u.greedy_adam])
+            && together(&|u| u.q.adam.iter().collect())
+            && together(&|u| u.pevfa_adam.iter().collect())
     }
 
     /// One training step of every representation on the stacks (the
@@ -424,6 +453,8 @@ impl CcqdEmitter {
         step: &Step,
     ) -> Result<()> {
         let (n, b) = (u.n, step.batch);
+        let paired = step.pevfa.pairs.iter().chain(&step.rep.pairs);
+        in_range(paired.map(|&(_, r)| r), n)?;
         let obs = per_member(&b.obs, n)?;
         // Phase 1: actor gradients from the critics as they were before this step.
         let actor_grads = match step.actor_step {
@@ -583,6 +614,7 @@ impl CcqdEmitter {
         obs: &[Tensor],
     ) -> Result<Vec<Vec<f32>>> {
         let (j, dev) = (jobs.len(), &self.nets.device);
+        in_range(jobs.iter().map(|&(_, r)| r), units.len())?;
         let frozen = |what, shapes: crate::nn::Shapes, members: Vec<&[f32]>| {
             let stack = Stack::new(shapes, j, what);
             let vb = constants(&stack.shapes(), &stack.join(&members)?, dev)?;

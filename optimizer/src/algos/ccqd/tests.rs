@@ -892,3 +892,36 @@ fn stacked_pg_offspring_are_the_per_unit_ones() {
         }
     }
 }
+
+/// A stacked tell whose member diverges fails naming the member, and
+/// writes nothing back.
+#[test]
+fn a_diverged_member_of_a_stack_is_named_and_nothing_is_stored() {
+    // No survivor selection: it would copy units before the training.
+    let (mut e, mut state, archive) = run(&config(&["ccqd.survivor_check=false"]), 1);
+    e.stacked = true;
+    state.units[3].q.online[1].0[0] = f32::NAN;
+    let before = state.clone();
+    let ev = Evaluation {
+        transitions: transitions(32),
+        ..Default::default()
+    };
+    let fb = Feedback {
+        archive: &archive,
+        evaluation: &ev,
+        statuses: &[],
+        slots: &[],
+        envs: &mut crate::eval::evaluator::NoEnvs,
+    };
+    let err = e
+        .tell(&mut state, fb, &mut ChaCha8Rng::seed_from_u64(5))
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("CCQD critics: twin 2 of representation 3") && err.contains("diverged"),
+        "{err}"
+    );
+    // By bytes: the NaN is not equal to itself.
+    let bytes = |s: &CcqdState| rmp_serde::to_vec_named(&s.units).unwrap();
+    assert_eq!(bytes(&state), bytes(&before), "nothing written back");
+}

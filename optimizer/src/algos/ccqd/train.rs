@@ -167,7 +167,8 @@ impl LiveUnit {
 pub struct CellSample {
     /// (cell, representation).
     pub pairs: Vec<(usize, usize)>,
-    /// Their decision parts, frozen, in the order of `pairs`.
+    /// Their decision parts, frozen, in the order of `pairs` (empty for
+    /// the stacked step, which gathers them from its own stack).
     pub decs: Vec<DecisionPart>,
 }
 
