@@ -307,9 +307,16 @@ impl Trainable {
                 weights.push((rms.gt(0.0)?.where_cond(&w, &w.zeros_like()?)?, g));
             }
         }
+        self.step_along(&weights)
+    }
+
+    /// One Adam step along `sum_i w_i g_i` for the `(w_i, g_i)` of
+    /// `grads`, each weight a tensor on the device that broadcasts against
+    /// every parameter (a scalar, or `[n, 1, 1]`: one per member of a stack).
+    pub(crate) fn step_along(&mut self, grads: &[(Tensor, &GradStore)]) -> Result<()> {
         self.apply(|p| {
             let mut sum: Option<Tensor> = None;
-            for (w, g) in &weights {
+            for (w, g) in grads {
                 if let Some(g) = g.get(p.as_tensor()) {
                     let term = g.broadcast_mul(w)?;
                     sum = Some(match sum {
@@ -320,15 +327,6 @@ impl Trainable {
             }
             Ok(sum)
         })
-    }
-
-    /// One Adam step on the gradient `grad_of` gives each parameter
-    /// (`None`: 0), for steps along a combination the caller makes.
-    pub(crate) fn step_with(
-        &mut self,
-        grad_of: impl Fn(&Var) -> Result<Option<Tensor>>,
-    ) -> Result<()> {
-        self.apply(grad_of)
     }
 
     /// One Adam step with every gradient 0: what optax does to a network

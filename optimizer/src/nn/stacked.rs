@@ -238,6 +238,44 @@ impl Stack {
     }
 }
 
+/// Whether each member's gradients have all been finite so far, kept on
+/// the device over a stack's steps: nothing is read back until
+/// [`FiniteSoFar::read`].
+#[derive(Default)]
+pub struct FiniteSoFar(Option<Tensor>);
+
+impl FiniteSoFar {
+    /// Folds in this step's [`Stack::finite_members`].
+    pub fn note(
+        &mut self,
+        stack: &Stack,
+        vars: &[candle_core::Var],
+        grads: &candle_core::backprop::GradStore,
+    ) -> Result<()> {
+        if let Some(f) = stack.finite_members(vars, grads)? {
+            self.0 = Some(match self.0.take() {
+                None => f,
+                Some(t) => (t * f)?,
+            });
+        }
+        Ok(())
+    }
+
+    /// The flags, read back (1: finite); `None` if no step had gradients.
+    pub fn read(&self) -> Result<Option<Vec<u8>>> {
+        self.0.as_ref().map(|f| f.to_vec1::<u8>()).transpose()
+    }
+
+    /// An error naming the members of `stack` whose gradients were not
+    /// all finite ([`Stack::diverged`]).
+    pub fn check(&self, stack: &Stack) -> Result<()> {
+        match self.read()?.and_then(|f| stack.diverged(&f)) {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+}
+
 /// One stacked layer: `act(x W + b)` per member, `x [n, batch, in]`, `W
 /// [n, in, out]`, `b [n, 1, out]`.
 #[derive(Clone, Debug)]

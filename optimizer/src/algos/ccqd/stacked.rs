@@ -34,7 +34,7 @@ use super::train::Step;
 use super::{CcqdEmitter, RepUnit};
 use crate::learn::td3::{smoothed_action, MiniBatch, Td3Config};
 use crate::nn::adam::DIVERGED;
-use crate::nn::stacked::{Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet};
+use crate::nn::stacked::{FiniteSoFar, Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet};
 use crate::nn::{constants, Adam, ParamSet, Trainable};
 use crate::qd::archive::Archive;
 
@@ -49,7 +49,7 @@ struct Family {
     lr: f32,
     online: Trainable,
     target: ParamSet,
-    finite: Option<Tensor>,
+    finite: FiniteSoFar,
 }
 
 impl Family {
@@ -73,21 +73,14 @@ impl Family {
             lr: adam.lr,
             online,
             target,
-            finite: None,
+            finite: FiniteSoFar::default(),
         })
     }
 
     /// One Adam step on `grads`, then the targets' soft update.
     fn step(&mut self, grads: &GradStore, tau: f32) -> Result<()> {
-        if let Some(f) = self
-            .stack
-            .finite_members(self.online.params.vars(), grads)?
-        {
-            self.finite = Some(match self.finite.take() {
-                None => f,
-                Some(t) => (t * f)?,
-            });
-        }
+        self.finite
+            .note(&self.stack, self.online.params.vars(), grads)?;
         self.online.step(grads)?;
         self.target.soft_update(&self.online.params, tau)
     }
@@ -96,8 +89,7 @@ impl Family {
     /// naming the members whose gradients were not all finite.
     #[allow(clippy::type_complexity)]
     fn read(&self) -> Result<(Vec<Vec<f32>>, Vec<Adam>, Vec<Vec<f32>>)> {
-        if let Some(f) = &self.finite {
-            let f = f.to_vec1::<u8>()?;
+        if let Some(f) = self.finite.read()? {
             let n = if self.twins { f.len() / 2 } else { f.len() };
             let bad: Vec<String> = (0..f.len())
                 .filter(|&m| f[m] == 0)
@@ -650,7 +642,7 @@ impl CcqdEmitter {
         let adam = Adam::new(flat.len(), self.pg_lr);
         let mut decs = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, dev)?;
         let net = stack.build_mlp(&split.dec, &decs.params.trainable())?;
-        let mut finite: Option<Tensor> = None;
+        let mut finite = FiniteSoFar::default();
         for obs in obs {
             let (obs, rows) = match obs.rank() {
                 2 => (per_member(obs, j)?, obs.dim(0)?),
@@ -665,19 +657,10 @@ impl CcqdEmitter {
                 FrozenValues::Critic(q) => q.forward(&sa)?,
             };
             let grads = v.sum_all()?.affine(-1.0 / rows as f64, 0.0)?.backward()?;
-            if let Some(f) = stack.finite_members(decs.params.vars(), &grads)? {
-                finite = Some(match finite {
-                    None => f,
-                    Some(t) => (t * f)?,
-                });
-            }
+            finite.note(&stack, decs.params.vars(), &grads)?;
             decs.step(&grads)?;
         }
-        if let Some(f) = finite {
-            if let Some(e) = stack.diverged(&f.to_vec1::<u8>()?) {
-                return Err(e);
-            }
-        }
+        finite.check(&stack)?;
         stack.split(&decs.flat()?)
     }
 }

@@ -795,6 +795,23 @@ fn largest_gap(a: &CcqdState, b: &CcqdState) -> (f32, String) {
     worst
 }
 
+/// One more `tell` of `s` on `archive`, with 32 more transitions and no
+/// offspring to file.
+fn tell_again(e: &CcqdEmitter, s: &mut CcqdState, archive: &Archive) -> Result<(), EmitterError> {
+    let ev = Evaluation {
+        transitions: transitions(32),
+        ..Default::default()
+    };
+    let fb = Feedback {
+        archive,
+        evaluation: &ev,
+        statuses: &[],
+        slots: &[],
+        envs: &mut crate::eval::evaluator::NoEnvs,
+    };
+    e.tell(s, fb, &mut ChaCha8Rng::seed_from_u64(5))
+}
+
 /// One more `tell` of the state `run(c, 1)` leaves, per unit and stacked
 /// (forced on the CPU): (per unit, stacked, whether it stacked).
 fn tell_both_ways(extra: &[&str]) -> (CcqdState, CcqdState, bool) {
@@ -804,19 +821,7 @@ fn tell_both_ways(extra: &[&str]) -> (CcqdState, CcqdState, bool) {
         e.stacked = stacked;
         let mut s = state.clone();
         let stacks = e.stacks(&s.units);
-        let ev = Evaluation {
-            transitions: transitions(32),
-            ..Default::default()
-        };
-        let fb = Feedback {
-            archive: &archive,
-            evaluation: &ev,
-            statuses: &[],
-            slots: &[],
-            envs: &mut crate::eval::evaluator::NoEnvs,
-        };
-        e.tell(&mut s, fb, &mut ChaCha8Rng::seed_from_u64(5))
-            .unwrap();
+        tell_again(&e, &mut s, &archive).unwrap();
         (s, stacks)
     };
     let ((each, _), (stacked, stacks)) = (go(false), go(true));
@@ -902,19 +907,7 @@ fn a_diverged_member_of_a_stack_is_named_and_nothing_is_stored() {
     e.stacked = true;
     state.units[3].q.online[1].0[0] = f32::NAN;
     let before = state.clone();
-    let ev = Evaluation {
-        transitions: transitions(32),
-        ..Default::default()
-    };
-    let fb = Feedback {
-        archive: &archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
-    let err = e
-        .tell(&mut state, fb, &mut ChaCha8Rng::seed_from_u64(5))
+    let err = tell_again(&e, &mut state, &archive)
         .unwrap_err()
         .to_string();
     assert!(

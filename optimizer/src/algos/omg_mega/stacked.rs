@@ -4,14 +4,13 @@
 //! one Adam step of the stack along each offspring's own combination. The
 //! CPU trains one offspring per task (`train_offspring`), the same math.
 
+use candle_core::backprop::GradStore;
 use candle_core::{Module, Result, Tensor};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 
 use super::{coefficients, OmgMegaEmitter};
-use crate::learn::replay::buffer::{Batch, ReplayBuffer};
-use crate::learn::td3::q_value;
-use crate::nn::stacked::Stack;
+use crate::learn::replay::buffer::ReplayBuffer;
+use crate::learn::td3::{q_value, OwnMinibatches};
+use crate::nn::stacked::{FiniteSoFar, Stack};
 use crate::nn::{Adam, MlpNet, Trainable};
 
 impl OmgMegaEmitter {
@@ -41,11 +40,9 @@ impl OmgMegaEmitter {
         }
         let (nets, pg, n) = (&self.base.nets, self.base.pg, parents.len());
         let dev = &nets.device;
-        let mut rngs: Vec<ChaCha8Rng> = seeds
-            .iter()
-            .map(|&s| ChaCha8Rng::seed_from_u64(s))
-            .collect();
-        let c: Vec<Vec<f32>> = rngs
+        let mut draws = OwnMinibatches::new(seeds);
+        let c: Vec<Vec<f32>> = draws
+            .rngs_mut()
             .iter_mut()
             .map(|r| coefficients(q1s.len(), r))
             .collect();
@@ -59,28 +56,17 @@ impl OmgMegaEmitter {
         let mut actors = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, dev)?;
         let net = stack.build_mlp(&nets.actor, &actors.params.trainable())?;
         let member_len = nets.actor.num_params() as f64;
-        let (mut batch, mut obs) = (Batch::default(), Vec::new());
-        let mut finite: Option<Tensor> = None;
+        let mut finite = FiniteSoFar::default();
         for _ in 0..pg.steps {
-            obs.clear();
-            for rng in &mut rngs {
-                buffer.sample_into(rng, pg.batch_size, &mut batch);
-                obs.extend_from_slice(&batch.obs);
-            }
-            let rows = pg.batch_size; // sample_into draws exactly this many
-            let x = Tensor::from_slice(&obs, (n, rows, nets.obs_dim), dev)?;
+            let rows = pg.batch_size;
+            let x = draws.next(buffer, rows, nets)?;
             let actions = net.forward(&x)?.reshape((n * rows, nets.act_dim))?;
             let s = x.reshape((n * rows, nets.obs_dim))?;
             let mut weighted = Vec::with_capacity(q1s.len());
             for (q, c) in q1s.iter().zip(&c) {
                 let grads =
                     (q_value(q, &s, &actions)?.sum_all()? * (-1.0 / rows as f64))?.backward()?;
-                if let Some(f) = stack.finite_members(actors.params.vars(), &grads)? {
-                    finite = Some(match finite {
-                        None => f,
-                        Some(t) => (t * f)?,
-                    });
-                }
+                finite.note(&stack, actors.params.vars(), &grads)?;
                 // Each offspring's RMS over its own parameters, `[n, 1, 1]`.
                 let mut squares: Option<Tensor> = None;
                 for v in actors.params.vars() {
@@ -97,25 +83,11 @@ impl OmgMegaEmitter {
                 let w = (c / &rms)?;
                 weighted.push((rms.gt(0.0)?.where_cond(&w, &w.zeros_like()?)?, grads));
             }
-            actors.step_with(|p| {
-                let mut sum: Option<Tensor> = None;
-                for (w, grads) in &weighted {
-                    if let Some(g) = grads.get(p.as_tensor()) {
-                        let term = g.broadcast_mul(w)?;
-                        sum = Some(match sum {
-                            None => term,
-                            Some(s) => (s + term)?,
-                        });
-                    }
-                }
-                Ok(sum)
-            })?;
+            let along: Vec<(Tensor, &GradStore)> =
+                weighted.iter().map(|(w, g)| (w.clone(), g)).collect();
+            actors.step_along(&along)?;
         }
-        if let Some(f) = finite {
-            if let Some(e) = stack.diverged(&f.to_vec1::<u8>()?) {
-                return Err(e);
-            }
-        }
+        finite.check(&stack)?;
         stack.split(&actors.flat()?)
     }
 }

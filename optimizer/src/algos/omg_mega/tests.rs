@@ -79,6 +79,24 @@ fn descriptor_critics_learn_their_feature_and_fitness_the_reward() {
     assert!(first.contains(&0.0) && first.contains(&1.0));
 }
 
+/// A `tell` of 40 transitions with [`features`] as their descriptors.
+fn tell_40_steps(
+    emitter: &OmgMegaEmitter,
+    state: &mut OmgMegaState,
+    archive: &Archive,
+    rng: &mut ChaCha8Rng,
+) {
+    let ev = evaluation(40, features);
+    let feedback = Feedback {
+        archive,
+        evaluation: &ev,
+        statuses: &[],
+        slots: &[],
+        envs: &mut crate::eval::evaluator::NoEnvs,
+    };
+    emitter.tell(state, feedback, rng).unwrap();
+}
+
 #[test]
 fn offspring_are_iso_then_arborescence_then_the_greedy_actor() {
     let layout = MlpLayout::new(3, &[4], 2);
@@ -96,15 +114,7 @@ fn offspring_are_iso_then_arborescence_then_the_greedy_actor() {
     let archive = one_elite_archive(&layout, 2, &mut rng);
     let parent = the_elite(&archive).to_vec();
     let before = state.clone();
-    let ev = evaluation(40, features);
-    let feedback = Feedback {
-        archive: &archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
-    emitter.tell(&mut state, feedback, &mut rng).unwrap();
+    tell_40_steps(&emitter, &mut state, &archive, &mut rng);
     let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();
     assert_eq!(off.len(), 10);
     let (s, s0) = (&state, &before);
@@ -162,15 +172,7 @@ fn stacked_offspring_are_the_per_task_ones() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = emitter.init_state(&mut rng);
     let archive = one_elite_archive(&layout, 2, &mut rng);
-    let ev = evaluation(40, features);
-    let feedback = Feedback {
-        archive: &archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
-    emitter.tell(&mut state, feedback, &mut rng).unwrap();
+    tell_40_steps(&emitter, &mut state, &archive, &mut rng);
     let parent = the_elite(&archive).to_vec();
     let parents = vec![parent.clone(); 3];
     let seeds = [4, 5, 4];

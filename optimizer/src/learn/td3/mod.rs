@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::nn::ops::cat_columns;
-use crate::nn::stacked::Stack;
+use crate::nn::stacked::{FiniteSoFar, Stack};
 use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::MlpLayout;
 
@@ -552,20 +552,11 @@ pub(crate) fn stacked_pg_variation(
     let adam = Adam::new(flat.len(), pg.lr);
     let mut actors = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, &nets.device)?;
     let net = stack.build_mlp(&nets.actor, &actors.params.trainable())?;
-    let mut rngs: Vec<ChaCha8Rng> = seeds
-        .iter()
-        .map(|&s| ChaCha8Rng::seed_from_u64(s))
-        .collect();
-    let (mut batch, mut obs) = (Batch::default(), Vec::new());
-    let mut finite: Option<Tensor> = None;
+    let mut draws = OwnMinibatches::new(seeds);
+    let mut finite = FiniteSoFar::default();
     for _ in 0..pg.steps {
-        obs.clear();
-        for rng in &mut rngs {
-            buffer.sample_into(rng, pg.batch_size, &mut batch);
-            obs.extend_from_slice(&batch.obs);
-        }
-        let rows = pg.batch_size; // sample_into draws exactly this many
-        let mut x = Tensor::from_slice(&obs, (n, rows, nets.obs_dim), &nets.device)?;
+        let rows = pg.batch_size;
+        let mut x = draws.next(buffer, rows, nets)?;
         if goal_rows.is_some() {
             x = x.narrow(2, 0, actor_obs)?.contiguous()?;
         }
@@ -578,20 +569,55 @@ pub(crate) fn stacked_pg_variation(
         };
         let q = q_value(critic, &critic_obs, &member_rows(&actions, nets.act_dim)?)?;
         let grads = (q.sum_all()? * (-1.0 / rows as f64))?.backward()?;
-        if let Some(f) = stack.finite_members(actors.params.vars(), &grads)? {
-            finite = Some(match finite {
-                None => f,
-                Some(t) => (t * f)?,
-            });
-        }
+        finite.note(&stack, actors.params.vars(), &grads)?;
         actors.step(&grads)?;
     }
-    if let Some(f) = finite {
-        if let Some(e) = stack.diverged(&f.to_vec1::<u8>()?) {
-            return Err(e);
+    finite.check(&stack)?;
+    stack.split(&actors.flat()?)
+}
+
+/// Stacked offspring's minibatches, each offspring's from its own seed's
+/// stream, as each draws alone on the CPU.
+pub(crate) struct OwnMinibatches {
+    rngs: Vec<ChaCha8Rng>,
+    batch: Batch,
+    obs: Vec<f32>,
+}
+
+impl OwnMinibatches {
+    pub(crate) fn new(seeds: &[u64]) -> Self {
+        OwnMinibatches {
+            rngs: seeds
+                .iter()
+                .map(|&s| ChaCha8Rng::seed_from_u64(s))
+                .collect(),
+            batch: Batch::default(),
+            obs: Vec::new(),
         }
     }
-    stack.split(&actors.flat()?)
+
+    /// The streams, for draws that come before the minibatches (OMG-MEGA's
+    /// coefficients).
+    pub(crate) fn rngs_mut(&mut self) -> &mut [ChaCha8Rng] {
+        &mut self.rngs
+    }
+
+    /// The next step's observations, `[offspring, rows, nets.obs_dim]`.
+    pub(crate) fn next(
+        &mut self,
+        buffer: &ReplayBuffer,
+        rows: usize,
+        nets: &Td3Nets,
+    ) -> Result<Tensor> {
+        self.obs.clear();
+        for rng in &mut self.rngs {
+            // `sample_into` draws exactly `rows` rows.
+            buffer.sample_into(rng, rows, &mut self.batch);
+            self.obs.extend_from_slice(&self.batch.obs);
+        }
+        let n = self.rngs.len();
+        Tensor::from_slice(&self.obs, (n, rows, nets.obs_dim), &nets.device)
+    }
 }
 
 /// The loop of every gradient variation operator: each of `parents` takes
