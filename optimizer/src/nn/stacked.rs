@@ -15,9 +15,12 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use candle_core::backprop::GradStore;
+
 use super::activation::Activation;
+use super::adam::{Adam, Trainable, DIVERGED};
 use super::mlp::Mlp;
-use super::params::Shapes;
+use super::params::{ParamSet, Shapes};
 
 /// `n` networks of one flat layout (`member`'s tensors), as one.
 #[derive(Clone, Debug)]
@@ -273,6 +276,81 @@ impl FiniteSoFar {
             Some(e) => Err(e),
             None => Ok(()),
         }
+    }
+}
+
+/// A stack's networks live on the device for one training call: the
+/// parameters with their moments, soft-updated targets, and whether each
+/// member's gradients have all been finite so far.
+pub struct TrainedStack {
+    pub stack: Stack,
+    /// The members' (shared) learning rate.
+    lr: f32,
+    pub online: Trainable,
+    pub target: ParamSet,
+    finite: FiniteSoFar,
+}
+
+impl TrainedStack {
+    /// `members` (flat, each in the layout of `stack`'s member) with their
+    /// optimiser states (one step count and rate: [`Adam::join`]) and
+    /// targets.
+    pub fn load(
+        stack: Stack,
+        members: &[&[f32]],
+        adams: &[&Adam],
+        targets: &[&[f32]],
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let shapes = stack.shapes();
+        let adam = Adam::join(&stack, adams)?;
+        let online = Trainable::load_elementwise(&shapes, &stack.join(members)?, &adam, dev)?;
+        let target = ParamSet::from_flat(&shapes, &stack.join(targets)?, dev)?;
+        Ok(TrainedStack {
+            stack,
+            lr: adam.lr,
+            online,
+            target,
+            finite: FiniteSoFar::default(),
+        })
+    }
+
+    /// One Adam step on `grads`, then the targets' soft update.
+    pub fn step(&mut self, grads: &GradStore, tau: f32) -> Result<()> {
+        self.finite
+            .note(&self.stack, self.online.params.vars(), grads)?;
+        self.online.step(grads)?;
+        self.target.soft_update(&self.online.params, tau)
+    }
+
+    /// One step on zero gradients (the moments still move the members),
+    /// then the targets' soft update.
+    pub fn step_without_gradient(&mut self, tau: f32) -> Result<()> {
+        self.online.step_without_gradient()?;
+        self.target.soft_update(&self.online.params, tau)
+    }
+
+    /// The members' parameters, moments and targets, read back; an error
+    /// naming (by `member`) the members whose gradients were not all finite.
+    #[allow(clippy::type_complexity)]
+    pub fn read(
+        &self,
+        member: impl Fn(usize) -> String,
+    ) -> Result<(Vec<Vec<f32>>, Vec<Adam>, Vec<Vec<f32>>)> {
+        if let Some(f) = self.finite.read()? {
+            let bad: Vec<String> = (0..f.len()).filter(|&m| f[m] == 0).map(member).collect();
+            if !bad.is_empty() {
+                candle_core::bail!("{}: {}: {}", self.stack.what(), bad.join(", "), DIVERGED);
+            }
+        }
+        let mut adam = Adam::new(0, self.lr);
+        let mut flat = Vec::new();
+        self.online.store(&mut flat, &mut adam)?;
+        Ok((
+            self.stack.split(&flat)?,
+            adam.split(&self.stack)?,
+            self.stack.split(&self.target.to_flat()?)?,
+        ))
     }
 }
 

@@ -22,96 +22,27 @@
 //! is paired with it), as in `train.rs`.
 //!
 //! What stacks: every member of a family steps together, with one step
-//! count. The ablations where some do not (`single_critic`,
+//! count and rate. The ablations where some do not (`single_critic`,
 //! `single_pevfa`, `pevfa_steps_only_when_paired`) take `train.rs`'s path
 //! on every device ([`CcqdEmitter::stacks`]).
+//!
+//! The PG offspring of `pg_offspring` stack too, by job
+//! ([`CcqdEmitter::stacked_pg_decisions`]), in every configuration.
 
-use candle_core::backprop::GradStore;
 use candle_core::{Device, Module, Result, Tensor};
 
 use super::pevfa::{Pevfa, PolicySplit};
 use super::train::Step;
 use super::{CcqdEmitter, RepUnit};
-use crate::learn::td3::{smoothed_action, MiniBatch, Td3Config};
-use crate::nn::adam::DIVERGED;
-use crate::nn::stacked::{FiniteSoFar, Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet};
-use crate::nn::{constants, Adam, ParamSet, Trainable};
+use crate::learn::td3::smoothed_action;
+use crate::learn::td3::stacked::{
+    bellman, obs_actions, per_member, regression_losses, twice, twin_min,
+};
+use crate::nn::stacked::{
+    FiniteSoFar, Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet, TrainedStack,
+};
+use crate::nn::{constants, Adam, Trainable};
 use crate::qd::archive::Archive;
-
-/// One family's stacked networks, live on the device: parameters with
-/// their moments, targets, and whether each member's gradients have all
-/// been finite so far (`[members]` u8, on the device).
-struct Family {
-    stack: Stack,
-    /// Twin-major (`2n` members: twin `k` of representation `i` is `k * n + i`).
-    twins: bool,
-    /// The members' (shared) learning rate.
-    lr: f32,
-    online: Trainable,
-    target: ParamSet,
-    finite: FiniteSoFar,
-}
-
-impl Family {
-    /// `members` (flat, in the layout of `stack`'s member) with their
-    /// optimiser states and targets.
-    fn load(
-        stack: Stack,
-        twins: bool,
-        members: &[&[f32]],
-        adams: &[&Adam],
-        targets: &[&[f32]],
-        dev: &Device,
-    ) -> Result<Self> {
-        let shapes = stack.shapes();
-        let adam = Adam::join(&stack, adams)?;
-        let online = Trainable::load_elementwise(&shapes, &stack.join(members)?, &adam, dev)?;
-        let target = ParamSet::from_flat(&shapes, &stack.join(targets)?, dev)?;
-        Ok(Family {
-            stack,
-            twins,
-            lr: adam.lr,
-            online,
-            target,
-            finite: FiniteSoFar::default(),
-        })
-    }
-
-    /// One Adam step on `grads`, then the targets' soft update.
-    fn step(&mut self, grads: &GradStore, tau: f32) -> Result<()> {
-        self.finite
-            .note(&self.stack, self.online.params.vars(), grads)?;
-        self.online.step(grads)?;
-        self.target.soft_update(&self.online.params, tau)
-    }
-
-    /// The members' parameters, moments and targets, read back; an error
-    /// naming the members whose gradients were not all finite.
-    #[allow(clippy::type_complexity)]
-    fn read(&self) -> Result<(Vec<Vec<f32>>, Vec<Adam>, Vec<Vec<f32>>)> {
-        if let Some(f) = self.finite.read()? {
-            let n = if self.twins { f.len() / 2 } else { f.len() };
-            let bad: Vec<String> = (0..f.len())
-                .filter(|&m| f[m] == 0)
-                .map(|m| match self.twins {
-                    true => format!("twin {} of representation {}", m / n + 1, m % n),
-                    false => format!("representation {m}'s"),
-                })
-                .collect();
-            if !bad.is_empty() {
-                candle_core::bail!("{}: {}: {DIVERGED}", self.stack.what(), bad.join(", "));
-            }
-        }
-        let mut adam = Adam::new(0, self.lr);
-        let mut flat = Vec::new();
-        self.online.store(&mut flat, &mut adam)?;
-        Ok((
-            self.stack.split(&flat)?,
-            adam.split(&self.stack)?,
-            self.stack.split(&self.target.to_flat()?)?,
-        ))
-    }
-}
 
 /// A stack of twin PeVFAs as modules.
 struct StackedPevfa {
@@ -144,10 +75,10 @@ impl StackedPevfa {
 /// length of one `tell`.
 pub struct StackedUnits {
     n: usize,
-    rep: Family,
-    greedy: Family,
-    critic: Family,
-    pevfa: Option<Family>,
+    rep: TrainedStack,
+    greedy: TrainedStack,
+    critic: TrainedStack,
+    pevfa: Option<TrainedStack>,
     rep_net: StackedMlpNet,
     rep_target_net: StackedMlpNet,
     greedy_net: StackedMlpNet,
@@ -166,9 +97,8 @@ pub struct StackedUnits {
 impl StackedUnits {
     pub fn load(e: &CcqdEmitter, split: &PolicySplit, units: &[RepUnit]) -> Result<Self> {
         let (n, dev) = (units.len(), &e.nets.device);
-        let rep = Family::load(
+        let rep = TrainedStack::load(
             Stack::of_mlp(&split.rep, n, "CCQD representations"),
-            false,
             &units.iter().map(|u| u.rep.0.as_slice()).collect::<Vec<_>>(),
             &units.iter().map(|u| &u.rep_adam).collect::<Vec<_>>(),
             &units
@@ -177,9 +107,8 @@ impl StackedUnits {
                 .collect::<Vec<_>>(),
             dev,
         )?;
-        let greedy = Family::load(
+        let greedy = TrainedStack::load(
             Stack::of_mlp(&split.dec, n, "CCQD greedy parts"),
-            false,
             &units
                 .iter()
                 .map(|u| u.greedy.0.as_slice())
@@ -194,9 +123,8 @@ impl StackedUnits {
         // Twin-major: every twin 0, then every twin 1.
         let twins = |k: usize| units.iter().map(move |u| (u, k));
         let both = || twins(0).chain(twins(1));
-        let critic = Family::load(
+        let critic = TrainedStack::load(
             Stack::of_mlp(&e.nets.critic, 2 * n, "CCQD critics"),
-            true,
             &both()
                 .map(|(u, k)| u.q.online[k].0.as_slice())
                 .collect::<Vec<_>>(),
@@ -207,9 +135,8 @@ impl StackedUnits {
             dev,
         )?;
         let pevfa = match e.pevfa_in_use() {
-            Some(pv) => Some(Family::load(
+            Some(pv) => Some(TrainedStack::load(
                 Stack::new(pv.shapes(), 2 * n, "CCQD PeVFAs"),
-                true,
                 &both()
                     .map(|(u, k)| u.pevfa[k].0.as_slice())
                     .collect::<Vec<_>>(),
@@ -221,14 +148,15 @@ impl StackedUnits {
             )?),
             None => None,
         };
-        let mlp = |f: &Family, mlp: &crate::nn::Mlp, trained: bool| {
+        let mlp = |f: &TrainedStack, mlp: &crate::nn::Mlp, trained: bool| {
             let vb = match trained {
                 true => f.online.params.trainable(),
                 false => f.online.params.frozen(),
             };
             f.stack.build_mlp(mlp, &vb)
         };
-        let target = |f: &Family, m: &crate::nn::Mlp| f.stack.build_mlp(m, &f.target.frozen());
+        let target =
+            |f: &TrainedStack, m: &crate::nn::Mlp| f.stack.build_mlp(m, &f.target.frozen());
         let critic_frozen = mlp(&critic, &e.nets.critic, false)?;
         let pevfa_nets = match (&pevfa, e.pevfa_in_use()) {
             (Some(f), Some(pv)) => Some((
@@ -265,10 +193,12 @@ impl StackedUnits {
     /// diverged.
     pub fn store(&self, units: &mut [RepUnit]) -> Result<()> {
         let n = self.n;
-        let (rep, rep_adam, rep_target) = self.rep.read()?;
-        let (greedy, greedy_adam, greedy_target) = self.greedy.read()?;
-        let (q, q_adam, q_target) = self.critic.read()?;
-        let pevfa = self.pevfa.as_ref().map(Family::read).transpose()?;
+        let rep_of = |m: usize| format!("representation {m}'s");
+        let twin_of = |m: usize| format!("twin {} of representation {}", m / n + 1, m % n);
+        let (rep, rep_adam, rep_target) = self.rep.read(rep_of)?;
+        let (greedy, greedy_adam, greedy_target) = self.greedy.read(rep_of)?;
+        let (q, q_adam, q_target) = self.critic.read(twin_of)?;
+        let pevfa = self.pevfa.as_ref().map(|p| p.read(twin_of)).transpose()?;
         let (rep, greedy, q) = (rep.into_iter(), greedy.into_iter(), q);
         for ((((i, u), rep), (ra, rt)), (greedy, (ga, gt))) in units
             .iter_mut()
@@ -328,10 +258,7 @@ impl StackedCells {
             &split.dec,
             &constants(&stack.shapes(), &stack.join(&decs)?, dev)?,
         )?;
-        let last = net.last()?;
-        // Each member's `chi_rows`, `[W^T, b^T]`: `[cells, A, h + 1]`.
-        let rows =
-            Tensor::cat(&[&last.w.transpose(1, 2)?, &last.b.transpose(1, 2)?], 2)?.contiguous()?;
+        let rows = stacked_chi_rows(net.last()?)?.contiguous()?;
         Ok(StackedCells {
             net,
             rows,
@@ -373,47 +300,6 @@ fn ids(range: impl Iterator<Item = usize>, dev: &Device) -> Result<Tensor> {
     let v: Vec<u32> = range.map(|i| i as u32).collect();
     let k = v.len();
     Tensor::from_vec(v, k, dev)
-}
-
-/// `x [rows, d]` once per member: `[k, rows, d]`, its own copy each (a
-/// product reads no stride-0 batch).
-fn per_member(x: &Tensor, k: usize) -> Result<Tensor> {
-    let (rows, d) = x.dims2()?;
-    x.unsqueeze(0)?.broadcast_as((k, rows, d))?.contiguous()
-}
-
-/// `[s, a]` per member: `[k, rows, O + A]`.
-fn obs_actions(obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
-    Tensor::cat(&[obs, actions], 2)
-}
-
-/// `x` twice along the members: `[2k, ...]` (both twins' inputs).
-fn twice(x: &Tensor) -> Result<Tensor> {
-    Tensor::cat(&[x, x], 0)
-}
-
-/// `min` of the twins of a twin-major `[2k, rows, 1]`: `[k, rows, 1]`.
-fn twin_min(q: &Tensor) -> Result<Tensor> {
-    let k = q.dim(0)? / 2;
-    q.narrow(0, 0, k)?.minimum(&q.narrow(0, k, k)?)
-}
-
-/// `bellman_target` per member: `y = scale * r + (1 - done) * discount *
-/// next_q`, `next_q [k, rows, 1]` (no gradient).
-fn bellman(config: &Td3Config, b: &MiniBatch, next_q: &Tensor) -> Result<Tensor> {
-    let future = next_q
-        .broadcast_mul(&b.not_done)?
-        .affine(config.discount as f64, 0.0)?;
-    Ok(future
-        .broadcast_add(&b.rewards.affine(config.reward_scale as f64, 0.0)?)?
-        .detach())
-}
-
-/// The sum over members of each one's `regression_loss`:
-/// `sum_k mean((q_k - y_k)^2 * (1 - truncation))`.
-fn regression_losses(q: &Tensor, b: &MiniBatch, y: &Tensor) -> Result<Tensor> {
-    let rows = q.dim(1)? as f64;
-    (q - y)?.broadcast_mul(&b.not_truncated)?.sqr()?.sum_all()? / rows
 }
 
 impl CcqdEmitter {
@@ -476,7 +362,7 @@ impl CcqdEmitter {
         let next_q = u
             .critic_target_net
             .forward(&twice(&obs_actions(&next_obs, &next_a)?)?)?;
-        let y = twice(&bellman(&self.td3, b, &twin_min(&next_q)?)?)?;
+        let y = twice(&bellman(&self.td3, b, &b.rewards, &twin_min(&next_q)?)?)?;
         let q = u
             .critic_net
             .forward(&per_member(&b.obs_actions()?, 2 * n)?)?;
@@ -549,10 +435,7 @@ impl CcqdEmitter {
         let (n, b, pairs) = (u.n, step.batch, &step.pevfa.pairs);
         let dev = &self.nets.device;
         if pairs.is_empty() {
-            family.online.step_without_gradient()?;
-            return family
-                .target
-                .soft_update(&family.online.params, self.td3.tau);
+            return family.step_without_gradient(self.td3.tau);
         }
         let j = pairs.len();
         let reps = ids(pairs.iter().map(|&(_, r)| r), dev)?;
@@ -575,7 +458,7 @@ impl CcqdEmitter {
         let t = target.select(&twins)?;
         let next_sa = twice(&obs_actions(&per_member(&b.next_obs, j)?, &next_a)?)?;
         let next_q = t.head.forward(&next_sa, &t.chi(&rows)?)?;
-        let y = twice(&bellman(&self.td3, b, &twin_min(&next_q)?)?)?;
+        let y = twice(&bellman(&self.td3, b, &b.rewards, &twin_min(&next_q)?)?)?;
         // `[s, a] W_x` is the same for every term of one PeVFA: once per member.
         let sa_w = per_member(&b.obs_actions()?, 2 * n)?.matmul(&online.head.first.w)?;
         let on = online.select(&twins)?;

@@ -208,10 +208,14 @@ impl OmgMegaEmitter {
         )
     }
 
-    /// `steps` TD3 steps of every objective's critic and the greedy actor.
+    /// `steps` TD3 steps of every objective's critic and the greedy actor
+    /// (off the CPU with the critics as one stack: `stacked.rs`).
     fn train(&self, s: &mut OmgMegaState, steps: usize, rng: &mut ChaCha8Rng) -> Result<()> {
         if s.buffer.is_empty() {
             return Ok(());
+        }
+        if !self.base.nets.device.is_cpu() {
+            return self.stacked_train(s, steps, rng);
         }
         let (nets, config, d) = (&self.base.nets, &self.base.td3, self.desc_dim);
         let dev = &nets.device;

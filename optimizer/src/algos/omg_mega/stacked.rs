@@ -1,17 +1,25 @@
-//! The gradient arborescence's offspring as one stack (`nn::stacked`), for
-//! devices off the CPU: per step one pass of every offspring on its own
-//! minibatch, one pass of each objective's critic over all their rows, and
-//! one Adam step of the stack along each offspring's own combination. The
-//! CPU trains one offspring per task (`train_offspring`), the same math.
+//! OMG-MEGA on stacks (`nn::stacked`), for devices off the CPU, the same
+//! math as the CPU's one network per task:
+//! * the gradient arborescence's offspring as one stack: per step one pass
+//!   of every offspring on its own minibatch, one pass of each objective's
+//!   critic over all their rows, and one Adam step of the stack along each
+//!   offspring's own combination (the CPU: `train_offspring`);
+//! * the objectives' twin critics as one stack (the CPU: `train`).
 
 use candle_core::backprop::GradStore;
 use candle_core::{Module, Result, Tensor};
 
-use super::{coefficients, OmgMegaEmitter};
-use crate::learn::replay::buffer::ReplayBuffer;
-use crate::learn::td3::{q_value, OwnMinibatches};
-use crate::nn::stacked::{FiniteSoFar, Stack};
-use crate::nn::{Adam, MlpNet, Trainable};
+use rand_chacha::ChaCha8Rng;
+
+use super::{coefficients, descriptor_rewards, step_along, OmgMegaEmitter, OmgMegaState};
+use crate::learn::replay::buffer::{Batch, ReplayBuffer};
+use crate::learn::td3::stacked::{
+    bellman, obs_actions, per_member, regression_losses, twice, twin_min,
+};
+use crate::learn::td3::{q_value, smoothed_action, target_noise, MiniBatch, OwnMinibatches};
+use crate::nn::ops::cat_columns;
+use crate::nn::stacked::{FiniteSoFar, Stack, TrainedStack};
+use crate::nn::{Adam, MlpNet, ParamSet, Trainable};
 
 impl OmgMegaEmitter {
     /// `arborescence`'s offspring: offspring `k` draws its coefficients
@@ -89,5 +97,108 @@ impl OmgMegaEmitter {
         }
         finite.check(&stack)?;
         stack.split(&actors.flat()?)
+    }
+}
+
+impl OmgMegaEmitter {
+    /// `train`'s `steps` TD3 steps with every objective's twin critic in
+    /// one stack (twin-major: member `k * m + i` is twin `k` of objective
+    /// `i`): per step one pass of all of them, on objective `i`'s rewards
+    /// and target noise, and one Adam step of the stack. The greedy actor
+    /// steps as in `train`, through the `Q_1`s as they were before the
+    /// critics' step. The same draws in the same order as `train`.
+    pub(super) fn stacked_train(
+        &self,
+        s: &mut OmgMegaState,
+        steps: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<()> {
+        if s.buffer.is_empty() {
+            return Ok(());
+        }
+        let (nets, config, d) = (&self.base.nets, &self.base.td3, self.desc_dim);
+        let (dev, m) = (&nets.device, s.critics.len());
+        let twins = |k: usize| s.critics.iter().map(move |c| (c, k));
+        let both = || twins(0).chain(twins(1));
+        let mut critics = TrainedStack::load(
+            Stack::of_mlp(&nets.critic, 2 * m, "OMG-MEGA critics"),
+            &both()
+                .map(|(c, k)| c.online[k].0.as_slice())
+                .collect::<Vec<_>>(),
+            &both().map(|(c, k)| &c.adam[k]).collect::<Vec<_>>(),
+            &both()
+                .map(|(c, k)| c.target[k].0.as_slice())
+                .collect::<Vec<_>>(),
+            dev,
+        )?;
+        let build = |vb: &candle_nn::VarBuilder| critics.stack.build_mlp(&nets.critic, vb);
+        let online = build(&critics.online.params.trainable())?;
+        let target = build(&critics.target.frozen())?;
+        // The `Q_1`s as frozen views (they follow the critics' steps).
+        let q1s = build(&critics.online.params.frozen())?.narrow(0, m)?;
+        let shapes = nets.actor.shapes();
+        let mut actor = Trainable::load(&shapes, &s.actor.0, &s.actor_adam, dev)?;
+        let actor_target = ParamSet::from_flat(&shapes, &s.actor_target.0, dev)?;
+        let target_actor_net = nets.actor.build(&actor_target.frozen())?;
+        let actor_net = nets.actor.build(&actor.params.trainable())?;
+        let mut batch = Batch::default();
+        for _ in 0..steps {
+            s.buffer.sample_into(rng, config.batch_size, &mut batch);
+            let noises = (0..m)
+                .map(|_| target_noise(nets, config, config.batch_size, rng))
+                .collect::<Result<Vec<_>>>()?;
+            let actor_step = s.steps.is_multiple_of(config.policy_delay.max(1) as u64);
+            s.steps += 1;
+            let coeffs = actor_step.then(|| coefficients(m, rng));
+            let mb = MiniBatch::new(nets, &batch)?;
+            // The actor's gradients go through the critics before they move:
+            // objective i's is that of `-mean Q1_i(s, pi(s))`.
+            let actor_grads = match &coeffs {
+                Some(_) => {
+                    let sa = cat_columns(&mb.obs, &actor_net.forward(&mb.obs)?)?;
+                    let q = q1s.forward(&per_member(&sa, m)?)?;
+                    let grads = (0..m)
+                        .map(|i| q.get(i)?.mean_all()?.neg()?.backward())
+                        .collect::<Result<Vec<_>>>()?;
+                    Some(grads)
+                }
+                None => None,
+            };
+            // Objective 0's rewards, then each descriptor dimension's.
+            let rows = batch.rewards.len();
+            let mut rewards = batch.rewards.clone();
+            for j in 0..d {
+                rewards.extend(descriptor_rewards(&batch, d, j));
+            }
+            let rewards = Tensor::from_vec(rewards, (m, rows, 1), dev)?;
+            let next_a = smoothed_action(
+                config,
+                &per_member(&target_actor_net.forward(&mb.next_obs)?, m)?,
+                &Tensor::stack(&noises, 0)?,
+            )?;
+            let next_q = target.forward(&twice(&obs_actions(
+                &per_member(&mb.next_obs, m)?,
+                &next_a,
+            )?)?)?;
+            let y = twice(&bellman(config, &mb, &rewards, &twin_min(&next_q)?)?)?;
+            let q = online.forward(&per_member(&mb.obs_actions()?, 2 * m)?)?;
+            critics.step(&regression_losses(&q, &mb, &y)?.backward()?, config.tau)?;
+            if let (Some(grads), Some(c)) = (actor_grads, coeffs) {
+                step_along(&mut actor, &grads, &c)?;
+                actor_target.soft_update(&actor.params, config.tau)?;
+            }
+        }
+        let (q, adam, q_target) =
+            critics.read(|k| format!("twin {} of objective {}", k / m + 1, k % m))?;
+        for (i, c) in s.critics.iter_mut().enumerate() {
+            for k in 0..2 {
+                c.online[k].0.clone_from(&q[k * m + i]);
+                c.adam[k] = adam[k * m + i].clone();
+                c.target[k].0.clone_from(&q_target[k * m + i]);
+            }
+        }
+        actor.store(&mut s.actor.0, &mut s.actor_adam)?;
+        s.actor_target.0 = actor_target.to_flat()?;
+        Ok(())
     }
 }

@@ -198,3 +198,50 @@ fn stacked_offspring_are_the_per_task_ones() {
         .unwrap_err();
     assert!(e.to_string().contains("1 parents, 3 seeds"), "{e}");
 }
+
+/// The stacked critics (the path off the CPU) train every objective's
+/// twin critic and the greedy actor as the CPU's per-twin tasks do, within
+/// float rounding, and keep its draws: the step counts agree.
+#[test]
+fn stacked_critics_train_as_the_per_twin_ones() {
+    let layout = MlpLayout::new(3, &[4], 2);
+    let emitter = OmgMegaEmitter::new(&config().algo_configs(), &layout, 2, &Device::Cpu);
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    let mut state = emitter.init_state(&mut rng);
+    let archive = one_elite_archive(&layout, 2, &mut rng);
+    tell_40_steps(&emitter, &mut state, &archive, &mut rng);
+    let (mut each, mut stacked) = (state.clone(), state.clone());
+    emitter
+        .train(&mut each, 5, &mut ChaCha8Rng::seed_from_u64(7))
+        .unwrap();
+    emitter
+        .stacked_train(&mut stacked, 5, &mut ChaCha8Rng::seed_from_u64(7))
+        .unwrap();
+    assert_ne!(each.critics, state.critics, "trained");
+    assert_ne!(each.actor, state.actor, "the actor stepped");
+    assert_eq!(
+        (stacked.steps, stacked.actor_adam.step),
+        (each.steps, each.actor_adam.step)
+    );
+    for (i, (a, b)) in stacked.critics.iter().zip(&each.critics).enumerate() {
+        for k in 0..2 {
+            crate::testing::assert_close(
+                &a.online[k].0,
+                &b.online[k].0,
+                &format!("critic {i}.{k}"),
+            );
+            crate::testing::assert_close(
+                &a.target[k].0,
+                &b.target[k].0,
+                &format!("target {i}.{k}"),
+            );
+            assert_eq!(a.adam[k].step, b.adam[k].step);
+        }
+    }
+    crate::testing::assert_close(&stacked.actor.0, &each.actor.0, "actor");
+    crate::testing::assert_close(
+        &stacked.actor_target.0,
+        &each.actor_target.0,
+        "actor target",
+    );
+}

@@ -7,6 +7,8 @@
 //! Shapes: `obs [batch, obs_dim]`, `actions [batch, act_dim]`, per-row
 //! scalars `[batch, 1]`.
 
+pub(crate) mod stacked;
+
 use std::sync::OnceLock;
 
 use candle_core::{Device, Module, Result, Tensor, TensorId};
