@@ -6,7 +6,7 @@
 //! per representation (faster on its cores, and bit-stable).
 //!
 //! The stacks, `n` representations, twins twin-major (member `k * n + i`
-//! is twin `k` of representation `i`):
+//! is twin `k + 1`, `Q_1` or `Q_2`, of representation `i`):
 //! * representations, greedy parts and their targets: `n` each;
 //! * twin critics and their targets: `2n`;
 //! * twin PeVFAs and their targets: `2n`;

@@ -760,6 +760,24 @@ fn largest_gap(a: &CcqdState, b: &CcqdState) -> (f32, String) {
     };
     for (i, (u, v)) in a.units.iter().zip(&b.units).enumerate() {
         cmp(format!("rep {i}"), &u.rep.0, &v.rep.0);
+        cmp(
+            format!("rep {i}'s first moment"),
+            u.rep_adam.first_moment(),
+            v.rep_adam.first_moment(),
+        );
+        for k in 0..2 {
+            let moment = |a: &Adam| a.first_moment().to_vec();
+            cmp(
+                format!("critic {i}.{k}'s first moment"),
+                &moment(&u.q.adam[k]),
+                &moment(&v.q.adam[k]),
+            );
+            cmp(
+                format!("pevfa {i}.{k}'s first moment"),
+                &moment(&u.pevfa_adam[k]),
+                &moment(&v.pevfa_adam[k]),
+            );
+        }
         cmp(format!("rep target {i}"), &u.rep_target.0, &v.rep_target.0);
         cmp(format!("greedy {i}"), &u.greedy.0, &v.greedy.0);
         cmp(

@@ -102,8 +102,8 @@ impl OmgMegaEmitter {
 
 impl OmgMegaEmitter {
     /// `train`'s `steps` TD3 steps with every objective's twin critic in
-    /// one stack (twin-major: member `k * m + i` is twin `k` of objective
-    /// `i`): per step one pass of all of them, on objective `i`'s rewards
+    /// one stack (twin-major: member `k * m + i` is twin `k + 1`, `Q_1` or
+    /// `Q_2`, of objective `i`): per step one pass of all of them, on objective `i`'s rewards
     /// and target noise, and one Adam step of the stack. The greedy actor
     /// steps as in `train`, through the `Q_1`s as they were before the
     /// critics' step. The same draws in the same order as `train`.
@@ -118,6 +118,11 @@ impl OmgMegaEmitter {
         }
         let (nets, config, d) = (&self.base.nets, &self.base.td3, self.desc_dim);
         let (dev, m) = (&nets.device, s.critics.len());
+        if m != 1 + d {
+            candle_core::bail!(
+                "OMG-MEGA: {m} critics in the state for 1 + {d} objectives (fitness and each descriptor dimension)"
+            );
+        }
         let twins = |k: usize| s.critics.iter().map(move |c| (c, k));
         let both = || twins(0).chain(twins(1));
         let mut critics = TrainedStack::load(
@@ -188,8 +193,12 @@ impl OmgMegaEmitter {
                 actor_target.soft_update(&actor.params, config.tau)?;
             }
         }
+        // Everything read back before anything is written.
         let (q, adam, q_target) =
             critics.read(|k| format!("twin {} of objective {}", k / m + 1, k % m))?;
+        let (mut actor_flat, mut actor_adam) = (Vec::new(), s.actor_adam.clone());
+        actor.store(&mut actor_flat, &mut actor_adam)?;
+        let actor_target_flat = actor_target.to_flat()?;
         for (i, c) in s.critics.iter_mut().enumerate() {
             for k in 0..2 {
                 c.online[k].0.clone_from(&q[k * m + i]);
@@ -197,8 +206,7 @@ impl OmgMegaEmitter {
                 c.target[k].0.clone_from(&q_target[k * m + i]);
             }
         }
-        actor.store(&mut s.actor.0, &mut s.actor_adam)?;
-        s.actor_target.0 = actor_target.to_flat()?;
+        (s.actor.0, s.actor_adam, s.actor_target.0) = (actor_flat, actor_adam, actor_target_flat);
         Ok(())
     }
 }

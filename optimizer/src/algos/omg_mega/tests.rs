@@ -210,6 +210,10 @@ fn stacked_critics_train_as_the_per_twin_ones() {
     let mut state = emitter.init_state(&mut rng);
     let archive = one_elite_archive(&layout, 2, &mut rng);
     tell_40_steps(&emitter, &mut state, &archive, &mut rng);
+    // Episode ends too, so that the targets' `1 - done` is compared.
+    let mut ends = evaluation(40, features).transitions;
+    ends.iter_mut().step_by(3).for_each(|t| t.terminated = true);
+    state.buffer.push(&ends).unwrap();
     let (mut each, mut stacked) = (state.clone(), state.clone());
     emitter
         .train(&mut each, 5, &mut ChaCha8Rng::seed_from_u64(7))
@@ -236,6 +240,11 @@ fn stacked_critics_train_as_the_per_twin_ones() {
                 &format!("target {i}.{k}"),
             );
             assert_eq!(a.adam[k].step, b.adam[k].step);
+            crate::testing::assert_close(
+                a.adam[k].first_moment(),
+                b.adam[k].first_moment(),
+                &format!("critic {i}.{k}'s first moment"),
+            );
         }
     }
     crate::testing::assert_close(&stacked.actor.0, &each.actor.0, "actor");
