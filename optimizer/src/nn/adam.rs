@@ -336,14 +336,23 @@ impl Trainable {
     }
 
     fn apply(&mut self, grad_of: impl Fn(&Var) -> Result<Option<Tensor>>) -> Result<()> {
+        // A variable's gradient records the ops that made it (from the
+        // forward pass's activations): off the CPU it is detached, so that
+        // nothing a step keeps (the flat moments, the health flag) holds
+        // that graph alive into the next. The CPU's step keeps only values.
+        let keeps_tensors = matches!(self.moments, Moments::Device { .. });
         let grads = self
             .params
             .vars()
             .iter()
-            // A variable's gradient records the ops that made it (from the
-            // forward pass's activations): detached, nothing kept of this
-            // step holds that graph alive into the next.
-            .map(|p| grad_of(p)?.map(|g| g.detach().contiguous()).transpose())
+            .map(|p| {
+                grad_of(p)?
+                    .map(|g| match keeps_tensors {
+                        true => g.detach().contiguous(),
+                        false => g.contiguous(),
+                    })
+                    .transpose()
+            })
             .collect::<Result<Vec<_>>>()?;
         // A NaN or infinite gradient would make every parameter NaN and,
         // through the archive, every offspring after it: refuse the step
