@@ -163,16 +163,23 @@ fn each_critic_regresses_on_its_own_objective() {
     }
 }
 
-/// The stacked arborescence (the path off the CPU) gives each offspring
-/// what its own task gives it on the CPU, within float rounding.
-#[test]
-fn stacked_offspring_are_the_per_task_ones() {
+/// An emitter of two descriptor dimensions, its state after one `tell` of
+/// [`tell_40_steps`], and its one-elite archive.
+fn told_once() -> (OmgMegaEmitter, OmgMegaState, Archive) {
     let layout = MlpLayout::new(3, &[4], 2);
     let emitter = OmgMegaEmitter::new(&config().algo_configs(), &layout, 2, &Device::Cpu);
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     let mut state = emitter.init_state(&mut rng);
     let archive = one_elite_archive(&layout, 2, &mut rng);
     tell_40_steps(&emitter, &mut state, &archive, &mut rng);
+    (emitter, state, archive)
+}
+
+/// The stacked arborescence (the path off the CPU) gives each offspring
+/// what its own task gives it on the CPU, within float rounding.
+#[test]
+fn stacked_offspring_are_the_per_task_ones() {
+    let (emitter, state, archive) = told_once();
     let parent = the_elite(&archive).to_vec();
     let parents = vec![parent.clone(); 3];
     let seeds = [4, 5, 4];
@@ -204,12 +211,7 @@ fn stacked_offspring_are_the_per_task_ones() {
 /// float rounding, and keep its draws: the step counts agree.
 #[test]
 fn stacked_critics_train_as_the_per_twin_ones() {
-    let layout = MlpLayout::new(3, &[4], 2);
-    let emitter = OmgMegaEmitter::new(&config().algo_configs(), &layout, 2, &Device::Cpu);
-    let mut rng = ChaCha8Rng::seed_from_u64(1);
-    let mut state = emitter.init_state(&mut rng);
-    let archive = one_elite_archive(&layout, 2, &mut rng);
-    tell_40_steps(&emitter, &mut state, &archive, &mut rng);
+    let (emitter, mut state, _) = told_once();
     // Episode ends too, so that the targets' `1 - done` is compared.
     let mut ends = evaluation(40, features).transitions;
     ends.iter_mut().step_by(3).for_each(|t| t.terminated = true);
