@@ -208,6 +208,27 @@ impl OmgMegaEmitter {
         )
     }
 
+    /// One TD3 step's draws, in the order both training paths take them:
+    /// the minibatch (into `batch`), the `m` critics' target noises, and on
+    /// the greedy actor's steps (every `policy_delay`-th, counted in
+    /// `s.steps`) its coefficients.
+    fn draw_step(
+        &self,
+        s: &mut OmgMegaState,
+        m: usize,
+        batch: &mut Batch,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<(Vec<Tensor>, Option<Vec<f32>>)> {
+        let (nets, config) = (&self.base.nets, &self.base.td3);
+        s.buffer.sample_into(rng, config.batch_size, batch);
+        let noises = (0..m)
+            .map(|_| target_noise(nets, config, config.batch_size, rng))
+            .collect::<Result<Vec<_>>>()?;
+        let actor_step = s.steps.is_multiple_of(config.policy_delay.max(1) as u64);
+        s.steps += 1;
+        Ok((noises, actor_step.then(|| coefficients(m, rng))))
+    }
+
     /// `steps` TD3 steps of every objective's critic and the greedy actor
     /// (off the CPU with the critics as one stack: `stacked.rs`).
     fn train(&self, s: &mut OmgMegaState, steps: usize, rng: &mut ChaCha8Rng) -> Result<()> {
@@ -231,13 +252,7 @@ impl OmgMegaEmitter {
         let actor_net = nets.actor.build(&actor.params.trainable())?;
         let mut batch = Batch::default();
         for _ in 0..steps {
-            s.buffer.sample_into(rng, config.batch_size, &mut batch);
-            let noises = (0..twins.len())
-                .map(|_| target_noise(nets, config, config.batch_size, rng))
-                .collect::<Result<Vec<_>>>()?;
-            let actor_step = s.steps.is_multiple_of(config.policy_delay.max(1) as u64);
-            s.steps += 1;
-            let coeffs = actor_step.then(|| coefficients(twins.len(), rng));
+            let (noises, coeffs) = self.draw_step(s, twins.len(), &mut batch, rng)?;
             let mb = MiniBatch::new(nets, &batch)?;
             let next_actions = target_actor_net.forward(&mb.next_obs)?;
             // The actor's gradients go through the critics before they move.

@@ -16,7 +16,7 @@ use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::stacked::{
     bellman, obs_actions, per_member, regression_losses, twice, twin_min,
 };
-use crate::learn::td3::{q_value, smoothed_action, target_noise, MiniBatch, OwnMinibatches};
+use crate::learn::td3::{q_value, smoothed_action, MiniBatch, OwnMinibatches};
 use crate::nn::ops::cat_columns;
 use crate::nn::stacked::{FiniteSoFar, Stack, TrainedStack};
 use crate::nn::{Adam, MlpNet, ParamSet, Trainable};
@@ -148,13 +148,7 @@ impl OmgMegaEmitter {
         let actor_net = nets.actor.build(&actor.params.trainable())?;
         let mut batch = Batch::default();
         for _ in 0..steps {
-            s.buffer.sample_into(rng, config.batch_size, &mut batch);
-            let noises = (0..m)
-                .map(|_| target_noise(nets, config, config.batch_size, rng))
-                .collect::<Result<Vec<_>>>()?;
-            let actor_step = s.steps.is_multiple_of(config.policy_delay.max(1) as u64);
-            s.steps += 1;
-            let coeffs = actor_step.then(|| coefficients(m, rng));
+            let (noises, coeffs) = self.draw_step(s, m, &mut batch, rng)?;
             let mb = MiniBatch::new(nets, &batch)?;
             // The actor's gradients go through the critics before they move:
             // objective i's is that of `-mean Q1_i(s, pi(s))`.
