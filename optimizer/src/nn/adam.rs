@@ -53,8 +53,9 @@ impl Adam {
 
 impl Adam {
     /// The states of a [`Stack`]'s members as the stack's, laid out as its
-    /// parameters. A stack steps its members together, so they must share
-    /// their step count and rate.
+    /// parameters, for a stack that steps its members together: they must
+    /// share their step count and rate ([`Trainable::load_members`] keeps
+    /// each one's; [`Trainable::store_members`] reads them back).
     pub fn join(stack: &Stack, members: &[&Adam]) -> Result<Adam> {
         let Some(first) = members.first() else {
             candle_core::bail!("{}: no optimiser states to stack", stack.what());
@@ -82,20 +83,6 @@ impl Adam {
             v: stack.join(&v)?,
         })
     }
-
-    /// [`Adam::join`]'s inverse.
-    pub fn split(&self, stack: &Stack) -> Result<Vec<Adam>> {
-        let (m, v) = (stack.split(&self.m)?, stack.split(&self.v)?);
-        Ok(m.into_iter()
-            .zip(v)
-            .map(|(m, v)| Adam {
-                lr: self.lr,
-                step: self.step,
-                m,
-                v,
-            })
-            .collect())
-    }
 }
 
 #[cfg(test)]
@@ -110,8 +97,48 @@ impl Adam {
 pub struct Trainable {
     pub params: ParamSet,
     moments: Moments,
-    lr: f32,
-    step: u32,
+    rates: Rates,
+}
+
+/// Adam's rate and step count.
+enum Rates {
+    /// The network's (or a stack's, whose members step together).
+    Shared { lr: f32, step: u32 },
+    /// Each member's own, for a stack whose members have their own rates
+    /// and step apart ([`Trainable::load_members`]).
+    PerMember(MemberRates),
+}
+
+struct MemberRates {
+    lr: Vec<f32>,
+    step: Vec<u32>,
+    /// Each flat value's member, a u32 `[values]` on the device.
+    of_value: Tensor,
+}
+
+impl MemberRates {
+    /// Counts the `active` members' step and gives, per member, whether it
+    /// steps, `lr / c1` and `1 / c2` (its own bias corrections), `[3, n]`.
+    fn advance(&mut self, active: &[bool]) -> Result<Tensor> {
+        let n = self.lr.len();
+        if active.len() != n {
+            candle_core::bail!("Adam: {} step flags for a stack of {n}", active.len());
+        }
+        let mut coefs = vec![0f32; 3 * n];
+        for (i, &on) in active.iter().enumerate() {
+            if !on {
+                // Masked out: these values are never read.
+                coefs[2 * n + i] = 1.0;
+                continue;
+            }
+            self.step[i] += 1;
+            let u = AdamUpdate::at(self.lr[i], self.step[i]);
+            coefs[i] = 1.0;
+            coefs[n + i] = u.lr / u.c1;
+            coefs[2 * n + i] = 1.0 / u.c2;
+        }
+        Tensor::from_vec(coefs, (3, n), self.of_value.device())
+    }
 }
 
 /// On the CPU the moments stay flat host vectors, so that a step is one
@@ -197,9 +224,77 @@ impl Trainable {
         Ok(Trainable {
             params,
             moments,
-            lr: adam.lr,
-            step: adam.step,
+            rates: Rates::Shared {
+                lr: adam.lr,
+                step: adam.step,
+            },
         })
+    }
+
+    /// The members `members` of `stack` (flat, each in the member's layout)
+    /// as one network in the stack's layout, each with its own optimiser
+    /// state `adams` (rate, step count, moments), stepped by candle's
+    /// element-wise ops: a stack whose members have their own rates and
+    /// step apart ([`Self::step_members`]).
+    pub fn load_members(
+        stack: &Stack,
+        members: &[&[f32]],
+        adams: &[&Adam],
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        if adams.len() != stack.len() {
+            candle_core::bail!(
+                "{}: {} optimiser states for a stack of {}",
+                stack.what(),
+                adams.len(),
+                stack.len()
+            );
+        }
+        let moments = |which: fn(&Adam) -> &[f32]| {
+            stack.join(&adams.iter().map(|a| which(a)).collect::<Vec<_>>())
+        };
+        // The rate and count here are placeholders: each member's are kept below.
+        let joined = Adam {
+            lr: 0.0,
+            step: 0,
+            m: moments(|a| &a.m)?,
+            v: moments(|a| &a.v)?,
+        };
+        let mut t = Self::load_elementwise(&stack.shapes(), &stack.join(members)?, &joined, dev)?;
+        let of_value = stack.member_of_values();
+        t.rates = Rates::PerMember(MemberRates {
+            lr: adams.iter().map(|a| a.lr).collect(),
+            step: adams.iter().map(|a| a.step).collect(),
+            of_value: Tensor::from_vec(of_value.clone(), of_value.len(), dev)?,
+        });
+        Ok(t)
+    }
+
+    /// The members of `stack` (as these parameters were loaded: with
+    /// [`Self::load_members`], or in the stack's layout with one rate),
+    /// read back: each one's parameters and optimiser state; an error, and
+    /// nothing read, if a step diverged.
+    pub fn store_members(&self, stack: &Stack) -> Result<(Vec<Vec<f32>>, Vec<Adam>)> {
+        let flat = self.flat()?;
+        let (m, v) = match &self.moments {
+            Moments::Host { m, v, .. } => (m.clone(), v.clone()),
+            Moments::Device { m, v, .. } => (m.to_vec1()?, v.to_vec1()?),
+        };
+        let (m, v) = (stack.split(&m)?, stack.split(&v)?);
+        let rate = |i: usize| match &self.rates {
+            Rates::Shared { lr, step } => (*lr, *step),
+            Rates::PerMember(r) => (r.lr[i], r.step[i]),
+        };
+        let adams = m
+            .into_iter()
+            .zip(v)
+            .enumerate()
+            .map(|(i, (m, v))| {
+                let (lr, step) = rate(i);
+                Adam { lr, step, m, v }
+            })
+            .collect();
+        Ok((stack.split(&flat)?, adams))
     }
 
     /// The trained parameters, flat; an error if a step diverged (on the
@@ -214,7 +309,12 @@ impl Trainable {
     }
 
     /// Writes the parameters and moments back (nothing, if a step diverged).
+    /// A stack with a rate per member is read per member
+    /// ([`Self::store_members`]).
     pub fn store(&self, flat: &mut Vec<f32>, adam: &mut Adam) -> Result<()> {
+        let Rates::Shared { step, .. } = self.rates else {
+            candle_core::bail!("Adam: a stack with a rate per member is stored per member");
+        };
         *flat = self.flat()?;
         match &self.moments {
             Moments::Host { m, v, .. } => {
@@ -226,14 +326,22 @@ impl Trainable {
                 adam.v = v.to_vec1()?;
             }
         }
-        adam.step = self.step;
+        adam.step = step;
         Ok(())
     }
 
     /// One Adam step on the gradients `grads` holds for these parameters
     /// (a parameter without one has gradient 0, as in optax).
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
-        self.apply(|p| Ok(grads.get(p.as_tensor()).cloned()))
+        self.apply(|p| Ok(grads.get(p.as_tensor()).cloned()), None)
+    }
+
+    /// One Adam step of the members that are `active` (one flag each) of a
+    /// stack loaded with [`Self::load_members`], each at its own rate and
+    /// step count; the others keep their parameters, moments and count, and
+    /// their gradients count for nothing (not even the divergence check).
+    pub fn step_members(&mut self, grads: &GradStore, active: &[bool]) -> Result<()> {
+        self.apply(|p| Ok(grads.get(p.as_tensor()).cloned()), Some(active))
     }
 
     /// The root mean square of `grads` over every parameter (a parameter
@@ -253,19 +361,22 @@ impl Trainable {
     /// One Adam step on the weighted sum `sum_i w_i g_i` of several
     /// gradients of these parameters (OMG-MEGA's combined direction).
     pub fn step_weighted(&mut self, grads: &[(f32, &GradStore)]) -> Result<()> {
-        self.apply(|p| {
-            let mut sum: Option<Tensor> = None;
-            for (w, g) in grads {
-                if let Some(g) = g.get(p.as_tensor()) {
-                    let term = g.affine(*w as f64, 0.0)?;
-                    sum = Some(match sum {
-                        None => term,
-                        Some(s) => (s + term)?,
-                    });
+        self.apply(
+            |p| {
+                let mut sum: Option<Tensor> = None;
+                for (w, g) in grads {
+                    if let Some(g) = g.get(p.as_tensor()) {
+                        let term = g.affine(*w as f64, 0.0)?;
+                        sum = Some(match sum {
+                            None => term,
+                            Some(s) => (s + term)?,
+                        });
+                    }
                 }
-            }
-            Ok(sum)
-        })
+                Ok(sum)
+            },
+            None,
+        )
     }
 
     /// One Adam step along `sum_i c_i g_i / rms(g_i)` for the `(c_i, g_i)`
@@ -314,28 +425,37 @@ impl Trainable {
     /// `grads`, each weight a tensor on the device that broadcasts against
     /// every parameter (a scalar, or `[n, 1, 1]`: one per member of a stack).
     pub(crate) fn step_along(&mut self, grads: &[(Tensor, &GradStore)]) -> Result<()> {
-        self.apply(|p| {
-            let mut sum: Option<Tensor> = None;
-            for (w, g) in grads {
-                if let Some(g) = g.get(p.as_tensor()) {
-                    let term = g.broadcast_mul(w)?;
-                    sum = Some(match sum {
-                        None => term,
-                        Some(s) => (s + term)?,
-                    });
+        self.apply(
+            |p| {
+                let mut sum: Option<Tensor> = None;
+                for (w, g) in grads {
+                    if let Some(g) = g.get(p.as_tensor()) {
+                        let term = g.broadcast_mul(w)?;
+                        sum = Some(match sum {
+                            None => term,
+                            Some(s) => (s + term)?,
+                        });
+                    }
                 }
-            }
-            Ok(sum)
-        })
+                Ok(sum)
+            },
+            None,
+        )
     }
 
     /// One Adam step with every gradient 0: what optax does to a network
     /// that took no part in the step's loss (its moments still move it).
     pub fn step_without_gradient(&mut self) -> Result<()> {
-        self.apply(|_| Ok(None))
+        self.apply(|_| Ok(None), None)
     }
 
-    fn apply(&mut self, grad_of: impl Fn(&Var) -> Result<Option<Tensor>>) -> Result<()> {
+    /// The step on `grad_of` each parameter; `active`: only those members
+    /// of a stack with a rate per member (`None`: all).
+    fn apply(
+        &mut self,
+        grad_of: impl Fn(&Var) -> Result<Option<Tensor>>,
+        active: Option<&[bool]>,
+    ) -> Result<()> {
         // A variable's gradient records the ops that made it (from the
         // forward pass's activations): off the CPU it is detached, so that
         // nothing a step keeps (the flat moments, the health flag) holds
@@ -364,14 +484,27 @@ impl Trainable {
                 candle_core::bail!("{DIVERGED}");
             }
         }
-        self.step += 1;
-        let u = AdamUpdate {
-            lr: self.lr,
-            c1: 1.0 - BETA1.powi(self.step as i32),
-            c2: 1.0 - BETA2.powi(self.step as i32),
+        // The bias corrections: the network's, or per member (whether it
+        // steps, `lr / c1`, `1 / c2`, `[3, n]`, gathered per value below).
+        let correction = match (&mut self.rates, active) {
+            (Rates::Shared { lr, step }, None) => {
+                *step += 1;
+                Correction::Shared(AdamUpdate::at(*lr, *step))
+            }
+            (Rates::Shared { .. }, Some(_)) => candle_core::bail!(
+                "Adam: a network with one rate steps as a whole (load a stack's members with their own rates to step some of them)"
+            ),
+            (Rates::PerMember(r), active) => {
+                let all = vec![true; r.lr.len()];
+                let coefs = r.advance(active.unwrap_or(&all))?;
+                Correction::PerValue(coefs.index_select(&r.of_value, 1)?)
+            }
         };
-        match &mut self.moments {
-            Moments::Host { m, v, ranges } => {
+        match (&mut self.moments, correction) {
+            (Moments::Host { .. }, Correction::PerValue(_)) => {
+                candle_core::bail!("Adam: rates per member are stepped on the device's path")
+            }
+            (Moments::Host { m, v, ranges }, Correction::Shared(u)) => {
                 for ((p, g), r) in self.params.vars().iter().zip(grads).zip(ranges.iter()) {
                     let op = FusedStep {
                         m: RefCell::new(&mut m[r.clone()]),
@@ -385,12 +518,15 @@ impl Trainable {
                     }
                 }
             }
-            Moments::Device {
-                m,
-                v,
-                ranges,
-                healthy,
-            } => {
+            (
+                Moments::Device {
+                    m,
+                    v,
+                    ranges,
+                    healthy,
+                },
+                correction,
+            ) => {
                 let vars = self.params.vars();
                 let flat = |ts: Vec<Tensor>| -> Result<Tensor> {
                     let ts = ts
@@ -405,12 +541,32 @@ impl Trainable {
                         .map(|(p, g)| g.map_or_else(|| p.as_tensor().zeros_like(), Ok))
                         .collect::<Result<_>>()?,
                 )?;
+                // Per value: whether its member steps (u8), and its rates.
+                let per_value = match &correction {
+                    Correction::Shared(_) => None,
+                    Correction::PerValue(c) => Some((c.get(0)?.ne(0.0)?, c.get(1)?, c.get(2)?)),
+                };
+                // A member that does not step has no gradient.
+                let g = match &per_value {
+                    Some((on, ..)) => on.where_cond(&g, &g.zeros_like()?)?,
+                    None => g,
+                };
                 // NaN compares false, and infinity is above f32::MAX.
                 let finite = g.sum_all()?.abs()?.le(f32::MAX as f64)?;
                 *healthy = (&*healthy * finite)?;
                 let p = flat(vars.iter().map(|v| v.as_tensor().clone()).collect())?;
-                let (p_new, m_new, v_new) = step_with_tensor_ops(&p, m, v, &g, &u)?;
-                let keep = healthy.broadcast_as(p.shape())?;
+                let (p_new, m_new, v_new, keep) = match (&correction, &per_value) {
+                    (Correction::Shared(u), _) => {
+                        let (p_new, m_new, v_new) = step_with_tensor_ops(&p, m, v, &g, u)?;
+                        (p_new, m_new, v_new, healthy.broadcast_as(p.shape())?)
+                    }
+                    (Correction::PerValue(_), Some((on, lr_c1, inv_c2))) => {
+                        let (p_new, m_new, v_new) =
+                            step_with_value_rates(&p, m, v, &g, lr_c1, inv_c2)?;
+                        (p_new, m_new, v_new, on.broadcast_mul(healthy)?)
+                    }
+                    (Correction::PerValue(_), None) => unreachable!("made above"),
+                };
                 *m = keep.where_cond(&m_new, m)?;
                 *v = keep.where_cond(&v_new, v)?;
                 let p_new = keep.where_cond(&p_new, &p)?;
@@ -479,11 +635,46 @@ fn step_with_tensor_ops(
     Ok((p_new, m_new, v_new))
 }
 
+/// [`step_with_tensor_ops`] with a rate and bias corrections per value
+/// (each its member's): `lr_c1 = lr / c1`, `inv_c2 = 1 / c2`, `[values]`.
+fn step_with_value_rates(
+    p: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    g: &Tensor,
+    lr_c1: &Tensor,
+    inv_c2: &Tensor,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let m_new = ((m * BETA1 as f64)? + (g * (1.0 - BETA1) as f64)?)?;
+    let v_new = ((v * BETA2 as f64)? + (g.sqr()? * (1.0 - BETA2) as f64)?)?;
+    let denom = ((&v_new * inv_c2)?.sqrt()? + EPS as f64)?;
+    let p_new = (p - ((&m_new * lr_c1)? / denom)?)?;
+    Ok((p_new, m_new, v_new))
+}
+
 /// The step's rate and bias corrections.
 struct AdamUpdate {
     lr: f32,
     c1: f32,
     c2: f32,
+}
+
+impl AdamUpdate {
+    /// At rate `lr`, for the `step`-th step (from 1).
+    fn at(lr: f32, step: u32) -> Self {
+        AdamUpdate {
+            lr,
+            c1: 1.0 - BETA1.powi(step as i32),
+            c2: 1.0 - BETA2.powi(step as i32),
+        }
+    }
+}
+
+/// The bias corrections of a step: the network's, or each value's
+/// member's (`[3, values]`: whether it steps, `lr / c1`, `1 / c2`).
+enum Correction {
+    Shared(AdamUpdate),
+    PerValue(Tensor),
 }
 
 /// One tensor's step in one pass, in place: the moments (host slices) fold
@@ -795,6 +986,99 @@ mod tests {
         }
         assert_ne!(pa, flat);
         assert_ne!(pa[6..], flat[6..], "the bias moved once it had a gradient");
+    }
+
+    /// A stack loaded with each member's own rate and step count steps
+    /// each member as it steps alone, and a member left out of a step
+    /// keeps its parameters, moments and count (PBT-ME's agents: each at
+    /// its rates, for its number of updates).
+    #[test]
+    fn stack_members_step_at_their_own_rates_and_apart() {
+        let member: Shapes = vec![("w".into(), vec![2, 3]), ("b".into(), vec![3])];
+        let stack = Stack::new(member.clone(), 2, "test member");
+        let flat =
+            |k: usize| -> Vec<f32> { (0..9).map(|i| ((i + 5 * k) as f32 * 0.7).cos()).collect() };
+        // Member 1 arrives with a step already taken, at another rate.
+        let mut adams = [Adam::new(9, 1e-2), Adam::new(9, 3e-3)];
+        adams[1].step = 4;
+        adams[1].m = vec![0.01; 9];
+        adams[1].v = vec![0.002; 9];
+        let x = |k: usize| -> Vec<f32> { (0..6).map(|i| ((i * (k + 2)) as f32).sin()).collect() };
+        let mut alone: Vec<Trainable> = (0..2)
+            .map(|k| Trainable::load(&member, &flat(k), &adams[k], &Device::Cpu).unwrap())
+            .collect();
+        let members = [flat(0), flat(1)];
+        let members: Vec<&[f32]> = members.iter().map(Vec::as_slice).collect();
+        let mut stacked =
+            Trainable::load_members(&stack, &members, &[&adams[0], &adams[1]], &Device::Cpu)
+                .unwrap();
+        // `sum(w * x_k) + sum(b^2)` for member k.
+        let loss = |w: &Tensor, b: &Tensor, x: &[f32], shape: &[usize]| {
+            let x = Tensor::from_slice(x, shape, &Device::Cpu).unwrap();
+            ((w * x).unwrap().sum_all().unwrap() + b.sqr().unwrap().sum_all().unwrap()).unwrap()
+        };
+        for active in [[true, true], [true, false], [false, true], [true, true]] {
+            for (k, t) in alone.iter_mut().enumerate() {
+                if active[k] {
+                    let [w, b] = t.params.vars() else {
+                        unreachable!()
+                    };
+                    t.step(
+                        &loss(w.as_tensor(), b.as_tensor(), &x(k), &[2, 3])
+                            .backward()
+                            .unwrap(),
+                    )
+                    .unwrap();
+                }
+            }
+            let [w, b] = stacked.params.vars() else {
+                unreachable!()
+            };
+            let both: Vec<f32> = x(0).into_iter().chain(x(1)).collect();
+            let grads = loss(w.as_tensor(), b.as_tensor(), &both, &[2, 2, 3])
+                .backward()
+                .unwrap();
+            stacked.step_members(&grads, &active).unwrap();
+        }
+        let (params, states) = stacked.store_members(&stack).unwrap();
+        for k in 0..2 {
+            let (mut p, mut a) = (Vec::new(), Adam::new(0, 0.0));
+            alone[k].store(&mut p, &mut a).unwrap();
+            assert_eq!(
+                (states[k].lr, states[k].step),
+                (adams[k].lr, a.step),
+                "member {k}"
+            );
+            for (x, y) in params[k]
+                .iter()
+                .zip(&p)
+                .chain(states[k].m.iter().zip(&a.m))
+                .chain(states[k].v.iter().zip(&a.v))
+            {
+                assert!((x - y).abs() < 1e-6, "member {k}: {x} vs {y}");
+            }
+            assert_ne!(params[k], flat(k), "member {k} moved");
+        }
+        assert_eq!((states[0].step, states[1].step), (3, 4 + 3));
+        // A network of one rate steps whole, and a stack of rates per member
+        // is read per member.
+        let mut one =
+            Trainable::load_elementwise(&member, &flat(0), &adams[0], &Device::Cpu).unwrap();
+        let g = {
+            let [w, b] = one.params.vars() else {
+                unreachable!()
+            };
+            loss(w.as_tensor(), b.as_tensor(), &x(0), &[2, 3])
+                .backward()
+                .unwrap()
+        };
+        assert!(one.step_members(&g, &[true]).is_err());
+        let (mut p, mut a) = (Vec::new(), Adam::new(0, 0.0));
+        assert!(stacked.store(&mut p, &mut a).is_err());
+        assert!(
+            stacked.step_members(&g, &[true]).is_err(),
+            "one flag for two members"
+        );
     }
 
     /// The fused CPU step and the tensor-op step give the same parameters

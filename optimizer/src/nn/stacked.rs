@@ -125,6 +125,31 @@ impl Stack {
         Ok(members)
     }
 
+    /// Each value's member in the stack's flat order (as [`Stack::join`]
+    /// lays them out).
+    pub(crate) fn member_of_values(&self) -> Vec<u32> {
+        let mut of = Vec::with_capacity(self.member_len() * self.n);
+        for r in self.ranges() {
+            for k in 0..self.n as u32 {
+                of.extend(std::iter::repeat_n(k, r.len()));
+            }
+        }
+        of
+    }
+
+    /// Per member, whether it is `active`: a u8 `[n]` on `dev`.
+    pub(crate) fn flags(&self, active: &[bool], dev: &candle_core::Device) -> Result<Tensor> {
+        if active.len() != self.n {
+            candle_core::bail!(
+                "{}: {} step flags for a stack of {}",
+                self.what,
+                active.len(),
+                self.n
+            );
+        }
+        Tensor::from_vec(active.iter().map(|&a| a as u8).collect(), self.n, dev)
+    }
+
     fn member_len(&self) -> usize {
         super::params::num_values(&self.member)
     }
@@ -264,6 +289,26 @@ impl FiniteSoFar {
         Ok(())
     }
 
+    /// [`Self::note`] for a step of only the members flagged in `active`
+    /// (a u8 `[n]`, [`Stack::flags`]): the others' gradients count for
+    /// nothing.
+    pub fn note_members(
+        &mut self,
+        stack: &Stack,
+        vars: &[candle_core::Var],
+        grads: &candle_core::backprop::GradStore,
+        active: &Tensor,
+    ) -> Result<()> {
+        if let Some(f) = stack.finite_members(vars, grads)? {
+            let f = f.maximum(&active.eq(0u8)?)?;
+            self.0 = Some(match self.0.take() {
+                None => f,
+                Some(t) => (t * f)?,
+            });
+        }
+        Ok(())
+    }
+
     /// The flags, read back (1: finite); `None` if no step had gradients.
     pub fn read(&self) -> Result<Option<Vec<u8>>> {
         self.0.as_ref().map(|f| f.to_vec1::<u8>()).transpose()
@@ -284,8 +329,6 @@ impl FiniteSoFar {
 /// member's gradients have all been finite so far.
 pub struct TrainedStack {
     pub stack: Stack,
-    /// The members' (shared) learning rate.
-    lr: f32,
     pub online: Trainable,
     pub target: ParamSet,
     finite: FiniteSoFar,
@@ -302,13 +345,34 @@ impl TrainedStack {
         targets: &[&[f32]],
         dev: &candle_core::Device,
     ) -> Result<Self> {
-        let shapes = stack.shapes();
         let adam = Adam::join(&stack, adams)?;
-        let online = Trainable::load_elementwise(&shapes, &stack.join(members)?, &adam, dev)?;
-        let target = ParamSet::from_flat(&shapes, &stack.join(targets)?, dev)?;
+        let online =
+            Trainable::load_elementwise(&stack.shapes(), &stack.join(members)?, &adam, dev)?;
+        Self::with_targets(stack, online, targets, dev)
+    }
+
+    /// As [`Self::load`], each member with its own rate and step count, so
+    /// that they may step apart ([`Self::step_members`]).
+    pub fn load_members(
+        stack: Stack,
+        members: &[&[f32]],
+        adams: &[&Adam],
+        targets: &[&[f32]],
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let online = Trainable::load_members(&stack, members, adams, dev)?;
+        Self::with_targets(stack, online, targets, dev)
+    }
+
+    fn with_targets(
+        stack: Stack,
+        online: Trainable,
+        targets: &[&[f32]],
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let target = ParamSet::from_flat(&stack.shapes(), &stack.join(targets)?, dev)?;
         Ok(TrainedStack {
             stack,
-            lr: adam.lr,
             online,
             target,
             finite: FiniteSoFar::default(),
@@ -321,6 +385,27 @@ impl TrainedStack {
             .note(&self.stack, self.online.params.vars(), grads)?;
         self.online.step(grads)?;
         self.target.soft_update(&self.online.params, tau)
+    }
+
+    /// One Adam step of the members flagged in `active` (one flag each;
+    /// for [`Self::load_members`]'s stacks), then their targets' soft
+    /// update; the others stay as they are.
+    pub fn step_members(&mut self, grads: &GradStore, tau: f32, active: &[bool]) -> Result<()> {
+        let vars = self.online.params.vars();
+        let Some(dev) = vars.first().map(|v| v.device().clone()) else {
+            return Ok(());
+        };
+        let flags = self.stack.flags(active, &dev)?;
+        self.finite.note_members(&self.stack, vars, grads, &flags)?;
+        self.online.step_members(grads, active)?;
+        for (t, o) in self.target.vars().iter().zip(self.online.params.vars()) {
+            let mixed = ((t.as_tensor() * (1.0 - tau) as f64)? + (o.as_tensor() * tau as f64)?)?;
+            let mut member = vec![1; t.rank()];
+            member[0] = self.stack.len();
+            let on = flags.reshape(member)?.broadcast_as(t.shape())?;
+            t.set(&on.where_cond(&mixed, t.as_tensor())?)?;
+        }
+        Ok(())
     }
 
     /// One step on zero gradients (the moments still move the members),
@@ -343,14 +428,8 @@ impl TrainedStack {
                 candle_core::bail!("{}: {}: {}", self.stack.what(), bad.join(", "), DIVERGED);
             }
         }
-        let mut adam = Adam::new(0, self.lr);
-        let mut flat = Vec::new();
-        self.online.store(&mut flat, &mut adam)?;
-        Ok((
-            self.stack.split(&flat)?,
-            adam.split(&self.stack)?,
-            self.stack.split(&self.target.to_flat()?)?,
-        ))
+        let (online, adams) = self.online.store_members(&self.stack)?;
+        Ok((online, adams, self.stack.split(&self.target.to_flat()?)?))
     }
 }
 
@@ -618,5 +697,51 @@ mod tests {
             "{e}"
         );
         assert!(s.diverged(&[1, 1, 1]).is_none());
+    }
+
+    /// A stack of members with their own rates steps only the members
+    /// flagged, and only their targets move towards them.
+    #[test]
+    fn a_member_left_out_of_a_step_keeps_its_network_and_target() {
+        let (dev, n, tau) = (Device::Cpu, 2, 0.25);
+        let m = members(n);
+        let targets: Vec<Vec<f32>> = m
+            .iter()
+            .map(|p| p.iter().map(|x| x * 0.5).collect())
+            .collect();
+        let adams = [Adam::new(m[0].len(), 1e-2), Adam::new(m[0].len(), 1e-3)];
+        let mut s = TrainedStack::load_members(
+            Stack::of_mlp(&mlp(), n, "test member"),
+            &[&m[0], &m[1]],
+            &[&adams[0], &adams[1]],
+            &[&targets[0], &targets[1]],
+            &dev,
+        )
+        .unwrap();
+        let net = s
+            .stack
+            .build_mlp(&mlp(), &s.online.params.trainable())
+            .unwrap();
+        let x = Tensor::ones((n, 2, 3), candle_core::DType::F32, &dev).unwrap();
+        let grads = net
+            .forward(&x)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        s.step_members(&grads, tau, &[true, false]).unwrap();
+        let (online, adams, target) = s.read(|k| format!("member {k}")).unwrap();
+        assert_ne!(online[0], m[0]);
+        assert_eq!(
+            (online[1].clone(), adams[1].step),
+            (m[1].clone(), 0),
+            "member 1 left out"
+        );
+        assert_eq!(target[1], targets[1], "and its target too");
+        for ((t, o), t0) in target[0].iter().zip(&online[0]).zip(&targets[0]) {
+            assert!((t - ((1.0 - tau) * t0 + tau * o)).abs() < 1e-6);
+        }
+        assert_eq!(adams[0].step, 1);
     }
 }

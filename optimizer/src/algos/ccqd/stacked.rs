@@ -366,7 +366,7 @@ impl CcqdEmitter {
         let q = u
             .critic_net
             .forward(&per_member(&b.obs_actions()?, 2 * n)?)?;
-        let grads = regression_losses(&q, b, &y)?.backward()?;
+        let grads = regression_losses(&q, &b.not_truncated, &y)?.backward()?;
         u.critic.step(&grads, self.td3.tau)?;
         // Phase 3: the actors, then their targets.
         if let Some(g) = actor_grads {
@@ -465,7 +465,7 @@ impl CcqdEmitter {
         let q = on
             .head
             .forward_from(&sa_w.index_select(&twins, 0)?, &on.chi(&rows)?)?;
-        let grads = regression_losses(&q, b, &y)?.backward()?;
+        let grads = regression_losses(&q, &b.not_truncated, &y)?.backward()?;
         family.step(&grads, self.td3.tau)
     }
 }

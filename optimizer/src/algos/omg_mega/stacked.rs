@@ -181,7 +181,10 @@ impl OmgMegaEmitter {
             )?)?)?;
             let y = twice(&bellman(config, &mb, &rewards, &twin_min(&next_q)?)?)?;
             let q = online.forward(&per_member(&mb.obs_actions()?, 2 * m)?)?;
-            critics.step(&regression_losses(&q, &mb, &y)?.backward()?, config.tau)?;
+            critics.step(
+                &regression_losses(&q, &mb.not_truncated, &y)?.backward()?,
+                config.tau,
+            )?;
             if let (Some(grads), Some(c)) = (actor_grads, coeffs) {
                 step_along(&mut actor, &grads, &c)?;
                 actor_target.soft_update(&actor.params, config.tau)?;

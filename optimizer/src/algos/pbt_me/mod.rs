@@ -71,6 +71,7 @@ use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::eval::evaluator::Envs;
 use crate::learn::replay::buffer::ReplayBuffer;
 use crate::learn::replay::transition::Transition;
+use crate::learn::sac::stacked::AgentTraining;
 use crate::learn::sac::{self, Genome, Hyper, SacNets, SacSettings, MIN_STD};
 use crate::policy::stochastic::Exploration;
 use crate::policy::{MlpLayout, PolicyLayout};
@@ -112,6 +113,9 @@ pub struct PbtMeEmitter {
     sac: SacSettings,
     iso_sigma: f32,
     line_sigma: f32,
+    /// Train the agents as one stack (`sac::stacked`): off the CPU, or in
+    /// tests that compare the two paths.
+    stacked: bool,
 }
 
 /// `floor(n * fraction)`, as QDax's `int(...)`, robust to `f32` fractions
@@ -132,6 +136,7 @@ impl PbtMeEmitter {
             },
             iso_sigma: config.me.iso_sigma,
             line_sigma: config.me.line_sigma,
+            stacked: !device.is_cpu(),
         }
     }
 
@@ -213,7 +218,8 @@ impl PbtMeEmitter {
         Ok(())
     }
 
-    /// Each agent collects its episodes, then trains on its buffer.
+    /// Each agent collects its episodes, then trains on its buffer: on the
+    /// CPU one task each, elsewhere all as one stack (the same math).
     fn train(
         &self,
         s: &mut PbtMeState,
@@ -240,32 +246,54 @@ impl PbtMeEmitter {
         }
         let seeds: Vec<u64> = s.agents.iter().map(|_| rng.random()).collect();
         let per_step = self.pbt.updates_per_step as f64;
-        let stats = s
-            .agents
+        let updates: Vec<usize> = own
+            .iter()
+            .map(|mine| (per_step * mine.len() as f64).round() as usize)
+            .collect();
+        s.agents
             .par_iter_mut()
             .zip(own.par_iter())
-            .zip(seeds.par_iter())
-            .map(|((agent, mine), &seed)| {
-                agent.buffer.push(mine)?;
-                let updates = (per_step * mine.len() as f64).round() as usize;
-                let mut rng = ChaCha8Rng::seed_from_u64(seed);
-                let stats = sac::train(
-                    &self.nets,
-                    &self.sac,
-                    &mut agent.genome,
-                    &agent.buffer,
-                    updates,
-                    &mut rng,
-                )?;
-                Ok(stats)
-            })
-            .collect::<Result<Vec<_>, EmitterError>>()?;
+            .try_for_each(|(agent, mine)| agent.buffer.push(mine))?;
+        if self.stacked {
+            let mut agents: Vec<AgentTraining<'_>> = s
+                .agents
+                .iter_mut()
+                .zip(updates.iter().zip(&seeds))
+                .map(|(a, (&steps, &seed))| AgentTraining {
+                    genome: &mut a.genome,
+                    buffer: &a.buffer,
+                    steps,
+                    seed,
+                })
+                .collect();
+            sac::stacked::train(&self.nets, &self.sac, &mut agents)?;
+        } else {
+            s.agents
+                .par_iter_mut()
+                .zip(updates.par_iter().zip(seeds.par_iter()))
+                .try_for_each(|(agent, (&updates, &seed))| {
+                    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+                    sac::train(
+                        &self.nets,
+                        &self.sac,
+                        &mut agent.genome,
+                        &agent.buffer,
+                        updates,
+                        &mut rng,
+                    )
+                    .map(|_| ())
+                })?;
+        }
         let returns = ev.fitness.iter().sum::<f64>() / ev.fitness.len().max(1) as f64;
         tracing::debug!(
             env_steps = ev.env_steps,
             mean_return = returns,
-            mean_alpha =
-                stats.iter().map(|s| s.alpha as f64).sum::<f64>() / stats.len().max(1) as f64,
+            mean_alpha = s
+                .agents
+                .iter()
+                .map(|a| (a.genome.log_alpha as f64).exp())
+                .sum::<f64>()
+                / s.agents.len().max(1) as f64,
             "pbt-me agents trained"
         );
         Ok(())

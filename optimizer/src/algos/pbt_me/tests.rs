@@ -282,3 +282,41 @@ fn a_second_first_generation_starts_the_population_afresh() {
     }
     assert!(envs.calls.is_empty());
 }
+
+/// Off the CPU the agents train as one stack (`sac::stacked`): a
+/// generation told that way leaves every agent, buffer and all, where the
+/// CPU's one task per agent leaves it.
+#[test]
+fn agents_trained_as_a_stack_match_the_cpu_path() {
+    let per_agent = PbtMeEmitter::new(&config().algo_configs(), &layout(), &Device::Cpu);
+    let stacked = PbtMeEmitter {
+        stacked: true,
+        ..PbtMeEmitter::new(&config().algo_configs(), &layout(), &Device::Cpu)
+    };
+    let run = |emitter: &PbtMeEmitter| {
+        let mut rng = ChaCha8Rng::seed_from_u64(6);
+        let mut state = emitter.init_state(&mut rng);
+        let mut archive = archive();
+        for _ in 0..2 {
+            generation(
+                emitter,
+                &mut state,
+                &mut archive,
+                &mut FakeEnvs::default(),
+                &mut rng,
+            );
+        }
+        state
+    };
+    let (a, b) = (run(&per_agent), run(&stacked));
+    assert_eq!(a.agents.len(), b.agents.len());
+    for (k, (x, y)) in a.agents.iter().zip(&b.agents).enumerate() {
+        assert_eq!(x.buffer, y.buffer, "agent {k}'s buffer");
+        assert_eq!(x.genome.hyper, y.genome.hyper);
+        let (x, y) = (x.genome.flat(), y.genome.flat());
+        assert!(
+            x.iter().zip(&y).all(|(p, q)| (p - q).abs() < 1e-5),
+            "agent {k}'s networks"
+        );
+    }
+}

@@ -20,7 +20,7 @@
 //! each with its own noise draw. Shapes: rows are minibatch entries,
 //! `dist [batch, 2A]`, `noise [batch, A]`, per-row scalars `[batch, 1]`.
 
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor, D};
 use rand::Rng;
 use rand_distr::StandardNormal;
 use serde::{Deserialize, Serialize};
@@ -148,10 +148,14 @@ impl SacNets {
 
     /// `N(0, 1)` noise for `[rows, A]`.
     pub fn noise(&self, rows: usize, rng: &mut impl Rng) -> Result<Tensor> {
-        let v: Vec<f32> = (0..rows * self.act_dim())
+        self.td3.rows(&self.noise_values(rows, rng), self.act_dim())
+    }
+
+    /// [`Self::noise`]'s values, row-major.
+    pub fn noise_values(&self, rows: usize, rng: &mut impl Rng) -> Vec<f32> {
+        (0..rows * self.act_dim())
             .map(|_| rng.sample(StandardNormal))
-            .collect();
-        self.td3.rows(&v, self.act_dim())
+            .collect()
     }
 }
 
@@ -162,22 +166,23 @@ pub fn softplus(x: &Tensor) -> Result<Tensor> {
 }
 
 /// The squashed Gaussian's reparameterised sample from `dist [batch, 2A]`
-/// (mean, pre-std) and `noise [batch, A]`: the action `tanh(u)`, `u = mean
+/// (mean, pre-std; or `[members, batch, 2A]`, a stack's) and `noise [batch,
+/// A]` (as `dist`): the action `tanh(u)`, `u = mean
 /// + std * noise`, and `log pi(action | s)` `[batch, 1]`, the Gaussian's
 ///   log-density at `u` less the squashing's log-Jacobian
 ///   `2 (ln 2 - u - softplus(-2u))`. `(u - mean) / std` is the noise itself,
 ///   so the density's quadratic term is written with it (equal in value and
 ///   gradient to QDax's form).
 pub fn squashed_sample(dist: &Tensor, noise: &Tensor) -> Result<(Tensor, Tensor)> {
-    let a = noise.dim(1)?;
-    let (mean, pre_std) = (dist.narrow(1, 0, a)?, dist.narrow(1, a, a)?);
+    let a = noise.dim(D::Minus1)?;
+    let (mean, pre_std) = (dist.narrow(D::Minus1, 0, a)?, dist.narrow(D::Minus1, a, a)?);
     let std = (softplus(&pre_std)? + MIN_STD as f64)?;
     let u = (mean + (&std * noise)?)?;
     let half_log_2pi = 0.5 * (2.0 * std::f64::consts::PI).ln();
     let log_normal = ((noise.sqr()? * -0.5)? - std.log()?)?.affine(1.0, -half_log_2pi)?;
     let log_det = ((u.neg()? + std::f64::consts::LN_2)? - softplus(&u.affine(-2.0, 0.0)?)?)?
         .affine(2.0, 0.0)?;
-    let log_prob = (log_normal - log_det)?.sum_keepdim(1)?;
+    let log_prob = (log_normal - log_det)?.sum_keepdim(D::Minus1)?;
     Ok((u.tanh()?, log_prob))
 }
 
@@ -342,6 +347,8 @@ pub fn train(
     genome.log_alpha = log_alpha.flat()?[0];
     Ok(stats)
 }
+
+pub mod stacked;
 
 #[cfg(test)]
 mod tests;

@@ -492,3 +492,122 @@ fn hyperparameters_fall_in_qdax_ranges() {
         assert!((0.1..10.0).contains(&h.reward_scale));
     }
 }
+
+/// Three agents, each at its own hyperparameters, on its own buffer, for
+/// its own number of updates (one with none, one with an empty buffer).
+fn agents_to_train(rng: &mut ChaCha8Rng) -> (Vec<Genome>, Vec<ReplayBuffer>, [usize; 4]) {
+    let nets = nets();
+    let genomes = (0..4).map(|_| genome(&nets, rng)).collect();
+    let buffers = vec![
+        buffer(9, rng),
+        buffer(14, rng),
+        buffer(6, rng),
+        ReplayBuffer::new(10, OBS, ACT),
+    ];
+    (genomes, buffers, [6, 3, 0, 2])
+}
+
+fn stack_settings() -> SacSettings {
+    SacSettings {
+        batch_size: 5,
+        tau: 0.05,
+        target_entropy: -0.5 * ACT as f32,
+    }
+}
+
+/// `stacked::train` over `genomes`, agent `k` from seed `100 + k`.
+fn train_stacked(
+    genomes: &mut [Genome],
+    buffers: &[ReplayBuffer],
+    steps: &[usize],
+) -> candle_core::Result<()> {
+    let mut agents: Vec<stacked::AgentTraining<'_>> = genomes
+        .iter_mut()
+        .zip(buffers)
+        .zip(steps)
+        .enumerate()
+        .map(|(k, ((genome, buffer), &steps))| stacked::AgentTraining {
+            genome,
+            buffer,
+            steps,
+            seed: 100 + k as u64,
+        })
+        .collect();
+    stacked::train(&nets(), &stack_settings(), &mut agents)
+}
+
+/// The agents trained as one stack (the path off the CPU) end where each
+/// ends trained alone; an agent with no update, or nothing to learn from,
+/// is left as it was, bit for bit.
+#[test]
+fn agents_trained_as_a_stack_end_where_each_ends_alone() {
+    let mut rng = ChaCha8Rng::seed_from_u64(21);
+    let (start, buffers, steps) = agents_to_train(&mut rng);
+    assert!(
+        start.windows(2).all(|w| w[0].hyper != w[1].hyper),
+        "the agents' hyperparameters differ"
+    );
+    let alone: Vec<Genome> = start
+        .iter()
+        .enumerate()
+        .map(|(k, g)| {
+            let mut g = g.clone();
+            let mut rng = ChaCha8Rng::seed_from_u64(100 + k as u64);
+            train(
+                &nets(),
+                &stack_settings(),
+                &mut g,
+                &buffers[k],
+                steps[k],
+                &mut rng,
+            )
+            .unwrap();
+            g
+        })
+        .collect();
+    let mut stacked = start.clone();
+    train_stacked(&mut stacked, &buffers, &steps).unwrap();
+    for (k, (s, a)) in stacked.iter().zip(&alone).enumerate() {
+        assert_eq!(s.hyper, a.hyper);
+        let (s, a) = (s.flat(), a.flat());
+        for (i, (x, y)) in s.iter().zip(&a).enumerate() {
+            assert!((x - y).abs() < 1e-5, "agent {k}, value {i}: {x} vs {y}");
+        }
+        if k < 2 {
+            assert_ne!(s, start[k].flat(), "agent {k} trained");
+        } else {
+            assert_eq!(s, start[k].flat(), "agent {k} takes no update");
+        }
+    }
+}
+
+/// A non-finite gradient in one agent stops the stack: the error names
+/// the agent, as the agent alone fails, and no genome is written.
+#[test]
+fn a_diverged_agent_of_a_stack_is_named_and_nothing_is_written() {
+    let mut rng = ChaCha8Rng::seed_from_u64(22);
+    let (mut start, buffers, steps) = agents_to_train(&mut rng);
+    start[1].hyper.reward_scale = f32::INFINITY;
+    let mut alone = start[1].clone();
+    let mut seeded = ChaCha8Rng::seed_from_u64(101);
+    let e = train(
+        &nets(),
+        &stack_settings(),
+        &mut alone,
+        &buffers[1],
+        3,
+        &mut seeded,
+    )
+    .unwrap_err();
+    assert!(e.to_string().contains("training diverged"), "{e}");
+    let mut stacked = start.clone();
+    let e = train_stacked(&mut stacked, &buffers, &steps)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("PBT-ME critics: twin 1 of agent 1, twin 2 of agent 1")
+            && e.contains("training diverged"),
+        "{e}"
+    );
+    assert_eq!(stacked, start, "nothing written");
+}

@@ -48,8 +48,9 @@ pub(crate) fn bellman(
 }
 
 /// The sum over members of each one's `regression_loss`:
-/// `sum_k mean((q_k - y_k)^2 * (1 - truncation))`.
-pub(crate) fn regression_losses(q: &Tensor, b: &MiniBatch, y: &Tensor) -> Result<Tensor> {
+/// `sum_k mean((q_k - y_k)^2 * (1 - truncation))`, with `not_truncated`
+/// `[rows, 1]` (every member's) or as `q` (each its own).
+pub(crate) fn regression_losses(q: &Tensor, not_truncated: &Tensor, y: &Tensor) -> Result<Tensor> {
     let rows = q.dim(1)? as f64;
-    (q - y)?.broadcast_mul(&b.not_truncated)?.sqr()?.sum_all()? / rows
+    (q - y)?.broadcast_mul(not_truncated)?.sqr()?.sum_all()? / rows
 }
