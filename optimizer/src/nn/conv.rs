@@ -419,5 +419,7 @@ pub(crate) fn small_test_layout(
     }
 }
 
+pub mod stacked;
+
 #[cfg(test)]
 mod tests;

@@ -114,6 +114,47 @@ fn dqn_offspring_depend_on_their_parent_and_seed_only() {
     assert_eq!(same, parents, "nothing to learn from yet");
 }
 
+/// Off the CPU the DQN offspring train as one stack: they end where each
+/// ends alone, target copies included; a parent that diverges is named.
+#[test]
+fn dqn_offspring_trained_as_a_stack_end_where_each_ends_alone() {
+    use crate::learn::dqn::stacked::stacked_dqn_variation;
+    let c = conv();
+    let buffer = buffer_of(&episode(20, 3));
+    let s = config().dqn.settings();
+    // Past two target copies (period 3).
+    let m = Mutation { steps: 7, lr: 1e-3 };
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let parents: Vec<Vec<f32>> = (0..3).map(|_| c.init(&mut rng)).collect();
+    let seeds = [7, 8, 9];
+    let alone = dqn_variation(&c, &Device::Cpu, &buffer, parents.clone(), &seeds, m, s).unwrap();
+    let stacked =
+        stacked_dqn_variation(&c, &Device::Cpu, &buffer, parents.clone(), &seeds, m, s).unwrap();
+    for (k, ((a, b), p)) in alone.iter().zip(&stacked).zip(&parents).enumerate() {
+        assert_ne!(b, p, "offspring {k} trained");
+        let worst = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-5, "offspring {k}: {worst}");
+    }
+    // A NaN output bias (a NaN conv weight would vanish in a ReLU).
+    let mut sick = parents.clone();
+    *sick[1].last_mut().unwrap() = f32::NAN;
+    let e = stacked_dqn_variation(&c, &Device::Cpu, &buffer, sick, &seeds, m, s)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("DQN offspring 1 of a stack of 3") && e.contains("diverged"),
+        "{e}"
+    );
+    let e = stacked_dqn_variation(&c, &Device::Cpu, &buffer, parents, &seeds[..2], m, s)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("3 parents, 2 seeds"), "{e}");
+}
+
 #[test]
 fn offspring_are_iso_then_dqn_then_the_greedy_network_and_tell_trains_it() {
     let emitter = DqnMeEmitter::new(&config().algo_configs(), conv(), &Device::Cpu);
@@ -228,4 +269,43 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
         .tell(&mut state, feedback, &mut ChaCha8Rng::seed_from_u64(3))
         .unwrap_err();
     assert!(matches!(e, EmitterError::Frames(_)), "{e}");
+}
+
+/// On a GPU host only (`scripts/check-cuda.sh` runs `cuda_tests` with
+/// `--ignored`): DQN offspring trained as a stack on the GPU end near the
+/// CPU's, each trained alone. `CCQD_TEST_DEVICE=cpu` checks the test
+/// itself on a host without one.
+mod cuda_tests {
+    use super::*;
+    use crate::nn::DeviceKind;
+
+    #[test]
+    #[ignore = "needs a CUDA GPU and a build with --features cuda: scripts/check-cuda.sh"]
+    fn dqn_offspring_train_on_the_gpu_near_the_cpu() {
+        let name = std::env::var("CCQD_TEST_DEVICE").unwrap_or_else(|_| "cuda".into());
+        let kind = DeviceKind::from_name(&name).expect("CCQD_TEST_DEVICE: cpu, cuda or cuda-tf32");
+        let device = kind.open().unwrap();
+        let c = conv();
+        let buffer = buffer_of(&episode(30, 4));
+        let s = config().dqn.settings();
+        let m = Mutation { steps: 7, lr: 1e-3 };
+        let mut rng = ChaCha8Rng::seed_from_u64(10);
+        let parents: Vec<Vec<f32>> = (0..4).map(|_| c.init(&mut rng)).collect();
+        let seeds = [1, 2, 3, 4];
+        let cpu = dqn_variation(&c, &Device::Cpu, &buffer, parents.clone(), &seeds, m, s).unwrap();
+        let dev = dqn_variation(&c, &device, &buffer, parents, &seeds, m, s).unwrap();
+        // Adam's first steps move each weight by up to its rate, so a few
+        // steps of the rate bound rounding's differences.
+        let worst = cpu
+            .iter()
+            .flatten()
+            .zip(dev.iter().flatten())
+            .map(|(x, y)| {
+                assert!(y.is_finite(), "a non-finite parameter on {name}");
+                (x - y).abs()
+            })
+            .fold(0f32, f32::max);
+        println!("DQN offspring: largest |{name} - cpu| {worst:.2e}");
+        assert!(worst < 7.0 * m.lr, "{worst}");
+    }
 }

@@ -59,6 +59,54 @@ pub struct Batch {
     pub state_descs: Vec<f32>,
 }
 
+impl Batch {
+    fn columns(&mut self) -> [&mut Vec<f32>; 7] {
+        [
+            &mut self.obs,
+            &mut self.actions,
+            &mut self.rewards,
+            &mut self.next_obs,
+            &mut self.dones,
+            &mut self.truncations,
+            &mut self.state_descs,
+        ]
+    }
+
+    /// No rows.
+    pub fn clear(&mut self) {
+        self.size = 0;
+        self.columns().into_iter().for_each(Vec::clear);
+    }
+
+    /// `other`'s rows after these (stacked networks' minibatches, member
+    /// after member).
+    pub fn append(&mut self, other: &Batch) {
+        self.size += other.size;
+        for (mine, theirs) in self.columns().into_iter().zip([
+            &other.obs,
+            &other.actions,
+            &other.rewards,
+            &other.next_obs,
+            &other.dones,
+            &other.truncations,
+            &other.state_descs,
+        ]) {
+            mine.extend_from_slice(theirs);
+        }
+    }
+
+    /// `rows` rows of zeros, for observations of `obs_dim`, actions of
+    /// `act_dim` and state descriptors of `desc_dim` values: a stacked
+    /// network's minibatch on a step it does not take.
+    pub fn append_zeros(&mut self, rows: usize, obs_dim: usize, act_dim: usize, desc_dim: usize) {
+        self.size += rows;
+        let widths = [obs_dim, act_dim, 1, obs_dim, 1, 1, desc_dim];
+        for (v, w) in self.columns().into_iter().zip(widths) {
+            v.resize(v.len() + rows * w, 0.0);
+        }
+    }
+}
+
 #[derive(Debug, thiserror::Error)]
 pub enum ReplayError {
     #[error(

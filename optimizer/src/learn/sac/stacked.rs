@@ -182,61 +182,23 @@ impl Draws {
         active: &[bool],
     ) -> Result<(MiniBatch, [Tensor; 3])> {
         let (o, a, n) = (nets.td3.obs_dim, nets.act_dim(), agents.len());
-        let all = &mut self.all;
-        for v in [
-            &mut all.obs,
-            &mut all.actions,
-            &mut all.rewards,
-            &mut all.next_obs,
-            &mut all.dones,
-            &mut all.truncations,
-        ] {
-            v.clear();
-        }
+        self.all.clear();
         let mut noise = [Vec::new(), Vec::new(), Vec::new()];
         for ((agent, rng), &on) in agents.iter().zip(&mut self.rngs).zip(active) {
             if on {
                 agent.buffer.sample_into(rng, rows, &mut self.batch);
-                let b = &self.batch;
-                all.obs.extend_from_slice(&b.obs);
-                all.actions.extend_from_slice(&b.actions);
-                all.rewards.extend_from_slice(&b.rewards);
-                all.next_obs.extend_from_slice(&b.next_obs);
-                all.dones.extend_from_slice(&b.dones);
-                all.truncations.extend_from_slice(&b.truncations);
+                self.all.append(&self.batch);
                 for v in &mut noise {
                     v.extend(nets.noise_values(rows, rng));
                 }
             } else {
-                for (v, width) in [
-                    (&mut all.obs, o),
-                    (&mut all.actions, a),
-                    (&mut all.rewards, 1),
-                    (&mut all.next_obs, o),
-                    (&mut all.dones, 1),
-                    (&mut all.truncations, 1),
-                ] {
-                    v.resize(v.len() + rows * width, 0.0);
-                }
+                self.all.append_zeros(rows, o, a, 0);
                 for v in &mut noise {
                     v.resize(v.len() + rows * a, 0.0);
                 }
             }
         }
-        all.size = n * rows;
-        let mb = MiniBatch::of(all, o, a, &nets.td3.device)?;
-        let stacked = |t: &Tensor| -> Result<Tensor> {
-            let width = t.dim(1)?;
-            t.reshape((n, rows, width))
-        };
-        let mb = MiniBatch::from_tensors(
-            stacked(&mb.obs)?,
-            stacked(&mb.actions)?,
-            stacked(&mb.rewards)?,
-            stacked(&mb.not_done)?,
-            stacked(&mb.not_truncated)?,
-            stacked(&mb.next_obs)?,
-        );
+        let mb = MiniBatch::of_members(&self.all, n, o, a, &nets.td3.device)?;
         let dev = &nets.td3.device;
         let [n0, n1, n2] = noise.map(|v| Tensor::from_vec(v, (n, rows, a), dev));
         Ok((mb, [n0?, n1?, n2?]))

@@ -133,6 +133,34 @@ impl MiniBatch {
         ))
     }
 
+    /// `b`, the minibatches of `n` stacked networks one after another
+    /// ([`Batch::append`]), as `[n, rows, ...]` tensors on `dev`.
+    pub fn of_members(
+        b: &Batch,
+        n: usize,
+        obs_dim: usize,
+        act_dim: usize,
+        dev: &Device,
+    ) -> Result<Self> {
+        if n == 0 || !b.size.is_multiple_of(n) {
+            candle_core::bail!("{} rows for minibatches of {n} networks", b.size);
+        }
+        let mb = Self::of(b, obs_dim, act_dim, dev)?;
+        let rows = b.size / n;
+        let members = |t: &Tensor| -> Result<Tensor> {
+            let width = t.dim(1)?;
+            t.reshape((n, rows, width))
+        };
+        Ok(Self::from_tensors(
+            members(&mb.obs)?,
+            members(&mb.actions)?,
+            members(&mb.rewards)?,
+            members(&mb.not_done)?,
+            members(&mb.not_truncated)?,
+            members(&mb.next_obs)?,
+        ))
+    }
+
     /// A minibatch of these tensors (`not_done` and `not_truncated`: `1 -`
     /// the flags).
     pub fn from_tensors(

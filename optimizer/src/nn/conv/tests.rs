@@ -252,3 +252,111 @@ fn parameter_gradients_match_finite_differences() {
         off += n;
     }
 }
+
+/// A stack of conv networks (the path off the CPU) gives each member's
+/// rows what the member alone gives them, forward and backward, for
+/// layouts with and without activations after the convolutions.
+#[test]
+fn a_stacked_pass_is_each_members_own_pass() {
+    use crate::nn::stacked::Stack;
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    for layout in [
+        small(Nonlinearity::Relu, Nonlinearity::LeakyRelu),
+        small(Nonlinearity::Linear, Nonlinearity::Relu),
+    ] {
+        let (n, batch) = (3, 2);
+        let conv = Conv::new(layout.clone()).unwrap();
+        let members: Vec<Vec<f32>> = (0..n).map(|_| conv.init(&mut rng)).collect();
+        // Non-zero biases, so that a bias read from the wrong member shows.
+        let members: Vec<Vec<f32>> = members
+            .into_iter()
+            .map(|m| m.iter().map(|x| x + rng.random_range(-0.1..0.1)).collect())
+            .collect();
+        let stack = Stack::new(conv.shapes(), n, "conv member");
+        let vars = ParamSet::from_flat(
+            &stack.shapes(),
+            &stack.join(&members).unwrap(),
+            &Device::Cpu,
+        )
+        .unwrap();
+        let stacked = conv.build_stacked(&stack, &vars.trainable()).unwrap();
+        let x = frames(&layout, n * batch, &mut rng);
+        let xs = Tensor::from_slice(&x, (n, batch, layout.obs_dim()), &Device::Cpu).unwrap();
+        let q = stacked.forward(&xs).unwrap();
+        assert_eq!(q.dims(), &[n, batch, layout.outputs]);
+        // A loss that weighs each output differently, so that every
+        // gradient is its own.
+        let weights: Vec<f32> = (0..n * batch * layout.outputs)
+            .map(|i| (i as f32 * 0.37).sin())
+            .collect();
+        let w = Tensor::from_slice(&weights, q.dims(), &Device::Cpu).unwrap();
+        let grads = (&q * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        let stacked_grads: Vec<f32> = vars
+            .vars()
+            .iter()
+            .flat_map(|v| {
+                grads
+                    .get(v.as_tensor())
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+            })
+            .collect();
+        let stacked_grads = stack.split(&stacked_grads).unwrap();
+        for k in 0..n {
+            let (own_vars, own) = net(&conv, &members[k]);
+            let xk = xs.get(k).unwrap();
+            let qk = own.forward(&xk).unwrap();
+            let diff = (&qk - q.get(k).unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap();
+            assert!(
+                diff.to_scalar::<f32>().unwrap() < 1e-5,
+                "member {k}'s values"
+            );
+            let own_grads = (&qk * w.get(k).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let own_grads: Vec<f32> = own_vars
+                .vars()
+                .iter()
+                .flat_map(|v| {
+                    own_grads
+                        .get(v.as_tensor())
+                        .unwrap()
+                        .flatten_all()
+                        .unwrap()
+                        .to_vec1::<f32>()
+                        .unwrap()
+                })
+                .collect();
+            let scale = own_grads.iter().fold(1e-3f32, |m, g| m.max(g.abs()));
+            for (i, (a, b)) in stacked_grads[k].iter().zip(&own_grads).enumerate() {
+                assert!(
+                    (a - b).abs() <= 1e-5 * scale,
+                    "member {k}, gradient {i}: {a} vs {b}"
+                );
+            }
+        }
+        let e = stacked
+            .forward(
+                &Tensor::zeros(
+                    (n + 1, batch, layout.obs_dim()),
+                    candle_core::DType::F32,
+                    &Device::Cpu,
+                )
+                .unwrap(),
+            )
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("conv member") && e.contains("stack of 3"), "{e}");
+    }
+}

@@ -19,7 +19,7 @@
 //! archived parent takes a few updates with a fresh optimiser and a target
 //! network of its own.
 
-use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -38,9 +38,10 @@ pub struct DqnTarget {
 }
 
 /// The values of the taken actions: `q [batch, actions]` at `actions [batch, 1]`
-/// (the indices, which the replay buffer stores exactly as f32).
+/// (the indices, which the replay buffer stores exactly as f32), or a
+/// stack's, `[n, batch, ...]`.
 fn taken(q: &Tensor, actions: &Tensor) -> Result<Tensor> {
-    q.gather(&actions.to_dtype(DType::U32)?, 1)
+    q.gather(&actions.to_dtype(DType::U32)?, D::Minus1)
 }
 
 impl DqnTarget {
@@ -60,15 +61,16 @@ impl DqnTarget {
     }
 
     /// [`Self::targets`] from the two networks' Q-values of the next
-    /// observations (for networks that share a computed representation).
+    /// observations (for networks that share a computed representation, or
+    /// a stack's, `[n, batch, actions]`).
     pub fn targets_of(
         &self,
         next_online: &Tensor,
         next_target: &Tensor,
         batch: &MiniBatch,
     ) -> Result<Tensor> {
-        let pick = next_online.detach().argmax_keepdim(1)?;
-        let next_v = next_target.detach().gather(&pick, 1)?;
+        let pick = next_online.detach().argmax_keepdim(D::Minus1)?;
+        let next_v = next_target.detach().gather(&pick, D::Minus1)?;
         let future = (&batch.not_done * next_v)?.affine(self.discount as f64, 0.0)?;
         (batch.rewards.affine(self.reward_scale as f64, 0.0)? + future)?
             .detach()
@@ -180,9 +182,10 @@ pub struct Mutation {
 
 /// DQN as a variation operator: each of `parents` takes `m.steps` updates
 /// (fresh Adam at `m.lr`, its own target network starting as its copy), on
-/// minibatches from its own seed. Offspring are independent, so they are
-/// spread over threads whole: the same result on any core count. With an
-/// empty buffer the parents come back unchanged.
+/// minibatches from its own seed. Offspring are independent, so on the
+/// CPU they are spread over threads whole: the same result on any core
+/// count; elsewhere they train as one stack ([`stacked`]). With an empty
+/// buffer the parents come back unchanged.
 pub fn dqn_variation(
     conv: &Conv,
     dev: &Device,
@@ -193,7 +196,16 @@ pub fn dqn_variation(
     s: DqnSettings,
 ) -> Result<Vec<Vec<f32>>> {
     use rayon::prelude::*;
-    assert_eq!(parents.len(), seeds.len(), "one seed per parent");
+    if !dev.is_cpu() {
+        return stacked::stacked_dqn_variation(conv, dev, buffer, parents, seeds, m, s);
+    }
+    if parents.len() != seeds.len() {
+        candle_core::bail!(
+            "DQN offspring: {} parents, {} seeds",
+            parents.len(),
+            seeds.len()
+        );
+    }
     parents
         .into_par_iter()
         .zip(seeds.par_iter())
@@ -205,6 +217,8 @@ pub fn dqn_variation(
         })
         .collect()
 }
+
+pub(crate) mod stacked;
 
 #[cfg(test)]
 mod tests {
