@@ -34,12 +34,16 @@ impl Activation {
     }
 
     /// The activation as candle ops (the path off the CPU; tanh is then
-    /// candle's, within a few ulp of [`tanh`]).
+    /// candle's, within a few ulp of [`tanh`]). The ReLUs are selects:
+    /// candle's `relu` and `maximum` pass a gradient of 1 where the input
+    /// is exactly 0 (`maximum` to both sides), where [`Self::grad`] and
+    /// JAX pass the slope for `z <= 0`. Exact zeros are common in a
+    /// convolution: zero biases over inputs that a ReLU before zeroed.
     pub fn apply_tensor(self, x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
         match self {
             Activation::Tanh => x.tanh(),
-            Activation::Relu => x.relu(),
-            Activation::LeakyRelu(s) => x.maximum(&(x * s as f64)?),
+            Activation::Relu => x.gt(0.0)?.where_cond(x, &x.zeros_like()?),
+            Activation::LeakyRelu(s) => x.gt(0.0)?.where_cond(x, &(x * s as f64)?),
             Activation::Linear => Ok(x.clone()),
         }
     }
@@ -142,6 +146,32 @@ mod tests {
         }
         assert_eq!(tanh(0.0), 0.0);
         assert!(tanh(f32::INFINITY) <= 1.0 && tanh(-1e30) >= -1.0);
+    }
+
+    /// At exactly 0 (and either side) the candle-op path's gradient is the
+    /// CPU kernels' (`grad`): the slope for `z <= 0`, as JAX's.
+    #[test]
+    fn the_candle_op_path_has_the_cpus_gradient_at_zero() {
+        let z = [-1.5f32, 0.0, 2.0];
+        for act in [
+            Activation::Relu,
+            Activation::LeakyRelu(0.01),
+            Activation::Tanh,
+        ] {
+            let x = candle_core::Var::new(&z, &candle_core::Device::Cpu).unwrap();
+            let y = act.apply_tensor(x.as_tensor()).unwrap();
+            let got = y.sum_all().unwrap().backward().unwrap();
+            let got = got.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+            let mut out = z.to_vec();
+            act.apply(&mut out);
+            for (v, o) in y.to_vec1::<f32>().unwrap().iter().zip(&out) {
+                assert!((v - o).abs() < 1e-6, "{act:?}: {v} vs {o}");
+            }
+            let want = act.grad(&[1.0; 3], &out);
+            for (g, w) in got.iter().zip(&want) {
+                assert!((g - w).abs() < 1e-6, "{act:?}: {got:?} vs {want:?}");
+            }
+        }
     }
 
     #[test]
