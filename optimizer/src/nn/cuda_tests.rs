@@ -116,6 +116,94 @@ fn adam_polyak_and_the_divergence_check_match_the_cpu() {
     assert!(err.contains("training diverged"), "{err}");
 }
 
+/// A stack with a rate and step count per member (PBT-ME's agents) steps
+/// on the GPU as on the CPU, a member left out of some steps included;
+/// so does the stacked convolution, values and gradients.
+#[test]
+#[ignore = "needs a CUDA GPU and a build with --features cuda: scripts/check-cuda.sh"]
+fn members_rates_and_the_stacked_convolution_match_the_cpu() {
+    use super::conv::Conv;
+    use super::stacked::Stack;
+    use candle_core::Module;
+    let gpu = gpu();
+    let member = vec![("w".to_string(), vec![4, 8]), ("b".to_string(), vec![8])];
+    let stack = Stack::new(member, 3, "test member");
+    let members = [values(1, 40, 0.1), values(1, 40, 0.2), values(1, 40, 0.3)];
+    let members: Vec<&[f32]> = members.iter().map(Vec::as_slice).collect();
+    let adams = [
+        Adam::new(40, 1e-2),
+        Adam::new(40, 3e-3),
+        Adam::new(40, 1e-4),
+    ];
+    let train = |dev: &Device| {
+        let mut t =
+            Trainable::load_members(&stack, &members, &[&adams[0], &adams[1], &adams[2]], dev)
+                .unwrap();
+        let weights = Tensor::from_vec(values(12, 8, 0.8), (3, 4, 8), dev).unwrap();
+        for k in 0..5 {
+            let w = t.params.vars()[0].as_tensor();
+            let loss = (w * &weights).unwrap().sqr().unwrap().sum_all().unwrap();
+            t.step_members(&loss.backward().unwrap(), &[true, k < 2, k != 3])
+                .unwrap();
+        }
+        t.store_members(&stack).unwrap()
+    };
+    let ((pc, ac), (pg, ag)) = (train(&Device::Cpu), train(&gpu));
+    let cpu = |v: &[f32]| Tensor::new(v, &Device::Cpu).unwrap();
+    for k in 0..3 {
+        close(
+            &cpu(&pg[k]),
+            &cpu(&pc[k]),
+            1e-5,
+            &format!("member {k}'s parameters"),
+        );
+        assert_eq!(ag[k].step, ac[k].step);
+    }
+    let conv = Conv::new(super::conv::small_test_layout(
+        ccqd_schemas::nets::conv::Nonlinearity::Relu,
+        ccqd_schemas::nets::conv::Nonlinearity::LeakyRelu,
+    ))
+    .unwrap();
+    let stack = Stack::new(conv.shapes(), 2, "conv member");
+    let flat: Vec<f32> = values(1, 2 * conv.num_params(), 0.4)
+        .iter()
+        .map(|v| v * 0.3)
+        .collect();
+    let obs = conv.layout.obs_dim();
+    let frames: Vec<f32> = values(2 * 3, obs, 0.5)
+        .iter()
+        .map(|v| (v + 1.0) * 127.0)
+        .collect();
+    let pass = |dev: &Device| {
+        let vars = ParamSet::from_flat(&stack.shapes(), &flat, dev).unwrap();
+        let net = conv.build_stacked(&stack, &vars.trainable()).unwrap();
+        let x = Tensor::from_vec(frames.clone(), (2, 3, obs), dev).unwrap();
+        let q = net.forward(&x).unwrap();
+        let g = q.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let grads: Vec<Tensor> = vars
+            .vars()
+            .iter()
+            .map(|v| {
+                g.get(v.as_tensor())
+                    .unwrap()
+                    .to_device(&Device::Cpu)
+                    .unwrap()
+            })
+            .collect();
+        (q.to_device(&Device::Cpu).unwrap(), grads)
+    };
+    let ((qc, gc), (qg, gg)) = (pass(&Device::Cpu), pass(&gpu));
+    close(&qg, &qc, 1e-4, "the stacked convolution's values");
+    for (k, (g, c)) in gg.iter().zip(&gc).enumerate() {
+        close(
+            g,
+            c,
+            1e-4,
+            &format!("the stacked convolution's gradient {k}"),
+        );
+    }
+}
+
 #[test]
 #[ignore = "needs a CUDA GPU and a build with --features cuda: scripts/check-cuda.sh"]
 fn tf32_is_off_unless_the_device_asks_for_it() {

@@ -1,15 +1,20 @@
 //! `n` conv networks of one architecture as one ([`Stack`]'s layout: each
 //! tensor `[n, ...]`), for the paths off the CPU. A convolution of every
-//! member is one gather of all their patches by a fixed index (the
-//! unfolding of [`super::im2col`]; its backward pass adds each patch's
-//! gradient back, as [`super::col2im`]) and one batched product with the
-//! members' weights: two kernels a layer on a GPU, where one network at a
+//! member is one unfolding of all their inputs into patches (the patches
+//! of [`super::im2col`]) and one batched product with the members'
+//! weights, a handful of kernels a layer on a GPU, where one network at a
 //! time takes a few per member.
 //!
-//! Between convolutions a sample's values stay as the product leaves them,
-//! position-major (`[H', W', F]`), and the next layer's index reads them
-//! so; the first dense layer gets them channel-major, as the protocol
-//! flattens them.
+//! The unfolding is two gathers by fixed indices, of the window rows and
+//! then of the window columns, and a copy into the weights' column order.
+//! A gather's backward pass is candle's `index_add`, which runs a thread
+//! per value beside the gathered axis and loops over that axis: gathering
+//! one axis at a time keeps those loops as short as a window's span
+//! (`(H' - 1) s + k` rows), where one gather of whole patches would loop
+//! over every patch value of a sample on a thread per sample.
+//!
+//! A sample's values go in and out channel-major, as the protocol lays
+//! them out.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -19,75 +24,79 @@ use super::{activation, Conv};
 use crate::nn::activation::Activation;
 use crate::nn::stacked::{Stack, StackedDense};
 
-/// How a sample's values are laid out.
-#[derive(Clone, Copy, Debug, PartialEq)]
-enum Order {
-    /// `[C, H, W]`: the frames, and the protocol's flattening.
-    ChannelMajor,
-    /// `[H, W, C]`: a stacked convolution's output.
-    PositionMajor,
-}
-
-/// One convolution of every member: `x [n * batch, values]` (member-major)
-/// -> `[n * batch, H' * W' * F]`, position-major.
+/// One convolution of every member: `x [n * batch, C * H * W]`
+/// (member-major, channel-major) -> `[n * batch, F * H' * W']`.
 #[derive(Clone, Debug)]
 struct StackedConv2d {
-    /// Per output position and weight column `(channel, dr, dc)`, the
-    /// input value it reads: a u32 `[H' * W' * C * k * k]`.
-    patches: Tensor,
+    /// The input rows each window row reads, per output row: a u32
+    /// `[H' * k]`; likewise the columns, `[W' * k]`.
+    rows: Tensor,
+    cols: Tensor,
     /// `[n, F, C, k, k]`.
     w: Tensor,
     /// `[n, 1, F]`.
     b: Tensor,
-    positions: usize,
-    width: usize,
-    filters: usize,
+    input: [usize; 3],
+    kernel: usize,
+    output: [usize; 3],
     act: Activation,
 }
 
 impl StackedConv2d {
+    fn new(
+        input: [usize; 3],
+        kernel: usize,
+        stride: usize,
+        output: [usize; 3],
+        w: Tensor,
+        b: Tensor,
+        act: Activation,
+    ) -> Result<Self> {
+        let [_, ho, wo] = output;
+        let window = |outputs: usize| -> Vec<u32> {
+            (0..outputs)
+                .flat_map(|o| (0..kernel).map(move |d| (o * stride + d) as u32))
+                .collect()
+        };
+        let (rows, cols) = (window(ho), window(wo));
+        Ok(StackedConv2d {
+            rows: Tensor::from_vec(rows, ho * kernel, w.device())?,
+            cols: Tensor::from_vec(cols, wo * kernel, w.device())?,
+            w,
+            b,
+            input,
+            kernel,
+            output,
+            act,
+        })
+    }
+
     fn forward(&self, x: &Tensor, n: usize) -> Result<Tensor> {
         let rows = x.dim(0)?;
-        let batch = rows / n;
-        let cols =
-            x.index_select(&self.patches, 1)?
-                .reshape((n, batch * self.positions, self.width))?;
+        let (batch, k) = (rows / n, self.kernel);
+        let ([c, h, w], [f, ho, wo]) = (self.input, self.output);
+        // `[rows, C, H' k, W' k]`, then each patch's values in the weights'
+        // order `(c, dr, dc)`: `[n, batch H' W', C k k]`.
+        let windows = x
+            .reshape((rows, c, h, w))?
+            .index_select(&self.rows, 2)?
+            .index_select(&self.cols, 3)?;
+        let patches = windows
+            .reshape(vec![rows, c, ho, k, wo, k])?
+            .permute([0, 2, 4, 1, 3, 5])?
+            .contiguous()?
+            .reshape((n, batch * ho * wo, c * k * k))?;
         // `[n, C k k, F]`: the weights read transposed in place.
-        let w = self
-            .w
-            .reshape((n, self.filters, self.width))?
-            .transpose(1, 2)?;
+        let w = self.w.reshape((n, f, c * k * k))?.transpose(1, 2)?;
         let y = self
             .act
-            .apply_tensor(&cols.matmul(&w)?.broadcast_add(&self.b)?)?;
-        y.reshape((rows, self.positions * self.filters))
+            .apply_tensor(&patches.matmul(&w)?.broadcast_add(&self.b)?)?;
+        // Channel-major again: `[rows, F H' W']`.
+        y.reshape((rows, ho * wo, f))?
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((rows, f * ho * wo))
     }
-}
-
-/// For a convolution of `input [c, h, w]` (laid out as `order`) by a
-/// `k x k` window at stride `s`: per output position, row-major, and per
-/// weight column `(channel, dr, dc)`, the offset of the value it reads.
-fn patch_index(input: [usize; 3], k: usize, s: usize, order: Order) -> Vec<u32> {
-    let [c, h, w] = input;
-    let (ho, wo) = ((h - k) / s + 1, (w - k) / s + 1);
-    let mut index = Vec::with_capacity(ho * wo * c * k * k);
-    for r in 0..ho {
-        for q in 0..wo {
-            for i in 0..c {
-                for dr in 0..k {
-                    for dc in 0..k {
-                        let (y, x) = (r * s + dr, q * s + dc);
-                        let at = match order {
-                            Order::ChannelMajor => (i * h + y) * w + x,
-                            Order::PositionMajor => (y * w + x) * c + i,
-                        };
-                        index.push(at as u32);
-                    }
-                }
-            }
-        }
-    }
-    index
 }
 
 #[derive(Clone, Debug)]
@@ -96,11 +105,16 @@ enum StackedLayer {
     Dense(StackedDense),
 }
 
-/// `n` conv networks as one module: `frames [n, batch, C * H * W]` (member
-/// `k`'s rows through member `k`'s weights) -> `[n, batch, actions]`.
+/// `n` conv networks (or a range of their layers, [`Conv::build_stacked_layers`])
+/// as one module: `x [n, batch, values]` (member `k`'s rows through member
+/// `k`'s weights) -> `[n, batch, values']`. The values in and out are as
+/// the protocol lays them out, channel-major: the frames (in `[0, 255]`)
+/// for a part from layer 0, the previous layer's output for a later part.
 #[derive(Clone, Debug)]
 pub struct StackedConvNet {
-    input: [usize; 3],
+    /// Whether the first layer reads frames (values in `[0, 255]`).
+    frames_in: bool,
+    inputs: usize,
     layers: Vec<StackedLayer>,
     n: usize,
     what: &'static str,
@@ -110,44 +124,59 @@ impl Conv {
     /// The `stack` of these networks on the tensors `vb` holds (named as
     /// [`Conv::shapes`], shaped as [`Stack::shapes`]).
     pub fn build_stacked(&self, stack: &Stack, vb: &VarBuilder) -> Result<StackedConvNet> {
+        self.build_stacked_layers(stack, vb, 0..self.places.len())
+    }
+
+    /// Layers `range` of the `stack` of these networks (a stack of those
+    /// layers' tensors, named as [`Conv::shapes`] names them), as
+    /// [`Conv::build_layers`] builds one network's.
+    pub fn build_stacked_layers(
+        &self,
+        stack: &Stack,
+        vb: &VarBuilder,
+        range: std::ops::Range<usize>,
+    ) -> Result<StackedConvNet> {
         let (n, shapes) = (stack.len(), stack.shapes());
-        if shapes.len() != 2 * self.places.len() {
+        if range.start >= range.end || range.end > self.places.len() {
             candle_core::bail!(
-                "{}: a stack of {} tensors for a conv network of {}",
+                "{}: layers {range:?} of a network of {} layers",
+                stack.what(),
+                self.places.len()
+            );
+        }
+        if shapes.len() != 2 * range.len() {
+            candle_core::bail!(
+                "{}: a stack of {} tensors for {} layers",
                 stack.what(),
                 shapes.len(),
-                2 * self.places.len()
+                range.len()
             );
         }
         let last = self.places.len() - 1;
-        let mut order = Order::ChannelMajor;
-        let layers = self
-            .places
+        let first = range.start;
+        let layers = self.places[range.clone()]
             .iter()
             .enumerate()
-            .map(|(l, place)| {
-                let (wn, ws) = &shapes[2 * l];
-                let (bn, bs) = &shapes[2 * l + 1];
+            .map(|(k, place)| {
+                let l = first + k;
+                let (wn, ws) = &shapes[2 * k];
+                let (bn, bs) = &shapes[2 * k + 1];
                 let (w, b) = (vb.get(ws.as_slice(), wn)?, vb.get(bs.as_slice(), bn)?);
                 Ok(match *place {
                     LayerPlace::Conv {
                         input,
                         conv,
-                        output: [f, ho, wo],
+                        output,
                         ..
-                    } => {
-                        let index = patch_index(input, conv.kernel, conv.stride, order);
-                        order = Order::PositionMajor;
-                        StackedLayer::Conv(StackedConv2d {
-                            patches: Tensor::from_vec(index.clone(), index.len(), w.device())?,
-                            w,
-                            b,
-                            positions: ho * wo,
-                            width: input[0] * conv.kernel * conv.kernel,
-                            filters: f,
-                            act: activation(self.layout.conv_activation),
-                        })
-                    }
+                    } => StackedLayer::Conv(StackedConv2d::new(
+                        input,
+                        conv.kernel,
+                        conv.stride,
+                        output,
+                        w,
+                        b,
+                        activation(self.layout.conv_activation),
+                    )?),
                     LayerPlace::Dense { .. } => StackedLayer::Dense(StackedDense {
                         w,
                         b,
@@ -159,8 +188,15 @@ impl Conv {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        let inputs = match self.places[first] {
+            LayerPlace::Conv {
+                input: [c, h, w], ..
+            } => c * h * w,
+            LayerPlace::Dense { fan_in, .. } => fan_in,
+        };
         Ok(StackedConvNet {
-            input: self.layout.input,
+            frames_in: first == 0,
+            inputs,
             layers,
             n,
             what: stack.what(),
@@ -168,44 +204,62 @@ impl Conv {
     }
 }
 
+impl StackedConvNet {
+    /// The members `ids` (a u32 `[k]`, repeats allowed) as a stack of
+    /// `k`: one gather per tensor, and each member's gradient is the sum
+    /// of its copies'.
+    pub fn select(&self, ids: &Tensor) -> Result<Self> {
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| {
+                Ok(match l {
+                    StackedLayer::Conv(c) => StackedLayer::Conv(StackedConv2d {
+                        w: c.w.index_select(ids, 0)?,
+                        b: c.b.index_select(ids, 0)?,
+                        ..c.clone()
+                    }),
+                    StackedLayer::Dense(d) => StackedLayer::Dense(StackedDense {
+                        w: d.w.index_select(ids, 0)?,
+                        b: d.b.index_select(ids, 0)?,
+                        act: d.act,
+                    }),
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(StackedConvNet {
+            layers,
+            n: ids.dim(0)?,
+            ..self.clone()
+        })
+    }
+}
+
 impl Module for StackedConvNet {
-    fn forward(&self, frames: &Tensor) -> Result<Tensor> {
-        let (n, batch, values) = frames.dims3()?;
-        let [c, h, w] = self.input;
-        if n != self.n || values != c * h * w {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (n, batch, values) = x.dims3()?;
+        if n == 0 || n != self.n || values != self.inputs {
             candle_core::bail!(
-                "{}: frames of shape {:?} for a stack of {} networks of {c}x{h}x{w} frames",
+                "{}: input of shape {:?} for a stack of {} networks of {} inputs",
                 self.what,
-                frames.shape(),
-                self.n
+                x.shape(),
+                self.n,
+                self.inputs
             );
         }
-        // `[n * batch, values]` through the convolutions, `[n, batch, values]` after.
-        let mut x = (frames / 255.0)?.reshape((n * batch, values))?;
-        let mut last_conv = None;
-        let mut dense_yet = false;
+        let x = match self.frames_in {
+            true => (x / 255.0)?,
+            false => x.clone(),
+        };
+        // `[n * batch, values]` through the convolutions, `[n, batch,
+        // values]` through the dense layers.
+        let mut x = x.reshape((n * batch, values))?;
         for layer in &self.layers {
             x = match layer {
-                StackedLayer::Conv(conv) => {
-                    last_conv = Some(conv);
-                    conv.forward(&x, n)?
-                }
-                StackedLayer::Dense(dense) => {
-                    if !dense_yet {
-                        // The first dense layer reads the protocol's flattening.
-                        if let Some(conv) = last_conv {
-                            x = x
-                                .reshape((n * batch, conv.positions, conv.filters))?
-                                .transpose(1, 2)?
-                                .contiguous()?;
-                        }
-                        x = x.reshape((n, batch, ()))?;
-                        dense_yet = true;
-                    }
-                    dense.forward(&x)?
-                }
+                StackedLayer::Conv(conv) => conv.forward(&x, n)?,
+                StackedLayer::Dense(dense) => dense.forward(&x.reshape((n, batch, ()))?)?,
             };
         }
-        Ok(x)
+        x.reshape((n, batch, ()))
     }
 }

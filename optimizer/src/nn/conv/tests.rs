@@ -360,3 +360,99 @@ fn a_stacked_pass_is_each_members_own_pass() {
         assert!(e.contains("conv member") && e.contains("stack of 3"), "{e}");
     }
 }
+
+/// A stack of the first layers and a stack of the rest compute the whole
+/// stack, cut after a convolution or after a dense layer; a member
+/// selected (twice) from a stack is that member.
+#[test]
+fn stacked_parts_compute_the_whole_and_a_selection_its_members() {
+    use crate::nn::stacked::Stack;
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let layout = small(Nonlinearity::Relu, Nonlinearity::Relu);
+    let conv = Conv::new(layout.clone()).unwrap();
+    let (n, batch) = (2, 3);
+    let members: Vec<Vec<f32>> = (0..n).map(|_| conv.init(&mut rng)).collect();
+    let whole_stack = Stack::new(conv.shapes(), n, "conv member");
+    let vb = crate::nn::constants(
+        &whole_stack.shapes(),
+        &whole_stack.join(&members).unwrap(),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let whole = conv.build_stacked(&whole_stack, &vb).unwrap();
+    let x = frames(&layout, n * batch, &mut rng);
+    let xs = Tensor::from_slice(&x, (n, batch, layout.obs_dim()), &Device::Cpu).unwrap();
+    let want = whole.forward(&xs).unwrap();
+    for k in 1..conv.num_layers() {
+        let cut = conv.params_before(k);
+        let part = |range: std::ops::Range<usize>, m: Vec<Vec<f32>>| {
+            let shapes = conv.shapes()[2 * range.start..2 * range.end].to_vec();
+            let stack = Stack::new(shapes, n, "conv part");
+            let vb = crate::nn::constants(&stack.shapes(), &stack.join(&m).unwrap(), &Device::Cpu)
+                .unwrap();
+            conv.build_stacked_layers(&stack, &vb, range).unwrap()
+        };
+        let rep = part(0..k, members.iter().map(|m| m[..cut].to_vec()).collect());
+        let dec = part(
+            k..conv.num_layers(),
+            members.iter().map(|m| m[cut..].to_vec()).collect(),
+        );
+        let got = dec.forward(&rep.forward(&xs).unwrap()).unwrap();
+        let diff = (&got - &want).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(
+            diff.to_scalar::<f32>().unwrap() < 1e-5,
+            "cut after layer {k}"
+        );
+        // What one network's part gives, as the protocol lays it out.
+        let own_rep = conv
+            .build_layers(
+                &crate::nn::constants(
+                    &conv.shapes()[..2 * k].to_vec(),
+                    &members[1][..cut],
+                    &Device::Cpu,
+                )
+                .unwrap(),
+                0..k,
+            )
+            .unwrap()
+            .forward(&xs.get(1).unwrap())
+            .unwrap()
+            .flatten_from(1)
+            .unwrap();
+        let stacked_rep = rep.forward(&xs).unwrap().get(1).unwrap();
+        let diff = (own_rep - stacked_rep)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert!(
+            diff.to_scalar::<f32>().unwrap() < 1e-5,
+            "layers 0..{k} of member 1"
+        );
+    }
+    let ids = Tensor::new(&[1u32, 1, 0], &Device::Cpu).unwrap();
+    let picked = whole.select(&ids).unwrap();
+    let xs3 = Tensor::cat(
+        &[
+            xs.get(1).unwrap().unsqueeze(0).unwrap(),
+            xs.get(1).unwrap().unsqueeze(0).unwrap(),
+            xs.get(0).unwrap().unsqueeze(0).unwrap(),
+        ],
+        0,
+    )
+    .unwrap();
+    let got = picked.forward(&xs3).unwrap();
+    for (row, k) in [(0, 1), (1, 1), (2, 0)] {
+        let diff = (got.get(row).unwrap() - want.get(k).unwrap())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap();
+        assert!(
+            diff.to_scalar::<f32>().unwrap() < 1e-6,
+            "selected row {row}"
+        );
+    }
+}
