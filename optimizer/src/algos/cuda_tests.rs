@@ -112,9 +112,8 @@ fn offspring(algo: &str, device: DeviceKind, gens: usize) -> Vec<Vec<f32>> {
 #[ignore = "needs a CUDA GPU and a build with --features cuda: scripts/check-cuda.sh"]
 fn every_mlp_algorithm_trains_on_the_gpu_near_the_cpu() {
     let device = device_under_test();
-    // DQN-ME's conv policies need image observations; its convolutions'
-    // composed path (the one off the CPU) is checked against the unfolded
-    // one in nn::conv's tests.
+    // DQN-ME's conv policies need image observations: the conv policies'
+    // GPU tests are in dqn_me's and ccqd::conv's tests.
     for algo in Algo::ALL.iter().filter(|a| **a != Algo::DqnMe) {
         let name = algo.name();
         let (cpu, dev) = (

@@ -2,8 +2,9 @@
 //! the official code's `CCDQNMEEmitter`: the conv policy cut after layer
 //! `ccqd.split` into a representation (shared by many elites) and a
 //! decision part, coevolved, with double DQN in place of TD3 and PeVFAs.
-//! Each representation's losses involve only its own networks, so the
-//! representations train side by side, one per thread.
+//! Each representation's losses involve only its own networks, so on the
+//! CPU the representations train side by side, one per thread; elsewhere
+//! they train as stacks (`stacked.rs`), the same math.
 //!
 //! # What a generation does
 //!
@@ -153,6 +154,9 @@ pub struct CcqdConvEmitter {
     sigmas: (f32, f32),
     split: ConvSplit,
     device: Device,
+    /// Train on stacked networks (`stacked.rs`): off the CPU, or in tests
+    /// that compare the two paths.
+    stacked: bool,
 }
 
 /// A representation's features of a minibatch: of its observations (with
@@ -174,6 +178,7 @@ impl CcqdConvEmitter {
             sigmas: (config.me.iso_sigma, config.me.line_sigma),
             split: ConvSplit::new(conv, config.ccqd.split).map_err(EmitterError::Layout)?,
             device: device.clone(),
+            stacked: !device.is_cpu(),
         })
     }
 
@@ -325,18 +330,31 @@ impl Emitter for CcqdConvEmitter {
                 (a, r, rng.random::<u64>())
             })
             .collect();
-        let trained = jobs
-            .par_iter()
-            .map(|&(a, r, seed)| {
-                let (_, dec) = filled[a].1.split_at(split.rep_len);
-                let rep = &s.units[r].rep.0;
-                let dec = match s.buffer.is_empty() {
-                    true => dec.to_vec(),
-                    false => self.mutate(split, rep, dec, &s.buffer, seed)?,
-                };
-                Ok(split.join(rep, &dec))
-            })
-            .collect::<Result<Vec<_>, EmitterError>>()?;
+        let dec_of = |a: usize| filled[a].1.split_at(split.rep_len).1;
+        let trained = match self.stacked && !s.buffer.is_empty() {
+            true => {
+                let stacked: Vec<(&[f32], usize, u64)> = jobs
+                    .iter()
+                    .map(|&(a, r, seed)| (dec_of(a), r, seed))
+                    .collect();
+                let decs = self.stacked_mutations(&s.units, &stacked, &s.buffer)?;
+                jobs.iter()
+                    .zip(decs)
+                    .map(|(&(_, r, _), dec)| split.join(&s.units[r].rep.0, &dec))
+                    .collect()
+            }
+            false => jobs
+                .par_iter()
+                .map(|&(a, r, seed)| {
+                    let rep = &s.units[r].rep.0;
+                    let dec = match s.buffer.is_empty() {
+                        true => dec_of(a).to_vec(),
+                        false => self.mutate(split, rep, dec_of(a), &s.buffer, seed)?,
+                    };
+                    Ok(split.join(rep, &dec))
+                })
+                .collect::<Result<Vec<_>, EmitterError>>()?,
+        };
         offspring.extend(trained);
         assoc.extend(jobs.iter().map(|&(_, r, _)| r as u32));
         if n_greedy > 0 {
@@ -385,6 +403,9 @@ impl Emitter for CcqdConvEmitter {
             .elites()
             .map(|(c, e)| (c, &e.params[split.rep_len..]))
             .collect();
+        if self.stacks(s) {
+            return self.stacked_train(s, &cells, &mut rng);
+        }
         let mut live = s
             .units
             .iter()
@@ -492,6 +513,8 @@ impl LiveRep {
         Ok(())
     }
 }
+
+mod stacked;
 
 #[cfg(test)]
 mod tests;

@@ -40,7 +40,7 @@ pub struct DqnTarget {
 /// The values of the taken actions: `q [batch, actions]` at `actions [batch, 1]`
 /// (the indices, which the replay buffer stores exactly as f32), or a
 /// stack's, `[n, batch, ...]`.
-fn taken(q: &Tensor, actions: &Tensor) -> Result<Tensor> {
+pub(crate) fn taken(q: &Tensor, actions: &Tensor) -> Result<Tensor> {
     q.gather(&actions.to_dtype(DType::U32)?, D::Minus1)
 }
 
@@ -71,8 +71,13 @@ impl DqnTarget {
     ) -> Result<Tensor> {
         let pick = next_online.detach().argmax_keepdim(D::Minus1)?;
         let next_v = next_target.detach().gather(&pick, D::Minus1)?;
-        let future = (&batch.not_done * next_v)?.affine(self.discount as f64, 0.0)?;
-        (batch.rewards.affine(self.reward_scale as f64, 0.0)? + future)?
+        // Broadcast: a stack's members may share one minibatch's rewards.
+        let future = batch
+            .not_done
+            .broadcast_mul(&next_v)?
+            .affine(self.discount as f64, 0.0)?;
+        (batch.rewards.affine(self.reward_scale as f64, 0.0)?)
+            .broadcast_add(&future)?
             .detach()
             .contiguous()
     }

@@ -1,21 +1,36 @@
 //! DQN as a variation operator on a stack (`nn::conv::stacked`), for
 //! devices off the CPU: [`super::dqn_variation`]'s offspring as one
-//! network, the same math. Each offspring draws its minibatches from its
-//! own seed, as alone; they share their rate, their step count and so
-//! their target copies, which all fall on the same updates.
+//! network, the same math, and CCQD's DQN offspring (decision parts on
+//! frozen representations) likewise. Each offspring draws its minibatches
+//! from its own seed, as alone; they share their rate, their step count
+//! and so their target copies, which all fall on the same updates.
 
 use candle_core::{Module, Result};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use std::ops::Range;
 
 use super::{taken, DqnSettings, Mutation};
 use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::frames::FrameReplay;
 use crate::learn::td3::stacked::regression_losses;
 use crate::learn::td3::MiniBatch;
+use crate::nn::conv::stacked::StackedConvNet;
 use crate::nn::conv::Conv;
 use crate::nn::stacked::{FiniteSoFar, Stack};
 use crate::nn::{Adam, ParamSet, Trainable};
+
+/// The networks a stack of DQN offspring trains: layers `layers` of
+/// `conv`, on the frames or on the features of frozen networks before
+/// them, one per offspring (CCQD's representations, each its own target).
+pub(crate) struct StackedQ<'a> {
+    pub conv: &'a Conv,
+    pub layers: Range<usize>,
+    /// `[n, batch, frames] -> [n, batch, features]` for layers
+    /// `0..layers.start`, untrained; `None` when `layers` starts at 0.
+    pub features: Option<&'a StackedConvNet>,
+    pub what: &'static str,
+}
 
 /// [`super::dqn_variation`] for every parent at once: per update, one
 /// pass of the stack over every offspring's own minibatch, the loss the
@@ -30,9 +45,31 @@ pub(crate) fn stacked_dqn_variation(
     m: Mutation,
     s: DqnSettings,
 ) -> Result<Vec<Vec<f32>>> {
+    let q = StackedQ {
+        conv,
+        layers: 0..conv.num_layers(),
+        features: None,
+        what: "DQN offspring",
+    };
+    train_offspring(&q, dev, buffer, parents, seeds, m, s)
+}
+
+/// `parents` (each the parameters of `q.layers`) trained as
+/// [`stacked_dqn_variation`] trains them, on `q.features` of each one's
+/// minibatches.
+pub(crate) fn train_offspring(
+    q: &StackedQ<'_>,
+    dev: &candle_core::Device,
+    buffer: &FrameReplay,
+    parents: Vec<Vec<f32>>,
+    seeds: &[u64],
+    m: Mutation,
+    s: DqnSettings,
+) -> Result<Vec<Vec<f32>>> {
     if parents.len() != seeds.len() {
         candle_core::bail!(
-            "DQN offspring: {} parents, {} seeds",
+            "{}: {} parents, {} seeds",
+            q.what,
             parents.len(),
             seeds.len()
         );
@@ -41,13 +78,16 @@ pub(crate) fn stacked_dqn_variation(
         return Ok(parents);
     }
     let n = parents.len();
-    let stack = Stack::new(conv.shapes(), n, "DQN offspring");
+    let shapes = q.conv.shapes()[2 * q.layers.start..2 * q.layers.end].to_vec();
+    let stack = Stack::new(shapes, n, q.what);
+    let build =
+        |vb: &candle_nn::VarBuilder| q.conv.build_stacked_layers(&stack, vb, q.layers.clone());
     let flat = stack.join(&parents)?;
     let mut online =
         Trainable::load_elementwise(&stack.shapes(), &flat, &Adam::new(flat.len(), m.lr), dev)?;
-    let net = conv.build_stacked(&stack, &online.params.trainable())?;
+    let net = build(&online.params.trainable())?;
     let mut target_params = ParamSet::from_flat(&stack.shapes(), &flat, dev)?;
-    let mut target = conv.build_stacked(&stack, &target_params.frozen())?;
+    let mut target = build(&target_params.frozen())?;
     let mut rngs: Vec<ChaCha8Rng> = seeds
         .iter()
         .map(|&seed| ChaCha8Rng::seed_from_u64(seed))
@@ -65,14 +105,20 @@ pub(crate) fn stacked_dqn_variation(
         }
         // The action column holds the indices.
         let mb = MiniBatch::of_members(&all, n, buffer.obs_dim, 1, dev)?;
-        let y = s.rule.targets(&net, &target, &mb)?;
-        let q = taken(&net.forward(&mb.obs)?, &mb.actions)?;
-        let grads = regression_losses(&q, &mb.not_truncated, &y)?.backward()?;
+        let (obs, next) = match q.features {
+            Some(f) => (f.forward(&mb.obs)?, f.forward(&mb.next_obs)?),
+            None => (mb.obs.clone(), mb.next_obs.clone()),
+        };
+        let y = s
+            .rule
+            .targets_of(&net.forward(&next)?, &target.forward(&next)?, &mb)?;
+        let taken = taken(&net.forward(&obs)?, &mb.actions)?;
+        let grads = regression_losses(&taken, &mb.not_truncated, &y)?.backward()?;
         finite.note(&stack, online.params.vars(), &grads)?;
         online.step(&grads)?;
         if updates.is_multiple_of(s.target_period) {
             target_params = online.params.copy()?;
-            target = conv.build_stacked(&stack, &target_params.frozen())?;
+            target = build(&target_params.frozen())?;
         }
     }
     finite.check(&stack)?;

@@ -220,3 +220,131 @@ fn the_state_through_msgpack_continues_exactly() {
     assert_eq!(a, b);
     assert_eq!(resumed, state);
 }
+
+/// Off the CPU the units train as stacks and the DQN offspring as one
+/// (`stacked.rs`): a `tell` of 5 steps (a target copy on the way, archive
+/// terms on both representations) and the next `ask` end where the
+/// per-representation path ends, and a diverged representation is named.
+#[test]
+fn stacked_training_and_offspring_match_the_per_representation_path() {
+    let mut c = config();
+    c.ccqd.train_steps = 5;
+    c.ccqd.pevfa_cells = 4;
+    // Survivor selection would copy one representation over the other.
+    c.ccqd.survivor_check = false;
+    let per_unit = emitter(&c);
+    let stacked = CcqdConvEmitter {
+        stacked: true,
+        ..emitter(&c)
+    };
+    let run = |e: &CcqdConvEmitter| {
+        let (mut state, archive, mut rng) = first_generation(e, 8);
+        let off = e.ask(&mut state, &archive, &mut rng).unwrap();
+        (state, off)
+    };
+    let ((a, off_a), (b, off_b)) = (run(&per_unit), run(&stacked));
+    let close = |x: &[f32], y: &[f32], what: &str| {
+        assert_eq!(x.len(), y.len(), "{what}");
+        let worst = x
+            .iter()
+            .zip(y)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0f32, f32::max);
+        assert!(worst < 1e-6, "{what}: {worst}");
+    };
+    assert_eq!(a.train_steps, b.train_steps);
+    for (i, (x, y)) in a.units.iter().zip(&b.units).enumerate() {
+        assert_eq!(x.rep_adam.step, y.rep_adam.step);
+        close(&x.rep.0, &y.rep.0, &format!("representation {i}"));
+        close(
+            &x.rep_target.0,
+            &y.rep_target.0,
+            &format!("target representation {i}"),
+        );
+        close(&x.greedy.0, &y.greedy.0, &format!("greedy part {i}"));
+        close(
+            &x.greedy_target.0,
+            &y.greedy_target.0,
+            &format!("target greedy part {i}"),
+        );
+        close(
+            x.rep_adam.first_moment(),
+            y.rep_adam.first_moment(),
+            "moments",
+        );
+    }
+    assert_eq!(a.pending, b.pending);
+    assert!(
+        a.pending[4..6].contains(&1),
+        "a DQN offspring on representation 1"
+    );
+    for (k, (x, y)) in off_a.iter().zip(&off_b).enumerate() {
+        close(x, y, &format!("offspring {k}"));
+    }
+    // A NaN output bias in representation 1's greedy part, whose loss
+    // then reaches the representation too.
+    let (mut state, archive, mut rng) = first_generation(&stacked, 7);
+    *state.units[1].greedy.0.last_mut().unwrap() = f32::NAN;
+    let before = state.units.clone();
+    let ev = episode(10, 3);
+    let feedback = Feedback {
+        archive: &archive,
+        evaluation: &ev,
+        statuses: &[],
+        slots: &[],
+        envs: &mut crate::eval::evaluator::NoEnvs,
+    };
+    state.pending.clear();
+    let e = stacked
+        .tell(&mut state, feedback, &mut rng)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("CCQD conv representation 1 of a stack of 2") && e.contains("diverged"),
+        "{e}"
+    );
+    // Bit for bit (the NaN compares unequal to itself).
+    let bytes = |u: &[ConvRepUnit]| rmp_serde::to_vec(u).unwrap();
+    assert_eq!(bytes(&state.units), bytes(&before), "nothing written");
+}
+
+/// On a GPU host only (`scripts/check-cuda.sh` runs `cuda_tests` with
+/// `--ignored`): a generation trained on the GPU, on stacks, ends near
+/// the CPU's, per representation. `CCQD_TEST_DEVICE=cpu` checks the test
+/// itself on a host without one.
+mod cuda_tests {
+    use super::*;
+    use crate::nn::DeviceKind;
+
+    #[test]
+    #[ignore = "needs a CUDA GPU and a build with --features cuda: scripts/check-cuda.sh"]
+    fn a_generation_on_the_gpu_ends_near_the_cpus() {
+        let name = std::env::var("CCQD_TEST_DEVICE").unwrap_or_else(|_| "cuda".into());
+        let kind = DeviceKind::from_name(&name).expect("CCQD_TEST_DEVICE: cpu, cuda or cuda-tf32");
+        let mut c = config();
+        c.ccqd.survivor_check = false;
+        let run = |device: &Device| {
+            let e = CcqdConvEmitter::new(&c.algo_configs(), conv(), device).unwrap();
+            let (mut state, archive, mut rng) = first_generation(&e, 8);
+            let off = e.ask(&mut state, &archive, &mut rng).unwrap();
+            (state, off)
+        };
+        let ((a, off_a), (b, off_b)) = (run(&Device::Cpu), run(&kind.open().unwrap()));
+        // Adam's first steps move a weight by up to its rate: a few steps of
+        // the larger rate bound rounding's differences.
+        let bound = 7.0 * c.dqn.mutation_lr.max(c.dqn.greedy_lr);
+        let mut worst = 0f32;
+        let units = a.units.iter().zip(&b.units);
+        let values = units
+            .flat_map(|(x, y)| [(&x.rep.0, &y.rep.0), (&x.greedy.0, &y.greedy.0)])
+            .chain(off_a.iter().zip(&off_b));
+        for (x, y) in values {
+            for (p, q) in x.iter().zip(y) {
+                assert!(q.is_finite(), "a non-finite parameter on {name}");
+                worst = worst.max((p - q).abs());
+            }
+        }
+        println!("CCQD on conv policies: largest |{name} - cpu| {worst:.2e}");
+        assert!(worst < bound, "{worst}");
+    }
+}
