@@ -275,6 +275,16 @@ impl Trainable {
     /// read back: each one's parameters and optimiser state; an error, and
     /// nothing read, if a step diverged.
     pub fn store_members(&self, stack: &Stack) -> Result<(Vec<Vec<f32>>, Vec<Adam>)> {
+        if let Rates::PerMember(r) = &self.rates {
+            if r.lr.len() != stack.len() {
+                candle_core::bail!(
+                    "{}: {} members' rates read as a stack of {}",
+                    stack.what(),
+                    r.lr.len(),
+                    stack.len()
+                );
+            }
+        }
         let flat = self.flat()?;
         let (m, v) = match &self.moments {
             Moments::Host { m, v, .. } => (m.clone(), v.clone()),
@@ -1072,13 +1082,16 @@ mod tests {
                 .backward()
                 .unwrap()
         };
-        assert!(one.step_members(&g, &[true]).is_err());
+        let e = one.step_members(&g, &[true]).unwrap_err().to_string();
+        assert!(e.contains("one rate steps as a whole"), "{e}");
         let (mut p, mut a) = (Vec::new(), Adam::new(0, 0.0));
-        assert!(stacked.store(&mut p, &mut a).is_err());
-        assert!(
-            stacked.step_members(&g, &[true]).is_err(),
-            "one flag for two members"
-        );
+        let e = stacked.store(&mut p, &mut a).unwrap_err().to_string();
+        assert!(e.contains("stored per member"), "{e}");
+        let e = stacked.step_members(&g, &[true]).unwrap_err().to_string();
+        assert!(e.contains("1 step flags for a stack of 2"), "{e}");
+        let three = Stack::new(vec![("w".into(), vec![6])], 3, "test member");
+        let e = stacked.store_members(&three).unwrap_err().to_string();
+        assert!(e.contains("2 members' rates read as a stack of 3"), "{e}");
     }
 
     /// The fused CPU step and the tensor-op step give the same parameters

@@ -146,12 +146,7 @@ impl SacNets {
         self.td3.act_dim
     }
 
-    /// `N(0, 1)` noise for `[rows, A]`.
-    pub fn noise(&self, rows: usize, rng: &mut impl Rng) -> Result<Tensor> {
-        self.td3.rows(&self.noise_values(rows, rng), self.act_dim())
-    }
-
-    /// [`Self::noise`]'s values, row-major.
+    /// `N(0, 1)` noise for `[rows, A]`, row-major.
     pub fn noise_values(&self, rows: usize, rng: &mut impl Rng) -> Vec<f32> {
         (0..rows * self.act_dim())
             .map(|_| rng.sample(StandardNormal))
@@ -186,27 +181,55 @@ pub fn squashed_sample(dist: &Tensor, noise: &Tensor) -> Result<(Tensor, Tensor)
     Ok((u.tanh()?, log_prob))
 }
 
-/// `L(log a) = mean(exp(log a) * sg(-log pi - target_entropy))`; `log_alpha [1]`.
+/// The mean over a minibatch's rows `[rows, 1]`, or for a stack's
+/// `[n, rows, 1]` the sum of its members' means: the same ops as
+/// `mean_all` (a sum, then a scale by 1 / rows).
+pub fn row_mean(x: &Tensor) -> Result<Tensor> {
+    let rows = x.dim(D::Minus2)?;
+    x.sum_all()? / rows as f64
+}
+
+/// A hyperparameter of the agents: one agent's, or a stack's `[n, 1, 1]`
+/// (each agent's own, against its rows).
+#[derive(Clone, Copy, Debug)]
+pub enum PerAgent<'a> {
+    One(f32),
+    Each(&'a Tensor),
+}
+
+impl PerAgent<'_> {
+    fn times(self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            PerAgent::One(v) => x.affine(v as f64, 0.0),
+            PerAgent::Each(t) => x.broadcast_mul(t),
+        }
+    }
+}
+
+/// `L(log a) = mean(exp(log a) * sg(-log pi - target_entropy))`;
+/// `log_alpha [1]` (a stack's `[n, 1, 1]`: the members' losses summed).
 pub fn alpha_loss(log_alpha: &Tensor, log_prob: &Tensor, target_entropy: f32) -> Result<Tensor> {
     let weight = log_prob
         .neg()?
         .affine(1.0, -target_entropy as f64)?
         .detach();
-    weight.broadcast_mul(&log_alpha.exp()?)?.mean_all()
+    row_mean(&weight.broadcast_mul(&log_alpha.exp()?)?)
 }
 
 /// The soft TD target `y = scale r + (1 - done) discount (next_min_q - alpha
-/// next_log_prob)` `[batch, 1]`, without gradient; `alpha [1]`.
+/// next_log_prob)` `[batch, 1]` (a stack's `[n, batch, 1]`), without
+/// gradient; `alpha [1]` (`[n, 1, 1]`).
 pub fn soft_targets(
-    hyper: &Hyper,
+    discount: PerAgent<'_>,
+    reward_scale: PerAgent<'_>,
     alpha: &Tensor,
     batch: &MiniBatch,
     next_min_q: &Tensor,
     next_log_prob: &Tensor,
 ) -> Result<Tensor> {
     let next_v = (next_min_q - next_log_prob.broadcast_mul(alpha)?)?;
-    let future = (&batch.not_done * next_v)?.affine(hyper.discount as f64, 0.0)?;
-    Ok((batch.rewards.affine(hyper.reward_scale as f64, 0.0)? + future)?.detach())
+    let future = discount.times(&(&batch.not_done * next_v)?)?;
+    Ok((reward_scale.times(&batch.rewards)? + future)?.detach())
 }
 
 /// One critic's share of QDax's twin loss `0.5 mean over [batch, 2]`:
@@ -226,7 +249,31 @@ pub fn actor_loss(
 ) -> Result<Tensor> {
     let (action, log_prob) = squashed_sample(dist, noise)?;
     let q = q_value(critics[0], obs, &action)?.minimum(&q_value(critics[1], obs, &action)?)?;
-    (log_prob.broadcast_mul(alpha)? - q)?.mean_all()
+    actor_objective(&log_prob, alpha, &q)
+}
+
+/// The actor's loss from its sample's `log_prob` and the critics' minimum
+/// `min_q` there (a stack's: the members' losses summed).
+pub fn actor_objective(log_prob: &Tensor, alpha: &Tensor, min_q: &Tensor) -> Result<Tensor> {
+    row_mean(&(log_prob.broadcast_mul(alpha)? - min_q)?)
+}
+
+/// One update's draws from `rng`, in `train`'s order: the minibatch (into
+/// `batch`), then the temperature's, the critics' and the actor's noise
+/// `[rows, A]` each.
+pub fn draw_update(
+    nets: &SacNets,
+    buffer: &ReplayBuffer,
+    rows: usize,
+    rng: &mut impl Rng,
+    batch: &mut Batch,
+) -> [Vec<f32>; 3] {
+    buffer.sample_into(rng, rows, batch);
+    [
+        nets.noise_values(rows, rng),
+        nets.noise_values(rows, rng),
+        nets.noise_values(rows, rng),
+    ]
 }
 
 /// What one agent's training shares with every other.
@@ -302,12 +349,9 @@ pub fn train(
     // done (a read is a wait for the device).
     let mut last = None;
     for _ in 0..steps {
-        buffer.sample_into(rng, settings.batch_size, &mut batch);
-        let noise: [Tensor; 3] = [
-            nets.noise(batch.size, rng)?,
-            nets.noise(batch.size, rng)?,
-            nets.noise(batch.size, rng)?,
-        ];
+        let [n0, n1, n2] = draw_update(nets, buffer, settings.batch_size, rng, &mut batch)
+            .map(|v| nets.td3.rows(&v, nets.act_dim()));
+        let noise = [n0?, n1?, n2?];
         let mb = MiniBatch::new(&nets.td3, &batch)?;
         let la = log_alpha.params.vars()[0].as_tensor().clone();
         let alpha = la.exp()?.detach();
@@ -318,7 +362,14 @@ pub fn train(
         let next_dist = actor_frozen.forward(&mb.next_obs)?;
         let (next_a, next_log_prob) = squashed_sample(&next_dist, &noise[1])?;
         let next_min_q = twin.target_min(&mb.next_obs, &next_a)?;
-        let y = soft_targets(&h, &alpha, &mb, &next_min_q, &next_log_prob)?;
+        let y = soft_targets(
+            PerAgent::One(h.discount),
+            PerAgent::One(h.reward_scale),
+            &alpha,
+            &mb,
+            &next_min_q,
+            &next_log_prob,
+        )?;
         let l_critic = [
             critic_loss(&online[0], &mb, &y)?,
             critic_loss(&online[1], &mb, &y)?,

@@ -15,7 +15,10 @@ use candle_core::{Module, Result, Tensor};
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 
-use super::{squashed_sample, Genome, SacNets, SacSettings};
+use super::{
+    actor_objective, alpha_loss, draw_update, soft_targets, squashed_sample, Genome, PerAgent,
+    SacNets, SacSettings,
+};
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::stacked::{obs_actions, regression_losses, twice, twin_min};
 use crate::learn::td3::MiniBatch;
@@ -114,25 +117,25 @@ pub fn train(
         let la = log_alpha.params.vars()[0].as_tensor().clone();
         let alpha = la.exp()?.detach();
         let (_, log_prob) = squashed_sample(&actor_frozen.forward(&mb.obs)?, &noise[0])?;
-        let weight = log_prob
-            .neg()?
-            .affine(1.0, -settings.target_entropy as f64)?
-            .detach();
-        let g_alpha = (weight.broadcast_mul(&la.exp()?)?.sum_all()? / rows as f64)?.backward()?;
+        let g_alpha = alpha_loss(&la, &log_prob, settings.target_entropy)?.backward()?;
         let next_dist = actor_frozen.forward(&mb.next_obs)?;
         let (next_a, next_log_prob) = squashed_sample(&next_dist, &noise[1])?;
         let next_sa = twice(&obs_actions(&mb.next_obs, &next_a)?)?;
-        let next_v =
-            (twin_min(&target.forward(&next_sa)?)? - next_log_prob.broadcast_mul(&alpha)?)?;
-        let future = (&mb.not_done * next_v)?.broadcast_mul(&discount)?;
-        let y = (mb.rewards.broadcast_mul(&reward_scale)? + future)?.detach();
+        let y = soft_targets(
+            PerAgent::Each(&discount),
+            PerAgent::Each(&reward_scale),
+            &alpha,
+            &mb,
+            &twin_min(&target.forward(&next_sa)?)?,
+            &next_log_prob,
+        )?;
+        // Each twin's share of its agent's `0.5 mean over [batch, 2]`, as `critic_loss`.
         let q = online.forward(&twice(&obs_actions(&mb.obs, &mb.actions)?)?)?;
         let l_critic = (regression_losses(&q, &twice(&mb.not_truncated)?, &twice(&y)?)? * 0.25)?;
         let g_critic = l_critic.backward()?;
         let (action, log_prob) = squashed_sample(&actor_net.forward(&mb.obs)?, &noise[2])?;
         let q_pi = twin_min(&frozen.forward(&twice(&obs_actions(&mb.obs, &action)?)?)?)?;
-        let l_actor = ((log_prob.broadcast_mul(&alpha)? - q_pi)?.sum_all()? / rows as f64)?;
-        let g_actor = l_actor.backward()?;
+        let g_actor = actor_objective(&log_prob, &alpha, &q_pi)?.backward()?;
         alpha_finite.note_members(&alpha_stack, log_alpha.params.vars(), &g_alpha, &flags)?;
         log_alpha.step_members(&g_alpha, &active)?;
         let both: Vec<bool> = active.iter().chain(&active).copied().collect();
@@ -171,8 +174,8 @@ struct Draws {
 
 impl Draws {
     /// Each agent's minibatch `[n, rows, ...]` and its temperature's,
-    /// critics' and actor's noise `[n, rows, A]`, drawn in that order from
-    /// its own stream, as `train` draws them. An agent that takes no step
+    /// critics' and actor's noise `[n, rows, A]`, drawn from its own stream
+    /// as `train` draws them ([`draw_update`]). An agent that takes no step
     /// draws nothing and gets zeros.
     fn next(
         &mut self,
@@ -186,13 +189,13 @@ impl Draws {
         let mut noise = [Vec::new(), Vec::new(), Vec::new()];
         for ((agent, rng), &on) in agents.iter().zip(&mut self.rngs).zip(active) {
             if on {
-                agent.buffer.sample_into(rng, rows, &mut self.batch);
+                let drawn = draw_update(nets, agent.buffer, rows, rng, &mut self.batch);
                 self.all.append(&self.batch);
-                for v in &mut noise {
-                    v.extend(nets.noise_values(rows, rng));
+                for (v, d) in noise.iter_mut().zip(drawn) {
+                    v.extend(d);
                 }
             } else {
-                self.all.append_zeros(rows, o, a, 0);
+                self.all.append_zeros(rows, o, a, agent.buffer.desc_dim);
                 for v in &mut noise {
                     v.resize(v.len() + rows * a, 0.0);
                 }

@@ -308,7 +308,16 @@ fn the_three_losses_and_their_gradients_match_the_reference_and_finite_differenc
         .unwrap()
         .minimum(&q_value(&t[1], &mb.next_obs, &na).unwrap())
         .unwrap();
-    let y = soft_targets(&f.genome.hyper, &alpha, &mb, &next_q, &nlp).unwrap();
+    let h = f.genome.hyper;
+    let y = soft_targets(
+        PerAgent::One(h.discount),
+        PerAgent::One(h.reward_scale),
+        &alpha,
+        &mb,
+        &next_q,
+        &nlp,
+    )
+    .unwrap();
     let l0 = critic_loss(&q0, &mb, &y).unwrap();
     let l1 = critic_loss(&t[1], &mb, &y).unwrap();
     let total = (l0.to_scalar::<f32>().unwrap() + l1.to_scalar::<f32>().unwrap()) as f64;
@@ -493,7 +502,7 @@ fn hyperparameters_fall_in_qdax_ranges() {
     }
 }
 
-/// Three agents, each at its own hyperparameters, on its own buffer, for
+/// Four agents, each at its own hyperparameters, on its own buffer, for
 /// its own number of updates (one with none, one with an empty buffer).
 fn agents_to_train(rng: &mut ChaCha8Rng) -> (Vec<Genome>, Vec<ReplayBuffer>, [usize; 4]) {
     let nets = nets();
@@ -610,4 +619,35 @@ fn a_diverged_agent_of_a_stack_is_named_and_nothing_is_written() {
         "{e}"
     );
     assert_eq!(stacked, start, "nothing written");
+}
+
+/// An agent that takes no update counts for nothing, even where its
+/// gradients would not be finite: the others train as alone.
+#[test]
+fn an_agent_without_updates_cannot_stop_the_stack() {
+    let mut rng = ChaCha8Rng::seed_from_u64(23);
+    let (mut start, buffers, steps) = agents_to_train(&mut rng);
+    assert_eq!(steps[2], 0);
+    start[2].hyper.reward_scale = f32::INFINITY;
+    let mut stacked = start.clone();
+    train_stacked(&mut stacked, &buffers, &steps).unwrap();
+    assert_eq!(stacked[2], start[2]);
+    let mut alone = start[0].clone();
+    let mut seeded = ChaCha8Rng::seed_from_u64(100);
+    train(
+        &nets(),
+        &stack_settings(),
+        &mut alone,
+        &buffers[0],
+        steps[0],
+        &mut seeded,
+    )
+    .unwrap();
+    let worst = alone
+        .flat()
+        .iter()
+        .zip(stacked[0].flat())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    assert!(worst < 1e-5, "{worst}");
 }
