@@ -4,8 +4,9 @@
 # or CUDA toolkit needed there; CONTRIBUTING.md, "The CUDA path"):
 #
 #   1. the optimizer's unit tests, the CUDA ones included (--ignored): ops,
-#      Adam, Polyak, every MLP algorithm's generations and DQN-ME's stacked
-#      offspring on the GPU against the CPU's, and TF32 off unless asked for;
+#      Adam, Polyak, every MLP algorithm's generations, DQN-ME's stacked
+#      offspring and CCQD's generation on conv policies on the GPU against
+#      the CPU's, and TF32 off unless asked for;
 #   2. the generation bench with BENCH_DEVICE (default cuda): CCQD's and
 #      PGA-ME's generation on the GPU beside the CPU, in one run, over
 #      BENCH_GENERATIONS rounds (default 1 here, to fit a short lease).

@@ -205,3 +205,31 @@ impl Envs for FakeEnvs {
         Ok(ev)
     }
 }
+
+/// Parameters trained on a device (`got`) against the CPU's (`want`), for
+/// networks that took `steps` Adam steps at rates up to `lr`. Adam moves a
+/// weight by up to its rate wherever a gradient is near zero, so rounding
+/// can flip such a step: every value may be `2 steps lr` away. But a
+/// wrong computation moves most weights by whole steps, so all but 2% of
+/// the values must be within a twentieth of a step. Prints both measures.
+pub fn assert_near_after_adam(want: &[f32], got: &[f32], lr: f32, steps: usize, what: &str) {
+    assert_eq!(want.len(), got.len(), "{what}: the number of parameters");
+    let (mut worst, mut close) = (0f32, 0usize);
+    for (x, y) in want.iter().zip(got) {
+        assert!(y.is_finite(), "{what}: a non-finite parameter");
+        let d = (x - y).abs();
+        worst = worst.max(d);
+        close += usize::from(d <= 0.05 * lr);
+    }
+    let share = close as f64 / want.len().max(1) as f64;
+    println!(
+        "{what}: largest difference {worst:.2e}, {:.1}% within lr / 20",
+        100.0 * share
+    );
+    assert!(worst <= 2.0 * steps as f32 * lr, "{what}: {worst} apart");
+    assert!(
+        share >= 0.98,
+        "{what}: only {:.1}% within lr / 20",
+        100.0 * share
+    );
+}

@@ -34,16 +34,25 @@ impl Activation {
     }
 
     /// The activation as candle ops (the path off the CPU; tanh is then
-    /// candle's, within a few ulp of [`tanh`]). The ReLUs are selects:
-    /// candle's `relu` and `maximum` pass a gradient of 1 where the input
-    /// is exactly 0 (`maximum` to both sides), where [`Self::grad`] and
-    /// JAX pass the slope for `z <= 0`. Exact zeros are common in a
-    /// convolution: zero biases over inputs that a ReLU before zeroed.
+    /// candle's, within a few ulp of [`tanh`]). The ReLUs multiply by
+    /// their slope, 1 for `z > 0` and the leak elsewhere, as [`Self::grad`]
+    /// does: candle's `relu` and `maximum` pass a gradient of 1 where the
+    /// input is exactly 0 (`maximum` to both sides), and exact zeros are
+    /// common in a convolution (zero biases over inputs that a ReLU before
+    /// zeroed). A product, unlike a select, also carries a NaN gradient
+    /// through, as the CPU's does, so the divergence check sees it.
     pub fn apply_tensor(self, x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
+        let slope = |leak: f32| -> candle_core::Result<candle_core::Tensor> {
+            let on = x.gt(0.0)?.to_dtype(x.dtype())?;
+            match leak {
+                0.0 => Ok(on),
+                s => on.affine(1.0 - s as f64, s as f64),
+            }
+        };
         match self {
             Activation::Tanh => x.tanh(),
-            Activation::Relu => x.gt(0.0)?.where_cond(x, &x.zeros_like()?),
-            Activation::LeakyRelu(s) => x.gt(0.0)?.where_cond(x, &(x * s as f64)?),
+            Activation::Relu => x * slope(0.0)?,
+            Activation::LeakyRelu(s) => x * slope(s)?,
             Activation::Linear => Ok(x.clone()),
         }
     }
@@ -149,7 +158,8 @@ mod tests {
     }
 
     /// At exactly 0 (and either side) the candle-op path's gradient is the
-    /// CPU kernels' (`grad`): the slope for `z <= 0`, as JAX's.
+    /// CPU kernels' (`grad`): the slope for `z <= 0`, as JAX's; and a NaN
+    /// gradient from above stays NaN below, as there.
     #[test]
     fn the_candle_op_path_has_the_cpus_gradient_at_zero() {
         let z = [-1.5f32, 0.0, 2.0];
@@ -171,6 +181,12 @@ mod tests {
             for (g, w) in got.iter().zip(&want) {
                 assert!((g - w).abs() < 1e-6, "{act:?}: {got:?} vs {want:?}");
             }
+            let nan = candle_core::Tensor::new(&[f32::NAN; 3], &candle_core::Device::Cpu).unwrap();
+            let y = act.apply_tensor(x.as_tensor()).unwrap();
+            let g = (y * nan).unwrap().sum_all().unwrap().backward().unwrap();
+            let g = g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
+            assert!(g.iter().all(|v| v.is_nan()), "{act:?}: {g:?}");
+            assert!(act.grad(&[f32::NAN; 3], &out).iter().all(|v| v.is_nan()));
         }
     }
 

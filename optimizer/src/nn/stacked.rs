@@ -381,10 +381,22 @@ impl TrainedStack {
 
     /// One Adam step on `grads`, then the targets' soft update.
     pub fn step(&mut self, grads: &GradStore, tau: f32) -> Result<()> {
+        self.step_online(grads)?;
+        self.target.soft_update(&self.online.params, tau)
+    }
+
+    /// One Adam step on `grads`, the targets left as they are (for targets
+    /// that are hard copies, [`Self::copy_targets`]).
+    pub fn step_online(&mut self, grads: &GradStore) -> Result<()> {
         self.finite
             .note(&self.stack, self.online.params.vars(), grads)?;
-        self.online.step(grads)?;
-        self.target.soft_update(&self.online.params, tau)
+        self.online.step(grads)
+    }
+
+    /// The targets become copies of the members, made on the device.
+    pub fn copy_targets(&mut self) -> Result<()> {
+        self.target = self.online.params.copy()?;
+        Ok(())
     }
 
     /// One Adam step of the members flagged in `active` (one flag each;

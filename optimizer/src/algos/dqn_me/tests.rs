@@ -274,7 +274,7 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
 /// On a GPU host only (`scripts/check-cuda.sh` runs `cuda_tests` with
 /// `--ignored`): DQN offspring trained as a stack on the GPU end near the
 /// CPU's, each trained alone. `CCQD_TEST_DEVICE=cpu` checks the test
-/// itself on a host without one.
+/// itself on a host without one (the stack on the CPU).
 mod cuda_tests {
     use super::*;
     use crate::nn::DeviceKind;
@@ -293,19 +293,18 @@ mod cuda_tests {
         let parents: Vec<Vec<f32>> = (0..4).map(|_| c.init(&mut rng)).collect();
         let seeds = [1, 2, 3, 4];
         let cpu = dqn_variation(&c, &Device::Cpu, &buffer, parents.clone(), &seeds, m, s).unwrap();
-        let dev = dqn_variation(&c, &device, &buffer, parents, &seeds, m, s).unwrap();
-        // Adam's first steps move each weight by up to its rate, so a few
-        // steps of the rate bound rounding's differences.
-        let worst = cpu
-            .iter()
-            .flatten()
-            .zip(dev.iter().flatten())
-            .map(|(x, y)| {
-                assert!(y.is_finite(), "a non-finite parameter on {name}");
-                (x - y).abs()
-            })
-            .fold(0f32, f32::max);
-        println!("DQN offspring: largest |{name} - cpu| {worst:.2e}");
-        assert!(worst < 7.0 * m.lr, "{worst}");
+        // The stacked path whatever the device (off the CPU it is the only one).
+        let dev = crate::learn::dqn::stacked::stacked_dqn_variation(
+            &c, &device, &buffer, parents, &seeds, m, s,
+        )
+        .unwrap();
+        let (cpu, dev) = (cpu.concat(), dev.concat());
+        crate::testing::assert_near_after_adam(
+            &cpu,
+            &dev,
+            m.lr,
+            m.steps,
+            &format!("DQN offspring on {name}"),
+        );
     }
 }

@@ -8,10 +8,11 @@
 //! The unfolding is two gathers by fixed indices, of the window rows and
 //! then of the window columns, and a copy into the weights' column order.
 //! A gather's backward pass is candle's `index_add`, which runs a thread
-//! per value beside the gathered axis and loops over that axis: gathering
-//! one axis at a time keeps those loops as short as a window's span
-//! (`(H' - 1) s + k` rows), where one gather of whole patches would loop
-//! over every patch value of a sample on a thread per sample.
+//! per value beside the gathered axis and loops over the gathered
+//! indices: gathering one axis at a time keeps those loops at `H' k` (or
+//! `W' k`) with a thread per other value, where one gather of whole
+//! patches would loop over every patch value of a sample on a thread per
+//! sample.
 //!
 //! A sample's values go in and out channel-major, as the protocol lays
 //! them out.

@@ -19,48 +19,23 @@ use crate::learn::dqn::taken;
 use crate::learn::replay::buffer::Batch;
 use crate::learn::replay::frames::FrameReplay;
 use crate::learn::td3::stacked::{per_member, regression_losses};
-use crate::nn::stacked::{FiniteSoFar, Stack};
-use crate::nn::{constants, Adam, ParamSet, Trainable};
+use crate::nn::conv::stacked::StackedConvNet;
+use crate::nn::stacked::{Stack, TrainedStack};
+use crate::nn::{constants, Adam};
 
 /// One family of the units' networks (their representations, or their
-/// greedy parts) as a stack on the device, with its target copies.
-struct Family {
+/// greedy parts) as a stack, with its targets.
+fn family(
     stack: Stack,
-    online: Trainable,
-    target: ParamSet,
-    finite: FiniteSoFar,
-}
-
-impl Family {
-    fn load(
-        stack: Stack,
-        units: &[ConvRepUnit],
-        part: impl Fn(&ConvRepUnit) -> (&[f32], &Adam, &[f32]),
-        dev: &candle_core::Device,
-    ) -> Result<Self> {
-        let parts: Vec<_> = units.iter().map(part).collect();
-        let online: Vec<&[f32]> = parts.iter().map(|p| p.0).collect();
-        let adams: Vec<&Adam> = parts.iter().map(|p| p.1).collect();
-        let targets: Vec<&[f32]> = parts.iter().map(|p| p.2).collect();
-        let adam = Adam::join(&stack, &adams)?;
-        let shapes = stack.shapes();
-        Ok(Family {
-            online: Trainable::load_elementwise(&shapes, &stack.join(&online)?, &adam, dev)?,
-            target: ParamSet::from_flat(&shapes, &stack.join(&targets)?, dev)?,
-            stack,
-            finite: FiniteSoFar::default(),
-        })
-    }
-
-    /// The members' parameters, optimiser states and targets, read back;
-    /// an error naming the representations whose gradients were not all
-    /// finite.
-    #[allow(clippy::type_complexity)]
-    fn read(&self) -> Result<(Vec<Vec<f32>>, Vec<Adam>, Vec<Vec<f32>>)> {
-        self.finite.check(&self.stack)?;
-        let (online, adams) = self.online.store_members(&self.stack)?;
-        Ok((online, adams, self.stack.split(&self.target.to_flat()?)?))
-    }
+    units: &[ConvRepUnit],
+    part: impl Fn(&ConvRepUnit) -> (&[f32], &Adam, &[f32]),
+    dev: &candle_core::Device,
+) -> Result<TrainedStack> {
+    let parts: Vec<_> = units.iter().map(part).collect();
+    let online: Vec<&[f32]> = parts.iter().map(|p| p.0).collect();
+    let adams: Vec<&Adam> = parts.iter().map(|p| p.1).collect();
+    let targets: Vec<&[f32]> = parts.iter().map(|p| p.2).collect();
+    TrainedStack::load(stack, &online, &adams, &targets, dev)
 }
 
 impl CcqdConvEmitter {
@@ -88,14 +63,14 @@ impl CcqdConvEmitter {
     ) -> std::result::Result<(), crate::qd::emitter::EmitterError> {
         let (split, dev, st) = (&self.split, &self.device, self.settings());
         let (k, layers, n) = (split.k, split.conv.num_layers(), s.units.len());
-        let mut reps = Family::load(
-            Stack::new(split.rep_shapes.clone(), n, "CCQD conv representation"),
+        let mut reps = family(
+            Stack::new(split.rep_shapes.clone(), n, "CCQD conv representations"),
             &s.units,
             |u| (&u.rep.0, &u.rep_adam, &u.rep_target.0),
             dev,
         )?;
-        let mut greedy = Family::load(
-            Stack::new(split.dec_shapes.clone(), n, "CCQD conv greedy part"),
+        let mut greedy = family(
+            Stack::new(split.dec_shapes.clone(), n, "CCQD conv greedy parts"),
             &s.units,
             |u| (&u.greedy.0, &u.greedy_adam, &u.greedy_target.0),
             dev,
@@ -124,13 +99,26 @@ impl CcqdConvEmitter {
             let f_obs = rep.forward(&obs)?;
             let f_next = rep.forward(&next)?.detach();
             let f_next_target = rep_target.forward(&next)?;
-            let y = st.rule.targets_of(
-                &greedy_net.forward(&f_next)?,
-                &greedy_target.forward(&f_next_target)?,
-                &mb,
+            // The double-DQN loss of a stack of `m` decision parts on the
+            // features `[obs, next, next by the target representation]`,
+            // the members' own summed.
+            let dqn_loss = |online: &StackedConvNet,
+                            target: &StackedConvNet,
+                            [fo, fnx, fnt]: [&Tensor; 3],
+                            m: usize|
+             -> Result<Tensor> {
+                let y = st
+                    .rule
+                    .targets_of(&online.forward(fnx)?, &target.forward(fnt)?, &mb)?;
+                let q = taken(&online.forward(fo)?, &per_member(&mb.actions, m)?)?;
+                regression_losses(&q, &mb.not_truncated, &y)
+            };
+            let mut loss = dqn_loss(
+                &greedy_net,
+                &greedy_target,
+                [&f_obs, &f_next, &f_next_target],
+                n,
             )?;
-            let q = taken(&greedy_net.forward(&f_obs)?, &per_member(&mb.actions, n)?)?;
-            let mut loss = regression_losses(&q, &mb.not_truncated, &y)?;
             if !samples.is_empty() {
                 let t = samples.len();
                 let terms = Stack::new(split.dec_shapes.clone(), t, "CCQD conv archive term");
@@ -139,36 +127,28 @@ impl CcqdConvEmitter {
                     &terms,
                     &constants(&terms.shapes(), &terms.join(&parts)?, dev)?,
                 )?;
+                // Each term on its representation's features.
                 let of: Vec<u32> = samples.iter().map(|&(_, r)| r as u32).collect();
                 let of = Tensor::from_vec(of, t, dev)?;
-                let (fo, fnx, fnt) = (
-                    f_obs.index_select(&of, 0)?,
-                    f_next.index_select(&of, 0)?,
-                    f_next_target.index_select(&of, 0)?,
-                );
-                let y = st
-                    .rule
-                    .targets_of(&d.forward(&fnx)?, &d.forward(&fnt)?, &mb)?;
-                let q = taken(&d.forward(&fo)?, &per_member(&mb.actions, t)?)?;
-                loss = (loss + regression_losses(&q, &mb.not_truncated, &y)?)?;
+                let f = [&f_obs, &f_next, &f_next_target].map(|f| f.index_select(&of, 0));
+                let [fo, fnx, fnt] = f;
+                loss = (loss + dqn_loss(&d, &d, [&fo?, &fnx?, &fnt?], t)?)?;
             }
             let grads = loss.backward()?;
-            for f in [&mut greedy, &mut reps] {
-                f.finite.note(&f.stack, f.online.params.vars(), &grads)?;
-                f.online.step(&grads)?;
-            }
+            greedy.step_online(&grads)?;
+            reps.step_online(&grads)?;
             if s.train_steps.is_multiple_of(st.target_period) {
-                for f in [&mut reps, &mut greedy] {
-                    f.target = f.online.params.copy()?;
-                }
+                reps.copy_targets()?;
+                greedy.copy_targets()?;
                 rep_target = rep_net(&reps.stack, &reps.target.frozen())?;
                 greedy_target = dec_net(&greedy.stack, &greedy.target.frozen())?;
             }
             s.train_steps += 1;
         }
         // Everything read back before anything is written.
-        let (r, r_adam, r_target) = reps.read()?;
-        let (g, g_adam, g_target) = greedy.read()?;
+        let unit = |i: usize| format!("representation {i}");
+        let (r, r_adam, r_target) = reps.read(unit)?;
+        let (g, g_adam, g_target) = greedy.read(unit)?;
         for (i, u) in s.units.iter_mut().enumerate() {
             u.rep.0.clone_from(&r[i]);
             u.rep_adam = r_adam[i].clone();
@@ -196,17 +176,25 @@ impl CcqdConvEmitter {
                 units.len()
             );
         }
-        let n = jobs.len();
-        let reps = Stack::new(split.rep_shapes.clone(), n, "CCQD conv representation");
-        let frozen: Vec<&[f32]> = jobs
-            .iter()
-            .map(|&(_, r, _)| units[r].rep.0.as_slice())
-            .collect();
-        let features = split.conv.build_stacked_layers(
-            &reps,
-            &constants(&reps.shapes(), &reps.join(&frozen)?, dev)?,
-            0..split.k,
-        )?;
+        if jobs.is_empty() || self.cfg.pg_steps == 0 || buffer.is_empty() {
+            return Ok(jobs.iter().map(|&(d, _, _)| d.to_vec()).collect());
+        }
+        // Every representation once, then each job's gathered.
+        let reps = Stack::new(
+            split.rep_shapes.clone(),
+            units.len(),
+            "CCQD conv representations",
+        );
+        let all: Vec<&[f32]> = units.iter().map(|u| u.rep.0.as_slice()).collect();
+        let of: Vec<u32> = jobs.iter().map(|&(_, r, _)| r as u32).collect();
+        let features = split
+            .conv
+            .build_stacked_layers(
+                &reps,
+                &constants(&reps.shapes(), &reps.join(&all)?, dev)?,
+                0..split.k,
+            )?
+            .select(&Tensor::from_vec(of, jobs.len(), dev)?)?;
         let q = StackedQ {
             conv: &split.conv,
             layers: split.k..split.conv.num_layers(),

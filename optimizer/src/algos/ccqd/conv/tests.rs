@@ -300,7 +300,7 @@ fn stacked_training_and_offspring_match_the_per_representation_path() {
         .unwrap_err()
         .to_string();
     assert!(
-        e.contains("CCQD conv representation 1 of a stack of 2") && e.contains("diverged"),
+        e.contains("CCQD conv representations: representation 1") && e.contains("diverged"),
         "{e}"
     );
     // Bit for bit (the NaN compares unequal to itself).
@@ -311,7 +311,7 @@ fn stacked_training_and_offspring_match_the_per_representation_path() {
 /// On a GPU host only (`scripts/check-cuda.sh` runs `cuda_tests` with
 /// `--ignored`): a generation trained on the GPU, on stacks, ends near
 /// the CPU's, per representation. `CCQD_TEST_DEVICE=cpu` checks the test
-/// itself on a host without one.
+/// itself on a host without one (the stacks on the CPU).
 mod cuda_tests {
     use super::*;
     use crate::nn::DeviceKind;
@@ -323,28 +323,43 @@ mod cuda_tests {
         let kind = DeviceKind::from_name(&name).expect("CCQD_TEST_DEVICE: cpu, cuda or cuda-tf32");
         let mut c = config();
         c.ccqd.survivor_check = false;
-        let run = |device: &Device| {
-            let e = CcqdConvEmitter::new(&c.algo_configs(), conv(), device).unwrap();
+        let run = |device: &Device, stacked: bool| {
+            let e = CcqdConvEmitter {
+                stacked,
+                ..CcqdConvEmitter::new(&c.algo_configs(), conv(), device).unwrap()
+            };
             let (mut state, archive, mut rng) = first_generation(&e, 8);
             let off = e.ask(&mut state, &archive, &mut rng).unwrap();
             (state, off)
         };
-        let ((a, off_a), (b, off_b)) = (run(&Device::Cpu), run(&kind.open().unwrap()));
-        // Adam's first steps move a weight by up to its rate: a few steps of
-        // the larger rate bound rounding's differences.
-        let bound = 7.0 * c.dqn.mutation_lr.max(c.dqn.greedy_lr);
-        let mut worst = 0f32;
-        let units = a.units.iter().zip(&b.units);
-        let values = units
+        // Stacked on the device under test, whatever it is.
+        let ((a, off_a), (b, off_b)) = (run(&Device::Cpu, false), run(&kind.open().unwrap(), true));
+        let near = crate::testing::assert_near_after_adam;
+        let units: (Vec<f32>, Vec<f32>) = a
+            .units
+            .iter()
+            .zip(&b.units)
             .flat_map(|(x, y)| [(&x.rep.0, &y.rep.0), (&x.greedy.0, &y.greedy.0)])
-            .chain(off_a.iter().zip(&off_b));
-        for (x, y) in values {
-            for (p, q) in x.iter().zip(y) {
-                assert!(q.is_finite(), "a non-finite parameter on {name}");
-                worst = worst.max((p - q).abs());
-            }
-        }
-        println!("CCQD on conv policies: largest |{name} - cpu| {worst:.2e}");
-        assert!(worst < bound, "{worst}");
+            .fold((Vec::new(), Vec::new()), |(mut p, mut q), (x, y)| {
+                p.extend(x);
+                q.extend(y);
+                (p, q)
+            });
+        near(
+            &units.0,
+            &units.1,
+            c.dqn.greedy_lr,
+            c.ccqd.train_steps,
+            &format!("CCQD conv units on {name}"),
+        );
+        // The DQN offspring: their representations' steps, then their own.
+        let steps = c.ccqd.train_steps + c.ccqd.pg_steps;
+        near(
+            &off_a.concat(),
+            &off_b.concat(),
+            c.dqn.mutation_lr,
+            steps,
+            &format!("CCQD conv offspring on {name}"),
+        );
     }
 }
