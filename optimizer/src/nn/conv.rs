@@ -117,54 +117,77 @@ impl Conv {
     /// in the whole network). A part from layer 0 takes frames; a later one
     /// the previous layer's output.
     pub fn build_layers(&self, vb: &VarBuilder, range: std::ops::Range<usize>) -> Result<ConvNet> {
-        if range.start >= range.end || range.end > self.places.len() {
-            candle_core::bail!(
-                "layers {range:?} of a network of {} layers",
-                self.places.len()
-            );
-        }
         let shapes = self.shapes();
-        let last = self.places.len() - 1;
         let first = range.start;
-        let layers = self.places[range]
-            .iter()
-            .enumerate()
-            .map(|(k, place)| {
-                let l = first + k;
-                let (wn, ws) = &shapes[2 * l];
-                let (bn, bs) = &shapes[2 * l + 1];
-                let (w, b) = (vb.get(ws.as_slice(), wn)?, vb.get(bs.as_slice(), bn)?);
-                Ok(match *place {
-                    LayerPlace::Conv {
-                        input,
-                        conv,
-                        output,
-                        ..
-                    } => Layer::Conv(Conv2d {
-                        w,
-                        b,
-                        input,
-                        kernel: conv.kernel,
-                        stride: conv.stride,
-                        output,
-                        act: activation(self.layout.conv_activation),
-                    }),
-                    LayerPlace::Dense { .. } => Layer::Dense {
-                        w,
-                        b,
-                        act: match l == last {
-                            true => Activation::Linear,
-                            false => activation(self.layout.hidden_activation),
-                        },
-                    },
-                })
+        let layers = self
+            .layer_tensors(vb, range, shapes.get(2 * first..).unwrap_or(&[]), "")?
+            .into_iter()
+            .map(|(place, w, b, act)| match place {
+                LayerPlace::Conv {
+                    input,
+                    conv,
+                    output,
+                    ..
+                } => Layer::Conv(Conv2d {
+                    w,
+                    b,
+                    input,
+                    kernel: conv.kernel,
+                    stride: conv.stride,
+                    output,
+                    act,
+                }),
+                LayerPlace::Dense { .. } => Layer::Dense { w, b, act },
             })
-            .collect::<Result<Vec<_>>>()?;
+            .collect();
         Ok(ConvNet {
             input: self.layout.input,
             frames_in: first == 0,
             layers,
         })
+    }
+
+    /// Layers `range`, each with its weight and bias from `vb` (named and
+    /// shaped as `shapes`, the range's tensors in order) and its
+    /// activation (the output layer's is linear); `what` names a stack in
+    /// errors.
+    fn layer_tensors(
+        &self,
+        vb: &VarBuilder,
+        range: std::ops::Range<usize>,
+        shapes: &[(String, Vec<usize>)],
+        what: &str,
+    ) -> Result<Vec<(LayerPlace, Tensor, Tensor, Activation)>> {
+        if range.start >= range.end || range.end > self.places.len() {
+            candle_core::bail!(
+                "{what}layers {range:?} of a network of {} layers",
+                self.places.len()
+            );
+        }
+        if shapes.len() < 2 * range.len() {
+            candle_core::bail!("{what}{} tensors for {} layers", shapes.len(), range.len());
+        }
+        let last = self.places.len() - 1;
+        let first = range.start;
+        self.places[range]
+            .iter()
+            .enumerate()
+            .map(|(k, &place)| {
+                let (wn, ws) = &shapes[2 * k];
+                let (bn, bs) = &shapes[2 * k + 1];
+                let act = match place {
+                    LayerPlace::Conv { .. } => activation(self.layout.conv_activation),
+                    LayerPlace::Dense { .. } if first + k == last => Activation::Linear,
+                    LayerPlace::Dense { .. } => activation(self.layout.hidden_activation),
+                };
+                Ok((
+                    place,
+                    vb.get(ws.as_slice(), wn)?,
+                    vb.get(bs.as_slice(), bn)?,
+                    act,
+                ))
+            })
+            .collect()
     }
 }
 

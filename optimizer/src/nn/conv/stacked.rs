@@ -21,7 +21,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use ccqd_schemas::nets::conv::LayerPlace;
 
-use super::{activation, Conv};
+use super::Conv;
 use crate::nn::activation::Activation;
 use crate::nn::stacked::{Stack, StackedDense};
 
@@ -138,13 +138,6 @@ impl Conv {
         range: std::ops::Range<usize>,
     ) -> Result<StackedConvNet> {
         let (n, shapes) = (stack.len(), stack.shapes());
-        if range.start >= range.end || range.end > self.places.len() {
-            candle_core::bail!(
-                "{}: layers {range:?} of a network of {} layers",
-                stack.what(),
-                self.places.len()
-            );
-        }
         if shapes.len() != 2 * range.len() {
             candle_core::bail!(
                 "{}: a stack of {} tensors for {} layers",
@@ -153,40 +146,20 @@ impl Conv {
                 range.len()
             );
         }
-        let last = self.places.len() - 1;
         let first = range.start;
-        let layers = self.places[range.clone()]
-            .iter()
-            .enumerate()
-            .map(|(k, place)| {
-                let l = first + k;
-                let (wn, ws) = &shapes[2 * k];
-                let (bn, bs) = &shapes[2 * k + 1];
-                let (w, b) = (vb.get(ws.as_slice(), wn)?, vb.get(bs.as_slice(), bn)?);
-                Ok(match *place {
-                    LayerPlace::Conv {
-                        input,
-                        conv,
-                        output,
-                        ..
-                    } => StackedLayer::Conv(StackedConv2d::new(
-                        input,
-                        conv.kernel,
-                        conv.stride,
-                        output,
-                        w,
-                        b,
-                        activation(self.layout.conv_activation),
-                    )?),
-                    LayerPlace::Dense { .. } => StackedLayer::Dense(StackedDense {
-                        w,
-                        b,
-                        act: match l == last {
-                            true => Activation::Linear,
-                            false => activation(self.layout.hidden_activation),
-                        },
-                    }),
-                })
+        let what = format!("{}: ", stack.what());
+        let layers = self
+            .layer_tensors(vb, range, &shapes, &what)?
+            .into_iter()
+            .map(|(place, w, b, act)| match place {
+                LayerPlace::Conv {
+                    input,
+                    conv,
+                    output,
+                    ..
+                } => StackedConv2d::new(input, conv.kernel, conv.stride, output, w, b, act)
+                    .map(StackedLayer::Conv),
+                LayerPlace::Dense { .. } => Ok(StackedLayer::Dense(StackedDense { w, b, act })),
             })
             .collect::<Result<Vec<_>>>()?;
         let inputs = match self.places[first] {
