@@ -262,10 +262,11 @@ impl Trainable {
         };
         let mut t = Self::load_elementwise(&stack.shapes(), &stack.join(members)?, &joined, dev)?;
         let of_value = stack.member_of_values();
+        let values = of_value.len();
         t.rates = Rates::PerMember(MemberRates {
             lr: adams.iter().map(|a| a.lr).collect(),
             step: adams.iter().map(|a| a.step).collect(),
-            of_value: Tensor::from_vec(of_value.clone(), of_value.len(), dev)?,
+            of_value: Tensor::from_vec(of_value, values, dev)?,
         });
         Ok(t)
     }
