@@ -233,3 +233,11 @@ pub fn assert_near_after_adam(want: &[f32], got: &[f32], lr: f32, steps: usize, 
         100.0 * share
     );
 }
+
+/// The device the GPU tests compare with the CPU: `CCQD_TEST_DEVICE`
+/// (`cuda` unless set; `cpu` checks a test itself on a host without one).
+pub fn device_under_test() -> crate::nn::DeviceKind {
+    let name = std::env::var("CCQD_TEST_DEVICE").unwrap_or_else(|_| "cuda".into());
+    crate::nn::DeviceKind::from_name(&name)
+        .unwrap_or_else(|| panic!("CCQD_TEST_DEVICE={name:?}: cpu, cuda or cuda-tf32"))
+}

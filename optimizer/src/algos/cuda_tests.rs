@@ -17,16 +17,10 @@ use crate::nn::DeviceKind;
 use crate::policy::{MlpLayout, PolicyLayout};
 use crate::qd::archive::{Archive, Elite, Tessellation};
 use crate::qd::emitter::Feedback;
-use crate::testing::{small_config, FakeEnvs};
+use crate::testing::{device_under_test, small_config, FakeEnvs};
 
 /// Transitions per offspring.
 const EPISODE: usize = 20;
-
-fn device_under_test() -> DeviceKind {
-    let name = std::env::var("CCQD_TEST_DEVICE").unwrap_or_else(|_| "cuda".into());
-    DeviceKind::from_name(&name)
-        .unwrap_or_else(|| panic!("CCQD_TEST_DEVICE={name:?}: cpu, cuda or cuda-tf32"))
-}
 
 /// The initial generation and `gens` more of `algo` on `device`; every
 /// offspring's parameters. Fitness, descriptors and transitions depend on

@@ -277,13 +277,12 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
 /// itself on a host without one (the stack on the CPU).
 mod cuda_tests {
     use super::*;
-    use crate::nn::DeviceKind;
 
     #[test]
     #[ignore = "needs a CUDA GPU and a build with --features cuda: scripts/check-cuda.sh"]
     fn dqn_offspring_train_on_the_gpu_near_the_cpu() {
-        let name = std::env::var("CCQD_TEST_DEVICE").unwrap_or_else(|_| "cuda".into());
-        let kind = DeviceKind::from_name(&name).expect("CCQD_TEST_DEVICE: cpu, cuda or cuda-tf32");
+        let kind = crate::testing::device_under_test();
+        let name = kind.name();
         let device = kind.open().unwrap();
         let c = conv();
         let buffer = buffer_of(&episode(30, 4));

@@ -291,19 +291,7 @@ fn a_stacked_pass_is_each_members_own_pass() {
             .collect();
         let w = Tensor::from_slice(&weights, q.dims(), &Device::Cpu).unwrap();
         let grads = (&q * &w).unwrap().sum_all().unwrap().backward().unwrap();
-        let stacked_grads: Vec<f32> = vars
-            .vars()
-            .iter()
-            .flat_map(|v| {
-                grads
-                    .get(v.as_tensor())
-                    .unwrap()
-                    .flatten_all()
-                    .unwrap()
-                    .to_vec1::<f32>()
-                    .unwrap()
-            })
-            .collect();
+        let stacked_grads = crate::testing::flat_grads(&vars, &grads);
         let stacked_grads = stack.split(&stacked_grads).unwrap();
         for k in 0..n {
             let (own_vars, own) = net(&conv, &members[k]);
@@ -325,19 +313,7 @@ fn a_stacked_pass_is_each_members_own_pass() {
                 .unwrap()
                 .backward()
                 .unwrap();
-            let own_grads: Vec<f32> = own_vars
-                .vars()
-                .iter()
-                .flat_map(|v| {
-                    own_grads
-                        .get(v.as_tensor())
-                        .unwrap()
-                        .flatten_all()
-                        .unwrap()
-                        .to_vec1::<f32>()
-                        .unwrap()
-                })
-                .collect();
+            let own_grads = crate::testing::flat_grads(&own_vars, &own_grads);
             let scale = own_grads.iter().fold(1e-3f32, |m, g| m.max(g.abs()));
             for (i, (a, b)) in stacked_grads[k].iter().zip(&own_grads).enumerate() {
                 assert!(

@@ -314,13 +314,12 @@ fn stacked_training_and_offspring_match_the_per_representation_path() {
 /// itself on a host without one (the stacks on the CPU).
 mod cuda_tests {
     use super::*;
-    use crate::nn::DeviceKind;
 
     #[test]
     #[ignore = "needs a CUDA GPU and a build with --features cuda: scripts/check-cuda.sh"]
     fn a_generation_on_the_gpu_ends_near_the_cpus() {
-        let name = std::env::var("CCQD_TEST_DEVICE").unwrap_or_else(|_| "cuda".into());
-        let kind = DeviceKind::from_name(&name).expect("CCQD_TEST_DEVICE: cpu, cuda or cuda-tf32");
+        let kind = crate::testing::device_under_test();
+        let name = kind.name();
         let mut c = config();
         c.ccqd.survivor_check = false;
         let run = |device: &Device, stacked: bool| {
