@@ -454,6 +454,12 @@ impl Trainable {
         )
     }
 
+    /// [`Self::step_without_gradient`] for the members flagged in `active`
+    /// only (as [`Self::step_members`]).
+    pub fn step_members_without_gradient(&mut self, active: &[bool]) -> Result<()> {
+        self.apply(|_| Ok(None), Some(active))
+    }
+
     /// One Adam step with every gradient 0: what optax does to a network
     /// that took no part in the step's loss (its moments still move it).
     pub fn step_without_gradient(&mut self) -> Result<()> {

@@ -410,6 +410,28 @@ impl TrainedStack {
         let flags = self.stack.flags(active, &dev)?;
         self.finite.note_members(&self.stack, vars, grads, &flags)?;
         self.online.step_members(grads, active)?;
+        self.soft_update_members(tau, &flags)
+    }
+
+    /// [`Self::step_members`] on zero gradients (the moments still move
+    /// the members flagged in `active`).
+    pub fn step_members_without_gradient(&mut self, tau: f32, active: &[bool]) -> Result<()> {
+        let Some(dev) = self
+            .online
+            .params
+            .vars()
+            .first()
+            .map(|v| v.device().clone())
+        else {
+            return Ok(());
+        };
+        let flags = self.stack.flags(active, &dev)?;
+        self.online.step_members_without_gradient(active)?;
+        self.soft_update_members(tau, &flags)
+    }
+
+    /// The soft update of the targets of the members flagged (a u8 `[n]`).
+    fn soft_update_members(&self, tau: f32, flags: &Tensor) -> Result<()> {
         for (t, o) in self.target.vars().iter().zip(self.online.params.vars()) {
             let mixed = ((t.as_tensor() * (1.0 - tau) as f64)? + (o.as_tensor() * tau as f64)?)?;
             let mut member = vec![1; t.rank()];

@@ -21,10 +21,13 @@
 //! member's). Every PeVFA steps on every step (zero gradient when no term
 //! is paired with it), as in `train.rs`.
 //!
-//! What stacks: every member of a family steps together, with one step
-//! count and rate. The ablations where some do not (`single_critic`,
-//! `single_pevfa`, `pevfa_steps_only_when_paired`) take `train.rs`'s path
-//! on every device ([`CcqdEmitter::stacks`]).
+//! The ablations whose networks step apart stack too: under
+//! `single_critic` every representation reads critic 0 and only it
+//! trains; under `single_pevfa` every term goes to PeVFA 0 and only it
+//! trains; under `pevfa_steps_only_when_paired` a PeVFA without a term
+//! takes no step. Those families keep a rate and step count per member
+//! and step only the members that `train.rs` steps
+//! ([`TrainedStack::step_members`]).
 //!
 //! The PG offspring of `pg_offspring` stack too, by job
 //! ([`CcqdEmitter::stacked_pg_decisions`]), in every configuration.
@@ -75,6 +78,9 @@ impl StackedPevfa {
 /// length of one `tell`.
 pub struct StackedUnits {
     n: usize,
+    /// Whether the critics / the PeVFAs step apart (the ablations).
+    critics_apart: bool,
+    pevfas_apart: bool,
     rep: TrainedStack,
     greedy: TrainedStack,
     critic: TrainedStack,
@@ -123,7 +129,15 @@ impl StackedUnits {
         // Twin-major: every twin 0, then every twin 1.
         let twins = |k: usize| units.iter().map(move |u| (u, k));
         let both = || twins(0).chain(twins(1));
-        let critic = TrainedStack::load(
+        let (critics_apart, pevfas_apart) = (
+            e.cfg.single_critic,
+            e.cfg.single_pevfa || e.cfg.pevfa_steps_only_when_paired,
+        );
+        let load = |apart: bool| match apart {
+            true => TrainedStack::load_members,
+            false => TrainedStack::load,
+        };
+        let critic = load(critics_apart)(
             Stack::of_mlp(&e.nets.critic, 2 * n, "CCQD critics"),
             &both()
                 .map(|(u, k)| u.q.online[k].0.as_slice())
@@ -135,7 +149,7 @@ impl StackedUnits {
             dev,
         )?;
         let pevfa = match e.pevfa_in_use() {
-            Some(pv) => Some(TrainedStack::load(
+            Some(pv) => Some(load(pevfas_apart)(
                 Stack::new(pv.shapes(), 2 * n, "CCQD PeVFAs"),
                 &both()
                     .map(|(u, k)| u.pevfa[k].0.as_slice())
@@ -172,6 +186,8 @@ impl StackedUnits {
         };
         Ok(StackedUnits {
             n,
+            critics_apart,
+            pevfas_apart,
             rep_net: mlp(&rep, &split.rep, true)?,
             rep_target_net: target(&rep, &split.rep)?,
             greedy_net: mlp(&greedy, &split.dec, true)?,
@@ -304,7 +320,8 @@ fn ids(range: impl Iterator<Item = usize>, dev: &Device) -> Result<Tensor> {
 
 impl CcqdEmitter {
     /// Whether this `tell` trains on stacks: off the CPU (or when a test
-    /// asks), unless a family's members do not all step together.
+    /// asks), if each family that steps together has one step count and
+    /// rate (it has, unless a state was edited by hand).
     pub(super) fn stacks(&self, units: &[RepUnit]) -> bool {
         // Every optimiser of a family at one step count and rate.
         let together = |of: &dyn Fn(&RepUnit) -> Vec<&Adam>| {
@@ -312,14 +329,14 @@ impl CcqdEmitter {
             all.windows(2)
                 .all(|w| (w[0].step, w[0].lr) == (w[1].step, w[1].lr))
         };
+        // Families that step apart (the ablations) keep each member's.
+        let critics_apart = self.cfg.single_critic;
+        let pevfas_apart = self.cfg.single_pevfa || self.cfg.pevfa_steps_only_when_paired;
         self.stacked
-            && !self.cfg.single_critic
-            && !self.cfg.single_pevfa
-            && !self.cfg.pevfa_steps_only_when_paired
             && together(&|u| vec![&u.rep_adam])
             && together(&|u| vec![&u.greedy_adam])
-            && together(&|u| u.q.adam.iter().collect())
-            && together(&|u| u.pevfa_adam.iter().collect())
+            && (critics_apart || together(&|u| u.q.adam.iter().collect()))
+            && (pevfas_apart || together(&|u| u.pevfa_adam.iter().collect()))
     }
 
     /// One training step of every representation on the stacks (the
@@ -345,15 +362,22 @@ impl CcqdEmitter {
         if u.pevfa.is_some() {
             self.stacked_pevfa_update(u, cells, step, &next_h)?;
         }
-        let noise = step
+        // A critic that does not train (`single_critic`) draws no noise:
+        // zeros in its place, and it takes no step.
+        let drawn = step.critic_noise.iter().find_map(|t| t.as_ref());
+        let Some(drawn) = drawn else {
+            candle_core::bail!("no representation's critic drew target noise");
+        };
+        let active: Vec<bool> = step.critic_noise.iter().map(Option::is_some).collect();
+        if !u.critics_apart && active.contains(&false) {
+            candle_core::bail!("a critic drew no target noise, but every critic trains");
+        }
+        let zeros = drawn.zeros_like()?;
+        let noise: Vec<&Tensor> = step
             .critic_noise
             .iter()
-            .enumerate()
-            .map(|(i, t)| match t {
-                Some(t) => Ok(t),
-                None => candle_core::bail!("representation {i}'s critic drew no target noise"),
-            })
-            .collect::<Result<Vec<_>>>()?;
+            .map(|t| t.as_ref().unwrap_or(&zeros))
+            .collect();
         let next_a = smoothed_action(
             &self.td3,
             &u.greedy_target_net.forward(&next_h)?,
@@ -367,7 +391,13 @@ impl CcqdEmitter {
             .critic_net
             .forward(&per_member(&b.obs_actions()?, 2 * n)?)?;
         let grads = regression_losses(&q, &b.not_truncated, &y)?.backward()?;
-        u.critic.step(&grads, self.td3.tau)?;
+        match u.critics_apart {
+            true => {
+                let both: Vec<bool> = active.iter().chain(&active).copied().collect();
+                u.critic.step_members(&grads, self.td3.tau, &both)?
+            }
+            false => u.critic.step(&grads, self.td3.tau)?,
+        }
         // Phase 3: the actors, then their targets.
         if let Some(g) = actor_grads {
             u.rep.step(&g, self.td3.tau)?;
@@ -386,14 +416,19 @@ impl CcqdEmitter {
         step: &Step,
         obs: &Tensor,
     ) -> Result<Tensor> {
-        let rows = step.batch.obs.dim(0)? as f64;
+        let (rows, dev) = (step.batch.obs.dim(0)? as f64, &self.nets.device);
         let h = u.rep_net.forward(obs)?;
-        let greedy =
-            u.q1.forward(&obs_actions(obs, &u.greedy_net.forward(&h)?)?)?;
+        // Under `single_critic` every representation reads critic 0's.
+        let q1 = match u.critics_apart {
+            true => {
+                u.q1.select(&ids((0..u.n).map(|i| self.critic_of(i)), dev)?)?
+            }
+            false => u.q1.clone(),
+        };
+        let greedy = q1.forward(&obs_actions(obs, &u.greedy_net.forward(&h)?)?)?;
         let mut sum = greedy.sum_all()?;
         let pairs = &step.rep.pairs;
         if !pairs.is_empty() {
-            let dev = &self.nets.device;
             let reps = ids(pairs.iter().map(|&(_, r)| r), dev)?;
             let cell_ids = cells.ids(pairs.iter().map(|&(c, _)| c))?;
             let actions = cells
@@ -404,11 +439,14 @@ impl CcqdEmitter {
             let values = match &u.pevfa_frozen {
                 // P_1 of the paired representation (twin 0: members 0..n).
                 Some(p) => {
-                    let p = p.select(&reps)?;
+                    let p = p.select(&ids(pairs.iter().map(|&(_, r)| self.pevfa_of(r)), dev)?)?;
                     let chi = p.chi(&cells.rows.index_select(&cell_ids, 0)?)?;
                     p.head.forward(&obs_actions(&obs, &actions)?, &chi)?
                 }
-                None => u.q1.select(&reps)?.forward(&obs_actions(&obs, &actions)?)?,
+                None => {
+                    u.q1.select(&ids(pairs.iter().map(|&(_, r)| self.critic_of(r)), dev)?)?
+                        .forward(&obs_actions(&obs, &actions)?)?
+                }
             };
             sum = (sum + values.sum_all()?)?;
         }
@@ -434,14 +472,27 @@ impl CcqdEmitter {
         };
         let (n, b, pairs) = (u.n, step.batch, &step.pevfa.pairs);
         let dev = &self.nets.device;
+        // The PeVFAs `train.rs` steps: under `single_pevfa` only the first,
+        // under `pevfa_steps_only_when_paired` only those with a term.
+        let active: Vec<bool> = (0..2 * n)
+            .map(|m| {
+                let i = m % n;
+                (!self.cfg.single_pevfa || i == 0)
+                    && (!self.cfg.pevfa_steps_only_when_paired
+                        || pairs.iter().any(|&(_, r)| self.pevfa_of(r) == i))
+            })
+            .collect();
         if pairs.is_empty() {
-            return family.step_without_gradient(self.td3.tau);
+            return match u.pevfas_apart {
+                true => family.step_members_without_gradient(self.td3.tau, &active),
+                false => family.step_without_gradient(self.td3.tau),
+            };
         }
         let j = pairs.len();
         let reps = ids(pairs.iter().map(|&(_, r)| r), dev)?;
         // Both twins of each term's PeVFA, twin-major.
         let twins = ids(
-            (0..2).flat_map(|k| pairs.iter().map(move |&(_, r)| k * n + r)),
+            (0..2).flat_map(|k| pairs.iter().map(move |&(_, r)| k * n + self.pevfa_of(r))),
             dev,
         )?;
         let cell_ids = cells.ids(pairs.iter().map(|&(c, _)| c))?;
@@ -466,7 +517,10 @@ impl CcqdEmitter {
             .head
             .forward_from(&sa_w.index_select(&twins, 0)?, &on.chi(&rows)?)?;
         let grads = regression_losses(&q, &b.not_truncated, &y)?.backward()?;
-        family.step(&grads, self.td3.tau)
+        match u.pevfas_apart {
+            true => family.step_members(&grads, self.td3.tau, &active),
+            false => family.step(&grads, self.td3.tau),
+        }
     }
 }
 

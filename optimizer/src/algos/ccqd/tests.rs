@@ -869,18 +869,28 @@ fn a_stacked_tell_trains_every_network_as_the_per_unit_one() {
     }
 }
 
-/// Where a family's members do not step together, the tell takes the
-/// per-unit path, whatever the device.
+/// The ablations whose networks step apart stack too, each member
+/// stepping when `train.rs` steps it: the same networks within rounding,
+/// the never-trained critics and PeVFAs included, step counts and all.
 #[test]
-fn ablations_whose_members_step_apart_train_per_unit() {
+fn ablations_whose_members_step_apart_stack_as_the_per_unit_path() {
+    // No survivor selection: its copies would make the networks alike.
+    let off = "ccqd.survivor_check=false";
     for extra in [
-        "ccqd.single_critic=true",
-        "ccqd.single_pevfa=true",
-        "ccqd.pevfa_steps_only_when_paired=true",
+        &[off, "ccqd.single_critic=true"][..],
+        &[off, "ccqd.single_pevfa=true"],
+        &[off, "ccqd.pevfa_steps_only_when_paired=true"],
+        &[off, "ccqd.single_critic=true", "ccqd.pevfa=false"],
     ] {
-        let (each, stacked, stacks) = tell_both_ways(&[extra]);
-        assert!(!stacks, "{extra}");
-        assert_eq!(each, stacked, "{extra}");
+        let (each, stacked, stacks) = tell_both_ways(extra);
+        assert!(stacks, "{extra:?} stacks");
+        assert_ne!(
+            each.units,
+            ccqd(&run(&config(extra), 1).1).units,
+            "{extra:?}: the tell trained"
+        );
+        let (gap, at) = largest_gap(&stacked, &each);
+        assert!(gap < 1e-6, "{extra:?}: {at}");
     }
 }
 
