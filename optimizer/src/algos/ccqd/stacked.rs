@@ -372,7 +372,11 @@ impl CcqdEmitter {
         if !u.critics_apart && active.contains(&false) {
             candle_core::bail!("a critic drew no target noise, but every critic trains");
         }
-        let zeros = drawn.zeros_like()?;
+        // Made only where some critic does not train.
+        let zeros = match active.contains(&false) {
+            true => drawn.zeros_like()?,
+            false => drawn.clone(),
+        };
         let noise: Vec<&Tensor> = step
             .critic_noise
             .iter()
