@@ -129,10 +129,7 @@ impl StackedUnits {
         // Twin-major: every twin 0, then every twin 1.
         let twins = |k: usize| units.iter().map(move |u| (u, k));
         let both = || twins(0).chain(twins(1));
-        let (critics_apart, pevfas_apart) = (
-            e.cfg.single_critic,
-            e.cfg.single_pevfa || e.cfg.pevfa_steps_only_when_paired,
-        );
+        let (critics_apart, pevfas_apart) = e.families_apart();
         let load = |apart: bool| match apart {
             true => TrainedStack::load_members,
             false => TrainedStack::load,
@@ -319,6 +316,31 @@ fn ids(range: impl Iterator<Item = usize>, dev: &Device) -> Result<Tensor> {
 }
 
 impl CcqdEmitter {
+    /// Whether the critics and whether the PeVFAs step apart (some members
+    /// of the family do not step when others do: the ablations).
+    pub(super) fn families_apart(&self) -> (bool, bool) {
+        (
+            self.cfg.single_critic,
+            self.cfg.single_pevfa || self.cfg.pevfa_steps_only_when_paired,
+        )
+    }
+
+    /// The members `serving(i)` of the pairs' representations `reps` (the
+    /// critic or PeVFA each one reads): `reps` itself where every
+    /// representation reads its own.
+    fn serving(
+        &self,
+        reps: &Tensor,
+        pairs: &[(usize, usize)],
+        serving: fn(&Self, usize) -> usize,
+        dev: &Device,
+    ) -> Result<Tensor> {
+        match pairs.iter().all(|&(_, r)| serving(self, r) == r) {
+            true => Ok(reps.clone()),
+            false => ids(pairs.iter().map(|&(_, r)| serving(self, r)), dev),
+        }
+    }
+
     /// Whether this `tell` trains on stacks: off the CPU (or when a test
     /// asks), if each family that steps together has one step count and
     /// rate (it has, unless a state was edited by hand).
@@ -330,8 +352,7 @@ impl CcqdEmitter {
                 .all(|w| (w[0].step, w[0].lr) == (w[1].step, w[1].lr))
         };
         // Families that step apart (the ablations) keep each member's.
-        let critics_apart = self.cfg.single_critic;
-        let pevfas_apart = self.cfg.single_pevfa || self.cfg.pevfa_steps_only_when_paired;
+        let (critics_apart, pevfas_apart) = self.families_apart();
         self.stacked
             && together(&|u| vec![&u.rep_adam])
             && together(&|u| vec![&u.greedy_adam])
@@ -443,12 +464,12 @@ impl CcqdEmitter {
             let values = match &u.pevfa_frozen {
                 // P_1 of the paired representation (twin 0: members 0..n).
                 Some(p) => {
-                    let p = p.select(&ids(pairs.iter().map(|&(_, r)| self.pevfa_of(r)), dev)?)?;
+                    let p = p.select(&self.serving(&reps, pairs, Self::pevfa_of, dev)?)?;
                     let chi = p.chi(&cells.rows.index_select(&cell_ids, 0)?)?;
                     p.head.forward(&obs_actions(&obs, &actions)?, &chi)?
                 }
                 None => {
-                    u.q1.select(&ids(pairs.iter().map(|&(_, r)| self.critic_of(r)), dev)?)?
+                    u.q1.select(&self.serving(&reps, pairs, Self::critic_of, dev)?)?
                         .forward(&obs_actions(&obs, &actions)?)?
                 }
             };
