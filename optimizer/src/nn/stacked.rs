@@ -280,13 +280,8 @@ impl FiniteSoFar {
         vars: &[candle_core::Var],
         grads: &candle_core::backprop::GradStore,
     ) -> Result<()> {
-        if let Some(f) = stack.finite_members(vars, grads)? {
-            self.0 = Some(match self.0.take() {
-                None => f,
-                Some(t) => (t * f)?,
-            });
-        }
-        Ok(())
+        let f = stack.finite_members(vars, grads)?;
+        self.fold(f)
     }
 
     /// [`Self::note`] for a step of only the members flagged in `active`
@@ -299,8 +294,12 @@ impl FiniteSoFar {
         grads: &candle_core::backprop::GradStore,
         active: &Tensor,
     ) -> Result<()> {
-        if let Some(f) = stack.finite_members(vars, grads)? {
-            let f = f.maximum(&active.eq(0u8)?)?;
+        let f = stack.finite_members(vars, grads)?;
+        self.fold(f.map(|f| f.maximum(&active.eq(0u8)?)).transpose()?)
+    }
+
+    fn fold(&mut self, finite: Option<Tensor>) -> Result<()> {
+        if let Some(f) = finite {
             self.0 = Some(match self.0.take() {
                 None => f,
                 Some(t) => (t * f)?,

@@ -848,36 +848,20 @@ fn tell_both_ways(extra: &[&str]) -> (CcqdState, CcqdState, bool) {
 
 /// The stacked step is the per-unit step's math: after a `tell` of 3 steps
 /// every network of every representation agrees within float rounding
-/// (sums run in another order), with PeVFAs and without, and at either split.
+/// (sums run in another order), with PeVFAs and without, and at either
+/// split. So do the ablations whose networks step apart, each member
+/// stepping when `train.rs` steps it, the never-trained critics and PeVFAs
+/// and the step counts included (without survivor selection, whose copies
+/// would make the networks alike).
 #[test]
 fn a_stacked_tell_trains_every_network_as_the_per_unit_one() {
+    let off = "ccqd.survivor_check=false";
     for extra in [
         &[][..],
         &["ccqd.split=2"],
         &["ccqd.pevfa=false"],
         &["ccqd.shared_cell_sample=true", "ccqd.actor_every=2"],
-    ] {
-        let (each, stacked, stacks) = tell_both_ways(extra);
-        assert!(stacks, "{extra:?} stacks");
-        assert_ne!(
-            each.units,
-            ccqd(&run(&config(extra), 1).1).units,
-            "{extra:?}: the tell trained"
-        );
-        let (gap, at) = largest_gap(&stacked, &each);
-        assert!(gap < 1e-6, "{extra:?}: {at}");
-    }
-}
-
-/// The ablations whose networks step apart stack too, each member
-/// stepping when `train.rs` steps it: the same networks within rounding,
-/// the never-trained critics and PeVFAs included, step counts and all.
-#[test]
-fn ablations_whose_members_step_apart_stack_as_the_per_unit_path() {
-    // No survivor selection: its copies would make the networks alike.
-    let off = "ccqd.survivor_check=false";
-    for extra in [
-        &[off, "ccqd.single_critic=true"][..],
+        &[off, "ccqd.single_critic=true"],
         &[off, "ccqd.single_pevfa=true"],
         &[off, "ccqd.pevfa_steps_only_when_paired=true"],
         &[off, "ccqd.single_critic=true", "ccqd.pevfa=false"],
