@@ -90,7 +90,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
-use crate::learn::td3::{target_noise, MiniBatch, Td3Config, Td3Nets, TwinCritic};
+use crate::learn::td3::{MiniBatch, NoiseDraws, Td3Config, Td3Nets, TwinCritic};
 use crate::nn::{constants, Activation, Adam, Mlp, Param, Trainable};
 use crate::policy::{MlpLayout, PolicyLayout};
 use crate::qd::archive::Archive;
@@ -102,7 +102,7 @@ use crate::algos::config::{Composition, Configs};
 pub use config::{CcqdConfig, Pairing};
 use pevfa::{DecisionPart, Pevfa, PolicySplit};
 use stacked::{StackedCells, StackedUnits};
-use train::{policy_value_loss, CellSample, LiveUnit, Step};
+use train::{policy_value_loss, CellSample, LiveUnit, Step, StepNoise};
 
 /// Everything learned per representation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -558,9 +558,8 @@ impl<'a> ArchiveCells<'a> {
 /// Everything one training step draws at random.
 struct StepDraws {
     batch: MiniBatch,
-    critic_noise: Vec<Option<candle_core::Tensor>>,
+    noise: StepNoise,
     pevfa: CellSample,
-    pevfa_noise: Vec<candle_core::Tensor>,
     /// The representations' loss's own cells; `None` when it reuses the
     /// PeVFA's (ablation `shared_cell_sample`).
     rep: Option<CellSample>,
@@ -571,9 +570,8 @@ impl StepDraws {
     fn step(&self) -> Step<'_> {
         Step {
             batch: &self.batch,
-            critic_noise: &self.critic_noise,
+            noise: &self.noise,
             pevfa: &self.pevfa,
-            pevfa_noise: &self.pevfa_noise,
             rep: self.rep.as_ref().unwrap_or(&self.pevfa),
             actor_step: self.actor_step,
         }
@@ -624,28 +622,33 @@ impl CcqdEmitter {
         rng: &mut ChaCha8Rng,
     ) -> candle_core::Result<StepDraws> {
         buffer.sample_into(rng, self.td3.batch_size, batch);
-        let draw =
-            |rng: &mut ChaCha8Rng| target_noise(&self.nets, &self.td3, self.td3.batch_size, rng);
-        let shared_noise = match self.cfg.shared_target_noise {
-            true => Some(draw(rng)?),
-            false => None,
+        let mut draws = NoiseDraws::new(self.td3.batch_size, self.nets.act_dim);
+        let shared = self
+            .cfg
+            .shared_target_noise
+            .then(|| draws.draw(&self.td3, rng));
+        // Each noise's row in `draws`.
+        let mut noise = |rng: &mut ChaCha8Rng| match shared {
+            Some(row) => row,
+            None => draws.draw(&self.td3, rng),
         };
-        let noise = |rng: &mut ChaCha8Rng| match &shared_noise {
-            Some(n) => Ok(n.clone()),
-            None => draw(rng),
-        };
-        let critic_noise = (0..self.cfg.n_reps)
-            .map(|i| self.trains_critic(i).then(|| noise(rng)).transpose())
-            .collect::<candle_core::Result<Vec<_>>>()?;
-        let (pevfa, pevfa_noise) = match self.pevfa_in_use() {
+        let critics: Vec<Option<usize>> = (0..self.cfg.n_reps)
+            .map(|i| self.trains_critic(i).then(|| noise(rng)))
+            .collect();
+        let (pevfa, terms) = match self.pevfa_in_use() {
             Some(_) => {
                 let sample = self.sample_cells(cells, rng)?;
-                let noise = (0..sample.pairs.len())
-                    .map(|_| noise(rng))
-                    .collect::<candle_core::Result<Vec<_>>>()?;
-                (sample, noise)
+                let terms = (0..sample.pairs.len()).map(|_| noise(rng)).collect();
+                (sample, terms)
             }
             None => (CellSample::default(), Vec::new()),
+        };
+        let zeros = critics.contains(&None).then(|| draws.zeros());
+        let noise = StepNoise {
+            all: draws.upload(&self.nets.device)?,
+            critics,
+            terms,
+            zeros,
         };
         let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
         let shares_cells = self.cfg.shared_cell_sample && self.pevfa_in_use().is_some();
@@ -656,9 +659,8 @@ impl CcqdEmitter {
         };
         Ok(StepDraws {
             batch: MiniBatch::new(&self.nets, batch)?,
-            critic_noise,
+            noise,
             pevfa,
-            pevfa_noise,
             rep,
             actor_step,
         })

@@ -385,28 +385,14 @@ impl CcqdEmitter {
         }
         // A critic that does not train (`single_critic`) draws no noise:
         // zeros in its place, and it takes no step.
-        let drawn = step.critic_noise.iter().find_map(|t| t.as_ref());
-        let Some(drawn) = drawn else {
-            candle_core::bail!("no representation's critic drew target noise");
-        };
-        let active: Vec<bool> = step.critic_noise.iter().map(Option::is_some).collect();
+        let active: Vec<bool> = (0..n).map(|i| step.noise.trains(i)).collect();
         if !u.critics_apart && active.contains(&false) {
             candle_core::bail!("a critic drew no target noise, but every critic trains");
         }
-        // Made only where some critic does not train.
-        let zeros = match active.contains(&false) {
-            true => drawn.zeros_like()?,
-            false => drawn.clone(),
-        };
-        let noise: Vec<&Tensor> = step
-            .critic_noise
-            .iter()
-            .map(|t| t.as_ref().unwrap_or(&zeros))
-            .collect();
         let next_a = smoothed_action(
             &self.td3,
             &u.greedy_target_net.forward(&next_h)?,
-            &Tensor::stack(&noise, 0)?,
+            &step.noise.critics()?,
         )?;
         let next_q = u
             .critic_target_net
@@ -522,14 +508,13 @@ impl CcqdEmitter {
         )?;
         let cell_ids = cells.ids(pairs.iter().map(|&(c, _)| c))?;
         let rows = cells.rows.index_select(&twice(&cell_ids)?, 0)?;
-        let noise: Vec<&Tensor> = step.pevfa_noise.iter().collect();
         let next_a = smoothed_action(
             &self.td3,
             &cells
                 .net
                 .select(&cell_ids)?
                 .forward(&next_h.index_select(&reps, 0)?)?,
-            &Tensor::stack(&noise, 0)?,
+            &step.noise.terms()?,
         )?;
         let t = target.select(&twins)?;
         let next_sa = twice(&obs_actions(&per_member(&b.next_obs, j)?, &next_a)?)?;

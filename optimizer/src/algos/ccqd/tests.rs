@@ -604,20 +604,74 @@ fn step_draws(extra: &[&str]) -> StepDraws {
         .unwrap()
 }
 
+/// The noises of the critics that train.
+fn noises(step: &super::train::Step) -> Vec<candle_core::Tensor> {
+    (0..20)
+        .filter_map(|i| step.noise.critic(i).unwrap())
+        .collect()
+}
+
 fn same_tensor(a: &candle_core::Tensor, b: &candle_core::Tensor) -> bool {
     let flat = |t: &candle_core::Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
     flat(a) == flat(b)
+}
+
+/// The stacked step's noises are each critic's and term's own, in order,
+/// with zeros for a critic that does not train: one upload per step, read
+/// as a view where the rows follow one another and gathered where not.
+#[test]
+fn a_steps_noises_stack_as_each_critics_and_terms_own() {
+    for extra in [
+        &[][..],
+        &["ccqd.shared_target_noise=true"],
+        &["ccqd.single_critic=true"],
+    ] {
+        let d = step_draws(extra);
+        let step = d.step();
+        let zeros = step.noise.all.get(0).unwrap().zeros_like().unwrap();
+        let critics = step.noise.critics().unwrap();
+        assert_eq!(critics.dims()[0], 20, "{extra:?}");
+        assert_eq!(&critics.dims()[1..], zeros.dims(), "{extra:?}");
+        for i in 0..20 {
+            let own = step
+                .noise
+                .critic(i)
+                .unwrap()
+                .unwrap_or_else(|| zeros.clone());
+            assert!(
+                same_tensor(&critics.get(i).unwrap(), &own),
+                "{extra:?}: critic {i}"
+            );
+        }
+        let terms = step.noise.terms().unwrap();
+        assert_eq!(terms.dim(0).unwrap(), 8, "{extra:?}");
+        for j in 0..8 {
+            let own = step.noise.term(j).unwrap();
+            assert!(
+                same_tensor(&terms.get(j).unwrap(), &own),
+                "{extra:?}: term {j}"
+            );
+        }
+        // Every draw once, and zeros only where a critic does not train.
+        let drawn = match extra {
+            [] => 20 + 8,
+            [shared] if shared.contains("shared") => 1,
+            _ => 1 + 8 + 1,
+        };
+        assert_eq!(step.noise.all.dim(0).unwrap(), drawn, "{extra:?}");
+    }
 }
 
 #[test]
 fn a_step_draws_noise_per_critic_and_term_and_two_cell_samples_unless_shared() {
     let d = step_draws(&[]);
     let step = d.step();
-    let n: Vec<&candle_core::Tensor> = step.critic_noise.iter().flatten().collect();
+    let n = noises(&step);
     assert_eq!(n.len(), 20);
-    assert!(!same_tensor(n[0], n[1]), "two critics, one noise");
-    assert!(!same_tensor(n[0], &step.pevfa_noise[0]));
-    assert!(!same_tensor(&step.pevfa_noise[0], &step.pevfa_noise[1]));
+    assert!(!same_tensor(&n[0], &n[1]), "two critics, one noise");
+    let term = |j| step.noise.term(j).unwrap();
+    assert!(!same_tensor(&n[0], &term(0)));
+    assert!(!same_tensor(&term(0), &term(1)));
     assert_eq!((step.pevfa.pairs.len(), step.rep.pairs.len()), (8, 8));
     assert_ne!(
         step.pevfa.pairs, step.rep.pairs,
@@ -629,9 +683,9 @@ fn a_step_draws_noise_per_critic_and_term_and_two_cell_samples_unless_shared() {
         "ccqd.shared_cell_sample=true",
     ]);
     let step = d.step();
-    let n: Vec<&candle_core::Tensor> = step.critic_noise.iter().flatten().collect();
-    assert!(n.iter().all(|t| same_tensor(t, n[0])));
-    assert!(step.pevfa_noise.iter().all(|t| same_tensor(t, n[0])));
+    let n = noises(&step);
+    assert!(n.iter().all(|t| same_tensor(t, &n[0])));
+    assert!((0..8).all(|j| same_tensor(&step.noise.term(j).unwrap(), &n[0])));
     assert_eq!(step.pevfa.pairs.len(), 8);
     assert!(
         std::ptr::eq(step.rep, step.pevfa),

@@ -175,16 +175,82 @@ pub struct CellSample {
 /// The inputs of one training step.
 pub struct Step<'a> {
     pub batch: &'a MiniBatch,
-    /// Target-policy smoothing noise `[batch, A]` of representation `i`'s
-    /// twin critic (`None` where that critic does not train).
-    pub critic_noise: &'a [Option<Tensor>],
-    /// The PeVFA loss's cells, and each term's own target-policy noise.
+    /// The target-policy smoothing noises of the critics and PeVFA terms.
+    pub noise: &'a StepNoise,
+    /// The PeVFA loss's cells (each term with its own noise).
     pub pevfa: &'a CellSample,
-    pub pevfa_noise: &'a [Tensor],
     /// The representations' loss's cells (empty unless the actors step).
     pub rep: &'a CellSample,
     /// Whether the actors (representations and greedy parts) step.
     pub actor_step: bool,
+}
+
+/// A step's target-policy noises `[batch, A]`: every draw of the step, in
+/// draw order, as one `[rows, batch, A]` tensor (one upload, not one per
+/// critic and term), with each critic's and PeVFA term's row.
+pub struct StepNoise {
+    pub(super) all: Tensor,
+    /// Representation `i`'s twin critic's row (`None` where that critic
+    /// does not train).
+    pub(super) critics: Vec<Option<usize>>,
+    /// Each PeVFA term's row.
+    pub(super) terms: Vec<usize>,
+    /// A row of zeros, there where some critic does not train: its place in
+    /// [`StepNoise::critics`].
+    pub(super) zeros: Option<usize>,
+}
+
+impl StepNoise {
+    /// Whether representation `i`'s critic trains this step.
+    pub fn trains(&self, i: usize) -> bool {
+        matches!(self.critics.get(i), Some(Some(_)))
+    }
+
+    /// Representation `i`'s critic's noise (`None` where it does not train).
+    pub fn critic(&self, i: usize) -> Result<Option<Tensor>> {
+        match self.critics.get(i) {
+            Some(row) => row.map(|r| self.all.get(r)).transpose(),
+            None => candle_core::bail!("no noise for representation {i}'s critic"),
+        }
+    }
+
+    /// PeVFA term `j`'s noise.
+    pub fn term(&self, j: usize) -> Result<Tensor> {
+        match self.terms.get(j) {
+            Some(&r) => self.all.get(r),
+            None => candle_core::bail!("no noise for PeVFA term {j}"),
+        }
+    }
+
+    /// Every critic's noise, `[n, batch, A]`, zeros where it does not train.
+    pub fn critics(&self) -> Result<Tensor> {
+        let rows = self
+            .critics
+            .iter()
+            .map(|&r| match (r, self.zeros) {
+                (Some(r), _) | (None, Some(r)) => Ok(r),
+                (None, None) => candle_core::bail!("a critic without noise, and no zeros drawn"),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        self.rows(&rows)
+    }
+
+    /// Every PeVFA term's noise, `[terms, batch, A]`.
+    pub fn terms(&self) -> Result<Tensor> {
+        self.rows(&self.terms)
+    }
+
+    /// The rows `rows` in that order: a view where they follow one another
+    /// (every step but the ablations'), a gather otherwise.
+    fn rows(&self, rows: &[usize]) -> Result<Tensor> {
+        let first = rows.first().copied().unwrap_or(0);
+        if rows.iter().enumerate().all(|(k, &r)| r == first + k) {
+            return self.all.narrow(0, first, rows.len());
+        }
+        let ids: Vec<u32> = rows.iter().map(|&r| r as u32).collect();
+        let ids = Tensor::from_vec(ids, rows.len(), self.all.device())?;
+        self.all.index_select(&ids, 0)
+    }
 }
 
 impl CcqdEmitter {
@@ -258,12 +324,12 @@ impl CcqdEmitter {
                         .collect();
                     self.pevfa_update(u, &group, step, &next_h)?;
                 }
-                if let Some(noise) = &step.critic_noise[i] {
+                if let Some(noise) = step.noise.critic(i)? {
                     let Some(h) = &next_h[i] else {
                         candle_core::bail!("representation {i}'s features of s' were not computed");
                     };
                     let next = u.greedy_target_net.forward(h)?;
-                    let y = td_targets(&self.td3, &next, &u.q, step.batch, noise)?;
+                    let y = td_targets(&self.td3, &next, &u.q, step.batch, &noise)?;
                     u.q.regress(step.batch, &y)?;
                     u.q.soft_update(self.td3.tau)?;
                 }
@@ -292,7 +358,7 @@ impl CcqdEmitter {
         units
             .par_iter()
             .enumerate()
-            .map(|(i, u)| match step.critic_noise[i].is_some() || paired(i) {
+            .map(|(i, u)| match step.noise.trains(i) || paired(i) {
                 true => u.rep_target_net.forward(&step.batch.next_obs).map(Some),
                 false => Ok(None),
             })
@@ -328,7 +394,7 @@ impl CcqdEmitter {
             let Some(h) = &next_h[r] else {
                 candle_core::bail!("representation {r}'s features of s' were not computed");
             };
-            let next_a = smoothed_action(&self.td3, &dec.net.forward(h)?, &step.pevfa_noise[j])?;
+            let next_a = smoothed_action(&self.td3, &dec.net.forward(h)?, &step.noise.term(j)?)?;
             let rows = dec.chi_rows()?;
             let [t1, t2] = &pv.target_nets;
             let next_q = t1

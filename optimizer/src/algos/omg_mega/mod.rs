@@ -72,7 +72,7 @@ use serde::{Deserialize, Serialize};
 use crate::algos::{registered, Algo, RunEmitter, Setup};
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::{
-    q_value, target_noise, td_targets, train_offspring, LiveTwin, MiniBatch, TwinCritic,
+    q_value, td_targets, train_offspring, LiveTwin, MiniBatch, NoiseDraws, TwinCritic,
 };
 use crate::nn::{Adam, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::{LayoutInit, MlpLayout};
@@ -209,21 +209,23 @@ impl OmgMegaEmitter {
     }
 
     /// One TD3 step's draws, in the order both training paths take them:
-    /// the minibatch (into `batch`), the `m` critics' target noises, and on
-    /// the greedy actor's steps (every `policy_delay`-th, counted in
-    /// `s.steps`) its coefficients.
+    /// the minibatch (into `batch`), the `m` critics' target noises (`[m,
+    /// batch, A]`, critic `i`'s row `i`), and on the greedy actor's steps
+    /// (every `policy_delay`-th, counted in `s.steps`) its coefficients.
     fn draw_step(
         &self,
         s: &mut OmgMegaState,
         m: usize,
         batch: &mut Batch,
         rng: &mut ChaCha8Rng,
-    ) -> Result<(Vec<Tensor>, Option<Vec<f32>>)> {
+    ) -> Result<(Tensor, Option<Vec<f32>>)> {
         let (nets, config) = (&self.base.nets, &self.base.td3);
         s.buffer.sample_into(rng, config.batch_size, batch);
-        let noises = (0..m)
-            .map(|_| target_noise(nets, config, config.batch_size, rng))
-            .collect::<Result<Vec<_>>>()?;
+        let mut noises = NoiseDraws::new(config.batch_size, nets.act_dim);
+        for _ in 0..m {
+            noises.draw(config, rng);
+        }
+        let noises = noises.upload(&nets.device)?;
         let actor_step = s.steps.is_multiple_of(config.policy_delay.max(1) as u64);
         s.steps += 1;
         Ok((noises, actor_step.then(|| coefficients(m, rng))))
@@ -253,6 +255,9 @@ impl OmgMegaEmitter {
         let mut batch = Batch::default();
         for _ in 0..steps {
             let (noises, coeffs) = self.draw_step(s, twins.len(), &mut batch, rng)?;
+            let noises = (0..twins.len())
+                .map(|i| noises.get(i))
+                .collect::<Result<Vec<_>>>()?;
             let mb = MiniBatch::new(nets, &batch)?;
             let next_actions = target_actor_net.forward(&mb.next_obs)?;
             // The actor's gradients go through the critics before they move.

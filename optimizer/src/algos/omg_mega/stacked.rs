@@ -173,7 +173,7 @@ impl OmgMegaEmitter {
             let next_a = smoothed_action(
                 config,
                 &per_member(&target_actor_net.forward(&mb.next_obs)?, m)?,
-                &Tensor::stack(&noises, 0)?,
+                &noises,
             )?;
             let next_q = target.forward(&twice(&obs_actions(
                 &per_member(&mb.next_obs, m)?,

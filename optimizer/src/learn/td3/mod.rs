@@ -270,10 +270,55 @@ pub fn target_noise(
     batch: usize,
     rng: &mut impl Rng,
 ) -> Result<Tensor> {
-    let noise: Vec<f32> = (0..batch * nets.act_dim)
-        .map(|_| config.policy_noise * rng.sample::<f32, _>(StandardNormal))
-        .collect();
-    nets.rows(&noise, nets.act_dim)
+    let mut noise = NoiseDraws::new(batch, nets.act_dim);
+    noise.draw(config, rng);
+    nets.rows(&noise.values, nets.act_dim)
+}
+
+/// Target noises drawn one after another (each as [`target_noise`] draws
+/// it) into one host buffer, put on the device at once
+/// ([`NoiseDraws::upload`]): a step that draws `k` of them makes one tensor
+/// and one host-to-device copy, where a tensor each would make `k` of both.
+pub struct NoiseDraws {
+    values: Vec<f32>,
+    /// The values of one draw (`batch * act_dim`).
+    len: usize,
+    shape: (usize, usize),
+}
+
+impl NoiseDraws {
+    /// No draws yet, of `[batch, act_dim]` each.
+    pub fn new(batch: usize, act_dim: usize) -> Self {
+        NoiseDraws {
+            values: Vec::new(),
+            len: batch * act_dim,
+            shape: (batch, act_dim),
+        }
+    }
+
+    /// Draws the next noise; returns its row.
+    pub fn draw(&mut self, config: &Td3Config, rng: &mut impl Rng) -> usize {
+        let values =
+            (0..self.len).map(|_| config.policy_noise * rng.sample::<f32, _>(StandardNormal));
+        self.values.extend(values);
+        self.rows() - 1
+    }
+
+    /// A row of zeros (drawing nothing); returns its row.
+    pub fn zeros(&mut self) -> usize {
+        self.values.resize(self.values.len() + self.len, 0.0);
+        self.rows() - 1
+    }
+
+    pub fn rows(&self) -> usize {
+        self.values.len() / self.len.max(1)
+    }
+
+    /// Every row so far, `[rows, batch, act_dim]` on `dev`.
+    pub fn upload(self, dev: &Device) -> Result<Tensor> {
+        let rows = self.rows();
+        Tensor::from_vec(self.values, (rows, self.shape.0, self.shape.1), dev)
+    }
 }
 
 /// Twin critics, their targets and optimiser states.
