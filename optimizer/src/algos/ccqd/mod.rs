@@ -632,23 +632,23 @@ impl CcqdEmitter {
             Some(row) => row,
             None => draws.draw(&self.td3, rng),
         };
-        let critics: Vec<Option<usize>> = (0..self.cfg.n_reps)
+        let critic_rows: Vec<Option<usize>> = (0..self.cfg.n_reps)
             .map(|i| self.trains_critic(i).then(|| noise(rng)))
             .collect();
-        let (pevfa, terms) = match self.pevfa_in_use() {
+        let (pevfa, term_rows) = match self.pevfa_in_use() {
             Some(_) => {
                 let sample = self.sample_cells(cells, rng)?;
-                let terms = (0..sample.pairs.len()).map(|_| noise(rng)).collect();
-                (sample, terms)
+                let rows = (0..sample.pairs.len()).map(|_| noise(rng)).collect();
+                (sample, rows)
             }
             None => (CellSample::default(), Vec::new()),
         };
-        let zeros = critics.contains(&None).then(|| draws.zeros());
+        let zeros_row = critic_rows.contains(&None).then(|| draws.zeros());
         let noise = StepNoise {
             all: draws.upload(&self.nets.device)?,
-            critics,
-            terms,
-            zeros,
+            critic_rows,
+            term_rows,
+            zeros_row,
         };
         let actor_step = (step as u64 + 1).is_multiple_of(self.cfg.actor_every.max(1) as u64);
         let shares_cells = self.cfg.shared_cell_sample && self.pevfa_in_use().is_some();

@@ -392,7 +392,7 @@ impl CcqdEmitter {
         let next_a = smoothed_action(
             &self.td3,
             &u.greedy_target_net.forward(&next_h)?,
-            &step.noise.critics()?,
+            &step.noise.critics(n)?,
         )?;
         let next_q = u
             .critic_target_net

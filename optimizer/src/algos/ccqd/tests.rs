@@ -629,7 +629,7 @@ fn a_steps_noises_stack_as_each_critics_and_terms_own() {
         let d = step_draws(extra);
         let step = d.step();
         let zeros = step.noise.all.get(0).unwrap().zeros_like().unwrap();
-        let critics = step.noise.critics().unwrap();
+        let critics = step.noise.critics(20).unwrap();
         assert_eq!(critics.dims()[0], 20, "{extra:?}");
         assert_eq!(&critics.dims()[1..], zeros.dims(), "{extra:?}");
         for i in 0..20 {

@@ -185,30 +185,31 @@ pub struct Step<'a> {
     pub actor_step: bool,
 }
 
-/// A step's target-policy noises `[batch, A]`: every draw of the step, in
-/// draw order, as one `[rows, batch, A]` tensor (one upload, not one per
-/// critic and term), with each critic's and PeVFA term's row.
+/// A step's target-policy noises `[batch, A]`, all in one `[rows, batch,
+/// A]` tensor (one upload, not one per critic and term): every draw of the
+/// step in draw order, then a row of zeros where some critic does not
+/// train; with each critic's and PeVFA term's row.
 pub struct StepNoise {
     pub(super) all: Tensor,
     /// Representation `i`'s twin critic's row (`None` where that critic
     /// does not train).
-    pub(super) critics: Vec<Option<usize>>,
+    pub(super) critic_rows: Vec<Option<usize>>,
     /// Each PeVFA term's row.
-    pub(super) terms: Vec<usize>,
-    /// A row of zeros, there where some critic does not train: its place in
-    /// [`StepNoise::critics`].
-    pub(super) zeros: Option<usize>,
+    pub(super) term_rows: Vec<usize>,
+    /// The row of zeros that [`StepNoise::critics`] gives a critic that
+    /// does not train.
+    pub(super) zeros_row: Option<usize>,
 }
 
 impl StepNoise {
     /// Whether representation `i`'s critic trains this step.
     pub fn trains(&self, i: usize) -> bool {
-        matches!(self.critics.get(i), Some(Some(_)))
+        matches!(self.critic_rows.get(i), Some(Some(_)))
     }
 
     /// Representation `i`'s critic's noise (`None` where it does not train).
     pub fn critic(&self, i: usize) -> Result<Option<Tensor>> {
-        match self.critics.get(i) {
+        match self.critic_rows.get(i) {
             Some(row) => row.map(|r| self.all.get(r)).transpose(),
             None => candle_core::bail!("no noise for representation {i}'s critic"),
         }
@@ -216,33 +217,37 @@ impl StepNoise {
 
     /// PeVFA term `j`'s noise.
     pub fn term(&self, j: usize) -> Result<Tensor> {
-        match self.terms.get(j) {
+        match self.term_rows.get(j) {
             Some(&r) => self.all.get(r),
             None => candle_core::bail!("no noise for PeVFA term {j}"),
         }
     }
 
-    /// Every critic's noise, `[n, batch, A]`, zeros where it does not train.
-    pub fn critics(&self) -> Result<Tensor> {
+    /// The `n` critics' noises, `[n, batch, A]`, zeros where one does not
+    /// train.
+    pub fn critics(&self, n: usize) -> Result<Tensor> {
+        if self.critic_rows.len() != n {
+            candle_core::bail!("noise for {} critics, {n} wanted", self.critic_rows.len());
+        }
         let rows = self
-            .critics
+            .critic_rows
             .iter()
-            .map(|&r| match (r, self.zeros) {
+            .map(|&r| match (r, self.zeros_row) {
                 (Some(r), _) | (None, Some(r)) => Ok(r),
                 (None, None) => candle_core::bail!("a critic without noise, and no zeros drawn"),
             })
             .collect::<Result<Vec<_>>>()?;
-        self.rows(&rows)
+        self.gather(&rows)
     }
 
     /// Every PeVFA term's noise, `[terms, batch, A]`.
     pub fn terms(&self) -> Result<Tensor> {
-        self.rows(&self.terms)
+        self.gather(&self.term_rows)
     }
 
-    /// The rows `rows` in that order: a view where they follow one another
+    /// The rows `rows`, in that order: a view where they follow one another
     /// (every step but the ablations'), a gather otherwise.
-    fn rows(&self, rows: &[usize]) -> Result<Tensor> {
+    fn gather(&self, rows: &[usize]) -> Result<Tensor> {
         let first = rows.first().copied().unwrap_or(0);
         if rows.iter().enumerate().all(|(k, &r)| r == first + k) {
             return self.all.narrow(0, first, rows.len());

@@ -281,43 +281,45 @@ pub fn target_noise(
 /// and one host-to-device copy, where a tensor each would make `k` of both.
 pub struct NoiseDraws {
     values: Vec<f32>,
-    /// The values of one draw (`batch * act_dim`).
-    len: usize,
+    /// Rows so far (draws and rows of zeros).
+    rows: usize,
+    /// Each row's `(batch, act_dim)`.
     shape: (usize, usize),
 }
 
 impl NoiseDraws {
-    /// No draws yet, of `[batch, act_dim]` each.
+    /// No rows yet, of `[batch, act_dim]` each.
     pub fn new(batch: usize, act_dim: usize) -> Self {
         NoiseDraws {
             values: Vec::new(),
-            len: batch * act_dim,
+            rows: 0,
             shape: (batch, act_dim),
         }
     }
 
     /// Draws the next noise; returns its row.
     pub fn draw(&mut self, config: &Td3Config, rng: &mut impl Rng) -> usize {
-        let values =
-            (0..self.len).map(|_| config.policy_noise * rng.sample::<f32, _>(StandardNormal));
+        let values = (0..self.shape.0 * self.shape.1)
+            .map(|_| config.policy_noise * rng.sample::<f32, _>(StandardNormal));
         self.values.extend(values);
-        self.rows() - 1
+        self.next_row()
     }
 
     /// A row of zeros (drawing nothing); returns its row.
     pub fn zeros(&mut self) -> usize {
-        self.values.resize(self.values.len() + self.len, 0.0);
-        self.rows() - 1
+        let len = self.values.len() + self.shape.0 * self.shape.1;
+        self.values.resize(len, 0.0);
+        self.next_row()
     }
 
-    pub fn rows(&self) -> usize {
-        self.values.len() / self.len.max(1)
+    fn next_row(&mut self) -> usize {
+        self.rows += 1;
+        self.rows - 1
     }
 
     /// Every row so far, `[rows, batch, act_dim]` on `dev`.
     pub fn upload(self, dev: &Device) -> Result<Tensor> {
-        let rows = self.rows();
-        Tensor::from_vec(self.values, (rows, self.shape.0, self.shape.1), dev)
+        Tensor::from_vec(self.values, (self.rows, self.shape.0, self.shape.1), dev)
     }
 }
 

@@ -528,3 +528,45 @@ fn td3_steps_follow_qdax_order_critic_targets_every_step_actor_through_the_old_c
     assert_eq!(got, want, "TD3 steps in QDax's order");
     assert_ne!(got.actor, init.actor, "the actor stepped");
 }
+
+/// A step's noises drawn into one buffer are the ones `target_noise` draws
+/// one at a time from the same stream, row after row; rows of zeros take
+/// nothing from the stream, and empty rows are still counted.
+#[test]
+fn noise_draws_are_target_noises_in_rows() {
+    let c = config();
+    let nets = Td3Nets::new(&MlpLayout::new(2, &[4], 3), &[4]);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let one_at_a_time: Vec<Vec<f32>> = (0..2)
+        .map(|_| {
+            column(
+                &target_noise(&nets, &c, 5, &mut rng)
+                    .unwrap()
+                    .flatten_all()
+                    .unwrap(),
+            )
+        })
+        .collect();
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut draws = NoiseDraws::new(5, 3);
+    assert_eq!(
+        (
+            draws.draw(&c, &mut rng),
+            draws.zeros(),
+            draws.draw(&c, &mut rng)
+        ),
+        (0, 1, 2)
+    );
+    let all = draws.upload(&Device::Cpu).unwrap();
+    assert_eq!(all.dims(), &[3, 5, 3]);
+    let row = |r: usize| column(&all.get(r).unwrap().flatten_all().unwrap());
+    assert_eq!(
+        (row(0), row(2)),
+        (one_at_a_time[0].clone(), one_at_a_time[1].clone())
+    );
+    assert_eq!(row(1), vec![0.0; 15]);
+
+    let mut empty = NoiseDraws::new(0, 3);
+    assert_eq!((empty.draw(&c, &mut rng), empty.draw(&c, &mut rng)), (0, 1));
+    assert_eq!(empty.upload(&Device::Cpu).unwrap().dims(), &[2, 0, 3]);
+}
