@@ -27,10 +27,11 @@
 //! median over rounds of (ceiling, one generation of each algorithm, its
 //! products alone), measured close together because the machine drifts.
 //!
-//! A last CPU table runs one more generation of CCQD beside one of CCQD
-//! trained on stacked networks (`algos/ccqd/stacked.rs`, the path off the
-//! CPU, forced onto the CPU here): the seconds and the candle ops of each
-//! one's ask and tell, the counts that off the CPU are kernel launches.
+//! A last CPU table runs one more generation of each algorithm beside one
+//! trained on stacked networks (PGA-ME's PG offspring, CCQD's
+//! `algos/ccqd/stacked.rs`: the path off the CPU, forced onto the CPU
+//! here): the seconds and the candle ops of each one's ask and tell,
+//! the counts that off the CPU are kernel launches.
 //!
 //! `BENCH_DEVICE=cuda` (or `cuda-tf32`, in a build with `--features cuda`:
 //! CONTRIBUTING.md, "The CUDA path") adds a table of each algorithm's
@@ -44,6 +45,7 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 
 use ccqd_optimizer::algos::ccqd::CcqdEmitter;
+use ccqd_optimizer::algos::pga_me::PgaMeEmitter;
 use ccqd_optimizer::algos::{emitter_for, registered, Algo, EmitterState, RunEmitter, TaskFacts};
 use ccqd_optimizer::eval::evaluator::{Evaluation, NoEnvs};
 use ccqd_optimizer::learn::replay::transition::Transition;
@@ -90,15 +92,24 @@ impl Side {
         })
     }
 
-    /// CCQD on the CPU, trained on stacks as off the CPU.
-    fn ccqd_stacked() -> Side {
-        Self::with(Algo::Ccqd, DeviceKind::Cpu, |config, layout| {
+    /// `algo` (PGA-ME or CCQD) on the CPU, trained on stacks as off the CPU.
+    fn stacked(algo: Algo) -> Side {
+        Self::with(algo, DeviceKind::Cpu, |config, layout| {
             let PolicyLayout::Mlp(mlp) = layout else {
                 unreachable!("the bench's policies are MLPs")
             };
-            let e = CcqdEmitter::new(&config.algo_configs(), mlp, &candle_core::Device::Cpu)
-                .unwrap_or_else(|e| panic!("the emitter builds: {e}"));
-            registered(e.stacking_on_any_device())
+            let (configs, cpu) = (config.algo_configs(), &candle_core::Device::Cpu);
+            match algo {
+                Algo::PgaMe => {
+                    registered(PgaMeEmitter::new(&configs, mlp, cpu).stacking_on_any_device())
+                }
+                Algo::Ccqd => registered(
+                    CcqdEmitter::new(&configs, mlp, cpu)
+                        .unwrap_or_else(|e| panic!("the emitter builds: {e}"))
+                        .stacking_on_any_device(),
+                ),
+                _ => unreachable!("the bench stacks PGA-ME and CCQD"),
+            }
         })
     }
 
@@ -317,39 +328,44 @@ fn main() {
         sides[0].products.len(),
         sides[1].products.len(),
     );
-    stacked_table(&mut sides[1]);
+    stacked_table(&mut sides);
     if device != DeviceKind::Cpu {
         device_table(&mut sides, device, rounds);
     }
 }
 
-/// CCQD's generation per representation (the CPU's path) beside one on
-/// stacked networks (the path off the CPU), both run here on the CPU, one
+/// Each algorithm's generation on its CPU path beside one on stacked
+/// networks (the path off the CPU), both run here on the CPU, one
 /// generation each after a first: the seconds, and the candle ops of the
 /// ask (the PG offspring) and per training step of the tell, which off
 /// the CPU are kernel launches. The counts are exact, so one generation
 /// says them; the stacked path's CPU seconds are candle's own CPU kernels
-/// (about 10x the per-unit path's tell), which is why the CPU does not
-/// take it.
-fn stacked_table(per_unit: &mut Side) {
-    let mut stacked = Side::ccqd_stacked();
-    stacked.generation();
-    stacked.rows.clear();
-    per_unit.rows.clear();
-    per_unit.generation();
-    stacked.generation();
+/// (CCQD's about 8x the per-representation tell), which is why the CPU
+/// does not take it.
+fn stacked_table(sides: &mut [Side; 2]) {
     println!();
-    println!("CCQD's generation on the CPU per representation (the CPU's path) and on stacked networks (the path off the CPU: the tell's networks and the PG offspring), one generation each:");
+    println!("Each generation on the CPU's path (networks side by side) and on stacked networks (the path off the CPU: PGA-ME's PG offspring; CCQD's tell and PG offspring), one generation each:");
     println!();
-    println!("| ccqd | ask s | candle ops per ask | tell s | candle ops per training step |");
-    println!("|---|---|---|---|---|");
-    for (name, side) in [("per representation", &*per_unit), ("stacked", &stacked)] {
-        let (ask_s, tell_s, ask, tell) = side.rows[0];
-        println!(
-            "| {name} | {ask_s:.2} | {} | {tell_s:.2} | {:.0} |",
-            ask.ops,
-            tell.ops as f64 / side.train_steps() as f64,
-        );
+    println!(
+        "| algo | path | ask s | candle ops per ask | tell s | candle ops per training step |"
+    );
+    println!("|---|---|---|---|---|---|");
+    for side in sides.iter_mut() {
+        let mut stacked = Side::stacked(side.algo);
+        stacked.generation();
+        stacked.rows.clear();
+        side.rows.clear();
+        side.generation();
+        stacked.generation();
+        for (path, s) in [("side by side", &*side), ("stacked", &stacked)] {
+            let (ask_s, tell_s, ask, tell) = s.rows[0];
+            println!(
+                "| {} | {path} | {ask_s:.2} | {} | {tell_s:.2} | {:.0} |",
+                s.algo.name(),
+                ask.ops,
+                tell.ops as f64 / s.train_steps() as f64,
+            );
+        }
     }
 }
 

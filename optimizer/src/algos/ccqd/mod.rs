@@ -169,11 +169,11 @@ pub struct CcqdEmitter {
     line_sigma: f32,
     layout: MlpLayout,
     split: PolicySplit,
+    /// Its networks; they train on stacks where the config allows
+    /// (`stacked.rs`) when `nets.stacked`: off the CPU, or in tests and
+    /// benches of that path.
     nets: Td3Nets,
     pevfa: Pevfa,
-    /// Train on stacked networks where the config allows (`stacked.rs`):
-    /// off the CPU, or in tests that compare the two paths.
-    stacked: bool,
 }
 
 impl CcqdEmitter {
@@ -206,7 +206,6 @@ impl CcqdEmitter {
             line_sigma: config.me.line_sigma,
             layout: layout.clone(),
             split,
-            stacked: !device.is_cpu(),
             nets,
             pevfa,
         })
@@ -217,7 +216,7 @@ impl CcqdEmitter {
     /// count the ops of the path off the CPU.
     pub fn stacking_on_any_device(self) -> Self {
         CcqdEmitter {
-            stacked: true,
+            nets: self.nets.stacking_on_any_device(),
             ..self
         }
     }
@@ -709,7 +708,7 @@ impl CcqdEmitter {
                 })
                 .collect()
         };
-        if self.stacked && steps > 0 {
+        if self.nets.stacked && steps > 0 {
             let obs = match draws {
                 PgDraws::Shared(seed) => minibatches(*seed)?,
                 // Each step's minibatches, one per job: `[jobs, batch, O]`.

@@ -353,7 +353,7 @@ impl CcqdEmitter {
         };
         // Families that step apart (the ablations) keep each member's.
         let (critics_apart, pevfas_apart) = self.families_apart();
-        self.stacked
+        self.nets.stacked
             && together(&|u| vec![&u.rep_adam])
             && together(&|u| vec![&u.greedy_adam])
             && (critics_apart || together(&|u| u.q.adam.iter().collect()))

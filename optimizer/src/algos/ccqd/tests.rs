@@ -890,7 +890,7 @@ fn tell_both_ways(extra: &[&str]) -> (CcqdState, CcqdState, bool) {
     let c = config(extra);
     let (mut e, state, archive) = run(&c, 1);
     let mut go = |stacked: bool| {
-        e.stacked = stacked;
+        e.nets.stacked = stacked;
         let mut s = state.clone();
         let stacks = e.stacks(&s.units);
         tell_again(&e, &mut s, &archive).unwrap();
@@ -951,7 +951,7 @@ fn stacked_pg_offspring_are_the_per_unit_ones() {
             .map(|(c, el)| (c, el.params.as_slice()))
             .collect();
         let mut kids = |stacked: bool| {
-            e.stacked = stacked;
+            e.nets.stacked = stacked;
             e.pg_offspring(&e.split, &st, &filled, &jobs, &draws)
                 .unwrap()
         };
@@ -970,7 +970,7 @@ fn stacked_pg_offspring_are_the_per_unit_ones() {
 fn a_diverged_member_of_a_stack_is_named_and_nothing_is_stored() {
     // No survivor selection: it would copy units before the training.
     let (mut e, mut state, archive) = run(&config(&["ccqd.survivor_check=false"]), 1);
-    e.stacked = true;
+    e.nets.stacked = true;
     state.units[3].q.online[1].0[0] = f32::NAN;
     let before = state.clone();
     let err = tell_again(&e, &mut state, &archive)

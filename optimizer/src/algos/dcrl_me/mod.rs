@@ -252,7 +252,7 @@ impl DcrlMeEmitter {
     ) -> candle_core::Result<Vec<Vec<f32>>> {
         let nets = &self.pg_nets;
         let critic = nets.frozen_critic(q1)?;
-        if !nets.device.is_cpu() {
+        if nets.stacked {
             let (pg, goals) = (self.pg, Some(goals));
             return stacked_pg_variation(nets, &critic, buffer, parents, seeds, pg, goals);
         }

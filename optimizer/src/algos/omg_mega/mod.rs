@@ -194,7 +194,7 @@ impl OmgMegaEmitter {
             .iter()
             .map(|c| self.base.nets.frozen_critic(&c.online[0].0))
             .collect::<Result<Vec<_>>>()?;
-        if !self.base.nets.device.is_cpu() {
+        if self.base.nets.stacked {
             return self.stacked_arborescence(&q1s, buffer, parents, seeds);
         }
         train_offspring(
@@ -237,7 +237,7 @@ impl OmgMegaEmitter {
         if s.buffer.is_empty() {
             return Ok(());
         }
-        if !self.base.nets.device.is_cpu() {
+        if self.base.nets.stacked {
             return self.stacked_train(s, steps, rng);
         }
         let (nets, config, d) = (&self.base.nets, &self.base.td3, self.desc_dim);

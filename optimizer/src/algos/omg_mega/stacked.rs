@@ -13,12 +13,9 @@ use rand_chacha::ChaCha8Rng;
 
 use super::{coefficients, descriptor_rewards, step_along, OmgMegaEmitter, OmgMegaState};
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
-use crate::learn::td3::stacked::{
-    bellman, obs_actions, per_member, regression_losses, twice, twin_min,
-};
-use crate::learn::td3::{q_value, smoothed_action, MiniBatch, OwnMinibatches};
-use crate::nn::ops::cat_columns;
-use crate::nn::stacked::{FiniteSoFar, Stack, TrainedStack};
+use crate::learn::td3::stacked::StackedTwins;
+use crate::learn::td3::{q_value, MiniBatch, OwnMinibatches};
+use crate::nn::stacked::{FiniteSoFar, Stack};
 use crate::nn::{Adam, MlpNet, ParamSet, Trainable};
 
 impl OmgMegaEmitter {
@@ -123,24 +120,11 @@ impl OmgMegaEmitter {
                 "OMG-MEGA: {m} critics in the state for 1 + {d} objectives (fitness and each descriptor dimension)"
             );
         }
-        let twins = |k: usize| s.critics.iter().map(move |c| (c, k));
-        let both = || twins(0).chain(twins(1));
-        let mut critics = TrainedStack::load(
-            Stack::of_mlp(&nets.critic, 2 * m, "OMG-MEGA critics"),
-            &both()
-                .map(|(c, k)| c.online[k].0.as_slice())
-                .collect::<Vec<_>>(),
-            &both().map(|(c, k)| &c.adam[k]).collect::<Vec<_>>(),
-            &both()
-                .map(|(c, k)| c.target[k].0.as_slice())
-                .collect::<Vec<_>>(),
-            dev,
+        let mut critics = StackedTwins::load(
+            nets,
+            &s.critics.iter().collect::<Vec<_>>(),
+            "OMG-MEGA critics",
         )?;
-        let build = |vb: &candle_nn::VarBuilder| critics.stack.build_mlp(&nets.critic, vb);
-        let online = build(&critics.online.params.trainable())?;
-        let target = build(&critics.target.frozen())?;
-        // The `Q_1`s as frozen views (they follow the critics' steps).
-        let q1s = build(&critics.online.params.frozen())?.narrow(0, m)?;
         let shapes = nets.actor.shapes();
         let mut actor = Trainable::load(&shapes, &s.actor.0, &s.actor_adam, dev)?;
         let actor_target = ParamSet::from_flat(&shapes, &s.actor_target.0, dev)?;
@@ -154,8 +138,7 @@ impl OmgMegaEmitter {
             // objective i's is that of `-mean Q1_i(s, pi(s))`.
             let actor_grads = match &coeffs {
                 Some(_) => {
-                    let sa = cat_columns(&mb.obs, &actor_net.forward(&mb.obs)?)?;
-                    let q = q1s.forward(&per_member(&sa, m)?)?;
+                    let q = critics.q1_values(&mb.obs, &actor_net.forward(&mb.obs)?)?;
                     let grads = (0..m)
                         .map(|i| q.get(i)?.mean_all()?.neg()?.backward())
                         .collect::<Result<Vec<_>>>()?;
@@ -170,39 +153,19 @@ impl OmgMegaEmitter {
                 rewards.extend(descriptor_rewards(&batch, d, j));
             }
             let rewards = Tensor::from_vec(rewards, (m, rows, 1), dev)?;
-            let next_a = smoothed_action(
-                config,
-                &per_member(&target_actor_net.forward(&mb.next_obs)?, m)?,
-                &noises,
-            )?;
-            let next_q = target.forward(&twice(&obs_actions(
-                &per_member(&mb.next_obs, m)?,
-                &next_a,
-            )?)?)?;
-            let y = twice(&bellman(config, &mb, &rewards, &twin_min(&next_q)?)?)?;
-            let q = online.forward(&per_member(&mb.obs_actions()?, 2 * m)?)?;
-            critics.step(
-                &regression_losses(&q, &mb.not_truncated, &y)?.backward()?,
-                config.tau,
-            )?;
+            let next_actions = target_actor_net.forward(&mb.next_obs)?;
+            critics.step(config, &mb, &rewards, &next_actions, &noises)?;
             if let (Some(grads), Some(c)) = (actor_grads, coeffs) {
                 step_along(&mut actor, &grads, &c)?;
                 actor_target.soft_update(&actor.params, config.tau)?;
             }
         }
         // Everything read back before anything is written.
-        let (q, adam, q_target) =
-            critics.read(|k| format!("twin {} of objective {}", k / m + 1, k % m))?;
+        let twins = critics.read(|i| format!("objective {i}"))?;
         let (mut actor_flat, mut actor_adam) = (Vec::new(), s.actor_adam.clone());
         actor.store(&mut actor_flat, &mut actor_adam)?;
         let actor_target_flat = actor_target.to_flat()?;
-        for (i, c) in s.critics.iter_mut().enumerate() {
-            for k in 0..2 {
-                c.online[k].0.clone_from(&q[k * m + i]);
-                c.adam[k] = adam[k * m + i].clone();
-                c.target[k].0.clone_from(&q_target[k * m + i]);
-            }
-        }
+        s.critics = twins;
         (s.actor.0, s.actor_adam, s.actor_target.0) = (actor_flat, actor_adam, actor_target_flat);
         Ok(())
     }

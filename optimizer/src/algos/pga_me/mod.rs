@@ -122,6 +122,14 @@ impl PgaMeEmitter {
     pub fn composition(&self) -> Composition {
         self.base.pga.composition(self.base.batch_size)
     }
+
+    /// Trains its PG offspring as one stack on the CPU too, whose default
+    /// is a task per offspring: for benches that count the ops of the path
+    /// off the CPU.
+    pub fn stacking_on_any_device(mut self) -> Self {
+        self.base.nets = self.base.nets.stacking_on_any_device();
+        self
+    }
 }
 
 impl Emitter for PgaMeEmitter {

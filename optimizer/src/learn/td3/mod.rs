@@ -53,6 +53,11 @@ pub struct Td3Nets {
     pub obs_dim: usize,
     pub act_dim: usize,
     pub device: Device,
+    /// Whether same-shaped networks train as one stack (the PG offspring,
+    /// OMG-MEGA's objectives' critics, CCQD's networks): off the CPU, where
+    /// each op is a kernel launch. The CPU trains them as networks side by
+    /// side, one per thread.
+    pub stacked: bool,
 }
 
 impl Td3Nets {
@@ -68,11 +73,26 @@ impl Td3Nets {
             obs_dim,
             act_dim,
             device: Device::Cpu,
+            stacked: false,
         }
     }
 
+    /// On `device`, stacked off the CPU.
     pub fn on(self, device: Device) -> Self {
-        Td3Nets { device, ..self }
+        Td3Nets {
+            stacked: !device.is_cpu(),
+            device,
+            ..self
+        }
+    }
+
+    /// Stacked on any device, the CPU too: for tests and benches of the
+    /// path off the CPU.
+    pub fn stacking_on_any_device(self) -> Self {
+        Td3Nets {
+            stacked: true,
+            ..self
+        }
     }
 
     /// Rows of `width` values as a `[rows, width]` tensor on the device.
@@ -549,7 +569,7 @@ pub struct PgSettings {
 /// Trains each of `parents` for `pg.steps` Adam steps (fresh state, rate `pg.lr`)
 /// on `-mean Q1(s, pi(s))` with Q1 (`q1`, flat) frozen, each on its own
 /// minibatches drawn with its own seed. On the CPU each offspring is its
-/// own task; elsewhere they train as one [`Stack`].
+/// own task; stacked ([`Td3Nets::stacked`]) they train as one [`Stack`].
 pub fn pg_variation(
     nets: &Td3Nets,
     q1: &[f32],
@@ -559,7 +579,7 @@ pub fn pg_variation(
     pg: PgSettings,
 ) -> Result<Vec<Vec<f32>>> {
     let critic = nets.frozen_critic(q1)?;
-    if !nets.device.is_cpu() {
+    if nets.stacked {
         return stacked_pg_variation(nets, &critic, buffer, parents, seeds, pg, None);
     }
     train_offspring(

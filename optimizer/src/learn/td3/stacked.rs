@@ -3,9 +3,11 @@
 //! twin-major (`[2k, ...]`, twin 1 first), and each loss is the sum of the
 //! members' own, so each member's gradient is its own.
 
-use candle_core::{Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 
-use super::{MiniBatch, Td3Config};
+use super::{smoothed_action, MiniBatch, Td3Config, Td3Nets, TwinCritic};
+use crate::nn::ops::cat_columns;
+use crate::nn::stacked::{Stack, StackedMlpNet, TrainedStack};
 
 /// `x [rows, d]` once per member: `[k, rows, d]`, its own copy each (a
 /// product reads no stride-0 batch: candle's CPU kernel gets one wrong).
@@ -53,4 +55,96 @@ pub(crate) fn bellman(
 pub(crate) fn regression_losses(q: &Tensor, not_truncated: &Tensor, y: &Tensor) -> Result<Tensor> {
     let rows = q.dim(1)? as f64;
     (q - y)?.broadcast_mul(not_truncated)?.sqr()?.sum_all()? / rows
+}
+
+/// `m` twin critics as one twin-major stack of `2m` (twin 1 of every
+/// critic, then twin 2), with their targets: what `LiveTwin` is for one
+/// twin critic, one pass and one Adam step for all of them.
+pub(crate) struct StackedTwins {
+    critics: TrainedStack,
+    online: StackedMlpNet,
+    target: StackedMlpNet,
+    /// Every critic's `Q_1`, frozen views that follow the critics' steps.
+    q1s: StackedMlpNet,
+    m: usize,
+}
+
+impl StackedTwins {
+    /// The twin critics `twins` (one step count and rate, as TD3 steps
+    /// them) on `nets.device`; `what` names them in errors.
+    pub fn load(nets: &Td3Nets, twins: &[&TwinCritic], what: &'static str) -> Result<Self> {
+        let m = twins.len();
+        let both = || (0..2).flat_map(|k| twins.iter().map(move |c| (*c, k)));
+        let critics = TrainedStack::load(
+            Stack::of_mlp(&nets.critic, 2 * m, what),
+            &both()
+                .map(|(c, k)| c.online[k].0.as_slice())
+                .collect::<Vec<_>>(),
+            &both().map(|(c, k)| &c.adam[k]).collect::<Vec<_>>(),
+            &both()
+                .map(|(c, k)| c.target[k].0.as_slice())
+                .collect::<Vec<_>>(),
+            &nets.device,
+        )?;
+        let build = |vb: &candle_nn::VarBuilder| critics.stack.build_mlp(&nets.critic, vb);
+        Ok(StackedTwins {
+            online: build(&critics.online.params.trainable())?,
+            target: build(&critics.target.frozen())?,
+            q1s: build(&critics.online.params.frozen())?.narrow(0, m)?,
+            critics,
+            m,
+        })
+    }
+
+    /// `Q1_i(s, a)` of every critic `i`, `[m, rows, 1]`, through the frozen
+    /// `Q_1`s (a policy gradient's critics), for `obs [rows, O]` and
+    /// `actions [rows, A]`.
+    pub fn q1_values(&self, obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
+        self.q1s
+            .forward(&per_member(&cat_columns(obs, actions)?, self.m)?)
+    }
+
+    /// One TD3 step of every critic and its targets' soft update: critic
+    /// `i` regresses to `rewards` (`[rows, 1]`, or `[m, rows, 1]` each its
+    /// own) plus the discounted `min` of its targets at the smoothed target
+    /// actions `next_actions [rows, A]` with its own `noises[i]` (`[m, rows,
+    /// A]`). Returns the sum of every critic's two losses, on the device.
+    pub fn step(
+        &mut self,
+        config: &Td3Config,
+        mb: &MiniBatch,
+        rewards: &Tensor,
+        next_actions: &Tensor,
+        noises: &Tensor,
+    ) -> Result<Tensor> {
+        let m = self.m;
+        let next_a = smoothed_action(config, &per_member(next_actions, m)?, noises)?;
+        let next_q = self.target.forward(&twice(&obs_actions(
+            &per_member(&mb.next_obs, m)?,
+            &next_a,
+        )?)?)?;
+        let y = twice(&bellman(config, mb, rewards, &twin_min(&next_q)?)?)?;
+        let q = self
+            .online
+            .forward(&per_member(&mb.obs_actions()?, 2 * m)?)?;
+        let loss = regression_losses(&q, &mb.not_truncated, &y)?;
+        self.critics.step(&loss.backward()?, config.tau)?;
+        Ok(loss.detach())
+    }
+
+    /// The critics read back, in the order loaded; an error naming (by
+    /// `critic`) the twins whose gradients were not all finite.
+    pub fn read(&self, critic: impl Fn(usize) -> String) -> Result<Vec<TwinCritic>> {
+        let m = self.m;
+        let (q, adam, target) = self
+            .critics
+            .read(|k| format!("twin {} of {}", k / m + 1, critic(k % m)))?;
+        Ok((0..m)
+            .map(|i| TwinCritic {
+                online: [q[i].clone(), q[m + i].clone()].map(crate::nn::Param),
+                target: [target[i].clone(), target[m + i].clone()].map(crate::nn::Param),
+                adam: [adam[i].clone(), adam[m + i].clone()],
+            })
+            .collect())
+    }
 }
