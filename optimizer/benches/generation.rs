@@ -340,8 +340,11 @@ fn main() {
 /// ask (the PG offspring) and per training step of the tell, which off
 /// the CPU are kernel launches. The counts are exact, so one generation
 /// says them; the stacked path's CPU seconds are candle's own CPU kernels
-/// (CCQD's about 8x the per-representation tell), which is why the CPU
-/// does not take it.
+/// (CCQD's several times the per-representation tell), which is why the CPU
+/// does not take it. On the CPU the stacked targets' soft updates are
+/// still the fused in-place step, one op per tensor where a GPU takes
+/// three, so the stacked tells count two ops per target tensor per step
+/// fewer than a GPU launches (PGA-ME's stacked offspring have no targets).
 fn stacked_table(sides: &mut [Side; 2]) {
     println!();
     println!("Each generation on the CPU's path (networks side by side) and on stacked networks (the path off the CPU: PGA-ME's PG offspring; CCQD's tell and PG offspring), one generation each:");

@@ -77,7 +77,7 @@ impl Td3Nets {
         }
     }
 
-    /// On `device`, stacked off the CPU.
+    /// On `device`, stacked off the CPU (whatever `stacked` was before).
     pub fn on(self, device: Device) -> Self {
         Td3Nets {
             stacked: !device.is_cpu(),

@@ -108,7 +108,7 @@ impl StackedTwins {
     /// `i` regresses to `rewards` (`[rows, 1]`, or `[m, rows, 1]` each its
     /// own) plus the discounted `min` of its targets at the smoothed target
     /// actions `next_actions [rows, A]` with its own `noises[i]` (`[m, rows,
-    /// A]`). Returns the sum of every critic's two losses, on the device.
+    /// A]`).
     pub fn step(
         &mut self,
         config: &Td3Config,
@@ -116,7 +116,7 @@ impl StackedTwins {
         rewards: &Tensor,
         next_actions: &Tensor,
         noises: &Tensor,
-    ) -> Result<Tensor> {
+    ) -> Result<()> {
         let m = self.m;
         let next_a = smoothed_action(config, &per_member(next_actions, m)?, noises)?;
         let next_q = self.target.forward(&twice(&obs_actions(
@@ -128,8 +128,7 @@ impl StackedTwins {
             .online
             .forward(&per_member(&mb.obs_actions()?, 2 * m)?)?;
         let loss = regression_losses(&q, &mb.not_truncated, &y)?;
-        self.critics.step(&loss.backward()?, config.tau)?;
-        Ok(loss.detach())
+        self.critics.step(&loss.backward()?, config.tau)
     }
 
     /// The critics read back, in the order loaded; an error naming (by
