@@ -85,6 +85,14 @@ impl CcqdConvEmitter {
         let greedy_net = dec_net(&greedy.stack, &greedy.online.params.trainable())?;
         let mut rep_target = rep_net(&reps.stack, &reps.target.frozen())?;
         let mut greedy_target = dec_net(&greedy.stack, &greedy.target.frozen())?;
+        // The archive's decision parts, frozen, stacked once per `tell`:
+        // each step gathers its terms' (not an upload and a build each).
+        let archive = Stack::new(split.dec_shapes.clone(), cells.len(), "CCQD conv archive");
+        let parts: Vec<&[f32]> = cells.iter().map(|&(_, part)| part).collect();
+        let archive_net = dec_net(
+            &archive,
+            &constants(&archive.shapes(), &archive.join(&parts)?, dev)?,
+        )?;
         let mut batch = Batch::default();
         for _ in 0..self.cfg.train_steps {
             let mb = self.minibatch(&s.buffer, &mut batch, rng)?;
@@ -121,12 +129,8 @@ impl CcqdConvEmitter {
             )?;
             if !samples.is_empty() {
                 let t = samples.len();
-                let terms = Stack::new(split.dec_shapes.clone(), t, "CCQD conv archive term");
-                let parts: Vec<&[f32]> = samples.iter().map(|&(c, _)| cells[c].1).collect();
-                let d = dec_net(
-                    &terms,
-                    &constants(&terms.shapes(), &terms.join(&parts)?, dev)?,
-                )?;
+                let terms: Vec<u32> = samples.iter().map(|&(c, _)| c as u32).collect();
+                let d = archive_net.select(&Tensor::from_vec(terms, t, dev)?)?;
                 // Each term on its representation's features.
                 let of: Vec<u32> = samples.iter().map(|&(_, r)| r as u32).collect();
                 let of = Tensor::from_vec(of, t, dev)?;

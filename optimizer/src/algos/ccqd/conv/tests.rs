@@ -238,8 +238,28 @@ fn stacked_training_and_offspring_match_the_per_representation_path() {
         ..emitter(&c)
     };
     let run = |e: &CcqdConvEmitter| {
-        let (mut state, archive, mut rng) = first_generation(e, 8);
+        let (mut state, mut archive, mut rng) = first_generation(e, 8);
         let off = e.ask(&mut state, &archive, &mut rng).unwrap();
+        // A second elite and a `tell` with no offspring to file, so that
+        // the archive terms are drawn from two cells.
+        let params = crate::testing::the_elite(&archive).iter().map(|x| -x).collect();
+        archive
+            .add(vec![crate::qd::archive::Elite {
+                params,
+                fitness: 50.0,
+                descriptor: vec![0.9],
+                reset_seed: None,
+            }])
+            .unwrap();
+        let ev = episode(20, 9);
+        let feedback = Feedback {
+            archive: &archive,
+            evaluation: &ev,
+            statuses: &[],
+            slots: &[],
+            envs: &mut crate::eval::evaluator::NoEnvs,
+        };
+        e.tell(&mut state, feedback, &mut rng).unwrap();
         (state, off)
     };
     let ((a, off_a), (b, off_b)) = (run(&per_unit), run(&stacked));
