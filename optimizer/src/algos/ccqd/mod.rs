@@ -248,6 +248,15 @@ impl CcqdEmitter {
         }
     }
 
+    /// Whether PeVFA `i` steps on a step whose PeVFA terms are `pairs`
+    /// (cell, representation): every one, or under `single_pevfa` only the
+    /// first, and under `pevfa_steps_only_when_paired` only one with a term.
+    fn trains_pevfa(&self, i: usize, pairs: &[(usize, usize)]) -> bool {
+        (!self.cfg.single_pevfa || i == 0)
+            && (!self.cfg.pevfa_steps_only_when_paired
+                || pairs.iter().any(|&(_, r)| self.pevfa_of(r) == i))
+    }
+
     fn pair(&self, assoc: Option<u32>, rng: &mut impl Rng) -> usize {
         match (self.cfg.pairing, assoc) {
             (Pairing::Fixed, Some(a)) => a as usize,

@@ -483,15 +483,9 @@ impl CcqdEmitter {
         };
         let (n, b, pairs) = (u.n, step.batch, &step.pevfa.pairs);
         let dev = &self.nets.device;
-        // The PeVFAs `train.rs` steps: under `single_pevfa` only the first,
-        // under `pevfa_steps_only_when_paired` only those with a term.
+        // The PeVFAs `train.rs` steps (both twins of each).
         let active: Vec<bool> = (0..2 * n)
-            .map(|m| {
-                let i = m % n;
-                (!self.cfg.single_pevfa || i == 0)
-                    && (!self.cfg.pevfa_steps_only_when_paired
-                        || pairs.iter().any(|&(_, r)| self.pevfa_of(r) == i))
-            })
+            .map(|m| self.trains_pevfa(m % n, pairs))
             .collect();
         if pairs.is_empty() {
             return match u.pevfas_apart {

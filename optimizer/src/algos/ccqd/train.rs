@@ -322,8 +322,8 @@ impl CcqdEmitter {
             .par_iter_mut()
             .enumerate()
             .try_for_each(|(i, u)| -> Result<()> {
-                if self.pevfa_in_use().is_some() && (!self.cfg.single_pevfa || i == 0) {
-                    let pairs = &step.pevfa.pairs;
+                let pairs = &step.pevfa.pairs;
+                if self.pevfa_in_use().is_some() && self.trains_pevfa(i, pairs) {
                     let group: Vec<usize> = (0..pairs.len())
                         .filter(|&j| self.pevfa_of(pairs[j].1) == i)
                         .collect();
@@ -376,8 +376,9 @@ impl CcqdEmitter {
     /// `P_k(s, a, chi_k(d_j))` regresses to
     /// `r + (1 - done) * discount * min_k P'_k(s', a'_j, chi'_k(d_j))`.
     /// With `group` empty the PeVFA still steps (zero gradient), as in the
-    /// official code, where one Adam update covers every PeVFA (unless the
-    /// ablation `pevfa_steps_only_when_paired` skips it).
+    /// official code, where one Adam update covers every PeVFA (the caller
+    /// skips it under the ablation `pevfa_steps_only_when_paired`:
+    /// `trains_pevfa`).
     fn pevfa_update(
         &self,
         u: &mut LiveUnit,
@@ -388,9 +389,6 @@ impl CcqdEmitter {
         let Some(pv) = u.pevfa.as_mut() else {
             candle_core::bail!("a PeVFA update on a representation without a live PeVFA");
         };
-        if group.is_empty() && self.cfg.pevfa_steps_only_when_paired {
-            return Ok(());
-        }
         let b = step.batch;
         let mut losses: [Option<Tensor>; 2] = [None, None];
         for &j in group {

@@ -21,6 +21,18 @@ fn net(conv: &Conv, theta: &[f32]) -> (ParamSet, ConvNet) {
     (vars, net)
 }
 
+/// The largest absolute difference between two tensors of one shape.
+fn max_gap(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 #[test]
 fn the_network_computes_the_protocols_reference_forward() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
@@ -297,14 +309,8 @@ fn a_stacked_pass_is_each_members_own_pass() {
             let (own_vars, own) = net(&conv, &members[k]);
             let xk = xs.get(k).unwrap();
             let qk = own.forward(&xk).unwrap();
-            let diff = (&qk - q.get(k).unwrap())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap();
             assert!(
-                diff.to_scalar::<f32>().unwrap() < 1e-5,
+                max_gap(&qk, &q.get(k).unwrap()) < 1e-5,
                 "member {k}'s values"
             );
             let own_grads = (&qk * w.get(k).unwrap())
@@ -374,11 +380,7 @@ fn stacked_parts_compute_the_whole_and_a_selection_its_members() {
             members.iter().map(|m| m[cut..].to_vec()).collect(),
         );
         let got = dec.forward(&rep.forward(&xs).unwrap()).unwrap();
-        let diff = (&got - &want).unwrap().abs().unwrap().max_all().unwrap();
-        assert!(
-            diff.to_scalar::<f32>().unwrap() < 1e-5,
-            "cut after layer {k}"
-        );
+        assert!(max_gap(&got, &want) < 1e-5, "cut after layer {k}");
         // What one network's part gives, as the protocol lays it out.
         let own_rep = conv
             .build_layers(
@@ -396,14 +398,8 @@ fn stacked_parts_compute_the_whole_and_a_selection_its_members() {
             .flatten_from(1)
             .unwrap();
         let stacked_rep = rep.forward(&xs).unwrap().get(1).unwrap();
-        let diff = (own_rep - stacked_rep)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
         assert!(
-            diff.to_scalar::<f32>().unwrap() < 1e-5,
+            max_gap(&own_rep, &stacked_rep) < 1e-5,
             "layers 0..{k} of member 1"
         );
     }
@@ -420,15 +416,7 @@ fn stacked_parts_compute_the_whole_and_a_selection_its_members() {
     .unwrap();
     let got = picked.forward(&xs3).unwrap();
     for (row, k) in [(0, 1), (1, 1), (2, 0)] {
-        let diff = (got.get(row).unwrap() - want.get(k).unwrap())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        assert!(
-            diff.to_scalar::<f32>().unwrap() < 1e-6,
-            "selected row {row}"
-        );
+        let gap = max_gap(&got.get(row).unwrap(), &want.get(k).unwrap());
+        assert!(gap < 1e-6, "selected row {row}");
     }
 }
