@@ -6,8 +6,9 @@
 //! the length of a training call. On the CPU a step is one fused in-place
 //! pass per tensor; elsewhere it is candle's element-wise ops, with no
 //! read back to the host: a non-finite gradient there is found on the
-//! device, turns every later step into none, and is reported when the
-//! parameters are read back ([`Trainable::flat`], [`Trainable::store`]).
+//! device, turns every later step of its network (of a stack: of its
+//! member) into none, and is reported when the parameters are read back
+//! ([`Trainable::flat`], [`Trainable::store`], [`Trainable::check_members`]).
 
 use candle_core::backprop::GradStore;
 use std::cell::RefCell;
@@ -52,11 +53,10 @@ impl Adam {
 }
 
 impl Adam {
-    /// The states of a [`Stack`]'s members as the stack's, laid out as its
-    /// parameters, for a stack that steps its members together: they must
-    /// share their step count and rate ([`Trainable::load_members`] keeps
-    /// each one's; [`Trainable::store_members`] reads them back).
-    pub fn join(stack: &Stack, members: &[&Adam]) -> Result<Adam> {
+    /// The step count and rate that the states of a [`Stack`]'s members
+    /// share, for a stack that steps its members together
+    /// ([`Trainable::load_members`] keeps each one's instead).
+    fn shared_rate(stack: &Stack, members: &[&Adam]) -> Result<(f32, u32)> {
         let Some(first) = members.first() else {
             candle_core::bail!("{}: no optimiser states to stack", stack.what());
         };
@@ -74,14 +74,7 @@ impl Adam {
                 first.lr
             );
         }
-        let m: Vec<&[f32]> = members.iter().map(|a| a.m.as_slice()).collect();
-        let v: Vec<&[f32]> = members.iter().map(|a| a.v.as_slice()).collect();
-        Ok(Adam {
-            lr: first.lr,
-            step: first.step,
-            m: stack.join(&m)?,
-            v: stack.join(&v)?,
-        })
+        Ok((first.lr, first.step))
     }
 }
 
@@ -112,14 +105,13 @@ enum Rates {
 struct MemberRates {
     lr: Vec<f32>,
     step: Vec<u32>,
-    /// Each flat value's member, a u32 `[values]` on the device.
-    of_value: Tensor,
 }
 
 impl MemberRates {
     /// Counts the `active` members' step and gives, per member, whether it
-    /// steps, `lr / c1` and `1 / c2` (its own bias corrections), `[3, n]`.
-    fn advance(&mut self, active: &[bool]) -> Result<Tensor> {
+    /// steps, `lr / c1` and `1 / c2` (its own bias corrections), `[3, n]`
+    /// on `dev`.
+    fn advance(&mut self, active: &[bool], dev: &candle_core::Device) -> Result<Tensor> {
         let n = self.lr.len();
         if active.len() != n {
             candle_core::bail!("Adam: {} step flags for a stack of {n}", active.len());
@@ -137,7 +129,7 @@ impl MemberRates {
             coefs[n + i] = u.lr / u.c1;
             coefs[2 * n + i] = 1.0 / u.c2;
         }
-        Tensor::from_vec(coefs, (3, n), self.of_value.device())
+        Tensor::from_vec(coefs, (3, n), dev)
     }
 }
 
@@ -151,18 +143,25 @@ enum Moments {
         /// Each tensor's range in the flat vectors.
         ranges: Vec<std::ops::Range<usize>>,
     },
-    /// The moments as one flat tensor each, in the parameters' order: the
-    /// update and its masks are a few element-wise kernels over the whole
-    /// network, where they were a few per tensor (each a launch on a GPU);
-    /// gathering the tensors and writing them back is a copy each.
+    /// The parameters and moments as `[members, values]` matrices, member
+    /// `i`'s row its own flat vector (a network alone is one member; a
+    /// [`Stack`]'s are its members): the update, its masks and each
+    /// member's divergence check are a few element-wise kernels and one
+    /// row sum over the whole network, where they were a few per tensor
+    /// (each a launch on a GPU); gathering the gradients and writing the
+    /// parameters back is a copy or two per tensor. `p` is the parameters
+    /// as the last step wrote them: only a step writes the variables, so
+    /// they need no gathering.
     Device {
+        p: Tensor,
         m: Tensor,
         v: Tensor,
-        /// Each tensor's range in the flat vectors.
+        /// Each tensor's range in a member's row.
         ranges: Vec<std::ops::Range<usize>>,
-        /// A u8 scalar: 1 until a step's gradient is non-finite, then 0,
-        /// and every step after leaves parameters and moments as they are.
-        healthy: Tensor,
+        /// A u8 `[members, 1]`: 1 until a step's gradient of the member is
+        /// non-finite, then 0, and every step after leaves the member's
+        /// parameters and moments as they are.
+        finite: Tensor,
     },
 }
 
@@ -179,7 +178,8 @@ impl Trainable {
 
     /// As [`Self::load`], stepped by candle's element-wise ops on any
     /// device (and so with the divergence check of the paths off the CPU):
-    /// for those paths, which tests run on the CPU too.
+    /// the path off the CPU, tested on the CPU.
+    #[cfg(test)]
     pub(crate) fn load_elementwise(
         shapes: &Shapes,
         flat: &[f32],
@@ -207,19 +207,14 @@ impl Trainable {
                 flat.len()
             );
         }
-        let moments = if host {
-            Moments::Host {
+        let ranges = ranges_of(shapes);
+        let moments = match host {
+            true => Moments::Host {
                 m: adam.m.clone(),
                 v: adam.v.clone(),
-                ranges: ranges_of(shapes),
-            }
-        } else {
-            Moments::Device {
-                m: Tensor::from_slice(&adam.m, adam.m.len(), dev)?,
-                v: Tensor::from_slice(&adam.v, adam.v.len(), dev)?,
-                ranges: ranges_of(shapes),
-                healthy: Tensor::ones((), candle_core::DType::U8, dev)?,
-            }
+                ranges,
+            },
+            false => Moments::on_device(flat, &adam.m, &adam.v, 1, ranges, dev)?,
         };
         Ok(Trainable {
             params,
@@ -229,6 +224,21 @@ impl Trainable {
                 step: adam.step,
             },
         })
+    }
+
+    /// The members `members` of `stack` (flat, each in the member's layout)
+    /// as one network in the stack's layout, stepped together by candle's
+    /// element-wise ops at the one step count and rate their optimiser
+    /// states `adams` share (an error otherwise); each member's divergence
+    /// is its own ([`Self::check_members`]).
+    pub fn load_stack(
+        stack: &Stack,
+        members: &[&[f32]],
+        adams: &[&Adam],
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let (lr, step) = Adam::shared_rate(stack, adams)?;
+        Self::load_stack_with(stack, members, adams, Rates::Shared { lr, step }, dev)
     }
 
     /// The members `members` of `stack` (flat, each in the member's layout)
@@ -242,33 +252,59 @@ impl Trainable {
         adams: &[&Adam],
         dev: &candle_core::Device,
     ) -> Result<Self> {
-        if adams.len() != stack.len() {
-            candle_core::bail!(
-                "{}: {} optimiser states for a stack of {}",
-                stack.what(),
-                adams.len(),
-                stack.len()
-            );
-        }
-        let moments = |which: fn(&Adam) -> &[f32]| {
-            stack.join(&adams.iter().map(|a| which(a)).collect::<Vec<_>>())
-        };
-        // The rate and count here are placeholders: each member's are kept below.
-        let joined = Adam {
-            lr: 0.0,
-            step: 0,
-            m: moments(|a| &a.m)?,
-            v: moments(|a| &a.v)?,
-        };
-        let mut t = Self::load_elementwise(&stack.shapes(), &stack.join(members)?, &joined, dev)?;
-        let of_value = stack.member_of_values();
-        let values = of_value.len();
-        t.rates = Rates::PerMember(MemberRates {
+        let rates = Rates::PerMember(MemberRates {
             lr: adams.iter().map(|a| a.lr).collect(),
             step: adams.iter().map(|a| a.step).collect(),
-            of_value: Tensor::from_vec(of_value, values, dev)?,
         });
-        Ok(t)
+        Self::load_stack_with(stack, members, adams, rates, dev)
+    }
+
+    /// The variables in the stack's layout, the device's rows in the
+    /// members' own.
+    fn load_stack_with(
+        stack: &Stack,
+        members: &[&[f32]],
+        adams: &[&Adam],
+        rates: Rates,
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let params = ParamSet::from_flat(&stack.shapes(), &stack.join(members)?, dev)?;
+        let (n, len) = (stack.len(), stack.member_len());
+        if adams.len() != n {
+            candle_core::bail!(
+                "{}: {} optimiser states for a stack of {n}",
+                stack.what(),
+                adams.len()
+            );
+        }
+        if let Some((k, a)) = adams
+            .iter()
+            .enumerate()
+            .find(|(_, a)| a.m.len() != len || a.v.len() != len)
+        {
+            candle_core::bail!(
+                "{} {k}: Adam state of {} / {} moments for {len} parameters",
+                stack.what(),
+                a.m.len(),
+                a.v.len()
+            );
+        }
+        // Member-major: each member's own vector, one after the other.
+        let rows =
+            |of: fn(&Adam) -> &[f32]| adams.iter().map(|a| of(a)).collect::<Vec<_>>().concat();
+        let moments = Moments::on_device(
+            &members.concat(),
+            &rows(|a| &a.m),
+            &rows(|a| &a.v),
+            n,
+            ranges_of(stack.member_shapes()),
+            dev,
+        )?;
+        Ok(Trainable {
+            params,
+            moments,
+            rates,
+        })
     }
 
     /// The members of `stack` (as these parameters were loaded: with
@@ -288,10 +324,17 @@ impl Trainable {
         }
         let flat = self.flat()?;
         let (m, v) = match &self.moments {
-            Moments::Host { m, v, .. } => (m.clone(), v.clone()),
-            Moments::Device { m, v, .. } => (m.to_vec1()?, v.to_vec1()?),
+            Moments::Host { m, v, .. } => (stack.split(m)?, stack.split(v)?),
+            Moments::Device { m, v, .. } if m.dim(0)? == stack.len() => {
+                (m.to_vec2()?, v.to_vec2()?)
+            }
+            Moments::Device { m, .. } => candle_core::bail!(
+                "{}: {} members' moments read as a stack of {}",
+                stack.what(),
+                m.dim(0)?,
+                stack.len()
+            ),
         };
-        let (m, v) = (stack.split(&m)?, stack.split(&v)?);
         let rate = |i: usize| match &self.rates {
             Rates::Shared { lr, step } => (*lr, *step),
             Rates::PerMember(r) => (r.lr[i], r.step[i]),
@@ -311,12 +354,41 @@ impl Trainable {
     /// The trained parameters, flat; an error if a step diverged (on the
     /// CPU the step itself refused, elsewhere this is where it shows).
     pub fn flat(&self) -> Result<Vec<f32>> {
-        if let Moments::Device { healthy, .. } = &self.moments {
-            if healthy.to_scalar::<u8>()? == 0 {
-                candle_core::bail!("{DIVERGED}");
-            }
+        if self.finite_members()?.is_some_and(|f| f.contains(&0)) {
+            candle_core::bail!("{DIVERGED}");
         }
         self.params.to_flat()
+    }
+
+    /// Per member (a network alone is one), whether every gradient it has
+    /// stepped on was finite (1) or not (0), read back; `None` on the CPU,
+    /// whose step refuses a non-finite gradient at once.
+    pub fn finite_members(&self) -> Result<Option<Vec<u8>>> {
+        match &self.moments {
+            Moments::Host { .. } => Ok(None),
+            Moments::Device { finite, .. } => Ok(Some(finite.flatten_all()?.to_vec1::<u8>()?)),
+        }
+    }
+
+    /// An error naming the members of `stack` (these parameters, loaded as
+    /// it) whose gradients were not all finite ([`Stack::diverged`]).
+    pub fn check_members(&self, stack: &Stack) -> Result<()> {
+        match self.finite_members()?.and_then(|f| stack.diverged(&f)) {
+            Some(e) => Err(e),
+            None => Ok(()),
+        }
+    }
+
+    /// The parameters as the device's `[members, values]` rows (member `i`'s
+    /// row its own flat vector), as the last step left them: what a stack's
+    /// targets are soft-updated towards. An error on the CPU's path.
+    pub(crate) fn rows(&self) -> Result<&Tensor> {
+        match &self.moments {
+            Moments::Device { p, .. } => Ok(p),
+            Moments::Host { .. } => {
+                candle_core::bail!("Adam: the CPU's path keeps no rows of the parameters")
+            }
+        }
     }
 
     /// Writes the parameters and moments back (nothing, if a step diverged).
@@ -326,6 +398,11 @@ impl Trainable {
         let Rates::Shared { step, .. } = self.rates else {
             candle_core::bail!("Adam: a stack with a rate per member is stored per member");
         };
+        if let Moments::Device { m, .. } = &self.moments {
+            if m.dim(0)? != 1 {
+                candle_core::bail!("Adam: a stack's members are stored per member");
+            }
+        }
         *flat = self.flat()?;
         match &self.moments {
             Moments::Host { m, v, .. } => {
@@ -333,8 +410,8 @@ impl Trainable {
                 adam.v.clone_from(v);
             }
             Moments::Device { m, v, .. } => {
-                adam.m = m.to_vec1()?;
-                adam.v = v.to_vec1()?;
+                adam.m = m.flatten_all()?.to_vec1()?;
+                adam.v = v.flatten_all()?.to_vec1()?;
             }
         }
         adam.step = step;
@@ -473,36 +550,27 @@ impl Trainable {
         grad_of: impl Fn(&Var) -> Result<Option<Tensor>>,
         active: Option<&[bool]>,
     ) -> Result<()> {
-        // A variable's gradient records the ops that made it (from the
-        // forward pass's activations): off the CPU it is detached, so that
-        // nothing a step keeps (the flat moments, the health flag) holds
-        // that graph alive into the next. The CPU's step keeps only values.
-        let keeps_tensors = matches!(self.moments, Moments::Device { .. });
-        let grads = self
+        let mut grads = self
             .params
             .vars()
             .iter()
-            .map(|p| {
-                grad_of(p)?
-                    .map(|g| match keeps_tensors {
-                        true => g.detach().contiguous(),
-                        false => g.contiguous(),
-                    })
-                    .transpose()
-            })
+            .map(&grad_of)
             .collect::<Result<Vec<_>>>()?;
-        // A NaN or infinite gradient would make every parameter NaN and,
-        // through the archive, every offspring after it: refuse the step
-        // before anything moves, so the run stops with its state intact.
-        // Off the CPU the check stays on the device (a read back would wait
-        // for every queued op, each step): it masks this step and the rest.
         if let Moments::Host { .. } = &self.moments {
+            grads = grads
+                .into_iter()
+                .map(|g| g.map(|g| g.contiguous()).transpose())
+                .collect::<Result<Vec<_>>>()?;
+            // A NaN or infinite gradient would make every parameter NaN
+            // and, through the archive, every offspring after it: refuse
+            // the step before anything moves (its count included), so the
+            // run stops with its state intact.
             if !host_all_finite(&grads)? {
                 candle_core::bail!("{DIVERGED}");
             }
         }
         // The bias corrections: the network's, or per member (whether it
-        // steps, `lr / c1`, `1 / c2`, `[3, n]`, gathered per value below).
+        // steps, `lr / c1`, `1 / c2`, `[3, n]`).
         let correction = match (&mut self.rates, active) {
             (Rates::Shared { lr, step }, None) => {
                 *step += 1;
@@ -513,12 +581,12 @@ impl Trainable {
             ),
             (Rates::PerMember(r), active) => {
                 let all = vec![true; r.lr.len()];
-                let coefs = r.advance(active.unwrap_or(&all))?;
-                Correction::PerValue(coefs.index_select(&r.of_value, 1)?)
+                let dev = self.params.device();
+                Correction::PerMember(r.advance(active.unwrap_or(&all), dev)?)
             }
         };
         match (&mut self.moments, correction) {
-            (Moments::Host { .. }, Correction::PerValue(_)) => {
+            (Moments::Host { .. }, Correction::PerMember(_)) => {
                 candle_core::bail!("Adam: rates per member are stepped on the device's path")
             }
             (Moments::Host { m, v, ranges }, Correction::Shared(u)) => {
@@ -537,63 +605,119 @@ impl Trainable {
             }
             (
                 Moments::Device {
+                    p,
                     m,
                     v,
                     ranges,
-                    healthy,
+                    finite,
                 },
                 correction,
             ) => {
                 let vars = self.params.vars();
-                let flat = |ts: Vec<Tensor>| -> Result<Tensor> {
-                    let ts = ts
-                        .iter()
-                        .map(Tensor::flatten_all)
-                        .collect::<Result<Vec<_>>>()?;
-                    Tensor::cat(&ts, 0)
-                };
-                let g = flat(
-                    vars.iter()
-                        .zip(grads)
-                        .map(|(p, g)| g.map_or_else(|| p.as_tensor().zeros_like(), Ok))
-                        .collect::<Result<_>>()?,
-                )?;
-                // Per value: whether its member steps (u8), and its rates.
-                let per_value = match &correction {
+                let n = p.dim(0)?;
+                // Each tensor's gradient as its members' `[n, len]` columns.
+                let columns = vars
+                    .iter()
+                    .zip(grads)
+                    .zip(ranges.iter())
+                    .map(|((var, g), r)| match g {
+                        Some(g) => g.reshape((n, r.len())),
+                        None => Tensor::zeros((n, r.len()), var.dtype(), var.device()),
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                // Detached: a variable's gradient records the ops that made
+                // it (from the forward pass's activations), and nothing a
+                // step keeps (the moments, the flags) may hold that graph
+                // alive into the next.
+                let g = Tensor::cat(&columns, 1)?.detach();
+                // Per member `[n, 1]`: whether it steps (u8), and its rates.
+                let per_member = match &correction {
                     Correction::Shared(_) => None,
-                    Correction::PerValue(c) => Some((c.get(0)?.ne(0.0)?, c.get(1)?, c.get(2)?)),
+                    Correction::PerMember(c) => {
+                        let row = |i: usize| c.get(i)?.reshape((n, 1));
+                        Some((row(0)?.ne(0.0)?, row(1)?, row(2)?))
+                    }
                 };
                 // A member that does not step has no gradient.
-                let g = match &per_value {
-                    Some((on, ..)) => on.where_cond(&g, &g.zeros_like()?)?,
+                let g = match &per_member {
+                    Some((on, ..)) => on
+                        .broadcast_as(g.shape())?
+                        .where_cond(&g, &g.zeros_like()?)?,
                     None => g,
                 };
-                // NaN compares false, and infinity is above f32::MAX.
-                let finite = g.sum_all()?.abs()?.le(f32::MAX as f64)?;
-                *healthy = (&*healthy * finite)?;
-                let p = flat(vars.iter().map(|v| v.as_tensor().clone()).collect())?;
-                let (p_new, m_new, v_new, keep) = match (&correction, &per_value) {
+                // Each member's check stays on the device (a read back would
+                // wait for every queued op, each step): NaN compares false,
+                // and infinity is above f32::MAX.
+                let finite_now = g.sum_keepdim(1)?.abs()?.le(f32::MAX as f64)?;
+                *finite = (&*finite * finite_now)?;
+                let (p_new, m_new, v_new, keep) = match (&correction, &per_member) {
                     (Correction::Shared(u), _) => {
-                        let (p_new, m_new, v_new) = step_with_tensor_ops(&p, m, v, &g, u)?;
-                        (p_new, m_new, v_new, healthy.broadcast_as(p.shape())?)
+                        let (p_new, m_new, v_new) = step_with_tensor_ops(p, m, v, &g, u)?;
+                        (p_new, m_new, v_new, finite.clone())
                     }
-                    (Correction::PerValue(_), Some((on, lr_c1, inv_c2))) => {
+                    (Correction::PerMember(_), Some((on, lr_c1, inv_c2))) => {
                         let (p_new, m_new, v_new) =
-                            step_with_value_rates(&p, m, v, &g, lr_c1, inv_c2)?;
-                        (p_new, m_new, v_new, on.broadcast_mul(healthy)?)
+                            step_with_member_rates(p, m, v, &g, lr_c1, inv_c2)?;
+                        (p_new, m_new, v_new, (on * &*finite)?)
                     }
-                    (Correction::PerValue(_), None) => unreachable!("made above"),
+                    (Correction::PerMember(_), None) => unreachable!("made above"),
                 };
+                let keep = keep.broadcast_as(p.shape())?;
                 *m = keep.where_cond(&m_new, m)?;
                 *v = keep.where_cond(&v_new, v)?;
-                let p_new = keep.where_cond(&p_new, &p)?;
-                for (var, r) in vars.iter().zip(ranges.iter()) {
-                    var.set(&p_new.narrow(0, r.start, r.len())?.reshape(var.shape())?)?;
-                }
+                *p = keep.where_cond(&p_new, p)?;
+                set_from_rows(vars, p, ranges)?;
             }
         }
         Ok(())
     }
+}
+
+impl Moments {
+    /// The device's rows of `n` members: `flat`, `m` and `v` member-major
+    /// (member `i`'s values, then member `i + 1`'s), `ranges` each tensor's
+    /// in a member's row; every member finite so far.
+    fn on_device(
+        flat: &[f32],
+        m: &[f32],
+        v: &[f32],
+        n: usize,
+        ranges: Vec<std::ops::Range<usize>>,
+        dev: &candle_core::Device,
+    ) -> Result<Self> {
+        let len = ranges.last().map_or(0, |r| r.end);
+        if flat.len() != n * len || m.len() != flat.len() || v.len() != flat.len() {
+            candle_core::bail!(
+                "Adam state of {} / {} moments for {} parameters ({n} members of {len})",
+                m.len(),
+                v.len(),
+                flat.len()
+            );
+        }
+        let rows = |x: &[f32]| Tensor::from_slice(x, (n, len), dev);
+        Ok(Moments::Device {
+            p: rows(flat)?,
+            m: rows(m)?,
+            v: rows(v)?,
+            ranges,
+            finite: Tensor::ones((n, 1), candle_core::DType::U8, dev)?,
+        })
+    }
+}
+
+/// Writes `rows` (`[members, values]`, member-major) into `vars` (each
+/// `[members, ...]`, or a network alone's tensors), `ranges` each one's
+/// columns: a copy per tensor, two where a member's columns are not
+/// contiguous.
+pub(crate) fn set_from_rows(
+    vars: &[Var],
+    rows: &Tensor,
+    ranges: &[std::ops::Range<usize>],
+) -> Result<()> {
+    for (var, r) in vars.iter().zip(ranges) {
+        var.set(&rows.narrow(1, r.start, r.len())?.reshape(var.shape())?)?;
+    }
+    Ok(())
 }
 
 /// Each tensor's range in a network's flat vector.
@@ -652,9 +776,10 @@ fn step_with_tensor_ops(
     Ok((p_new, m_new, v_new))
 }
 
-/// [`step_with_tensor_ops`] with a rate and bias corrections per value
-/// (each its member's): `lr_c1 = lr / c1`, `inv_c2 = 1 / c2`, `[values]`.
-fn step_with_value_rates(
+/// [`step_with_tensor_ops`] with a rate and bias corrections per member
+/// (`[members, values]` rows): `lr_c1 = lr / c1`, `inv_c2 = 1 / c2`,
+/// `[members, 1]`.
+fn step_with_member_rates(
     p: &Tensor,
     m: &Tensor,
     v: &Tensor,
@@ -664,8 +789,8 @@ fn step_with_value_rates(
 ) -> Result<(Tensor, Tensor, Tensor)> {
     let m_new = ((m * BETA1 as f64)? + (g * (1.0 - BETA1) as f64)?)?;
     let v_new = ((v * BETA2 as f64)? + (g.sqr()? * (1.0 - BETA2) as f64)?)?;
-    let denom = ((&v_new * inv_c2)?.sqrt()? + EPS as f64)?;
-    let p_new = (p - ((&m_new * lr_c1)? / denom)?)?;
+    let denom = (v_new.broadcast_mul(inv_c2)?.sqrt()? + EPS as f64)?;
+    let p_new = (p - (m_new.broadcast_mul(lr_c1)? / denom)?)?;
     Ok((p_new, m_new, v_new))
 }
 
@@ -687,11 +812,11 @@ impl AdamUpdate {
     }
 }
 
-/// The bias corrections of a step: the network's, or each value's
-/// member's (`[3, values]`: whether it steps, `lr / c1`, `1 / c2`).
+/// The bias corrections of a step: the network's, or each member's (`[3,
+/// members]`: whether it steps, `lr / c1`, `1 / c2`).
 enum Correction {
     Shared(AdamUpdate),
-    PerValue(Tensor),
+    PerMember(Tensor),
 }
 
 /// One tensor's step in one pass, in place: the moments (host slices) fold
@@ -956,10 +1081,13 @@ mod tests {
             );
             t.step(&grads).unwrap();
         }
-        let Moments::Device { m, v, healthy, .. } = &t.moments else {
+        let Moments::Device {
+            p, m, v, finite, ..
+        } = &t.moments
+        else {
             unreachable!("load_elementwise keeps the moments on the device")
         };
-        assert!(!m.track_op() && !v.track_op() && !healthy.track_op());
+        assert!(!p.track_op() && !m.track_op() && !v.track_op() && !finite.track_op());
     }
 
     /// Off the CPU a network's tensors step as one flat vector: with two

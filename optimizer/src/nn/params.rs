@@ -89,6 +89,10 @@ impl ParamSet {
         &self.vars
     }
 
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
     /// The variables themselves: what a network built from this trains.
     pub fn trainable(&self) -> VarBuilder<'static> {
         let t = self.vars.iter().map(|v| v.as_tensor().clone()).collect();

@@ -3,9 +3,10 @@
 //! a pass is one batched product per layer for all `n` networks, each on
 //! its own rows `[n, batch, in]`. On a GPU that is one kernel where there
 //! were `n`. Members' values and gradients stay independent: no product or
-//! sum mixes two of them, and Adam's step is element-wise. Only the
-//! divergence check is the stack's: one member's non-finite gradient stops
-//! the whole stack, and [`Stack::finite_members`] says which it was.
+//! sum mixes two of them, and Adam's step is element-wise. The divergence
+//! check is each member's too: a member's non-finite gradient stops its
+//! steps, [`Trainable::finite_members`] says which members diverged, and
+//! reading the stack back is then an error naming them.
 //!
 //! The CPU trains such networks one task each instead: there that measured
 //! faster on 2 cores and keeps each network's bits (stacked offspring were
@@ -18,7 +19,7 @@ use candle_nn::VarBuilder;
 use candle_core::backprop::GradStore;
 
 use super::activation::Activation;
-use super::adam::{Adam, Trainable, DIVERGED};
+use super::adam::{set_from_rows, Adam, Trainable, DIVERGED};
 use super::mlp::Mlp;
 use super::params::{ParamSet, Shapes};
 
@@ -95,7 +96,7 @@ impl Stack {
             );
         }
         let mut flat = Vec::with_capacity(p * self.n);
-        for r in self.ranges() {
+        for r in self.member_ranges() {
             for m in members {
                 flat.extend_from_slice(&m.as_ref()[r.clone()]);
             }
@@ -116,25 +117,13 @@ impl Stack {
         }
         let mut members = vec![Vec::with_capacity(p); self.n];
         let mut at = 0;
-        for r in self.ranges() {
+        for r in self.member_ranges() {
             for m in &mut members {
                 m.extend_from_slice(&flat[at..at + r.len()]);
                 at += r.len();
             }
         }
         Ok(members)
-    }
-
-    /// Each value's member in the stack's flat order (as [`Stack::join`]
-    /// lays them out).
-    pub(crate) fn member_of_values(&self) -> Vec<u32> {
-        let mut of = Vec::with_capacity(self.member_len() * self.n);
-        for r in self.ranges() {
-            for k in 0..self.n as u32 {
-                of.extend(std::iter::repeat_n(k, r.len()));
-            }
-        }
-        of
     }
 
     /// Per member, whether it is `active`: a u8 `[n]` on `dev`.
@@ -150,12 +139,18 @@ impl Stack {
         Tensor::from_vec(active.iter().map(|&a| a as u8).collect(), self.n, dev)
     }
 
-    fn member_len(&self) -> usize {
+    /// The values of one member.
+    pub(crate) fn member_len(&self) -> usize {
         super::params::num_values(&self.member)
     }
 
+    /// One member's tensors (a network's [`Shapes`]).
+    pub(crate) fn member_shapes(&self) -> &Shapes {
+        &self.member
+    }
+
     /// Each tensor's range in a member's flat vector.
-    fn ranges(&self) -> Vec<std::ops::Range<usize>> {
+    pub(crate) fn member_ranges(&self) -> Vec<std::ops::Range<usize>> {
         let mut start = 0;
         self.member
             .iter()
@@ -221,32 +216,8 @@ impl Stack {
         })
     }
 
-    /// Per member, whether every gradient `grads` holds for the stack's
-    /// tensors `vars` is finite: a u8 `[n]` on their device (1: finite),
-    /// with no read back.
-    pub fn finite_members(
-        &self,
-        vars: &[candle_core::Var],
-        grads: &candle_core::backprop::GradStore,
-    ) -> Result<Option<Tensor>> {
-        let mut sums: Option<Tensor> = None;
-        for v in vars {
-            if let Some(g) = grads.get(v.as_tensor()) {
-                // Detached: a variable's gradient records its graph, which
-                // an accumulated check would otherwise keep alive.
-                let s = g.detach().flatten_from(1)?.sum(1)?;
-                sums = Some(match sums {
-                    None => s,
-                    Some(t) => (t + s)?,
-                });
-            }
-        }
-        // NaN compares false, and infinity is above f32::MAX.
-        sums.map(|s| s.abs()?.le(f32::MAX as f64)).transpose()
-    }
-
     /// The error for the members whose `finite` entry (as
-    /// [`Stack::finite_members`] gave, read back) is 0.
+    /// [`Trainable::finite_members`] gave) is 0.
     pub fn diverged(&self, finite: &[u8]) -> Option<candle_core::Error> {
         let bad: Vec<String> = finite
             .iter()
@@ -266,77 +237,23 @@ impl Stack {
     }
 }
 
-/// Whether each member's gradients have all been finite so far, kept on
-/// the device over a stack's steps: nothing is read back until
-/// [`FiniteSoFar::read`].
-#[derive(Default)]
-pub struct FiniteSoFar(Option<Tensor>);
-
-impl FiniteSoFar {
-    /// Folds in this step's [`Stack::finite_members`].
-    pub fn note(
-        &mut self,
-        stack: &Stack,
-        vars: &[candle_core::Var],
-        grads: &candle_core::backprop::GradStore,
-    ) -> Result<()> {
-        let f = stack.finite_members(vars, grads)?;
-        self.fold(f)
-    }
-
-    /// [`Self::note`] for a step of only the members flagged in `active`
-    /// (a u8 `[n]`, [`Stack::flags`]): the others' gradients count for
-    /// nothing.
-    pub fn note_members(
-        &mut self,
-        stack: &Stack,
-        vars: &[candle_core::Var],
-        grads: &candle_core::backprop::GradStore,
-        active: &Tensor,
-    ) -> Result<()> {
-        let f = stack.finite_members(vars, grads)?;
-        self.fold(f.map(|f| f.maximum(&active.eq(0u8)?)).transpose()?)
-    }
-
-    fn fold(&mut self, finite: Option<Tensor>) -> Result<()> {
-        if let Some(f) = finite {
-            self.0 = Some(match self.0.take() {
-                None => f,
-                Some(t) => (t * f)?,
-            });
-        }
-        Ok(())
-    }
-
-    /// The flags, read back (1: finite); `None` if no step had gradients.
-    pub fn read(&self) -> Result<Option<Vec<u8>>> {
-        self.0.as_ref().map(|f| f.to_vec1::<u8>()).transpose()
-    }
-
-    /// An error naming the members of `stack` whose gradients were not
-    /// all finite ([`Stack::diverged`]).
-    pub fn check(&self, stack: &Stack) -> Result<()> {
-        match self.read()?.and_then(|f| stack.diverged(&f)) {
-            Some(e) => Err(e),
-            None => Ok(()),
-        }
-    }
-}
-
 /// A stack's networks live on the device for one training call: the
-/// parameters with their moments, soft-updated targets, and whether each
-/// member's gradients have all been finite so far.
+/// parameters with their moments (and each member's divergence check), and
+/// soft-updated targets, which the device also keeps as member-major rows
+/// (as [`Trainable`] keeps the parameters), so that a soft update is three
+/// element-wise kernels and a copy or two per tensor.
 pub struct TrainedStack {
     pub stack: Stack,
     pub online: Trainable,
     pub target: ParamSet,
-    finite: FiniteSoFar,
+    /// The targets as `[members, values]` rows.
+    target_rows: Tensor,
 }
 
 impl TrainedStack {
     /// `members` (flat, each in the layout of `stack`'s member) with their
-    /// optimiser states (one step count and rate: [`Adam::join`]) and
-    /// targets.
+    /// optimiser states (one step count and rate: [`Trainable::load_stack`])
+    /// and targets.
     pub fn load(
         stack: Stack,
         members: &[&[f32]],
@@ -344,9 +261,7 @@ impl TrainedStack {
         targets: &[&[f32]],
         dev: &candle_core::Device,
     ) -> Result<Self> {
-        let adam = Adam::join(&stack, adams)?;
-        let online =
-            Trainable::load_elementwise(&stack.shapes(), &stack.join(members)?, &adam, dev)?;
+        let online = Trainable::load_stack(&stack, members, adams, dev)?;
         Self::with_targets(stack, online, targets, dev)
     }
 
@@ -370,31 +285,32 @@ impl TrainedStack {
         dev: &candle_core::Device,
     ) -> Result<Self> {
         let target = ParamSet::from_flat(&stack.shapes(), &stack.join(targets)?, dev)?;
+        let rows: Vec<f32> = targets.iter().flat_map(|t| t.iter().copied()).collect();
+        let target_rows = Tensor::from_vec(rows, (stack.len(), stack.member_len()), dev)?;
         Ok(TrainedStack {
             stack,
             online,
             target,
-            finite: FiniteSoFar::default(),
+            target_rows,
         })
     }
 
     /// One Adam step on `grads`, then the targets' soft update.
     pub fn step(&mut self, grads: &GradStore, tau: f32) -> Result<()> {
         self.step_online(grads)?;
-        self.target.soft_update(&self.online.params, tau)
+        self.soft_update(tau, None)
     }
 
     /// One Adam step on `grads`, the targets left as they are (for targets
     /// that are hard copies, [`Self::copy_targets`]).
     pub fn step_online(&mut self, grads: &GradStore) -> Result<()> {
-        self.finite
-            .note(&self.stack, self.online.params.vars(), grads)?;
         self.online.step(grads)
     }
 
     /// The targets become copies of the members, made on the device.
     pub fn copy_targets(&mut self) -> Result<()> {
         self.target = self.online.params.copy()?;
+        self.target_rows = self.online.rows()?.copy()?;
         Ok(())
     }
 
@@ -402,50 +318,41 @@ impl TrainedStack {
     /// for [`Self::load_members`]'s stacks), then their targets' soft
     /// update; the others stay as they are.
     pub fn step_members(&mut self, grads: &GradStore, tau: f32, active: &[bool]) -> Result<()> {
-        let vars = self.online.params.vars();
-        let Some(dev) = vars.first().map(|v| v.device().clone()) else {
-            return Ok(());
-        };
-        let flags = self.stack.flags(active, &dev)?;
-        self.finite.note_members(&self.stack, vars, grads, &flags)?;
+        let flags = self.stack.flags(active, self.online.params.device())?;
         self.online.step_members(grads, active)?;
-        self.soft_update_members(tau, &flags)
+        self.soft_update(tau, Some(&flags))
     }
 
     /// [`Self::step_members`] on zero gradients (the moments still move
     /// the members flagged in `active`).
     pub fn step_members_without_gradient(&mut self, tau: f32, active: &[bool]) -> Result<()> {
-        let Some(dev) = self
-            .online
-            .params
-            .vars()
-            .first()
-            .map(|v| v.device().clone())
-        else {
-            return Ok(());
-        };
-        let flags = self.stack.flags(active, &dev)?;
+        let flags = self.stack.flags(active, self.online.params.device())?;
         self.online.step_members_without_gradient(active)?;
-        self.soft_update_members(tau, &flags)
-    }
-
-    /// The soft update of the targets of the members flagged (a u8 `[n]`).
-    fn soft_update_members(&self, tau: f32, flags: &Tensor) -> Result<()> {
-        for (t, o) in self.target.vars().iter().zip(self.online.params.vars()) {
-            let mixed = ((t.as_tensor() * (1.0 - tau) as f64)? + (o.as_tensor() * tau as f64)?)?;
-            let mut member = vec![1; t.rank()];
-            member[0] = self.stack.len();
-            let on = flags.reshape(member)?.broadcast_as(t.shape())?;
-            t.set(&on.where_cond(&mixed, t.as_tensor())?)?;
-        }
-        Ok(())
+        self.soft_update(tau, Some(&flags))
     }
 
     /// One step on zero gradients (the moments still move the members),
     /// then the targets' soft update.
     pub fn step_without_gradient(&mut self, tau: f32) -> Result<()> {
         self.online.step_without_gradient()?;
-        self.target.soft_update(&self.online.params, tau)
+        self.soft_update(tau, None)
+    }
+
+    /// `target = (1 - tau) * target + tau * online` on the rows, for the
+    /// members flagged (a u8 `[n]`; `None`: all), written into the targets.
+    fn soft_update(&mut self, tau: f32, flags: Option<&Tensor>) -> Result<()> {
+        let t = &self.target_rows;
+        let mixed = ((t * (1.0 - tau) as f64)? + (self.online.rows()? * tau as f64)?)?;
+        let mixed = match flags {
+            Some(on) => on
+                .reshape((self.stack.len(), 1))?
+                .broadcast_as(t.shape())?
+                .where_cond(&mixed, t)?,
+            None => mixed,
+        };
+        set_from_rows(self.target.vars(), &mixed, &self.stack.member_ranges())?;
+        self.target_rows = mixed;
+        Ok(())
     }
 
     /// The members' parameters, moments and targets, read back; an error
@@ -455,14 +362,14 @@ impl TrainedStack {
         &self,
         member: impl Fn(usize) -> String,
     ) -> Result<(Vec<Vec<f32>>, Vec<Adam>, Vec<Vec<f32>>)> {
-        if let Some(f) = self.finite.read()? {
+        if let Some(f) = self.online.finite_members()? {
             let bad: Vec<String> = (0..f.len()).filter(|&m| f[m] == 0).map(member).collect();
             if !bad.is_empty() {
                 candle_core::bail!("{}: {}: {}", self.stack.what(), bad.join(", "), DIVERGED);
             }
         }
         let (online, adams) = self.online.store_members(&self.stack)?;
-        Ok((online, adams, self.stack.split(&self.target.to_flat()?)?))
+        Ok((online, adams, self.target_rows.to_vec2()?))
     }
 }
 
@@ -702,33 +609,54 @@ mod tests {
         assert!(e.contains("stack of 3"), "{e}");
     }
 
+    /// A member's non-finite gradient stops that member's steps only, and
+    /// reading the stack back names it.
     #[test]
     fn a_non_finite_gradient_is_found_per_member() {
         let (dev, n) = (Device::Cpu, 3);
         let s = Stack::of_mlp(&mlp(), n, "PG offspring");
-        let params =
-            crate::nn::ParamSet::from_flat(&s.shapes(), &s.join(&members(n)).unwrap(), &dev)
+        let m = members(n);
+        let adam = Adam::new(mlp().num_params(), 1e-2);
+        let mut t = Trainable::load_stack(
+            &s,
+            &m.iter().map(Vec::as_slice).collect::<Vec<_>>(),
+            &[&adam; 3],
+            &dev,
+        )
+        .unwrap();
+        let net = s.build_mlp(&mlp(), &t.params.trainable()).unwrap();
+        let step = |t: &mut Trainable, bad: bool| {
+            let mut x = vec![0.5f32; n * 2 * 3];
+            if bad {
+                x[2 * 3] = f32::NAN; // member 1's first row
+            }
+            let xs = Tensor::from_slice(&x, (n, 2, 3), &dev).unwrap();
+            let grads = net
+                .forward(&xs)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
                 .unwrap();
-        let net = s.build_mlp(&mlp(), &params.trainable()).unwrap();
-        let mut x = vec![0.5f32; n * 2 * 3];
-        x[2 * 3] = f32::NAN; // member 1's first row
-        let xs = Tensor::from_slice(&x, (n, 2, 3), &dev).unwrap();
-        let grads = net
-            .forward(&xs)
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let finite = s.finite_members(params.vars(), &grads).unwrap().unwrap();
-        assert!(!finite.track_op(), "an accumulated check keeps no graph");
-        let finite = finite.to_vec1::<u8>().unwrap();
-        assert_eq!(finite, vec![1, 0, 1]);
-        let e = s.diverged(&finite).unwrap().to_string();
+            t.step(&grads).unwrap();
+        };
+        step(&mut t, false);
+        let before = s.split(&t.params.to_flat().unwrap()).unwrap();
+        step(&mut t, true);
+        step(&mut t, false);
+        assert_eq!(t.finite_members().unwrap(), Some(vec![1, 0, 1]));
+        let after = s.split(&t.params.to_flat().unwrap()).unwrap();
+        assert_eq!(after[1], before[1], "the diverged member stopped");
+        assert!(
+            after[0] != before[0] && after[2] != before[2],
+            "the others went on"
+        );
+        let e = t.check_members(&s).unwrap_err().to_string();
         assert!(
             e.contains("PG offspring 1 of a stack of 3") && e.contains("diverged"),
             "{e}"
         );
+        assert!(t.flat().is_err());
         assert!(s.diverged(&[1, 1, 1]).is_none());
     }
 

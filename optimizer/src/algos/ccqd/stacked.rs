@@ -42,7 +42,7 @@ use crate::learn::td3::stacked::{
     bellman, obs_actions, per_member, regression_losses, twice, twin_min,
 };
 use crate::nn::stacked::{
-    FiniteSoFar, Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet, TrainedStack,
+    Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet, TrainedStack,
 };
 use crate::nn::{constants, Adam, Trainable};
 use crate::qd::archive::Archive;
@@ -579,11 +579,9 @@ impl CcqdEmitter {
             }
         };
         let stack = Stack::of_mlp(&split.dec, j, "CCQD PG offspring");
-        let flat = stack.join(parents)?;
-        let adam = Adam::new(flat.len(), self.pg_lr);
-        let mut decs = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, dev)?;
+        let adam = Adam::new(split.dec.num_params(), self.pg_lr);
+        let mut decs = Trainable::load_stack(&stack, parents, &vec![&adam; j], dev)?;
         let net = stack.build_mlp(&split.dec, &decs.params.trainable())?;
-        let mut finite = FiniteSoFar::default();
         for obs in obs {
             let (obs, rows) = match obs.rank() {
                 2 => (per_member(obs, j)?, obs.dim(0)?),
@@ -598,10 +596,9 @@ impl CcqdEmitter {
                 FrozenValues::Critic(q) => q.forward(&sa)?,
             };
             let grads = v.sum_all()?.affine(-1.0 / rows as f64, 0.0)?.backward()?;
-            finite.note(&stack, decs.params.vars(), &grads)?;
             decs.step(&grads)?;
         }
-        finite.check(&stack)?;
+        decs.check_members(&stack)?;
         stack.split(&decs.flat()?)
     }
 }

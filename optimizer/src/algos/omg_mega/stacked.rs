@@ -15,7 +15,7 @@ use super::{coefficients, descriptor_rewards, step_along, OmgMegaEmitter, OmgMeg
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::stacked::StackedTwins;
 use crate::learn::td3::{q_value, MiniBatch, OwnMinibatches};
-use crate::nn::stacked::{FiniteSoFar, Stack};
+use crate::nn::stacked::Stack;
 use crate::nn::{Adam, MlpNet, ParamSet, Trainable};
 
 impl OmgMegaEmitter {
@@ -56,12 +56,11 @@ impl OmgMegaEmitter {
             .map(|i| Tensor::from_vec(c.iter().map(|c| c[i]).collect(), (n, 1, 1), dev))
             .collect::<Result<Vec<_>>>()?;
         let stack = Stack::of_mlp(&nets.actor, n, "OMG-MEGA offspring");
-        let flat = stack.join(&parents)?;
-        let adam = Adam::new(flat.len(), pg.lr);
-        let mut actors = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, dev)?;
+        let adam = Adam::new(nets.actor.num_params(), pg.lr);
+        let members: Vec<&[f32]> = parents.iter().map(Vec::as_slice).collect();
+        let mut actors = Trainable::load_stack(&stack, &members, &vec![&adam; n], dev)?;
         let net = stack.build_mlp(&nets.actor, &actors.params.trainable())?;
         let member_len = nets.actor.num_params() as f64;
-        let mut finite = FiniteSoFar::default();
         for _ in 0..pg.steps {
             let rows = pg.batch_size;
             let x = draws.next(buffer, rows, nets)?;
@@ -71,7 +70,6 @@ impl OmgMegaEmitter {
             for (q, c) in q1s.iter().zip(&c) {
                 let grads =
                     (q_value(q, &s, &actions)?.sum_all()? * (-1.0 / rows as f64))?.backward()?;
-                finite.note(&stack, actors.params.vars(), &grads)?;
                 // Each offspring's RMS over its own parameters, `[n, 1, 1]`.
                 let mut squares: Option<Tensor> = None;
                 for v in actors.params.vars() {
@@ -92,7 +90,9 @@ impl OmgMegaEmitter {
                 weighted.iter().map(|(w, g)| (w.clone(), g)).collect();
             actors.step_along(&along)?;
         }
-        finite.check(&stack)?;
+        // A non-finite objective's gradient makes the combined one
+        // non-finite (its weight is 0 or NaN), which the step checks.
+        actors.check_members(&stack)?;
         stack.split(&actors.flat()?)
     }
 }

@@ -17,7 +17,7 @@ use crate::learn::td3::stacked::regression_losses;
 use crate::learn::td3::MiniBatch;
 use crate::nn::conv::stacked::StackedConvNet;
 use crate::nn::conv::Conv;
-use crate::nn::stacked::{FiniteSoFar, Stack};
+use crate::nn::stacked::Stack;
 use crate::nn::{Adam, ParamSet, Trainable};
 
 /// The networks a stack of DQN offspring trains: layers `layers` of
@@ -82,18 +82,17 @@ pub(crate) fn train_offspring(
     let stack = Stack::new(shapes, n, q.what);
     let build =
         |vb: &candle_nn::VarBuilder| q.conv.build_stacked_layers(&stack, vb, q.layers.clone());
-    let flat = stack.join(&parents)?;
-    let mut online =
-        Trainable::load_elementwise(&stack.shapes(), &flat, &Adam::new(flat.len(), m.lr), dev)?;
+    let members: Vec<&[f32]> = parents.iter().map(Vec::as_slice).collect();
+    let adam = Adam::new(stack.member_len(), m.lr);
+    let mut online = Trainable::load_stack(&stack, &members, &vec![&adam; n], dev)?;
     let net = build(&online.params.trainable())?;
-    let mut target_params = ParamSet::from_flat(&stack.shapes(), &flat, dev)?;
+    let mut target_params = ParamSet::from_flat(&stack.shapes(), &stack.join(&parents)?, dev)?;
     let mut target = build(&target_params.frozen())?;
     let mut rngs: Vec<ChaCha8Rng> = seeds
         .iter()
         .map(|&seed| ChaCha8Rng::seed_from_u64(seed))
         .collect();
     let (mut batch, mut all) = (Batch::default(), Batch::default());
-    let mut finite = FiniteSoFar::default();
     // A mutated offspring counts its updates from 1, as `DqnLearner`.
     for updates in 1..=m.steps as u64 {
         all.clear();
@@ -114,13 +113,12 @@ pub(crate) fn train_offspring(
             .targets_of(&net.forward(&next)?, &target.forward(&next)?, &mb)?;
         let taken = taken(&net.forward(&obs)?, &mb.actions)?;
         let grads = regression_losses(&taken, &mb.not_truncated, &y)?.backward()?;
-        finite.note(&stack, online.params.vars(), &grads)?;
         online.step(&grads)?;
         if updates.is_multiple_of(s.target_period) {
             target_params = online.params.copy()?;
             target = build(&target_params.frozen())?;
         }
     }
-    finite.check(&stack)?;
+    online.check_members(&stack)?;
     stack.split(&online.flat()?)
 }

@@ -22,7 +22,7 @@ use super::{
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::learn::td3::stacked::{obs_actions, regression_losses, twice, twin_min};
 use crate::learn::td3::MiniBatch;
-use crate::nn::stacked::{FiniteSoFar, Stack, TrainedStack};
+use crate::nn::stacked::{Stack, TrainedStack};
 use crate::nn::{Adam, Param, Trainable};
 
 /// One agent's part in [`train`]: what [`super::train`] takes for it.
@@ -108,11 +108,9 @@ pub fn train(
         batch: Batch::default(),
         all: Batch::default(),
     };
-    let (mut actor_finite, mut alpha_finite) = (FiniteSoFar::default(), FiniteSoFar::default());
     for k in 0..rounds {
         let active: Vec<bool> = steps.iter().map(|&s| k < s).collect();
         let (mb, noise) = draws.next(nets, rows, agents, &active)?;
-        let flags = actor_stack.flags(&active, dev)?;
         // `[n, 1, 1]`; every gradient from the state before the update.
         let la = log_alpha.params.vars()[0].as_tensor().clone();
         let alpha = la.exp()?.detach();
@@ -136,16 +134,14 @@ pub fn train(
         let (action, log_prob) = squashed_sample(&actor_net.forward(&mb.obs)?, &noise[2])?;
         let q_pi = twin_min(&frozen.forward(&twice(&obs_actions(&mb.obs, &action)?)?)?)?;
         let g_actor = actor_objective(&log_prob, &alpha, &q_pi)?.backward()?;
-        alpha_finite.note_members(&alpha_stack, log_alpha.params.vars(), &g_alpha, &flags)?;
         log_alpha.step_members(&g_alpha, &active)?;
         let both: Vec<bool> = active.iter().chain(&active).copied().collect();
         critics.step_members(&g_critic, settings.tau, &both)?;
-        actor_finite.note_members(&actor_stack, actor.params.vars(), &g_actor, &flags)?;
         actor.step_members(&g_actor, &active)?;
     }
     // Everything read back before anything is written.
-    alpha_finite.check(&alpha_stack)?;
-    actor_finite.check(&actor_stack)?;
+    log_alpha.check_members(&alpha_stack)?;
+    actor.check_members(&actor_stack)?;
     let (q, _, _) = critics.read(|k| format!("twin {} of agent {}", k / n + 1, k % n))?;
     let (actors, _) = actor.store_members(&actor_stack)?;
     let (log_alphas, _) = log_alpha.store_members(&alpha_stack)?;

@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::learn::replay::buffer::{Batch, ReplayBuffer};
 use crate::nn::ops::cat_columns;
-use crate::nn::stacked::{FiniteSoFar, Stack};
+use crate::nn::stacked::Stack;
 use crate::nn::{constants, Activation, Adam, Mlp, MlpNet, Param, ParamSet, Trainable};
 use crate::policy::MlpLayout;
 
@@ -645,12 +645,11 @@ pub(crate) fn stacked_pg_variation(
         ),
     };
     let stack = Stack::of_mlp(&nets.actor, n, "PG offspring");
-    let flat = stack.join(&parents)?;
-    let adam = Adam::new(flat.len(), pg.lr);
-    let mut actors = Trainable::load_elementwise(&stack.shapes(), &flat, &adam, &nets.device)?;
+    let adam = Adam::new(nets.actor.num_params(), pg.lr);
+    let members: Vec<&[f32]> = parents.iter().map(Vec::as_slice).collect();
+    let mut actors = Trainable::load_stack(&stack, &members, &vec![&adam; n], &nets.device)?;
     let net = stack.build_mlp(&nets.actor, &actors.params.trainable())?;
     let mut draws = OwnMinibatches::new(seeds);
-    let mut finite = FiniteSoFar::default();
     for _ in 0..pg.steps {
         let rows = pg.batch_size;
         let mut x = draws.next(buffer, rows, nets)?;
@@ -666,10 +665,9 @@ pub(crate) fn stacked_pg_variation(
         };
         let q = q_value(critic, &critic_obs, &member_rows(&actions, nets.act_dim)?)?;
         let grads = (q.sum_all()? * (-1.0 / rows as f64))?.backward()?;
-        finite.note(&stack, actors.params.vars(), &grads)?;
         actors.step(&grads)?;
     }
-    finite.check(&stack)?;
+    actors.check_members(&stack)?;
     stack.split(&actors.flat()?)
 }
 

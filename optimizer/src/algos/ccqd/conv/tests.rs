@@ -242,7 +242,10 @@ fn stacked_training_and_offspring_match_the_per_representation_path() {
         let off = e.ask(&mut state, &archive, &mut rng).unwrap();
         // A second elite and a `tell` with no offspring to file, so that
         // the archive terms are drawn from two cells.
-        let params = crate::testing::the_elite(&archive).iter().map(|x| -x).collect();
+        let params = crate::testing::the_elite(&archive)
+            .iter()
+            .map(|x| -x)
+            .collect();
         archive
             .add(vec![crate::qd::archive::Elite {
                 params,
