@@ -1,8 +1,9 @@
 # Sourced by the training-*.sh scripts.
 #
-# `training_bench DIR [CARGO ARGS...]` builds the training bench
-# (`cargo bench -p ccqd-optimizer --bench training`) of the checkout in DIR
-# (with CARGO_TARGET_DIR as the caller sets it) and prints its executable.
+# `bench_executable DIR BENCH [CARGO ARGS...]` builds the bench BENCH
+# (`cargo bench -p ccqd-optimizer --bench BENCH`) of the checkout in DIR
+# (with CARGO_TARGET_DIR as the caller sets it) and prints its executable;
+# `training_bench DIR [CARGO ARGS...]` is the training bench's.
 #
 # `alternate_training ROUNDS LABEL_A EXE_A LABEL_B EXE_B [LABEL EXE ...]` runs
 # the executables alternately, ROUNDS times each (the machine's speed drifts,
@@ -10,15 +11,21 @@
 # (PGA-ME, QD-PG, PBT-ME: each titled "NAME's training part ...") and per
 # setting, the median training seconds of each and the ratio of each later
 # one to each earlier one (B / A; with a third, C / A and C / B).
-training_bench() {
-    local dir=$1
-    shift
-    (cd "$dir" && cargo bench --no-run -p ccqd-optimizer --bench training --message-format=json "$@" 2>/dev/null) |
+bench_executable() {
+    local dir=$1 bench=$2
+    shift 2
+    (cd "$dir" && cargo bench --no-run -p ccqd-optimizer --bench "$bench" --message-format=json "$@" 2>/dev/null) |
         python3 -c 'import json, sys
 for line in sys.stdin:
     m = json.loads(line)
-    if m.get("reason") == "compiler-artifact" and m["target"]["name"] == "training" and m.get("executable"):
-        print(m["executable"])'
+    if m.get("reason") == "compiler-artifact" and m["target"]["name"] == sys.argv[1] and m.get("executable"):
+        print(m["executable"])' "$bench"
+}
+
+training_bench() {
+    local dir=$1
+    shift
+    bench_executable "$dir" training "$@"
 }
 
 alternate_training() {

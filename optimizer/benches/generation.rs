@@ -31,7 +31,9 @@
 //! trained on stacked networks (PGA-ME's PG offspring, CCQD's
 //! `algos/ccqd/stacked.rs`: the path off the CPU, forced onto the CPU
 //! here): the seconds and the candle ops of each one's ask and tell,
-//! the counts that off the CPU are kernel launches.
+//! the counts that off the CPU are kernel launches. `BENCH_STACKED=0`
+//! leaves it out (scripts/generation-avx512.sh, which times the first
+//! table only).
 //!
 //! `BENCH_DEVICE=cuda` (or `cuda-tf32`, in a build with `--features cuda`:
 //! CONTRIBUTING.md, "The CUDA path") adds a table of each algorithm's
@@ -328,7 +330,9 @@ fn main() {
         sides[0].products.len(),
         sides[1].products.len(),
     );
-    stacked_table(&mut sides);
+    if std::env::var("BENCH_STACKED").as_deref() != Ok("0") {
+        stacked_table(&mut sides);
+    }
     if device != DeviceKind::Cpu {
         device_table(&mut sides, device, rounds);
     }
