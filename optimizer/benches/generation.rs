@@ -11,8 +11,8 @@
 //! Per algorithm it prints the seconds, the GFLOP of the products
 //! (counted as they run, from their shapes: `nn::count`), the GFLOP/s
 //! achieved beside the machine's matmul ceiling measured in the same run,
-//! and the candle ops per training step (tensors created plus in-place
-//! steps, during `tell`, over its training steps). `BENCH_GENERATIONS`
+//! and the candle ops per training step (tensors created plus writes in
+//! place, during `tell`, over its training steps: `nn::count`). `BENCH_GENERATIONS`
 //! rounds (default 3), after a first generation of random policies and a
 //! recorded one.
 //!
@@ -345,10 +345,8 @@ fn main() {
 /// the CPU are kernel launches. The counts are exact, so one generation
 /// says them; the stacked path's CPU seconds are candle's own CPU kernels
 /// (CCQD's several times the per-representation tell), which is why the CPU
-/// does not take it. On the CPU the stacked targets' soft updates are
-/// still the fused in-place step, one op per tensor where a GPU takes
-/// three, so the stacked tells count two ops per target tensor per step
-/// fewer than a GPU launches (PGA-ME's stacked offspring have no targets).
+/// does not take it. The stacked path's Adam and soft updates are the
+/// element-wise ops a GPU runs, here as there.
 fn stacked_table(sides: &mut [Side; 2]) {
     println!();
     println!("Each generation on the CPU's path (networks side by side) and on stacked networks (the path off the CPU: PGA-ME's PG offspring; CCQD's tell and PG offspring), one generation each:");

@@ -716,6 +716,7 @@ pub(crate) fn set_from_rows(
 ) -> Result<()> {
     for (var, r) in vars.iter().zip(ranges) {
         var.set(&rows.narrow(1, r.start, r.len())?.reshape(var.shape())?)?;
+        super::count::in_place();
     }
     Ok(())
 }

@@ -1,7 +1,8 @@
 //! What the networks have done so far, for benchmarks: the FLOPs of the
 //! CPU products (2 m k n each, counted from their shapes as they run) and
 //! the candle ops issued (every tensor candle created, views included,
-//! plus the in-place steps of Adam and Polyak, which create none).
+//! plus the writes in place, which create none: the CPU's fused Adam and
+//! Polyak steps, and a variable's values set from a tensor, a copy).
 //!
 //! [`recording`] also lists the products' shapes, so that a bench can time
 //! the products alone at the shapes a piece of work used: what anything

@@ -143,6 +143,7 @@ impl ParamSet {
                 let mixed =
                     ((t.as_tensor() * (1.0 - tau) as f64)? + (o.as_tensor() * tau as f64)?)?;
                 t.set(&mixed)?;
+                super::count::in_place();
             }
         }
         Ok(())
