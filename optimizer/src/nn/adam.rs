@@ -88,8 +88,10 @@ impl Adam {
 
 /// A network's parameters with their Adam moments, live on a device.
 pub struct Trainable {
+    /// Read them (build networks on them); only the steps write them, since
+    /// off the CPU the steps keep their own copy as rows.
     pub params: ParamSet,
-    moments: Moments,
+    state: State,
     rates: Rates,
 }
 
@@ -133,10 +135,11 @@ impl MemberRates {
     }
 }
 
-/// On the CPU the moments stay flat host vectors, so that a step is one
-/// fused pass per tensor over parameters, gradient and both moments (as
-/// the previous hand-written Adam); elsewhere they are device tensors.
-enum Moments {
+/// The optimiser's state where its steps run. On the CPU the moments stay
+/// flat host vectors, so that a step is one fused pass per tensor over
+/// parameters, gradient and both moments (as the previous hand-written
+/// Adam); elsewhere parameters and moments are device rows.
+enum State {
     Host {
         m: Vec<f32>,
         v: Vec<f32>,
@@ -178,7 +181,7 @@ impl Trainable {
 
     /// As [`Self::load`], stepped by candle's element-wise ops on any
     /// device (and so with the divergence check of the paths off the CPU):
-    /// the path off the CPU, tested on the CPU.
+    /// what the paths off the CPU take, for tests on the CPU.
     #[cfg(test)]
     pub(crate) fn load_elementwise(
         shapes: &Shapes,
@@ -208,17 +211,17 @@ impl Trainable {
             );
         }
         let ranges = ranges_of(shapes);
-        let moments = match host {
-            true => Moments::Host {
+        let state = match host {
+            true => State::Host {
                 m: adam.m.clone(),
                 v: adam.v.clone(),
                 ranges,
             },
-            false => Moments::on_device(flat, &adam.m, &adam.v, 1, ranges, dev)?,
+            false => State::on_device(flat, &adam.m, &adam.v, 1, ranges, dev)?,
         };
         Ok(Trainable {
             params,
-            moments,
+            state,
             rates: Rates::Shared {
                 lr: adam.lr,
                 step: adam.step,
@@ -292,17 +295,17 @@ impl Trainable {
         // Member-major: each member's own vector, one after the other.
         let rows =
             |of: fn(&Adam) -> &[f32]| adams.iter().map(|a| of(a)).collect::<Vec<_>>().concat();
-        let moments = Moments::on_device(
+        let state = State::on_device(
             &members.concat(),
             &rows(|a| &a.m),
             &rows(|a| &a.v),
             n,
-            ranges_of(stack.member_shapes()),
+            stack.member_ranges(),
             dev,
         )?;
         Ok(Trainable {
             params,
-            moments,
+            state,
             rates,
         })
     }
@@ -323,12 +326,10 @@ impl Trainable {
             }
         }
         let flat = self.flat()?;
-        let (m, v) = match &self.moments {
-            Moments::Host { m, v, .. } => (stack.split(m)?, stack.split(v)?),
-            Moments::Device { m, v, .. } if m.dim(0)? == stack.len() => {
-                (m.to_vec2()?, v.to_vec2()?)
-            }
-            Moments::Device { m, .. } => candle_core::bail!(
+        let (m, v) = match &self.state {
+            State::Host { m, v, .. } => (stack.split(m)?, stack.split(v)?),
+            State::Device { m, v, .. } if m.dim(0)? == stack.len() => (m.to_vec2()?, v.to_vec2()?),
+            State::Device { m, .. } => candle_core::bail!(
                 "{}: {} members' moments read as a stack of {}",
                 stack.what(),
                 m.dim(0)?,
@@ -364,9 +365,9 @@ impl Trainable {
     /// stepped on was finite (1) or not (0), read back; `None` on the CPU,
     /// whose step refuses a non-finite gradient at once.
     pub fn finite_members(&self) -> Result<Option<Vec<u8>>> {
-        match &self.moments {
-            Moments::Host { .. } => Ok(None),
-            Moments::Device { finite, .. } => Ok(Some(finite.flatten_all()?.to_vec1::<u8>()?)),
+        match &self.state {
+            State::Host { .. } => Ok(None),
+            State::Device { finite, .. } => Ok(Some(finite.flatten_all()?.to_vec1::<u8>()?)),
         }
     }
 
@@ -382,10 +383,10 @@ impl Trainable {
     /// The parameters as the device's `[members, values]` rows (member `i`'s
     /// row its own flat vector), as the last step left them: what a stack's
     /// targets are soft-updated towards. An error on the CPU's path.
-    pub(crate) fn rows(&self) -> Result<&Tensor> {
-        match &self.moments {
-            Moments::Device { p, .. } => Ok(p),
-            Moments::Host { .. } => {
+    pub(crate) fn param_rows(&self) -> Result<&Tensor> {
+        match &self.state {
+            State::Device { p, .. } => Ok(p),
+            State::Host { .. } => {
                 candle_core::bail!("Adam: the CPU's path keeps no rows of the parameters")
             }
         }
@@ -398,18 +399,18 @@ impl Trainable {
         let Rates::Shared { step, .. } = self.rates else {
             candle_core::bail!("Adam: a stack with a rate per member is stored per member");
         };
-        if let Moments::Device { m, .. } = &self.moments {
+        if let State::Device { m, .. } = &self.state {
             if m.dim(0)? != 1 {
                 candle_core::bail!("Adam: a stack's members are stored per member");
             }
         }
         *flat = self.flat()?;
-        match &self.moments {
-            Moments::Host { m, v, .. } => {
+        match &self.state {
+            State::Host { m, v, .. } => {
                 adam.m.clone_from(m);
                 adam.v.clone_from(v);
             }
-            Moments::Device { m, v, .. } => {
+            State::Device { m, v, .. } => {
                 adam.m = m.flatten_all()?.to_vec1()?;
                 adam.v = v.flatten_all()?.to_vec1()?;
             }
@@ -473,7 +474,7 @@ impl Trainable {
     /// the CPU the RMS are read back (the sum in f64); elsewhere they stay
     /// on the device.
     pub fn step_normalised(&mut self, grads: &[(f32, &GradStore)]) -> Result<()> {
-        if matches!(self.moments, Moments::Host { .. }) {
+        if matches!(self.state, State::Host { .. }) {
             let mut weighted = Vec::with_capacity(grads.len());
             for &(c, g) in grads {
                 let rms = self.grad_rms(g)?;
@@ -556,7 +557,7 @@ impl Trainable {
             .iter()
             .map(&grad_of)
             .collect::<Result<Vec<_>>>()?;
-        if let Moments::Host { .. } = &self.moments {
+        if let State::Host { .. } = &self.state {
             grads = grads
                 .into_iter()
                 .map(|g| g.map(|g| g.contiguous()).transpose())
@@ -585,11 +586,11 @@ impl Trainable {
                 Correction::PerMember(r.advance(active.unwrap_or(&all), dev)?)
             }
         };
-        match (&mut self.moments, correction) {
-            (Moments::Host { .. }, Correction::PerMember(_)) => {
+        match (&mut self.state, correction) {
+            (State::Host { .. }, Correction::PerMember(_)) => {
                 candle_core::bail!("Adam: rates per member are stepped on the device's path")
             }
-            (Moments::Host { m, v, ranges }, Correction::Shared(u)) => {
+            (State::Host { m, v, ranges }, Correction::Shared(u)) => {
                 for ((p, g), r) in self.params.vars().iter().zip(grads).zip(ranges.iter()) {
                     let op = FusedStep {
                         m: RefCell::new(&mut m[r.clone()]),
@@ -604,7 +605,7 @@ impl Trainable {
                 }
             }
             (
-                Moments::Device {
+                State::Device {
                     p,
                     m,
                     v,
@@ -673,7 +674,7 @@ impl Trainable {
     }
 }
 
-impl Moments {
+impl State {
     /// The device's rows of `n` members: `flat`, `m` and `v` member-major
     /// (member `i`'s values, then member `i + 1`'s), `ranges` each tensor's
     /// in a member's row; every member finite so far.
@@ -695,7 +696,7 @@ impl Moments {
             );
         }
         let rows = |x: &[f32]| Tensor::from_slice(x, (n, len), dev);
-        Ok(Moments::Device {
+        Ok(State::Device {
             p: rows(flat)?,
             m: rows(m)?,
             v: rows(v)?,
@@ -1057,7 +1058,8 @@ mod tests {
         assert!(p.iter().all(|x| (x - 0.5).abs() < 1e-2), "{p:?}");
     }
 
-    /// Off the CPU nothing a step keeps (moments, the health flag) holds
+    /// Off the CPU nothing a step keeps (the parameter rows, the moments,
+    /// the finiteness flags) holds
     /// the step's graph: a gradient through a tracked input records the
     /// ops that made it, and keeping those would keep every step's
     /// activations alive until the network is dropped.
@@ -1082,16 +1084,16 @@ mod tests {
             );
             t.step(&grads).unwrap();
         }
-        let Moments::Device {
+        let State::Device {
             p, m, v, finite, ..
-        } = &t.moments
+        } = &t.state
         else {
             unreachable!("load_elementwise keeps the moments on the device")
         };
         assert!(!p.track_op() && !m.track_op() && !v.track_op() && !finite.track_op());
     }
 
-    /// Off the CPU a network's tensors step as one flat vector: with two
+    /// Off the CPU a network's tensors step as one `[1, values]` row: with two
     /// tensors of other shapes, one of them without a gradient, it gives
     /// each tensor what the fused per-tensor step gives it.
     #[test]

@@ -144,11 +144,6 @@ impl Stack {
         super::params::num_values(&self.member)
     }
 
-    /// One member's tensors (a network's [`Shapes`]).
-    pub(crate) fn member_shapes(&self) -> &Shapes {
-        &self.member
-    }
-
     /// Each tensor's range in a member's flat vector.
     pub(crate) fn member_ranges(&self) -> Vec<std::ops::Range<usize>> {
         let mut start = 0;
@@ -244,8 +239,10 @@ impl Stack {
 /// element-wise kernels and a copy or two per tensor.
 pub struct TrainedStack {
     pub stack: Stack,
+    /// Its variables are written by its steps only (Adam keeps them as rows).
     pub online: Trainable,
-    pub target: ParamSet,
+    /// Written by the soft updates only, from `target_rows`.
+    target: ParamSet,
     /// The targets as `[members, values]` rows.
     target_rows: Tensor,
 }
@@ -295,6 +292,11 @@ impl TrainedStack {
         })
     }
 
+    /// The targets, for networks that read them ([`ParamSet::frozen`]).
+    pub fn target(&self) -> &ParamSet {
+        &self.target
+    }
+
     /// One Adam step on `grads`, then the targets' soft update.
     pub fn step(&mut self, grads: &GradStore, tau: f32) -> Result<()> {
         self.step_online(grads)?;
@@ -310,7 +312,7 @@ impl TrainedStack {
     /// The targets become copies of the members, made on the device.
     pub fn copy_targets(&mut self) -> Result<()> {
         self.target = self.online.params.copy()?;
-        self.target_rows = self.online.rows()?.copy()?;
+        self.target_rows = self.online.param_rows()?.copy()?;
         Ok(())
     }
 
@@ -342,7 +344,7 @@ impl TrainedStack {
     /// members flagged (a u8 `[n]`; `None`: all), written into the targets.
     fn soft_update(&mut self, tau: f32, flags: Option<&Tensor>) -> Result<()> {
         let t = &self.target_rows;
-        let mixed = ((t * (1.0 - tau) as f64)? + (self.online.rows()? * tau as f64)?)?;
+        let mixed = ((t * (1.0 - tau) as f64)? + (self.online.param_rows()? * tau as f64)?)?;
         let mixed = match flags {
             Some(on) => on
                 .reshape((self.stack.len(), 1))?
@@ -704,5 +706,11 @@ mod tests {
             assert!((t - ((1.0 - tau) * t0 + tau * o)).abs() < 1e-6);
         }
         assert_eq!(adams[0].step, 1);
+        // The target networks read the variables, which hold the rows.
+        let vars = |s: &TrainedStack| s.stack.split(&s.target().to_flat().unwrap()).unwrap();
+        assert_eq!(vars(&s), target);
+        s.copy_targets().unwrap();
+        let (online, _, target) = s.read(|k| format!("member {k}")).unwrap();
+        assert_eq!((&target, &vars(&s)), (&online, &online));
     }
 }

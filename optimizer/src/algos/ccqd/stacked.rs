@@ -167,12 +167,12 @@ impl StackedUnits {
             f.stack.build_mlp(mlp, &vb)
         };
         let target =
-            |f: &TrainedStack, m: &crate::nn::Mlp| f.stack.build_mlp(m, &f.target.frozen());
+            |f: &TrainedStack, m: &crate::nn::Mlp| f.stack.build_mlp(m, &f.target().frozen());
         let critic_frozen = mlp(&critic, &e.nets.critic, false)?;
         let pevfa_nets = match (&pevfa, e.pevfa_in_use()) {
             (Some(f), Some(pv)) => Some((
                 StackedPevfa::build(pv, &f.stack, &f.online.params.trainable())?,
-                StackedPevfa::build(pv, &f.stack, &f.target.frozen())?,
+                StackedPevfa::build(pv, &f.stack, &f.target().frozen())?,
                 StackedPevfa::build(pv, &f.stack, &f.online.params.frozen())?,
             )),
             _ => None,

@@ -90,8 +90,10 @@ impl OmgMegaEmitter {
                 weighted.iter().map(|(w, g)| (w.clone(), g)).collect();
             actors.step_along(&along)?;
         }
-        // A non-finite objective's gradient makes the combined one
-        // non-finite (its weight is 0 or NaN), which the step checks.
+        // A non-finite objective's gradient makes the combined one NaN: its
+        // weight is then 0 (a NaN RMS fails `rms > 0`, an infinite one
+        // gives c / inf = 0), and 0 * NaN and 0 * inf are NaN, which the
+        // step's check sees.
         actors.check_members(&stack)?;
         stack.split(&actors.flat()?)
     }

@@ -88,7 +88,7 @@ pub fn train(
     let build = |vb: &candle_nn::VarBuilder| critics.stack.build_mlp(&nets.td3.critic, vb);
     let online = build(&critics.online.params.trainable())?;
     let frozen = build(&critics.online.params.frozen())?;
-    let target = build(&critics.target.frozen())?;
+    let target = build(&critics.target().frozen())?;
 
     let alpha_stack = Stack::new(vec![("log_alpha".into(), vec![1])], n, "PBT-ME temperature");
     let alpha_adams: Vec<Adam> = agents

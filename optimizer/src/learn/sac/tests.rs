@@ -590,7 +590,7 @@ fn agents_trained_as_a_stack_end_where_each_ends_alone() {
     }
 }
 
-/// A non-finite gradient in one agent stops the stack: the error names
+/// A non-finite gradient in one agent stops that agent's networks: the error names
 /// the agent, as the agent alone fails, and no genome is written.
 #[test]
 fn a_diverged_agent_of_a_stack_is_named_and_nothing_is_written() {
@@ -624,7 +624,7 @@ fn a_diverged_agent_of_a_stack_is_named_and_nothing_is_written() {
 /// An agent that takes no update counts for nothing, even where its
 /// gradients would not be finite: the others train as alone.
 #[test]
-fn an_agent_without_updates_cannot_stop_the_stack() {
+fn an_agent_without_updates_is_not_checked() {
     let mut rng = ChaCha8Rng::seed_from_u64(23);
     let (mut start, buffers, steps) = agents_to_train(&mut rng);
     assert_eq!(steps[2], 0);

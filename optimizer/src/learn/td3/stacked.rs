@@ -89,7 +89,7 @@ impl StackedTwins {
         let build = |vb: &candle_nn::VarBuilder| critics.stack.build_mlp(&nets.critic, vb);
         Ok(StackedTwins {
             online: build(&critics.online.params.trainable())?,
-            target: build(&critics.target.frozen())?,
+            target: build(&critics.target().frozen())?,
             q1s: build(&critics.online.params.frozen())?.narrow(0, m)?,
             critics,
             m,

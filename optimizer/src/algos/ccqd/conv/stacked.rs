@@ -83,8 +83,8 @@ impl CcqdConvEmitter {
         };
         let rep = rep_net(&reps.stack, &reps.online.params.trainable())?;
         let greedy_net = dec_net(&greedy.stack, &greedy.online.params.trainable())?;
-        let mut rep_target = rep_net(&reps.stack, &reps.target.frozen())?;
-        let mut greedy_target = dec_net(&greedy.stack, &greedy.target.frozen())?;
+        let mut rep_target = rep_net(&reps.stack, &reps.target().frozen())?;
+        let mut greedy_target = dec_net(&greedy.stack, &greedy.target().frozen())?;
         // The archive's decision parts, frozen, stacked once per `tell`:
         // each step gathers its terms' (not an upload and a build each).
         let archive = Stack::new(split.dec_shapes.clone(), cells.len(), "CCQD conv archive");
@@ -144,8 +144,8 @@ impl CcqdConvEmitter {
             if s.train_steps.is_multiple_of(st.target_period) {
                 reps.copy_targets()?;
                 greedy.copy_targets()?;
-                rep_target = rep_net(&reps.stack, &reps.target.frozen())?;
-                greedy_target = dec_net(&greedy.stack, &greedy.target.frozen())?;
+                rep_target = rep_net(&reps.stack, &reps.target().frozen())?;
+                greedy_target = dec_net(&greedy.stack, &greedy.target().frozen())?;
             }
             s.train_steps += 1;
         }
