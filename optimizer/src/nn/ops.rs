@@ -8,18 +8,24 @@
 //! passes skip the gradients of inputs that nothing differentiates (a frozen
 //! critic's weights, the observations), which candle's own matmul would
 //! compute anyway. On other devices the same functions are compositions of
-//! candle's own ops. Callers never choose: the tensor's device does, and
-//! `tests` checks that both give the same values and gradients.
+//! candle's own kernels, their products [`batched_matmul`]: candle's
+//! product with that same backward pass. Callers never choose: the
+//! tensor's device does, and `tests` checks that both give the same values
+//! and gradients.
 //!
 //! Shapes: `a [m, k]`, `b [k, n]`, `x [batch, in]`, `w [in, out]` (the
 //! protocol's layout), `bias [out]`; any strides (transposed and narrowed
 //! views are read in place).
 //!
 //! Beside them: [`cat_columns`] (a critic's `[s, a]`, with gradients only
-//! for tracked inputs) and [`time_products`] (the products alone, for
+//! for tracked inputs), [`batched_matmul`] (the stacked networks' product,
+//! on every device) and [`time_products`] (the products alone, for
 //! benches).
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    CpuStorage, CudaStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor,
+};
 
 use super::activation::Activation;
 
@@ -28,7 +34,89 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if a.device().is_cpu() {
         a.apply_op2(b, MatMul)
     } else {
-        a.matmul(b)
+        batched_matmul(a, b)
+    }
+}
+
+/// `a @ b` per leading index (`a [.., m, k]`, `b [.., k, n]`, the leading
+/// dims equal) on candle's own kernels, on any device: candle's `matmul`,
+/// the same values, but with [`matmul`]'s backward pass, which gives a
+/// gradient only to the inputs autograd tracks. Candle's own computes both
+/// (a product, and an accumulation into zeros, each) even for a frozen
+/// network's weights or the observations. The stacked networks' product.
+pub fn batched_matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    match a.elem_count() == 0 || b.elem_count() == 0 {
+        // Candle's zeros (or its error) for an empty product.
+        true => a.matmul(b),
+        false => a.apply_op2(b, BackendMatMul),
+    }
+}
+
+/// Candle's product on its own kernels, as a custom op for its backward pass.
+struct BackendMatMul;
+
+impl BackendMatMul {
+    /// `(batch, m, n, k)` and the result's shape, as `Tensor::matmul` checks them.
+    fn sizes(l1: &Layout, l2: &Layout) -> Result<((usize, usize, usize, usize), Shape)> {
+        let (a, b) = (l1.dims(), l2.dims());
+        let r = a.len();
+        if r < 2 || b.len() != r || a[r - 1] != b[r - 2] || a[..r - 2] != b[..r - 2] {
+            candle_core::bail!("matmul of {:?} by {:?}", l1.shape(), l2.shape());
+        }
+        let (m, k, n) = (a[r - 2], a[r - 1], b[r - 1]);
+        let batch = a[..r - 2].iter().product();
+        Ok(((batch, m, n, k), Shape::from(&a[..r - 2]).extend(&[m, n])))
+    }
+
+    fn fwd<S: BackendStorage>(s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)> {
+        let (bmnk, shape) = Self::sizes(l1, l2)?;
+        Ok((s1.matmul(s2, bmnk, l1, l2)?, shape))
+    }
+}
+
+impl CustomOp2 for BackendMatMul {
+    fn name(&self) -> &'static str {
+        "ccqd-backend-matmul"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        Self::fwd(s1, l1, s2, l2)
+    }
+
+    fn cuda_fwd(
+        &self,
+        s1: &CudaStorage,
+        l1: &Layout,
+        s2: &CudaStorage,
+        l2: &Layout,
+    ) -> Result<(CudaStorage, Shape)> {
+        Self::fwd(s1, l1, s2, l2)
+    }
+
+    /// Candle's own formulas (`grad b^T`, `a^T grad`), each only where
+    /// autograd needs it.
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let da = match wants_grad(a) {
+            true => Some(grad.apply_op2_no_bwd(&b.t()?, self)?),
+            false => None,
+        };
+        let db = match wants_grad(b) {
+            true => Some(a.t()?.apply_op2_no_bwd(grad, self)?),
+            false => None,
+        };
+        Ok((da, db))
     }
 }
 
@@ -113,7 +201,7 @@ pub(crate) fn dense_composed(
     bias: &Tensor,
     act: Activation,
 ) -> Result<Tensor> {
-    act.apply_tensor(&x.matmul(w)?.broadcast_add(bias)?)
+    act.apply_tensor(&batched_matmul(x, w)?.broadcast_add(bias)?)
 }
 
 /// A 2-D view of an f32 CPU storage: (data from the view's first element,
@@ -544,6 +632,42 @@ mod tests {
             assert!(g.get(w.as_tensor()).is_none(), "no gradient for a constant");
             assert!(g.get(&x).is_some());
         }
+    }
+
+    /// `batched_matmul` is candle's `matmul`, bit for bit, on stacked and
+    /// plain operands, and so are the gradients it gives; an input autograd
+    /// does not track gets none, and mismatched shapes are an error.
+    #[test]
+    fn batched_matmul_is_candles_product_with_gradients_only_where_tracked() {
+        let stacked = |rows: usize, cols: usize, k: f32| {
+            let t: Vec<Tensor> = (0..3).map(|i| tensor(rows, cols, k + i as f32)).collect();
+            Tensor::stack(&t, 0).unwrap()
+        };
+        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for (a, b) in [
+            (stacked(5, 4, 0.1), stacked(4, 2, 0.2)),
+            (tensor(5, 4, 0.1), tensor(4, 2, 0.2)),
+        ] {
+            let (a, b) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
+            let ours = batched_matmul(&a, &b).unwrap();
+            let theirs = a.matmul(&b).unwrap();
+            assert_eq!(bits(&ours), bits(&theirs));
+            let weights = ours.rand_like(0.0, 1.0).unwrap();
+            let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
+            let (g, h) = (
+                loss(ours).backward().unwrap(),
+                loss(theirs).backward().unwrap(),
+            );
+            for v in [&a, &b] {
+                assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
+            }
+            let frozen = batched_matmul(&a, &b.as_detached_tensor()).unwrap();
+            let g = loss(frozen).backward().unwrap();
+            assert!(g.get(b.as_tensor()).is_none(), "no gradient for a constant");
+            assert!(g.get(&a).is_some());
+        }
+        assert!(batched_matmul(&stacked(5, 4, 0.1), &stacked(3, 2, 0.2)).is_err());
+        assert!(batched_matmul(&stacked(5, 4, 0.1), &tensor(4, 2, 0.2)).is_err());
     }
 
     /// `cat_columns` is `Tensor::cat` on columns, values and gradients,

@@ -21,6 +21,7 @@ use candle_core::backprop::GradStore;
 use super::activation::Activation;
 use super::adam::{set_from_rows, Adam, Trainable, DIVERGED};
 use super::mlp::Mlp;
+use super::ops::batched_matmul;
 use super::params::{ParamSet, Shapes};
 
 /// `n` networks of one flat layout (`member`'s tensors), as one.
@@ -407,7 +408,7 @@ impl StackedDense {
 impl Module for StackedDense {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.act
-            .apply_tensor(&x.matmul(&self.w)?.broadcast_add(&self.b)?)
+            .apply_tensor(&batched_matmul(x, &self.w)?.broadcast_add(&self.b)?)
     }
 }
 
@@ -513,14 +514,14 @@ pub struct StackedSharedSuffixNet {
 impl StackedSharedSuffixNet {
     /// `[n, batch, out]` of the rows `[x_r, shared]`.
     pub fn forward(&self, x: &Tensor, shared: &Tensor) -> Result<Tensor> {
-        self.forward_from(&x.matmul(&self.first.w)?, shared)
+        self.forward_from(&batched_matmul(x, &self.first.w)?, shared)
     }
 
     /// [`Self::forward`] from the first layer's product `x W_x` (`[n,
     /// batch, h]`), which callers whose members share `x` and weights
     /// compute once.
     pub fn forward_from(&self, x_w: &Tensor, shared: &Tensor) -> Result<Tensor> {
-        let bias = (shared.matmul(&self.w_shared)? + &self.first.b)?;
+        let bias = (batched_matmul(shared, &self.w_shared)? + &self.first.b)?;
         let h = self.first.act.apply_tensor(&x_w.broadcast_add(&bias)?)?;
         self.rest.forward(&h)
     }

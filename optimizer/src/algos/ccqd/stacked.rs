@@ -41,6 +41,7 @@ use crate::learn::td3::smoothed_action;
 use crate::learn::td3::stacked::{
     bellman, obs_actions, per_member, regression_losses, twice, twin_min,
 };
+use crate::nn::ops::batched_matmul;
 use crate::nn::stacked::{
     Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet, TrainedStack,
 };
@@ -515,7 +516,7 @@ impl CcqdEmitter {
         let next_q = t.head.forward(&next_sa, &t.chi(&rows)?)?;
         let y = twice(&bellman(&self.td3, b, &b.rewards, &twin_min(&next_q)?)?)?;
         // `[s, a] W_x` is the same for every term of one PeVFA: once per member.
-        let sa_w = per_member(&b.obs_actions()?, 2 * n)?.matmul(&online.head.first.w)?;
+        let sa_w = batched_matmul(&per_member(&b.obs_actions()?, 2 * n)?, &online.head.first.w)?;
         let on = online.select(&twins)?;
         let q = on
             .head
