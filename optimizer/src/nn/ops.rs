@@ -8,8 +8,8 @@
 //! passes skip the gradients of inputs that nothing differentiates (a frozen
 //! critic's weights, the observations), which candle's own matmul would
 //! compute anyway. On other devices the same functions are compositions of
-//! candle's own kernels, their products [`batched_matmul`]: candle's
-//! product with that same backward pass. Callers never choose: the
+//! candle's own kernels; their products are [`batched_matmul`], which is
+//! candle's product with that same backward pass. Callers never choose: the
 //! tensor's device does, and `tests` checks that both give the same values
 //! and gradients.
 //!
@@ -39,7 +39,7 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 }
 
 /// `a @ b` per leading index (`a [.., m, k]`, `b [.., k, n]`, the leading
-/// dims equal) on candle's own kernels, on any device: candle's `matmul`,
+/// dims equal) on candle's own kernels, on the CPU or CUDA: candle's `matmul`,
 /// the same values, but with [`matmul`]'s backward pass, which gives a
 /// gradient only to the inputs autograd tracks. Candle's own computes both
 /// (a product, and an accumulation into zeros, each) even for a frozen
@@ -69,6 +69,9 @@ impl BackendMatMul {
     }
 
     fn fwd<S: BackendStorage>(s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)> {
+        if s1.dtype() != s2.dtype() {
+            candle_core::bail!("matmul of {:?} by {:?}", s1.dtype(), s2.dtype());
+        }
         let (bmnk, shape) = Self::sizes(l1, l2)?;
         Ok((s1.matmul(s2, bmnk, l1, l2)?, shape))
     }
@@ -627,9 +630,11 @@ mod tests {
             for v in [&x, &w, &b] {
                 close(gf.get(v).unwrap(), gc.get(v).unwrap(), 1e-5);
             }
-            let frozen = dense(&x, &w.as_detached_tensor(), &b, act).unwrap();
-            let g = loss(frozen).backward().unwrap();
-            assert!(g.get(w.as_tensor()).is_none(), "no gradient for a constant");
+            let w_frozen = w.as_detached_tensor();
+            let g = loss(dense(&x, &w_frozen, &b, act).unwrap())
+                .backward()
+                .unwrap();
+            assert!(g.get(&w_frozen).is_none(), "no gradient for a constant");
             assert!(g.get(&x).is_some());
         }
     }
@@ -661,10 +666,21 @@ mod tests {
             for v in [&a, &b] {
                 assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
             }
-            let frozen = batched_matmul(&a, &b.as_detached_tensor()).unwrap();
-            let g = loss(frozen).backward().unwrap();
-            assert!(g.get(b.as_tensor()).is_none(), "no gradient for a constant");
-            assert!(g.get(&a).is_some());
+            // A constant on either side gets no gradient (candle's gives it
+            // one), and the other side's is candle's.
+            for (x, y) in [
+                (a.as_tensor().clone(), b.as_detached_tensor()),
+                (a.as_detached_tensor(), b.as_tensor().clone()),
+            ] {
+                let (tracked, constant) = match x.track_op() {
+                    true => (&x, &y),
+                    false => (&y, &x),
+                };
+                let g = loss(batched_matmul(&x, &y).unwrap()).backward().unwrap();
+                let h = loss(x.matmul(&y).unwrap()).backward().unwrap();
+                assert!(g.get(constant).is_none() && h.get(constant).is_some());
+                assert_eq!(bits(g.get(tracked).unwrap()), bits(h.get(tracked).unwrap()));
+            }
         }
         assert!(batched_matmul(&stacked(5, 4, 0.1), &stacked(3, 2, 0.2)).is_err());
         assert!(batched_matmul(&stacked(5, 4, 0.1), &tensor(4, 2, 0.2)).is_err());
