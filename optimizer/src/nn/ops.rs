@@ -8,8 +8,9 @@
 //! passes skip the gradients of inputs that nothing differentiates (a frozen
 //! critic's weights, the observations), which candle's own matmul would
 //! compute anyway. On other devices the same functions are compositions of
-//! candle's own kernels; their products are [`batched_matmul`], which is
-//! candle's product with that same backward pass. Callers never choose: the
+//! candle's own kernels; their products and bias adds are
+//! [`batched_matmul`] and [`add_bias`], which are candle's with that same
+//! kind of backward pass. Callers never choose: the
 //! tensor's device does, and `tests` checks that both give the same values
 //! and gradients.
 //!
@@ -18,9 +19,9 @@
 //! views are read in place).
 //!
 //! Beside them: [`cat_columns`] (a critic's `[s, a]`, with gradients only
-//! for tracked inputs), [`batched_matmul`] (the stacked networks' product,
-//! on every device) and [`time_products`] (the products alone, for
-//! benches).
+//! for tracked inputs), [`batched_matmul`] and [`add_bias`] (the stacked
+//! networks' product and bias, on the CPU or CUDA) and [`time_products`]
+//! (the products alone, for benches).
 
 use candle_core::backend::BackendStorage;
 use candle_core::{
@@ -49,6 +50,83 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
         // Candle's zeros (or its error) for an empty product.
         true => a.matmul(b),
         false => a.apply_op2(b, BackendMatMul),
+    }
+}
+
+/// `x + b`, `b` (a layer's bias: `[.., 1, out]` or `[out]`) broadcast
+/// over `x`'s rows (`[.., rows, out]`), on candle's own kernel, on the CPU
+/// or CUDA: candle's `broadcast_add`, the same values, with a backward pass
+/// that gives each input a gradient only where autograd tracks it, `b`'s
+/// as one sum over its broadcast dims. Candle's accumulates both sides'
+/// gradients into zeros and then sums the bias's, a frozen bias's
+/// included. The stacked networks' bias.
+pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.apply_op2(b, BiasAdd)
+}
+
+/// Candle's broadcast add on its own kernels, as a custom op for its
+/// backward pass.
+struct BiasAdd;
+
+impl BiasAdd {
+    fn fwd<S: BackendStorage>(s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)> {
+        if s1.dtype() != s2.dtype() {
+            candle_core::bail!("bias add of {:?} and {:?}", s1.dtype(), s2.dtype());
+        }
+        let over_rows = l2.broadcast_as(l1.shape())?;
+        Ok((
+            s1.binary_impl::<candle_core::op::Add>(s2, l1, &over_rows)?,
+            l1.shape().clone(),
+        ))
+    }
+}
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "ccqd-bias-add"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        Self::fwd(s1, l1, s2, l2)
+    }
+
+    fn cuda_fwd(
+        &self,
+        s1: &CudaStorage,
+        l1: &Layout,
+        s2: &CudaStorage,
+        l2: &Layout,
+    ) -> Result<(CudaStorage, Shape)> {
+        Self::fwd(s1, l1, s2, l2)
+    }
+
+    /// `x`'s gradient is `grad`; `b`'s is `grad` summed over the dims `b`
+    /// is broadcast along, as candle sums a broadcast's.
+    fn bwd(
+        &self,
+        x: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dx = wants_grad(x).then(|| grad.clone());
+        let db = match wants_grad(b) {
+            true => {
+                let left = grad.rank() - b.rank();
+                let dims: Vec<usize> = (0..grad.rank())
+                    .filter(|&d| d < left || (b.dims()[d - left] == 1 && grad.dims()[d] != 1))
+                    .collect();
+                Some(grad.sum_keepdim(dims)?.reshape(b.shape())?)
+            }
+            false => None,
+        };
+        Ok((dx, db))
     }
 }
 
@@ -204,7 +282,7 @@ pub(crate) fn dense_composed(
     bias: &Tensor,
     act: Activation,
 ) -> Result<Tensor> {
-    act.apply_tensor(&batched_matmul(x, w)?.broadcast_add(bias)?)
+    act.apply_tensor(&add_bias(&batched_matmul(x, w)?, bias)?)
 }
 
 /// A 2-D view of an f32 CPU storage: (data from the view's first element,
@@ -684,6 +762,46 @@ mod tests {
         }
         assert!(batched_matmul(&stacked(5, 4, 0.1), &stacked(3, 2, 0.2)).is_err());
         assert!(batched_matmul(&stacked(5, 4, 0.1), &tensor(4, 2, 0.2)).is_err());
+    }
+
+    /// `add_bias` is candle's `broadcast_add`, bit for bit, on stacked and
+    /// plain layers, values and gradients; a constant on either side gets
+    /// no gradient, and a bias that does not broadcast is an error.
+    #[test]
+    fn add_bias_is_candles_broadcast_add_with_gradients_only_where_tracked() {
+        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let stacked = Tensor::stack(&[tensor(5, 3, 0.1), tensor(5, 3, 0.2)], 0).unwrap();
+        let stacked_bias = Tensor::stack(&[tensor(1, 3, 0.3), tensor(1, 3, 0.4)], 0).unwrap();
+        let plain_bias = tensor(1, 3, 0.5).flatten_all().unwrap();
+        for (x, b) in [(stacked, stacked_bias), (tensor(5, 3, 0.6), plain_bias)] {
+            let (x, b) = (Var::from_tensor(&x).unwrap(), Var::from_tensor(&b).unwrap());
+            let weights = x.rand_like(0.0, 1.0).unwrap();
+            let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
+            let (ours, theirs) = (add_bias(&x, &b).unwrap(), x.broadcast_add(&b).unwrap());
+            assert_eq!(bits(&ours), bits(&theirs));
+            let (g, h) = (
+                loss(ours).backward().unwrap(),
+                loss(theirs).backward().unwrap(),
+            );
+            for v in [&x, &b] {
+                assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
+            }
+            for frozen_bias in [true, false] {
+                let (xs, bs) = match frozen_bias {
+                    true => (x.as_tensor().clone(), b.as_detached_tensor()),
+                    false => (x.as_detached_tensor(), b.as_tensor().clone()),
+                };
+                let (tracked, constant) = match frozen_bias {
+                    true => (&xs, &bs),
+                    false => (&bs, &xs),
+                };
+                let g = loss(add_bias(&xs, &bs).unwrap()).backward().unwrap();
+                let h = loss(xs.broadcast_add(&bs).unwrap()).backward().unwrap();
+                assert!(g.get(constant).is_none(), "no gradient for a constant");
+                assert_eq!(bits(g.get(tracked).unwrap()), bits(h.get(tracked).unwrap()));
+            }
+        }
+        assert!(add_bias(&tensor(5, 3, 0.1), &tensor(1, 2, 0.2)).is_err());
     }
 
     /// `cat_columns` is `Tensor::cat` on columns, values and gradients,

@@ -21,7 +21,7 @@ use candle_core::backprop::GradStore;
 use super::activation::Activation;
 use super::adam::{set_from_rows, Adam, Trainable, DIVERGED};
 use super::mlp::Mlp;
-use super::ops::batched_matmul;
+use super::ops::{add_bias, batched_matmul};
 use super::params::{ParamSet, Shapes};
 
 /// `n` networks of one flat layout (`member`'s tensors), as one.
@@ -408,7 +408,7 @@ impl StackedDense {
 impl Module for StackedDense {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.act
-            .apply_tensor(&batched_matmul(x, &self.w)?.broadcast_add(&self.b)?)
+            .apply_tensor(&add_bias(&batched_matmul(x, &self.w)?, &self.b)?)
     }
 }
 
@@ -522,7 +522,7 @@ impl StackedSharedSuffixNet {
     /// compute once.
     pub fn forward_from(&self, x_w: &Tensor, shared: &Tensor) -> Result<Tensor> {
         let bias = (batched_matmul(shared, &self.w_shared)? + &self.first.b)?;
-        let h = self.first.act.apply_tensor(&x_w.broadcast_add(&bias)?)?;
+        let h = self.first.act.apply_tensor(&add_bias(x_w, &bias)?)?;
         self.rest.forward(&h)
     }
 

@@ -23,7 +23,7 @@ use ccqd_schemas::nets::conv::LayerPlace;
 
 use super::Conv;
 use crate::nn::activation::Activation;
-use crate::nn::ops::batched_matmul;
+use crate::nn::ops::{add_bias, batched_matmul};
 use crate::nn::stacked::{Stack, StackedDense};
 
 /// One convolution of every member: `x [n * batch, C * H * W]`
@@ -92,7 +92,7 @@ impl StackedConv2d {
         let w = self.w.reshape((n, f, c * k * k))?.transpose(1, 2)?;
         let y = self
             .act
-            .apply_tensor(&batched_matmul(&patches, &w)?.broadcast_add(&self.b)?)?;
+            .apply_tensor(&add_bias(&batched_matmul(&patches, &w)?, &self.b)?)?;
         // Channel-major again: `[rows, F H' W']`.
         y.reshape((rows, ho * wo, f))?
             .transpose(1, 2)?
