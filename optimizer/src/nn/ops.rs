@@ -53,6 +53,49 @@ pub fn batched_matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// The `CustomOp2` of `$op`, an op on candle's own kernels: its forward is
+/// `$op::fwd`, generic over the backend storages (the CPU's and CUDA's), its
+/// backward `$op::grads`.
+macro_rules! on_backend_kernels {
+    ($op:ty, $name:literal) => {
+        impl CustomOp2 for $op {
+            fn name(&self) -> &'static str {
+                $name
+            }
+
+            fn cpu_fwd(
+                &self,
+                s1: &CpuStorage,
+                l1: &Layout,
+                s2: &CpuStorage,
+                l2: &Layout,
+            ) -> Result<(CpuStorage, Shape)> {
+                Self::fwd(s1, l1, s2, l2)
+            }
+
+            fn cuda_fwd(
+                &self,
+                s1: &CudaStorage,
+                l1: &Layout,
+                s2: &CudaStorage,
+                l2: &Layout,
+            ) -> Result<(CudaStorage, Shape)> {
+                Self::fwd(s1, l1, s2, l2)
+            }
+
+            fn bwd(
+                &self,
+                a: &Tensor,
+                b: &Tensor,
+                _res: &Tensor,
+                grad: &Tensor,
+            ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+                self.grads(a, b, grad)
+            }
+        }
+    };
+}
+
 /// `x + b`, `b` (a layer's bias: `[.., 1, out]` or `[out]`) broadcast
 /// over `x`'s rows (`[.., rows, out]`), on candle's own kernel, on the CPU
 /// or CUDA: candle's `broadcast_add`, the same values, with a backward pass
@@ -79,40 +122,13 @@ impl BiasAdd {
             l1.shape().clone(),
         ))
     }
-}
-
-impl CustomOp2 for BiasAdd {
-    fn name(&self) -> &'static str {
-        "ccqd-bias-add"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        Self::fwd(s1, l1, s2, l2)
-    }
-
-    fn cuda_fwd(
-        &self,
-        s1: &CudaStorage,
-        l1: &Layout,
-        s2: &CudaStorage,
-        l2: &Layout,
-    ) -> Result<(CudaStorage, Shape)> {
-        Self::fwd(s1, l1, s2, l2)
-    }
 
     /// `x`'s gradient is `grad`; `b`'s is `grad` summed over the dims `b`
     /// is broadcast along, as candle sums a broadcast's.
-    fn bwd(
+    fn grads(
         &self,
         x: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let dx = wants_grad(x).then(|| grad.clone());
@@ -129,6 +145,8 @@ impl CustomOp2 for BiasAdd {
         Ok((dx, db))
     }
 }
+
+on_backend_kernels!(BiasAdd, "ccqd-bias-add");
 
 /// Candle's product on its own kernels, as a custom op for its backward pass.
 struct BackendMatMul;
@@ -153,40 +171,13 @@ impl BackendMatMul {
         let (bmnk, shape) = Self::sizes(l1, l2)?;
         Ok((s1.matmul(s2, bmnk, l1, l2)?, shape))
     }
-}
 
-impl CustomOp2 for BackendMatMul {
-    fn name(&self) -> &'static str {
-        "ccqd-backend-matmul"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        Self::fwd(s1, l1, s2, l2)
-    }
-
-    fn cuda_fwd(
-        &self,
-        s1: &CudaStorage,
-        l1: &Layout,
-        s2: &CudaStorage,
-        l2: &Layout,
-    ) -> Result<(CudaStorage, Shape)> {
-        Self::fwd(s1, l1, s2, l2)
-    }
-
-    /// Candle's own formulas (`grad b^T`, `a^T grad`), each only where
-    /// autograd needs it.
-    fn bwd(
+    /// Candle's formulas (`grad b^T`, `a^T grad`), each only where autograd
+    /// needs it.
+    fn grads(
         &self,
         a: &Tensor,
         b: &Tensor,
-        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let da = match wants_grad(a) {
@@ -200,6 +191,8 @@ impl CustomOp2 for BackendMatMul {
         Ok((da, db))
     }
 }
+
+on_backend_kernels!(BackendMatMul, "ccqd-backend-matmul");
 
 /// `act(x @ w + bias)`: `x [batch, in]`, `w [in, out]`, `bias [out]` -> `[batch, out]`.
 pub fn dense(x: &Tensor, w: &Tensor, bias: &Tensor, act: Activation) -> Result<Tensor> {
