@@ -13,8 +13,22 @@ use crate::nn::ParamSet;
 use crate::policy::stochastic::Exploration;
 use crate::policy::{LayoutInit, MlpLayout, PolicyLayout};
 use crate::qd::archive::{Archive, Elite, Tessellation};
+use crate::qd::emitter::Feedback;
 use crate::runs::config::RunConfig;
 use crate::runs::rundir::{ArchiveFile, ExportedElite};
+
+/// A `tell`'s feedback of `evaluation`'s transitions alone: no offspring
+/// filed (no statuses or slots) and no envs to roll out on.
+pub fn transitions_only<'a>(archive: &'a Archive, evaluation: &'a Evaluation) -> Feedback<'a> {
+    Feedback {
+        archive,
+        evaluation,
+        statuses: &[],
+        slots: &[],
+        // A unit struct: leaking it allocates nothing.
+        envs: Box::leak(Box::new(crate::eval::evaluator::NoEnvs)),
+    }
+}
 
 /// The cpu preset for `algo`, sized for unit tests: 10 offspring, (8, 8)
 /// critics, minibatches of 16, 3 PG and 4 critic steps.

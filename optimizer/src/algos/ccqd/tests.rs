@@ -874,13 +874,7 @@ fn tell_again(e: &CcqdEmitter, s: &mut CcqdState, archive: &Archive) -> Result<(
         transitions: transitions(32),
         ..Default::default()
     };
-    let fb = Feedback {
-        archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
+    let fb = crate::testing::transitions_only(archive, &ev);
     e.tell(s, fb, &mut ChaCha8Rng::seed_from_u64(5))
 }
 

@@ -412,13 +412,7 @@ fn tell(
     ev: &Evaluation,
     rng: &mut ChaCha8Rng,
 ) -> Result<(), EmitterError> {
-    let feedback = Feedback {
-        archive,
-        evaluation: ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
+    let feedback = crate::testing::transitions_only(archive, ev);
     e.tell(s, feedback, rng)
 }
 

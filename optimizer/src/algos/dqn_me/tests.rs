@@ -172,13 +172,7 @@ fn offspring_are_iso_then_dqn_then_the_greedy_network_and_tell_trains_it() {
     let archive = one_elite_archive(parent.clone());
     let greedy_before = state.greedy.online.clone();
     let ev = episode(30, 6);
-    let feedback = Feedback {
-        archive: &archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
+    let feedback = crate::testing::transitions_only(&archive, &ev);
     emitter.tell(&mut state, feedback, &mut rng).unwrap();
     let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();
     let s = &state;
@@ -203,13 +197,7 @@ fn the_state_through_msgpack_continues_exactly() {
     let mut state = emitter.init_state(&mut rng);
     let archive = one_elite_archive(conv().init(&mut rng));
     let tell = |state: &mut DqnMeState, ev: &Evaluation, rng: &mut ChaCha8Rng| {
-        let feedback = Feedback {
-            archive: &archive,
-            evaluation: ev,
-            statuses: &[],
-            slots: &[],
-            envs: &mut crate::eval::evaluator::NoEnvs,
-        };
+        let feedback = crate::testing::transitions_only(&archive, ev);
         emitter.tell(state, feedback, rng).unwrap();
     };
     tell(&mut state, &episode(12, 10), &mut rng);
@@ -258,13 +246,7 @@ fn vector_tasks_and_foreign_states_are_typed_errors() {
     let mut state = emitter.init_state(&mut ChaCha8Rng::seed_from_u64(1));
     let ev = crate::testing::evaluation(3, |_| vec![0.0]);
     let archive = one_elite_archive(conv().init(&mut ChaCha8Rng::seed_from_u64(2)));
-    let feedback = Feedback {
-        archive: &archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
+    let feedback = crate::testing::transitions_only(&archive, &ev);
     let e = emitter
         .tell(&mut state, feedback, &mut ChaCha8Rng::seed_from_u64(3))
         .unwrap_err();

@@ -87,13 +87,7 @@ fn tell_40_steps(
     rng: &mut ChaCha8Rng,
 ) {
     let ev = evaluation(40, features);
-    let feedback = Feedback {
-        archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
+    let feedback = crate::testing::transitions_only(archive, &ev);
     emitter.tell(state, feedback, rng).unwrap();
 }
 

@@ -238,13 +238,7 @@ mod tests {
         // Learn from one evaluation's transitions.
         let ev = evaluation(50, |k| vec![(k % 2) as f32]);
         let before = archive.clone();
-        let feedback = Feedback {
-            archive: &archive,
-            evaluation: &ev,
-            statuses: &[],
-            slots: &[],
-            envs: &mut crate::eval::evaluator::NoEnvs,
-        };
+        let feedback = crate::testing::transitions_only(&archive, &ev);
         emitter.tell(&mut state, feedback, &mut rng).unwrap();
         assert_eq!(archive, before, "tell only reads the archive");
         let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();

@@ -275,13 +275,8 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let mut state = emitter.init_state(&mut rng);
         let archive = one_elite_archive(&layout, 1, &mut rng);
-        let feedback = Feedback {
-            archive: &archive,
-            evaluation: &evaluation(40, contact),
-            statuses: &[],
-            slots: &[],
-            envs: &mut crate::eval::evaluator::NoEnvs,
-        };
+        let ev = evaluation(40, contact);
+        let feedback = crate::testing::transitions_only(&archive, &ev);
         emitter.tell(&mut state, feedback, &mut rng).unwrap();
         let off = emitter.ask(&mut state, &archive, &mut rng).unwrap();
         assert_eq!(off.len(), 12);
@@ -388,13 +383,7 @@ mod tests {
         };
         let tell = |s: &mut QdPgState, g: usize, seed: u64| {
             let ev = ev(g);
-            let feedback = Feedback {
-                archive: &archive,
-                evaluation: &ev,
-                statuses: &[],
-                slots: &[],
-                envs: &mut crate::eval::evaluator::NoEnvs,
-            };
+            let feedback = crate::testing::transitions_only(&archive, &ev);
             let mut r = ChaCha8Rng::seed_from_u64(seed);
             emitter.tell(s, feedback, &mut r).unwrap();
         };
@@ -420,13 +409,7 @@ mod tests {
         let archive = one_elite_archive(&layout, 1, &mut rng);
         let mut ev = evaluation(10, contact);
         ev.transitions[7].state_desc.clear();
-        let feedback = Feedback {
-            archive: &archive,
-            evaluation: &ev,
-            statuses: &[],
-            slots: &[],
-            envs: &mut crate::eval::evaluator::NoEnvs,
-        };
+        let feedback = crate::testing::transitions_only(&archive, &ev);
         let e = emitter.tell(&mut state, feedback, &mut rng).unwrap_err();
         assert!(e.to_string().contains("state-descriptor"), "{e}");
         assert_eq!(state, before);

@@ -255,13 +255,7 @@ fn stacked_training_and_offspring_match_the_per_representation_path() {
             }])
             .unwrap();
         let ev = episode(20, 9);
-        let feedback = Feedback {
-            archive: &archive,
-            evaluation: &ev,
-            statuses: &[],
-            slots: &[],
-            envs: &mut crate::eval::evaluator::NoEnvs,
-        };
+        let feedback = crate::testing::transitions_only(&archive, &ev);
         e.tell(&mut state, feedback, &mut rng).unwrap();
         (state, off)
     };
@@ -310,13 +304,7 @@ fn stacked_training_and_offspring_match_the_per_representation_path() {
     *state.units[1].greedy.0.last_mut().unwrap() = f32::NAN;
     let before = state.units.clone();
     let ev = episode(10, 3);
-    let feedback = Feedback {
-        archive: &archive,
-        evaluation: &ev,
-        statuses: &[],
-        slots: &[],
-        envs: &mut crate::eval::evaluator::NoEnvs,
-    };
+    let feedback = crate::testing::transitions_only(&archive, &ev);
     state.pending.clear();
     let e = stacked
         .tell(&mut state, feedback, &mut rng)
