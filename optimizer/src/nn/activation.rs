@@ -34,25 +34,13 @@ impl Activation {
     }
 
     /// The activation as candle ops (the path off the CPU; tanh is then
-    /// candle's, within a few ulp of [`tanh`]). The ReLUs multiply by
-    /// their slope, 1 for `z > 0` and the leak elsewhere, as [`Self::grad`]
-    /// does: candle's `relu` and `maximum` pass a gradient of 1 where the
-    /// input is exactly 0 (`maximum` to both sides), and exact zeros are
-    /// common in a convolution (zero biases over inputs that a ReLU before
-    /// zeroed). A product, unlike a select, also carries a NaN gradient
-    /// through, as the CPU's does, so the divergence check sees it.
+    /// candle's, within a few ulp of [`tanh`]). The ReLUs are one
+    /// [`Rectifier`] op each.
     pub fn apply_tensor(self, x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
-        let slope = |leak: f32| -> candle_core::Result<candle_core::Tensor> {
-            let on = x.gt(0.0)?.to_dtype(x.dtype())?;
-            match leak {
-                0.0 => Ok(on),
-                s => on.affine(1.0 - s as f64, s as f64),
-            }
-        };
         match self {
             Activation::Tanh => x.tanh(),
-            Activation::Relu => x * slope(0.0)?,
-            Activation::LeakyRelu(s) => x * slope(s)?,
+            Activation::Relu => x.apply_op1(Rectifier { leak: 0.0 }),
+            Activation::LeakyRelu(s) => x.apply_op1(Rectifier { leak: s }),
             Activation::Linear => Ok(x.clone()),
         }
     }
@@ -70,6 +58,82 @@ impl Activation {
             Activation::LeakyRelu(s) => scale_where_not_positive(g, y, s),
             Activation::Linear => g.to_vec(),
         }
+    }
+}
+
+/// `max(z, leak z)` on candle's own kernels, on the CPU or CUDA, what
+/// [`Activation::apply`] computes: candle's `relu` for a leak of 0, else
+/// its `maximum` of `z` and `leak z`. Its backward pass is
+/// [`Activation::grad`]'s, `g` times the slope read off the output: 1 where
+/// the output is positive, the leak elsewhere, exact zeros included (candle's
+/// `relu` and `maximum` pass 1 there, `maximum` to both sides, and exact
+/// zeros are common in a convolution whose zero biases follow a ReLU). A
+/// product, unlike a select, carries a NaN gradient through, so the
+/// divergence check sees it.
+///
+/// One op where the composition `z * (z > 0)` took six tensors forward (a
+/// scalar uploaded, broadcast, compared, converted, multiplied) and gave
+/// the untracked mask a gradient backward.
+struct Rectifier {
+    leak: f32,
+}
+
+impl Rectifier {
+    fn fwd<S: candle_core::backend::BackendStorage>(
+        &self,
+        s: &S,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(S, candle_core::Shape)> {
+        let out = match self.leak {
+            0.0 => s.unary_impl::<candle_core::op::Relu>(l)?,
+            leak => {
+                let scaled = s.affine(l, leak as f64, 0.0)?;
+                let dense = candle_core::Layout::contiguous(l.shape());
+                s.binary_impl::<candle_core::op::Maximum>(&scaled, l, &dense)?
+            }
+        };
+        Ok((out, l.shape().clone()))
+    }
+}
+
+impl candle_core::CustomOp1 for Rectifier {
+    fn name(&self) -> &'static str {
+        "ccqd-rectifier"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &candle_core::CpuStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        self.fwd(s, l)
+    }
+
+    fn cuda_fwd(
+        &self,
+        s: &candle_core::CudaStorage,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CudaStorage, candle_core::Shape)> {
+        self.fwd(s, l)
+    }
+
+    fn bwd(
+        &self,
+        _z: &candle_core::Tensor,
+        y: &candle_core::Tensor,
+        g: &candle_core::Tensor,
+    ) -> candle_core::Result<Option<candle_core::Tensor>> {
+        // `sign(y)` is 1 where `y > 0`; a ReLU's `y` is never negative, and
+        // a leaky one's `sign` goes through `relu` to drop its -1s.
+        let on = match self.leak {
+            0.0 => y.sign()?,
+            _ => y.sign()?.relu()?,
+        };
+        let slope = match self.leak {
+            0.0 => on,
+            s => on.affine(1.0 - s as f64, s as f64)?,
+        };
+        Ok(Some(g.mul(&slope)?))
     }
 }
 
@@ -187,6 +251,34 @@ mod tests {
             let g = g.get(x.as_tensor()).unwrap().to_vec1::<f32>().unwrap();
             assert!(g.iter().all(|v| v.is_nan()), "{act:?}: {g:?}");
             assert!(act.grad(&[f32::NAN; 3], &out).iter().all(|v| v.is_nan()));
+        }
+    }
+
+    /// The candle-op ReLUs give [`Activation::apply`]'s values, NaN and
+    /// exact zeros included, on a strided input too.
+    #[test]
+    fn the_candle_op_rectifiers_are_the_cpus() {
+        let z = [-3.5f32, -0.0, 0.0, 1e-30, 2.0, f32::NAN, -1e-30, 7.25];
+        let dev = candle_core::Device::Cpu;
+        let x = candle_core::Tensor::new(&z, &dev).unwrap();
+        // The same values through a transposed view, and back.
+        let strided = x.reshape((4, 2)).unwrap().t().unwrap();
+        for act in [Activation::Relu, Activation::LeakyRelu(0.01)] {
+            let mut want = z.to_vec();
+            act.apply(&mut want);
+            let on_view = act.apply_tensor(&strided).unwrap().t().unwrap();
+            for y in [
+                act.apply_tensor(&x).unwrap(),
+                on_view.flatten_all().unwrap(),
+            ] {
+                let got = y.to_vec1::<f32>().unwrap();
+                for (g, w) in got.iter().zip(&want) {
+                    assert!(
+                        g == w || (g.is_nan() && w.is_nan()),
+                        "{act:?}: {got:?} vs {want:?}"
+                    );
+                }
+            }
         }
     }
 
