@@ -647,9 +647,11 @@ impl Trainable {
                     None => g,
                 };
                 // Each member's check stays on the device (a read back would
-                // wait for every queued op, each step): NaN compares false,
-                // and infinity is above f32::MAX.
-                let finite_now = g.sum_keepdim(1)?.abs()?.le(f32::MAX as f64)?;
+                // wait for every queued op, each step): `0 * sum` is 0 for a
+                // finite sum and NaN for an infinite or NaN one, and only
+                // NaN differs from itself (no scalar is uploaded to compare).
+                let zero_if_finite = g.sum_keepdim(1)?.affine(0.0, 0.0)?;
+                let finite_now = zero_if_finite.eq(&zero_if_finite)?;
                 *finite = (&*finite * finite_now)?;
                 let (p_new, m_new, v_new, keep) = match (&correction, &per_member) {
                     (Correction::Shared(u), _) => {
@@ -708,18 +710,85 @@ impl State {
 
 /// Writes `rows` (`[members, values]`, member-major) into `vars` (each
 /// `[members, ...]`, or a network alone's tensors), `ranges` each one's
-/// columns: a copy per tensor, two where a member's columns are not
-/// contiguous.
+/// columns: one 2-D copy per tensor, straight from the rows' strided
+/// columns (a narrowed view reshaped would copy them once more first).
 pub(crate) fn set_from_rows(
     vars: &[Var],
     rows: &Tensor,
     ranges: &[std::ops::Range<usize>],
 ) -> Result<()> {
+    let rows = rows.contiguous()?;
+    let storage_of = |t: &Tensor| &*t.storage_and_layout().0 as *const candle_core::Storage;
     for (var, r) in vars.iter().zip(ranges) {
-        var.set(&rows.narrow(1, r.start, r.len())?.reshape(var.shape())?)?;
+        // One storage written and read at once would deadlock on its lock.
+        if storage_of(var.as_tensor()) == storage_of(&rows) {
+            candle_core::bail!("a variable set from rows that are its own storage");
+        }
+        let op = CopyColumns { columns: r.clone() };
+        var.as_tensor().inplace_op2(&rows, &op)?;
         super::count::in_place();
     }
     Ok(())
+}
+
+/// Writes the columns `columns` of contiguous rows `[n, width]` into a
+/// contiguous tensor of `n * columns.len()` values, row after row: one
+/// `copy2d` kernel, on the CPU or CUDA.
+struct CopyColumns {
+    columns: std::ops::Range<usize>,
+}
+
+impl CopyColumns {
+    fn fwd<S: candle_core::backend::BackendStorage>(
+        &self,
+        dst: &mut S,
+        dst_l: &Layout,
+        src: &S,
+        src_l: &Layout,
+    ) -> Result<()> {
+        let (n, width) = src_l.shape().dims2()?;
+        let len = self.columns.len();
+        if !src_l.is_contiguous()
+            || !dst_l.is_contiguous()
+            || self.columns.end > width
+            || dst_l.shape().elem_count() != n * len
+        {
+            candle_core::bail!(
+                "columns {:?} of rows {:?} into a tensor {:?}",
+                self.columns,
+                src_l.shape(),
+                dst_l.shape()
+            );
+        }
+        let from = src_l.start_offset() + self.columns.start;
+        src.copy2d(dst, n, len, width, len, from, dst_l.start_offset())
+    }
+}
+
+impl InplaceOp2 for CopyColumns {
+    fn name(&self) -> &'static str {
+        "ccqd-copy-columns"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        self.fwd(s1, l1, s2, l2)
+    }
+
+    fn cuda_fwd(
+        &self,
+        s1: &mut candle_core::CudaStorage,
+        l1: &Layout,
+        s2: &candle_core::CudaStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        self.fwd(s1, l1, s2, l2)
+    }
 }
 
 /// Each tensor's range in a network's flat vector.
@@ -1277,5 +1346,51 @@ mod tests {
             again.params.to_flat().unwrap(),
             fused.params.to_flat().unwrap()
         );
+    }
+
+    /// Rows `[3, 11]` written into a `[3, 2]` and a `[3, 1, 3]` tensor
+    /// and a `[3, 6]` one: each gets its own columns of every member's row,
+    /// in order; a tensor of the wrong size, columns past the rows and a
+    /// variable set from its own storage are errors, and write nothing.
+    #[test]
+    fn rows_are_written_into_each_tensors_columns() {
+        let dev = Device::Cpu;
+        let rows: Vec<f32> = (0..33).map(|i| i as f32).collect();
+        let rows = Tensor::from_vec(rows, (3, 11), &dev).unwrap();
+        let vars = [
+            Var::zeros((3, 2), candle_core::DType::F32, &dev).unwrap(),
+            Var::zeros((3, 1, 3), candle_core::DType::F32, &dev).unwrap(),
+            Var::zeros((3, 6), candle_core::DType::F32, &dev).unwrap(),
+        ];
+        set_from_rows(&vars, &rows, &[0..2, 2..5, 5..11]).unwrap();
+        for (var, r) in vars.iter().zip([0..2, 2..5, 5..11]) {
+            let want = rows.narrow(1, r.start, r.len()).unwrap();
+            let got = var.as_tensor().reshape(want.shape()).unwrap();
+            assert_eq!(
+                got.to_vec2::<f32>().unwrap(),
+                want.to_vec2::<f32>().unwrap()
+            );
+        }
+        let zeros = || Var::zeros((3, 2), candle_core::DType::F32, &dev).unwrap();
+        for (var, r) in [(zeros(), 0..3), (zeros(), 10..12)] {
+            assert!(set_from_rows(std::slice::from_ref(&var), &rows, &[r]).is_err());
+            assert_eq!(
+                var.as_tensor()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap(),
+                0.0
+            );
+        }
+        let own = Var::from_tensor(&rows).unwrap();
+        let every_column = 0..11;
+        let err = set_from_rows(
+            std::slice::from_ref(&own),
+            own.as_tensor(),
+            std::slice::from_ref(&every_column),
+        )
+        .unwrap_err();
+        assert!(err.to_string().contains("its own storage"), "{err}");
     }
 }
