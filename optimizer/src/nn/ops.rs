@@ -19,11 +19,11 @@
 //! views are read in place).
 //!
 //! Beside them: [`cat_columns`] (a critic's `[s, a]`, with gradients only
-//! for tracked inputs), [`batched_matmul`] and [`add_bias`] (the stacked
-//! networks' product and bias, on the CPU or CUDA) and [`time_products`]
-//! (the products alone, for benches).
+//! for tracked inputs), [`batched_matmul`], [`add_bias`] and [`cat_last`]
+//! (the stacked networks' product, bias and `[s, a]`, on the CPU or CUDA)
+//! and [`time_products`] (the products alone, for benches).
 
-use candle_core::backend::BackendStorage;
+use candle_core::backend::{BackendDevice, BackendStorage};
 use candle_core::{
     CpuStorage, CudaStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor,
 };
@@ -211,9 +211,76 @@ pub fn cat_columns(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     if a.device().is_cpu() {
         a.apply_op2(b, CatColumns)
     } else {
-        Tensor::cat(&[a, b], 1)
+        cat_last(a, b)
     }
 }
+
+/// `[a, b]` along the last dim (`a [.., ka]`, `b [.., kb]`, the leading
+/// dims equal) on candle's own kernels, on the CPU or CUDA: `Tensor::cat`'s
+/// values and copies (one `copy2d` each), with [`cat_columns`]'s backward
+/// pass, a gradient only for the inputs autograd tracks. Candle's gives the
+/// observations beside a policy's actions one too, accumulated into zeros.
+/// The stacked critics' `[s, a]`.
+pub fn cat_last(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.contiguous()?.apply_op2(&b.contiguous()?, BackendCatLast)
+}
+
+/// Candle's concatenation on its own kernels, as a custom op for its
+/// backward pass.
+struct BackendCatLast;
+
+impl BackendCatLast {
+    fn fwd<S>(s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)>
+    where
+        S: BackendStorage,
+        S::Device: BackendDevice<Storage = S>,
+    {
+        let (a, b) = (l1.dims(), l2.dims());
+        let r = a.len();
+        if s1.dtype() != s2.dtype()
+            || r == 0
+            || b.len() != r
+            || a[..r - 1] != b[..r - 1]
+            || !l1.is_contiguous()
+            || !l2.is_contiguous()
+        {
+            candle_core::bail!(
+                "cat of {:?} {:?} and {:?} {:?} along the last dim",
+                l1.shape(),
+                s1.dtype(),
+                l2.shape(),
+                s2.dtype()
+            );
+        }
+        let (ka, kb, rows) = (a[r - 1], b[r - 1], a[..r - 1].iter().product::<usize>());
+        let shape = Shape::from(&a[..r - 1]).extend(&[ka + kb]);
+        // SAFETY: the two copies below write every value of it.
+        let mut out = unsafe { s1.device().alloc_uninit(&shape, s1.dtype())? };
+        s1.copy2d(&mut out, rows, ka, ka, ka + kb, l1.start_offset(), 0)?;
+        s2.copy2d(&mut out, rows, kb, kb, ka + kb, l2.start_offset(), ka)?;
+        Ok((out, shape))
+    }
+
+    fn grads(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (last, ka) = (grad.rank() - 1, a.dim(candle_core::D::Minus1)?);
+        let da = match wants_grad(a) {
+            true => Some(grad.narrow(last, 0, ka)?),
+            false => None,
+        };
+        let db = match wants_grad(b) {
+            true => Some(grad.narrow(last, ka, b.dim(candle_core::D::Minus1)?)?),
+            false => None,
+        };
+        Ok((da, db))
+    }
+}
+
+on_backend_kernels!(BackendCatLast, "ccqd-backend-cat-last");
 
 struct CatColumns;
 
@@ -795,6 +862,56 @@ mod tests {
             }
         }
         assert!(add_bias(&tensor(5, 3, 0.1), &tensor(1, 2, 0.2)).is_err());
+    }
+
+    /// `cat_last` is `Tensor::cat` along the last dim, values and
+    /// gradients, at rank 3 and 2 and on a transposed view; an input
+    /// autograd does not track gets no gradient; mismatched leading dims
+    /// are an error.
+    #[test]
+    fn cat_last_is_candles_cat_with_gradients_only_where_tracked() {
+        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let stack = |a: f32| Tensor::stack(&[tensor(4, 3, a), tensor(4, 3, a + 0.1)], 0).unwrap();
+        let narrow = |a: f32| Tensor::stack(&[tensor(4, 2, a), tensor(4, 2, a + 0.1)], 0).unwrap();
+        let cases = [
+            (stack(0.1), narrow(0.2)),
+            (tensor(4, 3, 0.3), tensor(4, 2, 0.4)),
+            (tensor(3, 4, 0.5).t().unwrap(), tensor(4, 2, 0.6)),
+        ];
+        for (a, b) in cases {
+            let (a, b) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
+            let theirs = Tensor::cat(&[a.as_tensor(), b.as_tensor()], a.rank() - 1).unwrap();
+            let weights = theirs.rand_like(0.0, 1.0).unwrap();
+            let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
+            let ours = cat_last(&a, &b).unwrap();
+            assert_eq!(ours.dims(), theirs.dims());
+            assert_eq!(bits(&ours), bits(&theirs));
+            let (g, h) = (
+                loss(ours).backward().unwrap(),
+                loss(theirs).backward().unwrap(),
+            );
+            for v in [&a, &b] {
+                assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
+            }
+            for frozen_a in [true, false] {
+                let (at, bt) = match frozen_a {
+                    true => (a.as_detached_tensor(), b.as_tensor().clone()),
+                    false => (a.as_tensor().clone(), b.as_detached_tensor()),
+                };
+                let (constant, tracked) = match frozen_a {
+                    true => (&at, &bt),
+                    false => (&bt, &at),
+                };
+                let g = loss(cat_last(&at, &bt).unwrap()).backward().unwrap();
+                let h = loss(Tensor::cat(&[&at, &bt], at.rank() - 1).unwrap())
+                    .backward()
+                    .unwrap();
+                assert!(g.get(constant).is_none(), "no gradient for a constant");
+                assert_eq!(bits(g.get(tracked).unwrap()), bits(h.get(tracked).unwrap()));
+            }
+        }
+        assert!(cat_last(&tensor(4, 3, 0.1), &tensor(5, 2, 0.2)).is_err());
+        assert!(cat_last(&stack(0.1), &tensor(4, 2, 0.2)).is_err());
     }
 
     /// `cat_columns` is `Tensor::cat` on columns, values and gradients,

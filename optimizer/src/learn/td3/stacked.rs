@@ -6,7 +6,7 @@
 use candle_core::{Module, Result, Tensor};
 
 use super::{smoothed_action, MiniBatch, Td3Config, Td3Nets, TwinCritic};
-use crate::nn::ops::cat_columns;
+use crate::nn::ops::{cat_columns, cat_last};
 use crate::nn::stacked::{Stack, StackedMlpNet, TrainedStack};
 
 /// `x [rows, d]` once per member: `[k, rows, d]`, its own copy each (a
@@ -18,7 +18,7 @@ pub(crate) fn per_member(x: &Tensor, k: usize) -> Result<Tensor> {
 
 /// `[s, a]` per member: `[k, rows, O + A]`.
 pub(crate) fn obs_actions(obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
-    Tensor::cat(&[obs, actions], 2)
+    cat_last(obs, actions)
 }
 
 /// `x` twice along the members: `[2k, ...]` (both twins' inputs).
