@@ -630,7 +630,7 @@ impl Trainable {
                 // it (from the forward pass's activations), and nothing a
                 // step keeps (the moments, the flags) may hold that graph
                 // alive into the next.
-                let g = Tensor::cat(&columns, 1)?.detach();
+                let g = super::ops::cat(&columns, 1)?.detach();
                 // Per member `[n, 1]`: whether it steps (u8), and its rates.
                 let per_member = match &correction {
                     Correction::Shared(_) => None,

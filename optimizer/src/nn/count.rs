@@ -2,7 +2,10 @@
 //! CPU products (2 m k n each, counted from their shapes as they run) and
 //! the candle ops issued (every tensor candle created, views included,
 //! plus the writes in place, which create none: the CPU's fused Adam and
-//! Polyak steps, and a variable's values set from a tensor, a copy).
+//! Polyak steps, and a variable's values set from a tensor, a copy; plus
+//! the kernels beyond the first of an op that runs several, where the
+//! code knows them: the custom ops made of several of candle's kernels,
+//! and the concatenations, one copy per input).
 //!
 //! [`recording`] also lists the products' shapes, so that a bench can time
 //! the products alone at the shapes a piece of work used: what anything
@@ -74,6 +77,12 @@ pub fn recording<T>(work: impl FnOnce() -> T) -> (T, BTreeMap<Product, u64>) {
 /// Records one in-place op (it creates no tensor, so the id count misses it).
 pub(crate) fn in_place() {
     IN_PLACE_OPS.fetch_add(1, Relaxed);
+}
+
+/// Records `k` kernels that an op ran beyond the one its tensor counts
+/// (a custom op made of several of candle's, a concatenation's copies).
+pub(crate) fn more_kernels(k: usize) {
+    IN_PLACE_OPS.fetch_add(k as u64, Relaxed);
 }
 
 /// A reading of the counters; [`Counts::since`] gives the work in between.

@@ -215,6 +215,13 @@ pub fn cat_columns(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// `Tensor::cat`, its copies counted: candle makes one tensor and, on the
+/// CPU or CUDA, runs one copy per input ([`super::count`]).
+pub fn cat<A: AsRef<Tensor>>(args: &[A], dim: usize) -> Result<Tensor> {
+    super::count::more_kernels(args.len().saturating_sub(1));
+    Tensor::cat(args, dim)
+}
+
 /// `[a, b]` along the last dim (`a [.., ka]`, `b [.., kb]`, the leading
 /// dims equal) on candle's own kernels, on the CPU or CUDA: `Tensor::cat`'s
 /// values and copies (one `copy2d` each), with [`cat_columns`]'s backward
@@ -258,6 +265,7 @@ impl BackendCatLast {
         let mut out = unsafe { s1.device().alloc_uninit(&shape, s1.dtype())? };
         s1.copy2d(&mut out, rows, ka, ka, ka + kb, l1.start_offset(), 0)?;
         s2.copy2d(&mut out, rows, kb, kb, ka + kb, l2.start_offset(), ka)?;
+        super::count::more_kernels(1);
         Ok((out, shape))
     }
 

@@ -41,7 +41,7 @@ use crate::learn::td3::smoothed_action;
 use crate::learn::td3::stacked::{
     bellman, obs_actions, per_member, regression_losses, twice, twin_min,
 };
-use crate::nn::ops::batched_matmul;
+use crate::nn::ops::{batched_matmul, cat};
 use crate::nn::stacked::{
     Stack, StackedDense, StackedMlpNet, StackedSharedSuffixNet, TrainedStack,
 };
@@ -297,7 +297,7 @@ impl StackedCells {
 /// Each member's `chi_rows` (`pevfa::chi_rows`) of its last layer `[W^T,
 /// b^T]`: `[n, A, h + 1]`.
 fn stacked_chi_rows(last: &StackedDense) -> Result<Tensor> {
-    Tensor::cat(&[&last.w.transpose(1, 2)?, &last.b.transpose(1, 2)?], 2)
+    cat(&[&last.w.transpose(1, 2)?, &last.b.transpose(1, 2)?], 2)
 }
 
 /// An error unless every representation of `reps` is one of the `n`: a

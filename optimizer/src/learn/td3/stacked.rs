@@ -6,7 +6,7 @@
 use candle_core::{Module, Result, Tensor};
 
 use super::{smoothed_action, MiniBatch, Td3Config, Td3Nets, TwinCritic};
-use crate::nn::ops::{cat_columns, cat_last};
+use crate::nn::ops::{cat, cat_columns, cat_last};
 use crate::nn::stacked::{Stack, StackedMlpNet, TrainedStack};
 
 /// `x [rows, d]` once per member: `[k, rows, d]`, its own copy each (a
@@ -23,7 +23,7 @@ pub(crate) fn obs_actions(obs: &Tensor, actions: &Tensor) -> Result<Tensor> {
 
 /// `x` twice along the members: `[2k, ...]` (both twins' inputs).
 pub(crate) fn twice(x: &Tensor) -> Result<Tensor> {
-    Tensor::cat(&[x, x], 0)
+    cat(&[x, x], 0)
 }
 
 /// `min` of the twins of a twin-major `[2k, rows, 1]`: `[k, rows, 1]`.
