@@ -39,8 +39,7 @@ impl Activation {
     pub fn apply_tensor(self, x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
         match self {
             Activation::Tanh => x.tanh(),
-            Activation::Relu => x.apply_op1(Rectifier { leak: 0.0 }),
-            Activation::LeakyRelu(s) => x.apply_op1(Rectifier { leak: s }),
+            Activation::Relu | Activation::LeakyRelu(_) => x.apply_op1(Rectifier(self)),
             Activation::Linear => Ok(x.clone()),
         }
     }
@@ -61,22 +60,60 @@ impl Activation {
     }
 }
 
-/// `max(z, leak z)` on candle's own kernels, on the CPU or CUDA, what
-/// [`Activation::apply`] computes: candle's `relu` for a leak of 0, else
-/// its `maximum` of `z` and `leak z`. Its backward pass is
-/// [`Activation::grad`]'s, `g` times the slope read off the output: 1 where
-/// the output is positive, the leak elsewhere, exact zeros included (candle's
-/// `relu` and `maximum` pass 1 there, `maximum` to both sides, and exact
-/// zeros are common in a convolution whose zero biases follow a ReLU). A
-/// product, unlike a select, carries a NaN gradient through, so the
-/// divergence check sees it.
-///
-/// One op where the composition `z * (z > 0)` took six tensors forward (a
-/// scalar uploaded, broadcast, compared, converted, multiplied) and gave
-/// the untracked mask a gradient backward.
-struct Rectifier {
-    leak: f32,
+impl Activation {
+    /// The activation of `z` (a backend's storage, `l` its layout) on
+    /// candle's own kernels, on the CPU or CUDA: what [`Self::apply`]
+    /// computes (tanh: candle's, within a few ulp), `None` for
+    /// [`Activation::Linear`] (`z` itself). The kernels it ran beyond the
+    /// first are counted ([`super::count::more_kernels`]).
+    pub(crate) fn on_storage<S: candle_core::backend::BackendStorage>(
+        self,
+        z: &S,
+        l: &candle_core::Layout,
+    ) -> candle_core::Result<Option<S>> {
+        Ok(Some(match self {
+            Activation::Relu => z.unary_impl::<candle_core::op::Relu>(l)?,
+            Activation::Tanh => z.unary_impl::<candle_core::op::Tanh>(l)?,
+            Activation::LeakyRelu(leak) => {
+                let scaled = z.affine(l, leak as f64, 0.0)?;
+                let dense = candle_core::Layout::contiguous(l.shape());
+                super::count::more_kernels(1);
+                z.binary_impl::<candle_core::op::Maximum>(&scaled, l, &dense)?
+            }
+            Activation::Linear => return Ok(None),
+        }))
+    }
+
+    /// `g * f'(z)` from the output `y = f(z)`, as candle ops:
+    /// [`Self::grad`]'s formula, so the ReLUs' slope is 1 where `y` is
+    /// positive and the leak elsewhere, exact zeros included (candle's
+    /// `relu` and `maximum` pass 1 there, `maximum` to both sides, and exact
+    /// zeros are common in a convolution whose zero biases follow a ReLU).
+    /// A product, unlike a select, carries a NaN gradient through, so the
+    /// divergence check sees it.
+    pub(crate) fn grad_from_output(
+        self,
+        y: &candle_core::Tensor,
+        g: &candle_core::Tensor,
+    ) -> candle_core::Result<candle_core::Tensor> {
+        let slope = match self {
+            // `sign(y)` is 1 where `y > 0`: a ReLU's `y` is never negative.
+            Activation::Relu => y.sign()?,
+            // A leaky one's is: `relu` drops the -1s.
+            Activation::LeakyRelu(s) => y.sign()?.relu()?.affine(1.0 - s as f64, s as f64)?,
+            Activation::Tanh => y.sqr()?.affine(-1.0, 1.0)?,
+            Activation::Linear => return Ok(g.clone()),
+        };
+        g.mul(&slope)
+    }
 }
+
+/// A ReLU or a leaky one as one op on candle's own kernels, forward
+/// [`Activation::on_storage`], backward [`Activation::grad_from_output`]:
+/// where the composition `z * (z > 0)` took six tensors forward (a scalar
+/// uploaded, broadcast, compared, converted, multiplied) and gave the
+/// untracked mask a gradient backward.
+struct Rectifier(Activation);
 
 impl Rectifier {
     fn fwd<S: candle_core::backend::BackendStorage>(
@@ -84,15 +121,10 @@ impl Rectifier {
         s: &S,
         l: &candle_core::Layout,
     ) -> candle_core::Result<(S, candle_core::Shape)> {
-        let out = match self.leak {
-            0.0 => s.unary_impl::<candle_core::op::Relu>(l)?,
-            leak => {
-                let scaled = s.affine(l, leak as f64, 0.0)?;
-                let dense = candle_core::Layout::contiguous(l.shape());
-                s.binary_impl::<candle_core::op::Maximum>(&scaled, l, &dense)?
-            }
-        };
-        Ok((out, l.shape().clone()))
+        match self.0.on_storage(s, l)? {
+            Some(out) => Ok((out, l.shape().clone())),
+            None => candle_core::bail!("a rectifier of {:?}", self.0),
+        }
     }
 }
 
@@ -123,17 +155,7 @@ impl candle_core::CustomOp1 for Rectifier {
         y: &candle_core::Tensor,
         g: &candle_core::Tensor,
     ) -> candle_core::Result<Option<candle_core::Tensor>> {
-        // `sign(y)` is 1 where `y > 0`; a ReLU's `y` is never negative, and
-        // a leaky one's `sign` goes through `relu` to drop its -1s.
-        let on = match self.leak {
-            0.0 => y.sign()?,
-            _ => y.sign()?.relu()?,
-        };
-        let slope = match self.leak {
-            0.0 => on,
-            s => on.affine(1.0 - s as f64, s as f64)?,
-        };
-        Ok(Some(g.mul(&slope)?))
+        self.0.grad_from_output(y, g).map(Some)
     }
 }
 

@@ -70,7 +70,7 @@ macro_rules! on_backend_kernels {
                 s2: &CpuStorage,
                 l2: &Layout,
             ) -> Result<(CpuStorage, Shape)> {
-                Self::fwd(s1, l1, s2, l2)
+                self.fwd(s1, l1, s2, l2)
             }
 
             fn cuda_fwd(
@@ -80,17 +80,17 @@ macro_rules! on_backend_kernels {
                 s2: &CudaStorage,
                 l2: &Layout,
             ) -> Result<(CudaStorage, Shape)> {
-                Self::fwd(s1, l1, s2, l2)
+                self.fwd(s1, l1, s2, l2)
             }
 
             fn bwd(
                 &self,
                 a: &Tensor,
                 b: &Tensor,
-                _res: &Tensor,
+                res: &Tensor,
                 grad: &Tensor,
             ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-                self.grads(a, b, grad)
+                self.grads(a, b, res, grad)
             }
         }
     };
@@ -112,7 +112,13 @@ pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
 struct BiasAdd;
 
 impl BiasAdd {
-    fn fwd<S: BackendStorage>(s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)> {
+    fn fwd<S: BackendStorage>(
+        &self,
+        s1: &S,
+        l1: &Layout,
+        s2: &S,
+        l2: &Layout,
+    ) -> Result<(S, Shape)> {
         if s1.dtype() != s2.dtype() {
             candle_core::bail!("bias add of {:?} and {:?}", s1.dtype(), s2.dtype());
         }
@@ -129,24 +135,69 @@ impl BiasAdd {
         &self,
         x: &Tensor,
         b: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let dx = wants_grad(x).then(|| grad.clone());
-        let db = match wants_grad(b) {
-            true => {
-                let left = grad.rank() - b.rank();
-                let dims: Vec<usize> = (0..grad.rank())
-                    .filter(|&d| d < left || (b.dims()[d - left] == 1 && grad.dims()[d] != 1))
-                    .collect();
-                Some(grad.sum_keepdim(dims)?.reshape(b.shape())?)
-            }
-            false => None,
-        };
-        Ok((dx, db))
+        Ok((wants_grad(x).then(|| grad.clone()), bias_grad(b, grad)?))
     }
 }
 
+/// A broadcast bias's gradient, if autograd tracks it: `grad` summed over
+/// the dims `b` is broadcast along, as candle sums a broadcast's.
+fn bias_grad(b: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+    if !wants_grad(b) {
+        return Ok(None);
+    }
+    let left = grad.rank() - b.rank();
+    let dims: Vec<usize> = (0..grad.rank())
+        .filter(|&d| d < left || (b.dims()[d - left] == 1 && grad.dims()[d] != 1))
+        .collect();
+    Ok(Some(grad.sum_keepdim(dims)?.reshape(b.shape())?))
+}
+
 on_backend_kernels!(BiasAdd, "ccqd-bias-add");
+
+/// `act(z + b)`, [`add_bias`] and the activation on candle's own kernels
+/// as one op for autograd, as [`dense_on_backend`] is with the product: a
+/// layer whose product is made apart (a shared-suffix network's first).
+pub fn bias_act(z: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
+    z.apply_op2(b, BiasAct(act))
+}
+
+struct BiasAct(Activation);
+
+impl BiasAct {
+    fn fwd<S: BackendStorage>(
+        &self,
+        s1: &S,
+        l1: &Layout,
+        s2: &S,
+        l2: &Layout,
+    ) -> Result<(S, Shape)> {
+        let (z, shape) = BiasAdd.fwd(s1, l1, s2, l2)?;
+        match self.0.on_storage(&z, &Layout::contiguous(&shape))? {
+            Some(y) => {
+                super::count::more_kernels(1);
+                Ok((y, shape))
+            }
+            None => Ok((z, shape)),
+        }
+    }
+
+    fn grads(
+        &self,
+        z: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dz = self.0.grad_from_output(y, grad)?;
+        let db = bias_grad(b, &dz)?;
+        Ok((wants_grad(z).then_some(dz), db))
+    }
+}
+
+on_backend_kernels!(BiasAct, "ccqd-bias-act");
 
 /// Candle's product on its own kernels, as a custom op for its backward pass.
 struct BackendMatMul;
@@ -164,7 +215,13 @@ impl BackendMatMul {
         Ok(((batch, m, n, k), Shape::from(&a[..r - 2]).extend(&[m, n])))
     }
 
-    fn fwd<S: BackendStorage>(s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)> {
+    fn fwd<S: BackendStorage>(
+        &self,
+        s1: &S,
+        l1: &Layout,
+        s2: &S,
+        l2: &Layout,
+    ) -> Result<(S, Shape)> {
         if s1.dtype() != s2.dtype() {
             candle_core::bail!("matmul of {:?} by {:?}", s1.dtype(), s2.dtype());
         }
@@ -178,6 +235,7 @@ impl BackendMatMul {
         &self,
         a: &Tensor,
         b: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let da = match wants_grad(a) {
@@ -215,6 +273,109 @@ pub fn cat_columns(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     }
 }
 
+/// `scale * sum(((x - y) * mask)^2)`, a scalar, `mask` broadcast to `x`'s
+/// shape (as `y`'s): candle's `sub`, `broadcast_mul`, `sqr`, `sum_all` and
+/// `affine` on its own kernels, the same values, as one op for autograd,
+/// on the CPU or CUDA. Its backward pass is theirs in one, for `x` and `y`
+/// only where autograd tracks them (the mask may not be tracked): as five
+/// ops, candle's added the gradient of each intermediate into zeros, and
+/// gave the untracked target and mask gradients too. The stacked critics'
+/// regression loss.
+pub fn masked_square_sum(x: &Tensor, y: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
+    x.apply_op3(y, mask, MaskedSquareSum { scale })
+}
+
+struct MaskedSquareSum {
+    scale: f64,
+}
+
+impl MaskedSquareSum {
+    fn fwd<S: BackendStorage>(
+        &self,
+        (s1, l1): (&S, &Layout),
+        (s2, l2): (&S, &Layout),
+        (s3, l3): (&S, &Layout),
+    ) -> Result<(S, Shape)> {
+        use candle_core::op::{Mul, Sqr, Sub};
+        let rank = l1.dims().len();
+        if l1.shape() != l2.shape() || rank == 0 || s1.dtype() != s2.dtype() {
+            candle_core::bail!(
+                "a squared error of {:?} {:?} against {:?} {:?}",
+                l1.shape(),
+                s1.dtype(),
+                l2.shape(),
+                s2.dtype()
+            );
+        }
+        let mask = l3.broadcast_as(l1.shape())?;
+        let dense = Layout::contiguous(l1.shape());
+        let d = s1.binary_impl::<Sub>(s2, l1, l2)?;
+        let e = d.binary_impl::<Mul>(s3, &dense, &mask)?;
+        let all: Vec<usize> = (0..rank).collect();
+        let sum =
+            e.unary_impl::<Sqr>(&dense)?
+                .reduce_op(candle_core::op::ReduceOp::Sum, &dense, &all)?;
+        let one = Layout::contiguous(vec![1; rank]);
+        super::count::more_kernels(4);
+        Ok((sum.affine(&one, self.scale, 0.0)?, Shape::from(())))
+    }
+}
+
+impl CustomOp3 for MaskedSquareSum {
+    fn name(&self) -> &'static str {
+        "ccqd-masked-square-sum"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.fwd((s1, l1), (s2, l2), (s3, l3))
+    }
+
+    fn cuda_fwd(
+        &self,
+        s1: &CudaStorage,
+        l1: &Layout,
+        s2: &CudaStorage,
+        l2: &Layout,
+        s3: &CudaStorage,
+        l3: &Layout,
+    ) -> Result<(CudaStorage, Shape)> {
+        self.fwd((s1, l1), (s2, l2), (s3, l3))
+    }
+
+    /// Candle's chain rule through the five ops, in its order:
+    /// `2 * ((x - y) * mask * (scale * grad)) * mask`.
+    fn bwd(
+        &self,
+        x: &Tensor,
+        y: &Tensor,
+        mask: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        if wants_grad(mask) {
+            candle_core::bail!("a squared error's mask has no gradient here");
+        }
+        if !wants_grad(x) && !wants_grad(y) {
+            return Ok((None, None, None));
+        }
+        let e = (x - y)?.broadcast_mul(mask)?;
+        let dx = e
+            .broadcast_mul(&grad.affine(self.scale, 0.0)?)?
+            .affine(2.0, 0.0)?
+            .broadcast_mul(mask)?;
+        let dy = wants_grad(y).then(|| dx.neg()).transpose()?;
+        Ok((wants_grad(x).then_some(dx), dy, None))
+    }
+}
+
 /// `Tensor::cat`, its copies counted: candle makes one tensor and, on the
 /// CPU or CUDA, runs one copy per input ([`super::count`]).
 pub fn cat<A: AsRef<Tensor>>(args: &[A], dim: usize) -> Result<Tensor> {
@@ -237,7 +398,7 @@ pub fn cat_last(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 struct BackendCatLast;
 
 impl BackendCatLast {
-    fn fwd<S>(s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)>
+    fn fwd<S>(&self, s1: &S, l1: &Layout, s2: &S, l2: &Layout) -> Result<(S, Shape)>
     where
         S: BackendStorage,
         S::Device: BackendDevice<Storage = S>,
@@ -273,6 +434,7 @@ impl BackendCatLast {
         &self,
         a: &Tensor,
         b: &Tensor,
+        _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (last, ka) = (grad.rank() - 1, a.dim(candle_core::D::Minus1)?);
@@ -343,14 +505,98 @@ impl CustomOp2 for CatColumns {
     }
 }
 
-/// [`dense`] from candle's own ops (the path off the CPU).
+/// [`dense`] on candle's own kernels (the path off the CPU).
 pub(crate) fn dense_composed(
     x: &Tensor,
     w: &Tensor,
     bias: &Tensor,
     act: Activation,
 ) -> Result<Tensor> {
-    act.apply_tensor(&add_bias(&batched_matmul(x, w)?, bias)?)
+    dense_on_backend(x, w, bias, act)
+}
+
+/// `act(x @ w + b)` per leading index (`x [.., m, k]`, `w [.., k, n]`, `b`
+/// as [`add_bias`] takes it) on candle's own kernels, on the CPU or CUDA:
+/// [`batched_matmul`], [`add_bias`] and the activation
+/// ([`Activation::on_storage`]), the same kernels and values, as one op for
+/// autograd. Its backward pass is theirs in one: the activation's slope
+/// from the output, then the gradients of the tracked inputs only. As
+/// three ops, candle's backward pass also added each of the two
+/// intermediate gradients into a fresh tensor of zeros, and detached each.
+/// The stacked layers' pass.
+pub fn dense_on_backend(x: &Tensor, w: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
+    match x.elem_count() == 0 || w.elem_count() == 0 {
+        // Candle's zeros (or its error) for an empty product.
+        true => act.apply_tensor(&add_bias(&batched_matmul(x, w)?, b)?),
+        false => x.apply_op3(w, b, BackendDense(act)),
+    }
+}
+
+/// A dense layer on candle's own kernels, as a custom op for its backward pass.
+struct BackendDense(Activation);
+
+impl BackendDense {
+    fn fwd<S: BackendStorage>(
+        &self,
+        (s1, l1): (&S, &Layout),
+        (s2, l2): (&S, &Layout),
+        (s3, l3): (&S, &Layout),
+    ) -> Result<(S, Shape)> {
+        let (z, shape) = BackendMatMul.fwd(s1, l1, s2, l2)?;
+        let zl = Layout::contiguous(&shape);
+        let (z, _) = BiasAdd.fwd(&z, &zl, s3, l3)?;
+        super::count::more_kernels(1);
+        match self.0.on_storage(&z, &zl)? {
+            Some(y) => {
+                super::count::more_kernels(1);
+                Ok((y, shape))
+            }
+            None => Ok((z, shape)),
+        }
+    }
+}
+
+impl CustomOp3 for BackendDense {
+    fn name(&self) -> &'static str {
+        "ccqd-backend-dense"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        self.fwd((s1, l1), (s2, l2), (s3, l3))
+    }
+
+    fn cuda_fwd(
+        &self,
+        s1: &CudaStorage,
+        l1: &Layout,
+        s2: &CudaStorage,
+        l2: &Layout,
+        s3: &CudaStorage,
+        l3: &Layout,
+    ) -> Result<(CudaStorage, Shape)> {
+        self.fwd((s1, l1), (s2, l2), (s3, l3))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        y: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let dz = self.0.grad_from_output(y, grad)?;
+        let (dx, dw) = BackendMatMul.grads(x, w, y, &dz)?;
+        Ok((dx, dw, bias_grad(b, &dz)?))
+    }
 }
 
 /// A 2-D view of an f32 CPU storage: (data from the view's first element,
@@ -870,6 +1116,183 @@ mod tests {
             }
         }
         assert!(add_bias(&tensor(5, 3, 0.1), &tensor(1, 2, 0.2)).is_err());
+    }
+
+    /// `dense_on_backend` is `batched_matmul`, `add_bias` and the
+    /// activation one after the other: the same values and gradients (a
+    /// zero's sign aside: candle adds each first gradient into +0), for
+    /// every activation, stacked with `[n, 1, out]` biases and plain with
+    /// `[out]`, on a transposed weight too; with the weights or the input
+    /// constant, those get no gradient.
+    #[test]
+    fn dense_on_backend_is_the_three_ops_with_gradients_only_where_tracked() {
+        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let stack = |r: usize, c: usize, a: f32| {
+            Tensor::stack(&[tensor(r, c, a), tensor(r, c, a + 0.1)], 0).unwrap()
+        };
+        let cases = [
+            (stack(5, 3, 0.1), stack(3, 4, 0.2), stack(1, 4, 0.3)),
+            (
+                tensor(5, 3, 0.4),
+                tensor(3, 4, 0.5),
+                tensor(1, 4, 0.6).flatten_all().unwrap(),
+            ),
+            (
+                tensor(5, 3, 0.7),
+                tensor(4, 3, 0.8).t().unwrap(),
+                tensor(1, 4, 0.9).flatten_all().unwrap(),
+            ),
+        ];
+        let acts = [
+            Activation::Relu,
+            Activation::LeakyRelu(0.01),
+            Activation::Tanh,
+            Activation::Linear,
+        ];
+        for (x, w, b) in cases {
+            let vars = [&x, &w, &b].map(|t| Var::from_tensor(t).unwrap());
+            for act in acts {
+                let [x, w, b] = vars.each_ref().map(|v| v.as_tensor().clone());
+                let theirs = act
+                    .apply_tensor(&add_bias(&batched_matmul(&x, &w).unwrap(), &b).unwrap())
+                    .unwrap();
+                let ours = dense_on_backend(&x, &w, &b, act).unwrap();
+                assert_eq!(values(&ours), values(&theirs), "{act:?}");
+                let weights = theirs.rand_like(0.0, 1.0).unwrap();
+                let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
+                let (g, h) = (
+                    loss(ours).backward().unwrap(),
+                    loss(theirs).backward().unwrap(),
+                );
+                for t in [&x, &w, &b] {
+                    assert_eq!(
+                        values(g.get(t).unwrap()),
+                        values(h.get(t).unwrap()),
+                        "{act:?}"
+                    );
+                }
+                // A frozen layer (only the input tracked), then a constant input.
+                for frozen in [true, false] {
+                    let [x, w, b] = match frozen {
+                        true => [x.clone(), w.detach(), b.detach()],
+                        false => [x.detach(), w.clone(), b.clone()],
+                    };
+                    let ours = loss(dense_on_backend(&x, &w, &b, act).unwrap());
+                    let g = ours.backward().unwrap();
+                    let (tracked, constants) = match frozen {
+                        true => (vec![&x], vec![&w, &b]),
+                        false => (vec![&w, &b], vec![&x]),
+                    };
+                    for t in constants {
+                        assert!(g.get(t).is_none(), "{act:?}: no gradient for a constant");
+                    }
+                    for t in tracked {
+                        assert!(g.get(t).is_some(), "{act:?}");
+                    }
+                }
+            }
+        }
+        assert!(dense_on_backend(
+            &tensor(5, 3, 0.1),
+            &tensor(4, 2, 0.2),
+            &tensor(1, 2, 0.3),
+            Activation::Relu
+        )
+        .is_err());
+    }
+
+    /// `bias_act` is `add_bias` then the activation: the same values and
+    /// gradients (a zero's sign aside), for every activation, stacked and
+    /// plain; a constant bias gets no gradient.
+    #[test]
+    fn bias_act_is_add_bias_then_the_activation() {
+        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let stack = |r: usize, c: usize, a: f32| {
+            Tensor::stack(&[tensor(r, c, a), tensor(r, c, a + 0.1)], 0).unwrap()
+        };
+        let cases = [
+            (stack(5, 4, 0.1), stack(1, 4, 0.3)),
+            (tensor(5, 4, 0.4), tensor(1, 4, 0.6).flatten_all().unwrap()),
+        ];
+        for (z, b) in cases {
+            let (z, b) = (Var::from_tensor(&z).unwrap(), Var::from_tensor(&b).unwrap());
+            for act in [
+                Activation::Relu,
+                Activation::LeakyRelu(0.01),
+                Activation::Tanh,
+                Activation::Linear,
+            ] {
+                let ours = bias_act(&z, &b, act).unwrap();
+                let theirs = act.apply_tensor(&add_bias(&z, &b).unwrap()).unwrap();
+                assert_eq!(values(&ours), values(&theirs), "{act:?}");
+                let weights = theirs.rand_like(0.0, 1.0).unwrap();
+                let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
+                let (g, h) = (
+                    loss(ours).backward().unwrap(),
+                    loss(theirs).backward().unwrap(),
+                );
+                for v in [&z, &b] {
+                    assert_eq!(values(g.get(v).unwrap()), values(h.get(v).unwrap()));
+                }
+                let frozen = b.as_detached_tensor();
+                let g = loss(bias_act(&z, &frozen, act).unwrap())
+                    .backward()
+                    .unwrap();
+                assert!(g.get(&frozen).is_none() && g.get(&z).is_some(), "{act:?}");
+            }
+        }
+    }
+
+    /// `masked_square_sum` is the composition it stands for, value and
+    /// gradients, with a mask per row or per member and row, and with `x`,
+    /// `y` or both tracked; a tracked mask and mismatched shapes are errors.
+    #[test]
+    fn masked_square_sum_is_the_composition_with_gradients_only_where_tracked() {
+        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let three = |a: f32| Tensor::stack(&[tensor(5, 1, a), tensor(5, 1, a + 0.3)], 0).unwrap();
+        let (x, y) = (
+            Var::from_tensor(&three(0.1)).unwrap(),
+            Var::from_tensor(&three(0.2)).unwrap(),
+        );
+        let row_mask = Tensor::new(&[[1f32], [0.0], [1.0], [1.0], [0.0]], &Device::Cpu).unwrap();
+        let member_mask = three(0.4)
+            .ge(0.0)
+            .unwrap()
+            .to_dtype(candle_core::DType::F32)
+            .unwrap();
+        for mask in [row_mask, member_mask] {
+            for (xt, yt) in [(true, false), (false, true), (true, true)] {
+                let pick = |v: &Var, t: bool| match t {
+                    true => v.as_tensor().clone(),
+                    false => v.as_detached_tensor(),
+                };
+                let (a, b) = (pick(&x, xt), pick(&y, yt));
+                let ours = masked_square_sum(&a, &b, &mask, 0.2).unwrap();
+                let theirs = ((&a - &b)
+                    .unwrap()
+                    .broadcast_mul(&mask)
+                    .unwrap()
+                    .sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    / 5.0)
+                    .unwrap();
+                assert_eq!(ours.dims(), theirs.dims());
+                assert_eq!(values(&ours), values(&theirs));
+                let (g, h) = (ours.backward().unwrap(), theirs.backward().unwrap());
+                for (t, tracked) in [(&a, xt), (&b, yt)] {
+                    match tracked {
+                        true => assert_eq!(values(g.get(t).unwrap()), values(h.get(t).unwrap())),
+                        false => assert!(g.get(t).is_none(), "no gradient for a constant"),
+                    }
+                }
+            }
+        }
+        let tracked_mask = Var::from_tensor(&three(0.5)).unwrap();
+        let loss = masked_square_sum(&x, &y, &tracked_mask, 1.0).unwrap();
+        assert!(loss.backward().is_err());
+        assert!(masked_square_sum(&x, &tensor(5, 1, 0.1), &tensor(5, 1, 0.2), 1.0).is_err());
     }
 
     /// `cat_last` is `Tensor::cat` along the last dim, values and

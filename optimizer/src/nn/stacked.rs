@@ -21,7 +21,7 @@ use candle_core::backprop::GradStore;
 use super::activation::Activation;
 use super::adam::{set_from_rows, Adam, Trainable, DIVERGED};
 use super::mlp::Mlp;
-use super::ops::{add_bias, batched_matmul};
+use super::ops::{batched_matmul, bias_act, dense_on_backend};
 use super::params::{ParamSet, Shapes};
 
 /// `n` networks of one flat layout (`member`'s tensors), as one.
@@ -407,8 +407,7 @@ impl StackedDense {
 
 impl Module for StackedDense {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.act
-            .apply_tensor(&add_bias(&batched_matmul(x, &self.w)?, &self.b)?)
+        dense_on_backend(x, &self.w, &self.b, self.act)
     }
 }
 
@@ -522,7 +521,7 @@ impl StackedSharedSuffixNet {
     /// compute once.
     pub fn forward_from(&self, x_w: &Tensor, shared: &Tensor) -> Result<Tensor> {
         let bias = (batched_matmul(shared, &self.w_shared)? + &self.first.b)?;
-        let h = self.first.act.apply_tensor(&add_bias(x_w, &bias)?)?;
+        let h = bias_act(x_w, &bias, self.first.act)?;
         self.rest.forward(&h)
     }
 

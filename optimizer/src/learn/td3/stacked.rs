@@ -6,7 +6,7 @@
 use candle_core::{Module, Result, Tensor};
 
 use super::{smoothed_action, MiniBatch, Td3Config, Td3Nets, TwinCritic};
-use crate::nn::ops::{cat, cat_columns, cat_last};
+use crate::nn::ops::{cat, cat_columns, cat_last, masked_square_sum};
 use crate::nn::stacked::{Stack, StackedMlpNet, TrainedStack};
 
 /// `x [rows, d]` once per member: `[k, rows, d]`, its own copy each (a
@@ -53,8 +53,7 @@ pub(crate) fn bellman(
 /// `sum_k mean((q_k - y_k)^2 * (1 - truncation))`, with `not_truncated`
 /// `[rows, 1]` (every member's) or as `q` (each its own).
 pub(crate) fn regression_losses(q: &Tensor, not_truncated: &Tensor, y: &Tensor) -> Result<Tensor> {
-    let rows = q.dim(1)? as f64;
-    (q - y)?.broadcast_mul(not_truncated)?.sqr()?.sum_all()? / rows
+    masked_square_sum(q, y, not_truncated, 1.0 / q.dim(1)? as f64)
 }
 
 /// `m` twin critics as one twin-major stack of `2m` (twin 1 of every

@@ -23,7 +23,7 @@ use ccqd_schemas::nets::conv::LayerPlace;
 
 use super::Conv;
 use crate::nn::activation::Activation;
-use crate::nn::ops::{add_bias, batched_matmul};
+use crate::nn::ops::dense_on_backend;
 use crate::nn::stacked::{Stack, StackedDense};
 
 /// One convolution of every member: `x [n * batch, C * H * W]`
@@ -90,9 +90,7 @@ impl StackedConv2d {
             .reshape((n, batch * ho * wo, c * k * k))?;
         // `[n, C k k, F]`: the weights read transposed in place.
         let w = self.w.reshape((n, f, c * k * k))?.transpose(1, 2)?;
-        let y = self
-            .act
-            .apply_tensor(&add_bias(&batched_matmul(&patches, &w)?, &self.b)?)?;
+        let y = dense_on_backend(&patches, &w, &self.b, self.act)?;
         // Channel-major again: `[rows, F H' W']`.
         y.reshape((rows, ho * wo, f))?
             .transpose(1, 2)?
