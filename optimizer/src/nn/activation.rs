@@ -39,6 +39,8 @@ impl Activation {
     pub fn apply_tensor(self, x: &candle_core::Tensor) -> candle_core::Result<candle_core::Tensor> {
         match self {
             Activation::Tanh => x.tanh(),
+            // Candle's ops return an empty tensor as it is; so does this one.
+            Activation::Relu | Activation::LeakyRelu(_) if x.elem_count() == 0 => Ok(x.clone()),
             Activation::Relu | Activation::LeakyRelu(_) => x.apply_op1(Rectifier(self)),
             Activation::Linear => Ok(x.clone()),
         }
@@ -96,6 +98,9 @@ impl Activation {
         y: &candle_core::Tensor,
         g: &candle_core::Tensor,
     ) -> candle_core::Result<candle_core::Tensor> {
+        // Detached, so that the gradient records no ops back through the
+        // forward pass (and keeps none of it alive).
+        let y = &y.detach();
         let slope = match self {
             // `sign(y)` is 1 where `y > 0`: a ReLU's `y` is never negative.
             Activation::Relu => y.sign()?,

@@ -718,12 +718,29 @@ pub(crate) fn set_from_rows(
     ranges: &[std::ops::Range<usize>],
 ) -> Result<()> {
     let rows = rows.contiguous()?;
+    let (n, width) = rows.dims2()?;
     let storage_of = |t: &Tensor| &*t.storage_and_layout().0 as *const candle_core::Storage;
+    // Every write checked before the first, so that an error writes nothing.
+    if vars.len() != ranges.len() {
+        candle_core::bail!(
+            "{} tensors set from {} column ranges",
+            vars.len(),
+            ranges.len()
+        );
+    }
     for (var, r) in vars.iter().zip(ranges) {
+        if r.start > r.end || r.end > width || var.elem_count() != n * r.len() {
+            candle_core::bail!(
+                "columns {r:?} of rows [{n}, {width}] into a tensor {:?}",
+                var.shape()
+            );
+        }
         // One storage written and read at once would deadlock on its lock.
         if storage_of(var.as_tensor()) == storage_of(&rows) {
             candle_core::bail!("a variable set from rows that are its own storage");
         }
+    }
+    for (var, r) in vars.iter().zip(ranges) {
         let op = CopyColumns { columns: r.clone() };
         var.as_tensor().inplace_op2(&rows, &op)?;
         super::count::in_place();
@@ -750,6 +767,7 @@ impl CopyColumns {
         let len = self.columns.len();
         if !src_l.is_contiguous()
             || !dst_l.is_contiguous()
+            || self.columns.start > self.columns.end
             || self.columns.end > width
             || dst_l.shape().elem_count() != n * len
         {
@@ -1372,6 +1390,15 @@ mod tests {
             );
         }
         let zeros = || Var::zeros((3, 2), candle_core::DType::F32, &dev).unwrap();
+        // The first tensor's write is good, the second's is not: neither is made.
+        let (good, bad) = (zeros(), zeros());
+        assert!(set_from_rows(&[good.clone(), bad], &rows, &[0..2, 0..3]).is_err());
+        let sum = good.as_tensor().sum_all().unwrap();
+        assert_eq!(sum.to_scalar::<f32>().unwrap(), 0.0);
+        #[allow(clippy::reversed_empty_ranges)]
+        let reversed = 5..3;
+        let empty = Var::zeros(0, candle_core::DType::F32, &dev).unwrap();
+        assert!(set_from_rows(std::slice::from_ref(&empty), &rows, &[reversed]).is_err());
         for (var, r) in [(zeros(), 0..3), (zeros(), 10..12)] {
             assert!(set_from_rows(std::slice::from_ref(&var), &rows, &[r]).is_err());
             assert_eq!(

@@ -7,21 +7,23 @@
 //! applied in place: one output buffer per layer and pass. Their backward
 //! passes skip the gradients of inputs that nothing differentiates (a frozen
 //! critic's weights, the observations), which candle's own matmul would
-//! compute anyway. On other devices the same functions are compositions of
-//! candle's own kernels; their products and bias adds are
-//! [`batched_matmul`] and [`add_bias`], which are candle's with that same
-//! kind of backward pass. Callers never choose: the
-//! tensor's device does, and `tests` checks that both give the same values
-//! and gradients.
+//! compute anyway. On other devices the same functions run candle's own
+//! kernels: `matmul` is [`batched_matmul`] and `dense` is
+//! [`dense_on_backend`], custom ops only for that same kind of backward
+//! pass. Callers never choose: the tensor's device does, and `tests`
+//! checks that both give the same values and gradients.
 //!
 //! Shapes: `a [m, k]`, `b [k, n]`, `x [batch, in]`, `w [in, out]` (the
 //! protocol's layout), `bias [out]`; any strides (transposed and narrowed
 //! views are read in place).
 //!
 //! Beside them: [`cat_columns`] (a critic's `[s, a]`, with gradients only
-//! for tracked inputs), [`batched_matmul`], [`add_bias`] and [`cat_last`]
-//! (the stacked networks' product, bias and `[s, a]`, on the CPU or CUDA)
-//! and [`time_products`] (the products alone, for benches).
+//! for tracked inputs); on candle's own kernels, on the CPU or CUDA, each
+//! one autograd node with gradients only for tracked inputs, the stacked
+//! networks' [`batched_matmul`], [`add_bias`], [`bias_act`],
+//! [`dense_on_backend`], [`cat_last`] (`[s, a]`) and [`masked_square_sum`]
+//! (the critics' loss); [`cat`] (candle's, its copies counted); and
+//! [`time_products`] (the products alone, for benches).
 
 use candle_core::backend::{BackendDevice, BackendStorage};
 use candle_core::{
@@ -104,7 +106,11 @@ macro_rules! on_backend_kernels {
 /// gradients into zeros and then sums the bias's, a frozen bias's
 /// included. The stacked networks' bias.
 pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
-    x.apply_op2(b, BiasAdd)
+    match x.elem_count() == 0 {
+        // Candle's own (its kernels are not launched on nothing).
+        true => x.broadcast_add(b),
+        false => x.apply_op2(b, BiasAdd),
+    }
 }
 
 /// Candle's broadcast add on its own kernels, as a custom op for its
@@ -161,7 +167,10 @@ on_backend_kernels!(BiasAdd, "ccqd-bias-add");
 /// as one op for autograd, as [`dense_on_backend`] is with the product: a
 /// layer whose product is made apart (a shared-suffix network's first).
 pub fn bias_act(z: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
-    z.apply_op2(b, BiasAct(act))
+    match z.elem_count() == 0 {
+        true => act.apply_tensor(&add_bias(z, b)?),
+        false => z.apply_op2(b, BiasAct(act)),
+    }
 }
 
 struct BiasAct(Activation);
@@ -282,7 +291,11 @@ pub fn cat_columns(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// gave the untracked target and mask gradients too. The stacked critics'
 /// regression loss.
 pub fn masked_square_sum(x: &Tensor, y: &Tensor, mask: &Tensor, scale: f64) -> Result<Tensor> {
-    x.apply_op3(y, mask, MaskedSquareSum { scale })
+    match x.elem_count() == 0 {
+        // Candle's own ops (its kernels are not launched on nothing).
+        true => (x - y)?.broadcast_mul(mask)?.sqr()?.sum_all()? * scale,
+        false => x.apply_op3(y, mask, MaskedSquareSum { scale }),
+    }
 }
 
 struct MaskedSquareSum {
@@ -385,7 +398,8 @@ pub fn cat<A: AsRef<Tensor>>(args: &[A], dim: usize) -> Result<Tensor> {
 
 /// `[a, b]` along the last dim (`a [.., ka]`, `b [.., kb]`, the leading
 /// dims equal) on candle's own kernels, on the CPU or CUDA: `Tensor::cat`'s
-/// values and copies (one `copy2d` each), with [`cat_columns`]'s backward
+/// values and copies (one `copy2d` each, after a copy to contiguous of an
+/// input that is a strided view), with [`cat_columns`]'s backward
 /// pass, a gradient only for the inputs autograd tracks. Candle's gives the
 /// observations beside a policy's actions one too, accumulated into zeros.
 /// The stacked critics' `[s, a]`.
@@ -526,8 +540,8 @@ pub(crate) fn dense_composed(
 /// The stacked layers' pass.
 pub fn dense_on_backend(x: &Tensor, w: &Tensor, b: &Tensor, act: Activation) -> Result<Tensor> {
     match x.elem_count() == 0 || w.elem_count() == 0 {
-        // Candle's zeros (or its error) for an empty product.
-        true => act.apply_tensor(&add_bias(&batched_matmul(x, w)?, b)?),
+        // Candle's zeros (or its error) for an empty product, and its ops after.
+        true => act.apply_tensor(&x.matmul(w)?.broadcast_add(b)?),
         false => x.apply_op3(w, b, BackendDense(act)),
     }
 }
@@ -1130,17 +1144,21 @@ mod tests {
         let stack = |r: usize, c: usize, a: f32| {
             Tensor::stack(&[tensor(r, c, a), tensor(r, c, a + 0.1)], 0).unwrap()
         };
+        // The third case's weights are read through a transposed view of
+        // its variable (a variable made from a view would be a copy).
         let cases = [
-            (stack(5, 3, 0.1), stack(3, 4, 0.2), stack(1, 4, 0.3)),
+            (stack(5, 3, 0.1), stack(3, 4, 0.2), stack(1, 4, 0.3), false),
             (
                 tensor(5, 3, 0.4),
                 tensor(3, 4, 0.5),
                 tensor(1, 4, 0.6).flatten_all().unwrap(),
+                false,
             ),
             (
                 tensor(5, 3, 0.7),
-                tensor(4, 3, 0.8).t().unwrap(),
+                tensor(4, 3, 0.8),
                 tensor(1, 4, 0.9).flatten_all().unwrap(),
+                true,
             ),
         ];
         let acts = [
@@ -1149,10 +1167,16 @@ mod tests {
             Activation::Tanh,
             Activation::Linear,
         ];
-        for (x, w, b) in cases {
+        for (x, w, b, transposed) in cases {
             let vars = [&x, &w, &b].map(|t| Var::from_tensor(t).unwrap());
+            let [xv, wv, bv] = vars.each_ref().map(|v| v.as_tensor().clone());
+            let view = |w: &Tensor| match transposed {
+                true => w.t().unwrap(),
+                false => w.clone(),
+            };
+            assert_eq!(view(&wv).is_contiguous(), !transposed);
             for act in acts {
-                let [x, w, b] = vars.each_ref().map(|v| v.as_tensor().clone());
+                let (x, w, b) = (xv.clone(), view(&wv), bv.clone());
                 let theirs = act
                     .apply_tensor(&add_bias(&batched_matmul(&x, &w).unwrap(), &b).unwrap())
                     .unwrap();
@@ -1164,7 +1188,7 @@ mod tests {
                     loss(ours).backward().unwrap(),
                     loss(theirs).backward().unwrap(),
                 );
-                for t in [&x, &w, &b] {
+                for t in [&xv, &wv, &bv] {
                     assert_eq!(
                         values(g.get(t).unwrap()),
                         values(h.get(t).unwrap()),
@@ -1173,15 +1197,17 @@ mod tests {
                 }
                 // A frozen layer (only the input tracked), then a constant input.
                 for frozen in [true, false] {
-                    let [x, w, b] = match frozen {
-                        true => [x.clone(), w.detach(), b.detach()],
-                        false => [x.detach(), w.clone(), b.clone()],
+                    let (x, w0, b) = match frozen {
+                        true => (xv.clone(), wv.detach(), bv.detach()),
+                        false => (xv.detach(), wv.clone(), bv.clone()),
                     };
-                    let ours = loss(dense_on_backend(&x, &w, &b, act).unwrap());
-                    let g = ours.backward().unwrap();
+                    let w = view(&w0);
+                    let g = loss(dense_on_backend(&x, &w, &b, act).unwrap())
+                        .backward()
+                        .unwrap();
                     let (tracked, constants) = match frozen {
                         true => (vec![&x], vec![&w, &b]),
-                        false => (vec![&w, &b], vec![&x]),
+                        false => (vec![&w0, &b], vec![&x]),
                     };
                     for t in constants {
                         assert!(g.get(t).is_none(), "{act:?}: no gradient for a constant");
@@ -1255,11 +1281,12 @@ mod tests {
             Var::from_tensor(&three(0.2)).unwrap(),
         );
         let row_mask = Tensor::new(&[[1f32], [0.0], [1.0], [1.0], [0.0]], &Device::Cpu).unwrap();
-        let member_mask = three(0.4)
-            .ge(0.0)
-            .unwrap()
-            .to_dtype(candle_core::DType::F32)
-            .unwrap();
+        let member_mask = Tensor::from_vec(
+            vec![1f32, 1.0, 0.0, 1.0, 0.0, 0.0, 1.0, 1.0, 1.0, 0.0],
+            (2, 5, 1),
+            &Device::Cpu,
+        )
+        .unwrap();
         for mask in [row_mask, member_mask] {
             for (xt, yt) in [(true, false), (false, true), (true, true)] {
                 let pick = |v: &Var, t: bool| match t {
@@ -1304,14 +1331,22 @@ mod tests {
         let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let stack = |a: f32| Tensor::stack(&[tensor(4, 3, a), tensor(4, 3, a + 0.1)], 0).unwrap();
         let narrow = |a: f32| Tensor::stack(&[tensor(4, 2, a), tensor(4, 2, a + 0.1)], 0).unwrap();
+        // The third case's first input is a transposed view of its
+        // variable (a variable made from a view would be a copy).
         let cases = [
-            (stack(0.1), narrow(0.2)),
-            (tensor(4, 3, 0.3), tensor(4, 2, 0.4)),
-            (tensor(3, 4, 0.5).t().unwrap(), tensor(4, 2, 0.6)),
+            (stack(0.1), narrow(0.2), false),
+            (tensor(4, 3, 0.3), tensor(4, 2, 0.4), false),
+            (tensor(3, 4, 0.5), tensor(4, 2, 0.6), true),
         ];
-        for (a, b) in cases {
-            let (a, b) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
-            let theirs = Tensor::cat(&[a.as_tensor(), b.as_tensor()], a.rank() - 1).unwrap();
+        for (a, b, transposed) in cases {
+            let (av, bv) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
+            let view = |t: Tensor| match transposed {
+                true => t.t().unwrap(),
+                false => t,
+            };
+            let (a, b) = (view(av.as_tensor().clone()), bv.as_tensor().clone());
+            assert_eq!(a.is_contiguous(), !transposed);
+            let theirs = Tensor::cat(&[&a, &b], a.rank() - 1).unwrap();
             let weights = theirs.rand_like(0.0, 1.0).unwrap();
             let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
             let ours = cat_last(&a, &b).unwrap();
@@ -1321,17 +1356,17 @@ mod tests {
                 loss(ours).backward().unwrap(),
                 loss(theirs).backward().unwrap(),
             );
-            for v in [&a, &b] {
+            for v in [av.as_tensor(), bv.as_tensor()] {
                 assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
             }
             for frozen_a in [true, false] {
                 let (at, bt) = match frozen_a {
-                    true => (a.as_detached_tensor(), b.as_tensor().clone()),
-                    false => (a.as_tensor().clone(), b.as_detached_tensor()),
+                    true => (view(av.as_detached_tensor()), b.clone()),
+                    false => (a.clone(), bv.as_detached_tensor()),
                 };
                 let (constant, tracked) = match frozen_a {
-                    true => (&at, &bt),
-                    false => (&bt, &at),
+                    true => (&at, bv.as_tensor()),
+                    false => (&bt, av.as_tensor()),
                 };
                 let g = loss(cat_last(&at, &bt).unwrap()).backward().unwrap();
                 let h = loss(Tensor::cat(&[&at, &bt], at.rank() - 1).unwrap())
