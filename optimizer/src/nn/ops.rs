@@ -98,6 +98,53 @@ macro_rules! on_backend_kernels {
     };
 }
 
+/// [`on_backend_kernels!`] for a `CustomOp3`: its forward is `$op::fwd`
+/// on the three (storage, layout) pairs, its backward `$op::grads`.
+macro_rules! on_backend_kernels3 {
+    ($op:ty, $name:literal) => {
+        impl CustomOp3 for $op {
+            fn name(&self) -> &'static str {
+                $name
+            }
+
+            fn cpu_fwd(
+                &self,
+                s1: &CpuStorage,
+                l1: &Layout,
+                s2: &CpuStorage,
+                l2: &Layout,
+                s3: &CpuStorage,
+                l3: &Layout,
+            ) -> Result<(CpuStorage, Shape)> {
+                self.fwd((s1, l1), (s2, l2), (s3, l3))
+            }
+
+            fn cuda_fwd(
+                &self,
+                s1: &CudaStorage,
+                l1: &Layout,
+                s2: &CudaStorage,
+                l2: &Layout,
+                s3: &CudaStorage,
+                l3: &Layout,
+            ) -> Result<(CudaStorage, Shape)> {
+                self.fwd((s1, l1), (s2, l2), (s3, l3))
+            }
+
+            fn bwd(
+                &self,
+                a: &Tensor,
+                b: &Tensor,
+                c: &Tensor,
+                res: &Tensor,
+                grad: &Tensor,
+            ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+                self.grads(a, b, c, res, grad)
+            }
+        }
+    };
+}
+
 /// `x + b`, `b` (a layer's bias: `[.., 1, out]` or `[out]`) broadcast
 /// over `x`'s rows (`[.., rows, out]`), on candle's own kernel, on the CPU
 /// or CUDA: candle's `broadcast_add`, the same values, with a backward pass
@@ -332,40 +379,10 @@ impl MaskedSquareSum {
         super::count::more_kernels(4);
         Ok((sum.affine(&one, self.scale, 0.0)?, Shape::from(())))
     }
-}
-
-impl CustomOp3 for MaskedSquareSum {
-    fn name(&self) -> &'static str {
-        "ccqd-masked-square-sum"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), (s3, l3))
-    }
-
-    fn cuda_fwd(
-        &self,
-        s1: &CudaStorage,
-        l1: &Layout,
-        s2: &CudaStorage,
-        l2: &Layout,
-        s3: &CudaStorage,
-        l3: &Layout,
-    ) -> Result<(CudaStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), (s3, l3))
-    }
 
     /// Candle's chain rule through the five ops, in its order:
     /// `2 * ((x - y) * mask * (scale * grad)) * mask`.
-    fn bwd(
+    fn grads(
         &self,
         x: &Tensor,
         y: &Tensor,
@@ -388,6 +405,8 @@ impl CustomOp3 for MaskedSquareSum {
         Ok((wants_grad(x).then_some(dx), dy, None))
     }
 }
+
+on_backend_kernels3!(MaskedSquareSum, "ccqd-masked-square-sum");
 
 /// `Tensor::cat`, its copies counted: candle makes one tensor and, on the
 /// CPU or CUDA, runs one copy per input ([`super::count`]).
@@ -568,38 +587,8 @@ impl BackendDense {
             None => Ok((z, shape)),
         }
     }
-}
 
-impl CustomOp3 for BackendDense {
-    fn name(&self) -> &'static str {
-        "ccqd-backend-dense"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), (s3, l3))
-    }
-
-    fn cuda_fwd(
-        &self,
-        s1: &CudaStorage,
-        l1: &Layout,
-        s2: &CudaStorage,
-        l2: &Layout,
-        s3: &CudaStorage,
-        l3: &Layout,
-    ) -> Result<(CudaStorage, Shape)> {
-        self.fwd((s1, l1), (s2, l2), (s3, l3))
-    }
-
-    fn bwd(
+    fn grads(
         &self,
         x: &Tensor,
         w: &Tensor,
@@ -612,6 +601,8 @@ impl CustomOp3 for BackendDense {
         Ok((dx, dw, bias_grad(b, &dz)?))
     }
 }
+
+on_backend_kernels3!(BackendDense, "ccqd-backend-dense");
 
 /// A 2-D view of an f32 CPU storage: (data from the view's first element,
 /// rows, cols, row stride, column stride).
