@@ -60,9 +60,7 @@ impl Activation {
             Activation::Linear => g.to_vec(),
         }
     }
-}
 
-impl Activation {
     /// The activation of `z` (a backend's storage, `l` its layout) on
     /// candle's own kernels, on the CPU or CUDA: what [`Self::apply`]
     /// computes (tanh: candle's, within a few ulp), `None` for

@@ -313,7 +313,7 @@ pub fn dense(x: &Tensor, w: &Tensor, bias: &Tensor, act: Activation) -> Result<T
     if x.device().is_cpu() {
         x.apply_op3(w, &bias.contiguous()?, Dense(act))
     } else {
-        dense_composed(x, w, bias, act)
+        dense_on_backend(x, w, bias, act)
     }
 }
 
@@ -536,16 +536,6 @@ impl CustomOp2 for CatColumns {
         };
         Ok((da, db))
     }
-}
-
-/// [`dense`] on candle's own kernels (the path off the CPU).
-pub(crate) fn dense_composed(
-    x: &Tensor,
-    w: &Tensor,
-    bias: &Tensor,
-    act: Activation,
-) -> Result<Tensor> {
-    dense_on_backend(x, w, bias, act)
 }
 
 /// `act(x @ w + b)` per leading index (`x [.., m, k]`, `w [.., k, n]`, `b`
@@ -962,6 +952,16 @@ mod tests {
     use super::*;
     use candle_core::{Device, Var};
 
+    /// A tensor's values, flat.
+    fn values(t: &Tensor) -> Vec<f32> {
+        t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    }
+
+    /// Two members' [`tensor`]s as a stack `[2, rows, cols]`.
+    fn pair(rows: usize, cols: usize, k: f32) -> Tensor {
+        Tensor::stack(&[tensor(rows, cols, k), tensor(rows, cols, k + 0.1)], 0).unwrap()
+    }
+
     fn tensor(rows: usize, cols: usize, k: f32) -> Tensor {
         let v: Vec<f32> = (0..rows * cols)
             .map(|i| ((i as f32 + 1.0) * 0.37 + k).sin())
@@ -1017,7 +1017,7 @@ mod tests {
             let weights = tensor(6, 3, 0.8);
             let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
             let fused = dense(&x, &w, &b, act).unwrap();
-            let composed = dense_composed(&x, &w, &b, act).unwrap();
+            let composed = dense_on_backend(&x, &w, &b, act).unwrap();
             // tanh: the protocol's approximation against libm's, a few ulp apart.
             close(&fused, &composed, 1e-5);
             let (gf, gc) = (
@@ -1045,7 +1045,6 @@ mod tests {
             let t: Vec<Tensor> = (0..3).map(|i| tensor(rows, cols, k + i as f32)).collect();
             Tensor::stack(&t, 0).unwrap()
         };
-        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for (a, b) in [
             (stacked(5, 4, 0.1), stacked(4, 2, 0.2)),
             (tensor(5, 4, 0.1), tensor(4, 2, 0.2)),
@@ -1053,7 +1052,7 @@ mod tests {
             let (a, b) = (Var::from_tensor(&a).unwrap(), Var::from_tensor(&b).unwrap());
             let ours = batched_matmul(&a, &b).unwrap();
             let theirs = a.matmul(&b).unwrap();
-            assert_eq!(bits(&ours), bits(&theirs));
+            assert_eq!(values(&ours), values(&theirs));
             let weights = ours.rand_like(0.0, 1.0).unwrap();
             let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
             let (g, h) = (
@@ -1061,7 +1060,7 @@ mod tests {
                 loss(theirs).backward().unwrap(),
             );
             for v in [&a, &b] {
-                assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
+                assert_eq!(values(g.get(v).unwrap()), values(h.get(v).unwrap()));
             }
             // A constant on either side gets no gradient (candle's gives it
             // one), and the other side's is candle's.
@@ -1076,7 +1075,10 @@ mod tests {
                 let g = loss(batched_matmul(&x, &y).unwrap()).backward().unwrap();
                 let h = loss(x.matmul(&y).unwrap()).backward().unwrap();
                 assert!(g.get(constant).is_none() && h.get(constant).is_some());
-                assert_eq!(bits(g.get(tracked).unwrap()), bits(h.get(tracked).unwrap()));
+                assert_eq!(
+                    values(g.get(tracked).unwrap()),
+                    values(h.get(tracked).unwrap())
+                );
             }
         }
         assert!(batched_matmul(&stacked(5, 4, 0.1), &stacked(3, 2, 0.2)).is_err());
@@ -1088,7 +1090,6 @@ mod tests {
     /// no gradient, and a bias that does not broadcast is an error.
     #[test]
     fn add_bias_is_candles_broadcast_add_with_gradients_only_where_tracked() {
-        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let stacked = Tensor::stack(&[tensor(5, 3, 0.1), tensor(5, 3, 0.2)], 0).unwrap();
         let stacked_bias = Tensor::stack(&[tensor(1, 3, 0.3), tensor(1, 3, 0.4)], 0).unwrap();
         let plain_bias = tensor(1, 3, 0.5).flatten_all().unwrap();
@@ -1097,13 +1098,13 @@ mod tests {
             let weights = x.rand_like(0.0, 1.0).unwrap();
             let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
             let (ours, theirs) = (add_bias(&x, &b).unwrap(), x.broadcast_add(&b).unwrap());
-            assert_eq!(bits(&ours), bits(&theirs));
+            assert_eq!(values(&ours), values(&theirs));
             let (g, h) = (
                 loss(ours).backward().unwrap(),
                 loss(theirs).backward().unwrap(),
             );
             for v in [&x, &b] {
-                assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
+                assert_eq!(values(g.get(v).unwrap()), values(h.get(v).unwrap()));
             }
             for frozen_bias in [true, false] {
                 let (xs, bs) = match frozen_bias {
@@ -1117,7 +1118,10 @@ mod tests {
                 let g = loss(add_bias(&xs, &bs).unwrap()).backward().unwrap();
                 let h = loss(xs.broadcast_add(&bs).unwrap()).backward().unwrap();
                 assert!(g.get(constant).is_none(), "no gradient for a constant");
-                assert_eq!(bits(g.get(tracked).unwrap()), bits(h.get(tracked).unwrap()));
+                assert_eq!(
+                    values(g.get(tracked).unwrap()),
+                    values(h.get(tracked).unwrap())
+                );
             }
         }
         assert!(add_bias(&tensor(5, 3, 0.1), &tensor(1, 2, 0.2)).is_err());
@@ -1131,14 +1135,10 @@ mod tests {
     /// constant, those get no gradient.
     #[test]
     fn dense_on_backend_is_the_three_ops_with_gradients_only_where_tracked() {
-        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let stack = |r: usize, c: usize, a: f32| {
-            Tensor::stack(&[tensor(r, c, a), tensor(r, c, a + 0.1)], 0).unwrap()
-        };
         // The third case's weights are read through a transposed view of
         // its variable (a variable made from a view would be a copy).
         let cases = [
-            (stack(5, 3, 0.1), stack(3, 4, 0.2), stack(1, 4, 0.3), false),
+            (pair(5, 3, 0.1), pair(3, 4, 0.2), pair(1, 4, 0.3), false),
             (
                 tensor(5, 3, 0.4),
                 tensor(3, 4, 0.5),
@@ -1223,12 +1223,8 @@ mod tests {
     /// plain; a constant bias gets no gradient.
     #[test]
     fn bias_act_is_add_bias_then_the_activation() {
-        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let stack = |r: usize, c: usize, a: f32| {
-            Tensor::stack(&[tensor(r, c, a), tensor(r, c, a + 0.1)], 0).unwrap()
-        };
         let cases = [
-            (stack(5, 4, 0.1), stack(1, 4, 0.3)),
+            (pair(5, 4, 0.1), pair(1, 4, 0.3)),
             (tensor(5, 4, 0.4), tensor(1, 4, 0.6).flatten_all().unwrap()),
         ];
         for (z, b) in cases {
@@ -1265,7 +1261,6 @@ mod tests {
     /// `y` or both tracked; a tracked mask and mismatched shapes are errors.
     #[test]
     fn masked_square_sum_is_the_composition_with_gradients_only_where_tracked() {
-        let values = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let three = |a: f32| Tensor::stack(&[tensor(5, 1, a), tensor(5, 1, a + 0.3)], 0).unwrap();
         let (x, y) = (
             Var::from_tensor(&three(0.1)).unwrap(),
@@ -1319,13 +1314,10 @@ mod tests {
     /// are an error.
     #[test]
     fn cat_last_is_candles_cat_with_gradients_only_where_tracked() {
-        let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let stack = |a: f32| Tensor::stack(&[tensor(4, 3, a), tensor(4, 3, a + 0.1)], 0).unwrap();
-        let narrow = |a: f32| Tensor::stack(&[tensor(4, 2, a), tensor(4, 2, a + 0.1)], 0).unwrap();
         // The third case's first input is a transposed view of its
         // variable (a variable made from a view would be a copy).
         let cases = [
-            (stack(0.1), narrow(0.2), false),
+            (pair(4, 3, 0.1), pair(4, 2, 0.2), false),
             (tensor(4, 3, 0.3), tensor(4, 2, 0.4), false),
             (tensor(3, 4, 0.5), tensor(4, 2, 0.6), true),
         ];
@@ -1342,13 +1334,13 @@ mod tests {
             let loss = |y: Tensor| (y * &weights).unwrap().sum_all().unwrap();
             let ours = cat_last(&a, &b).unwrap();
             assert_eq!(ours.dims(), theirs.dims());
-            assert_eq!(bits(&ours), bits(&theirs));
+            assert_eq!(values(&ours), values(&theirs));
             let (g, h) = (
                 loss(ours).backward().unwrap(),
                 loss(theirs).backward().unwrap(),
             );
             for v in [av.as_tensor(), bv.as_tensor()] {
-                assert_eq!(bits(g.get(v).unwrap()), bits(h.get(v).unwrap()));
+                assert_eq!(values(g.get(v).unwrap()), values(h.get(v).unwrap()));
             }
             for frozen_a in [true, false] {
                 let (at, bt) = match frozen_a {
@@ -1364,11 +1356,14 @@ mod tests {
                     .backward()
                     .unwrap();
                 assert!(g.get(constant).is_none(), "no gradient for a constant");
-                assert_eq!(bits(g.get(tracked).unwrap()), bits(h.get(tracked).unwrap()));
+                assert_eq!(
+                    values(g.get(tracked).unwrap()),
+                    values(h.get(tracked).unwrap())
+                );
             }
         }
         assert!(cat_last(&tensor(4, 3, 0.1), &tensor(5, 2, 0.2)).is_err());
-        assert!(cat_last(&stack(0.1), &tensor(4, 2, 0.2)).is_err());
+        assert!(cat_last(&pair(4, 3, 0.1), &tensor(4, 2, 0.2)).is_err());
     }
 
     /// `cat_columns` is `Tensor::cat` on columns, values and gradients,
